@@ -1,0 +1,3 @@
+from gsrecon.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,33 @@
+"""The error hierarchy of gsrecon.
+
+Every error a user can cause derives from :class:`GsreconError`; the CLI turns these
+into a one-line message and exit status 2 instead of a traceback.
+"""
+
+
+class GsreconError(Exception):
+    """Base class of errors caused by input, configuration or environment."""
+
+
+class ConfigError(GsreconError):
+    """A configuration file or override is wrong (unknown key, wrong type, bad value)."""
+
+
+class ShapeError(GsreconError, ValueError):
+    """An array has the wrong shape; the message says name, expected and got."""
+
+
+class InputDataError(GsreconError, ValueError):
+    """An input file or array is unusable; the message names the file and the problem."""
+
+
+def check_shape(name: str, array, expected: tuple) -> None:
+    """Raise :class:`ShapeError` unless ``array.shape`` matches ``expected``.
+
+    ``expected`` holds ints or ``None`` (any size), e.g. ``(None, 3)`` for ``[N, 3]``.
+    """
+    shape = tuple(getattr(array, "shape", ()))
+    ok = len(shape) == len(expected) and all(e is None or e == s for e, s in zip(expected, shape))
+    if not ok:
+        want = "[" + ", ".join("N" if e is None else str(e) for e in expected) + "]"
+        raise ShapeError(f"{name} must be {want}, got {list(shape)}")

@@ -1,0 +1,320 @@
+"""CityJSON 2.0: writing building solids, reading them back, and validating files.
+
+Validation has two layers:
+
+* :data:`CITYJSON_SCHEMA`, a JSON Schema for the core of CityJSON 2.0 (root object,
+  transform, CityObjects, geometry nesting by type, semantic surfaces) written from the
+  specification (https://www.cityjson.org/specs/2.0.1/). The official schema files are
+  not packaged on PyPI and ``cjvalpy`` has no wheel for our Python; when one becomes
+  installable it should replace this (see ``docs/architecture.md``).
+* :func:`validate_cityjson` adds what a schema cannot say: vertex indices in range,
+  semantic ``values`` shaped like ``boundaries``, and (for Solids) closed, watertight,
+  consistently oriented shells with positive volume, checked with trimesh.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+
+import numpy as np
+
+from gsrecon.core.errors import InputDataError
+from gsrecon.core.io.atomic import read_json, write_json
+
+CITY_OBJECT_TYPES = [
+    "Bridge", "BridgePart", "BridgeInstallation", "BridgeConstructiveElement", "BridgeRoom",
+    "BridgeFurniture", "Building", "BuildingPart", "BuildingInstallation",
+    "BuildingConstructiveElement", "BuildingFurniture", "BuildingStorey", "BuildingRoom",
+    "BuildingUnit", "CityFurniture", "CityObjectGroup", "LandUse", "OtherConstruction",
+    "PlantCover", "SolitaryVegetationObject", "TINRelief", "TransportSquare", "Railway",
+    "Road", "Tunnel", "TunnelPart", "TunnelInstallation", "TunnelConstructiveElement",
+    "TunnelHollowSpace", "TunnelFurniture", "WaterBody", "Waterway", "GenericCityObject",
+]
+SEMANTIC_TYPES = [
+    "RoofSurface", "GroundSurface", "WallSurface", "ClosureSurface", "OuterCeilingSurface",
+    "OuterFloorSurface", "Window", "Door", "InteriorWallSurface", "CeilingSurface", "FloorSurface",
+    "WaterSurface", "WaterGroundSurface", "WaterClosureSurface", "TrafficArea", "AuxiliaryTrafficArea",
+    "TransportationMarking", "TransportationHole",
+]
+
+
+def _nested(depth: int) -> dict:
+    node: dict = {"type": "integer", "minimum": 0}
+    for _ in range(depth):
+        node = {"type": "array", "items": node}
+    return node
+
+
+_SEMANTICS = {
+    "type": "object",
+    "required": ["surfaces", "values"],
+    "properties": {
+        "surfaces": {"type": "array", "items": {
+            "type": "object", "required": ["type"],
+            "properties": {"type": {"anyOf": [{"enum": SEMANTIC_TYPES}, {"type": "string", "pattern": "^\\+"}]},
+                           "parent": {"type": "integer"}, "children": {"type": "array"}}}},
+        "values": {"type": ["array", "null"]},
+    },
+}
+
+
+def _geometry(kind: str, depth: int) -> dict:
+    return {
+        "type": "object",
+        "required": ["type", "lod", "boundaries"],
+        "properties": {
+            "type": {"const": kind},
+            "lod": {"type": "string", "pattern": "^[0-3](\\.[0-3])?$"},
+            "boundaries": _nested(depth),
+            "semantics": _SEMANTICS,
+            "material": {"type": "object"},
+            "texture": {"type": "object"},
+        },
+        "additionalProperties": False,
+    }
+
+
+CITYJSON_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "CityJSON 2.0 core (gsrecon)",
+    "type": "object",
+    "required": ["type", "version", "transform", "CityObjects", "vertices"],
+    "properties": {
+        "type": {"const": "CityJSON"},
+        "version": {"const": "2.0"},
+        "transform": {
+            "type": "object", "required": ["scale", "translate"],
+            "properties": {
+                "scale": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
+                "translate": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
+            },
+            "additionalProperties": False,
+        },
+        "metadata": {"type": "object"},
+        "extensions": {"type": "object"},
+        "appearance": {"type": "object"},
+        "geometry-templates": {"type": "object"},
+        "vertices": {"type": "array", "items": {"type": "array", "items": {"type": "integer"},
+                                                  "minItems": 3, "maxItems": 3}},
+        "CityObjects": {
+            "type": "object",
+            "additionalProperties": {
+                "type": "object",
+                "required": ["type"],
+                "properties": {
+                    "type": {"anyOf": [{"enum": CITY_OBJECT_TYPES}, {"type": "string", "pattern": "^\\+"}]},
+                    "attributes": {"type": "object"},
+                    "geographicalExtent": {"type": "array", "items": {"type": "number"},
+                                           "minItems": 6, "maxItems": 6},
+                    "children": {"type": "array", "items": {"type": "string"}},
+                    "parents": {"type": "array", "items": {"type": "string"}},
+                    "geometry": {"type": "array", "items": {"oneOf": [
+                        _geometry("MultiPoint", 1), _geometry("MultiLineString", 2),
+                        _geometry("MultiSurface", 3), _geometry("CompositeSurface", 3),
+                        _geometry("Solid", 4), _geometry("MultiSolid", 5), _geometry("CompositeSolid", 5),
+                        {"type": "object", "properties": {"type": {"const": "GeometryInstance"}},
+                         "required": ["type", "template", "boundaries", "transformationMatrix"]},
+                    ]}},
+                },
+            },
+        },
+    },
+    "patternProperties": {"^\\+": {}},
+    "additionalProperties": False,
+}
+
+
+@dataclasses.dataclass
+class BuildingSolid:
+    """One building as a CityJSON Solid with one outer shell.
+
+    ``faces[i]`` is a list of rings (outer first, then holes), each a list of indices
+    into ``vertices`` ([V, 3] float64, metres), ordered counter-clockwise seen from
+    outside; ``semantics[i]`` is the face's semantic surface type.
+    """
+
+    id: str
+    vertices: np.ndarray
+    faces: list[list[list[int]]]
+    semantics: list[str]
+    attributes: dict = dataclasses.field(default_factory=dict)
+    lod: str = "2.2"
+
+
+def write_cityjson(path, buildings: list[BuildingSolid], *, scale: float = 0.001,
+                   metadata: dict | None = None) -> None:
+    """Write ``buildings`` as CityJSON 2.0 with integer vertices (``scale`` metres per unit)."""
+    all_v = np.concatenate([b.vertices for b in buildings]) if buildings else np.zeros((0, 3))
+    translate = np.floor(all_v.min(axis=0)) if len(all_v) else np.zeros(3)
+    key_to_index: dict[tuple, int] = {}
+    vertices: list[list[int]] = []
+    city_objects = {}
+    for b in buildings:
+        q = np.round((b.vertices - translate) / scale).astype(np.int64)
+        local = []
+        for row in q:
+            k = (int(row[0]), int(row[1]), int(row[2]))
+            if k not in key_to_index:
+                key_to_index[k] = len(vertices)
+                vertices.append(list(k))
+            local.append(key_to_index[k])
+        surfaces = sorted(set(b.semantics))
+        boundaries = [[[[local[i] for i in ring] for ring in face] for face in b.faces]]
+        city_objects[b.id] = {
+            "type": "Building",
+            "attributes": b.attributes,
+            "geographicalExtent": [*map(float, b.vertices.min(axis=0)), *map(float, b.vertices.max(axis=0))],
+            "geometry": [{
+                "type": "Solid", "lod": b.lod, "boundaries": boundaries,
+                "semantics": {"surfaces": [{"type": s} for s in surfaces],
+                              "values": [[surfaces.index(s) for s in b.semantics]]},
+            }],
+        }
+    doc = {"type": "CityJSON", "version": "2.0",
+           "transform": {"scale": [scale] * 3, "translate": [float(t) for t in translate]},
+           "metadata": metadata or {}, "CityObjects": city_objects, "vertices": vertices}
+    write_json(path, doc, indent=None)
+
+
+def read_cityjson(path) -> list[BuildingSolid]:
+    """Buildings (first Solid geometry of each Building) of a CityJSON file."""
+    doc = read_json(path)
+    if doc.get("type") != "CityJSON":
+        raise InputDataError(f"{path}: not a CityJSON file (type is {doc.get('type')!r})")
+    tr = doc.get("transform", {"scale": [1, 1, 1], "translate": [0, 0, 0]})
+    verts = np.asarray(doc["vertices"], dtype=np.float64) * np.asarray(tr["scale"]) + np.asarray(tr["translate"])
+    out = []
+    for oid, obj in doc["CityObjects"].items():
+        if obj.get("type") != "Building":
+            continue
+        for g in obj.get("geometry", []):
+            if g["type"] != "Solid":
+                continue
+            shell = g["boundaries"][0]
+            used = sorted({i for face in shell for ring in face for i in ring})
+            remap = {old: new for new, old in enumerate(used)}
+            faces = [[[remap[i] for i in ring] for ring in face] for face in shell]
+            sem = g.get("semantics")
+            if sem:
+                types = [s["type"] for s in sem["surfaces"]]
+                labels = [types[v] if v is not None else "" for v in sem["values"][0]]
+            else:
+                labels = [""] * len(faces)
+            out.append(BuildingSolid(oid, verts[used], faces, labels, obj.get("attributes", {}), g["lod"]))
+            break
+    return out
+
+
+def face_normal(points: np.ndarray) -> np.ndarray:
+    """Newell normal (unit) of a polygon ring [K, 3]; CCW seen from the side it points to."""
+    p = np.asarray(points, dtype=np.float64)
+    q = np.roll(p, -1, axis=0)
+    n = np.array([np.sum((p[:, 1] - q[:, 1]) * (p[:, 2] + q[:, 2])),
+                  np.sum((p[:, 2] - q[:, 2]) * (p[:, 0] + q[:, 0])),
+                  np.sum((p[:, 0] - q[:, 0]) * (p[:, 1] + q[:, 1]))])
+    norm = np.linalg.norm(n)
+    return n / norm if norm > 0 else n
+
+
+def triangulate_face(vertices: np.ndarray, face: list[list[int]]) -> list[tuple[int, int, int]]:
+    """Triangles (vertex indices, same orientation as the face) of a planar polygon with holes.
+
+    Uses a constrained Delaunay triangulation (shapely/GEOS) in the face's plane; no
+    vertex is added, so neighbouring faces stay conforming.
+    """
+    import shapely
+
+    outer = np.asarray(face[0])
+    n = face_normal(vertices[outer])
+    # a 2D frame (u, v) with u x v = n keeps CCW rings CCW
+    a = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
+    u = np.cross(a, n)
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    lookup = {}
+    rings2d = []
+    for ring in face:
+        pts = vertices[np.asarray(ring)]
+        xy = np.stack([pts @ u, pts @ v], axis=1)
+        rings2d.append(xy)
+        for idx, (x, y) in zip(ring, xy):
+            lookup[(round(float(x), 7), round(float(y), 7))] = idx
+    if len(face[0]) == 3 and len(face) == 1:
+        return [tuple(face[0])]
+    poly = shapely.Polygon(rings2d[0], rings2d[1:])
+    tris = shapely.constrained_delaunay_triangles(poly)
+    out = []
+    for t in tris.geoms:
+        coords = np.asarray(t.exterior.coords)[:3]
+        try:
+            idx = [lookup[(round(float(x), 7), round(float(y), 7))] for x, y in coords]
+        except KeyError:
+            raise InputDataError("face triangulation added a vertex (self-intersecting face?)") from None
+        # keep orientation: CCW in the (u, v) frame
+        (x0, y0), (x1, y1), (x2, y2) = coords
+        if (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0) < 0:
+            idx = [idx[0], idx[2], idx[1]]
+        out.append(tuple(idx))
+    return out
+
+
+def solid_to_trimesh(b: BuildingSolid):
+    import trimesh
+
+    tris = [t for face in b.faces for t in triangulate_face(b.vertices, face)]
+    return trimesh.Trimesh(vertices=b.vertices, faces=np.asarray(tris, dtype=np.int64), process=True)
+
+
+def check_solid(b: BuildingSolid) -> list[str]:
+    """Problems that make ``b`` an invalid solid (empty list when valid)."""
+    problems = []
+    try:
+        mesh = solid_to_trimesh(b)
+    except InputDataError as e:
+        return [f"{b.id}: {e}"]
+    if not mesh.is_watertight:
+        problems.append(f"{b.id}: shell is not closed/watertight")
+    if not mesh.is_winding_consistent:
+        problems.append(f"{b.id}: faces are not consistently oriented")
+    if mesh.is_watertight and mesh.volume <= 0:
+        problems.append(f"{b.id}: shell is oriented inwards (volume {mesh.volume:.3f} m^3)")
+    if len(mesh.split(only_watertight=False)) != 1:
+        problems.append(f"{b.id}: shell has several disconnected parts")
+    return problems
+
+
+def validate_cityjson(path, *, check_geometry: bool = True) -> list[str]:
+    """All problems found in a CityJSON file: schema, references, solid validity."""
+    import jsonschema
+
+    doc = read_json(path)
+    validator = jsonschema.Draft202012Validator(CITYJSON_SCHEMA)
+    problems = [f"schema: {'/'.join(map(str, e.absolute_path)) or '(root)'}: {e.message}"
+                for e in validator.iter_errors(doc)]
+    if problems:
+        return problems
+    nv = len(doc["vertices"])
+    for oid, obj in doc["CityObjects"].items():
+        for gi, g in enumerate(obj.get("geometry", [])):
+            def walk(node):
+                for x in node:
+                    if isinstance(x, list):
+                        yield from walk(x)
+                    else:
+                        yield x
+            bad = [i for i in walk(g["boundaries"]) if i >= nv]
+            if bad:
+                problems.append(f"{oid} geometry {gi}: vertex index {bad[0]} >= {nv} vertices")
+            sem = g.get("semantics")
+            if sem and g["type"] == "Solid":
+                for s_i, (shell, vals) in enumerate(zip(g["boundaries"], sem["values"] or [])):
+                    if vals is not None and len(vals) != len(shell):
+                        problems.append(f"{oid} geometry {gi} shell {s_i}: {len(vals)} semantic values "
+                                        f"for {len(shell)} surfaces")
+                    if vals is not None and any(v is not None and v >= len(sem["surfaces"]) for v in vals):
+                        problems.append(f"{oid} geometry {gi}: semantic value out of range")
+    if check_geometry and not problems:
+        for b in read_cityjson(path):
+            problems.extend(check_solid(b))
+    return problems

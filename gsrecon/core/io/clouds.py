@@ -1,0 +1,154 @@
+"""Point clouds on disk: PLY (plyfile) and LAS/LAZ (laspy).
+
+In memory a cloud is a :class:`PointCloud`: float64 ``xyz`` [N, 3] plus named per-point
+attributes (``rgb`` uint8 [N, 3], ``normals`` float32 [N, 3], ``classification`` uint8
+[N], and any scalar field).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+
+import numpy as np
+
+from gsrecon.core.errors import InputDataError, check_shape
+from gsrecon.core.io.atomic import atomic_path
+
+
+@dataclasses.dataclass
+class PointCloud:
+    xyz: np.ndarray  # [N, 3] float64, metres
+    fields: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # each [N] or [N, k]
+
+    def __post_init__(self):
+        self.xyz = np.asarray(self.xyz, dtype=np.float64)
+        check_shape("xyz", self.xyz, (None, 3))
+        for k, v in self.fields.items():
+            if len(v) != len(self.xyz):
+                raise InputDataError(f"point field {k!r} has {len(v)} values for {len(self.xyz)} points")
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    def subset(self, mask_or_index) -> "PointCloud":
+        return PointCloud(self.xyz[mask_or_index], {k: v[mask_or_index] for k, v in self.fields.items()})
+
+
+_VEC = {"rgb": ("red", "green", "blue"), "normals": ("nx", "ny", "nz")}
+
+
+def write_ply(path, cloud: PointCloud) -> None:
+    """Binary little-endian PLY with float64 x, y, z and every field of ``cloud``."""
+    from plyfile import PlyData, PlyElement
+
+    cols = [("x", "f8"), ("y", "f8"), ("z", "f8")]
+    arrays = [cloud.xyz[:, 0], cloud.xyz[:, 1], cloud.xyz[:, 2]]
+    for key, value in cloud.fields.items():
+        value = np.asarray(value)
+        if key in _VEC:
+            for i, name in enumerate(_VEC[key]):
+                cols.append((name, value.dtype.str))
+                arrays.append(value[:, i])
+        elif value.ndim == 1:
+            cols.append((key, value.dtype.str))
+            arrays.append(value)
+        else:
+            for i in range(value.shape[1]):
+                cols.append((f"{key}_{i}", value.dtype.str))
+                arrays.append(value[:, i])
+    data = np.empty(len(cloud), dtype=cols)
+    for (name, _), arr in zip(cols, arrays):
+        data[name] = arr
+    with atomic_path(path) as tmp:
+        PlyData([PlyElement.describe(data, "vertex")], byte_order="<").write(str(tmp))
+
+
+def read_ply(path) -> PointCloud:
+    from plyfile import PlyData
+
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise InputDataError(f"{path}: file not found")
+    try:
+        ply = PlyData.read(str(path))
+        v = ply["vertex"].data
+    except Exception as e:  # plyfile raises several types for malformed files
+        raise InputDataError(f"{path}: not a readable PLY point cloud ({e})") from None
+    names = v.dtype.names
+    if not {"x", "y", "z"} <= set(names):
+        raise InputDataError(f"{path}: PLY vertex element lacks x, y, z")
+    xyz = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64)
+    fields: dict[str, np.ndarray] = {}
+    used = {"x", "y", "z"}
+    for key, comps in _VEC.items():
+        if set(comps) <= set(names):
+            fields[key] = np.stack([v[c] for c in comps], axis=1)
+            used |= set(comps)
+    for n in names:
+        if n not in used:
+            fields[n] = np.asarray(v[n])
+    return PointCloud(xyz, fields)
+
+
+def write_las(path, cloud: PointCloud, scale: float = 0.001) -> None:
+    """LAS 1.4 point format 7 (xyz, returns, classification, RGB); LAZ when the suffix is .laz."""
+    import laspy
+
+    header = laspy.LasHeader(point_format=7, version="1.4")
+    mins = cloud.xyz.min(axis=0) if len(cloud) else np.zeros(3)
+    header.offsets = np.floor(mins)
+    header.scales = np.array([scale, scale, scale])
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = cloud.xyz[:, 0], cloud.xyz[:, 1], cloud.xyz[:, 2]
+    f = cloud.fields
+    if "classification" in f:
+        las.classification = np.asarray(f["classification"], dtype=np.uint8)
+    if "rgb" in f:
+        rgb = np.asarray(f["rgb"], dtype=np.uint16) * 257  # LAS colour is 16 bit
+        las.red, las.green, las.blue = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    for key in ("intensity", "return_number", "number_of_returns", "gps_time"):
+        if key in f:
+            setattr(las, key, f[key])
+    with atomic_path(path) as tmp:
+        las.write(str(tmp))
+
+
+def read_las(path) -> PointCloud:
+    import laspy
+
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise InputDataError(f"{path}: file not found")
+    try:
+        las = laspy.read(str(path))
+    except Exception as e:
+        raise InputDataError(f"{path}: not a readable LAS/LAZ file ({e})") from None
+    xyz = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)
+    fields = {"classification": np.asarray(las.classification, dtype=np.uint8)}
+    dims = set(las.point_format.dimension_names)
+    if {"red", "green", "blue"} <= dims:
+        rgb = np.stack([las.red, las.green, las.blue], axis=1)
+        fields["rgb"] = (rgb // 257 if rgb.max(initial=0) > 255 else rgb).astype(np.uint8)
+    for key in ("intensity", "return_number", "number_of_returns"):
+        if key in dims:
+            fields[key] = np.asarray(las[key])
+    return PointCloud(xyz, fields)
+
+
+def read_cloud(path) -> PointCloud:
+    suffix = pathlib.Path(path).suffix.lower()
+    if suffix == ".ply":
+        return read_ply(path)
+    if suffix in (".las", ".laz"):
+        return read_las(path)
+    raise InputDataError(f"{path}: unknown point cloud format {suffix!r}; use .ply, .las or .laz")
+
+
+def write_cloud(path, cloud: PointCloud) -> None:
+    suffix = pathlib.Path(path).suffix.lower()
+    if suffix == ".ply":
+        return write_ply(path, cloud)
+    if suffix in (".las", ".laz"):
+        return write_las(path, cloud)
+    raise InputDataError(f"{path}: unknown point cloud format {suffix!r}; use .ply, .las or .laz")

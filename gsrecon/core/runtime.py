@@ -1,0 +1,55 @@
+"""Process-wide runtime settings taken from the environment (threads, logging)."""
+
+from __future__ import annotations
+
+import logging
+import os
+
+THREADS_ENV = "GSRECON_NUM_THREADS"
+
+
+def num_threads(default: int | None = None) -> int:
+    """Threads to use: ``$GSRECON_NUM_THREADS``, else ``default``, else all cores."""
+    value = os.environ.get(THREADS_ENV)
+    if value:
+        try:
+            n = int(value)
+        except ValueError:
+            raise ValueError(f"{THREADS_ENV} must be an integer, got {value!r}") from None
+        if n < 1:
+            raise ValueError(f"{THREADS_ENV} must be >= 1, got {n}")
+        return n
+    return default or (os.cpu_count() or 1)
+
+
+def configure_threads() -> int:
+    """Apply :func:`num_threads` to torch (if imported or importable lazily) and OpenCV."""
+    n = num_threads()
+    try:
+        import cv2
+
+        cv2.setNumThreads(n)
+    except ImportError:  # pragma: no cover - cv2 is a dependency
+        pass
+    try:
+        import torch
+
+        torch.set_num_threads(n)
+    except ImportError:  # pragma: no cover
+        pass
+    return n
+
+
+def setup_logging(quiet: bool = False, verbose: bool = False) -> None:
+    level = logging.WARNING if quiet else (logging.DEBUG if verbose else logging.INFO)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname).1s %(name)s: %(message)s",
+                        datefmt="%H:%M:%S", force=True)
+
+
+def progress(iterable=None, *, desc: str = "", total: int | None = None, unit: str = "it"):
+    """A tqdm progress bar that honours ``--quiet`` (``GSRECON_QUIET=1``)."""
+    from tqdm.auto import tqdm
+
+    disable = os.environ.get("GSRECON_QUIET") == "1"
+    return tqdm(iterable, desc=desc, total=total, unit=unit, disable=disable, leave=False,
+                dynamic_ncols=True)
