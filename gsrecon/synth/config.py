@@ -94,9 +94,9 @@ class SynthConfig:
 PRESETS: dict[str, dict] = {
     # seconds: unit tests
     "tiny": dict(preset="tiny", lots_x=2, lots_y=2, lot_size_m=17.0, road_width_m=6.0, setback_m=1.5,
-                 image_width_px=384, image_height_px=288, focal_px=330.0, altitude_m=40.0,
+                 image_width_px=384, image_height_px=288, focal_px=330.0, altitude_m=50.0, flight_coverage=0.6,
                  oblique_count=4, trees_per_lot=1.5, cars_per_road=1.0, ortho_gsd_m=0.15,
-                 als_density_per_m2=8.0, tls_angular_step_deg=0.8, surface_spacing_m=0.2,
+                 als_density_per_m2=8.0, tls_angular_step_deg=1.2, surface_spacing_m=0.2,
                  terrain_spacing_m=2.0),
     # a few minutes of pipeline on 2 cores
     "demo": dict(preset="demo"),

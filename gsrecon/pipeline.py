@@ -1,0 +1,138 @@
+"""``gsrecon run``: the stages chained in one run folder.
+
+Stages that are not built yet are listed as such and never faked. A stage whose
+manifest matches its config and inputs is skipped (see :mod:`gsrecon.core.workspace`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import pathlib
+import time
+
+from gsrecon.core.config import ConfigError, from_dict, read_yaml
+from gsrecon.core.workspace import Workspace
+from gsrecon.synth.config import SynthConfig, preset
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class StageInfo:
+    name: str
+    what: str
+    built: bool
+    issue: str = ""
+
+
+# the stage map of docs/architecture.md, in run order
+STAGES = [
+    StageInfo("synth", "synthetic UAV town + ground truth", True),
+    StageInfo("check", "ground-truth validity (CityJSON schema, watertight solids, outputs present)", True),
+    StageInfo("sfm", "pycolmap SfM, georeferencing", False, "#7"),
+    StageInfo("partition", "block partition", False, "#7"),
+    StageInfo("fit", "per-block Gaussian splatting", False, "#3, #7"),
+    StageInfo("export", "dense cloud, true orthophoto, DSM", False, "#7"),
+    StageInfo("segment", "tree segmentation (U-Net, ONNX Runtime)", False, "#4"),
+    StageInfo("ground", "ground filter", False, "#8"),
+    StageInfo("buildings", "LoD1.x / LoD2.2 building solids", False, "#5"),
+    StageInfo("fusion", "TLS + UAV registration and fusion", False, "#6"),
+    StageInfo("cfd", "CFD domain, OpenFOAM case, comfort", False, "no issue yet"),
+]
+STAGE_NAMES = [s.name for s in STAGES]
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    synth: SynthConfig = dataclasses.field(default_factory=lambda: preset("demo"))
+    stages: tuple[str, ...] = tuple(STAGE_NAMES)
+
+
+def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = None) -> RunConfig:
+    """A :class:`RunConfig` from YAML: ``synth: {preset: NAME, ...overrides}``, ``stages: [...]``."""
+    data = read_yaml(path) if path else {}
+    if overrides:
+        from gsrecon.core.config import merge
+
+        data = merge(data, overrides)
+    source = str(path) if path else "defaults"
+    unknown = set(data) - {"synth", "stages"}
+    if unknown:
+        raise ConfigError(f"unknown config key {sorted(unknown)[0]!r} in {source}; valid keys: stages, synth")
+    synth_data = dict(data.get("synth") or {})
+    base = preset(synth_data.get("preset", "demo"))
+    synth_data.pop("preset", None)
+    synth = from_dict(SynthConfig, synth_data, source=source, prefix="synth.", base=base)
+    stages = tuple(data.get("stages", STAGE_NAMES))
+    for s in stages:
+        if s not in STAGE_NAMES:
+            raise ConfigError(f"unknown stage {s!r} in {source}; choose from {', '.join(STAGE_NAMES)}")
+    return RunConfig(synth=synth, stages=stages)
+
+
+def check_synth(folder: pathlib.Path) -> dict:
+    """Validate a synth folder: expected files present, GT CityJSON valid, solids watertight."""
+    from gsrecon.core.io.cityjson import validate_cityjson
+
+    expected = ["cameras.json", "ortho/ortho.tif", "ortho/ortho.json", "ortho/trees.png", "ortho/dsm.tif",
+                "lidar/als.las", "lidar/tls.ply", "gt/buildings.city.json", "gt/planes.json", "gt/terrain.ply",
+                "gt/trees.json", "gt/surface.ply", "gt/surface_all.ply"]
+    missing = [e for e in expected if not (folder / e).is_file()]
+    if not list((folder / "images").glob("*.jpg")):
+        missing.append("images/*.jpg")
+    problems = validate_cityjson(folder / "gt/buildings.city.json") if not missing else []
+    return {"missing": missing, "cityjson_problems": problems, "ok": not missing and not problems}
+
+
+def _stage(ws: Workspace, name: str, config, inputs: dict, body) -> str:
+    """Run ``body(stage_run)`` unless the stage's manifest is current."""
+    if ws.is_current(name, config, inputs):
+        return "up to date (skipped)"
+    with ws.stage(name, config, inputs) as st:
+        body(st)
+    return "done"
+
+
+def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
+    """Run the configured stages in ``out``; returns one row per stage for the report."""
+    from gsrecon.core.io.atomic import write_json
+    from gsrecon.synth.generate import synthesize
+
+    ws = Workspace(out)
+    rows = []
+
+    def synth_body(st):
+        res = synthesize(cfg.synth, st.folder)
+        st.timings.update(res.timings_s)
+        st.summary.update({k: v for k, v in res.summary().items() if k not in ("out", "timings_s")})
+
+    def check_body(st):
+        result = check_synth(ws.stage_dir("synth"))
+        st.summary.update(result)
+        write_json(st.folder / "check.json", result)
+
+    for info in STAGES:
+        if info.name not in cfg.stages:
+            continue
+        row = {"stage": info.name, "what": info.what, "seconds": None}
+        rows.append(row)
+        if not info.built:
+            row["status"] = f"not built yet ({info.issue})"
+            continue
+        t0 = time.perf_counter()
+        if info.name == "synth":
+            row["status"] = _stage(ws, "synth", cfg.synth, {}, synth_body)
+        elif info.name == "check":
+            gt = ws.stage_dir("synth") / "gt" / "buildings.city.json"
+            if not gt.exists():
+                row["status"] = "failed: no synth output"
+                continue
+            row["status"] = _stage(ws, "check", {"synth": str(ws.stage_dir("synth"))}, {"buildings": gt}, check_body)
+            m = ws.manifest("check") or {}
+            if not m.get("summary", {}).get("ok", False):
+                s = m.get("summary", {})
+                row["status"] = f"FAILED: {(s.get('missing', []) + s.get('cityjson_problems', []))[:3]}"
+        row["seconds"] = round(time.perf_counter() - t0, 1)
+        row["folder"] = str(ws.stage_dir(info.name))
+    return rows

@@ -1,0 +1,139 @@
+"""``gsrecon synth``: write a synthetic UAV town and its ground truth to a folder.
+
+Layout (later stages rely on these names)::
+
+    images/*.jpg  cameras.json  scene.json
+    ortho/ortho.tif ortho/ortho.json ortho/trees.png ortho/dsm.tif
+    lidar/als.las lidar/tls.ply
+    gt/buildings.city.json gt/planes.json gt/terrain.ply gt/trees.json
+    gt/surface.ply (seen by >= 2 cameras)  gt/surface_all.ply (every sample, with n_views)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import pathlib
+import time
+
+import numpy as np
+
+from gsrecon import __version__
+from gsrecon.core.config import to_dict
+from gsrecon.core.frames import RasterGrid
+from gsrecon.core.io.atomic import atomic_path, write_json
+from gsrecon.core.io.cityjson import write_cityjson
+from gsrecon.core.io.clouds import write_las, write_ply
+from gsrecon.core.io.rasters import write_geotiff, write_image
+from gsrecon.core.runtime import progress
+from gsrecon.synth import render, scene as scene_mod, sensors, truth
+from gsrecon.synth.config import SynthConfig
+
+log = logging.getLogger(__name__)
+
+LOCAL_FRAME = "local projected frame: x east, y north, z up, metres"
+
+
+@dataclasses.dataclass
+class SynthResult:
+    out: pathlib.Path
+    n_images: int
+    n_buildings: int
+    n_trees: int
+    n_als_points: int
+    n_tls_points: int
+    n_surface_points: int
+    timings_s: dict
+
+    def summary(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["out"] = str(self.out)
+        return d
+
+
+def synthesize(cfg: SynthConfig, out: str | pathlib.Path) -> SynthResult:
+    """Generate the town of ``cfg`` into ``out`` (created if missing). Deterministic in ``cfg``."""
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+
+    def lap(name, t0):
+        timings[name] = round(time.perf_counter() - t0, 3)
+        return time.perf_counter()
+
+    t = time.perf_counter()
+    sc = scene_mod.build_scene(cfg)
+    r = render.Renderer(sc)
+    t = lap("scene", t)
+
+    # photographs
+    poses = sensors.flight_plan(sc)
+    K = sensors.camera_matrix(sc)
+    gps_rng = np.random.default_rng([cfg.seed, 1])
+    images = []
+    for i, pose in enumerate(progress(poses, desc="rendering images", unit="img")):
+        img = r.render_image(pose.viewmat, K, cfg.image_width_px, cfg.image_height_px, cfg.supersample,
+                             rng=np.random.default_rng([cfg.seed, 100, i]), noise_levels=cfg.image_noise)
+        write_image(out / "images" / pose.name, img, jpeg_quality=cfg.jpeg_quality)
+        sigma = np.array([cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.gps_sigma_z_m])
+        images.append({"name": pose.name, "kind": pose.kind, "viewmat": pose.viewmat.tolist(),
+                       "center": pose.center.tolist(), "gps": (pose.center + gps_rng.normal(0, sigma)).tolist()})
+    write_json(out / "cameras.json", {
+        "camera_model": "PINHOLE", "width": cfg.image_width_px, "height": cfg.image_height_px,
+        "K": K.tolist(), "distortion": [], "frame": LOCAL_FRAME,
+        "convention": "viewmat is world->camera (OpenCV: +x right, +y down, +z forward); "
+                      "pixel (u, v) has its centre at (u + 0.5, v + 0.5)",
+        "gps_sigma_m": [cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.gps_sigma_z_m], "images": images})
+    t = lap("images", t)
+
+    # true orthophoto, tree mask, DSM
+    xmin, ymin, xmax, ymax = sc.bounds
+    grid = RasterGrid.covering(xmin, ymin, xmax, ymax, cfg.ortho_gsd_m)
+    z_top = float(sc.vertices[:, 2].max()) + 10.0
+    ortho, dsm, sem = r.render_ortho(grid, z_top)
+    write_geotiff(out / "ortho" / "ortho.tif", ortho, grid)
+    write_json(out / "ortho" / "ortho.json", {**grid.to_json(), "frame": LOCAL_FRAME,
+                                              "convention": "pixel (col, row) centre = (x0 + (col + 0.5) * gsd_m, "
+                                                            "y0 - (row + 0.5) * gsd_m)"})
+    trees_mask = np.isin(sem, [scene_mod.CROWN, scene_mod.TRUNK]).astype(np.uint8) * 255
+    write_image(out / "ortho" / "trees.png", trees_mask)
+    write_geotiff(out / "ortho" / "dsm.tif", dsm, grid, nodata=float("nan"))
+    t = lap("ortho", t)
+
+    # lidar
+    als = sensors.simulate_als(sc, r, np.random.default_rng([cfg.seed, 2]))
+    write_las(out / "lidar" / "als.las", als)
+    t = lap("als", t)
+    tls = sensors.simulate_tls(sc, r, np.random.default_rng([cfg.seed, 3]))
+    write_ply(out / "lidar" / "tls.ply", tls)
+    t = lap("tls", t)
+
+    # ground truth
+    gt = out / "gt"
+    write_cityjson(gt / "buildings.city.json",
+                   [b.solid(truth.building_attributes(b)) for b in sc.buildings],
+                   metadata={"title": f"gsrecon synthetic town (preset {cfg.preset}, seed {cfg.seed})",
+                             "pointOfContact": {"contactName": "gsrecon synth"}})
+    write_json(gt / "planes.json", {"frame": LOCAL_FRAME, "planes": truth.roof_planes(sc)})
+    write_json(gt / "trees.json", {"trees": truth.trees_json(sc)})
+    import trimesh
+
+    with atomic_path(gt / "terrain.ply") as tmp:
+        trimesh.Trimesh(sc.terrain_vertices, sc.terrain_triangles, process=False).export(str(tmp))
+    surf = truth.surface_cloud(sc, r, poses, K, np.random.default_rng([cfg.seed, 4]))
+    write_ply(gt / "surface_all.ply", surf)
+    seen = surf.subset(surf.fields["n_views"] >= 2)
+    write_ply(gt / "surface.ply", seen)
+    t = lap("ground_truth", t)
+
+    write_json(out / "scene.json", {
+        "gsrecon_version": __version__, "config": to_dict(cfg), "frame": LOCAL_FRAME,
+        "bounds": list(sc.bounds), "road_x": sc.road_x.tolist(), "road_y": sc.road_y.tolist(),
+        "buildings": [{"id": b.spec.id, "roof_type": b.spec.roof_type, "footprint": b.spec.footprint,
+                       "roof_material": b.spec.roof_material, "base_z": b.spec.base_z,
+                       "parts": [p.kind for p in b.spec.parts]} for b in sc.buildings],
+        "n_cars": len(sc.cars), "timings_s": timings,
+    })
+    res = SynthResult(out, len(poses), len(sc.buildings), len(sc.trees), len(als), len(tls), len(seen), timings)
+    log.info("synth: %s", res.summary())
+    return res
