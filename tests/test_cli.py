@@ -1,0 +1,73 @@
+"""The command line: subcommands, errors a user can cause, and `run` with manifests."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from gsrecon.cli import main
+
+SMALL = ["--set", "synth.lots_x=1", "--set", "synth.lots_y=1", "--set", "synth.oblique_count=0",
+         "--set", "synth.supersample=1", "--set", "synth.tls_angular_step_deg=3"]
+
+
+def test_stages_lists_unbuilt(capsys):
+    assert main(["stages"]) == 0
+    out = capsys.readouterr().out
+    assert "synth" in out and "not yet (#7)" in out
+
+
+def test_run_twice_skips_and_reports(tmp_path, capsys):
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text("synth: {preset: tiny, seed: 2}\nstages: [synth, check, sfm]\n")
+    out = tmp_path / "runs" / "t"
+    assert main(["run", "--config", str(cfg), "--out", str(out), "-q", *SMALL]) == 0
+    text = capsys.readouterr().out
+    assert "not built yet (#7)" in text and "results in" in text
+    m = json.loads((out / "synth" / "manifest.json").read_text())
+    assert m["stage"] == "synth" and m["config"]["seed"] == 2 and m["config"]["lots_x"] == 1
+    assert m["summary"]["n_buildings"] == 1
+    check = json.loads((out / "check" / "check.json").read_text())
+    assert check["ok"] is True
+    assert main(["run", "--config", str(cfg), "--out", str(out), "-q", *SMALL]) == 0
+    assert "up to date (skipped)" in capsys.readouterr().out
+
+
+def test_run_unknown_key_names_key_and_file(tmp_path, capsys):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text("synth: {preset: tiny, lots_z: 3}\n")
+    assert main(["run", "--config", str(cfg), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "synth.lots_z" in err and str(cfg) in err
+    assert not (tmp_path / "r" / "synth").exists()
+
+
+def test_run_unknown_stage(tmp_path, capsys):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text("stages: [synth, sfn]\n")
+    assert main(["run", "--config", str(cfg), "--out", str(tmp_path / "r")]) == 2
+    assert "unknown stage 'sfn'" in capsys.readouterr().err
+
+
+def test_synth_wrong_type_override(tmp_path, capsys):
+    assert main(["synth", "--preset", "tiny", "--set", "ortho_gsd_m=fine", "--out", str(tmp_path / "x")]) == 2
+    assert "'ortho_gsd_m'" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_validate_command(tiny_town, tmp_path, capsys):
+    assert main(["validate", str(tiny_town / "gt" / "buildings.city.json")]) == 0
+    bad = tmp_path / "bad.city.json"
+    doc = json.loads((tiny_town / "gt" / "buildings.city.json").read_text())
+    first = next(iter(doc["CityObjects"].values()))
+    first["geometry"][0]["boundaries"][0].pop()  # remove a face: the shell opens
+    first["geometry"][0]["semantics"]["values"][0].pop()
+    bad.write_text(json.dumps(doc))
+    assert main(["validate", str(bad)]) == 1
+    assert "watertight" in capsys.readouterr().out
+
+
+def test_console_entry_point_and_module():
+    r = subprocess.run([sys.executable, "-m", "gsrecon", "--version"], capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.startswith("gsrecon ")
