@@ -23,20 +23,23 @@ def num_threads(default: int | None = None) -> int:
 
 
 def configure_threads() -> int:
-    """Apply :func:`num_threads` to torch (if imported or importable lazily) and OpenCV."""
+    """Apply :func:`num_threads` to OpenCV, OpenMP and, if it is loaded, torch.
+
+    torch is not imported here (it is slow to import); stages that use it call
+    :func:`configure_threads` again after importing it.
+    """
+    import sys
+
     n = num_threads()
+    os.environ.setdefault("OMP_NUM_THREADS", str(n))
     try:
         import cv2
 
         cv2.setNumThreads(n)
     except ImportError:  # pragma: no cover - cv2 is a dependency
         pass
-    try:
-        import torch
-
-        torch.set_num_threads(n)
-    except ImportError:  # pragma: no cover
-        pass
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(n)
     return n
 
 

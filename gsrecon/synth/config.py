@@ -99,7 +99,7 @@ PRESETS: dict[str, dict] = {
                  als_density_per_m2=8.0, tls_angular_step_deg=1.2, surface_spacing_m=0.2,
                  terrain_spacing_m=2.0),
     # a few minutes of pipeline on 2 cores
-    "demo": dict(preset="demo"),
+    "demo": dict(preset="demo", forward_overlap=0.75, tls_angular_step_deg=0.7),
     "large": dict(preset="large", lots_x=6, lots_y=6, park_lots=3, altitude_m=70.0, focal_px=600.0,
                   image_width_px=800, image_height_px=600, oblique_count=16, tls_angular_step_deg=0.6,
                   surface_spacing_m=0.15),

@@ -150,9 +150,9 @@ def simulate_als(scene: Scene, renderer: Renderer, rng: np.random.Generator) -> 
 
 
 def tls_stations(scene: Scene) -> np.ndarray:
-    """Scanner positions: every road intersection and the middle of every road segment."""
+    """Scanner positions: the middle of every road segment (where a surveyor scans two facades)."""
     c = scene.cfg
-    pts = [(x, y) for x in scene.road_x for y in scene.road_y]
+    pts = []
     mids_y = (scene.road_y[:-1] + scene.road_y[1:]) / 2
     mids_x = (scene.road_x[:-1] + scene.road_x[1:]) / 2
     pts += [(x, y) for x in scene.road_x for y in mids_y]
