@@ -222,3 +222,22 @@ def test_bad_config_is_a_clear_error(bad):
 def test_unknown_preset():
     with pytest.raises(ConfigError, match="unknown synth preset 'huge'; choose from tiny, demo, large"):
         preset("huge")
+
+
+def test_output_path_that_is_a_file(tmp_path):
+    from gsrecon.core.errors import InputDataError
+    from gsrecon.synth import synthesize
+
+    f = tmp_path / "taken"
+    f.write_text("x")
+    with pytest.raises(InputDataError, match="taken: output path exists and is not a folder"):
+        synthesize(preset("tiny"), f)
+
+
+def test_large_preset_scene_and_flight():
+    from gsrecon.synth.sensors import flight_plan
+
+    s = build_scene(preset("large", seed=1))
+    assert len(s.buildings) == 36 - 3
+    poses = flight_plan(s)
+    assert 80 < len(poses) < 400

@@ -20,6 +20,7 @@ import numpy as np
 
 from gsrecon import __version__
 from gsrecon.core.config import to_dict
+from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.atomic import atomic_path, write_json
 from gsrecon.core.io.cityjson import write_cityjson
@@ -54,6 +55,8 @@ class SynthResult:
 def synthesize(cfg: SynthConfig, out: str | pathlib.Path) -> SynthResult:
     """Generate the town of ``cfg`` into ``out`` (created if missing). Deterministic in ``cfg``."""
     out = pathlib.Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputDataError(f"{out}: output path exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
 

@@ -9,6 +9,7 @@ import numpy as np
 
 from gsrecon.core.frames import intrinsics, look_at
 from gsrecon.core.io.clouds import PointCloud
+from gsrecon.core.runtime import progress
 from gsrecon.synth.render import Renderer
 from gsrecon.synth.scene import CAR, CROWN, ROOF, TERRAIN, TRUNK, WALL, Scene
 
@@ -172,7 +173,7 @@ def simulate_tls(scene: Scene, renderer: Renderer, rng: np.random.Generator) -> 
     dirs = np.column_stack([np.cos(E.ravel()) * np.sin(A.ravel()), np.cos(E.ravel()) * np.cos(A.ravel()),
                             np.sin(E.ravel())])
     out_pts, out_tri, out_nrm, out_station = [], [], [], []
-    for si, s in enumerate(tls_stations(scene)):
+    for si, s in enumerate(progress(tls_stations(scene), desc="terrestrial scans", unit="station")):
         o = np.broadcast_to(s, dirs.shape).copy()
         h = renderer.cast(o, dirs)
         keep = h.valid & (h.t <= c.tls_max_range_m) & (h.t > 0.5)

@@ -7,6 +7,7 @@ import numpy as np
 
 from gsrecon.core.frames import project
 from gsrecon.core.io.clouds import PointCloud
+from gsrecon.core.runtime import progress
 from gsrecon.synth.render import Renderer
 from gsrecon.synth.scene import BUILDING_GROUND, TERRAIN, Scene
 from gsrecon.synth.sensors import CameraPose
@@ -75,7 +76,7 @@ def count_views(renderer: Renderer, points: np.ndarray, normals: np.ndarray, pos
                 K: np.ndarray, width: int, height: int) -> np.ndarray:
     """How many cameras see each point (inside the frame, in front, not occluded, front face)."""
     counts = np.zeros(len(points), dtype=np.uint16)
-    for pose in poses:
+    for pose in progress(poses, desc="surface visibility", unit="view"):
         uv, z = project(points, pose.viewmat, K)
         inside = (z > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
         to_cam = pose.center - points
