@@ -16,6 +16,7 @@ import time
 
 from gsrecon import __version__
 from gsrecon.core.errors import GsreconError
+from gsrecon.synth.config import PRESETS
 
 log = logging.getLogger("gsrecon")
 
@@ -44,7 +45,7 @@ def _table(rows: list[dict], cols: list[str]) -> str:
 
 
 def cmd_synth(args) -> int:
-    from gsrecon.core.config import from_dict, parse_overrides, read_yaml
+    from gsrecon.core.config import from_dict, merge, parse_overrides, read_yaml
     from gsrecon.synth import SynthConfig, preset, synthesize
 
     data = read_yaml(args.config) if args.config else {}
@@ -53,8 +54,6 @@ def cmd_synth(args) -> int:
     data.pop("preset", None)
     if args.seed is not None:
         data["seed"] = args.seed
-    from gsrecon.core.config import merge
-
     data = merge(data, parse_overrides(args.set))
     cfg = from_dict(SynthConfig, data, source=args.config or "command line", base=preset(name))
     _print_config("synth", cfg)
@@ -107,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("synth", help="write a synthetic UAV town and its ground truth")
-    s.add_argument("--preset", choices=["tiny", "demo", "large"], default=None)
+    s.add_argument("--preset", choices=sorted(PRESETS), default=None)
     s.add_argument("--seed", type=int, default=None)
     s.add_argument("--config", help="YAML file (a 'synth:' section or plain keys)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)")
