@@ -120,48 +120,48 @@ def _tile_pixels(plan: TilePlan, items: torch.Tensor, dtype) -> torch.Tensor:
 
 
 class _ItemEval:
-    """alpha of the (pixel, Gaussian) slots of a batch of items, and what backward needs."""
+    """alpha of the (pixel, Gaussian) slots of a batch of items [B, P, K], and what backward needs."""
 
-    def __init__(self, plan, items, means2d, conics, opacities):
+    def __init__(self, plan, items, means2d, conics, opacities, T_start):
         g = plan.item_gauss[items]                      # [B, K]
         self.present = g >= 0
         self.g = g.clamp_min(0)
         pix = _tile_pixels(plan, items, means2d.dtype)  # [B, P, 2]
         m = means2d[self.g]                             # [B, K, 2]
-        self.dx = pix[:, :, None, 0] - m[:, None, :, 0]  # [B, P, K]
+        self.dx = pix[:, :, None, 0] - m[:, None, :, 0]
         self.dy = pix[:, :, None, 1] - m[:, None, :, 1]
         a, b, c = conics[self.g].unbind(-1)             # [B, K]
         self.a, self.b, self.c = a[:, None], b[:, None], c[:, None]
-        power = -0.5 * (self.a * self.dx * self.dx + self.c * self.dy * self.dy) - self.b * self.dx * self.dy
-        self.e = torch.exp(power)
-        raw = opacities[self.g][:, None] * self.e
-        alpha = torch.clamp(raw, max=ALPHA_MAX)
-        self.use = (alpha >= ALPHA_MIN) & self.present[:, None, :]
+        power = (self.a * self.dx).mul_(self.dx)
+        power.add_((self.c * self.dy).mul_(self.dy)).mul_(-0.5)
+        power.sub_((self.b * self.dx).mul_(self.dy))
+        self.e = power.exp_()
+        raw = self.e * opacities[self.g][:, None]
+        self.use = (raw >= ALPHA_MIN) & self.present[:, None, :]
         self.free = self.use & (raw < ALPHA_MAX)        # not clamped: alpha depends on o and power
-        self.alpha = torch.where(self.use, alpha, torch.zeros_like(alpha))
+        self.alpha = raw.clamp_(max=ALPHA_MAX).mul_(self.use)
         self.one_minus = 1.0 - self.alpha
-        T = torch.cumprod(self.one_minus, dim=-1)
-        self.T_local_incl = T
-        self.T_local_excl = torch.cat([torch.ones_like(T[..., :1]), T[..., :-1]], dim=-1)
+        local = torch.cumprod(self.one_minus, dim=-1)
+        # T before / after each contribution, from the item's starting transmittance
+        self.T_incl = local.mul_(T_start[..., None])
+        self.T_excl = torch.cat([T_start[..., None], self.T_incl[..., :-1]], dim=-1)
+        self.keep = (self.T_incl >= T_MIN) & self.use
+        self.w = self.alpha * self.T_excl * self.keep
 
 
-def _batches(plan: TilePlan, max_elems: int):
+def _rounds(plan: TilePlan, max_elems: int):
+    """Item batches, round by round: round c holds chunk c of every tile (distinct tiles)."""
     P = plan.tile_size ** 2
     K = plan.item_gauss.shape[1]
     step = max(1, max_elems // (P * K))
-    n = plan.item_gauss.shape[0]
-    dev = plan.item_gauss.device
-    for s in range(0, n, step):
-        yield torch.arange(s, min(n, s + step), device=dev)
-
-
-def _segmented_exclusive(values: torch.Tensor, plan: TilePlan, op: str) -> torch.Tensor:
-    """Per item, the cumulative product/sum over the earlier items of the same tile."""
-    neutral = 1.0 if op == "prod" else 0.0
-    pad = values.new_full((plan.n_tiles, plan.max_items + 1, *values.shape[1:]), neutral)
-    pad[plan.item_tile, plan.item_chunk + 1] = values
-    acc = torch.cumprod(pad, dim=1) if op == "prod" else torch.cumsum(pad, dim=1)
-    return acc[plan.item_tile, plan.item_chunk]
+    order = torch.argsort(plan.item_chunk, stable=True)
+    counts = torch.bincount(plan.item_chunk, minlength=plan.max_items).tolist()
+    rounds, start = [], 0
+    for c in range(plan.max_items):
+        items = order[start:start + counts[c]]
+        start += counts[c]
+        rounds.append([items[s:s + step] for s in range(0, len(items), step)])
+    return rounds
 
 
 def _to_image(tiles: torch.Tensor, plan: TilePlan, width: int, height: int) -> torch.Tensor:
@@ -181,74 +181,88 @@ def _to_tiles(img: torch.Tensor, plan: TilePlan) -> torch.Tensor:
 
 
 class _Composite(torch.autograd.Function):
+    """Front-to-back compositing of the binned Gaussians; backward recomputes alpha, back to front."""
+
     @staticmethod
     def forward(ctx, means2d, conics, opacities, feats, bg, plan: TilePlan, width: int, height: int,
                 max_elems: int):
         P = plan.tile_size ** 2
         F = feats.shape[1]
         I = plan.item_gauss.shape[0]
-        T_item = feats.new_ones(I, P)
-        for items in _batches(plan, max_elems):
-            ev = _ItemEval(plan, items, means2d, conics, opacities)
-            T_item[items] = ev.T_local_incl[..., -1]
-        T_start = _segmented_exclusive(T_item, plan, "prod")
-        item_sum = feats.new_zeros(I, P, F)
-        acc_item = feats.new_zeros(I, P)
-        for items in _batches(plan, max_elems):
-            ev = _ItemEval(plan, items, means2d, conics, opacities)
-            T_excl = T_start[items][..., None] * ev.T_local_excl
-            w = ev.alpha * T_excl * ((T_excl * ev.one_minus) >= T_MIN)
-            item_sum[items] = torch.einsum("bpk,bkf->bpf", w, feats[ev.g] * ev.present[..., None])
-            acc_item[items] = w.sum(-1)
-        tiles = feats.new_zeros(plan.n_tiles, P, F)
-        acc_tiles = feats.new_zeros(plan.n_tiles, P)
-        if I:
-            tiles.index_add_(0, plan.item_tile, item_sum)
-            acc_tiles.index_add_(0, plan.item_tile, acc_item)
-        P_start = _segmented_exclusive(item_sum, plan, "sum") if I else item_sum
-        out_tiles = tiles + (1.0 - acc_tiles)[..., None] * bg[None, None, :]
-        ctx.save_for_backward(means2d, conics, opacities, feats, bg, T_start, P_start, out_tiles, acc_tiles)
-        ctx.plan, ctx.max_elems, ctx.size = plan, max_elems, (width, height)
-        return _to_image(out_tiles, plan, width, height), _to_image(acc_tiles[..., None], plan, width, height)
+        T_carry = feats.new_ones(plan.n_tiles, P)
+        F_carry = feats.new_zeros(plan.n_tiles, P, F)
+        A_carry = feats.new_zeros(plan.n_tiles, P)
+        T_start = feats.new_empty(I, P)
+        active = torch.zeros(I, dtype=torch.bool, device=feats.device)
+        rounds = _rounds(plan, max_elems)
+        alive = torch.ones(plan.n_tiles, dtype=torch.bool, device=feats.device)
+        for batches in rounds:
+            for items in batches:
+                items = items[alive[plan.item_tile[items]]]   # tiles whose pixels are all done are skipped
+                if len(items) == 0:
+                    continue
+                t = plan.item_tile[items]
+                Ts = T_carry[t]
+                T_start[items] = Ts
+                active[items] = True
+                ev = _ItemEval(plan, items, means2d, conics, opacities, Ts)
+                f = feats[ev.g] * ev.present[..., None]
+                F_carry[t] += torch.einsum("bpk,bkf->bpf", ev.w, f)
+                A_carry[t] += ev.w.sum(-1)
+                T_carry[t] = ev.T_incl[..., -1]
+            alive = (T_carry >= T_MIN).any(dim=1)
+        out_tiles = F_carry + (1.0 - A_carry)[..., None] * bg[None, None, :]
+        ctx.save_for_backward(means2d, conics, opacities, feats, bg, T_start, active, A_carry)
+        ctx.plan, ctx.rounds = plan, rounds
+        return _to_image(out_tiles, plan, width, height), _to_image(A_carry[..., None], plan, width, height)
 
     @staticmethod
     def backward(ctx, g_out, g_acc):
-        means2d, conics, opacities, feats, bg, T_start, P_start, out_tiles, acc_tiles = ctx.saved_tensors
+        means2d, conics, opacities, feats, bg, T_start, active, A_carry = ctx.saved_tensors
         plan = ctx.plan
         gO_t = _to_tiles(g_out.contiguous(), plan)                       # [T, P, F]
         gA_t = _to_tiles(g_acc.contiguous(), plan)[..., 0]               # [T, P]
-        TN_t = 1.0 - acc_tiles
+        TN_t = 1.0 - A_carry
+        # g . S, with S = sum of what lies behind (later contributions + T_N * background)
+        gS = (gO_t * bg).sum(-1) * TN_t
         g_m = torch.zeros_like(means2d)
         g_con = torch.zeros_like(conics)
         g_o = torch.zeros_like(opacities)
         g_f = torch.zeros_like(feats)
-        for items in _batches(plan, ctx.max_elems):
-            ev = _ItemEval(plan, items, means2d, conics, opacities)
-            t = plan.item_tile[items]
-            T_excl = T_start[items][..., None] * ev.T_local_excl
-            keep = ((T_excl * ev.one_minus) >= T_MIN) & ev.use
-            w = ev.alpha * T_excl * keep
-            f = feats[ev.g] * ev.present[..., None]                      # [B, K, F]
-            gO = gO_t[t]                                                 # [B, P, F]
-            s = torch.einsum("bpf,bkf->bpk", gO, f)                      # g . f_k
-            gP = (gO * P_start[items]).sum(-1)[..., None] + torch.cumsum(w * s, dim=-1)   # g . P_i (inclusive)
-            gOO = (gO * out_tiles[t]).sum(-1)[..., None]                 # g . O
-            TN = TN_t[t][..., None]
-            grad_alpha = (T_excl * s - (gOO - gP) / ev.one_minus + gA_t[t][..., None] * TN / ev.one_minus) * keep
-            g_f.index_add_(0, ev.g.reshape(-1), torch.einsum("bpk,bpf->bkf", w, gO).reshape(-1, feats.shape[1]))
-            free = ev.free & keep
-            g_pow = grad_alpha * ev.alpha * free
-            go = (grad_alpha * ev.e * free).sum(1)                       # [B, K]
-            ga = (g_pow * (-0.5) * ev.dx * ev.dx).sum(1)
-            gb = (g_pow * (-1.0) * ev.dx * ev.dy).sum(1)
-            gc = (g_pow * (-0.5) * ev.dy * ev.dy).sum(1)
-            gmx = (g_pow * (ev.a * ev.dx + ev.b * ev.dy)).sum(1)
-            gmy = (g_pow * (ev.b * ev.dx + ev.c * ev.dy)).sum(1)
-            gi = ev.g.reshape(-1)
-            pm = ev.present.reshape(-1, 1).to(g_m.dtype)
-            g_o.index_add_(0, gi, go.reshape(-1) * pm[:, 0])
-            g_con.index_add_(0, gi, torch.stack([ga, gb, gc], -1).reshape(-1, 3) * pm)
-            g_m.index_add_(0, gi, torch.stack([gmx, gmy], -1).reshape(-1, 2) * pm)
+        F = feats.shape[1]
+        for batches in reversed(ctx.rounds):
+            for items in batches:
+                items = items[active[items]]
+                if len(items) == 0:
+                    continue
+                t = plan.item_tile[items]
+                ev = _ItemEval(plan, items, means2d, conics, opacities, T_start[items])
+                f = feats[ev.g] * ev.present[..., None]                  # [B, K, F]
+                gO = gO_t[t]                                             # [B, P, F]
+                s = torch.einsum("bpf,bkf->bpk", gO, f)                  # g . f_k
+                ws = ev.w * s
+                tot = ws.sum(-1, keepdim=True)
+                gSi = gS[t][..., None] + tot - torch.cumsum(ws, dim=-1)  # g . S_i
+                gS[t] += tot[..., 0]
+                coef = (gA_t[t] * TN_t[t])[..., None]
+                grad_alpha = (ev.T_excl * s - (gSi - coef) / ev.one_minus) * ev.keep
+                gi = ev.g.reshape(-1)
+                g_f.index_add_(0, gi, torch.einsum("bpk,bpf->bkf", ev.w, gO).reshape(-1, F))
+                free = ev.free & ev.keep
+                g_pow = grad_alpha * ev.alpha * free
+                go = (grad_alpha * ev.e * free).sum(1)                   # [B, K]
+                gdx = g_pow * ev.dx
+                gdy = g_pow * ev.dy
+                ga = -0.5 * (gdx * ev.dx).sum(1)
+                gb = -(gdx * ev.dy).sum(1)
+                gc = -0.5 * (gdy * ev.dy).sum(1)
+                sdx, sdy = gdx.sum(1), gdy.sum(1)
+                gmx = ev.a[:, 0] * sdx + ev.b[:, 0] * sdy
+                gmy = ev.b[:, 0] * sdx + ev.c[:, 0] * sdy
+                pm = ev.present.reshape(-1, 1).to(g_m.dtype)
+                g_o.index_add_(0, gi, go.reshape(-1) * pm[:, 0])
+                g_con.index_add_(0, gi, torch.stack([ga, gb, gc], -1).reshape(-1, 3) * pm)
+                g_m.index_add_(0, gi, torch.stack([gmx, gmy], -1).reshape(-1, 2) * pm)
         g_bg = (gO_t * TN_t[..., None]).sum(dim=(0, 1))
         return g_m, g_con, g_o, g_f, g_bg, None, None, None, None
 
