@@ -135,7 +135,9 @@ class _ItemEval:
         power = (self.a * self.dx).mul_(self.dx)
         power.add_((self.c * self.dy).mul_(self.dy)).mul_(-0.5)
         power.sub_((self.b * self.dx).mul_(self.dy))
-        self.e = power.exp_()
+        # exp of very negative numbers hits the slow denormal path (10x); such slots have
+        # alpha << 1/255 and are skipped anyway, so clamping them changes nothing
+        self.e = power.clamp_(min=-20.0).exp_()
         raw = self.e * opacities[self.g][:, None]
         self.use = (raw >= ALPHA_MIN) & self.present[:, None, :]
         self.free = self.use & (raw < ALPHA_MAX)        # not clamped: alpha depends on o and power
