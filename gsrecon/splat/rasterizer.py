@@ -20,7 +20,7 @@ Pipeline:
 
 Memory: besides the output, O(items x tile pixels x (features + 1)) floats for the saved
 per-item state, plus O(batch_items x tile pixels x K) floats of working memory, bounded by
-``max_batch_elems`` (default 2^22 floats, ~16 MB per working tensor, ~10 working tensors).
+``max_batch_elems`` (default 2^21 floats, ~8 MB per working tensor, ~25 live working tensors in backward).
 Peak memory therefore grows with (pixels + tile-Gaussian pairs), never pixels x Gaussians.
 """
 
@@ -36,7 +36,7 @@ from gsrecon.splat.projection import ALPHA_MIN, ALPHA_MAX, T_MIN, pixel_radii, p
 from gsrecon.splat.result import RasterResult
 
 CHUNK_K = 32            # Gaussians per item
-MAX_BATCH_ELEMS = 1 << 22
+MAX_BATCH_ELEMS = 1 << 21
 
 
 @dataclasses.dataclass

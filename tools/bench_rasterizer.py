@@ -1,0 +1,235 @@
+#!/usr/bin/env python
+"""Benchmark of gsrecon.splat.rasterize against the dense reference.
+
+For N Gaussians and image sizes it reports forward and forward+backward medians, peak memory,
+and throughput (pixel-Gaussian pairs evaluated per second). Each configuration runs in its own
+subprocess so peak memory (RSS on CPU, max allocated on CUDA) belongs to that run alone.
+
+The dense reference evaluates every Gaussian at every pixel; where that would exceed
+``--dense-budget`` (pixels x Gaussians), it is timed on a horizontal strip of the image (same
+camera, fewer rows) and scaled by rows: its cost is exactly linear in the pixel count.
+
+    python tools/bench_rasterizer.py --out docs/bench_rasterizer.json          # CPU, all sizes
+    python tools/bench_rasterizer.py --counts 100000 --sizes 256x256 --tile-sizes 16,8,4
+    python tools/bench_rasterizer.py --garden ../shared/data/gsplat_garden/test_garden.npz
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+
+
+def make_scene(n: int, width: int, height: int, seed: int, device: str):
+    """N Gaussians in the view frustum, 4-8 m away, projected std 0.3-3 px (log-uniform)."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    f = 0.9 * width
+    z = torch.rand(n, generator=g) * 4 + 4
+    u = torch.rand(n, generator=g) * width * 1.1 - 0.05 * width
+    v = torch.rand(n, generator=g) * height * 1.1 - 0.05 * height
+    means = torch.stack([(u - width / 2) * z / f, (v - height / 2) * z / f, z], 1)
+    px = torch.exp(torch.rand(n, 3, generator=g) * (torch.log(torch.tensor(3.0)) - torch.log(torch.tensor(0.3)))
+                   + torch.log(torch.tensor(0.3)))
+    scales = px * z[:, None] / f
+    quats = torch.randn(n, 4, generator=g)
+    opac = torch.rand(n, generator=g) * 0.9 + 0.05
+    colors = torch.rand(n, 3, generator=g)
+    K = torch.tensor([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+    return [t.to(device) for t in (means, quats, scales, opac, colors)], torch.eye(4, device=device), K.to(device)
+
+
+def peak_memory_mb(device: str) -> float:
+    """Peak memory so far: CUDA max allocated, or the process's peak RSS (VmHWM)."""
+    if device == "cuda":
+        import torch
+
+        return torch.cuda.max_memory_allocated() / 2**20
+    return _status_kb("VmHWM") / 1024
+
+
+def current_memory_mb(device: str) -> float:
+    if device == "cuda":
+        import torch
+
+        return torch.cuda.memory_allocated() / 2**20
+    return _status_kb("VmRSS") / 1024
+
+
+def _status_kb(key: str) -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return float(line.split()[1])
+    return float("nan")
+
+
+def reset_peak() -> None:
+    """Reset VmHWM to the current RSS (Linux: write 5 to clear_refs)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        pass
+
+
+def run_one(spec: dict) -> dict:
+    """Time one configuration (called in a subprocess)."""
+    import torch
+
+    from gsrecon.splat import rasterize, rasterize_dense
+
+    torch.set_num_threads(spec["threads"])
+    dev = spec["device"]
+    n, W, H = spec["n"], spec["width"], spec["height"]
+    params, vm, K = make_scene(n, W, H, 0, dev)
+    rows = H
+    if spec["impl"] == "dense":
+        rows = min(H, spec["dense_budget"] // max(1, n * W))
+        if rows < 1:
+            return {**spec, "skipped": f"one row of {W} px x {n} Gaussians exceeds the dense budget"}
+        K = K.clone()
+        K[1, 2] -= (H - rows) / 2  # the middle strip of the image
+    fn = rasterize if spec["impl"] == "fast" else rasterize_dense
+    kw = {"tile_size": spec["tile_size"]} if spec["impl"] == "fast" else {}
+    sync = torch.cuda.synchronize if dev == "cuda" else (lambda: None)
+    if dev == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    reset_peak()
+    base = current_memory_mb(dev)  # scene tensors and libraries: not the rasterizer's
+    fwd, full, pairs = [], [], 0
+    for rep in range(spec["reps"] + 1):
+        p = [t.clone().requires_grad_(True) for t in params]
+        sync()
+        t0 = time.perf_counter()
+        r = fn(*p, vm, K, W, rows, **kw)
+        sync()
+        t1 = time.perf_counter()
+        (r.color.sum() + r.depth.sum() + r.alpha.sum()).backward()
+        sync()
+        t2 = time.perf_counter()
+        pairs = r.n_pairs
+        if rep:  # the first run warms up
+            fwd.append(t1 - t0)
+            full.append(t2 - t0)
+    scale = H / rows
+    return {**spec, "rows_timed": rows, "fwd_s": statistics.median(fwd) * scale,
+            "fwd_bwd_s": statistics.median(full) * scale, "pairs": pairs * scale,
+            "peak_mb": peak_memory_mb(dev) - base,
+            "extrapolated": rows < H}
+
+
+def garden(path: str, threads: int, device: str, tile_size: int, reps: int) -> list[dict]:
+    """The real 138k-point garden SfM cloud (gsplat's test scene) with 3DGS-style initial scales."""
+    import numpy as np
+    import torch
+    from scipy.spatial import cKDTree
+
+    from gsrecon.splat import rasterize
+
+    torch.set_num_threads(threads)
+    d = np.load(path)
+    pts = d["means3d"].astype(np.float32)
+    dist, _ = cKDTree(pts).query(pts, k=4)
+    s = np.sqrt((dist[:, 1:] ** 2).mean(1)).clip(1e-4)
+    means = torch.from_numpy(pts).to(device)
+    scales = torch.from_numpy(np.repeat(s[:, None], 3, 1).astype(np.float32)).to(device)
+    quats = torch.tensor([[1.0, 0, 0, 0]], device=device).repeat(len(pts), 1)
+    opac = torch.full((len(pts),), 0.5, device=device)
+    colors = torch.from_numpy(d["colors"].astype(np.float32) / 255).to(device)
+    W, H = int(d["width"]), int(d["height"])
+    rows = []
+    for cam in range(len(d["viewmats"])):
+        vm = torch.from_numpy(d["viewmats"][cam]).to(device)
+        K = torch.from_numpy(d["Ks"][cam]).to(device)
+        fwd, full = [], []
+        for rep in range(reps + 1):
+            p = [t.clone().requires_grad_(True) for t in (means, quats, scales, opac, colors)]
+            t0 = time.perf_counter()
+            r = rasterize(*p, vm, K, W, H, tile_size=tile_size)
+            t1 = time.perf_counter()
+            r.color.sum().backward()
+            t2 = time.perf_counter()
+            if rep:
+                fwd.append(t1 - t0)
+                full.append(t2 - t0)
+        rows.append({"camera": cam, "n": len(pts), "width": W, "height": H, "tile_size": tile_size,
+                     "fwd_s": statistics.median(fwd), "fwd_bwd_s": statistics.median(full), "pairs": r.n_pairs,
+                     "mean_alpha": float(r.alpha.mean())})
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--counts", default="1000,10000,100000,500000")
+    ap.add_argument("--sizes", default="128x128,256x256,512x512,1024x768")
+    ap.add_argument("--tile-sizes", default="16")
+    ap.add_argument("--threads", type=int, default=int(os.environ.get("GSRECON_NUM_THREADS", "2")))
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--dense-budget", type=int, default=30_000_000, help="pixels x Gaussians per dense run")
+    ap.add_argument("--dense-reps", type=int, default=1)
+    ap.add_argument("--no-dense", action="store_true")
+    ap.add_argument("--garden", help="path to gsplat's test_garden.npz")
+    ap.add_argument("--out", help="write the rows as JSON here")
+    ap.add_argument("--one", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.one:
+        print(json.dumps(run_one(json.loads(args.one))))
+        return 0
+    rows = []
+    if args.garden:
+        for ts in map(int, args.tile_sizes.split(",")):
+            rows += garden(args.garden, args.threads, args.device, ts, args.reps)
+        for r in rows:
+            print(f"garden cam {r['camera']} {r['width']}x{r['height']} N={r['n']} tile {r['tile_size']}: "
+                  f"fwd {r['fwd_s']:.3f} s, fwd+bwd {r['fwd_bwd_s']:.3f} s, "
+                  f"{r['pairs'] / r['fwd_bwd_s'] / 1e6:.1f} M pairs/s")
+    else:
+        for size in args.sizes.split(","):
+            W, H = map(int, size.split("x"))
+            for n in map(int, args.counts.split(",")):
+                impls = [("fast", ts) for ts in map(int, args.tile_sizes.split(","))]
+                if not args.no_dense:
+                    impls.append(("dense", 0))
+                for impl, ts in impls:
+                    spec = {"impl": impl, "tile_size": ts, "n": n, "width": W, "height": H, "threads": args.threads,
+                            "device": args.device, "reps": args.reps if impl == "fast" else args.dense_reps,
+                            "dense_budget": args.dense_budget}
+                    env = {**os.environ, "GSRECON_NUM_THREADS": str(args.threads),
+                           "OMP_NUM_THREADS": str(args.threads)}
+                    p = subprocess.run([sys.executable, __file__, "--one", json.dumps(spec)], capture_output=True,
+                                       text=True, env=env)
+                    if p.returncode != 0:
+                        print(f"{impl} N={n} {size}: failed: {p.stderr.strip().splitlines()[-1:]}", file=sys.stderr)
+                        continue
+                    r = json.loads(p.stdout.strip().splitlines()[-1])
+                    rows.append(r)
+                    if "skipped" in r:
+                        print(f"{impl:5s} N={n:7d} {size:9s} skipped: {r['skipped']}", flush=True)
+                        continue
+                    print(f"{impl:5s} ts={ts:2d} N={n:7d} {size:9s} fwd {r['fwd_s']:8.3f} s  fwd+bwd "
+                          f"{r['fwd_bwd_s']:8.3f} s  peak {r['peak_mb']:7.0f} MB  "
+                          f"{r['pairs'] / r['fwd_bwd_s'] / 1e6:7.1f} M pairs/s"
+                          + ("  (dense timed on %d rows, scaled)" % r["rows_timed"] if r["extrapolated"] else ""),
+                          flush=True)
+    if args.out:
+        meta = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+                "threads": args.threads, "device": args.device, "python": platform.python_version()}
+        import torch
+
+        meta["torch"] = torch.__version__
+        with open(args.out, "w") as f:
+            json.dump({"meta": meta, "rows": rows}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
