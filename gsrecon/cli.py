@@ -14,6 +14,8 @@ import pathlib
 import sys
 import time
 
+import numpy as np
+
 from gsrecon import __version__
 from gsrecon.core.errors import GsreconError
 from gsrecon.synth.config import PRESETS
@@ -92,6 +94,95 @@ def cmd_run(args) -> int:
     return 1 if failed else 0
 
 
+def _stage_config(cls, args, section: str):
+    """A stage's config: its section of --config (or the whole file), then --set overrides."""
+    from gsrecon.core.config import load_config, read_yaml
+
+    path = getattr(args, "config", None)
+    use_section = None
+    if path:
+        data = read_yaml(path)
+        use_section = section if isinstance(data, dict) and section in data else None
+    return load_config(cls, path, getattr(args, "set", None), section=use_section)
+
+
+def cmd_register(args) -> int:
+    from gsrecon.core.config import to_dict
+    from gsrecon.core.io import write_json
+    from gsrecon.core.io.clouds import read_cloud, write_cloud
+    from gsrecon.fusion import RegisterConfig, read_pairs, register
+
+    cfg = _stage_config(RegisterConfig, args, "register")
+    _print_config("register", cfg)
+    src, tgt = read_cloud(args.source), read_cloud(args.target)
+    pairs = read_pairs(args.pairs) if args.pairs else None
+    t0 = time.perf_counter()
+    reg = register(src.xyz, tgt.xyz, cfg, pairs=pairs)
+    out = pathlib.Path(args.out)
+    write_json(out / "transform.json", {**reg.to_json(), "source": str(args.source), "target": str(args.target),
+                                        "config": to_dict(cfg)})
+    src.xyz = reg.transform.apply(src.xyz)
+    write_cloud(out / ("registered" + pathlib.Path(args.source).suffix.lower()), src)
+    a, b, g = reg.transform.angles_deg()
+    print(f"scale {reg.transform.scale:.6f}  angles (deg) alpha {a:.4f} beta {b:.4f} gamma {g:.4f}  "
+          f"translation {np.round(reg.transform.t, 4).tolist()}")
+    print(_table([{"stage": "coarse (" + reg.coarse_method + ")", "rmse_m": reg.coarse.rmse,
+                   "fitness": reg.coarse.fitness},
+                  {"stage": f"fine (ICP, {reg.iterations} it)", "rmse_m": reg.fine.rmse, "fitness": reg.fine.fitness}],
+                 ["stage", "rmse_m", "fitness"]))
+    if reg.pair_residuals:
+        print(_table([{"pair": n, "error_m": e, "after_icp_m": f} for n, e, f in
+                      zip(reg.pair_residuals["names"], reg.pair_residuals["error_m"],
+                          reg.pair_residuals["after_icp_error_m"])], ["pair", "error_m", "after_icp_m"]))
+    print(f"registered in {time.perf_counter() - t0:.1f} s -> {out}")
+    return 0
+
+
+def cmd_fuse(args) -> int:
+    from gsrecon.core.io.clouds import read_cloud, write_cloud
+    from gsrecon.fusion import FuseConfig, fuse
+
+    cfg = _stage_config(FuseConfig, args, "fuse")
+    _print_config("fuse", cfg)
+    res = fuse([read_cloud(p) for p in args.clouds], cfg)
+    write_cloud(args.out, res.cloud)
+    print(_table([{"source": str(p), "input": n, "kept": k} for p, n, k in
+                  zip(args.clouds, res.input_per_source, res.kept_per_source)], ["source", "input", "kept"]))
+    print(f"fused cloud: {len(res.cloud)} points -> {args.out}")
+    return 0
+
+
+def cmd_mesh(args) -> int:
+    from gsrecon.core.errors import InputDataError
+    from gsrecon.core.io.atomic import atomic_path
+    from gsrecon.core.io.clouds import read_cloud
+    from gsrecon.fusion import MeshConfig, mesh_cloud
+
+    cfg = _stage_config(MeshConfig, args, "mesh")
+    _print_config("mesh", cfg)
+    out = pathlib.Path(args.out)
+    if out.suffix.lower() not in (".ply", ".obj", ".stl"):
+        raise InputDataError(f"{out}: mesh format must be .ply, .obj or .stl")
+    cloud = read_cloud(args.cloud)
+    m = mesh_cloud(cloud.xyz, cfg, cloud.fields.get("normals"))
+    with atomic_path(out) as tmp:
+        m.to_trimesh().export(str(tmp), file_type=out.suffix.lower()[1:])
+    print(f"mesh: {len(m.vertices)} vertices, {len(m.triangles)} triangles -> {out}")
+    return 0
+
+
+def cmd_precision(args) -> int:
+    from gsrecon.core.io import write_text
+    from gsrecon.fusion.precision import precision_table, read_measurements, read_named_points
+
+    table = precision_table(read_named_points(args.model), read_measurements(args.measured))
+    print(table.to_markdown())
+    if args.out:
+        write_text(pathlib.Path(args.out).with_suffix(".csv"), table.to_csv())
+        write_text(pathlib.Path(args.out).with_suffix(".md"), table.to_markdown())
+    return 0
+
+
 def cmd_stages(args) -> int:
     from gsrecon.pipeline import STAGES
 
@@ -126,6 +217,39 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--schema-only", action="store_true")
     _add_common(v)
     v.set_defaults(func=cmd_validate)
+
+    rg = sub.add_parser("register", help="register a source cloud onto a target (similarity + ICP)")
+    rg.add_argument("--source", required=True)
+    rg.add_argument("--target", required=True)
+    rg.add_argument("--pairs", help="CSV name,xs,ys,zs,xt,yt,zt of homonymous points")
+    rg.add_argument("--out", required=True, help="folder for transform.json and the registered cloud")
+    rg.add_argument("--config")
+    rg.add_argument("--set", action="append", metavar="KEY=VALUE")
+    _add_common(rg)
+    rg.set_defaults(func=cmd_register)
+
+    fu = sub.add_parser("fuse", help="fuse registered clouds (denser source wins per cell)")
+    fu.add_argument("clouds", nargs="+")
+    fu.add_argument("--out", required=True)
+    fu.add_argument("--config")
+    fu.add_argument("--set", action="append", metavar="KEY=VALUE")
+    _add_common(fu)
+    fu.set_defaults(func=cmd_fuse)
+
+    me = sub.add_parser("mesh", help="mesh a cloud (Poisson or ball pivoting)")
+    me.add_argument("cloud")
+    me.add_argument("--out", required=True, help=".ply, .obj or .stl")
+    me.add_argument("--config")
+    me.add_argument("--set", action="append", metavar="KEY=VALUE")
+    _add_common(me)
+    me.set_defaults(func=cmd_mesh)
+
+    pr = sub.add_parser("precision", help="model vs field distances: delta and sigma (Table 1 layout)")
+    pr.add_argument("--model", required=True, help="CSV name,x,y,z of points picked on the model")
+    pr.add_argument("--measured", required=True, help="CSV from,to,measured_m of field distances")
+    pr.add_argument("--out", help="write OUT.csv and OUT.md")
+    _add_common(pr)
+    pr.set_defaults(func=cmd_precision)
 
     st = sub.add_parser("stages", help="list the stages and which are built")
     _add_common(st)

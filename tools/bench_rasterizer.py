@@ -162,7 +162,7 @@ def garden(path: str, threads: int, device: str, tile_size: int, reps: int) -> l
                 full.append(t2 - t0)
         rows.append({"camera": cam, "n": len(pts), "width": W, "height": H, "tile_size": tile_size,
                      "fwd_s": statistics.median(fwd), "fwd_bwd_s": statistics.median(full), "pairs": r.n_pairs,
-                     "mean_alpha": float(r.alpha.mean())})
+                     "mean_alpha": float(r.alpha.detach().mean())})
     return rows
 
 

@@ -1,0 +1,1 @@
+"""Metrics shared by every stage (clouds, registration, ...), measured against ground truth."""

@@ -1,0 +1,63 @@
+"""Point cloud accuracy and completeness against a reference (the form of Table 1 of the
+splatting paper, after Knapitsch et al.'s Tanks and Temples): accuracy = distances from the
+predicted points to the reference, completeness = from the reference to the prediction;
+precision / recall / F-score at distance thresholds."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from gsrecon.core.errors import InputDataError
+
+
+@dataclasses.dataclass
+class CloudMetrics:
+    accuracy_mean_m: float
+    accuracy_median_m: float
+    completeness_mean_m: float
+    completeness_median_m: float
+    precision: dict[float, float]
+    recall: dict[float, float]
+    fscore: dict[float, float]
+    n_pred: int
+    n_ref: int
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        for k in ("precision", "recall", "fscore"):
+            d[k] = {f"{t:g}": v for t, v in d[k].items()}
+        return d
+
+
+def distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance from every point of ``a`` to its nearest neighbour in ``b``."""
+    if len(b) == 0:
+        return np.full(len(a), np.inf)
+    return cKDTree(b).query(a, workers=-1)[0]
+
+
+def cloud_metrics(pred: np.ndarray, ref: np.ndarray, thresholds=(0.05, 0.2, 0.5)) -> CloudMetrics:
+    pred = np.asarray(pred, dtype=np.float64)
+    ref = np.asarray(ref, dtype=np.float64)
+    for name, x in (("predicted", pred), ("reference", ref)):
+        if x.ndim != 2 or x.shape[1] != 3 or len(x) == 0:
+            raise InputDataError(f"{name} cloud must be a non-empty [N, 3] array, got {list(x.shape)}")
+        if not np.isfinite(x).all():
+            raise InputDataError(f"{name} cloud contains NaN or inf")
+    acc = distances(pred, ref)
+    comp = distances(ref, pred)
+    P = {t: float((acc < t).mean()) for t in thresholds}
+    R = {t: float((comp < t).mean()) for t in thresholds}
+    F = {t: (2 * P[t] * R[t] / (P[t] + R[t]) if P[t] + R[t] > 0 else 0.0) for t in thresholds}
+    return CloudMetrics(float(acc.mean()), float(np.median(acc)), float(comp.mean()), float(np.median(comp)),
+                        P, R, F, len(pred), len(ref))
+
+
+def distance_stats(d: np.ndarray) -> dict:
+    """mean, RMSE and 95th percentile of distances."""
+    d = np.asarray(d, dtype=np.float64)
+    return {"mean_m": float(d.mean()), "rmse_m": float(np.sqrt((d**2).mean())),
+            "p95_m": float(np.percentile(d, 95)), "n": int(len(d))}
