@@ -86,8 +86,9 @@ def test_pairs_csv(tmp_path):
 # ---- registration on the synthetic town -------------------------------------------------
 
 def building_clouds(tiny_town, rng, noise_m=0.01, uav_every=3):
-    """TLS (target) and a UAV-like cloud (source, surface samples seen by the cameras, sparser and
-    noisier) around one building of the tiny town."""
+    """TLS (target) and a UAV-like cloud (source: surface samples seen by the cameras, sparser and
+    noisier) around one building of the tiny town, its roof corners, and the true surface there
+    (samples of every surface, seen or not: what a model of the building should match)."""
     import json
 
     planes = json.loads((tiny_town / "gt/planes.json").read_text())["planes"]
@@ -96,6 +97,7 @@ def building_clouds(tiny_town, rng, noise_m=0.01, uav_every=3):
     centre = roof.mean(axis=0)
     tls = read_ply(tiny_town / "lidar/tls.ply").xyz
     surf = read_ply(tiny_town / "gt/surface.ply").xyz
+    surf_all = read_ply(tiny_town / "gt/surface_all.ply").xyz
     near = lambda x: np.linalg.norm(x[:, :2] - centre[:2], axis=1) < 14.0
     tls = tls[near(tls)]
     uav = surf[near(surf)][::uav_every]
@@ -108,7 +110,7 @@ def building_clouds(tiny_town, rng, noise_m=0.01, uav_every=3):
             picked.append(c)
         if len(picked) == 4:
             break
-    return uav, tls, np.asarray(picked), surf[near(surf)]
+    return uav, tls, np.asarray(picked), surf_all[near(surf_all)]
 
 
 def test_registration_with_noisy_pairs_meets_accuracy(tiny_town):
@@ -134,21 +136,33 @@ def test_registration_with_noisy_pairs_meets_accuracy(tiny_town):
     assert len(reg.pair_residuals["error_m"]) == 4 and max(reg.pair_residuals["error_m"]) > 0.2
 
 
-def test_automatic_coarse_alignment_without_pairs(tiny_town):
+def automatic_trials(tiny_town, n):
+    """Register n random similarities (scale 0.8-1.2) without pairs; count the successes."""
     rng = np.random.default_rng(11)
     uav, tls, _, _ = building_clouds(tiny_town, rng)
+    cfg = RegisterConfig(scale_min=0.75, scale_max=1.35)  # covers 1/1.2 .. 1/0.8
     ok = 0
-    for trial in range(10):
+    for trial in range(n):
         truth = random_similarity(rng)
         source = truth.apply(uav)
         try:
-            reg = register(source, tls, RegisterConfig(), seed=trial)
+            reg = register(source, tls, cfg, seed=trial)
         except RegistrationError:
             continue
         c = source.mean(axis=0)
         expect = truth.inverse()
-        ok += np.linalg.norm(reg.transform.apply(c[None]) - expect.apply(c[None])) < 0.05
-    assert ok >= 9
+        ok += np.linalg.norm(reg.transform.apply(c[None]) - expect.apply(c[None])) < 0.02 \
+            and abs(reg.transform.scale / expect.scale - 1) < 1e-3
+    return ok
+
+
+def test_automatic_coarse_alignment_without_pairs(tiny_town):
+    assert automatic_trials(tiny_town, 3) == 3
+
+
+@pytest.mark.slow
+def test_automatic_coarse_alignment_nine_of_ten(tiny_town):
+    assert automatic_trials(tiny_town, 10) >= 9
 
 
 def test_non_overlapping_clouds_fail_clearly():
@@ -192,8 +206,8 @@ def test_fused_mesh_is_closer_to_truth(tiny_town):
     for name, x in (("tls", tls[::4]), ("uav", uav), ("fused", fused)):
         m = mesh_cloud(x, cfg)
         pts = sample_mesh(m, 0.2)
-        met = cloud_metrics(pts, gt, thresholds=(0.1,))
-        score[name] = met.fscore[0.1]
+        # F-score at 0.2 m: the reference samples are 0.2 m apart
+        score[name] = cloud_metrics(pts, gt, thresholds=(0.2,)).fscore[0.2]
     assert score["fused"] > score["tls"] and score["fused"] > score["uav"], score
 
 

@@ -28,7 +28,7 @@ class RegistrationError(GsreconError):
 
 @dataclasses.dataclass(frozen=True)
 class RegisterConfig:
-    voxel_m: float = 0.25                 # working resolution of coarse alignment (target units)
+    voxel_m: float = 0.5                  # working resolution of coarse alignment (target units)
     fpfh_radius_voxels: float = 5.0
     normal_radius_voxels: float = 2.0
     ransac_iterations: int = 200_000
@@ -36,12 +36,12 @@ class RegisterConfig:
     scale_search: bool = True             # coarse alignment without pairs: search the scale too
     scale_min: float = 0.5
     scale_max: float = 2.0
-    scale_steps: int = 15
+    scale_step: float = 1.1               # ratio between tried scales; ICP with scale refines each
     icp_method: str = "point_to_plane"    # or point_to_point
     icp_with_scale: bool = True
     icp_thresholds_m: tuple[float, ...] = (1.0, 0.3, 0.1)   # coarse-to-fine correspondence distances
     icp_max_iterations: int = 60
-    icp_tolerance: float = 1e-7           # stop when the step is below this (radians / relative)
+    icp_tolerance_m: float = 2e-4         # stop when a step moves no source point more than this
     icp_max_points: int = 60_000          # source points used per iteration
     expected_overlap: float = 0.3         # share of source points expected to have a partner
     robust: str = "tukey"                 # tukey | none
@@ -122,6 +122,7 @@ def icp(source: np.ndarray, target: np.ndarray, init: Similarity, cfg: RegisterC
     total_it = 0
     for thr in cfg.icp_thresholds_m:
         converged = False
+        prev_x = None
         for it in range(cfg.icp_max_iterations):
             total_it += 1
             p = T.apply(src)
@@ -168,13 +169,22 @@ def icp(source: np.ndarray, target: np.ndarray, init: Similarity, cfg: RegisterC
             except np.linalg.LinAlgError:
                 raise RegistrationError("ICP normal equations are singular (degenerate geometry)") from None
             ds = x[6] if cfg.icp_with_scale else 0.0
+            log.debug("ICP thr %.3f it %d: %d pairs, |r| rms %.4f, |w| %.2e, ds %.2e, |dt| %.2e", thr, it,
+                      len(r), float(np.sqrt(np.mean(r**2))), np.linalg.norm(x[:3]), ds, np.linalg.norm(x[3:6]))
             Rw = _rot(x[:3])
             step = Similarity(1.0 + ds, Rw, c + x[3:6] - (1.0 + ds) * Rw @ c)
             T = step.compose(T)
-            if np.linalg.norm(x[:3]) < cfg.icp_tolerance and abs(ds) < cfg.icp_tolerance \
-                    and np.linalg.norm(x[3:6]) < cfg.icp_tolerance * max(1.0, np.abs(c).max()):
+            radius = float(np.sqrt((pc**2).sum(1).max()))
+
+            def motion(v):  # how far a step moves the farthest source point, metres
+                return np.linalg.norm(v[:3]) * radius + abs(v[6] if len(v) > 6 else 0.0) * radius + np.linalg.norm(v[3:6])
+
+            # converged: the step is negligible, or the last two steps cancel (the nearest
+            # neighbours flip between two sets: a 2-cycle, its mean is the fixed point)
+            if motion(x) < cfg.icp_tolerance_m or (prev_x is not None and motion(x + prev_x) < cfg.icp_tolerance_m):
                 converged = True
                 break
+            prev_x = x
         if not converged:
             raise RegistrationError(f"ICP did not converge in {cfg.icp_max_iterations} iterations at threshold "
                                     f"{thr} m; raise icp_max_iterations or check the overlap")
@@ -203,10 +213,19 @@ def _fpfh(xyz: np.ndarray, cfg: RegisterConfig):
 
 
 def coarse_features(source: np.ndarray, target: np.ndarray, cfg: RegisterConfig, seed: int = 0):
-    """FPFH + RANSAC alignment; with ``scale_search`` the source is tried at several scales.
+    """FPFH + RANSAC alignment; with ``scale_search`` the source is tried at a ladder of scales.
 
+    Each RANSAC result is refined by a short scaled ICP (which absorbs the few per cent of scale
+    between rungs) and scored by the share of source points within ``2 * voxel_m`` of the target.
     Returns (Similarity, StageMetrics). Raises RegistrationError when nothing aligns.
     """
+    import open3d as o3d
+
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        return _coarse_features(source, target, cfg, seed)
+
+
+def _coarse_features(source, target, cfg, seed):
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -214,22 +233,35 @@ def coarse_features(source: np.ndarray, target: np.ndarray, cfg: RegisterConfig,
     tgt = _voxel_down(target, cfg.voxel_m)
     tpcd, tf = _fpfh(tgt, cfg)
     tree = cKDTree(tgt)
+    tgt_normals = np.asarray(tpcd.normals)
     c = source.mean(0)
-    scales = np.geomspace(cfg.scale_min, cfg.scale_max, cfg.scale_steps) if cfg.scale_search else np.array([1.0])
+    if cfg.scale_search:
+        n = max(1, int(math.ceil(math.log(cfg.scale_max / cfg.scale_min) / math.log(cfg.scale_step)))) + 1
+        scales = np.geomspace(cfg.scale_min, cfg.scale_max, n)
+    else:
+        scales = np.array([1.0])
+    quick = dataclasses.replace(cfg, icp_thresholds_m=(2 * cfg.voxel_m, cfg.voxel_m), icp_max_iterations=30,
+                                icp_max_points=5000, icp_tolerance_m=1e-3, expected_overlap=0.0)
+    score_thr = 2 * cfg.voxel_m
     best = None
     for s in scales:
         pre = Similarity(float(s), np.eye(3), c - s * c)     # scale about the centroid
-        src = _voxel_down(pre.apply(source), cfg.voxel_m)
-        if len(src) < 10:
+        src_s = _voxel_down(pre.apply(source), cfg.voxel_m)
+        if len(src_s) < 10:
             continue
-        spcd, sf = _fpfh(src, cfg)
+        spcd, sf = _fpfh(src_s, cfg)
         dist = 1.5 * cfg.voxel_m
         res = reg.registration_ransac_based_on_feature_matching(
             spcd, tpcd, sf, tf, True, dist, reg.TransformationEstimationPointToPoint(False), 3,
             [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
             reg.RANSACConvergenceCriteria(cfg.ransac_iterations, cfg.ransac_confidence))
         T = Similarity.from_matrix(res.transformation).compose(pre)
-        m = metrics(T.apply(_voxel_down(source, cfg.voxel_m / s)), tree, tgt, dist)
+        src_v = _voxel_down(source, cfg.voxel_m / s)
+        try:
+            T, _, _ = icp(src_v, tgt, T, quick, tgt_normals)
+        except RegistrationError:
+            pass  # keep the RANSAC estimate; its score decides
+        m = metrics(T.apply(src_v), tree, tgt, score_thr)
         log.debug("scale %.3f: fitness %.3f rmse %.3f", s, m.fitness, m.rmse)
         if best is None or m.fitness > best[1].fitness:
             best = (T, m)

@@ -1,0 +1,86 @@
+"""`gsrecon register / fuse / mesh / precision` on files, and their bad-input messages."""
+
+import json
+
+import numpy as np
+import pytest
+
+from gsrecon.cli import main
+from gsrecon.core.io.clouds import PointCloud, read_ply, write_ply
+
+from test_fusion import building_clouds, random_similarity
+
+
+@pytest.fixture(scope="module")
+def clouds(tiny_town, tmp_path_factory):
+    d = tmp_path_factory.mktemp("fusion_cli")
+    rng = np.random.default_rng(2)
+    uav, tls, corners, _ = building_clouds(tiny_town, rng)
+    truth = random_similarity(rng)
+    write_ply(d / "uav.ply", PointCloud(truth.apply(uav)))
+    write_ply(d / "tls.ply", PointCloud(tls))
+    err = rng.normal(0, 0.4, corners.shape)
+    rows = ["name,xs,ys,zs,xt,yt,zt"] + [
+        f"R#{i}," + ",".join(f"{v:.4f}" for v in (*truth.apply(c[None])[0], *(c + e)))
+        for i, (c, e) in enumerate(zip(corners, err))]
+    (d / "pairs.csv").write_text("\n".join(rows) + "\n")
+    return d, truth
+
+
+def test_register_with_pairs_writes_transform(clouds, capsys):
+    d, truth = clouds
+    out = d / "reg"
+    assert main(["register", "--source", str(d / "uav.ply"), "--target", str(d / "tls.ply"),
+                 "--pairs", str(d / "pairs.csv"), "--out", str(out), "-q"]) == 0
+    t = json.loads((out / "transform.json").read_text())
+    assert {"matrix", "scale", "rotation_deg", "translation", "coarse", "fine"} <= set(t)
+    assert {"rmse", "fitness"} <= set(t["coarse"]) and {"rmse", "fitness"} <= set(t["fine"])
+    M = np.asarray(t["matrix"])
+    np.testing.assert_allclose(M, truth.inverse().matrix, atol=5e-3 * max(1, np.abs(truth.inverse().t).max()))
+    reg = read_ply(out / "registered.ply")
+    assert len(reg) == len(read_ply(d / "uav.ply"))
+    text = capsys.readouterr().out
+    assert "R#0" in text and "fine (ICP" in text
+
+
+def test_register_bad_pairs_file_writes_nothing(clouds, capsys):
+    d, _ = clouds
+    (d / "bad.csv").write_text("name,xs,ys,zs\nA,1,2,3\n")
+    out = d / "reg_bad"
+    assert main(["register", "--source", str(d / "uav.ply"), "--target", str(d / "tls.ply"),
+                 "--pairs", str(d / "bad.csv"), "--out", str(out)]) == 2
+    assert "missing column(s) xt, yt, zt" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_register_empty_cloud(clouds, tmp_path, capsys):
+    d, _ = clouds
+    write_ply(tmp_path / "empty.ply", PointCloud(np.zeros((0, 3))))
+    assert main(["register", "--source", str(tmp_path / "empty.ply"), "--target", str(d / "tls.ply"),
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "source cloud has 0 points" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_fuse_mesh_precision(clouds, tmp_path, capsys):
+    d, truth = clouds
+    reg = truth.inverse()
+    uav = read_ply(d / "uav.ply")
+    write_ply(tmp_path / "uav_reg.ply", PointCloud(reg.apply(uav.xyz)))
+    assert main(["fuse", str(d / "tls.ply"), str(tmp_path / "uav_reg.ply"), "--out", str(tmp_path / "fused.ply"),
+                 "-q"]) == 0
+    fused = read_ply(tmp_path / "fused.ply")
+    assert set(np.unique(fused.fields["source"])) == {0, 1}
+    assert main(["mesh", str(tmp_path / "fused.ply"), "--out", str(tmp_path / "model.stl"), "--set",
+                 "poisson_depth=7", "-q"]) == 0
+    import trimesh
+
+    assert len(trimesh.load(tmp_path / "model.stl").faces) > 100
+    assert main(["mesh", str(tmp_path / "fused.ply"), "--out", str(tmp_path / "model.xyz")]) == 2
+    assert "mesh format must be" in capsys.readouterr().err
+    (tmp_path / "pts.csv").write_text("name,x,y,z\nA,0,0,0\nB,24.4606,0,0\nC,24.4606,23.7971,0\n")
+    (tmp_path / "meas.csv").write_text("from,to,measured_m\nA,B,24.461\nB,C,23.798\n")
+    assert main(["precision", "--model", str(tmp_path / "pts.csv"), "--measured", str(tmp_path / "meas.csv"),
+                 "--out", str(tmp_path / "table")]) == 0
+    assert "| AB | 24.4610 | 24.4606 | +0.0004 |" in capsys.readouterr().out
+    assert (tmp_path / "table.csv").read_text().startswith("number,measured_distance_m")
