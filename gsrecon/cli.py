@@ -183,6 +183,38 @@ def cmd_precision(args) -> int:
     return 0
 
 
+def cmd_distances(args) -> int:
+    """Cloud-to-cloud or cloud-to-mesh distances (mean, RMSE, 95th percentile)."""
+    from gsrecon.core.errors import InputDataError
+    from gsrecon.core.io.clouds import read_cloud
+    from gsrecon.eval.cloud import cloud_to_mesh, distance_stats, distances
+
+    a = read_cloud(args.a)
+    ref = pathlib.Path(args.b)
+    if ref.suffix.lower() in (".obj", ".stl", ".off") or (ref.suffix.lower() == ".ply" and _has_faces(ref)):
+        import trimesh
+
+        try:
+            m = trimesh.load(str(ref), force="mesh")
+        except Exception as e:
+            raise InputDataError(f"{ref}: not a readable mesh ({e})") from None
+        d = cloud_to_mesh(a.xyz, m.vertices, m.faces)
+        kind = "cloud-to-mesh"
+    else:
+        d = distances(a.xyz, read_cloud(ref).xyz)
+        kind = "cloud-to-cloud"
+    stats = distance_stats(d)
+    print(f"{kind} {args.a} -> {args.b}: mean {stats['mean_m']:.4f} m, RMSE {stats['rmse_m']:.4f} m, "
+          f"p95 {stats['p95_m']:.4f} m over {stats['n']} points")
+    return 0
+
+
+def _has_faces(path: pathlib.Path) -> bool:
+    with open(path, "rb") as f:
+        head = f.read(4096)
+    return b"element face" in head and b"element face 0" not in head
+
+
 def cmd_stages(args) -> int:
     from gsrecon.pipeline import STAGES
 
@@ -250,6 +282,12 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--out", help="write OUT.csv and OUT.md")
     _add_common(pr)
     pr.set_defaults(func=cmd_precision)
+
+    di = sub.add_parser("distances", help="cloud-to-cloud or cloud-to-mesh distances")
+    di.add_argument("a", help="cloud")
+    di.add_argument("b", help="reference cloud, or mesh (.obj/.stl/.ply with faces)")
+    _add_common(di)
+    di.set_defaults(func=cmd_distances)
 
     st = sub.add_parser("stages", help="list the stages and which are built")
     _add_common(st)

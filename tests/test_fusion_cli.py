@@ -84,3 +84,27 @@ def test_fuse_mesh_precision(clouds, tmp_path, capsys):
                  "--out", str(tmp_path / "table")]) == 0
     assert "| AB | 24.4610 | 24.4606 | +0.0004 |" in capsys.readouterr().out
     assert (tmp_path / "table.csv").read_text().startswith("number,measured_distance_m")
+
+
+def test_distances_cloud_to_cloud_and_mesh(tmp_path, capsys):
+    import trimesh
+
+    box = trimesh.creation.box(extents=(2, 2, 2))
+    box.export(str(tmp_path / "box.stl"))
+    pts = np.array([[0.0, 0, 2.0], [0, 0, 1.5], [3.0, 0, 0]])  # 1, 0.5, 2 m from the box
+    write_ply(tmp_path / "p.ply", PointCloud(pts))
+    write_ply(tmp_path / "q.ply", PointCloud(pts + [0, 0, 0.1]))
+    assert main(["distances", str(tmp_path / "p.ply"), str(tmp_path / "box.stl")]) == 0
+    out = capsys.readouterr().out
+    assert "cloud-to-mesh" in out and "mean 1.1667 m" in out
+    assert main(["distances", str(tmp_path / "p.ply"), str(tmp_path / "q.ply")]) == 0
+    assert "cloud-to-cloud" in capsys.readouterr().out
+
+
+def test_icp_that_cannot_converge_says_so(clouds):
+    from gsrecon.fusion import RegisterConfig, RegistrationError, read_pairs, register
+
+    d, _ = clouds
+    with pytest.raises(RegistrationError, match="did not converge in 1 iterations"):
+        register(read_ply(d / "uav.ply").xyz, read_ply(d / "tls.ply").xyz, RegisterConfig(icp_max_iterations=1),
+                 pairs=read_pairs(d / "pairs.csv"))

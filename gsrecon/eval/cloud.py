@@ -61,3 +61,16 @@ def distance_stats(d: np.ndarray) -> dict:
     d = np.asarray(d, dtype=np.float64)
     return {"mean_m": float(d.mean()), "rmse_m": float(np.sqrt((d**2).mean())),
             "p95_m": float(np.percentile(d, 95)), "n": int(len(d))}
+
+
+def cloud_to_mesh(points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Exact distance from each point to a triangle mesh (Open3D RaycastingScene)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    mesh = o3d.t.geometry.TriangleMesh()
+    mesh.vertex.positions = o3d.core.Tensor(np.asarray(vertices, dtype=np.float32))
+    mesh.triangle.indices = o3d.core.Tensor(np.asarray(triangles, dtype=np.int32))
+    scene.add_triangles(mesh)
+    q = o3d.core.Tensor(np.asarray(points, dtype=np.float32))
+    return scene.compute_distance(q).numpy().astype(np.float64)

@@ -65,11 +65,13 @@ class Registration:
     coarse_method: str
     iterations: int
     pair_residuals: dict | None = None
+    cloud_to_cloud: dict | None = None   # distance_stats of registered source -> target
 
     def to_json(self) -> dict:
         d = self.transform.to_json()
         d.update({"coarse": {"method": self.coarse_method, **self.coarse.to_json()},
-                  "fine": {"iterations": self.iterations, **self.fine.to_json()}})
+                  "fine": {"iterations": self.iterations, **self.fine.to_json()},
+                  "cloud_to_cloud": self.cloud_to_cloud})
         if self.pair_residuals is not None:
             d["pairs"] = self.pair_residuals
         return d
@@ -297,4 +299,10 @@ def register(source_xyz, target_xyz, cfg: RegisterConfig = RegisterConfig(), *, 
     T, fine, its = icp(src, tgt, coarse_T, cfg, target_normals, np.random.default_rng(seed))
     if residuals is not None:
         residuals["after_icp_error_m"] = np.linalg.norm(T.apply(pairs.source) - pairs.target, axis=1).tolist()
-    return Registration(T, coarse, fine, method, its, residuals)
+    # cloud-to-cloud distances after registration: over all source points, and over the overlap
+    from gsrecon.eval.cloud import distance_stats
+
+    d, _ = tree.query(T.apply(src), workers=-1)
+    overlap = d <= cfg.icp_thresholds_m[-1]
+    c2c = {"all": distance_stats(d), "overlap": distance_stats(d[overlap]) if overlap.any() else None}
+    return Registration(T, coarse, fine, method, its, residuals, c2c)
