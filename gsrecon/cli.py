@@ -218,7 +218,8 @@ def _has_faces(path: pathlib.Path) -> bool:
 def cmd_stages(args) -> int:
     from gsrecon.pipeline import STAGES
 
-    print(_table([{"stage": s.name, "built": "yes" if s.built else f"not yet ({s.issue})", "what": s.what}
+    print(_table([{"stage": s.name, "built": "yes" if s.built else (f"waiting ({s.issue})" if s.waits else
+                                                                       f"not yet ({s.issue})"), "what": s.what}
                   for s in STAGES], ["stage", "built", "what"]))
     return 0
 

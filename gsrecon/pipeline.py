@@ -24,6 +24,7 @@ class StageInfo:
     what: str
     built: bool
     issue: str = ""
+    waits: bool = False  # built, but its input comes from a stage not built yet
 
 
 # the stage map of docs/architecture.md, in run order
@@ -37,7 +38,8 @@ STAGES = [
     StageInfo("segment", "tree segmentation (U-Net, ONNX Runtime)", False, "#4"),
     StageInfo("ground", "ground filter", False, "#8"),
     StageInfo("buildings", "LoD1.x / LoD2.2 building solids", False, "#5"),
-    StageInfo("fusion", "TLS + UAV registration and fusion", False, "#6"),
+    StageInfo("fusion", "TLS + UAV registration, fusion, mesh (gsrecon register/fuse/mesh)", False,
+              "#6 built as commands; chained once export (#7) makes the UAV cloud", waits=True),
     StageInfo("cfd", "CFD domain, OpenFOAM case, comfort", False, "no issue yet"),
 ]
 STAGE_NAMES = [s.name for s in STAGES]
@@ -118,7 +120,7 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
         row = {"stage": info.name, "what": info.what, "seconds": None}
         rows.append(row)
         if not info.built:
-            row["status"] = f"not built yet ({info.issue})"
+            row["status"] = f"waiting ({info.issue})" if info.waits else f"not built yet ({info.issue})"
             continue
         t0 = time.perf_counter()
         if info.name == "synth":
