@@ -37,7 +37,7 @@ def _print_config(title: str, cfg) -> None:
 
 
 def _table(rows: list[dict], cols: list[str]) -> str:
-    cells = [[("" if r.get(c) is None else (f"{r[c]:.1f}" if isinstance(r.get(c), float) else str(r[c])))
+    cells = [[("" if r.get(c) is None else (f"{r[c]:.4g}" if isinstance(r.get(c), float) else str(r[c])))
               for c in cols] for r in rows]
     widths = [max(len(c), *(len(row[i]) for row in cells)) if cells else len(c) for i, c in enumerate(cols)]
     line = "  ".join(c.ljust(w) for c, w in zip(cols, widths))
@@ -215,6 +215,58 @@ def _has_faces(path: pathlib.Path) -> bool:
     return b"element face" in head and b"element face 0" not in head
 
 
+def cmd_sfm(args) -> int:
+    from gsrecon.sfm import SfmConfig, run_sfm
+
+    cfg = _stage_config(SfmConfig, args, "sfm")
+    if args.known_poses:
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, known_poses=True)
+    _print_config("sfm", cfg)
+    res = run_sfm(args.images, args.out, cfg, cameras_json=args.cameras)
+    print(_table([{"step": k, "seconds": v} for k, v in res.timings_s.items()], ["step", "seconds"]))
+    geo = f", georeferenced (camera-centre residual RMSE {res.georef_rmse_m:.3f} m)" if res.georef_rmse_m else ""
+    print(f"registered {res.n_registered}/{res.n_images} images, {res.n_points} points{geo} -> {res.out}")
+    if res.other_models:
+        print(f"other (smaller) models not kept: {res.other_models} registered images")
+    return 0
+
+
+def cmd_partition(args) -> int:
+    from gsrecon.sfm import PartitionConfig, partition
+
+    cfg = _stage_config(PartitionConfig, args, "partition")
+    _print_config("partition", cfg)
+    res = partition(args.sfm, args.out, cfg)
+    print(_table([{"block": b["id"], "images": b["n_images"], "points": b["n_points"], "status": b["status"]}
+                  for b in res.blocks], ["block", "images", "points", "status"]))
+    print(f"{len(res.usable)} of {len(res.blocks)} blocks usable; {res.n_outliers} outlier points removed "
+          f"-> {pathlib.Path(args.out) / 'blocks.json'}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from gsrecon.core.io import write_json
+    from gsrecon.core.io.clouds import read_cloud
+    from gsrecon.eval.cloud import cloud_metrics
+
+    gt = pathlib.Path(args.gt)
+    if gt.is_dir():
+        gt = gt / "gt" / "surface.ply" if (gt / "gt").is_dir() else gt / "surface.ply"
+    thresholds = tuple(float(t) for t in args.thresholds.split(","))
+    m = cloud_metrics(read_cloud(args.pred).xyz, read_cloud(gt).xyz, thresholds)
+    rows = [{"threshold_m": t, "precision": m.precision[t], "recall": m.recall[t], "fscore": m.fscore[t]}
+            for t in thresholds]
+    print(f"accuracy mean {m.accuracy_mean_m:.4f} m (median {m.accuracy_median_m:.4f}), completeness mean "
+          f"{m.completeness_mean_m:.4f} m (median {m.completeness_median_m:.4f}); {m.n_pred} predicted, "
+          f"{m.n_ref} reference points ({gt}); {m.n_outside} predicted points outside the reference area left out")
+    print(_table(rows, ["threshold_m", "precision", "recall", "fscore"]))
+    if args.out:
+        write_json(args.out, {"pred": str(args.pred), "gt": str(gt), **m.to_json()})
+    return 0
+
+
 def cmd_stages(args) -> int:
     from gsrecon.pipeline import STAGES
 
@@ -283,6 +335,34 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--out", help="write OUT.csv and OUT.md")
     _add_common(pr)
     pr.set_defaults(func=cmd_precision)
+
+    sf = sub.add_parser("sfm", help="images -> georeferenced sparse model (pycolmap)")
+    sf.add_argument("images")
+    sf.add_argument("--out", required=True)
+    sf.add_argument("--cameras", help="cameras.json with K, poses and GPS centres (default: IMAGES/../cameras.json)")
+    sf.add_argument("--known-poses", action="store_true", help="skip mapping; triangulate from the given poses")
+    sf.add_argument("--config")
+    sf.add_argument("--set", action="append", metavar="KEY=VALUE")
+    _add_common(sf)
+    sf.set_defaults(func=cmd_sfm)
+
+    pa = sub.add_parser("partition", help="split the sparse model into blocks and assign images")
+    pa.add_argument("sfm", help="folder written by gsrecon sfm")
+    pa.add_argument("--out", required=True)
+    pa.add_argument("--config")
+    pa.add_argument("--set", action="append", metavar="KEY=VALUE")
+    _add_common(pa)
+    pa.set_defaults(func=cmd_partition)
+
+    ev = sub.add_parser("evaluate", help="metrics against ground truth")
+    evs = ev.add_subparsers(dest="what", required=True)
+    ec = evs.add_parser("cloud", help="accuracy, completeness, precision/recall/F-score of a cloud")
+    ec.add_argument("--pred", required=True)
+    ec.add_argument("--gt", required=True, help="reference cloud, or a synth folder (uses gt/surface.ply)")
+    ec.add_argument("--thresholds", default="0.2,0.5")
+    ec.add_argument("--out", help="write the metrics as JSON")
+    _add_common(ec)
+    ec.set_defaults(func=cmd_evaluate)
 
     di = sub.add_parser("distances", help="cloud-to-cloud or cloud-to-mesh distances")
     di.add_argument("a", help="cloud")

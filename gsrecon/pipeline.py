@@ -13,6 +13,8 @@ import time
 
 from gsrecon.core.config import ConfigError, from_dict, read_yaml
 from gsrecon.core.workspace import Workspace
+from gsrecon.sfm.colmap import SfmConfig
+from gsrecon.sfm.partition import PartitionConfig
 from gsrecon.synth.config import SynthConfig, preset
 
 log = logging.getLogger(__name__)
@@ -31,9 +33,9 @@ class StageInfo:
 STAGES = [
     StageInfo("synth", "synthetic UAV town + ground truth", True),
     StageInfo("check", "ground-truth validity (CityJSON schema, watertight solids, outputs present)", True),
-    StageInfo("sfm", "pycolmap SfM, georeferencing", False, "#7"),
-    StageInfo("partition", "block partition", False, "#7"),
-    StageInfo("fit", "per-block Gaussian splatting", False, "#3, #7"),
+    StageInfo("sfm", "pycolmap SfM, georeferencing", True),
+    StageInfo("partition", "block partition", True),
+    StageInfo("fit", "per-block Gaussian splatting (rasterizer built, #3)", False, "#7"),
     StageInfo("export", "dense cloud, true orthophoto, DSM", False, "#7"),
     StageInfo("segment", "tree segmentation (U-Net, ONNX Runtime)", False, "#4"),
     StageInfo("ground", "ground filter", False, "#8"),
@@ -48,6 +50,8 @@ STAGE_NAMES = [s.name for s in STAGES]
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
     synth: SynthConfig = dataclasses.field(default_factory=lambda: preset("demo"))
+    sfm: SfmConfig = dataclasses.field(default_factory=SfmConfig)
+    partition: PartitionConfig = dataclasses.field(default_factory=PartitionConfig)
     stages: tuple[str, ...] = tuple(STAGE_NAMES)
 
 
@@ -59,9 +63,10 @@ def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = No
 
         data = merge(data, overrides)
     source = str(path) if path else "defaults"
-    unknown = set(data) - {"synth", "stages"}
+    unknown = set(data) - {"synth", "sfm", "partition", "stages"}
     if unknown:
-        raise ConfigError(f"unknown config key {sorted(unknown)[0]!r} in {source}; valid keys: stages, synth")
+        raise ConfigError(f"unknown config key {sorted(unknown)[0]!r} in {source}; "
+                          "valid keys: partition, sfm, stages, synth")
     synth_data = dict(data.get("synth") or {})
     base = preset(synth_data.get("preset", "demo"))
     synth_data.pop("preset", None)
@@ -70,7 +75,9 @@ def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = No
     for s in stages:
         if s not in STAGE_NAMES:
             raise ConfigError(f"unknown stage {s!r} in {source}; choose from {', '.join(STAGE_NAMES)}")
-    return RunConfig(synth=synth, stages=stages)
+    sfm = from_dict(SfmConfig, dict(data.get("sfm") or {}), source=source, prefix="sfm.")
+    part = from_dict(PartitionConfig, dict(data.get("partition") or {}), source=source, prefix="partition.")
+    return RunConfig(synth=synth, sfm=sfm, partition=part, stages=stages)
 
 
 def check_synth(folder: pathlib.Path) -> dict:
@@ -109,6 +116,22 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
         st.timings.update(res.timings_s)
         st.summary.update({k: v for k, v in res.summary().items() if k not in ("out", "timings_s")})
 
+    def sfm_body(st):
+        from gsrecon.sfm.colmap import run_sfm
+
+        # run_sfm writes its folder atomically; the stage folder is recreated empty by ws.stage
+        st.folder.rmdir()
+        res = run_sfm(ws.stage_dir("synth") / "images", st.folder, cfg.sfm,
+                      cameras_json=ws.stage_dir("synth") / "cameras.json")
+        st.timings.update(res.timings_s)
+        st.summary.update({k: v for k, v in res.summary().items() if k not in ("out", "timings_s")})
+
+    def partition_body(st):
+        from gsrecon.sfm.partition import partition
+
+        res = partition(ws.stage_dir("sfm"), st.folder, cfg.partition)
+        st.summary.update({"blocks": len(res.blocks), "usable": len(res.usable), "outliers": res.n_outliers})
+
     def check_body(st):
         result = check_synth(ws.stage_dir("synth"))
         st.summary.update(result)
@@ -135,6 +158,23 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
             if not m.get("summary", {}).get("ok", False):
                 s = m.get("summary", {})
                 row["status"] = f"FAILED: {(s.get('missing', []) + s.get('cityjson_problems', []))[:3]}"
+        elif info.name == "sfm":
+            images = ws.stage_dir("synth") / "images"
+            if not images.is_dir():
+                row["status"] = "failed: no synth images"
+                continue
+            row["status"] = _stage(ws, "sfm", cfg.sfm, {"images": images,
+                                                        "cameras": ws.stage_dir("synth") / "cameras.json"}, sfm_body)
+            s = (ws.manifest("sfm") or {}).get("summary", {})
+            row["what"] += f": {s.get('n_registered')}/{s.get('n_images')} images, {s.get('n_points')} points"
+        elif info.name == "partition":
+            sparse = ws.stage_dir("sfm") / "sfm.json"
+            if not sparse.exists():
+                row["status"] = "failed: no sfm output"
+                continue
+            row["status"] = _stage(ws, "partition", cfg.partition, {"sfm": sparse}, partition_body)
+            s = (ws.manifest("partition") or {}).get("summary", {})
+            row["what"] += f": {s.get('usable')}/{s.get('blocks')} blocks usable"
         row["seconds"] = round(time.perf_counter() - t0, 1)
         row["folder"] = str(ws.stage_dir(info.name))
     return rows

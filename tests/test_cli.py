@@ -20,7 +20,7 @@ def test_stages_lists_unbuilt(capsys):
 
 def test_run_twice_skips_and_reports(tmp_path, capsys):
     cfg = tmp_path / "run.yaml"
-    cfg.write_text("synth: {preset: tiny, seed: 2}\nstages: [synth, check, sfm]\n")
+    cfg.write_text("synth: {preset: tiny, seed: 2}\nstages: [synth, check, fit]\n")
     out = tmp_path / "runs" / "t"
     assert main(["run", "--config", str(cfg), "--out", str(out), "-q", *SMALL]) == 0
     text = capsys.readouterr().out

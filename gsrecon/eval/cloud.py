@@ -24,6 +24,7 @@ class CloudMetrics:
     fscore: dict[float, float]
     n_pred: int
     n_ref: int
+    n_outside: int = 0   # predicted points left out: outside the reference's area
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
@@ -39,7 +40,11 @@ def distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return cKDTree(b).query(a, workers=-1)[0]
 
 
-def cloud_metrics(pred: np.ndarray, ref: np.ndarray, thresholds=(0.05, 0.2, 0.5)) -> CloudMetrics:
+def cloud_metrics(pred: np.ndarray, ref: np.ndarray, thresholds=(0.05, 0.2, 0.5),
+                  crop_margin_m: float | None = 1.0) -> CloudMetrics:
+    """Metrics of ``pred`` against ``ref``. With ``crop_margin_m``, predicted points outside the
+    reference's xy bounding box (grown by the margin) are left out: the reference only covers
+    its area, and points beyond it (e.g. fields around the town) are not errors."""
     pred = np.asarray(pred, dtype=np.float64)
     ref = np.asarray(ref, dtype=np.float64)
     for name, x in (("predicted", pred), ("reference", ref)):
@@ -47,13 +52,21 @@ def cloud_metrics(pred: np.ndarray, ref: np.ndarray, thresholds=(0.05, 0.2, 0.5)
             raise InputDataError(f"{name} cloud must be a non-empty [N, 3] array, got {list(x.shape)}")
         if not np.isfinite(x).all():
             raise InputDataError(f"{name} cloud contains NaN or inf")
+    n_outside = 0
+    if crop_margin_m is not None:
+        lo, hi = ref[:, :2].min(axis=0) - crop_margin_m, ref[:, :2].max(axis=0) + crop_margin_m
+        inside = ((pred[:, :2] >= lo) & (pred[:, :2] <= hi)).all(axis=1)
+        n_outside = int((~inside).sum())
+        pred = pred[inside]
+        if len(pred) == 0:
+            raise InputDataError("no predicted point lies in the reference's area")
     acc = distances(pred, ref)
     comp = distances(ref, pred)
     P = {t: float((acc < t).mean()) for t in thresholds}
     R = {t: float((comp < t).mean()) for t in thresholds}
     F = {t: (2 * P[t] * R[t] / (P[t] + R[t]) if P[t] + R[t] > 0 else 0.0) for t in thresholds}
     return CloudMetrics(float(acc.mean()), float(np.median(acc)), float(comp.mean()), float(np.median(comp)),
-                        P, R, F, len(pred), len(ref))
+                        P, R, F, len(pred), len(ref), n_outside)
 
 
 def distance_stats(d: np.ndarray) -> dict:

@@ -38,6 +38,19 @@ class PointCloud:
 _VEC = {"rgb": ("red", "green", "blue"), "normals": ("nx", "ny", "nz")}
 
 
+def _ply_dtype(key: str, value: np.ndarray) -> np.ndarray:
+    """PLY has no 64-bit integers or booleans: narrow them (loudly if values do not fit)."""
+    if value.dtype == np.bool_:
+        return value.astype(np.uint8)
+    if value.dtype.kind in "iu" and value.dtype.itemsize == 8:
+        target = np.int32 if value.dtype.kind == "i" else np.uint32
+        info = np.iinfo(target)
+        if value.size and (value.min() < info.min or value.max() > info.max):
+            raise InputDataError(f"point field {key!r} does not fit in 32 bits, which PLY needs")
+        return value.astype(target)
+    return value
+
+
 def write_ply(path, cloud: PointCloud) -> None:
     """Binary little-endian PLY with float64 x, y, z and every field of ``cloud``."""
     from plyfile import PlyData, PlyElement
@@ -45,7 +58,7 @@ def write_ply(path, cloud: PointCloud) -> None:
     cols = [("x", "f8"), ("y", "f8"), ("z", "f8")]
     arrays = [cloud.xyz[:, 0], cloud.xyz[:, 1], cloud.xyz[:, 2]]
     for key, value in cloud.fields.items():
-        value = np.asarray(value)
+        value = _ply_dtype(key, np.asarray(value))
         if key in _VEC:
             for i, name in enumerate(_VEC[key]):
                 cols.append((name, value.dtype.str))

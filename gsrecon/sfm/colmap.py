@@ -1,0 +1,260 @@
+"""``gsrecon sfm``: SIFT features, matching and incremental mapping with pycolmap, then
+georeferencing by the 7-parameter similarity (the one solver of :mod:`gsrecon.fusion.similarity`)
+from known camera centres.
+
+Outputs in ``out/``: ``sparse/`` (COLMAP binary model: cameras, images with their 2D keypoints
+and the 3D point each observes, points), ``points.ply`` (sparse points, colour, reprojection
+error, track length), ``sfm.json`` (summary, georeferencing residuals, other models). The folder
+is written to a temporary sibling and renamed at the end, so a failed run leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import pathlib
+import shutil
+import tempfile
+import time
+from typing import Literal
+
+import numpy as np
+
+from gsrecon.core.errors import GsreconError, InputDataError
+from gsrecon.core.io.atomic import read_json, write_json
+from gsrecon.core.io.clouds import PointCloud, write_ply
+from gsrecon.core.runtime import num_threads
+
+log = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
+
+
+class SfmError(GsreconError):
+    """Structure from motion failed (too few images registered, no model)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SfmConfig:
+    camera_model: Literal["PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "OPENCV"] = "PINHOLE"
+    max_image_size_px: int = 1600          # SIFT works on images down-sampled to this size
+    max_features: int = 8192
+    matcher: Literal["auto", "exhaustive", "sequential"] = "auto"
+    exhaustive_max_images: int = 120       # auto: exhaustive up to this many images, sequential above
+    sequential_overlap: int = 15
+    min_registered_ratio: float = 0.5      # fewer registered images is an error
+    georeference: bool = True              # use known camera centres (cameras.json "gps") when present
+    use_known_intrinsics: bool = True      # fix K from cameras.json when present
+    known_poses: bool = False              # skip mapping: triangulate from the poses in cameras.json
+    seed: int = 0
+
+
+@dataclasses.dataclass
+class SfmResult:
+    out: pathlib.Path
+    n_images: int
+    n_registered: int
+    n_points: int
+    georeferenced: bool
+    georef_rmse_m: float | None
+    other_models: list[int]
+    timings_s: dict
+
+    def summary(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["out"] = str(self.out)
+        return d
+
+
+def list_images(folder: pathlib.Path) -> list[pathlib.Path]:
+    folder = pathlib.Path(folder)
+    if not folder.is_dir():
+        raise InputDataError(f"{folder}: image folder not found")
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def check_images(paths: list[pathlib.Path], folder: pathlib.Path) -> tuple[int, int]:
+    """Every image readable and of one size; at least 3. Returns (width, height)."""
+    import cv2
+
+    if len(paths) < 3:
+        raise InputDataError(f"{folder}: SfM needs at least 3 images, found {len(paths)}")
+    sizes = {}
+    for p in paths:
+        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise InputDataError(f"{p}: not a readable image")
+        sizes.setdefault((img.shape[1], img.shape[0]), []).append(p.name)
+    if len(sizes) > 1:
+        desc = "; ".join(f"{w}x{h}: {names[0]}" + (f" and {len(names) - 1} more" if len(names) > 1 else "")
+                         for (w, h), names in sizes.items())
+        raise InputDataError(f"{folder}: images of mixed sizes ({desc}); one camera size per run")
+    return next(iter(sizes))
+
+
+def _known_cameras(images_dir: pathlib.Path, cameras_json: pathlib.Path | None):
+    path = cameras_json or images_dir.parent / "cameras.json"
+    if not pathlib.Path(path).is_file():
+        return None
+    data = read_json(path)
+    if "images" not in data or "K" not in data:
+        raise InputDataError(f"{path}: expected keys 'K' and 'images'")
+    return data
+
+
+def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None) -> SfmResult:
+    import pycolmap
+
+    images_dir = pathlib.Path(images_dir)
+    out = pathlib.Path(out)
+    paths = list_images(images_dir)
+    width, height = check_images(paths, images_dir)
+    known = _known_cameras(images_dir, cameras_json)
+    if cfg.known_poses and known is None:
+        raise InputDataError(f"--known-poses needs {images_dir.parent / 'cameras.json'} with poses")
+    timings = {}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        db = work / "database.db"
+        t = time.perf_counter()
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = cfg.camera_model
+        if known is not None and cfg.use_known_intrinsics and cfg.camera_model == "PINHOLE":
+            K = np.asarray(known["K"])
+            reader.camera_params = ",".join(str(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.num_threads = num_threads()
+        extraction.max_image_size = cfg.max_image_size_px
+        extraction.sift.max_num_features = cfg.max_features
+        pycolmap.extract_features(db, images_dir, image_names=[p.name for p in paths],
+                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                  extraction_options=extraction)
+        timings["features"] = round(time.perf_counter() - t, 2)
+        t = time.perf_counter()
+        exhaustive = cfg.matcher == "exhaustive" or (cfg.matcher == "auto" and len(paths) <= cfg.exhaustive_max_images)
+        if exhaustive:
+            pycolmap.match_exhaustive(db)
+        else:
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = cfg.sequential_overlap
+            pycolmap.match_sequential(db, pairing_options=pairing)
+        timings["matching"] = round(time.perf_counter() - t, 2)
+        t = time.perf_counter()
+        if cfg.known_poses:
+            rec = _triangulate_known(db, images_dir, work, known)
+            others = []
+        else:
+            opts = pycolmap.IncrementalPipelineOptions()
+            opts.num_threads = num_threads()
+            opts.random_seed = cfg.seed
+            if known is not None and cfg.use_known_intrinsics and cfg.camera_model == "PINHOLE":
+                opts.ba_refine_focal_length = False
+                opts.ba_refine_principal_point = False
+            recs = pycolmap.incremental_mapping(db, images_dir, work / "models", options=opts)
+            if not recs:
+                raise SfmError(f"{images_dir}: no model could be built (too few matches between the images)")
+            order = sorted(recs, key=lambda k: -recs[k].num_reg_images())
+            rec = recs[order[0]]
+            others = [recs[k].num_reg_images() for k in order[1:]]
+            if others:
+                log.warning("SfM built %d models; keeping the largest (%d images), others: %s", len(recs),
+                            rec.num_reg_images(), others)
+        timings["mapping"] = round(time.perf_counter() - t, 2)
+        n_reg = rec.num_reg_images()
+        if n_reg < cfg.min_registered_ratio * len(paths):
+            raise SfmError(f"only {n_reg} of {len(paths)} images registered (minimum "
+                           f"{cfg.min_registered_ratio:.0%}); more overlap or texture is needed")
+        georef_rmse = None
+        georeferenced = cfg.known_poses
+        if cfg.georeference and known is not None and not cfg.known_poses:
+            georef_rmse = _georeference(rec, known)
+            georeferenced = True
+        sparse = work / "sparse"
+        sparse.mkdir()
+        rec.write(str(sparse))
+        write_ply(work / "points.ply", sparse_cloud(rec))
+        info = {"n_images": len(paths), "n_registered": n_reg, "n_points": rec.num_points3D(),
+                "image_size": [width, height], "georeferenced": georeferenced, "georef_rmse_m": georef_rmse,
+                "other_models_registered": others, "matcher": "exhaustive" if exhaustive else "sequential",
+                "unregistered": sorted(set(p.name for p in paths) - {im.name for im in rec.images.values()
+                                                                      if im.has_pose}),
+                "timings_s": timings, "config": dataclasses.asdict(cfg)}
+        write_json(work / "sfm.json", info)
+        (work / "database.db").unlink()
+        shutil.rmtree(work / "models", ignore_errors=True)
+        if out.exists():
+            shutil.rmtree(out)
+        work.rename(out)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return SfmResult(out, len(paths), n_reg, info["n_points"], georeferenced, georef_rmse, others, timings)
+
+
+def _georeference(rec, known: dict) -> float:
+    """Move ``rec`` into the frame of the known camera centres; returns the residual RMSE (m)."""
+    import pycolmap
+
+    from gsrecon.fusion.similarity import solve_similarity
+
+    gps = {im["name"]: im.get("gps", im.get("center")) for im in known["images"]}
+    names, est, ref = [], [], []
+    for im in rec.images.values():
+        if im.has_pose and gps.get(im.name) is not None:
+            names.append(im.name)
+            est.append(im.projection_center())
+            ref.append(gps[im.name])
+    if len(names) < 3:
+        raise SfmError(f"georeferencing needs >= 3 registered images with known centres, got {len(names)}")
+    fit = solve_similarity(np.asarray(est), np.asarray(ref), names=names)
+    T = fit.transform
+    rec.transform(pycolmap.Sim3d(T.scale, pycolmap.Rotation3d(T.R), T.t))
+    log.info("georeferenced with %d camera centres: scale %.4f, residual RMSE %.3f m", len(names), T.scale, fit.rmse)
+    return fit.rmse
+
+
+def _triangulate_known(db: pathlib.Path, images_dir: pathlib.Path, work: pathlib.Path, known: dict):
+    """A reconstruction with the given intrinsics and poses; points triangulated from the matches."""
+    import pycolmap
+
+    database = pycolmap.Database.open(str(db))
+    db_images = {im.name: im for im in database.read_all_images()}
+    cameras = database.read_all_cameras()
+    database.close()
+    poses = {im["name"]: np.asarray(im["viewmat"], dtype=np.float64) for im in known["images"]}
+    K = np.asarray(known["K"], dtype=np.float64)
+    rec = pycolmap.Reconstruction()
+    for cam in cameras:
+        cam.params = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]] if cam.model.name == "PINHOLE" else cam.params
+        rec.add_camera_with_trivial_rig(cam)
+    missing = [n for n in db_images if n not in poses]
+    if missing:
+        raise InputDataError(f"--known-poses: no pose for {missing[0]} in cameras.json")
+    for name, im in db_images.items():
+        V = poses[name]
+        image = pycolmap.Image(name=name, camera_id=im.camera_id, image_id=im.image_id)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(V[:3, :4]))
+    (work / "models").mkdir(exist_ok=True)
+    return pycolmap.triangulate_points(rec, str(db), str(images_dir), str(work / "models"))
+
+
+def sparse_cloud(rec) -> PointCloud:
+    ids = list(rec.points3D.keys())
+    pts = [rec.points3D[i] for i in ids]
+    xyz = np.array([p.xyz for p in pts]).reshape(-1, 3)
+    return PointCloud(xyz, {"rgb": np.array([p.color for p in pts], dtype=np.uint8).reshape(-1, 3),
+                            "error_px": np.array([p.error for p in pts], dtype=np.float32),
+                            "track_length": np.array([p.track.length() for p in pts], dtype=np.uint16),
+                            "point_id": np.array(ids, dtype=np.int64)})
+
+
+def load_model(sfm_dir):
+    """The sparse model written by :func:`run_sfm`."""
+    import pycolmap
+
+    sfm_dir = pathlib.Path(sfm_dir)
+    if not (sfm_dir / "sparse").is_dir():
+        raise InputDataError(f"{sfm_dir}: no sparse/ model (run gsrecon sfm first)")
+    return pycolmap.Reconstruction(str(sfm_dir / "sparse")), json.loads((sfm_dir / "sfm.json").read_text())

@@ -1,0 +1,106 @@
+"""SfM and partition on the tiny town: registration, georeferencing, known poses, blocks, bad input."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from gsrecon.cli import main
+from gsrecon.core.errors import InputDataError
+from gsrecon.core.io.clouds import read_ply
+from gsrecon.eval.cloud import cloud_metrics
+from gsrecon.sfm import PartitionConfig, SfmConfig, partition, run_sfm
+from gsrecon.sfm.colmap import load_model
+
+
+@pytest.fixture(scope="module")
+def sfm_dir(tiny_town, tmp_path_factory):
+    out = tmp_path_factory.mktemp("sfm") / "sfm"
+    run_sfm(tiny_town / "images", out)
+    return out
+
+
+def true_centres(tiny_town):
+    cams = json.loads((tiny_town / "cameras.json").read_text())
+    return {im["name"]: np.asarray(im["center"]) for im in cams["images"]}, cams
+
+
+def test_registers_and_georeferences(tiny_town, sfm_dir):
+    info = json.loads((sfm_dir / "sfm.json").read_text())
+    assert info["n_registered"] >= 0.9 * info["n_images"]
+    assert info["georeferenced"] and info["georef_rmse_m"] < 3.0  # GPS noise: 0.5 m horizontal, 1 m vertical
+    rec, _ = load_model(sfm_dir)
+    truth, cams = true_centres(tiny_town)
+    err = [np.linalg.norm(im.projection_center() - truth[im.name]) for im in rec.images.values() if im.has_pose]
+    # 24 noisy GPS centres average out: the model lands well inside the GPS noise
+    assert np.median(err) < 0.6, np.median(err)
+    cam = next(iter(rec.cameras.values()))
+    assert cam.focal_length_x == pytest.approx(cams["K"][0][0], rel=1e-6)  # known intrinsics kept fixed
+    # the sparse points lie on the true surfaces
+    m = cloud_metrics(read_ply(sfm_dir / "points.ply").xyz, read_ply(tiny_town / "gt/surface.ply").xyz,
+                      thresholds=(0.5,))
+    assert m.accuracy_median_m < 0.4 and m.precision[0.5] > 0.8
+    assert not list(sfm_dir.parent.glob(".sfm.*")), "temporary folder left behind"
+
+
+def test_known_poses_triangulates_in_the_true_frame(tiny_town, tmp_path):
+    res = run_sfm(tiny_town / "images", tmp_path / "known", SfmConfig(known_poses=True))
+    assert res.n_registered == res.n_images and res.n_points > 1000
+    m = cloud_metrics(read_ply(tmp_path / "known/points.ply").xyz, read_ply(tiny_town / "gt/surface.ply").xyz,
+                      thresholds=(0.2,))
+    assert m.accuracy_median_m < 0.2 and m.precision[0.2] > 0.6
+
+
+def test_partition_blocks(sfm_dir, tmp_path):
+    res = partition(sfm_dir, tmp_path / "part", PartitionConfig(blocks_x=2, blocks_y=2))
+    doc = json.loads((tmp_path / "part/blocks.json").read_text())
+    assert len(doc["blocks"]) == 4 and len(res.usable) == 4
+    cores = np.array([b["core_box"] for b in doc["blocks"]])
+    # cores tile the scene without overlap; expanded boxes contain their cores
+    area = ((cores[:, 2] - cores[:, 0]) * (cores[:, 3] - cores[:, 1])).sum()
+    total = (cores[:, 2].max() - cores[:, 0].min()) * (cores[:, 3].max() - cores[:, 1].min())
+    assert area == pytest.approx(total)
+    for b in doc["blocks"]:
+        e, c = b["expanded_box"], b["core_box"]
+        assert e[0] < c[0] and e[1] < c[1] and e[2] > c[2] and e[3] > c[3]
+        assert b["n_images"] >= 3 and b["n_points"] == len(b["point_ids"])
+    # a stricter ratio assigns fewer images; an impossible one leaves blocks reported, not dropped
+    strict = partition(sfm_dir, tmp_path / "p2", PartitionConfig(image_ratio=0.9, min_images=3))
+    assert sum(b["n_images"] for b in strict.blocks) < sum(b["n_images"] for b in res.blocks)
+    assert len(strict.blocks) == 4 and all(b["status"] for b in strict.blocks)
+    assert any(b["status"].startswith("too few images") for b in strict.blocks)
+
+
+def test_bad_image_folders(tiny_town, tmp_path):
+    few = tmp_path / "few"
+    few.mkdir()
+    for p in sorted((tiny_town / "images").glob("*.jpg"))[:2]:
+        shutil.copy(p, few)
+    with pytest.raises(InputDataError, match="at least 3 images, found 2"):
+        run_sfm(few, tmp_path / "o1")
+    bad = tmp_path / "bad"
+    shutil.copytree(few, bad)
+    (bad / "zz_broken.jpg").write_bytes(b"not a jpeg")
+    with pytest.raises(InputDataError, match="zz_broken.jpg: not a readable image"):
+        run_sfm(bad, tmp_path / "o2")
+    mixed = tmp_path / "mixed"
+    shutil.copytree(few, mixed)
+    import cv2
+
+    img = cv2.imread(str(next(mixed.glob("*.jpg"))))
+    cv2.imwrite(str(mixed / "small.jpg"), cv2.resize(img, (100, 80)))
+    with pytest.raises(InputDataError, match="mixed sizes"):
+        run_sfm(mixed, tmp_path / "o3")
+    assert not any((tmp_path / n).exists() for n in ("o1", "o2", "o3"))
+
+
+def test_cli_sfm_partition_evaluate(tiny_town, sfm_dir, tmp_path, capsys):
+    assert main(["partition", str(sfm_dir), "--out", str(tmp_path / "p"), "--set", "blocks_x=3", "-q"]) == 0
+    assert "block_2_1" in capsys.readouterr().out
+    assert main(["evaluate", "cloud", "--pred", str(sfm_dir / "points.ply"), "--gt", str(tiny_town),
+                 "--out", str(tmp_path / "m.json")]) == 0
+    m = json.loads((tmp_path / "m.json").read_text())
+    assert {"accuracy_mean_m", "completeness_mean_m", "fscore"} <= set(m) and "0.5" in m["fscore"]
+    assert main(["partition", str(tmp_path), "--out", str(tmp_path / "p2")]) == 2
+    assert "no sparse/ model" in capsys.readouterr().err
