@@ -267,6 +267,35 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_train_treeseg(args) -> int:
+    from gsrecon.seg.train import cli_main
+
+    cli_main(args.lightning_args)
+    return 0
+
+
+def cmd_export_onnx(args) -> int:
+    from gsrecon.seg.export import export_onnx, load_checkpoint
+
+    worst = export_onnx(load_checkpoint(args.checkpoint), args.out, opset=args.opset)
+    print(f"exported {args.checkpoint} -> {args.out} (ONNX Runtime vs PyTorch: max |diff| {worst:.2e})")
+    return 0
+
+
+def cmd_segment(args) -> int:
+    from gsrecon.seg.infer import SegmentConfig, segment
+
+    cfg = _stage_config(SegmentConfig, args, "segment")
+    _print_config("segment", cfg)
+    t0 = time.perf_counter()
+    info = segment(args.ortho, args.model, args.out, cfg)
+    dt = time.perf_counter() - t0
+    print(f"segmented {info['width']}x{info['height']} px with {info['runtime']} in {dt:.1f} s "
+          f"({info['width'] * info['height'] / dt / 1e6:.2f} MPix/s); tree share {info['tree_fraction']:.1%} "
+          f"-> {args.out}")
+    return 0
+
+
 def cmd_stages(args) -> int:
     from gsrecon.pipeline import STAGES
 
@@ -363,6 +392,27 @@ def build_parser() -> argparse.ArgumentParser:
     ec.add_argument("--out", help="write the metrics as JSON")
     _add_common(ec)
     ec.set_defaults(func=cmd_evaluate)
+
+    tt = sub.add_parser("train-treeseg", help="train the tree U-Net (LightningCLI: fit --config configs/treeseg.yaml)",
+                        add_help=False)
+    tt.add_argument("lightning_args", nargs=argparse.REMAINDER)
+    tt.set_defaults(func=cmd_train_treeseg, quiet=False, verbose=False)
+
+    ex = sub.add_parser("export-onnx", help="checkpoint -> ONNX, checked against PyTorch with ONNX Runtime")
+    ex.add_argument("checkpoint")
+    ex.add_argument("--out", required=True)
+    ex.add_argument("--opset", type=int, default=17)
+    _add_common(ex)
+    ex.set_defaults(func=cmd_export_onnx)
+
+    sg = sub.add_parser("segment", help="tree mask of an orthophoto (sliding window, ONNX Runtime or PyTorch)")
+    sg.add_argument("ortho")
+    sg.add_argument("--model", required=True, help=".onnx (ONNX Runtime) or a checkpoint (PyTorch)")
+    sg.add_argument("--out", required=True, help=".tif keeps the georeferencing; .png writes a sidecar .json")
+    sg.add_argument("--config")
+    sg.add_argument("--set", action="append", metavar="KEY=VALUE")
+    _add_common(sg)
+    sg.set_defaults(func=cmd_segment)
 
     di = sub.add_parser("distances", help="cloud-to-cloud or cloud-to-mesh distances")
     di.add_argument("a", help="cloud")

@@ -52,6 +52,29 @@ class SynthResult:
         return d
 
 
+def write_ortho(sc, r, out: pathlib.Path) -> None:
+    """``ortho/ortho.tif``, ``ortho/ortho.json``, ``ortho/trees.png`` (0/255) and ``ortho/dsm.tif``."""
+    cfg = sc.cfg
+    xmin, ymin, xmax, ymax = sc.bounds
+    grid = RasterGrid.covering(xmin, ymin, xmax, ymax, cfg.ortho_gsd_m)
+    z_top = float(sc.vertices[:, 2].max()) + 10.0
+    ortho, dsm, sem = r.render_ortho(grid, z_top)
+    write_geotiff(out / "ortho" / "ortho.tif", ortho, grid)
+    write_json(out / "ortho" / "ortho.json", {**grid.to_json(), "frame": LOCAL_FRAME,
+                                              "convention": "pixel (col, row) centre = (x0 + (col + 0.5) * gsd_m, "
+                                                            "y0 - (row + 0.5) * gsd_m)"})
+    trees_mask = np.isin(sem, [scene_mod.CROWN, scene_mod.TRUNK]).astype(np.uint8) * 255
+    write_image(out / "ortho" / "trees.png", trees_mask)
+    write_geotiff(out / "ortho" / "dsm.tif", dsm, grid, nodata=float("nan"))
+
+
+def synthesize_ortho(cfg: SynthConfig, out: str | pathlib.Path) -> None:
+    """Only the orthophoto products of the town of ``cfg`` (seconds: no photographs, no lidar)."""
+    out = pathlib.Path(out)
+    sc = scene_mod.build_scene(cfg)
+    write_ortho(sc, render.Renderer(sc), out)
+
+
 def synthesize(cfg: SynthConfig, out: str | pathlib.Path) -> SynthResult:
     """Generate the town of ``cfg`` into ``out`` (created if missing). Deterministic in ``cfg``."""
     out = pathlib.Path(out)
@@ -90,17 +113,7 @@ def synthesize(cfg: SynthConfig, out: str | pathlib.Path) -> SynthResult:
     t = lap("images", t)
 
     # true orthophoto, tree mask, DSM
-    xmin, ymin, xmax, ymax = sc.bounds
-    grid = RasterGrid.covering(xmin, ymin, xmax, ymax, cfg.ortho_gsd_m)
-    z_top = float(sc.vertices[:, 2].max()) + 10.0
-    ortho, dsm, sem = r.render_ortho(grid, z_top)
-    write_geotiff(out / "ortho" / "ortho.tif", ortho, grid)
-    write_json(out / "ortho" / "ortho.json", {**grid.to_json(), "frame": LOCAL_FRAME,
-                                              "convention": "pixel (col, row) centre = (x0 + (col + 0.5) * gsd_m, "
-                                                            "y0 - (row + 0.5) * gsd_m)"})
-    trees_mask = np.isin(sem, [scene_mod.CROWN, scene_mod.TRUNK]).astype(np.uint8) * 255
-    write_image(out / "ortho" / "trees.png", trees_mask)
-    write_geotiff(out / "ortho" / "dsm.tif", dsm, grid, nodata=float("nan"))
+    write_ortho(sc, r, out)
     t = lap("ortho", t)
 
     # lidar

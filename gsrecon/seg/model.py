@@ -1,0 +1,125 @@
+"""The enhanced U-Net of the orthophoto paper (section 2.2, Fig. 11), and the plain U-Net.
+
+Enhancements, each a flag so the plain U-Net is the same code with the flags off:
+
+1. ``layer_norm``: layer normalisation after every convolution, over the channels at each
+   pixel — what Keras' ``LayerNormalization()`` (axis -1) does on an NHWC conv output. The
+   plain U-Net uses BatchNorm there.
+2. ``separable``: depthwise 3x3 + pointwise 1x1 convolutions instead of full 3x3 ones.
+3. Dice loss (see :mod:`gsrecon.seg.losses`).
+4. ``reduce_1x1``: in the up-sampling path a 1x1 convolution halves the concatenated channels
+   before the convolution block (the plain U-Net convolves the full concatenation).
+
+Input height and width must be multiples of 2**depth (the tiled inference pads to that).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+@dataclasses.dataclass(frozen=True)
+class UNetConfig:
+    in_channels: int = 3
+    base_channels: int = 16
+    depth: int = 4
+    separable: bool = True
+    layer_norm: bool = True
+    reduce_1x1: bool = True
+
+    @classmethod
+    def plain(cls, **kw) -> "UNetConfig":
+        return cls(separable=False, layer_norm=False, reduce_1x1=False, **kw)
+
+
+class ChannelLayerNorm(nn.Module):
+    """LayerNorm over channels at every pixel of an NCHW tensor (learned scale and shift per channel)."""
+
+    def __init__(self, channels: int, eps: float = 1e-5):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+        self.eps = eps
+
+    def forward(self, x):
+        mean = x.mean(dim=1, keepdim=True)
+        var = (x - mean).pow(2).mean(dim=1, keepdim=True)
+        x = (x - mean) * torch.rsqrt(var + self.eps)
+        return x * self.weight[None, :, None, None] + self.bias[None, :, None, None]
+
+
+def _conv(cin: int, cout: int, cfg: UNetConfig) -> nn.Module:
+    if cfg.separable:
+        return nn.Sequential(nn.Conv2d(cin, cin, 3, padding=1, groups=cin, bias=False),
+                             nn.Conv2d(cin, cout, 1, bias=False))
+    return nn.Conv2d(cin, cout, 3, padding=1, bias=False)
+
+
+def _block(cin: int, cout: int, cfg: UNetConfig) -> nn.Module:
+    norm = (lambda c: ChannelLayerNorm(c)) if cfg.layer_norm else (lambda c: nn.BatchNorm2d(c))
+    return nn.Sequential(_conv(cin, cout, cfg), norm(cout), nn.ReLU(inplace=True),
+                         _conv(cout, cout, cfg), norm(cout), nn.ReLU(inplace=True))
+
+
+class UNet(nn.Module):
+    def __init__(self, cfg: UNetConfig = UNetConfig()):
+        super().__init__()
+        self.cfg = cfg
+        ch = [cfg.base_channels * 2**i for i in range(cfg.depth + 1)]
+        self.down = nn.ModuleList([_block(cfg.in_channels, ch[0], cfg)] +
+                                  [_block(ch[i], ch[i + 1], cfg) for i in range(cfg.depth)])
+        self.up = nn.ModuleList()
+        self.reduce = nn.ModuleList()
+        self.dec = nn.ModuleList()
+        for i in reversed(range(cfg.depth)):
+            if cfg.reduce_1x1:
+                self.up.append(nn.Identity())                                    # bilinear upsampling
+                self.reduce.append(nn.Conv2d(ch[i + 1] + ch[i], ch[i], 1, bias=False))
+                self.dec.append(_block(ch[i], ch[i], cfg))
+            else:
+                self.up.append(nn.ConvTranspose2d(ch[i + 1], ch[i], 2, stride=2))
+                self.reduce.append(nn.Identity())
+                self.dec.append(_block(2 * ch[i], ch[i], cfg))
+        self.head = nn.Conv2d(ch[0], 1, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """[B, C, H, W] (H, W multiples of 2**depth) -> logits [B, 1, H, W]."""
+        skips = []
+        for i, block in enumerate(self.down):
+            x = block(x if i == 0 else F.max_pool2d(x, 2))
+            skips.append(x)
+        x = skips.pop()
+        for up, red, dec in zip(self.up, self.reduce, self.dec):
+            skip = skips.pop()
+            if self.cfg.reduce_1x1:
+                x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
+                x = red(torch.cat([x, skip], dim=1))
+            else:
+                x = torch.cat([up(x), skip], dim=1)
+            x = dec(x)
+        return self.head(x)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def count_flops(model: nn.Module, height: int, width: int) -> int:
+    """Multiply-accumulates of the convolutions for one [1, C, H, W] input (hooks; others ignored)."""
+    total = 0
+
+    def hook(m, inp, out):
+        nonlocal total
+        k = m.kernel_size[0] * m.kernel_size[1] * (m.in_channels // m.groups)
+        total += out.numel() * k
+
+    hs = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d))]
+    with torch.no_grad():
+        model.eval()(torch.zeros(1, model.cfg.in_channels, height, width))
+    for h in hs:
+        h.remove()
+    return total

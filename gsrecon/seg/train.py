@@ -1,0 +1,16 @@
+"""LightningCLI entry point shared by ``train/treeseg.py`` and ``gsrecon train-treeseg``."""
+
+from __future__ import annotations
+
+
+def cli_main(args: list[str] | None = None):
+    from lightning.pytorch.cli import LightningCLI
+
+    from gsrecon.core.runtime import configure_threads
+    from gsrecon.seg.lightning import TreeSegDataModule, TreeSegModule
+
+    import torch  # noqa: F401  (threads are applied to torch once it is loaded)
+
+    configure_threads()
+    return LightningCLI(TreeSegModule, TreeSegDataModule, seed_everything_default=0, args=args,
+                        save_config_kwargs={"overwrite": True})

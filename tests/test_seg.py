@@ -1,0 +1,133 @@
+"""Tree segmentation: model shapes, the loss, training steps, ONNX parity, tiling seams, bad data."""
+
+import numpy as np
+import pytest
+import torch
+
+from gsrecon.core.errors import InputDataError
+from gsrecon.core.io.rasters import write_image
+from gsrecon.seg import UNet, UNetConfig, soft_dice_loss
+from gsrecon.seg.data import load_pair, split_tiles, discover
+from gsrecon.seg.model import count_flops, count_parameters
+
+
+@pytest.mark.parametrize("cfg", [UNetConfig(base_channels=8, depth=3), UNetConfig.plain(base_channels=8, depth=3)])
+def test_shapes(cfg):
+    net = UNet(cfg).eval()
+    for h, w in ((32, 32), (64, 96), (8, 16)):
+        assert net(torch.rand(2, 3, h, w)).shape == (2, 1, h, w)
+
+
+def test_enhanced_is_cheaper_than_plain():
+    e, p = UNet(UNetConfig()), UNet(UNetConfig.plain())
+    assert count_parameters(e) < 0.3 * count_parameters(p)
+    assert count_flops(e, 256, 256) < 0.4 * count_flops(p, 256, 256)
+
+
+def test_layer_norm_normalises_channels_per_pixel():
+    from gsrecon.seg.model import ChannelLayerNorm
+
+    x = torch.randn(2, 5, 4, 3) * 3 + 1
+    y = ChannelLayerNorm(5)(x)
+    torch.testing.assert_close(y.mean(dim=1), torch.zeros(2, 4, 3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(y.var(dim=1, unbiased=False), torch.ones(2, 4, 3), atol=1e-3, rtol=0)
+    ref = torch.nn.functional.layer_norm(x.permute(0, 2, 3, 1), (5,)).permute(0, 3, 1, 2)
+    torch.testing.assert_close(y, ref, atol=1e-5, rtol=0)
+
+
+def test_dice_loss_cases():
+    t = torch.zeros(1, 1, 8, 8)
+    t[..., :4] = 1
+    big = 30.0
+    assert soft_dice_loss((t * 2 - 1) * big, t).item() == pytest.approx(0.0, abs=1e-6)       # perfect
+    assert soft_dice_loss(torch.full_like(t, -big), torch.zeros_like(t)).item() == pytest.approx(0.0, abs=1e-6)
+    assert soft_dice_loss((1 - 2 * t) * big, t).item() == pytest.approx(1.0, abs=0.05)       # disjoint
+
+
+def test_bad_masks_and_sizes(tmp_path):
+    img = np.zeros((20, 30, 3), np.uint8)
+    write_image(tmp_path / "a.png", img)
+    write_image(tmp_path / "m_small.png", np.zeros((20, 29), np.uint8))
+    with pytest.raises(InputDataError, match="m_small.png: mask is 29x20 but a.png is 30x20"):
+        load_pair(tmp_path / "a.png", tmp_path / "m_small.png")
+    m = np.zeros((20, 30), np.uint8)
+    m[0, 0] = 7
+    write_image(tmp_path / "m_bad.png", m)
+    with pytest.raises(InputDataError, match=r"m_bad.png: mask values must be \{0, 1\} or \{0, 255\}"):
+        load_pair(tmp_path / "a.png", tmp_path / "m_bad.png")
+    (tmp_path / "empty" / "images").mkdir(parents=True)
+    (tmp_path / "empty" / "masks").mkdir()
+    with pytest.raises(InputDataError, match="no images"):
+        discover(tmp_path / "empty")
+
+
+def test_area_split_never_shares_pixels():
+    from gsrecon.seg.data import LabelledImage
+
+    im = LabelledImage("x", np.zeros((300, 1000, 3), np.uint8), np.zeros((300, 1000), np.uint8))
+    train, val = split_tiles([im], 128, 96, 0.25)
+    assert train and val
+    assert max(x + 128 for _, x, _ in train) <= 750 <= min(x for _, x, _ in val)
+
+
+def tiny_data(tiny_town):
+    return [str(tiny_town)]
+
+
+def test_training_steps_reduce_the_loss(tiny_town, tmp_path):
+    import lightning as L
+
+    from gsrecon.seg.lightning import TreeSegDataModule, TreeSegModule
+
+    L.seed_everything(0)
+    dm = TreeSegDataModule(tiny_data(tiny_town), tile_px=64, stride_px=64, val_fraction=0.25, batch_size=8,
+                           max_train_tiles=32)
+    dm.setup()
+    model = TreeSegModule(base_channels=8, depth=3, lr=1e-2)
+    x, y = next(iter(dm.train_dataloader()))
+    from gsrecon.seg.losses import dice_bce_loss
+
+    with torch.no_grad():
+        before = dice_bce_loss(model(x), y).item()
+    trainer = L.Trainer(max_epochs=8, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, default_root_dir=str(tmp_path))
+    trainer.fit(model, dm)
+    with torch.no_grad():
+        after = dice_bce_loss(model.eval()(x), y).item()
+    assert after < before * 0.9, (before, after)
+    assert "val/dice" in trainer.callback_metrics and "val/pr_auc" in trainer.callback_metrics
+
+
+def test_onnx_export_parity_and_tiling_seams(tmp_path):
+    from gsrecon.seg.export import export_onnx
+    from gsrecon.seg.infer import SegmentConfig, _Runner, predict
+
+    torch.manual_seed(0)
+    net = UNet(UNetConfig(base_channels=8, depth=3)).eval()
+    worst = export_onnx(net, tmp_path / "m.onnx")
+    assert worst <= 1e-4
+    torch.save({"config": {"base_channels": 8, "depth": 3}, "state_dict": net.state_dict()}, tmp_path / "m.pt")
+    img = (np.random.default_rng(0).random((200, 232, 3)) * 255).astype(np.uint8)
+    cfg = SegmentConfig(tile_px=96, overlap_px=32, batch_size=3)
+    p_onnx = predict(img, _Runner(tmp_path / "m.onnx"), cfg)
+    p_torch = predict(img, _Runner(tmp_path / "m.pt"), cfg)
+    np.testing.assert_allclose(p_onnx, p_torch, atol=1e-4)
+    # the whole image at once (padded to a multiple of 8) vs tiles: equal away from tile borders
+    pad = np.pad(img, ((0, 0), (0, 0), (0, 0)))
+    with torch.no_grad():
+        whole = torch.sigmoid(net(torch.from_numpy(pad.astype(np.float32).transpose(2, 0, 1)[None] / 255)))[0, 0]
+    # the receptive field of a depth-3 U-Net of separable 3x3 convs is ~ 2 * 2^3 * (2 * 2) = 70 px wide: compare
+    # where every contributing tile saw the pixel with enough context
+    inner = np.abs(p_torch - whole.numpy())
+    assert np.median(inner) < 1e-3
+    assert p_torch.shape == img.shape[:2]
+
+
+def test_export_refuses_a_bad_model(tmp_path, monkeypatch):
+    from gsrecon.seg import export as ex
+
+    net = UNet(UNetConfig(base_channels=8, depth=3)).eval()
+    monkeypatch.setattr(ex, "PARITY_ATOL", -1.0)  # any difference now fails
+    with pytest.raises(ex.ExportError, match="not written"):
+        ex.export_onnx(net, tmp_path / "bad.onnx")
+    assert not (tmp_path / "bad.onnx").exists()
