@@ -32,3 +32,12 @@ test-slow: install
 
 clean:
 	rm -rf runs/ .pytest_cache
+
+# Reproduce models/treeseg-synth.{onnx,pt} and its model card figures (about 25 minutes on 2 cores).
+.PHONY: treeseg-model
+treeseg-model: install
+	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python tools/make_treeseg_data.py --seeds 100-115 --out data/treeseg
+	rm -rf runs/treeseg
+	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python train/treeseg.py fit --config configs/treeseg.yaml --trainer.enable_progress_bar false
+	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python tools/ship_treeseg.py runs/treeseg --out models/treeseg-synth
+	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python tools/eval_treeseg.py --model models/treeseg-synth.onnx --seeds 900-903 --out models/treeseg-synth.eval.json

@@ -1,7 +1,7 @@
-# Tree segmentation on synthetic orthophotos (tools/make_treeseg_data.py writes data/treeseg/).
+# Tree segmentation on synthetic orthophotos. Data: python tools/make_treeseg_data.py --seeds 100-115 --out data/treeseg
 seed_everything: 0
 trainer:
-  max_epochs: 30
+  max_epochs: 10
   accelerator: cpu
   log_every_n_steps: 10
   default_root_dir: runs/treeseg
@@ -21,8 +21,11 @@ model:
   dice_weight: 1.0
   bce_weight: 0.5
 data:
-  roots: [data/treeseg/seed_100, data/treeseg/seed_101, data/treeseg/seed_102, data/treeseg/seed_103]
+  roots: [data/treeseg/seed_100, data/treeseg/seed_101, data/treeseg/seed_102, data/treeseg/seed_103,
+         data/treeseg/seed_104, data/treeseg/seed_105, data/treeseg/seed_106, data/treeseg/seed_107,
+         data/treeseg/seed_108, data/treeseg/seed_109, data/treeseg/seed_110, data/treeseg/seed_111,
+         data/treeseg/seed_112, data/treeseg/seed_113, data/treeseg/seed_114, data/treeseg/seed_115]
   tile_px: 256
   stride_px: 192
-  val_fraction: 0.2
+  val_fraction: 0.3
   batch_size: 8

@@ -23,6 +23,11 @@ from gsrecon.synth.config import PRESETS
 log = logging.getLogger("gsrecon")
 
 
+def _add_config(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="YAML config (the stage's section, or plain keys)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)")
+
+
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", "-q", action="store_true", help="only warnings and errors, no progress bars")
     p.add_argument("--verbose", "-v", action="store_true", help="debug logging")
@@ -246,6 +251,18 @@ def cmd_partition(args) -> int:
     return 0
 
 
+def cmd_evaluate_mask(args) -> int:
+    from gsrecon.core.io import write_json
+    from gsrecon.core.io.rasters import read_image
+    from gsrecon.eval.masks import mask_metrics
+
+    m = mask_metrics(read_image(args.pred, grayscale=True), read_image(args.gt, grayscale=True))
+    print(_table([{k: v for k, v in m.items()}], list(m)))
+    if args.out:
+        write_json(args.out, {"pred": str(args.pred), "gt": str(args.gt), **m})
+    return 0
+
+
 def cmd_evaluate(args) -> int:
     from gsrecon.core.io import write_json
     from gsrecon.core.io.clouds import read_cloud
@@ -313,15 +330,13 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("synth", help="write a synthetic UAV town and its ground truth")
     s.add_argument("--preset", choices=sorted(PRESETS), default=None)
     s.add_argument("--seed", type=int, default=None)
-    s.add_argument("--config", help="YAML file (a 'synth:' section or plain keys)")
-    s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)")
+    _add_config(s)
     s.add_argument("--out", required=True, help="output folder")
     _add_common(s)
     s.set_defaults(func=cmd_synth)
 
     r = sub.add_parser("run", help="run the pipeline stages in one run folder")
-    r.add_argument("--config", help="YAML run config (configs/demo.yaml)")
-    r.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)")
+    _add_config(r)
     r.add_argument("--out", required=True, help="run folder, e.g. runs/demo")
     _add_common(r)
     r.set_defaults(func=cmd_run)
@@ -337,24 +352,21 @@ def build_parser() -> argparse.ArgumentParser:
     rg.add_argument("--target", required=True)
     rg.add_argument("--pairs", help="CSV name,xs,ys,zs,xt,yt,zt of homonymous points")
     rg.add_argument("--out", required=True, help="folder for transform.json and the registered cloud")
-    rg.add_argument("--config")
-    rg.add_argument("--set", action="append", metavar="KEY=VALUE")
+    _add_config(rg)
     _add_common(rg)
     rg.set_defaults(func=cmd_register)
 
     fu = sub.add_parser("fuse", help="fuse registered clouds (denser source wins per cell)")
     fu.add_argument("clouds", nargs="+")
     fu.add_argument("--out", required=True)
-    fu.add_argument("--config")
-    fu.add_argument("--set", action="append", metavar="KEY=VALUE")
+    _add_config(fu)
     _add_common(fu)
     fu.set_defaults(func=cmd_fuse)
 
     me = sub.add_parser("mesh", help="mesh a cloud (Poisson or ball pivoting)")
     me.add_argument("cloud")
     me.add_argument("--out", required=True, help=".ply, .obj or .stl")
-    me.add_argument("--config")
-    me.add_argument("--set", action="append", metavar="KEY=VALUE")
+    _add_config(me)
     _add_common(me)
     me.set_defaults(func=cmd_mesh)
 
@@ -370,16 +382,14 @@ def build_parser() -> argparse.ArgumentParser:
     sf.add_argument("--out", required=True)
     sf.add_argument("--cameras", help="cameras.json with K, poses and GPS centres (default: IMAGES/../cameras.json)")
     sf.add_argument("--known-poses", action="store_true", help="skip mapping; triangulate from the given poses")
-    sf.add_argument("--config")
-    sf.add_argument("--set", action="append", metavar="KEY=VALUE")
+    _add_config(sf)
     _add_common(sf)
     sf.set_defaults(func=cmd_sfm)
 
     pa = sub.add_parser("partition", help="split the sparse model into blocks and assign images")
     pa.add_argument("sfm", help="folder written by gsrecon sfm")
     pa.add_argument("--out", required=True)
-    pa.add_argument("--config")
-    pa.add_argument("--set", action="append", metavar="KEY=VALUE")
+    _add_config(pa)
     _add_common(pa)
     pa.set_defaults(func=cmd_partition)
 
@@ -392,6 +402,12 @@ def build_parser() -> argparse.ArgumentParser:
     ec.add_argument("--out", help="write the metrics as JSON")
     _add_common(ec)
     ec.set_defaults(func=cmd_evaluate)
+    em = evs.add_parser("mask", help="Dice, IoU, accuracy of a binary mask against a reference mask")
+    em.add_argument("--pred", required=True)
+    em.add_argument("--gt", required=True)
+    em.add_argument("--out", help="write the metrics as JSON")
+    _add_common(em)
+    em.set_defaults(func=cmd_evaluate_mask)
 
     tt = sub.add_parser("train-treeseg", help="train the tree U-Net (LightningCLI: fit --config configs/treeseg.yaml)",
                         add_help=False)
@@ -409,8 +425,7 @@ def build_parser() -> argparse.ArgumentParser:
     sg.add_argument("ortho")
     sg.add_argument("--model", required=True, help=".onnx (ONNX Runtime) or a checkpoint (PyTorch)")
     sg.add_argument("--out", required=True, help=".tif keeps the georeferencing; .png writes a sidecar .json")
-    sg.add_argument("--config")
-    sg.add_argument("--set", action="append", metavar="KEY=VALUE")
+    _add_config(sg)
     _add_common(sg)
     sg.set_defaults(func=cmd_segment)
 

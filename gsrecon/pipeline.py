@@ -14,6 +14,7 @@ import time
 from gsrecon.core.config import ConfigError, from_dict, read_yaml
 from gsrecon.core.workspace import Workspace
 from gsrecon.sfm.colmap import SfmConfig
+from gsrecon.seg.infer import SegmentConfig
 from gsrecon.sfm.partition import PartitionConfig
 from gsrecon.synth.config import SynthConfig, preset
 
@@ -37,7 +38,7 @@ STAGES = [
     StageInfo("partition", "block partition", True),
     StageInfo("fit", "per-block Gaussian splatting (rasterizer built, #3)", False, "#7"),
     StageInfo("export", "dense cloud, true orthophoto, DSM", False, "#7"),
-    StageInfo("segment", "tree segmentation (U-Net, ONNX Runtime)", False, "#4"),
+    StageInfo("segment", "tree mask of the orthophoto (U-Net, ONNX Runtime), scored against the truth", True),
     StageInfo("ground", "ground filter", False, "#8"),
     StageInfo("buildings", "LoD1.x / LoD2.2 building solids", False, "#5"),
     StageInfo("fusion", "TLS + UAV registration, fusion, mesh (gsrecon register/fuse/mesh)", False,
@@ -52,6 +53,8 @@ class RunConfig:
     synth: SynthConfig = dataclasses.field(default_factory=lambda: preset("demo"))
     sfm: SfmConfig = dataclasses.field(default_factory=SfmConfig)
     partition: PartitionConfig = dataclasses.field(default_factory=PartitionConfig)
+    segment: SegmentConfig = dataclasses.field(default_factory=SegmentConfig)
+    segment_model: str = "models/treeseg-synth.onnx"
     stages: tuple[str, ...] = tuple(STAGE_NAMES)
 
 
@@ -63,10 +66,11 @@ def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = No
 
         data = merge(data, overrides)
     source = str(path) if path else "defaults"
-    unknown = set(data) - {"synth", "sfm", "partition", "stages"}
+    keys = {"synth", "sfm", "partition", "segment", "segment_model", "stages"}
+    unknown = set(data) - keys
     if unknown:
         raise ConfigError(f"unknown config key {sorted(unknown)[0]!r} in {source}; "
-                          "valid keys: partition, sfm, stages, synth")
+                          f"valid keys: {', '.join(sorted(keys))}")
     synth_data = dict(data.get("synth") or {})
     base = preset(synth_data.get("preset", "demo"))
     synth_data.pop("preset", None)
@@ -77,7 +81,11 @@ def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = No
             raise ConfigError(f"unknown stage {s!r} in {source}; choose from {', '.join(STAGE_NAMES)}")
     sfm = from_dict(SfmConfig, dict(data.get("sfm") or {}), source=source, prefix="sfm.")
     part = from_dict(PartitionConfig, dict(data.get("partition") or {}), source=source, prefix="partition.")
-    return RunConfig(synth=synth, sfm=sfm, partition=part, stages=stages)
+    seg = from_dict(SegmentConfig, dict(data.get("segment") or {}), source=source, prefix="segment.")
+    model = data.get("segment_model", RunConfig.segment_model)
+    if not isinstance(model, str):
+        raise ConfigError(f"'segment_model' in {source}: expected a path string, got {model!r}")
+    return RunConfig(synth=synth, sfm=sfm, partition=part, segment=seg, segment_model=model, stages=stages)
 
 
 def check_synth(folder: pathlib.Path) -> dict:
@@ -132,6 +140,21 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
         res = partition(ws.stage_dir("sfm"), st.folder, cfg.partition)
         st.summary.update({"blocks": len(res.blocks), "usable": len(res.usable), "outliers": res.n_outliers})
 
+    def segment_body(st):
+        from gsrecon.core.io.rasters import read_image
+        from gsrecon.eval.masks import mask_metrics
+        from gsrecon.seg.infer import segment
+
+        # until export (#7) renders an orthophoto from the fitted scene, the synthetic true orthophoto
+        ortho = ws.stage_dir("synth") / "ortho" / "ortho.tif"
+        info = segment(ortho, cfg.segment_model, st.folder / "trees.tif", cfg.segment)
+        from gsrecon.core.io.rasters import read_geotiff
+
+        pred, _ = read_geotiff(st.folder / "trees.tif")
+        m = mask_metrics(pred, read_image(ws.stage_dir("synth") / "ortho" / "trees.png", grayscale=True))
+        write_json(st.folder / "metrics.json", {"ortho": str(ortho), "model": cfg.segment_model, **m})
+        st.summary.update({"dice": m["dice"], "accuracy": m["accuracy"], "runtime": info["runtime"]})
+
     def check_body(st):
         result = check_synth(ws.stage_dir("synth"))
         st.summary.update(result)
@@ -175,6 +198,17 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
             row["status"] = _stage(ws, "partition", cfg.partition, {"sfm": sparse}, partition_body)
             s = (ws.manifest("partition") or {}).get("summary", {})
             row["what"] += f": {s.get('usable')}/{s.get('blocks')} blocks usable"
+        elif info.name == "segment":
+            ortho = ws.stage_dir("synth") / "ortho" / "ortho.tif"
+            model = pathlib.Path(cfg.segment_model)
+            if not ortho.exists() or not model.exists():
+                row["status"] = f"failed: {'no orthophoto' if not ortho.exists() else f'model {model} not found'}"
+                continue
+            row["status"] = _stage(ws, "segment", {"config": cfg.segment, "model": cfg.segment_model},
+                                   {"ortho": ortho, "model": model}, segment_body)
+            s = (ws.manifest("segment") or {}).get("summary", {})
+            if "dice" in s:
+                row["what"] += f": Dice {s['dice']:.3f}, accuracy {s['accuracy']:.4f} against the true mask"
         row["seconds"] = round(time.perf_counter() - t0, 1)
         row["folder"] = str(ws.stage_dir(info.name))
     return rows

@@ -131,3 +131,27 @@ def test_export_refuses_a_bad_model(tmp_path, monkeypatch):
     with pytest.raises(ex.ExportError, match="not written"):
         ex.export_onnx(net, tmp_path / "bad.onnx")
     assert not (tmp_path / "bad.onnx").exists()
+
+
+def test_cli_export_and_segment_keep_georeferencing(tiny_town, tmp_path, capsys):
+    from gsrecon.cli import main
+    from gsrecon.core.io.rasters import read_geotiff, read_image
+
+    torch.manual_seed(1)
+    net = UNet(UNetConfig(base_channels=8, depth=3)).eval()
+    torch.save({"config": {"base_channels": 8, "depth": 3}, "state_dict": net.state_dict()}, tmp_path / "m.pt")
+    assert main(["export-onnx", str(tmp_path / "m.pt"), "--out", str(tmp_path / "m.onnx"), "-q"]) == 0
+    assert "max |diff|" in capsys.readouterr().out
+    ortho = tiny_town / "ortho" / "ortho.tif"
+    assert main(["segment", str(ortho), "--model", str(tmp_path / "m.onnx"), "--out", str(tmp_path / "mask.tif"),
+                 "--set", "tile_px=128", "--set", "overlap_px=32", "-q"]) == 0
+    mask, grid = read_geotiff(tmp_path / "mask.tif")
+    img, grid_in = read_geotiff(ortho)
+    assert grid == grid_in and mask.shape == img.shape[:2] and set(np.unique(mask)) <= {0, 255}
+    assert main(["segment", str(ortho), "--model", str(tmp_path / "m.pt"), "--out", str(tmp_path / "p.png"),
+                 "--set", "output=probability", "--set", "tile_px=128", "-q"]) == 0
+    assert read_image(tmp_path / "p.png", grayscale=True).shape == img.shape[:2]
+    assert (tmp_path / "p.json").exists()
+    assert main(["segment", str(ortho), "--model", str(tmp_path / "nope.onnx"), "--out", str(tmp_path / "x.tif")]) == 2
+    assert "nope.onnx: model not found" in capsys.readouterr().err
+    assert main(["evaluate", "mask", "--pred", str(tmp_path / "p.png"), "--gt", str(tiny_town / "ortho/trees.png")]) == 0

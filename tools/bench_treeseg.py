@@ -1,0 +1,124 @@
+#!/usr/bin/env python
+"""Benchmark of `gsrecon segment`: ONNX Runtime vs PyTorch eager on CPU, enhanced vs plain U-Net.
+
+    python tools/bench_treeseg.py --onnx models/treeseg-synth.onnx --ckpt models/treeseg-synth.pt \
+        --ortho data/treeseg_test/seed_900/ortho/ortho.tif --sizes 1024,2048,4096
+
+The test orthophoto is tiled (mirrored) up to each size; every run is a separate process so its
+peak RSS (VmHWM) is its own. Reports MPix/s (median of --reps) and peak memory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+
+def _vmhwm_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return float(line.split()[1]) / 1024
+    return float("nan")
+
+
+def run_one(spec: dict) -> dict:
+    import numpy as np
+
+    from gsrecon.core.io.rasters import read_raster
+    from gsrecon.seg.infer import SegmentConfig, _Runner, predict
+
+    img, _ = read_raster(spec["ortho"])
+    n = spec["size"]
+    reps_y, reps_x = -(-n // img.shape[0]), -(-n // img.shape[1])
+    tiles = [[img if (i + j) % 2 == 0 else img[:, ::-1] for j in range(reps_x)] for i in range(reps_y)]
+    big = np.ascontiguousarray(np.block([[t[..., None] if t.ndim == 2 else t for t in row] for row in tiles])[:n, :n])
+    runner = _Runner(spec["model"])
+    cfg = SegmentConfig(tile_px=spec["tile"], overlap_px=spec["overlap"])
+    base = _vmhwm_mb()
+    times = []
+    for r in range(spec["reps"] + 1):
+        t0 = time.perf_counter()
+        predict(big, runner, cfg)
+        if r:
+            times.append(time.perf_counter() - t0)
+    t = statistics.median(times)
+    return {**spec, "seconds": t, "mpix_per_s": n * n / t / 1e6, "peak_mb": _vmhwm_mb(), "rss_before_mb": base,
+            "image_mb": big.nbytes / 2**20}
+
+
+def latency(spec: dict) -> dict:
+    """Per-tile latency and size of the enhanced and plain U-Nets (untrained weights: speed only)."""
+    import torch
+
+    from gsrecon.seg.model import UNet, UNetConfig, count_flops, count_parameters
+
+    torch.set_num_threads(spec["threads"])
+    rows = []
+    for name, cfg in (("enhanced", UNetConfig()), ("plain", UNetConfig.plain())):
+        net = UNet(cfg).eval()
+        x = torch.rand(1, 3, spec["tile"], spec["tile"])
+        with torch.no_grad():
+            net(x)
+            ts = []
+            for _ in range(5):
+                t0 = time.perf_counter()
+                net(x)
+                ts.append(time.perf_counter() - t0)
+        rows.append({"model": name, "params": count_parameters(net), "gmac": count_flops(net, spec["tile"], spec["tile"]) / 1e9,
+                     "latency_s": statistics.median(ts), "tile": spec["tile"]})
+    return {"latency": rows}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--onnx", required=True)
+    ap.add_argument("--ckpt", required=True)
+    ap.add_argument("--ortho", required=True)
+    ap.add_argument("--sizes", default="1024,2048,4096")
+    ap.add_argument("--tile", type=int, default=512)
+    ap.add_argument("--overlap", type=int, default=64)
+    ap.add_argument("--threads", type=int, default=int(os.environ.get("GSRECON_NUM_THREADS", "2")))
+    ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--out")
+    ap.add_argument("--one", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.one:
+        spec = json.loads(args.one)
+        print(json.dumps(latency(spec) if spec.get("latency") else run_one(spec)))
+        return 0
+    env = {**os.environ, "GSRECON_NUM_THREADS": str(args.threads), "OMP_NUM_THREADS": str(args.threads)}
+    rows = []
+    for size in map(int, args.sizes.split(",")):
+        for kind, model in (("onnx", args.onnx), ("torch", args.ckpt)):
+            spec = {"size": size, "kind": kind, "model": model, "ortho": args.ortho, "tile": args.tile,
+                    "overlap": args.overlap, "reps": args.reps}
+            p = subprocess.run([sys.executable, __file__, "--one", json.dumps(spec)], capture_output=True, text=True,
+                               env=env)
+            if p.returncode:
+                print(p.stderr[-2000:], file=sys.stderr)
+                return 1
+            r = json.loads(p.stdout.strip().splitlines()[-1])
+            rows.append(r)
+            print(f"{kind:5s} {size}x{size}: {r['seconds']:.2f} s, {r['mpix_per_s']:.2f} MPix/s, peak RSS "
+                  f"{r['peak_mb']:.0f} MB (image {r['image_mb']:.0f} MB)", flush=True)
+    p = subprocess.run([sys.executable, __file__, "--one", json.dumps({"latency": True, "tile": args.tile,
+                                                                       "threads": args.threads})],
+                       capture_output=True, text=True, env=env)
+    lat = json.loads(p.stdout.strip().splitlines()[-1])["latency"]
+    for r in lat:
+        print(f"{r['model']:8s}: {r['params']:,} parameters, {r['gmac']:.2f} GMAC per {r['tile']}^2 tile, "
+              f"PyTorch latency {r['latency_s'] * 1000:.0f} ms")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"threads": args.threads, "rows": rows, "latency": lat}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
