@@ -37,7 +37,7 @@ def run_one(spec: dict) -> dict:
     n = spec["size"]
     reps_y, reps_x = -(-n // img.shape[0]), -(-n // img.shape[1])
     tiles = [[img if (i + j) % 2 == 0 else img[:, ::-1] for j in range(reps_x)] for i in range(reps_y)]
-    big = np.ascontiguousarray(np.block([[t[..., None] if t.ndim == 2 else t for t in row] for row in tiles])[:n, :n])
+    big = np.ascontiguousarray(np.concatenate([np.concatenate(row, axis=1) for row in tiles], axis=0)[:n, :n])
     runner = _Runner(spec["model"])
     cfg = SegmentConfig(tile_px=spec["tile"], overlap_px=spec["overlap"])
     base = _vmhwm_mb()
@@ -77,12 +77,12 @@ def latency(spec: dict) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--onnx", required=True)
-    ap.add_argument("--ckpt", required=True)
-    ap.add_argument("--ortho", required=True)
+    ap.add_argument("--onnx")
+    ap.add_argument("--ckpt")
+    ap.add_argument("--ortho")
     ap.add_argument("--sizes", default="1024,2048,4096")
-    ap.add_argument("--tile", type=int, default=512)
-    ap.add_argument("--overlap", type=int, default=64)
+    ap.add_argument("--tile", type=int, default=256)
+    ap.add_argument("--overlap", type=int, default=32)
     ap.add_argument("--threads", type=int, default=int(os.environ.get("GSRECON_NUM_THREADS", "2")))
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--out")
@@ -92,6 +92,8 @@ def main(argv=None) -> int:
         spec = json.loads(args.one)
         print(json.dumps(latency(spec) if spec.get("latency") else run_one(spec)))
         return 0
+    if not (args.onnx and args.ckpt and args.ortho):
+        ap.error("--onnx, --ckpt and --ortho are required")
     env = {**os.environ, "GSRECON_NUM_THREADS": str(args.threads), "OMP_NUM_THREADS": str(args.threads)}
     rows = []
     for size in map(int, args.sizes.split(",")):

@@ -21,9 +21,9 @@ from gsrecon.core.runtime import num_threads
 
 @dataclasses.dataclass(frozen=True)
 class SegmentConfig:
-    tile_px: int = 512
-    overlap_px: int = 64
-    batch_size: int = 4
+    tile_px: int = 256      # measured fastest on 2 CPU threads (cache); Dice unchanged vs 512
+    overlap_px: int = 32
+    batch_size: int = 8
     threshold: float = 0.5
     output: Literal["mask", "probability"] = "mask"
 
