@@ -98,7 +98,7 @@ def test_training_steps_reduce_the_loss(tiny_town, tmp_path):
     assert "val/dice" in trainer.callback_metrics and "val/pr_auc" in trainer.callback_metrics
 
 
-def test_onnx_export_parity_and_tiling_seams(tmp_path):
+def test_onnx_export_parity(tmp_path):
     from gsrecon.seg.export import export_onnx
     from gsrecon.seg.infer import SegmentConfig, _Runner, predict
 
@@ -112,15 +112,38 @@ def test_onnx_export_parity_and_tiling_seams(tmp_path):
     p_onnx = predict(img, _Runner(tmp_path / "m.onnx"), cfg)
     p_torch = predict(img, _Runner(tmp_path / "m.pt"), cfg)
     np.testing.assert_allclose(p_onnx, p_torch, atol=1e-4)
-    # the whole image at once (padded to a multiple of 8) vs tiles: equal away from tile borders
-    pad = np.pad(img, ((0, 0), (0, 0), (0, 0)))
-    with torch.no_grad():
-        whole = torch.sigmoid(net(torch.from_numpy(pad.astype(np.float32).transpose(2, 0, 1)[None] / 255)))[0, 0]
-    # the receptive field of a depth-3 U-Net of separable 3x3 convs is ~ 2 * 2^3 * (2 * 2) = 70 px wide: compare
-    # where every contributing tile saw the pixel with enough context
-    inner = np.abs(p_torch - whole.numpy())
-    assert np.median(inner) < 1e-3
     assert p_torch.shape == img.shape[:2]
+
+
+def test_tiled_prediction_equals_whole_image_away_from_borders(tmp_path):
+    """With a network of small receptive field (depth 1: radius about 10 px), every pixel that lies
+    at least ``margin`` px inside every tile covering it, and inside the image, gets exactly the value
+    of the whole-image prediction: blending adds no seams."""
+    from gsrecon.seg.infer import SegmentConfig, _Runner, predict
+
+    torch.manual_seed(0)
+    net = UNet(UNetConfig(base_channels=8, depth=1)).eval()
+    torch.save({"config": {"base_channels": 8, "depth": 1}, "state_dict": net.state_dict()}, tmp_path / "m.pt")
+    img = (np.random.default_rng(1).random((200, 232, 3)) * 255).astype(np.uint8)
+    t, o, margin = 96, 48, 16
+    tiled = predict(img, _Runner(tmp_path / "m.pt"), SegmentConfig(tile_px=t, overlap_px=o, batch_size=4))
+    with torch.no_grad():
+        x = torch.from_numpy(img.astype(np.float32).transpose(2, 0, 1)[None] / 255.0)
+        whole = torch.sigmoid(net(x))[0, 0].numpy()
+
+    def ok_1d(n):
+        step = t - o
+        starts = range(0, max(n - t, 0) + step, step)
+        good = np.ones(n, bool)
+        for i in range(n):
+            offs = [i - s0 for s0 in starts if 0 <= i - s0 < t]
+            good[i] = all(margin <= d < t - margin for d in offs) and margin <= i < n - margin
+        return good
+
+    mask = ok_1d(img.shape[0])[:, None] & ok_1d(img.shape[1])[None, :]
+    assert mask.mean() > 0.1
+    np.testing.assert_allclose(tiled[mask], whole[mask], atol=1e-5)
+    assert np.abs(tiled - whole).max() > 1e-4  # near tile borders they do differ: the test can fail
 
 
 def test_export_refuses_a_bad_model(tmp_path, monkeypatch):
