@@ -178,3 +178,17 @@ def test_cli_export_and_segment_keep_georeferencing(tiny_town, tmp_path, capsys)
     assert main(["segment", str(ortho), "--model", str(tmp_path / "nope.onnx"), "--out", str(tmp_path / "x.tif")]) == 2
     assert "nope.onnx: model not found" in capsys.readouterr().err
     assert main(["evaluate", "mask", "--pred", str(tmp_path / "p.png"), "--gt", str(tiny_town / "ortho/trees.png")]) == 0
+
+
+def test_streamed_geotiff_segmentation_equals_in_memory(tiny_town, tmp_path):
+    from gsrecon.core.io.rasters import read_geotiff
+    from gsrecon.seg.infer import SegmentConfig, _Runner, predict, segment
+
+    torch.manual_seed(2)
+    net = UNet(UNetConfig(base_channels=8, depth=3)).eval()
+    torch.save({"config": {"base_channels": 8, "depth": 3}, "state_dict": net.state_dict()}, tmp_path / "m.pt")
+    cfg = SegmentConfig(tile_px=96, overlap_px=32, output="probability")
+    segment(tiny_town / "ortho/ortho.tif", tmp_path / "m.pt", tmp_path / "p.tif", cfg)
+    streamed, _ = read_geotiff(tmp_path / "p.tif")
+    img, _ = read_geotiff(tiny_town / "ortho/ortho.tif")
+    np.testing.assert_allclose(streamed, predict(img, _Runner(tmp_path / "m.pt"), cfg), atol=1e-6)

@@ -4,8 +4,9 @@
     python tools/bench_treeseg.py --onnx models/treeseg-synth.onnx --ckpt models/treeseg-synth.pt \
         --ortho data/treeseg_test/seed_900/ortho/ortho.tif --sizes 1024,2048,4096
 
-The test orthophoto is tiled (mirrored) up to each size; every run is a separate process so its
-peak RSS (VmHWM) is its own. Reports MPix/s (median of --reps) and peak memory.
+The test orthophoto is mirrored up to each size and written as a GeoTIFF; each run is
+`gsrecon segment` file to file (streamed in and out) in its own process, so its peak RSS (VmHWM)
+is its own. Reports MPix/s (median of --reps) and the rise of peak RSS over the loaded runtime.
 """
 
 from __future__ import annotations
@@ -27,29 +28,40 @@ def _vmhwm_mb() -> float:
     return float("nan")
 
 
-def run_one(spec: dict) -> dict:
+def make_ortho(src: str, n: int, out: str) -> float:
+    """The source orthophoto mirrored up to n x n, written as a GeoTIFF; returns its size in MB."""
     import numpy as np
 
-    from gsrecon.core.io.rasters import read_raster
-    from gsrecon.seg.infer import SegmentConfig, _Runner, predict
+    from gsrecon.core.frames import RasterGrid
+    from gsrecon.core.io.rasters import read_raster, write_geotiff
 
-    img, _ = read_raster(spec["ortho"])
-    n = spec["size"]
+    img, grid = read_raster(src)
     reps_y, reps_x = -(-n // img.shape[0]), -(-n // img.shape[1])
     tiles = [[img if (i + j) % 2 == 0 else img[:, ::-1] for j in range(reps_x)] for i in range(reps_y)]
     big = np.ascontiguousarray(np.concatenate([np.concatenate(row, axis=1) for row in tiles], axis=0)[:n, :n])
-    runner = _Runner(spec["model"])
+    write_geotiff(out, big, RasterGrid(grid.x0, grid.y0, grid.gsd_m, n, n))
+    return big.nbytes / 2**20
+
+
+def run_one(spec: dict) -> dict:
+    """`gsrecon segment` file to file (streamed GeoTIFF in and out), timed; peak RSS rise."""
+    import tifffile
+
+    from gsrecon.seg.infer import SegmentConfig, _Runner, segment
+
+    _Runner(spec["model"])  # load the runtime libraries before the baseline
+    tifffile.imread(spec["ortho_big"], aszarr=True).close()
     cfg = SegmentConfig(tile_px=spec["tile"], overlap_px=spec["overlap"])
     base = _vmhwm_mb()
     times = []
     for r in range(spec["reps"] + 1):
         t0 = time.perf_counter()
-        predict(big, runner, cfg)
+        segment(spec["ortho_big"], spec["model"], spec["ortho_big"] + f".{spec['kind']}.mask.tif", cfg)
         if r:
             times.append(time.perf_counter() - t0)
     t = statistics.median(times)
-    return {**spec, "seconds": t, "mpix_per_s": n * n / t / 1e6, "peak_mb": _vmhwm_mb(), "rss_before_mb": base,
-            "image_mb": big.nbytes / 2**20}
+    n = spec["size"]
+    return {**spec, "seconds": t, "mpix_per_s": n * n / t / 1e6, "peak_mb": _vmhwm_mb(), "rss_before_mb": base}
 
 
 def latency(spec: dict) -> dict:
@@ -96,10 +108,15 @@ def main(argv=None) -> int:
         ap.error("--onnx, --ckpt and --ortho are required")
     env = {**os.environ, "GSRECON_NUM_THREADS": str(args.threads), "OMP_NUM_THREADS": str(args.threads)}
     rows = []
+    import tempfile
+
+    tmpdir = tempfile.mkdtemp(prefix="bench_treeseg_")
     for size in map(int, args.sizes.split(",")):
+        big = os.path.join(tmpdir, f"ortho_{size}.tif")
+        image_mb = make_ortho(args.ortho, size, big)
         for kind, model in (("onnx", args.onnx), ("torch", args.ckpt)):
-            spec = {"size": size, "kind": kind, "model": model, "ortho": args.ortho, "tile": args.tile,
-                    "overlap": args.overlap, "reps": args.reps}
+            spec = {"size": size, "kind": kind, "model": model, "ortho_big": big, "tile": args.tile,
+                    "overlap": args.overlap, "reps": args.reps, "image_mb": image_mb}
             p = subprocess.run([sys.executable, __file__, "--one", json.dumps(spec)], capture_output=True, text=True,
                                env=env)
             if p.returncode:
@@ -107,8 +124,8 @@ def main(argv=None) -> int:
                 return 1
             r = json.loads(p.stdout.strip().splitlines()[-1])
             rows.append(r)
-            print(f"{kind:5s} {size}x{size}: {r['seconds']:.2f} s, {r['mpix_per_s']:.2f} MPix/s, peak RSS "
-                  f"{r['peak_mb']:.0f} MB (image {r['image_mb']:.0f} MB)", flush=True)
+            print(f"{kind:5s} {size}x{size}: {r['seconds']:.2f} s, {r['mpix_per_s']:.2f} MPix/s, peak RSS rise "
+                  f"{r['peak_mb'] - r['rss_before_mb']:.0f} MB (the image is {r['image_mb']:.0f} MB)", flush=True)
     p = subprocess.run([sys.executable, __file__, "--one", json.dumps({"latency": True, "tile": args.tile,
                                                                        "threads": args.threads})],
                        capture_output=True, text=True, env=env)

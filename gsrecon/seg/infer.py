@@ -2,9 +2,9 @@
 
 Tiles of ``tile_px`` overlap by ``overlap_px``; each tile's probabilities are weighted by a
 ramp that falls towards the tile edges (edges see less context) and blended. Work proceeds
-in strips of tile rows, so working memory is bounded by the tile size and the image width
-(plus the input and the uint8/float16 output). Runs an ONNX model with ONNX Runtime (CPU by
-default) or a PyTorch checkpoint.
+in strips of tile rows; a GeoTIFF is read strip by strip (tifffile + zarr) and the mask written
+tile by tile, so memory is bounded by tile size x image width, whatever the height. Runs an
+ONNX model with ONNX Runtime (CPU by default) or a PyTorch checkpoint.
 """
 
 from __future__ import annotations
@@ -73,76 +73,181 @@ def _ramp(n: int, overlap: int) -> np.ndarray:
     return w
 
 
-def predict(image: np.ndarray, runner: _Runner, cfg: SegmentConfig) -> np.ndarray:
-    """Tree probability [H, W] float32 for an RGB uint8 image [H, W, 3]."""
-    H, W = image.shape[:2]
+class ArraySource:
+    """Rows of an in-memory RGB image."""
+
+    def __init__(self, image: np.ndarray):
+        self.image = image
+        self.shape = image.shape[:2]
+
+    def rows(self, y0: int, y1: int) -> np.ndarray:
+        return np.asarray(self.image[y0:y1, :, :3])
+
+
+class GeoTiffSource:
+    """Rows of a GeoTIFF read lazily, strip by strip (tifffile as a zarr store): the orthophoto is
+    never held whole."""
+
+    def __init__(self, path):
+        import tifffile
+        import zarr
+
+        self._store = tifffile.imread(str(path), aszarr=True)
+        self.z = zarr.open(self._store, mode="r")
+        if self.z.ndim not in (2, 3):
+            raise InputDataError(f"{path}: expected an [H, W] or [H, W, C] raster, got shape {self.z.shape}")
+        self.shape = tuple(self.z.shape[:2])
+
+    def rows(self, y0: int, y1: int) -> np.ndarray:
+        a = np.asarray(self.z[y0:y1])
+        if a.ndim == 2:
+            a = np.repeat(a[..., None], 3, axis=2)
+        return a[..., :3]
+
+    def close(self):
+        self._store.close()
+
+
+def predict_rows(source, runner: _Runner, cfg: SegmentConfig):
+    """Yield ``(y0, probabilities [rows, W] float32)`` blocks, top to bottom.
+
+    Working memory: one strip of ``tile_px`` input rows and the blending buffers of
+    ``tile_px + step`` rows, whatever the image height. Borders are padded by reflection.
+    """
+    H, W = source.shape
     t = cfg.tile_px
-    m = runner.multiple
-    if t % m:
-        raise InputDataError(f"tile_px must be a multiple of {m}")
+    if t % runner.multiple:
+        raise InputDataError(f"tile_px must be a multiple of {runner.multiple}")
     step = t - cfg.overlap_px
     if step <= 0:
         raise InputDataError("overlap_px must be smaller than tile_px")
-    # pad the image so tiles cover it exactly (reflection keeps context at the borders)
-    ph = max(t, int(np.ceil((H - t) / step)) * step + t) if H > t else t
-    pw = max(t, int(np.ceil((W - t) / step)) * step + t) if W > t else t
-    padded = np.pad(image, ((0, ph - H), (0, pw - W), (0, 0)), mode="reflect" if min(H, W) > 1 else "edge")
-    wy, wx = _ramp(t, cfg.overlap_px), _ramp(t, cfg.overlap_px)
-    weight = np.outer(wy, wx)
-    out = np.empty((H, W), dtype=np.float32)
+    ph = int(np.ceil((H - t) / step)) * step + t if H > t else t
+    pw = int(np.ceil((W - t) / step)) * step + t if W > t else t
+    weight = np.outer(_ramp(t, cfg.overlap_px), _ramp(t, cfg.overlap_px))
     rows = list(range(0, ph - t + 1, step))
     cols = list(range(0, pw - t + 1, step))
     acc = np.zeros((t + step, pw), dtype=np.float32)
     wacc = np.zeros((t + step, pw), dtype=np.float32)
+    mode = "reflect" if min(H, W) > 1 else "edge"
     for ri, y in enumerate(rows):
-        tiles = [padded[y:y + t, x:x + t] for x in cols]
+        # rows [y, y + t) of the padded image: real rows, then the reflection of the last ones
+        idx = np.arange(y, y + t)
+        if H > 1:
+            period = 2 * (H - 1)
+            idx = np.abs((idx + period) % period)
+            idx = np.where(idx >= H, period - idx, idx)
+        else:
+            idx = np.zeros_like(idx)
+        lo, hi = int(idx.min()), int(idx.max()) + 1
+        strip = source.rows(lo, hi)[idx - lo]
+        strip = np.pad(strip, ((0, 0), (0, pw - W), (0, 0)), mode=mode)
+        tiles = [strip[:, x:x + t] for x in cols]
         probs = []
         for b in range(0, len(tiles), cfg.batch_size):
             batch = np.stack(tiles[b:b + cfg.batch_size]).astype(np.float32).transpose(0, 3, 1, 2) / 255.0
             probs.append(runner(np.ascontiguousarray(batch)))
         probs = np.concatenate(probs)
-        # the strip buffer holds rows [y, y + t + step): accumulate this tile row
         for p, x in zip(probs, cols):
             acc[:t, x:x + t] += p * weight
             wacc[:t, x:x + t] += weight
         done = step if ri < len(rows) - 1 else t       # rows no later tile touches
         y_end = min(H, y + done)
         if y < H:
-            out[y:y_end] = acc[:y_end - y, :W] / np.maximum(wacc[:y_end - y, :W], 1e-6)
+            yield y, acc[:y_end - y, :W] / np.maximum(wacc[:y_end - y, :W], 1e-6)
         acc = np.roll(acc, -done, axis=0)
         wacc = np.roll(wacc, -done, axis=0)
         acc[-done:] = 0
         wacc[-done:] = 0
+
+
+def predict(image: np.ndarray, runner: _Runner, cfg: SegmentConfig) -> np.ndarray:
+    """Tree probability [H, W] float32 for an RGB uint8 image [H, W, 3] held in memory."""
+    out = np.empty(image.shape[:2], dtype=np.float32)
+    for y, block in predict_rows(ArraySource(image), runner, cfg):
+        out[y:y + len(block)] = block
     return out
 
 
+OUT_TILE = 256  # GeoTIFF output tiles (px)
+
+
+def _tiles(strips, width: int):
+    """Row-major OUT_TILE x OUT_TILE tiles of each strip, zero-padded at the right and bottom edges."""
+    t = OUT_TILE
+    for strip in strips:
+        pad = np.zeros((t, -(-width // t) * t), dtype=strip.dtype)
+        pad[: len(strip), :width] = strip
+        for x in range(0, pad.shape[1], t):
+            yield pad[:, x:x + t]
+
+
+def _rechunk(blocks, rows_per_strip: int, convert):
+    """Re-cut row blocks into strips of exactly ``rows_per_strip`` rows (the last may be shorter)."""
+    pending = []
+    n = 0
+    for _, block in blocks:
+        pending.append(convert(block))
+        n += len(block)
+        while n >= rows_per_strip:
+            cat = np.concatenate(pending)
+            yield cat[:rows_per_strip]
+            pending, n = [cat[rows_per_strip:]], n - rows_per_strip
+    if n:
+        yield np.concatenate(pending)
+
+
 def segment(ortho_path, model_path, out_path, cfg: SegmentConfig = SegmentConfig()) -> dict:
-    """Segment the orthophoto at ``ortho_path``; write the mask (GeoTIFF keeps the georeferencing)."""
-    from gsrecon.core.io.rasters import read_image, read_raster, write_geotiff, write_image
+    """Segment the orthophoto at ``ortho_path`` and write the mask.
+
+    GeoTIFF in and out: streamed strip by strip (memory independent of the image size), the
+    georeferencing carried over. PNG/JPEG input (with an optional JSON sidecar) is read whole;
+    PNG output is assembled in memory (uint8) and gets the sidecar when the input had one.
+    """
+    from gsrecon.core.io.rasters import read_geotiff_grid, read_image, read_raster, write_geotiff, write_image
 
     ortho_path, out_path = pathlib.Path(ortho_path), pathlib.Path(out_path)
-    grid = None
-    if ortho_path.suffix.lower() in (".tif", ".tiff") or ortho_path.with_suffix(".json").exists():
-        image, grid = read_raster(ortho_path)
-    else:
-        image = read_image(ortho_path)
-    if image.ndim == 2:
-        image = np.repeat(image[..., None], 3, axis=2)
-    image = image[..., :3]
+    if not ortho_path.exists():
+        raise InputDataError(f"{ortho_path}: file not found")
     runner = _Runner(model_path)
-    prob = predict(image, runner, cfg)
-    result = prob if cfg.output == "probability" else ((prob >= cfg.threshold).astype(np.uint8) * 255)
-    if out_path.suffix.lower() in (".tif", ".tiff"):
-        if grid is None:
-            raise InputDataError(f"{ortho_path}: no georeferencing to carry into {out_path.name}; write a .png")
-        write_geotiff(out_path, result, grid)
+    tif_in = ortho_path.suffix.lower() in (".tif", ".tiff")
+    grid = None
+    if tif_in:
+        grid = read_geotiff_grid(ortho_path)
+        source = GeoTiffSource(ortho_path)
     else:
-        if cfg.output == "probability":
-            result = np.round(prob * 255).astype(np.uint8)
-        write_image(out_path, result)
-        if grid is not None:
-            from gsrecon.core.io.atomic import write_json
+        if ortho_path.with_suffix(".json").exists():
+            image, grid = read_raster(ortho_path)
+        else:
+            image = read_image(ortho_path)
+        source = ArraySource(image if image.ndim == 3 else np.repeat(image[..., None], 3, axis=2))
+    H, W = source.shape
+    positives = 0
 
-            write_json(out_path.with_suffix(".json"), grid.to_json())
-    return {"width": image.shape[1], "height": image.shape[0], "tree_fraction": float((prob >= cfg.threshold).mean()),
-            "runtime": runner.kind}
+    def convert(block):
+        nonlocal positives
+        positives += int((block >= cfg.threshold).sum())
+        if cfg.output == "probability":
+            return block.astype(np.float32) if out_path.suffix.lower() in (".tif", ".tiff") else \
+                np.round(block * 255).astype(np.uint8)
+        return ((block >= cfg.threshold).astype(np.uint8) * 255)
+
+    try:
+        if out_path.suffix.lower() in (".tif", ".tiff"):
+            if grid is None:
+                raise InputDataError(f"{ortho_path}: no georeferencing to carry into {out_path.name}; write a .png")
+            dtype = np.float32 if cfg.output == "probability" else np.uint8
+            write_geotiff(out_path, _tiles(_rechunk(predict_rows(source, runner, cfg), OUT_TILE, convert), W), grid,
+                          shape=(H, W), dtype=dtype, tile=OUT_TILE)
+        else:
+            result = np.empty((H, W), dtype=np.uint8)
+            for y, block in predict_rows(source, runner, cfg):
+                result[y:y + len(block)] = convert(block)
+            write_image(out_path, result)
+            if grid is not None:
+                from gsrecon.core.io.atomic import write_json
+
+                write_json(out_path.with_suffix(".json"), grid.to_json())
+    finally:
+        if hasattr(source, "close"):
+            source.close()
+    return {"width": W, "height": H, "tree_fraction": positives / (H * W), "runtime": runner.kind}

@@ -19,14 +19,21 @@ _PIXEL_SCALE, _TIEPOINT, _GEOKEYS, _NODATA = 33550, 33922, 34735, 42113
 USER_DEFINED = 32767
 
 
-def write_geotiff(path, array: np.ndarray, grid: RasterGrid, *, epsg: int | None = None,
-                  nodata: float | None = None) -> None:
-    """Write ``array`` ([H, W] or [H, W, C]) as a GeoTIFF on ``grid``; ``epsg`` None = local frame."""
+def write_geotiff(path, array, grid: RasterGrid, *, epsg: int | None = None, nodata: float | None = None,
+                  shape: tuple | None = None, dtype=None, tile: int | None = None) -> None:
+    """Write ``array`` ([H, W] or [H, W, C]) as a GeoTIFF on ``grid``; ``epsg`` None = local frame.
+
+    ``array`` may also be an iterator of ``tile`` x ``tile`` tiles in row-major order (give ``shape``
+    and ``dtype``): the raster is then written without ever being held whole.
+    """
     import tifffile
 
-    array = np.asarray(array)
-    if array.shape[:2] != (grid.height, grid.width):
-        raise InputDataError(f"{path}: array {array.shape[:2]} does not match grid {grid.height}x{grid.width}")
+    streaming = not isinstance(array, np.ndarray) and shape is not None
+    if not streaming:
+        array = np.asarray(array)
+        shape, dtype = array.shape, array.dtype
+    if tuple(shape[:2]) != (grid.height, grid.width):
+        raise InputDataError(f"{path}: array {tuple(shape[:2])} does not match grid {grid.height}x{grid.width}")
     geokeys = [1, 1, 0, 3,
                1024, 0, 1, 1,  # GTModelType = projected
                1025, 0, 1, 1,  # GTRasterType = PixelIsArea
@@ -36,12 +43,17 @@ def write_geotiff(path, array: np.ndarray, grid: RasterGrid, *, epsg: int | None
             (_GEOKEYS, "H", len(geokeys), tuple(geokeys), True)]
     if nodata is not None:
         tags.append((_NODATA, "s", 0, str(nodata), True))
-    photometric = "rgb" if array.ndim == 3 and array.shape[2] in (3, 4) else "minisblack"
+    photometric = "rgb" if len(shape) == 3 and shape[2] in (3, 4) else "minisblack"
     with atomic_path(path) as tmp:
-        tifffile.imwrite(str(tmp), array, photometric=photometric, extratags=tags, compression="zlib")
+        if streaming:
+            tifffile.imwrite(str(tmp), data=array, shape=tuple(shape), dtype=dtype, photometric=photometric,
+                             extratags=tags, compression="zlib", tile=(tile, tile))
+        else:
+            tifffile.imwrite(str(tmp), array, photometric=photometric, extratags=tags, compression="zlib")
 
 
-def read_geotiff(path) -> tuple[np.ndarray, RasterGrid]:
+def read_geotiff_grid(path) -> RasterGrid:
+    """The :class:`RasterGrid` of a GeoTIFF, without reading its pixels."""
     import tifffile
 
     path = pathlib.Path(path)
@@ -50,21 +62,29 @@ def read_geotiff(path) -> tuple[np.ndarray, RasterGrid]:
     try:
         with tifffile.TiffFile(str(path)) as tif:
             page = tif.pages[0]
-            array = page.asarray()
             tags = page.tags
             if _PIXEL_SCALE not in tags or _TIEPOINT not in tags:
                 raise InputDataError(f"{path}: TIFF has no GeoTIFF transform (ModelPixelScale/ModelTiepoint)")
             sx, sy = tags[_PIXEL_SCALE].value[:2]
             tp = tags[_TIEPOINT].value
+            h, w = page.shape[:2]
     except InputDataError:
         raise
     except Exception as e:
         raise InputDataError(f"{path}: not a readable TIFF ({e})") from None
     if abs(sx - sy) > 1e-9 * max(sx, sy):
         raise InputDataError(f"{path}: pixels are not square ({sx} x {sy})")
-    i, j = tp[0], tp[1]
-    grid = RasterGrid(x0=tp[3] - i * sx, y0=tp[4] + j * sy, gsd_m=float(sx),
-                      width=array.shape[1], height=array.shape[0])
+    return RasterGrid(x0=tp[3] - tp[0] * sx, y0=tp[4] + tp[1] * sy, gsd_m=float(sx), width=w, height=h)
+
+
+def read_geotiff(path) -> tuple[np.ndarray, RasterGrid]:
+    import tifffile
+
+    grid = read_geotiff_grid(path)
+    try:
+        array = tifffile.imread(str(path))
+    except Exception as e:
+        raise InputDataError(f"{path}: not a readable TIFF ({e})") from None
     return array, grid
 
 
