@@ -8,19 +8,20 @@ Pipeline:
    (lossless: every pixel with alpha >= 1/255 lies inside), one (tile, Gaussian) pair per
    touched tile, **one sort** of int64 keys ``tile * N + depth_rank``. Each tile's sorted list
    is cut into *items* of ``K`` Gaussians (padded with -1).
-3. :class:`_Composite` (a custom ``autograd.Function``), vectorised over items (tiles x chunks)
-   and Gaussians, processed in batches of items so peak memory is bounded:
-   * pass 1: per item and pixel, the transmittance product of its K Gaussians;
-     an exclusive cumulative product over the items of a tile gives each item's starting
-     transmittance (front-to-back order is kept across items);
-   * pass 2: weights w = alpha T (dropping alpha < 1/255 and everything from the contribution
-     that would take T below 1e-4), per-item sums of w * features, scattered into tiles.
-   The backward pass recomputes alpha per item (nothing per pair is stored) and uses the
-   per-item starting transmittance and the per-item prefix sums saved by the forward pass.
+3. :class:`_Composite` (a custom ``autograd.Function``), vectorised over items and Gaussians.
+   Items are processed *round by round*: round c holds chunk c of every tile (so no two items of
+   a round share a tile), in batches bounded by ``max_batch_elems``. A per-tile-pixel
+   transmittance carried from round to round keeps the front-to-back order across chunks;
+   weights w = alpha T drop alpha < 1/255 and everything from the contribution that would take
+   T below 1e-4; tiles whose pixels are all below 1e-4 skip their remaining rounds.
+   The forward pass keeps only each item's starting transmittance [items, tile pixels]. The
+   backward pass walks the rounds in reverse, recomputes alpha per item, and carries
+   g . S (the upstream gradient dotted with what lies behind: later contributions and the
+   background) per pixel, so nothing per (pixel, Gaussian) pair is stored.
 
-Memory: besides the output, O(items x tile pixels x (features + 1)) floats for the saved
-per-item state, plus O(batch_items x tile pixels x K) floats of working memory, bounded by
-``max_batch_elems`` (default 2^21 floats, ~8 MB per working tensor, ~25 live working tensors in backward).
+Memory: besides the output, O(items x tile pixels) floats for the saved per-item state, plus
+O(batch_items x tile pixels x K) floats of working memory, bounded by ``max_batch_elems``
+(default 2^21 floats, ~8 MB per working tensor, ~25 live working tensors in backward).
 Peak memory therefore grows with (pixels + tile-Gaussian pairs), never pixels x Gaussians.
 """
 
