@@ -7,7 +7,6 @@ errors a user can cause end with a one-line message and exit status 2.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import pathlib

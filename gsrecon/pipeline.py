@@ -141,15 +141,13 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
         st.summary.update({"blocks": len(res.blocks), "usable": len(res.usable), "outliers": res.n_outliers})
 
     def segment_body(st):
-        from gsrecon.core.io.rasters import read_image
+        from gsrecon.core.io.rasters import read_geotiff, read_image
         from gsrecon.eval.masks import mask_metrics
         from gsrecon.seg.infer import segment
 
         # until export (#7) renders an orthophoto from the fitted scene, the synthetic true orthophoto
         ortho = ws.stage_dir("synth") / "ortho" / "ortho.tif"
         info = segment(ortho, cfg.segment_model, st.folder / "trees.tif", cfg.segment)
-        from gsrecon.core.io.rasters import read_geotiff
-
         pred, _ = read_geotiff(st.folder / "trees.tif")
         m = mask_metrics(pred, read_image(ws.stage_dir("synth") / "ortho" / "trees.png", grayscale=True))
         write_json(st.folder / "metrics.json", {"ortho": str(ortho), "model": cfg.segment_model, **m})

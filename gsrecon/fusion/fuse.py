@@ -27,7 +27,8 @@ class FuseResult:
     input_per_source: list[int]
 
 
-def _voxel_keys(xyz: np.ndarray, size: float) -> np.ndarray:
+def voxel_keys(xyz: np.ndarray, size: float) -> np.ndarray:
+    """One int64 key per point for the cube of edge ``size`` that holds it."""
     k = np.floor(xyz / size).astype(np.int64)
     k -= k.min(axis=0)
     dims = k.max(axis=0) + 1
@@ -48,7 +49,7 @@ def fuse(clouds: list[PointCloud], cfg: FuseConfig = FuseConfig()) -> FuseResult
     if all("rgb" in c.fields for c in clouds):
         rgb = np.concatenate([c.fields["rgb"] for c in clouds])
     # 1. per cell, the densest source wins; others are kept only if within the ratio
-    cell = _voxel_keys(xyz, cfg.preference_voxel_m)
+    cell = voxel_keys(xyz, cfg.preference_voxel_m)
     ncl = len(clouds)
     uniq, inv = np.unique(cell, return_inverse=True)
     counts = np.zeros((len(uniq), ncl), dtype=np.int64)
@@ -59,7 +60,7 @@ def fuse(clouds: list[PointCloud], cfg: FuseConfig = FuseConfig()) -> FuseResult
     rgb = rgb[keep] if rgb is not None else None
     # 2. voxel downsampling per source (merges duplicates); keep the point nearest the voxel mean
     if cfg.voxel_m > 0:
-        key = _voxel_keys(xyz, cfg.voxel_m) * ncl + src
+        key = voxel_keys(xyz, cfg.voxel_m) * ncl + src
         order = np.argsort(key, kind="stable")
         k_sorted = key[order]
         first = np.r_[True, k_sorted[1:] != k_sorted[:-1]]

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import pathlib
 
 import numpy as np
 
 from gsrecon.core.errors import InputDataError
+from gsrecon.core.io.atomic import require_file
 
 PAIR_COLUMNS = ["name", "xs", "ys", "zs", "xt", "yt", "zt"]
 
@@ -21,9 +21,7 @@ class PointPairs:
 
 
 def read_pairs(path) -> PointPairs:
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise InputDataError(f"{path}: file not found")
+    path = require_file(path)
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
         cols = [c.strip() for c in (reader.fieldnames or [])]

@@ -10,11 +10,11 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
-import pathlib
 
 import numpy as np
 
 from gsrecon.core.errors import InputDataError
+from gsrecon.core.io.atomic import require_file
 
 
 @dataclasses.dataclass
@@ -39,9 +39,7 @@ class PrecisionTable:
 
 def read_named_points(path) -> dict[str, np.ndarray]:
     """CSV ``name, x, y, z``: points picked on the model."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise InputDataError(f"{path}: file not found")
+    path = require_file(path)
     with open(path, newline="") as f:
         r = csv.DictReader(f)
         missing = [c for c in ("name", "x", "y", "z") if c not in (r.fieldnames or [])]
@@ -58,9 +56,7 @@ def read_named_points(path) -> dict[str, np.ndarray]:
 
 def read_measurements(path) -> list[tuple[str, str, float]]:
     """CSV ``from, to, measured_m``: distances measured in the field."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise InputDataError(f"{path}: file not found")
+    path = require_file(path)
     with open(path, newline="") as f:
         r = csv.DictReader(f)
         missing = [c for c in ("from", "to", "measured_m") if c not in (r.fieldnames or [])]

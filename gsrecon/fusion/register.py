@@ -198,8 +198,10 @@ def icp(source: np.ndarray, target: np.ndarray, init: Similarity, cfg: RegisterC
 
 
 def _voxel_down(xyz: np.ndarray, voxel: float) -> np.ndarray:
-    key = np.floor(xyz / voxel).astype(np.int64)
-    _, idx = np.unique(key, axis=0, return_index=True)
+    """The first point of every occupied voxel, in input order."""
+    from gsrecon.fusion.fuse import voxel_keys
+
+    _, idx = np.unique(voxel_keys(xyz, voxel), return_index=True)
     return xyz[np.sort(idx)]
 
 

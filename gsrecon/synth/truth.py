@@ -98,7 +98,6 @@ def surface_cloud(scene: Scene, renderer: Renderer, poses, K, rng) -> PointCloud
     cfg = scene.cfg
     pts, tri = sample_surfaces(scene, cfg.surface_spacing_m, rng)
     nrm = renderer.normals[tri]
-    # normals of thin, open-sided things (none here) would need both sides; all our solids are closed
     views = count_views(renderer, pts, nrm, poses, K, cfg.image_width_px, cfg.image_height_px)
     return PointCloud(pts, {"normals": nrm.astype(np.float32), "semantic": scene.tri_semantic[tri],
                             "object": scene.tri_object[tri], "n_views": views})

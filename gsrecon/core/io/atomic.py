@@ -32,6 +32,14 @@ def atomic_path(path: str | os.PathLike):
             tmp.unlink()
 
 
+def require_file(path) -> pathlib.Path:
+    """``path`` as a Path; :class:`InputDataError` naming it when it is not an existing file."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise InputDataError(f"{path}: file not found")
+    return path
+
+
 def write_text(path, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text)
@@ -45,11 +53,9 @@ def write_json(path, data, indent: int | None = 1) -> None:
 
 
 def read_json(path) -> dict:
-    path = pathlib.Path(path)
+    path = require_file(path)
     try:
         with open(path) as f:
             return json.load(f)
-    except FileNotFoundError:
-        raise InputDataError(f"{path}: file not found") from None
     except json.JSONDecodeError as e:
         raise InputDataError(f"{path}: not valid JSON ({e})") from None

@@ -15,7 +15,6 @@ Validation has two layers:
 from __future__ import annotations
 
 import dataclasses
-import pathlib
 
 import numpy as np
 

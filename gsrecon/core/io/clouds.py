@@ -13,7 +13,7 @@ import pathlib
 import numpy as np
 
 from gsrecon.core.errors import InputDataError, check_shape
-from gsrecon.core.io.atomic import atomic_path
+from gsrecon.core.io.atomic import atomic_path, require_file
 
 
 @dataclasses.dataclass
@@ -80,9 +80,7 @@ def write_ply(path, cloud: PointCloud) -> None:
 def read_ply(path) -> PointCloud:
     from plyfile import PlyData
 
-    path = pathlib.Path(path)
-    if not path.exists():
-        raise InputDataError(f"{path}: file not found")
+    path = require_file(path)
     try:
         ply = PlyData.read(str(path))
         v = ply["vertex"].data
@@ -130,9 +128,7 @@ def write_las(path, cloud: PointCloud, scale: float = 0.001) -> None:
 def read_las(path) -> PointCloud:
     import laspy
 
-    path = pathlib.Path(path)
-    if not path.exists():
-        raise InputDataError(f"{path}: file not found")
+    path = require_file(path)
     try:
         las = laspy.read(str(path))
     except Exception as e:

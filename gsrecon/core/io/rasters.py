@@ -13,7 +13,7 @@ import numpy as np
 
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
-from gsrecon.core.io.atomic import atomic_path
+from gsrecon.core.io.atomic import atomic_path, require_file
 
 _PIXEL_SCALE, _TIEPOINT, _GEOKEYS, _NODATA = 33550, 33922, 34735, 42113
 USER_DEFINED = 32767
@@ -56,9 +56,7 @@ def read_geotiff_grid(path) -> RasterGrid:
     """The :class:`RasterGrid` of a GeoTIFF, without reading its pixels."""
     import tifffile
 
-    path = pathlib.Path(path)
-    if not path.exists():
-        raise InputDataError(f"{path}: file not found")
+    path = require_file(path)
     try:
         with tifffile.TiffFile(str(path)) as tif:
             page = tif.pages[0]
@@ -108,9 +106,7 @@ def read_image(path, *, grayscale: bool = False) -> np.ndarray:
     """RGB uint8 [H, W, 3] (or [H, W] with ``grayscale``); clear error for unreadable files."""
     import cv2
 
-    path = pathlib.Path(path)
-    if not path.exists():
-        raise InputDataError(f"{path}: file not found")
+    path = require_file(path)
     img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
     if img is None:
         raise InputDataError(f"{path}: not a readable image")
