@@ -1,0 +1,366 @@
+"""Ground / non-ground classification of airborne or UAV point clouds, and the DTM.
+
+The cloth itself is the maintained ``cloth-simulation-filter`` package (Zhang et al. 2016). Around it,
+three things of our own make it hold on real, steep terrain without per-site tuning:
+
+1. **Low-noise removal** first: points lying below a vertical gap of ``outlier_gap_m`` at the bottom
+   of their 3x3-cell neighbourhood (multipath and other below-ground returns). A single such
+   cluster pins the inverted cloth far below the terrain and costs CSF a whole region.
+2. **Levelling passes**: CSF is re-run on the cloud minus a smooth DTM made from the previous
+   pass's ground. The cloth then only has to follow the residual relief; on steep terrain a rigid
+   cloth hangs between ridges and loses 30-50 % of the ground in one pass.
+3. **DTM re-test**: the ground set is grown and pruned against a DTM interpolated from it: a point is
+   ground when ``-(t0 + k_below * s) <= z - DTM <= t0 + k_above * s``, with ``s`` the DTM slope there.
+   The DTM used for this test fills gaps with the higher of a membrane interpolation and the nearest
+   ground value, so both concave (valley bottoms) and convex (ridges, terrace edges) gaps end up
+   *above* their missing ground points and are accepted from below, where objects never are.
+
+The data-driven parameter rule (:func:`choose_parameters`) sets the cloth resolution from the
+point spacing, the rigidness from the terrain slope and the tolerances from the vertical noise;
+it is one rule for every cloud, recorded in the result.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import sys
+import time
+
+import numpy as np
+
+from gsrecon.core.errors import InputDataError
+from gsrecon.core.frames import RasterGrid
+from gsrecon.geom import raster as R
+
+GROUND, OTHER = 2, 1   # ASPRS classes written to ground.las
+
+
+@dataclasses.dataclass(frozen=True)
+class GroundConfig:
+    # None = chosen from the data by choose_parameters (the default for every cloud)
+    cloth_resolution_m: float | None = None
+    rigidness: int | None = None            # 1 steep, 2 relief, 3 flat (CSF's scale)
+    class_threshold_m: float | None = None
+    height_tolerance_m: float | None = None  # t0 of the DTM re-test
+    slope_smooth: bool = True               # CSF's slope post-processing
+    cloth_iterations: int = 500
+    time_step: float = 0.65
+    passes: int = 3                         # levelling passes after the first CSF run; 0 = plain CSF
+    level_cell_m: float = 2.0               # DTM used for levelling: cell and smoothing window
+    level_smooth_cells: int = 5
+    retest: bool = True                     # DTM re-test after every CSF pass
+    retest_iterations: int = 10
+    retest_cell_m: float | None = None      # None = max(0.5, min(1, spacing))
+    slope_tolerance_above: float = 0.5      # k_above (m per unit slope)
+    slope_tolerance_below: float = 2.0      # k_below
+    outlier_cell_m: float = 10.0            # low-noise test; outlier_gap_m 0 disables it
+    outlier_gap_m: float = 2.0
+    outlier_max_fraction: float = 0.1
+    dtm_gsd_m: float = 1.0
+    dtm_max_gap_m: float = 10.0             # DTM pixels farther than this from any point are nodata
+
+    def __post_init__(self):
+        for name in ("cloth_resolution_m", "class_threshold_m", "height_tolerance_m", "retest_cell_m"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise InputDataError(f"ground.{name} must be positive, got {v}")
+        if self.rigidness is not None and self.rigidness not in (1, 2, 3):
+            raise InputDataError(f"ground.rigidness must be 1, 2 or 3, got {self.rigidness}")
+        if self.passes < 0 or self.retest_iterations < 1:
+            raise InputDataError("ground.passes must be >= 0 and ground.retest_iterations >= 1")
+        if not (self.dtm_gsd_m > 0 and self.level_cell_m > 0 and self.outlier_cell_m > 0):
+            raise InputDataError("ground: cell sizes must be positive")
+
+
+@dataclasses.dataclass(frozen=True)
+class GroundParameters:
+    """The parameters actually used, and the statistics they were chosen from."""
+
+    spacing_m: float
+    slope_p90: float
+    noise_m: float
+    cloth_resolution_m: float
+    rigidness: int
+    class_threshold_m: float
+    height_tolerance_m: float
+    retest_cell_m: float
+
+
+@dataclasses.dataclass
+class GroundResult:
+    ground: np.ndarray          # bool per input point
+    low_noise: np.ndarray       # bool per input point (removed before the cloth; never ground)
+    dtm: np.ndarray             # [H, W] float64, NaN = nodata
+    grid: RasterGrid
+    params: GroundParameters
+    seconds: dict
+
+    @property
+    def classification(self) -> np.ndarray:
+        return np.where(self.ground, GROUND, OTHER).astype(np.uint8)
+
+    def summary(self) -> dict:
+        n = len(self.ground)
+        return {"points": int(n), "ground": int(self.ground.sum()), "other": int(n - self.ground.sum()),
+                "low_noise": int(self.low_noise.sum()), "ground_share": float(self.ground.mean()) if n else 0.0,
+                "parameters": dataclasses.asdict(self.params), "seconds": self.seconds,
+                "dtm": {**self.grid.to_json(), "valid_pixels": int(np.isfinite(self.dtm).sum()),
+                        "z_min": float(np.nanmin(self.dtm)) if np.isfinite(self.dtm).any() else None,
+                        "z_max": float(np.nanmax(self.dtm)) if np.isfinite(self.dtm).any() else None}}
+
+
+# ---------------------------------------------------------------- low noise
+
+def low_outliers(xyz: np.ndarray, cell_m: float = 10.0, gap_m: float = 2.0, max_fraction: float = 0.1) -> np.ndarray:
+    """Points at the bottom of their 3x3-cell window that lie below a vertical gap of ``gap_m``.
+
+    In each window the lowest ``max_fraction`` of the points are searched for a gap; everything of
+    the centre cell at or below the highest such gap is low noise. Real ground is continuous in z
+    at this scale (a 45 degree slope over 30 m fills every 2 m interval), below-ground returns are not.
+    """
+    n = len(xyz)
+    out = np.zeros(n, dtype=bool)
+    if gap_m <= 0 or n < 3:
+        return out
+    ij = np.floor((xyz[:, :2] - xyz[:, :2].min(axis=0)) / cell_m).astype(np.int64)
+    nx, ny = int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1
+    key = ij[:, 1] * nx + ij[:, 0]
+    order = np.argsort(key, kind="stable")
+    start = np.searchsorted(key[order], np.arange(nx * ny + 1))
+    z = xyz[:, 2]
+    for cy in range(ny):
+        for cx in range(nx):
+            c = cy * nx + cx
+            if start[c] == start[c + 1]:
+                continue
+            parts = [order[start[(cy + dy) * nx + cx + dx]:start[(cy + dy) * nx + cx + dx + 1]]
+                     for dy in (-1, 0, 1) for dx in (-1, 0, 1)
+                     if 0 <= cy + dy < ny and 0 <= cx + dx < nx]
+            zw = z[np.concatenate(parts)]
+            m = max(1, int(max_fraction * len(zw)))
+            if m + 1 >= len(zw):
+                continue
+            low = np.sort(np.partition(zw, m)[:m + 1])
+            gaps = np.nonzero(np.diff(low) >= gap_m)[0]
+            if len(gaps):
+                mine = order[start[c]:start[c + 1]]
+                out[mine[z[mine] <= low[gaps[-1]]]] = True
+    return out
+
+
+# ---------------------------------------------------------------- CSF
+
+@contextlib.contextmanager
+def _silenced_stdout():
+    """CSF prints its progress on the C-level stdout; keep it off the user's terminal."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+def csf_ground(xyz: np.ndarray, *, resolution: float = 0.5, rigidness: int = 3, threshold: float = 0.5,
+               slope_smooth: bool = False, iterations: int = 500, time_step: float = 0.65) -> np.ndarray:
+    """The CSF package on ``xyz`` ([N, 3], z up); a bool ground mask. Package defaults = its defaults."""
+    import CSF
+
+    csf = CSF.CSF()
+    csf.params.bSloopSmooth = bool(slope_smooth)
+    csf.params.cloth_resolution = float(resolution)
+    csf.params.rigidness = int(rigidness)
+    csf.params.class_threshold = float(threshold)
+    csf.params.interations = int(iterations)   # sic: the package's spelling
+    csf.params.time_step = float(time_step)
+    csf.setPointCloud(np.ascontiguousarray(xyz - xyz.min(axis=0), dtype=np.float64))
+    ground, other = CSF.VecInt(), CSF.VecInt()
+    with _silenced_stdout():
+        csf.do_filtering(ground, other, exportCloth=False)
+    mask = np.zeros(len(xyz), dtype=bool)
+    mask[np.asarray(ground, dtype=np.int64)] = True
+    return mask
+
+
+# ---------------------------------------------------------------- parameter rule
+
+def point_spacing(xyz: np.ndarray, cell_m: float = 2.0) -> float:
+    """Mean point spacing sqrt(occupied area / points), the area counted in ``cell_m`` cells."""
+    grid = R.grid_for(xyz, cell_m, margin_cells=0)
+    occupied = int((R.cell_count(grid, xyz[:, :2]) > 0).sum())
+    return float(np.sqrt(occupied * cell_m ** 2 / len(xyz)))
+
+
+def terrain_slope_p90(xyz: np.ndarray, cell_m: float = 5.0) -> float:
+    """90th percentile slope of the per-cell minimum surface: relief without objects, roughly."""
+    grid = R.grid_for(xyz, cell_m, margin_cells=0)
+    key = R.cell_index(grid, xyz[:, :2])
+    zmin = np.full(grid.height * grid.width, np.inf)
+    np.minimum.at(zmin, key, xyz[:, 2])
+    zmin = np.where(np.isfinite(zmin), zmin, np.nan).reshape(grid.height, grid.width)
+    if np.isfinite(zmin).sum() < 4:
+        return 0.0
+    s = R.slope(R.fill_smooth(zmin), cell_m)[np.isfinite(zmin)]
+    return float(np.percentile(s, 90))
+
+
+def choose_parameters(xyz: np.ndarray, cfg: GroundConfig, noise_m: float = 0.1) -> GroundParameters:
+    """One rule for every cloud (documented in docs/ground.md):
+
+    - cloth resolution = max(1 m, spacing / 2): 1 m resolves the terrain features that matter and
+      keeps dense UAV clouds fast; sparser clouds get a coarser cloth so each cloth cell keeps points;
+    - rigidness 1 when the 90th percentile terrain slope exceeds 0.15 (8.5 deg), 2 above 0.05, else 3;
+    - class threshold = max(0.5 m, 5 sigma), re-test tolerance t0 = max(0.3 m, 3 sigma), with sigma
+      the vertical noise of the ground (``noise_m``: from the caller, or measured after the first pass);
+    - re-test cell = clip(spacing, 0.5 m, 1 m).
+    """
+    spacing = point_spacing(xyz)
+    slope90 = terrain_slope_p90(xyz)
+    rig = cfg.rigidness or (1 if slope90 > 0.15 else 2 if slope90 > 0.05 else 3)
+    return GroundParameters(
+        spacing_m=spacing, slope_p90=slope90, noise_m=float(noise_m),
+        cloth_resolution_m=cfg.cloth_resolution_m or max(1.0, 0.5 * spacing),
+        rigidness=int(rig),
+        class_threshold_m=cfg.class_threshold_m or max(0.5, 5 * noise_m),
+        height_tolerance_m=cfg.height_tolerance_m or max(0.3, 3 * noise_m),
+        retest_cell_m=cfg.retest_cell_m or float(np.clip(spacing, 0.5, 1.0)))
+
+
+# ---------------------------------------------------------------- DTM
+
+def dtm_from_ground(xyz: np.ndarray, ground: np.ndarray, grid: RasterGrid, mode: str = "smooth") -> np.ndarray:
+    """A gap-free DTM on ``grid``: per-pixel median of the ground points, holes filled.
+
+    ``mode="smooth"`` fills holes with a membrane interpolation (the DTM users get);
+    ``mode="upper"`` with the higher of that and the nearest ground value (the re-test's surface).
+    """
+    med = R.cell_median(grid, xyz[ground, :2], xyz[ground, 2])
+    if not np.isfinite(med).any():
+        raise InputDataError("no ground points to build a DTM from")
+    smooth = R.fill_smooth(med)
+    if mode == "smooth":
+        return smooth
+    if mode == "upper":
+        return np.where(np.isfinite(med), med, np.fmax(smooth, R.fill_nearest(med)))
+    raise ValueError(f"unknown DTM fill mode {mode!r}")
+
+
+def retest(xyz: np.ndarray, ground: np.ndarray, candidates: np.ndarray, *, cell_m: float, t0: float,
+           k_above: float, k_below: float, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """Grow/prune ``ground`` against its own DTM; returns (ground, residual z - DTM of the last round)."""
+    grid = R.grid_for(xyz, cell_m)
+    g = ground & candidates
+    resid = np.zeros(len(xyz))
+    for _ in range(iterations):
+        if not g.any():
+            break
+        dtm = dtm_from_ground(xyz, g, grid, mode="upper")
+        s = R.sample_bilinear(R.slope(dtm, cell_m), grid, xyz[:, :2])
+        resid = xyz[:, 2] - R.sample_bilinear(dtm, grid, xyz[:, :2])
+        new = candidates & (resid >= -(t0 + k_below * s)) & (resid <= t0 + k_above * s)
+        if np.array_equal(new, g):
+            break
+        g = new
+    return g, resid
+
+
+def _robust_sigma(v: np.ndarray) -> float:
+    if len(v) < 10:
+        return 0.1
+    return float(1.4826 * np.median(np.abs(v - np.median(v))))
+
+
+# ---------------------------------------------------------------- the stage
+
+def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> GroundResult:
+    """Classify ``xyz`` ([N, 3] metres, z up) into ground / other and interpolate the DTM."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise InputDataError(f"ground filter needs an [N, 3] cloud, got shape {xyz.shape}")
+    if len(xyz) < 10:
+        raise InputDataError(f"ground filter needs at least 10 points, got {len(xyz)}")
+    if not np.isfinite(xyz).all():
+        raise InputDataError("cloud contains NaN or inf coordinates")
+    secs: dict[str, float] = {}
+    t = time.perf_counter()
+    low = low_outliers(xyz, cfg.outlier_cell_m, cfg.outlier_gap_m, cfg.outlier_max_fraction)
+    keep = ~low
+    secs["low_noise"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    params = choose_parameters(xyz[keep], cfg)
+    secs["parameters"] = time.perf_counter() - t
+
+    def cloth(points: np.ndarray, p: GroundParameters) -> np.ndarray:
+        m = np.zeros(len(xyz), dtype=bool)
+        m[keep] = csf_ground(points[keep], resolution=p.cloth_resolution_m, rigidness=p.rigidness,
+                             threshold=p.class_threshold_m, slope_smooth=cfg.slope_smooth,
+                             iterations=cfg.cloth_iterations, time_step=cfg.time_step)
+        return m
+
+    def test(g: np.ndarray, p: GroundParameters) -> tuple[np.ndarray, np.ndarray]:
+        if not cfg.retest:
+            return g, np.zeros(len(xyz))
+        return retest(xyz, g, keep, cell_m=p.retest_cell_m, t0=p.height_tolerance_m,
+                      k_above=cfg.slope_tolerance_above, k_below=cfg.slope_tolerance_below,
+                      iterations=cfg.retest_iterations)
+
+    t = time.perf_counter()
+    ground = cloth(xyz, params)
+    ground, resid = test(ground, params)
+    if cfg.height_tolerance_m is None or cfg.class_threshold_m is None:
+        sigma = _robust_sigma(resid[ground]) if cfg.retest else 0.1
+        params = choose_parameters(xyz[keep], cfg, noise_m=sigma)
+    secs["cloth_1"] = time.perf_counter() - t
+
+    level_grid = R.grid_for(xyz, cfg.level_cell_m)
+    for i in range(cfg.passes):
+        if not ground.any():
+            break
+        t = time.perf_counter()
+        from scipy import ndimage
+
+        trend = ndimage.uniform_filter(dtm_from_ground(xyz, ground, level_grid), cfg.level_smooth_cells,
+                                       mode="nearest")
+        levelled = xyz.copy()
+        levelled[:, 2] -= R.sample_bilinear(trend, level_grid, xyz[:, :2])
+        ground = cloth(levelled, params)
+        ground, _ = test(ground, params)
+        secs[f"cloth_{i + 2}"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    grid = R.grid_for(xyz, cfg.dtm_gsd_m, margin_cells=0)
+    if ground.any():
+        dtm = dtm_from_ground(xyz, ground, grid)
+        from scipy import ndimage
+
+        far = ndimage.distance_transform_edt(R.cell_count(grid, xyz[:, :2]) == 0) * cfg.dtm_gsd_m
+        dtm[far > cfg.dtm_max_gap_m] = np.nan
+    else:
+        dtm = np.full((grid.height, grid.width), np.nan)
+    secs["dtm"] = time.perf_counter() - t
+    return GroundResult(ground=ground, low_noise=low, dtm=dtm, grid=grid, params=params, seconds=secs)
+
+
+def filter_errors(pred_ground: np.ndarray, ref_ground: np.ndarray) -> dict:
+    """Sithole & Vosselman (2004): type I (ground rejected), type II (object accepted), total, kappa."""
+    p = np.asarray(pred_ground, dtype=bool)
+    r = np.asarray(ref_ground, dtype=bool)
+    if p.shape != r.shape:
+        raise InputDataError(f"classification lengths differ: {p.shape} vs {r.shape}")
+    a = float(np.sum(r & p))     # ground kept
+    b = float(np.sum(r & ~p))    # type I
+    c = float(np.sum(~r & p))    # type II
+    d = float(np.sum(~r & ~p))
+    n = a + b + c + d
+    po = (a + d) / n
+    pe = ((a + b) * (a + c) + (c + d) * (b + d)) / n ** 2
+    return {"type1": b / (a + b) if a + b else 0.0, "type2": c / (c + d) if c + d else 0.0,
+            "total": (b + c) / n, "kappa": (po - pe) / (1 - pe) if pe < 1 else 1.0, "points": int(n)}

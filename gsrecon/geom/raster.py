@@ -1,0 +1,105 @@
+"""Point clouds onto rasters: per-cell statistics, hole filling, bilinear sampling, slope.
+
+Every raster here is a :class:`~gsrecon.core.frames.RasterGrid` array (row 0 at the top, north up),
+the convention of the whole package, so a DTM made by the ground filter is the DTM the back end reads.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from gsrecon.core.frames import RasterGrid
+
+
+def grid_for(xyz: np.ndarray, cell_m: float, margin_cells: int = 1) -> RasterGrid:
+    """The grid of ``cell_m`` pixels covering the points' xy box plus ``margin_cells`` on each side."""
+    lo = xyz[:, :2].min(axis=0) - margin_cells * cell_m
+    hi = xyz[:, :2].max(axis=0) + margin_cells * cell_m
+    return RasterGrid.covering(lo[0], lo[1], hi[0], hi[1], cell_m)
+
+
+def cell_index(grid: RasterGrid, xy: np.ndarray) -> np.ndarray:
+    """Flat pixel index of each point (points outside the grid are clipped to its border)."""
+    col, row, _ = grid.world_to_index(xy[:, 0], xy[:, 1])
+    col = np.clip(col, 0, grid.width - 1)
+    row = np.clip(row, 0, grid.height - 1)
+    return row * grid.width + col
+
+
+def cell_median(grid: RasterGrid, xy: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Per-pixel median of ``z`` (lower median for even counts); NaN where a pixel holds no point."""
+    out = np.full(grid.height * grid.width, np.nan)
+    if len(z):
+        key = cell_index(grid, xy)
+        order = np.lexsort((z, key))
+        k, zs = key[order], z[order]
+        uniq, start, count = np.unique(k, return_index=True, return_counts=True)
+        out[uniq] = zs[start + (count - 1) // 2]
+    return out.reshape(grid.height, grid.width)
+
+
+def cell_count(grid: RasterGrid, xy: np.ndarray) -> np.ndarray:
+    return np.bincount(cell_index(grid, xy), minlength=grid.height * grid.width).reshape(grid.height, grid.width)
+
+
+def _relax(est: np.ndarray, hole: np.ndarray, sweeps: int) -> np.ndarray:
+    """Jacobi sweeps of the 4-neighbour mean on the hole pixels (a discrete membrane)."""
+    for _ in range(sweeps):
+        p = np.pad(est, 1, mode="edge")
+        avg = 0.25 * (p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:])
+        est = np.where(hole, avg, est)
+    return est
+
+
+def fill_smooth(raster: np.ndarray, sweeps: int = 8) -> np.ndarray:
+    """Fill NaN pixels with a membrane interpolation of the known ones (push-pull pyramid + relaxation).
+
+    Known pixels are kept exactly. Linear in the number of pixels: a multigrid-style fill that takes
+    about a second for 4 M pixels where a Delaunay interpolation takes tens.
+    """
+    ok = np.isfinite(raster)
+    if ok.all():
+        return raster.copy()
+    if not ok.any():
+        return np.zeros_like(raster, dtype=np.float64)
+    val = np.where(ok, raster, 0.0)
+    w = ok.astype(np.float64)
+    levels = [(val, w)]
+    while max(val.shape) > 2 and (w == 0).any():
+        h, wd = val.shape
+        v2 = np.pad(val, ((0, h % 2), (0, wd % 2)))
+        w2 = np.pad(w, ((0, h % 2), (0, wd % 2)))
+        val = v2.reshape(v2.shape[0] // 2, 2, v2.shape[1] // 2, 2).sum(axis=(1, 3))
+        w = w2.reshape(w2.shape[0] // 2, 2, w2.shape[1] // 2, 2).sum(axis=(1, 3))
+        levels.append((val, w))
+    val, w = levels[-1]
+    est = np.where(w > 0, val / np.maximum(w, 1e-12), np.nan)
+    est = np.where(np.isnan(est), np.nanmean(est), est)
+    est = _relax(est, w == 0, 50)
+    for val, w in reversed(levels[:-1]):
+        h, wd = val.shape
+        up = np.repeat(np.repeat(est, 2, axis=0), 2, axis=1)[:h, :wd]
+        est = _relax(np.where(w > 0, val / np.maximum(w, 1e-12), up), w == 0, sweeps)
+    return np.where(ok, raster, est)
+
+
+def fill_nearest(raster: np.ndarray) -> np.ndarray:
+    """Fill NaN pixels with the value of the nearest known pixel."""
+    ok = np.isfinite(raster)
+    if ok.all() or not ok.any():
+        return np.where(ok, raster, 0.0)
+    idx = ndimage.distance_transform_edt(~ok, return_distances=False, return_indices=True)
+    return raster[idx[0], idx[1]]
+
+
+def sample_bilinear(raster: np.ndarray, grid: RasterGrid, xy: np.ndarray) -> np.ndarray:
+    """Bilinear value at each (x, y), pixel centres as nodes; edge values beyond the border."""
+    col, row = grid.world_to_pixel(xy[:, 0], xy[:, 1])
+    return ndimage.map_coordinates(raster, [row, col], order=1, mode="nearest")
+
+
+def slope(raster: np.ndarray, gsd_m: float) -> np.ndarray:
+    """Gradient magnitude (rise over run, dimensionless)."""
+    gy, gx = np.gradient(raster, gsd_m)
+    return np.hypot(gx, gy)
