@@ -219,6 +219,23 @@ def _has_faces(path: pathlib.Path) -> bool:
     return b"element face" in head and b"element face 0" not in head
 
 
+def cmd_ground(args) -> int:
+    from gsrecon.core.io.clouds import read_cloud
+    from gsrecon.geom.ground import GroundConfig, ground_filter, write_ground
+
+    cfg = _stage_config(GroundConfig, args, "ground")
+    _print_config("ground", cfg)
+    cloud = read_cloud(args.cloud)
+    t0 = time.perf_counter()
+    res = ground_filter(cloud.xyz, cfg)
+    rep = write_ground(args.out, cloud, res, source=str(args.cloud), config=cfg)
+    p = res.params
+    print(f"ground {rep['ground']} / {rep['points']} points ({100 * rep['ground_share']:.1f} %), "
+          f"low noise {rep['low_noise']}; spacing {p.spacing_m:.2f} m -> cloth {p.cloth_resolution_m:.2f} m, "
+          f"rigidness {p.rigidness}; {time.perf_counter() - t0:.1f} s -> {args.out}")
+    return 0
+
+
 def cmd_sfm(args) -> int:
     from gsrecon.sfm import SfmConfig, run_sfm
 
@@ -375,6 +392,13 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--out", help="write OUT.csv and OUT.md")
     _add_common(pr)
     pr.set_defaults(func=cmd_precision)
+
+    gr = sub.add_parser("ground", help="ground / non-ground classification and DTM (CSF + re-test)")
+    gr.add_argument("cloud", help=".las, .laz or .ply")
+    gr.add_argument("--out", required=True, help="folder for ground.las, dtm.tif, report.json/.md")
+    _add_config(gr)
+    _add_common(gr)
+    gr.set_defaults(func=cmd_ground)
 
     sf = sub.add_parser("sfm", help="images -> georeferenced sparse model (pycolmap)")
     sf.add_argument("images")

@@ -191,11 +191,15 @@ def csf_ground(xyz: np.ndarray, *, resolution: float = 0.5, rigidness: int = 3, 
 
 # ---------------------------------------------------------------- parameter rule
 
-def point_spacing(xyz: np.ndarray, cell_m: float = 2.0) -> float:
-    """Mean point spacing sqrt(occupied area / points), the area counted in ``cell_m`` cells."""
-    grid = R.grid_for(xyz, cell_m, margin_cells=0)
+def point_spacing(xyz: np.ndarray) -> float:
+    """Mean point spacing sqrt(occupied area / points); the area is counted in cells twice the
+    spacing of the bounding box, so that gaps (water, missing strips) do not count and cells of
+    sparse clouds are not mostly empty."""
+    ext = np.ptp(xyz[:, :2], axis=0)
+    cell = max(2.0 * float(np.sqrt(max(ext[0] * ext[1], 1e-6) / len(xyz))), 0.05)
+    grid = R.grid_for(xyz, cell, margin_cells=0)
     occupied = int((R.cell_count(grid, xyz[:, :2]) > 0).sum())
-    return float(np.sqrt(occupied * cell_m ** 2 / len(xyz)))
+    return float(np.sqrt(occupied * cell ** 2 / len(xyz)))
 
 
 def terrain_slope_p90(xyz: np.ndarray, cell_m: float = 5.0) -> float:
@@ -214,8 +218,10 @@ def terrain_slope_p90(xyz: np.ndarray, cell_m: float = 5.0) -> float:
 def choose_parameters(xyz: np.ndarray, cfg: GroundConfig, noise_m: float = 0.1) -> GroundParameters:
     """One rule for every cloud (documented in docs/ground.md):
 
-    - cloth resolution = max(1 m, spacing / 2): 1 m resolves the terrain features that matter and
-      keeps dense UAV clouds fast; sparser clouds get a coarser cloth so each cloth cell keeps points;
+    - cloth resolution = 1 m on steep terrain (90th percentile slope > 0.15), else max(1 m, spacing / 2):
+      1 m resolves the terrain features that matter and keeps dense UAV clouds fast; a coarser cloth
+      cannot follow steep slopes (on the ISPRS samples 1.2 m instead of 1 m doubles the error of the
+      steep sparse samples), but on gentle terrain sparse clouds get one so each cloth cell keeps points;
     - rigidness 1 when the 90th percentile terrain slope exceeds 0.15 (8.5 deg), 2 above 0.05, else 3;
     - class threshold = max(0.5 m, 5 sigma), re-test tolerance t0 = max(0.3 m, 3 sigma), with sigma
       the vertical noise of the ground (``noise_m``: from the caller, or measured after the first pass);
@@ -225,12 +231,17 @@ def choose_parameters(xyz: np.ndarray, cfg: GroundConfig, noise_m: float = 0.1) 
     slope90 = terrain_slope_p90(xyz)
     rig = cfg.rigidness or (1 if slope90 > 0.15 else 2 if slope90 > 0.05 else 3)
     return GroundParameters(
-        spacing_m=spacing, slope_p90=slope90, noise_m=float(noise_m),
-        cloth_resolution_m=cfg.cloth_resolution_m or max(1.0, 0.5 * spacing),
+        spacing_m=spacing, slope_p90=slope90,
+        cloth_resolution_m=cfg.cloth_resolution_m or (1.0 if slope90 > 0.15 else max(1.0, 0.5 * spacing)),
         rigidness=int(rig),
-        class_threshold_m=cfg.class_threshold_m or max(0.5, 5 * noise_m),
-        height_tolerance_m=cfg.height_tolerance_m or max(0.3, 3 * noise_m),
-        retest_cell_m=cfg.retest_cell_m or float(np.clip(spacing, 0.5, 1.0)))
+        retest_cell_m=cfg.retest_cell_m or float(np.clip(spacing, 0.5, 1.0)),
+        **_noise_rule(cfg, noise_m))
+
+
+def _noise_rule(cfg: GroundConfig, noise_m: float) -> dict:
+    return {"noise_m": float(noise_m),
+            "class_threshold_m": cfg.class_threshold_m or max(0.5, 5 * noise_m),
+            "height_tolerance_m": cfg.height_tolerance_m or max(0.3, 3 * noise_m)}
 
 
 # ---------------------------------------------------------------- DTM
@@ -254,27 +265,37 @@ def dtm_from_ground(xyz: np.ndarray, ground: np.ndarray, grid: RasterGrid, mode:
 
 def retest(xyz: np.ndarray, ground: np.ndarray, candidates: np.ndarray, *, cell_m: float, t0: float,
            k_above: float, k_below: float, iterations: int) -> tuple[np.ndarray, np.ndarray]:
-    """Grow/prune ``ground`` against its own DTM; returns (ground, residual z - DTM of the last round)."""
+    """Grow/prune ``ground`` against its own DTM.
+
+    Returns (ground, below): ``below`` marks candidates lying under the lower tolerance of the last
+    round's DTM (below-ground returns the windowed low-noise test could not see on a slope).
+    """
     grid = R.grid_for(xyz, cell_m)
     g = ground & candidates
-    resid = np.zeros(len(xyz))
+    below = np.zeros(len(xyz), dtype=bool)
     for _ in range(iterations):
         if not g.any():
             break
         dtm = dtm_from_ground(xyz, g, grid, mode="upper")
         s = R.sample_bilinear(R.slope(dtm, cell_m), grid, xyz[:, :2])
         resid = xyz[:, 2] - R.sample_bilinear(dtm, grid, xyz[:, :2])
-        new = candidates & (resid >= -(t0 + k_below * s)) & (resid <= t0 + k_above * s)
+        below = candidates & (resid < -(t0 + k_below * s))
+        new = candidates & ~below & (resid <= t0 + k_above * s)
         if np.array_equal(new, g):
             break
         g = new
-    return g, resid
+    return g, below
 
 
-def _robust_sigma(v: np.ndarray) -> float:
-    if len(v) < 10:
+def ground_noise(xyz: np.ndarray, ground: np.ndarray, cell_m: float) -> float:
+    """Robust vertical noise of the ground: 1.4826 MAD of the ground points about their own DTM
+    (``cell_m`` pixels, bilinear). Includes terrain roughness below the cell size."""
+    if ground.sum() < 10:
         return 0.1
-    return float(1.4826 * np.median(np.abs(v - np.median(v))))
+    grid = R.grid_for(xyz, cell_m)
+    dtm = dtm_from_ground(xyz, ground, grid)
+    d = xyz[ground, 2] - R.sample_bilinear(dtm, grid, xyz[ground, :2])
+    return float(1.4826 * np.median(np.abs(d - np.median(d))))
 
 
 # ---------------------------------------------------------------- the stage
@@ -307,17 +328,16 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
 
     def test(g: np.ndarray, p: GroundParameters) -> tuple[np.ndarray, np.ndarray]:
         if not cfg.retest:
-            return g, np.zeros(len(xyz))
+            return g, np.zeros(len(xyz), dtype=bool)
         return retest(xyz, g, keep, cell_m=p.retest_cell_m, t0=p.height_tolerance_m,
                       k_above=cfg.slope_tolerance_above, k_below=cfg.slope_tolerance_below,
                       iterations=cfg.retest_iterations)
 
     t = time.perf_counter()
     ground = cloth(xyz, params)
-    ground, resid = test(ground, params)
+    ground, below = test(ground, params)
     if cfg.height_tolerance_m is None or cfg.class_threshold_m is None:
-        sigma = _robust_sigma(resid[ground]) if cfg.retest else 0.1
-        params = choose_parameters(xyz[keep], cfg, noise_m=sigma)
+        params = dataclasses.replace(params, **_noise_rule(cfg, ground_noise(xyz, ground, 2 * params.retest_cell_m)))
     secs["cloth_1"] = time.perf_counter() - t
 
     level_grid = R.grid_for(xyz, cfg.level_cell_m)
@@ -332,7 +352,7 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
         levelled = xyz.copy()
         levelled[:, 2] -= R.sample_bilinear(trend, level_grid, xyz[:, :2])
         ground = cloth(levelled, params)
-        ground, _ = test(ground, params)
+        ground, below = test(ground, params)
         secs[f"cloth_{i + 2}"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -346,7 +366,7 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
     else:
         dtm = np.full((grid.height, grid.width), np.nan)
     secs["dtm"] = time.perf_counter() - t
-    return GroundResult(ground=ground, low_noise=low, dtm=dtm, grid=grid, params=params, seconds=secs)
+    return GroundResult(ground=ground, low_noise=low | below, dtm=dtm, grid=grid, params=params, seconds=secs)
 
 
 def filter_errors(pred_ground: np.ndarray, ref_ground: np.ndarray) -> dict:
@@ -364,3 +384,37 @@ def filter_errors(pred_ground: np.ndarray, ref_ground: np.ndarray) -> dict:
     pe = ((a + b) * (a + c) + (c + d) * (b + d)) / n ** 2
     return {"type1": b / (a + b) if a + b else 0.0, "type2": c / (c + d) if c + d else 0.0,
             "total": (b + c) / n, "kappa": (po - pe) / (1 - pe) if pe < 1 else 1.0, "points": int(n)}
+
+
+def write_ground(out_dir, cloud, result: GroundResult, *, source: str = "", config: GroundConfig | None = None) -> dict:
+    """``ground.las`` (every input point, input order, class 2/1), ``dtm.tif``, ``report.json``/``.md``."""
+    import pathlib
+
+    from gsrecon.core.config import to_dict
+    from gsrecon.core.io import write_json, write_text
+    from gsrecon.core.io.clouds import PointCloud, write_las
+    from gsrecon.core.io.rasters import write_geotiff
+
+    out = pathlib.Path(out_dir)
+    fields = {k: v for k, v in cloud.fields.items() if k != "classification"}
+    fields["classification"] = result.classification
+    write_las(out / "ground.las", PointCloud(cloud.xyz, fields))
+    write_geotiff(out / "dtm.tif", result.dtm.astype(np.float32), result.grid, nodata=float("nan"))
+    report = {"source": source, **result.summary(), "config": to_dict(config) if config else None,
+              "outputs": {"cloud": "ground.las", "dtm": "dtm.tif"}}
+    write_json(out / "report.json", report)
+    p = result.params
+    lines = ["# Ground filter report", "", f"source: `{source}`", "",
+             "| | |", "|---|---|",
+             f"| points | {report['points']} |", f"| ground | {report['ground']} ({100 * report['ground_share']:.1f} %) |",
+             f"| other | {report['other']} (of which low noise {report['low_noise']}) |",
+             f"| point spacing | {p.spacing_m:.2f} m |", f"| terrain slope p90 | {p.slope_p90:.2f} |",
+             f"| ground noise (robust sigma) | {p.noise_m:.3f} m |",
+             f"| cloth resolution / rigidness / class threshold | {p.cloth_resolution_m:.2f} m / {p.rigidness} / "
+             f"{p.class_threshold_m:.2f} m |",
+             f"| re-test cell / height tolerance | {p.retest_cell_m:.2f} m / {p.height_tolerance_m:.2f} m |",
+             f"| DTM | {result.grid.width} x {result.grid.height} px at {result.grid.gsd_m} m, "
+             f"{report['dtm']['valid_pixels']} valid |",
+             f"| time | {sum(result.seconds.values()):.1f} s |", ""]
+    write_text(out / "report.md", "\n".join(lines))
+    return report

@@ -27,6 +27,8 @@ class SynthConfig:
     terrain_slope: tuple[float, float] = (0.02, 0.01)   # dz/dx, dz/dy
     terrain_relief_m: float = 0.6        # amplitude of smooth terrain noise
     terrain_spacing_m: float = 1.5
+    terrain_terrace_m: float = 0.0       # height of terrace steps along x (0 = none)
+    terrain_terrace_width_m: float = 30.0  # x period of the terraces; each riser takes 1/5 of it
     trees_per_lot: float = 1.5
     overhang_fraction: float = 0.5       # share of trees placed so that the crown overhangs a roof
     cars_per_road: float = 2.0
@@ -69,10 +71,13 @@ class SynthConfig:
 
     def __post_init__(self):
         positive = ["lot_size_m", "road_width_m", "focal_px", "altitude_m", "ortho_gsd_m",
-                    "als_density_per_m2", "tls_angular_step_deg", "surface_spacing_m", "terrain_spacing_m"]
+                    "als_density_per_m2", "tls_angular_step_deg", "surface_spacing_m", "terrain_spacing_m",
+                    "terrain_terrace_width_m"]
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"synth.{name} must be > 0, got {getattr(self, name)}")
+        if self.terrain_terrace_m < 0:
+            raise ConfigError(f"synth.terrain_terrace_m must be >= 0, got {self.terrain_terrace_m}")
         for name in ("lots_x", "lots_y", "image_width_px", "image_height_px", "supersample"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"synth.{name} must be >= 1, got {getattr(self, name)}")

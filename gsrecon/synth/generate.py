@@ -75,6 +75,12 @@ def synthesize_ortho(cfg: SynthConfig, out: str | pathlib.Path) -> None:
     write_ortho(sc, render.Renderer(sc), out)
 
 
+def synthesize_als(cfg: SynthConfig):
+    """Only the airborne lidar of the town of ``cfg`` (a PointCloud with ASPRS classes as truth)."""
+    sc = scene_mod.build_scene(cfg)
+    return sensors.simulate_als(sc, render.Renderer(sc), np.random.default_rng([cfg.seed, 2]))  # as synthesize
+
+
 def synthesize(cfg: SynthConfig, out: str | pathlib.Path) -> SynthResult:
     """Generate the town of ``cfg`` into ``out`` (created if missing). Deterministic in ``cfg``."""
     out = pathlib.Path(out)

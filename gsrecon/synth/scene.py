@@ -48,12 +48,20 @@ class Terrain:
     slope: tuple[float, float]
     relief_m: float
     noise: ValueNoise
+    terrace_m: float = 0.0
+    terrace_width_m: float = 30.0
 
     def z(self, xy: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         p = np.column_stack([xy / 30.0, np.zeros(len(xy))])
-        return (self.slope[0] * xy[:, 0] + self.slope[1] * xy[:, 1]
-                + self.relief_m * (2.0 * self.noise.fbm(p, 1.0, octaves=3) - 1.0))
+        z = (self.slope[0] * xy[:, 0] + self.slope[1] * xy[:, 1]
+             + self.relief_m * (2.0 * self.noise.fbm(p, 1.0, octaves=3) - 1.0))
+        if self.terrace_m > 0:
+            # a staircase along x: flat treads, a smooth steep riser over the last fifth of each period
+            u = xy[:, 0] / self.terrace_width_m
+            r = np.clip((u - np.floor(u) - 0.8) / 0.2, 0.0, 1.0)
+            z = z + self.terrace_m * (np.floor(u) + r * r * (3 - 2 * r))
+        return z
 
 
 @dataclasses.dataclass
@@ -144,7 +152,8 @@ def build_scene(cfg: SynthConfig) -> Scene:
     import shapely
 
     rng = np.random.default_rng(cfg.seed)
-    terrain = Terrain(cfg.terrain_slope, cfg.terrain_relief_m, ValueNoise(cfg.seed + 1))
+    terrain = Terrain(cfg.terrain_slope, cfg.terrain_relief_m, ValueNoise(cfg.seed + 1),
+                      cfg.terrain_terrace_m, cfg.terrain_terrace_width_m)
     ex, ey = cfg.extent_m
     xmin, ymin, xmax, ymax = -ex / 2, -ey / 2, ex / 2, ey / 2
     step = cfg.lot_size_m + cfg.road_width_m

@@ -1,0 +1,200 @@
+"""Ground filter on synthetic airborne lidar (flat town, steep terraced town), raster helpers, CLI."""
+
+import json
+
+import numpy as np
+import pytest
+
+from gsrecon.core.errors import InputDataError
+from gsrecon.core.frames import RasterGrid
+from gsrecon.geom import raster as R
+from gsrecon.geom.ground import (GROUND, OTHER, GroundConfig, csf_ground, filter_errors, ground_filter,
+                                 low_outliers)
+from gsrecon.synth import preset
+from gsrecon.synth.generate import synthesize_als
+from gsrecon.synth.sensors import GROUND as ASPRS_GROUND, LOW_NOISE
+
+STEEP = dict(terrain_slope=(0.25, 0.1), terrain_relief_m=3.0, terrain_terrace_m=4.0,
+             terrain_terrace_width_m=25.0, als_noise_fraction=0.003)
+
+
+@pytest.fixture(scope="module")
+def flat_als():
+    return synthesize_als(preset("tiny", seed=3))
+
+
+@pytest.fixture(scope="module")
+def steep_als():
+    return synthesize_als(preset("tiny", seed=3, **STEEP))
+
+
+def _truth(als):
+    return als.fields["classification"] == ASPRS_GROUND
+
+
+def test_flat_town_errors(flat_als):
+    res = ground_filter(flat_als.xyz)
+    e = filter_errors(res.ground, _truth(flat_als))
+    assert e["total"] < 0.005 and e["type1"] < 0.005 and e["type2"] < 0.01, e
+    assert e["kappa"] > 0.98
+
+
+def test_steep_terraces_beat_plain_csf(steep_als):
+    """Risers of 4 m over 5 m on a 27 % slope: the package defaults lose a large share of the ground."""
+    truth = _truth(steep_als)
+    ours = filter_errors(ground_filter(steep_als.xyz).ground, truth)
+    plain = filter_errors(csf_ground(steep_als.xyz), truth)
+    assert plain["type1"] > 0.2, plain             # the case the extra passes are for
+    assert ours["total"] < 0.03 and ours["type2"] < 0.01, ours
+    assert ours["total"] < plain["total"] / 5
+
+
+def test_low_noise_never_ground(steep_als):
+    cls = steep_als.fields["classification"]
+    res = ground_filter(steep_als.xyz)
+    low = cls == LOW_NOISE
+    assert low.sum() >= 20
+    # every below-ground return is reported as low noise or at least not taken as ground
+    assert (res.ground & low).sum() <= 0.15 * low.sum()
+    assert (res.low_noise & low).sum() >= 0.7 * low.sum()
+    assert (res.low_noise & res.ground).sum() == 0
+
+
+def test_dtm_follows_terrain(steep_als):
+    from gsrecon.synth.scene import build_scene
+
+    res = ground_filter(steep_als.xyz)
+    scene = build_scene(preset("tiny", seed=3, **STEEP))
+    x, y = res.grid.centres()
+    ok = np.isfinite(res.dtm)
+    xy = np.column_stack([x[ok], y[ok]])
+    xmin, ymin, xmax, ymax = scene.bounds
+    inner = (xy[:, 0] > xmin + 5) & (xy[:, 0] < xmax - 5) & (xy[:, 1] > ymin + 5) & (xy[:, 1] < ymax - 5)
+    err = res.dtm[ok][inner] - scene.terrain.z(xy[inner])
+    assert inner.sum() > 1000
+    assert np.median(np.abs(err)) < 0.1
+    assert np.percentile(np.abs(err), 95) < 0.6   # under buildings: interpolated
+
+
+def test_deterministic_and_input_order(flat_als):
+    a = ground_filter(flat_als.xyz)
+    b = ground_filter(flat_als.xyz)
+    assert np.array_equal(a.ground, b.ground)
+    perm = np.random.default_rng(0).permutation(len(flat_als))
+    c = ground_filter(flat_als.xyz[perm])
+    # the classification belongs to the points, not to their order (CSF is order independent up to ties)
+    assert (c.ground != a.ground[perm]).mean() < 0.002
+
+
+def test_parameter_rule_follows_the_data(flat_als, steep_als):
+    f = ground_filter(flat_als.xyz).params
+    s = ground_filter(steep_als.xyz).params
+    assert f.rigidness > s.rigidness == 1
+    assert s.slope_p90 > 0.15 and f.slope_p90 < s.slope_p90
+    # spacing of an 8 pt/m2 scan: about 0.35 m; cloth resolution at least 1 m
+    assert 0.25 < f.spacing_m < 0.5 and f.cloth_resolution_m == pytest.approx(1.0)
+    # sparse points (one per 9 m2): a coarser cloth on a gentle slope, 1 m on a steep one
+    rng = np.random.default_rng(2)
+    xy = rng.uniform(0, 300, (10000, 2))
+    gentle = ground_filter(np.column_stack([xy, 0.02 * xy[:, 0]])).params
+    assert 2.5 < gentle.spacing_m < 3.5 and gentle.rigidness == 3
+    assert gentle.cloth_resolution_m == pytest.approx(0.5 * gentle.spacing_m)
+    steep = ground_filter(np.column_stack([xy, 0.4 * xy[:, 0]])).params
+    assert steep.rigidness == 1 and steep.cloth_resolution_m == 1.0
+    # a fixed value overrides the rule
+    assert ground_filter(flat_als.xyz, GroundConfig(rigidness=2, cloth_resolution_m=1.5)).params.rigidness == 2
+
+
+def test_low_outliers_cluster():
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(0, 60, (6000, 2))
+    z = 0.3 * xy[:, 0] + rng.normal(0, 0.05, len(xy))          # a 17 degree slope
+    cluster = np.column_stack([rng.normal(30, 1, (30, 2)), np.full(30, 0.3 * 30 - 20.0)])
+    xyz = np.vstack([np.column_stack([xy, z]), cluster])
+    out = low_outliers(xyz)
+    assert out[-30:].all()
+    assert out[:-30].sum() == 0
+
+
+def test_filter_errors_hand_case():
+    pred = np.array([1, 1, 0, 0, 1, 0], bool)
+    ref = np.array([1, 0, 1, 0, 1, 0], bool)
+    e = filter_errors(pred, ref)
+    assert e["type1"] == pytest.approx(1 / 3) and e["type2"] == pytest.approx(1 / 3)
+    assert e["total"] == pytest.approx(2 / 6)
+    assert e["kappa"] == pytest.approx((4 / 6 - 0.5) / 0.5)
+
+
+def test_fill_smooth_keeps_known_and_fills_ramp():
+    yy, xx = np.mgrid[0:64, 0:80].astype(float)
+    z = 0.5 * xx + 0.2 * yy
+    holes = z.copy()
+    holes[20:40, 30:60] = np.nan
+    f = R.fill_smooth(holes)
+    assert np.array_equal(f[np.isfinite(holes)], z[np.isfinite(holes)])
+    assert np.abs(f - z).max() < 0.05 * 0.5 * 30   # a plane is harmonic: the membrane nearly reproduces it
+    n = R.fill_nearest(holes)
+    assert np.isfinite(n).all() and n[30, 31] == z[30, 29]
+
+
+def test_raster_helpers_use_package_grid():
+    g = RasterGrid(x0=10.0, y0=20.0, gsd_m=1.0, width=4, height=3)
+    xy = np.array([[10.5, 19.5], [13.5, 17.5], [12.0, 18.0]])
+    assert R.cell_index(g, xy).tolist() == [0, 2 * 4 + 3, 2 * 4 + 2]
+    med = R.cell_median(g, xy[:2], np.array([1.0, 5.0]))
+    assert med[0, 0] == 1.0 and med[2, 3] == 5.0 and np.isnan(med[1, 1])
+    ramp = np.tile(np.arange(4.0), (3, 1))
+    assert R.sample_bilinear(ramp, g, np.array([[11.0, 18.5]]))[0] == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("bad, msg", [
+    (np.zeros((5, 3)), "at least 10"),
+    (np.zeros((20, 2)), r"\[N, 3\]"),
+    (np.vstack([np.zeros((20, 3)), [[np.nan, 0, 0]]]), "NaN"),
+])
+def test_bad_input(bad, msg):
+    with pytest.raises(InputDataError, match=msg):
+        ground_filter(bad)
+
+
+def test_bad_config():
+    with pytest.raises(InputDataError, match="rigidness"):
+        GroundConfig(rigidness=4)
+    with pytest.raises(InputDataError, match="cloth_resolution_m"):
+        GroundConfig(cloth_resolution_m=-1.0)
+
+
+def test_cli_ground(tmp_path, flat_als):
+    import laspy
+
+    from gsrecon.cli import main
+    from gsrecon.core.io.clouds import write_las
+    from gsrecon.core.io.rasters import read_geotiff
+
+    src = tmp_path / "als.las"
+    write_las(src, flat_als)
+    out = tmp_path / "g"
+    assert main(["ground", str(src), "--out", str(out), "--quiet"]) == 0
+    las = laspy.read(str(out / "ground.las"))
+    assert len(las.points) == len(flat_als)
+    np.testing.assert_allclose(np.asarray(las.x), flat_als.xyz[:, 0], atol=1e-3)   # input order kept
+    cls = np.asarray(las.classification)
+    assert set(np.unique(cls)) <= {GROUND, OTHER}
+    e = filter_errors(cls == GROUND, _truth(flat_als))
+    assert e["total"] < 0.005
+    dtm, grid = read_geotiff(out / "dtm.tif")
+    assert dtm.shape == (grid.height, grid.width) and np.isfinite(dtm).mean() > 0.9
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["points"] == len(flat_als) and rep["parameters"]["rigidness"] in (1, 2, 3)
+    assert (out / "report.md").exists()
+
+
+def test_cli_ground_bad_file(tmp_path, capsys):
+    from gsrecon.cli import main
+
+    bad = tmp_path / "broken.las"
+    bad.write_bytes(b"not a las file")
+    assert main(["ground", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "broken.las" in err
+    assert not (tmp_path / "o" / "ground.las").exists()
