@@ -185,7 +185,7 @@ def csf_ground(xyz: np.ndarray, *, resolution: float = 0.5, rigidness: int = 3, 
     with _silenced_stdout():
         csf.do_filtering(ground, other, exportCloth=False)
     mask = np.zeros(len(xyz), dtype=bool)
-    mask[np.asarray(ground, dtype=np.int64)] = True
+    mask[np.fromiter(ground, dtype=np.int64, count=len(ground))] = True
     return mask
 
 
@@ -252,7 +252,10 @@ def dtm_from_ground(xyz: np.ndarray, ground: np.ndarray, grid: RasterGrid, mode:
     ``mode="smooth"`` fills holes with a membrane interpolation (the DTM users get);
     ``mode="upper"`` with the higher of that and the nearest ground value (the re-test's surface).
     """
-    med = R.cell_median(grid, xyz[ground, :2], xyz[ground, 2])
+    return _fill(R.cell_median(grid, xyz[ground, :2], xyz[ground, 2]), mode)
+
+
+def _fill(med: np.ndarray, mode: str) -> np.ndarray:
     if not np.isfinite(med).any():
         raise InputDataError("no ground points to build a DTM from")
     smooth = R.fill_smooth(med)
@@ -263,22 +266,26 @@ def dtm_from_ground(xyz: np.ndarray, ground: np.ndarray, grid: RasterGrid, mode:
     raise ValueError(f"unknown DTM fill mode {mode!r}")
 
 
-def retest(xyz: np.ndarray, ground: np.ndarray, candidates: np.ndarray, *, cell_m: float, t0: float,
-           k_above: float, k_below: float, iterations: int) -> tuple[np.ndarray, np.ndarray]:
-    """Grow/prune ``ground`` against its own DTM.
+def retest(xyz: np.ndarray, ground: np.ndarray, candidates: np.ndarray, *, cells: R.SortedCells,
+           sample: R.Bilinear, t0: float, k_above: float, k_below: float,
+           iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """Grow/prune ``ground`` against its own DTM (``cells``/``sample``: the points on the DTM grid).
 
-    Returns (ground, below): ``below`` marks candidates lying under the lower tolerance of the last
+    The DTM is the per-pixel median of the current ground, gaps filled upward (see the module
+    docstring), then a 3x3 median filter so that a single stray point cannot carry its own pixel.
+    Returns (ground, below): ``below`` marks candidates under the lower tolerance of the last
     round's DTM (below-ground returns the windowed low-noise test could not see on a slope).
     """
-    grid = R.grid_for(xyz, cell_m)
+    from scipy import ndimage
+
     g = ground & candidates
     below = np.zeros(len(xyz), dtype=bool)
     for _ in range(iterations):
         if not g.any():
             break
-        dtm = dtm_from_ground(xyz, g, grid, mode="upper")
-        s = R.sample_bilinear(R.slope(dtm, cell_m), grid, xyz[:, :2])
-        resid = xyz[:, 2] - R.sample_bilinear(dtm, grid, xyz[:, :2])
+        dtm = ndimage.median_filter(_fill(cells.median(g), "upper"), size=3, mode="nearest")
+        s = sample(R.slope(dtm, cells.grid.gsd_m))
+        resid = xyz[:, 2] - sample(dtm)
         below = candidates & (resid < -(t0 + k_below * s))
         new = candidates & ~below & (resid <= t0 + k_above * s)
         if np.array_equal(new, g):
@@ -319,17 +326,27 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
     params = choose_parameters(xyz[keep], cfg)
     secs["parameters"] = time.perf_counter() - t
 
+    # the cloth only needs the lowest point of each half-cloth cell: the re-test classifies every point
+    cloth_idx = np.flatnonzero(keep)
+    if cfg.retest:
+        kept = xyz[cloth_idx]
+        cells = R.SortedCells(R.grid_for(kept, params.cloth_resolution_m / 2), kept[:, :2], kept[:, 2])
+        cloth_idx = np.sort(cloth_idx[cells.lowest()])
+
     def cloth(points: np.ndarray, p: GroundParameters) -> np.ndarray:
         m = np.zeros(len(xyz), dtype=bool)
-        m[keep] = csf_ground(points[keep], resolution=p.cloth_resolution_m, rigidness=p.rigidness,
-                             threshold=p.class_threshold_m, slope_smooth=cfg.slope_smooth,
-                             iterations=cfg.cloth_iterations, time_step=cfg.time_step)
+        m[cloth_idx] = csf_ground(points[cloth_idx], resolution=p.cloth_resolution_m, rigidness=p.rigidness,
+                                  threshold=p.class_threshold_m, slope_smooth=cfg.slope_smooth,
+                                  iterations=cfg.cloth_iterations, time_step=cfg.time_step)
         return m
+
+    rgrid = R.grid_for(xyz, params.retest_cell_m)
+    rcells, rsample = R.SortedCells(rgrid, xyz[:, :2], xyz[:, 2]), R.Bilinear(rgrid, xyz[:, :2])
 
     def test(g: np.ndarray, p: GroundParameters) -> tuple[np.ndarray, np.ndarray]:
         if not cfg.retest:
             return g, np.zeros(len(xyz), dtype=bool)
-        return retest(xyz, g, keep, cell_m=p.retest_cell_m, t0=p.height_tolerance_m,
+        return retest(xyz, g, keep, cells=rcells, sample=rsample, t0=p.height_tolerance_m,
                       k_above=cfg.slope_tolerance_above, k_below=cfg.slope_tolerance_below,
                       iterations=cfg.retest_iterations)
 
@@ -340,17 +357,19 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
         params = dataclasses.replace(params, **_noise_rule(cfg, ground_noise(xyz, ground, 2 * params.retest_cell_m)))
     secs["cloth_1"] = time.perf_counter() - t
 
-    level_grid = R.grid_for(xyz, cfg.level_cell_m)
+    from scipy import ndimage
+
+    lgrid = R.grid_for(xyz, cfg.level_cell_m)
+    lcells = R.SortedCells(lgrid, xyz[cloth_idx, :2], xyz[cloth_idx, 2]) if cfg.passes else None
+    lsample = R.Bilinear(lgrid, xyz[cloth_idx, :2]) if cfg.passes else None
     for i in range(cfg.passes):
         if not ground.any():
             break
         t = time.perf_counter()
-        from scipy import ndimage
-
-        trend = ndimage.uniform_filter(dtm_from_ground(xyz, ground, level_grid), cfg.level_smooth_cells,
+        trend = ndimage.uniform_filter(_fill(lcells.median(ground[cloth_idx]), "smooth"), cfg.level_smooth_cells,
                                        mode="nearest")
         levelled = xyz.copy()
-        levelled[:, 2] -= R.sample_bilinear(trend, level_grid, xyz[:, :2])
+        levelled[cloth_idx, 2] -= lsample(trend)
         ground = cloth(levelled, params)
         ground, below = test(ground, params)
         secs[f"cloth_{i + 2}"] = time.perf_counter() - t

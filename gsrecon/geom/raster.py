@@ -103,3 +103,57 @@ def slope(raster: np.ndarray, gsd_m: float) -> np.ndarray:
     """Gradient magnitude (rise over run, dimensionless)."""
     gy, gx = np.gradient(raster, gsd_m)
     return np.hypot(gx, gy)
+
+
+class SortedCells:
+    """Points sorted once by (pixel, z): per-pixel medians of any subset, lowest point per pixel.
+
+    The ground filter asks for the median of a changing subset of the same points many times;
+    sorting once makes each request linear.
+    """
+
+    def __init__(self, grid: RasterGrid, xy: np.ndarray, z: np.ndarray):
+        self.grid = grid
+        key = cell_index(grid, xy)
+        self.order = np.lexsort((z, key))
+        self.key = key[self.order]
+        self.z = np.asarray(z, dtype=np.float64)[self.order]
+
+    def median(self, mask: np.ndarray) -> np.ndarray:
+        """Per-pixel lower median of the points where ``mask`` is true; NaN elsewhere."""
+        m = mask[self.order]
+        k, zs = self.key[m], self.z[m]
+        out = np.full(self.grid.height * self.grid.width, np.nan)
+        if len(k):
+            start = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+            count = np.diff(np.r_[start, len(k)])
+            out[k[start]] = zs[start + (count - 1) // 2]
+        return out.reshape(self.grid.height, self.grid.width)
+
+    def lowest(self) -> np.ndarray:
+        """Index (into the original points) of the lowest point of every occupied pixel."""
+        first = np.r_[True, self.key[1:] != self.key[:-1]]
+        return self.order[first]
+
+
+class Bilinear:
+    """Bilinear sampling of rasters on ``grid`` at fixed points (weights computed once)."""
+
+    def __init__(self, grid: RasterGrid, xy: np.ndarray):
+        col, row = grid.world_to_pixel(xy[:, 0], xy[:, 1])
+        col = np.clip(col, 0, grid.width - 1)
+        row = np.clip(row, 0, grid.height - 1)
+        c0 = np.minimum(np.floor(col).astype(np.int64), max(grid.width - 2, 0))
+        r0 = np.minimum(np.floor(row).astype(np.int64), max(grid.height - 2, 0))
+        self.fc = col - c0
+        self.fr = row - r0
+        c1 = np.minimum(c0 + 1, grid.width - 1)
+        r1 = np.minimum(r0 + 1, grid.height - 1)
+        w = grid.width
+        self.i00, self.i01, self.i10, self.i11 = r0 * w + c0, r0 * w + c1, r1 * w + c0, r1 * w + c1
+
+    def __call__(self, raster: np.ndarray) -> np.ndarray:
+        f = raster.ravel()
+        top = f[self.i00] + self.fc * (f[self.i01] - f[self.i00])
+        bot = f[self.i10] + self.fc * (f[self.i11] - f[self.i10])
+        return top + self.fr * (bot - top)
