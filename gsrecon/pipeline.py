@@ -13,6 +13,7 @@ import time
 
 from gsrecon.core.config import ConfigError, from_dict, read_yaml
 from gsrecon.core.workspace import Workspace
+from gsrecon.geom.ground import GroundConfig
 from gsrecon.sfm.colmap import SfmConfig
 from gsrecon.seg.infer import SegmentConfig
 from gsrecon.sfm.partition import PartitionConfig
@@ -39,7 +40,8 @@ STAGES = [
     StageInfo("fit", "per-block Gaussian splatting (rasterizer built, #3)", False, "#7"),
     StageInfo("export", "dense cloud, true orthophoto, DSM", False, "#7"),
     StageInfo("segment", "tree mask of the orthophoto (U-Net, ONNX Runtime), scored against the truth", True),
-    StageInfo("ground", "ground filter", False, "#8"),
+    StageInfo("ground", "ground filter of the airborne lidar (CSF + levelling + DTM re-test), scored against "
+                        "its classes", True),
     StageInfo("buildings", "LoD1.x / LoD2.2 building solids", False, "#5"),
     StageInfo("fusion", "TLS + UAV registration, fusion, mesh (gsrecon register/fuse/mesh)", False,
               "#6 built as commands; chained once export (#7) makes the UAV cloud", waits=True),
@@ -55,6 +57,7 @@ class RunConfig:
     partition: PartitionConfig = dataclasses.field(default_factory=PartitionConfig)
     segment: SegmentConfig = dataclasses.field(default_factory=SegmentConfig)
     segment_model: str = "models/treeseg-synth.onnx"
+    ground: GroundConfig = dataclasses.field(default_factory=GroundConfig)
     stages: tuple[str, ...] = tuple(STAGE_NAMES)
 
 
@@ -66,7 +69,7 @@ def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = No
 
         data = merge(data, overrides)
     source = str(path) if path else "defaults"
-    keys = {"synth", "sfm", "partition", "segment", "segment_model", "stages"}
+    keys = {"synth", "sfm", "partition", "segment", "segment_model", "ground", "stages"}
     unknown = set(data) - keys
     if unknown:
         raise ConfigError(f"unknown config key {sorted(unknown)[0]!r} in {source}; "
@@ -85,7 +88,9 @@ def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = No
     model = data.get("segment_model", RunConfig.segment_model)
     if not isinstance(model, str):
         raise ConfigError(f"'segment_model' in {source}: expected a path string, got {model!r}")
-    return RunConfig(synth=synth, sfm=sfm, partition=part, segment=seg, segment_model=model, stages=stages)
+    ground = from_dict(GroundConfig, dict(data.get("ground") or {}), source=source, prefix="ground.")
+    return RunConfig(synth=synth, sfm=sfm, partition=part, segment=seg, segment_model=model, ground=ground,
+                     stages=stages)
 
 
 def check_synth(folder: pathlib.Path) -> dict:
@@ -153,6 +158,18 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
         write_json(st.folder / "metrics.json", {"ortho": str(ortho), "model": cfg.segment_model, **m})
         st.summary.update({"dice": m["dice"], "accuracy": m["accuracy"], "runtime": info["runtime"]})
 
+    def ground_body(st):
+        from gsrecon.core.io.clouds import read_las
+        from gsrecon.geom.ground import filter_errors, ground_filter, write_ground
+
+        als = read_las(ws.stage_dir("synth") / "lidar" / "als.las")
+        res = ground_filter(als.xyz, cfg.ground)
+        write_ground(st.folder, als, res, source="synth/lidar/als.las", config=cfg.ground)
+        e = filter_errors(res.ground, als.fields["classification"] == 2)
+        write_json(st.folder / "metrics.json", e)
+        st.summary.update({"total_error": e["total"], "type1": e["type1"], "type2": e["type2"],
+                           "kappa": e["kappa"]})
+
     def check_body(st):
         result = check_synth(ws.stage_dir("synth"))
         st.summary.update(result)
@@ -207,6 +224,16 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
             s = (ws.manifest("segment") or {}).get("summary", {})
             if "dice" in s:
                 row["what"] += f": Dice {s['dice']:.3f}, accuracy {s['accuracy']:.4f} against the true mask"
+        elif info.name == "ground":
+            als = ws.stage_dir("synth") / "lidar" / "als.las"
+            if not als.exists():
+                row["status"] = "failed: no synth lidar"
+                continue
+            row["status"] = _stage(ws, "ground", cfg.ground, {"als": als}, ground_body)
+            s = (ws.manifest("ground") or {}).get("summary", {})
+            if "total_error" in s:
+                row["what"] = (f"ground filter of the airborne lidar: total error {100 * s['total_error']:.2f} % "
+                               f"(type I {100 * s['type1']:.2f} %, type II {100 * s['type2']:.2f} %) against its classes")
         row["seconds"] = round(time.perf_counter() - t0, 1)
         row["folder"] = str(ws.stage_dir(info.name))
     return rows

@@ -62,33 +62,34 @@ def isprs(folder: pathlib.Path) -> dict:
     return {"samples": rows, "mean": mean, "worst": {"sample": worst["sample"], "total": worst["gsrecon"]["total"]}}
 
 
-def throughput(millions: list[float]) -> list[dict]:
-    """Synthetic airborne-like clouds over rolling, terraced terrain with box buildings: points/s."""
+def _synthetic(n: int, density: float) -> tuple[np.ndarray, np.ndarray]:
+    """A sloped, rolling terrain with 12 m box buildings (8 m tall) on a 40 m lattice; truth = ground."""
+    rng = np.random.default_rng(0)
+    side = float(np.sqrt(n / density))
+    xy = rng.uniform(0, side, (n, 2))
+    z = 0.08 * xy[:, 0] + 3 * np.sin(xy[:, 1] / 60) + rng.normal(0, 0.05, n)
+    roof = ((xy[:, 0] % 40) < 12) & ((xy[:, 1] % 40) < 12)
+    return np.column_stack([xy, z + np.where(roof, 8.0, 0.0)]), ~roof
+
+
+def throughput(millions: list[float], densities: list[float]) -> list[dict]:
+    """Points per second of the whole ground filter (CSF and our passes) on synthetic clouds."""
     out = []
-    for m in millions:
-        n = int(m * 1e6)
-        rng = np.random.default_rng(0)
-        density = 10.0                              # points per m2, a UAV-lidar / dense photogrammetry density
-        side = float(np.sqrt(n / density))
-        xy = rng.uniform(0, side, (n, 2))
-        z = 0.08 * xy[:, 0] + 3 * np.sin(xy[:, 1] / 60) + rng.normal(0, 0.05, n)
-        # buildings: 12 m boxes on a 40 m lattice, 8 m tall
-        bx = (xy[:, 0] % 40) < 12
-        by = (xy[:, 1] % 40) < 12
-        z = z + np.where(bx & by, 8.0, 0.0)
-        xyz = np.column_stack([xy, z])
-        t = time.perf_counter()
-        res = ground_filter(xyz)
-        dt = time.perf_counter() - t
-        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        truth = ~(bx & by)
-        e = filter_errors(res.ground, truth)
-        row = {"points": n, "seconds": dt, "points_per_s": n / dt, "peak_rss_mb": rss, "total_error": e["total"],
-               "stage_seconds": res.seconds}
-        out.append(row)
-        print(f"{n:>9d} points  {dt:6.1f} s  {n / dt / 1e6:5.2f} M points/s  peak RSS {rss:6.0f} MB  "
-              f"total error {100 * e['total']:.2f} %  stages {({k: round(v, 1) for k, v in res.seconds.items()})}",
-              flush=True)
+    for density in densities:
+        for m in millions:
+            n = int(m * 1e6)
+            xyz, truth = _synthetic(n, density)
+            t = time.perf_counter()
+            res = ground_filter(xyz)
+            dt = time.perf_counter() - t
+            rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+            e = filter_errors(res.ground, truth)
+            out.append({"points": n, "density_per_m2": density, "seconds": dt, "points_per_s": n / dt,
+                        "peak_rss_mb": rss, "total_error": e["total"], "stage_seconds": res.seconds})
+            print(f"{n:>9d} points at {density:g}/m2  {dt:6.1f} s  {n / dt / 1e6:5.2f} M points/s  "
+                  f"peak RSS {rss:6.0f} MB  total error {100 * e['total']:.2f} %  "
+                  f"stages {({k: round(v, 1) for k, v in res.seconds.items()})}", flush=True)
+            del xyz, truth, res
     return out
 
 
@@ -96,6 +97,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("folder", nargs="?", help="folder with the ISPRS samp*.laz files")
     ap.add_argument("--throughput", help="comma-separated cloud sizes in millions of points")
+    ap.add_argument("--densities", default="10", help="points per m2 of the throughput clouds")
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args()
     result = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
@@ -103,7 +105,8 @@ def main() -> int:
     if args.folder:
         result["isprs"] = isprs(pathlib.Path(args.folder))
     if args.throughput:
-        result["throughput"] = throughput([float(v) for v in args.throughput.split(",")])
+        result["throughput"] = throughput([float(v) for v in args.throughput.split(",")],
+                                          [float(v) for v in args.densities.split(",")])
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(result, indent=1))
     return 0

@@ -266,28 +266,37 @@ def _fill(med: np.ndarray, mode: str) -> np.ndarray:
     raise ValueError(f"unknown DTM fill mode {mode!r}")
 
 
+def retest_dtm(cells: R.SortedCells, ground: np.ndarray) -> np.ndarray:
+    """The re-test's surface: per-pixel median of the ground, gaps filled upward (see the module
+    docstring), then a 3x3 median filter so that a single stray point cannot carry its own pixel."""
+    from scipy import ndimage
+
+    return ndimage.median_filter(_fill(cells.median(ground), "upper"), size=3, mode="nearest")
+
+
+def retest_round(z: np.ndarray, dtm: np.ndarray, sample: R.Bilinear, candidates: np.ndarray, *, t0: float,
+                 k_above: float, k_below: float) -> tuple[np.ndarray, np.ndarray]:
+    """One classification against ``dtm``: (ground, below the lower tolerance)."""
+    s = sample(R.slope(dtm, sample.gsd_m))
+    resid = z - sample(dtm)
+    below = candidates & (resid < -(t0 + k_below * s))
+    return candidates & ~below & (resid <= t0 + k_above * s), below
+
+
 def retest(xyz: np.ndarray, ground: np.ndarray, candidates: np.ndarray, *, cells: R.SortedCells,
            sample: R.Bilinear, t0: float, k_above: float, k_below: float,
            iterations: int) -> tuple[np.ndarray, np.ndarray]:
-    """Grow/prune ``ground`` against its own DTM (``cells``/``sample``: the points on the DTM grid).
-
-    The DTM is the per-pixel median of the current ground, gaps filled upward (see the module
-    docstring), then a 3x3 median filter so that a single stray point cannot carry its own pixel.
-    Returns (ground, below): ``below`` marks candidates under the lower tolerance of the last
-    round's DTM (below-ground returns the windowed low-noise test could not see on a slope).
-    """
-    from scipy import ndimage
-
+    """Grow/prune ``ground`` against its own DTM (``cells``/``sample``: ``xyz`` on the DTM grid), until
+    nothing changes or ``iterations`` rounds. Returns (ground, below): ``below`` marks candidates under
+    the lower tolerance of the last round (below-ground returns the windowed low-noise test could not
+    see on a slope)."""
     g = ground & candidates
     below = np.zeros(len(xyz), dtype=bool)
     for _ in range(iterations):
         if not g.any():
             break
-        dtm = ndimage.median_filter(_fill(cells.median(g), "upper"), size=3, mode="nearest")
-        s = sample(R.slope(dtm, cells.grid.gsd_m))
-        resid = xyz[:, 2] - sample(dtm)
-        below = candidates & (resid < -(t0 + k_below * s))
-        new = candidates & ~below & (resid <= t0 + k_above * s)
+        new, below = retest_round(xyz[:, 2], retest_dtm(cells, g), sample, candidates, t0=t0,
+                                  k_above=k_above, k_below=k_below)
         if np.array_equal(new, g):
             break
         g = new
@@ -326,53 +335,60 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
     params = choose_parameters(xyz[keep], cfg)
     secs["parameters"] = time.perf_counter() - t
 
-    # the cloth only needs the lowest point of each half-cloth cell: the re-test classifies every point
-    cloth_idx = np.flatnonzero(keep)
+    # The cloth and the re-test rounds work on one point drawn at random in each half-cloth cell
+    # (``w``: at most 4 points per cloth cell, unbiased in z, all points of a sparse cloud); one last
+    # round against the final re-test DTM classifies every point.
+    w = np.flatnonzero(keep)
     if cfg.retest:
-        kept = xyz[cloth_idx]
-        cells = R.SortedCells(R.grid_for(kept, params.cloth_resolution_m / 2), kept[:, :2], kept[:, 2])
-        cloth_idx = np.sort(cloth_idx[cells.lowest()])
+        kept = xyz[w]
+        draw = np.random.default_rng(0).random(len(w))
+        w = np.sort(w[R.SortedCells(R.grid_for(kept, params.cloth_resolution_m / 2), kept[:, :2], draw).lowest()])
+    sub = xyz[w]
+    everyone = np.ones(len(w), dtype=bool)
 
-    def cloth(points: np.ndarray, p: GroundParameters) -> np.ndarray:
-        m = np.zeros(len(xyz), dtype=bool)
-        m[cloth_idx] = csf_ground(points[cloth_idx], resolution=p.cloth_resolution_m, rigidness=p.rigidness,
-                                  threshold=p.class_threshold_m, slope_smooth=cfg.slope_smooth,
-                                  iterations=cfg.cloth_iterations, time_step=cfg.time_step)
-        return m
+    def cloth(z: np.ndarray, p: GroundParameters) -> np.ndarray:
+        return csf_ground(np.column_stack([sub[:, :2], z]), resolution=p.cloth_resolution_m,
+                          rigidness=p.rigidness, threshold=p.class_threshold_m, slope_smooth=cfg.slope_smooth,
+                          iterations=cfg.cloth_iterations, time_step=cfg.time_step)
 
     rgrid = R.grid_for(xyz, params.retest_cell_m)
-    rcells, rsample = R.SortedCells(rgrid, xyz[:, :2], xyz[:, 2]), R.Bilinear(rgrid, xyz[:, :2])
+    rcells, rsample = R.SortedCells(rgrid, sub[:, :2], sub[:, 2]), R.Bilinear(rgrid, sub[:, :2])
+    tol = dict(k_above=cfg.slope_tolerance_above, k_below=cfg.slope_tolerance_below)
 
-    def test(g: np.ndarray, p: GroundParameters) -> tuple[np.ndarray, np.ndarray]:
+    def test(g: np.ndarray, p: GroundParameters) -> np.ndarray:
         if not cfg.retest:
-            return g, np.zeros(len(xyz), dtype=bool)
-        return retest(xyz, g, keep, cells=rcells, sample=rsample, t0=p.height_tolerance_m,
-                      k_above=cfg.slope_tolerance_above, k_below=cfg.slope_tolerance_below,
-                      iterations=cfg.retest_iterations)
+            return g
+        return retest(sub, g, everyone, cells=rcells, sample=rsample, t0=p.height_tolerance_m,
+                      iterations=cfg.retest_iterations, **tol)[0]
 
     t = time.perf_counter()
-    ground = cloth(xyz, params)
-    ground, below = test(ground, params)
+    g = test(cloth(sub[:, 2], params), params)
     if cfg.height_tolerance_m is None or cfg.class_threshold_m is None:
-        params = dataclasses.replace(params, **_noise_rule(cfg, ground_noise(xyz, ground, 2 * params.retest_cell_m)))
+        params = dataclasses.replace(params, **_noise_rule(cfg, ground_noise(sub, g, 2 * params.retest_cell_m)))
     secs["cloth_1"] = time.perf_counter() - t
 
     from scipy import ndimage
 
     lgrid = R.grid_for(xyz, cfg.level_cell_m)
-    lcells = R.SortedCells(lgrid, xyz[cloth_idx, :2], xyz[cloth_idx, 2]) if cfg.passes else None
-    lsample = R.Bilinear(lgrid, xyz[cloth_idx, :2]) if cfg.passes else None
+    lcells = R.SortedCells(lgrid, sub[:, :2], sub[:, 2]) if cfg.passes else None
+    lsample = R.Bilinear(lgrid, sub[:, :2]) if cfg.passes else None
     for i in range(cfg.passes):
-        if not ground.any():
+        if not g.any():
             break
         t = time.perf_counter()
-        trend = ndimage.uniform_filter(_fill(lcells.median(ground[cloth_idx]), "smooth"), cfg.level_smooth_cells,
-                                       mode="nearest")
-        levelled = xyz.copy()
-        levelled[cloth_idx, 2] -= lsample(trend)
-        ground = cloth(levelled, params)
-        ground, below = test(ground, params)
+        trend = ndimage.uniform_filter(_fill(lcells.median(g), "smooth"), cfg.level_smooth_cells, mode="nearest")
+        g = test(cloth(sub[:, 2] - lsample(trend), params), params)
         secs[f"cloth_{i + 2}"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    ground = np.zeros(len(xyz), dtype=bool)
+    below = np.zeros(len(xyz), dtype=bool)
+    if not cfg.retest:
+        ground[w] = g
+    elif g.any():
+        ground, below = retest_round(xyz[:, 2], retest_dtm(rcells, g), R.Bilinear(rgrid, xyz[:, :2]), keep,
+                                     t0=params.height_tolerance_m, **tol)
+    secs["classify"] = time.perf_counter() - t
 
     t = time.perf_counter()
     grid = R.grid_for(xyz, cfg.dtm_gsd_m, margin_cells=0)

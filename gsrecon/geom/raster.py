@@ -140,6 +140,7 @@ class Bilinear:
     """Bilinear sampling of rasters on ``grid`` at fixed points (weights computed once)."""
 
     def __init__(self, grid: RasterGrid, xy: np.ndarray):
+        self.gsd_m = grid.gsd_m
         col, row = grid.world_to_pixel(xy[:, 0], xy[:, 1])
         col = np.clip(col, 0, grid.width - 1)
         row = np.clip(row, 0, grid.height - 1)
