@@ -148,7 +148,7 @@ def test_raster_helpers_use_package_grid():
 
 
 @pytest.mark.parametrize("bad, msg", [
-    (np.zeros((5, 3)), "at least 10"),
+    (np.zeros((5, 3)), "needs at least 10"),
     (np.zeros((20, 2)), r"\[N, 3\]"),
     (np.vstack([np.zeros((20, 3)), [[np.nan, 0, 0]]]), "NaN"),
 ])

@@ -31,3 +31,17 @@ def check_shape(name: str, array, expected: tuple) -> None:
     if not ok:
         want = "[" + ", ".join("N" if e is None else str(e) for e in expected) + "]"
         raise ShapeError(f"{name} must be {want}, got {list(shape)}")
+
+
+def check_cloud(name: str, xyz, min_points: int, purpose: str):
+    """``xyz`` as float64 [N, 3] with at least ``min_points`` finite points, else :class:`InputDataError`."""
+    import numpy as np
+
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise InputDataError(f"{name} cloud must be [N, 3], got {list(xyz.shape)}")
+    if len(xyz) < min_points:
+        raise InputDataError(f"{name} cloud has {len(xyz)} points; {purpose} needs at least {min_points}")
+    if not np.isfinite(xyz).all():
+        raise InputDataError(f"{name} cloud contains NaN or inf coordinates")
+    return xyz

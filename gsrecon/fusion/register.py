@@ -16,7 +16,7 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
-from gsrecon.core.errors import GsreconError, InputDataError
+from gsrecon.core.errors import GsreconError, check_cloud
 from gsrecon.fusion.similarity import Similarity, solve_similarity
 
 log = logging.getLogger(__name__)
@@ -78,14 +78,7 @@ class Registration:
 
 
 def _check_cloud(name: str, xyz: np.ndarray) -> np.ndarray:
-    xyz = np.asarray(xyz, dtype=np.float64)
-    if xyz.ndim != 2 or xyz.shape[1] != 3:
-        raise InputDataError(f"{name} cloud must be [N, 3], got {list(xyz.shape)}")
-    if len(xyz) < 10:
-        raise InputDataError(f"{name} cloud has {len(xyz)} points; registration needs at least 10")
-    if not np.isfinite(xyz).all():
-        raise InputDataError(f"{name} cloud contains NaN or inf coordinates")
-    return xyz
+    return check_cloud(name, xyz, 10, "registration")
 
 
 def estimate_normals(xyz: np.ndarray, radius: float, max_nn: int = 30) -> np.ndarray:

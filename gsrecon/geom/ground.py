@@ -30,7 +30,7 @@ import time
 
 import numpy as np
 
-from gsrecon.core.errors import InputDataError
+from gsrecon.core.errors import InputDataError, check_cloud
 from gsrecon.core.frames import RasterGrid
 from gsrecon.geom import raster as R
 
@@ -318,13 +318,7 @@ def ground_noise(xyz: np.ndarray, ground: np.ndarray, cell_m: float) -> float:
 
 def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> GroundResult:
     """Classify ``xyz`` ([N, 3] metres, z up) into ground / other and interpolate the DTM."""
-    xyz = np.asarray(xyz, dtype=np.float64)
-    if xyz.ndim != 2 or xyz.shape[1] != 3:
-        raise InputDataError(f"ground filter needs an [N, 3] cloud, got shape {xyz.shape}")
-    if len(xyz) < 10:
-        raise InputDataError(f"ground filter needs at least 10 points, got {len(xyz)}")
-    if not np.isfinite(xyz).all():
-        raise InputDataError("cloud contains NaN or inf coordinates")
+    xyz = check_cloud("input", xyz, 10, "the ground filter")
     secs: dict[str, float] = {}
     t = time.perf_counter()
     low = low_outliers(xyz, cfg.outlier_cell_m, cfg.outlier_gap_m, cfg.outlier_max_fraction)
