@@ -8,8 +8,8 @@ import pytest
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.geom import raster as R
-from gsrecon.geom.ground import (GROUND, OTHER, GroundConfig, csf_ground, filter_errors, ground_filter,
-                                 low_outliers)
+from gsrecon.geom.ground import (GROUND, OTHER, GroundConfig, csf_ground, csf_tiled, filter_errors,
+                                 ground_filter, low_outliers)
 from gsrecon.synth import preset
 from gsrecon.synth.generate import synthesize_als
 from gsrecon.synth.sensors import GROUND as ASPRS_GROUND, LOW_NOISE
@@ -103,6 +103,21 @@ def test_parameter_rule_follows_the_data(flat_als, steep_als):
     assert steep.rigidness == 1 and steep.cloth_resolution_m == 1.0
     # a fixed value overrides the rule
     assert ground_filter(flat_als.xyz, GroundConfig(rigidness=2, cloth_resolution_m=1.5)).params.rigidness == 2
+
+
+def test_tiled_cloth_matches_whole_cloth():
+    """The tiled cloth (fast path for large areas) against one cloth over everything (reference)."""
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(0, 420, (70000, 2))
+    z = 0.08 * xy[:, 0] + 3 * np.sin(xy[:, 1] / 60) + rng.normal(0, 0.05, len(xy))
+    roof = ((xy[:, 0] % 40) < 12) & ((xy[:, 1] % 40) < 12)
+    xyz = np.column_stack([xy, z + np.where(roof, 8.0, 0.0)])
+    kw = dict(resolution=1.0, rigidness=2, slope_smooth=True)
+    whole = csf_ground(xyz, **kw)
+    tiled = csf_tiled(xyz, tile_m=150.0, margin_m=25.0, **kw)
+    assert (whole == ~roof).mean() > 0.995
+    assert (tiled == whole).mean() > 0.995
+    assert (tiled == ~roof).mean() > 0.995
 
 
 def test_low_outliers_cluster():

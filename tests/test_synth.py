@@ -1,6 +1,5 @@
 """The synthetic town: outputs, conventions and ground truth, on the ``tiny`` preset."""
 
-import hashlib
 import json
 
 import numpy as np
@@ -13,8 +12,7 @@ from gsrecon.core.io.cityjson import read_cityjson, validate_cityjson
 from gsrecon.core.io.clouds import read_las, read_ply
 from gsrecon.core.io.rasters import read_geotiff, read_image
 from gsrecon.synth import preset
-from gsrecon.synth.config import SynthConfig
-from gsrecon.synth.scene import CROWN, ROOF, TERRAIN, WALL, build_scene
+from gsrecon.synth.scene import ROOF, WALL, build_scene
 from gsrecon.synth.render import Renderer
 
 LAYOUT = ["cameras.json", "scene.json", "ortho/ortho.tif", "ortho/ortho.json", "ortho/trees.png", "ortho/dsm.tif",

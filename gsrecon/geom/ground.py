@@ -47,7 +47,10 @@ class GroundConfig:
     slope_smooth: bool = True               # CSF's slope post-processing
     cloth_iterations: int = 500
     time_step: float = 0.65
+    tile_m: float = 250.0                   # the cloth runs on tiles this size (plus tile_margin_m each side)
+    tile_margin_m: float = 25.0
     passes: int = 3                         # levelling passes after the first CSF run; 0 = plain CSF
+    pass_change_stop: float = 0.001         # stop levelling once a pass changes fewer points than this share
     level_cell_m: float = 2.0               # DTM used for levelling: cell and smoothing window
     level_smooth_cells: int = 5
     retest: bool = True                     # DTM re-test after every CSF pass
@@ -70,6 +73,8 @@ class GroundConfig:
             raise InputDataError(f"ground.rigidness must be 1, 2 or 3, got {self.rigidness}")
         if self.passes < 0 or self.retest_iterations < 1:
             raise InputDataError("ground.passes must be >= 0 and ground.retest_iterations >= 1")
+        if not (self.tile_m > 0 and self.tile_margin_m >= 0):
+            raise InputDataError("ground.tile_m must be positive and ground.tile_margin_m non-negative")
         if not (self.dtm_gsd_m > 0 and self.level_cell_m > 0 and self.outlier_cell_m > 0):
             raise InputDataError("ground: cell sizes must be positive")
 
@@ -189,6 +194,40 @@ def csf_ground(xyz: np.ndarray, *, resolution: float = 0.5, rigidness: int = 3, 
     return mask
 
 
+def csf_tiled(xyz: np.ndarray, *, tile_m: float = 250.0, margin_m: float = 25.0, **csf_kw) -> np.ndarray:
+    """:func:`csf_ground` on square tiles of ``tile_m`` with ``margin_m`` of overlap on each side; each
+    point takes the class from the tile whose core holds it.
+
+    The package's run time grows faster than its cloth (1 km2 at 1 m in one piece: 14 s; as 16 tiles
+    of 250 m: 6 s). Tiles keep every run small; the margin keeps the cloth's free edges away from the
+    cores. (Running tiles in a process pool did not pay on 2 cores: spawning costs more than it saves.)
+    """
+    lo = xyz[:, :2].min(axis=0)
+    ext = xyz[:, :2].max(axis=0) - lo
+    if max(ext) <= tile_m + 2 * margin_m:
+        return csf_ground(xyz, **csf_kw)
+    # buckets of margin size, so that a tile plus its margin is a block of whole buckets
+    per = max(1, int(round(tile_m / margin_m)))
+    b = np.floor((xyz[:, :2] - lo) / margin_m).astype(np.int64)
+    nbx, nby = int(b[:, 0].max()) + 1, int(b[:, 1].max()) + 1
+    key = b[:, 1] * nbx + b[:, 0]
+    order = np.argsort(key, kind="stable")
+    start = np.searchsorted(key[order], np.arange(nbx * nby + 1))
+    tiles = []
+    for ty in range(0, nby, per):
+        for tx in range(0, nbx, per):
+            rows = range(max(ty - 1, 0), min(ty + per + 1, nby))
+            idx = np.concatenate([order[start[r * nbx + max(tx - 1, 0)]:start[r * nbx + min(tx + per + 1, nbx)]]
+                                  for r in rows])
+            core = (b[idx, 0] >= tx) & (b[idx, 0] < tx + per) & (b[idx, 1] >= ty) & (b[idx, 1] < ty + per)
+            if len(idx) >= 10 and core.any():
+                tiles.append((idx, core))
+    mask = np.zeros(len(xyz), dtype=bool)
+    for idx, core in tiles:
+        mask[idx[core]] = csf_ground(xyz[idx], **csf_kw)[core]
+    return mask
+
+
 # ---------------------------------------------------------------- parameter rule
 
 def point_spacing(xyz: np.ndarray) -> float:
@@ -202,8 +241,11 @@ def point_spacing(xyz: np.ndarray) -> float:
     return float(np.sqrt(occupied * cell ** 2 / len(xyz)))
 
 
-def terrain_slope_p90(xyz: np.ndarray, cell_m: float = 5.0) -> float:
-    """90th percentile slope of the per-cell minimum surface: relief without objects, roughly."""
+def terrain_slope_p90(xyz: np.ndarray, cell_m: float = 5.0, max_points: int = 1_000_000) -> float:
+    """90th percentile slope of the per-cell minimum surface: relief without objects, roughly.
+    Clouds above ``max_points`` are sampled (a 5 m cell still holds dozens of points)."""
+    if len(xyz) > max_points:
+        xyz = xyz[np.random.default_rng(0).integers(0, len(xyz), max_points)]
     grid = R.grid_for(xyz, cell_m, margin_cells=0)
     key = R.cell_index(grid, xyz[:, :2])
     zmin = np.full(grid.height * grid.width, np.inf)
@@ -334,16 +376,21 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
     # round against the final re-test DTM classifies every point.
     w = np.flatnonzero(keep)
     if cfg.retest:
-        kept = xyz[w]
-        draw = np.random.default_rng(0).random(len(w))
-        w = np.sort(w[R.SortedCells(R.grid_for(kept, params.cloth_resolution_m / 2), kept[:, :2], draw).lowest()])
+        kept = xyz[w, :2]
+        w = w[R.one_per_cell(R.grid_for(kept, params.cloth_resolution_m / 2), kept, np.random.default_rng(0))]
     sub = xyz[w]
+
+    return _passes(xyz, sub, w, keep, low, params, cfg, secs)
+
+
+def _passes(xyz, sub, w, keep, low, params, cfg, secs) -> GroundResult:
     everyone = np.ones(len(w), dtype=bool)
 
     def cloth(z: np.ndarray, p: GroundParameters) -> np.ndarray:
-        return csf_ground(np.column_stack([sub[:, :2], z]), resolution=p.cloth_resolution_m,
-                          rigidness=p.rigidness, threshold=p.class_threshold_m, slope_smooth=cfg.slope_smooth,
-                          iterations=cfg.cloth_iterations, time_step=cfg.time_step)
+        return csf_tiled(np.column_stack([sub[:, :2], z]), tile_m=cfg.tile_m, margin_m=cfg.tile_margin_m,
+                         resolution=p.cloth_resolution_m, rigidness=p.rigidness,
+                         threshold=p.class_threshold_m, slope_smooth=cfg.slope_smooth,
+                         iterations=cfg.cloth_iterations, time_step=cfg.time_step)
 
     rgrid = R.grid_for(xyz, params.retest_cell_m)
     rcells, rsample = R.SortedCells(rgrid, sub[:, :2], sub[:, 2]), R.Bilinear(rgrid, sub[:, :2])
@@ -371,8 +418,10 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
             break
         t = time.perf_counter()
         trend = ndimage.uniform_filter(_fill(lcells.median(g), "smooth"), cfg.level_smooth_cells, mode="nearest")
-        g = test(cloth(sub[:, 2] - lsample(trend), params), params)
+        previous, g = g, test(cloth(sub[:, 2] - lsample(trend), params), params)
         secs[f"cloth_{i + 2}"] = time.perf_counter() - t
+        if (previous != g).mean() < cfg.pass_change_stop:
+            break
 
     t = time.perf_counter()
     ground = np.zeros(len(xyz), dtype=bool)
@@ -387,9 +436,8 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
     t = time.perf_counter()
     grid = R.grid_for(xyz, cfg.dtm_gsd_m, margin_cells=0)
     if ground.any():
-        dtm = dtm_from_ground(xyz, ground, grid)
-        from scipy import ndimage
-
+        # from the working subset: one random point per half-cloth cell, as unbiased as all of them
+        dtm = dtm_from_ground(sub, g, grid) if cfg.retest else dtm_from_ground(xyz, ground, grid)
         far = ndimage.distance_transform_edt(R.cell_count(grid, xyz[:, :2]) == 0) * cfg.dtm_gsd_m
         dtm[far > cfg.dtm_max_gap_m] = np.nan
     else:

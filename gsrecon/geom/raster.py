@@ -158,3 +158,12 @@ class Bilinear:
         top = f[self.i00] + self.fc * (f[self.i01] - f[self.i00])
         bot = f[self.i10] + self.fc * (f[self.i11] - f[self.i10])
         return top + self.fr * (bot - top)
+
+
+def one_per_cell(grid: RasterGrid, xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Sorted indices of one point drawn at random in every occupied pixel (linear time, no sort of N)."""
+    key = cell_index(grid, xy)
+    perm = rng.permutation(len(xy))
+    winner = np.full(grid.height * grid.width, -1, dtype=np.int64)
+    winner[key[perm]] = perm          # repeated pixels: one of the points wins, all equally likely
+    return np.sort(winner[winner >= 0])
