@@ -1,0 +1,190 @@
+"""From a classified cloud to building candidates: noise (HISA + SOR), vegetation (VDVI on colours,
+tree mask from the orthophoto), height above the DTM, DBSCAN clusters with footprints.
+
+Papers: uav-orthophoto-pointcloud-buildings §2.2–2.3 (tree mask, height filter, DBSCAN, hull) and
+gaussian-splatting-buildings-cfd §2.3 (HISA, the VDVI variants). Every cluster yields a
+:class:`Candidate` — accepted, or with a ``status`` saying why not; none silently disappears.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from gsrecon.core.errors import InputDataError
+from gsrecon.core.frames import RasterGrid
+from gsrecon.geom import raster as R
+
+
+# ---------------------------------------------------------------- noise
+
+@dataclasses.dataclass(frozen=True)
+class NoiseConfig:
+    bin_m: float = 3.0             # HISA interval
+    min_fraction: float = 0.0005   # a tail interval with fewer than this share of the points is noise
+    sor_neighbors: int = 16        # statistical outlier removal; sor_std_ratio 0 disables it
+    sor_std_ratio: float = 3.0
+
+    def __post_init__(self):
+        if not self.bin_m > 0:
+            raise InputDataError(f"noise.bin_m must be positive, got {self.bin_m}")
+        if not 0 <= self.min_fraction < 1:
+            raise InputDataError(f"noise.min_fraction must be in [0, 1), got {self.min_fraction}")
+
+
+def hisa_intervals(z: np.ndarray, bin_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Height-interval statistics: (edges, counts) of ``bin_m`` intervals from min(z) to max(z)."""
+    lo, hi = float(z.min()), float(z.max())
+    n = max(1, int(np.ceil((hi - lo) / bin_m + 1e-9)))
+    edges = lo + bin_m * np.arange(n + 1)
+    counts = np.bincount(np.minimum(((z - lo) / bin_m).astype(np.int64), n - 1), minlength=n)
+    return edges, counts
+
+
+def hisa_outliers(z: np.ndarray, bin_m: float = 3.0, min_fraction: float = 0.0005) -> np.ndarray:
+    """Points in the sparse *tail* intervals: walking down from the top and up from the bottom, every
+    interval with fewer than ``min_fraction`` of the points is noise, until the first dense one.
+
+    The paper's fixed 15 000 points becomes a share of the cloud. Only the tails are cut: a sparse
+    interval between dense ones is the top of a tall building, not a cloud of noise.
+    """
+    if len(z) == 0:
+        return np.zeros(0, dtype=bool)
+    edges, counts = hisa_intervals(z, bin_m)
+    sparse = counts < max(1.0, min_fraction * len(z))
+    n = len(counts)
+    lo = 0
+    while lo < n and sparse[lo]:
+        lo += 1
+    hi = n - 1
+    while hi >= lo and sparse[hi]:
+        hi -= 1
+    idx = np.minimum(((z - edges[0]) / bin_m).astype(np.int64), n - 1)
+    return (idx < lo) | (idx > hi)
+
+
+def statistical_outliers(xyz: np.ndarray, neighbors: int = 16, std_ratio: float = 3.0) -> np.ndarray:
+    """Open3D's statistical outlier removal as a mask (True = outlier)."""
+    out = np.zeros(len(xyz), dtype=bool)
+    if std_ratio <= 0 or len(xyz) <= neighbors:
+        return out
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(xyz - xyz.min(axis=0))))
+    _, keep = pcd.remove_statistical_outlier(neighbors, std_ratio)
+    out[:] = True
+    out[np.asarray(keep, dtype=np.int64)] = False
+    return out
+
+
+# ---------------------------------------------------------------- vegetation
+
+def vdvi(rgb: np.ndarray) -> dict[str, np.ndarray]:
+    """The visible-band difference vegetation index and its blue and red variants (eqs. 11–13):
+    ``green`` = (2G − (R+B)) / (2G + R + B), likewise ``blue`` and ``red``; 0 where the sum is 0."""
+    c = np.asarray(rgb, dtype=np.float64)
+    if c.ndim != 2 or c.shape[1] != 3:
+        raise InputDataError(f"colours must be [N, 3], got {list(c.shape)}")
+    r, g, b = c[:, 0], c[:, 1], c[:, 2]
+    s = r + g + b
+    out = {}
+    for name, main in (("green", g), ("blue", b), ("red", r)):
+        den = main + s
+        out[name] = np.where(den > 0, (3 * main - s) / np.where(den > 0, den, 1), 0.0)
+    return out
+
+
+def on_mask(xy: np.ndarray, mask: np.ndarray, grid: RasterGrid) -> np.ndarray:
+    """True where a point falls on a non-zero pixel of ``mask`` (points off the raster: False).
+
+    This is the paper's eq. 1 in the package's raster convention (row 0 at the top edge ``y0``)."""
+    if mask.shape[:2] != (grid.height, grid.width):
+        raise InputDataError(f"mask {mask.shape[:2]} does not match its grid {grid.height}x{grid.width}")
+    col, row, inside = grid.world_to_index(xy[:, 0], xy[:, 1])
+    hit = np.zeros(len(xy), dtype=bool)
+    hit[inside] = mask[row[inside], col[inside]] > 0
+    return hit
+
+
+# ---------------------------------------------------------------- candidates
+
+@dataclasses.dataclass(frozen=True)
+class CandidateConfig:
+    min_height_m: float = 2.5        # above the DTM
+    eps_m: float | None = None       # DBSCAN radius in xy; None = 2.5 x point spacing
+    min_samples: int = 5
+    min_points: int = 50             # clusters below these are kept as records with a status
+    min_area_m2: float = 10.0
+    hull_ratio: float = 0.3          # shapely concave_hull ratio (1 = convex hull)
+
+    def __post_init__(self):
+        if self.eps_m is not None and not self.eps_m > 0:
+            raise InputDataError(f"candidates.eps_m must be positive, got {self.eps_m}")
+        if not 0 < self.hull_ratio <= 1:
+            raise InputDataError(f"candidates.hull_ratio must be in (0, 1], got {self.hull_ratio}")
+
+
+@dataclasses.dataclass
+class Candidate:
+    id: str
+    index: np.ndarray            # into the input cloud
+    footprint: object            # shapely Polygon (None when the cluster has no area)
+    status: str                  # "ok" or why not
+    height_m: float              # 95th percentile height above the DTM
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+def cluster_candidates(xyz: np.ndarray, height: np.ndarray, cfg: CandidateConfig = CandidateConfig(),
+                       spacing_m: float | None = None) -> list[Candidate]:
+    """DBSCAN (scikit-learn) in xy of the points at least ``min_height_m`` above the DTM."""
+    import shapely
+    from sklearn.cluster import DBSCAN
+
+    if len(xyz) != len(height):
+        raise InputDataError(f"{len(xyz)} points but {len(height)} heights")
+    tall = np.flatnonzero(height >= cfg.min_height_m)
+    if len(tall) == 0:
+        return []
+    if cfg.eps_m is None:
+        from gsrecon.geom.ground import point_spacing
+
+        spacing_m = spacing_m or point_spacing(xyz[tall])
+    eps = cfg.eps_m or 2.5 * spacing_m
+    labels = DBSCAN(eps=eps, min_samples=cfg.min_samples).fit_predict(xyz[tall, :2] - xyz[tall, :2].min(axis=0))
+    out = []
+    order = np.argsort(labels, kind="stable")
+    ls = labels[order]
+    starts = np.flatnonzero(np.r_[True, ls[1:] != ls[:-1]])
+    for k, s in enumerate(starts):
+        lab = ls[s]
+        if lab < 0:
+            continue
+        e = starts[k + 1] if k + 1 < len(starts) else len(ls)
+        idx = np.sort(tall[order[s:e]])
+        pts = shapely.MultiPoint(xyz[idx, :2])
+        hull = shapely.concave_hull(pts, ratio=cfg.hull_ratio) if cfg.hull_ratio < 1 else pts.convex_hull
+        poly = hull if hull.geom_type == "Polygon" else None
+        area = poly.area if poly is not None else 0.0
+        if len(idx) < cfg.min_points:
+            status = f"too few points ({len(idx)} < {cfg.min_points})"
+        elif area < cfg.min_area_m2:
+            status = f"too small ({area:.1f} m2 < {cfg.min_area_m2} m2)"
+        else:
+            status = "ok"
+        out.append(Candidate(id=f"c{len(out) + 1:04d}", index=idx, footprint=poly, status=status,
+                             height_m=float(np.percentile(height[idx], 95))))
+    # a stable, spatial order: west to east, south to north of the footprint centre
+    out.sort(key=lambda c: tuple(np.round(xyz[c.index, :2].mean(axis=0), 1)[::-1]))
+    for i, c in enumerate(out):
+        c.id = f"c{i + 1:04d}"
+    return out
+
+
+def height_above(xyz: np.ndarray, dtm: np.ndarray, grid: RasterGrid) -> np.ndarray:
+    """Normalised heights: z minus the bilinear DTM (NaN DTM pixels filled from their neighbours)."""
+    d = dtm if np.isfinite(dtm).all() else R.fill_smooth(np.where(np.isfinite(dtm), dtm, np.nan))
+    return xyz[:, 2] - R.sample_bilinear(d, grid, xyz[:, :2])
