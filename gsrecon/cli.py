@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from gsrecon import __version__
-from gsrecon.core.errors import GsreconError
+from gsrecon.core.errors import GsreconError, InputDataError
 from gsrecon.synth.config import PRESETS
 
 log = logging.getLogger("gsrecon")
@@ -157,7 +157,6 @@ def cmd_fuse(args) -> int:
 
 
 def cmd_mesh(args) -> int:
-    from gsrecon.core.errors import InputDataError
     from gsrecon.core.io.atomic import atomic_path
     from gsrecon.core.io.clouds import read_cloud
     from gsrecon.fusion import MeshConfig, mesh_cloud
@@ -189,7 +188,6 @@ def cmd_precision(args) -> int:
 
 def cmd_distances(args) -> int:
     """Cloud-to-cloud or cloud-to-mesh distances (mean, RMSE, 95th percentile)."""
-    from gsrecon.core.errors import InputDataError
     from gsrecon.core.io.clouds import read_cloud
     from gsrecon.eval.cloud import cloud_to_mesh, distance_stats, distances
 
@@ -227,13 +225,45 @@ def cmd_ground(args) -> int:
     _print_config("ground", cfg)
     cloud = read_cloud(args.cloud)
     t0 = time.perf_counter()
-    res = ground_filter(cloud.xyz, cfg)
+    try:
+        res = ground_filter(cloud.xyz, cfg)
+    except InputDataError as e:
+        raise InputDataError(f"{args.cloud}: {e}") from None
     rep = write_ground(args.out, cloud, res, source=str(args.cloud), config=cfg)
     p = res.params
     print(f"ground {rep['ground']} / {rep['points']} points ({100 * rep['ground_share']:.1f} %), "
           f"low noise {rep['low_noise']}; spacing {p.spacing_m:.2f} m -> cloth {p.cloth_resolution_m:.2f} m, "
           f"rigidness {p.rigidness}; {time.perf_counter() - t0:.1f} s -> {args.out}")
     return 0
+
+
+def cmd_buildings(args) -> int:
+    import dataclasses
+
+    from gsrecon.core.io.clouds import read_cloud
+    from gsrecon.core.io.rasters import read_raster
+    from gsrecon.geom.buildings import BuildingsConfig, reconstruct, write_buildings
+
+    cfg = _stage_config(BuildingsConfig, args, "buildings")
+    if args.method:
+        cfg = dataclasses.replace(cfg, method=args.method)
+    _print_config("buildings", cfg)
+    cloud = read_cloud(args.cloud)
+    mask, grid = (None, None)
+    if args.tree_mask:
+        mask, grid = read_raster(args.tree_mask, sidecar=args.tree_mask_grid)
+        mask = mask if mask.ndim == 2 else mask[..., 0]
+    t0 = time.perf_counter()
+    try:
+        res = reconstruct(cloud.xyz, cfg, rgb=cloud.fields.get("rgb"), tree_mask=mask, mask_grid=grid)
+    except InputDataError as e:
+        raise InputDataError(f"{args.cloud}: {e}") from None
+    rep = write_buildings(args.out, res, source=str(args.cloud), config=cfg)
+    print(_table([r.to_json() for r in res.records], ["id", "status", "n_points", "height_m", "rmse_m", "coverage",
+                                                       "footprint_area_m2", "valid"]))
+    print(f"{rep['models']} models ({rep['valid']} valid solids) of {rep['buildings']} candidates in "
+          f"{time.perf_counter() - t0:.1f} s -> {args.out}")
+    return 0 if rep["valid"] == rep["models"] else 1
 
 
 def cmd_sfm(args) -> int:
@@ -297,6 +327,22 @@ def cmd_evaluate(args) -> int:
     print(_table(rows, ["threshold_m", "precision", "recall", "fscore"]))
     if args.out:
         write_json(args.out, {"pred": str(args.pred), "gt": str(gt), **m.to_json()})
+    return 0
+
+
+def cmd_evaluate_buildings(args) -> int:
+    from gsrecon.core.io import write_json
+    from gsrecon.eval.buildings import evaluate_buildings
+
+    m = evaluate_buildings(args.pred, args.gt)
+    print(_table(m["buildings"], ["gt", "pred", "iou", "predicted", "ground_truth", "correct", "precision",
+                                  "recall", "f1"]))
+    pl = m["planes"]
+    print(f"roof planes: precision {pl['precision']:.3f}, recall {pl['recall']:.3f}, F1 {pl['f1']:.3f} "
+          f"(angle <= {pl['thresholds']['angle_deg']} deg, offset <= {pl['thresholds']['offset_m']} m, "
+          f"IoU >= {pl['thresholds']['iou']}); mean footprint IoU {m['mean_footprint_iou']:.3f}")
+    if args.out:
+        write_json(args.out, m)
     return 0
 
 
@@ -400,6 +446,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(gr)
     gr.set_defaults(func=cmd_ground)
 
+    bu = sub.add_parser("buildings", help="building solids from a cloud (LoD1.2 boxes; LoD2.2 is issue #5)")
+    bu.add_argument("cloud", help=".las, .laz or .ply in a projected metric frame")
+    bu.add_argument("--out", required=True, help="folder for buildings.city.json/.obj/.stl, footprints.geojson, ...")
+    bu.add_argument("--tree-mask", help="tree mask raster (GeoTIFF, or PNG with a JSON grid sidecar)")
+    bu.add_argument("--tree-mask-grid", help="the PNG mask's grid JSON (default: MASK.json)")
+    bu.add_argument("--method", choices=["boxes"], help="reconstruction method")
+    _add_config(bu)
+    _add_common(bu)
+    bu.set_defaults(func=cmd_buildings)
+
     sf = sub.add_parser("sfm", help="images -> georeferenced sparse model (pycolmap)")
     sf.add_argument("images")
     sf.add_argument("--out", required=True)
@@ -431,6 +487,13 @@ def build_parser() -> argparse.ArgumentParser:
     em.add_argument("--out", help="write the metrics as JSON")
     _add_common(em)
     em.set_defaults(func=cmd_evaluate_mask)
+
+    eb = evs.add_parser("buildings", help="footprint IoU and roof-plane precision/recall/F1")
+    eb.add_argument("--pred", required=True, help="folder written by gsrecon buildings")
+    eb.add_argument("--gt", required=True, help="synth folder (or its gt/)")
+    eb.add_argument("--out", help="write the metrics as JSON")
+    _add_common(eb)
+    eb.set_defaults(func=cmd_evaluate_buildings)
 
     tt = sub.add_parser("train-treeseg", help="train the tree U-Net (LightningCLI: fit --config configs/treeseg.yaml)",
                         add_help=False)

@@ -13,6 +13,7 @@ import time
 
 from gsrecon.core.config import ConfigError, from_dict, read_yaml
 from gsrecon.core.workspace import Workspace
+from gsrecon.geom.buildings import BuildingsConfig
 from gsrecon.geom.ground import GroundConfig
 from gsrecon.sfm.colmap import SfmConfig
 from gsrecon.seg.infer import SegmentConfig
@@ -42,7 +43,8 @@ STAGES = [
     StageInfo("segment", "tree mask of the orthophoto (U-Net, ONNX Runtime), scored against the truth", True),
     StageInfo("ground", "ground filter of the airborne lidar (CSF + levelling + DTM re-test), scored against "
                         "its classes", True),
-    StageInfo("buildings", "LoD1.x / LoD2.2 building solids", False, "#5"),
+    StageInfo("buildings", "LoD1.2 building boxes from the airborne lidar and the tree mask, scored against the "
+                           "truth (sloped-roof LoD2.2: #5)", True),
     StageInfo("fusion", "TLS + UAV registration, fusion, mesh (gsrecon register/fuse/mesh)", False,
               "#6 built as commands; chained once export (#7) makes the UAV cloud", waits=True),
     StageInfo("cfd", "CFD domain, OpenFOAM case, comfort", False, "no issue yet"),
@@ -58,6 +60,7 @@ class RunConfig:
     segment: SegmentConfig = dataclasses.field(default_factory=SegmentConfig)
     segment_model: str = "models/treeseg-synth.onnx"
     ground: GroundConfig = dataclasses.field(default_factory=GroundConfig)
+    buildings: BuildingsConfig = dataclasses.field(default_factory=BuildingsConfig)
     stages: tuple[str, ...] = tuple(STAGE_NAMES)
 
 
@@ -69,7 +72,7 @@ def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = No
 
         data = merge(data, overrides)
     source = str(path) if path else "defaults"
-    keys = {"synth", "sfm", "partition", "segment", "segment_model", "ground", "stages"}
+    keys = {"synth", "sfm", "partition", "segment", "segment_model", "ground", "buildings", "stages"}
     unknown = set(data) - keys
     if unknown:
         raise ConfigError(f"unknown config key {sorted(unknown)[0]!r} in {source}; "
@@ -89,8 +92,9 @@ def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = No
     if not isinstance(model, str):
         raise ConfigError(f"'segment_model' in {source}: expected a path string, got {model!r}")
     ground = from_dict(GroundConfig, dict(data.get("ground") or {}), source=source, prefix="ground.")
+    bld = from_dict(BuildingsConfig, dict(data.get("buildings") or {}), source=source, prefix="buildings.")
     return RunConfig(synth=synth, sfm=sfm, partition=part, segment=seg, segment_model=model, ground=ground,
-                     stages=stages)
+                     buildings=bld, stages=stages)
 
 
 def check_synth(folder: pathlib.Path) -> dict:
@@ -170,6 +174,23 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
         st.summary.update({"total_error": e["total"], "type1": e["type1"], "type2": e["type2"],
                            "kappa": e["kappa"]})
 
+    def buildings_body(st):
+        from gsrecon.core.io.clouds import read_las
+        from gsrecon.core.io.rasters import read_raster
+        from gsrecon.eval.buildings import evaluate_buildings
+        from gsrecon.geom.buildings import reconstruct, write_buildings
+
+        synth = ws.stage_dir("synth")
+        als = read_las(synth / "lidar" / "als.las")
+        mask, grid = read_raster(synth / "ortho" / "trees.png", sidecar=synth / "ortho" / "ortho.json")
+        res = reconstruct(als.xyz, cfg.buildings, rgb=als.fields.get("rgb"), tree_mask=mask, mask_grid=grid)
+        rep = write_buildings(st.folder, res, source="synth/lidar/als.las", config=cfg.buildings)
+        m = evaluate_buildings(st.folder, synth)
+        write_json(st.folder / "metrics.json", m)
+        st.summary.update({"models": rep["models"], "valid": rep["valid"], "candidates": rep["buildings"],
+                           "gt_buildings": len(m["buildings"]), "footprint_iou": m["mean_footprint_iou"],
+                           "plane_f1": m["planes"]["f1"]})
+
     def check_body(st):
         result = check_synth(ws.stage_dir("synth"))
         st.summary.update(result)
@@ -234,6 +255,18 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
             if "total_error" in s:
                 row["what"] = (f"ground filter of the airborne lidar: total error {100 * s['total_error']:.2f} % "
                                f"(type I {100 * s['type1']:.2f} %, type II {100 * s['type2']:.2f} %) against its classes")
+        elif info.name == "buildings":
+            synth = ws.stage_dir("synth")
+            inputs = {"als": synth / "lidar" / "als.las", "trees": synth / "ortho" / "trees.png"}
+            if not all(p.exists() for p in inputs.values()):
+                row["status"] = "failed: no synth lidar or tree mask"
+                continue
+            row["status"] = _stage(ws, "buildings", cfg.buildings, inputs, buildings_body)
+            s = (ws.manifest("buildings") or {}).get("summary", {})
+            if "models" in s:
+                row["what"] = (f"LoD1.2 boxes: {s['valid']}/{s['models']} valid solids for {s['gt_buildings']} "
+                               f"buildings, footprint IoU {s['footprint_iou']:.3f}, roof-plane F1 {s['plane_f1']:.2f} "
+                               f"(flat boxes; sloped-roof LoD2.2 is #5)")
         row["seconds"] = round(time.perf_counter() - t0, 1)
         row["folder"] = str(ws.stage_dir(info.name))
     return rows

@@ -19,7 +19,7 @@ def test_stages_lists_unbuilt(capsys):
 
 def test_run_twice_skips_and_reports(tmp_path, capsys):
     cfg = tmp_path / "run.yaml"
-    cfg.write_text("synth: {preset: tiny, seed: 2}\nstages: [synth, check, ground, fit]\n")
+    cfg.write_text("synth: {preset: tiny, seed: 2}\nstages: [synth, check, ground, buildings, fit]\n")
     out = tmp_path / "runs" / "t"
     assert main(["run", "--config", str(cfg), "--out", str(out), "-q", *SMALL]) == 0
     text = capsys.readouterr().out
@@ -31,6 +31,8 @@ def test_run_twice_skips_and_reports(tmp_path, capsys):
     assert check["ok"] is True
     ground = json.loads((out / "ground" / "metrics.json").read_text())
     assert ground["total"] < 0.01 and (out / "ground" / "ground.las").exists() and (out / "ground" / "dtm.tif").exists()
+    bm = json.loads((out / "buildings" / "metrics.json").read_text())
+    assert len(bm["buildings"]) == 1 and bm["mean_footprint_iou"] > 0.8
     assert main(["run", "--config", str(cfg), "--out", str(out), "-q", *SMALL]) == 0
     assert "up to date (skipped)" in capsys.readouterr().out
 

@@ -101,6 +101,8 @@ def on_mask(xy: np.ndarray, mask: np.ndarray, grid: RasterGrid) -> np.ndarray:
     This is the paper's eq. 1 in the package's raster convention (row 0 at the top edge ``y0``)."""
     if mask.shape[:2] != (grid.height, grid.width):
         raise InputDataError(f"mask {mask.shape[:2]} does not match its grid {grid.height}x{grid.width}")
+    if mask.ndim == 3:                  # an RGB(A) rendering of a mask: any non-zero channel
+        mask = mask.max(axis=2)
     col, row, inside = grid.world_to_index(xy[:, 0], xy[:, 1])
     hit = np.zeros(len(xy), dtype=bool)
     hit[inside] = mask[row[inside], col[inside]] > 0

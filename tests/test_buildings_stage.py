@@ -1,0 +1,109 @@
+"""The buildings stage (LoD1.2 boxes today), its outputs, evaluation and bad input."""
+
+import json
+
+import numpy as np
+import pytest
+import shapely
+
+from gsrecon.cli import main
+from gsrecon.core.errors import ConfigError, InputDataError
+from gsrecon.core.io.cityjson import check_solid, validate_cityjson
+from gsrecon.geom.buildings import BuildingsConfig, reconstruct
+from gsrecon.geom.footprint import dominant_orientation, prism, regularize
+
+
+@pytest.mark.parametrize("shape, corners", [("rect", 4), ("L", 6), ("T", 8)])
+def test_regularize_restores_right_angles(shape, corners):
+    rng = np.random.default_rng(0)
+    P = {"rect": shapely.box(0, 0, 14, 9),
+         "L": shapely.union_all([shapely.box(0, 0, 20, 8), shapely.box(0, 0, 8, 15)]),
+         "T": shapely.union_all([shapely.box(0, 0, 20, 7), shapely.box(7, 0, 13, 16)])}[shape]
+    P = shapely.affinity.rotate(P, 23, origin=(0, 0))
+    g = rng.uniform(-15, 30, (30000, 2))
+    pts = g[shapely.contains_xy(P, g[:, 0], g[:, 1])]
+    hull = shapely.concave_hull(shapely.MultiPoint(pts), ratio=0.3)
+    r = regularize(hull, 0.5)
+    assert len(r.exterior.coords) - 1 == corners
+    assert r.intersection(P).area / r.union(P).area > 0.95
+    ring = np.asarray(r.exterior.coords)
+    assert np.degrees(dominant_orientation(ring)) == pytest.approx(23, abs=1.0)
+    d = np.diff(ring, axis=0)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    cosines = np.abs(np.sum(d * np.roll(d, 1, axis=0), axis=1))
+    assert cosines.max() < 0.02                      # every corner a right angle
+
+
+def test_prism_is_valid_solid():
+    b = prism("b1", shapely.Polygon([(0, 0), (10, 0), (10, 6), (4, 6), (4, 12), (0, 12)]), 100.0, 107.0)
+    assert check_solid(b) == []
+    assert b.semantics.count("WallSurface") == 6
+    with pytest.raises(InputDataError, match="not above"):
+        prism("b2", shapely.box(0, 0, 1, 1), 5.0, 5.0)
+
+
+@pytest.fixture(scope="module")
+def town_buildings(tmp_path_factory):
+    from gsrecon.synth import preset, synthesize
+
+    town = tmp_path_factory.mktemp("town5")
+    synthesize(preset("tiny", seed=5, oblique_count=0, supersample=1, tls_angular_step_deg=3), town)
+    out = town / "b"
+    rc = main(["buildings", str(town / "lidar" / "als.las"), "--out", str(out), "-q",
+               "--tree-mask", str(town / "ortho" / "trees.png"), "--tree-mask-grid", str(town / "ortho" / "ortho.json")])
+    return town, out, rc
+
+
+def test_buildings_cli_outputs(town_buildings):
+    town, out, rc = town_buildings
+    assert rc == 0
+    for name in ("buildings.city.json", "buildings.obj", "buildings.stl", "footprints.geojson", "planes.json",
+                 "report.json"):
+        assert (out / name).exists(), name
+    assert validate_cityjson(out / "buildings.city.json") == []
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["models"] == rep["valid"] == 4
+    planes = json.loads((out / "planes.json").read_text())["planes"]
+    assert all(p["normal"] == [0.0, 0.0, 1.0] and len(p["polygon"]) >= 4 for p in planes)
+    import trimesh
+
+    m = trimesh.load(str(out / "buildings.stl"))
+    assert m.is_watertight and len(m.split()) == 4
+
+
+def test_evaluate_buildings(town_buildings, tmp_path, capsys):
+    town, out, _ = town_buildings
+    assert main(["evaluate", "buildings", "--pred", str(out), "--gt", str(town), "--out", str(tmp_path / "m.json")]) == 0
+    m = json.loads((tmp_path / "m.json").read_text())
+    assert len(m["buildings"]) == 4
+    assert m["mean_footprint_iou"] > 0.9 and min(r["iou"] for r in m["buildings"]) > 0.85
+    # LoD1.2 boxes model every roof as one flat plane: the sloped roofs of this town are not matched
+    assert m["planes"]["recall"] < 0.5
+    assert m["planes"]["thresholds"] == {"angle_deg": 10.0, "offset_m": 0.5, "iou": 0.5}
+
+
+def test_bad_input(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    degrees = np.column_stack([8.5 + rng.uniform(0, 0.01, 500), 47.3 + rng.uniform(0, 0.01, 500),
+                               rng.uniform(400, 420, 500)])
+    with pytest.raises(InputDataError, match="degrees"):
+        reconstruct(degrees)
+    with pytest.raises(InputDataError, match="NaN"):
+        reconstruct(np.full((20, 3), np.nan))
+    with pytest.raises(InputDataError, match="needs at least 10"):
+        reconstruct(np.zeros((0, 3)))
+    with pytest.raises(ConfigError, match="not built yet"):
+        BuildingsConfig(method="lod22")
+    from gsrecon.core.frames import RasterGrid
+
+    xy = rng.uniform(0, 50, (3000, 2))
+    cloud = np.column_stack([xy, np.zeros(len(xy))])
+    far = RasterGrid(x0=1e5, y0=1e5, gsd_m=0.5, width=10, height=10)
+    with pytest.raises(InputDataError, match="does not overlap"):
+        reconstruct(cloud, tree_mask=np.zeros((10, 10), np.uint8), mask_grid=far)
+    bad = tmp_path / "empty.ply"
+    bad.write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\nend_header\n")
+    assert main(["buildings", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "empty.ply" in err and "needs at least 10" in err
+    assert not (tmp_path / "o" / "buildings.city.json").exists()
