@@ -32,6 +32,16 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--verbose", "-v", action="store_true", help="debug logging")
 
 
+def _command(sub, name: str, func, help: str, *, config: bool = True) -> argparse.ArgumentParser:
+    """A subcommand with the shared options (``--config``/``--set`` when it has a config, ``-q``/``-v``)."""
+    p = sub.add_parser(name, help=help)
+    if config:
+        _add_config(p)
+    _add_common(p)
+    p.set_defaults(func=func)
+    return p
+
+
 def _print_config(title: str, cfg) -> None:
     from gsrecon.core.config import to_dict
 
@@ -409,52 +419,36 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(v)
     v.set_defaults(func=cmd_validate)
 
-    rg = sub.add_parser("register", help="register a source cloud onto a target (similarity + ICP)")
+    rg = _command(sub, "register", cmd_register, "register a source cloud onto a target (similarity + ICP)")
     rg.add_argument("--source", required=True)
     rg.add_argument("--target", required=True)
     rg.add_argument("--pairs", help="CSV name,xs,ys,zs,xt,yt,zt of homonymous points")
     rg.add_argument("--out", required=True, help="folder for transform.json and the registered cloud")
-    _add_config(rg)
-    _add_common(rg)
-    rg.set_defaults(func=cmd_register)
 
-    fu = sub.add_parser("fuse", help="fuse registered clouds (denser source wins per cell)")
+    fu = _command(sub, "fuse", cmd_fuse, "fuse registered clouds (denser source wins per cell)")
     fu.add_argument("clouds", nargs="+")
     fu.add_argument("--out", required=True)
-    _add_config(fu)
-    _add_common(fu)
-    fu.set_defaults(func=cmd_fuse)
 
-    me = sub.add_parser("mesh", help="mesh a cloud (Poisson or ball pivoting)")
+    me = _command(sub, "mesh", cmd_mesh, "mesh a cloud (Poisson or ball pivoting)")
     me.add_argument("cloud")
     me.add_argument("--out", required=True, help=".ply, .obj or .stl")
-    _add_config(me)
-    _add_common(me)
-    me.set_defaults(func=cmd_mesh)
 
-    pr = sub.add_parser("precision", help="model vs field distances: delta and sigma (Table 1 layout)")
+    pr = _command(sub, "precision", cmd_precision, "model vs field distances: delta and sigma (Table 1 layout)",
+                  config=False)
     pr.add_argument("--model", required=True, help="CSV name,x,y,z of points picked on the model")
     pr.add_argument("--measured", required=True, help="CSV from,to,measured_m of field distances")
     pr.add_argument("--out", help="write OUT.csv and OUT.md")
-    _add_common(pr)
-    pr.set_defaults(func=cmd_precision)
 
-    gr = sub.add_parser("ground", help="ground / non-ground classification and DTM (CSF + re-test)")
+    gr = _command(sub, "ground", cmd_ground, "ground / non-ground classification and DTM (CSF + re-test)")
     gr.add_argument("cloud", help=".las, .laz or .ply")
     gr.add_argument("--out", required=True, help="folder for ground.las, dtm.tif, report.json/.md")
-    _add_config(gr)
-    _add_common(gr)
-    gr.set_defaults(func=cmd_ground)
 
-    bu = sub.add_parser("buildings", help="building solids from a cloud (LoD1.2 boxes; LoD2.2 is issue #5)")
+    bu = _command(sub, "buildings", cmd_buildings, "building solids from a cloud (LoD1.2 boxes; LoD2.2 is issue #5)")
     bu.add_argument("cloud", help=".las, .laz or .ply in a projected metric frame")
     bu.add_argument("--out", required=True, help="folder for buildings.city.json/.obj/.stl, footprints.geojson, ...")
     bu.add_argument("--tree-mask", help="tree mask raster (GeoTIFF, or PNG with a JSON grid sidecar)")
     bu.add_argument("--tree-mask-grid", help="the PNG mask's grid JSON (default: MASK.json)")
     bu.add_argument("--method", choices=["boxes"], help="reconstruction method")
-    _add_config(bu)
-    _add_common(bu)
-    bu.set_defaults(func=cmd_buildings)
 
     sf = sub.add_parser("sfm", help="images -> georeferenced sparse model (pycolmap)")
     sf.add_argument("images")
@@ -481,19 +475,17 @@ def build_parser() -> argparse.ArgumentParser:
     ec.add_argument("--out", help="write the metrics as JSON")
     _add_common(ec)
     ec.set_defaults(func=cmd_evaluate)
-    em = evs.add_parser("mask", help="Dice, IoU, accuracy of a binary mask against a reference mask")
+    em = _command(evs, "mask", cmd_evaluate_mask, "Dice, IoU, accuracy of a binary mask against a reference mask",
+                  config=False)
     em.add_argument("--pred", required=True)
     em.add_argument("--gt", required=True)
     em.add_argument("--out", help="write the metrics as JSON")
-    _add_common(em)
-    em.set_defaults(func=cmd_evaluate_mask)
 
-    eb = evs.add_parser("buildings", help="footprint IoU and roof-plane precision/recall/F1")
+    eb = _command(evs, "buildings", cmd_evaluate_buildings, "footprint IoU and roof-plane precision/recall/F1",
+                  config=False)
     eb.add_argument("--pred", required=True, help="folder written by gsrecon buildings")
     eb.add_argument("--gt", required=True, help="synth folder (or its gt/)")
     eb.add_argument("--out", help="write the metrics as JSON")
-    _add_common(eb)
-    eb.set_defaults(func=cmd_evaluate_buildings)
 
     tt = sub.add_parser("train-treeseg", help="train the tree U-Net (LightningCLI: fit --config configs/treeseg.yaml)",
                         add_help=False)
