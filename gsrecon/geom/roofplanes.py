@@ -1,0 +1,107 @@
+"""Roof planes of one building's points: sequential RANSAC (Open3D) with DBSCAN splitting of each
+plane's inliers into connected patches, least-squares refit, walls and small patches dropped.
+
+This is step 7's plane extraction (gaussian-splatting-buildings-cfd §2.3: RANSAC, then DBSCAN with
+point density to keep real planes). Bounding the planes by regularised polygons and intersecting them
+into LoD2.2 solids is the next step of issue #5.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from gsrecon.core.errors import InputDataError, check_cloud
+
+
+@dataclasses.dataclass(frozen=True)
+class RoofPlaneConfig:
+    distance_m: float = 0.15        # RANSAC inlier distance
+    iterations: int = 500
+    min_points: int = 30            # a patch below this is not a plane
+    max_slope_deg: float = 78.0     # steeper planes are walls (mansard faces reach 70)
+    eps_m: float | None = None      # DBSCAN radius splitting a plane's inliers; None = 2.5 x spacing
+    normal_deg: float = 20.0        # inliers whose own (k-NN) normal differs more than this are not the plane's
+    normal_neighbors: int = 12
+    max_planes: int = 30
+    seed: int = 0
+
+    def __post_init__(self):
+        if not (self.distance_m > 0 and self.min_points >= 3 and 0 < self.max_slope_deg < 90):
+            raise InputDataError("roofplanes: distance_m > 0, min_points >= 3 and 0 < max_slope_deg < 90 needed")
+
+
+@dataclasses.dataclass
+class RoofPlane:
+    normal: np.ndarray      # unit, pointing up
+    d: float                # n . x + d = 0
+    index: np.ndarray       # into the building's points
+    rmse_m: float
+
+    @property
+    def slope_deg(self) -> float:
+        return math.degrees(math.acos(min(1.0, abs(float(self.normal[2])))))
+
+
+def fit_plane(xyz: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Least-squares plane (normal up, d, RMSE) through ``xyz``."""
+    c = xyz.mean(axis=0)
+    _, _, vt = np.linalg.svd(xyz - c, full_matrices=False)
+    n = vt[-1]
+    if n[2] < 0:
+        n = -n
+    d = -float(n @ c)
+    return n, d, float(np.sqrt(np.mean((xyz @ n + d) ** 2)))
+
+
+def extract_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(),
+                        spacing_m: float | None = None) -> list[RoofPlane]:
+    """Planes of a building's points, largest first."""
+    import open3d as o3d
+    from sklearn.cluster import DBSCAN
+
+    xyz = check_cloud("building", xyz, 3, "plane extraction")
+    if spacing_m is None:
+        from gsrecon.geom.ground import point_spacing
+
+        spacing_m = point_spacing(xyz)
+    eps = cfg.eps_m or 2.5 * spacing_m
+    o3d.utility.random.seed(cfg.seed)
+    origin = xyz.mean(axis=0)
+    local = xyz - origin
+    full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(local))
+    full.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(cfg.normal_neighbors))
+    point_normals = np.asarray(full.normals)
+    cos_normal = math.cos(math.radians(cfg.normal_deg))
+    remaining = np.arange(len(xyz))
+    planes: list[RoofPlane] = []
+    cos_max = math.cos(math.radians(cfg.max_slope_deg))
+    misses = 0
+    while len(remaining) >= cfg.min_points and len(planes) < cfg.max_planes and misses < 3:
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(local[remaining]))
+        model, inl = pcd.segment_plane(cfg.distance_m, 3, cfg.iterations)
+        inl = remaining[np.asarray(inl, dtype=np.int64)]
+        if len(inl) < cfg.min_points:
+            break
+        consumed = inl
+        agree = np.abs(point_normals[inl] @ np.asarray(model[:3])) >= cos_normal
+        inl = inl[agree]
+        took = False
+        labels = (DBSCAN(eps=eps, min_samples=3).fit_predict(local[inl, :2]) if len(inl) >= cfg.min_points
+                  else np.zeros(0, dtype=np.int64))
+        for lab in np.unique(labels[labels >= 0]):
+            idx = inl[labels == lab]
+            if len(idx) < cfg.min_points:
+                continue
+            n, d, rmse = fit_plane(local[idx])
+            if n[2] < cos_max:
+                continue   # a wall
+            planes.append(RoofPlane(n, d - float(n @ origin), idx, rmse))
+            took = True
+        misses = 0 if took else misses + 1
+        # the plane's normal-consistent inliers leave; the others go back unless nothing was taken
+        remaining = np.setdiff1d(remaining, inl if took else consumed, assume_unique=True)
+    planes.sort(key=lambda p: -len(p.index))
+    return planes

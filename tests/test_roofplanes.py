@@ -1,0 +1,64 @@
+"""Roof-plane extraction (sequential RANSAC + normal consistency + DBSCAN patches) on hand-made roofs."""
+
+import math
+
+import numpy as np
+import pytest
+
+from gsrecon.core.errors import InputDataError
+from gsrecon.geom.roofplanes import RoofPlaneConfig, extract_roof_planes, fit_plane
+
+
+def _roof(kind: str, rng, noise=0.03, density=8.0):
+    """Points on a 12 x 8 m roof (eave 6 m): 'gable' (ridge along x, 30 deg), 'hip' (4 faces, 30 deg),
+    'flat'; plus sparse wall points."""
+    n = int(12 * 8 * density)
+    xy = rng.uniform([0, 0], [12, 8], (n, 2))
+    t = math.tan(math.radians(30))
+    if kind == "flat":
+        z = np.full(n, 6.0)
+    elif kind == "gable":
+        z = 6.0 + t * (4 - np.abs(xy[:, 1] - 4))
+    else:
+        z = 6.0 + t * np.minimum(4 - np.abs(xy[:, 1] - 4), 6 - np.abs(xy[:, 0] - 6))
+    walls = np.column_stack([rng.uniform(0, 12, 80), np.zeros(80), rng.uniform(0, 6, 80)])
+    return np.vstack([np.column_stack([xy, z + rng.normal(0, noise, n)]), walls])
+
+
+@pytest.mark.parametrize("kind, count", [("flat", 1), ("gable", 2), ("hip", 4)])
+def test_planes_of_simple_roofs(kind, count):
+    pts = _roof(kind, np.random.default_rng(1))
+    planes = extract_roof_planes(pts)
+    assert len(planes) == count
+    for p in planes:
+        assert abs(np.linalg.norm(p.normal) - 1) < 1e-9 and p.normal[2] > 0
+        assert p.slope_deg == pytest.approx(0 if kind == "flat" else 30, abs=2.0)
+        assert p.rmse_m < 0.06
+        # every inlier lies on the plane
+        assert np.abs(pts[p.index] @ p.normal + p.d).max() < 0.2
+    # walls are never roof planes
+    taken = np.concatenate([p.index for p in planes])
+    assert (taken >= len(pts) - 80).sum() <= 4
+
+
+def test_deterministic():
+    pts = _roof("hip", np.random.default_rng(2))
+    a = extract_roof_planes(pts)
+    b = extract_roof_planes(pts)
+    assert [len(p.index) for p in a] == [len(p.index) for p in b]
+
+
+def test_fit_plane_exact():
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(0, 10, (50, 2))
+    pts = np.column_stack([xy, 2 + 0.5 * xy[:, 0]])
+    n, d, rmse = fit_plane(pts)
+    assert rmse < 1e-9 and n[2] > 0
+    np.testing.assert_allclose(n, np.array([-0.5, 0, 1]) / math.sqrt(1.25), atol=1e-9)
+
+
+def test_bad_input():
+    with pytest.raises(InputDataError):
+        extract_roof_planes(np.zeros((2, 3)))
+    with pytest.raises(InputDataError):
+        RoofPlaneConfig(max_slope_deg=95)
