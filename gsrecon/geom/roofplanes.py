@@ -26,6 +26,7 @@ class RoofPlaneConfig:
     normal_deg: float = 20.0        # inliers whose own (k-NN) normal differs more than this are not the plane's
     normal_neighbors: int = 12
     max_planes: int = 30
+    max_misses: int = 10            # consecutive RANSAC planes yielding no roof patch before stopping
     seed: int = 0
 
     def __post_init__(self):
@@ -79,7 +80,7 @@ def extract_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(
     planes: list[RoofPlane] = []
     cos_max = math.cos(math.radians(cfg.max_slope_deg))
     misses = 0
-    while len(remaining) >= cfg.min_points and len(planes) < cfg.max_planes and misses < 3:
+    while len(remaining) >= cfg.min_points and len(planes) < cfg.max_planes and misses < cfg.max_misses:
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(local[remaining]))
         model, inl = pcd.segment_plane(cfg.distance_m, 3, cfg.iterations)
         inl = remaining[np.asarray(inl, dtype=np.int64)]
