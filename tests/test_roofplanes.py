@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gsrecon.core.errors import InputDataError
-from gsrecon.geom.roofplanes import RoofPlaneConfig, extract_roof_planes, fit_plane
+from gsrecon.geom.roofplanes import RoofPlaneConfig, extract_roof_planes, fit_plane, grow_roof_planes
 
 
 def _roof(kind: str, rng, noise=0.03, density=8.0):
@@ -25,10 +25,11 @@ def _roof(kind: str, rng, noise=0.03, density=8.0):
     return np.vstack([np.column_stack([xy, z + rng.normal(0, noise, n)]), walls])
 
 
+@pytest.mark.parametrize("extract", [extract_roof_planes, grow_roof_planes])
 @pytest.mark.parametrize("kind, count", [("flat", 1), ("gable", 2), ("hip", 4)])
-def test_planes_of_simple_roofs(kind, count):
+def test_planes_of_simple_roofs(kind, count, extract):
     pts = _roof(kind, np.random.default_rng(1))
-    planes = extract_roof_planes(pts)
+    planes = extract(pts)
     assert len(planes) == count
     for p in planes:
         assert abs(np.linalg.norm(p.normal) - 1) < 1e-9 and p.normal[2] > 0
@@ -39,6 +40,18 @@ def test_planes_of_simple_roofs(kind, count):
     # walls are never roof planes
     taken = np.concatenate([p.index for p in planes])
     assert (taken >= len(pts) - 80).sum() <= 4
+
+
+def test_growing_and_ransac_agree_on_a_hip_roof():
+    pts = _roof("hip", np.random.default_rng(5), noise=0.05)
+    a = sorted(extract_roof_planes(pts), key=lambda p: tuple(np.round(p.normal, 1)))
+    b = sorted(grow_roof_planes(pts), key=lambda p: tuple(np.round(p.normal, 1)))
+    assert len(a) == len(b) == 4
+    for p, q in zip(a, b):
+        assert math.degrees(math.acos(min(1.0, float(p.normal @ q.normal)))) < 2.0
+        assert abs(p.d - q.d) < 0.2
+        overlap = len(np.intersect1d(p.index, q.index)) / len(np.union1d(p.index, q.index))
+        assert overlap > 0.8
 
 
 def test_deterministic():
@@ -60,5 +73,7 @@ def test_fit_plane_exact():
 def test_bad_input():
     with pytest.raises(InputDataError):
         extract_roof_planes(np.zeros((2, 3)))
+    with pytest.raises(InputDataError):
+        grow_roof_planes(np.full((10, 3), np.nan))
     with pytest.raises(InputDataError):
         RoofPlaneConfig(max_slope_deg=95)

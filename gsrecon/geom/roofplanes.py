@@ -106,3 +106,74 @@ def extract_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(
         remaining = np.setdiff1d(remaining, inl if took else consumed, assume_unique=True)
     planes.sort(key=lambda p: -len(p.index))
     return planes
+
+
+def grow_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(),
+                     spacing_m: float | None = None) -> list[RoofPlane]:
+    """Planes by region growing: seeds in order of flatness (k-NN PCA curvature); a neighbour joins
+    when its own normal is within ``normal_deg`` of the region's plane and it lies within
+    ``distance_m`` of it; the plane is refitted as the region grows. Faces steeper than
+    ``max_slope_deg`` and regions under ``min_points`` are dropped."""
+    from scipy.spatial import cKDTree
+
+    xyz = check_cloud("building", xyz, 3, "plane extraction")
+    if spacing_m is None:
+        from gsrecon.geom.ground import point_spacing
+
+        spacing_m = point_spacing(xyz)
+    origin = xyz.mean(axis=0)
+    local = xyz - origin
+    k = min(cfg.normal_neighbors, len(xyz))
+    tree = cKDTree(local)
+    _, nn = tree.query(local, k=k)
+    nb = local[nn] - local[nn].mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", nb, nb)
+    w, v = np.linalg.eigh(cov)
+    normals = v[:, :, 0] * np.sign(v[:, 2:3, 0] + 1e-12)
+    curvature = w[:, 0] / np.maximum(w.sum(axis=1), 1e-12)
+    radius = 2.5 * spacing_m
+    neigh = tree.query_ball_point(local, r=radius)
+    cos_n = math.cos(math.radians(cfg.normal_deg))
+    cos_max = math.cos(math.radians(cfg.max_slope_deg))
+    label = np.full(len(xyz), -1, dtype=np.int64)
+    planes: list[RoofPlane] = []
+    for seed in np.argsort(curvature, kind="stable"):
+        if label[seed] >= 0 or abs(normals[seed, 2]) < cos_max:
+            continue
+        region = [seed]
+        label[seed] = -2
+        n, c = normals[seed].copy(), local[seed].copy()
+        frontier = [seed]
+        refit_at = 10
+        while frontier:
+            nxt = []
+            for i in frontier:
+                for j in neigh[i]:
+                    if label[j] != -1:
+                        continue
+                    if abs(float(normals[j] @ n)) >= cos_n and abs(float((local[j] - c) @ n)) <= cfg.distance_m:
+                        label[j] = -2
+                        region.append(j)
+                        nxt.append(j)
+            frontier = nxt
+            if len(region) >= refit_at:
+                n, d, _ = fit_plane(local[region])
+                c = local[region].mean(axis=0)
+                refit_at = 2 * len(region)
+        idx = np.asarray(region, dtype=np.int64)
+        if len(idx) >= cfg.min_points:
+            n, d, rmse = fit_plane(local[idx])
+            if n[2] >= cos_max:
+                label[idx] = len(planes)
+                planes.append(RoofPlane(n, d - float(n @ origin), idx, rmse))
+                continue
+        label[idx] = -1      # a failed region: its points may still join a later one
+        label[seed] = -3     # but not be a seed again
+    # what growing could not take (steep narrow faces whose k-NN normals mix with their neighbours'):
+    # sequential RANSAC on the leftover points
+    left = np.flatnonzero(label < 0)
+    if len(left) >= cfg.min_points:
+        for p in extract_roof_planes(xyz[left], cfg, spacing_m=spacing_m):
+            planes.append(RoofPlane(p.normal, p.d, left[p.index], p.rmse_m))
+    planes.sort(key=lambda p: -len(p.index))
+    return planes
