@@ -10,7 +10,7 @@ from gsrecon.cli import main
 from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.io.cityjson import check_solid, validate_cityjson
 from gsrecon.geom.buildings import BuildingsConfig, reconstruct
-from gsrecon.geom.footprint import dominant_orientation, prism, regularize
+from gsrecon.geom.footprint import dominant_orientation, prism, regularize, roof_solid
 
 
 @pytest.mark.parametrize("shape, corners", [("rect", 4), ("L", 6), ("T", 8)])
@@ -40,6 +40,32 @@ def test_prism_is_valid_solid():
     assert b.semantics.count("WallSurface") == 6
     with pytest.raises(InputDataError, match="not above"):
         prism("b2", shapely.box(0, 0, 1, 1), 5.0, 5.0)
+
+
+def _plane(normal, point):
+    n = np.asarray(normal, dtype=float)
+    n /= np.linalg.norm(n)
+    return n, -float(n @ np.asarray(point, dtype=float))
+
+
+def test_roof_solid_gable_and_hip():
+    t = np.tan(np.radians(30))
+    gable = [_plane([0, -t, 1], [0, 0, 6]), _plane([0, t, 1], [0, 8, 6])]
+    g = roof_solid("g", shapely.box(0, 0, 12, 8), 0.0, gable, 20.0)
+    assert check_solid(g) == [] and g.lod == "2.2"
+    assert g.semantics.count("RoofSurface") == 2 and g.semantics.count("WallSurface") == 4
+    assert g.vertices[:, 2].max() == pytest.approx(6 + 4 * t)          # the ridge
+    hip = gable + [_plane([-t, 0, 1], [0, 0, 6]), _plane([t, 0, 1], [12, 0, 6])]
+    h = roof_solid("h", shapely.box(0, 0, 12, 8), 0.0, hip, 20.0)
+    assert check_solid(h) == [] and h.semantics.count("RoofSurface") == 4
+    import trimesh
+
+    from gsrecon.core.io.cityjson import solid_to_trimesh
+
+    # volume of the hip: box to the eaves + the roof body (a prism with two pyramid ends)
+    vol = 12 * 8 * 6 + 0.5 * 8 * 4 * t * (12 - 8) + 2 * (8 * 4 * 4 * t / 3)
+    assert isinstance(solid_to_trimesh(h), trimesh.Trimesh)
+    assert solid_to_trimesh(h).volume == pytest.approx(vol, rel=1e-6)
 
 
 @pytest.fixture(scope="module")
@@ -82,6 +108,30 @@ def test_evaluate_buildings(town_buildings, tmp_path, capsys):
     assert m["planes"]["thresholds"] == {"angle_deg": 10.0, "offset_m": 0.5, "iou": 0.5}
 
 
+def test_lod22_method(town_buildings, tmp_path):
+    town, boxes, _ = town_buildings
+    out = tmp_path / "b22"
+    assert main(["buildings", str(town / "lidar" / "als.las"), "--out", str(out), "-q", "--method", "lod22",
+                 "--tree-mask", str(town / "ortho" / "trees.png"),
+                 "--tree-mask-grid", str(town / "ortho" / "ortho.json")]) == 0
+    assert validate_cityjson(out / "buildings.city.json") == []
+    doc = json.loads((out / "buildings.city.json").read_text())
+    lods = [o["attributes"]["lod"] for o in doc["CityObjects"].values()]
+    notes = [o["attributes"]["note"] for o in doc["CityObjects"].values()]
+    assert "2.2" in lods and all(n for n in notes)              # every fallback says why
+    assert main(["evaluate", "buildings", "--pred", str(out), "--gt", str(town), "--out", str(tmp_path / "m22.json")]) == 0
+    assert main(["evaluate", "buildings", "--pred", str(boxes), "--gt", str(town), "--out", str(tmp_path / "mb.json")]) == 0
+    f22 = json.loads((tmp_path / "m22.json").read_text())["planes"]["f1"]
+    fb = json.loads((tmp_path / "mb.json").read_text())["planes"]["f1"]
+    assert f22 > fb
+    planes = json.loads((out / "planes.json").read_text())["planes"]
+    sloped = [p for p in planes if p["normal"][2] < 0.99]
+    for p in sloped:
+        assert abs(np.linalg.norm(p["normal"]) - 1) < 1e-6 and p["normal"][2] > 0
+        pts = np.asarray(p["polygon"])
+        assert np.abs(pts @ np.asarray(p["normal"]) + p["d"]).max() < 1e-3
+
+
 def test_bad_input(tmp_path, capsys):
     rng = np.random.default_rng(0)
     degrees = np.column_stack([8.5 + rng.uniform(0, 0.01, 500), 47.3 + rng.uniform(0, 0.01, 500),
@@ -93,7 +143,7 @@ def test_bad_input(tmp_path, capsys):
     with pytest.raises(InputDataError, match="needs at least 10"):
         reconstruct(np.zeros((0, 3)))
     with pytest.raises(ConfigError, match="not built yet"):
-        BuildingsConfig(method="lod22")
+        BuildingsConfig(method="planes")
     from gsrecon.core.frames import RasterGrid
 
     xy = rng.uniform(0, 50, (3000, 2))

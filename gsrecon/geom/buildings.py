@@ -1,9 +1,12 @@
 """The building stage: a cloud (plus an optional tree mask) to one record per building candidate.
 
-Today's method is ``boxes`` (LoD1.2): ground filter, noise, tree mask / VDVI, height above the DTM,
-DBSCAN candidates, regularised footprints, one prism per building from the lowest DTM height under its
-footprint to the median height of its points. Sloped-roof LoD2.2 (``planes``/``lod22``) is issue #5's
-remaining work; asking for it is an error, not a silent fallback.
+``boxes`` (LoD1.2): ground filter, noise, tree mask / VDVI, height above the DTM, DBSCAN candidates,
+regularised footprints, one prism per building from the lowest DTM height under its footprint to the
+median height of its points. ``lod22``: the same candidates; where the footprint is convex, the roof
+planes (region growing + RANSAC) cut the footprint prism from above (the roof is their lower envelope);
+a non-convex footprint or a model farther than ``max_roof_rmse_m`` from its points falls back to the
+box, and the record says so (``lod`` and ``note`` attributes). Non-convex LoD2.2 (L/T/U footprints with
+crossing roofs) is issue #5's remaining work.
 """
 
 from __future__ import annotations
@@ -18,10 +21,11 @@ from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.cityjson import BuildingSolid, check_solid
 from gsrecon.geom import candidates as C
 from gsrecon.geom import raster as R
-from gsrecon.geom.footprint import prism, regularize
+from gsrecon.geom.footprint import prism, regularize, roof_solid
+from gsrecon.geom.roofplanes import RoofPlaneConfig, grow_roof_planes
 from gsrecon.geom.ground import GroundConfig, ground_filter
 
-METHODS = ("boxes",)
+METHODS = ("boxes", "lod22")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,6 +38,9 @@ class BuildingsConfig:
     use_vdvi: bool = False             # off by default: green roofs are green too; the tree mask is the tool
     regularize_tolerance_m: float = 0.5
     regularize_angle_deg: float = 15.0
+    roofplanes: RoofPlaneConfig = dataclasses.field(default_factory=RoofPlaneConfig)
+    min_plane_area_m2: float = 6.0     # lod22: smaller roof patches (chimneys, dormers) are not roof planes
+    max_roof_rmse_m: float = 0.3       # lod22: a model farther from its points falls back to a box
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -142,12 +149,24 @@ def reconstruct(xyz: np.ndarray, cfg: BuildingsConfig = BuildingsConfig(), *, rg
         except InputDataError as e:
             records.append(BuildingRecord(c.id, str(e), n, None, fp, None, None, None, None, None))
             continue
+        note = ""
+        if cfg.method == "lod22":
+            solid22, note = _lod22(c.id, fp, z_base, xyz[c.index], cfg)
+            if solid22 is not None:
+                solid = solid22
         problems = check_solid(solid)
-        rmse = float(np.sqrt(np.mean((zr - z_roof) ** 2)))
+        if solid.lod == "2.2":
+            zr_model = _roof_height(solid, xyz[c.index, :2])
+            rmse = float(np.sqrt(np.mean((zr - zr_model) ** 2)))
+            z_roof = float(solid.vertices[:, 2].max())
+        else:
+            rmse = float(np.sqrt(np.mean((zr - z_roof) ** 2)))
         cov = _coverage(fp, inner)
-        solid.attributes.update({"measuredHeight": round(z_roof - z_base, 3), "roofType": "flat (LoD1.2)",
-                                 "roofPlanes": 1, "rmse_m": round(rmse, 3), "status": "ok",
-                                 "coverage": round(cov, 3), "method": cfg.method})
+        n_roof = solid.semantics.count("RoofSurface")
+        solid.attributes.update({"measuredHeight": round(z_roof - z_base, 3),
+                                 "roofType": "flat (LoD1.2)" if solid.lod != "2.2" else f"planes ({n_roof})",
+                                 "roofPlanes": n_roof, "rmse_m": round(rmse, 3), "status": "ok", "lod": solid.lod,
+                                 "coverage": round(cov, 3), "method": cfg.method, "note": note})
         records.append(BuildingRecord(c.id, "ok" if not problems else "invalid solid", n, solid, fp,
                                       z_roof - z_base, z_base, z_roof, rmse, cov, problems))
     secs["models"] = time.perf_counter() - t
@@ -156,10 +175,66 @@ def reconstruct(xyz: np.ndarray, cfg: BuildingsConfig = BuildingsConfig(), *, rg
                            secs)
 
 
+def _roof_height(solid: BuildingSolid, xy: np.ndarray) -> np.ndarray:
+    """z of the model's roof above each (x, y): the lowest of its roof planes (LoD2.2 convex roofs)."""
+    from gsrecon.core.io.cityjson import face_normal
+
+    zs = []
+    for f, sem in zip(solid.faces, solid.semantics):
+        if sem != "RoofSurface":
+            continue
+        pts = solid.vertices[f[0]]
+        n = face_normal(pts)
+        d = -float(n @ pts.mean(axis=0))
+        zs.append(-(xy @ n[:2] + d) / n[2])
+    return np.min(zs, axis=0)
+
+
+def _lod22(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig):
+    """(LoD2.2 solid or None, note)."""
+    if fp.convex_hull.area > 1.03 * fp.area:
+        return None, "footprint not convex: LoD1.2 box (non-convex LoD2.2 not built yet)"
+    from gsrecon.geom.ground import point_spacing
+
+    spacing = point_spacing(pts)
+    planes = [p for p in grow_roof_planes(pts, cfg.roofplanes, spacing_m=spacing)
+              if len(p.index) * spacing ** 2 >= cfg.min_plane_area_m2]
+    if not planes:
+        return None, "no roof plane found: LoD1.2 box"
+    try:
+        solid = roof_solid(bid, fp, z_base, [(p.normal, p.d) for p in planes], float(pts[:, 2].max()) + 5.0)
+    except (InputDataError, ValueError) as e:
+        return None, f"roof planes did not make a solid ({e}): LoD1.2 box"
+    if check_solid(solid):
+        return None, "roof planes did not make a valid solid: LoD1.2 box"
+    roof = pts[np.concatenate([p.index for p in planes])]
+    rmse = float(np.sqrt(np.mean((roof[:, 2] - _roof_height(solid, roof[:, :2])) ** 2)))
+    if rmse > cfg.max_roof_rmse_m:
+        return None, f"roof is not the lower envelope of its planes (RMSE {rmse:.2f} m): LoD1.2 box"
+    return solid, f"LoD2.2 from {len(planes)} roof planes"
+
+
 def planes_json(result: BuildingsResult) -> dict:
     """The roof planes of the models in the ground truth's ``planes.json`` format."""
+    from gsrecon.core.io.cityjson import face_normal
+
     planes = []
     for r in result.models:
+        if r.solid.lod == "2.2":
+            for f, sem in zip(r.solid.faces, r.solid.semantics):
+                if sem != "RoofSurface":
+                    continue
+                pts = r.solid.vertices[f[0]]
+                n = face_normal(pts)
+                from gsrecon.core.io.cityjson import triangulate_face
+
+                area = sum(0.5 * float(np.linalg.norm(np.cross(r.solid.vertices[b] - r.solid.vertices[a],
+                                                                r.solid.vertices[c] - r.solid.vertices[a])))
+                           for a, b, c in triangulate_face(r.solid.vertices, f))
+                planes.append({"building_id": r.id, "normal": [float(x) for x in n], "d": float(-(n @ pts.mean(axis=0))),
+                               "polygon": [[float(x) for x in v] for v in pts], "area_m2": round(area, 4),
+                               "n_points": r.n_points})
+            continue
         ring = np.asarray(r.footprint.exterior.coords)[:-1]
         planes.append({"building_id": r.id, "normal": [0.0, 0.0, 1.0], "d": -r.z_roof,
                        "polygon": [[float(x), float(y), r.z_roof] for x, y in ring],

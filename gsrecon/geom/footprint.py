@@ -145,3 +145,31 @@ def prism(bid: str, poly, z_base: float, z_top: float, attributes: dict | None =
         semantics.append("WallSurface")
     return BuildingSolid(id=bid, vertices=vertices, faces=faces, semantics=semantics,
                          attributes=dict(attributes or {}), lod=lod)
+
+
+def roof_solid(bid: str, poly, z_base: float, planes: list[tuple[np.ndarray, float]], z_cap: float,
+               attributes: dict | None = None) -> BuildingSolid:
+    """LoD2.2 for a convex roof: the footprint prism cut below every roof plane (n up, n.x + d = 0),
+    i.e. the roof is the lower envelope of the planes — exact for shed, gable, hip, pyramid, mansard and
+    flat roofs over one convex part. Faces are the mesh's coplanar triangle groups."""
+    import manifold3d
+    import shapely
+
+    from gsrecon.core.mesh import merge_vertices, planar_faces
+
+    poly = shapely.orient_polygons(poly)
+    ring = np.asarray(poly.exterior.coords)[:-1]
+    m = manifold3d.Manifold.extrude(manifold3d.CrossSection([ring]), z_cap - z_base).translate((0.0, 0.0, z_base))
+    for n, d in planes:
+        n = np.asarray(n, dtype=np.float64)
+        m = m.trim_by_plane((-float(n[0]), -float(n[1]), -float(n[2])), float(d))
+    if m.is_empty():
+        raise InputDataError(f"{bid}: the roof planes leave nothing of the footprint prism")
+    mesh = m.to_mesh64()
+    verts, tris = merge_vertices(np.asarray(mesh.vert_properties, dtype=np.float64)[:, :3],
+                                 np.asarray(mesh.tri_verts, dtype=np.int64))
+    faces, _, fplanes = planar_faces(verts, tris, angle_tol=1e-6, dist_tol=1e-4)
+    semantics = ["GroundSurface" if n[2] < -0.99 else "RoofSurface" if n[2] > 0.05 else "WallSurface"
+                 for n, _ in fplanes]
+    return BuildingSolid(id=bid, vertices=verts, faces=faces, semantics=semantics,
+                         attributes=dict(attributes or {}), lod="2.2")

@@ -1,0 +1,85 @@
+"""Triangle meshes to polygonal solids: merge duplicate vertices, group coplanar triangles into faces."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def merge_vertices(verts: np.ndarray, tris: np.ndarray, tol: float = 1e-7):
+    key = np.round(verts / tol).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    new_tris = inverse[tris]
+    keep = (new_tris[:, 0] != new_tris[:, 1]) & (new_tris[:, 1] != new_tris[:, 2]) & (new_tris[:, 0] != new_tris[:, 2])
+    return verts[first], new_tris[keep]
+
+
+def planar_faces(verts: np.ndarray, tris: np.ndarray, angle_tol: float = 1e-4, dist_tol: float = 1e-5):
+    """Group edge-connected coplanar triangles into faces; return rings, tri->face, face planes."""
+    e = np.cross(verts[tris[:, 1]] - verts[tris[:, 0]], verts[tris[:, 2]] - verts[tris[:, 0]])
+    n = e / np.linalg.norm(e, axis=1, keepdims=True)
+    d = -np.einsum("ij,ij->i", n, verts[tris[:, 0]])
+    edge_owner: dict[tuple[int, int], int] = {}
+    for t, (a, b, c) in enumerate(tris):
+        for u, v in ((a, b), (b, c), (c, a)):
+            edge_owner[(int(u), int(v))] = t
+    tri_face = np.full(len(tris), -1, dtype=np.int64)
+    planes = []
+    for seed in range(len(tris)):
+        if tri_face[seed] >= 0:
+            continue
+        fid = len(planes)
+        tri_face[seed] = fid
+        stack = [seed]
+        members = []
+        while stack:
+            t = stack.pop()
+            members.append(t)
+            a, b, c = tris[t]
+            for u, v in ((a, b), (b, c), (c, a)):
+                o = edge_owner.get((int(v), int(u)))
+                if o is not None and tri_face[o] < 0 and np.dot(n[o], n[seed]) > 1 - angle_tol \
+                        and abs(d[o] - d[seed]) < dist_tol + 1e-4:
+                    tri_face[o] = fid
+                    stack.append(o)
+        w = np.linalg.norm(e[members], axis=1)
+        nn = (n[members] * w[:, None]).sum(axis=0)
+        nn /= np.linalg.norm(nn)
+        pts = verts[tris[members].reshape(-1)]
+        planes.append((nn, float(-np.mean(pts @ nn))))
+    faces = []
+    for fid in range(len(planes)):
+        members = np.nonzero(tri_face == fid)[0]
+        directed = []
+        for t in members:
+            a, b, c = tris[t]
+            directed += [(int(a), int(b)), (int(b), int(c)), (int(c), int(a))]
+        dset = set(directed)
+        boundary = [(u, v) for (u, v) in directed if (v, u) not in dset]
+        nxt: dict[int, list[int]] = {}
+        for u, v in boundary:
+            nxt.setdefault(u, []).append(v)
+        rings = []
+        while nxt:
+            start = next(iter(nxt))
+            ring = [start]
+            cur = start
+            while True:
+                v = nxt[cur].pop()
+                if not nxt[cur]:
+                    del nxt[cur]
+                if v == start:
+                    break
+                ring.append(v)
+                cur = v
+            rings.append(ring)
+        # outer ring first: the largest projected area
+        nn = planes[fid][0]
+        rings.sort(key=lambda r: -abs(ring_area(verts[r], nn)))
+        faces.append(rings)
+    return faces, tri_face, planes
+
+
+def ring_area(pts: np.ndarray, n: np.ndarray) -> float:
+    q = np.roll(pts, -1, axis=0)
+    return 0.5 * float(np.dot(np.cross(pts, q).sum(axis=0), n))
