@@ -448,7 +448,7 @@ def build_parser() -> argparse.ArgumentParser:
     bu.add_argument("--out", required=True, help="folder for buildings.city.json/.obj/.stl, footprints.geojson, ...")
     bu.add_argument("--tree-mask", help="tree mask raster (GeoTIFF, or PNG with a JSON grid sidecar)")
     bu.add_argument("--tree-mask-grid", help="the PNG mask's grid JSON (default: MASK.json)")
-    bu.add_argument("--method", choices=["boxes", "lod22"], help="reconstruction method (default boxes)")
+    bu.add_argument("--method", choices=["boxes", "lod22"], help="reconstruction method (default lod22)")
 
     sf = sub.add_parser("sfm", help="images -> georeferenced sparse model (pycolmap)")
     sf.add_argument("images")

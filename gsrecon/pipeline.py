@@ -43,8 +43,8 @@ STAGES = [
     StageInfo("segment", "tree mask of the orthophoto (U-Net, ONNX Runtime), scored against the truth", True),
     StageInfo("ground", "ground filter of the airborne lidar (CSF + levelling + DTM re-test), scored against "
                         "its classes", True),
-    StageInfo("buildings", "LoD1.2 building boxes from the airborne lidar and the tree mask, scored against the "
-                           "truth (sloped-roof LoD2.2: #5)", True),
+    StageInfo("buildings", "building solids from the airborne lidar and the tree mask (LoD2.2 for convex "
+                           "footprints, else LoD1.2 boxes), scored against the truth", True),
     StageInfo("fusion", "TLS + UAV registration, fusion, mesh (gsrecon register/fuse/mesh)", False,
               "#6 built as commands; chained once export (#7) makes the UAV cloud", waits=True),
     StageInfo("cfd", "CFD domain, OpenFOAM case, comfort", False, "no issue yet"),
@@ -188,6 +188,7 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
         m = evaluate_buildings(st.folder, synth)
         write_json(st.folder / "metrics.json", m)
         st.summary.update({"models": rep["models"], "valid": rep["valid"], "candidates": rep["buildings"],
+                           "lod22": sum(1 for r in res.models if r.solid.lod == "2.2"),
                            "gt_buildings": len(m["buildings"]), "footprint_iou": m["mean_footprint_iou"],
                            "plane_f1": m["planes"]["f1"]})
 
@@ -264,9 +265,9 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
             row["status"] = _stage(ws, "buildings", cfg.buildings, inputs, buildings_body)
             s = (ws.manifest("buildings") or {}).get("summary", {})
             if "models" in s:
-                row["what"] = (f"LoD1.2 boxes: {s['valid']}/{s['models']} valid solids for {s['gt_buildings']} "
-                               f"buildings, footprint IoU {s['footprint_iou']:.3f}, roof-plane F1 {s['plane_f1']:.2f} "
-                               f"(flat boxes; sloped-roof LoD2.2 is #5)")
+                row["what"] = (f"{cfg.buildings.method}: {s['valid']}/{s['models']} valid solids for "
+                               f"{s['gt_buildings']} buildings ({s.get('lod22', 0)} LoD2.2), footprint IoU "
+                               f"{s['footprint_iou']:.3f}, roof-plane F1 {s['plane_f1']:.2f} (non-convex LoD2.2: #5)")
         row["seconds"] = round(time.perf_counter() - t0, 1)
         row["folder"] = str(ws.stage_dir(info.name))
     return rows

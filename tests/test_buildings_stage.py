@@ -75,7 +75,7 @@ def town_buildings(tmp_path_factory):
     town = tmp_path_factory.mktemp("town5")
     synthesize(preset("tiny", seed=5, oblique_count=0, supersample=1, tls_angular_step_deg=3), town)
     out = town / "b"
-    rc = main(["buildings", str(town / "lidar" / "als.las"), "--out", str(out), "-q",
+    rc = main(["buildings", str(town / "lidar" / "als.las"), "--out", str(out), "-q", "--method", "boxes",
                "--tree-mask", str(town / "ortho" / "trees.png"), "--tree-mask-grid", str(town / "ortho" / "ortho.json")])
     return town, out, rc
 

@@ -30,7 +30,7 @@ METHODS = ("boxes", "lod22")
 
 @dataclasses.dataclass(frozen=True)
 class BuildingsConfig:
-    method: str = "boxes"
+    method: str = "lod22"              # lod22 falls back to boxes building by building, saying why
     ground: GroundConfig = dataclasses.field(default_factory=GroundConfig)
     noise: C.NoiseConfig = dataclasses.field(default_factory=C.NoiseConfig)
     candidates: C.CandidateConfig = dataclasses.field(default_factory=C.CandidateConfig)
