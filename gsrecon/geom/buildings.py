@@ -21,7 +21,7 @@ from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.cityjson import BuildingSolid, check_solid
 from gsrecon.geom import candidates as C
 from gsrecon.geom import raster as R
-from gsrecon.geom.footprint import prism, regularize, roof_solid
+from gsrecon.geom.footprint import prism, regularize
 from gsrecon.geom.roofplanes import RoofPlaneConfig, grow_roof_planes
 from gsrecon.geom.ground import GroundConfig, ground_filter
 
@@ -41,6 +41,8 @@ class BuildingsConfig:
     roofplanes: RoofPlaneConfig = dataclasses.field(default_factory=RoofPlaneConfig)
     min_plane_area_m2: float = 6.0     # lod22: smaller roof patches (chimneys, dormers) are not roof planes
     max_roof_rmse_m: float = 0.3       # lod22: a model farther from its points falls back to a box
+    max_rectilinear_change: float = 0.03   # lod22: a non-convex footprint may move this share of its area
+                                           # to become its rectangles
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -156,8 +158,7 @@ def reconstruct(xyz: np.ndarray, cfg: BuildingsConfig = BuildingsConfig(), *, rg
                 solid = solid22
         problems = check_solid(solid)
         if solid.lod == "2.2":
-            zr_model = _roof_height(solid, xyz[c.index, :2])
-            rmse = float(np.sqrt(np.mean((zr - zr_model) ** 2)))
+            rmse = float(solid.attributes.pop("rmse_roof_m"))
             z_roof = float(solid.vertices[:, 2].max())
         else:
             rmse = float(np.sqrt(np.mean((zr - z_roof) ** 2)))
@@ -175,43 +176,55 @@ def reconstruct(xyz: np.ndarray, cfg: BuildingsConfig = BuildingsConfig(), *, rg
                            secs)
 
 
-def _roof_height(solid: BuildingSolid, xy: np.ndarray) -> np.ndarray:
-    """z of the model's roof above each (x, y): the lowest of its roof planes (LoD2.2 convex roofs)."""
-    from gsrecon.core.io.cityjson import face_normal
-
-    zs = []
-    for f, sem in zip(solid.faces, solid.semantics):
-        if sem != "RoofSurface":
-            continue
-        pts = solid.vertices[f[0]]
-        n = face_normal(pts)
-        d = -float(n @ pts.mean(axis=0))
-        zs.append(-(xy @ n[:2] + d) / n[2])
-    return np.min(zs, axis=0)
-
-
 def _lod22(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig):
-    """(LoD2.2 solid or None, note)."""
-    if fp.convex_hull.area > 1.03 * fp.area:
-        return None, "footprint not convex: LoD1.2 box (non-convex LoD2.2 not built yet)"
+    """(LoD2.2 solid or None, note). Convex footprints: one part; rectilinear non-convex ones: their
+    rectangles, each roof plane going to the rectangle that holds most of its points, the parts' solids
+    unioned (manifold3d)."""
+    import manifold3d
+    import shapely
+
+    from gsrecon.geom.footprint import rectangles, roof_manifold, solid_from_manifold
     from gsrecon.geom.ground import point_spacing
 
+    if fp.convex_hull.area <= 1.03 * fp.area:
+        parts = [fp]
+    else:
+        parts = rectangles(fp)
+        off = shapely.union_all(parts).symmetric_difference(fp).area / fp.area
+        if off > cfg.max_rectilinear_change:
+            return None, f"footprint neither convex nor rectilinear ({100 * off:.0f} % off its rectangles): LoD1.2 box"
     spacing = point_spacing(pts)
     planes = [p for p in grow_roof_planes(pts, cfg.roofplanes, spacing_m=spacing)
               if len(p.index) * spacing ** 2 >= cfg.min_plane_area_m2]
     if not planes:
         return None, "no roof plane found: LoD1.2 box"
+    holder = [shapely.contains_xy(part, pts[:, 0], pts[:, 1]) for part in parts]
+    part_planes = [[] for _ in parts]
+    for p in planes:
+        part_planes[int(np.argmax([h[p.index].sum() for h in holder]))].append(p)
+    z_cap = float(pts[:, 2].max()) + 5.0
+    pieces = []
+    z_model = np.full(len(pts), np.nan)
+    for part, pp, h in zip(parts, part_planes, holder):
+        if not pp:
+            return None, "a part of the footprint has no roof plane: LoD1.2 box"
+        pieces.append(roof_manifold(part, z_base, [(p.normal, p.d) for p in pp], z_cap))
+        zs = np.min([-(pts[h, :2] @ p.normal[:2] + p.d) / p.normal[2] for p in pp], axis=0)
+        z_model[h] = zs
+    m = pieces[0] if len(pieces) == 1 else manifold3d.Manifold.batch_boolean(pieces, manifold3d.OpType.Add)
     try:
-        solid = roof_solid(bid, fp, z_base, [(p.normal, p.d) for p in planes], float(pts[:, 2].max()) + 5.0)
+        solid = solid_from_manifold(bid, m)
     except (InputDataError, ValueError) as e:
         return None, f"roof planes did not make a solid ({e}): LoD1.2 box"
     if check_solid(solid):
         return None, "roof planes did not make a valid solid: LoD1.2 box"
-    roof = pts[np.concatenate([p.index for p in planes])]
-    rmse = float(np.sqrt(np.mean((roof[:, 2] - _roof_height(solid, roof[:, :2])) ** 2)))
+    roof_idx = np.concatenate([p.index for p in planes])
+    ok = np.isfinite(z_model[roof_idx])
+    rmse = float(np.sqrt(np.mean((pts[roof_idx, 2][ok] - z_model[roof_idx][ok]) ** 2))) if ok.any() else np.inf
     if rmse > cfg.max_roof_rmse_m:
-        return None, f"roof is not the lower envelope of its planes (RMSE {rmse:.2f} m): LoD1.2 box"
-    return solid, f"LoD2.2 from {len(planes)} roof planes"
+        return None, f"roof is not the lower envelope of its planes per part (RMSE {rmse:.2f} m): LoD1.2 box"
+    solid.attributes["rmse_roof_m"] = round(rmse, 3)
+    return solid, f"LoD2.2 from {len(planes)} roof planes on {len(parts)} part(s)"
 
 
 def planes_json(result: BuildingsResult) -> dict:
