@@ -262,7 +262,6 @@ def cmd_buildings(args) -> int:
     mask, grid = (None, None)
     if args.tree_mask:
         mask, grid = read_raster(args.tree_mask, sidecar=args.tree_mask_grid)
-        mask = mask if mask.ndim == 2 else mask[..., 0]
     t0 = time.perf_counter()
     try:
         res = reconstruct(cloud.xyz, cfg, rgb=cloud.fields.get("rgb"), tree_mask=mask, mask_grid=grid)

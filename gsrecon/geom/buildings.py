@@ -122,46 +122,45 @@ def reconstruct(xyz: np.ndarray, cfg: BuildingsConfig = BuildingsConfig(), *, rg
     if cfg.use_vdvi and rgb is not None:
         v = C.vdvi(rgb)
         veg |= (v["green"] > cfg.vdvi_threshold) | (v["blue"] > cfg.vdvi_threshold) | (v["red"] > cfg.vdvi_threshold)
-    h = C.height_above(xyz, g.dtm, g.grid)
+    dtm = R.fill_smooth(g.dtm)
+    h = C.height_above(xyz, dtm, g.grid)
     h_masked = np.where(g.ground | noise | veg, -np.inf, h)
     cands = C.cluster_candidates(xyz, h_masked, cfg.candidates)
     secs["candidates"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    dtm = R.fill_smooth(g.dtm) if not np.isfinite(g.dtm).all() else g.dtm
     records = []
     for c in cands:
         n = len(c.index)
+
+        def no_model(status, footprint):
+            records.append(BuildingRecord(c.id, status, n, None, footprint, None, None, None, None, None))
+
         if not c.ok:
-            records.append(BuildingRecord(c.id, c.status, n, None, c.footprint, None, None, None, None, None))
+            no_model(c.status, c.footprint)
             continue
         try:
             fp = regularize(c.footprint, cfg.regularize_tolerance_m, cfg.regularize_angle_deg)
         except InputDataError as e:
-            records.append(BuildingRecord(c.id, f"no footprint ({e})", n, None, c.footprint, None, None, None,
-                                          None, None))
+            no_model(f"no footprint ({e})", c.footprint)
             continue
         ring = np.asarray(fp.exterior.coords)
         inner = xyz[c.index, :2]
         z_base = float(min(R.sample_bilinear(dtm, g.grid, ring).min(), R.sample_bilinear(dtm, g.grid, inner).min()))
         zr = xyz[c.index, 2]
         z_roof = float(np.median(zr))
-        try:
-            solid = prism(c.id, fp, z_base, z_roof)
-        except InputDataError as e:
-            records.append(BuildingRecord(c.id, str(e), n, None, fp, None, None, None, None, None))
-            continue
-        note = ""
-        if cfg.method == "lod22":
-            solid22, note = _lod22(c.id, fp, z_base, xyz[c.index], cfg)
-            if solid22 is not None:
-                solid = solid22
-        problems = check_solid(solid)
-        if solid.lod == "2.2":
-            rmse = float(solid.attributes.pop("rmse_roof_m"))
-            z_roof = float(solid.vertices[:, 2].max())
-        else:
+        solid, note, rmse = (_lod22(c.id, fp, z_base, xyz[c.index], cfg) if cfg.method == "lod22"
+                             else (None, "", None))
+        if solid is None:
+            try:
+                solid = prism(c.id, fp, z_base, z_roof)
+            except InputDataError as e:
+                no_model(str(e), fp)
+                continue
             rmse = float(np.sqrt(np.mean((zr - z_roof) ** 2)))
+        else:
+            z_roof = float(solid.vertices[:, 2].max())
+        problems = check_solid(solid)
         cov = _coverage(fp, inner)
         n_roof = solid.semantics.count("RoofSurface")
         solid.attributes.update({"measuredHeight": round(z_roof - z_base, 3),
@@ -177,7 +176,7 @@ def reconstruct(xyz: np.ndarray, cfg: BuildingsConfig = BuildingsConfig(), *, rg
 
 
 def _lod22(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig):
-    """(LoD2.2 solid or None, note). Convex footprints: one part; rectilinear non-convex ones: their
+    """(LoD2.2 solid or None, note, RMSE of the roof points to it). Convex footprints: one part; rectilinear non-convex ones: their
     rectangles, each roof plane going to the rectangle that holds most of its points, the parts' solids
     unioned (manifold3d)."""
     import manifold3d
@@ -192,12 +191,13 @@ def _lod22(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig):
         parts = rectangles(fp)
         off = shapely.union_all(parts).symmetric_difference(fp).area / fp.area
         if off > cfg.max_rectilinear_change:
-            return None, f"footprint neither convex nor rectilinear ({100 * off:.0f} % off its rectangles): LoD1.2 box"
+            return None, (f"footprint neither convex nor rectilinear ({100 * off:.0f} % off its rectangles): "
+                          "LoD1.2 box"), None
     spacing = point_spacing(pts)
     planes = [p for p in grow_roof_planes(pts, cfg.roofplanes, spacing_m=spacing)
               if len(p.index) * spacing ** 2 >= cfg.min_plane_area_m2]
     if not planes:
-        return None, "no roof plane found: LoD1.2 box"
+        return None, "no roof plane found: LoD1.2 box", None
     holder = [shapely.contains_xy(part, pts[:, 0], pts[:, 1]) for part in parts]
     part_planes = [[] for _ in parts]
     for p in planes:
@@ -207,7 +207,7 @@ def _lod22(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig):
     z_model = np.full(len(pts), np.nan)
     for part, pp, h in zip(parts, part_planes, holder):
         if not pp:
-            return None, "a part of the footprint has no roof plane: LoD1.2 box"
+            return None, "a part of the footprint has no roof plane: LoD1.2 box", None
         pieces.append(roof_manifold(part, z_base, [(p.normal, p.d) for p in pp], z_cap))
         zs = np.min([-(pts[h, :2] @ p.normal[:2] + p.d) / p.normal[2] for p in pp], axis=0)
         z_model[h] = zs
@@ -215,21 +215,21 @@ def _lod22(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig):
     try:
         solid = solid_from_manifold(bid, m)
     except (InputDataError, ValueError) as e:
-        return None, f"roof planes did not make a solid ({e}): LoD1.2 box"
+        return None, f"roof planes did not make a solid ({e}): LoD1.2 box", None
     if check_solid(solid):
-        return None, "roof planes did not make a valid solid: LoD1.2 box"
+        return None, "roof planes did not make a valid solid: LoD1.2 box", None
     roof_idx = np.concatenate([p.index for p in planes])
     ok = np.isfinite(z_model[roof_idx])
     rmse = float(np.sqrt(np.mean((pts[roof_idx, 2][ok] - z_model[roof_idx][ok]) ** 2))) if ok.any() else np.inf
     if rmse > cfg.max_roof_rmse_m:
-        return None, f"roof is not the lower envelope of its planes per part (RMSE {rmse:.2f} m): LoD1.2 box"
-    solid.attributes["rmse_roof_m"] = round(rmse, 3)
-    return solid, f"LoD2.2 from {len(planes)} roof planes on {len(parts)} part(s)"
+        return None, f"roof is not the lower envelope of its planes per part (RMSE {rmse:.2f} m): LoD1.2 box", \
+            None
+    return solid, f"LoD2.2 from {len(planes)} roof planes on {len(parts)} part(s)", rmse
 
 
 def planes_json(result: BuildingsResult) -> dict:
     """The roof planes of the models in the ground truth's ``planes.json`` format."""
-    from gsrecon.core.io.cityjson import face_normal
+    from gsrecon.core.io.cityjson import face_normal, triangulate_face
 
     planes = []
     for r in result.models:
@@ -239,8 +239,6 @@ def planes_json(result: BuildingsResult) -> dict:
                     continue
                 pts = r.solid.vertices[f[0]]
                 n = face_normal(pts)
-                from gsrecon.core.io.cityjson import triangulate_face
-
                 area = sum(0.5 * float(np.linalg.norm(np.cross(r.solid.vertices[b] - r.solid.vertices[a],
                                                                 r.solid.vertices[c] - r.solid.vertices[a])))
                            for a, b, c in triangulate_face(r.solid.vertices, f))

@@ -188,5 +188,4 @@ def cluster_candidates(xyz: np.ndarray, height: np.ndarray, cfg: CandidateConfig
 
 def height_above(xyz: np.ndarray, dtm: np.ndarray, grid: RasterGrid) -> np.ndarray:
     """Normalised heights: z minus the bilinear DTM (NaN DTM pixels filled from their neighbours)."""
-    d = dtm if np.isfinite(dtm).all() else R.fill_smooth(np.where(np.isfinite(dtm), dtm, np.nan))
-    return xyz[:, 2] - R.sample_bilinear(d, grid, xyz[:, :2])
+    return xyz[:, 2] - R.sample_bilinear(R.fill_smooth(dtm), grid, xyz[:, :2])

@@ -325,24 +325,21 @@ def retest_round(z: np.ndarray, dtm: np.ndarray, sample: R.Bilinear, candidates:
     return candidates & ~below & (resid <= t0 + k_above * s), below
 
 
-def retest(xyz: np.ndarray, ground: np.ndarray, candidates: np.ndarray, *, cells: R.SortedCells,
-           sample: R.Bilinear, t0: float, k_above: float, k_below: float,
-           iterations: int) -> tuple[np.ndarray, np.ndarray]:
+def retest(xyz: np.ndarray, ground: np.ndarray, *, cells: R.SortedCells, sample: R.Bilinear, t0: float,
+           k_above: float, k_below: float, iterations: int) -> np.ndarray:
     """Grow/prune ``ground`` against its own DTM (``cells``/``sample``: ``xyz`` on the DTM grid), until
-    nothing changes or ``iterations`` rounds. Returns (ground, below): ``below`` marks candidates under
-    the lower tolerance of the last round (below-ground returns the windowed low-noise test could not
-    see on a slope)."""
-    g = ground & candidates
-    below = np.zeros(len(xyz), dtype=bool)
+    nothing changes or ``iterations`` rounds."""
+    everyone = np.ones(len(xyz), dtype=bool)
+    g = ground.copy()
     for _ in range(iterations):
         if not g.any():
             break
-        new, below = retest_round(xyz[:, 2], retest_dtm(cells, g), sample, candidates, t0=t0,
-                                  k_above=k_above, k_below=k_below)
+        new, _ = retest_round(xyz[:, 2], retest_dtm(cells, g), sample, everyone, t0=t0,
+                              k_above=k_above, k_below=k_below)
         if np.array_equal(new, g):
             break
         g = new
-    return g, below
+    return g
 
 
 def ground_noise(xyz: np.ndarray, ground: np.ndarray, cell_m: float) -> float:
@@ -380,12 +377,6 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
         w = w[R.one_per_cell(R.grid_for(kept, params.cloth_resolution_m / 2), kept, np.random.default_rng(0))]
     sub = xyz[w]
 
-    return _passes(xyz, sub, w, keep, low, params, cfg, secs)
-
-
-def _passes(xyz, sub, w, keep, low, params, cfg, secs) -> GroundResult:
-    everyone = np.ones(len(w), dtype=bool)
-
     def cloth(z: np.ndarray, p: GroundParameters) -> np.ndarray:
         return csf_tiled(np.column_stack([sub[:, :2], z]), tile_m=cfg.tile_m, margin_m=cfg.tile_margin_m,
                          resolution=p.cloth_resolution_m, rigidness=p.rigidness,
@@ -399,8 +390,8 @@ def _passes(xyz, sub, w, keep, low, params, cfg, secs) -> GroundResult:
     def test(g: np.ndarray, p: GroundParameters) -> np.ndarray:
         if not cfg.retest:
             return g
-        return retest(sub, g, everyone, cells=rcells, sample=rsample, t0=p.height_tolerance_m,
-                      iterations=cfg.retest_iterations, **tol)[0]
+        return retest(sub, g, cells=rcells, sample=rsample, t0=p.height_tolerance_m,
+                      iterations=cfg.retest_iterations, **tol)
 
     t = time.perf_counter()
     g = test(cloth(sub[:, 2], params), params)

@@ -29,14 +29,7 @@ def cell_index(grid: RasterGrid, xy: np.ndarray) -> np.ndarray:
 
 def cell_median(grid: RasterGrid, xy: np.ndarray, z: np.ndarray) -> np.ndarray:
     """Per-pixel median of ``z`` (lower median for even counts); NaN where a pixel holds no point."""
-    out = np.full(grid.height * grid.width, np.nan)
-    if len(z):
-        key = cell_index(grid, xy)
-        order = np.lexsort((z, key))
-        k, zs = key[order], z[order]
-        uniq, start, count = np.unique(k, return_index=True, return_counts=True)
-        out[uniq] = zs[start + (count - 1) // 2]
-    return out.reshape(grid.height, grid.width)
+    return SortedCells(grid, xy, z).median(np.ones(len(z), dtype=bool))
 
 
 def cell_count(grid: RasterGrid, xy: np.ndarray) -> np.ndarray:
@@ -95,8 +88,7 @@ def fill_nearest(raster: np.ndarray) -> np.ndarray:
 
 def sample_bilinear(raster: np.ndarray, grid: RasterGrid, xy: np.ndarray) -> np.ndarray:
     """Bilinear value at each (x, y), pixel centres as nodes; edge values beyond the border."""
-    col, row = grid.world_to_pixel(xy[:, 0], xy[:, 1])
-    return ndimage.map_coordinates(raster, [row, col], order=1, mode="nearest")
+    return Bilinear(grid, xy)(raster)
 
 
 def slope(raster: np.ndarray, gsd_m: float) -> np.ndarray:
@@ -106,7 +98,7 @@ def slope(raster: np.ndarray, gsd_m: float) -> np.ndarray:
 
 
 class SortedCells:
-    """Points sorted once by (pixel, z): per-pixel medians of any subset, lowest point per pixel.
+    """Points sorted once by (pixel, z): per-pixel medians of any subset of them.
 
     The ground filter asks for the median of a changing subset of the same points many times;
     sorting once makes each request linear.
@@ -129,11 +121,6 @@ class SortedCells:
             count = np.diff(np.r_[start, len(k)])
             out[k[start]] = zs[start + (count - 1) // 2]
         return out.reshape(self.grid.height, self.grid.width)
-
-    def lowest(self) -> np.ndarray:
-        """Index (into the original points) of the lowest point of every occupied pixel."""
-        first = np.r_[True, self.key[1:] != self.key[:-1]]
-        return self.order[first]
 
 
 class Bilinear:
