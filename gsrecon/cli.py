@@ -108,8 +108,9 @@ def cmd_run(args) -> int:
     return 1 if failed else 0
 
 
-def _stage_config(cls, args, section: str):
-    """A stage's config: its section of --config (or the whole file), then --set overrides."""
+def _stage_config(cls, args, section: str, base=None):
+    """A stage's config: ``base`` (or the defaults), its section of --config (or the whole
+    file), then --set overrides."""
     from gsrecon.core.config import load_config, read_yaml
 
     path = getattr(args, "config", None)
@@ -117,7 +118,7 @@ def _stage_config(cls, args, section: str):
     if path:
         data = read_yaml(path)
         use_section = section if isinstance(data, dict) and section in data else None
-    return load_config(cls, path, getattr(args, "set", None), section=use_section)
+    return load_config(cls, path, getattr(args, "set", None), section=use_section, base=base)
 
 
 def cmd_register(args) -> int:
@@ -306,6 +307,40 @@ def cmd_partition(args) -> int:
     return 0
 
 
+def cmd_fit(args) -> int:
+    from gsrecon.splat.fit import FitConfig, fit, quality_config
+
+    base = quality_config(args.quality) if args.quality else FitConfig()
+    cfg = _stage_config(FitConfig, args, "fit", base=base)
+    _print_config("fit", cfg)
+    res = fit(args.blocks, args.out, cfg, block_id=args.block, images_dir=args.images,
+              resume=not args.restart, executor=args.executor)
+    print(_table([{"block": b.block_id, "status": b.status, "gaussians": b.n_gaussians, "train": b.n_train,
+                   "test": b.n_test, "test_psnr_db": b.test.get("psnr_db"), "test_ssim": b.test.get("ssim"),
+                   "seconds": b.seconds} for b in res.blocks],
+                 ["block", "status", "gaussians", "train", "test", "test_psnr_db", "test_ssim", "seconds"]))
+    print(f"-> {pathlib.Path(args.out) / 'fit.json'}")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from gsrecon.splat.export import ExportConfig, OrthoConfig, export_dense, export_ortho
+
+    cfg = _stage_config(ExportConfig, args, "export")
+    _print_config("export", cfg)
+    if args.out:
+        res = export_dense(args.fit, args.out, cfg)
+        print(f"{res.n_points} points ({', '.join(f'{k}: {v}' for k, v in res.per_block.items())}) -> {args.out}")
+    if args.ortho:
+        info = export_ortho(args.fit, args.ortho, OrthoConfig(gsd_m=args.gsd))
+        g = info["grid"]
+        print(f"orthophoto + DSM {g['width']}x{g['height']} px at {args.gsd} m, {info['coverage']:.1%} covered "
+              f"-> {args.ortho}/ortho.tif, dsm.tif")
+    if not args.out and not args.ortho:
+        raise SystemExit("gsrecon export: give --out DENSE.ply and/or --ortho DIR")
+    return 0
+
+
 def cmd_evaluate_mask(args) -> int:
     from gsrecon.core.io import write_json
     from gsrecon.core.io.rasters import read_image
@@ -464,6 +499,21 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(pa)
     _add_common(pa)
     pa.set_defaults(func=cmd_partition)
+
+    fi = _command(sub, "fit", cmd_fit, "per-block Gaussian-splatting training (Lightning, checkpoints, TensorBoard)")
+    fi.add_argument("blocks", help="blocks.json written by gsrecon partition (or its folder)")
+    fi.add_argument("--out", required=True, help="folder for fit.json and one folder per block")
+    fi.add_argument("--block", help="fit only this block id")
+    fi.add_argument("--quality", choices=["draft", "default", "high"], help="iteration and densification budget")
+    fi.add_argument("--images", help="images folder (default: the one recorded by gsrecon sfm)")
+    fi.add_argument("--executor", choices=["local", "ray"], default="local")
+    fi.add_argument("--restart", action="store_true", help="ignore existing checkpoints")
+
+    ex = _command(sub, "export", cmd_export, "dense cloud, true orthophoto and DSM from fitted blocks")
+    ex.add_argument("fit", help="folder written by gsrecon fit")
+    ex.add_argument("--out", help="dense cloud (.ply, .las, .laz)")
+    ex.add_argument("--ortho", help="folder for ortho.tif, dsm.tif, ortho.json")
+    ex.add_argument("--gsd", type=float, default=0.1, help="orthophoto / DSM ground sample distance (m)")
 
     ev = sub.add_parser("evaluate", help="metrics against ground truth")
     evs = ev.add_subparsers(dest="what", required=True)

@@ -175,7 +175,7 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None)
         sparse.mkdir()
         rec.write(str(sparse))
         write_ply(work / "points.ply", sparse_cloud(rec))
-        info = {"n_images": len(paths), "n_registered": n_reg, "n_points": rec.num_points3D(),
+        info = {"images_dir": str(images_dir.resolve()), "n_images": len(paths), "n_registered": n_reg, "n_points": rec.num_points3D(),
                 "image_size": [width, height], "georeferenced": georeferenced, "georef_rmse_m": georef_rmse,
                 "other_models_registered": others, "matcher": "exhaustive" if exhaustive else "sequential",
                 "unregistered": sorted(set(p.name for p in paths) - {im.name for im in rec.images.values()

@@ -1,0 +1,221 @@
+"""``gsrecon export``: a dense coloured cloud, a true orthophoto and a DSM from fitted blocks.
+
+Dense cloud: per block, the Gaussian centres whose opacity and largest scale pass the filters,
+colour from the SH DC term, normal from the shortest axis (turned up); each block cropped to its
+core box (so overlaps are not doubled) and the blocks merged. Optionally ``disc_samples`` extra
+points per Gaussian on its disc (the two largest axes, within one sigma).
+
+Orthophoto and DSM: the merged Gaussians rendered with an orthographic camera looking straight
+down, in the package raster convention (:class:`gsrecon.core.frames.RasterGrid`), in tiles so
+memory stays bounded; DSM = camera height minus the alpha-normalised depth; NaN where the
+accumulated opacity is below ``min_alpha``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+
+import numpy as np
+
+from gsrecon.core.errors import ConfigError, InputDataError
+from gsrecon.core.io.atomic import read_json, write_json
+from gsrecon.core.io.clouds import PointCloud, write_cloud
+
+
+@dataclasses.dataclass(frozen=True)
+class ExportConfig:
+    min_opacity: float = 0.5
+    max_scale_m: float = 1.0          # largest axis of a kept Gaussian
+    disc_samples: int = 0             # extra points per kept Gaussian on its disc
+    crop: bool = True                 # keep each block's core box only
+    seed: int = 0
+
+    def __post_init__(self):
+        if not 0 <= self.min_opacity < 1 or self.max_scale_m <= 0 or self.disc_samples < 0:
+            raise ConfigError("export: 0 <= min_opacity < 1, max_scale_m > 0, disc_samples >= 0 required")
+
+
+@dataclasses.dataclass(frozen=True)
+class OrthoConfig:
+    gsd_m: float = 0.1
+    min_alpha: float = 0.5
+    tile_px: int = 512
+    tile_size: int = 8
+
+    def __post_init__(self):
+        if self.gsd_m <= 0 or self.tile_px < 16 or not 0 < self.min_alpha <= 1:
+            raise ConfigError("ortho: gsd_m > 0, tile_px >= 16, 0 < min_alpha <= 1 required")
+
+
+def read_fit(fit_dir) -> dict:
+    fit_dir = pathlib.Path(fit_dir)
+    data = read_json(fit_dir / "fit.json")
+    blocks = [b for b in data.get("blocks", []) if b.get("status") == "ok" and b.get("gaussians")]
+    if not blocks:
+        raise InputDataError(f"{fit_dir / 'fit.json'}: no fitted block to export")
+    for b in blocks:
+        if not (fit_dir / b["gaussians"]).exists():
+            raise InputDataError(f"{fit_dir / b['gaussians']}: Gaussian file missing (was the fit interrupted?)")
+    return {**data, "blocks": blocks, "_dir": fit_dir}
+
+
+def load_block_gaussians(fit: dict, block: dict, crop: bool = True):
+    """The block's Gaussians in its local frame (origin in ``block['origin']``), cropped to the
+    core box when ``crop``."""
+    import torch
+
+    from gsrecon.splat.gaussians import Gaussians
+
+    origin = np.asarray(block["origin"], dtype=np.float64)
+    g = Gaussians.from_ply(fit["_dir"] / block["gaussians"], origin=origin)
+    if crop:
+        box = np.asarray(block["core_box"]) - np.array([origin[0], origin[1], origin[0], origin[1]])
+        m = g.means.detach()
+        keep = (m[:, 0] >= box[0]) & (m[:, 0] < box[2]) & (m[:, 1] >= box[1]) & (m[:, 1] < box[3])
+        with torch.no_grad():
+            g = Gaussians(*(getattr(g, n)[keep] for n in ("means", "log_scales", "quats", "opacity_logits",
+                                                          "sh_dc", "sh_rest")), max_sh_degree=g.max_sh_degree)
+    return g, origin
+
+
+def gaussian_points(g, origin, cfg: ExportConfig) -> PointCloud:
+    """Filtered centres (plus disc samples) of one block's Gaussians as a georeferenced cloud."""
+    import torch
+
+    from gsrecon.splat.projection import quat_to_rotmat
+
+    with torch.no_grad():
+        s = g.scales
+        keep = (g.opacities >= cfg.min_opacity) & (s.max(dim=-1).values <= cfg.max_scale_m)
+        means, s = g.means[keep].double(), s[keep].double()
+        R = quat_to_rotmat(g.quats[keep]).double()
+        order = torch.argsort(s, dim=-1)
+        n = torch.gather(R, 2, order[:, None, :1].expand(-1, 3, 1))[..., 0]
+        n = torch.where(n[:, 2:3] < 0, -n, n)
+        rgb = g.rgb[keep].double()
+        pts, nrm, col = [means], [n], [rgb]
+        if cfg.disc_samples:
+            gen = torch.Generator().manual_seed(cfg.seed)
+            a = torch.gather(R, 2, order[:, None, 2:3].expand(-1, 3, 1))[..., 0]
+            b = torch.gather(R, 2, order[:, None, 1:2].expand(-1, 3, 1))[..., 0]
+            sa = torch.gather(s, 1, order[:, 2:3])
+            sb = torch.gather(s, 1, order[:, 1:2])
+            for _ in range(cfg.disc_samples):
+                r = torch.sqrt(torch.rand(len(means), 1, generator=gen, dtype=torch.float64))
+                t = torch.rand(len(means), 1, generator=gen, dtype=torch.float64) * 2 * np.pi
+                pts.append(means + a * sa * r * torch.cos(t) + b * sb * r * torch.sin(t))
+                nrm.append(n)
+                col.append(rgb)
+        xyz = torch.cat(pts).numpy() + origin
+        normals = torch.cat(nrm).numpy().astype(np.float32)
+        rgb8 = np.round(torch.cat(col).numpy() * 255).astype(np.uint8)
+    return PointCloud(xyz, {"rgb": rgb8, "normals": normals})
+
+
+@dataclasses.dataclass
+class ExportResult:
+    n_points: int
+    per_block: dict[str, int]
+    path: pathlib.Path
+
+
+def export_dense(fit_dir, out, cfg: ExportConfig = ExportConfig()) -> ExportResult:
+    """Merge the fitted blocks of ``fit_dir`` into one dense cloud at ``out`` (.ply, .las, .laz)."""
+    fit = read_fit(fit_dir)
+    clouds, per_block = [], {}
+    for b in fit["blocks"]:
+        g, origin = load_block_gaussians(fit, b, crop=cfg.crop)
+        c = gaussian_points(g, origin, cfg)
+        per_block[b["block_id"]] = len(c)
+        clouds.append(c)
+    xyz = np.concatenate([c.xyz for c in clouds])
+    if len(xyz) == 0:
+        raise InputDataError(f"{fit_dir}: no Gaussian passes the export filters (min_opacity "
+                             f"{cfg.min_opacity}, max_scale_m {cfg.max_scale_m})")
+    cloud = PointCloud(xyz, {k: np.concatenate([c.fields[k] for c in clouds]) for k in ("rgb", "normals")})
+    write_cloud(out, cloud)
+    return ExportResult(len(cloud), per_block, pathlib.Path(out))
+
+
+def merged_gaussians(fit_dir):
+    """All blocks' Gaussians, each cropped to its core box, in one local frame (the first
+    block's origin); returns (gaussians, origin)."""
+    import torch
+
+    from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians
+
+    fit = read_fit(fit_dir)
+    parts, origin = [], None
+    for b in fit["blocks"]:
+        g, o = load_block_gaussians(fit, b, crop=True)
+        if origin is None:
+            origin = o
+        with torch.no_grad():
+            g.means.data += torch.tensor(o - origin, dtype=torch.float32)
+        parts.append(g)
+    degree = min(p.max_sh_degree for p in parts)
+    with torch.no_grad():
+        tensors = [torch.cat([getattr(p, n) if n != "sh_rest" else p.sh_rest[:, :(degree + 1) ** 2 - 1]
+                              for p in parts]) for n in PARAM_NAMES]
+    return Gaussians(*tensors, max_sh_degree=degree), origin
+
+
+def render_ortho(gaussians, origin, grid, cfg: OrthoConfig = OrthoConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Render ``grid`` (a :class:`RasterGrid` in the georeferenced frame) from above: returns the
+    orthophoto [H, W, 3] uint8, the DSM [H, W] float32 (NaN where empty) and alpha [H, W]."""
+    import torch
+
+    from gsrecon.splat.gaussians import View
+    from gsrecon.splat.losses import expected_depth
+
+    with torch.no_grad():
+        zc = float(gaussians.means[:, 2].max()) + 10.0
+        x0 = float(grid.x0 - origin[0])
+        y0 = float(grid.y0 - origin[1])
+        # camera x = world x, camera y = -world y (image rows go south), camera z = -world z
+        vm = torch.tensor([[1.0, 0, 0, -x0], [0, -1.0, 0, y0], [0, 0, -1.0, zc], [0, 0, 0, 1]], dtype=torch.float32)
+        ortho = np.zeros((grid.height, grid.width, 3), np.uint8)
+        dsm = np.full((grid.height, grid.width), np.nan, np.float32)
+        alpha = np.zeros((grid.height, grid.width), np.float32)
+        T = cfg.tile_px
+        colors = gaussians.colors(None, 0)
+        for r0 in range(0, grid.height, T):
+            for c0 in range(0, grid.width, T):
+                h, w = min(T, grid.height - r0), min(T, grid.width - c0)
+                K = torch.tensor([[1 / grid.gsd_m, 0, -c0], [0, 1 / grid.gsd_m, -r0], [0, 0, 1.0]], dtype=torch.float32)
+                view = View("ortho", torch.zeros(h, w, 3), vm, K, camera_model="ortho")
+                from gsrecon.splat.rasterizer import rasterize
+
+                res = rasterize(gaussians.means, gaussians.quats, gaussians.scales, gaussians.opacities, colors,
+                                view.viewmat, K, w, h, camera_model="ortho", tile_size=cfg.tile_size)
+                a = res.alpha[..., 0].numpy()
+                col = (res.color / res.alpha.clamp_min(1e-6)).clamp(0, 1).numpy()
+                d = expected_depth(res.depth, res.alpha)[..., 0].numpy()
+                on = a >= cfg.min_alpha
+                ortho[r0:r0 + h, c0:c0 + w] = np.where(on[..., None], np.round(col * 255), 0).astype(np.uint8)
+                dsm[r0:r0 + h, c0:c0 + w] = np.where(on, zc - d + origin[2], np.nan)
+                alpha[r0:r0 + h, c0:c0 + w] = a
+    return ortho, dsm, alpha
+
+
+def export_ortho(fit_dir, out_dir, cfg: OrthoConfig = OrthoConfig(), bounds=None) -> dict:
+    """Write ``out_dir/ortho.tif`` and ``out_dir/dsm.tif`` covering ``bounds`` (xmin, ymin, xmax,
+    ymax; default the union of the blocks' core boxes)."""
+    from gsrecon.core.frames import RasterGrid
+    from gsrecon.core.io.rasters import write_geotiff
+
+    fit = read_fit(fit_dir)
+    if bounds is None:
+        boxes = np.array([b["core_box"] for b in fit["blocks"]])
+        bounds = (boxes[:, 0].min(), boxes[:, 1].min(), boxes[:, 2].max(), boxes[:, 3].max())
+    grid = RasterGrid.covering(*bounds, cfg.gsd_m)
+    g, origin = merged_gaussians(fit_dir)
+    ortho, dsm, alpha = render_ortho(g, origin, grid, cfg)
+    out_dir = pathlib.Path(out_dir)
+    write_geotiff(out_dir / "ortho.tif", ortho, grid)
+    write_geotiff(out_dir / "dsm.tif", dsm, grid, nodata=float("nan"))
+    info = {"grid": grid.to_json(), "gsd_m": cfg.gsd_m, "coverage": float((alpha >= cfg.min_alpha).mean()),
+            "config": dataclasses.asdict(cfg)}
+    write_json(out_dir / "ortho.json", info)
+    return info

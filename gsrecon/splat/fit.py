@@ -1,0 +1,224 @@
+"""``gsrecon fit``: per-block Gaussian-splatting training (splatting paper, section 2.2).
+
+For every usable block of ``blocks.json`` (or one chosen with ``block``): Gaussians initialised
+from the block's sparse points, the block's images (every ``holdout_every``-th held out for
+evaluation), a Lightning trainer with manual optimisation (:mod:`gsrecon.splat.lightning`),
+TensorBoard logs, checkpoints every ``checkpoint_every`` iterations and resume from the last one.
+
+Output ``out/``: ``fit.json`` (per block: origin, boxes, Gaussians, held-out PSNR/SSIM, time) and
+per block ``BLOCK/gaussians.ply`` (3DGS layout, georeferenced frame), ``BLOCK/metrics.json``,
+``BLOCK/checkpoints/last.ckpt``, ``BLOCK/tb/`` (TensorBoard).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import pathlib
+import time
+from typing import Literal
+
+import numpy as np
+
+from gsrecon.core.errors import ConfigError, InputDataError
+from gsrecon.core.io.atomic import read_json, write_json
+from gsrecon.splat.strategy import DensifyConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class FitConfig:
+    quality: Literal["draft", "default", "high", "custom"] = "default"
+    iterations: int = 3000
+    downscale: int = 1                 # images down-sampled by this factor for training
+    max_sh_degree: int = 3
+    sh_interval: int = 1000            # SH degree raised every this many iterations
+    lambda_ssim: float = 0.2
+    beta_normal: float = 0.05          # weight of L_normal (0 = off)
+    normal_from_iter: int = 500        # L_normal starts after this iteration
+    gamma_scale: float = 1.0           # weight of L_scale (smallest scale / block extent)
+    lr_means: float = 1.6e-4           # x block extent, decayed to lr_means_final
+    lr_means_final: float = 1.6e-6
+    lr_scales: float = 5e-3
+    lr_quats: float = 1e-3
+    lr_opacity: float = 5e-2
+    lr_sh: float = 2.5e-3
+    init_opacity: float = 0.1
+    densify: DensifyConfig = dataclasses.field(default_factory=DensifyConfig)
+    holdout_every: int = 8             # every n-th image of a block is held out (0 = none)
+    tile_size: int = 8
+    checkpoint_every: int = 500
+    log_images_every: int = 500        # TensorBoard image pairs, depth and normal (0 = never)
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.iterations < 1 or self.downscale < 1:
+            raise ConfigError("fit: iterations >= 1 and downscale >= 1 required")
+        if not 0 <= self.lambda_ssim <= 1:
+            raise ConfigError(f"fit.lambda_ssim must be in [0, 1], got {self.lambda_ssim}")
+        if not 0 <= self.max_sh_degree <= 3:
+            raise ConfigError(f"fit.max_sh_degree must be 0..3, got {self.max_sh_degree}")
+
+
+QUALITY = {
+    "draft": dict(iterations=1500, downscale=2, sh_interval=500, normal_from_iter=300,
+                  densify=DensifyConfig(start_iter=100, stop_iter=1000, interval=100, reset_interval=0)),
+    "default": dict(iterations=7000, downscale=1, densify=DensifyConfig(start_iter=300, stop_iter=4000,
+                                                                       interval=150, reset_interval=2000)),
+    "high": dict(iterations=12000, downscale=1, densify=DensifyConfig(start_iter=500, stop_iter=8000,
+                                                                     interval=150, reset_interval=3000)),
+}
+
+
+def quality_config(quality: str, **overrides) -> FitConfig:
+    if quality not in QUALITY:
+        raise ConfigError(f"unknown fit quality {quality!r}; choose from {', '.join(QUALITY)}")
+    return FitConfig(quality=quality, **{**QUALITY[quality], **overrides})
+
+
+@dataclasses.dataclass
+class BlockFit:
+    block_id: str
+    n_gaussians: int
+    n_train: int
+    n_test: int
+    test: dict
+    seconds: float
+    origin: list[float]
+    status: str = "ok"
+
+
+@dataclasses.dataclass
+class FitResult:
+    out: pathlib.Path
+    blocks: list[BlockFit]
+
+    def summary(self) -> dict:
+        ok = [b for b in self.blocks if b.status == "ok"]
+        ps = [b.test.get("psnr_db") for b in ok if b.test.get("n_views")]
+        return {"blocks": len(self.blocks), "fitted": len(ok), "gaussians": sum(b.n_gaussians for b in ok),
+                "test_psnr_db": float(np.mean(ps)) if ps else None,
+                "seconds": round(sum(b.seconds for b in self.blocks), 1)}
+
+
+def read_blocks(blocks_json) -> dict:
+    path = pathlib.Path(blocks_json)
+    if path.is_dir():
+        path = path / "blocks.json"
+    data = read_json(path)
+    if "blocks" not in data or "sfm" not in data:
+        raise InputDataError(f"{path}: not a blocks.json (expected keys 'sfm' and 'blocks')")
+    data["_path"] = str(path)
+    return data
+
+
+def split_views(names: list[str], holdout_every: int) -> tuple[list[str], list[str]]:
+    names = sorted(names)
+    if holdout_every < 2 or len(names) < 2 * holdout_every:
+        return names, []
+    test = names[holdout_every - 1::holdout_every]
+    return [n for n in names if n not in test], test
+
+
+def train(gaussians, views, cfg: FitConfig, extent: float, out, *, resume: bool = True, logger: bool = True,
+          progress_bar: bool | None = None, callbacks: list | None = None):
+    """Train ``gaussians`` on ``views`` with Lightning; checkpoints in ``out/checkpoints`` (resumed
+    from ``last.ckpt`` when ``resume``), TensorBoard in ``out/tb``. Returns the trained module."""
+    import torch
+
+    from gsrecon.splat.lightning import SplatModule, pl
+
+    if not views:
+        raise InputDataError("training needs at least one view")
+    if progress_bar is None:
+        progress_bar = os.environ.get("GSRECON_QUIET") != "1"
+    out = pathlib.Path(out)
+    torch.manual_seed(cfg.seed)
+    module = SplatModule(gaussians, views, cfg, extent)
+    ckpt_dir = out / "checkpoints"
+    callbacks = list(callbacks or []) + [pl.callbacks.ModelCheckpoint(dirpath=str(ckpt_dir), filename="step{step}",
+                                              every_n_train_steps=cfg.checkpoint_every, save_last=True,
+                                              save_top_k=1, auto_insert_metric_name=False)]
+    tb = pl.loggers.TensorBoardLogger(str(out), name="tb", version=0) if logger else False
+    # the run ends at max_steps; epochs are not a unit here (a resumed run starts a new one)
+    trainer = pl.Trainer(max_steps=cfg.iterations, max_epochs=-1, accelerator="cpu", devices=1, logger=tb,
+                         callbacks=callbacks, enable_progress_bar=progress_bar, enable_model_summary=False,
+                         num_sanity_val_steps=0, log_every_n_steps=10)
+    last = ckpt_dir / "last.ckpt"
+    ckpt = str(last) if resume and last.exists() else None
+    if ckpt:
+        log.info("resuming from %s", last)
+    trainer.fit(module, ckpt_path=ckpt)
+    return module
+
+
+def fit_block(block: dict, sfm_dir, out, cfg: FitConfig, *, images_dir=None, resume: bool = True,
+              logger: bool = True, progress_bar: bool | None = None) -> BlockFit:
+    """Train one block of a partition; writes ``out/gaussians.ply`` and ``out/metrics.json``."""
+    from gsrecon.core.runtime import configure_threads
+    from gsrecon.splat.gaussians import Gaussians
+    from gsrecon.splat.lightning import evaluate_views
+    from gsrecon.splat.views import block_points, load_views, local_origin
+
+    configure_threads()
+    out = pathlib.Path(out)
+    t0 = time.perf_counter()
+    box = block["expanded_box"]
+    origin = local_origin(block["core_box"])
+    train_names, test_names = split_views(block["images"], cfg.holdout_every)
+    train_views = load_views(sfm_dir, train_names, images_dir=images_dir, downscale=cfg.downscale, origin=origin)
+    test_views = load_views(sfm_dir, test_names, images_dir=images_dir, downscale=cfg.downscale, origin=origin)
+    xyz, rgb = block_points(sfm_dir, block["point_ids"], origin)
+    extent = 0.5 * math.hypot(box[2] - box[0], box[3] - box[1])
+    gaussians = Gaussians.from_points(xyz, rgb, max_sh_degree=cfg.max_sh_degree, init_opacity=cfg.init_opacity)
+    module = train(gaussians, train_views, cfg, extent, out, resume=resume, logger=logger, progress_bar=progress_bar)
+    g = module.gaussians
+    metrics = evaluate_views(g, test_views, sh_degree=module.sh_degree(cfg.iterations), tile_size=cfg.tile_size)
+    g.to_ply(out / "gaussians.ply", origin=origin)
+    seconds = time.perf_counter() - t0
+    result = BlockFit(block["id"], len(g), len(train_views), len(test_views), metrics, round(seconds, 2),
+                      [float(v) for v in origin])
+    write_json(out / "metrics.json", {**dataclasses.asdict(result), "core_box": block["core_box"],
+                                      "expanded_box": box, "config": dataclasses.asdict(cfg)})
+    return result
+
+
+def fit(blocks_json, out, cfg: FitConfig = FitConfig(), *, block_id: str | None = None, images_dir=None,
+        resume: bool = True, executor: Literal["local", "ray"] = "local") -> FitResult:
+    """Train every usable block (or ``block_id``) of a partition; writes ``out/fit.json``."""
+    data = read_blocks(blocks_json)
+    sfm_dir = pathlib.Path(data["sfm"])
+    blocks = [b for b in data["blocks"] if b.get("status") == "ok"]
+    if block_id is not None:
+        blocks = [b for b in data["blocks"] if b["id"] == block_id]
+        if not blocks:
+            raise InputDataError(f"{data['_path']}: no block {block_id!r} (have "
+                                 f"{', '.join(b['id'] for b in data['blocks'])})")
+        if blocks[0].get("status") != "ok":
+            raise InputDataError(f"{data['_path']}: block {block_id} is not usable: {blocks[0]['status']}")
+    if not blocks:
+        raise InputDataError(f"{data['_path']}: no usable block")
+    out = pathlib.Path(out)
+    if executor == "local":
+        results = [fit_block(b, sfm_dir, out / b["id"], cfg, images_dir=images_dir, resume=resume) for b in blocks]
+    elif executor == "ray":
+        from gsrecon.splat.executors import fit_blocks_ray
+
+        results = fit_blocks_ray(blocks, sfm_dir, out, cfg, images_dir=images_dir, resume=resume)
+    else:
+        raise ConfigError(f"unknown executor {executor!r}; choose from local, ray")
+    skipped = [BlockFit(b["id"], 0, 0, 0, {}, 0.0, [], status=b["status"])
+               for b in data["blocks"] if b.get("status") != "ok" and block_id is None]
+    res = FitResult(out, results + skipped)
+    by_id = {b["id"]: b for b in data["blocks"]}
+    write_json(out / "fit.json", {"blocks_json": str(pathlib.Path(data["_path"]).resolve()),
+                                  "sfm": str(sfm_dir), "config": dataclasses.asdict(cfg),
+                                  "summary": res.summary(),
+                                  "blocks": [{**dataclasses.asdict(r), "core_box": by_id[r.block_id]["core_box"],
+                                              "expanded_box": by_id[r.block_id]["expanded_box"],
+                                              "gaussians": f"{r.block_id}/gaussians.ply" if r.status == "ok" else None}
+                                             for r in res.blocks]})
+    return res
