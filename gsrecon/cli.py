@@ -313,8 +313,11 @@ def cmd_fit(args) -> int:
     base = quality_config(args.quality) if args.quality else FitConfig()
     cfg = _stage_config(FitConfig, args, "fit", base=base)
     _print_config("fit", cfg)
+    from gsrecon.splat.executors import RayConfig
+
+    ray_cfg = RayConfig(address=args.ray_address, cpus_per_task=args.ray_cpus, gpus_per_task=args.ray_gpus)
     res = fit(args.blocks, args.out, cfg, block_id=args.block, images_dir=args.images,
-              resume=not args.restart, executor=args.executor)
+              resume=not args.restart, executor=args.executor, ray_cfg=ray_cfg)
     print(_table([{"block": b.block_id, "status": b.status, "gaussians": b.n_gaussians, "train": b.n_train,
                    "test": b.n_test, "test_psnr_db": b.test.get("psnr_db"), "test_ssim": b.test.get("ssim"),
                    "seconds": b.seconds} for b in res.blocks],
@@ -508,6 +511,9 @@ def build_parser() -> argparse.ArgumentParser:
     fi.add_argument("--images", help="images folder (default: the one recorded by gsrecon sfm)")
     fi.add_argument("--executor", choices=["local", "ray"], default="local")
     fi.add_argument("--restart", action="store_true", help="ignore existing checkpoints")
+    fi.add_argument("--ray-address", help="Ray cluster to join (default: start a local instance)")
+    fi.add_argument("--ray-cpus", type=int, default=1, help="CPUs per block task")
+    fi.add_argument("--ray-gpus", type=float, default=0.0, help="GPUs per block task")
 
     ex = _command(sub, "export", cmd_export, "dense cloud, true orthophoto and DSM from fitted blocks")
     ex.add_argument("fit", help="folder written by gsrecon fit")

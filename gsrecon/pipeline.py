@@ -18,6 +18,8 @@ from gsrecon.geom.ground import GroundConfig
 from gsrecon.sfm.colmap import SfmConfig
 from gsrecon.seg.infer import SegmentConfig
 from gsrecon.sfm.partition import PartitionConfig
+from gsrecon.splat.export import ExportConfig
+from gsrecon.splat.fit import FitConfig, quality_config
 from gsrecon.synth.config import SynthConfig, preset
 
 log = logging.getLogger(__name__)
@@ -38,8 +40,9 @@ STAGES = [
     StageInfo("check", "ground-truth validity (CityJSON schema, watertight solids, outputs present)", True),
     StageInfo("sfm", "pycolmap SfM, georeferencing", True),
     StageInfo("partition", "block partition", True),
-    StageInfo("fit", "per-block Gaussian splatting (rasterizer built, #3)", False, "#7"),
-    StageInfo("export", "dense cloud, true orthophoto, DSM", False, "#7"),
+    StageInfo("fit", "per-block Gaussian splatting (Lightning, densification, GaussianPro propagation)", True),
+    StageInfo("export", "dense cloud, true orthophoto and DSM from the fitted blocks, scored against the truth",
+              True),
     StageInfo("segment", "tree mask of the orthophoto (U-Net, ONNX Runtime), scored against the truth", True),
     StageInfo("ground", "ground filter of the airborne lidar (CSF + levelling + DTM re-test), scored against "
                         "its classes", True),
@@ -57,6 +60,8 @@ class RunConfig:
     synth: SynthConfig = dataclasses.field(default_factory=lambda: preset("demo"))
     sfm: SfmConfig = dataclasses.field(default_factory=SfmConfig)
     partition: PartitionConfig = dataclasses.field(default_factory=PartitionConfig)
+    fit: FitConfig = dataclasses.field(default_factory=lambda: quality_config("draft"))
+    export: ExportConfig = dataclasses.field(default_factory=ExportConfig)
     segment: SegmentConfig = dataclasses.field(default_factory=SegmentConfig)
     segment_model: str = "models/treeseg-synth.onnx"
     ground: GroundConfig = dataclasses.field(default_factory=GroundConfig)
@@ -72,7 +77,7 @@ def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = No
 
         data = merge(data, overrides)
     source = str(path) if path else "defaults"
-    keys = {"synth", "sfm", "partition", "segment", "segment_model", "ground", "buildings", "stages"}
+    keys = {"synth", "sfm", "partition", "fit", "export", "segment", "segment_model", "ground", "buildings", "stages"}
     unknown = set(data) - keys
     if unknown:
         raise ConfigError(f"unknown config key {sorted(unknown)[0]!r} in {source}; "
@@ -87,13 +92,17 @@ def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = No
             raise ConfigError(f"unknown stage {s!r} in {source}; choose from {', '.join(STAGE_NAMES)}")
     sfm = from_dict(SfmConfig, dict(data.get("sfm") or {}), source=source, prefix="sfm.")
     part = from_dict(PartitionConfig, dict(data.get("partition") or {}), source=source, prefix="partition.")
+    fit_data = dict(data.get("fit") or {})
+    fit_base = quality_config(fit_data.pop("quality", "draft"))
+    fit = from_dict(FitConfig, fit_data, source=source, prefix="fit.", base=fit_base)
+    export = from_dict(ExportConfig, dict(data.get("export") or {}), source=source, prefix="export.")
     seg = from_dict(SegmentConfig, dict(data.get("segment") or {}), source=source, prefix="segment.")
     model = data.get("segment_model", RunConfig.segment_model)
     if not isinstance(model, str):
         raise ConfigError(f"'segment_model' in {source}: expected a path string, got {model!r}")
     ground = from_dict(GroundConfig, dict(data.get("ground") or {}), source=source, prefix="ground.")
     bld = from_dict(BuildingsConfig, dict(data.get("buildings") or {}), source=source, prefix="buildings.")
-    return RunConfig(synth=synth, sfm=sfm, partition=part, segment=seg, segment_model=model, ground=ground,
+    return RunConfig(synth=synth, sfm=sfm, partition=part, fit=fit, export=export, segment=seg, segment_model=model, ground=ground,
                      buildings=bld, stages=stages)
 
 
@@ -148,6 +157,28 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
 
         res = partition(ws.stage_dir("sfm"), st.folder, cfg.partition)
         st.summary.update({"blocks": len(res.blocks), "usable": len(res.usable), "outliers": res.n_outliers})
+
+    def fit_body(st):
+        from gsrecon.splat.fit import fit
+
+        res = fit(ws.stage_dir("partition") / "blocks.json", st.folder, cfg.fit)
+        st.summary.update(res.summary())
+
+    def export_body(st):
+        from gsrecon.core.io.clouds import read_ply
+        from gsrecon.eval.cloud import cloud_metrics
+        from gsrecon.splat.export import OrthoConfig, export_dense, export_ortho
+
+        synth = ws.stage_dir("synth")
+        res = export_dense(ws.stage_dir("fit"), st.folder / "dense.ply", cfg.export)
+        info = export_ortho(ws.stage_dir("fit"), st.folder, OrthoConfig(gsd_m=cfg.synth.ortho_gsd_m))
+        m = cloud_metrics(read_ply(st.folder / "dense.ply").xyz, read_ply(synth / "gt" / "surface.ply").xyz,
+                          (0.2, 0.5))
+        write_json(st.folder / "metrics.json", {"reference": "synth/gt/surface.ply", **m.to_json(),
+                                                "ortho_coverage": info["coverage"]})
+        st.summary.update({"points": res.n_points, "accuracy_m": m.accuracy_mean_m,
+                           "completeness_m": m.completeness_mean_m, "fscore_0.5": m.fscore[0.5],
+                           "fscore_0.2": m.fscore[0.2], "ortho_coverage": info["coverage"]})
 
     def segment_body(st):
         from gsrecon.core.io.rasters import read_geotiff, read_image
@@ -235,6 +266,28 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
             row["status"] = _stage(ws, "partition", cfg.partition, {"sfm": sparse}, partition_body)
             s = (ws.manifest("partition") or {}).get("summary", {})
             row["what"] += f": {s.get('usable')}/{s.get('blocks')} blocks usable"
+        elif info.name == "fit":
+            blocks = ws.stage_dir("partition") / "blocks.json"
+            if not blocks.exists():
+                row["status"] = "failed: no partition output"
+                continue
+            row["status"] = _stage(ws, "fit", cfg.fit, {"blocks": blocks}, fit_body)
+            s = (ws.manifest("fit") or {}).get("summary", {})
+            if "fitted" in s:
+                psnr = s.get("test_psnr_db")
+                row["what"] += (f": {s['fitted']}/{s['blocks']} blocks, {s['gaussians']} Gaussians, held-out PSNR "
+                                + (f"{psnr:.1f} dB" if psnr is not None else "n/a") + f" ({cfg.fit.quality})")
+        elif info.name == "export":
+            fitj = ws.stage_dir("fit") / "fit.json"
+            if not fitj.exists():
+                row["status"] = "failed: no fit output"
+                continue
+            row["status"] = _stage(ws, "export", cfg.export, {"fit": fitj}, export_body)
+            s = (ws.manifest("export") or {}).get("summary", {})
+            if "points" in s:
+                row["what"] = (f"dense cloud {s['points']} points: accuracy {s['accuracy_m']:.3f} m, completeness "
+                               f"{s['completeness_m']:.3f} m, F(0.5 m) {s['fscore_0.5']:.3f}, F(0.2 m) "
+                               f"{s['fscore_0.2']:.3f}; orthophoto + DSM {s['ortho_coverage']:.0%} covered")
         elif info.name == "segment":
             ortho = ws.stage_dir("synth") / "ortho" / "ortho.tif"
             model = pathlib.Path(cfg.segment_model)

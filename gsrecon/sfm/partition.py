@@ -105,7 +105,7 @@ def partition(sfm_dir, out, cfg: PartitionConfig = PartitionConfig()) -> Partiti
                        "images": images, "n_images": len(images), "n_points": int(in_block.sum()),
                        "point_ids": ids[in_block].tolist(), "status": status})
     out = pathlib.Path(out)
-    write_json(out / "blocks.json", {"sfm": str(sfm_dir), "frame": "sparse model frame (georeferenced: "
+    write_json(out / "blocks.json", {"sfm": str(pathlib.Path(sfm_dir).resolve()), "frame": "sparse model frame (georeferenced: "
                                      f"{info.get('georeferenced')})", "config": dataclasses.asdict(cfg),
                                      "n_points": int(len(ids)), "n_outliers": int((~inlier).sum()),
                                      "blocks": blocks})

@@ -1,9 +1,20 @@
 """``gsrecon export``: a dense coloured cloud, a true orthophoto and a DSM from fitted blocks.
 
-Dense cloud: per block, the Gaussian centres whose opacity and largest scale pass the filters,
-colour from the SH DC term, normal from the shortest axis (turned up); each block cropped to its
-core box (so overlaps are not doubled) and the blocks merged. Optionally ``disc_samples`` extra
-points per Gaussian on its disc (the two largest axes, within one sigma).
+Dense cloud, two sources:
+
+* ``centres`` (the splatting paper's export): per block, the Gaussian centres whose opacity and
+  largest scale pass the filters, colour from the SH DC term, normal from the shortest axis
+  (turned up); optionally ``disc_samples`` extra points per Gaussian on its disc (the two
+  largest axes, within one sigma).
+* ``depth`` (default): per training view, the depth and normal rendered from the fitted
+  Gaussians, refined by the same plane propagation training uses
+  (:mod:`gsrecon.splat.propagation`), back-projected; a point is kept when the refined depth of
+  at least ``min_views`` of its ``n_neighbours`` nearest views agrees with it within
+  ``consistency_rel`` (multi-view geometric consistency, as in MVS depth fusion); colour from
+  the image pixel, normal from the propagated plane.
+
+Either way each block is cropped to its core box (so overlaps are not doubled) and the blocks
+are merged.
 
 Orthophoto and DSM: the merged Gaussians rendered with an orthographic camera looking straight
 down, in the package raster convention (:class:`gsrecon.core.frames.RasterGrid`), in tiles so
@@ -15,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
+from typing import Literal
 
 import numpy as np
 
@@ -25,15 +37,26 @@ from gsrecon.core.io.clouds import PointCloud, write_cloud
 
 @dataclasses.dataclass(frozen=True)
 class ExportConfig:
+    source: Literal["depth", "centres"] = "depth"
+    # centres
     min_opacity: float = 0.5
     max_scale_m: float = 1.0          # largest axis of a kept Gaussian
     disc_samples: int = 0             # extra points per kept Gaussian on its disc
+    # depth
+    n_neighbours: int = 4             # views a depth point is checked in
+    min_views: int = 2                # ... and must agree with in at least this many
+    consistency_rel: float = 0.01     # relative depth agreement
+    pixel_stride: int = 1             # back-project every n-th pixel (per axis)
     crop: bool = True                 # keep each block's core box only
     seed: int = 0
 
     def __post_init__(self):
         if not 0 <= self.min_opacity < 1 or self.max_scale_m <= 0 or self.disc_samples < 0:
             raise ConfigError("export: 0 <= min_opacity < 1, max_scale_m > 0, disc_samples >= 0 required")
+        if self.source not in ("depth", "centres"):
+            raise ConfigError(f"export.source must be depth or centres, got {self.source!r}")
+        if self.min_views > self.n_neighbours or self.pixel_stride < 1 or self.consistency_rel <= 0:
+            raise ConfigError("export: min_views <= n_neighbours, pixel_stride >= 1, consistency_rel > 0 required")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,6 +136,74 @@ def gaussian_points(g, origin, cfg: ExportConfig) -> PointCloud:
     return PointCloud(xyz, {"rgb": rgb8, "normals": normals})
 
 
+def block_views(fit: dict, block: dict):
+    """The training views of a fitted block, at the resolution it was trained on."""
+    from gsrecon.splat.fit import read_blocks, split_views
+    from gsrecon.splat.views import load_views
+
+    blocks = read_blocks(fit["blocks_json"])
+    src = next((b for b in blocks["blocks"] if b["id"] == block["block_id"]), None)
+    if src is None:
+        raise InputDataError(f"{fit['blocks_json']}: block {block['block_id']} is missing")
+    cfg = fit["config"]
+    train, _ = split_views(src["images"], cfg["holdout_every"])
+    return load_views(blocks["sfm"], train, downscale=cfg["downscale"], origin=np.asarray(block["origin"]))
+
+
+def depth_points(g, views, cfg: ExportConfig) -> PointCloud:
+    """Multi-view consistent points of the propagated depth maps of ``views`` (local frame)."""
+    import torch
+
+    from gsrecon.splat.losses import depth_to_points, expected_depth
+    from gsrecon.splat.propagation import PropagationConfig, nearest_sources, propagate
+
+    pc = PropagationConfig()
+    gen = torch.Generator().manual_seed(cfg.seed)
+    maps = []
+    with torch.no_grad():
+        for v in views:
+            r = g.render(v)
+            d = expected_depth(r.depth, r.alpha)
+            p = propagate(v, d, r.normal, r.alpha, nearest_sources(v, views, pc.n_sources), pc, gen)
+            maps.append((p.depth, p.normal @ v.viewmat[:3, :3], p.valid))
+        xyz, nrm, rgb = [], [], []
+        for i, v in enumerate(views):
+            depth, normal, valid = maps[i]
+            sub = torch.zeros_like(valid)
+            sub[::cfg.pixel_stride, ::cfg.pixel_stride] = True
+            on = valid & sub
+            if not on.any():
+                continue
+            P = depth_to_points(depth[..., None], v.K)[on]
+            X = (P - v.viewmat[:3, 3]) @ v.viewmat[:3, :3]                  # camera -> world
+            agree = torch.zeros(len(X), dtype=torch.int64)
+            for s in nearest_sources(v, views, cfg.n_neighbours):
+                j = next(k for k, w in enumerate(views) if w.name == s.name)
+                c = X @ s.viewmat[:3, :3].T + s.viewmat[:3, 3]
+                z = c[:, 2]
+                uv = c @ s.K.T
+                u = torch.floor(uv[:, 0] / z.clamp_min(1e-6)).long()
+                w = torch.floor(uv[:, 1] / z.clamp_min(1e-6)).long()
+                inside = (z > 0) & (u >= 0) & (u < s.width) & (w >= 0) & (w < s.height)
+                dj = torch.zeros_like(z)
+                dj[inside] = maps[j][0][w[inside], u[inside]]
+                agree += (inside & (dj > 0) & ((z - dj).abs() < cfg.consistency_rel * dj)).long()
+            keep = agree >= cfg.min_views
+            xyz.append(X[keep].double())
+            n = normal[on][keep]
+            nrm.append(torch.where(n[:, 2:3] < 0, -n, n))
+            rgb.append(v.image[on][keep])
+    if not xyz:
+        return PointCloud(np.zeros((0, 3)), {"rgb": np.zeros((0, 3), np.uint8), "normals": np.zeros((0, 3), np.float32)})
+    return PointCloud(torch.cat(xyz).numpy(), {"rgb": np.round(torch.cat(rgb).numpy() * 255).astype(np.uint8),
+                                               "normals": torch.cat(nrm).numpy().astype(np.float32)})
+
+
+def crop_to_box(cloud: PointCloud, box) -> PointCloud:
+    x, y = cloud.xyz[:, 0], cloud.xyz[:, 1]
+    return cloud.subset((x >= box[0]) & (x < box[2]) & (y >= box[1]) & (y < box[3]))
+
+
 @dataclasses.dataclass
 class ExportResult:
     n_points: int
@@ -125,8 +216,15 @@ def export_dense(fit_dir, out, cfg: ExportConfig = ExportConfig()) -> ExportResu
     fit = read_fit(fit_dir)
     clouds, per_block = [], {}
     for b in fit["blocks"]:
-        g, origin = load_block_gaussians(fit, b, crop=cfg.crop)
-        c = gaussian_points(g, origin, cfg)
+        if cfg.source == "centres":
+            g, origin = load_block_gaussians(fit, b, crop=cfg.crop)
+            c = gaussian_points(g, origin, cfg)
+        else:
+            g, origin = load_block_gaussians(fit, b, crop=False)   # views see beyond the core box
+            c = depth_points(g, block_views(fit, b), cfg)
+            c = PointCloud(c.xyz + origin, c.fields)
+            if cfg.crop:
+                c = crop_to_box(c, b["core_box"])
         per_block[b["block_id"]] = len(c)
         clouds.append(c)
     xyz = np.concatenate([c.xyz for c in clouds])

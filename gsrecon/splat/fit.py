@@ -24,6 +24,7 @@ import numpy as np
 
 from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.io.atomic import read_json, write_json
+from gsrecon.splat.propagation import PropagationConfig
 from gsrecon.splat.strategy import DensifyConfig
 
 log = logging.getLogger(__name__)
@@ -48,6 +49,7 @@ class FitConfig:
     lr_sh: float = 2.5e-3
     init_opacity: float = 0.1
     densify: DensifyConfig = dataclasses.field(default_factory=DensifyConfig)
+    propagation: PropagationConfig = dataclasses.field(default_factory=lambda: PropagationConfig(interval=100))
     holdout_every: int = 8             # every n-th image of a block is held out (0 = none)
     tile_size: int = 8
     checkpoint_every: int = 500
@@ -65,11 +67,17 @@ class FitConfig:
 
 QUALITY = {
     "draft": dict(iterations=1500, downscale=2, sh_interval=500, normal_from_iter=300,
-                  densify=DensifyConfig(start_iter=100, stop_iter=1000, interval=100, reset_interval=0)),
-    "default": dict(iterations=7000, downscale=1, densify=DensifyConfig(start_iter=300, stop_iter=4000,
-                                                                       interval=150, reset_interval=2000)),
-    "high": dict(iterations=12000, downscale=1, densify=DensifyConfig(start_iter=500, stop_iter=8000,
-                                                                     interval=150, reset_interval=3000)),
+                  densify=DensifyConfig(start_iter=100, stop_iter=1000, interval=100, reset_interval=0,
+                                        max_gaussians=40_000),
+                  propagation=PropagationConfig(interval=50, start_iter=200, stop_iter=1000)),
+    "default": dict(iterations=7000, downscale=1,
+                    densify=DensifyConfig(start_iter=300, stop_iter=4000, interval=150, reset_interval=2000,
+                                          max_gaussians=300_000),
+                    propagation=PropagationConfig(interval=100, start_iter=500, stop_iter=4000)),
+    "high": dict(iterations=12000, downscale=1,
+                 densify=DensifyConfig(start_iter=500, stop_iter=8000, interval=150, reset_interval=3000,
+                                       max_gaussians=1_000_000),
+                 propagation=PropagationConfig(interval=150, start_iter=500, stop_iter=8000)),
 }
 
 
@@ -187,7 +195,7 @@ def fit_block(block: dict, sfm_dir, out, cfg: FitConfig, *, images_dir=None, res
 
 
 def fit(blocks_json, out, cfg: FitConfig = FitConfig(), *, block_id: str | None = None, images_dir=None,
-        resume: bool = True, executor: Literal["local", "ray"] = "local") -> FitResult:
+        resume: bool = True, executor: Literal["local", "ray"] = "local", ray_cfg=None) -> FitResult:
     """Train every usable block (or ``block_id``) of a partition; writes ``out/fit.json``."""
     data = read_blocks(blocks_json)
     sfm_dir = pathlib.Path(data["sfm"])
@@ -205,9 +213,10 @@ def fit(blocks_json, out, cfg: FitConfig = FitConfig(), *, block_id: str | None 
     if executor == "local":
         results = [fit_block(b, sfm_dir, out / b["id"], cfg, images_dir=images_dir, resume=resume) for b in blocks]
     elif executor == "ray":
-        from gsrecon.splat.executors import fit_blocks_ray
+        from gsrecon.splat.executors import RayConfig, fit_blocks_ray
 
-        results = fit_blocks_ray(blocks, sfm_dir, out, cfg, images_dir=images_dir, resume=resume)
+        results = fit_blocks_ray(blocks, sfm_dir.resolve(), out, cfg, resume=resume, ray_cfg=ray_cfg or RayConfig(),
+                                 images_dir=pathlib.Path(images_dir).resolve() if images_dir else None)
     else:
         raise ConfigError(f"unknown executor {executor!r}; choose from local, ray")
     skipped = [BlockFit(b["id"], 0, 0, 0, {}, 0.0, [], status=b["status"])

@@ -22,7 +22,8 @@ except ImportError:  # pragma: no cover - lightning is a dependency
 from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians, View
 from gsrecon.splat.losses import (depth_normals, expected_depth, normal_loss, photometric_loss, psnr,
                                   scale_loss, ssim)
-from gsrecon.splat.strategy import Densifier
+from gsrecon.splat.propagation import nearest_sources, new_gaussians, propagate
+from gsrecon.splat.strategy import Densifier, replace_parameters
 
 
 def view_order(it: int, n_views: int, seed: int) -> int:
@@ -51,6 +52,8 @@ class SplatModule(pl.LightningModule):
         self.densifier = Densifier(cfg.densify, extent)
         self.background = torch.zeros(3)
         self.last_stats: dict = {}
+        # per view: (world normals [H, W, 3], valid [H, W, 1]) of its last propagation (L_normal targets)
+        self.propagated: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
 
     # optimiser: one param group per parameter, named after it
     def configure_optimizers(self):
@@ -74,8 +77,11 @@ class SplatModule(pl.LightningModule):
         loss = photo
         parts = {"photometric": photo.detach()}
         if c.beta_normal > 0 and it > c.normal_from_iter:
-            depth = expected_depth(res.depth, res.alpha)
-            target, valid = depth_normals(depth.detach(), view.K, view.viewmat, view.camera_model)
+            if view.name in self.propagated:
+                target, valid = self.propagated[view.name]
+            else:
+                depth = expected_depth(res.depth, res.alpha)
+                target, valid = depth_normals(depth.detach(), view.K, view.viewmat, view.camera_model)
             ln = normal_loss(res.normal, res.alpha, target, valid)
             loss = loss + c.beta_normal * ln
             parts["normal"] = ln.detach()
@@ -102,6 +108,9 @@ class SplatModule(pl.LightningModule):
         opt.step()
         gen = torch.Generator().manual_seed(c.seed * 1_000_003 + it)
         stats = self.densifier.step(it, self.gaussians, raw, gen)
+        pc = c.propagation
+        if pc.interval and pc.start_iter < it <= pc.stop_iter and it % pc.interval == 0:
+            stats["propagated"] = self._propagate(view, res, raw, gen)
         self.last_stats = {"loss": float(loss.detach()), "n": len(self.gaussians), **stats}
         self.log("train/loss", loss.detach(), prog_bar=True)
         for k, v in parts.items():
@@ -110,6 +119,28 @@ class SplatModule(pl.LightningModule):
         if c.log_images_every and it % c.log_images_every == 0:
             self._log_images(view, res, it)
         return loss.detach()
+
+    @torch.no_grad()
+    def _propagate(self, view: View, res, optimizer, gen: torch.Generator) -> int:
+        """GaussianPro step on ``view``: propagate planes, add Gaussians where the propagated depth
+        disagrees with the rendered one, keep the propagated normals as L_normal targets."""
+        pc = self.cfg.propagation
+        depth = expected_depth(res.depth.detach(), res.alpha.detach())
+        prop = propagate(view, depth, res.normal.detach(), res.alpha.detach(),
+                         nearest_sources(view, self.views, pc.n_sources), pc, gen)
+        R = view.viewmat[:3, :3]
+        self.propagated[view.name] = (prop.normal @ R, prop.valid[..., None])
+        extra = new_gaussians(view, prop, depth, res.alpha.detach(), pc, gen, self.gaussians.max_sh_degree)
+        if extra is None:
+            return 0
+        room = self.cfg.densify.max_gaussians - len(self.gaussians)
+        if room <= 0:
+            return 0
+        extra = {k: v[:room] for k, v in extra.items()}
+        n_new = len(extra["means"])
+        replace_parameters(self.gaussians, optimizer, None, extra)
+        self.densifier.extend(n_new)
+        return n_new
 
     @torch.no_grad()
     def _log_images(self, view: View, res, it: int) -> None:
@@ -133,12 +164,14 @@ class SplatModule(pl.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["gaussian_shapes"] = {n: tuple(getattr(self.gaussians, n).shape) for n in PARAM_NAMES}
         checkpoint["densifier"] = self.densifier.state_dict()
+        checkpoint["propagated"] = {k: (n.clone(), v.clone()) for k, (n, v) in self.propagated.items()}
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         shapes = checkpoint["gaussian_shapes"]
         for n in PARAM_NAMES:
             setattr(self.gaussians, n, torch.nn.Parameter(torch.zeros(shapes[n])))
         self.densifier.load_state_dict(checkpoint["densifier"])
+        self.propagated = dict(checkpoint.get("propagated", {}))
 
 
 @torch.no_grad()

@@ -87,6 +87,15 @@ class Densifier:
         self.count[seen] += 1
         self.max_radius = torch.maximum(self.max_radius, radii.max(dim=-1).values.float())
 
+    def extend(self, n_new: int) -> None:
+        """New Gaussians were appended (by propagation): they start with empty statistics."""
+        if self.grad_sum.shape[0] == 0:
+            return
+        z = torch.zeros(n_new)
+        self.grad_sum = torch.cat([self.grad_sum, z])
+        self.count = torch.cat([self.count, z])
+        self.max_radius = torch.cat([self.max_radius, z])
+
     def step(self, it: int, gaussians: Gaussians, optimizer, generator: torch.Generator) -> dict:
         """Densify / prune / reset when iteration ``it`` (1-based) calls for it; returns counts."""
         cfg = self.cfg

@@ -1,0 +1,58 @@
+"""Executors of per-block training: blocks as Ray tasks on a local or remote Ray cluster.
+
+The task body is :func:`gsrecon.splat.fit.fit_block`, the very function the in-process executor
+calls, so both give the same outputs for the same seed. A task that dies with its worker (node
+lost, out of memory) is retried ``max_retries`` times and resumes from the block's last
+checkpoint; an exception raised by the block itself (bad input) is not retried.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import pathlib
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class RayConfig:
+    address: str | None = None       # None: start a local instance; "auto" or "ray://host:port": join a cluster
+    cpus_per_task: int = 1
+    gpus_per_task: float = 0.0
+    max_retries: int = 2
+
+
+def fit_blocks_ray(blocks: list[dict], sfm_dir, out, cfg, *, images_dir=None, resume: bool = True,
+                   ray_cfg: RayConfig = RayConfig()) -> list:
+    try:
+        import ray
+    except ImportError as e:  # pragma: no cover - ray is a dependency
+        raise RuntimeError("--executor ray needs the 'ray' package (pip install ray)") from e
+    from gsrecon.splat.fit import fit_block
+
+    started = False
+    if not ray.is_initialized():
+        kwargs = dict(include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+        if ray_cfg.address:
+            ray.init(address=ray_cfg.address, **kwargs)
+        else:
+            ray.init(num_cpus=max(ray_cfg.cpus_per_task, os.cpu_count() or 1), **kwargs)
+        started = True
+    out = pathlib.Path(out).resolve()
+    env = {"GSRECON_NUM_THREADS": str(ray_cfg.cpus_per_task), "GSRECON_QUIET": "1"}
+
+    @ray.remote(num_cpus=ray_cfg.cpus_per_task, num_gpus=ray_cfg.gpus_per_task, max_retries=ray_cfg.max_retries,
+                retry_exceptions=False, runtime_env={"env_vars": env})
+    def _task(block):
+        return fit_block(block, sfm_dir, out / block["id"], cfg, images_dir=images_dir, resume=resume,
+                         progress_bar=False)
+
+    try:
+        refs = [_task.remote(b) for b in blocks]
+        log.info("submitted %d blocks to Ray (%s)", len(refs), ray_cfg.address or "local instance")
+        return ray.get(refs)
+    finally:
+        if started:
+            ray.shutdown()

@@ -1,0 +1,269 @@
+"""GaussianPro-style progressive propagation (Cheng et al. 2024; splatting paper section 2.2).
+
+On a reference view, every pixel of the rendered depth and normal becomes a plane in camera
+space, n^T X + d = 0 with d = -z n^T K^-1 p~ (p~ the homogeneous pixel centre). Red-black
+(checkerboard) passes replace each pixel's plane by the best of: its own, those of 8 neighbours
+(distances 1 and ``far_px``, the pattern of ACMH), and random perturbations of its own. A plane is
+scored by the normalised cross-correlation of a patch around the pixel with the patch warped
+into each source view by the plane homography
+
+    H = K_s (R - t n^T / d) K_r^-1,   (R, t) = source-from-reference,
+
+cost = 1 - NCC averaged over the sources. Multi-view check: a propagated pixel is kept when at
+least ``min_consistent`` sources agree (NCC above ``ncc_min``). Pixels whose kept propagated
+depth differs from the rendered depth by more than ``rel_depth_threshold`` (or where nothing was
+rendered) are back-projected and become new Gaussians (:func:`new_gaussians`). The propagated
+normals are also the targets of L_normal.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+import torch.nn.functional as F
+
+from gsrecon.core.errors import ConfigError
+from gsrecon.splat.gaussians import View
+
+
+@dataclasses.dataclass(frozen=True)
+class PropagationConfig:
+    interval: int = 0                 # propagate every this many iterations (0 = off)
+    start_iter: int = 300
+    stop_iter: int = 1200
+    n_sources: int = 3                # nearest views by camera centre used for scoring
+    passes: int = 3                   # red-black passes
+    patch_radius_px: int = 3          # patch (2r+1)^2 sampled with stride 2
+    far_px: int = 5
+    n_random: int = 2                 # random perturbations per pixel and pass
+    perturb_normal_deg: float = 10.0
+    perturb_depth_ratio: float = 0.02
+    ncc_min: float = 0.6
+    min_consistent: int = 2
+    rel_depth_threshold: float = 0.02
+    max_new: int = 4000               # new Gaussians per propagation
+    new_opacity: float = 0.3
+
+    def __post_init__(self):
+        if self.interval < 0 or self.passes < 1 or self.n_sources < 1:
+            raise ConfigError("propagation: interval >= 0, passes >= 1, n_sources >= 1 required")
+        if self.min_consistent > self.n_sources:
+            raise ConfigError("propagation.min_consistent cannot exceed n_sources")
+
+
+@dataclasses.dataclass
+class Propagated:
+    depth: torch.Tensor       # [H, W] camera z of the propagated planes (0 = none)
+    normal: torch.Tensor      # [H, W, 3] camera-space unit normals
+    cost: torch.Tensor        # [H, W] 1 - mean NCC
+    valid: torch.Tensor       # [H, W] bool: multi-view consistent
+
+
+def gray(img: torch.Tensor) -> torch.Tensor:
+    return (0.299 * img[..., 0] + 0.587 * img[..., 1] + 0.114 * img[..., 2])
+
+
+def pixel_grid(h: int, w: int) -> torch.Tensor:
+    """Homogeneous pixel centres [H, W, 3]."""
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32) + 0.5, torch.arange(w, dtype=torch.float32) + 0.5,
+                          indexing="ij")
+    return torch.stack([u, v, torch.ones_like(u)], dim=-1)
+
+
+def nearest_sources(ref: View, views: list[View], k: int) -> list[View]:
+    c = ref.center
+    others = [v for v in views if v.name != ref.name]
+    others.sort(key=lambda v: float((v.center - c).norm()))
+    return others[:k]
+
+
+def plane_depth(n: torch.Tensor, d: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
+    """Depth z where rays K^-1 p~ [..., 3] meet planes (n [..., 3], d [...]): z = -d / n.ray."""
+    den = (n * rays).sum(-1)
+    return torch.where(den.abs() > 1e-6, -d / torch.where(den.abs() > 1e-6, den, torch.ones_like(den)),
+                       torch.zeros_like(den))
+
+
+def _shift(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
+    """t[y + dy, x + dx] with edge replication (t is [H, W, ...])."""
+    H, W = t.shape[:2]
+    ys = (torch.arange(H) + dy).clamp(0, H - 1)
+    xs = (torch.arange(W) + dx).clamp(0, W - 1)
+    return t[ys][:, xs]
+
+
+class _Scorer:
+    """NCC costs of planes at reference pixels against the source views."""
+
+    def __init__(self, ref: View, sources: list[View], radius: int):
+        self.H, self.W = ref.height, ref.width
+        self.Kinv = torch.linalg.inv(ref.K)
+        self.ref_gray = gray(ref.image)
+        offs = torch.arange(-radius, radius + 1, 2, dtype=torch.float32)
+        oy, ox = torch.meshgrid(offs, offs, indexing="ij")
+        self.offsets = torch.stack([ox.ravel(), oy.ravel()], -1)          # [P, 2]
+        self.src = []
+        Rr, tr = ref.viewmat[:3, :3], ref.viewmat[:3, 3]
+        for s in sources:
+            Rs, ts = s.viewmat[:3, :3], s.viewmat[:3, 3]
+            R = Rs @ Rr.T
+            t = ts - R @ tr
+            self.src.append((s.K @ R @ self.Kinv, s.K @ t, gray(s.image)[None, None], s.width, s.height))
+
+    def ref_patches(self, pix: torch.Tensor) -> torch.Tensor:
+        """Reference intensities [M, P] of the patches around pixel centres pix [M, 2]."""
+        q = pix[:, None, :] + self.offsets[None]
+        return self._sample(self.ref_gray[None, None], q, self.W, self.H)
+
+    @staticmethod
+    def _sample(img, q, w, h):
+        gx = q[..., 0] / w * 2 - 1
+        gy = q[..., 1] / h * 2 - 1
+        grid = torch.stack([gx, gy], -1)[None]                              # [1, M, P, 2]
+        out = F.grid_sample(img, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0, 0]
+        inside = (gx >= -1) & (gx <= 1) & (gy >= -1) & (gy <= 1)
+        return torch.where(inside, out, torch.full_like(out, float("nan")))
+
+    def costs(self, pix: torch.Tensor, n: torch.Tensor, d: torch.Tensor, ref_patch: torch.Tensor) -> torch.Tensor:
+        """Per-source NCC [S, M] of planes (n [M, 3], d [M]) at pixels pix [M, 2]."""
+        q = pix[:, None, :] + self.offsets[None]                            # [M, P, 2]
+        qh = torch.cat([q, torch.ones_like(q[..., :1])], -1)               # [M, P, 3]
+        c = (n @ self.Kinv) / _safe(d)[:, None]                          # K^-T n / d
+        cq = (qh * c[:, None, :]).sum(-1)                                  # [M, P]
+        a = ref_patch - ref_patch.mean(-1, keepdim=True)
+        out = []
+        for A, b, img, w, h in self.src:
+            ps = qh @ A.T - b[None, None] * cq[..., None]                  # [M, P, 3]
+            z = ps[..., 2]
+            ok = z > 1e-6
+            uv = ps[..., :2] / torch.where(ok, z, torch.ones_like(z))[..., None]
+            s = self._sample(img, uv, w, h)
+            s = torch.where(ok, s, torch.full_like(s, float("nan")))
+            bad = torch.isnan(s).any(-1)
+            s = torch.nan_to_num(s)
+            bm = s - s.mean(-1, keepdim=True)
+            ncc = (a * bm).sum(-1) / torch.sqrt((a * a).sum(-1) * (bm * bm).sum(-1) + 1e-10)
+            out.append(torch.where(bad, torch.full_like(ncc, -1.0), ncc))
+        return torch.stack(out)
+
+
+def _safe(d: torch.Tensor) -> torch.Tensor:
+    return torch.where(d.abs() > 1e-6, d, torch.full_like(d, -1e-6))
+
+
+def _random_normal_perturbation(n: torch.Tensor, max_deg: float, gen: torch.Generator) -> torch.Tensor:
+    r = torch.randn(n.shape, generator=gen) * math.radians(max_deg)
+    return F.normalize(n + r, dim=-1)
+
+
+@torch.no_grad()
+def propagate(ref: View, depth: torch.Tensor, normal_world: torch.Tensor, alpha: torch.Tensor,
+              sources: list[View], cfg: PropagationConfig, generator: torch.Generator) -> Propagated:
+    """Propagate planes on ``ref`` from its rendered ``depth`` [H, W, 1] (alpha-normalised),
+    ``normal_world`` [H, W, 3] and ``alpha`` [H, W, 1], scored against ``sources``."""
+    H, W = ref.height, ref.width
+    scorer = _Scorer(ref, sources, cfg.patch_radius_px)
+    pix_h = pixel_grid(H, W)
+    rays = pix_h @ scorer.Kinv.T                                           # K^-1 p~
+    R = ref.viewmat[:3, :3]
+    n = F.normalize(normal_world[..., :3], dim=-1) @ R.T                   # camera space
+    n = torch.where((n * rays).sum(-1, keepdim=True) > 0, -n, n)           # facing the camera
+    z = depth[..., 0].clone()
+    has = (alpha[..., 0] > 0.5) & (z > 0)
+    # pixels with nothing rendered start with a fronto-parallel plane at the median depth
+    zmed = z[has].median() if has.any() else torch.tensor(1.0)
+    z = torch.where(has, z, zmed)
+    n = torch.where(has[..., None], n, torch.tensor([0.0, 0.0, -1.0]))
+    d = -z * (n * rays).sum(-1)
+    pix = pix_h[..., :2].reshape(-1, 2)
+    ref_patch = scorer.ref_patches(pix)
+    flat_var = ref_patch.var(-1) < 1e-5                                     # textureless: NCC undefined
+
+    def score(nn, dd, sel=None):
+        """cost [M'] and per-source NCC [S, M'] of planes (nn, dd) at the pixels ``sel``."""
+        nn, dd = nn.reshape(-1, 3), dd.reshape(-1)
+        if sel is None:
+            ncc = scorer.costs(pix, nn, dd, ref_patch)
+        else:
+            ncc = scorer.costs(pix[sel], nn[sel], dd[sel], ref_patch[sel])
+        return 1 - ncc.mean(0), ncc
+
+    cost = score(n, d)[0]
+    n, d, rays_f = n.reshape(-1, 3), d.reshape(-1), rays.reshape(-1, 3)
+    red = ((torch.arange(H)[:, None] + torch.arange(W)[None]) % 2 == 0).reshape(-1)
+    offsets = [(0, 1), (0, -1), (1, 0), (-1, 0), (0, cfg.far_px), (0, -cfg.far_px), (cfg.far_px, 0), (-cfg.far_px, 0)]
+    for _ in range(cfg.passes):
+        for colour in (red, ~red):
+            sel = torch.nonzero(colour).squeeze(1)
+            n2, d2 = n.reshape(H, W, 3), d.reshape(H, W)
+            cands = [(_shift(n2, dy, dx).reshape(-1, 3), _shift(d2, dy, dx).reshape(-1)) for dy, dx in offsets]
+            for _k in range(cfg.n_random):
+                pn = _random_normal_perturbation(n, cfg.perturb_normal_deg, generator)
+                zz = plane_depth(n, d, rays_f)
+                pz = zz * (1 + cfg.perturb_depth_ratio * (2 * torch.rand(zz.shape, generator=generator) - 1))
+                cands.append((pn, -pz * (pn * rays_f).sum(-1)))
+            for cn, cd in cands:
+                # a neighbour's plane (or a perturbation), evaluated at this colour's pixels
+                c_cost, _ = score(cn, cd, sel)
+                better = (c_cost < cost[sel]) & (plane_depth(cn[sel], cd[sel], rays_f[sel]) > 0)
+                upd = sel[better]
+                n[upd] = cn[upd]
+                d[upd] = cd[upd]
+                cost[upd] = c_cost[better]
+    n, d, cost = n.reshape(H, W, 3), d.reshape(H, W), cost.reshape(H, W)
+    _, ncc = score(n, d)
+    consistent = (ncc > cfg.ncc_min).sum(0).reshape(H, W) >= cfg.min_consistent
+    zp = plane_depth(n, d, rays)
+    valid = consistent & (zp > 0) & ~flat_var.reshape(H, W)
+    return Propagated(torch.where(valid, zp, torch.zeros_like(zp)), n, cost, valid)
+
+
+@torch.no_grad()
+def new_gaussians(ref: View, prop: Propagated, depth: torch.Tensor, alpha: torch.Tensor, cfg: PropagationConfig,
+                  generator: torch.Generator, max_sh_degree: int) -> dict[str, torch.Tensor] | None:
+    """Raw parameters of Gaussians at the back-projected pixels where the propagated depth
+    disagrees with the rendered one (or nothing was rendered); None when there are none."""
+    from gsrecon.splat.gaussians import rgb_to_sh_dc
+    from gsrecon.splat.sh import num_sh_bases
+
+    z = depth[..., 0]
+    rendered = alpha[..., 0] > 0.5
+    rel = (prop.depth - z).abs() / prop.depth.clamp_min(1e-6)
+    pick = prop.valid & (~rendered | (rel > cfg.rel_depth_threshold))
+    idx = torch.nonzero(pick.reshape(-1)).squeeze(1)
+    if len(idx) == 0:
+        return None
+    if len(idx) > cfg.max_new:
+        idx = idx[torch.randperm(len(idx), generator=generator)[:cfg.max_new]]
+    H, W = z.shape
+    pix = pixel_grid(H, W).reshape(-1, 3)[idx]
+    Kinv = torch.linalg.inv(ref.K)
+    zc = prop.depth.reshape(-1)[idx]
+    Xc = (pix @ Kinv.T) * zc[:, None]
+    R, t = ref.viewmat[:3, :3], ref.viewmat[:3, 3]
+    Xw = (Xc - t) @ R                                                       # R^T (Xc - t)
+    nw = prop.normal.reshape(-1, 3)[idx] @ R                                # camera -> world
+    # rotation whose third axis is the normal: thin along it, one pixel footprint across
+    q = _quat_z_to(nw)
+    size = zc / ref.K[0, 0]
+    scales = torch.stack([size, size, size * 0.1], -1)
+    rgb = ref.image.reshape(-1, 3)[idx]
+    m = len(idx)
+    o = cfg.new_opacity
+    return {"means": Xw, "log_scales": torch.log(scales), "quats": q,
+            "opacity_logits": torch.full((m,), math.log(o / (1 - o))),
+            "sh_dc": rgb_to_sh_dc(rgb)[:, None, :], "sh_rest": torch.zeros(m, num_sh_bases(max_sh_degree) - 1, 3)}
+
+
+def _quat_z_to(n: torch.Tensor) -> torch.Tensor:
+    """Quaternions (w, x, y, z) rotating +z onto unit vectors ``n`` [M, 3]."""
+    z = torch.tensor([0.0, 0.0, 1.0]).expand_as(n)
+    axis = torch.cross(z, n, dim=-1)
+    w = 1.0 + (z * n).sum(-1, keepdim=True)
+    q = torch.cat([w, axis], -1)
+    # n = -z: any axis perpendicular to z
+    flip = w[:, 0] < 1e-6
+    q[flip] = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    return F.normalize(q, dim=-1)

@@ -1,0 +1,123 @@
+"""sfm (known poses) -> partition -> fit -> export on the tiny town, with a small budget: the
+artefacts, georeferencing of the outputs, core-box cropping, the Ray executor against the
+in-process one, the CLI and its errors. Quality figures come from tools/bench_fit.py."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from gsrecon.cli import main
+from gsrecon.core.errors import InputDataError
+from gsrecon.core.io.clouds import read_ply
+from gsrecon.core.io.rasters import read_geotiff
+from gsrecon.sfm import PartitionConfig, SfmConfig, partition, run_sfm
+from gsrecon.splat.export import ExportConfig, export_dense, export_ortho
+from gsrecon.splat.fit import fit, quality_config
+from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians
+from gsrecon.splat.strategy import DensifyConfig
+
+
+def tiny_cfg(**kw):
+    from gsrecon.splat.propagation import PropagationConfig
+
+    base = dict(iterations=24, downscale=4, sh_interval=10, normal_from_iter=5, checkpoint_every=12,
+                log_images_every=0, holdout_every=8,
+                densify=DensifyConfig(start_iter=5, stop_iter=20, interval=10, reset_interval=0, max_gaussians=20000),
+                propagation=PropagationConfig(interval=10, start_iter=5, stop_iter=20, passes=1))
+    base.update(kw)
+    return quality_config("draft", **base)
+
+
+@pytest.fixture(scope="module")
+def blocks(tiny_town, tmp_path_factory):
+    root = tmp_path_factory.mktemp("fit")
+    run_sfm(tiny_town / "images", root / "sfm", SfmConfig(known_poses=True))
+    partition(root / "sfm", root / "part", PartitionConfig(blocks_x=2, blocks_y=1, image_ratio=0.1))
+    return root
+
+
+@pytest.fixture(scope="module")
+def fitted(blocks):
+    res = fit(blocks / "part", blocks / "fit", tiny_cfg())
+    return blocks / "fit", res
+
+
+def test_fit_writes_every_block_and_a_summary(fitted, tiny_town):
+    out, res = fitted
+    info = json.loads((out / "fit.json").read_text())
+    assert [b["block_id"] for b in info["blocks"]] == ["block_0_0", "block_1_0"]
+    for b in info["blocks"]:
+        assert b["status"] == "ok" and b["n_test"] >= 1 and b["test"]["psnr_db"] > 10
+        assert (out / b["gaussians"]).exists() and (out / b["block_id"] / "checkpoints/last.ckpt").exists()
+        g = Gaussians.from_ply(out / b["gaussians"])
+        assert len(g) == b["n_gaussians"]
+        # georeferenced frame on disk: the Gaussians lie over the town, not around the local origin
+        xy = g.means.detach().numpy()[:, :2]
+        box = b["expanded_box"]
+        inside = (xy[:, 0] > box[0] - 20) & (xy[:, 0] < box[2] + 20) & (xy[:, 1] > box[1] - 20) & (xy[:, 1] < box[3] + 20)
+        assert inside.mean() > 0.9
+    assert res.summary()["fitted"] == 2
+
+
+def test_export_crops_blocks_to_their_core_boxes_and_renders_ortho(fitted, tiny_town, tmp_path):
+    out, _ = fitted
+    res = export_dense(out, tmp_path / "dense.ply", ExportConfig(min_opacity=0.1, max_scale_m=5.0))
+    cloud = read_ply(tmp_path / "dense.ply")
+    assert len(cloud) == res.n_points == sum(res.per_block.values()) > 1000
+    assert set(cloud.fields) >= {"rgb", "normals"}
+    info = json.loads((out / "fit.json").read_text())
+    boxes = [b["core_box"] for b in info["blocks"]]
+    x = cloud.xyz[:, 0]
+    # block_0_0 is west of block_1_0: the points of each block stay in its core box
+    n0 = res.per_block["block_0_0"]
+    assert (x[:n0] < boxes[0][2] + 1e-6).all() and (x[n0:] >= boxes[1][0] - 1e-6).all()
+    oinfo = export_ortho(out, tmp_path / "ortho", bounds=(-5.0, -5.0, 5.0, 5.0))
+    ortho, grid = read_geotiff(tmp_path / "ortho/ortho.tif")
+    dsm, _ = read_geotiff(tmp_path / "ortho/dsm.tif")
+    assert ortho.shape[:2] == dsm.shape == (grid.height, grid.width) == (100, 100)
+    assert oinfo["coverage"] > 0.5
+    truth, tgrid = read_geotiff(tiny_town / "ortho/dsm.tif")
+    c, r, inside = tgrid.world_to_index(*grid.pixel_to_world(*np.meshgrid(np.arange(100), np.arange(100))))
+    assert inside.all()
+    err = np.abs(dsm - truth[r, c])
+    assert np.nanmedian(err) < 2.0      # a 24-iteration fit: coarse, but in the right frame and place
+
+
+def test_ray_executor_matches_the_in_process_run(blocks, fitted, tmp_path):
+    out, _ = fitted
+    res = fit(blocks / "part", tmp_path / "ray", tiny_cfg(), executor="ray")
+    assert [b.block_id for b in res.blocks] == ["block_0_0", "block_1_0"]
+    for b in res.blocks:
+        a = Gaussians.from_ply(out / b.block_id / "gaussians.ply")
+        r = Gaussians.from_ply(tmp_path / "ray" / b.block_id / "gaussians.ply")
+        assert len(a) == len(r), b.block_id
+        for n in PARAM_NAMES:
+            assert torch.allclose(getattr(a, n), getattr(r, n), atol=1e-4), (b.block_id, n)
+
+
+def test_cli_fit_export_and_errors(blocks, tmp_path, capsys):
+    out = tmp_path / "cli"
+    rc = main(["fit", str(blocks / "part"), "--out", str(out), "--block", "block_1_0", "--quality", "draft",
+               "--set", "iterations=6", "--set", "downscale=4", "--set", "checkpoint_every=3", "-q"])
+    assert rc == 0 and "block_1_0" in capsys.readouterr().out
+    info = json.loads((out / "fit.json").read_text())
+    assert [b["block_id"] for b in info["blocks"]] == ["block_1_0"] and info["config"]["iterations"] == 6
+    assert main(["export", str(out), "--out", str(tmp_path / "d.las"), "--set", "min_opacity=0.05",
+                 "--set", "max_scale_m=10", "-q"]) == 0
+    assert (tmp_path / "d.las").exists()
+    assert main(["fit", str(blocks / "part"), "--out", str(tmp_path / "x"), "--block", "block_9_9", "-q"]) == 2
+    assert "no block 'block_9_9'" in capsys.readouterr().err
+    assert main(["fit", str(tmp_path / "missing.json"), "--out", str(tmp_path / "y"), "-q"]) == 2
+    assert main(["export", str(tmp_path / "nofit"), "--out", str(tmp_path / "z.ply"), "-q"]) == 2
+    assert not (tmp_path / "z.ply").exists()
+
+
+def test_fit_refuses_a_blocks_file_without_usable_blocks(blocks, tmp_path):
+    data = json.loads((blocks / "part/blocks.json").read_text())
+    for b in data["blocks"]:
+        b["status"] = "too few images (1 < 3)"
+    (tmp_path / "blocks.json").write_text(json.dumps(data))
+    with pytest.raises(InputDataError, match="no usable block"):
+        fit(tmp_path / "blocks.json", tmp_path / "out", tiny_cfg())

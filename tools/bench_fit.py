@@ -1,0 +1,126 @@
+"""The images -> dense cloud chain on a synthetic town, with per-stage times and the paper's
+cloud metrics (Table 1 of the splatting paper) against the town's ground-truth surface.
+
+    python tools/bench_fit.py --preset tiny --quality draft --work /tmp/bench_fit [--known-poses]
+        [--ablation] [--json docs/bench/fit_tiny.json]
+
+Stages: synth (cached in WORK), sfm (pycolmap from the images, georeferenced by the noisy GPS
+centres; or --known-poses), partition, fit, export, evaluate. The cloud is evaluated as
+georeferenced and, separately, after a scaled ICP onto the reference (what remains is the
+reconstruction's own error, without the georeferencing error of GPS-only control).
+``--ablation`` also fits with propagation off (same budget) and reports both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import platform
+import time
+
+import numpy as np
+
+
+def evaluate(pred_xyz, gt_xyz, thresholds=(0.2, 0.5)):
+    from gsrecon.eval.cloud import cloud_metrics
+
+    m = cloud_metrics(pred_xyz, gt_xyz, thresholds)
+    return {"accuracy_mean_m": m.accuracy_mean_m, "accuracy_median_m": m.accuracy_median_m,
+            "completeness_mean_m": m.completeness_mean_m, "completeness_median_m": m.completeness_median_m,
+            **{f"precision_{t:g}": m.precision[t] for t in thresholds},
+            **{f"recall_{t:g}": m.recall[t] for t in thresholds},
+            **{f"fscore_{t:g}": m.fscore[t] for t in thresholds}, "n_pred": m.n_pred}
+
+
+def aligned(pred_xyz, gt_xyz):
+    """pred moved by a scaled ICP onto gt (identity start), and the similarity found."""
+    from gsrecon.fusion.register import RegisterConfig, icp
+    from gsrecon.fusion.similarity import Similarity
+
+    cfg = RegisterConfig(icp_thresholds_m=(1.0, 0.5, 0.25), icp_method="point_to_point", voxel_m=0.25)
+    T, _, _ = icp(pred_xyz, gt_xyz, Similarity.identity(), cfg)
+    moved = T.scale * pred_xyz @ T.R.T + T.t
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(T.R) - 1) / 2, -1, 1))))
+    return moved, {"scale": T.scale, "rotation_deg": angle, "translation_m": [float(v) for v in T.t]}
+
+
+def run(args) -> dict:
+    from gsrecon.core.io.clouds import read_ply
+    from gsrecon.sfm import PartitionConfig, SfmConfig, partition, run_sfm
+    from gsrecon.splat.export import ExportConfig, export_dense
+    from gsrecon.splat.fit import fit, quality_config
+    from gsrecon.splat.propagation import PropagationConfig
+    from gsrecon.synth import preset, synthesize
+
+    work = pathlib.Path(args.work)
+    times = {}
+    town = work / f"town_{args.preset}_{args.seed}"
+    if not (town / "scene.json").exists():
+        t = time.perf_counter()
+        synthesize(preset(args.preset, seed=args.seed), town)
+        times["synth"] = time.perf_counter() - t
+    t = time.perf_counter()
+    sfm = work / ("sfm_known" if args.known_poses else "sfm")
+    res = run_sfm(town / "images", sfm, SfmConfig(known_poses=args.known_poses))
+    times["sfm"] = time.perf_counter() - t
+    t = time.perf_counter()
+    part = partition(sfm, work / "part", PartitionConfig(blocks_x=args.blocks, blocks_y=args.blocks))
+    times["partition"] = time.perf_counter() - t
+    gt = read_ply(town / "gt/surface.ply").xyz
+    variants = {"propagation": None}
+    if args.ablation:
+        variants["plain"] = PropagationConfig(interval=0)
+    out = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+           "threads": int(os.environ.get("GSRECON_NUM_THREADS", os.cpu_count() or 1)),
+           "preset": args.preset, "seed": args.seed, "quality": args.quality, "known_poses": args.known_poses,
+           "registered": f"{res.n_registered}/{res.n_images}", "georef_rmse_m": res.georef_rmse_m,
+           "blocks": len(part.usable), "sparse": evaluate(read_ply(sfm / "points.ply").xyz, gt), "runs": {}}
+    for name, prop in variants.items():
+        cfg = quality_config(args.quality, log_images_every=0)
+        if prop is not None:
+            cfg = dataclasses.replace(cfg, propagation=prop)
+        t = time.perf_counter()
+        fres = fit(work / "part", work / f"fit_{name}", cfg, resume=False)
+        t_fit = time.perf_counter() - t
+        t = time.perf_counter()
+        ex = export_dense(work / f"fit_{name}", work / f"dense_{name}.ply", ExportConfig())
+        t_exp = time.perf_counter() - t
+        pred = read_ply(work / f"dense_{name}.ply").xyz
+        moved, T = aligned(pred, gt)
+        out["runs"][name] = {"fit_s": t_fit, "export_s": t_exp, "summary": fres.summary(), "points": ex.n_points,
+                             "georeferenced": evaluate(pred, gt), "after_icp": evaluate(moved, gt), "icp": T}
+    out["times_s"] = {k: round(v, 1) for k, v in times.items()}
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="tiny")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quality", default="draft", choices=["draft", "default", "high"])
+    p.add_argument("--blocks", type=int, default=1, help="blocks per axis")
+    p.add_argument("--known-poses", action="store_true")
+    p.add_argument("--ablation", action="store_true", help="also fit without propagation")
+    p.add_argument("--work", required=True)
+    p.add_argument("--json")
+    args = p.parse_args(argv)
+    os.environ.setdefault("GSRECON_QUIET", "1")
+    from gsrecon.core.runtime import configure_threads
+
+    configure_threads()
+    t0 = time.perf_counter()
+    out = run(args)
+    out["total_s"] = round(time.perf_counter() - t0, 1)
+    print(json.dumps(out, indent=1))
+    if args.json:
+        from gsrecon.core.io.atomic import write_json
+
+        write_json(args.json, out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
