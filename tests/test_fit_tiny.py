@@ -13,7 +13,7 @@ from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.clouds import read_ply
 from gsrecon.core.io.rasters import read_geotiff
 from gsrecon.sfm import PartitionConfig, SfmConfig, partition, run_sfm
-from gsrecon.splat.export import ExportConfig, export_dense, export_ortho
+from gsrecon.splat.export import ExportConfig, OrthoConfig, export_dense, export_ortho
 from gsrecon.splat.fit import fit, quality_config
 from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians
 from gsrecon.splat.strategy import DensifyConfig
@@ -63,7 +63,7 @@ def test_fit_writes_every_block_and_a_summary(fitted, tiny_town):
 
 def test_export_crops_blocks_to_their_core_boxes_and_renders_ortho(fitted, tiny_town, tmp_path):
     out, _ = fitted
-    res = export_dense(out, tmp_path / "dense.ply", ExportConfig(min_opacity=0.1, max_scale_m=5.0))
+    res = export_dense(out, tmp_path / "dense.ply", ExportConfig(source="centres", min_opacity=0.1, max_scale_m=5.0))
     cloud = read_ply(tmp_path / "dense.ply")
     assert len(cloud) == res.n_points == sum(res.per_block.values()) > 1000
     assert set(cloud.fields) >= {"rgb", "normals"}
@@ -73,16 +73,24 @@ def test_export_crops_blocks_to_their_core_boxes_and_renders_ortho(fitted, tiny_
     # block_0_0 is west of block_1_0: the points of each block stay in its core box
     n0 = res.per_block["block_0_0"]
     assert (x[:n0] < boxes[0][2] + 1e-6).all() and (x[n0:] >= boxes[1][0] - 1e-6).all()
-    oinfo = export_ortho(out, tmp_path / "ortho", bounds=(-5.0, -5.0, 5.0, 5.0))
+    oinfo = export_ortho(out, tmp_path / "ortho", OrthoConfig(gsd_m=0.5), bounds=(-20.0, -20.0, 20.0, 20.0))
     ortho, grid = read_geotiff(tmp_path / "ortho/ortho.tif")
     dsm, _ = read_geotiff(tmp_path / "ortho/dsm.tif")
-    assert ortho.shape[:2] == dsm.shape == (grid.height, grid.width) == (100, 100)
-    assert oinfo["coverage"] > 0.5
-    truth, tgrid = read_geotiff(tiny_town / "ortho/dsm.tif")
-    c, r, inside = tgrid.world_to_index(*grid.pixel_to_world(*np.meshgrid(np.arange(100), np.arange(100))))
+    assert ortho.shape[:2] == dsm.shape == (grid.height, grid.width) == (80, 80)
+    assert oinfo["coverage"] > 0.9
+    # in the right place and orientation: the rendered orthophoto matches the true one pixel for
+    # pixel (a 24-iteration fit is blurry), far better than the truth flipped or shifted
+    truth, tgrid = read_geotiff(tiny_town / "ortho/ortho.tif")
+    c, r, inside = tgrid.world_to_index(*grid.pixel_to_world(*np.meshgrid(np.arange(80), np.arange(80))))
     assert inside.all()
-    err = np.abs(dsm - truth[r, c])
-    assert np.nanmedian(err) < 2.0      # a 24-iteration fit: coarse, but in the right frame and place
+    grey = ortho.astype(float).mean(-1)
+    ref = truth[r, c].astype(float).mean(-1)
+    corr = np.corrcoef(grey.ravel(), ref.ravel())[0, 1]
+    assert corr > 0.5, corr
+    for wrong in (ref[::-1], ref[:, ::-1], np.roll(ref, 8, axis=0)):
+        assert np.corrcoef(grey.ravel(), wrong.ravel())[0, 1] < corr - 0.2
+    dsm_truth, _ = read_geotiff(tiny_town / "ortho/dsm.tif")
+    assert np.nanmedian(np.abs(dsm - dsm_truth[r, c])) < np.nanmedian(np.abs(dsm - dsm_truth[r, c][::-1]))
 
 
 def test_ray_executor_matches_the_in_process_run(blocks, fitted, tmp_path):
@@ -121,3 +129,21 @@ def test_fit_refuses_a_blocks_file_without_usable_blocks(blocks, tmp_path):
     (tmp_path / "blocks.json").write_text(json.dumps(data))
     with pytest.raises(InputDataError, match="no usable block"):
         fit(tmp_path / "blocks.json", tmp_path / "out", tiny_cfg())
+
+
+def test_depth_export_is_multi_view_consistent_and_beats_the_centres(fitted, tiny_town, tmp_path):
+    from gsrecon.eval.cloud import cloud_metrics
+
+    out, _ = fitted
+    gt = read_ply(tiny_town / "gt/surface.ply").xyz
+    centres = export_dense(out, tmp_path / "c.ply", ExportConfig(source="centres", min_opacity=0.1, max_scale_m=5.0))
+    depth = export_dense(out, tmp_path / "d.ply", ExportConfig(source="depth"))
+    loose = export_dense(out, tmp_path / "l.ply", ExportConfig(source="depth", min_views=1, consistency_rel=0.05))
+    assert loose.n_points > depth.n_points > 1000          # the consistency check removes points
+    mc = cloud_metrics(read_ply(tmp_path / "c.ply").xyz, gt, (0.5,))
+    md = cloud_metrics(read_ply(tmp_path / "d.ply").xyz, gt, (0.5,))
+    print("centres", mc.accuracy_median_m, mc.fscore, "depth", md.accuracy_median_m, md.fscore)
+    assert md.accuracy_median_m < mc.accuracy_median_m and md.fscore[0.5] > mc.fscore[0.5]
+    cloud = read_ply(tmp_path / "d.ply")
+    assert cloud.fields["rgb"].dtype == np.uint8 and np.allclose(np.linalg.norm(cloud.fields["normals"], axis=1), 1,
+                                                                 atol=1e-3)

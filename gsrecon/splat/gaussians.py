@@ -79,7 +79,8 @@ class Gaussians(torch.nn.Module):
     def from_points(cls, xyz, rgb, *, max_sh_degree: int = 3, init_opacity: float = 0.1,
                     scale_factor: float = 1.0) -> "Gaussians":
         """Isotropic Gaussians at ``xyz`` [N, 3] with colour ``rgb`` [N, 3] in [0, 1]; the size of
-        each is the mean distance to its three nearest neighbours times ``scale_factor``."""
+        each is the mean distance to its three nearest neighbours times ``scale_factor``, at most
+        three times the median of those distances (isolated points do not become huge blobs)."""
         xyz = np.asarray(xyz, dtype=np.float64)
         rgb = np.asarray(rgb, dtype=np.float64)
         if xyz.ndim != 2 or xyz.shape[1] != 3 or len(xyz) == 0:
@@ -89,7 +90,8 @@ class Gaussians(torch.nn.Module):
         if not (np.isfinite(xyz).all() and np.isfinite(rgb).all()):
             raise InputDataError("points or colours contain NaN or inf")
         n = len(xyz)
-        s = np.log(knn_spacing(xyz) * scale_factor)
+        spacing = knn_spacing(xyz)
+        s = np.log(np.minimum(spacing, 3.0 * np.median(spacing)) * scale_factor)
         quats = np.zeros((n, 4))
         quats[:, 0] = 1.0
         o = min(max(init_opacity, 1e-4), 1 - 1e-4)

@@ -26,7 +26,7 @@ class DensifyConfig:
     clone_scale_ratio: float = 0.01   # clone when the largest scale <= this x scene extent, else split
     split_factor: float = 1.6         # split children have scales / this
     prune_opacity: float = 0.005
-    prune_scale_ratio: float = 0.1    # prune Gaussians larger than this x scene extent (after a reset)
+    prune_scale_ratio: float = 0.1    # prune Gaussians larger than this x scene extent
     reset_interval: int = 1000        # opacity reset every this many iterations (0 = never)
     reset_opacity: float = 0.01
     max_gaussians: int = 300_000      # never grow beyond this many
@@ -101,8 +101,7 @@ class Densifier:
         cfg = self.cfg
         out = {}
         if cfg.start_iter < it <= cfg.stop_iter and it % cfg.interval == 0:
-            out = self.densify_and_prune(gaussians, optimizer, generator,
-                                         prune_big=cfg.reset_interval > 0 and it > cfg.reset_interval)
+            out = self.densify_and_prune(gaussians, optimizer, generator, prune_big=True)
         if cfg.reset_interval and it % cfg.reset_interval == 0 and it <= cfg.stop_iter:
             self.reset_opacity(gaussians, optimizer)
             out["reset"] = True
