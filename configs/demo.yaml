@@ -2,4 +2,12 @@
 synth:
   preset: demo
   seed: 0
+# a draft fit sized for a 2-core laptop (about 2 minutes per block): images at 1/4, 800
+# iterations, at most 20 000 Gaussians per block. For a real fit set `quality: default` and drop
+# the three overrides (docs/fit.md)
+fit:
+  quality: draft
+  iterations: 800
+  downscale: 4
+  densify: {max_gaussians: 20000}
 stages: [synth, check, sfm, partition, fit, export, segment, ground, buildings, fusion, cfd]

@@ -49,7 +49,7 @@ STAGES = [
     StageInfo("buildings", "building solids from the airborne lidar and the tree mask (LoD2.2 for convex "
                            "footprints, else LoD1.2 boxes), scored against the truth", True),
     StageInfo("fusion", "TLS + UAV registration, fusion, mesh (gsrecon register/fuse/mesh)", False,
-              "#6 built as commands; chained once export (#7) makes the UAV cloud", waits=True),
+              "#6 built as commands (register/fuse/mesh on export's dense.ply); not chained in run yet"),
     StageInfo("cfd", "CFD domain, OpenFOAM case, comfort", False, "no issue yet"),
 ]
 STAGE_NAMES = [s.name for s in STAGES]

@@ -40,7 +40,8 @@ def aligned(pred_xyz, gt_xyz):
     from gsrecon.fusion.register import RegisterConfig, icp
     from gsrecon.fusion.similarity import Similarity
 
-    cfg = RegisterConfig(icp_thresholds_m=(1.0, 0.5, 0.25), icp_method="point_to_point", voxel_m=0.25)
+    cfg = RegisterConfig(icp_thresholds_m=(1.0, 0.5, 0.25), icp_method="point_to_point", voxel_m=0.25,
+                         icp_max_iterations=300, icp_tolerance_m=1e-3)
     T, _, _ = icp(pred_xyz, gt_xyz, Similarity.identity(), cfg)
     moved = T.scale * pred_xyz @ T.R.T + T.t
     angle = float(np.degrees(np.arccos(np.clip((np.trace(T.R) - 1) / 2, -1, 1))))
@@ -62,13 +63,23 @@ def run(args) -> dict:
         t = time.perf_counter()
         synthesize(preset(args.preset, seed=args.seed), town)
         times["synth"] = time.perf_counter() - t
-    t = time.perf_counter()
     sfm = work / ("sfm_known" if args.known_poses else "sfm")
-    res = run_sfm(town / "images", sfm, SfmConfig(known_poses=args.known_poses))
-    times["sfm"] = time.perf_counter() - t
-    t = time.perf_counter()
-    part = partition(sfm, work / "part", PartitionConfig(blocks_x=args.blocks, blocks_y=args.blocks))
-    times["partition"] = time.perf_counter() - t
+    if args.reuse and (sfm / "sfm.json").exists() and (work / "part/blocks.json").exists():
+        prev = json.loads((work / "bench.json").read_text()) if (work / "bench.json").exists() else {}
+        times.update(prev.get("times_s", {}))
+        info = json.loads((sfm / "sfm.json").read_text())
+        registered, georef = f"{info['n_registered']}/{info['n_images']}", info["georef_rmse_m"]
+        usable = sum(b["status"] == "ok" for b in json.loads((work / "part/blocks.json").read_text())["blocks"])
+    else:
+        t = time.perf_counter()
+        res = run_sfm(town / "images", sfm, SfmConfig(known_poses=args.known_poses))
+        times["sfm"] = time.perf_counter() - t
+        registered, georef = f"{res.n_registered}/{res.n_images}", res.georef_rmse_m
+        t = time.perf_counter()
+        part = partition(sfm, work / "part", PartitionConfig(blocks_x=args.blocks, blocks_y=args.blocks))
+        times["partition"] = time.perf_counter() - t
+        usable = len(part.usable)
+        (work / "bench.json").write_text(json.dumps({"times_s": times}))
     gt = read_ply(town / "gt/surface.ply").xyz
     variants = {"propagation": None}
     if args.ablation:
@@ -76,21 +87,25 @@ def run(args) -> dict:
     out = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
            "threads": int(os.environ.get("GSRECON_NUM_THREADS", os.cpu_count() or 1)),
            "preset": args.preset, "seed": args.seed, "quality": args.quality, "known_poses": args.known_poses,
-           "registered": f"{res.n_registered}/{res.n_images}", "georef_rmse_m": res.georef_rmse_m,
-           "blocks": len(part.usable), "sparse": evaluate(read_ply(sfm / "points.ply").xyz, gt), "runs": {}}
+           "registered": registered, "georef_rmse_m": georef, "blocks": usable, "sparse": evaluate(read_ply(sfm / "points.ply").xyz, gt), "runs": {}}
     for name, prop in variants.items():
         cfg = quality_config(args.quality, log_images_every=0)
         if prop is not None:
             cfg = dataclasses.replace(cfg, propagation=prop)
-        t = time.perf_counter()
-        fres = fit(work / "part", work / f"fit_{name}", cfg, resume=False)
-        t_fit = time.perf_counter() - t
+        fit_json = work / f"fit_{name}" / "fit.json"
+        if args.reuse and fit_json.exists():      # a finished fit: its own figures
+            summary = json.loads(fit_json.read_text())["summary"]
+            t_fit = summary["seconds"]
+        else:
+            t = time.perf_counter()
+            summary = fit(work / "part", work / f"fit_{name}", cfg, resume=False).summary()
+            t_fit = time.perf_counter() - t
         t = time.perf_counter()
         ex = export_dense(work / f"fit_{name}", work / f"dense_{name}.ply", ExportConfig())
         t_exp = time.perf_counter() - t
         pred = read_ply(work / f"dense_{name}.ply").xyz
         moved, T = aligned(pred, gt)
-        out["runs"][name] = {"fit_s": t_fit, "export_s": t_exp, "summary": fres.summary(), "points": ex.n_points,
+        out["runs"][name] = {"fit_s": t_fit, "export_s": t_exp, "summary": summary, "points": ex.n_points,
                              "georeferenced": evaluate(pred, gt), "after_icp": evaluate(moved, gt), "icp": T}
     out["times_s"] = {k: round(v, 1) for k, v in times.items()}
     return out
@@ -105,6 +120,7 @@ def main(argv=None) -> int:
     p.add_argument("--known-poses", action="store_true")
     p.add_argument("--ablation", action="store_true", help="also fit without propagation")
     p.add_argument("--work", required=True)
+    p.add_argument("--reuse", action="store_true", help="reuse the SfM, partition and finished fits in WORK")
     p.add_argument("--json")
     args = p.parse_args(argv)
     os.environ.setdefault("GSRECON_QUIET", "1")

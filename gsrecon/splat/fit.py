@@ -18,6 +18,7 @@ import math
 import os
 import pathlib
 import time
+import warnings
 from typing import Literal
 
 import numpy as np
@@ -143,6 +144,8 @@ def train(gaussians, views, cfg: FitConfig, extent: float, out, *, resume: bool 
         raise InputDataError("training needs at least one view")
     if progress_bar is None:
         progress_bar = os.environ.get("GSRECON_QUIET") != "1"
+    if not progress_bar:
+        logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
     out = pathlib.Path(out)
     torch.manual_seed(cfg.seed)
     module = SplatModule(gaussians, views, cfg, extent)
@@ -159,7 +162,11 @@ def train(gaussians, views, cfg: FitConfig, extent: float, out, *, resume: bool 
     ckpt = str(last) if resume and last.exists() else None
     if ckpt:
         log.info("resuming from %s", last)
-    trainer.fit(module, ckpt_path=ckpt)
+    with warnings.catch_warnings():
+        # the checkpoint holds the state after the iteration's step, which is what resume expects
+        warnings.filterwarnings("ignore", message=".*ModelCheckpoint with manual optimization.*")
+        warnings.filterwarnings("ignore", message=".*isinstance.treespec, LeafSpec.*")
+        trainer.fit(module, ckpt_path=ckpt)
     return module
 
 
