@@ -322,6 +322,10 @@ def cmd_fit(args) -> int:
                    "test": b.n_test, "test_psnr_db": b.test.get("psnr_db"), "test_ssim": b.test.get("ssim"),
                    "seconds": b.seconds} for b in res.blocks],
                  ["block", "status", "gaussians", "train", "test", "test_psnr_db", "test_ssim", "seconds"]))
+    st = res.scene_test
+    if st.get("n_views"):
+        print(f"held-out views of the merged blocks: {st['n_views']}, PSNR {st['psnr_db']:.2f} dB, "
+              f"SSIM {st['ssim']:.3f}")
     print(f"-> {pathlib.Path(args.out) / 'fit.json'}")
     return 0
 

@@ -48,6 +48,8 @@ STAGES = [
                         "its classes", True),
     StageInfo("buildings", "building solids from the airborne lidar and the tree mask (LoD2.2 for convex "
                            "footprints, else LoD1.2 boxes), scored against the truth", True),
+    StageInfo("uav-buildings", "building solids from the exported dense cloud (the images-only chain) and the "
+                               "tree mask, scored against the truth", True),
     StageInfo("fusion", "TLS + UAV registration, fusion, mesh (gsrecon register/fuse/mesh)", False,
               "#6 built as commands (register/fuse/mesh on export's dense.ply); not chained in run yet"),
     StageInfo("cfd", "CFD domain, OpenFOAM case, comfort", False, "no issue yet"),
@@ -223,6 +225,23 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
                            "gt_buildings": len(m["buildings"]), "footprint_iou": m["mean_footprint_iou"],
                            "plane_f1": m["planes"]["f1"]})
 
+    def uav_buildings_body(st):
+        from gsrecon.core.io.clouds import read_ply
+        from gsrecon.core.io.rasters import read_geotiff
+        from gsrecon.eval.buildings import evaluate_buildings
+        from gsrecon.geom.buildings import reconstruct, write_buildings
+
+        dense = read_ply(ws.stage_dir("export") / "dense.ply")
+        mask, grid = read_geotiff(ws.stage_dir("segment") / "trees.tif")
+        res = reconstruct(dense.xyz, cfg.buildings, rgb=dense.fields.get("rgb"), tree_mask=mask, mask_grid=grid)
+        rep = write_buildings(st.folder, res, source="export/dense.ply", config=cfg.buildings)
+        m = evaluate_buildings(st.folder, ws.stage_dir("synth"))
+        write_json(st.folder / "metrics.json", m)
+        st.summary.update({"models": rep["models"], "valid": rep["valid"], "candidates": rep["buildings"],
+                           "lod22": sum(1 for r in res.models if r.solid.lod == "2.2"),
+                           "gt_buildings": len(m["buildings"]), "footprint_iou": m["mean_footprint_iou"],
+                           "plane_f1": m["planes"]["f1"]})
+
     def check_body(st):
         result = check_synth(ws.stage_dir("synth"))
         st.summary.update(result)
@@ -321,6 +340,17 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
                 row["what"] = (f"{cfg.buildings.method}: {s['valid']}/{s['models']} valid solids for "
                                f"{s['gt_buildings']} buildings ({s.get('lod22', 0)} LoD2.2), footprint IoU "
                                f"{s['footprint_iou']:.3f}, roof-plane F1 {s['plane_f1']:.2f} (non-convex LoD2.2: #5)")
+        elif info.name == "uav-buildings":
+            inputs = {"dense": ws.stage_dir("export") / "dense.ply", "trees": ws.stage_dir("segment") / "trees.tif"}
+            if not all(p.exists() for p in inputs.values()):
+                row["status"] = "failed: no dense cloud (export) or tree mask (segment)"
+                continue
+            row["status"] = _stage(ws, "uav-buildings", cfg.buildings, inputs, uav_buildings_body)
+            s = (ws.manifest("uav-buildings") or {}).get("summary", {})
+            if "models" in s:
+                row["what"] = (f"from the images-only dense cloud: {s['valid']}/{s['models']} valid solids for "
+                               f"{s['gt_buildings']} buildings ({s.get('lod22', 0)} LoD2.2), footprint IoU "
+                               f"{s['footprint_iou']:.3f}, roof-plane F1 {s['plane_f1']:.2f}")
         row["seconds"] = round(time.perf_counter() - t0, 1)
         row["folder"] = str(ws.stage_dir(info.name))
     return rows

@@ -75,3 +75,24 @@ def test_validate_command(tiny_town, tmp_path, capsys):
 def test_console_entry_point_and_module():
     r = subprocess.run([sys.executable, "-m", "gsrecon", "--version"], capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout.startswith("gsrecon ")
+
+
+def test_run_images_to_buildings_chain(tmp_path, capsys):
+    """sfm -> partition -> fit -> export -> segment -> uav-buildings wired in `run` (a 20-iteration fit:
+    the wiring and the artefacts, not the quality, which tools/bench_fit.py measures)."""
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text("synth: {preset: tiny, seed: 1}\n"
+                   "stages: [synth, sfm, partition, fit, export, segment, uav-buildings]\n"
+                   "sfm: {known_poses: true}\npartition: {blocks_x: 1, blocks_y: 1}\n"
+                   "fit: {quality: draft, iterations: 20, downscale: 4, checkpoint_every: 10}\n")
+    out = tmp_path / "runs" / "chain"
+    assert main(["run", "--config", str(cfg), "--out", str(out), "-q"]) == 0
+    text = capsys.readouterr().out
+    assert "failed" not in text, text
+    ex = json.loads((out / "export" / "metrics.json").read_text())
+    assert ex["n_pred"] > 1000 and 0 < ex["fscore"]["0.5"] <= 1
+    assert (out / "export" / "ortho.tif").exists() and (out / "export" / "dsm.tif").exists()
+    fit = json.loads((out / "fit" / "manifest.json").read_text())
+    assert fit["summary"]["fitted"] == 1
+    bm = json.loads((out / "uav-buildings" / "metrics.json").read_text())
+    assert "buildings" in bm and (out / "uav-buildings" / "buildings.city.json").exists()

@@ -59,6 +59,11 @@ def test_fit_writes_every_block_and_a_summary(fitted, tiny_town):
         inside = (xy[:, 0] > box[0] - 20) & (xy[:, 0] < box[2] + 20) & (xy[:, 1] > box[1] - 20) & (xy[:, 1] < box[3] + 20)
         assert inside.mean() > 0.9
     assert res.summary()["fitted"] == 2
+    # the scene's held-out images (every 8th) are in no block's training set, and the merged
+    # blocks are scored on them
+    assert info["holdout"] == ["img_0007.jpg", "img_0015.jpg", "img_0023.jpg"]
+    assert info["scene_test"]["n_views"] == 3 and info["summary"]["test_psnr_db"] == info["scene_test"]["psnr_db"]
+    assert info["scene_test"]["psnr_db"] > 10
 
 
 def test_export_crops_blocks_to_their_core_boxes_and_renders_ortho(fitted, tiny_town, tmp_path):

@@ -24,7 +24,7 @@ class RayConfig:
     max_retries: int = 2
 
 
-def fit_blocks_ray(blocks: list[dict], sfm_dir, out, cfg, *, images_dir=None, resume: bool = True,
+def fit_blocks_ray(blocks: list[dict], sfm_dir, out, cfg, *, holdout=(), images_dir=None, resume: bool = True,
                    ray_cfg: RayConfig = RayConfig()) -> list:
     try:
         import ray
@@ -46,8 +46,8 @@ def fit_blocks_ray(blocks: list[dict], sfm_dir, out, cfg, *, images_dir=None, re
     @ray.remote(num_cpus=ray_cfg.cpus_per_task, num_gpus=ray_cfg.gpus_per_task, max_retries=ray_cfg.max_retries,
                 retry_exceptions=False, runtime_env={"env_vars": env})
     def _task(block):
-        return fit_block(block, sfm_dir, out / block["id"], cfg, images_dir=images_dir, resume=resume,
-                         progress_bar=False)
+        return fit_block(block, sfm_dir, out / block["id"], cfg, holdout=holdout, images_dir=images_dir,
+                         resume=resume, progress_bar=False)
 
     try:
         refs = [_task.remote(b) for b in blocks]

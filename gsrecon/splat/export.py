@@ -138,7 +138,7 @@ def gaussian_points(g, origin, cfg: ExportConfig) -> PointCloud:
 
 def block_views(fit: dict, block: dict):
     """The training views of a fitted block, at the resolution it was trained on."""
-    from gsrecon.splat.fit import read_blocks, split_views
+    from gsrecon.splat.fit import read_blocks
     from gsrecon.splat.views import load_views
 
     blocks = read_blocks(fit["blocks_json"])
@@ -146,7 +146,8 @@ def block_views(fit: dict, block: dict):
     if src is None:
         raise InputDataError(f"{fit['blocks_json']}: block {block['block_id']} is missing")
     cfg = fit["config"]
-    train, _ = split_views(src["images"], cfg["holdout_every"])
+    holdout = set(fit.get("holdout", []))
+    train = sorted(n for n in src["images"] if n not in holdout)
     return load_views(blocks["sfm"], train, downscale=cfg["downscale"], origin=np.asarray(block["origin"]))
 
 
@@ -264,8 +265,8 @@ def render_ortho(gaussians, origin, grid, cfg: OrthoConfig = OrthoConfig()) -> t
     orthophoto [H, W, 3] uint8, the DSM [H, W] float32 (NaN where empty) and alpha [H, W]."""
     import torch
 
-    from gsrecon.splat.gaussians import View
     from gsrecon.splat.losses import expected_depth
+    from gsrecon.splat.rasterizer import rasterize
 
     with torch.no_grad():
         zc = float(gaussians.means[:, 2].max()) + 10.0
@@ -282,11 +283,8 @@ def render_ortho(gaussians, origin, grid, cfg: OrthoConfig = OrthoConfig()) -> t
             for c0 in range(0, grid.width, T):
                 h, w = min(T, grid.height - r0), min(T, grid.width - c0)
                 K = torch.tensor([[1 / grid.gsd_m, 0, -c0], [0, 1 / grid.gsd_m, -r0], [0, 0, 1.0]], dtype=torch.float32)
-                view = View("ortho", torch.zeros(h, w, 3), vm, K, camera_model="ortho")
-                from gsrecon.splat.rasterizer import rasterize
-
                 res = rasterize(gaussians.means, gaussians.quats, gaussians.scales, gaussians.opacities, colors,
-                                view.viewmat, K, w, h, camera_model="ortho", tile_size=cfg.tile_size)
+                                vm, K, w, h, camera_model="ortho", tile_size=cfg.tile_size)
                 a = res.alpha[..., 0].numpy()
                 col = (res.color / res.alpha.clamp_min(1e-6)).clamp(0, 1).numpy()
                 d = expected_depth(res.depth, res.alpha)[..., 0].numpy()

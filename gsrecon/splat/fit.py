@@ -1,8 +1,8 @@
 """``gsrecon fit``: per-block Gaussian-splatting training (splatting paper, section 2.2).
 
 For every usable block of ``blocks.json`` (or one chosen with ``block``): Gaussians initialised
-from the block's sparse points, the block's images (every ``holdout_every``-th held out for
-evaluation), a Lightning trainer with manual optimisation (:mod:`gsrecon.splat.lightning`),
+from the block's sparse points, the block's images (every ``holdout_every``-th image of the whole
+scene held out of every block, for evaluation), a Lightning trainer with manual optimisation (:mod:`gsrecon.splat.lightning`),
 TensorBoard logs, checkpoints every ``checkpoint_every`` iterations and resume from the last one.
 
 Output ``out/``: ``fit.json`` (per block: origin, boxes, Gaussians, held-out PSNR/SSIM, time) and
@@ -51,7 +51,7 @@ class FitConfig:
     init_opacity: float = 0.1
     densify: DensifyConfig = dataclasses.field(default_factory=DensifyConfig)
     propagation: PropagationConfig = dataclasses.field(default_factory=lambda: PropagationConfig(interval=100))
-    holdout_every: int = 8             # every n-th image of a block is held out (0 = none)
+    holdout_every: int = 8             # every n-th image of the scene is held out of training (0 = none)
     tile_size: int = 8
     checkpoint_every: int = 500
     log_images_every: int = 500        # TensorBoard image pairs, depth and normal (0 = never)
@@ -104,12 +104,13 @@ class BlockFit:
 class FitResult:
     out: pathlib.Path
     blocks: list[BlockFit]
+    scene_test: dict = dataclasses.field(default_factory=dict)   # held-out views of the merged blocks
 
     def summary(self) -> dict:
         ok = [b for b in self.blocks if b.status == "ok"]
-        ps = [b.test.get("psnr_db") for b in ok if b.test.get("n_views")]
+        st = self.scene_test or {}
         return {"blocks": len(self.blocks), "fitted": len(ok), "gaussians": sum(b.n_gaussians for b in ok),
-                "test_psnr_db": float(np.mean(ps)) if ps else None,
+                "test_views": st.get("n_views", 0), "test_psnr_db": st.get("psnr_db"), "test_ssim": st.get("ssim"),
                 "seconds": round(sum(b.seconds for b in self.blocks), 1)}
 
 
@@ -170,9 +171,10 @@ def train(gaussians, views, cfg: FitConfig, extent: float, out, *, resume: bool 
     return module
 
 
-def fit_block(block: dict, sfm_dir, out, cfg: FitConfig, *, images_dir=None, resume: bool = True,
+def fit_block(block: dict, sfm_dir, out, cfg: FitConfig, *, holdout=(), images_dir=None, resume: bool = True,
               logger: bool = True, progress_bar: bool | None = None) -> BlockFit:
-    """Train one block of a partition; writes ``out/gaussians.ply`` and ``out/metrics.json``."""
+    """Train one block of a partition on its images not in ``holdout`` (those it has are its test
+    views); writes ``out/gaussians.ply`` and ``out/metrics.json``."""
     from gsrecon.core.runtime import configure_threads
     from gsrecon.splat.gaussians import Gaussians
     from gsrecon.splat.lightning import evaluate_views
@@ -183,7 +185,9 @@ def fit_block(block: dict, sfm_dir, out, cfg: FitConfig, *, images_dir=None, res
     t0 = time.perf_counter()
     box = block["expanded_box"]
     origin = local_origin(block["core_box"])
-    train_names, test_names = split_views(block["images"], cfg.holdout_every)
+    holdout = set(holdout)
+    train_names = sorted(n for n in block["images"] if n not in holdout)
+    test_names = sorted(n for n in block["images"] if n in holdout)
     train_views = load_views(sfm_dir, train_names, images_dir=images_dir, downscale=cfg.downscale, origin=origin)
     test_views = load_views(sfm_dir, test_names, images_dir=images_dir, downscale=cfg.downscale, origin=origin)
     xyz, rgb = block_points(sfm_dir, block["point_ids"], origin)
@@ -217,12 +221,16 @@ def fit(blocks_json, out, cfg: FitConfig = FitConfig(), *, block_id: str | None 
     if not blocks:
         raise InputDataError(f"{data['_path']}: no usable block")
     out = pathlib.Path(out)
+    scene_images = sorted({n for b in data["blocks"] for n in b["images"]})
+    _, holdout = split_views(scene_images, cfg.holdout_every)
     if executor == "local":
-        results = [fit_block(b, sfm_dir, out / b["id"], cfg, images_dir=images_dir, resume=resume) for b in blocks]
+        results = [fit_block(b, sfm_dir, out / b["id"], cfg, holdout=holdout, images_dir=images_dir, resume=resume)
+                   for b in blocks]
     elif executor == "ray":
         from gsrecon.splat.executors import RayConfig, fit_blocks_ray
 
-        results = fit_blocks_ray(blocks, sfm_dir.resolve(), out, cfg, resume=resume, ray_cfg=ray_cfg or RayConfig(),
+        results = fit_blocks_ray(blocks, sfm_dir.resolve(), out, cfg, holdout=holdout, resume=resume,
+                                 ray_cfg=ray_cfg or RayConfig(),
                                  images_dir=pathlib.Path(images_dir).resolve() if images_dir else None)
     else:
         raise ConfigError(f"unknown executor {executor!r}; choose from local, ray")
@@ -230,11 +238,33 @@ def fit(blocks_json, out, cfg: FitConfig = FitConfig(), *, block_id: str | None 
                for b in data["blocks"] if b.get("status") != "ok" and block_id is None]
     res = FitResult(out, results + skipped)
     by_id = {b["id"]: b for b in data["blocks"]}
-    write_json(out / "fit.json", {"blocks_json": str(pathlib.Path(data["_path"]).resolve()),
-                                  "sfm": str(sfm_dir), "config": dataclasses.asdict(cfg),
-                                  "summary": res.summary(),
-                                  "blocks": [{**dataclasses.asdict(r), "core_box": by_id[r.block_id]["core_box"],
-                                              "expanded_box": by_id[r.block_id]["expanded_box"],
-                                              "gaussians": f"{r.block_id}/gaussians.ply" if r.status == "ok" else None}
-                                             for r in res.blocks]})
+    info = {"blocks_json": str(pathlib.Path(data["_path"]).resolve()), "sfm": str(sfm_dir),
+            "config": dataclasses.asdict(cfg), "holdout": holdout,
+            "blocks": [{**dataclasses.asdict(r), "core_box": by_id[r.block_id]["core_box"],
+                        "expanded_box": by_id[r.block_id]["expanded_box"],
+                        "gaussians": f"{r.block_id}/gaussians.ply" if r.status == "ok" else None}
+                       for r in res.blocks]}
+    write_json(out / "fit.json", info)
+    # the held-out views rendered from all blocks together (each cropped to its core box)
+    if holdout and block_id is None:
+        res.scene_test = evaluate_scene(out, holdout, images_dir=images_dir)
+    else:
+        res.scene_test = {"n_views": 0, "note": "one block fitted" if block_id else "no image held out"}
+    write_json(out / "fit.json", {**info, "scene_test": res.scene_test, "summary": res.summary()})
     return res
+
+
+def evaluate_scene(fit_dir, names: list[str], *, images_dir=None) -> dict:
+    """PSNR / SSIM of the merged blocks on the views ``names`` (the scene's held-out images)."""
+    from gsrecon.splat.export import merged_gaussians
+    from gsrecon.splat.lightning import evaluate_views
+    from gsrecon.splat.views import load_views
+
+    fit_dir = pathlib.Path(fit_dir)
+    info = read_json(fit_dir / "fit.json")
+    cfg = info["config"]
+    g, origin = merged_gaussians(fit_dir)
+    views = load_views(info["sfm"], names, images_dir=images_dir, downscale=cfg["downscale"], origin=origin)
+    degree = min(cfg["max_sh_degree"], (cfg["iterations"] - 1) // max(cfg["sh_interval"], 1))
+    return evaluate_views(g, views, sh_degree=degree, tile_size=cfg["tile_size"])
+
