@@ -145,8 +145,8 @@ def train(gaussians, views, cfg: FitConfig, extent: float, out, *, resume: bool 
         raise InputDataError("training needs at least one view")
     if progress_bar is None:
         progress_bar = os.environ.get("GSRECON_QUIET") != "1"
-    if not progress_bar:
-        logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
+    # Lightning's start-up lines (GPU/TPU availability, tips) are noise here; warnings still show
+    logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
     out = pathlib.Path(out)
     torch.manual_seed(cfg.seed)
     module = SplatModule(gaussians, views, cfg, extent)
@@ -167,6 +167,8 @@ def train(gaussians, views, cfg: FitConfig, extent: float, out, *, resume: bool 
         # the checkpoint holds the state after the iteration's step, which is what resume expects
         warnings.filterwarnings("ignore", message=".*ModelCheckpoint with manual optimization.*")
         warnings.filterwarnings("ignore", message=".*isinstance.treespec, LeafSpec.*")
+        # batches carry nothing (the view comes from the iteration number), so mid-epoch resume is exact
+        warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended before the epoch.*")
         trainer.fit(module, ckpt_path=ckpt)
     return module
 
