@@ -122,6 +122,11 @@ def check_synth(folder: pathlib.Path) -> dict:
     return {"missing": missing, "cityjson_problems": problems, "ok": not missing and not problems}
 
 
+def _buildings_text(prefix: str, s: dict) -> str:
+    return (f"{prefix}{s['valid']}/{s['models']} valid solids for {s['gt_buildings']} buildings "
+            f"({s.get('lod22', 0)} LoD2.2), footprint IoU {s['footprint_iou']:.3f}, roof-plane F1 {s['plane_f1']:.2f}")
+
+
 def _stage(ws: Workspace, name: str, config, inputs: dict, body) -> str:
     """Run ``body(stage_run)`` unless the stage's manifest is current."""
     if ws.is_current(name, config, inputs):
@@ -207,40 +212,34 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
         st.summary.update({"total_error": e["total"], "type1": e["type1"], "type2": e["type2"],
                            "kappa": e["kappa"]})
 
-    def buildings_body(st):
-        from gsrecon.core.io.clouds import read_las
-        from gsrecon.core.io.rasters import read_raster
+    def buildings_from(st, cloud, source: str, mask, grid):
+        """Building solids from ``cloud`` (a PointCloud) and a tree mask, scored against the town."""
         from gsrecon.eval.buildings import evaluate_buildings
         from gsrecon.geom.buildings import reconstruct, write_buildings
 
-        synth = ws.stage_dir("synth")
-        als = read_las(synth / "lidar" / "als.las")
-        mask, grid = read_raster(synth / "ortho" / "trees.png", sidecar=synth / "ortho" / "ortho.json")
-        res = reconstruct(als.xyz, cfg.buildings, rgb=als.fields.get("rgb"), tree_mask=mask, mask_grid=grid)
-        rep = write_buildings(st.folder, res, source="synth/lidar/als.las", config=cfg.buildings)
-        m = evaluate_buildings(st.folder, synth)
-        write_json(st.folder / "metrics.json", m)
-        st.summary.update({"models": rep["models"], "valid": rep["valid"], "candidates": rep["buildings"],
-                           "lod22": sum(1 for r in res.models if r.solid.lod == "2.2"),
-                           "gt_buildings": len(m["buildings"]), "footprint_iou": m["mean_footprint_iou"],
-                           "plane_f1": m["planes"]["f1"]})
-
-    def uav_buildings_body(st):
-        from gsrecon.core.io.clouds import read_ply
-        from gsrecon.core.io.rasters import read_geotiff
-        from gsrecon.eval.buildings import evaluate_buildings
-        from gsrecon.geom.buildings import reconstruct, write_buildings
-
-        dense = read_ply(ws.stage_dir("export") / "dense.ply")
-        mask, grid = read_geotiff(ws.stage_dir("segment") / "trees.tif")
-        res = reconstruct(dense.xyz, cfg.buildings, rgb=dense.fields.get("rgb"), tree_mask=mask, mask_grid=grid)
-        rep = write_buildings(st.folder, res, source="export/dense.ply", config=cfg.buildings)
+        res = reconstruct(cloud.xyz, cfg.buildings, rgb=cloud.fields.get("rgb"), tree_mask=mask, mask_grid=grid)
+        rep = write_buildings(st.folder, res, source=source, config=cfg.buildings)
         m = evaluate_buildings(st.folder, ws.stage_dir("synth"))
         write_json(st.folder / "metrics.json", m)
         st.summary.update({"models": rep["models"], "valid": rep["valid"], "candidates": rep["buildings"],
                            "lod22": sum(1 for r in res.models if r.solid.lod == "2.2"),
                            "gt_buildings": len(m["buildings"]), "footprint_iou": m["mean_footprint_iou"],
                            "plane_f1": m["planes"]["f1"]})
+
+    def buildings_body(st):
+        from gsrecon.core.io.clouds import read_las
+        from gsrecon.core.io.rasters import read_raster
+
+        synth = ws.stage_dir("synth")
+        mask, grid = read_raster(synth / "ortho" / "trees.png", sidecar=synth / "ortho" / "ortho.json")
+        buildings_from(st, read_las(synth / "lidar" / "als.las"), "synth/lidar/als.las", mask, grid)
+
+    def uav_buildings_body(st):
+        from gsrecon.core.io.clouds import read_ply
+        from gsrecon.core.io.rasters import read_geotiff
+
+        mask, grid = read_geotiff(ws.stage_dir("segment") / "trees.tif")
+        buildings_from(st, read_ply(ws.stage_dir("export") / "dense.ply"), "export/dense.ply", mask, grid)
 
     def check_body(st):
         result = check_synth(ws.stage_dir("synth"))
@@ -337,9 +336,7 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
             row["status"] = _stage(ws, "buildings", cfg.buildings, inputs, buildings_body)
             s = (ws.manifest("buildings") or {}).get("summary", {})
             if "models" in s:
-                row["what"] = (f"{cfg.buildings.method}: {s['valid']}/{s['models']} valid solids for "
-                               f"{s['gt_buildings']} buildings ({s.get('lod22', 0)} LoD2.2), footprint IoU "
-                               f"{s['footprint_iou']:.3f}, roof-plane F1 {s['plane_f1']:.2f} (non-convex LoD2.2: #5)")
+                row["what"] = _buildings_text(f"{cfg.buildings.method}: ", s) + " (non-convex LoD2.2: #5)"
         elif info.name == "uav-buildings":
             inputs = {"dense": ws.stage_dir("export") / "dense.ply", "trees": ws.stage_dir("segment") / "trees.tif"}
             if not all(p.exists() for p in inputs.values()):
@@ -348,9 +345,7 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
             row["status"] = _stage(ws, "uav-buildings", cfg.buildings, inputs, uav_buildings_body)
             s = (ws.manifest("uav-buildings") or {}).get("summary", {})
             if "models" in s:
-                row["what"] = (f"from the images-only dense cloud: {s['valid']}/{s['models']} valid solids for "
-                               f"{s['gt_buildings']} buildings ({s.get('lod22', 0)} LoD2.2), footprint IoU "
-                               f"{s['footprint_iou']:.3f}, roof-plane F1 {s['plane_f1']:.2f}")
+                row["what"] = _buildings_text("from the images-only dense cloud: ", s)
         row["seconds"] = round(time.perf_counter() - t0, 1)
         row["folder"] = str(ws.stage_dir(info.name))
     return rows
