@@ -88,7 +88,7 @@ def load_block_gaussians(fit: dict, block: dict, crop: bool = True):
     core box when ``crop``."""
     import torch
 
-    from gsrecon.splat.gaussians import Gaussians
+    from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians
 
     origin = np.asarray(block["origin"], dtype=np.float64)
     g = Gaussians.from_ply(fit["_dir"] / block["gaussians"], origin=origin)
@@ -97,8 +97,7 @@ def load_block_gaussians(fit: dict, block: dict, crop: bool = True):
         m = g.means.detach()
         keep = (m[:, 0] >= box[0]) & (m[:, 0] < box[2]) & (m[:, 1] >= box[1]) & (m[:, 1] < box[3])
         with torch.no_grad():
-            g = Gaussians(*(getattr(g, n)[keep] for n in ("means", "log_scales", "quats", "opacity_logits",
-                                                          "sh_dc", "sh_rest")), max_sh_degree=g.max_sh_degree)
+            g = Gaussians(*(getattr(g, n)[keep] for n in PARAM_NAMES), max_sh_degree=g.max_sh_degree)
     return g, origin
 
 
@@ -167,6 +166,7 @@ def depth_points(g, views, cfg: ExportConfig) -> PointCloud:
             d = expected_depth(r.depth, r.alpha)
             p = propagate(v, d, r.normal, r.alpha, nearest_sources(v, views, pc.n_sources), pc, gen)
             maps.append((p.depth, p.normal @ v.viewmat[:3, :3], p.valid))
+        index = {v.name: k for k, v in enumerate(views)}
         xyz, nrm, rgb = [], [], []
         for i, v in enumerate(views):
             depth, normal, valid = maps[i]
@@ -179,7 +179,7 @@ def depth_points(g, views, cfg: ExportConfig) -> PointCloud:
             X = (P - v.viewmat[:3, 3]) @ v.viewmat[:3, :3]                  # camera -> world
             agree = torch.zeros(len(X), dtype=torch.int64)
             for s in nearest_sources(v, views, cfg.n_neighbours):
-                j = next(k for k, w in enumerate(views) if w.name == s.name)
+                j = index[s.name]
                 c = X @ s.viewmat[:3, :3].T + s.viewmat[:3, 3]
                 z = c[:, 2]
                 uv = c @ s.K.T
@@ -237,14 +237,13 @@ def export_dense(fit_dir, out, cfg: ExportConfig = ExportConfig()) -> ExportResu
     return ExportResult(len(cloud), per_block, pathlib.Path(out))
 
 
-def merged_gaussians(fit_dir):
-    """All blocks' Gaussians, each cropped to its core box, in one local frame (the first
-    block's origin); returns (gaussians, origin)."""
+def merged_gaussians(fit: dict):
+    """All blocks' Gaussians of a fit (:func:`read_fit`), each cropped to its core box, in one
+    local frame (the first block's origin); returns (gaussians, origin)."""
     import torch
 
     from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians
 
-    fit = read_fit(fit_dir)
     parts, origin = [], None
     for b in fit["blocks"]:
         g, o = load_block_gaussians(fit, b, crop=True)
@@ -306,7 +305,7 @@ def export_ortho(fit_dir, out_dir, cfg: OrthoConfig = OrthoConfig(), bounds=None
         boxes = np.array([b["core_box"] for b in fit["blocks"]])
         bounds = (boxes[:, 0].min(), boxes[:, 1].min(), boxes[:, 2].max(), boxes[:, 3].max())
     grid = RasterGrid.covering(*bounds, cfg.gsd_m)
-    g, origin = merged_gaussians(fit_dir)
+    g, origin = merged_gaussians(fit)
     ortho, dsm, alpha = render_ortho(g, origin, grid, cfg)
     out_dir = pathlib.Path(out_dir)
     write_geotiff(out_dir / "ortho.tif", ortho, grid)

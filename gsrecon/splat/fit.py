@@ -21,7 +21,6 @@ import time
 import warnings
 from typing import Literal
 
-import numpy as np
 
 from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.io.atomic import read_json, write_json
@@ -178,6 +177,7 @@ def fit_block(block: dict, sfm_dir, out, cfg: FitConfig, *, holdout=(), images_d
     """Train one block of a partition on its images not in ``holdout`` (those it has are its test
     views); writes ``out/gaussians.ply`` and ``out/metrics.json``."""
     from gsrecon.core.runtime import configure_threads
+    from gsrecon.sfm.colmap import load_model
     from gsrecon.splat.gaussians import Gaussians
     from gsrecon.splat.lightning import evaluate_views
     from gsrecon.splat.views import block_points, load_views, local_origin
@@ -190,9 +190,11 @@ def fit_block(block: dict, sfm_dir, out, cfg: FitConfig, *, holdout=(), images_d
     holdout = set(holdout)
     train_names = sorted(n for n in block["images"] if n not in holdout)
     test_names = sorted(n for n in block["images"] if n in holdout)
-    train_views = load_views(sfm_dir, train_names, images_dir=images_dir, downscale=cfg.downscale, origin=origin)
-    test_views = load_views(sfm_dir, test_names, images_dir=images_dir, downscale=cfg.downscale, origin=origin)
-    xyz, rgb = block_points(sfm_dir, block["point_ids"], origin)
+    model = load_model(sfm_dir)
+    kw = dict(images_dir=images_dir, downscale=cfg.downscale, origin=origin, model=model)
+    train_views = load_views(sfm_dir, train_names, **kw)
+    test_views = load_views(sfm_dir, test_names, **kw)
+    xyz, rgb = block_points(sfm_dir, block["point_ids"], origin, model=model)
     extent = 0.5 * math.hypot(box[2] - box[0], box[3] - box[1])
     gaussians = Gaussians.from_points(xyz, rgb, max_sh_degree=cfg.max_sh_degree, init_opacity=cfg.init_opacity)
     module = train(gaussians, train_views, cfg, extent, out, resume=resume, logger=logger, progress_bar=progress_bar)
@@ -262,10 +264,11 @@ def evaluate_scene(fit_dir, names: list[str], *, images_dir=None) -> dict:
     from gsrecon.splat.lightning import evaluate_views
     from gsrecon.splat.views import load_views
 
-    fit_dir = pathlib.Path(fit_dir)
-    info = read_json(fit_dir / "fit.json")
+    from gsrecon.splat.export import read_fit
+
+    info = read_fit(fit_dir)
     cfg = info["config"]
-    g, origin = merged_gaussians(fit_dir)
+    g, origin = merged_gaussians(info)
     views = load_views(info["sfm"], names, images_dir=images_dir, downscale=cfg["downscale"], origin=origin)
     degree = min(cfg["max_sh_degree"], (cfg["iterations"] - 1) // max(cfg["sh_interval"], 1))
     return evaluate_views(g, views, sh_degree=degree, tile_size=cfg["tile_size"])

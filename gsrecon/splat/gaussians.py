@@ -99,11 +99,6 @@ class Gaussians(torch.nn.Module):
         return cls(xyz, np.repeat(s[:, None], 3, axis=1), quats, np.full(n, math.log(o / (1 - o))),
                    rgb_to_sh_dc(torch.as_tensor(rgb))[:, None, :], rest, max_sh_degree)
 
-    @classmethod
-    def empty_like_shapes(cls, shapes: dict[str, tuple], max_sh_degree: int) -> "Gaussians":
-        """Zero parameters of the given shapes (a checkpoint's), to load a state dict into."""
-        return cls(*(torch.zeros(shapes[n]) for n in PARAM_NAMES), max_sh_degree=max_sh_degree)
-
     def __len__(self) -> int:
         return int(self.means.shape[0])
 

@@ -9,7 +9,6 @@ holds the Gaussians (any count), the Adam moments and the densifier's accumulato
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import torch
@@ -51,7 +50,6 @@ class SplatModule(pl.LightningModule):
         self.extent = float(extent)
         self.densifier = Densifier(cfg.densify, extent)
         self.background = torch.zeros(3)
-        self.last_stats: dict = {}
         # per view: (world normals [H, W, 3], valid [H, W, 1]) of its last propagation (L_normal targets)
         self.propagated: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
 
@@ -111,7 +109,9 @@ class SplatModule(pl.LightningModule):
         pc = c.propagation
         if pc.interval and pc.start_iter < it <= pc.stop_iter and it % pc.interval == 0:
             stats["propagated"] = self._propagate(view, res, raw, gen)
-        self.last_stats = {"loss": float(loss.detach()), "n": len(self.gaussians), **stats}
+        for k in ("cloned", "split", "pruned", "propagated"):
+            if k in stats:
+                self.log(f"densify/{k}", float(stats[k]))
         self.log("train/loss", loss.detach(), prog_bar=True)
         for k, v in parts.items():
             self.log(f"train/{k}", v)
@@ -188,6 +188,3 @@ def evaluate_views(gaussians: Gaussians, views: list[View], *, sh_degree: int, t
     mean = {k: sum(r[k] for r in rows) / len(rows) for k in ("psnr_db", "ssim", "l1")}
     return {"n_views": len(rows), **mean, "views": rows}
 
-
-def config_dict(cfg) -> dict:
-    return dataclasses.asdict(cfg)

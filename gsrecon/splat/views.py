@@ -26,14 +26,15 @@ def shift_viewmat(viewmat: np.ndarray, origin: np.ndarray) -> np.ndarray:
 
 
 def load_views(sfm_dir, names: list[str], *, images_dir=None, downscale: int = 1,
-               origin=np.zeros(3)) -> list[View]:
-    """The registered images ``names`` of the SfM model in ``sfm_dir`` as :class:`View` s."""
+               origin=np.zeros(3), model=None) -> list[View]:
+    """The registered images ``names`` of the SfM model in ``sfm_dir`` as :class:`View` s
+    (``model``: the ``load_model(sfm_dir)`` pair, when the caller has read it already)."""
     import cv2
 
     from gsrecon.core.io.rasters import read_image
     from gsrecon.sfm.colmap import load_model
 
-    rec, info = load_model(sfm_dir)
+    rec, info = model or load_model(sfm_dir)
     folder = pathlib.Path(images_dir or info.get("images_dir") or "")
     if not images_dir and "images_dir" not in info:
         raise InputDataError(f"{sfm_dir}/sfm.json does not name its images folder; pass images_dir")
@@ -68,11 +69,11 @@ def load_views(sfm_dir, names: list[str], *, images_dir=None, downscale: int = 1
     return views
 
 
-def block_points(sfm_dir, point_ids: list[int], origin=np.zeros(3)) -> tuple[np.ndarray, np.ndarray]:
+def block_points(sfm_dir, point_ids: list[int], origin=np.zeros(3), model=None) -> tuple[np.ndarray, np.ndarray]:
     """xyz (shifted by ``origin``) and rgb in [0, 1] of the sparse points ``point_ids``."""
     from gsrecon.sfm.colmap import load_model
 
-    rec, _ = load_model(sfm_dir)
+    rec, _ = model or load_model(sfm_dir)
     pts = [rec.points3D[int(i)] for i in point_ids if int(i) in rec.points3D]
     if not pts:
         raise InputDataError(f"{sfm_dir}: none of the block's sparse points is in the model")
