@@ -22,6 +22,7 @@ from gsrecon.core.io.cityjson import BuildingSolid, check_solid
 from gsrecon.geom import candidates as C
 from gsrecon.geom import raster as R
 from gsrecon.geom.footprint import prism, regularize
+from gsrecon.geom.roofs import PartitionConfig
 from gsrecon.geom.roofplanes import RoofPlaneConfig, grow_roof_planes
 from gsrecon.geom.ground import GroundConfig, ground_filter
 
@@ -41,6 +42,8 @@ class BuildingsConfig:
     roofplanes: RoofPlaneConfig = dataclasses.field(default_factory=RoofPlaneConfig)
     min_plane_area_m2: float = 6.0     # lod22: smaller roof patches (chimneys, dormers) are not roof planes
     max_roof_rmse_m: float = 0.3       # lod22: a model farther from its points falls back to a box
+    roof_model: str = "partition"
+    partition: "PartitionConfig" = dataclasses.field(default_factory=lambda: PartitionConfig())
     max_rectilinear_change: float = 0.03   # lod22: a non-convex footprint may move this share of its area
                                            # to become its rectangles
 
@@ -175,6 +178,37 @@ def reconstruct(xyz: np.ndarray, cfg: BuildingsConfig = BuildingsConfig(), *, rg
                            secs)
 
 
+def _lod22_partition(bid: str, fp, z_base: float, pts: np.ndarray, planes: list, cfg: BuildingsConfig):
+    """LoD2.2 from the planes' partition of the footprint (``geom.roofs``)."""
+    from gsrecon.geom.footprint import solid_from_mesh
+    from gsrecon.geom.roofs import partition_mesh, partition_roof, plane_z
+
+    labels = np.full(len(pts), -1, dtype=np.int64)
+    for k, p in enumerate(planes):
+        labels[p.index] = k
+    pl = [(p.normal, p.d) for p in planes]
+    try:
+        part = partition_roof(fp, pl, pts, labels, cfg.partition)
+        solid = solid_from_mesh(bid, *partition_mesh(part, pl, z_base))
+    except (InputDataError, ValueError) as e:
+        return None, f"roof planes did not make a solid ({e}): LoD1.2 box", None
+    problems = check_solid(solid)
+    if problems:
+        return None, f"roof planes did not make a valid solid ({'; '.join(problems)}): LoD1.2 box", None
+    roof = labels >= 0
+    k = part.plane_of(pts[:, :2])
+    ok = roof & (k >= 0)
+    if not ok.any():
+        return None, "no roof point over the model: LoD1.2 box", None
+    z_model = np.array([plane_z(*pl[kk], xy[None])[0] for kk, xy in zip(k[ok], pts[ok, :2])])
+    rmse = float(np.sqrt(np.mean((pts[ok, 2] - z_model) ** 2)))
+    if rmse > cfg.max_roof_rmse_m:
+        return None, f"roof model {rmse:.2f} m RMSE from its points: LoD1.2 box", None
+    n_steps = sum(e.kind == "step" for e in part.edges)
+    return solid, (f"LoD2.2 from {len(part.regions)} of {len(planes)} roof planes ({part.n_cells} cells, "
+                   f"{n_steps} steps)"), rmse
+
+
 def _lod22(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig):
     """(LoD2.2 solid or None, note, RMSE of the roof points to it). Convex footprints: one part; rectilinear non-convex ones: their
     rectangles, each roof plane going to the rectangle that holds most of its points, the parts' solids
@@ -185,6 +219,13 @@ def _lod22(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig):
     from gsrecon.geom.footprint import rectangles, roof_manifold, solid_from_manifold
     from gsrecon.geom.ground import point_spacing
 
+    spacing = point_spacing(pts)
+    planes = [p for p in grow_roof_planes(pts, cfg.roofplanes, spacing_m=spacing)
+              if len(p.index) * spacing ** 2 >= cfg.min_plane_area_m2]
+    if not planes:
+        return None, "no roof plane found: LoD1.2 box", None
+    if cfg.roof_model == "partition":
+        return _lod22_partition(bid, fp, z_base, pts, planes, cfg)
     if fp.convex_hull.area <= 1.03 * fp.area:
         parts = [fp]
     else:
@@ -193,11 +234,6 @@ def _lod22(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig):
         if off > cfg.max_rectilinear_change:
             return None, (f"footprint neither convex nor rectilinear ({100 * off:.0f} % off its rectangles): "
                           "LoD1.2 box"), None
-    spacing = point_spacing(pts)
-    planes = [p for p in grow_roof_planes(pts, cfg.roofplanes, spacing_m=spacing)
-              if len(p.index) * spacing ** 2 >= cfg.min_plane_area_m2]
-    if not planes:
-        return None, "no roof plane found: LoD1.2 box", None
     holder = [shapely.contains_xy(part, pts[:, 0], pts[:, 1]) for part in parts]
     part_planes = [[] for _ in parts]
     for p in planes:

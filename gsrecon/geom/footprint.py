@@ -161,14 +161,20 @@ def roof_manifold(poly, z_base: float, planes: list[tuple[np.ndarray, float]], z
 
 
 def solid_from_manifold(bid: str, m, attributes: dict | None = None, lod: str = "2.2") -> BuildingSolid:
-    """A manifold3d solid as a BuildingSolid: coplanar triangle groups become faces, typed by normal."""
-    from gsrecon.core.mesh import merge_vertices, planar_faces
-
+    """A manifold3d solid as a BuildingSolid (see ``solid_from_mesh``)."""
     if m.is_empty():
         raise InputDataError(f"{bid}: the roof planes leave nothing of the footprint prism")
     mesh = m.to_mesh64()
-    verts, tris = merge_vertices(np.asarray(mesh.vert_properties, dtype=np.float64)[:, :3],
-                                 np.asarray(mesh.tri_verts, dtype=np.int64))
+    return solid_from_mesh(bid, np.asarray(mesh.vert_properties, dtype=np.float64)[:, :3],
+                           np.asarray(mesh.tri_verts, dtype=np.int64), attributes, lod)
+
+
+def solid_from_mesh(bid: str, verts: np.ndarray, tris: np.ndarray, attributes: dict | None = None,
+                    lod: str = "2.2") -> BuildingSolid:
+    """A closed triangle mesh as a BuildingSolid: coplanar triangle groups become faces, typed by normal."""
+    from gsrecon.core.mesh import merge_vertices, planar_faces
+
+    verts, tris = merge_vertices(verts, tris)
     faces, _, fplanes = planar_faces(verts, tris, angle_tol=1e-6, dist_tol=1e-4)
     semantics = ["GroundSurface" if n[2] < -0.99 else "RoofSurface" if n[2] > 0.05 else "WallSurface"
                  for n, _ in fplanes]

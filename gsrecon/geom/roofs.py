@@ -1,0 +1,367 @@
+"""LoD2.2 roofs over any footprint: the roof planes' partition of the footprint.
+
+Lower envelopes (the roof is the minimum of its planes) are exact only for one convex part: an L, T or
+U building's wing planes cut each other's wings, valleys are maxima, and stepped roofs are neither. So
+the footprint is partitioned instead:
+
+1. **Neighbouring planes.** Two roof planes are neighbours where their points come within
+   ``neighbour_m`` of each other in xy; the midpoints of those close pairs trace the boundary between them.
+2. **Edges.** For each pair of neighbours, the line where the two planes meet (projected to xy) is
+   their common edge — ridge, hip, valley, break line — when the observed boundary lies within
+   ``edge_offset_m`` of it. Otherwise (parallel planes, or planes that would meet far away) the boundary
+   is a *step*: a vertical wall along the line fitted to the boundary midpoints, snapped to the
+   footprint's dominant orientation.
+3. **Cells.** The footprint outline and every edge line (extended across the footprint) are noded and
+   polygonised: an arrangement of cells that tiles the footprint exactly, every boundary a candidate edge.
+4. **Labels.** Each cell takes the plane that fits the building's points inside it best (truncated mean
+   |z − plane|; a cell holding too few points is judged on the points nearest to it).
+5. **Solid.** Cells of one plane are merged; each region is extruded from the base and cut below its
+   plane; the columns are unioned (manifold3d). Neighbouring planes meet exactly on their common edges
+   (the cell boundaries lie on the intersection lines), steps become walls.
+
+The result is checked (closed, consistently oriented, one piece) by the caller, and scored by the RMSE
+of the roof points to the model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from gsrecon.core.errors import ConfigError, InputDataError
+
+
+@dataclasses.dataclass(frozen=True)
+class PartitionConfig:
+    neighbour_m: float = 1.0          # points of two planes closer than this (xy) make them neighbours
+    min_boundary_pairs: int = 4       # fewer close pairs than this: not neighbours
+    edge_offset_m: float = 0.6        # median distance of the boundary to the planes' intersection line
+    parallel_deg: float = 3.0         # planes whose slopes differ less than this meet in a step
+    snap_deg: float = 15.0            # step lines within this of the dominant orientation are snapped
+    residual_cap_m: float = 1.0       # cell labelling: |z - plane| truncated here
+    min_cell_points: int = 3          # a cell with fewer points inside is judged on its nearest points
+    nearest_points: int = 8
+
+    def __post_init__(self):
+        if not (self.neighbour_m > 0 and self.edge_offset_m > 0 and self.residual_cap_m > 0):
+            raise ConfigError("roof partition: neighbour_m, edge_offset_m and residual_cap_m must be > 0")
+
+
+@dataclasses.dataclass
+class Edge:
+    i: int
+    j: int
+    kind: str                # "meet" (ridge/hip/valley/break: the planes' intersection line) or "step"
+    point: np.ndarray        # a point of the line (xy)
+    direction: np.ndarray    # unit direction (xy)
+    pairs: int               # close point pairs along the boundary
+
+
+@dataclasses.dataclass
+class RoofPartition:
+    cells: list              # shapely Polygons tiling the footprint
+    cell_plane: np.ndarray   # the plane index of each cell
+    regions: list            # (shapely Polygon or MultiPolygon, plane index), one per plane used
+    edges: list[Edge]
+
+    @property
+    def n_cells(self) -> int:
+        return len(self.cells)
+
+    def plane_of(self, xy: np.ndarray) -> np.ndarray:
+        """Index of the plane over each of ``xy`` [N, 2] (-1 outside every region)."""
+        import shapely
+
+        out = np.full(len(xy), -1, dtype=np.int64)
+        for poly, k in self.regions:
+            out[shapely.contains_xy(poly, xy[:, 0], xy[:, 1]) & (out < 0)] = k
+        return out
+
+
+def plane_z(normal: np.ndarray, d: float, xy: np.ndarray) -> np.ndarray:
+    """Heights of the plane n.x + d = 0 (n up) over ``xy`` [N, 2]."""
+    return -(xy @ np.asarray(normal[:2]) + d) / normal[2]
+
+
+def _gradient(normal, d):
+    """(gx, gy, c) with z = c + gx x + gy y."""
+    return -normal[0] / normal[2], -normal[1] / normal[2], -d / normal[2]
+
+
+def boundary_pairs(xy: np.ndarray, labels: np.ndarray, radius: float) -> dict:
+    """(i, j) with i < j -> midpoints [K, 2] of the close point pairs between planes i and j."""
+    from scipy.spatial import cKDTree
+
+    lab = np.flatnonzero(labels >= 0)
+    if len(lab) < 2:
+        return {}
+    tree = cKDTree(xy[lab])
+    pairs = tree.query_pairs(radius, output_type="ndarray")
+    a, b = lab[pairs[:, 0]], lab[pairs[:, 1]]
+    la, lb = labels[a], labels[b]
+    diff = la != lb
+    a, b, la, lb = a[diff], b[diff], la[diff], lb[diff]
+    lo, hi = np.minimum(la, lb), np.maximum(la, lb)
+    mids = (xy[a] + xy[b]) / 2
+    out = {}
+    key = lo * (labels.max() + 1) + hi
+    for k in np.unique(key):
+        m = key == k
+        out[(int(lo[m][0]), int(hi[m][0]))] = mids[m]
+    return out
+
+
+def edges_between(planes: list[tuple[np.ndarray, float]], xy: np.ndarray, labels: np.ndarray,
+                  theta: float, cfg: PartitionConfig) -> list[Edge]:
+    """The common edge or step of every pair of neighbouring planes."""
+    edges = []
+    tan_par = math.tan(math.radians(cfg.parallel_deg))
+    snap = math.radians(cfg.snap_deg)
+    for (i, j), mids in sorted(boundary_pairs(xy, labels, cfg.neighbour_m).items()):
+        if len(mids) < cfg.min_boundary_pairs:
+            continue
+        gi, gj = _gradient(*planes[i]), _gradient(*planes[j])
+        g = np.array([gi[0] - gj[0], gi[1] - gj[1]])
+        c = gi[2] - gj[2]
+        gn = float(np.hypot(*g))
+        if gn > tan_par:
+            dist = np.abs(mids @ g + c) / gn
+            if float(np.median(dist)) <= cfg.edge_offset_m:
+                p0 = -c * g / gn ** 2
+                direction = np.array([-g[1], g[0]]) / gn
+                # the point of the line nearest the boundary's centre (numerically tidy)
+                centre = mids.mean(axis=0)
+                p0 = p0 + direction * float((centre - p0) @ direction)
+                edges.append(Edge(i, j, "meet", p0, direction, len(mids)))
+                continue
+        centre = mids.mean(axis=0)
+        if len(mids) >= 2:
+            _, _, vt = np.linalg.svd(mids - centre, full_matrices=False)
+            direction = vt[0]
+        else:
+            direction = np.array([math.cos(theta), math.sin(theta)])
+        ang = math.atan2(direction[1], direction[0])
+        k = round((ang - theta) / (math.pi / 2))
+        if abs(ang - (theta + k * math.pi / 2)) < snap:
+            a = theta + k * math.pi / 2
+            direction = np.array([math.cos(a), math.sin(a)])
+        edges.append(Edge(i, j, "step", centre, direction / np.linalg.norm(direction), len(mids)))
+    return edges
+
+
+def arrangement(footprint, edges: list[Edge]) -> list:
+    """The cells (shapely Polygons) into which the edge lines cut the footprint."""
+    import shapely
+
+    minx, miny, maxx, maxy = footprint.bounds
+    reach = 2.0 * math.hypot(maxx - minx, maxy - miny) + 1.0
+    lines = [footprint.exterior] + [shapely.LineString([e.point - reach * e.direction, e.point + reach * e.direction])
+                                    for e in edges]
+    lines += list(footprint.interiors)
+    noded = shapely.unary_union(lines)
+    cells = [c for c in shapely.get_parts(shapely.polygonize(shapely.get_parts(noded)))
+             if c.area > 1e-6 and footprint.contains(c.representative_point())]
+    return cells
+
+
+def label_cells(cells: list, planes: list[tuple[np.ndarray, float]], xyz: np.ndarray,
+                cfg: PartitionConfig) -> np.ndarray:
+    """The best-fitting plane of each cell (truncated mean |z - plane| of the points in or nearest it)."""
+    import shapely
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(xyz[:, :2])
+    out = np.zeros(len(cells), dtype=np.int64)
+    k = min(cfg.nearest_points, len(xyz))
+    for ci, cell in enumerate(cells):
+        inside = np.flatnonzero(shapely.contains_xy(cell, xyz[:, 0], xyz[:, 1]))
+        if len(inside) < cfg.min_cell_points:
+            rp = cell.representative_point()
+            _, nn = tree.query([rp.x, rp.y], k=k)
+            inside = np.atleast_1d(nn)
+        p = xyz[inside]
+        cost = [np.minimum(np.abs(p[:, 2] - plane_z(n, d, p[:, :2])), cfg.residual_cap_m).mean() for n, d in planes]
+        out[ci] = int(np.argmin(cost))
+    return out
+
+
+def partition_roof(footprint, planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, labels: np.ndarray,
+                   cfg: PartitionConfig = PartitionConfig(), theta: float | None = None) -> RoofPartition:
+    """The footprint cut into one region per roof plane used. ``xyz`` are the building's points,
+    ``labels`` their plane index (-1: on no plane)."""
+    import shapely
+
+    from gsrecon.geom.footprint import dominant_orientation
+
+    if not planes:
+        raise InputDataError("roof partition: no roof planes")
+    if footprint.geom_type != "Polygon":
+        raise InputDataError(f"roof partition: the footprint is a {footprint.geom_type}, not one polygon")
+    if theta is None:
+        theta = dominant_orientation(np.asarray(footprint.exterior.coords))
+    edges = edges_between(planes, xyz[:, :2], labels, theta, cfg)
+    cells = arrangement(footprint, edges)
+    if not cells:
+        raise InputDataError("roof partition: the footprint has no cells")
+    lab = label_cells(cells, planes, xyz, cfg)
+    regions = []
+    for k in np.unique(lab):
+        regions.append((shapely.union_all([c for c, l in zip(cells, lab) if l == k]), int(k)))
+    return RoofPartition(cells, lab, regions, edges)
+
+
+def partition_mesh(part: RoofPartition, planes: list[tuple[np.ndarray, float]], z_base: float,
+                   min_height_m: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """The closed, outward-oriented triangle mesh (vertices [V, 3], triangles [T, 3]) of the solid whose
+    roof over each cell is the cell's plane, walls standing where neighbouring cells' roofs differ.
+
+    Built directly as a 2.5D mesh (no CSG): the cells tile the footprint with shared vertices, so each
+    top face, each bottom face and each wall meet their neighbours exactly. Where two neighbouring roofs
+    cross along an edge, the crossing point is inserted into both cells first, so no wall has a vertex
+    its neighbouring faces lack."""
+    import shapely
+
+    tol = 1e-7
+    key2 = {}
+    xy = []
+
+    def vid(p) -> int:
+        k = (round(p[0] / tol), round(p[1] / tol))
+        if k not in key2:
+            key2[k] = len(xy)
+            xy.append((float(p[0]), float(p[1])))
+        return key2[k]
+
+    rings = []       # per cell: list of rings (vertex ids), exterior CCW, holes CW
+    for cell in part.cells:
+        cell = shapely.orient_polygons(cell)
+        rs = [[vid(p) for p in np.asarray(cell.exterior.coords)[:-1]]]
+        rs += [[vid(p) for p in np.asarray(r.coords)[:-1]] for r in cell.interiors]
+        rings.append([_dedupe(r) for r in rs])
+    owner = {}
+    for c, rs in enumerate(rings):
+        for r in rs:
+            for a, b in zip(r, r[1:] + r[:1]):
+                owner[(a, b)] = c
+    lab = part.cell_plane
+
+    def h(c, v):
+        n, d = planes[lab[c]]
+        return float(plane_z(n, d, np.asarray(xy[v])[None])[0])
+
+    # roofs that cross along a shared edge: insert the crossing point into both cells' rings
+    split = {}
+    for (a, b), c in owner.items():
+        o = owner.get((b, a))
+        if o is None or a > b or lab[o] == lab[c]:
+            continue
+        da, db = h(c, a) - h(o, a), h(c, b) - h(o, b)
+        if (da > tol and db < -tol) or (da < -tol and db > tol):
+            t = da / (da - db)
+            pa, pb = np.asarray(xy[a]), np.asarray(xy[b])
+            m = vid(pa + t * (pb - pa))
+            split[(a, b)], split[(b, a)] = m, m
+    if split:
+        for c, rs in enumerate(rings):
+            for ri, r in enumerate(rs):
+                out = []
+                for a, b in zip(r, r[1:] + r[:1]):
+                    out.append(a)
+                    if (a, b) in split:
+                        out.append(split[(a, b)])
+                rs[ri] = out
+        owner = {}
+        for c, rs in enumerate(rings):
+            for r in rs:
+                for a, b in zip(r, r[1:] + r[:1]):
+                    owner[(a, b)] = c
+    xy_arr = np.asarray(xy)
+    key3 = {}
+    verts = []
+
+    def v3(v, z) -> int:
+        k = (v, round(z / 1e-6))
+        if k not in key3:
+            key3[k] = len(verts)
+            verts.append((xy_arr[v, 0], xy_arr[v, 1], z))
+        return key3[k]
+
+    # every height a vertex carries (the base and the roof of each cell around it): a wall's vertical
+    # side must hold all of them that lie along it, or the mesh would have T-junctions there
+    heights: dict[int, set] = {}
+    for c, rs in enumerate(rings):
+        for v in (v for r in rs for v in r):
+            heights.setdefault(v, {z_base}).add(h(c, v))
+    tris = []
+    for c, rs in enumerate(rings):
+        ids = [v for r in rs for v in r]
+        top = {v: h(c, v) for v in ids}
+        if min(top.values()) < z_base + min_height_m:
+            raise InputDataError(f"roof plane {lab[c]} comes within {min_height_m} m of the base")
+        for t in _triangulate(xy_arr, rs):
+            a, b, cc = t
+            tris.append((v3(a, top[a]), v3(b, top[b]), v3(cc, top[cc])))       # roof: CCW from above
+            tris.append((v3(cc, z_base), v3(b, z_base), v3(a, z_base)))         # ground: CW from above
+        for r in rs:
+            for a, b in zip(r, r[1:] + r[:1]):
+                o = owner.get((b, a))
+                ha, hb = top[a], top[b]
+                la, lb = (z_base, z_base) if o is None else (h(o, a), h(o, b))
+                # this cell's wall where it stands higher than its right-hand neighbour (or the outside)
+                if ha <= la + tol and hb <= lb + tol:
+                    continue
+                tris.extend(_wall(a, b, la, lb, ha, hb, heights, xy_arr, v3))
+    return np.asarray(verts, dtype=np.float64), np.asarray(tris, dtype=np.int64)
+
+
+def _wall(a, b, la, lb, ha, hb, heights, xy, v3) -> list[tuple[int, int, int]]:
+    """Triangles of the vertical wall on edge a->b between the lower roof (la, lb) and the upper one
+    (ha, hb), facing right of a->b, with every height the two vertices carry along its sides."""
+    import shapely
+
+    length = float(np.linalg.norm(xy[b] - xy[a]))
+    left = [z for z in sorted(heights[a]) if la + 1e-9 < z < ha - 1e-9]
+    right = [z for z in sorted(heights[b]) if lb + 1e-9 < z < hb - 1e-9]
+    # ring in the wall's own (s, z) plane, counter-clockwise seen from outside (the right of a->b)
+    ring = [(0.0, la, a), (length, lb, b)] + [(length, z, b) for z in right] + [(length, hb, b), (0.0, ha, a)] + \
+        [(0.0, z, a) for z in reversed(left)]
+    ring = [p for i, p in enumerate(ring) if abs(p[1] - ring[i - 1][1]) > 1e-9 or p[2] != ring[i - 1][2]]
+    if len(ring) < 3:
+        return []
+    poly = shapely.Polygon([(p[0], p[1]) for p in ring])
+    if poly.area < 1e-10:
+        return []
+    lookup = {(p[0], p[1]): v3(p[2], p[1]) for p in ring}
+    out = []
+    for t in shapely.get_parts(shapely.constrained_delaunay_triangles(poly)):
+        c = np.asarray(t.exterior.coords)[:3]
+        area2 = (c[1, 0] - c[0, 0]) * (c[2, 1] - c[0, 1]) - (c[2, 0] - c[0, 0]) * (c[1, 1] - c[0, 1])
+        if abs(area2) < 1e-12:
+            continue
+        ids = [lookup[(float(p[0]), float(p[1]))] for p in c]
+        out.append(tuple(ids) if area2 > 0 else (ids[0], ids[2], ids[1]))
+    return out
+
+
+def _dedupe(ring: list[int]) -> list[int]:
+    out = [v for i, v in enumerate(ring) if v != ring[i - 1]]
+    return out
+
+
+def _triangulate(xy: np.ndarray, rings: list[list[int]]) -> list[tuple[int, int, int]]:
+    """Constrained Delaunay triangles of a polygon given by vertex-id rings, CCW, as vertex ids."""
+    import shapely
+
+    poly = shapely.Polygon(xy[rings[0]], [xy[r] for r in rings[1:]])
+    lookup = {(float(xy[v, 0]), float(xy[v, 1])): v for r in rings for v in r}
+    out = []
+    for t in shapely.get_parts(shapely.constrained_delaunay_triangles(poly)):
+        c = np.asarray(t.exterior.coords)[:3]
+        ids = [lookup[(float(p[0]), float(p[1]))] for p in c]
+        area2 = ((c[1, 0] - c[0, 0]) * (c[2, 1] - c[0, 1]) - (c[2, 0] - c[0, 0]) * (c[1, 1] - c[0, 1]))
+        if abs(area2) < 1e-12:
+            continue
+        out.append(tuple(ids) if area2 > 0 else (ids[0], ids[2], ids[1]))
+    return out
