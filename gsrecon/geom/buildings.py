@@ -2,11 +2,11 @@
 
 ``boxes`` (LoD1.2): ground filter, noise, tree mask / VDVI, height above the DTM, DBSCAN candidates,
 regularised footprints, one prism per building from the lowest DTM height under its footprint to the
-median height of its points. ``lod22``: the same candidates; where the footprint is convex, the roof
-planes (region growing + RANSAC) cut the footprint prism from above (the roof is their lower envelope);
-a non-convex footprint or a model farther than ``max_roof_rmse_m`` from its points falls back to the
-box, and the record says so (``lod`` and ``note`` attributes). Non-convex LoD2.2 (L/T/U footprints with
-crossing roofs) is issue #5's remaining work.
+median height of its points. ``lod22``: the same candidates; the roof planes (region growing + RANSAC)
+partition the footprint into one region per plane (``geom.roofs``: ridges, hips and valleys where
+neighbouring planes meet, steps where they do not) and the solid is built over that partition — any
+footprint, convex or not. A model that is not a valid solid or lies farther than ``max_roof_rmse_m``
+from its points falls back to the box, and the record says why (``lod`` and ``note`` attributes).
 """
 
 from __future__ import annotations
@@ -42,10 +42,8 @@ class BuildingsConfig:
     roofplanes: RoofPlaneConfig = dataclasses.field(default_factory=RoofPlaneConfig)
     min_plane_area_m2: float = 6.0     # lod22: smaller roof patches (chimneys, dormers) are not roof planes
     max_roof_rmse_m: float = 0.3       # lod22: a model farther from its points falls back to a box
-    roof_model: str = "partition"
-    partition: "PartitionConfig" = dataclasses.field(default_factory=lambda: PartitionConfig())
-    max_rectilinear_change: float = 0.03   # lod22: a non-convex footprint may move this share of its area
-                                           # to become its rectangles
+    small_plane_area_m2: float = 3.0   # lod22: also tried with planes down to this size; the closer valid model wins
+    partition: PartitionConfig = dataclasses.field(default_factory=PartitionConfig)
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -210,57 +208,26 @@ def _lod22_partition(bid: str, fp, z_base: float, pts: np.ndarray, planes: list,
 
 
 def _lod22(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig):
-    """(LoD2.2 solid or None, note, RMSE of the roof points to it). Convex footprints: one part; rectilinear non-convex ones: their
-    rectangles, each roof plane going to the rectangle that holds most of its points, the parts' solids
-    unioned (manifold3d)."""
-    import manifold3d
-    import shapely
-
-    from gsrecon.geom.footprint import rectangles, roof_manifold, solid_from_manifold
+    """(LoD2.2 solid or None, note, RMSE of the roof points to it): the roof planes' partition of the
+    footprint (``geom.roofs``), tried with the planes down to ``small_plane_area_m2`` and with those of
+    at least ``min_plane_area_m2``; the valid model closer to its points is kept."""
     from gsrecon.geom.ground import point_spacing
 
     spacing = point_spacing(pts)
-    planes = [p for p in grow_roof_planes(pts, cfg.roofplanes, spacing_m=spacing)
-              if len(p.index) * spacing ** 2 >= cfg.min_plane_area_m2]
-    if not planes:
-        return None, "no roof plane found: LoD1.2 box", None
-    if cfg.roof_model == "partition":
-        return _lod22_partition(bid, fp, z_base, pts, planes, cfg)
-    if fp.convex_hull.area <= 1.03 * fp.area:
-        parts = [fp]
-    else:
-        parts = rectangles(fp)
-        off = shapely.union_all(parts).symmetric_difference(fp).area / fp.area
-        if off > cfg.max_rectilinear_change:
-            return None, (f"footprint neither convex nor rectilinear ({100 * off:.0f} % off its rectangles): "
-                          "LoD1.2 box"), None
-    holder = [shapely.contains_xy(part, pts[:, 0], pts[:, 1]) for part in parts]
-    part_planes = [[] for _ in parts]
-    for p in planes:
-        part_planes[int(np.argmax([h[p.index].sum() for h in holder]))].append(p)
-    z_cap = float(pts[:, 2].max()) + 5.0
-    pieces = []
-    z_model = np.full(len(pts), np.nan)
-    for part, pp, h in zip(parts, part_planes, holder):
-        if not pp:
-            return None, "a part of the footprint has no roof plane: LoD1.2 box", None
-        pieces.append(roof_manifold(part, z_base, [(p.normal, p.d) for p in pp], z_cap))
-        zs = np.min([-(pts[h, :2] @ p.normal[:2] + p.d) / p.normal[2] for p in pp], axis=0)
-        z_model[h] = zs
-    m = pieces[0] if len(pieces) == 1 else manifold3d.Manifold.batch_boolean(pieces, manifold3d.OpType.Add)
-    try:
-        solid = solid_from_manifold(bid, m)
-    except (InputDataError, ValueError) as e:
-        return None, f"roof planes did not make a solid ({e}): LoD1.2 box", None
-    if check_solid(solid):
-        return None, "roof planes did not make a valid solid: LoD1.2 box", None
-    roof_idx = np.concatenate([p.index for p in planes])
-    ok = np.isfinite(z_model[roof_idx])
-    rmse = float(np.sqrt(np.mean((pts[roof_idx, 2][ok] - z_model[roof_idx][ok]) ** 2))) if ok.any() else np.inf
-    if rmse > cfg.max_roof_rmse_m:
-        return None, f"roof is not the lower envelope of its planes per part (RMSE {rmse:.2f} m): LoD1.2 box", \
-            None
-    return solid, f"LoD2.2 from {len(planes)} roof planes on {len(parts)} part(s)", rmse
+    found = grow_roof_planes(pts, cfg.roofplanes, spacing_m=spacing)
+    best, notes = None, []
+    for area in sorted({cfg.small_plane_area_m2, cfg.min_plane_area_m2}):
+        planes = [p for p in found if len(p.index) * spacing ** 2 >= area]
+        if not planes:
+            continue
+        solid, note, rmse = _lod22_partition(bid, fp, z_base, pts, planes, cfg)
+        if solid is None:
+            notes.append(note)
+        elif best is None or rmse < best[2]:
+            best = (solid, note, rmse)
+    if best is not None:
+        return best
+    return None, (notes[-1] if notes else "no roof plane found: LoD1.2 box"), None
 
 
 def planes_json(result: BuildingsResult) -> dict:

@@ -39,7 +39,10 @@ class PartitionConfig:
     min_boundary_pairs: int = 4       # fewer close pairs than this: not neighbours
     edge_offset_m: float = 0.6        # median distance of the boundary to the planes' intersection line
     parallel_deg: float = 3.0         # planes whose slopes differ less than this meet in a step
+    merge_deg: float = 3.0            # edge lines this parallel ...
+    merge_m: float = 0.3              # ... and this close across the footprint are one line
     snap_deg: float = 15.0            # step lines within this of the dominant orientation are snapped
+    expand_distance_m: float = 0.2    # unlabelled points this close to a neighbouring plane join it
     residual_cap_m: float = 1.0       # cell labelling: |z - plane| truncated here
     min_cell_points: int = 3          # a cell with fewer points inside is judged on its nearest points
     nearest_points: int = 8
@@ -88,6 +91,30 @@ def plane_z(normal: np.ndarray, d: float, xy: np.ndarray) -> np.ndarray:
 def _gradient(normal, d):
     """(gx, gy, c) with z = c + gx x + gy y."""
     return -normal[0] / normal[2], -normal[1] / normal[2], -d / normal[2]
+
+
+def expand_labels(xyz: np.ndarray, labels: np.ndarray, planes: list[tuple[np.ndarray, float]],
+                  distance_m: float, radius_m: float) -> np.ndarray:
+    """Unlabelled points (-1) given to the plane they lie closest to, when within ``distance_m`` of it
+    and within ``radius_m`` (xy) of one of its points. Region growing stops short of folds (k-NN normals
+    mix there), leaving a strip between neighbouring planes; this closes it."""
+    from scipy.spatial import cKDTree
+
+    out = labels.copy()
+    free = np.flatnonzero(labels < 0)
+    if not len(free):
+        return out
+    best = np.full(len(free), np.inf)
+    for k, (n, d) in enumerate(planes):
+        own = np.flatnonzero(labels == k)
+        if not len(own):
+            continue
+        r = np.abs(xyz[free, 2] - plane_z(n, d, xyz[free, :2])) * abs(float(n[2]))   # distance to the plane
+        near = np.isfinite(cKDTree(xyz[own, :2]).query(xyz[free, :2], k=1, distance_upper_bound=radius_m)[0])
+        take = near & (r <= distance_m) & (r < best)
+        best[take] = r[take]
+        out[free[take]] = k
+    return out
 
 
 def boundary_pairs(xy: np.ndarray, labels: np.ndarray, radius: float) -> dict:
@@ -151,6 +178,31 @@ def edges_between(planes: list[tuple[np.ndarray, float]], xy: np.ndarray, labels
     return edges
 
 
+def merge_close_edges(edges: list[Edge], footprint, angle_deg: float, offset_m: float) -> list[Edge]:
+    """Edges whose lines run within ``angle_deg`` and ``offset_m`` of each other across the footprint
+    are one line (the one traced by more boundary pairs): near-duplicates would only cut slivers."""
+    c = np.array(footprint.centroid.coords[0])
+    ring = np.asarray(footprint.exterior.coords)
+    reach = float(np.max(np.linalg.norm(ring - c, axis=1)))
+    cos_lim = math.cos(math.radians(angle_deg))
+    kept: list[Edge] = []
+    for e in sorted(edges, key=lambda e: -e.pairs):
+        dup = False
+        for k in kept:
+            if abs(float(e.direction @ k.direction)) < cos_lim:
+                continue
+            nrm = np.array([-k.direction[1], k.direction[0]])
+            # offsets of e's line from k's at the two ends of the footprint's reach
+            foot = e.point + e.direction * float((c - e.point) @ e.direction)
+            ends = [foot + t * e.direction for t in (-reach, reach)]
+            if max(abs(float((p - k.point) @ nrm)) for p in ends) <= offset_m:
+                dup = True
+                break
+        if not dup:
+            kept.append(e)
+    return kept
+
+
 def arrangement(footprint, edges: list[Edge]) -> list:
     """The cells (shapely Polygons) into which the edge lines cut the footprint."""
     import shapely
@@ -201,8 +253,10 @@ def partition_roof(footprint, planes: list[tuple[np.ndarray, float]], xyz: np.nd
         raise InputDataError(f"roof partition: the footprint is a {footprint.geom_type}, not one polygon")
     if theta is None:
         theta = dominant_orientation(np.asarray(footprint.exterior.coords))
+    labels = expand_labels(xyz, labels, planes, cfg.expand_distance_m, cfg.neighbour_m)
     edges = edges_between(planes, xyz[:, :2], labels, theta, cfg)
-    cells = arrangement(footprint, edges)
+    lines = merge_close_edges(edges, footprint, cfg.merge_deg, cfg.merge_m)
+    cells = arrangement(footprint, lines)
     if not cells:
         raise InputDataError("roof partition: the footprint has no cells")
     lab = label_cells(cells, planes, xyz, cfg)
