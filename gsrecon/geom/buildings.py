@@ -150,8 +150,8 @@ def reconstruct(xyz: np.ndarray, cfg: BuildingsConfig = BuildingsConfig(), *, rg
         z_base = float(min(R.sample_bilinear(dtm, g.grid, ring).min(), R.sample_bilinear(dtm, g.grid, inner).min()))
         zr = xyz[c.index, 2]
         z_roof = float(np.median(zr))
-        solid, note, rmse = (_lod22(c.id, fp, z_base, xyz[c.index], cfg) if cfg.method == "lod22"
-                             else (None, "", None))
+        m = lod22_solid(c.id, fp, z_base, xyz[c.index], cfg) if cfg.method == "lod22" else RoofModel(None, "")
+        solid, note, rmse = m.solid, m.note, m.rmse_m
         if solid is None:
             try:
                 solid = prism(c.id, fp, z_base, z_roof)
@@ -176,7 +176,18 @@ def reconstruct(xyz: np.ndarray, cfg: BuildingsConfig = BuildingsConfig(), *, rg
                            secs)
 
 
-def _lod22_partition(bid: str, fp, z_base: float, pts: np.ndarray, planes: list, cfg: BuildingsConfig):
+@dataclasses.dataclass
+class RoofModel:
+    """A LoD2.2 attempt for one building: the solid (None when it failed), why, and what it stands on."""
+
+    solid: BuildingSolid | None
+    note: str
+    rmse_m: float | None = None
+    partition: object | None = None              # geom.roofs.RoofPartition
+    planes: list = dataclasses.field(default_factory=list)   # (normal, d) of the planes it was built from
+
+
+def _partition_solid(bid: str, fp, z_base: float, pts: np.ndarray, planes: list, cfg: BuildingsConfig) -> RoofModel:
     """LoD2.2 from the planes' partition of the footprint (``geom.roofs``)."""
     from gsrecon.geom.footprint import solid_from_mesh
     from gsrecon.geom.roofs import partition_mesh, partition_roof, plane_z
@@ -189,28 +200,30 @@ def _lod22_partition(bid: str, fp, z_base: float, pts: np.ndarray, planes: list,
         part = partition_roof(fp, pl, pts, labels, cfg.partition)
         solid = solid_from_mesh(bid, *partition_mesh(part, pl, z_base))
     except (InputDataError, ValueError) as e:
-        return None, f"roof planes did not make a solid ({e}): LoD1.2 box", None
+        return RoofModel(None, f"roof planes did not make a solid ({e}): LoD1.2 box")
     problems = check_solid(solid)
     if problems:
-        return None, f"roof planes did not make a valid solid ({'; '.join(problems)}): LoD1.2 box", None
-    roof = labels >= 0
+        return RoofModel(None, f"roof planes did not make a valid solid ({'; '.join(problems)}): LoD1.2 box")
     k = part.plane_of(pts[:, :2])
-    ok = roof & (k >= 0)
+    ok = (labels >= 0) & (k >= 0)
     if not ok.any():
-        return None, "no roof point over the model: LoD1.2 box", None
-    z_model = np.array([plane_z(*pl[kk], xy[None])[0] for kk, xy in zip(k[ok], pts[ok, :2])])
+        return RoofModel(None, "no roof point over the model: LoD1.2 box")
+    z_model = np.empty(int(ok.sum()))
+    for kk in np.unique(k[ok]):
+        sel = k[ok] == kk
+        z_model[sel] = plane_z(*pl[kk], pts[ok][sel, :2])
     rmse = float(np.sqrt(np.mean((pts[ok, 2] - z_model) ** 2)))
     if rmse > cfg.max_roof_rmse_m:
-        return None, f"roof model {rmse:.2f} m RMSE from its points: LoD1.2 box", None
+        return RoofModel(None, f"roof model {rmse:.2f} m RMSE from its points: LoD1.2 box")
     n_steps = sum(e.kind == "step" for e in part.edges)
-    return solid, (f"LoD2.2 from {len(part.regions)} of {len(planes)} roof planes ({part.n_cells} cells, "
-                   f"{n_steps} steps)"), rmse
+    return RoofModel(solid, f"LoD2.2 from {len(part.regions)} of {len(planes)} roof planes ({part.n_cells} cells, "
+                            f"{n_steps} steps)", rmse, part, pl)
 
 
-def _lod22(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig):
-    """(LoD2.2 solid or None, note, RMSE of the roof points to it): the roof planes' partition of the
-    footprint (``geom.roofs``), tried with the planes down to ``small_plane_area_m2`` and with those of
-    at least ``min_plane_area_m2``; the valid model closer to its points is kept."""
+def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig) -> RoofModel:
+    """LoD2.2 of one building (its footprint ``fp``, base height and points): the roof planes' partition
+    of the footprint (``geom.roofs``), tried with the planes down to ``small_plane_area_m2`` and with
+    those of at least ``min_plane_area_m2``; the valid model closer to its points is kept."""
     from gsrecon.geom.ground import point_spacing
 
     spacing = point_spacing(pts)
@@ -220,14 +233,14 @@ def _lod22(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig):
         planes = [p for p in found if len(p.index) * spacing ** 2 >= area]
         if not planes:
             continue
-        solid, note, rmse = _lod22_partition(bid, fp, z_base, pts, planes, cfg)
-        if solid is None:
-            notes.append(note)
-        elif best is None or rmse < best[2]:
-            best = (solid, note, rmse)
+        m = _partition_solid(bid, fp, z_base, pts, planes, cfg)
+        if m.solid is None:
+            notes.append(m.note)
+        elif best is None or m.rmse_m < best.rmse_m:
+            best = m
     if best is not None:
         return best
-    return None, (notes[-1] if notes else "no roof plane found: LoD1.2 box"), None
+    return RoofModel(None, notes[-1] if notes else "no roof plane found: LoD1.2 box")
 
 
 def planes_json(result: BuildingsResult) -> dict:

@@ -43,6 +43,7 @@ class PartitionConfig:
     merge_m: float = 0.3              # ... and this close across the footprint are one line
     snap_deg: float = 15.0            # step lines within this of the dominant orientation are snapped
     expand_distance_m: float = 0.2    # unlabelled points this close to a neighbouring plane join it
+    smooth_weight: float = 0.5        # cell labelling: a jump along 1 m of boundary costs as a strip this wide
     residual_cap_m: float = 1.0       # cell labelling: |z - plane| truncated here
     min_cell_points: int = 3          # a cell with fewer points inside is judged on its nearest points
     nearest_points: int = 8
@@ -220,23 +221,79 @@ def arrangement(footprint, edges: list[Edge]) -> list:
 
 def label_cells(cells: list, planes: list[tuple[np.ndarray, float]], xyz: np.ndarray,
                 cfg: PartitionConfig) -> np.ndarray:
-    """The best-fitting plane of each cell (truncated mean |z - plane| of the points in or nearest it)."""
+    """The plane of each cell, minimising data + smoothness (iterated conditional modes from the
+    data-only labels):
+
+    - data: over the points inside the cell, sum of min(|z - plane|, ``residual_cap_m``);
+    - smoothness: over each boundary shared with a neighbouring cell, ``smooth_weight`` x point density x
+      the integral of the height jump between the two cells' planes along it — zero on a ridge, hip or
+      valley (the planes meet there), large for a sliver whose plane stands off its neighbours.
+
+    A cell with no point inside starts from the points nearest it."""
     import shapely
     from scipy.spatial import cKDTree
 
+    n_planes = len(planes)
+    data = np.zeros((len(cells), n_planes))
     tree = cKDTree(xyz[:, :2])
-    out = np.zeros(len(cells), dtype=np.int64)
     k = min(cfg.nearest_points, len(xyz))
     for ci, cell in enumerate(cells):
         inside = np.flatnonzero(shapely.contains_xy(cell, xyz[:, 0], xyz[:, 1]))
-        if len(inside) < cfg.min_cell_points:
+        p = xyz[inside]
+        data[ci] = [np.minimum(np.abs(p[:, 2] - plane_z(n, d, p[:, :2])), cfg.residual_cap_m).sum() for n, d in planes]
+        if len(inside) < cfg.min_cell_points:          # initial guess only: no data term to speak of
             rp = cell.representative_point()
             _, nn = tree.query([rp.x, rp.y], k=k)
-            inside = np.atleast_1d(nn)
-        p = xyz[inside]
-        cost = [np.minimum(np.abs(p[:, 2] - plane_z(n, d, p[:, :2])), cfg.residual_cap_m).mean() for n, d in planes]
-        out[ci] = int(np.argmin(cost))
-    return out
+            q = xyz[np.atleast_1d(nn)]
+            data[ci] += 1e-6 * np.array([np.abs(q[:, 2] - plane_z(n, d, q[:, :2])).mean() for n, d in planes])
+    area = sum(c.area for c in cells)
+    density = len(xyz) / max(area, 1e-9)
+    # jump[(a, b)][la, lb]: integral of |z_la - z_lb| along the boundary a|b
+    strtree = shapely.STRtree(cells)
+    jumps = {}
+    for a, cell in enumerate(cells):
+        for b in strtree.query(cell, predicate="touches"):
+            b = int(b)
+            if b <= a:
+                continue
+            line = cell.boundary.intersection(cells[b].boundary)
+            if line.length < 1e-6:
+                continue
+            xy = _sample_line(line)
+            z = np.stack([plane_z(n, d, xy) for n, d in planes])          # [P, S]
+            jumps[a, b] = np.abs(z[:, None, :] - z[None, :, :]).mean(axis=2) * line.length
+    neigh = {a: [] for a in range(len(cells))}
+    for (a, b), J in jumps.items():
+        neigh[a].append((b, J))
+        neigh[b].append((a, J.T))
+    w = cfg.smooth_weight * density
+    lab = data.argmin(axis=1)
+    for _ in range(20):
+        changed = 0
+        for a in range(len(cells)):
+            cost = data[a].copy()
+            for b, J in neigh[a]:
+                cost += w * J[:, lab[b]]
+            best = int(np.argmin(cost))
+            if best != lab[a] and cost[best] < cost[lab[a]] - 1e-12:
+                lab[a] = best
+                changed += 1
+        if not changed:
+            break
+    return lab
+
+
+def _best_plane(planes, p: np.ndarray, cap: float) -> int:
+    cost = [np.minimum(np.abs(p[:, 2] - plane_z(n, d, p[:, :2])), cap).mean() for n, d in planes]
+    return int(np.argmin(cost))
+
+
+def _sample_line(line, n: int = 5) -> np.ndarray:
+    import shapely
+
+    pts = [np.asarray(g.interpolate(t, normalized=True).coords[0]) for g in shapely.get_parts(line)
+           if g.length > 0 for t in np.linspace(0, 1, n)]
+    return np.asarray(pts).reshape(-1, 2)
 
 
 def partition_roof(footprint, planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, labels: np.ndarray,

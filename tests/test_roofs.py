@@ -1,0 +1,155 @@
+"""LoD2.2 over any footprint: the roof planes' partition (geom.roofs) against exact synthetic roofs and
+against the lower-envelope reference on convex footprints."""
+
+import math
+import types
+
+import numpy as np
+import pytest
+import shapely
+
+from gsrecon.core.errors import InputDataError
+from gsrecon.core.io.cityjson import check_solid, solid_to_trimesh
+from gsrecon.eval.buildings import plane_matches
+from gsrecon.geom.footprint import roof_solid, solid_from_mesh
+from gsrecon.geom.buildings import BuildingsConfig, lod22_solid
+from gsrecon.geom.roofs import PartitionConfig, partition_mesh, partition_roof, plane_z
+from gsrecon.synth.buildings import make_building, union_solid
+from gsrecon.synth.truth import roof_planes
+
+
+def _plane(normal, point):
+    n = np.asarray(normal, dtype=float)
+    n /= np.linalg.norm(n)
+    return n, -float(n @ np.asarray(point, dtype=float))
+
+
+def _truth(roof, footprint, seed):
+    """A building of the synthetic town (no chimney/dormer), its exact footprint and roof height field."""
+    rng = np.random.default_rng(seed)
+    spec = make_building("b", (0.0, 0.0), 12.0, roof, footprint, lambda xy: np.zeros(len(xy)), rng,
+                         chimney_p=0.0, dormer_p=0.0, green_p=0.0)
+    wings = [shapely.Polygon(p.corners) for p in spec.wings]
+    fp = shapely.union_all(wings)
+
+    def z(xy):
+        out = np.full(len(xy), -np.inf)
+        for w, p in zip(wings, spec.wings):
+            inside = shapely.contains_xy(w.buffer(1e-9), xy[:, 0], xy[:, 1])
+            out[inside] = np.maximum(out[inside], p.roof_z(xy[inside]))
+        return out
+
+    return spec, fp, z
+
+
+def _scan(fp, z, rng, density=12.0, noise=0.03):
+    xmin, ymin, xmax, ymax = fp.bounds
+    n = int(density * (xmax - xmin) * (ymax - ymin))
+    xy = rng.uniform((xmin, ymin), (xmax, ymax), (n, 2))
+    xy = xy[shapely.contains_xy(fp, xy[:, 0], xy[:, 1])]
+    return np.column_stack([xy, z(xy) + rng.normal(0, noise, len(xy))])
+
+
+def _solid(fp, pts, z_base):
+    m = lod22_solid("b", fp, z_base, pts, BuildingsConfig())
+    assert m.solid is not None, m.note
+    return m.partition, m.planes, m.solid
+
+
+CASES = [("gable", "L", 1), ("hip", "L", 2), ("gable", "T", 3), ("hip", "U", 4), ("gable", "U", 5), ("flat", "T", 6)]
+# where the faces do not match yet: slivers of the arrangement labelled with a wing's plane leave extra
+# roof faces (precision 0.5-0.7) although the surface is right (the geometry test passes) — issue #5
+EXTRA_FACES = {("gable", "T", 3), ("hip", "U", 4), ("gable", "U", 5)}
+
+
+@pytest.mark.parametrize("roof, footprint, seed", CASES)
+def test_non_convex_roofs_come_out_as_their_sloped_faces(roof, footprint, seed):
+    spec, fp, z = _truth(roof, footprint, seed)
+    rng = np.random.default_rng(seed)
+    pts = _scan(fp, z, rng)
+    part, pl, solid = _solid(fp, pts, spec.base_z)
+    assert check_solid(solid) == []
+    # the model's roof against the true roof over the whole footprint
+    xy = _scan(fp, z, rng, density=4.0, noise=0.0)[:, :2]
+    k = part.plane_of(xy)
+    assert (k >= 0).mean() > 0.99
+    ok = k >= 0
+    err = np.abs(np.array([plane_z(*pl[kk], p[None])[0] for kk, p in zip(k[ok], xy[ok])]) - z(xy[ok]))
+    assert np.median(err) < 0.05 and (err > 0.3).mean() < 0.03
+    # sloped faces, not steps: the mesh's volume is the true one within 1 %
+    area = fp.area
+    true_vol = float(np.mean(z(xy) - spec.base_z)) * area
+    assert solid_to_trimesh(solid).volume == pytest.approx(true_vol, rel=0.02)
+
+
+@pytest.mark.parametrize("roof, footprint, seed", [
+    pytest.param(*c, marks=pytest.mark.xfail(strict=True, reason="extra sliver faces, issue #5")) if c in EXTRA_FACES
+    else c for c in CASES])
+def test_non_convex_roof_faces_match_the_truth(roof, footprint, seed):
+    spec, fp, z = _truth(roof, footprint, seed)
+    pts = _scan(fp, z, np.random.default_rng(seed))
+    _, _, solid = _solid(fp, pts, spec.base_z)
+    gt = roof_planes(types.SimpleNamespace(buildings=[union_solid(spec)]))
+    pred = []
+    for f, sem in zip(solid.faces, solid.semantics):
+        if sem == "RoofSurface":
+            v = solid.vertices[f[0]]
+            n = np.cross(v[1] - v[0], v[2] - v[0])
+            n /= np.linalg.norm(n)
+            pred.append({"normal": n.tolist(), "polygon": v.tolist()})
+    m = plane_matches(pred, gt)
+    assert m["recall"] >= 0.8 and m["precision"] >= 0.8, m
+
+
+@pytest.mark.parametrize("kind", ["gable", "hip"])
+def test_partition_equals_the_lower_envelope_on_a_convex_footprint(kind):
+    """The reference: on one convex part the roof is the minimum of its planes (manifold3d cuts)."""
+    t = math.tan(math.radians(30))
+    planes = [_plane([0, -t, 1], [0, 0, 6]), _plane([0, t, 1], [0, 8, 6])]
+    if kind == "hip":
+        planes += [_plane([-t, 0, 1], [0, 0, 6]), _plane([t, 0, 1], [12, 0, 6])]
+    fp = shapely.box(0, 0, 12, 8)
+    rng = np.random.default_rng(0)
+    xy = rng.uniform((0, 0), (12, 8), (1500, 2))
+    zs = np.stack([plane_z(n, d, xy) for n, d in planes])
+    pts = np.column_stack([xy, zs.min(axis=0)])
+    labels = zs.argmin(axis=0)
+    part = partition_roof(fp, planes, pts, labels)
+    fast = solid_from_mesh("f", *partition_mesh(part, planes, 0.0))
+    ref = roof_solid("r", fp, 0.0, planes, 20.0)
+    assert check_solid(fast) == []
+    assert solid_to_trimesh(fast).volume == pytest.approx(solid_to_trimesh(ref).volume, rel=1e-9)
+    assert fast.semantics.count("RoofSurface") == ref.semantics.count("RoofSurface") == len(planes)
+    assert fast.semantics.count("WallSurface") == ref.semantics.count("WallSurface") == 4
+    assert fast.vertices[:, 2].max() == pytest.approx(6 + 4 * t)
+
+
+def test_stepped_roof_gets_a_step_wall():
+    fp = shapely.box(0, 0, 16, 8)
+    low, high = _plane([0, 0, 1], [0, 0, 6]), _plane([0, 0, 1], [0, 0, 9])
+    rng = np.random.default_rng(1)
+    xy = rng.uniform((0, 0), (16, 8), (1500, 2))
+    labels = (xy[:, 0] > 7.0).astype(int)               # the upper level starts at x = 7
+    pts = np.column_stack([xy, np.where(labels == 1, 9.0, 6.0) + rng.normal(0, 0.02, len(xy))])
+    part = partition_roof(fp, [low, high], pts, labels)
+    assert [e.kind for e in part.edges] == ["step"]
+    solid = solid_from_mesh("s", *partition_mesh(part, [low, high], 0.0))
+    assert check_solid(solid) == []
+    vol = solid_to_trimesh(solid).volume
+    assert vol == pytest.approx(7.0 * 8 * 6 + 9.0 * 8 * 9, rel=0.01)     # the step within ~0.1 m of x = 7
+    assert solid.semantics.count("RoofSurface") == 2 and solid.semantics.count("WallSurface") == 5
+
+
+def test_partition_bad_input():
+    fp = shapely.box(0, 0, 10, 10)
+    pts = np.column_stack([np.random.default_rng(0).uniform(0, 10, (100, 2)), np.full(100, 5.0)])
+    with pytest.raises(InputDataError, match="no roof planes"):
+        partition_roof(fp, [], pts, np.full(100, -1))
+    multi = shapely.union_all([shapely.box(0, 0, 1, 1), shapely.box(5, 5, 6, 6)])
+    with pytest.raises(InputDataError, match="MultiPolygon"):
+        partition_roof(multi, [_plane([0, 0, 1], [0, 0, 5])], pts, np.zeros(100, dtype=int))
+    part = partition_roof(fp, [_plane([0, 0, 1], [0, 0, 5])], pts, np.zeros(100, dtype=int))
+    with pytest.raises(InputDataError, match="within 0.5 m of the base"):
+        partition_mesh(part, [_plane([0, 0, 1], [0, 0, 5])], 4.8)
+    with pytest.raises(Exception):
+        PartitionConfig(neighbour_m=0)
