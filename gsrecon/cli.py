@@ -484,7 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument("cloud", help=".las, .laz or .ply")
     gr.add_argument("--out", required=True, help="folder for ground.las, dtm.tif, report.json/.md")
 
-    bu = _command(sub, "buildings", cmd_buildings, "building solids from a cloud (LoD1.2 boxes; LoD2.2 is issue #5)")
+    bu = _command(sub, "buildings", cmd_buildings, "building solids from a cloud (LoD2.2 over the roof planes, LoD1.2 boxes where that fails)")
     bu.add_argument("cloud", help=".las, .laz or .ply in a projected metric frame")
     bu.add_argument("--out", required=True, help="folder for buildings.city.json/.obj/.stl, footprints.geojson, ...")
     bu.add_argument("--tree-mask", help="tree mask raster (GeoTIFF, or PNG with a JSON grid sidecar)")

@@ -1,4 +1,4 @@
-"""The buildings stage (LoD1.2 boxes today), its outputs, evaluation and bad input."""
+"""The buildings stage (LoD1.2 boxes and LoD2.2), its outputs, evaluation and bad input."""
 
 import json
 
@@ -10,7 +10,7 @@ from gsrecon.cli import main
 from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.io.cityjson import check_solid, validate_cityjson
 from gsrecon.geom.buildings import BuildingsConfig, reconstruct
-from gsrecon.geom.footprint import dominant_orientation, prism, rectangles, regularize, roof_solid
+from gsrecon.geom.footprint import dominant_orientation, prism, regularize, roof_solid
 
 
 @pytest.mark.parametrize("shape, corners", [("rect", 4), ("L", 6), ("T", 8)])
@@ -32,19 +32,6 @@ def test_regularize_restores_right_angles(shape, corners):
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     cosines = np.abs(np.sum(d * np.roll(d, 1, axis=0), axis=1))
     assert cosines.max() < 0.02                      # every corner a right angle
-
-
-@pytest.mark.parametrize("parts, count", [
-    ([(0, 0, 20, 8), (0, 0, 8, 15)], 2),
-    ([(0, 0, 20, 7), (7, 0, 13, 16)], 2),
-    ([(0, 0, 20, 6), (0, 0, 6, 15), (14, 0, 20, 15)], 3),
-])
-def test_rectangles_of_rectilinear_footprints(parts, count):
-    P = shapely.affinity.rotate(shapely.union_all([shapely.box(*b) for b in parts]), 23, origin=(0, 0))
-    r = rectangles(P)
-    assert len(r) == count
-    assert shapely.union_all(r).symmetric_difference(P).area < 1e-3 * P.area
-    assert sum(x.area for x in r) == pytest.approx(P.area, rel=1e-3)        # no overlaps
 
 
 def test_prism_is_valid_solid():

@@ -186,49 +186,6 @@ def roof_solid(bid: str, poly, z_base: float, planes: list[tuple[np.ndarray, flo
                attributes: dict | None = None) -> BuildingSolid:
     """LoD2.2 for a convex roof: the footprint prism cut below every roof plane, i.e. the roof is the
     lower envelope of the planes — exact for shed, gable, hip, pyramid, mansard and flat roofs over one
-    convex part. Faces are the mesh's coplanar triangle groups."""
+    convex part. Faces are the mesh's coplanar triangle groups. The slow reference (manifold3d CSG) for
+    ``geom.roofs.partition_mesh``, which builds any footprint's roof directly."""
     return solid_from_manifold(bid, roof_manifold(poly, z_base, planes, z_cap), attributes)
-
-
-def rectangles(poly, angle_rad: float | None = None, min_side_m: float = 2.0) -> list:
-    """A rectilinear footprint cut into rectangles, largest first: in the frame of its dominant
-    orientation, the grid of its corner coordinates; greedily the largest all-inside block of grid cells.
-    Returns shapely Polygons in world coordinates (slivers thinner than ``min_side_m`` are dropped)."""
-    import shapely
-    from shapely import affinity
-
-    ring = np.asarray(poly.exterior.coords)
-    theta = dominant_orientation(ring) if angle_rad is None else angle_rad
-    c = poly.centroid
-    local = affinity.rotate(poly, -theta, origin=c, use_radians=True)
-    xs = np.unique(np.round(np.asarray(local.exterior.coords)[:, 0], 3))
-    ys = np.unique(np.round(np.asarray(local.exterior.coords)[:, 1], 3))
-    if len(xs) < 2 or len(ys) < 2:
-        return [poly]
-    cx, cy = (xs[:-1] + xs[1:]) / 2, (ys[:-1] + ys[1:]) / 2
-    inside = shapely.contains_xy(local, *np.meshgrid(cx, cy))          # [ny, nx]
-    free = inside.copy()
-    out = []
-    while free.any():
-        best, best_area = None, 0.0
-        ny, nx = free.shape
-        for i0 in range(ny):
-            for j0 in range(nx):
-                if not free[i0, j0]:
-                    continue
-                for i1 in range(i0, ny):
-                    if not free[i1, j0]:
-                        break
-                    j1 = j0
-                    while j1 + 1 < nx and free[i0:i1 + 1, j1 + 1].all():
-                        j1 += 1
-                    area = (xs[j1 + 1] - xs[j0]) * (ys[i1 + 1] - ys[i0])
-                    if area > best_area:
-                        best, best_area = (i0, i1, j0, j1), area
-        i0, i1, j0, j1 = best
-        free[i0:i1 + 1, j0:j1 + 1] = False
-        w, h = xs[j1 + 1] - xs[j0], ys[i1 + 1] - ys[i0]
-        if min(w, h) >= min_side_m:
-            out.append(affinity.rotate(shapely.box(xs[j0], ys[i0], xs[j1 + 1], ys[i1 + 1]), theta, origin=c,
-                                       use_radians=True))
-    return out or [poly]

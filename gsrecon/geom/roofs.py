@@ -4,20 +4,25 @@ Lower envelopes (the roof is the minimum of its planes) are exact only for one c
 U building's wing planes cut each other's wings, valleys are maxima, and stepped roofs are neither. So
 the footprint is partitioned instead:
 
-1. **Neighbouring planes.** Two roof planes are neighbours where their points come within
-   ``neighbour_m`` of each other in xy; the midpoints of those close pairs trace the boundary between them.
+1. **Neighbouring planes.** Points the region growing left between planes (it stops short of folds)
+   join the plane within ``expand_distance_m`` of them; two planes are neighbours where their points
+   come within ``neighbour_m`` of each other in xy, the midpoints of those close pairs tracing the
+   boundary between them.
 2. **Edges.** For each pair of neighbours, the line where the two planes meet (projected to xy) is
    their common edge — ridge, hip, valley, break line — when the observed boundary lies within
    ``edge_offset_m`` of it. Otherwise (parallel planes, or planes that would meet far away) the boundary
    is a *step*: a vertical wall along the line fitted to the boundary midpoints, snapped to the
-   footprint's dominant orientation.
+   footprint's dominant orientation. Near-duplicate lines are merged.
 3. **Cells.** The footprint outline and every edge line (extended across the footprint) are noded and
    polygonised: an arrangement of cells that tiles the footprint exactly, every boundary a candidate edge.
-4. **Labels.** Each cell takes the plane that fits the building's points inside it best (truncated mean
-   |z − plane|; a cell holding too few points is judged on the points nearest to it).
-5. **Solid.** Cells of one plane are merged; each region is extruded from the base and cut below its
-   plane; the columns are unioned (manifold3d). Neighbouring planes meet exactly on their common edges
-   (the cell boundaries lie on the intersection lines), steps become walls.
+4. **Labels.** Each cell takes a plane by minimising a data term (truncated |z − plane| of the points
+   inside) plus a smoothness term (the height jump along boundaries shared with neighbouring cells),
+   by iterated conditional modes.
+5. **Solid.** Built directly as a 2.5D triangle mesh (``partition_mesh``): each cell's roof on its
+   plane, a ground face, walls on the outline and wherever neighbouring cells' roofs differ.
+   Neighbouring planes meet exactly on their common edges (the cell boundaries lie on the
+   intersection lines); steps become walls. ``footprint.roof_solid`` (manifold3d cuts, the lower
+   envelope) is the reference it is tested against on convex footprints.
 
 The result is checked (closed, consistently oriented, one piece) by the caller, and scored by the RMSE
 of the roof points to the model.
