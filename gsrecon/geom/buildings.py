@@ -42,6 +42,11 @@ class BuildingsConfig:
     roofplanes: RoofPlaneConfig = dataclasses.field(default_factory=RoofPlaneConfig)
     min_plane_area_m2: float = 6.0     # lod22: smaller roof patches (chimneys, dormers) are not roof planes
     max_roof_rmse_m: float = 0.3       # lod22: a model farther from its points falls back to a box
+    chimney_min_points: int = 4         # lod22: points above the roof that make a chimney (0 = no chimneys)
+    chimney_min_height_m: float = 0.5
+    chimney_min_side_m: float = 0.3
+    chimney_max_side_m: float = 2.0
+    min_plane_width_m: float = 1.0     # lod22: narrower planes (ridge/valley strips) are not roof faces
     small_plane_area_m2: float = 3.0   # lod22: also tried with planes down to this size; the closer valid model wins
     partition: PartitionConfig = dataclasses.field(default_factory=PartitionConfig)
 
@@ -185,6 +190,10 @@ class RoofModel:
     rmse_m: float | None = None
     partition: object | None = None              # geom.roofs.RoofPartition
     planes: list = dataclasses.field(default_factory=list)   # (normal, d) of the planes it was built from
+    fit_m: float | None = None                   # mean min(|z - model|, 1 m) over every point over the model
+    mesh: tuple | None = None                    # (vertices, triangles) of the solid
+    residual: np.ndarray | None = None           # z - model roof per point (NaN off the model)
+    chimneys: int = 0
 
 
 def _partition_solid(bid: str, fp, z_base: float, pts: np.ndarray, planes: list, cfg: BuildingsConfig) -> RoofModel:
@@ -198,36 +207,52 @@ def _partition_solid(bid: str, fp, z_base: float, pts: np.ndarray, planes: list,
     pl = [(p.normal, p.d) for p in planes]
     try:
         part = partition_roof(fp, pl, pts, labels, cfg.partition)
-        solid = solid_from_mesh(bid, *partition_mesh(part, pl, z_base))
+        mesh = partition_mesh(part, pl, z_base)
+        solid = solid_from_mesh(bid, *mesh)
     except (InputDataError, ValueError) as e:
         return RoofModel(None, f"roof planes did not make a solid ({e}): LoD1.2 box")
     problems = check_solid(solid)
     if problems:
         return RoofModel(None, f"roof planes did not make a valid solid ({'; '.join(problems)}): LoD1.2 box")
     k = part.plane_of(pts[:, :2])
-    ok = (labels >= 0) & (k >= 0)
-    if not ok.any():
+    over = k >= 0
+    if not (over & (labels >= 0)).any():
         return RoofModel(None, "no roof point over the model: LoD1.2 box")
-    z_model = np.empty(int(ok.sum()))
-    for kk in np.unique(k[ok]):
-        sel = k[ok] == kk
-        z_model[sel] = plane_z(*pl[kk], pts[ok][sel, :2])
-    rmse = float(np.sqrt(np.mean((pts[ok, 2] - z_model) ** 2)))
+    resid = np.full(len(pts), np.nan)
+    for kk in np.unique(k[over]):
+        sel = k == kk
+        resid[sel] = pts[sel, 2] - plane_z(*pl[kk], pts[sel, :2])
+    ok = over & (labels >= 0)
+    rmse = float(np.sqrt(np.mean(resid[ok] ** 2)))
     if rmse > cfg.max_roof_rmse_m:
         return RoofModel(None, f"roof model {rmse:.2f} m RMSE from its points: LoD1.2 box")
+    # every point over the model, not only those of its own planes: a model that leaves a face out
+    # must not look better for it
+    fit = float(np.mean(np.minimum(np.abs(resid[over]), 1.0)))
     n_steps = sum(e.kind == "step" for e in part.edges)
     return RoofModel(solid, f"LoD2.2 from {len(part.regions)} of {len(planes)} roof planes ({part.n_cells} cells, "
-                            f"{n_steps} steps)", rmse, part, pl)
+                            f"{n_steps} steps)", rmse, part, pl, fit, mesh, resid)
+
+
+def _plane_width(xyz: np.ndarray, normal: np.ndarray) -> float:
+    """Width of a plane's points across their long axis, in the plane (sqrt(12) x the minor std):
+    strips along a ridge or a valley that RANSAC joins into a plane are narrow; roof faces are not."""
+    c = xyz - xyz.mean(axis=0)
+    c = c - np.outer(c @ normal, normal)
+    sv = np.linalg.svd(c, compute_uv=False)
+    return float(np.sqrt(12.0) * sv[1] / np.sqrt(max(len(xyz), 1)))
 
 
 def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig) -> RoofModel:
     """LoD2.2 of one building (its footprint ``fp``, base height and points): the roof planes' partition
     of the footprint (``geom.roofs``), tried with the planes down to ``small_plane_area_m2`` and with
-    those of at least ``min_plane_area_m2``; the valid model closer to its points is kept."""
+    those of at least ``min_plane_area_m2``; the valid model closer to all the building's points over it
+    (``fit_m``) is kept."""
     from gsrecon.geom.ground import point_spacing
 
     spacing = point_spacing(pts)
-    found = grow_roof_planes(pts, cfg.roofplanes, spacing_m=spacing)
+    found = [p for p in grow_roof_planes(pts, cfg.roofplanes, spacing_m=spacing)
+             if _plane_width(pts[p.index], p.normal) >= cfg.min_plane_width_m]
     best, notes = None, []
     for area in sorted({cfg.small_plane_area_m2, cfg.min_plane_area_m2}):
         planes = [p for p in found if len(p.index) * spacing ** 2 >= area]
@@ -236,11 +261,99 @@ def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConf
         m = _partition_solid(bid, fp, z_base, pts, planes, cfg)
         if m.solid is None:
             notes.append(m.note)
-        elif best is None or m.rmse_m < best.rmse_m:
+        elif best is None or m.fit_m < best.fit_m:
             best = m
     if best is not None:
-        return best
+        return add_chimneys(bid, best, pts, fp, cfg) if cfg.chimney_min_points else best
     return RoofModel(None, notes[-1] if notes else "no roof plane found: LoD1.2 box")
+
+
+def chimney_boxes(pts: np.ndarray, residual: np.ndarray, theta: float, cfg: BuildingsConfig) -> list[tuple]:
+    """Chimneys as (footprint polygon, top z): compact clusters of points standing more than
+    ``chimney_min_height_m`` above the roof model, at one height. Each top is a square-ish box aligned with
+    the building: per axis the mid-range of its points, the size their range x (n + 1) / (n - 1) (the
+    unbiased bounds of n uniform samples), at least ``chimney_min_side_m``."""
+    import shapely
+    from sklearn.cluster import DBSCAN
+
+    hi = np.flatnonzero(np.nan_to_num(residual, nan=-np.inf) > cfg.chimney_min_height_m)
+    if len(hi) < cfg.chimney_min_points:
+        return []
+    lab = DBSCAN(eps=1.0, min_samples=cfg.chimney_min_points).fit_predict(pts[hi, :2])
+    c, s = np.cos(theta), np.sin(theta)
+    R = np.array([[c, -s], [s, c]])
+    out = []
+    for k in np.unique(lab[lab >= 0]):
+        p = pts[hi[lab == k]]
+        top = float(np.median(p[:, 2]))
+        if (np.abs(p[:, 2] - top) <= 0.15).sum() < cfg.chimney_min_points:
+            continue
+        # the extent from every point of the cluster: those on the chimney's sides bound it too
+        n = len(p)
+        uv = p[:, :2] @ R                      # building-aligned coordinates
+        lo, up = uv.min(axis=0), uv.max(axis=0)
+        if (up - lo).max() > cfg.chimney_max_side_m:
+            continue
+        size = np.maximum((up - lo) * (n + 1) / (n - 1), cfg.chimney_min_side_m)
+        mid = (lo + up) / 2
+        corners = np.array([mid + np.array([a, b]) * size / 2 for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+        out.append((shapely.Polygon(corners @ R.T), top))
+    return out
+
+
+def _ring_samples(poly, step: float = 0.25) -> np.ndarray:
+    ring = poly.exterior
+    return np.array([ring.interpolate(d).coords[0] for d in np.arange(0.0, ring.length, step)])
+
+
+def add_chimneys(bid: str, model: RoofModel, pts: np.ndarray, fp, cfg: BuildingsConfig) -> RoofModel:
+    """The model with its chimney boxes unioned in (manifold3d); a chimney that would break the solid is
+    left out."""
+    import manifold3d
+    import shapely
+
+    from gsrecon.geom.footprint import dominant_orientation, solid_from_manifold
+    from gsrecon.geom.roofs import plane_z
+
+    boxes = chimney_boxes(pts, model.residual, dominant_orientation(np.asarray(fp.exterior.coords)), cfg)
+    if not boxes:
+        return model
+    v, t = model.mesh
+    solid_m = manifold3d.Manifold(manifold3d.Mesh64(vert_properties=np.ascontiguousarray(v, dtype=np.float64),
+                                                    tri_verts=np.ascontiguousarray(t, dtype=np.uint32)))
+    if solid_m.is_empty():
+        return model
+    added = 0
+    for poly, top in boxes:
+        if not fp.contains(poly):
+            continue
+        ring = np.asarray(shapely.orient_polygons(poly).exterior.coords)[:-1]
+        k = model.partition.plane_of(ring)
+        if (k < 0).any():
+            continue
+        roof = min(float(plane_z(*model.planes[kk], ring[i:i + 1])[0]) for i, kk in enumerate(k))
+        # a chimney stands above every roof around it; points above their own cell only (a step put a
+        # little off, a mislabelled cell) are not one
+        around = _ring_samples(poly.buffer(0.5, join_style="mitre"))
+        ka = model.partition.plane_of(around)
+        near_roof = max((float(plane_z(*model.planes[kk], around[i:i + 1])[0]) for i, kk in enumerate(ka) if kk >= 0),
+                        default=roof)
+        if top < near_roof + 0.3:
+            continue
+        bottom = roof - 0.5
+        box = manifold3d.Manifold.extrude(manifold3d.CrossSection([ring]), top - bottom).translate((0.0, 0.0, bottom))
+        trial = solid_m + box
+        try:
+            sol = solid_from_manifold(bid, trial)
+        except (InputDataError, ValueError):
+            continue
+        if check_solid(sol):
+            continue
+        solid_m, added = trial, added + 1
+        model = dataclasses.replace(model, solid=sol)
+    if added:
+        model = dataclasses.replace(model, chimneys=added, note=model.note + f", {added} chimney(s)")
+    return model
 
 
 def planes_json(result: BuildingsResult) -> dict:
