@@ -124,7 +124,8 @@ def expand_labels(xyz: np.ndarray, labels: np.ndarray, planes: list[tuple[np.nda
 
 
 def boundary_pairs(xy: np.ndarray, labels: np.ndarray, radius: float) -> dict:
-    """(i, j) with i < j -> midpoints [K, 2] of the close point pairs between planes i and j."""
+    """(i, j) with i < j -> (midpoints [K, 2] of the close point pairs between planes i and j,
+    indices of their points on plane i, indices of their points on plane j)."""
     from scipy.spatial import cKDTree
 
     lab = np.flatnonzero(labels >= 0)
@@ -133,26 +134,29 @@ def boundary_pairs(xy: np.ndarray, labels: np.ndarray, radius: float) -> dict:
     tree = cKDTree(xy[lab])
     pairs = tree.query_pairs(radius, output_type="ndarray")
     a, b = lab[pairs[:, 0]], lab[pairs[:, 1]]
-    la, lb = labels[a], labels[b]
-    diff = la != lb
-    a, b, la, lb = a[diff], b[diff], la[diff], lb[diff]
-    lo, hi = np.minimum(la, lb), np.maximum(la, lb)
+    diff = labels[a] != labels[b]
+    a, b = a[diff], b[diff]
+    swap = labels[a] > labels[b]
+    a, b = np.where(swap, b, a), np.where(swap, a, b)        # a on the lower-numbered plane
     mids = (xy[a] + xy[b]) / 2
     out = {}
-    key = lo * (labels.max() + 1) + hi
+    key = labels[a] * (labels.max() + 1) + labels[b]
     for k in np.unique(key):
         m = key == k
-        out[(int(lo[m][0]), int(hi[m][0]))] = mids[m]
+        out[(int(labels[a[m][0]]), int(labels[b[m][0]]))] = (mids[m], np.unique(a[m]), np.unique(b[m]))
     return out
 
 
-def edges_between(planes: list[tuple[np.ndarray, float]], xy: np.ndarray, labels: np.ndarray,
-                  theta: float, cfg: PartitionConfig) -> list[Edge]:
-    """The common edge or step of every pair of neighbouring planes."""
+def edges_between(planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, labels: np.ndarray,
+                  theta: float, cfg: PartitionConfig, spacing_m: float) -> list[Edge]:
+    """The common edge or step of every pair of neighbouring planes. A step stands on the edge of the
+    *upper* plane's points (a lidar or camera sees a wall's top edge, while the lower roof beside it
+    lies partly in the wall's shadow), half a point spacing beyond them."""
+    xy = xyz[:, :2]
     edges = []
     tan_par = math.tan(math.radians(cfg.parallel_deg))
     snap = math.radians(cfg.snap_deg)
-    for (i, j), mids in sorted(boundary_pairs(xy, labels, cfg.neighbour_m).items()):
+    for (i, j), (mids, on_i, on_j) in sorted(boundary_pairs(xy, labels, cfg.neighbour_m).items()):
         if len(mids) < cfg.min_boundary_pairs:
             continue
         gi, gj = _gradient(*planes[i]), _gradient(*planes[j])
@@ -180,7 +184,14 @@ def edges_between(planes: list[tuple[np.ndarray, float]], xy: np.ndarray, labels
         if abs(ang - (theta + k * math.pi / 2)) < snap:
             a = theta + k * math.pi / 2
             direction = np.array([math.cos(a), math.sin(a)])
-        edges.append(Edge(i, j, "step", centre, direction / np.linalg.norm(direction), len(mids)))
+        direction = direction / np.linalg.norm(direction)
+        upper, lower = (on_i, on_j) if np.median(xyz[on_i, 2]) > np.median(xyz[on_j, 2]) else (on_j, on_i)
+        nrm = np.array([-direction[1], direction[0]])
+        if float((xy[lower].mean(axis=0) - xy[upper].mean(axis=0)) @ nrm) < 0:
+            nrm = -nrm                                     # pointing from the upper plane to the lower
+        off = (xy[upper] - centre) @ nrm
+        centre = centre + nrm * (float(np.percentile(off, 90)) + spacing_m / 2)
+        edges.append(Edge(i, j, "step", centre, direction, len(mids)))
     return edges
 
 
@@ -316,7 +327,9 @@ def partition_roof(footprint, planes: list[tuple[np.ndarray, float]], xyz: np.nd
     if theta is None:
         theta = dominant_orientation(np.asarray(footprint.exterior.coords))
     labels = expand_labels(xyz, labels, planes, cfg.expand_distance_m, cfg.neighbour_m)
-    edges = edges_between(planes, xyz[:, :2], labels, theta, cfg)
+    from gsrecon.geom.ground import point_spacing
+
+    edges = edges_between(planes, xyz, labels, theta, cfg, point_spacing(xyz))
     lines = merge_close_edges(edges, footprint, cfg.merge_deg, cfg.merge_m)
     cells = arrangement(footprint, lines)
     if not cells:
