@@ -42,10 +42,11 @@ class BuildingsConfig:
     roofplanes: RoofPlaneConfig = dataclasses.field(default_factory=RoofPlaneConfig)
     min_plane_area_m2: float = 6.0     # lod22: smaller roof patches (chimneys, dormers) are not roof planes
     max_roof_rmse_m: float = 0.3       # lod22: a model farther (RMSE, residuals capped at 1 m) falls back to a box
-    chimney_min_points: int = 4         # lod22: points above the roof that make a chimney (0 = no chimneys)
+    chimney_min_points: int = 3         # lod22: points above the roof that make a chimney (0 = no chimneys)
     chimney_min_height_m: float = 0.5
     chimney_min_side_m: float = 0.3
     chimney_max_side_m: float = 2.0
+    coplanar_deg: float = 5.0          # lod22: a smaller patch this parallel to a plane, and on it, joins it
     min_plane_width_m: float = 1.0     # lod22: narrower planes (ridge/valley strips) are not roof faces
     small_plane_area_m2: float = 3.0   # lod22: also tried with planes down to this size; the closer valid model wins
     partition: PartitionConfig = dataclasses.field(default_factory=PartitionConfig)
@@ -247,6 +248,34 @@ def _plane_width(xyz: np.ndarray, normal: np.ndarray) -> float:
     return float(np.sqrt(12.0) * sv[1] / np.sqrt(max(len(xyz), 1)))
 
 
+def _merge_coplanar(found: list, pts: np.ndarray, spacing: float, min_area: float, cfg: BuildingsConfig) -> list:
+    """The planes of at least ``min_area`` (m² of roof face, from their point count and slope), each with the points of every
+    smaller patch lying on it (normal within ``coplanar_deg``, median distance within
+    ``roofplanes.distance_m``): one roof plane the building splits into disjoint faces (a gable wing's
+    end crossing the main roof) keeps its small pieces."""
+    from gsrecon.geom.roofplanes import RoofPlane
+
+    def area(p):   # the face's own area: its points cover n x spacing² in plan, a slope stretches that
+        return len(p.index) * spacing ** 2 / max(abs(float(p.normal[2])), 0.2)
+
+    big = [p for p in found if area(p) >= min_area]
+    small = [p for p in found if area(p) < min_area]
+    cos_lim = np.cos(np.radians(cfg.coplanar_deg))
+    extra = [[] for _ in big]
+    for q in small:
+        best, best_d = None, cfg.roofplanes.distance_m
+        for k, p in enumerate(big):
+            if float(p.normal @ q.normal) < cos_lim:
+                continue
+            d = float(np.median(np.abs(pts[q.index] @ p.normal + p.d)))
+            if d <= best_d:
+                best, best_d = k, d
+        if best is not None:
+            extra[best].append(q.index)
+    return [RoofPlane(p.normal, p.d, np.concatenate([p.index] + e), p.rmse_m) if e else p
+            for p, e in zip(big, extra)]
+
+
 def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig) -> RoofModel:
     """LoD2.2 of one building (its footprint ``fp``, base height and points): the roof planes' partition
     of the footprint (``geom.roofs``), tried with the planes down to ``small_plane_area_m2`` and with
@@ -255,11 +284,11 @@ def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConf
     from gsrecon.geom.ground import point_spacing
 
     spacing = point_spacing(pts)
-    found = [p for p in grow_roof_planes(pts, cfg.roofplanes, spacing_m=spacing)
-             if _plane_width(pts[p.index], p.normal) >= cfg.min_plane_width_m]
+    found = grow_roof_planes(pts, cfg.roofplanes, spacing_m=spacing)
     best, notes = None, []
     for area in sorted({cfg.small_plane_area_m2, cfg.min_plane_area_m2}):
-        planes = [p for p in found if len(p.index) * spacing ** 2 >= area]
+        planes = _merge_coplanar([p for p in found if _plane_width(pts[p.index], p.normal) >= cfg.min_plane_width_m],
+                                 pts, spacing, area, cfg)
         if not planes:
             continue
         m = _partition_solid(bid, fp, z_base, pts, planes, cfg)
@@ -290,10 +319,10 @@ def chimney_boxes(pts: np.ndarray, residual: np.ndarray, theta: float, cfg: Buil
     for k in np.unique(lab[lab >= 0]):
         p = pts[hi[lab == k]]
         top = float(np.median(p[:, 2]))
-        if (np.abs(p[:, 2] - top) <= 0.15).sum() < cfg.chimney_min_points:
-            continue
-        # the extent from every point of the cluster: those on the chimney's sides bound it too
+        p = p[np.abs(p[:, 2] - top) <= 0.15]   # the top's points (those on its sides are not uniform)
         n = len(p)
+        if n < cfg.chimney_min_points:
+            continue
         uv = p[:, :2] @ R                      # building-aligned coordinates
         lo, up = uv.min(axis=0), uv.max(axis=0)
         if (up - lo).max() > cfg.chimney_max_side_m:

@@ -48,6 +48,7 @@ class PartitionConfig:
     merge_m: float = 0.3              # ... and this close across the footprint are one line
     snap_deg: float = 15.0            # step lines within this of the dominant orientation are snapped
     expand_distance_m: float = 0.2    # unlabelled points this close to a neighbouring plane join it
+    min_region_m2: float = 1.0        # a plane's connected region smaller than this joins a neighbour
     smooth_weight: float = 0.5        # cell labelling: a jump along 1 m of boundary costs as a strip this wide
     residual_cap_m: float = 1.0       # cell labelling: |z - plane| truncated here
     min_cell_points: int = 3          # a cell with fewer points inside is judged on its nearest points
@@ -296,7 +297,48 @@ def label_cells(cells: list, planes: list[tuple[np.ndarray, float]], xyz: np.nda
                 changed += 1
         if not changed:
             break
+    # regions (connected cells of one plane) smaller than min_region_m2 take the neighbouring plane
+    # that costs least: slivers and corner crumbs of a plane whose face lies elsewhere
+    areas = np.array([c.area for c in cells])
+    for _ in range(5):
+        changed = False
+        for comp in _components(lab, neigh):
+            if areas[comp].sum() >= cfg.min_region_m2:
+                continue
+            inside = set(comp)
+            cand = {int(lab[b]) for a in comp for b, _ in neigh[a] if b not in inside}
+            if not cand:
+                continue
+
+            def cost(lb):
+                return sum(data[a][lb] + w * sum(J[lb, lab[b]] for b, J in neigh[a] if b not in inside) for a in comp)
+
+            best = min(sorted(cand), key=cost)
+            lab[comp] = best
+            changed = True
+        if not changed:
+            break
     return lab
+
+
+def _components(lab: np.ndarray, neigh: dict) -> list[np.ndarray]:
+    """Connected groups of same-label cells."""
+    seen = np.zeros(len(lab), dtype=bool)
+    out = []
+    for s0 in range(len(lab)):
+        if seen[s0]:
+            continue
+        stack, comp = [s0], []
+        seen[s0] = True
+        while stack:
+            a = stack.pop()
+            comp.append(a)
+            for b, _ in neigh[a]:
+                if not seen[b] and lab[b] == lab[a]:
+                    seen[b] = True
+                    stack.append(b)
+        out.append(np.asarray(comp))
+    return out
 
 
 def _best_plane(planes, p: np.ndarray, cap: float) -> int:
