@@ -248,47 +248,55 @@ def _plane_width(xyz: np.ndarray, normal: np.ndarray) -> float:
     return float(np.sqrt(12.0) * sv[1] / np.sqrt(max(len(xyz), 1)))
 
 
-def _merge_coplanar(found: list, pts: np.ndarray, spacing: float, min_area: float, cfg: BuildingsConfig) -> list:
-    """The planes of at least ``min_area`` (m² of roof face, from their point count and slope), each with the points of every
-    smaller patch lying on it (normal within ``coplanar_deg``, median distance within
-    ``roofplanes.distance_m``): one roof plane the building splits into disjoint faces (a gable wing's
-    end crossing the main roof) keeps its small pieces."""
-    from gsrecon.geom.roofplanes import RoofPlane
+def _merge_coplanar(found: list, pts: np.ndarray, spacing: float, min_area: float, cfg: BuildingsConfig,
+                    merge: bool = True) -> list:
+    """One plane per roof plane: patches lying on a larger plane (normal within ``coplanar_deg``, median
+    distance within ``roofplanes.distance_m``) join it — a plane the building splits into disjoint faces
+    (a wing's gable end crossing the main roof, a main roof split by a higher wing) is one plane, not
+    several with steps between them. What remains under ``min_area`` (m² of roof face, from the point
+    count and the slope) is dropped. Merged planes are refitted. ``merge=False``: only the area filter."""
+    from gsrecon.geom.roofplanes import RoofPlane, fit_plane
 
-    def area(p):   # the face's own area: its points cover n x spacing² in plan, a slope stretches that
-        return len(p.index) * spacing ** 2 / max(abs(float(p.normal[2])), 0.2)
+    def area(idx, normal):   # the face's own area: n x spacing² in plan, stretched by the slope
+        return len(idx) * spacing ** 2 / max(abs(float(normal[2])), 0.2)
 
-    big = [p for p in found if area(p) >= min_area]
-    small = [p for p in found if area(p) < min_area]
     cos_lim = np.cos(np.radians(cfg.coplanar_deg))
-    extra = [[] for _ in big]
-    for q in small:
-        best, best_d = None, cfg.roofplanes.distance_m
-        for k, p in enumerate(big):
-            if float(p.normal @ q.normal) < cos_lim:
-                continue
-            d = float(np.median(np.abs(pts[q.index] @ p.normal + p.d)))
-            if d <= best_d:
-                best, best_d = k, d
-        if best is not None:
-            extra[best].append(q.index)
-    return [RoofPlane(p.normal, p.d, np.concatenate([p.index] + e), p.rmse_m) if e else p
-            for p, e in zip(big, extra)]
+    groups: list[list] = []          # [plane, [index arrays]]
+    for q in sorted(found, key=lambda p: -len(p.index)):
+        for g in (groups if merge else []):
+            p = g[0]
+            if (float(p.normal @ q.normal) >= cos_lim
+                    and float(np.median(np.abs(pts[q.index] @ p.normal + p.d))) <= cfg.roofplanes.distance_m):
+                g[1].append(q.index)
+                break
+        else:
+            groups.append([q, [q.index]])
+    out = []
+    for p, parts in groups:
+        idx = np.concatenate(parts)
+        if len(parts) > 1:
+            n, d, rmse = fit_plane(pts[idx])
+            p = RoofPlane(n, d, idx, rmse)
+        if area(idx, p.normal) >= min_area:
+            out.append(p)
+    return out
 
 
 def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig) -> RoofModel:
     """LoD2.2 of one building (its footprint ``fp``, base height and points): the roof planes' partition
-    of the footprint (``geom.roofs``), tried with the planes down to ``small_plane_area_m2`` and with
-    those of at least ``min_plane_area_m2``; the valid model closer to all the building's points over it
-    (``fit_m``) is kept."""
+    of the footprint (``geom.roofs``), tried with the coplanar-merged planes down to
+    ``small_plane_area_m2``, with those of at least ``min_plane_area_m2``, and with the unmerged patches
+    down to ``small_plane_area_m2``; the valid model closer to all the building's points over it
+    (``fit_m``) is kept, then its chimneys are added."""
     from gsrecon.geom.ground import point_spacing
 
     spacing = point_spacing(pts)
     found = grow_roof_planes(pts, cfg.roofplanes, spacing_m=spacing)
     best, notes = None, []
-    for area in sorted({cfg.small_plane_area_m2, cfg.min_plane_area_m2}):
-        planes = _merge_coplanar([p for p in found if _plane_width(pts[p.index], p.normal) >= cfg.min_plane_width_m],
-                                 pts, spacing, area, cfg)
+    wide = [p for p in found if _plane_width(pts[p.index], p.normal) >= cfg.min_plane_width_m]
+    for area, merge in [(a, True) for a in sorted({cfg.small_plane_area_m2, cfg.min_plane_area_m2})] + \
+            [(cfg.small_plane_area_m2, False)]:
+        planes = _merge_coplanar(wide, pts, spacing, area, cfg, merge=merge)
         if not planes:
             continue
         m = _partition_solid(bid, fp, z_base, pts, planes, cfg)

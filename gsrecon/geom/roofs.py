@@ -150,13 +150,18 @@ def boundary_pairs(xy: np.ndarray, labels: np.ndarray, radius: float) -> dict:
 
 def edges_between(planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, labels: np.ndarray,
                   theta: float, cfg: PartitionConfig, spacing_m: float) -> list[Edge]:
-    """The common edge or step of every pair of neighbouring planes. A step stands on the edge of the
-    *upper* plane's points (a lidar or camera sees a wall's top edge, while the lower roof beside it
-    lies partly in the wall's shadow), half a point spacing beyond them."""
+    """The common edges and steps of every pair of neighbouring planes. Two planes may border each
+    other in several places (a main roof split by a higher wing borders it on both sides), so their
+    boundary is cut into connected pieces first, each judged on its own: on the planes' intersection
+    line it is a common edge, else a step. A step stands on the edge of the *upper* plane's points (a
+    lidar or camera sees a wall's top edge, while the lower roof beside it lies partly in the wall's
+    shadow), half a point spacing beyond them."""
+    from scipy.spatial import cKDTree
+    from sklearn.cluster import DBSCAN
+
     xy = xyz[:, :2]
     edges = []
     tan_par = math.tan(math.radians(cfg.parallel_deg))
-    snap = math.radians(cfg.snap_deg)
     for (i, j), (mids, on_i, on_j) in sorted(boundary_pairs(xy, labels, cfg.neighbour_m).items()):
         if len(mids) < cfg.min_boundary_pairs:
             continue
@@ -164,36 +169,53 @@ def edges_between(planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, label
         g = np.array([gi[0] - gj[0], gi[1] - gj[1]])
         c = gi[2] - gj[2]
         gn = float(np.hypot(*g))
-        if gn > tan_par:
-            dist = np.abs(mids @ g + c) / gn
-            if float(np.median(dist)) <= cfg.edge_offset_m:
-                p0 = -c * g / gn ** 2
-                direction = np.array([-g[1], g[0]]) / gn
-                # the point of the line nearest the boundary's centre (numerically tidy)
-                centre = mids.mean(axis=0)
-                p0 = p0 + direction * float((centre - p0) @ direction)
-                edges.append(Edge(i, j, "meet", p0, direction, len(mids)))
+        pieces = DBSCAN(eps=cfg.neighbour_m, min_samples=1).fit_predict(mids)
+        met = False
+        for piece in np.unique(pieces):
+            m = mids[pieces == piece]
+            if len(m) < cfg.min_boundary_pairs:
                 continue
-        centre = mids.mean(axis=0)
-        if len(mids) >= 2:
-            _, _, vt = np.linalg.svd(mids - centre, full_matrices=False)
-            direction = vt[0]
-        else:
-            direction = np.array([math.cos(theta), math.sin(theta)])
-        ang = math.atan2(direction[1], direction[0])
-        k = round((ang - theta) / (math.pi / 2))
-        if abs(ang - (theta + k * math.pi / 2)) < snap:
-            a = theta + k * math.pi / 2
-            direction = np.array([math.cos(a), math.sin(a)])
-        direction = direction / np.linalg.norm(direction)
-        upper, lower = (on_i, on_j) if np.median(xyz[on_i, 2]) > np.median(xyz[on_j, 2]) else (on_j, on_i)
-        nrm = np.array([-direction[1], direction[0]])
-        if float((xy[lower].mean(axis=0) - xy[upper].mean(axis=0)) @ nrm) < 0:
-            nrm = -nrm                                     # pointing from the upper plane to the lower
-        off = (xy[upper] - centre) @ nrm
-        centre = centre + nrm * (float(np.percentile(off, 90)) + spacing_m / 2)
-        edges.append(Edge(i, j, "step", centre, direction, len(mids)))
+            if gn > tan_par and float(np.median(np.abs(m @ g + c) / gn)) <= cfg.edge_offset_m:
+                if not met:       # one intersection line, however many pieces lie on it
+                    direction = np.array([-g[1], g[0]]) / gn
+                    p0 = -c * g / gn ** 2
+                    p0 = p0 + direction * float((m.mean(axis=0) - p0) @ direction)
+                    edges.append(Edge(i, j, "meet", p0, direction, len(m)))
+                    met = True
+                continue
+            edges.append(_step(i, j, m, xyz, on_i, on_j, theta, cfg, spacing_m, cKDTree))
     return edges
+
+
+def _step(i, j, mids, xyz, on_i, on_j, theta, cfg, spacing_m, kdtree) -> Edge:
+    """A step along one boundary piece: the line of its midpoints (snapped to the dominant orientation
+    when close), moved onto the upper plane's edge."""
+    xy = xyz[:, :2]
+    centre = mids.mean(axis=0)
+    if len(mids) >= 2:
+        _, _, vt = np.linalg.svd(mids - centre, full_matrices=False)
+        direction = vt[0]
+    else:
+        direction = np.array([math.cos(theta), math.sin(theta)])
+    ang = math.atan2(direction[1], direction[0])
+    k = round((ang - theta) / (math.pi / 2))
+    if abs(ang - (theta + k * math.pi / 2)) < math.radians(cfg.snap_deg):
+        a = theta + k * math.pi / 2
+        direction = np.array([math.cos(a), math.sin(a)])
+    direction = direction / np.linalg.norm(direction)
+    # this piece's points on either side
+    tree = kdtree(mids)
+    near_i = on_i[np.isfinite(tree.query(xy[on_i], k=1, distance_upper_bound=cfg.neighbour_m)[0])]
+    near_j = on_j[np.isfinite(tree.query(xy[on_j], k=1, distance_upper_bound=cfg.neighbour_m)[0])]
+    if not len(near_i) or not len(near_j):
+        return Edge(i, j, "step", centre, direction, len(mids))
+    upper, lower = (near_i, near_j) if np.median(xyz[near_i, 2]) > np.median(xyz[near_j, 2]) else (near_j, near_i)
+    nrm = np.array([-direction[1], direction[0]])
+    if float((xy[lower].mean(axis=0) - xy[upper].mean(axis=0)) @ nrm) < 0:
+        nrm = -nrm                                     # pointing from the upper plane to the lower
+    off = (xy[upper] - centre) @ nrm
+    centre = centre + nrm * (float(np.percentile(off, 90)) + spacing_m / 2)
+    return Edge(i, j, "step", centre, direction, len(mids))
 
 
 def merge_close_edges(edges: list[Edge], footprint, angle_deg: float, offset_m: float) -> list[Edge]:
@@ -354,6 +376,78 @@ def _sample_line(line, n: int = 5) -> np.ndarray:
     return np.asarray(pts).reshape(-1, 2)
 
 
+def _pinched(order_heights: list[float], tol: float = 1e-6) -> bool:
+    """Whether, at some height, the cells standing above it around a vertex form two or more separate
+    arcs (the solid would touch itself along a vertical edge there: not a manifold)."""
+    hs = sorted(set(round(h, 6) for h in order_heights if np.isfinite(h)))
+    for lo, hi in zip(hs[:-1], hs[1:]):
+        z = (lo + hi) / 2
+        above = [h > z for h in order_heights]
+        arcs = sum(1 for k in range(len(above)) if above[k] and not above[k - 1])
+        if arcs >= 2:
+            return True
+    return False
+
+
+def fix_pinches(footprint, cells: list, lab: np.ndarray, planes: list, max_passes: int = 10) -> np.ndarray:
+    """Labels with no pinched vertex: where the roofs around a vertex alternate high, low, high, low
+    (a saddle of steps), the smallest cell there that can take a neighbour's plane and so undo the
+    pinch does. The outside of the footprint counts as a low cell."""
+    import shapely
+
+    lab = lab.copy()
+    at: dict[tuple, list[int]] = {}
+    for ci, cell in enumerate(cells):
+        for p in np.asarray(cell.exterior.coords)[:-1]:
+            at.setdefault((round(p[0], 6), round(p[1], 6)), []).append(ci)
+    outside = shapely.Polygon()
+    rings = {}
+    for v, incident in at.items():
+        if len(incident) < 3 and not footprint.exterior.distance(shapely.Point(v)) < 1e-6:
+            continue
+        disk = shapely.Point(v).buffer(0.05)
+        items = []
+        for ci in incident:
+            piece = cells[ci].intersection(disk)
+            if piece.is_empty:
+                continue
+            c = piece.centroid
+            items.append((math.atan2(c.y - v[1], c.x - v[0]), ci))
+        gap = disk.difference(footprint)
+        if gap.area > 1e-8:
+            c = gap.centroid
+            items.append((math.atan2(c.y - v[1], c.x - v[0]), -1))
+        if len(items) >= 4:
+            rings[v] = [ci for _, ci in sorted(items)]
+    del outside
+
+    def heights(v, order, labels):
+        xy = np.asarray(v, dtype=np.float64)[None]
+        return [-np.inf if ci < 0 else float(plane_z(*planes[labels[ci]], xy)[0]) for ci in order]
+
+    for _ in range(max_passes):
+        changed = False
+        for v, order in rings.items():
+            if not _pinched(heights(v, order, lab)):
+                continue
+            options = []
+            for ci in order:
+                if ci < 0:
+                    continue
+                for cand in {lab[o] for o in order if o >= 0 and lab[o] != lab[ci]}:
+                    trial = lab.copy()
+                    trial[ci] = cand
+                    if not _pinched(heights(v, order, trial)):
+                        options.append((cells[ci].area, ci, int(cand)))
+            if options:
+                _, ci, cand = min(options)
+                lab[ci] = cand
+                changed = True
+        if not changed:
+            break
+    return lab
+
+
 def partition_roof(footprint, planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, labels: np.ndarray,
                    cfg: PartitionConfig = PartitionConfig(), theta: float | None = None) -> RoofPartition:
     """The footprint cut into one region per roof plane used. ``xyz`` are the building's points,
@@ -377,6 +471,7 @@ def partition_roof(footprint, planes: list[tuple[np.ndarray, float]], xyz: np.nd
     if not cells:
         raise InputDataError("roof partition: the footprint has no cells")
     lab = label_cells(cells, planes, xyz, cfg)
+    lab = fix_pinches(footprint, cells, lab, planes)
     regions = []
     for k in np.unique(lab):
         regions.append((shapely.union_all([c for c, l in zip(cells, lab) if l == k]), int(k)))
