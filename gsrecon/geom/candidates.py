@@ -118,13 +118,17 @@ class CandidateConfig:
     min_samples: int = 5
     min_points: int = 50             # clusters below these are kept as records with a status
     min_area_m2: float = 10.0
-    hull_ratio: float = 0.3          # shapely concave_hull ratio (1 = convex hull)
+    hull_ratio: float = 0.3          # shapely concave_hull ratio (1 = convex hull), when hull_edge_spacings is 0
+    hull_edge_spacings: float = 4.0  # concave hull: no edge longer than this many point spacings (a courtyard
+                                     # or the gap between two wings wider than that stays open)
 
     def __post_init__(self):
         if self.eps_m is not None and not self.eps_m > 0:
             raise InputDataError(f"candidates.eps_m must be positive, got {self.eps_m}")
         if not 0 < self.hull_ratio <= 1:
             raise InputDataError(f"candidates.hull_ratio must be in (0, 1], got {self.hull_ratio}")
+        if self.hull_edge_spacings < 0:
+            raise InputDataError(f"candidates.hull_edge_spacings must be >= 0, got {self.hull_edge_spacings}")
 
 
 @dataclasses.dataclass
@@ -151,7 +155,7 @@ def cluster_candidates(xyz: np.ndarray, height: np.ndarray, cfg: CandidateConfig
     tall = np.flatnonzero(height >= cfg.min_height_m)
     if len(tall) == 0:
         return []
-    if cfg.eps_m is None:
+    if cfg.eps_m is None or cfg.hull_edge_spacings:
         from gsrecon.geom.ground import point_spacing
 
         spacing_m = spacing_m or point_spacing(xyz[tall])
@@ -168,7 +172,7 @@ def cluster_candidates(xyz: np.ndarray, height: np.ndarray, cfg: CandidateConfig
         e = starts[k + 1] if k + 1 < len(starts) else len(ls)
         idx = np.sort(tall[order[s:e]])
         pts = shapely.MultiPoint(xyz[idx, :2])
-        hull = shapely.concave_hull(pts, ratio=cfg.hull_ratio) if cfg.hull_ratio < 1 else pts.convex_hull
+        hull = _hull(xyz[idx, :2], cfg, spacing_m)
         poly = hull if hull.geom_type == "Polygon" else None
         area = poly.area if poly is not None else 0.0
         if len(idx) < cfg.min_points:
@@ -184,6 +188,27 @@ def cluster_candidates(xyz: np.ndarray, height: np.ndarray, cfg: CandidateConfig
     for i, c in enumerate(out):
         c.id = f"c{i + 1:04d}"
     return out
+
+
+def _hull(xy: np.ndarray, cfg: CandidateConfig, spacing_m: float | None):
+    """The cluster's outline: a concave hull whose longest edge is ``hull_edge_spacings`` point spacings
+    (GEOS takes the limit as a ratio of the Delaunay edge-length range), else by ``hull_ratio``."""
+    import shapely
+
+    pts = shapely.MultiPoint(xy)
+    if cfg.hull_edge_spacings and spacing_m and len(xy) >= 4:
+        from scipy.spatial import Delaunay
+
+        try:
+            tri = Delaunay(xy).simplices
+        except Exception:      # collinear or degenerate: the plain hull
+            return pts.convex_hull
+        e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+        lengths = np.linalg.norm(xy[e[:, 0]] - xy[e[:, 1]], axis=1)
+        lo, hi = float(lengths.min()), float(lengths.max())
+        ratio = (cfg.hull_edge_spacings * spacing_m - lo) / (hi - lo) if hi > lo else 1.0
+        return shapely.concave_hull(pts, ratio=float(np.clip(ratio, 0.0, 1.0)))
+    return shapely.concave_hull(pts, ratio=cfg.hull_ratio) if cfg.hull_ratio < 1 else pts.convex_hull
 
 
 def height_above(xyz: np.ndarray, dtm: np.ndarray, grid: RasterGrid) -> np.ndarray:

@@ -265,8 +265,9 @@ def label_cells(cells: list, planes: list[tuple[np.ndarray, float]], xyz: np.nda
 
     - data: over the points inside the cell, sum of min(|z - plane|, ``residual_cap_m``);
     - smoothness: over each boundary shared with a neighbouring cell, ``smooth_weight`` x point density x
-      the integral of the height jump between the two cells' planes along it — zero on a ridge, hip or
-      valley (the planes meet there), large for a sliver whose plane stands off its neighbours.
+      the integral of the height jump between the two cells' planes along it, capped like the residuals
+      (a true step is no worse than a wrong point) — zero on a ridge, hip or valley (the planes meet
+      there), large for a sliver whose plane stands off its neighbours.
 
     A cell with no point inside starts from the points nearest it."""
     import shapely
@@ -300,7 +301,8 @@ def label_cells(cells: list, planes: list[tuple[np.ndarray, float]], xyz: np.nda
                 continue
             xy = _sample_line(line)
             z = np.stack([plane_z(n, d, xy) for n, d in planes])          # [P, S]
-            jumps[a, b] = np.abs(z[:, None, :] - z[None, :, :]).mean(axis=2) * line.length
+            jumps[a, b] = np.minimum(np.abs(z[:, None, :] - z[None, :, :]), cfg.residual_cap_m).mean(axis=2) \
+                * line.length
     neigh = {a: [] for a in range(len(cells))}
     for (a, b), J in jumps.items():
         neigh[a].append((b, J))
