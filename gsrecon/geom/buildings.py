@@ -248,6 +248,25 @@ def _plane_width(xyz: np.ndarray, normal: np.ndarray) -> float:
     return float(np.sqrt(12.0) * sv[1] / np.sqrt(max(len(xyz), 1)))
 
 
+def _drop_strips(found: list, pts: np.ndarray, cfg: BuildingsConfig) -> list:
+    """The planes without the strips along ridges and valleys that RANSAC joins into a plane: narrower
+    than ``min_plane_width_m`` *and* with most of their points on the wider planes. A narrow roof of its
+    own (a low part between two high wings) keeps its plane."""
+    wide = [p for p in found if _plane_width(pts[p.index], p.normal) >= cfg.min_plane_width_m]
+    out = []
+    for p in found:
+        if any(p is w for w in wide):
+            out.append(p)
+            continue
+        q = pts[p.index]
+        on_wide = np.zeros(len(q), dtype=bool)
+        for w in wide:
+            on_wide |= np.abs(q @ w.normal + w.d) <= cfg.roofplanes.distance_m
+        if on_wide.mean() < 0.5:
+            out.append(p)
+    return out
+
+
 def _merge_coplanar(found: list, pts: np.ndarray, spacing: float, min_area: float, cfg: BuildingsConfig,
                     merge: bool = True) -> list:
     """One plane per roof plane: patches lying on a larger plane (normal within ``coplanar_deg``, median
@@ -293,7 +312,7 @@ def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConf
     spacing = point_spacing(pts)
     found = grow_roof_planes(pts, cfg.roofplanes, spacing_m=spacing)
     best, notes = None, []
-    wide = [p for p in found if _plane_width(pts[p.index], p.normal) >= cfg.min_plane_width_m]
+    wide = _drop_strips(found, pts, cfg)
     for area, merge in [(a, True) for a in sorted({cfg.small_plane_area_m2, cfg.min_plane_area_m2})] + \
             [(cfg.small_plane_area_m2, False)]:
         planes = _merge_coplanar(wide, pts, spacing, area, cfg, merge=merge)
