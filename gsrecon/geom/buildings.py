@@ -41,7 +41,8 @@ class BuildingsConfig:
     regularize_angle_deg: float = 15.0
     roofplanes: RoofPlaneConfig = dataclasses.field(default_factory=RoofPlaneConfig)
     min_plane_area_m2: float = 6.0     # lod22: smaller roof patches (chimneys, dormers) are not roof planes
-    max_roof_rmse_m: float = 0.3       # lod22: a model farther (RMSE, residuals capped at 1 m) falls back to a box
+    max_roof_rmse_m: float = 0.3       # lod22: a model farther (RMSE, residuals capped at 1 m) falls back to a
+                                       # box, unless it is within half the box's own RMSE
     chimney_min_points: int = 3         # lod22: points above the roof that make a chimney (0 = no chimneys)
     chimney_min_height_m: float = 0.5
     chimney_min_side_m: float = 0.3
@@ -228,9 +229,13 @@ def _partition_solid(bid: str, fp, z_base: float, pts: np.ndarray, planes: list,
     # the check uses residuals capped at 1 m: a step put 0.1 m off leaves a sliver of points 3 m off,
     # which would dominate a plain RMSE although the model is right; a wrong model misses many points
     capped = float(np.sqrt(np.mean(np.minimum(np.abs(resid[ok]), 1.0) ** 2)))
-    if capped > cfg.max_roof_rmse_m:
-        return RoofModel(None, f"roof model {capped:.2f} m RMSE (residuals capped at 1 m) from its points: "
-                               "LoD1.2 box")
+    # ... and the box it would replace is the yardstick: a noisy stepped roof may sit 0.3 m off its
+    # points and still be far closer than one flat top
+    z_box = float(np.median(pts[ok, 2]))
+    box = float(np.sqrt(np.mean(np.minimum(np.abs(pts[ok, 2] - z_box), 1.0) ** 2)))
+    if capped > cfg.max_roof_rmse_m and capped > 0.5 * box:
+        return RoofModel(None, f"roof model {capped:.2f} m RMSE (residuals capped at 1 m) from its points, the "
+                               f"box {box:.2f} m: LoD1.2 box")
     # every point over the model, not only those of its own planes: a model that leaves a face out
     # must not look better for it
     fit = float(np.mean(np.minimum(np.abs(resid[over]), 1.0)))

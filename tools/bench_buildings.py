@@ -1,0 +1,125 @@
+"""Building models on synthetic towns: roof-plane F1, footprint IoU and validity (issue #5's measures),
+on the simulated airborne lidar as generated and on a degraded copy (more range noise, a share of the
+building points dropped).
+
+    python tools/bench_buildings.py --seeds 71-76 --work /tmp/bench_buildings [--noise 0.10 --drop 0.3]
+        [--method lod22] [--json docs/bench/buildings_tiny.json]
+
+Towns are generated in WORK (``gsrecon synth --preset PRESET --seed S``; cached). The degraded lidar is
+simulated again with ``als_range_noise_m = NOISE`` (same town, same pulses) and then a random ``DROP``
+share of its building-class points removed. Every run uses the town's true tree mask and the default
+``BuildingsConfig`` (one rule for every town). Use seeds that were not used to develop the method.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import platform
+import time
+
+import numpy as np
+
+
+def seeds_arg(text: str) -> list[int]:
+    out = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        out += list(range(int(a), int(b) + 1)) if b else [int(a)]
+    return out
+
+
+def town(preset: str, seed: int, work: pathlib.Path) -> pathlib.Path:
+    from gsrecon.synth import preset as preset_cfg
+    from gsrecon.synth import synthesize
+
+    out = work / f"{preset}_s{seed}"
+    if not (out / "scene.json").exists():
+        synthesize(dataclasses.replace(preset_cfg(preset), seed=seed), out)
+    return out
+
+
+def degraded_lidar(preset: str, seed: int, noise: float, drop: float, out: pathlib.Path) -> pathlib.Path:
+    from gsrecon.core.io.clouds import write_las
+    from gsrecon.synth import preset as preset_cfg
+    from gsrecon.synth.generate import synthesize_als
+
+    if out.exists():
+        return out
+    cfg = dataclasses.replace(preset_cfg(preset), seed=seed, als_range_noise_m=noise)
+    als = synthesize_als(cfg)
+    building = np.asarray(als.fields["classification"]) == 6
+    rng = np.random.default_rng([seed, 77])
+    keep = ~(building & (rng.random(len(als)) < drop))
+    write_las(out, als.subset(keep))
+    return out
+
+
+def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path, method: str) -> dict:
+    from gsrecon.core.io.clouds import read_cloud
+    from gsrecon.core.io.rasters import read_raster
+    from gsrecon.eval.buildings import evaluate_buildings
+    from gsrecon.geom.buildings import BuildingsConfig, reconstruct, write_buildings
+
+    cfg = BuildingsConfig(method=method)
+    cloud = read_cloud(cloud_path)
+    mask, grid = read_raster(town_dir / "ortho" / "trees.png", sidecar=town_dir / "ortho" / "ortho.json")
+    t = time.perf_counter()
+    res = reconstruct(cloud.xyz, cfg, tree_mask=mask, mask_grid=grid)
+    seconds = time.perf_counter() - t
+    rep = write_buildings(out, res, source=str(cloud_path), config=cfg)
+    m = evaluate_buildings(out, town_dir)
+    scene = json.loads((town_dir / "scene.json").read_text())
+    kinds = {b["id"]: f"{b['roof_type']} {b['footprint']}" for b in scene["buildings"]}
+    return {"mean_plane_f1": m["mean_plane_f1"], "mean_footprint_iou": m["mean_footprint_iou"],
+            "valid": rep["valid"], "models": rep["models"], "candidates": rep["buildings"],
+            "lod22": sum(1 for r in res.models if r.solid.lod == "2.2"), "seconds": round(seconds, 2),
+            "buildings": [{**b, "kind": kinds.get(b["gt"], "")} for b in m["buildings"]]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=seeds_arg, required=True, help="e.g. 71-76 or 71,73")
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--work", type=pathlib.Path, required=True)
+    ap.add_argument("--noise", type=float, default=0.10, help="range noise of the degraded lidar (m)")
+    ap.add_argument("--drop", type=float, default=0.3, help="share of building points dropped")
+    ap.add_argument("--method", default="lod22")
+    ap.add_argument("--json", type=pathlib.Path)
+    args = ap.parse_args(argv)
+    args.work.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for seed in args.seeds:
+        td = town(args.preset, seed, args.work)
+        clean = run_one(td / "lidar" / "als.las", td, args.work / f"out_s{seed}_clean", args.method)
+        deg_path = degraded_lidar(args.preset, seed, args.noise, args.drop,
+                                  args.work / f"{args.preset}_s{seed}_n{args.noise:g}_d{args.drop:g}.las")
+        degraded = run_one(deg_path, td, args.work / f"out_s{seed}_degraded", args.method)
+        rows.append({"seed": seed, "clean": clean, "degraded": degraded})
+        print(f"seed {seed}: F1 {clean['mean_plane_f1']:.3f} (degraded {degraded['mean_plane_f1']:.3f}), "
+              f"footprint IoU {clean['mean_footprint_iou']:.3f} ({degraded['mean_footprint_iou']:.3f}), "
+              f"valid {clean['valid']}/{clean['models']} ({degraded['valid']}/{degraded['models']}), "
+              f"LoD2.2 {clean['lod22']} ({degraded['lod22']}), {clean['seconds']:.1f} s", flush=True)
+    summary = {v: {"mean_plane_f1": float(np.mean([r[v]["mean_plane_f1"] for r in rows])),
+                   "mean_footprint_iou": float(np.mean([r[v]["mean_footprint_iou"] for r in rows])),
+                   "valid": sum(r[v]["valid"] for r in rows), "models": sum(r[v]["models"] for r in rows),
+                   "buildings_gt": sum(len(r[v]["buildings"]) for r in rows)} for v in ("clean", "degraded")}
+    for v, s in summary.items():
+        print(f"{v}: mean roof-plane F1 {s['mean_plane_f1']:.3f}, footprint IoU {s['mean_footprint_iou']:.3f}, "
+              f"{s['valid']}/{s['models']} valid solids for {s['buildings_gt']} true buildings")
+    if args.json:
+        from gsrecon.core.io import write_json
+
+        write_json(args.json, {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                                           "threads": os.environ.get("GSRECON_NUM_THREADS")},
+                               "args": {"seeds": args.seeds, "preset": args.preset, "noise": args.noise,
+                                        "drop": args.drop, "method": args.method},
+                               "summary": summary, "rows": rows})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
