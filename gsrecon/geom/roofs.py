@@ -38,6 +38,9 @@ import numpy as np
 from gsrecon.core.errors import ConfigError, InputDataError
 
 
+_MERGE_M = 1e-3   # arrangement nodes closer than this are one mesh vertex
+
+
 @dataclasses.dataclass(frozen=True)
 class PartitionConfig:
     neighbour_m: float = 1.0          # points of two planes closer than this (xy) make them neighbours
@@ -490,12 +493,30 @@ def partition_mesh(part: RoofPartition, planes: list[tuple[np.ndarray, float]], 
     cross along an edge, the crossing point is inserted into both cells first, so no wall has a vertex
     its neighbouring faces lack."""
     import shapely
+    from scipy.spatial import cKDTree
 
     tol = 1e-7
+    # arrangement nodes closer than _MERGE_M are one vertex (lines crossing almost at one point, as at a
+    # pyramid's apex, leave nodes a fraction of a millimetre apart, and an edge no mesh can close)
+    corners = np.unique(np.concatenate([np.asarray(r.coords)[:-1] for c in part.cells
+                                        for r in [c.exterior, *c.interiors]]), axis=0)
+    parent = np.arange(len(corners))
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for a, b in cKDTree(corners).query_pairs(_MERGE_M):
+        ra, rb = root(a), root(b)
+        parent[max(ra, rb)] = min(ra, rb)
+    rep = {(float(p[0]), float(p[1])): corners[root(i)] for i, p in enumerate(corners)}
     key2 = {}
     xy = []
 
     def vid(p) -> int:
+        p = rep.get((float(p[0]), float(p[1])), p)
         k = (round(p[0] / tol), round(p[1] / tol))
         if k not in key2:
             key2[k] = len(xy)
@@ -507,7 +528,9 @@ def partition_mesh(part: RoofPartition, planes: list[tuple[np.ndarray, float]], 
         cell = shapely.orient_polygons(cell)
         rs = [[vid(p) for p in np.asarray(cell.exterior.coords)[:-1]]]
         rs += [[vid(p) for p in np.asarray(r.coords)[:-1]] for r in cell.interiors]
-        rings.append([_dedupe(r) for r in rs])
+        rs = [_dedupe(r) for r in rs]
+        # a cell that merging collapsed (all within _MERGE_M) is no cell
+        rings.append([r for r in rs if len(r) >= 3] if len(rs[0]) >= 3 else [])
     owner = {}
     for c, rs in enumerate(rings):
         for r in rs:
@@ -564,6 +587,8 @@ def partition_mesh(part: RoofPartition, planes: list[tuple[np.ndarray, float]], 
             heights.setdefault(v, {z_base}).add(h(c, v))
     tris = []
     for c, rs in enumerate(rings):
+        if not rs:
+            continue
         ids = [v for r in rs for v in r]
         top = {v: h(c, v) for v in ids}
         if min(top.values()) < z_base + min_height_m:
