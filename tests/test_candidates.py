@@ -114,3 +114,20 @@ def test_candidates_on_synthetic_town(tmp_path):
     for gp in gts:
         best = max((c for c in cands if c.ok), key=lambda c: c.footprint.intersection(gp).area)
         assert best.footprint.intersection(gp).area / best.footprint.union(gp).area > 0.88
+
+
+def test_hull_keeps_a_courtyard_open():
+    """A U of three wings around a 3.5 m wide yard: the hull by edge length (4 point spacings) follows
+    the yard instead of bridging it."""
+    rng = np.random.default_rng(3)
+    U = shapely.union_all([shapely.box(0, 0, 16, 6), shapely.box(0, 0, 6.25, 16), shapely.box(9.75, 0, 16, 16)])
+    xy = rng.uniform(0, 16, (int(12 * 256), 2))
+    xy = xy[shapely.contains_xy(U, xy[:, 0], xy[:, 1])]
+    xyz = np.column_stack([xy, np.full(len(xy), 8.0)])
+    [c] = cluster_candidates(xyz, xyz[:, 2], CandidateConfig())
+    assert c.ok
+    assert c.footprint.intersection(U).area / c.footprint.union(U).area > 0.93
+    yard = shapely.box(6.75, 7.0, 9.25, 15.5)
+    assert c.footprint.intersection(yard).area < 0.05 * yard.area
+    with pytest.raises(InputDataError, match="hull_edge_spacings"):
+        CandidateConfig(hull_edge_spacings=-1)

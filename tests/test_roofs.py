@@ -13,7 +13,7 @@ from gsrecon.core.io.cityjson import check_solid, solid_to_trimesh
 from gsrecon.eval.buildings import plane_matches
 from gsrecon.geom.footprint import roof_solid, solid_from_mesh
 from gsrecon.geom.buildings import BuildingsConfig, lod22_solid
-from gsrecon.geom.roofs import PartitionConfig, partition_mesh, partition_roof, plane_z
+from gsrecon.geom.roofs import PartitionConfig, RoofPartition, fix_pinches, partition_mesh, partition_roof, plane_z
 from gsrecon.synth.buildings import make_building, union_solid
 from gsrecon.synth.truth import roof_planes
 
@@ -153,3 +153,50 @@ def test_partition_bad_input():
         partition_mesh(part, [_plane([0, 0, 1], [0, 0, 5])], 4.8)
     with pytest.raises(Exception):
         PartitionConfig(neighbour_m=0)
+
+
+def test_pinched_vertex_is_relabelled():
+    """Four quadrant cells whose roofs alternate high, low, high, low around the centre: the solid would
+    touch itself along the vertical edge there (not a manifold); fix_pinches relabels one cell."""
+    fp = shapely.box(0, 0, 10, 10)
+    cells = [shapely.box(0, 0, 5, 5), shapely.box(5, 0, 10, 5), shapely.box(5, 5, 10, 10), shapely.box(0, 5, 5, 10)]
+    planes = [_plane([0, 0, 1], [0, 0, 10]), _plane([0, 0, 1], [0, 0, 5])]
+    lab = np.array([0, 1, 0, 1])
+    pinched = RoofPartition(cells, lab, [], [])
+    assert check_solid(solid_from_mesh("p", *partition_mesh(pinched, planes, 0.0)))    # the test can fail
+    fixed = fix_pinches(fp, cells, lab, planes)
+    assert (fixed != lab).sum() == 1
+    solid = solid_from_mesh("f", *partition_mesh(RoofPartition(cells, fixed, [], []), planes, 0.0))
+    assert check_solid(solid) == []
+
+
+def test_chimney_becomes_a_box_on_the_roof():
+    rng = np.random.default_rng(11)
+    spec = make_building("b", (0.0, 0.0), 12.0, "gable", "rect", lambda xy: np.zeros(len(xy)), rng,
+                         chimney_p=1.0, dormer_p=0.0, green_p=0.0)
+    [chimney] = [p for p in spec.parts if p.kind == "chimney"]
+    fp = shapely.Polygon(spec.wings[0].corners)
+    parts = [(shapely.Polygon(p.corners).buffer(1e-9), p) for p in spec.parts]
+
+    def z(xy):
+        out = np.full(len(xy), -np.inf)
+        for poly, p in parts:
+            inside = shapely.contains_xy(poly, xy[:, 0], xy[:, 1])
+            out[inside] = np.maximum(out[inside], p.roof_z(xy[inside]))
+        return out
+
+    pts = _scan(fp, z, rng, density=12.0)
+    m = lod22_solid("b", fp, spec.base_z, pts, BuildingsConfig())
+    assert m.solid is not None and check_solid(m.solid) == [] and m.chimneys == 1, m.note
+    top = chimney.planes[0].c0
+    truth = shapely.Polygon(chimney.corners)
+    flat = [shapely.Polygon(m.solid.vertices[f[0]][:, :2]) for f, sem in zip(m.solid.faces, m.solid.semantics)
+            if sem == "RoofSurface" and np.ptp(m.solid.vertices[f[0]][:, 2]) < 1e-6
+            and abs(m.solid.vertices[f[0]][0, 2] - top) < 0.1]
+    assert len(flat) == 1
+    # a 0.7 m chimney top holds ~6 lidar points: its box is where the chimney is and about its size
+    # (IoU 0.35 here), not its exact outline
+    assert flat[0].intersection(truth).area / flat[0].union(truth).area > 0.3
+    # without chimneys the same roof has just its two gable faces
+    m0 = lod22_solid("b", fp, spec.base_z, pts, BuildingsConfig(chimney_min_points=0))
+    assert m0.chimneys == 0 and m0.solid.semantics.count("RoofSurface") == 2
