@@ -147,7 +147,6 @@ class Candidate:
 def cluster_candidates(xyz: np.ndarray, height: np.ndarray, cfg: CandidateConfig = CandidateConfig(),
                        spacing_m: float | None = None) -> list[Candidate]:
     """DBSCAN (scikit-learn) in xy of the points at least ``min_height_m`` above the DTM."""
-    import shapely
     from sklearn.cluster import DBSCAN
 
     if len(xyz) != len(height):
@@ -171,7 +170,6 @@ def cluster_candidates(xyz: np.ndarray, height: np.ndarray, cfg: CandidateConfig
             continue
         e = starts[k + 1] if k + 1 < len(starts) else len(ls)
         idx = np.sort(tall[order[s:e]])
-        pts = shapely.MultiPoint(xyz[idx, :2])
         hull = _hull(xyz[idx, :2], cfg, spacing_m)
         poly = hull if hull.geom_type == "Polygon" else None
         area = poly.area if poly is not None else 0.0
