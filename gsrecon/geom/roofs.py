@@ -405,7 +405,6 @@ def fix_pinches(footprint, cells: list, lab: np.ndarray, planes: list, max_passe
     for ci, cell in enumerate(cells):
         for p in np.asarray(cell.exterior.coords)[:-1]:
             at.setdefault((round(p[0], 6), round(p[1], 6)), []).append(ci)
-    outside = shapely.Polygon()
     rings = {}
     for v, incident in at.items():
         if len(incident) < 3 and not footprint.exterior.distance(shapely.Point(v)) < 1e-6:
@@ -424,7 +423,6 @@ def fix_pinches(footprint, cells: list, lab: np.ndarray, planes: list, max_passe
             items.append((math.atan2(c.y - v[1], c.x - v[0]), -1))
         if len(items) >= 4:
             rings[v] = [ci for _, ci in sorted(items)]
-    del outside
 
     def heights(v, order, labels):
         xy = np.asarray(v, dtype=np.float64)[None]
