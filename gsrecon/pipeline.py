@@ -336,7 +336,7 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
             row["status"] = _stage(ws, "buildings", cfg.buildings, inputs, buildings_body)
             s = (ws.manifest("buildings") or {}).get("summary", {})
             if "models" in s:
-                row["what"] = _buildings_text(f"{cfg.buildings.method}: ", s) + " (non-convex LoD2.2: #5)"
+                row["what"] = _buildings_text(f"{cfg.buildings.method}: ", s)
         elif info.name == "uav-buildings":
             inputs = {"dense": ws.stage_dir("export") / "dense.ply", "trees": ws.stage_dir("segment") / "trees.tif"}
             if not all(p.exists() for p in inputs.values()):

@@ -58,13 +58,12 @@ def degraded_lidar(preset: str, seed: int, noise: float, drop: float, out: pathl
     return out
 
 
-def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path, method: str) -> dict:
+def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path, cfg) -> dict:
     from gsrecon.core.io.clouds import read_cloud
     from gsrecon.core.io.rasters import read_raster
     from gsrecon.eval.buildings import evaluate_buildings
-    from gsrecon.geom.buildings import BuildingsConfig, reconstruct, write_buildings
+    from gsrecon.geom.buildings import reconstruct, write_buildings
 
-    cfg = BuildingsConfig(method=method)
     cloud = read_cloud(cloud_path)
     mask, grid = read_raster(town_dir / "ortho" / "trees.png", sidecar=town_dir / "ortho" / "ortho.json")
     t = time.perf_counter()
@@ -88,16 +87,21 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", type=float, default=0.10, help="range noise of the degraded lidar (m)")
     ap.add_argument("--drop", type=float, default=0.3, help="share of building points dropped")
     ap.add_argument("--method", default="lod22")
+    ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="BuildingsConfig override (repeatable)")
     ap.add_argument("--json", type=pathlib.Path)
     args = ap.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
+    from gsrecon.core.config import from_dict, parse_overrides
+    from gsrecon.geom.buildings import BuildingsConfig
+
+    cfg = from_dict(BuildingsConfig, {"method": args.method, **parse_overrides(args.set)}, source="command line")
     rows = []
     for seed in args.seeds:
         td = town(args.preset, seed, args.work)
-        clean = run_one(td / "lidar" / "als.las", td, args.work / f"out_s{seed}_clean", args.method)
+        clean = run_one(td / "lidar" / "als.las", td, args.work / f"out_s{seed}_clean", cfg)
         deg_path = degraded_lidar(args.preset, seed, args.noise, args.drop,
                                   args.work / f"{args.preset}_s{seed}_n{args.noise:g}_d{args.drop:g}.las")
-        degraded = run_one(deg_path, td, args.work / f"out_s{seed}_degraded", args.method)
+        degraded = run_one(deg_path, td, args.work / f"out_s{seed}_degraded", cfg)
         rows.append({"seed": seed, "clean": clean, "degraded": degraded})
         print(f"seed {seed}: F1 {clean['mean_plane_f1']:.3f} (degraded {degraded['mean_plane_f1']:.3f}), "
               f"footprint IoU {clean['mean_footprint_iou']:.3f} ({degraded['mean_footprint_iou']:.3f}), "
@@ -116,7 +120,7 @@ def main(argv=None) -> int:
         write_json(args.json, {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                                            "threads": os.environ.get("GSRECON_NUM_THREADS")},
                                "args": {"seeds": args.seeds, "preset": args.preset, "noise": args.noise,
-                                        "drop": args.drop, "method": args.method},
+                                        "drop": args.drop, "method": args.method, "set": args.set or []},
                                "summary": summary, "rows": rows})
     return 0
 

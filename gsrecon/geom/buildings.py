@@ -49,6 +49,8 @@ class BuildingsConfig:
     chimney_max_side_m: float = 2.0
     coplanar_deg: float = 5.0          # lod22: a smaller patch this parallel to a plane, and on it, joins it
     min_plane_width_m: float = 1.0     # lod22: narrower planes (ridge/valley strips) are not roof faces
+    thin_cell_m: float = 0.2           # lod22: denser clouds thinned to one point per cell this size (0: off)
+    plane_penalty_m: float = 0.003     # lod22 model choice: each plane must lower the mean residual this much
     small_plane_area_m2: float = 3.0   # lod22: also tried with planes down to this size; the closer valid model wins
     partition: PartitionConfig = dataclasses.field(default_factory=PartitionConfig)
 
@@ -306,6 +308,23 @@ def _merge_coplanar(found: list, pts: np.ndarray, spacing: float, min_area: floa
     return out
 
 
+def thin_xy(pts: np.ndarray, cell_m: float) -> np.ndarray:
+    """One point (the first) per ``cell_m`` square in xy: a dense image-based cloud (hundreds of points
+    per m²) thinned to lidar density before the roof modelling, whose neighbour searches grow with it.
+    ``cell_m`` 0 keeps every point."""
+    if not cell_m:
+        return pts
+    key = np.floor(pts[:, :2] / cell_m).astype(np.int64)
+    _, first = np.unique(key, axis=0, return_index=True)
+    return pts if len(first) > 0.8 * len(pts) else pts[np.sort(first)]
+
+
+def _score(m: RoofModel, cfg: BuildingsConfig) -> float:
+    """Model choice: the mean capped residual over every point, plus ``plane_penalty_m`` per plane used —
+    a plane has to explain points, not noise, to be worth its face."""
+    return m.fit_m + cfg.plane_penalty_m * len(m.partition.regions)
+
+
 def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig) -> RoofModel:
     """LoD2.2 of one building (its footprint ``fp``, base height and points): the roof planes' partition
     of the footprint (``geom.roofs``), tried with the coplanar-merged planes down to
@@ -314,6 +333,7 @@ def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConf
     (``fit_m``) is kept, then its chimneys are added."""
     from gsrecon.geom.ground import point_spacing
 
+    pts = thin_xy(pts, cfg.thin_cell_m)
     spacing = point_spacing(pts)
     found = grow_roof_planes(pts, cfg.roofplanes, spacing_m=spacing)
     best, notes = None, []
@@ -326,7 +346,7 @@ def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConf
         m = _partition_solid(bid, fp, z_base, pts, planes, cfg)
         if m.solid is None:
             notes.append(m.note)
-        elif best is None or m.fit_m < best.fit_m:
+        elif best is None or _score(m, cfg) < _score(best, cfg):
             best = m
     if best is not None:
         return add_chimneys(bid, best, pts, fp, cfg) if cfg.chimney_min_points else best
