@@ -162,11 +162,11 @@ def test_pinched_vertex_is_relabelled():
     cells = [shapely.box(0, 0, 5, 5), shapely.box(5, 0, 10, 5), shapely.box(5, 5, 10, 10), shapely.box(0, 5, 5, 10)]
     planes = [_plane([0, 0, 1], [0, 0, 10]), _plane([0, 0, 1], [0, 0, 5])]
     lab = np.array([0, 1, 0, 1])
-    pinched = RoofPartition(cells, lab, [], [])
+    pinched = RoofPartition(cells, lab, [])
     assert check_solid(solid_from_mesh("p", *partition_mesh(pinched, planes, 0.0)))    # the test can fail
     fixed = fix_pinches(fp, cells, lab, planes)
     assert (fixed != lab).sum() == 1
-    solid = solid_from_mesh("f", *partition_mesh(RoofPartition(cells, fixed, [], []), planes, 0.0))
+    solid = solid_from_mesh("f", *partition_mesh(RoofPartition(cells, fixed, []), planes, 0.0))
     assert check_solid(solid) == []
 
 

@@ -31,6 +31,7 @@ of the roof points to the model.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -76,12 +77,19 @@ class Edge:
 class RoofPartition:
     cells: list              # shapely Polygons tiling the footprint
     cell_plane: np.ndarray   # the plane index of each cell
-    regions: list            # (shapely Polygon or MultiPolygon, plane index), one per plane used
     edges: list[Edge]
 
     @property
     def n_cells(self) -> int:
         return len(self.cells)
+
+    @functools.cached_property
+    def regions(self) -> list:
+        """(shapely Polygon or MultiPolygon, plane index), one per plane used: its cells merged."""
+        import shapely
+
+        return [(shapely.union_all([c for c, l in zip(self.cells, self.cell_plane) if l == k]), int(k))
+                for k in np.unique(self.cell_plane)]
 
     def plane_of(self, xy: np.ndarray) -> np.ndarray:
         """Index of the plane over each of ``xy`` [N, 2] (-1 outside every region)."""
@@ -159,7 +167,6 @@ def edges_between(planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, label
     line it is a common edge, else a step. A step stands on the edge of the *upper* plane's points (a
     lidar or camera sees a wall's top edge, while the lower roof beside it lies partly in the wall's
     shadow), half a point spacing beyond them."""
-    from scipy.spatial import cKDTree
     from sklearn.cluster import DBSCAN
 
     xy = xyz[:, :2]
@@ -186,11 +193,11 @@ def edges_between(planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, label
                     edges.append(Edge(i, j, "meet", p0, direction, len(m)))
                     met = True
                 continue
-            edges.append(_step(i, j, m, xyz, on_i, on_j, theta, cfg, spacing_m, cKDTree))
+            edges.append(_step(i, j, m, xyz, on_i, on_j, theta, cfg, spacing_m))
     return edges
 
 
-def _step(i, j, mids, xyz, on_i, on_j, theta, cfg, spacing_m, kdtree) -> Edge:
+def _step(i, j, mids, xyz, on_i, on_j, theta, cfg, spacing_m) -> Edge:
     """A step along one boundary piece: the line of its midpoints (snapped to the dominant orientation
     when close), moved onto the upper plane's edge."""
     xy = xyz[:, :2]
@@ -207,7 +214,9 @@ def _step(i, j, mids, xyz, on_i, on_j, theta, cfg, spacing_m, kdtree) -> Edge:
         direction = np.array([math.cos(a), math.sin(a)])
     direction = direction / np.linalg.norm(direction)
     # this piece's points on either side
-    tree = kdtree(mids)
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(mids)
     near_i = on_i[np.isfinite(tree.query(xy[on_i], k=1, distance_upper_bound=cfg.neighbour_m)[0])]
     near_j = on_j[np.isfinite(tree.query(xy[on_j], k=1, distance_upper_bound=cfg.neighbour_m)[0])]
     if not len(near_i) or not len(near_j):
@@ -455,8 +464,6 @@ def partition_roof(footprint, planes: list[tuple[np.ndarray, float]], xyz: np.nd
                    cfg: PartitionConfig = PartitionConfig(), theta: float | None = None) -> RoofPartition:
     """The footprint cut into one region per roof plane used. ``xyz`` are the building's points,
     ``labels`` their plane index (-1: on no plane)."""
-    import shapely
-
     from gsrecon.geom.footprint import dominant_orientation
 
     if not planes:
@@ -475,10 +482,7 @@ def partition_roof(footprint, planes: list[tuple[np.ndarray, float]], xyz: np.nd
         raise InputDataError("roof partition: the footprint has no cells")
     lab = label_cells(cells, planes, xyz, cfg)
     lab = fix_pinches(footprint, cells, lab, planes)
-    regions = []
-    for k in np.unique(lab):
-        regions.append((shapely.union_all([c for c, l in zip(cells, lab) if l == k]), int(k)))
-    return RoofPartition(cells, lab, regions, edges)
+    return RoofPartition(cells, lab, edges)
 
 
 def partition_mesh(part: RoofPartition, planes: list[tuple[np.ndarray, float]], z_base: float,
