@@ -387,11 +387,14 @@ def cmd_evaluate_buildings(args) -> int:
 
     m = evaluate_buildings(args.pred, args.gt)
     print(_table(m["buildings"], ["gt", "pred", "iou", "predicted", "ground_truth", "correct", "precision",
-                                  "recall", "f1"]))
+                                  "recall", "f1", "height_rmse_m", "surface_rmse_m", "surface_p95_m"]))
     pl = m["planes"]
     print(f"roof planes: precision {pl['precision']:.3f}, recall {pl['recall']:.3f}, F1 {pl['f1']:.3f} "
           f"(angle <= {pl['thresholds']['angle_deg']} deg, offset <= {pl['thresholds']['offset_m']} m, "
           f"IoU >= {pl['thresholds']['iou']}); mean footprint IoU {m['mean_footprint_iou']:.3f}")
+    if m["mean_surface_rmse_m"] is not None:
+        print(f"geometry (mean per building): roof height RMSE {m['mean_height_rmse_m']:.3f} m, model-to-truth "
+              f"surface distance RMSE {m['mean_surface_rmse_m']:.3f} m, 95th percentile {m['mean_surface_p95_m']:.3f} m")
     if args.out:
         write_json(args.out, m)
     return 0

@@ -24,9 +24,11 @@ from gsrecon.geom import raster as R
 from gsrecon.geom.footprint import prism, regularize
 from gsrecon.geom.roofs import PartitionConfig
 from gsrecon.geom.roofplanes import RoofPlaneConfig, grow_roof_planes
+from gsrecon.geom.stepped import StepConfig
 from gsrecon.geom.ground import GroundConfig, ground_filter
 
-METHODS = ("boxes", "lod22")
+METHODS = ("boxes", "lines", "planes", "lod22")
+LODS = {"1.2": "boxes", "1.3": "planes", "2.2": "lod22"}   # the default method of each --lod
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,10 +55,11 @@ class BuildingsConfig:
     plane_penalty_m: float = 0.003     # lod22 model choice: each plane must lower the mean residual this much
     small_plane_area_m2: float = 3.0   # lod22: also tried with planes down to this size; the closer valid model wins
     partition: PartitionConfig = dataclasses.field(default_factory=PartitionConfig)
+    stepped: StepConfig = dataclasses.field(default_factory=StepConfig)   # lines and planes (LoD1.3)
 
     def __post_init__(self):
         if self.method not in METHODS:
-            raise ConfigError(f"buildings.method {self.method!r} is not built yet; available: {', '.join(METHODS)}")
+            raise ConfigError(f"buildings.method {self.method!r} is not a method; available: {', '.join(METHODS)}")
 
 
 @dataclasses.dataclass
@@ -106,9 +109,13 @@ def _coverage(poly, xy: np.ndarray, cell: float = 1.0) -> float:
 
 
 def reconstruct(xyz: np.ndarray, cfg: BuildingsConfig = BuildingsConfig(), *, rgb: np.ndarray | None = None,
-                tree_mask: np.ndarray | None = None, mask_grid: RasterGrid | None = None) -> BuildingsResult:
-    """Building records from a metric cloud ``xyz`` ([N, 3], z up)."""
+                tree_mask: np.ndarray | None = None, mask_grid: RasterGrid | None = None,
+                ortho: np.ndarray | None = None, ortho_grid: RasterGrid | None = None) -> BuildingsResult:
+    """Building records from a metric cloud ``xyz`` ([N, 3], z up); ``ortho`` (an orthophoto in the same
+    frame, with its grid) is what the ``lines`` method reads its roof lines from."""
     xyz = check_cloud("input", xyz, 10, "building reconstruction")
+    if cfg.method == "lines" and (ortho is None or ortho_grid is None):
+        raise InputDataError("method 'lines' reads roof lines from an orthophoto: none was given (--ortho)")
     ext = np.ptp(xyz, axis=0)
     if max(ext[0], ext[1]) < 5.0 or (np.abs(xyz[:, :2]).max() <= 180 and max(ext[0], ext[1]) < 1.0):
         raise InputDataError(f"the cloud spans {ext[0]:.4g} x {ext[1]:.4g} units: it looks like degrees or a "
@@ -159,7 +166,7 @@ def reconstruct(xyz: np.ndarray, cfg: BuildingsConfig = BuildingsConfig(), *, rg
         z_base = float(min(R.sample_bilinear(dtm, g.grid, ring).min(), R.sample_bilinear(dtm, g.grid, inner).min()))
         zr = xyz[c.index, 2]
         z_roof = float(np.median(zr))
-        m = lod22_solid(c.id, fp, z_base, xyz[c.index], cfg) if cfg.method == "lod22" else RoofModel(None, "")
+        m = _model(c.id, fp, z_base, xyz[c.index], cfg, ortho, ortho_grid)
         solid, note, rmse = m.solid, m.note, m.rmse_m
         if solid is None:
             try:
@@ -174,7 +181,8 @@ def reconstruct(xyz: np.ndarray, cfg: BuildingsConfig = BuildingsConfig(), *, rg
         cov = _coverage(fp, inner)
         n_roof = solid.semantics.count("RoofSurface")
         solid.attributes.update({"measuredHeight": round(z_roof - z_base, 3),
-                                 "roofType": "flat (LoD1.2)" if solid.lod != "2.2" else f"planes ({n_roof})",
+                                 "roofType": {"1.2": "flat (LoD1.2)", "1.3": f"stepped ({n_roof} blocks)"}.get(
+                                     solid.lod, f"planes ({n_roof})"),
                                  "roofPlanes": n_roof, "rmse_m": round(rmse, 3), "status": "ok", "lod": solid.lod,
                                  "coverage": round(cov, 3), "method": cfg.method, "note": note})
         records.append(BuildingRecord(c.id, "ok" if not problems else "invalid solid", n, solid, fp,
@@ -183,6 +191,19 @@ def reconstruct(xyz: np.ndarray, cfg: BuildingsConfig = BuildingsConfig(), *, rg
     return BuildingsResult(records, float(g.ground.mean()),
                            {"ground": int(g.ground.sum()), "noise": int(noise.sum()), "vegetation": int(veg.sum())},
                            secs)
+
+
+def _model(bid: str, fp, z_base: float, pts: np.ndarray, cfg: BuildingsConfig, ortho, ortho_grid) -> "RoofModel":
+    """The method's model of one building (``solid`` None: the caller builds the LoD1.2 box)."""
+    from gsrecon.geom import stepped
+
+    if cfg.method == "lod22":
+        return lod22_solid(bid, fp, z_base, pts, cfg)
+    if cfg.method == "planes":
+        return stepped.planes_model(bid, fp, z_base, thin_xy(pts, cfg.thin_cell_m), cfg.stepped, cfg.roofplanes)
+    if cfg.method == "lines":
+        return stepped.lines_model(bid, fp, z_base, thin_xy(pts, cfg.thin_cell_m), ortho, ortho_grid, cfg.stepped)
+    return RoofModel(None, "")
 
 
 @dataclasses.dataclass
@@ -447,7 +468,7 @@ def planes_json(result: BuildingsResult) -> dict:
 
     planes = []
     for r in result.models:
-        if r.solid.lod == "2.2":
+        if r.solid.lod != "1.2":
             for f, sem in zip(r.solid.faces, r.solid.semantics):
                 if sem != "RoofSurface":
                     continue

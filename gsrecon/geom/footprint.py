@@ -36,11 +36,13 @@ def _intersect(p1, d1, p2, d2):
     return np.asarray(p1) + t * np.asarray(d1)
 
 
-def regularize(poly, tolerance_m: float = 0.5, angle_tol_deg: float = 15.0, corner_cut_m: float = 5.0):
+def regularize(poly, tolerance_m: float = 0.5, angle_tol_deg: float = 15.0, corner_cut_m: float = 5.0,
+               theta: float | None = None):
     """A regular version of ``poly`` (shapely Polygon); falls back to the simplified polygon when the
     rebuilt ring is invalid or moves the area by more than 20 %. An unsnapped edge shorter than
     ``corner_cut_m`` between two perpendicular snapped edges is a cut corner (hulls cut re-entrant
-    corners): it is dropped and the right angle restored."""
+    corners): it is dropped and the right angle restored. ``theta``: the orientation to snap to (default:
+    the polygon's own dominant orientation; a roof part takes its building's)."""
     import shapely
     from shapely.geometry import Polygon
 
@@ -50,7 +52,8 @@ def regularize(poly, tolerance_m: float = 0.5, angle_tol_deg: float = 15.0, corn
     if simple.geom_type != "Polygon":
         return simple
     ring = np.asarray(simple.exterior.coords)
-    theta = dominant_orientation(ring)
+    if theta is None:
+        theta = dominant_orientation(ring)
     tol = math.radians(angle_tol_deg)
     lines = []   # (point, direction, length, snapped)
     for a, b in zip(ring[:-1], ring[1:]):

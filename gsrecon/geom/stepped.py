@@ -1,0 +1,493 @@
+"""Stepped block models (LoD1.3): the two papers' roof models, one building at a time.
+
+Both cut the footprint into cells, give each cell a height from the points over it, merge neighbouring
+cells of similar height into blocks and extrude each block to its height — flat roofs, walls at the
+steps (``roofs.partition_mesh`` with horizontal planes builds the solid, so it is closed and
+T-junction free the same way the LoD2.2 solids are).
+
+**Model A, ``lines``** (uav-orthophoto-pointcloud-buildings §2.4–2.5): the orthophoto is cropped to the
+building; OpenCV's line segment detector finds its edges; the segments are clustered by direction into
+the roof's dominant orientations (those within ``direction_deg`` of the footprint's own axes snapped to
+them), collinear and close parallel segments merged, gaps up to ``gap_m`` bridged, short segments and
+those on the outline dropped. The refined lines are extended across the footprint and intersected into
+cells. Each cell is gridded (``cell_m``); the highest point per grid cell is its height and the mode of
+those heights is the cell's height (eq. 2 and the frequency rule of §2.5).
+
+**Model B, ``planes``** (gaussian-splatting-buildings-cfd §2.3.2–2.3.3): HISA roof intervals (z
+histogram in ``interval_m`` bins; intervals holding less than ``interval_min_fraction`` of the
+building's points are walls and clutter); RANSAC planes in them, split by DBSCAN, and only clusters at
+least ``min_density_ratio`` times as dense as the building kept (real planes are dense); each plane's
+points rasterised, holes and edge defects closed by dilation then erosion, the longest boundary traced
+(on a binary mask the border Canny marks is the mask's own border, so it is traced directly), simplified
+by Ramer–Douglas–Peucker and regularised (``footprint.regularize``: dominant orientation, right angles,
+collinear runs merged). The footprint is cut by the plane outlines; each cell takes the highest plane
+over it (an upper roof hides the lower one's edge from an airborne sensor) and that plane's median
+height — the prisms "extruded to the corresponding height" (the paper's LoD2/"LoD2.5" stepped form).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from gsrecon.core.errors import ConfigError, InputDataError
+
+UP = np.array([0.0, 0.0, 1.0])
+_GRID_M = 0.01       # plane outlines and the footprint are noded on this grid
+
+
+@dataclasses.dataclass(frozen=True)
+class StepConfig:
+    # both models
+    merge_height_m: float = 0.5        # neighbouring cells closer in height than this are one block
+    min_block_m2: float = 2.0          # a smaller block joins the neighbour it shares most boundary with
+    min_cell_samples: int = 3          # a cell with fewer height samples takes its neighbour's height
+    height_bin_m: float = 0.25         # mode of a cell's heights: histogram bin
+    # model A (lines, orthophoto)
+    crop_margin_m: float = 1.0         # the orthophoto crop around the footprint
+    min_line_m: float = 1.5            # shorter refined lines are dropped
+    direction_deg: float = 8.0         # segments this close in direction are one orientation
+    merge_offset_m: float = 0.4        # parallel lines this close across are one line
+    gap_m: float = 2.0                 # collinear segments this far apart are bridged
+    outline_m: float = 0.6             # a line this close to the footprint outline all along is the outline
+    cell_m: float = 0.5                # the max-z grid inside each cell
+    # model B (planes, points)
+    interval_m: float = 1.5            # HISA roof intervals
+    interval_min_fraction: float = 0.02
+    min_density_ratio: float = 0.3     # plane clusters less dense than this x the building's are not planes
+    mask_spacings: float = 1.5         # plane mask pixel, in point spacings
+    close_px: int = 2                  # dilation/erosion radius (pixels)
+    rdp_m: float = 0.3                 # Ramer-Douglas-Peucker tolerance (also the regularisation tolerance)
+    angle_deg: float = 15.0            # regularisation: edges this close to the dominant axes are snapped
+
+    def __post_init__(self):
+        if not (self.merge_height_m >= 0 and self.cell_m > 0 and self.interval_m > 0 and self.height_bin_m > 0):
+            raise ConfigError("stepped: merge_height_m must be >= 0; cell_m, interval_m and height_bin_m > 0")
+        if not (0 < self.direction_deg < 45):
+            raise ConfigError(f"stepped.direction_deg must lie in (0, 45), got {self.direction_deg}")
+
+
+@dataclasses.dataclass
+class Line:
+    point: np.ndarray       # a point on the line (xy)
+    direction: np.ndarray   # unit (xy)
+    length: float           # of the refined segment (before extension)
+
+
+# --------------------------------------------------------------------------------------------------
+# heights
+
+def mode_height(samples: np.ndarray, bin_m: float) -> float:
+    """The most frequent height: the median of the samples in the fullest ``bin_m`` bin."""
+    samples = np.asarray(samples, dtype=np.float64)
+    lo = float(samples.min())
+    k = np.floor((samples - lo) / bin_m).astype(np.int64)
+    best = int(np.argmax(np.bincount(k)))
+    return float(np.median(samples[k == best]))
+
+
+def grid_max(xyz: np.ndarray, cell_m: float) -> np.ndarray:
+    """The highest z of the points in each occupied ``cell_m`` grid cell (eq. 2 of model A)."""
+    if len(xyz) == 0:
+        return np.zeros(0)
+    ij = np.floor(xyz[:, :2] / cell_m).astype(np.int64)
+    _, inv = np.unique(ij, axis=0, return_inverse=True)
+    out = np.full(int(inv.max()) + 1, -np.inf)
+    np.maximum.at(out, inv.ravel(), xyz[:, 2])
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# model A: lines from the orthophoto
+
+def detect_segments(image: np.ndarray, grid, footprint, margin_m: float) -> np.ndarray:
+    """Line segments [K, 4] (x1, y1, x2, y2, metres) that OpenCV's LSD finds in the orthophoto crop around
+    ``footprint``; empty when the orthophoto does not cover it."""
+    import cv2
+
+    xmin, ymin, xmax, ymax = footprint.buffer(margin_m).bounds
+    c0, r0 = grid.world_to_pixel(xmin, ymax)
+    c1, r1 = grid.world_to_pixel(xmax, ymin)
+    c0, r0 = max(0, int(math.floor(c0))), max(0, int(math.floor(r0)))
+    c1, r1 = min(grid.width, int(math.ceil(c1)) + 1), min(grid.height, int(math.ceil(r1)) + 1)
+    if c1 - c0 < 8 or r1 - r0 < 8:
+        return np.zeros((0, 4))
+    crop = np.asarray(image[r0:r1, c0:c1])
+    if crop.ndim == 3:
+        crop = crop[..., :3].mean(axis=2)
+    if crop.dtype != np.uint8:
+        hi = float(np.nanmax(crop)) or 1.0
+        crop = crop * (255.0 / hi) if hi > 1.0 else crop * 255.0
+    gray = np.clip(np.nan_to_num(crop), 0, 255).astype(np.uint8)
+    found = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD).detect(gray)[0]
+    if found is None:
+        return np.zeros((0, 4))
+    s = found.reshape(-1, 4).astype(np.float64)
+    x1, y1 = grid.pixel_to_world(s[:, 0] + c0, s[:, 1] + r0)
+    x2, y2 = grid.pixel_to_world(s[:, 2] + c0, s[:, 3] + r0)
+    return np.stack([x1, y1, x2, y2], axis=1)
+
+
+def _angle_diff(a, b):
+    """|a - b| for undirected angles (modulo pi), in [0, pi/2]."""
+    return np.abs((np.asarray(a) - np.asarray(b) + math.pi / 2) % math.pi - math.pi / 2)
+
+
+def dominant_directions(angles: np.ndarray, weights: np.ndarray, tol: float, theta: float | None = None,
+                        min_share: float = 0.1) -> list[float]:
+    """Direction clusters of undirected ``angles`` (radians), strongest first: the angle with the most
+    length within ``tol`` seeds a cluster, its members leave, repeat while the rest holds at least
+    ``min_share`` of the total. A cluster within ``tol`` of ``theta`` or ``theta + pi/2`` is snapped to it."""
+    left = np.ones(len(angles), dtype=bool)
+    total = float(weights.sum())
+    out = []
+    diff = _angle_diff(angles[:, None], angles[None, :])
+    while left.any() and weights[left].sum() >= min_share * total:
+        score = ((diff < tol) & left[None, :]) @ weights
+        score[~left] = -1
+        seed = int(np.argmax(score))
+        members = left & (diff[seed] < tol)
+        w = weights[members]
+        a = 0.5 * math.atan2(float(w @ np.sin(2 * angles[members])), float(w @ np.cos(2 * angles[members])))
+        if theta is not None:
+            for axis in (theta, theta + math.pi / 2):
+                if _angle_diff(a, axis) < tol:
+                    a = axis
+        out.append(a % math.pi)
+        left &= ~members
+    return out
+
+
+def refine_lines(segments: np.ndarray, footprint, theta: float, cfg: StepConfig) -> list[Line]:
+    """Model A's refinement: direction clusters, snapped segments, collinear/close parallel ones merged
+    with gaps bridged, short ones and the outline dropped."""
+    import shapely
+
+    if len(segments) == 0:
+        return []
+    p, q = segments[:, :2], segments[:, 2:]
+    d = q - p
+    length = np.hypot(d[:, 0], d[:, 1])
+    ok = length > 1e-6
+    p, q, d, length = p[ok], q[ok], d[ok], length[ok]
+    # only segments over the roof: most of their length inside the footprint
+    near = footprint.buffer(cfg.merge_offset_m)
+    inside = np.array([shapely.LineString([a, b]).intersection(near).length for a, b in zip(p, q)])
+    keep = inside >= 0.5 * length
+    p, q, d, length = p[keep], q[keep], d[keep], length[keep]
+    if not len(p):
+        return []
+    ang = np.arctan2(d[:, 1], d[:, 0]) % math.pi
+    tol = math.radians(cfg.direction_deg)
+    dirs = dominant_directions(ang, length, tol, theta)
+    out: list[Line] = []
+    assigned = np.full(len(p), -1)
+    for k, a in enumerate(dirs):
+        free = (assigned < 0) & (_angle_diff(ang, a) < tol)
+        assigned[free] = k
+    for k, a in enumerate(dirs):
+        sel = np.flatnonzero(assigned == k)
+        if not len(sel):
+            continue
+        u_dir = np.array([math.cos(a), math.sin(a)])
+        n_dir = np.array([-u_dir[1], u_dir[0]])
+        mid = (p[sel] + q[sel]) / 2
+        v = mid @ n_dir
+        u0 = np.minimum(p[sel] @ u_dir, q[sel] @ u_dir)
+        u1 = np.maximum(p[sel] @ u_dir, q[sel] @ u_dir)
+        w = length[sel]
+        order = np.argsort(v)
+        groups: list[list[int]] = []
+        for i in order:      # close parallel lines: one offset (length-weighted) per group
+            if groups and abs(v[i] - np.average(v[groups[-1]], weights=w[groups[-1]])) < cfg.merge_offset_m:
+                groups[-1].append(i)
+            else:
+                groups.append([i])
+        for g in groups:
+            g = np.asarray(g)
+            vv = float(np.average(v[g], weights=w[g]))
+            runs = []
+            for i in g[np.argsort(u0[g])]:          # collinear pieces: gaps up to gap_m bridged
+                if runs and u0[i] <= runs[-1][1] + cfg.gap_m:
+                    runs[-1][1] = max(runs[-1][1], u1[i])
+                else:
+                    runs.append([u0[i], u1[i]])
+            for a0, a1 in runs:
+                if a1 - a0 < cfg.min_line_m:
+                    continue
+                s0, s1 = a0 * u_dir + vv * n_dir, a1 * u_dir + vv * n_dir
+                samples = [shapely.Point(s0 + t * (s1 - s0)) for t in np.linspace(0, 1, 7)]
+                if max(footprint.exterior.distance(s) for s in samples) < cfg.outline_m:
+                    continue                          # the outline itself: the footprint has it
+                out.append(Line((s0 + s1) / 2, u_dir.copy(), float(a1 - a0)))
+    return out
+
+
+def cells_from_lines(footprint, lines: list[Line]) -> list:
+    """The refined lines extended across the footprint and intersected: cells tiling it."""
+    from gsrecon.geom.roofs import Edge, arrangement
+
+    return arrangement(footprint, [Edge(-1, -1, "line", ln.point, ln.direction, 0) for ln in lines])
+
+
+# --------------------------------------------------------------------------------------------------
+# model B: plane outlines from the points
+
+def roof_intervals(z: np.ndarray, interval_m: float, min_count: int) -> np.ndarray:
+    """HISA roof intervals: True for points in a ``interval_m`` z bin holding at least ``min_count``."""
+    k = np.floor((z - z.min()) / interval_m).astype(np.int64)
+    return np.bincount(k)[k] >= min_count
+
+
+def plane_mask_outline(xy: np.ndarray, pixel_m: float, close_px: int, rdp_m: float):
+    """The outline (shapely Polygon, or None) of points ``xy``: rasterised, closed (dilation then
+    erosion), holes filled, the longest boundary traced and simplified by Ramer–Douglas–Peucker."""
+    import cv2
+    from shapely.geometry import Polygon
+
+    pad = close_px + 2
+    lo = xy.min(axis=0) - pad * pixel_m
+    ij = np.floor((xy - lo) / pixel_m).astype(np.int64)
+    w, h = int(ij[:, 0].max()) + pad + 1, int(ij[:, 1].max()) + pad + 1
+    mask = np.zeros((h, w), dtype=np.uint8)
+    mask[ij[:, 1], ij[:, 0]] = 255
+    if close_px > 0:
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close_px + 1, 2 * close_px + 1))
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel)
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return None
+    longest = max(contours, key=lambda c: cv2.arcLength(c, True))
+    simple = cv2.approxPolyDP(longest, rdp_m / pixel_m, True).reshape(-1, 2).astype(np.float64)
+    if len(simple) < 3:
+        return None
+    # pixel (i, j) covers [lo + i * pixel, lo + (i + 1) * pixel): the traced border runs through pixel
+    # centres of the boundary pixels, half a pixel inside the mask's edge — close enough at this scale
+    poly = Polygon(lo + (simple + 0.5) * pixel_m)
+    if not poly.is_valid:
+        poly = poly.buffer(0)
+    return poly if poly.area > 0 else None
+
+
+def plane_outlines(pts: np.ndarray, footprint, theta: float, spacing: float, cfg: StepConfig,
+                   plane_cfg=None) -> list[tuple]:
+    """Model B's roof planes: (regularised outline clipped to the footprint, point indices), highest
+    plane first."""
+    import shapely
+
+    from gsrecon.geom.footprint import regularize
+    from gsrecon.geom.roofplanes import RoofPlaneConfig, extract_roof_planes
+
+    plane_cfg = plane_cfg or RoofPlaneConfig()
+    n = len(pts)
+    in_roof = np.flatnonzero(roof_intervals(pts[:, 2], cfg.interval_m,
+                                            max(plane_cfg.min_points, int(cfg.interval_min_fraction * n))))
+    if len(in_roof) < plane_cfg.min_points:
+        return []
+    density = n / max(footprint.area, 1e-9)
+    out = []
+    for pl in extract_roof_planes(pts[in_roof], plane_cfg, spacing_m=spacing):
+        idx = in_roof[pl.index]
+        hull = shapely.MultiPoint(pts[idx, :2]).convex_hull
+        if hull.area <= 0 or len(idx) / hull.area < cfg.min_density_ratio * density:
+            continue
+        poly = plane_mask_outline(pts[idx, :2], cfg.mask_spacings * spacing, cfg.close_px, cfg.rdp_m)
+        if poly is None:
+            continue
+        try:
+            poly = regularize(poly, cfg.rdp_m, cfg.angle_deg, theta=theta)
+        except InputDataError:
+            continue
+        poly = poly.intersection(footprint)
+        parts = [g for g in shapely.get_parts(poly) if g.geom_type == "Polygon" and g.area > 0]
+        if not parts:
+            continue
+        out.append((max(parts, key=lambda g: g.area), idx))
+    out.sort(key=lambda o: -float(np.median(pts[o[1], 2])))
+    return out
+
+
+def cells_from_outlines(footprint, outlines: list) -> tuple[list, np.ndarray]:
+    """The footprint cut by the plane outlines; per cell the index of the first (highest) outline over
+    it, -1 where none is."""
+    import shapely
+
+    lines = [footprint.exterior, *footprint.interiors] + [o.exterior for o, _ in outlines]
+    # noded on a 1 cm grid: outlines run along the footprint's edges, and lines that nearly coincide
+    # would leave nodes a hair apart (cells that do not share their vertices: no closed mesh)
+    noded = shapely.unary_union(lines, grid_size=_GRID_M)
+    cells = [c for c in shapely.get_parts(shapely.polygonize(shapely.get_parts(noded)))
+             if c.area > 1e-6 and footprint.contains(c.representative_point())]
+    source = np.full(len(cells), -1, dtype=np.int64)
+    for i, c in enumerate(cells):
+        p = c.representative_point()
+        for k, (o, _) in enumerate(outlines):
+            if o.contains(p):
+                source[i] = k
+                break
+    return cells, source
+
+
+# --------------------------------------------------------------------------------------------------
+# blocks and the solid
+
+def cell_adjacency(cells: list) -> dict:
+    """{(i, j): shared boundary length} for cells sharing more than a point (i < j)."""
+    import shapely
+
+    tree = shapely.STRtree(cells)
+    out = {}
+    for i, c in enumerate(cells):
+        for j in tree.query(c):
+            j = int(j)
+            if j <= i:
+                continue
+            shared = c.boundary.intersection(cells[j].boundary).length
+            if shared > 1e-6:
+                out[(i, j)] = shared
+    return out
+
+
+def merge_blocks(cells: list, source: np.ndarray, samples: list[np.ndarray], stat, cfg: StepConfig
+                 ) -> tuple[np.ndarray, list[float]]:
+    """Blocks of cells: (block index per cell, block heights). ``source[c]`` indexes ``samples`` (the
+    height samples behind cell c; cells may share one), -1 or too few samples: the cell takes the
+    height of the neighbour it shares most boundary with. Neighbouring blocks closer than
+    ``merge_height_m`` merge, closest first; a block's height is ``stat`` of its samples; blocks under
+    ``min_block_m2`` join their longest-shared neighbour."""
+    adj = cell_adjacency(cells)
+    n = len(cells)
+    block = np.arange(n)
+    srcs = [({int(s)} if s >= 0 and len(samples[s]) >= cfg.min_cell_samples else set()) for s in source]
+    area = np.array([c.area for c in cells])
+
+    def height(b):
+        s = sorted(srcs[b])
+        return stat(np.concatenate([samples[k] for k in s])) if s else None
+
+    h = [height(b) for b in range(n)]
+    alive = set(range(n))
+    nb: dict[int, dict[int, float]] = {i: {} for i in range(n)}
+    for (i, j), L in adj.items():
+        nb[i][j] = nb[i].get(j, 0.0) + L
+        nb[j][i] = nb[j].get(i, 0.0) + L
+
+    def join(a, b):            # b into a
+        srcs[a] |= srcs[b]
+        area[a] += area[b]
+        block[block == b] = a
+        for k, L in nb.pop(b).items():
+            nb[k].pop(b, None)
+            if k != a:
+                nb[a][k] = nb[a].get(k, 0.0) + L
+                nb[k][a] = nb[k].get(a, 0.0) + L
+        alive.discard(b)
+        h[a] = height(a)
+
+    # cells without heights join the neighbour with heights they share most boundary with
+    for _ in range(n):
+        empty = [b for b in alive if h[b] is None and any(h[k] is not None for k in nb[b])]
+        if not empty:
+            break
+        for b in empty:
+            if b in alive and h[b] is None:
+                cand = [(L, k) for k, L in nb[b].items() if h[k] is not None]
+                if cand:
+                    join(max(cand)[1], b)
+    if any(h[b] is None for b in alive):
+        raise InputDataError("stepped model: no cell of the footprint holds enough points for a height")
+    while True:                # closest neighbours in height first
+        best = None
+        for a in alive:
+            for b in nb[a]:
+                dz = abs(h[a] - h[b])
+                if a < b and dz < cfg.merge_height_m and (best is None or dz < best[0]):
+                    best = (dz, a, b)
+        if best is None:
+            break
+        join(best[1], best[2])
+    while True:                # small blocks join the neighbour they share most boundary with
+        small = [b for b in alive if area[b] < cfg.min_block_m2 and nb[b]]
+        if not small:
+            break
+        b = min(small, key=lambda x: area[x])
+        join(max((L, k) for k, L in nb[b].items())[1], b)
+    ids = {b: i for i, b in enumerate(sorted(alive))}
+    return np.array([ids[b] for b in block]), [h[b] for b in sorted(alive)]
+
+
+def stepped_solid(bid: str, fp, z_base: float, cells: list, labels: np.ndarray, heights: list[float],
+                  pts: np.ndarray, method: str, min_height_m: float = 0.5):
+    """The LoD1.3 solid of blocks (cells with block ``labels``, each extruded to its height) and its
+    fit to the building's points, as a ``buildings.RoofModel``."""
+    from gsrecon.core.io.cityjson import check_solid
+    from gsrecon.geom.buildings import RoofModel
+    from gsrecon.geom.footprint import solid_from_mesh
+    from gsrecon.geom.roofs import RoofPartition, partition_mesh
+
+    heights = [max(float(z), z_base + min_height_m) for z in heights]
+    planes = [(UP, -z) for z in heights]
+    part = RoofPartition(cells, np.asarray(labels), [])
+    try:
+        mesh = partition_mesh(part, planes, z_base, min_height_m)
+        solid = solid_from_mesh(bid, *mesh, lod="1.3")
+    except (InputDataError, ValueError) as e:
+        return RoofModel(None, f"{method}: the blocks did not make a solid ({e}): LoD1.2 box")
+    problems = check_solid(solid)
+    if problems:
+        return RoofModel(None, f"{method}: the blocks did not make a valid solid ({'; '.join(problems)}): LoD1.2 box")
+    k = part.plane_of(pts[:, :2])
+    over = k >= 0
+    if not over.any():
+        return RoofModel(None, f"{method}: no point over the blocks: LoD1.2 box")
+    resid = np.full(len(pts), np.nan)
+    resid[over] = pts[over, 2] - np.asarray(heights)[k[over]]
+    rmse = float(np.sqrt(np.mean(resid[over] ** 2)))
+    fit = float(np.mean(np.minimum(np.abs(resid[over]), 1.0)))
+    return RoofModel(solid, f"LoD1.3 ({method}): {len(heights)} block(s) from {len(cells)} cells", rmse, part,
+                     planes, fit, mesh, resid)
+
+
+def lines_model(bid: str, fp, z_base: float, pts: np.ndarray, image: np.ndarray, grid, cfg: StepConfig):
+    """Model A for one building: orthophoto lines -> cells -> mode heights -> blocks -> LoD1.3."""
+    import shapely
+
+    from gsrecon.geom.footprint import dominant_orientation
+
+    theta = dominant_orientation(np.asarray(fp.exterior.coords))
+    lines = refine_lines(detect_segments(image, grid, fp, cfg.crop_margin_m), fp, theta, cfg)
+    cells = cells_from_lines(fp, lines)
+    if not cells:
+        cells = [fp]
+    samples = []
+    for c in cells:
+        inside = shapely.contains_xy(c, pts[:, 0], pts[:, 1])
+        samples.append(grid_max(pts[inside], cfg.cell_m))
+    labels, heights = merge_blocks(cells, np.arange(len(cells)), samples,
+                                   lambda s: mode_height(s, cfg.height_bin_m), cfg)
+    m = stepped_solid(bid, fp, z_base, cells, labels, heights, pts, "lines")
+    if m.solid is not None:
+        m.note += f", {len(lines)} roof line(s)"
+    return m
+
+
+def planes_model(bid: str, fp, z_base: float, pts: np.ndarray, cfg: StepConfig, plane_cfg=None):
+    """Model B for one building: HISA intervals -> RANSAC planes -> outlines -> prisms -> LoD1.3."""
+    from gsrecon.geom.footprint import dominant_orientation
+    from gsrecon.geom.ground import point_spacing
+    from gsrecon.geom.buildings import RoofModel
+
+    theta = dominant_orientation(np.asarray(fp.exterior.coords))
+    spacing = point_spacing(pts)
+    outlines = plane_outlines(pts, fp, theta, spacing, cfg, plane_cfg)
+    if not outlines:
+        return RoofModel(None, "planes: no roof plane found: LoD1.2 box")
+    cells, source = cells_from_outlines(fp, outlines)
+    samples = [pts[idx, 2] for _, idx in outlines]
+    labels, heights = merge_blocks(cells, source, samples, np.median, cfg)
+    m = stepped_solid(bid, fp, z_base, cells, labels, heights, pts, "planes")
+    if m.solid is not None:
+        m.note += f", {len(outlines)} roof plane outline(s)"
+    return m
