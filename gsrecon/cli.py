@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from gsrecon import __version__
-from gsrecon.core.errors import GsreconError, InputDataError
+from gsrecon.core.errors import ConfigError, GsreconError, InputDataError
 from gsrecon.synth.config import PRESETS
 
 log = logging.getLogger("gsrecon")
@@ -253,19 +253,32 @@ def cmd_buildings(args) -> int:
 
     from gsrecon.core.io.clouds import read_cloud
     from gsrecon.core.io.rasters import read_raster
-    from gsrecon.geom.buildings import BuildingsConfig, reconstruct, write_buildings
+    from gsrecon.geom.buildings import LODS, BuildingsConfig, reconstruct, write_buildings
 
     cfg = _stage_config(BuildingsConfig, args, "buildings")
-    if args.method:
-        cfg = dataclasses.replace(cfg, method=args.method)
+    method = args.method
+    if args.lod:
+        implied = "lines" if args.lod == "1.3" and args.ortho else LODS[args.lod]
+        lod_of = {"boxes": "1.2", "lines": "1.3", "planes": "1.3", "lod22": "2.2"}
+        if method and lod_of[method] != args.lod:
+            raise ConfigError(f"--method {method} builds LoD{lod_of[method]}, not the --lod {args.lod} asked for")
+        method = method or implied
+    if method:
+        cfg = dataclasses.replace(cfg, method=method)
     _print_config("buildings", cfg)
     cloud = read_cloud(args.cloud)
     mask, grid = (None, None)
     if args.tree_mask:
         mask, grid = read_raster(args.tree_mask, sidecar=args.tree_mask_grid)
+    ortho, ortho_grid = (None, None)
+    if args.ortho:
+        ortho, ortho_grid = read_raster(args.ortho, sidecar=args.ortho_grid)
+        if ortho.ndim not in (2, 3):
+            raise InputDataError(f"{args.ortho}: an orthophoto must be a grey or colour image, got shape {ortho.shape}")
     t0 = time.perf_counter()
     try:
-        res = reconstruct(cloud.xyz, cfg, rgb=cloud.fields.get("rgb"), tree_mask=mask, mask_grid=grid)
+        res = reconstruct(cloud.xyz, cfg, rgb=cloud.fields.get("rgb"), tree_mask=mask, mask_grid=grid,
+                          ortho=ortho, ortho_grid=ortho_grid)
     except InputDataError as e:
         raise InputDataError(f"{args.cloud}: {e}") from None
     rep = write_buildings(args.out, res, source=str(args.cloud), config=cfg)
@@ -492,7 +505,15 @@ def build_parser() -> argparse.ArgumentParser:
     bu.add_argument("--out", required=True, help="folder for buildings.city.json/.obj/.stl, footprints.geojson, ...")
     bu.add_argument("--tree-mask", help="tree mask raster (GeoTIFF, or PNG with a JSON grid sidecar)")
     bu.add_argument("--tree-mask-grid", help="the PNG mask's grid JSON (default: MASK.json)")
-    bu.add_argument("--method", choices=["boxes", "lod22"], help="reconstruction method (default lod22)")
+    bu.add_argument("--ortho", help="orthophoto in the cloud's frame (GeoTIFF, or an image with a JSON grid "
+                                    "sidecar): the lines method reads roof lines from it")
+    bu.add_argument("--ortho-grid", help="the orthophoto image's grid JSON (default: ORTHO.json)")
+    bu.add_argument("--lod", choices=["1.2", "1.3", "2.2"],
+                    help="level of detail: 1.2 boxes, 1.3 stepped blocks (lines with --ortho, else planes), "
+                         "2.2 sloped roofs (default)")
+    bu.add_argument("--method", choices=["boxes", "lines", "planes", "lod22"],
+                    help="boxes (LoD1.2), lines (orthophoto roof lines, LoD1.3), planes (roof-plane outlines, "
+                         "LoD1.3), lod22 (roof-plane partition, LoD2.2; the default)")
 
     sf = sub.add_parser("sfm", help="images -> georeferenced sparse model (pycolmap)")
     sf.add_argument("images")

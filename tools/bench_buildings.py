@@ -1,14 +1,15 @@
-"""Building models on synthetic towns: roof-plane F1, footprint IoU and validity (issue #5's measures),
-on the simulated airborne lidar as generated and on a degraded copy (more range noise, a share of the
+"""Building models on synthetic towns: roof-plane F1, footprint IoU, validity, roof height RMSE and
+model-to-truth surface distance (issue #5's measures), on the simulated airborne lidar as generated and on a degraded copy (more range noise, a share of the
 building points dropped).
 
     python tools/bench_buildings.py --seeds 71-76 --work /tmp/bench_buildings [--noise 0.10 --drop 0.3]
-        [--method lod22] [--json docs/bench/buildings_tiny.json]
+        [--method lod22|planes|lines|boxes] [--json docs/bench/buildings_tiny.json]
 
 Towns are generated in WORK (``gsrecon synth --preset PRESET --seed S``; cached). The degraded lidar is
 simulated again with ``als_range_noise_m = NOISE`` (same town, same pulses) and then a random ``DROP``
-share of its building-class points removed. Every run uses the town's true tree mask and the default
-``BuildingsConfig`` (one rule for every town). Use seeds that were not used to develop the method.
+share of its building-class points removed. Every run uses the town's true tree mask and orthophoto
+(the ``lines`` method reads its roof lines from it) and the default ``BuildingsConfig`` (one rule for
+every town). Use seeds that were not used to develop the method.
 """
 
 from __future__ import annotations
@@ -58,6 +59,9 @@ def degraded_lidar(preset: str, seed: int, noise: float, drop: float, out: pathl
     return out
 
 
+GEOMETRY = ("mean_height_rmse_m", "mean_surface_rmse_m", "mean_surface_p95_m")
+
+
 def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path, cfg) -> dict:
     from gsrecon.core.io.clouds import read_cloud
     from gsrecon.core.io.rasters import read_raster
@@ -67,15 +71,18 @@ def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path,
     cloud = read_cloud(cloud_path)
     mask, grid = read_raster(town_dir / "ortho" / "trees.png", sidecar=town_dir / "ortho" / "ortho.json")
     t = time.perf_counter()
-    res = reconstruct(cloud.xyz, cfg, tree_mask=mask, mask_grid=grid)
+    ortho, ortho_grid = read_raster(town_dir / "ortho" / "ortho.tif")
+    res = reconstruct(cloud.xyz, cfg, tree_mask=mask, mask_grid=grid, ortho=ortho, ortho_grid=ortho_grid)
     seconds = time.perf_counter() - t
     rep = write_buildings(out, res, source=str(cloud_path), config=cfg)
     m = evaluate_buildings(out, town_dir)
     scene = json.loads((town_dir / "scene.json").read_text())
     kinds = {b["id"]: f"{b['roof_type']} {b['footprint']}" for b in scene["buildings"]}
-    return {"mean_plane_f1": m["mean_plane_f1"], "mean_footprint_iou": m["mean_footprint_iou"],
+    return {**{k: m[k] for k in GEOMETRY}, "mean_plane_f1": m["mean_plane_f1"],
+            "mean_footprint_iou": m["mean_footprint_iou"],
             "valid": rep["valid"], "models": rep["models"], "candidates": rep["buildings"],
-            "lod22": sum(1 for r in res.models if r.solid.lod == "2.2"), "seconds": round(seconds, 2),
+            "lod22": sum(1 for r in res.models if r.solid.lod == "2.2"),
+            "lod13": sum(1 for r in res.models if r.solid.lod == "1.3"), "seconds": round(seconds, 2),
             "buildings": [{**b, "kind": kinds.get(b["gt"], "")} for b in m["buildings"]]}
 
 
@@ -98,21 +105,26 @@ def main(argv=None) -> int:
     rows = []
     for seed in args.seeds:
         td = town(args.preset, seed, args.work)
-        clean = run_one(td / "lidar" / "als.las", td, args.work / f"out_s{seed}_clean", cfg)
+        clean = run_one(td / "lidar" / "als.las", td, args.work / f"out_s{seed}_{args.method}_clean", cfg)
         deg_path = degraded_lidar(args.preset, seed, args.noise, args.drop,
                                   args.work / f"{args.preset}_s{seed}_n{args.noise:g}_d{args.drop:g}.las")
-        degraded = run_one(deg_path, td, args.work / f"out_s{seed}_degraded", cfg)
+        degraded = run_one(deg_path, td, args.work / f"out_s{seed}_{args.method}_degraded", cfg)
         rows.append({"seed": seed, "clean": clean, "degraded": degraded})
         print(f"seed {seed}: F1 {clean['mean_plane_f1']:.3f} (degraded {degraded['mean_plane_f1']:.3f}), "
               f"footprint IoU {clean['mean_footprint_iou']:.3f} ({degraded['mean_footprint_iou']:.3f}), "
               f"valid {clean['valid']}/{clean['models']} ({degraded['valid']}/{degraded['models']}), "
-              f"LoD2.2 {clean['lod22']} ({degraded['lod22']}), {clean['seconds']:.1f} s", flush=True)
+              f"LoD2.2 {clean['lod22']} ({degraded['lod22']}), LoD1.3 {clean['lod13']} ({degraded['lod13']}), "
+              f"height RMSE {clean['mean_height_rmse_m']:.3f} m ({degraded['mean_height_rmse_m']:.3f}), "
+              f"{clean['seconds']:.1f} s", flush=True)
     summary = {v: {"mean_plane_f1": float(np.mean([r[v]["mean_plane_f1"] for r in rows])),
                    "mean_footprint_iou": float(np.mean([r[v]["mean_footprint_iou"] for r in rows])),
+                   **{k: float(np.mean([r[v][k] for r in rows])) for k in GEOMETRY},
                    "valid": sum(r[v]["valid"] for r in rows), "models": sum(r[v]["models"] for r in rows),
                    "buildings_gt": sum(len(r[v]["buildings"]) for r in rows)} for v in ("clean", "degraded")}
     for v, s in summary.items():
         print(f"{v}: mean roof-plane F1 {s['mean_plane_f1']:.3f}, footprint IoU {s['mean_footprint_iou']:.3f}, "
+              f"roof height RMSE {s['mean_height_rmse_m']:.3f} m, surface distance RMSE {s['mean_surface_rmse_m']:.3f} m "
+              f"(p95 {s['mean_surface_p95_m']:.3f} m), "
               f"{s['valid']}/{s['models']} valid solids for {s['buildings_gt']} true buildings")
     if args.json:
         from gsrecon.core.io import write_json

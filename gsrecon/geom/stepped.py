@@ -53,6 +53,7 @@ class StepConfig:
     gap_m: float = 2.0                 # collinear segments this far apart are bridged
     outline_m: float = 0.6             # a line this close to the footprint outline all along is the outline
     cell_m: float = 0.5                # the max-z grid inside each cell
+    cell_height: str = "median"        # of the grid heights: "median", or "mode" (the paper's: worse on slopes)
     # model B (planes, points)
     interval_m: float = 1.5            # HISA roof intervals
     interval_min_fraction: float = 0.02
@@ -65,6 +66,8 @@ class StepConfig:
     def __post_init__(self):
         if not (self.merge_height_m >= 0 and self.cell_m > 0 and self.interval_m > 0 and self.height_bin_m > 0):
             raise ConfigError("stepped: merge_height_m must be >= 0; cell_m, interval_m and height_bin_m > 0")
+        if self.cell_height not in ("mode", "median"):
+            raise ConfigError(f"stepped.cell_height must be 'mode' or 'median', got {self.cell_height!r}")
         if not (0 < self.direction_deg < 45):
             raise ConfigError(f"stepped.direction_deg must lie in (0, 45), got {self.direction_deg}")
 
@@ -241,12 +244,17 @@ def roof_intervals(z: np.ndarray, interval_m: float, min_count: int) -> np.ndarr
     return np.bincount(k)[k] >= min_count
 
 
-def plane_mask_outline(xy: np.ndarray, pixel_m: float, close_px: int, rdp_m: float):
-    """The outline (shapely Polygon, or None) of points ``xy``: rasterised, closed (dilation then
+def plane_mask_outline(xy: np.ndarray, pixel_m: float, close_px: int, rdp_m: float, theta: float = 0.0):
+    """The outline (shapely Polygon, or None) of points ``xy``: rasterised on a grid turned by ``theta``
+    (the building's orientation, so the mask's staircase runs along its walls), closed (dilation then
     erosion), holes filled, the longest boundary traced and simplified by Ramer–Douglas–Peucker."""
     import cv2
     from shapely.geometry import Polygon
 
+    c, s = math.cos(theta), math.sin(theta)
+    rot = np.array([[c, -s], [s, c]])          # local -> world
+    centre = xy.mean(axis=0)
+    xy = (xy - centre) @ rot                   # world -> local
     pad = close_px + 2
     lo = xy.min(axis=0) - pad * pixel_m
     ij = np.floor((xy - lo) / pixel_m).astype(np.int64)
@@ -265,7 +273,7 @@ def plane_mask_outline(xy: np.ndarray, pixel_m: float, close_px: int, rdp_m: flo
         return None
     # pixel (i, j) covers [lo + i * pixel, lo + (i + 1) * pixel): the traced border runs through pixel
     # centres of the boundary pixels, half a pixel inside the mask's edge — close enough at this scale
-    poly = Polygon(lo + (simple + 0.5) * pixel_m)
+    poly = Polygon((lo + (simple + 0.5) * pixel_m) @ rot.T + centre)
     if not poly.is_valid:
         poly = poly.buffer(0)
     return poly if poly.area > 0 else None
@@ -293,14 +301,16 @@ def plane_outlines(pts: np.ndarray, footprint, theta: float, spacing: float, cfg
         hull = shapely.MultiPoint(pts[idx, :2]).convex_hull
         if hull.area <= 0 or len(idx) / hull.area < cfg.min_density_ratio * density:
             continue
-        poly = plane_mask_outline(pts[idx, :2], cfg.mask_spacings * spacing, cfg.close_px, cfg.rdp_m)
+        poly = plane_mask_outline(pts[idx, :2], cfg.mask_spacings * spacing, cfg.close_px, cfg.rdp_m, theta)
         if poly is None:
             continue
         try:
             poly = regularize(poly, cfg.rdp_m, cfg.angle_deg, theta=theta)
         except InputDataError:
             continue
-        poly = poly.intersection(footprint)
+        # the traced border runs through the outermost points; the plane's edge lies half a point
+        # spacing beyond them on average
+        poly = poly.buffer(spacing / 2, join_style="mitre").intersection(footprint)
         parts = [g for g in shapely.get_parts(poly) if g.geom_type == "Polygon" and g.area > 0]
         if not parts:
             continue
@@ -309,12 +319,34 @@ def plane_outlines(pts: np.ndarray, footprint, theta: float, spacing: float, cfg
     return out
 
 
-def cells_from_outlines(footprint, outlines: list) -> tuple[list, np.ndarray]:
+def cells_from_outlines(footprint, outlines: list, sample_m: float = 0.2) -> tuple[list, np.ndarray]:
     """The footprint cut by the plane outlines; per cell the index of the first (highest) outline over
-    it, -1 where none is."""
+    it. The footprint left between outlines goes to the nearest one: it is cut along the Voronoi
+    boundaries of the outlines (sampled every ``sample_m``), so a gap between two roofs is shared
+    between them instead of following whichever touches it more."""
     import shapely
 
     lines = [footprint.exterior, *footprint.interiors] + [o.exterior for o, _ in outlines]
+    covered = shapely.union_all([o for o, _ in outlines])
+    gaps = footprint.difference(covered)
+    region = None
+    if len(outlines) > 1 and gaps.area > 1e-6:
+        samples, owner = [], []
+        for k, (o, _) in enumerate(outlines):
+            ring = o.exterior
+            d = np.linspace(0.0, ring.length, max(4, int(ring.length / sample_m)), endpoint=False)
+            samples += [ring.interpolate(x).coords[0] for x in d]
+            owner += [k] * len(d)
+        # each Voronoi cell belongs to the outline of the site inside it (looked up, not assumed by order)
+        sites = shapely.points(np.asarray(samples))
+        cells_v = shapely.get_parts(shapely.voronoi_polygons(shapely.multipoints(sites),
+                                                             extend_to=footprint.buffer(10.0)))
+        pair = shapely.STRtree(sites).query(cells_v, predicate="intersects")
+        cell_owner = np.full(len(cells_v), -1)
+        cell_owner[pair[0]] = np.asarray(owner)[pair[1]]
+        cells_v = shapely.make_valid(cells_v)
+        region = [shapely.union_all(cells_v[cell_owner == k]) for k in range(len(outlines))]
+        lines += [shapely.intersection(r.boundary, gaps) for r in region]
     # noded on a 1 cm grid: outlines run along the footprint's edges, and lines that nearly coincide
     # would leave nodes a hair apart (cells that do not share their vertices: no closed mesh)
     noded = shapely.unary_union(lines, grid_size=_GRID_M)
@@ -327,6 +359,9 @@ def cells_from_outlines(footprint, outlines: list) -> tuple[list, np.ndarray]:
             if o.contains(p):
                 source[i] = k
                 break
+        else:
+            if region is not None:
+                source[i] = next((k for k, r in enumerate(region) if r.contains(p)), -1)
     return cells, source
 
 
@@ -374,8 +409,9 @@ def merge_blocks(cells: list, source: np.ndarray, samples: list[np.ndarray], sta
         nb[i][j] = nb[i].get(j, 0.0) + L
         nb[j][i] = nb[j].get(i, 0.0) + L
 
-    def join(a, b):            # b into a
-        srcs[a] |= srcs[b]
+    def join(a, b, samples_too=True):            # b into a
+        if samples_too:
+            srcs[a] |= srcs[b]
         area[a] += area[b]
         block[block == b] = a
         for k, L in nb.pop(b).items():
@@ -413,7 +449,9 @@ def merge_blocks(cells: list, source: np.ndarray, samples: list[np.ndarray], sta
         if not small:
             break
         b = min(small, key=lambda x: area[x])
-        join(max((L, k) for k, L in nb[b].items())[1], b)
+        # ... keeping that neighbour's height: cells may share samples (model B: a plane's), and a
+        # sliver must not bring a whole other plane's points along
+        join(max((L, k) for k, L in nb[b].items())[1], b, samples_too=False)
     ids = {b: i for i, b in enumerate(sorted(alive))}
     return np.array([ids[b] for b in block]), [h[b] for b in sorted(alive)]
 
@@ -465,8 +503,8 @@ def lines_model(bid: str, fp, z_base: float, pts: np.ndarray, image: np.ndarray,
     for c in cells:
         inside = shapely.contains_xy(c, pts[:, 0], pts[:, 1])
         samples.append(grid_max(pts[inside], cfg.cell_m))
-    labels, heights = merge_blocks(cells, np.arange(len(cells)), samples,
-                                   lambda s: mode_height(s, cfg.height_bin_m), cfg)
+    stat = (lambda s: mode_height(s, cfg.height_bin_m)) if cfg.cell_height == "mode" else np.median
+    labels, heights = merge_blocks(cells, np.arange(len(cells)), samples, stat, cfg)
     m = stepped_solid(bid, fp, z_base, cells, labels, heights, pts, "lines")
     if m.solid is not None:
         m.note += f", {len(lines)} roof line(s)"
