@@ -142,8 +142,10 @@ def test_bad_input(tmp_path, capsys):
         reconstruct(np.full((20, 3), np.nan))
     with pytest.raises(InputDataError, match="needs at least 10"):
         reconstruct(np.zeros((0, 3)))
-    with pytest.raises(ConfigError, match="not built yet"):
-        BuildingsConfig(method="planes")
+    with pytest.raises(ConfigError, match="not a method"):
+        BuildingsConfig(method="mesh")
+    with pytest.raises(InputDataError, match="orthophoto"):
+        reconstruct(np.zeros((20, 3)) + np.arange(20)[:, None], BuildingsConfig(method="lines"))
     from gsrecon.core.frames import RasterGrid
 
     xy = rng.uniform(0, 50, (3000, 2))

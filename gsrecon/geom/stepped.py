@@ -58,8 +58,8 @@ class StepConfig:
     interval_m: float = 1.5            # HISA roof intervals
     interval_min_fraction: float = 0.02
     min_density_ratio: float = 0.3     # plane clusters less dense than this x the building's are not planes
-    mask_spacings: float = 1.5         # plane mask pixel, in point spacings
-    close_px: int = 2                  # dilation/erosion radius (pixels)
+    mask_spacings: float = 0.5         # plane mask pixel, in point spacings (fine: the outline's accuracy)
+    close_spacings: float = 2.0        # dilation/erosion radius, in point spacings (closes the gaps between points)
     rdp_m: float = 0.3                 # Ramer-Douglas-Peucker tolerance (also the regularisation tolerance)
     angle_deg: float = 15.0            # regularisation: edges this close to the dominant axes are snapped
 
@@ -244,10 +244,12 @@ def roof_intervals(z: np.ndarray, interval_m: float, min_count: int) -> np.ndarr
     return np.bincount(k)[k] >= min_count
 
 
-def plane_mask_outline(xy: np.ndarray, pixel_m: float, close_px: int, rdp_m: float, theta: float = 0.0):
+def plane_mask_outline(xy: np.ndarray, pixel_m: float, close_px: int, theta: float = 0.0):
     """The outline (shapely Polygon, or None) of points ``xy``: rasterised on a grid turned by ``theta``
     (the building's orientation, so the mask's staircase runs along its walls), closed (dilation then
-    erosion), holes filled, the longest boundary traced and simplified by Ramer–Douglas–Peucker."""
+    erosion), holes filled and the longest boundary traced — every boundary pixel a vertex (the
+    Ramer–Douglas–Peucker simplification is the first step of ``footprint.regularize``, which places each
+    regular edge from these dense vertices)."""
     import cv2
     from shapely.geometry import Polygon
 
@@ -267,13 +269,12 @@ def plane_mask_outline(xy: np.ndarray, pixel_m: float, close_px: int, rdp_m: flo
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         return None
-    longest = max(contours, key=lambda c: cv2.arcLength(c, True))
-    simple = cv2.approxPolyDP(longest, rdp_m / pixel_m, True).reshape(-1, 2).astype(np.float64)
-    if len(simple) < 3:
+    longest = max(contours, key=lambda c: cv2.arcLength(c, True)).reshape(-1, 2).astype(np.float64)
+    if len(longest) < 3:
         return None
     # pixel (i, j) covers [lo + i * pixel, lo + (i + 1) * pixel): the traced border runs through pixel
     # centres of the boundary pixels, half a pixel inside the mask's edge — close enough at this scale
-    poly = Polygon((lo + (simple + 0.5) * pixel_m) @ rot.T + centre)
+    poly = Polygon((lo + (longest + 0.5) * pixel_m) @ rot.T + centre)
     if not poly.is_valid:
         poly = poly.buffer(0)
     return poly if poly.area > 0 else None
@@ -301,7 +302,9 @@ def plane_outlines(pts: np.ndarray, footprint, theta: float, spacing: float, cfg
         hull = shapely.MultiPoint(pts[idx, :2]).convex_hull
         if hull.area <= 0 or len(idx) / hull.area < cfg.min_density_ratio * density:
             continue
-        poly = plane_mask_outline(pts[idx, :2], cfg.mask_spacings * spacing, cfg.close_px, cfg.rdp_m, theta)
+        pixel = cfg.mask_spacings * spacing
+        poly = plane_mask_outline(pts[idx, :2], pixel, max(1, round(cfg.close_spacings / cfg.mask_spacings)),
+                                  theta)
         if poly is None:
             continue
         try:
