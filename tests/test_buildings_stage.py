@@ -159,3 +159,48 @@ def test_bad_input(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "empty.ply" in err and "needs at least 10" in err
     assert not (tmp_path / "o" / "buildings.city.json").exists()
+
+
+@pytest.mark.parametrize("extra", [["--lod", "1.3"], ["--lod", "1.3", "--ortho", "ORTHO"]])
+def test_lod13_stepped_methods(town_buildings, tmp_path, extra):
+    town, boxes, _ = town_buildings
+    out = tmp_path / "b13"
+    extra = [str(town / "ortho" / "ortho.tif") if a == "ORTHO" else a for a in extra]
+    assert main(["buildings", str(town / "lidar" / "als.las"), "--out", str(out), "-q", *extra,
+                 "--tree-mask", str(town / "ortho" / "trees.png"),
+                 "--tree-mask-grid", str(town / "ortho" / "ortho.json")]) == 0
+    assert validate_cityjson(out / "buildings.city.json") == []
+    doc = json.loads((out / "buildings.city.json").read_text())
+    attrs = [o["attributes"] for o in doc["CityObjects"].values()]
+    method = "lines" if "--ortho" in extra else "planes"
+    assert all(a["method"] == method for a in attrs)
+    assert all(a["lod"] == "1.3" for a in attrs), [a["note"] for a in attrs]
+    assert main(["evaluate", "buildings", "--pred", str(out), "--gt", str(town), "--out", str(tmp_path / "m.json")]) == 0
+    assert main(["evaluate", "buildings", "--pred", str(boxes), "--gt", str(town), "--out", str(tmp_path / "mb.json")]) == 0
+    m13 = json.loads((tmp_path / "m.json").read_text())
+    mb = json.loads((tmp_path / "mb.json").read_text())
+    # steps follow the roofs closer than one flat top per building
+    assert m13["mean_height_rmse_m"] < mb["mean_height_rmse_m"]
+    assert all(r["surface_rmse_m"] is not None for r in m13["buildings"])
+
+
+def test_lod_and_method_must_agree(town_buildings, tmp_path, capsys):
+    town, _, _ = town_buildings
+    assert main(["buildings", str(town / "lidar" / "als.las"), "--out", str(tmp_path / "x"), "-q",
+                 "--lod", "2.2", "--method", "planes"]) == 2
+    assert "LoD1.3" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_geometry_metrics_against_itself_and_shifted():
+    from gsrecon.core.io.cityjson import solid_to_trimesh
+    from gsrecon.eval.buildings import geometry_metrics
+
+    box = solid_to_trimesh(prism("b", shapely.box(0, 0, 10, 8), 0.0, 6.0))
+    same = geometry_metrics(box, box)
+    assert same["height_rmse_m"] < 1e-4 and same["surface_p95_m"] < 1e-3
+    taller = solid_to_trimesh(prism("b", shapely.box(0, 0, 10, 8), 0.0, 7.0))
+    m = geometry_metrics(taller, box)
+    assert m["height_rmse_m"] == pytest.approx(1.0, abs=1e-3)
+    # the taller box's faces: its roof 1 m off, the top metre of its walls up to 1 m off, the rest on
+    assert 0.3 < m["surface_rmse_m"] < 1.0 and m["surface_p95_m"] == pytest.approx(1.0, abs=0.05)
