@@ -20,7 +20,7 @@ from gsrecon.core.errors import InputDataError, check_cloud
 class RoofPlaneConfig:
     distance_m: float = 0.15        # RANSAC inlier distance
     iterations: int = 500
-    min_points: int = 20            # a patch below this is not a plane (callers filter by area too)
+    min_points: int = 15            # a patch below this is not a plane (callers filter by area too)
     max_slope_deg: float = 78.0     # steeper planes are walls (mansard faces reach 70)
     eps_m: float | None = None      # DBSCAN radius splitting a plane's inliers; None = 2.5 x spacing
     normal_deg: float = 20.0        # inliers whose own (k-NN) normal differs more than this are not the plane's

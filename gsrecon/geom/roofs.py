@@ -613,30 +613,28 @@ def partition_mesh(part: RoofPartition, planes: list[tuple[np.ndarray, float]], 
 
 def _wall(a, b, la, lb, ha, hb, heights, xy, v3) -> list[tuple[int, int, int]]:
     """Triangles of the vertical wall on edge a->b between the lower roof (la, lb) and the upper one
-    (ha, hb), facing right of a->b, with every height the two vertices carry along its sides."""
-    import shapely
+    (ha, hb), facing right of a->b, with every height the two vertices carry along its sides.
 
-    length = float(np.linalg.norm(xy[b] - xy[a]))
-    left = [z for z in sorted(heights[a]) if la + 1e-9 < z < ha - 1e-9]
-    right = [z for z in sorted(heights[b]) if lb + 1e-9 < z < hb - 1e-9]
-    # ring in the wall's own (s, z) plane, counter-clockwise seen from outside (the right of a->b)
-    ring = [(0.0, la, a), (length, lb, b)] + [(length, z, b) for z in right] + [(length, hb, b), (0.0, ha, a)] + \
-        [(0.0, z, a) for z in reversed(left)]
-    ring = [p for i, p in enumerate(ring) if abs(p[1] - ring[i - 1][1]) > 1e-9 or p[2] != ring[i - 1][2]]
-    if len(ring) < 3:
+    The wall is a strip between two vertical sides (over a and over b), so the two sides' height
+    chains are zipped bottom to top — each triangle takes the next height of one side — which needs no
+    general polygon triangulation (constrained Delaunay failed on walls tapering to a sliver)."""
+    eps = 1e-9
+    ha, hb = max(ha, la), max(hb, lb)
+    left = [la] + [z for z in sorted(heights[a]) if la + eps < z < ha - eps] + ([ha] if ha > la + eps else [])
+    right = [lb] + [z for z in sorted(heights[b]) if lb + eps < z < hb - eps] + ([hb] if hb > lb + eps else [])
+    if len(left) + len(right) < 3:
         return []
-    poly = shapely.Polygon([(p[0], p[1]) for p in ring])
-    if poly.area < 1e-10:
-        return []
-    lookup = {(p[0], p[1]): v3(p[2], p[1]) for p in ring}
     out = []
-    for t in shapely.get_parts(shapely.constrained_delaunay_triangles(poly)):
-        c = np.asarray(t.exterior.coords)[:3]
-        area2 = (c[1, 0] - c[0, 0]) * (c[2, 1] - c[0, 1]) - (c[2, 0] - c[0, 0]) * (c[1, 1] - c[0, 1])
-        if abs(area2) < 1e-12:
-            continue
-        ids = [lookup[(float(p[0]), float(p[1]))] for p in c]
-        out.append(tuple(ids) if area2 > 0 else (ids[0], ids[2], ids[1]))
+    i = j = 0
+    # in the wall's own (s, z) plane (s along a->b), seen from outside: (a, z) then (b, z) then up is
+    # counter-clockwise, the orientation the roof and ground faces use
+    while i < len(left) - 1 or j < len(right) - 1:
+        if j == len(right) - 1 or (i < len(left) - 1 and left[i + 1] <= right[j + 1]):
+            out.append((v3(a, left[i]), v3(b, right[j]), v3(a, left[i + 1])))
+            i += 1
+        else:
+            out.append((v3(a, left[i]), v3(b, right[j]), v3(b, right[j + 1])))
+            j += 1
     return out
 
 
