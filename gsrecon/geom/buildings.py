@@ -295,6 +295,11 @@ def _drop_strips(found: list, pts: np.ndarray, cfg: BuildingsConfig) -> list:
     return out
 
 
+# two patches are one plane when this share of their points lies within the plane tolerance of the plane
+# fitted to both (10 cm noise on one plane: 0.87 within 0.15 m; a 0.3 m step: 0.5; a 0.2 m step: 0.69)
+_COPLANAR_SHARE = 0.8
+
+
 def _merge_coplanar(found: list, pts: np.ndarray, spacing: float, min_area: float, cfg: BuildingsConfig,
                     merge: bool = True) -> list:
     """One plane per roof plane: patches lying on a larger plane (normal within ``coplanar_deg``, median
@@ -308,12 +313,21 @@ def _merge_coplanar(found: list, pts: np.ndarray, spacing: float, min_area: floa
         return len(idx) * spacing ** 2 / max(abs(float(normal[2])), 0.2)
 
     cos_lim = np.cos(np.radians(cfg.coplanar_deg))
+
+    def one_plane(p, q) -> bool:
+        """q lies on p, or one plane explains both about as well as each its own (in a noisy cloud
+        RANSAC's inlier slab splits one flat roof into two patches tilted a degree or two apart)."""
+        if float(np.median(np.abs(pts[q.index] @ p.normal + p.d))) <= cfg.roofplanes.distance_m:
+            return True
+        idx = np.concatenate([p.index, q.index])
+        n, d, _ = fit_plane(pts[idx])
+        return float(np.mean(np.abs(pts[idx] @ n + d) <= cfg.roofplanes.distance_m)) >= _COPLANAR_SHARE
+
     groups: list[list] = []          # [plane, [index arrays]]
     for q in sorted(found, key=lambda p: -len(p.index)):
         for g in (groups if merge else []):
             p = g[0]
-            if (float(p.normal @ q.normal) >= cos_lim
-                    and float(np.median(np.abs(pts[q.index] @ p.normal + p.d))) <= cfg.roofplanes.distance_m):
+            if float(p.normal @ q.normal) >= cos_lim and one_plane(p, q):
                 g[1].append(q.index)
                 break
         else:
