@@ -295,9 +295,10 @@ def _drop_strips(found: list, pts: np.ndarray, cfg: BuildingsConfig) -> list:
     return out
 
 
-# two patches are one plane when this share of their points lies within the plane tolerance of the plane
-# fitted to both (10 cm noise on one plane: 0.87 within 0.15 m; a 0.3 m step: 0.5; a 0.2 m step: 0.69)
+# two patches are one plane when this share of their points lies close to the plane fitted to both
+# (10 cm noise on one plane: 0.87 within 0.15 m; a 0.3 m step: 0.5; a 0.2 m step: 0.69)
 _COPLANAR_SHARE = 0.8
+_COPLANAR_SIGMAS = 2.5        # ... within this many times the patches' RMSE (at most the plane tolerance)
 
 
 def _merge_coplanar(found: list, pts: np.ndarray, spacing: float, min_area: float, cfg: BuildingsConfig,
@@ -321,7 +322,10 @@ def _merge_coplanar(found: list, pts: np.ndarray, spacing: float, min_area: floa
             return True
         idx = np.concatenate([p.index, q.index])
         n, d, _ = fit_plane(pts[idx])
-        return float(np.mean(np.abs(pts[idx] @ n + d) <= cfg.roofplanes.distance_m)) >= _COPLANAR_SHARE
+        # the tolerance follows the patches' own scatter: in a clean cloud a crease between two planes
+        # a few degrees apart must not pass for noise
+        tol = min(cfg.roofplanes.distance_m, _COPLANAR_SIGMAS * max(p.rmse_m, q.rmse_m))
+        return float(np.mean(np.abs(pts[idx] @ n + d) <= tol)) >= _COPLANAR_SHARE
 
     groups: list[list] = []          # [plane, [index arrays]]
     for q in sorted(found, key=lambda p: -len(p.index)):
