@@ -162,6 +162,18 @@ def test_raster_helpers_use_package_grid():
     assert R.sample_bilinear(ramp, g, np.array([[11.0, 18.5]]))[0] == pytest.approx(0.5)
 
 
+def test_hisa_ground_on_a_flat_town_and_its_limit_on_slopes(flat_als, steep_als):
+    """The paper's HISA ground: the lowest dense 2 m interval. Right on a flat site; on terraced slopes
+    the terrain spans many intervals and most of it is missed (why CSF is the default)."""
+    hisa = GroundConfig(method="hisa")
+    e = filter_errors(ground_filter(flat_als.xyz, hisa).ground, _truth(flat_als))
+    assert e["total"] < 0.01 and e["type1"] < 0.01 and e["type2"] < 0.02, e
+    steep = filter_errors(ground_filter(steep_als.xyz, hisa).ground, _truth(steep_als))
+    assert steep["type1"] > 0.5, steep
+    res = ground_filter(flat_als.xyz, hisa)
+    assert np.isfinite(res.dtm).mean() > 0.9 and not (res.ground & res.low_noise).any()
+
+
 @pytest.mark.parametrize("bad, msg", [
     (np.zeros((5, 3)), "needs at least 10"),
     (np.zeros((20, 2)), r"\[N, 3\]"),
@@ -177,6 +189,10 @@ def test_bad_config():
         GroundConfig(rigidness=4)
     with pytest.raises(InputDataError, match="cloth_resolution_m"):
         GroundConfig(cloth_resolution_m=-1.0)
+    with pytest.raises(InputDataError, match="ground.method"):
+        GroundConfig(method="smrf")
+    with pytest.raises(InputDataError, match="hisa_bin_m"):
+        GroundConfig(method="hisa", hisa_bin_m=0)
 
 
 def test_cli_ground(tmp_path, flat_als):

@@ -18,6 +18,10 @@ three things of our own make it hold on real, steep terrain without per-site tun
 The data-driven parameter rule (:func:`choose_parameters`) sets the cloth resolution from the
 point spacing, the rigidness from the terrain slope and the tolerances from the vertical noise;
 it is one rule for every cloud, recorded in the result.
+
+``method="hisa"`` is the alternative of gaussian-splatting-buildings-cfd §2.3.1 (:func:`hisa_ground`): the
+lowest dense 2 m height interval is the ground — fast and exact on flat sites, wrong wherever the terrain
+spans more than one interval (then per tile, ``hisa_tile_m``).
 """
 
 from __future__ import annotations
@@ -39,6 +43,11 @@ GROUND, OTHER = 2, 1   # ASPRS classes written to ground.las
 
 @dataclasses.dataclass(frozen=True)
 class GroundConfig:
+    method: str = "csf"                     # csf (the cloth, levelled and re-tested) or hisa (lowest interval)
+    hisa_bin_m: float = 2.0                 # hisa: z interval (the paper's 2 m)
+    hisa_min_fraction: float = 0.01         # hisa: the lowest interval holding this share of the points is ground
+    hisa_tile_m: float = 0.0                # hisa: 0 = one histogram for the whole cloud (the paper's, flat
+                                            # sites); > 0 = one per tile this size (terrain with relief)
     # None = chosen from the data by choose_parameters (the default for every cloud)
     cloth_resolution_m: float | None = None
     rigidness: int | None = None            # 1 steep, 2 relief, 3 flat (CSF's scale)
@@ -65,6 +74,10 @@ class GroundConfig:
     dtm_max_gap_m: float = 10.0             # DTM pixels farther than this from any point are nodata
 
     def __post_init__(self):
+        if self.method not in ("csf", "hisa"):
+            raise InputDataError(f"ground.method must be 'csf' or 'hisa', got {self.method!r}")
+        if not (self.hisa_bin_m > 0 and 0 < self.hisa_min_fraction < 1 and self.hisa_tile_m >= 0):
+            raise InputDataError("ground: hisa_bin_m > 0, 0 < hisa_min_fraction < 1 and hisa_tile_m >= 0 needed")
         for name in ("cloth_resolution_m", "class_threshold_m", "height_tolerance_m", "retest_cell_m"):
             v = getattr(self, name)
             if v is not None and not v > 0:
@@ -355,6 +368,42 @@ def ground_noise(xyz: np.ndarray, ground: np.ndarray, cell_m: float) -> float:
 
 # ---------------------------------------------------------------- the stage
 
+def hisa_ground(xyz: np.ndarray, bin_m: float = 2.0, min_fraction: float = 0.01, tile_m: float = 0.0) -> np.ndarray:
+    """HISA ground (gaussian-splatting-buildings-cfd §2.3.1): the points of the lowest ``bin_m`` z interval
+    that holds at least ``min_fraction`` of the points (sparser intervals below it are noise). One
+    histogram for the cloud (``tile_m`` 0, the paper's: flat sites), or one per ``tile_m`` square."""
+    ground = np.zeros(len(xyz), dtype=bool)
+    if tile_m > 0:
+        ij = np.floor((xyz[:, :2] - xyz[:, :2].min(axis=0)) / tile_m).astype(np.int64)
+        _, tile = np.unique(ij, axis=0, return_inverse=True)
+        groups = [np.flatnonzero(tile.ravel() == t) for t in range(int(tile.max()) + 1)]
+    else:
+        groups = [np.arange(len(xyz))]
+    for idx in groups:
+        z = xyz[idx, 2]
+        k = np.floor((z - z.min()) / bin_m).astype(np.int64)
+        counts = np.bincount(k)
+        dense = np.flatnonzero(counts >= max(1, min_fraction * len(idx)))
+        if len(dense):
+            ground[idx[k == dense[0]]] = True
+    return ground
+
+
+def _hisa_filter(xyz: np.ndarray, cfg: GroundConfig, keep: np.ndarray, low: np.ndarray, secs: dict) -> GroundResult:
+    t = time.perf_counter()
+    params = choose_parameters(xyz[keep], cfg)
+    secs["parameters"] = time.perf_counter() - t
+    t = time.perf_counter()
+    ground = np.zeros(len(xyz), dtype=bool)
+    ground[np.flatnonzero(keep)] = hisa_ground(xyz[keep], cfg.hisa_bin_m, cfg.hisa_min_fraction, cfg.hisa_tile_m)
+    secs["hisa"] = time.perf_counter() - t
+    t = time.perf_counter()
+    grid = R.grid_for(xyz, cfg.dtm_gsd_m, margin_cells=0)
+    dtm = dtm_from_ground(xyz, ground, grid) if ground.any() else np.full((grid.height, grid.width), np.nan)
+    secs["dtm"] = time.perf_counter() - t
+    return GroundResult(ground=ground, low_noise=low, dtm=dtm, grid=grid, params=params, seconds=secs)
+
+
 def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> GroundResult:
     """Classify ``xyz`` ([N, 3] metres, z up) into ground / other and interpolate the DTM."""
     xyz = check_cloud("input", xyz, 10, "the ground filter")
@@ -363,6 +412,8 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
     low = low_outliers(xyz, cfg.outlier_cell_m, cfg.outlier_gap_m, cfg.outlier_max_fraction)
     keep = ~low
     secs["low_noise"] = time.perf_counter() - t
+    if cfg.method == "hisa":
+        return _hisa_filter(xyz, cfg, keep, low, secs)
 
     t = time.perf_counter()
     params = choose_parameters(xyz[keep], cfg)
