@@ -281,7 +281,7 @@ def cmd_buildings(args) -> int:
                           ortho=ortho, ortho_grid=ortho_grid)
     except InputDataError as e:
         raise InputDataError(f"{args.cloud}: {e}") from None
-    rep = write_buildings(args.out, res, source=str(args.cloud), config=cfg)
+    rep = write_buildings(args.out, res, source=str(args.cloud), config=cfg, ortho=ortho, ortho_grid=ortho_grid)
     print(_table([r.to_json() for r in res.records], ["id", "status", "n_points", "height_m", "rmse_m", "coverage",
                                                        "footprint_area_m2", "valid"]))
     print(f"{rep['models']} models ({rep['valid']} valid solids) of {rep['buildings']} candidates in "

@@ -174,6 +174,17 @@ def test_lod13_stepped_methods(town_buildings, tmp_path, extra):
     attrs = [o["attributes"] for o in doc["CityObjects"].values()]
     method = "lines" if "--ortho" in extra else "planes"
     assert all(a["method"] == method for a in attrs)
+    crops = sorted((out / "crops").glob("*.tif")) if method == "lines" else []
+    if method == "lines":                         # each building's orthophoto crop, georeferenced
+        from gsrecon.core.io.rasters import read_raster
+
+        assert len(crops) == len(attrs)
+        img, grid = read_raster(crops[0])
+        fp = json.loads((out / "footprints.geojson").read_text())["features"][0]["geometry"]["coordinates"][0]
+        xmin, ymin, xmax, ymax = grid.bounds
+        assert img.ndim == 3 and all(xmin <= x <= xmax and ymin <= y <= ymax for x, y in fp)
+    else:
+        assert not (out / "crops").exists()
     assert all(a["lod"] == "1.3" for a in attrs), [a["note"] for a in attrs]
     assert main(["evaluate", "buildings", "--pred", str(out), "--gt", str(town), "--out", str(tmp_path / "m.json")]) == 0
     assert main(["evaluate", "buildings", "--pred", str(boxes), "--gt", str(town), "--out", str(tmp_path / "mb.json")]) == 0

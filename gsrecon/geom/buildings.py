@@ -506,9 +506,11 @@ def planes_json(result: BuildingsResult) -> dict:
     return {"planes": planes}
 
 
-def write_buildings(out_dir, result: BuildingsResult, *, source: str = "", config: BuildingsConfig | None = None) -> dict:
+def write_buildings(out_dir, result: BuildingsResult, *, source: str = "", config: BuildingsConfig | None = None,
+                    ortho: np.ndarray | None = None, ortho_grid: RasterGrid | None = None) -> dict:
     """``buildings.city.json``, ``buildings.obj``, ``buildings.stl``, ``footprints.geojson``,
-    ``planes.json`` and ``report.json`` in ``out_dir`` (each written whole or not at all)."""
+    ``planes.json`` and ``report.json`` in ``out_dir`` (each written whole or not at all); with an
+    orthophoto, ``crops/ID.tif`` — each building's crop (footprint + 1 m), georeferenced."""
     import pathlib
 
     import shapely
@@ -533,7 +535,16 @@ def write_buildings(out_dir, result: BuildingsResult, *, source: str = "", confi
                 for r in result.records]
     write_json(out / "footprints.geojson", {"type": "FeatureCollection", "features": features})
     write_json(out / "planes.json", planes_json(result))
-    report = {"source": source, "buildings": len(result.records), "models": len(models),
+    crops = 0
+    if ortho is not None and ortho_grid is not None:
+        from gsrecon.core.io.rasters import write_geotiff
+
+        for r in result.records:
+            cropped = C.ortho_crop(ortho, ortho_grid, r.footprint) if r.footprint is not None else None
+            if cropped is not None:
+                write_geotiff(out / "crops" / f"{r.id}.tif", *cropped)
+                crops += 1
+    report = {"source": source, "crops": crops, "buildings": len(result.records), "models": len(models),
               "valid": sum(1 for r in models if not r.problems), "ground_share": result.ground_share,
               "removed": result.removed, "seconds": result.seconds, "records": [r.to_json() for r in result.records],
               "config": to_dict(config) if config else None}

@@ -212,3 +212,18 @@ def _hull(xy: np.ndarray, cfg: CandidateConfig, spacing_m: float | None):
 def height_above(xyz: np.ndarray, dtm: np.ndarray, grid: RasterGrid) -> np.ndarray:
     """Normalised heights: z minus the bilinear DTM (NaN DTM pixels filled from their neighbours)."""
     return xyz[:, 2] - R.sample_bilinear(R.fill_smooth(dtm), grid, xyz[:, :2])
+
+
+def ortho_crop(image: np.ndarray, grid: RasterGrid, footprint, margin_m: float = 1.0):
+    """The orthophoto around ``footprint`` (+ ``margin_m``): (pixels, their grid), or None when the
+    orthophoto does not cover it (fewer than 8 x 8 pixels in common)."""
+    xmin, ymin, xmax, ymax = footprint.buffer(margin_m).bounds
+    c0, r0 = grid.world_to_pixel(xmin, ymax)
+    c1, r1 = grid.world_to_pixel(xmax, ymin)
+    c0, r0 = max(0, int(np.floor(c0))), max(0, int(np.floor(r0)))
+    c1, r1 = min(grid.width, int(np.ceil(c1)) + 1), min(grid.height, int(np.ceil(r1)) + 1)
+    if c1 - c0 < 8 or r1 - r0 < 8:
+        return None
+    sub = RasterGrid(x0=grid.x0 + c0 * grid.gsd_m, y0=grid.y0 - r0 * grid.gsd_m, gsd_m=grid.gsd_m,
+                     width=c1 - c0, height=r1 - r0)
+    return np.asarray(image[r0:r1, c0:c1]), sub

@@ -110,14 +110,12 @@ def detect_segments(image: np.ndarray, grid, footprint, margin_m: float) -> np.n
     ``footprint``; empty when the orthophoto does not cover it."""
     import cv2
 
-    xmin, ymin, xmax, ymax = footprint.buffer(margin_m).bounds
-    c0, r0 = grid.world_to_pixel(xmin, ymax)
-    c1, r1 = grid.world_to_pixel(xmax, ymin)
-    c0, r0 = max(0, int(math.floor(c0))), max(0, int(math.floor(r0)))
-    c1, r1 = min(grid.width, int(math.ceil(c1)) + 1), min(grid.height, int(math.ceil(r1)) + 1)
-    if c1 - c0 < 8 or r1 - r0 < 8:
+    from gsrecon.geom.candidates import ortho_crop
+
+    cropped = ortho_crop(image, grid, footprint, margin_m)
+    if cropped is None:
         return np.zeros((0, 4))
-    crop = np.asarray(image[r0:r1, c0:c1])
+    crop, sub = cropped
     if crop.ndim == 3:
         crop = crop[..., :3].mean(axis=2)
     if crop.dtype != np.uint8:
@@ -128,8 +126,8 @@ def detect_segments(image: np.ndarray, grid, footprint, margin_m: float) -> np.n
     if found is None:
         return np.zeros((0, 4))
     s = found.reshape(-1, 4).astype(np.float64)
-    x1, y1 = grid.pixel_to_world(s[:, 0] + c0, s[:, 1] + r0)
-    x2, y2 = grid.pixel_to_world(s[:, 2] + c0, s[:, 3] + r0)
+    x1, y1 = sub.pixel_to_world(s[:, 0], s[:, 1])
+    x2, y2 = sub.pixel_to_world(s[:, 2], s[:, 3])
     return np.stack([x1, y1, x2, y2], axis=1)
 
 
