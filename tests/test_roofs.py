@@ -12,7 +12,7 @@ from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.cityjson import check_solid, solid_to_trimesh
 from gsrecon.eval.buildings import plane_matches
 from gsrecon.geom.footprint import roof_solid, solid_from_mesh
-from gsrecon.geom.buildings import BuildingsConfig, lod22_solid
+from gsrecon.geom.buildings import BuildingsConfig, lod22_solid, roof_planes_of
 from gsrecon.geom.roofs import PartitionConfig, RoofPartition, fix_pinches, partition_mesh, partition_roof, plane_z
 from gsrecon.synth.buildings import make_building, union_solid
 from gsrecon.synth.truth import roof_planes
@@ -57,9 +57,10 @@ def _solid(fp, pts, z_base):
 
 
 CASES = [("gable", "L", 1), ("hip", "L", 2), ("gable", "T", 3), ("hip", "U", 4), ("gable", "U", 5), ("flat", "T", 6)]
-# where the faces do not match yet: slivers of the arrangement labelled with a wing's plane leave extra
-# roof faces (precision 0.5-0.7) although the surface is right (the geometry test passes) — issue #5
-EXTRA_FACES = {("gable", "T", 3), ("hip", "U", 4), ("gable", "U", 5)}
+# where the faces do not match yet: on the gable T the main roof's face on the wing's side is one face in
+# truth, its two halves joined by a strip (0.15 m²) above the wing's ridge end; the model gives that strip
+# to the wing's planes, so the halves stay two faces of half the true face each (IoU < 0.5) — issue #5
+EXTRA_FACES = {("gable", "T", 3)}
 
 
 @pytest.mark.parametrize("roof, footprint, seed", CASES)
@@ -83,21 +84,14 @@ def test_non_convex_roofs_come_out_as_their_sloped_faces(roof, footprint, seed):
 
 
 @pytest.mark.parametrize("roof, footprint, seed", [
-    pytest.param(*c, marks=pytest.mark.xfail(strict=True, reason="extra sliver faces, issue #5")) if c in EXTRA_FACES
+    pytest.param(*c, marks=pytest.mark.xfail(strict=True, reason="main roof split in two faces, issue #5")) if c in EXTRA_FACES
     else c for c in CASES])
 def test_non_convex_roof_faces_match_the_truth(roof, footprint, seed):
     spec, fp, z = _truth(roof, footprint, seed)
     pts = _scan(fp, z, np.random.default_rng(seed))
     _, _, solid = _solid(fp, pts, spec.base_z)
     gt = roof_planes(types.SimpleNamespace(buildings=[union_solid(spec)]))
-    pred = []
-    for f, sem in zip(solid.faces, solid.semantics):
-        if sem == "RoofSurface":
-            v = solid.vertices[f[0]]
-            n = np.cross(v[1] - v[0], v[2] - v[0])
-            n /= np.linalg.norm(n)
-            pred.append({"normal": n.tolist(), "polygon": v.tolist()})
-    m = plane_matches(pred, gt)
+    m = plane_matches(roof_planes_of(solid, "b", len(pts)), gt)
     assert m["recall"] >= 0.8 and m["precision"] >= 0.8, m
 
 

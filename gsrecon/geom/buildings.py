@@ -480,24 +480,67 @@ def add_chimneys(bid: str, model: RoofModel, pts: np.ndarray, fp, cfg: Buildings
     return model
 
 
-def planes_json(result: BuildingsResult) -> dict:
-    """The roof planes of the models in the ground truth's ``planes.json`` format."""
+def _join_rings(rings: list[list[int]]) -> list[int]:
+    """One ring through rings that share vertices, joined at a shared vertex each (a figure of eight where
+    two pieces of one plane touch at a point, as the ground truth's faces are)."""
+    out, rest = list(rings[0]), [list(r) for r in rings[1:]]
+    while rest:
+        for k, r in enumerate(rest):
+            shared = set(out) & set(r)
+            if shared:
+                v = min(shared)
+                i, j = out.index(v), r.index(v)
+                out = out[i:] + out[:i] + r[j:] + r[:j]
+                rest.pop(k)
+                break
+        else:
+            raise ValueError("rings share no vertex")
+    return out
+
+
+def roof_planes_of(solid: BuildingSolid, building_id: str, n_points: int) -> list[dict]:
+    """The roof planes of a solid in the ``planes.json`` format: its roof faces, where pieces of one plane
+    touch at a vertex (two halves of a main roof split by a wing's ridge end) joined into one plane, as
+    the ground truth has them."""
     from gsrecon.core.io.cityjson import face_normal, triangulate_face
 
+    V = solid.vertices
+    faces = []
+    for f, sem in zip(solid.faces, solid.semantics):
+        if sem == "RoofSurface":
+            n = face_normal(V[f[0]])
+            area = sum(0.5 * float(np.linalg.norm(np.cross(V[b] - V[a], V[c] - V[a])))
+                       for a, b, c in triangulate_face(V, f))
+            faces.append((f[0], n, float(-(n @ V[f[0]].mean(axis=0))), area))
+    parent = list(range(len(faces)))
+
+    def root(i):
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    for i in range(len(faces)):
+        for j in range(i + 1, len(faces)):
+            (ri, ni, di, _), (rj, nj, dj, _) = faces[i], faces[j]
+            if float(ni @ nj) > 1 - 1e-6 and abs(di - dj) < 1e-3 and set(ri) & set(rj):
+                parent[root(j)] = root(i)
+    out = []
+    for g in sorted({root(i) for i in range(len(faces))}):
+        members = [faces[i] for i in range(len(faces)) if root(i) == g]
+        ring = _join_rings([m[0] for m in members])
+        n = members[0][1]
+        out.append({"building_id": building_id, "normal": [float(x) for x in n], "d": members[0][2],
+                    "polygon": [[float(x) for x in V[v]] for v in ring],
+                    "area_m2": round(sum(m[3] for m in members), 4), "n_points": n_points})
+    return out
+
+
+def planes_json(result: BuildingsResult) -> dict:
+    """The roof planes of the models in the ground truth's ``planes.json`` format."""
     planes = []
     for r in result.models:
         if r.solid.lod != "1.2":
-            for f, sem in zip(r.solid.faces, r.solid.semantics):
-                if sem != "RoofSurface":
-                    continue
-                pts = r.solid.vertices[f[0]]
-                n = face_normal(pts)
-                area = sum(0.5 * float(np.linalg.norm(np.cross(r.solid.vertices[b] - r.solid.vertices[a],
-                                                                r.solid.vertices[c] - r.solid.vertices[a])))
-                           for a, b, c in triangulate_face(r.solid.vertices, f))
-                planes.append({"building_id": r.id, "normal": [float(x) for x in n], "d": float(-(n @ pts.mean(axis=0))),
-                               "polygon": [[float(x) for x in v] for v in pts], "area_m2": round(area, 4),
-                               "n_points": r.n_points})
+            planes += roof_planes_of(r.solid, r.id, r.n_points)
             continue
         ring = np.asarray(r.footprint.exterior.coords)[:-1]
         planes.append({"building_id": r.id, "normal": [0.0, 0.0, 1.0], "d": -r.z_roof,
