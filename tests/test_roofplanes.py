@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gsrecon.core.errors import InputDataError
-from gsrecon.geom.roofplanes import RoofPlaneConfig, extract_roof_planes, fit_plane, grow_roof_planes
+from gsrecon.geom.roofplanes import RoofPlaneConfig, extract_roof_planes, fit_plane, grow_roof_planes, ransac_plane
 
 
 def _roof(kind: str, rng, noise=0.03, density=8.0):
@@ -77,3 +77,16 @@ def test_bad_input():
         grow_roof_planes(np.full((10, 3), np.nan))
     with pytest.raises(InputDataError):
         RoofPlaneConfig(max_slope_deg=95)
+
+
+def test_ransac_plane_finds_the_plane_among_outliers_and_repeats_itself():
+    rng = np.random.default_rng(7)
+    xy = rng.uniform(0, 10, (600, 2))
+    plane = np.column_stack([xy, 0.3 * xy[:, 0] + 2.0 + rng.normal(0, 0.02, 600)])
+    clutter = rng.uniform((0, 0, 0), (10, 10, 8), (400, 3))
+    xyz = np.vstack([plane, clutter])
+    results = [ransac_plane(xyz, 0.1, 300, np.random.default_rng(0)) for _ in range(3)]
+    n, d, inl = results[0]
+    assert abs(n @ np.array([-0.3, 0, 1]) / np.linalg.norm([-0.3, 0, 1])) > 0.999
+    assert (inl < 600).mean() > 0.95 and len(inl) > 0.95 * 600
+    assert all(np.array_equal(r[2], inl) and np.allclose(r[0], n) for r in results[1:])

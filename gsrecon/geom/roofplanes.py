@@ -57,6 +57,38 @@ def fit_plane(xyz: np.ndarray) -> tuple[np.ndarray, float, float]:
     return n, d, float(np.sqrt(np.mean((xyz @ n + d) ** 2)))
 
 
+def ransac_plane(xyz: np.ndarray, distance: float, iterations: int, rng: np.random.Generator
+                 ) -> tuple[np.ndarray, float, np.ndarray]:
+    """The plane with the most points within ``distance`` among ``iterations`` random 3-point samples,
+    refitted to its inliers: (unit normal, d, inlier indices). Seeded and single-threaded, so the same
+    points give the same plane every time (Open3D's parallel ``segment_plane``, seeded, did not: one of
+    four identical runs of a town's buildings came out with another roof)."""
+    n = len(xyz)
+    s = rng.integers(0, n, size=(iterations, 3))
+    a = xyz[s[:, 0]]
+    normal = np.cross(xyz[s[:, 1]] - a, xyz[s[:, 2]] - a)
+    length = np.linalg.norm(normal, axis=1)
+    ok = length > 1e-12
+    normal[ok] /= length[ok, None]
+    d = -np.einsum("ij,ij->i", normal, a)
+    chunk = max(1, min(128, 4_000_000 // max(n, 1)))
+    best, best_count = -1, -1
+    for k in range(0, iterations, chunk):
+        count = (np.abs(xyz @ normal[k:k + chunk].T + d[k:k + chunk]) <= distance).sum(axis=0)
+        count[~ok[k:k + chunk]] = -1
+        j = int(np.argmax(count))
+        if count[j] > best_count:
+            best, best_count = k + j, int(count[j])
+    nb, db = normal[best], float(d[best])
+    inl = np.flatnonzero(np.abs(xyz @ nb + db) <= distance)
+    if len(inl) >= 3:                 # one least-squares refit on the inliers
+        n2, d2, _ = fit_plane(xyz[inl])
+        inl2 = np.flatnonzero(np.abs(xyz @ n2 + d2) <= distance)
+        if len(inl2) >= len(inl):
+            nb, db, inl = n2, d2, inl2
+    return nb, db, inl
+
+
 def extract_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(),
                         spacing_m: float | None = None) -> list[RoofPlane]:
     """Planes of a building's points, largest first."""
@@ -69,7 +101,7 @@ def extract_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(
 
         spacing_m = point_spacing(xyz)
     eps = cfg.eps_m or 2.5 * spacing_m
-    o3d.utility.random.seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
     origin = xyz.mean(axis=0)
     local = xyz - origin
     full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(local))
@@ -81,13 +113,12 @@ def extract_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(
     cos_max = math.cos(math.radians(cfg.max_slope_deg))
     misses = 0
     while len(remaining) >= cfg.min_points and len(planes) < cfg.max_planes and misses < cfg.max_misses:
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(local[remaining]))
-        model, inl = pcd.segment_plane(cfg.distance_m, 3, cfg.iterations)
-        inl = remaining[np.asarray(inl, dtype=np.int64)]
+        normal, _, inl = ransac_plane(local[remaining], cfg.distance_m, cfg.iterations, rng)
+        inl = remaining[inl]
         if len(inl) < cfg.min_points:
             break
         consumed = inl
-        agree = np.abs(point_normals[inl] @ np.asarray(model[:3])) >= cos_normal
+        agree = np.abs(point_normals[inl] @ normal) >= cos_normal
         inl = inl[agree]
         took = False
         labels = (DBSCAN(eps=eps, min_samples=3).fit_predict(local[inl, :2]) if len(inl) >= cfg.min_points
