@@ -76,11 +76,15 @@ def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path,
     seconds = time.perf_counter() - t
     rep = write_buildings(out, res, source=str(cloud_path), config=cfg)
     m = evaluate_buildings(out, town_dir)
+    from gsrecon.core.io.cityjson import validate_cityjson
+
+    file_problems = validate_cityjson(out / "buildings.city.json")   # the solids as written (1 mm coordinates)
     scene = json.loads((town_dir / "scene.json").read_text())
     kinds = {b["id"]: f"{b['roof_type']} {b['footprint']}" for b in scene["buildings"]}
     return {**{k: m[k] for k in GEOMETRY}, "mean_plane_f1": m["mean_plane_f1"],
             "mean_footprint_iou": m["mean_footprint_iou"],
             "valid": rep["valid"], "models": rep["models"], "candidates": rep["buildings"],
+            "file_problems": file_problems,
             "lod22": sum(1 for r in res.models if r.solid.lod == "2.2"),
             "lod13": sum(1 for r in res.models if r.solid.lod == "1.3"), "seconds": round(seconds, 2),
             "buildings": [{**b, "kind": kinds.get(b["gt"], "")} for b in m["buildings"]]}
@@ -120,12 +124,14 @@ def main(argv=None) -> int:
                    "mean_footprint_iou": float(np.mean([r[v]["mean_footprint_iou"] for r in rows])),
                    **{k: float(np.mean([r[v][k] for r in rows])) for k in GEOMETRY},
                    "valid": sum(r[v]["valid"] for r in rows), "models": sum(r[v]["models"] for r in rows),
+                   "file_problems": sum(len(r[v]["file_problems"]) for r in rows),
                    "buildings_gt": sum(len(r[v]["buildings"]) for r in rows)} for v in ("clean", "degraded")}
     for v, s in summary.items():
         print(f"{v}: mean roof-plane F1 {s['mean_plane_f1']:.3f}, footprint IoU {s['mean_footprint_iou']:.3f}, "
               f"roof height RMSE {s['mean_height_rmse_m']:.3f} m, surface distance RMSE {s['mean_surface_rmse_m']:.3f} m "
               f"(p95 {s['mean_surface_p95_m']:.3f} m), "
-              f"{s['valid']}/{s['models']} valid solids for {s['buildings_gt']} true buildings")
+              f"{s['valid']}/{s['models']} valid solids for {s['buildings_gt']} true buildings, "
+              f"{s['file_problems']} problem(s) in the written CityJSON")
     if args.json:
         from gsrecon.core.io import write_json
 

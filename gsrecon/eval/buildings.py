@@ -125,9 +125,17 @@ def geometry_metrics(pred_mesh, gt_mesh, *, cell_m: float = 0.5, samples_per_m2:
 
 
 def _meshes(city_json) -> dict:
+    """Building id -> trimesh of its solid, for the solids that can be triangulated (the others are left
+    out: their geometry measures are None, and ``gsrecon validate`` says what is wrong with them)."""
     from gsrecon.core.io.cityjson import read_cityjson, solid_to_trimesh
 
-    return {b.id: solid_to_trimesh(b) for b in read_cityjson(city_json)}
+    out = {}
+    for b in read_cityjson(city_json):
+        try:
+            out[b.id] = solid_to_trimesh(b)
+        except InputDataError:
+            continue
+    return out
 
 
 def evaluate_buildings(pred_dir, gt_dir) -> dict:

@@ -242,7 +242,10 @@ def triangulate_face(vertices: np.ndarray, face: list[list[int]]) -> list[tuple[
     if len(face[0]) == 3 and len(face) == 1:
         return [tuple(face[0])]
     poly = shapely.Polygon(rings2d[0], rings2d[1:])
-    tris = shapely.constrained_delaunay_triangles(poly)
+    try:
+        tris = shapely.constrained_delaunay_triangles(poly)
+    except shapely.errors.GEOSException as e:
+        raise InputDataError(f"face cannot be triangulated ({e}; a self-intersecting ring?)") from None
     out = []
     for t in tris.geoms:
         coords = np.asarray(t.exterior.coords)[:3]
@@ -280,7 +283,28 @@ def check_solid(b: BuildingSolid) -> list[str]:
         problems.append(f"{b.id}: shell is oriented inwards (volume {mesh.volume:.3f} m^3)")
     if len(mesh.split(only_watertight=False)) != 1:
         problems.append(f"{b.id}: shell has several disconnected parts")
+    bad = [k for k, f in enumerate(b.faces) if not _face_is_simple(b.vertices, f)]
+    if bad:
+        problems.append(f"{b.id}: face(s) {', '.join(map(str, bad[:5]))} self-intersect in their plane")
     return problems
+
+
+def _face_is_simple(vertices: np.ndarray, face: list[list[int]]) -> bool:
+    """The face's rings, in its own plane, make a valid polygon (no ring crossing or touching itself)."""
+    import shapely
+
+    n = face_normal(vertices[np.asarray(face[0])])
+    a = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
+    u = np.cross(a, n)
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    if any(len(r) < 3 for r in face):
+        return False
+    rings = [np.stack([vertices[np.asarray(r)] @ u, vertices[np.asarray(r)] @ v], axis=1) for r in face]
+    try:
+        return bool(shapely.Polygon(rings[0], rings[1:]).is_valid)
+    except shapely.errors.GEOSException:       # a ring that cannot close (all its points on one spot)
+        return False
 
 
 def validate_cityjson(path, *, check_geometry: bool = True) -> list[str]:
