@@ -54,7 +54,7 @@ def test_roof_solid_gable_and_hip():
     g = roof_solid("g", shapely.box(0, 0, 12, 8), 0.0, gable, 20.0)
     assert check_solid(g) == [] and g.lod == "2.2"
     assert g.semantics.count("RoofSurface") == 2 and g.semantics.count("WallSurface") == 4
-    assert g.vertices[:, 2].max() == pytest.approx(6 + 4 * t)          # the ridge
+    assert g.vertices[:, 2].max() == pytest.approx(6 + 4 * t, abs=5e-4)  # the ridge (on the file's 1 mm grid)
     hip = gable + [_plane([-t, 0, 1], [0, 0, 6]), _plane([t, 0, 1], [12, 0, 6])]
     h = roof_solid("h", shapely.box(0, 0, 12, 8), 0.0, hip, 20.0)
     assert check_solid(h) == [] and h.semantics.count("RoofSurface") == 4
@@ -65,7 +65,7 @@ def test_roof_solid_gable_and_hip():
     # volume of the hip: box to the eaves + the roof body (a prism with two pyramid ends)
     vol = 12 * 8 * 6 + 0.5 * 8 * 4 * t * (12 - 8) + 2 * (8 * 4 * 4 * t / 3)
     assert isinstance(solid_to_trimesh(h), trimesh.Trimesh)
-    assert solid_to_trimesh(h).volume == pytest.approx(vol, rel=1e-6)
+    assert solid_to_trimesh(h).volume == pytest.approx(vol, rel=1e-4)     # 1 mm coordinates
 
 
 @pytest.fixture(scope="module")

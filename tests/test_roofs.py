@@ -115,7 +115,7 @@ def test_partition_equals_the_lower_envelope_on_a_convex_footprint(kind):
     assert solid_to_trimesh(fast).volume == pytest.approx(solid_to_trimesh(ref).volume, rel=1e-9)
     assert fast.semantics.count("RoofSurface") == ref.semantics.count("RoofSurface") == len(planes)
     assert fast.semantics.count("WallSurface") == ref.semantics.count("WallSurface") == 4
-    assert fast.vertices[:, 2].max() == pytest.approx(6 + 4 * t)
+    assert fast.vertices[:, 2].max() == pytest.approx(6 + 4 * t, abs=5e-4)    # solids hold the file's 1 mm grid
 
 
 def test_stepped_roof_gets_a_step_wall():

@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from gsrecon.core.errors import InputDataError
-from gsrecon.core.io.cityjson import BuildingSolid
+from gsrecon.core.io.cityjson import BuildingSolid, quantize_solid
 
 
 def dominant_orientation(coords: np.ndarray) -> float:
@@ -146,8 +146,8 @@ def prism(bid: str, poly, z_base: float, z_top: float, attributes: dict | None =
         j = (i + 1) % n
         faces.append([[i, j, n + j, n + i]])
         semantics.append("WallSurface")
-    return BuildingSolid(id=bid, vertices=vertices, faces=faces, semantics=semantics,
-                         attributes=dict(attributes or {}), lod=lod)
+    return quantize_solid(BuildingSolid(id=bid, vertices=vertices, faces=faces, semantics=semantics,
+                                        attributes=dict(attributes or {}), lod=lod))
 
 
 def roof_manifold(poly, z_base: float, planes: list[tuple[np.ndarray, float]], z_cap: float):
@@ -181,8 +181,8 @@ def solid_from_mesh(bid: str, verts: np.ndarray, tris: np.ndarray, attributes: d
     faces, _, fplanes = planar_faces(verts, tris, angle_tol=1e-6, dist_tol=1e-4)
     semantics = ["GroundSurface" if n[2] < -0.99 else "RoofSurface" if n[2] > 0.05 else "WallSurface"
                  for n, _ in fplanes]
-    return BuildingSolid(id=bid, vertices=verts, faces=faces, semantics=semantics,
-                         attributes=dict(attributes or {}), lod=lod)
+    return quantize_solid(BuildingSolid(id=bid, vertices=verts, faces=faces, semantics=semantics,
+                                        attributes=dict(attributes or {}), lod=lod))
 
 
 def roof_solid(bid: str, poly, z_base: float, planes: list[tuple[np.ndarray, float]], z_cap: float,

@@ -141,7 +141,36 @@ class BuildingSolid:
     lod: str = "2.2"
 
 
-def write_cityjson(path, buildings: list[BuildingSolid], *, scale: float = 0.001,
+CITYJSON_SCALE = 0.001     # metres per integer unit in the files gsrecon writes
+
+
+def quantize_solid(b: BuildingSolid, scale: float = CITYJSON_SCALE) -> BuildingSolid:
+    """``b`` as ``write_cityjson`` stores it: vertices on the ``scale`` grid, vertices landing on one grid
+    point merged, repeated ring vertices dropped, rings (and faces) left with fewer than 3 vertices
+    dropped. A solid checked after this is the solid the file holds (a face notch or a wall thinner than
+    half a millimetre does not survive the file's integer coordinates)."""
+    q = np.round(np.asarray(b.vertices) / scale).astype(np.int64)
+    uniq, inv = np.unique(q, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    faces, semantics = [], []
+    for face, sem in zip(b.faces, b.semantics):
+        rings = []
+        for k, ring in enumerate(face):
+            r = [int(inv[i]) for i in ring]
+            r = [v for j, v in enumerate(r) if v != r[j - 1]]
+            if len(r) >= 3:
+                rings.append(r)
+            elif k == 0:
+                rings = []
+                break
+        if rings:
+            faces.append(rings)
+            semantics.append(sem)
+    return BuildingSolid(id=b.id, vertices=uniq.astype(np.float64) * scale, faces=faces, semantics=semantics,
+                         attributes=b.attributes, lod=b.lod)
+
+
+def write_cityjson(path, buildings: list[BuildingSolid], *, scale: float = CITYJSON_SCALE,
                    metadata: dict | None = None) -> None:
     """Write ``buildings`` as CityJSON 2.0 with integer vertices (``scale`` metres per unit)."""
     all_v = np.concatenate([b.vertices for b in buildings]) if buildings else np.zeros((0, 3))
