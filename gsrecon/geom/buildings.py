@@ -221,10 +221,25 @@ class RoofModel:
     chimneys: int = 0
 
 
+def checked_solid(bid: str, part, planes: list, z_base: float, lod: str = "2.2", min_height_m: float = 0.5):
+    """The solid over a roof partition, checked: (solid, mesh, "") or (None, None, why not)."""
+    from gsrecon.geom.footprint import solid_from_mesh
+    from gsrecon.geom.roofs import partition_mesh
+
+    try:
+        mesh = partition_mesh(part, planes, z_base, min_height_m)
+        solid = solid_from_mesh(bid, *mesh, lod=lod)
+    except (InputDataError, ValueError) as e:
+        return None, None, f"did not make a solid ({e})"
+    problems = check_solid(solid)
+    if problems:
+        return None, None, f"did not make a valid solid ({'; '.join(problems)})"
+    return solid, mesh, ""
+
+
 def _partition_solid(bid: str, fp, z_base: float, pts: np.ndarray, planes: list, cfg: BuildingsConfig) -> RoofModel:
     """LoD2.2 from the planes' partition of the footprint (``geom.roofs``)."""
-    from gsrecon.geom.footprint import solid_from_mesh
-    from gsrecon.geom.roofs import partition_mesh, partition_roof, plane_z
+    from gsrecon.geom.roofs import partition_roof, plane_z
 
     labels = np.full(len(pts), -1, dtype=np.int64)
     for k, p in enumerate(planes):
@@ -232,13 +247,11 @@ def _partition_solid(bid: str, fp, z_base: float, pts: np.ndarray, planes: list,
     pl = [(p.normal, p.d) for p in planes]
     try:
         part = partition_roof(fp, pl, pts, labels, cfg.partition)
-        mesh = partition_mesh(part, pl, z_base)
-        solid = solid_from_mesh(bid, *mesh)
     except (InputDataError, ValueError) as e:
         return RoofModel(None, f"roof planes did not make a solid ({e}): LoD1.2 box")
-    problems = check_solid(solid)
-    if problems:
-        return RoofModel(None, f"roof planes did not make a valid solid ({'; '.join(problems)}): LoD1.2 box")
+    solid, mesh, why = checked_solid(bid, part, pl, z_base)
+    if solid is None:
+        return RoofModel(None, f"roof planes {why}: LoD1.2 box")
     k = part.plane_of(pts[:, :2])
     over = k >= 0
     if not (over & (labels >= 0)).any():

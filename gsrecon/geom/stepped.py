@@ -461,22 +461,15 @@ def stepped_solid(bid: str, fp, z_base: float, cells: list, labels: np.ndarray, 
                   pts: np.ndarray, method: str, min_height_m: float = 0.5):
     """The LoD1.3 solid of blocks (cells with block ``labels``, each extruded to its height) and its
     fit to the building's points, as a ``buildings.RoofModel``."""
-    from gsrecon.core.io.cityjson import check_solid
-    from gsrecon.geom.buildings import RoofModel
-    from gsrecon.geom.footprint import solid_from_mesh
-    from gsrecon.geom.roofs import RoofPartition, partition_mesh
+    from gsrecon.geom.buildings import RoofModel, checked_solid
+    from gsrecon.geom.roofs import RoofPartition
 
     heights = [max(float(z), z_base + min_height_m) for z in heights]
     planes = [(UP, -z) for z in heights]
     part = RoofPartition(cells, np.asarray(labels), [])
-    try:
-        mesh = partition_mesh(part, planes, z_base, min_height_m)
-        solid = solid_from_mesh(bid, *mesh, lod="1.3")
-    except (InputDataError, ValueError) as e:
-        return RoofModel(None, f"{method}: the blocks did not make a solid ({e}): LoD1.2 box")
-    problems = check_solid(solid)
-    if problems:
-        return RoofModel(None, f"{method}: the blocks did not make a valid solid ({'; '.join(problems)}): LoD1.2 box")
+    solid, mesh, why = checked_solid(bid, part, planes, z_base, lod="1.3", min_height_m=min_height_m)
+    if solid is None:
+        return RoofModel(None, f"{method}: the blocks {why}: LoD1.2 box")
     k = part.plane_of(pts[:, :2])
     over = k >= 0
     if not over.any():
