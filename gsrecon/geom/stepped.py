@@ -10,19 +10,23 @@ building; OpenCV's line segment detector finds its edges; the segments are clust
 the roof's dominant orientations (those within ``direction_deg`` of the footprint's own axes snapped to
 them), collinear and close parallel segments merged, gaps up to ``gap_m`` bridged, short segments and
 those on the outline dropped. The refined lines are extended across the footprint and intersected into
-cells. Each cell is gridded (``cell_m``); the highest point per grid cell is its height and the mode of
-those heights is the cell's height (eq. 2 and the frequency rule of §2.5).
+cells. Each cell is gridded (``cell_m``); the highest point per grid cell is its height (eq. 2) and the
+median of those heights is the cell's height (``cell_height="mode"`` is the paper's frequency rule of
+§2.5; on sloped roofs the mode of a uniform slope is any of its heights, and the median was closer on the
+development towns).
 
 **Model B, ``planes``** (gaussian-splatting-buildings-cfd §2.3.2–2.3.3): HISA roof intervals (z
 histogram in ``interval_m`` bins; intervals holding less than ``interval_min_fraction`` of the
 building's points are walls and clutter); RANSAC planes in them, split by DBSCAN, and only clusters at
 least ``min_density_ratio`` times as dense as the building kept (real planes are dense); each plane's
-points rasterised, holes and edge defects closed by dilation then erosion, the longest boundary traced
-(on a binary mask the border Canny marks is the mask's own border, so it is traced directly), simplified
-by Ramer–Douglas–Peucker and regularised (``footprint.regularize``: dominant orientation, right angles,
-collinear runs merged). The footprint is cut by the plane outlines; each cell takes the highest plane
-over it (an upper roof hides the lower one's edge from an airborne sensor) and that plane's median
-height — the prisms "extruded to the corresponding height" (the paper's LoD2/"LoD2.5" stepped form).
+points rasterised on a grid turned to the building's axes, holes and edge defects closed by dilation
+then erosion, the longest boundary traced (on a binary mask the border Canny marks is the mask's own
+border, so it is traced directly), simplified by Ramer–Douglas–Peucker and regularised
+(``footprint.regularize``: dominant orientation, right angles, collinear runs merged), grown by half a
+point spacing. The footprint is cut by the plane outlines; each cell takes the highest plane over it (an
+upper roof hides the lower one's edge from an airborne sensor), gaps between outlines are shared along
+their Voronoi boundary, and each block stands at its plane's median height — the prisms "extruded to the
+corresponding height" (the paper's LoD2/"LoD2.5" stepped form).
 """
 
 from __future__ import annotations
