@@ -4,6 +4,7 @@ building points dropped).
 
     python tools/bench_buildings.py --seeds 71-76 --work /tmp/bench_buildings [--noise 0.10 --drop 0.3]
         [--method lod22|planes|lines|boxes] [--json docs/bench/buildings_tiny.json]
+    python tools/bench_buildings.py --throughput 6,12 --method boxes,planes,lod22 [--json J]
 
 Towns are generated in WORK (``gsrecon synth --preset PRESET --seed S``; cached). The degraded lidar is
 simulated again with ``als_range_noise_m = NOISE`` (same town, same pulses) and then a random ``DROP``
@@ -90,17 +91,55 @@ def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path,
             "buildings": [{**b, "kind": kinds.get(b["gt"], "")} for b in m["buildings"]]}
 
 
+def throughput(lots: list[int], methods: list[str], seed: int = 201) -> list[dict]:
+    """Time of ``reconstruct`` (ground filter included) on ALS-only ``large`` towns of N x N lots."""
+    from gsrecon.geom.buildings import BuildingsConfig, reconstruct
+    from gsrecon.synth import preset as preset_cfg
+    from gsrecon.synth.generate import synthesize_als
+
+    rows = []
+    for n in lots:
+        als = synthesize_als(preset_cfg("large", seed=seed, lots_x=n, lots_y=n, park_lots=max(1, n * n // 12)))
+        for method in methods:
+            t = time.perf_counter()
+            res = reconstruct(als.xyz, BuildingsConfig(method=method))
+            seconds = time.perf_counter() - t
+            models = res.models
+            row = {"lots": f"{n}x{n}", "points": len(als), "method": method, "candidates": len(res.records),
+                   "models": len(models), "valid": sum(1 for r in models if not r.problems),
+                   "seconds": round(seconds, 2), "stages_s": {k: round(v, 2) for k, v in res.seconds.items()},
+                   "buildings_per_s": round(len(models) / res.seconds["models"], 2) if res.seconds["models"] else None}
+            rows.append(row)
+            print(f"{row['lots']} lots, {row['points']:,} points, {method}: {row['models']} models "
+                  f"({row['valid']} valid) of {row['candidates']} candidates in {seconds:.1f} s "
+                  f"(ground {res.seconds['ground']:.1f}, candidates {res.seconds['candidates']:.1f}, "
+                  f"models {res.seconds['models']:.1f} s: {row['buildings_per_s']} buildings/s)", flush=True)
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=seeds_arg, required=True, help="e.g. 71-76 or 71,73")
+    ap.add_argument("--seeds", type=seeds_arg, help="e.g. 71-76 or 71,73")
+    ap.add_argument("--throughput", help="instead: time on ALS-only 'large' towns of N x N lots, e.g. 6,12 "
+                                         "(--method may list several, comma-separated)")
     ap.add_argument("--preset", default="tiny")
-    ap.add_argument("--work", type=pathlib.Path, required=True)
+    ap.add_argument("--work", type=pathlib.Path, default=pathlib.Path("bench_buildings_work"))
     ap.add_argument("--noise", type=float, default=0.10, help="range noise of the degraded lidar (m)")
     ap.add_argument("--drop", type=float, default=0.3, help="share of building points dropped")
     ap.add_argument("--method", default="lod22")
     ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="BuildingsConfig override (repeatable)")
     ap.add_argument("--json", type=pathlib.Path)
     args = ap.parse_args(argv)
+    if args.throughput:
+        rows = throughput([int(x) for x in args.throughput.split(",")], args.method.split(","))
+        if args.json:
+            from gsrecon.core.io import write_json
+
+            write_json(args.json, {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                                               "threads": os.environ.get("GSRECON_NUM_THREADS")}, "rows": rows})
+        return 0
+    if not args.seeds:
+        ap.error("--seeds is required (or --throughput)")
     args.work.mkdir(parents=True, exist_ok=True)
     from gsrecon.core.config import from_dict, parse_overrides
     from gsrecon.geom.buildings import BuildingsConfig

@@ -255,6 +255,8 @@ def triangulate_face(vertices: np.ndarray, face: list[list[int]]) -> list[tuple[
 
     outer = np.asarray(face[0])
     n = face_normal(vertices[outer])
+    if not np.linalg.norm(n) > 0:
+        raise InputDataError("degenerate face (no area: all its vertices on one line)")
     # a 2D frame (u, v) with u x v = n keeps CCW rings CCW
     a = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
     u = np.cross(a, n)
@@ -323,6 +325,8 @@ def _face_is_simple(vertices: np.ndarray, face: list[list[int]]) -> bool:
     import shapely
 
     n = face_normal(vertices[np.asarray(face[0])])
+    if not np.linalg.norm(n) > 0:
+        return False
     a = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
     u = np.cross(a, n)
     u /= np.linalg.norm(u)
