@@ -46,8 +46,8 @@ STAGES = [
     StageInfo("segment", "tree mask of the orthophoto (U-Net, ONNX Runtime), scored against the truth", True),
     StageInfo("ground", "ground filter of the airborne lidar (CSF + levelling + DTM re-test), scored against "
                         "its classes", True),
-    StageInfo("buildings", "building solids from the airborne lidar and the tree mask (LoD2.2 for convex "
-                           "footprints, else LoD1.2 boxes), scored against the truth", True),
+    StageInfo("buildings", "building solids from the airborne lidar and the tree mask (LoD2.2 over the roof "
+                           "planes' partition, LoD1.2 boxes where that fails), scored against the truth", True),
     StageInfo("uav-buildings", "building solids from the exported dense cloud (the images-only chain) and the "
                                "tree mask, scored against the truth", True),
     StageInfo("fusion", "TLS + UAV registration, fusion, mesh (gsrecon register/fuse/mesh)", False,
