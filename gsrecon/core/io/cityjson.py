@@ -245,6 +245,19 @@ def face_normal(points: np.ndarray) -> np.ndarray:
     return n / norm if norm > 0 else n
 
 
+def face_rings_2d(vertices: np.ndarray, face: list[list[int]]) -> list[np.ndarray] | None:
+    """The face's rings in its own plane, in a frame (u, v) with u x v = the face normal (CCW rings stay
+    CCW); None for a face without area."""
+    n = face_normal(vertices[np.asarray(face[0])])
+    if not np.linalg.norm(n) > 0:
+        return None
+    a = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
+    u = np.cross(a, n)
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    return [np.stack([vertices[np.asarray(r)] @ u, vertices[np.asarray(r)] @ v], axis=1) for r in face]
+
+
 def triangulate_face(vertices: np.ndarray, face: list[list[int]]) -> list[tuple[int, int, int]]:
     """Triangles (vertex indices, same orientation as the face) of a planar polygon with holes.
 
@@ -253,21 +266,11 @@ def triangulate_face(vertices: np.ndarray, face: list[list[int]]) -> list[tuple[
     """
     import shapely
 
-    outer = np.asarray(face[0])
-    n = face_normal(vertices[outer])
-    if not np.linalg.norm(n) > 0:
+    rings2d = face_rings_2d(vertices, face)
+    if rings2d is None:
         raise InputDataError("degenerate face (no area: all its vertices on one line)")
-    # a 2D frame (u, v) with u x v = n keeps CCW rings CCW
-    a = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
-    u = np.cross(a, n)
-    u /= np.linalg.norm(u)
-    v = np.cross(n, u)
     lookup = {}
-    rings2d = []
-    for ring in face:
-        pts = vertices[np.asarray(ring)]
-        xy = np.stack([pts @ u, pts @ v], axis=1)
-        rings2d.append(xy)
+    for ring, xy in zip(face, rings2d):
         for idx, (x, y) in zip(ring, xy):
             lookup[(round(float(x), 7), round(float(y), 7))] = idx
     if len(face[0]) == 3 and len(face) == 1:
@@ -324,16 +327,11 @@ def _face_is_simple(vertices: np.ndarray, face: list[list[int]]) -> bool:
     """The face's rings, in its own plane, make a valid polygon (no ring crossing or touching itself)."""
     import shapely
 
-    n = face_normal(vertices[np.asarray(face[0])])
-    if not np.linalg.norm(n) > 0:
-        return False
-    a = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
-    u = np.cross(a, n)
-    u /= np.linalg.norm(u)
-    v = np.cross(n, u)
     if any(len(r) < 3 for r in face):
         return False
-    rings = [np.stack([vertices[np.asarray(r)] @ u, vertices[np.asarray(r)] @ v], axis=1) for r in face]
+    rings = face_rings_2d(vertices, face)
+    if rings is None:
+        return False
     try:
         return bool(shapely.Polygon(rings[0], rings[1:]).is_valid)
     except shapely.errors.GEOSException:       # a ring that cannot close (all its points on one spot)
