@@ -8,8 +8,8 @@ import pytest
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.geom import raster as R
-from gsrecon.geom.ground import (GROUND, OTHER, GroundConfig, csf_ground, csf_tiled, filter_errors,
-                                 ground_filter, low_outliers)
+from gsrecon.geom.ground import (GROUND, OTHER, GroundConfig, classify_points, csf_cloth, csf_ground, csf_tiled,
+                                 filter_errors, ground_filter, low_outliers, retest_round)
 from gsrecon.synth import preset
 from gsrecon.synth.generate import synthesize_als
 from gsrecon.synth.sensors import GROUND as ASPRS_GROUND, LOW_NOISE
@@ -118,6 +118,73 @@ def test_tiled_cloth_matches_whole_cloth():
     assert (whole == ~roof).mean() > 0.995
     assert (tiled == whole).mean() > 0.995
     assert (tiled == ~roof).mean() > 0.995
+
+
+def test_cloth_classification_is_the_packages(steep_als):
+    """Our classification against the exported cloth (fast path) gives the package's own masks
+    (``do_filtering``, the reference), slope post-processing included."""
+    xyz = steep_als.xyz
+    for kw in (dict(resolution=1.0, rigidness=1, slope_smooth=True), dict(resolution=0.7, rigidness=3)):
+        ours = csf_ground(xyz, **kw)
+        package = csf_ground(xyz, package_classification=True, **kw)
+        assert 0.1 < ours.mean() < 0.95                           # neither all nor nothing
+        assert (ours != package).sum() <= 1e-4 * len(xyz), kw     # the package runs the cloth on all cores
+    cloth = csf_cloth(xyz, resolution=1.0)
+    lo, hi = xyz[:, :2].min(axis=0), xyz[:, :2].max(axis=0)
+    assert cloth.x0 < lo[0] and cloth.y0 < lo[1] and cloth.step == 1.0
+    assert cloth.x0 + (cloth.heights.shape[1] - 1) > hi[0] and cloth.y0 + (cloth.heights.shape[0] - 1) > hi[1]
+
+
+def test_chunked_classification_matches_the_reference_round():
+    rng = np.random.default_rng(5)
+    g = RasterGrid(x0=-3.0, y0=40.0, gsd_m=0.5, width=70, height=90)
+    yy, xx = np.mgrid[0:90, 0:70]
+    dtm = 0.3 * xx + 2 * np.sin(yy / 7) + rng.normal(0, 0.05, xx.shape)
+    xy = np.column_stack([rng.uniform(-5, 34, 20000), rng.uniform(-7, 42, 20000)])
+    sample = R.Bilinear(g, xy)
+    z = sample(dtm) + rng.normal(0, 1.0, len(xy))
+    cand = rng.random(len(xy)) < 0.9
+    kw = dict(t0=0.3, k_above=0.5, k_below=2.0)
+    ref_g, ref_b = retest_round(z, dtm, sample, cand, **kw)
+    ours_g, ours_b = classify_points(np.column_stack([xy, z]), dtm, g, cand, chunk=777, **kw)
+    assert 0.2 < ref_g.mean() < 0.8 and ref_b.sum() > 100
+    assert (ours_g != ref_g).sum() <= 2 and (ours_b != ref_b).sum() <= 2     # ties at the bound only
+
+
+def test_one_per_cell_is_one_fair_draw_per_cell():
+    rng = np.random.default_rng(6)
+    g = RasterGrid(x0=0.0, y0=100.0, gsd_m=1.0, width=100, height=100)
+    xy = rng.uniform(0, 100, (40000, 2))
+    z = rng.normal(size=len(xy))
+    order = np.argsort(z)                   # a cloud that comes sorted by z: the draw must not care
+    xy, z = xy[order], z[order]
+    key = R.cell_index(g, xy)
+    counts = np.bincount(key, minlength=g.width * g.height)
+    first = np.r_[0, np.cumsum(counts)][:-1]
+    by_cell = np.argsort(key, kind="stable")            # within a cell, in z order
+    rank = np.empty(len(xy), dtype=np.int64)
+    rank[by_cell] = np.arange(len(xy)) - first[key[by_cell]]
+    for max_blocks in (1 << 18, 8000):                  # a full permutation; runs of 5 points
+        pick = R.one_per_cell(g, xy, rng, max_blocks=max_blocks)
+        assert np.array_equal(np.sort(key[pick]), np.unique(key)) and np.all(np.diff(pick) > 0)
+        # the chosen point's rank in z among its cell's points is uniform: mean (count - 1) / 2
+        several = counts[key[pick]] >= 2
+        rel = rank[pick][several] / (counts[key[pick]][several] - 1)
+        assert abs(rel.mean() - 0.5) < 0.03, (max_blocks, rel.mean())
+
+
+def test_sorted_cells_medians_are_the_per_cell_medians():
+    rng = np.random.default_rng(7)
+    g = RasterGrid(x0=0.0, y0=10.0, gsd_m=1.0, width=10, height=10)
+    xy = rng.uniform(0, 10, (3000, 2))
+    z = rng.normal(100, 5, len(xy)).round(1)            # many ties
+    mask = rng.random(len(xy)) < 0.7
+    med = R.SortedCells(g, xy, z).median(mask)
+    key = R.cell_index(g, xy)
+    for k in range(100):
+        vals = np.sort(z[mask & (key == k)])
+        expect = vals[(len(vals) - 1) // 2] if len(vals) else np.nan
+        assert med.ravel()[k] == expect or (np.isnan(expect) and np.isnan(med.ravel()[k]))
 
 
 def test_low_outliers_cluster():

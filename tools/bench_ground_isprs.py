@@ -43,7 +43,7 @@ def isprs(folder: pathlib.Path) -> dict:
         cloud = read_las(f)
         ref = cloud.fields["classification"] == 2
         t = time.perf_counter()
-        base = filter_errors(csf_ground(cloud.xyz), ref)
+        base = filter_errors(csf_ground(cloud.xyz, package_classification=True), ref)
         tb = time.perf_counter() - t
         t = time.perf_counter()
         res = ground_filter(cloud.xyz)

@@ -142,9 +142,9 @@ def low_outliers(xyz: np.ndarray, cell_m: float = 10.0, gap_m: float = 2.0, max_
     out = np.zeros(n, dtype=bool)
     if gap_m <= 0 or n < 3:
         return out
-    ij = np.floor((xyz[:, :2] - xyz[:, :2].min(axis=0)) / cell_m).astype(np.int64)
-    nx, ny = int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1
-    key = ij[:, 1] * nx + ij[:, 0]
+    grid = R.grid_for(xyz, cell_m, margin_cells=0)
+    nx, ny = grid.width, grid.height
+    key = R.cell_index(grid, xyz)
     order = np.argsort(key, kind="stable")
     start = np.searchsorted(key[order], np.arange(nx * ny + 1))
     z = xyz[:, 2]
@@ -186,9 +186,33 @@ def _silenced_stdout():
         os.close(devnull)
 
 
-def csf_ground(xyz: np.ndarray, *, resolution: float = 0.5, rigidness: int = 3, threshold: float = 0.5,
-               slope_smooth: bool = False, iterations: int = 500, time_step: float = 0.65) -> np.ndarray:
-    """The CSF package on ``xyz`` ([N, 3], z up); a bool ground mask. Package defaults = its defaults."""
+@dataclasses.dataclass(frozen=True)
+class Cloth:
+    """The simulated cloth of one CSF run: particle heights (z up, the caller's frame) on a regular grid,
+    particle (0, 0) at (x0, y0), rows along +y."""
+
+    heights: np.ndarray     # [rows, cols]
+    x0: float
+    y0: float
+    step: float
+
+    def height_at(self, xy: np.ndarray) -> np.ndarray:
+        """Bilinear cloth height under each point, as the package interpolates it to classify."""
+        rows, cols = self.heights.shape
+        fx = np.clip((xy[:, 0] - self.x0) / self.step, 0, cols - 1)
+        fy = np.clip((xy[:, 1] - self.y0) / self.step, 0, rows - 1)
+        c0 = np.minimum(fx.astype(np.int64), max(cols - 2, 0))
+        r0 = np.minimum(fy.astype(np.int64), max(rows - 2, 0))
+        c1, r1 = np.minimum(c0 + 1, cols - 1), np.minimum(r0 + 1, rows - 1)
+        ax, ay = fx - c0, fy - r0
+        h = self.heights
+        top = h[r0, c0] + ax * (h[r0, c1] - h[r0, c0])
+        bot = h[r1, c0] + ax * (h[r1, c1] - h[r1, c0])
+        return top + ay * (bot - top)
+
+
+def _csf(xyz: np.ndarray, resolution: float, rigidness: int, threshold: float, slope_smooth: bool,
+         iterations: int, time_step: float):
     import CSF
 
     csf = CSF.CSF()
@@ -198,7 +222,37 @@ def csf_ground(xyz: np.ndarray, *, resolution: float = 0.5, rigidness: int = 3, 
     csf.params.class_threshold = float(threshold)
     csf.params.interations = int(iterations)   # sic: the package's spelling
     csf.params.time_step = float(time_step)
-    csf.setPointCloud(np.ascontiguousarray(xyz - xyz.min(axis=0), dtype=np.float64))
+    csf.setPointCloud(np.ascontiguousarray(xyz, dtype=np.float64))
+    return csf
+
+
+def csf_cloth(xyz: np.ndarray, *, resolution: float = 0.5, rigidness: int = 3, threshold: float = 0.5,
+              slope_smooth: bool = False, iterations: int = 500, time_step: float = 0.65) -> Cloth:
+    """The CSF package's cloth for ``xyz`` ([N, 3], z up), slope post-processing included."""
+    lo = R.bounds(xyz, 3)[0]
+    csf = _csf(xyz - lo, resolution, rigidness, threshold, slope_smooth, iterations, time_step)
+    with _silenced_stdout():
+        p = np.asarray(csf.do_cloth_export(), dtype=np.float64).reshape(-1, 3)
+    cols = int(np.argmax(p[:, 1] != p[0, 1])) or len(p)   # particles come row by row, x fastest
+    return Cloth(heights=p[:, 2].reshape(-1, cols) + lo[2], x0=float(p[0, 0] + lo[0]),
+                 y0=float(p[0, 1] + lo[1]), step=float(resolution))
+
+
+def csf_ground(xyz: np.ndarray, *, resolution: float = 0.5, rigidness: int = 3, threshold: float = 0.5,
+               slope_smooth: bool = False, iterations: int = 500, time_step: float = 0.65,
+               package_classification: bool = False) -> np.ndarray:
+    """The CSF package on ``xyz`` ([N, 3], z up); a bool ground mask. Package defaults = its defaults.
+
+    Points within ``threshold`` of the cloth (:func:`csf_cloth`) are ground. That is the package's own
+    rule; ``package_classification=True`` lets the package apply it (``do_filtering``, the reference:
+    the same masks, but reading its index vectors back costs 0.3 us per point)."""
+    kw = dict(resolution=resolution, rigidness=rigidness, threshold=threshold, slope_smooth=slope_smooth,
+              iterations=iterations, time_step=time_step)
+    if not package_classification:
+        return np.abs(xyz[:, 2] - csf_cloth(xyz, **kw).height_at(xyz)) < threshold
+    import CSF
+
+    csf = _csf(xyz - R.bounds(xyz, 3)[0], **kw)
     ground, other = CSF.VecInt(), CSF.VecInt()
     with _silenced_stdout():
         csf.do_filtering(ground, other, exportCloth=False)
@@ -207,21 +261,15 @@ def csf_ground(xyz: np.ndarray, *, resolution: float = 0.5, rigidness: int = 3, 
     return mask
 
 
-def csf_tiled(xyz: np.ndarray, *, tile_m: float = 250.0, margin_m: float = 25.0, **csf_kw) -> np.ndarray:
-    """:func:`csf_ground` on square tiles of ``tile_m`` with ``margin_m`` of overlap on each side; each
-    point takes the class from the tile whose core holds it.
-
-    The package's run time grows faster than its cloth (1 km2 at 1 m in one piece: 14 s; as 16 tiles
-    of 250 m: 6 s). Tiles keep every run small; the margin keeps the cloth's free edges away from the
-    cores. (Running tiles in a process pool did not pay on 2 cores: spawning costs more than it saves.)
-    """
-    lo = xyz[:, :2].min(axis=0)
-    ext = xyz[:, :2].max(axis=0) - lo
+def cloth_tiles(xy: np.ndarray, tile_m: float = 250.0, margin_m: float = 25.0) -> list | None:
+    """The tiles :func:`csf_tiled` runs: (indices, core mask) per tile; None when one tile covers all."""
+    lo, hi = R.bounds(xy)
+    ext = hi - lo
     if max(ext) <= tile_m + 2 * margin_m:
-        return csf_ground(xyz, **csf_kw)
+        return None
     # buckets of margin size, so that a tile plus its margin is a block of whole buckets
     per = max(1, int(round(tile_m / margin_m)))
-    b = np.floor((xyz[:, :2] - lo) / margin_m).astype(np.int64)
+    b = np.floor((xy - lo) / margin_m).astype(np.int64)
     nbx, nby = int(b[:, 0].max()) + 1, int(b[:, 1].max()) + 1
     key = b[:, 1] * nbx + b[:, 0]
     order = np.argsort(key, kind="stable")
@@ -235,6 +283,24 @@ def csf_tiled(xyz: np.ndarray, *, tile_m: float = 250.0, margin_m: float = 25.0,
             core = (b[idx, 0] >= tx) & (b[idx, 0] < tx + per) & (b[idx, 1] >= ty) & (b[idx, 1] < ty + per)
             if len(idx) >= 10 and core.any():
                 tiles.append((idx, core))
+    return tiles
+
+
+def csf_tiled(xyz: np.ndarray, *, tile_m: float = 250.0, margin_m: float = 25.0, tiles: list | None = None,
+              **csf_kw) -> np.ndarray:
+    """:func:`csf_ground` on square tiles of ``tile_m`` with ``margin_m`` of overlap on each side; each
+    point takes the class from the tile whose core holds it (``tiles``: :func:`cloth_tiles` of these
+    points, when the caller runs the same points several times).
+
+    The package's run time grows faster than its cloth (1 km2 at 1 m in one piece: 14 s; as 16 tiles
+    of 250 m: 6 s). Tiles keep every run small; the margin keeps the cloth's free edges away from the
+    cores. (The package already runs on all cores, with OpenMP: tiles in parallel processes would only
+    compete for them.)
+    """
+    if tiles is None:
+        tiles = cloth_tiles(xyz[:, :2], tile_m, margin_m)
+    if tiles is None:
+        return csf_ground(xyz, **csf_kw)
     mask = np.zeros(len(xyz), dtype=bool)
     for idx, core in tiles:
         mask[idx[core]] = csf_ground(xyz[idx], **csf_kw)[core]
@@ -247,7 +313,8 @@ def point_spacing(xyz: np.ndarray) -> float:
     """Mean point spacing sqrt(occupied area / points); the area is counted in cells twice the
     spacing of the bounding box, so that gaps (water, missing strips) do not count and cells of
     sparse clouds are not mostly empty."""
-    ext = np.ptp(xyz[:, :2], axis=0)
+    lo, hi = R.bounds(xyz)
+    ext = hi - lo
     cell = max(2.0 * float(np.sqrt(max(ext[0] * ext[1], 1e-6) / len(xyz))), 0.05)
     grid = R.grid_for(xyz, cell, margin_cells=0)
     occupied = int((R.cell_count(grid, xyz[:, :2]) > 0).sum())
@@ -270,7 +337,8 @@ def terrain_slope_p90(xyz: np.ndarray, cell_m: float = 5.0, max_points: int = 1_
     return float(np.percentile(s, 90))
 
 
-def choose_parameters(xyz: np.ndarray, cfg: GroundConfig, noise_m: float = 0.1) -> GroundParameters:
+def choose_parameters(xyz: np.ndarray, cfg: GroundConfig, noise_m: float = 0.1,
+                      spacing_m: float | None = None) -> GroundParameters:
     """One rule for every cloud (documented in docs/ground.md):
 
     - cloth resolution = 1 m on steep terrain (90th percentile slope > 0.15), else max(1 m, spacing / 2):
@@ -282,7 +350,7 @@ def choose_parameters(xyz: np.ndarray, cfg: GroundConfig, noise_m: float = 0.1) 
       the vertical noise of the ground (``noise_m``: from the caller, or measured after the first pass);
     - re-test cell = clip(spacing, 0.5 m, 1 m).
     """
-    spacing = point_spacing(xyz)
+    spacing = point_spacing(xyz) if spacing_m is None else spacing_m
     slope90 = terrain_slope_p90(xyz)
     rig = cfg.rigidness or (1 if slope90 > 0.15 else 2 if slope90 > 0.05 else 3)
     return GroundParameters(
@@ -338,21 +406,22 @@ def retest_round(z: np.ndarray, dtm: np.ndarray, sample: R.Bilinear, candidates:
     return candidates & ~below & (resid <= t0 + k_above * s), below
 
 
-def retest(xyz: np.ndarray, ground: np.ndarray, *, cells: R.SortedCells, sample: R.Bilinear, t0: float,
-           k_above: float, k_below: float, iterations: int) -> np.ndarray:
-    """Grow/prune ``ground`` against its own DTM (``cells``/``sample``: ``xyz`` on the DTM grid), until
-    nothing changes or ``iterations`` rounds."""
+def retest(xyz: np.ndarray, ground: np.ndarray, *, cells: R.SortedCells, t0: float, k_above: float,
+           k_below: float, iterations: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """Grow/prune ``ground`` against its own DTM (``cells``: ``xyz`` sorted on the DTM grid), until
+    nothing changes or ``iterations`` rounds: (ground, its re-test DTM, or None when the rounds ran out
+    or no ground is left)."""
     everyone = np.ones(len(xyz), dtype=bool)
     g = ground.copy()
     for _ in range(iterations):
         if not g.any():
             break
-        new, _ = retest_round(xyz[:, 2], retest_dtm(cells, g), sample, everyone, t0=t0,
-                              k_above=k_above, k_below=k_below)
+        dtm = retest_dtm(cells, g)
+        new, _ = classify_points(xyz, dtm, cells.grid, everyone, t0=t0, k_above=k_above, k_below=k_below)
         if np.array_equal(new, g):
-            break
+            return g, dtm
         g = new
-    return g
+    return g, None
 
 
 def ground_noise(xyz: np.ndarray, ground: np.ndarray, cell_m: float) -> float:
@@ -389,9 +458,10 @@ def hisa_ground(xyz: np.ndarray, bin_m: float = 2.0, min_fraction: float = 0.01,
     return ground
 
 
-def _hisa_filter(xyz: np.ndarray, cfg: GroundConfig, keep: np.ndarray, low: np.ndarray, secs: dict) -> GroundResult:
+def _hisa_filter(xyz: np.ndarray, cfg: GroundConfig, keep: np.ndarray, low: np.ndarray, secs: dict,
+                 spacing_m: float) -> GroundResult:
     t = time.perf_counter()
-    params = choose_parameters(xyz[keep], cfg)
+    params = choose_parameters(xyz[keep], cfg, spacing_m=spacing_m)
     secs["parameters"] = time.perf_counter() - t
     t = time.perf_counter()
     ground = np.zeros(len(xyz), dtype=bool)
@@ -404,45 +474,88 @@ def _hisa_filter(xyz: np.ndarray, cfg: GroundConfig, keep: np.ndarray, low: np.n
     return GroundResult(ground=ground, low_noise=low, dtm=dtm, grid=grid, params=params, seconds=secs)
 
 
+WORK_CELL_M = 0.5   # the working subset: one point per cell this size (half the finest cloth of the rule)
+
+
+def working_subset(xyz: np.ndarray, cfg: GroundConfig) -> np.ndarray:
+    """Indices of the points the cloth, the re-test and the statistics work on: one point drawn at
+    random in each cell of half the cloth resolution (0.5 m for the rule's 1 m cloth), i.e. at most
+    4 points per cloth cell, unbiased in z; every point of a sparse cloud. One last round against
+    the final re-test DTM classifies all points (:func:`classify_points`)."""
+    if not cfg.retest:
+        return np.arange(len(xyz))
+    cell = WORK_CELL_M * min(1.0, cfg.cloth_resolution_m or 1.0)
+    return R.one_per_cell(R.grid_for(xyz, cell), xyz[:, :2], np.random.default_rng(0))
+
+
+def classify_points(xyz: np.ndarray, dtm: np.ndarray, grid: RasterGrid, candidates: np.ndarray, *, t0: float,
+                    k_above: float, k_below: float, chunk: int = 1 << 15) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`retest_round` (the reference) for every point, chunk by chunk: (ground, below).
+
+    Bilinear sampling is linear, so testing ``z`` against the sampled bound rasters
+    ``dtm - (t0 + k_below s)`` and ``dtm + t0 + k_above s`` is the residual test of :func:`retest_round`.
+    Chunks of 32 k points keep the temporaries in cache: 1.7x faster than one pass over 10 M points."""
+    s = R.slope(dtm, grid.gsd_m)
+    lower, upper = dtm - (t0 + k_below * s), dtm + (t0 + k_above * s)
+    ground = np.zeros(len(xyz), dtype=bool)
+    below = np.zeros(len(xyz), dtype=bool)
+    for i in range(0, len(xyz), chunk):
+        part = slice(i, i + chunk)
+        sample = R.Bilinear(grid, xyz[part, :2])
+        z = xyz[part, 2]
+        below[part] = z < sample(lower)
+        ground[part] = ~below[part] & (z <= sample(upper))
+    return ground & candidates, below & candidates
+
+
 def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> GroundResult:
-    """Classify ``xyz`` ([N, 3] metres, z up) into ground / other and interpolate the DTM."""
+    """Classify ``xyz`` ([N, 3] metres, z up) into ground / other and interpolate the DTM.
+
+    Everything but the spacing and the last classification works on the working subset
+    (:func:`working_subset`), so the cost per point of a dense cloud is a few array passes."""
     xyz = check_cloud("input", xyz, 10, "the ground filter")
     secs: dict[str, float] = {}
     t = time.perf_counter()
-    low = low_outliers(xyz, cfg.outlier_cell_m, cfg.outlier_gap_m, cfg.outlier_max_fraction)
-    keep = ~low
-    secs["low_noise"] = time.perf_counter() - t
-    if cfg.method == "hisa":
-        return _hisa_filter(xyz, cfg, keep, low, secs)
+    spacing = point_spacing(xyz)
+    w = working_subset(xyz, cfg)
+    secs["subset"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    params = choose_parameters(xyz[keep], cfg)
+    low_w = low_outliers(xyz[w], cfg.outlier_cell_m, cfg.outlier_gap_m, cfg.outlier_max_fraction)
+    low = np.zeros(len(xyz), dtype=bool)
+    low[w[low_w]] = True
+    occupied = xyz[w, :2]            # every occupied 0.5 m cell, for the DTM's nodata mask
+    w = w[~low_w]
+    secs["low_noise"] = time.perf_counter() - t
+    if cfg.method == "hisa":
+        return _hisa_filter(xyz, cfg, ~low, low, secs, spacing)
+
+    t = time.perf_counter()
+    sub = xyz[w]
+    params = choose_parameters(sub, cfg, spacing_m=spacing)
     secs["parameters"] = time.perf_counter() - t
 
-    # The cloth and the re-test rounds work on one point drawn at random in each half-cloth cell
-    # (``w``: at most 4 points per cloth cell, unbiased in z, all points of a sparse cloud); one last
-    # round against the final re-test DTM classifies every point.
-    w = np.flatnonzero(keep)
-    if cfg.retest:
-        kept = xyz[w, :2]
-        w = w[R.one_per_cell(R.grid_for(kept, params.cloth_resolution_m / 2), kept, np.random.default_rng(0))]
-    sub = xyz[w]
+    tiles = cloth_tiles(sub[:, :2], cfg.tile_m, cfg.tile_margin_m)
 
     def cloth(z: np.ndarray, p: GroundParameters) -> np.ndarray:
-        return csf_tiled(np.column_stack([sub[:, :2], z]), tile_m=cfg.tile_m, margin_m=cfg.tile_margin_m,
-                         resolution=p.cloth_resolution_m, rigidness=p.rigidness,
-                         threshold=p.class_threshold_m, slope_smooth=cfg.slope_smooth,
-                         iterations=cfg.cloth_iterations, time_step=cfg.time_step)
+        kw = dict(resolution=p.cloth_resolution_m, rigidness=p.rigidness, threshold=p.class_threshold_m,
+                  slope_smooth=cfg.slope_smooth, iterations=cfg.cloth_iterations, time_step=cfg.time_step)
+        pts = np.column_stack([sub[:, :2], z])
+        return csf_ground(pts, **kw) if tiles is None else csf_tiled(pts, tiles=tiles, **kw)
 
-    rgrid = R.grid_for(xyz, params.retest_cell_m)
-    rcells, rsample = R.SortedCells(rgrid, sub[:, :2], sub[:, 2]), R.Bilinear(rgrid, sub[:, :2])
+    rgrid = R.grid_for(sub, params.retest_cell_m)
+    rcells = R.SortedCells(rgrid, sub[:, :2], sub[:, 2])
     tol = dict(k_above=cfg.slope_tolerance_above, k_below=cfg.slope_tolerance_below)
 
+    last_dtm = None      # the re-test DTM of the current ground, when the last re-test converged
+
     def test(g: np.ndarray, p: GroundParameters) -> np.ndarray:
+        nonlocal last_dtm
         if not cfg.retest:
             return g
-        return retest(sub, g, cells=rcells, sample=rsample, t0=p.height_tolerance_m,
-                      iterations=cfg.retest_iterations, **tol)
+        g, last_dtm = retest(sub, g, cells=rcells, t0=p.height_tolerance_m,
+                             iterations=cfg.retest_iterations, **tol)
+        return g
 
     t = time.perf_counter()
     g = test(cloth(sub[:, 2], params), params)
@@ -452,7 +565,7 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
 
     from scipy import ndimage
 
-    lgrid = R.grid_for(xyz, cfg.level_cell_m)
+    lgrid = R.grid_for(sub, cfg.level_cell_m)
     lcells = R.SortedCells(lgrid, sub[:, :2], sub[:, 2]) if cfg.passes else None
     lsample = R.Bilinear(lgrid, sub[:, :2]) if cfg.passes else None
     for i in range(cfg.passes):
@@ -471,8 +584,9 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
     if not cfg.retest:
         ground[w] = g
     elif g.any():
-        ground, below = retest_round(xyz[:, 2], retest_dtm(rcells, g), R.Bilinear(rgrid, xyz[:, :2]), keep,
-                                     t0=params.height_tolerance_m, **tol)
+        dtm = last_dtm if last_dtm is not None else retest_dtm(rcells, g)
+        ground, below = classify_points(xyz, dtm, rgrid, ~low,
+                                        t0=params.height_tolerance_m, **tol)
     secs["classify"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -480,7 +594,7 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
     if ground.any():
         # from the working subset: one random point per half-cloth cell, as unbiased as all of them
         dtm = dtm_from_ground(sub, g, grid) if cfg.retest else dtm_from_ground(xyz, ground, grid)
-        far = ndimage.distance_transform_edt(R.cell_count(grid, xyz[:, :2]) == 0) * cfg.dtm_gsd_m
+        far = ndimage.distance_transform_edt(R.cell_count(grid, occupied) == 0) * cfg.dtm_gsd_m
         dtm[far > cfg.dtm_max_gap_m] = np.nan
     else:
         dtm = np.full((grid.height, grid.width), np.nan)
