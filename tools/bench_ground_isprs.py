@@ -1,7 +1,8 @@
 """ISPRS filter-test benchmark: the CSF package with its defaults vs gsrecon's ground filter.
 
     python tools/bench_ground_isprs.py ../shared/data/isprs_filtertest [--json docs/bench/ground_isprs.json]
-    python tools/bench_ground_isprs.py --throughput 1,3,10   # million-point synthetic clouds, points/s
+    python tools/bench_ground_isprs.py --throughput 1,3,10 --densities 10,40 --terrains gentle,steep
+                                                             # million-point synthetic clouds, points/s
 
 Per sample and in the mean: type I (ground rejected), type II (object accepted), total error and
 Cohen's kappa (Sithole & Vosselman 2004). Reference class 2 = ground, everything else = object.
@@ -11,11 +12,11 @@ Both filters run on the same machine in the same process, one after the other.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import pathlib
 import platform
-import resource
 import sys
 import time
 
@@ -62,34 +63,61 @@ def isprs(folder: pathlib.Path) -> dict:
     return {"samples": rows, "mean": mean, "worst": {"sample": worst["sample"], "total": worst["gsrecon"]["total"]}}
 
 
-def _synthetic(n: int, density: float) -> tuple[np.ndarray, np.ndarray]:
-    """A sloped, rolling terrain with 12 m box buildings (8 m tall) on a 40 m lattice; truth = ground."""
+def _synthetic(n: int, density: float, terrain: str = "gentle") -> tuple[np.ndarray, np.ndarray]:
+    """Rolling terrain with 12 m box buildings (8 m tall) on a 40 m lattice; truth = ground. ``gentle``:
+    an 8 % slope and a 3 m swell; ``steep``: terraces on top of that, 4 m risers over 5 m every 25 m
+    (26 % overall, 80 % on the risers), as the steep town of the tests."""
     rng = np.random.default_rng(0)
     side = float(np.sqrt(n / density))
     xy = rng.uniform(0, side, (n, 2))
     z = 0.08 * xy[:, 0] + 3 * np.sin(xy[:, 1] / 60) + rng.normal(0, 0.05, n)
+    if terrain == "steep":
+        z += 0.02 * xy[:, 0] + 4.0 * (np.floor(xy[:, 0] / 25.0) + np.clip((xy[:, 0] % 25.0 - 20.0) / 5.0, 0, 1))
     roof = ((xy[:, 0] % 40) < 12) & ((xy[:, 1] % 40) < 12)
     return np.column_stack([xy, z + np.where(roof, 8.0, 0.0)]), ~roof
 
 
-def throughput(millions: list[float], densities: list[float]) -> list[dict]:
-    """Points per second of the whole ground filter (CSF and our passes) on synthetic clouds."""
+def _memory_mb() -> dict:
+    """Current and peak resident set of this process (Linux /proc), MB."""
+    status = pathlib.Path("/proc/self/status").read_text().splitlines()
+    val = {line.split(":")[0]: int(line.split()[1]) / 1024 for line in status if line.startswith(("VmRSS", "VmHWM"))}
+    return {"rss": val.get("VmRSS", float("nan")), "peak": val.get("VmHWM", float("nan"))}
+
+
+def _one_case(n: int, density: float, terrain: str) -> dict:
+    xyz, truth = _synthetic(n, density, terrain)
+    try:                                    # reset the peak so that it measures the filter alone
+        pathlib.Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        pass
+    before = _memory_mb()
+    t = time.perf_counter()
+    res = ground_filter(xyz)
+    dt = time.perf_counter() - t
+    after = _memory_mb()
+    e = filter_errors(res.ground, truth)
+    return {"points": n, "density_per_m2": density, "terrain": terrain, "seconds": dt, "points_per_s": n / dt,
+            "rss_before_mb": before["rss"], "peak_rss_mb": after["peak"], "total_error": e["total"],
+            "stage_seconds": res.seconds, "changed_per_step": res.changed}
+
+
+def throughput(millions: list[float], densities: list[float], terrains: list[str]) -> list[dict]:
+    """Points per second of the whole ground filter (CSF and our passes) on synthetic clouds, each
+    case in a fresh process so that its peak memory is its own."""
+    import subprocess
+
     out = []
-    for density in densities:
-        for m in millions:
-            n = int(m * 1e6)
-            xyz, truth = _synthetic(n, density)
-            t = time.perf_counter()
-            res = ground_filter(xyz)
-            dt = time.perf_counter() - t
-            rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-            e = filter_errors(res.ground, truth)
-            out.append({"points": n, "density_per_m2": density, "seconds": dt, "points_per_s": n / dt,
-                        "peak_rss_mb": rss, "total_error": e["total"], "stage_seconds": res.seconds})
-            print(f"{n:>9d} points at {density:g}/m2  {dt:6.1f} s  {n / dt / 1e6:5.2f} M points/s  "
-                  f"peak RSS {rss:6.0f} MB  total error {100 * e['total']:.2f} %  "
-                  f"stages {({k: round(v, 1) for k, v in res.seconds.items()})}", flush=True)
-            del xyz, truth, res
+    for terrain, density, m in ((t, d, m) for t in terrains for d in densities for m in millions):
+        n = int(m * 1e6)
+        run = subprocess.run([sys.executable, __file__, "--case", f"{n},{density},{terrain}"], check=True,
+                             capture_output=True, text=True)
+        row = json.loads(run.stdout.strip().splitlines()[-1])
+        out.append(row)
+        print(f"{terrain:6s} {n:>9d} points at {density:g}/m2  {row['seconds']:6.1f} s  "
+              f"{row['points_per_s'] / 1e6:5.2f} M points/s  "
+              f"peak RSS {row['peak_rss_mb']:6.0f} MB (before {row['rss_before_mb']:5.0f})  "
+              f"total error {100 * row['total_error']:.2f} %  "
+              f"stages {({k: round(v, 1) for k, v in row['stage_seconds'].items()})}", flush=True)
     return out
 
 
@@ -98,15 +126,23 @@ def main() -> int:
     ap.add_argument("folder", nargs="?", help="folder with the ISPRS samp*.laz files")
     ap.add_argument("--throughput", help="comma-separated cloud sizes in millions of points")
     ap.add_argument("--densities", default="10", help="points per m2 of the throughput clouds")
+    ap.add_argument("--terrains", default="gentle", help="gentle and/or steep (comma-separated)")
     ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--case", help=argparse.SUPPRESS)       # N,DENSITY: one throughput case, JSON on stdout
     args = ap.parse_args()
+    if args.case:
+        n, density, terrain = args.case.split(",")
+        with contextlib.redirect_stdout(sys.stderr):
+            row = _one_case(int(n), float(density), terrain)
+        print(json.dumps(row))
+        return 0
     result = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
                           "cpus": os.cpu_count(), "threads": num_threads()}}
     if args.folder:
         result["isprs"] = isprs(pathlib.Path(args.folder))
     if args.throughput:
         result["throughput"] = throughput([float(v) for v in args.throughput.split(",")],
-                                          [float(v) for v in args.densities.split(",")])
+                                          [float(v) for v in args.densities.split(",")], args.terrains.split(","))
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(result, indent=1))
     return 0

@@ -114,6 +114,8 @@ class GroundResult:
     grid: RasterGrid
     params: GroundParameters
     seconds: dict
+    changed: list = dataclasses.field(default_factory=list)   # per step (re-tested cloth, each levelling
+                                                               # pass): share of working points re-classified
 
     @property
     def classification(self) -> np.ndarray:
@@ -124,12 +126,19 @@ class GroundResult:
         return {"points": int(n), "ground": int(self.ground.sum()), "other": int(n - self.ground.sum()),
                 "low_noise": int(self.low_noise.sum()), "ground_share": float(self.ground.mean()) if n else 0.0,
                 "parameters": dataclasses.asdict(self.params), "seconds": self.seconds,
+                "changed_per_step": self.changed,
                 "dtm": {**self.grid.to_json(), "valid_pixels": int(np.isfinite(self.dtm).sum()),
                         "z_min": float(np.nanmin(self.dtm)) if np.isfinite(self.dtm).any() else None,
                         "z_max": float(np.nanmax(self.dtm)) if np.isfinite(self.dtm).any() else None}}
 
 
 # ---------------------------------------------------------------- low noise
+
+def _stable_argsort(key: np.ndarray, n_keys: int) -> np.ndarray:
+    """``np.argsort(key, kind="stable")``; keys below 2**16 sort as uint16, which numpy radix-sorts
+    (3x faster on millions)."""
+    return np.argsort(key.astype(np.uint16) if n_keys <= 1 << 16 else key, kind="stable")
+
 
 def low_outliers(xyz: np.ndarray, cell_m: float = 10.0, gap_m: float = 2.0, max_fraction: float = 0.1) -> np.ndarray:
     """Points at the bottom of their 3x3-cell window that lie below a vertical gap of ``gap_m``.
@@ -145,7 +154,7 @@ def low_outliers(xyz: np.ndarray, cell_m: float = 10.0, gap_m: float = 2.0, max_
     grid = R.grid_for(xyz, cell_m, margin_cells=0)
     nx, ny = grid.width, grid.height
     key = R.cell_index(grid, xyz)
-    order = np.argsort(key, kind="stable")
+    order = _stable_argsort(key, nx * ny)
     start = np.searchsorted(key[order], np.arange(nx * ny + 1))
     z = xyz[:, 2]
     for cy in range(ny):
@@ -272,7 +281,7 @@ def cloth_tiles(xy: np.ndarray, tile_m: float = 250.0, margin_m: float = 25.0) -
     b = np.floor((xy - lo) / margin_m).astype(np.int64)
     nbx, nby = int(b[:, 0].max()) + 1, int(b[:, 1].max()) + 1
     key = b[:, 1] * nbx + b[:, 0]
-    order = np.argsort(key, kind="stable")
+    order = _stable_argsort(key, nbx * nby)
     start = np.searchsorted(key[order], np.arange(nbx * nby + 1))
     tiles = []
     for ty in range(0, nby, per):
@@ -424,14 +433,16 @@ def retest(xyz: np.ndarray, ground: np.ndarray, *, cells: R.SortedCells, t0: flo
     return g, None
 
 
-def ground_noise(xyz: np.ndarray, ground: np.ndarray, cell_m: float) -> float:
+def ground_noise(xyz: np.ndarray, ground: np.ndarray, cell_m: float, max_points: int = 1_000_000) -> float:
     """Robust vertical noise of the ground: 1.4826 MAD of the ground points about their own DTM
     (``cell_m`` pixels, bilinear). Includes terrain roughness below the cell size."""
     if ground.sum() < 10:
         return 0.1
     grid = R.grid_for(xyz, cell_m)
     dtm = dtm_from_ground(xyz, ground, grid)
-    d = xyz[ground, 2] - R.sample_bilinear(dtm, grid, xyz[ground, :2])
+    g = np.flatnonzero(ground)
+    g = g[::-(-len(g) // max_points)]        # residuals of at most a million points: a MAD that is 0.1 % sure
+    d = xyz[g, 2] - R.sample_bilinear(dtm, grid, xyz[g, :2])
     return float(1.4826 * np.median(np.abs(d - np.median(d))))
 
 
@@ -558,7 +569,9 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
         return g
 
     t = time.perf_counter()
-    g = test(cloth(sub[:, 2], params), params)
+    g0 = cloth(sub[:, 2], params)
+    g = test(g0, params)
+    changed = [float((g != g0).mean())]      # share of the working points each step re-classified
     if cfg.height_tolerance_m is None or cfg.class_threshold_m is None:
         params = dataclasses.replace(params, **_noise_rule(cfg, ground_noise(sub, g, 2 * params.retest_cell_m)))
     secs["cloth_1"] = time.perf_counter() - t
@@ -569,14 +582,15 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
     lcells = R.SortedCells(lgrid, sub[:, :2], sub[:, 2]) if cfg.passes else None
     lsample = R.Bilinear(lgrid, sub[:, :2]) if cfg.passes else None
     for i in range(cfg.passes):
-        if not g.any():
+        # levelling stops once a step changes fewer than pass_change_stop of the points; the first
+        # re-test is such a step: when it confirms the cloth, the cloth already follows the terrain
+        if not g.any() or (cfg.retest and changed[-1] < cfg.pass_change_stop):
             break
         t = time.perf_counter()
         trend = ndimage.uniform_filter(_fill(lcells.median(g), "smooth"), cfg.level_smooth_cells, mode="nearest")
         previous, g = g, test(cloth(sub[:, 2] - lsample(trend), params), params)
         secs[f"cloth_{i + 2}"] = time.perf_counter() - t
-        if (previous != g).mean() < cfg.pass_change_stop:
-            break
+        changed.append(float((previous != g).mean()))
 
     t = time.perf_counter()
     ground = np.zeros(len(xyz), dtype=bool)
@@ -599,7 +613,8 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
     else:
         dtm = np.full((grid.height, grid.width), np.nan)
     secs["dtm"] = time.perf_counter() - t
-    return GroundResult(ground=ground, low_noise=low | below, dtm=dtm, grid=grid, params=params, seconds=secs)
+    return GroundResult(ground=ground, low_noise=low | below, dtm=dtm, grid=grid, params=params, seconds=secs,
+                        changed=changed)
 
 
 def filter_errors(pred_ground: np.ndarray, ref_ground: np.ndarray) -> dict:
