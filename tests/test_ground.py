@@ -187,6 +187,28 @@ def test_sorted_cells_medians_are_the_per_cell_medians():
         assert med.ravel()[k] == expect or (np.isnan(expect) and np.isnan(med.ravel()[k]))
 
 
+def test_levelling_runs_only_where_the_cloth_misses(flat_als, steep_als):
+    """A flat town's first re-test confirms the cloth, so no levelling pass runs; on the terraces the
+    re-test moves far more than 0.1 % of the points, and levelling goes on until a pass changes little."""
+    flat = ground_filter(flat_als.xyz)
+    assert len(flat.changed) == 1 and flat.changed[0] < 0.001
+    steep = ground_filter(steep_als.xyz)
+    assert len(steep.changed) >= 2 and steep.changed[0] > 0.01
+    assert steep.changed[-1] < 0.001 or len(steep.changed) == 1 + GroundConfig().passes
+
+
+def test_membrane_sweeps_match_the_plain_jacobi_step():
+    def plain(est, hole, sweeps):
+        for _ in range(sweeps):
+            p = np.pad(est, 1, mode="edge")
+            est = np.where(hole, 0.25 * (p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:]), est)
+        return est
+    rng = np.random.default_rng(8)
+    for shape in ((1, 1), (1, 6), (5, 1), (23, 31)):
+        est, hole = rng.normal(size=shape), rng.random(shape) < 0.5
+        assert np.array_equal(R._relax(est, hole, 5), plain(est, hole, 5)), shape
+
+
 def test_low_outliers_cluster():
     rng = np.random.default_rng(1)
     xy = rng.uniform(0, 60, (6000, 2))

@@ -86,6 +86,8 @@ class GroundConfig:
             raise InputDataError(f"ground.rigidness must be 1, 2 or 3, got {self.rigidness}")
         if self.passes < 0 or self.retest_iterations < 1:
             raise InputDataError("ground.passes must be >= 0 and ground.retest_iterations >= 1")
+        if not 0 <= self.pass_change_stop < 1:
+            raise InputDataError("ground.pass_change_stop must be in [0, 1)")
         if not (self.tile_m > 0 and self.tile_margin_m >= 0):
             raise InputDataError("ground.tile_m must be positive and ground.tile_margin_m non-negative")
         if not (self.dtm_gsd_m > 0 and self.level_cell_m > 0 and self.outlier_cell_m > 0):
@@ -578,15 +580,16 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
 
     from scipy import ndimage
 
-    lgrid = R.grid_for(sub, cfg.level_cell_m)
-    lcells = R.SortedCells(lgrid, sub[:, :2], sub[:, 2]) if cfg.passes else None
-    lsample = R.Bilinear(lgrid, sub[:, :2]) if cfg.passes else None
+    lcells = lsample = None          # the levelling DTM's point lookups, made when a pass first runs
     for i in range(cfg.passes):
         # levelling stops once a step changes fewer than pass_change_stop of the points; the first
         # re-test is such a step: when it confirms the cloth, the cloth already follows the terrain
         if not g.any() or (cfg.retest and changed[-1] < cfg.pass_change_stop):
             break
         t = time.perf_counter()
+        if lcells is None:
+            lgrid = R.grid_for(sub, cfg.level_cell_m)
+            lcells, lsample = R.SortedCells(lgrid, sub[:, :2], sub[:, 2]), R.Bilinear(lgrid, sub[:, :2])
         trend = ndimage.uniform_filter(_fill(lcells.median(g), "smooth"), cfg.level_smooth_cells, mode="nearest")
         previous, g = g, test(cloth(sub[:, 2] - lsample(trend), params), params)
         secs[f"cloth_{i + 2}"] = time.perf_counter() - t

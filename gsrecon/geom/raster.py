@@ -55,12 +55,19 @@ def cell_count(grid: RasterGrid, xy: np.ndarray) -> np.ndarray:
 
 
 def _relax(est: np.ndarray, hole: np.ndarray, sweeps: int) -> np.ndarray:
-    """Jacobi sweeps of the 4-neighbour mean on the hole pixels (a discrete membrane)."""
+    """Jacobi sweeps of the 4-neighbour mean on the hole pixels (a discrete membrane); edges replicated."""
+    p = np.pad(est, 1, mode="edge")
+    inner = p[1:-1, 1:-1]
+    avg = np.empty_like(est)
     for _ in range(sweeps):
-        p = np.pad(est, 1, mode="edge")
-        avg = 0.25 * (p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:])
-        est = np.where(hole, avg, est)
-    return est
+        np.add(p[:-2, 1:-1], p[2:, 1:-1], out=avg)
+        avg += p[1:-1, :-2]
+        avg += p[1:-1, 2:]
+        avg *= 0.25
+        np.copyto(inner, avg, where=hole)
+        p[0, 1:-1], p[-1, 1:-1] = p[1, 1:-1], p[-2, 1:-1]
+        p[:, 0], p[:, -1] = p[:, 1], p[:, -2]
+    return inner.copy()
 
 
 def fill_smooth(raster: np.ndarray, sweeps: int = 8) -> np.ndarray:
