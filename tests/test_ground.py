@@ -120,17 +120,35 @@ def test_tiled_cloth_matches_whole_cloth():
     assert (tiled == ~roof).mean() > 0.995
 
 
-def test_cloth_classification_is_the_packages(steep_als):
+_SAME_MASKS = """
+import json, sys
+import numpy as np
+from gsrecon.geom.ground import csf_ground
+xyz = np.load(sys.argv[1])
+out = []
+for kw in (dict(resolution=1.0, rigidness=1, slope_smooth=True), dict(resolution=0.7, rigidness=3)):
+    ours = csf_ground(xyz, **kw)
+    package = csf_ground(xyz, package_classification=True, **kw)
+    out.append([int((ours != package).sum()), float(ours.mean())])
+print(json.dumps(out))
+"""
+
+
+def test_cloth_classification_is_the_packages(steep_als, tmp_path):
     """Our classification against the exported cloth (fast path) gives the package's own masks
-    (``do_filtering``, the reference), slope post-processing included."""
-    xyz = steep_als.xyz
-    for kw in (dict(resolution=1.0, rigidness=1, slope_smooth=True), dict(resolution=0.7, rigidness=3)):
-        ours = csf_ground(xyz, **kw)
-        package = csf_ground(xyz, package_classification=True, **kw)
-        assert 0.1 < ours.mean() < 0.95                           # neither all nor nothing
-        assert (ours != package).sum() <= 1e-4 * len(xyz), kw     # the package runs the cloth on all cores
-    cloth = csf_cloth(xyz, resolution=1.0)
-    lo, hi = xyz[:, :2].min(axis=0), xyz[:, :2].max(axis=0)
+    (``do_filtering``, the reference), slope post-processing included. Compared with one OpenMP thread:
+    with several, the package's cloth itself differs from run to run in a few dozen points."""
+    import os
+    import subprocess
+    import sys
+
+    np.save(tmp_path / "xyz.npy", steep_als.xyz)
+    run = subprocess.run([sys.executable, "-c", _SAME_MASKS, str(tmp_path / "xyz.npy")], capture_output=True,
+                         text=True, check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    for differ, share in json.loads(run.stdout.strip().splitlines()[-1]):
+        assert differ == 0 and 0.1 < share < 0.95
+    cloth = csf_cloth(steep_als.xyz, resolution=1.0)
+    lo, hi = steep_als.xyz[:, :2].min(axis=0), steep_als.xyz[:, :2].max(axis=0)
     assert cloth.x0 < lo[0] and cloth.y0 < lo[1] and cloth.step == 1.0
     assert cloth.x0 + (cloth.heights.shape[1] - 1) > hi[0] and cloth.y0 + (cloth.heights.shape[0] - 1) > hi[1]
 
@@ -207,6 +225,19 @@ def test_membrane_sweeps_match_the_plain_jacobi_step():
     for shape in ((1, 1), (1, 6), (5, 1), (23, 31)):
         est, hole = rng.normal(size=shape), rng.random(shape) < 0.5
         assert np.array_equal(R._relax(est, hole, 5), plain(est, hole, 5)), shape
+
+
+def test_threaded_raster_helpers_match_their_references():
+    from scipy import ndimage
+
+    rng = np.random.default_rng(9)
+    for shape in ((1, 1), (2, 3), (63, 5), (65, 9), (700, 40)):     # bands of 64 rows and their seams
+        a = rng.normal(size=shape)
+        assert np.array_equal(R.median3x3(a), ndimage.median_filter(a, size=3, mode="nearest")), shape
+    g = RasterGrid(x0=0.0, y0=100.0, gsd_m=0.5, width=200, height=200)
+    xy = rng.uniform(-5, 105, (200_000, 2))                           # some outside: clipped
+    col, row, _ = g.world_to_index(xy[:, 0], xy[:, 1])
+    assert np.array_equal(R.cell_index(g, xy), np.clip(row, 0, 199) * 200 + np.clip(col, 0, 199))
 
 
 def test_low_outliers_cluster():

@@ -280,9 +280,10 @@ def cloth_tiles(xy: np.ndarray, tile_m: float = 250.0, margin_m: float = 25.0) -
         return None
     # buckets of margin size, so that a tile plus its margin is a block of whole buckets
     per = max(1, int(round(tile_m / margin_m)))
-    b = np.floor((xy - lo) / margin_m).astype(np.int64)
-    nbx, nby = int(b[:, 0].max()) + 1, int(b[:, 1].max()) + 1
-    key = b[:, 1] * nbx + b[:, 0]
+    bx = ((xy[:, 0] - lo[0]) / margin_m).astype(np.int64)      # >= 0: truncation is floor
+    by = ((xy[:, 1] - lo[1]) / margin_m).astype(np.int64)
+    nbx, nby = int(bx.max()) + 1, int(by.max()) + 1
+    key = by * nbx + bx
     order = _stable_argsort(key, nbx * nby)
     start = np.searchsorted(key[order], np.arange(nbx * nby + 1))
     tiles = []
@@ -291,7 +292,8 @@ def cloth_tiles(xy: np.ndarray, tile_m: float = 250.0, margin_m: float = 25.0) -
             rows = range(max(ty - 1, 0), min(ty + per + 1, nby))
             idx = np.concatenate([order[start[r * nbx + max(tx - 1, 0)]:start[r * nbx + min(tx + per + 1, nbx)]]
                                   for r in rows])
-            core = (b[idx, 0] >= tx) & (b[idx, 0] < tx + per) & (b[idx, 1] >= ty) & (b[idx, 1] < ty + per)
+            ix, iy = bx[idx], by[idx]
+            core = (ix >= tx) & (ix < tx + per) & (iy >= ty) & (iy < ty + per)
             if len(idx) >= 10 and core.any():
                 tiles.append((idx, core))
     return tiles
@@ -403,9 +405,7 @@ def _fill(med: np.ndarray, mode: str) -> np.ndarray:
 def retest_dtm(cells: R.SortedCells, ground: np.ndarray) -> np.ndarray:
     """The re-test's surface: per-pixel median of the ground, gaps filled upward (see the module
     docstring), then a 3x3 median filter so that a single stray point cannot carry its own pixel."""
-    from scipy import ndimage
-
-    return ndimage.median_filter(_fill(cells.median(ground), "upper"), size=3, mode="nearest")
+    return R.median3x3(_fill(cells.median(ground), "upper"))
 
 
 def retest_round(z: np.ndarray, dtm: np.ndarray, sample: R.Bilinear, candidates: np.ndarray, *, t0: float,
@@ -435,13 +435,17 @@ def retest(xyz: np.ndarray, ground: np.ndarray, *, cells: R.SortedCells, t0: flo
     return g, None
 
 
-def ground_noise(xyz: np.ndarray, ground: np.ndarray, cell_m: float, max_points: int = 1_000_000) -> float:
+def ground_noise(xyz: np.ndarray, ground: np.ndarray, cell_m: float, max_points: int = 1_000_000,
+                 cells: R.SortedCells | None = None) -> float:
     """Robust vertical noise of the ground: 1.4826 MAD of the ground points about their own DTM
-    (``cell_m`` pixels, bilinear). Includes terrain roughness below the cell size."""
+    (``cell_m`` pixels, bilinear; ``cells``: ``xyz`` already sorted on such a grid). Includes terrain
+    roughness below the cell size."""
     if ground.sum() < 10:
         return 0.1
-    grid = R.grid_for(xyz, cell_m)
-    dtm = dtm_from_ground(xyz, ground, grid)
+    if cells is None or cells.grid.gsd_m != cell_m:
+        cells = R.SortedCells(R.grid_for(xyz, cell_m), xyz[:, :2], xyz[:, 2])
+    grid = cells.grid
+    dtm = _fill(cells.median(ground), "smooth")
     g = np.flatnonzero(ground)
     g = g[::-(-len(g) // max_points)]        # residuals of at most a million points: a MAD that is 0.1 % sure
     d = xyz[g, 2] - R.sample_bilinear(dtm, grid, xyz[g, :2])
@@ -507,17 +511,20 @@ def classify_points(xyz: np.ndarray, dtm: np.ndarray, grid: RasterGrid, candidat
 
     Bilinear sampling is linear, so testing ``z`` against the sampled bound rasters
     ``dtm - (t0 + k_below s)`` and ``dtm + t0 + k_above s`` is the residual test of :func:`retest_round`.
-    Chunks of 32 k points keep the temporaries in cache: 1.7x faster than one pass over 10 M points."""
+    Chunks of 32 k points keep the temporaries in cache (1.7x faster than one pass over 10 M points) and
+    run on all threads (:func:`R.map_chunks`)."""
     s = R.slope(dtm, grid.gsd_m)
     lower, upper = dtm - (t0 + k_below * s), dtm + (t0 + k_above * s)
     ground = np.zeros(len(xyz), dtype=bool)
     below = np.zeros(len(xyz), dtype=bool)
-    for i in range(0, len(xyz), chunk):
-        part = slice(i, i + chunk)
-        sample = R.Bilinear(grid, xyz[part, :2])
-        z = xyz[part, 2]
-        below[part] = z < sample(lower)
-        ground[part] = ~below[part] & (z <= sample(upper))
+
+    def part(sl: slice) -> None:
+        sample = R.Bilinear(grid, xyz[sl, :2])
+        z = xyz[sl, 2]
+        below[sl] = z < sample(lower)
+        ground[sl] = ~below[sl] & (z <= sample(upper))
+
+    R.map_chunks(part, len(xyz), chunk)
     return ground & candidates, below & candidates
 
 
@@ -574,8 +581,11 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
     g0 = cloth(sub[:, 2], params)
     g = test(g0, params)
     changed = [float((g != g0).mean())]      # share of the working points each step re-classified
+    grid = R.grid_for(xyz, cfg.dtm_gsd_m, margin_cells=0)
+    dcells = R.SortedCells(grid, sub[:, :2], sub[:, 2])     # the output DTM's (and often the noise's) cells
     if cfg.height_tolerance_m is None or cfg.class_threshold_m is None:
-        params = dataclasses.replace(params, **_noise_rule(cfg, ground_noise(sub, g, 2 * params.retest_cell_m)))
+        noise = ground_noise(sub, g, 2 * params.retest_cell_m, cells=dcells)
+        params = dataclasses.replace(params, **_noise_rule(cfg, noise))
     secs["cloth_1"] = time.perf_counter() - t
 
     from scipy import ndimage
@@ -607,10 +617,9 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
     secs["classify"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    grid = R.grid_for(xyz, cfg.dtm_gsd_m, margin_cells=0)
     if ground.any():
         # from the working subset: one random point per half-cloth cell, as unbiased as all of them
-        dtm = dtm_from_ground(sub, g, grid) if cfg.retest else dtm_from_ground(xyz, ground, grid)
+        dtm = _fill(dcells.median(g), "smooth") if cfg.retest else dtm_from_ground(xyz, ground, grid)
         far = ndimage.distance_transform_edt(R.cell_count(grid, occupied) == 0) * cfg.dtm_gsd_m
         dtm[far > cfg.dtm_max_gap_m] = np.nan
     else:
