@@ -496,9 +496,9 @@ WORK_CELL_M = 0.5   # the working subset: one point per cell this size (half the
 
 def working_subset(xyz: np.ndarray, cfg: GroundConfig) -> np.ndarray:
     """Indices of the points the cloth, the re-test and the statistics work on: one point drawn at
-    random in each cell of half the cloth resolution (0.5 m for the rule's 1 m cloth), i.e. at most
-    4 points per cloth cell, unbiased in z; every point of a sparse cloud. One last round against
-    the final re-test DTM classifies all points (:func:`classify_points`)."""
+    random in each 0.5 m cell (half the rule's finest cloth, 1 m; half a finer cloth set in the config),
+    i.e. at most 4 points per cloth cell, unbiased in z; every point of a sparse cloud. One last round
+    against the final re-test DTM classifies all points (:func:`classify_points`)."""
     if not cfg.retest:
         return np.arange(len(xyz))
     cell = WORK_CELL_M * min(1.0, cfg.cloth_resolution_m or 1.0)
