@@ -337,7 +337,8 @@ def test_cli_ground(tmp_path, flat_als):
     assert dtm.shape == (grid.height, grid.width) and np.isfinite(dtm).mean() > 0.9
     rep = json.loads((out / "report.json").read_text())
     assert rep["points"] == len(flat_als) and rep["parameters"]["rigidness"] in (1, 2, 3)
-    assert (out / "report.md").exists()
+    assert len(rep["changed_per_step"]) == 1            # flat: the first re-test confirmed the cloth
+    assert "re-classified per step" in (out / "report.md").read_text()
 
 
 def test_cli_ground_bad_file(tmp_path, capsys):

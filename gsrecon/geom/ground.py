@@ -673,6 +673,8 @@ def write_ground(out_dir, cloud, result: GroundResult, *, source: str = "", conf
              f"| cloth resolution / rigidness / class threshold | {p.cloth_resolution_m:.2f} m / {p.rigidness} / "
              f"{p.class_threshold_m:.2f} m |",
              f"| re-test cell / height tolerance | {p.retest_cell_m:.2f} m / {p.height_tolerance_m:.2f} m |",
+             f"| points re-classified per step (re-tested cloth, then each levelling pass) | "
+             f"{', '.join(f'{100 * c:.2f} %' for c in result.changed) or '-'} |",
              f"| DTM | {result.grid.width} x {result.grid.height} px at {result.grid.gsd_m} m, "
              f"{report['dtm']['valid_pixels']} valid |",
              f"| time | {sum(result.seconds.values()):.1f} s |", ""]
