@@ -329,7 +329,7 @@ def point_spacing(xyz: np.ndarray) -> float:
     lo, hi = R.bounds(xyz)
     ext = hi - lo
     cell = max(2.0 * float(np.sqrt(max(ext[0] * ext[1], 1e-6) / len(xyz))), 0.05)
-    grid = R.grid_for(xyz, cell, margin_cells=0)
+    grid = RasterGrid.covering(lo[0], lo[1], hi[0], hi[1], cell)     # grid_for without a second bounds pass
     occupied = int((R.cell_count(grid, xyz[:, :2]) > 0).sum())
     return float(np.sqrt(occupied * cell ** 2 / len(xyz)))
 
