@@ -187,18 +187,34 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
                            "completeness_m": m.completeness_mean_m, "fscore_0.5": m.fscore[0.5],
                            "fscore_0.2": m.fscore[0.2], "ortho_coverage": info["coverage"]})
 
+    def segment_ortho() -> tuple[pathlib.Path, bool]:
+        """The orthophoto the tree mask comes from: the one rendered from the fitted scene when
+        this run exports one (the images-only chain), else the town's true orthophoto."""
+        rendered = ws.stage_dir("export") / "ortho.tif"
+        if "export" in cfg.stages:
+            return rendered, True
+        return ws.stage_dir("synth") / "ortho" / "ortho.tif", False
+
     def segment_body(st):
-        from gsrecon.core.io.rasters import read_geotiff, read_image
-        from gsrecon.eval.masks import mask_metrics
+        import numpy as np
+
+        from gsrecon.core.io.rasters import read_geotiff, read_raster
+        from gsrecon.eval.masks import mask_metrics_on_grid
         from gsrecon.seg.infer import segment
 
-        # until export (#7) renders an orthophoto from the fitted scene, the synthetic true orthophoto
-        ortho = ws.stage_dir("synth") / "ortho" / "ortho.tif"
+        ortho, rendered = segment_ortho()
         info = segment(ortho, cfg.segment_model, st.folder / "trees.tif", cfg.segment)
-        pred, _ = read_geotiff(st.folder / "trees.tif")
-        m = mask_metrics(pred, read_image(ws.stage_dir("synth") / "ortho" / "trees.png", grayscale=True))
-        write_json(st.folder / "metrics.json", {"ortho": str(ortho), "model": cfg.segment_model, **m})
-        st.summary.update({"dice": m["dice"], "accuracy": m["accuracy"], "runtime": info["runtime"]})
+        pred, grid = read_geotiff(st.folder / "trees.tif")
+        synth = ws.stage_dir("synth")
+        gt, gt_grid = read_raster(synth / "ortho" / "trees.png", sidecar=synth / "ortho" / "ortho.json")
+        gt = gt[..., 0] if gt.ndim == 3 else gt
+        # a rendered orthophoto is scored where the fitted scene covers it (its DSM is finite there)
+        valid = np.isfinite(read_geotiff(ortho.parent / "dsm.tif")[0]) if rendered else None
+        m = mask_metrics_on_grid(pred, grid, gt, gt_grid, valid)
+        write_json(st.folder / "metrics.json", {"ortho": str(ortho), "rendered": rendered,
+                                                "model": cfg.segment_model, **m})
+        st.summary.update({"dice": m["dice"], "accuracy": m["accuracy"], "runtime": info["runtime"],
+                           "rendered_ortho": rendered, "scored_share": m["scored_share"]})
 
     def ground_body(st):
         from gsrecon.core.io.clouds import read_las
@@ -307,7 +323,7 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
                                f"{s['completeness_m']:.3f} m, F(0.5 m) {s['fscore_0.5']:.3f}, F(0.2 m) "
                                f"{s['fscore_0.2']:.3f}; orthophoto + DSM {s['ortho_coverage']:.0%} covered")
         elif info.name == "segment":
-            ortho = ws.stage_dir("synth") / "ortho" / "ortho.tif"
+            ortho, rendered = segment_ortho()
             model = pathlib.Path(cfg.segment_model)
             if not ortho.exists() or not model.exists():
                 row["status"] = f"failed: {'no orthophoto' if not ortho.exists() else f'model {model} not found'}"
@@ -316,7 +332,8 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
                                    {"ortho": ortho, "model": model}, segment_body)
             s = (ws.manifest("segment") or {}).get("summary", {})
             if "dice" in s:
-                row["what"] += f": Dice {s['dice']:.3f}, accuracy {s['accuracy']:.4f} against the true mask"
+                row["what"] += (f" ({'rendered from the fitted scene' if s.get('rendered_ortho') else 'true orthophoto'})"
+                                f": Dice {s['dice']:.3f}, accuracy {s['accuracy']:.4f} against the true mask")
         elif info.name == "ground":
             als = ws.stage_dir("synth") / "lidar" / "als.las"
             if not als.exists():

@@ -94,5 +94,8 @@ def test_run_images_to_buildings_chain(tmp_path, capsys):
     assert (out / "export" / "ortho.tif").exists() and (out / "export" / "dsm.tif").exists()
     fit = json.loads((out / "fit" / "manifest.json").read_text())
     assert fit["summary"]["fitted"] == 1
+    seg = json.loads((out / "segment" / "metrics.json").read_text())
+    assert seg["rendered"] and seg["ortho"] == str(out / "export" / "ortho.tif")   # images only, not the true ortho
+    assert 0 < seg["scored_share"] <= 1
     bm = json.loads((out / "uav-buildings" / "metrics.json").read_text())
     assert "buildings" in bm and (out / "uav-buildings" / "buildings.city.json").exists()

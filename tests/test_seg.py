@@ -192,3 +192,28 @@ def test_streamed_geotiff_segmentation_equals_in_memory(tiny_town, tmp_path):
     streamed, _ = read_geotiff(tmp_path / "p.tif")
     img, _ = read_geotiff(tiny_town / "ortho/ortho.tif")
     np.testing.assert_allclose(streamed, predict(img, _Runner(tmp_path / "m.pt"), cfg), atol=1e-6)
+
+
+def test_mask_metrics_on_another_grid():
+    """A mask on a coarser, shifted grid is read at the reference's pixel centres; only the
+    overlap (and the valid part of the prediction) is scored."""
+    from gsrecon.core.frames import RasterGrid
+    from gsrecon.eval.masks import mask_metrics_on_grid
+
+    gt_grid = RasterGrid(x0=0.0, y0=10.0, gsd_m=0.5, width=20, height=20)     # x 0..10, y 0..10
+    x, y = gt_grid.centres()
+    gt = (x < 5).astype(np.uint8)                                                # west half is "tree"
+    pred_grid = RasterGrid(x0=-2.0, y0=10.0, gsd_m=1.0, width=10, height=10)   # x -2..8, y 0..10
+    px, _ = pred_grid.centres()
+    pred = (px < 5).astype(np.uint8)
+    m = mask_metrics_on_grid(pred, pred_grid, gt, gt_grid)
+    assert m["scored_share"] == pytest.approx(0.8)                              # x 8..10 is not covered
+    assert m["dice"] == 1.0 and m["accuracy"] == 1.0
+    shifted = (px < 4).astype(np.uint8)                                          # one metre short
+    m = mask_metrics_on_grid(shifted, pred_grid, gt, gt_grid)
+    assert m["recall"] == pytest.approx(0.8) and m["precision"] == 1.0
+    valid = px >= 2                                                              # nothing valid west of x=2
+    m = mask_metrics_on_grid(pred, pred_grid, gt, gt_grid, valid)
+    assert m["scored_share"] == pytest.approx(0.6) and m["dice"] == 1.0
+    with pytest.raises(InputDataError, match="overlap"):
+        mask_metrics_on_grid(pred, RasterGrid(x0=100.0, y0=10.0, gsd_m=1.0, width=10, height=10), gt, gt_grid)

@@ -9,7 +9,7 @@ import torch
 
 from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.frames import RasterGrid, look_at
-from gsrecon.splat.export import ExportConfig, gaussian_points, render_ortho
+from gsrecon.splat.export import ExportConfig, crop_box, gaussian_points, render_ortho
 from gsrecon.splat.fit import FitConfig, quality_config, split_views, train
 from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians, View
 from gsrecon.splat.lightning import evaluate_views, pl, view_order
@@ -187,6 +187,25 @@ def test_ortho_render_follows_the_raster_convention():
     col_e, row_s, _ = grid.world_to_index(101.5, 198.5)
     assert ortho[row_n, col_w, 0] > 180 and ortho[row_n, col_w, 1] > 140       # north-west: red + green
     assert ortho[row_s, col_e, 2] > 180 and ortho[row_s, col_e, 1] < 60        # south-east: blue
+
+
+def test_crop_box_opens_the_sides_no_fitted_block_continues():
+    """2 x 2 grid: each block keeps its inner sides and is open on the scene's outer edge; when a
+    block could not be fitted, its neighbours are open towards it too."""
+    inf = float("inf")
+    boxes = {(i, j): [10.0 * i, 20.0 * j, 10.0 * (i + 1), 20.0 * (j + 1)] for i in (0, 1) for j in (0, 1)}
+    blocks = [{"block_id": f"b{i}{j}", "core_box": box} for (i, j), box in boxes.items()]
+    by = {b["block_id"]: b for b in blocks}
+    assert crop_box(by["b00"], blocks) == [-inf, -inf, 10.0, 20.0]
+    assert crop_box(by["b11"], blocks) == [10.0, 20.0, inf, inf]
+    assert crop_box(by["b10"], blocks) == [10.0, -inf, inf, 20.0]
+    fitted = [b for b in blocks if b["block_id"] != "b01"]                    # north-west block missing
+    assert crop_box(by["b00"], fitted) == [-inf, -inf, 10.0, inf]
+    assert crop_box(by["b11"], fitted) == [-inf, 20.0, inf, inf]
+    assert crop_box(by["b00"], [by["b00"]]) == [-inf, -inf, inf, inf]       # one block keeps everything
+    # a block that only touches another at a corner is not continued by it
+    diag = [by["b00"], by["b11"]]
+    assert crop_box(by["b00"], diag) == [-inf, -inf, inf, inf]
 
 
 def test_gaussian_points_filter_colour_and_normals():

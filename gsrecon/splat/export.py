@@ -13,8 +13,8 @@ Dense cloud, two sources:
   ``consistency_rel`` (multi-view geometric consistency, as in MVS depth fusion); colour from
   the image pixel, normal from the propagated plane.
 
-Either way each block is cropped to its core box (so overlaps are not doubled) and the blocks
-are merged.
+Either way each block is cropped to its core box (so overlaps are not doubled; sides on the
+scene's outer edge stay open, :func:`crop_box`) and the blocks are merged.
 
 Orthophoto and DSM: the merged Gaussians rendered with an orthographic camera looking straight
 down, in the package raster convention (:class:`gsrecon.core.frames.RasterGrid`), in tiles so
@@ -83,9 +83,31 @@ def read_fit(fit_dir) -> dict:
     return {**data, "blocks": blocks, "_dir": fit_dir}
 
 
+def crop_box(block: dict, blocks: list[dict]) -> list[float]:
+    """The box a fitted block keeps when blocks are merged: its core box, with every side that no
+    other fitted block continues opened to infinity, so the scene's outer blocks keep what their
+    views saw beyond the sparse points' bounding box (or beside a block that could not be fitted)."""
+    x0, y0, x1, y1 = block["core_box"]
+    tol = 1e-6 * max(1.0, x1 - x0, y1 - y0)
+    others = [b["core_box"] for b in blocks]       # a box never continues itself
+
+    def continued(side: int) -> bool:
+        # side 0 = west (xmin), 1 = south, 2 = east, 3 = north; a neighbour starts where this one ends
+        axis, lo, hi = (0, 1, 3) if side in (0, 2) else (1, 0, 2)
+        for o in others:
+            if abs(o[(side + 2) % 4] - block["core_box"][side]) <= tol and \
+                    min(o[hi], block["core_box"][hi]) - max(o[lo], block["core_box"][lo]) > tol:
+                return True
+        return False
+
+    inf = float("inf")
+    return [x0 if continued(0) else -inf, y0 if continued(1) else -inf,
+            x1 if continued(2) else inf, y1 if continued(3) else inf]
+
+
 def load_block_gaussians(fit: dict, block: dict, crop: bool = True):
-    """The block's Gaussians in its local frame (origin in ``block['origin']``), cropped to the
-    core box when ``crop``."""
+    """The block's Gaussians in its local frame (origin in ``block['origin']``), cropped to its
+    :func:`crop_box` when ``crop``."""
     import torch
 
     from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians
@@ -93,7 +115,7 @@ def load_block_gaussians(fit: dict, block: dict, crop: bool = True):
     origin = np.asarray(block["origin"], dtype=np.float64)
     g = Gaussians.from_ply(fit["_dir"] / block["gaussians"], origin=origin)
     if crop:
-        box = np.asarray(block["core_box"]) - np.array([origin[0], origin[1], origin[0], origin[1]])
+        box = np.asarray(crop_box(block, fit["blocks"])) - np.array([origin[0], origin[1], origin[0], origin[1]])
         m = g.means.detach()
         keep = (m[:, 0] >= box[0]) & (m[:, 0] < box[2]) & (m[:, 1] >= box[1]) & (m[:, 1] < box[3])
         with torch.no_grad():
@@ -225,7 +247,7 @@ def export_dense(fit_dir, out, cfg: ExportConfig = ExportConfig()) -> ExportResu
             c = depth_points(g, block_views(fit, b), cfg)
             c = PointCloud(c.xyz + origin, c.fields)
             if cfg.crop:
-                c = crop_to_box(c, b["core_box"])
+                c = crop_to_box(c, crop_box(b, fit["blocks"]))
         per_block[b["block_id"]] = len(c)
         clouds.append(c)
     xyz = np.concatenate([c.xyz for c in clouds])
@@ -238,7 +260,7 @@ def export_dense(fit_dir, out, cfg: ExportConfig = ExportConfig()) -> ExportResu
 
 
 def merged_gaussians(fit: dict):
-    """All blocks' Gaussians of a fit (:func:`read_fit`), each cropped to its core box, in one
+    """All blocks' Gaussians of a fit (:func:`read_fit`), each cropped to its :func:`crop_box`, in one
     local frame (the first block's origin); returns (gaussians, origin)."""
     import torch
 
