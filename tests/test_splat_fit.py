@@ -251,3 +251,18 @@ def test_config_and_input_errors():
     assert split_views(names[::-1], 8) == ([n for k, n in enumerate(names) if k not in (7, 15)],
                                            ["img_07", "img_15"])
     assert split_views(["a", "b", "c"], 8) == (["a", "b", "c"], [])
+
+
+def test_held_out_views_come_from_inside_the_flight():
+    """A 4 x 8 grid of camera centres: the two held-out views lie inside the hull (not at a line
+    end or on an outer line), spread over it; a single flight line falls back to the name rule."""
+    names = [f"img_{k:02d}" for k in range(32)]
+    centres = {n: (10.0 * (k // 8), 10.0 * (k % 8), 50.0) for k, n in enumerate(names)}
+    train_names, test = split_views(names, 16, centres)
+    assert len(test) == 2 and sorted(train_names + test) == names
+    for n in test:
+        x, y, _ = centres[n]
+        assert 0 < x < 30 and 0 < y < 70
+    assert centres[test[0]][0] != centres[test[1]][0]                            # from two flight lines
+    line = {n: (0.0, 10.0 * k, 50.0) for k, n in enumerate(names)}
+    assert split_views(names, 16, line) == split_views(names, 16)

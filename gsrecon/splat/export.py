@@ -47,6 +47,7 @@ class ExportConfig:
     min_views: int = 2                # ... and must agree with in at least this many
     consistency_rel: float = 0.01     # relative depth agreement
     pixel_stride: int = 1             # back-project every n-th pixel (per axis)
+    downscale: int = 0                # depth maps rendered from the images down-sampled so (0 = as trained)
     crop: bool = True                 # keep each block's core box only
     seed: int = 0
 
@@ -57,6 +58,8 @@ class ExportConfig:
             raise ConfigError(f"export.source must be depth or centres, got {self.source!r}")
         if self.min_views > self.n_neighbours or self.pixel_stride < 1 or self.consistency_rel <= 0:
             raise ConfigError("export: min_views <= n_neighbours, pixel_stride >= 1, consistency_rel > 0 required")
+        if self.downscale < 0:
+            raise ConfigError(f"export.downscale must be >= 0 (0 = as trained), got {self.downscale}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -157,8 +160,9 @@ def gaussian_points(g, origin, cfg: ExportConfig) -> PointCloud:
     return PointCloud(xyz, {"rgb": rgb8, "normals": normals})
 
 
-def block_views(fit: dict, block: dict):
-    """The training views of a fitted block, at the resolution it was trained on."""
+def block_views(fit: dict, block: dict, downscale: int = 0):
+    """The training views of a fitted block, at the resolution it was trained on (or the images
+    down-sampled by ``downscale``)."""
     from gsrecon.splat.fit import read_blocks
     from gsrecon.splat.views import load_views
 
@@ -169,7 +173,7 @@ def block_views(fit: dict, block: dict):
     cfg = fit["config"]
     holdout = set(fit.get("holdout", []))
     train = sorted(n for n in src["images"] if n not in holdout)
-    return load_views(blocks["sfm"], train, downscale=cfg["downscale"], origin=np.asarray(block["origin"]))
+    return load_views(blocks["sfm"], train, downscale=downscale or cfg["downscale"], origin=np.asarray(block["origin"]))
 
 
 def depth_points(g, views, cfg: ExportConfig) -> PointCloud:
@@ -244,7 +248,7 @@ def export_dense(fit_dir, out, cfg: ExportConfig = ExportConfig()) -> ExportResu
             c = gaussian_points(g, origin, cfg)
         else:
             g, origin = load_block_gaussians(fit, b, crop=False)   # views see beyond the core box
-            c = depth_points(g, block_views(fit, b), cfg)
+            c = depth_points(g, block_views(fit, b, cfg.downscale), cfg)
             c = PointCloud(c.xyz + origin, c.fields)
             if cfg.crop:
                 c = crop_to_box(c, crop_box(b, fit["blocks"]))

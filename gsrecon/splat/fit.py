@@ -50,7 +50,7 @@ class FitConfig:
     init_opacity: float = 0.1
     densify: DensifyConfig = dataclasses.field(default_factory=DensifyConfig)
     propagation: PropagationConfig = dataclasses.field(default_factory=lambda: PropagationConfig(interval=100))
-    holdout_every: int = 8             # every n-th image of the scene is held out of training (0 = none)
+    holdout_every: int = 8             # one image in n of the scene held out of training (0 = none), see split_views
     tile_size: int = 8
     checkpoint_every: int = 500
     log_images_every: int = 500        # TensorBoard image pairs, depth and normal (0 = never)
@@ -124,12 +124,57 @@ def read_blocks(blocks_json) -> dict:
     return data
 
 
-def split_views(names: list[str], holdout_every: int) -> tuple[list[str], list[str]]:
+def split_views(names: list[str], holdout_every: int, centres: dict | None = None) -> tuple[list[str], list[str]]:
+    """(train, test): one image in ``holdout_every`` held out for evaluation.
+
+    Without ``centres`` every ``holdout_every``-th image by name. With ``centres`` (name -> camera
+    centre x, y) the held-out images are spread evenly, in name order, over the images whose centre
+    lies inside the convex hull of all centres: a view at the edge of the flight sees ground that
+    no other view sees, so scoring it measures extrapolation, not the fit, and training without it
+    loses the scene's border. Falls back to the name rule when too few images are inside."""
     names = sorted(names)
     if holdout_every < 2 or len(names) < 2 * holdout_every:
         return names, []
     test = names[holdout_every - 1::holdout_every]
-    return [n for n in names if n not in test], test
+    if centres is not None:
+        inner = interior_views(names, centres)
+        k = len(test)
+        if len(inner) >= 2 * k:
+            test = [inner[int((i + 0.5) * len(inner) / k)] for i in range(k)]
+    held = set(test)
+    return [n for n in names if n not in held], test
+
+
+def interior_views(names: list[str], centres: dict) -> list[str]:
+    """The ``names`` whose camera centre (x, y) lies inside the convex hull of all of them, farther
+    than 1 % of the hull's size from its edge (sorted)."""
+    import shapely
+
+    pts = {n: centres[n] for n in names if n in centres}
+    if len(pts) < 4:
+        return []
+    hull = shapely.MultiPoint([tuple(map(float, p[:2])) for p in pts.values()]).convex_hull
+    if hull.geom_type != "Polygon":
+        return []
+    x0, y0, x1, y1 = hull.bounds
+    tol = 0.01 * max(x1 - x0, y1 - y0)
+    edge = hull.exterior
+    return sorted(n for n, p in pts.items() if edge.distance(shapely.Point(float(p[0]), float(p[1]))) > tol)
+
+
+def camera_centres(sfm_dir, model=None) -> dict:
+    """Name -> camera centre (x, y, z) of every registered image of the SfM model."""
+    import numpy as np
+
+    from gsrecon.sfm.colmap import load_model
+
+    rec, _ = model or load_model(sfm_dir)
+    out = {}
+    for im in rec.images.values():
+        if im.has_pose:
+            m = np.asarray(im.cam_from_world().matrix())
+            out[im.name] = -m[:, :3].T @ m[:, 3]
+    return out
 
 
 def train(gaussians, views, cfg: FitConfig, extent: float, out, *, resume: bool = True, logger: bool = True,
@@ -226,7 +271,7 @@ def fit(blocks_json, out, cfg: FitConfig = FitConfig(), *, block_id: str | None 
         raise InputDataError(f"{data['_path']}: no usable block")
     out = pathlib.Path(out)
     scene_images = sorted({n for b in data["blocks"] for n in b["images"]})
-    _, holdout = split_views(scene_images, cfg.holdout_every)
+    _, holdout = split_views(scene_images, cfg.holdout_every, camera_centres(sfm_dir))
     if executor == "local":
         results = [fit_block(b, sfm_dir, out / b["id"], cfg, holdout=holdout, images_dir=images_dir, resume=resume)
                    for b in blocks]

@@ -126,8 +126,39 @@ class _Scorer:
         inside = (gx >= -1) & (gx <= 1) & (gy >= -1) & (gy <= 1)
         return torch.where(inside, out, torch.full_like(out, float("nan")))
 
-    def costs(self, pix: torch.Tensor, n: torch.Tensor, d: torch.Tensor, ref_patch: torch.Tensor) -> torch.Tensor:
-        """Per-source NCC [S, M] of planes (n [M, 3], d [M]) at pixels pix [M, 2]."""
+    @staticmethod
+    def centred(ref_patch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The reference patches minus their means, and their sums of squares (what NCC needs)."""
+        a = ref_patch - ref_patch.mean(-1, keepdim=True)
+        return a, (a * a).sum(-1)
+
+    def costs(self, pix: torch.Tensor, n: torch.Tensor, d: torch.Tensor, a: torch.Tensor, aa: torch.Tensor) -> torch.Tensor:
+        """Per-source NCC [S, M] of planes (n [M, 3], d [M]) at pixels pix [M, 2]; ``a``, ``aa``
+        from :meth:`centred` of the pixels' reference patches. Same as :meth:`costs_reference`
+        up to rounding: the homography is applied to the patch centre and the patch offsets
+        separately (it is linear), and NCC uses sum(a s) = sum(a (s - mean s)) as a sums to 0."""
+        P = self.offsets.shape[0]
+        ph = torch.cat([pix, torch.ones_like(pix[:, :1])], -1)              # [M, 3]
+        oh = torch.cat([self.offsets, torch.zeros_like(self.offsets[:, :1])], -1)   # [P, 3]
+        c = (n @ self.Kinv) / _safe(d)[:, None]                            # K^-T n / d
+        cq = (ph * c).sum(-1)[:, None] + c[:, :2] @ self.offsets.T          # [M, P]
+        out = []
+        for A, b, img, w, h in self.src:
+            ps = (ph @ A.T)[:, None, :] + (oh @ A.T)[None] - b * cq[..., None]   # [M, P, 3]
+            z = ps[..., 2]
+            ok = z > 1e-6
+            scale = torch.tensor([2.0 / w, 2.0 / h])
+            g = ps[..., :2] / torch.where(ok, z, torch.ones_like(z))[..., None] * scale - 1
+            s = F.grid_sample(img, g[None], mode="bilinear", padding_mode="zeros", align_corners=False)[0, 0]
+            bad = ~(ok & (g.abs() <= 1).all(-1)).all(-1)
+            ss = (s * s).sum(-1) - s.sum(-1) ** 2 / P
+            ncc = (a * s).sum(-1) / torch.sqrt(aa * ss.clamp_min(0) + 1e-10)
+            out.append(torch.where(bad, torch.full_like(ncc, -1.0), ncc))
+        return torch.stack(out)
+
+    def costs_reference(self, pix: torch.Tensor, n: torch.Tensor, d: torch.Tensor, ref_patch: torch.Tensor) -> torch.Tensor:
+        """Per-source NCC [S, M] of planes (n [M, 3], d [M]) at pixels pix [M, 2]: the plain
+        per-patch-point version :meth:`costs` is checked against."""
         q = pix[:, None, :] + self.offsets[None]                            # [M, P, 2]
         qh = torch.cat([q, torch.ones_like(q[..., :1])], -1)               # [M, P, 3]
         c = (n @ self.Kinv) / _safe(d)[:, None]                          # K^-T n / d
@@ -180,14 +211,15 @@ def propagate(ref: View, depth: torch.Tensor, normal_world: torch.Tensor, alpha:
     pix = pix_h[..., :2].reshape(-1, 2)
     ref_patch = scorer.ref_patches(pix)
     flat_var = ref_patch.var(-1) < 1e-5                                     # textureless: NCC undefined
+    a, aa = scorer.centred(ref_patch)
 
     def score(nn, dd, sel=None):
         """cost [M'] and per-source NCC [S, M'] of planes (nn, dd) at the pixels ``sel``."""
         nn, dd = nn.reshape(-1, 3), dd.reshape(-1)
         if sel is None:
-            ncc = scorer.costs(pix, nn, dd, ref_patch)
+            ncc = scorer.costs(pix, nn, dd, a, aa)
         else:
-            ncc = scorer.costs(pix[sel], nn[sel], dd[sel], ref_patch[sel])
+            ncc = scorer.costs(pix[sel], nn[sel], dd[sel], a[sel], aa[sel])
         return 1 - ncc.mean(0), ncc
 
     cost = score(n, d)[0]
