@@ -59,9 +59,15 @@ def test_fit_writes_every_block_and_a_summary(fitted, tiny_town):
         inside = (xy[:, 0] > box[0] - 20) & (xy[:, 0] < box[2] + 20) & (xy[:, 1] > box[1] - 20) & (xy[:, 1] < box[3] + 20)
         assert inside.mean() > 0.9
     assert res.summary()["fitted"] == 2
-    # the scene's held-out images (every 8th) are in no block's training set, and the merged
-    # blocks are scored on them
-    assert info["holdout"] == ["img_0007.jpg", "img_0015.jpg", "img_0023.jpg"]
+    # the scene's held-out images (one in 8, from inside the flight: none on the hull of the
+    # camera centres) are in no block's training set, and the merged blocks are scored on them
+    from gsrecon.splat.fit import camera_centres, interior_views
+
+    centres = camera_centres(out.parent / "sfm")
+    assert len(info["holdout"]) == 3 and set(info["holdout"]) <= set(interior_views(sorted(centres), centres))
+    for b in info["blocks"]:
+        trained = json.loads((out / b["block_id"] / "metrics.json").read_text())["train_images"]
+        assert trained and not set(info["holdout"]) & set(trained)
     assert info["scene_test"]["n_views"] == 3 and info["summary"]["test_psnr_db"] == info["scene_test"]["psnr_db"]
     assert info["scene_test"]["psnr_db"] > 10
 
@@ -136,15 +142,29 @@ def test_fit_refuses_a_blocks_file_without_usable_blocks(blocks, tmp_path):
         fit(tmp_path / "blocks.json", tmp_path / "out", tiny_cfg())
 
 
+def test_export_renders_depth_maps_twice_as_fine_as_trained_by_default(fitted):
+    from gsrecon.splat.export import block_views, read_fit
+
+    out, _ = fitted
+    info = read_fit(out)
+    b = info["blocks"][0]
+    trained = block_views(info, b, 4)                       # tiny_cfg trains at 1/4
+    auto = block_views(info, b)
+    assert [v.name for v in auto] == [v.name for v in trained]
+    assert auto[0].width == 2 * trained[0].width and torch.allclose(auto[0].K[:2], 2 * trained[0].K[:2])
+
+
 def test_depth_export_is_multi_view_consistent_and_beats_the_centres(fitted, tiny_town, tmp_path):
     from gsrecon.eval.cloud import cloud_metrics
 
     out, _ = fitted
     gt = read_ply(tiny_town / "gt/surface.ply").xyz
     centres = export_dense(out, tmp_path / "c.ply", ExportConfig(source="centres", min_opacity=0.1, max_scale_m=5.0))
-    depth = export_dense(out, tmp_path / "d.ply", ExportConfig(source="depth"))
-    loose = export_dense(out, tmp_path / "l.ply", ExportConfig(source="depth", min_views=1, consistency_rel=0.05))
-    assert loose.n_points > depth.n_points > 1000          # the consistency check removes points
+    # at the training resolution (the default renders twice as fine: slower, same rules)
+    depth = export_dense(out, tmp_path / "d.ply", ExportConfig(source="depth", downscale=4))
+    strict = export_dense(out, tmp_path / "s.ply", ExportConfig(source="depth", downscale=4, min_views=2))
+    loose = export_dense(out, tmp_path / "l.ply", ExportConfig(source="depth", downscale=4, consistency_rel=0.05))
+    assert loose.n_points > depth.n_points > strict.n_points > 1000     # the consistency check removes points
     mc = cloud_metrics(read_ply(tmp_path / "c.ply").xyz, gt, (0.5,))
     md = cloud_metrics(read_ply(tmp_path / "d.ply").xyz, gt, (0.5,))
     print("centres", mc.accuracy_median_m, mc.fscore, "depth", md.accuracy_median_m, md.fscore)

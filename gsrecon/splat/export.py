@@ -8,10 +8,12 @@ Dense cloud, two sources:
   largest axes, within one sigma).
 * ``depth`` (default): per training view, the depth and normal rendered from the fitted
   Gaussians, refined by the same plane propagation training uses
-  (:mod:`gsrecon.splat.propagation`), back-projected; a point is kept when the refined depth of
+  (:mod:`gsrecon.splat.propagation`, which keeps a pixel only where at least two source views
+  confirm its plane photometrically), back-projected; a point is kept when the refined depth of
   at least ``min_views`` of its ``n_neighbours`` nearest views agrees with it within
   ``consistency_rel`` (multi-view geometric consistency, as in MVS depth fusion); colour from
-  the image pixel, normal from the propagated plane.
+  the image pixel, normal from the propagated plane. The depth maps are rendered at twice the
+  training resolution by default (``downscale``).
 
 Either way each block is cropped to its core box (so overlaps are not doubled; sides on the
 scene's outer edge stay open, :func:`crop_box`) and the blocks are merged.
@@ -44,10 +46,12 @@ class ExportConfig:
     disc_samples: int = 0             # extra points per kept Gaussian on its disc
     # depth
     n_neighbours: int = 4             # views a depth point is checked in
-    min_views: int = 2                # ... and must agree with in at least this many
+    min_views: int = 1                # ... and must agree with in at least this many
     consistency_rel: float = 0.01     # relative depth agreement
     pixel_stride: int = 1             # back-project every n-th pixel (per axis)
-    downscale: int = 0                # depth maps rendered from the images down-sampled so (0 = as trained)
+    downscale: int = 0                # depth maps from the images down-sampled so; 0 = auto: twice the
+                                      # training resolution (half its down-sampling), at most full
+    passes: int = 3                   # red-black propagation passes per depth map
     crop: bool = True                 # keep each block's core box only
     seed: int = 0
 
@@ -58,8 +62,9 @@ class ExportConfig:
             raise ConfigError(f"export.source must be depth or centres, got {self.source!r}")
         if self.min_views > self.n_neighbours or self.pixel_stride < 1 or self.consistency_rel <= 0:
             raise ConfigError("export: min_views <= n_neighbours, pixel_stride >= 1, consistency_rel > 0 required")
-        if self.downscale < 0:
-            raise ConfigError(f"export.downscale must be >= 0 (0 = as trained), got {self.downscale}")
+        if self.downscale < 0 or self.passes < 1:
+            raise ConfigError(f"export: downscale >= 0 (0 = auto) and passes >= 1 required, got "
+                              f"{self.downscale}, {self.passes}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,8 +166,9 @@ def gaussian_points(g, origin, cfg: ExportConfig) -> PointCloud:
 
 
 def block_views(fit: dict, block: dict, downscale: int = 0):
-    """The training views of a fitted block, at the resolution it was trained on (or the images
-    down-sampled by ``downscale``)."""
+    """The training views of a fitted block, with the images down-sampled by ``downscale`` (0:
+    half the training down-sampling, at most full resolution: the Gaussians render finer than
+    they were trained, and the propagation then matches patches of the finer images)."""
     from gsrecon.splat.fit import read_blocks
     from gsrecon.splat.views import load_views
 
@@ -173,7 +179,8 @@ def block_views(fit: dict, block: dict, downscale: int = 0):
     cfg = fit["config"]
     holdout = set(fit.get("holdout", []))
     train = sorted(n for n in src["images"] if n not in holdout)
-    return load_views(blocks["sfm"], train, downscale=downscale or cfg["downscale"], origin=np.asarray(block["origin"]))
+    return load_views(blocks["sfm"], train, downscale=downscale or max(1, cfg["downscale"] // 2),
+                      origin=np.asarray(block["origin"]))
 
 
 def depth_points(g, views, cfg: ExportConfig) -> PointCloud:
@@ -183,7 +190,7 @@ def depth_points(g, views, cfg: ExportConfig) -> PointCloud:
     from gsrecon.splat.losses import depth_to_points, expected_depth
     from gsrecon.splat.propagation import PropagationConfig, nearest_sources, propagate
 
-    pc = PropagationConfig()
+    pc = PropagationConfig(passes=cfg.passes)
     gen = torch.Generator().manual_seed(cfg.seed)
     maps = []
     with torch.no_grad():

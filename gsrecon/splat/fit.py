@@ -250,7 +250,8 @@ def fit_block(block: dict, sfm_dir, out, cfg: FitConfig, *, holdout=(), images_d
     result = BlockFit(block["id"], len(g), len(train_views), len(test_views), metrics, round(seconds, 2),
                       [float(v) for v in origin])
     write_json(out / "metrics.json", {**dataclasses.asdict(result), "core_box": block["core_box"],
-                                      "expanded_box": box, "config": dataclasses.asdict(cfg)})
+                                      "expanded_box": box, "train_images": train_names, "test_images": test_names,
+                                      "config": dataclasses.asdict(cfg)})
     return result
 
 

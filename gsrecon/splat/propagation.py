@@ -135,22 +135,29 @@ class _Scorer:
     def costs(self, pix: torch.Tensor, n: torch.Tensor, d: torch.Tensor, a: torch.Tensor, aa: torch.Tensor) -> torch.Tensor:
         """Per-source NCC [S, M] of planes (n [M, 3], d [M]) at pixels pix [M, 2]; ``a``, ``aa``
         from :meth:`centred` of the pixels' reference patches. Same as :meth:`costs_reference`
-        up to rounding: the homography is applied to the patch centre and the patch offsets
-        separately (it is linear), and NCC uses sum(a s) = sum(a (s - mean s)) as a sums to 0."""
+        up to rounding, with fewer passes over [M, P] arrays: the homography is linear, so each
+        image coordinate is (its value at the patch centre) + (its change over the offsets), with
+        the grid_sample normalisation folded into the source's matrix; and NCC uses
+        sum(a s) = sum(a (s - mean s)) since a sums to 0."""
         P = self.offsets.shape[0]
         ph = torch.cat([pix, torch.ones_like(pix[:, :1])], -1)              # [M, 3]
-        oh = torch.cat([self.offsets, torch.zeros_like(self.offsets[:, :1])], -1)   # [P, 3]
         c = (n @ self.Kinv) / _safe(d)[:, None]                            # K^-T n / d
         cq = (ph * c).sum(-1)[:, None] + c[:, :2] @ self.offsets.T          # [M, P]
         out = []
         for A, b, img, w, h in self.src:
-            ps = (ph @ A.T)[:, None, :] + (oh @ A.T)[None] - b * cq[..., None]   # [M, P, 3]
-            z = ps[..., 2]
+            norm = torch.tensor([2.0 / w, 2.0 / h, 1.0])[:, None]
+            A, b = A * norm, b * norm[:, 0]                                # rows 0, 1 -> grid units
+            coord = []
+            for r in range(3):
+                coord.append((ph @ A[r])[:, None] + (self.offsets @ A[r, :2])[None] - b[r] * cq)
+            gx, gy, z = coord
             ok = z > 1e-6
-            scale = torch.tensor([2.0 / w, 2.0 / h])
-            g = ps[..., :2] / torch.where(ok, z, torch.ones_like(z))[..., None] * scale - 1
-            s = F.grid_sample(img, g[None], mode="bilinear", padding_mode="zeros", align_corners=False)[0, 0]
-            bad = ~(ok & (g.abs() <= 1).all(-1)).all(-1)
+            z = torch.where(ok, z, torch.ones_like(z))
+            gx, gy = gx / z - 1, gy / z - 1                                # in [-1, 1] inside the image
+            off = torch.where(ok, torch.maximum(gx.abs(), gy.abs()), torch.full_like(gx, 2.0))
+            bad = off.amax(-1) > 1                                         # a sample outside, or behind
+            s = F.grid_sample(img, torch.stack([gx, gy], -1)[None], mode="bilinear", padding_mode="zeros",
+                              align_corners=False)[0, 0]
             ss = (s * s).sum(-1) - s.sum(-1) ** 2 / P
             ncc = (a * s).sum(-1) / torch.sqrt(aa * ss.clamp_min(0) + 1e-10)
             out.append(torch.where(bad, torch.full_like(ncc, -1.0), ncc))
