@@ -165,6 +165,7 @@ def test_depth_export_is_multi_view_consistent_and_beats_the_centres(fitted, tin
     strict = export_dense(out, tmp_path / "s.ply", ExportConfig(source="depth", downscale=4, min_views=2))
     loose = export_dense(out, tmp_path / "l.ply", ExportConfig(source="depth", downscale=4, consistency_rel=0.05))
     assert loose.n_points > depth.n_points > strict.n_points > 1000     # the consistency check removes points
+    assert centres.n_points > 0
     mc = cloud_metrics(read_ply(tmp_path / "c.ply").xyz, gt, (0.5,))
     md = cloud_metrics(read_ply(tmp_path / "d.ply").xyz, gt, (0.5,))
     print("centres", mc.accuracy_median_m, mc.fscore, "depth", md.accuracy_median_m, md.fscore)

@@ -2,13 +2,15 @@
 cloud metrics (Table 1 of the splatting paper) against the town's ground-truth surface.
 
     python tools/bench_fit.py --preset tiny --quality draft --work /tmp/bench_fit [--known-poses]
-        [--ablation] [--json docs/bench/fit_tiny.json]
+        [--ablation] [--export-ablation] [--json docs/bench/fit_tiny.json]
+    python tools/bench_fit.py --preset demo --blocks 2 --config configs/demo.yaml --work W --export-ablation
 
 Stages: synth (cached in WORK), sfm (pycolmap from the images, georeferenced by the noisy GPS
 centres; or --known-poses), partition, fit, export, evaluate. The cloud is evaluated as
 georeferenced and, separately, after a scaled ICP onto the reference (what remains is the
 reconstruction's own error, without the georeferencing error of GPS-only control).
-``--ablation`` also fits with propagation off (same budget) and reports both.
+``--ablation`` also fits with propagation off (same budget) and reports both;
+``--export-ablation`` also exports the fit at its training resolution and with two agreeing views.
 """
 
 from __future__ import annotations
@@ -86,10 +88,15 @@ def run(args) -> dict:
         variants["plain"] = PropagationConfig(interval=0)
     out = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
            "threads": int(os.environ.get("GSRECON_NUM_THREADS", os.cpu_count() or 1)),
-           "preset": args.preset, "seed": args.seed, "quality": args.quality, "known_poses": args.known_poses,
+           "preset": args.preset, "seed": args.seed, "quality": args.quality, "config": args.config,
+           "known_poses": args.known_poses,
            "registered": registered, "georef_rmse_m": georef, "blocks": usable, "sparse": evaluate(read_ply(sfm / "points.ply").xyz, gt), "runs": {}}
     for name, prop in variants.items():
         cfg = quality_config(args.quality, log_images_every=0)
+        if args.config:                     # a run YAML's fit section (e.g. the demo's cut-down draft)
+            from gsrecon.pipeline import load_run_config
+
+            cfg = dataclasses.replace(load_run_config(args.config).fit, log_images_every=0)
         if prop is not None:
             cfg = dataclasses.replace(cfg, propagation=prop)
         fit_json = work / f"fit_{name}" / "fit.json"
@@ -107,6 +114,21 @@ def run(args) -> dict:
         moved, T = aligned(pred, gt)
         out["runs"][name] = {"fit_s": t_fit, "export_s": t_exp, "summary": summary, "points": ex.n_points,
                              "georeferenced": evaluate(pred, gt), "after_icp": evaluate(moved, gt), "icp": T}
+        if args.export_ablation and name == "propagation":
+            out["export_ablation"] = {}
+            for label, ecfg in (("trained resolution, 2 agreeing views", ExportConfig(downscale=cfg.downscale, min_views=2)),
+                                ("twice the resolution, 2 agreeing views", ExportConfig(min_views=2)),
+                                ("twice the resolution, 1 agreeing view (default)", None)):
+                if ecfg is None:
+                    row = {k: out["runs"][name][k] for k in ("export_s", "points", "georeferenced", "after_icp")}
+                else:
+                    t = time.perf_counter()
+                    ex = export_dense(work / f"fit_{name}", work / "dense_ablation.ply", ecfg)
+                    t_exp = time.perf_counter() - t
+                    pred = read_ply(work / "dense_ablation.ply").xyz
+                    row = {"export_s": t_exp, "points": ex.n_points, "georeferenced": evaluate(pred, gt),
+                           "after_icp": evaluate(aligned(pred, gt)[0], gt)}
+                out["export_ablation"][label] = row
     out["times_s"] = {k: round(v, 1) for k, v in times.items()}
     return out
 
@@ -119,6 +141,9 @@ def main(argv=None) -> int:
     p.add_argument("--blocks", type=int, default=1, help="blocks per axis")
     p.add_argument("--known-poses", action="store_true")
     p.add_argument("--ablation", action="store_true", help="also fit without propagation")
+    p.add_argument("--export-ablation", action="store_true",
+                   help="also export at the training resolution and with 2 agreeing views")
+    p.add_argument("--config", help="take the fit settings from this run YAML's fit section (e.g. configs/demo.yaml)")
     p.add_argument("--work", required=True)
     p.add_argument("--reuse", action="store_true", help="reuse the SfM, partition and finished fits in WORK")
     p.add_argument("--json")

@@ -101,7 +101,7 @@ def crop_box(block: dict, blocks: list[dict]) -> list[float]:
 
     def continued(side: int) -> bool:
         # side 0 = west (xmin), 1 = south, 2 = east, 3 = north; a neighbour starts where this one ends
-        axis, lo, hi = (0, 1, 3) if side in (0, 2) else (1, 0, 2)
+        lo, hi = (1, 3) if side in (0, 2) else (0, 2)                   # the extent along the side
         for o in others:
             if abs(o[(side + 2) % 4] - block["core_box"][side]) <= tol and \
                     min(o[hi], block["core_box"][hi]) - max(o[lo], block["core_box"][lo]) > tol:
