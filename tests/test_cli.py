@@ -99,3 +99,15 @@ def test_run_images_to_buildings_chain(tmp_path, capsys):
     assert 0 < seg["scored_share"] <= 1
     bm = json.loads((out / "uav-buildings" / "metrics.json").read_text())
     assert "buildings" in bm and (out / "uav-buildings" / "buildings.city.json").exists()
+
+
+def test_run_segments_the_true_orthophoto_when_nothing_is_exported(tmp_path, capsys):
+    """Without an export stage the tree mask comes from the town's true orthophoto, scored on its grid."""
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text("synth: {preset: tiny, seed: 2}\nstages: [synth, segment]\n")
+    out = tmp_path / "runs" / "seg"
+    assert main(["run", "--config", str(cfg), "--out", str(out), "-q"]) == 0
+    assert "failed" not in capsys.readouterr().out
+    seg = json.loads((out / "segment" / "metrics.json").read_text())
+    assert not seg["rendered"] and seg["ortho"].endswith("synth/ortho/ortho.tif")
+    assert seg["scored_share"] == 1.0 and seg["dice"] > 0.8
