@@ -190,9 +190,8 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
     def segment_ortho() -> tuple[pathlib.Path, bool]:
         """The orthophoto the tree mask comes from: the one rendered from the fitted scene when
         this run exports one (the images-only chain), else the town's true orthophoto."""
-        rendered = ws.stage_dir("export") / "ortho.tif"
         if "export" in cfg.stages:
-            return rendered, True
+            return ws.stage_dir("export") / "ortho.tif", True
         return ws.stage_dir("synth") / "ortho" / "ortho.tif", False
 
     def segment_body(st):

@@ -91,14 +91,25 @@ def run(args) -> dict:
            "preset": args.preset, "seed": args.seed, "quality": args.quality, "config": args.config,
            "known_poses": args.known_poses,
            "registered": registered, "georef_rmse_m": georef, "blocks": usable, "sparse": evaluate(read_ply(sfm / "points.ply").xyz, gt), "runs": {}}
-    for name, prop in variants.items():
-        cfg = quality_config(args.quality, log_images_every=0)
-        if args.config:                     # a run YAML's fit section (e.g. the demo's cut-down draft)
-            from gsrecon.pipeline import load_run_config
+    base = quality_config(args.quality, log_images_every=0)
+    if args.config:                         # a run YAML's fit section (e.g. the demo's cut-down draft)
+        from gsrecon.pipeline import load_run_config
 
-            cfg = dataclasses.replace(load_run_config(args.config).fit, log_images_every=0)
-        if prop is not None:
-            cfg = dataclasses.replace(cfg, propagation=prop)
+        base = dataclasses.replace(load_run_config(args.config).fit, log_images_every=0)
+
+    def export_scored(fit_dir, path, ecfg) -> dict:
+        """Export ``fit_dir`` with ``ecfg``; time, points and the cloud metrics as georeferenced
+        and after a scaled ICP onto the truth."""
+        t = time.perf_counter()
+        ex = export_dense(fit_dir, path, ecfg)
+        seconds = time.perf_counter() - t
+        pred = read_ply(path).xyz
+        moved, T = aligned(pred, gt)
+        return {"export_s": seconds, "points": ex.n_points, "georeferenced": evaluate(pred, gt),
+                "after_icp": evaluate(moved, gt), "icp": T}
+
+    for name, prop in variants.items():
+        cfg = base if prop is None else dataclasses.replace(base, propagation=prop)
         fit_json = work / f"fit_{name}" / "fit.json"
         if args.reuse and fit_json.exists():      # a finished fit: its own figures
             summary = json.loads(fit_json.read_text())["summary"]
@@ -107,28 +118,16 @@ def run(args) -> dict:
             t = time.perf_counter()
             summary = fit(work / "part", work / f"fit_{name}", cfg, resume=False).summary()
             t_fit = time.perf_counter() - t
-        t = time.perf_counter()
-        ex = export_dense(work / f"fit_{name}", work / f"dense_{name}.ply", ExportConfig())
-        t_exp = time.perf_counter() - t
-        pred = read_ply(work / f"dense_{name}.ply").xyz
-        moved, T = aligned(pred, gt)
-        out["runs"][name] = {"fit_s": t_fit, "export_s": t_exp, "summary": summary, "points": ex.n_points,
-                             "georeferenced": evaluate(pred, gt), "after_icp": evaluate(moved, gt), "icp": T}
+        row = export_scored(work / f"fit_{name}", work / f"dense_{name}.ply", ExportConfig())
+        out["runs"][name] = {"fit_s": t_fit, "summary": summary, **row}
         if args.export_ablation and name == "propagation":
-            out["export_ablation"] = {}
-            for label, ecfg in (("trained resolution, 2 agreeing views", ExportConfig(downscale=cfg.downscale, min_views=2)),
-                                ("twice the resolution, 2 agreeing views", ExportConfig(min_views=2)),
-                                ("twice the resolution, 1 agreeing view (default)", None)):
-                if ecfg is None:
-                    row = {k: out["runs"][name][k] for k in ("export_s", "points", "georeferenced", "after_icp")}
-                else:
-                    t = time.perf_counter()
-                    ex = export_dense(work / f"fit_{name}", work / "dense_ablation.ply", ecfg)
-                    t_exp = time.perf_counter() - t
-                    pred = read_ply(work / "dense_ablation.ply").xyz
-                    row = {"export_s": t_exp, "points": ex.n_points, "georeferenced": evaluate(pred, gt),
-                           "after_icp": evaluate(aligned(pred, gt)[0], gt)}
-                out["export_ablation"][label] = row
+            out["export_ablation"] = {
+                "trained resolution, 2 agreeing views":
+                    export_scored(work / f"fit_{name}", work / "dense_ablation.ply",
+                                  ExportConfig(downscale=cfg.downscale, min_views=2)),
+                "twice the resolution, 2 agreeing views":
+                    export_scored(work / f"fit_{name}", work / "dense_ablation.ply", ExportConfig(min_views=2)),
+                "twice the resolution, 1 agreeing view (default)": row}
     out["times_s"] = {k: round(v, 1) for k, v in times.items()}
     return out
 

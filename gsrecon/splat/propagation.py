@@ -111,6 +111,13 @@ class _Scorer:
             R = Rs @ Rr.T
             t = ts - R @ tr
             self.src.append((s.K @ R @ self.Kinv, s.K @ t, gray(s.image)[None, None], s.width, s.height))
+        # for costs(): each source's homography rows in grid_sample units ([-1, 1] across the
+        # image, before the -1 shift), and their change over the patch offsets [3, P]
+        self.src_grid = []
+        for A, b, img, w, h in self.src:
+            norm = torch.tensor([2.0 / w, 2.0 / h, 1.0])
+            An, bn = A * norm[:, None], b * norm
+            self.src_grid.append((An, bn, An[:, :2] @ self.offsets.T, img))
 
     def ref_patches(self, pix: torch.Tensor) -> torch.Tensor:
         """Reference intensities [M, P] of the patches around pixel centres pix [M, 2]."""
@@ -144,13 +151,9 @@ class _Scorer:
         c = (n @ self.Kinv) / _safe(d)[:, None]                            # K^-T n / d
         cq = (ph * c).sum(-1)[:, None] + c[:, :2] @ self.offsets.T          # [M, P]
         out = []
-        for A, b, img, w, h in self.src:
-            norm = torch.tensor([2.0 / w, 2.0 / h, 1.0])[:, None]
-            A, b = A * norm, b * norm[:, 0]                                # rows 0, 1 -> grid units
-            coord = []
-            for r in range(3):
-                coord.append((ph @ A[r])[:, None] + (self.offsets @ A[r, :2])[None] - b[r] * cq)
-            gx, gy, z = coord
+        for A, b, A_off, img in self.src_grid:
+            centre = ph @ A.T                                               # [M, 3]
+            gx, gy, z = (centre[:, r:r + 1] + A_off[r][None] - b[r] * cq for r in range(3))
             ok = z > 1e-6
             z = torch.where(ok, z, torch.ones_like(z))
             gx, gy = gx / z - 1, gy / z - 1                                # in [-1, 1] inside the image
