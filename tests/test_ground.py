@@ -9,7 +9,8 @@ from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.geom import raster as R
 from gsrecon.geom.ground import (GROUND, OTHER, GroundConfig, classify_points, csf_cloth, csf_ground, csf_tiled,
-                                 filter_errors, ground_filter, low_outliers, retest_round)
+                                 filter_errors, ground_filter, low_outliers, retest, retest_bounds, retest_dtm,
+                                 retest_round)
 from gsrecon.synth import preset
 from gsrecon.synth.generate import synthesize_als
 from gsrecon.synth.sensors import GROUND as ASPRS_GROUND, LOW_NOISE
@@ -164,9 +165,27 @@ def test_chunked_classification_matches_the_reference_round():
     cand = rng.random(len(xy)) < 0.9
     kw = dict(t0=0.3, k_above=0.5, k_below=2.0)
     ref_g, ref_b = retest_round(z, dtm, sample, cand, **kw)
-    ours_g, ours_b = classify_points(np.column_stack([xy, z]), dtm, g, cand, chunk=777, **kw)
+    ours_g, ours_b = classify_points(np.column_stack([xy, z]), retest_bounds(dtm, g.gsd_m, **kw), g, cand, chunk=777)
     assert 0.2 < ref_g.mean() < 0.8 and ref_b.sum() > 100
     assert (ours_g != ref_g).sum() <= 2 and (ours_b != ref_b).sum() <= 2     # ties at the bound only
+
+
+def test_incremental_retest_matches_classifying_every_point_each_round(steep_als):
+    """The re-test classifies again only the points whose four DTM pixels moved their bounds; a plain
+    loop that classifies every working point each round must end at the same ground, round for round."""
+    xyz = steep_als.xyz
+    grid = R.grid_for(xyz, 0.5)
+    cells = R.SortedCells(grid, xyz[:, :2], xyz[:, 2])
+    seed = np.abs(xyz[:, 2] - csf_cloth(xyz, resolution=1.0, rigidness=1).height_at(xyz)) < 0.5
+    kw = dict(t0=0.3, k_above=0.5, k_below=2.0)
+    plain, rounds = seed.copy(), []
+    for _ in range(6):
+        plain = classify_points(xyz, retest_bounds(retest_dtm(cells, plain), 0.5, **kw), grid)[0]
+        rounds.append(plain)
+    assert (rounds[0] != seed).sum() > 100 and (rounds[-1] != rounds[0]).sum() > 10     # rounds do move points
+    for k in (1, 2, 6):
+        ours, _ = retest(xyz, seed, cells=cells, iterations=k, **kw)
+        assert np.array_equal(ours, rounds[k - 1]), k
 
 
 def test_one_per_cell_is_one_fair_draw_per_cell():
@@ -222,9 +241,12 @@ def test_membrane_sweeps_match_the_plain_jacobi_step():
             est = np.where(hole, 0.25 * (p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:]), est)
         return est
     rng = np.random.default_rng(8)
-    for shape in ((1, 1), (1, 6), (5, 1), (23, 31)):
-        est, hole = rng.normal(size=shape), rng.random(shape) < 0.5
-        assert np.array_equal(R._relax(est, hole, 5), plain(est, hole, 5)), shape
+    for shape in ((1, 1), (1, 6), (5, 1), (23, 31), (40, 57)):
+        for share in (0.5, 0.1):                      # the dense sweeps, and the sparse ones (< 25 % holes)
+            est, hole = rng.normal(size=shape), rng.random(shape) < share
+            ref = plain(est, hole, 5)
+            assert np.array_equal(R._relax(est, hole, 5), ref), shape
+            assert np.array_equal(R._relax_sparse(est, hole, 5), ref), shape
 
 
 def test_threaded_raster_helpers_match_their_references():

@@ -80,7 +80,12 @@ def cell_count(grid: RasterGrid, xy: np.ndarray) -> np.ndarray:
 
 
 def _relax(est: np.ndarray, hole: np.ndarray, sweeps: int) -> np.ndarray:
-    """Jacobi sweeps of the 4-neighbour mean on the hole pixels (a discrete membrane); edges replicated."""
+    """Jacobi sweeps of the 4-neighbour mean on the hole pixels (a discrete membrane); edges replicated.
+
+    Where holes are a minority (the re-test DTMs: a few per cent of the pixels) only they are read and
+    written (:func:`_relax_sparse`); the same sums in the same order, so both give the same bits."""
+    if hole.sum() * 4 < hole.size:
+        return _relax_sparse(est, hole, sweeps)
     p = np.pad(est, 1, mode="edge")
     inner = p[1:-1, 1:-1]
     avg = np.empty_like(est)
@@ -93,6 +98,26 @@ def _relax(est: np.ndarray, hole: np.ndarray, sweeps: int) -> np.ndarray:
         p[0, 1:-1], p[-1, 1:-1] = p[1, 1:-1], p[-2, 1:-1]
         p[:, 0], p[:, -1] = p[:, 1], p[:, -2]
     return inner.copy()
+
+
+def _relax_sparse(est: np.ndarray, hole: np.ndarray, sweeps: int) -> np.ndarray:
+    """:func:`_relax` on the hole pixels alone: their four neighbours gathered by index (clamped at the
+    border, which is the edge replication)."""
+    h, w = est.shape
+    r, c = np.nonzero(hole)
+    flat = np.array(est).ravel()          # a copy, of est's dtype
+    if not len(r):
+        return flat.reshape(h, w)
+    idx = r * w + c
+    up, down = np.maximum(r - 1, 0) * w + c, np.minimum(r + 1, h - 1) * w + c
+    left, right = idx - (c > 0), idx + (c < w - 1)
+    for _ in range(sweeps):
+        v = flat[up] + flat[down]
+        v += flat[left]
+        v += flat[right]
+        v *= 0.25
+        flat[idx] = v
+    return flat.reshape(h, w)
 
 
 def fill_smooth(raster: np.ndarray, sweeps: int = 8) -> np.ndarray:
@@ -200,6 +225,21 @@ def _order_by_cell_then_z(key: np.ndarray, z: np.ndarray) -> np.ndarray:
     f *= (1.0 - 2.0 ** -27) / span
     f += key
     return np.argsort(f)
+
+
+def bilinear_node(grid: RasterGrid, xy: np.ndarray) -> np.ndarray:
+    """Flat index of the top-left of the four pixels :class:`Bilinear` reads for each point (int32
+    when the grid allows: the re-test keeps one per working point)."""
+    out = np.empty(len(xy), dtype=np.int32 if grid.width * grid.height < 2 ** 31 else np.int64)
+
+    def part(sl: slice) -> None:
+        col, row = grid.world_to_pixel(xy[sl, 0], xy[sl, 1])
+        c0 = np.minimum(np.floor(np.clip(col, 0, grid.width - 1)), max(grid.width - 2, 0))
+        r0 = np.minimum(np.floor(np.clip(row, 0, grid.height - 1)), max(grid.height - 2, 0))
+        out[sl] = r0 * grid.width + c0
+
+    map_chunks(part, len(xy), 1 << 16)
+    return out
 
 
 class Bilinear:
