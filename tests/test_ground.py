@@ -113,9 +113,9 @@ def test_tiled_cloth_matches_whole_cloth():
     z = 0.08 * xy[:, 0] + 3 * np.sin(xy[:, 1] / 60) + rng.normal(0, 0.05, len(xy))
     roof = ((xy[:, 0] % 40) < 12) & ((xy[:, 1] % 40) < 12)
     xyz = np.column_stack([xy, z + np.where(roof, 8.0, 0.0)])
-    kw = dict(resolution=1.0, rigidness=2, slope_smooth=True)
+    kw = dict(resolution=1.0, rigidness=2, slope_smooth=True, detrend=True)
     whole = csf_ground(xyz, **kw)
-    tiled = csf_tiled(xyz, tile_m=150.0, margin_m=25.0, **kw)
+    tiled = csf_tiled(xyz, tile_m=150.0, margin_m=10.0, **kw)
     assert (whole == ~roof).mean() > 0.995
     assert (tiled == whole).mean() > 0.995
     assert (tiled == ~roof).mean() > 0.995
@@ -127,7 +127,8 @@ import numpy as np
 from gsrecon.geom.ground import csf_ground
 xyz = np.load(sys.argv[1])
 out = []
-for kw in (dict(resolution=1.0, rigidness=1, slope_smooth=True), dict(resolution=0.7, rigidness=3)):
+for kw in (dict(resolution=1.0, rigidness=1, slope_smooth=True), dict(resolution=0.7, rigidness=3),
+           dict(resolution=1.0, rigidness=1, slope_smooth=True, detrend=True)):
     ours = csf_ground(xyz, **kw)
     package = csf_ground(xyz, package_classification=True, **kw)
     out.append([int((ours != package).sum()), float(ours.mean())])
@@ -246,7 +247,19 @@ def test_membrane_sweeps_match_the_plain_jacobi_step():
             est, hole = rng.normal(size=shape), rng.random(shape) < share
             ref = plain(est, hole, 5)
             assert np.array_equal(R._relax(est, hole, 5), ref), shape
-            assert np.array_equal(R._relax_sparse(est, hole, 5), ref), shape
+            assert np.array_equal(R._relax_sparse(est, np.nonzero(hole), 5), ref), shape
+
+
+def test_fill_smooth_matches_its_reference():
+    """The fill that up-samples only its holes gives the bits of the whole-raster version."""
+    rng = np.random.default_rng(11)
+    for shape in ((1, 7), (6, 1), (2, 2), (37, 53), (128, 96), (301, 257)):
+        for share in (0.02, 0.2, 0.6, 0.97):
+            a = rng.normal(size=shape).cumsum(axis=0)
+            a[rng.random(shape) < share] = np.nan
+            if not np.isfinite(a).any():
+                continue
+            assert np.array_equal(R.fill_smooth(a), R.fill_smooth_reference(a)), (shape, share)
 
 
 def test_threaded_raster_helpers_match_their_references():

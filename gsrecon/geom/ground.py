@@ -57,8 +57,8 @@ class GroundConfig:
     cloth_detrend: bool = True              # each cloth runs on its points minus their least-squares plane
     cloth_iterations: int = 500
     time_step: float = 0.65
-    tile_m: float = 250.0                   # the cloth runs on tiles this size (plus tile_margin_m each side)
-    tile_margin_m: float = 25.0
+    tile_m: float = 250.0                   # the cloth runs on tiles this size (plus a margin each side:
+    tile_margin_m: float = 10.0             # this, and at least 10 cloth cells)
     passes: int = 3                         # levelling passes after the first CSF run; 0 = plain CSF
     pass_change_stop: float = 0.001         # stop levelling once a pass changes fewer points than this share
     level_cell_m: float = 2.0               # DTM used for levelling: cell and smoothing window
@@ -89,8 +89,8 @@ class GroundConfig:
             raise InputDataError("ground.passes must be >= 0 and ground.retest_iterations >= 1")
         if not 0 <= self.pass_change_stop < 1:
             raise InputDataError("ground.pass_change_stop must be in [0, 1)")
-        if not (self.tile_m > 0 and self.tile_margin_m >= 0):
-            raise InputDataError("ground.tile_m must be positive and ground.tile_margin_m non-negative")
+        if not (self.tile_m > 0 and self.tile_margin_m > 0):
+            raise InputDataError("ground.tile_m and ground.tile_margin_m must be positive")
         if not (self.dtm_gsd_m > 0 and self.level_cell_m > 0 and self.outlier_cell_m > 0):
             raise InputDataError("ground: cell sizes must be positive")
 
@@ -239,12 +239,26 @@ def _csf(xyz: np.ndarray, resolution: float, rigidness: int, threshold: float, s
 
 
 def csf_cloth(xyz: np.ndarray, *, resolution: float = 0.5, rigidness: int = 3, threshold: float = 0.5,
-              slope_smooth: bool = False, iterations: int = 500, time_step: float = 0.65) -> Cloth:
-    """The CSF package's cloth for ``xyz`` ([N, 3], z up), slope post-processing included."""
+              slope_smooth: bool = False, iterations: int = 500, time_step: float = 0.65,
+              detrend: bool = False) -> Cloth:
+    """The CSF package's cloth for ``xyz`` ([N, 3], z up), slope post-processing included.
+
+    ``detrend`` runs the package on the points minus their :func:`trend_plane` and adds the plane
+    back to the cloth (bilinear interpolation reproduces a plane, so :meth:`Cloth.height_at` is the
+    detrended cloth plus the plane at every point). The shear keeps every vertical distance, but the
+    cloth starts nearer the terrain and settles sooner (on an 8 % slope 20-30 % less time)."""
     lo = R.bounds(xyz, 3)[0]
-    csf = _csf(xyz - lo, resolution, rigidness, threshold, slope_smooth, iterations, time_step)
+    pts = xyz - lo                                   # our own copy: detrended in place
+    coef = None
+    if detrend:
+        coef = trend_plane(pts)
+        pts[:, 2] -= _plane_at(coef, pts)
+    csf = _csf(pts, resolution, rigidness, threshold, slope_smooth, iterations, time_step)
+    del pts
     with _silenced_stdout():
         p = np.asarray(csf.do_cloth_export(), dtype=np.float64).reshape(-1, 3)
+    if coef is not None:
+        p[:, 2] += _plane_at(coef, p)
     cols = int(np.argmax(p[:, 1] != p[0, 1])) or len(p)   # particles come row by row, x fastest
     return Cloth(heights=p[:, 2].reshape(-1, cols) + lo[2], x0=float(p[0, 0] + lo[0]),
                  y0=float(p[0, 1] + lo[1]), step=float(resolution))
@@ -267,22 +281,19 @@ def csf_ground(xyz: np.ndarray, *, resolution: float = 0.5, rigidness: int = 3, 
                detrend: bool = False, package_classification: bool = False) -> np.ndarray:
     """The CSF package on ``xyz`` ([N, 3], z up); a bool ground mask. Package defaults = its defaults.
 
-    Points within ``threshold`` of the cloth (:func:`csf_cloth`) are ground. That is the package's own
-    rule; ``package_classification=True`` lets the package apply it (``do_filtering``, the reference:
-    the same masks, but reading its index vectors back costs 0.3 us per point).
-
-    ``detrend`` runs the cloth on the points minus their :func:`trend_plane`: a vertical shear, which
-    keeps every vertical distance, but the cloth starts nearer the terrain and settles sooner (on an 8 %
-    slope 30 % less time for the same classes)."""
-    if detrend:
-        xyz = np.column_stack([xyz[:, :2], xyz[:, 2] - _plane_at(trend_plane(xyz), xyz)])
+    Points within ``threshold`` of the cloth (:func:`csf_cloth`, ``detrend`` included) are ground. That is
+    the package's own rule; ``package_classification=True`` lets the package apply it (``do_filtering``,
+    the reference: the same masks, but reading its index vectors back costs 0.3 us per point)."""
     kw = dict(resolution=resolution, rigidness=rigidness, threshold=threshold, slope_smooth=slope_smooth,
               iterations=iterations, time_step=time_step)
     if not package_classification:
-        return np.abs(xyz[:, 2] - csf_cloth(xyz, **kw).height_at(xyz)) < threshold
+        return np.abs(xyz[:, 2] - csf_cloth(xyz, detrend=detrend, **kw).height_at(xyz)) < threshold
     import CSF
 
-    csf = _csf(xyz - R.bounds(xyz, 3)[0], **kw)
+    pts = xyz - R.bounds(xyz, 3)[0]
+    if detrend:
+        pts[:, 2] -= _plane_at(trend_plane(pts), pts)
+    csf = _csf(pts, **kw)
     ground, other = CSF.VecInt(), CSF.VecInt()
     with _silenced_stdout():
         csf.do_filtering(ground, other, exportCloth=False)
@@ -291,7 +302,7 @@ def csf_ground(xyz: np.ndarray, *, resolution: float = 0.5, rigidness: int = 3, 
     return mask
 
 
-def cloth_tiles(xy: np.ndarray, tile_m: float = 250.0, margin_m: float = 25.0) -> list | None:
+def cloth_tiles(xy: np.ndarray, tile_m: float = 250.0, margin_m: float = 10.0) -> list | None:
     """The tiles :func:`csf_tiled` runs: (indices, core mask) per tile; None when one tile covers all."""
     lo, hi = R.bounds(xy)
     ext = hi - lo
@@ -318,7 +329,7 @@ def cloth_tiles(xy: np.ndarray, tile_m: float = 250.0, margin_m: float = 25.0) -
     return tiles
 
 
-def csf_tiled(xyz: np.ndarray, *, tile_m: float = 250.0, margin_m: float = 25.0, tiles: list | None = None,
+def csf_tiled(xyz: np.ndarray, *, tile_m: float = 250.0, margin_m: float = 10.0, tiles: list | None = None,
               **csf_kw) -> np.ndarray:
     """:func:`csf_ground` on square tiles of ``tile_m`` with ``margin_m`` of overlap on each side; each
     point takes the class from the tile whose core holds it (``tiles``: :func:`cloth_tiles` of these
@@ -455,8 +466,9 @@ def retest(xyz: np.ndarray, ground: np.ndarray, *, cells: R.SortedCells, t0: flo
         new_bounds = retest_bounds(dtm, cells.grid.gsd_m, **tol)
         if bounds is None:
             new = classify_points(xyz, new_bounds, cells.grid)[0]
-            node = R.bilinear_node(cells.grid, xyz[:, :2])
         else:
+            if node is None:
+                node = R.bilinear_node(cells.grid, xyz[:, :2])
             moved = (new_bounds[0] != bounds[0]) | (new_bounds[1] != bounds[1])
             around = moved.copy()          # around[r, c]: a bound moved in pixels [r, r+1] x [c, c+1]
             around[:, :-1] |= moved[:, 1:]
@@ -615,7 +627,7 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
         return _timed(secs, name)
 
     with clock("sort"):
-        tiles = cloth_tiles(sub[:, :2], cfg.tile_m, cfg.tile_margin_m)
+        tiles = cloth_tiles(sub[:, :2], cfg.tile_m, max(cfg.tile_margin_m, 10 * params.cloth_resolution_m))
         rgrid = R.grid_for(sub, params.retest_cell_m)
         rcells = R.SortedCells(rgrid, sub[:, :2], sub[:, 2])
     tol = dict(k_above=cfg.slope_tolerance_above, k_below=cfg.slope_tolerance_below)
