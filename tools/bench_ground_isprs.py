@@ -101,19 +101,24 @@ def _one_case(n: int, density: float, terrain: str) -> dict:
             "stage_seconds": res.seconds, "changed_per_step": res.changed}
 
 
-def throughput(millions: list[float], densities: list[float], terrains: list[str]) -> list[dict]:
+def throughput(millions: list[float], densities: list[float], terrains: list[str], repeat: int = 1) -> list[dict]:
     """Points per second of the whole ground filter (CSF and our passes) on synthetic clouds, each
-    case in a fresh process so that its peak memory is its own."""
+    case in a fresh process so that its peak memory is its own; ``repeat`` runs per case, reported by
+    their median time (the row of the median run, with every run's seconds)."""
     import subprocess
 
     out = []
     for terrain, density, m in ((t, d, m) for t in terrains for d in densities for m in millions):
         n = int(m * 1e6)
-        run = subprocess.run([sys.executable, __file__, "--case", f"{n},{density},{terrain}"], check=True,
-                             capture_output=True, text=True)
-        row = json.loads(run.stdout.strip().splitlines()[-1])
+        runs = []
+        for _ in range(repeat):
+            run = subprocess.run([sys.executable, __file__, "--case", f"{n},{density},{terrain}"], check=True,
+                                 capture_output=True, text=True)
+            runs.append(json.loads(run.stdout.strip().splitlines()[-1]))
+        runs.sort(key=lambda r: r["seconds"])
+        row = {**runs[len(runs) // 2], "runs_seconds": [r["seconds"] for r in runs]}
         out.append(row)
-        print(f"{terrain:6s} {n:>9d} points at {density:g}/m2  {row['seconds']:6.1f} s  "
+        print(f"{terrain:6s} {n:>9d} points at {density:g}/m2  {row['seconds']:6.1f} s (median of {repeat})  "
               f"{row['points_per_s'] / 1e6:5.2f} M points/s  "
               f"peak RSS {row['peak_rss_mb']:6.0f} MB (before {row['rss_before_mb']:5.0f})  "
               f"total error {100 * row['total_error']:.2f} %  "
@@ -127,6 +132,7 @@ def main() -> int:
     ap.add_argument("--throughput", help="comma-separated cloud sizes in millions of points")
     ap.add_argument("--densities", default="10", help="points per m2 of the throughput clouds")
     ap.add_argument("--terrains", default="gentle", help="gentle and/or steep (comma-separated)")
+    ap.add_argument("--repeat", type=int, default=1, help="runs per throughput case (the median is reported)")
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--case", help=argparse.SUPPRESS)       # N,DENSITY: one throughput case, JSON on stdout
     args = ap.parse_args()
@@ -142,7 +148,8 @@ def main() -> int:
         result["isprs"] = isprs(pathlib.Path(args.folder))
     if args.throughput:
         result["throughput"] = throughput([float(v) for v in args.throughput.split(",")],
-                                          [float(v) for v in args.densities.split(",")], args.terrains.split(","))
+                                          [float(v) for v in args.densities.split(",")], args.terrains.split(","),
+                                          args.repeat)
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(result, indent=1))
     return 0
