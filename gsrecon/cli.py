@@ -298,9 +298,14 @@ def cmd_sfm(args) -> int:
 
         cfg = dataclasses.replace(cfg, known_poses=True)
     _print_config("sfm", cfg)
-    res = run_sfm(args.images, args.out, cfg, cameras_json=args.cameras)
+    res = run_sfm(args.images, args.out, cfg, cameras_json=args.cameras, gcp_file=args.gcps)
     print(_table([{"step": k, "seconds": v} for k, v in res.timings_s.items()], ["step", "seconds"]))
-    geo = f", georeferenced (camera-centre residual RMSE {res.georef_rmse_m:.3f} m)" if res.georef_rmse_m else ""
+    geo = ""
+    if res.georef_method == "gcp":
+        check = f", left-out check RMSE {res.gcp_check_rmse_m:.3f} m" if res.gcp_check_rmse_m is not None else ""
+        geo = f", georeferenced by control points (residual RMSE {res.georef_rmse_m:.3f} m{check})"
+    elif res.georef_method == "camera_centres":
+        geo = f", georeferenced by camera centres (residual RMSE {res.georef_rmse_m:.3f} m)"
     print(f"registered {res.n_registered}/{res.n_images} images, {res.n_points} points{geo} -> {res.out}")
     if res.other_models:
         print(f"other (smaller) models not kept: {res.other_models} registered images")
@@ -520,6 +525,8 @@ def build_parser() -> argparse.ArgumentParser:
     sf.add_argument("--out", required=True)
     sf.add_argument("--cameras", help="cameras.json with K, poses and GPS centres (default: IMAGES/../cameras.json)")
     sf.add_argument("--known-poses", action="store_true", help="skip mapping; triangulate from the given poses")
+    sf.add_argument("--gcps", help="ground control points, OpenDroneMap gcp_list.txt (default: "
+                                   "IMAGES/../gcp_list.txt when present)")
     _add_config(sf)
     _add_common(sf)
     sf.set_defaults(func=cmd_sfm)

@@ -287,8 +287,10 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
             if not images.is_dir():
                 row["status"] = "failed: no synth images"
                 continue
-            row["status"] = _stage(ws, "sfm", cfg.sfm, {"images": images,
-                                                        "cameras": ws.stage_dir("synth") / "cameras.json"}, sfm_body)
+            inputs = {"images": images, "cameras": ws.stage_dir("synth") / "cameras.json"}
+            if (ws.stage_dir("synth") / "gcp_list.txt").is_file():
+                inputs["gcps"] = ws.stage_dir("synth") / "gcp_list.txt"
+            row["status"] = _stage(ws, "sfm", cfg.sfm, inputs, sfm_body)
             s = (ws.manifest("sfm") or {}).get("summary", {})
             row["what"] += f": {s.get('n_registered')}/{s.get('n_images')} images, {s.get('n_points')} points"
         elif info.name == "partition":

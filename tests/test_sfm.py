@@ -11,7 +11,8 @@ from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.clouds import read_ply
 from gsrecon.eval.cloud import cloud_metrics
 from gsrecon.sfm import PartitionConfig, SfmConfig, partition, run_sfm
-from gsrecon.sfm.colmap import load_model
+from gsrecon.sfm.colmap import _georeference, load_model, sparse_cloud
+from gsrecon.sfm.gcp import ControlPoint, read_gcp_list
 
 
 @pytest.fixture(scope="module")
@@ -26,22 +27,58 @@ def true_centres(tiny_town):
     return {im["name"]: np.asarray(im["center"]) for im in cams["images"]}, cams
 
 
+def _centre_errors(rec, truth):
+    return np.array([np.linalg.norm(im.projection_center() - truth[im.name])
+                     for im in rec.images.values() if im.has_pose])
+
+
 def test_registers_and_georeferences(tiny_town, sfm_dir):
     info = json.loads((sfm_dir / "sfm.json").read_text())
     assert info["n_registered"] >= 0.9 * info["n_images"]
-    assert info["georeferenced"] and info["georef_rmse_m"] < 3.0  # GPS noise: 0.5 m horizontal, 1 m vertical
+    geo = info["georeferencing"]
+    # the town's surveyed targets (gcp_list.txt) are used
+    assert info["georeferenced"] and geo["method"] == "gcp" and len(geo["gcps_used"]) >= 4, geo
+    # residuals 0.12 m, left-out checks 0.31 m (a corner target left out is extrapolated to): what a
+    # similarity leaves of the SfM model's own deformation, at 0.15 m per pixel
+    assert geo["rmse_m"] < 0.15 and geo["gcp_check_rmse_m"] < 0.5, geo
+    assert max(geo["gcp_reprojection_px"].values()) < 2.0       # marks clicked to 0.5 px
+    assert geo["camera_centre_rmse_m"] < 3.0                    # the GPS agrees, within its noise
     rec, _ = load_model(sfm_dir)
     truth, cams = true_centres(tiny_town)
-    err = [np.linalg.norm(im.projection_center() - truth[im.name]) for im in rec.images.values() if im.has_pose]
-    # 24 noisy GPS centres average out: the model lands well inside the GPS noise
-    assert np.median(err) < 0.6, np.median(err)
+    assert np.median(_centre_errors(rec, truth)) < 0.4
     cam = next(iter(rec.cameras.values()))
     assert cam.focal_length_x == pytest.approx(cams["K"][0][0], rel=1e-6)  # known intrinsics kept fixed
     # the sparse points lie on the true surfaces
-    m = cloud_metrics(read_ply(sfm_dir / "points.ply").xyz, read_ply(tiny_town / "gt/surface.ply").xyz,
-                      thresholds=(0.5,))
+    gt = read_ply(tiny_town / "gt/surface.ply").xyz
+    m = cloud_metrics(read_ply(sfm_dir / "points.ply").xyz, gt, thresholds=(0.2, 0.5))
     assert m.accuracy_median_m < 0.4 and m.precision[0.5] > 0.8
     assert not list(sfm_dir.parent.glob(".sfm.*")), "temporary folder left behind"
+
+    # the same model placed by the GPS centres alone (the fallback): 24 noisy centres average out to
+    # well inside their noise, but the scene lands farther from the truth than with the targets
+    # (sparse points: median 0.26 m against 0.16 m, within 0.2 m: 34 % against 67 %)
+    gps = _georeference(rec, cams, None, SfmConfig())
+    assert gps["method"] == "camera_centres" and gps["rmse_m"] < 3.0
+    assert np.median(_centre_errors(rec, truth)) < 0.6
+    m_gps = cloud_metrics(sparse_cloud(rec).xyz, gt, thresholds=(0.2, 0.5))
+    assert m.accuracy_median_m < 0.8 * m_gps.accuracy_median_m, (m.accuracy_median_m, m_gps.accuracy_median_m)
+    assert m.precision[0.2] > m_gps.precision[0.2] + 0.1, (m.precision[0.2], m_gps.precision[0.2])
+
+
+def test_too_few_control_points_fall_back_to_gps(tiny_town, sfm_dir):
+    rec, _ = load_model(sfm_dir)
+    _, points = read_gcp_list(tiny_town / "gcp_list.txt")
+    _, cams = true_centres(tiny_town)
+    two = dict(list(points.items())[:2])
+    geo = _georeference(rec, cams, two, SfmConfig())
+    assert geo["method"] == "camera_centres" and geo["gcps_used"] == list(two)
+    # a target marked in one image only cannot be placed, and says so
+    one = {n: ControlPoint(n, cp.xyz, cp.observations[:1]) for n, cp in list(points.items())[:3]}
+    geo = _georeference(rec, cams, one, SfmConfig())
+    assert geo["method"] == "camera_centres" and all("seen in 1 registered image" in v
+                                                     for v in geo["gcps_skipped"].values())
+    with pytest.raises(InputDataError, match="control-point file not found"):
+        run_sfm(tiny_town / "images", tiny_town.parent / "never", gcp_file=tiny_town / "missing.txt")
 
 
 def test_known_poses_triangulates_in_the_true_frame(tiny_town, tmp_path):

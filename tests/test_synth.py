@@ -15,7 +15,7 @@ from gsrecon.synth import preset
 from gsrecon.synth.scene import ROOF, WALL, build_scene
 from gsrecon.synth.render import Renderer
 
-LAYOUT = ["cameras.json", "scene.json", "ortho/ortho.tif", "ortho/ortho.json", "ortho/trees.png", "ortho/dsm.tif",
+LAYOUT = ["cameras.json", "gcp_list.txt", "gt/gcps.json", "scene.json", "ortho/ortho.tif", "ortho/ortho.json", "ortho/trees.png", "ortho/dsm.tif",
           "lidar/als.las", "lidar/tls.ply", "gt/buildings.city.json", "gt/planes.json", "gt/terrain.ply",
           "gt/trees.json", "gt/surface.ply", "gt/surface_all.ply"]
 
@@ -162,6 +162,27 @@ def test_cameras_json_conventions(tiny_town):
     # nadir cameras look straight down (+z camera axis = world -z)
     for im in nadir:
         np.testing.assert_allclose(np.asarray(im["viewmat"])[2, :3], [0, 0, -1], atol=1e-12)
+
+
+def test_control_points_are_surveyed_targets_marked_where_cameras_see_them(tiny_town):
+    """gcp_list.txt: targets on open ground spread over the flight, each marked in the images that
+    see it at its projection (0.5 px click noise), its surveyed position within the survey noise."""
+    from gsrecon.sfm.gcp import read_gcp_list
+
+    crs, points = read_gcp_list(tiny_town / "gcp_list.txt")
+    truth = {g["name"]: g for g in json.loads((tiny_town / "gt/gcps.json").read_text())["gcps"]}
+    cams = {im["name"]: im for im in json.loads((tiny_town / "cameras.json").read_text())["images"]}
+    K = np.asarray(json.loads((tiny_town / "cameras.json").read_text())["K"])
+    assert "local" in crs and len(points) == 5 and set(points) == set(truth)
+    xy = np.array([truth[n]["xyz"][:2] for n in points])
+    assert np.ptp(xy[:, 0]) > 20 and np.ptp(xy[:, 1]) > 20            # spread, not in a line
+    for name, cp in points.items():
+        true = np.asarray(truth[name]["xyz"])
+        assert np.abs(cp.xyz - true).max() < 0.2                       # 2 / 3 cm survey noise
+        assert len(cp.observations) == truth[name]["views"] >= 3
+        for image, u, v in cp.observations:
+            uv, z = project(true[None], np.asarray(cams[image]["viewmat"]), K)
+            assert z[0] > 0 and np.linalg.norm(uv[0] - [u, v]) < 3.0      # 6 sigma of the click noise
 
 
 def test_forward_overlap_of_consecutive_nadirs(tiny_town):

@@ -1,6 +1,7 @@
 """``gsrecon sfm``: SIFT features, matching and incremental mapping with pycolmap, then
 georeferencing by the 7-parameter similarity (the one solver of :mod:`gsrecon.fusion.similarity`)
-from known camera centres.
+from ground control points (``gcp_list.txt``, :mod:`gsrecon.sfm.gcp`) when there are at least three,
+else from known camera centres (GPS).
 
 Outputs in ``out/``: ``sparse/`` (COLMAP binary model: cameras, images with their 2D keypoints
 and the 3D point each observes, points), ``points.ply`` (sparse points, colour, reprojection
@@ -44,7 +45,9 @@ class SfmConfig:
     exhaustive_max_images: int = 120       # auto: exhaustive up to this many images, sequential above
     sequential_overlap: int = 15
     min_registered_ratio: float = 0.5      # fewer registered images is an error
-    georeference: bool = True              # use known camera centres (cameras.json "gps") when present
+    georeference: bool = True              # use control points, else known camera centres (cameras.json "gps")
+    gcps: bool = True                      # use IMAGES/../gcp_list.txt (or the --gcps file) when present
+    gcp_max_error_px: float = 4.0          # a control point's observations must agree to this (pixels)
     use_known_intrinsics: bool = True      # fix K from cameras.json when present
     known_poses: bool = False              # skip mapping: triangulate from the poses in cameras.json
     seed: int = 0
@@ -60,6 +63,8 @@ class SfmResult:
     georef_rmse_m: float | None
     other_models: list[int]
     timings_s: dict
+    georef_method: str | None = None       # "gcp", "camera_centres", "known_poses" or None
+    gcp_check_rmse_m: float | None = None  # control points left out of the fit one at a time
 
     def summary(self) -> dict:
         d = dataclasses.asdict(self)
@@ -103,7 +108,22 @@ def _known_cameras(images_dir: pathlib.Path, cameras_json: pathlib.Path | None):
     return data
 
 
-def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None) -> SfmResult:
+def _control_points(images_dir: pathlib.Path, gcp_file, cfg: SfmConfig):
+    from gsrecon.sfm.gcp import GCP_FILE, read_gcp_list
+
+    if gcp_file is not None:
+        if not pathlib.Path(gcp_file).is_file():
+            raise InputDataError(f"{gcp_file}: control-point file not found")
+        return pathlib.Path(gcp_file), read_gcp_list(gcp_file)[1]
+    path = images_dir.parent / GCP_FILE
+    if cfg.gcps and cfg.georeference and path.is_file():
+        return path, read_gcp_list(path)[1]
+    return None, None
+
+
+def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None, gcp_file=None) -> SfmResult:
+    """SfM of the images in ``images_dir`` into ``out``; ``gcp_file``: an OpenDroneMap ``gcp_list.txt``
+    (default: ``images_dir/../gcp_list.txt`` when present and ``cfg.gcps``)."""
     import pycolmap
 
     images_dir = pathlib.Path(images_dir)
@@ -111,6 +131,7 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None)
     paths = list_images(images_dir)
     width, height = check_images(paths, images_dir)
     known = _known_cameras(images_dir, cameras_json)
+    gcp_path, gcps = _control_points(images_dir, gcp_file, cfg)
     if cfg.known_poses and known is None:
         raise InputDataError(f"--known-poses needs {images_dir.parent / 'cameras.json'} with poses")
     timings = {}
@@ -166,17 +187,20 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None)
         if n_reg < cfg.min_registered_ratio * len(paths):
             raise SfmError(f"only {n_reg} of {len(paths)} images registered (minimum "
                            f"{cfg.min_registered_ratio:.0%}); more overlap or texture is needed")
-        georef_rmse = None
-        georeferenced = cfg.known_poses
-        if cfg.georeference and known is not None and not cfg.known_poses:
-            georef_rmse = _georeference(rec, known)
-            georeferenced = True
+        georef = {"method": "known_poses"} if cfg.known_poses else {"method": None}
+        if cfg.georeference and not cfg.known_poses and (known is not None or gcps):
+            georef = _georeference(rec, known, gcps, cfg)
+            if gcp_path is not None:
+                georef["gcp_file"] = str(gcp_path)
+        georeferenced = georef["method"] is not None
+        georef_rmse = georef.get("rmse_m")
         sparse = work / "sparse"
         sparse.mkdir()
         rec.write(str(sparse))
         write_ply(work / "points.ply", sparse_cloud(rec))
         info = {"images_dir": str(images_dir.resolve()), "n_images": len(paths), "n_registered": n_reg, "n_points": rec.num_points3D(),
                 "image_size": [width, height], "georeferenced": georeferenced, "georef_rmse_m": georef_rmse,
+                "georeferencing": georef,
                 "other_models_registered": others, "matcher": "exhaustive" if exhaustive else "sequential",
                 "unregistered": sorted(set(p.name for p in paths) - {im.name for im in rec.images.values()
                                                                       if im.has_pose}),
@@ -190,29 +214,61 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
-    return SfmResult(out, len(paths), n_reg, info["n_points"], georeferenced, georef_rmse, others, timings)
+    return SfmResult(out, len(paths), n_reg, info["n_points"], georeferenced, georef_rmse, others, timings,
+                     georef["method"], georef.get("gcp_check_rmse_m"))
 
 
-def _georeference(rec, known: dict) -> float:
-    """Move ``rec`` into the frame of the known camera centres; returns the residual RMSE (m)."""
+def _georeference(rec, known: dict | None, gcps: dict | None, cfg: SfmConfig) -> dict:
+    """Move ``rec`` into the surveyed frame: by the control points when at least three are placed (they
+    are what a survey measures to centimetres), else by the known camera centres (GPS: decimetres to
+    metres). Returns what was used and how well it fits (``sfm.json``'s ``georeferencing``)."""
     import pycolmap
 
     from gsrecon.fusion.similarity import solve_similarity
+    from gsrecon.sfm.gcp import gcp_similarity, triangulate_gcps
 
-    gps = {im["name"]: im.get("gps", im.get("center")) for im in known["images"]}
+    out: dict = {"method": None}
+    fit = None
+    if gcps:
+        placed, skipped = triangulate_gcps(rec, gcps, max_error_px=cfg.gcp_max_error_px)
+        out.update(gcps_in_file=len(gcps), gcps_used=[p.name for p in placed], gcps_skipped=skipped)
+        for name, why in skipped.items():
+            log.warning("control point %s not used: %s", name, why)
+        if len(placed) >= 3:
+            try:
+                g = gcp_similarity(placed)
+            except InputDataError as e:           # collinear targets: the rotation about their line is free
+                log.warning("control points not used: %s", e)
+                out["gcp_problem"] = str(e)
+            else:
+                fit = g.fit
+                out.update(method="gcp", rmse_m=float(fit.rmse), gcp_residuals_m=g.residuals_m,
+                           gcp_check_m=g.check_m, gcp_check_rmse_m=g.check_rmse_m,
+                           gcp_reprojection_px={p.name: p.rms_px for p in placed})
+        else:
+            log.warning("only %d control point(s) placed, 3 needed: georeferencing by camera centres", len(placed))
+    gps = {im["name"]: im.get("gps", im.get("center")) for im in (known or {}).get("images", [])}
     names, est, ref = [], [], []
     for im in rec.images.values():
         if im.has_pose and gps.get(im.name) is not None:
             names.append(im.name)
             est.append(im.projection_center())
             ref.append(gps[im.name])
-    if len(names) < 3:
-        raise SfmError(f"georeferencing needs >= 3 registered images with known centres, got {len(names)}")
-    fit = solve_similarity(np.asarray(est), np.asarray(ref), names=names)
+    if fit is None:
+        if not gps:
+            return out
+        if len(names) < 3:
+            raise SfmError(f"georeferencing needs >= 3 registered images with known centres, got {len(names)}")
+        fit = solve_similarity(np.asarray(est), np.asarray(ref), names=names)
+        out.update(method="camera_centres", rmse_m=float(fit.rmse), cameras_used=len(names))
+    elif names:     # how far the known centres lie from where the control points put the cameras
+        d = fit.transform.apply(np.asarray(est)) - np.asarray(ref)
+        out["camera_centre_rmse_m"] = float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
     T = fit.transform
     rec.transform(pycolmap.Sim3d(T.scale, pycolmap.Rotation3d(T.R), T.t))
-    log.info("georeferenced with %d camera centres: scale %.4f, residual RMSE %.3f m", len(names), T.scale, fit.rmse)
-    return fit.rmse
+    log.info("georeferenced by %s: scale %.4f, residual RMSE %.3f m", out["method"], T.scale, fit.rmse)
+    out["transform"] = T.to_json()
+    return out
 
 
 def _triangulate_known(db: pathlib.Path, images_dir: pathlib.Path, work: pathlib.Path, known: dict):

@@ -47,6 +47,11 @@ class SynthConfig:
     oblique_tilt_deg: float = 35.0
     gps_sigma_m: float = 0.5             # horizontal GPS noise (1 sigma)
     gps_sigma_z_m: float = 1.0
+    # ground control: surveyed targets at road crossings, marked in the photographs (gcp_list.txt)
+    gcp_count: int = 5                   # 0 = none
+    gcp_sigma_m: float = 0.02            # survey noise (RTK GNSS), horizontal
+    gcp_sigma_z_m: float = 0.03
+    gcp_click_sigma_px: float = 0.5      # how precisely a target is marked in an image
     supersample: int = 2
     jpeg_quality: int = 92
     image_noise: float = 1.5             # sensor noise, in 8-bit grey levels (1 sigma)
@@ -76,6 +81,8 @@ class SynthConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"synth.{name} must be > 0, got {getattr(self, name)}")
+        if self.gcp_count < 0 or self.gcp_sigma_m < 0 or self.gcp_sigma_z_m < 0 or self.gcp_click_sigma_px < 0:
+            raise ConfigError("synth.gcp_count and the gcp noise levels must be >= 0")
         if self.terrain_terrace_m < 0:
             raise ConfigError(f"synth.terrain_terrace_m must be >= 0, got {self.terrain_terrace_m}")
         for name in ("lots_x", "lots_y", "image_width_px", "image_height_px", "supersample"):

@@ -22,7 +22,7 @@ from gsrecon import __version__
 from gsrecon.core.config import to_dict
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
-from gsrecon.core.io.atomic import atomic_path, write_json
+from gsrecon.core.io.atomic import atomic_path, write_json, write_text
 from gsrecon.core.io.cityjson import write_cityjson
 from gsrecon.core.io.clouds import write_las, write_ply
 from gsrecon.core.io.rasters import write_geotiff, write_image
@@ -117,6 +117,17 @@ def synthesize(cfg: SynthConfig, out: str | pathlib.Path) -> SynthResult:
                       "pixel (u, v) has its centre at (u + 0.5, v + 0.5)",
         "gps_sigma_m": [cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.gps_sigma_z_m], "images": images})
     t = lap("images", t)
+
+    # ground control: the survey and its marks in the photographs
+    gcp_truth, survey = truth.control_points(sc, r, poses, K, np.random.default_rng([cfg.seed, 5]))
+    if survey:
+        from gsrecon.sfm.gcp import GCP_FILE, gcp_list_text
+
+        write_text(out / GCP_FILE, gcp_list_text(LOCAL_FRAME, survey))
+        write_json(out / "gt" / "gcps.json", {"frame": LOCAL_FRAME, "gcps": gcp_truth,
+                                               "survey_sigma_m": [cfg.gcp_sigma_m, cfg.gcp_sigma_m, cfg.gcp_sigma_z_m],
+                                               "click_sigma_px": cfg.gcp_click_sigma_px})
+    t = lap("gcps", t)
 
     # true orthophoto, tree mask, DSM
     write_ortho(sc, r, out)

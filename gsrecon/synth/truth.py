@@ -72,26 +72,77 @@ def sample_surfaces(scene: Scene, spacing_m: float, rng: np.random.Generator, ma
     return pts, tri
 
 
+def visible_in(renderer: Renderer, points: np.ndarray, normals: np.ndarray, pose: CameraPose, K: np.ndarray,
+               width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """(indices, pixels) of the points one camera sees: inside the frame, in front, front face, not occluded."""
+    uv, z = project(points, pose.viewmat, K)
+    inside = (z > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+    to_cam = pose.center - points
+    dist = np.linalg.norm(to_cam, axis=1)
+    facing = np.einsum("ij,ij->i", normals, to_cam) > 0
+    cand = np.nonzero(inside & facing)[0]
+    if len(cand) == 0:
+        return cand, uv[cand]
+    dirs = -to_cam[cand] / dist[cand, None]
+    origins = np.broadcast_to(pose.center, dirs.shape).copy()
+    h = renderer.cast(origins, dirs)
+    tol = np.maximum(0.02, 0.002 * dist[cand])
+    seen = cand[h.valid & (h.t >= dist[cand] - tol)]
+    return seen, uv[seen]
+
+
 def count_views(renderer: Renderer, points: np.ndarray, normals: np.ndarray, poses: list[CameraPose],
                 K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """How many cameras see each point (inside the frame, in front, not occluded, front face)."""
+    """How many cameras see each point (:func:`visible_in`)."""
     counts = np.zeros(len(points), dtype=np.uint16)
     for pose in progress(poses, desc="surface visibility", unit="view"):
-        uv, z = project(points, pose.viewmat, K)
-        inside = (z > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
-        to_cam = pose.center - points
-        dist = np.linalg.norm(to_cam, axis=1)
-        facing = np.einsum("ij,ij->i", normals, to_cam) > 0
-        cand = np.nonzero(inside & facing)[0]
-        if len(cand) == 0:
-            continue
-        dirs = -to_cam[cand] / dist[cand, None]
-        origins = np.broadcast_to(pose.center, dirs.shape).copy()
-        h = renderer.cast(origins, dirs)
-        tol = np.maximum(0.02, 0.002 * dist[cand])
-        seen = h.valid & (h.t >= dist[cand] - tol)
-        counts[cand[seen]] += 1
+        counts[visible_in(renderer, points, normals, pose, K, width, height)[0]] += 1
     return counts
+
+
+def control_points(scene: Scene, renderer: Renderer, poses: list[CameraPose], K: np.ndarray,
+                   rng: np.random.Generator) -> tuple[list[dict], list]:
+    """Surveyed ground targets at road crossings (open ground; the cars keep away from them), as a survey
+    crew would lay them out: the crossing nearest the centre, then each next the farthest from those
+    chosen, up to ``gcp_count``, among crossings at least 3 cameras see.
+
+    Returns (truth: name and exact position of each, the survey as written to ``gcp_list.txt``:
+    :class:`~gsrecon.sfm.gcp.ControlPoint` with the surveyed position (``gcp_sigma_m`` noise) and
+    every image that sees the target, marked at its projection plus ``gcp_click_sigma_px`` noise).
+    The targets are not painted into the photographs: the marks stand for an operator's clicks."""
+    from gsrecon.sfm.gcp import ControlPoint
+
+    cfg = scene.cfg
+    if cfg.gcp_count == 0:
+        return [], []
+    xy = np.array([(x, y) for y in scene.road_y for x in scene.road_x], dtype=np.float64)
+    pts = np.column_stack([xy, scene.terrain.z(xy)])
+    up = np.tile([0.0, 0.0, 1.0], (len(pts), 1))
+    seen = [visible_in(renderer, pts, up, pose, K, cfg.image_width_px, cfg.image_height_px) for pose in poses]
+    views = np.zeros(len(pts), dtype=int)
+    for idx, _ in seen:
+        views[idx] += 1
+    cand = np.flatnonzero(views >= 3)
+    if len(cand) == 0:
+        return [], []
+    centre = pts[cand, :2].mean(axis=0)
+    chosen = [int(cand[np.argmin(np.linalg.norm(pts[cand, :2] - centre, axis=1))])]
+    while len(chosen) < min(cfg.gcp_count, len(cand)):
+        d = np.min(np.linalg.norm(pts[cand, None, :2] - pts[None, chosen, :2], axis=-1), axis=1)
+        chosen.append(int(cand[np.argmax(d)]))
+    sigma = np.array([cfg.gcp_sigma_m, cfg.gcp_sigma_m, cfg.gcp_sigma_z_m])
+    truth, survey = [], []
+    for k, i in enumerate(chosen):
+        name = f"gcp{k + 1:02d}"
+        truth.append({"name": name, "xyz": pts[i].tolist(), "views": int(views[i])})
+        cp = ControlPoint(name, pts[i] + rng.normal(0, sigma))
+        for pose, (idx, uv) in zip(poses, seen):
+            hit = np.flatnonzero(idx == i)
+            if len(hit):
+                u, v = uv[hit[0]] + rng.normal(0, cfg.gcp_click_sigma_px, 2)
+                cp.observations.append((pose.name, float(u), float(v)))
+        survey.append(cp)
+    return truth, survey
 
 
 def surface_cloud(scene: Scene, renderer: Renderer, poses, K, rng) -> PointCloud:

@@ -1,0 +1,189 @@
+"""Ground control points: surveyed targets marked in the photographs, for absolute orientation.
+
+The file is OpenDroneMap's ``gcp_list.txt``: a first line naming the coordinate system, then one line per
+observation of a target in one image::
+
+    geo_x geo_y geo_z im_x im_y image_name [gcp_name] [anything else]
+
+``im_x im_y`` are pixel coordinates from the image's top-left corner, in the convention of COLMAP and of
+``../shared/ARCHITECTURE.md`` (pixel (u, v) has its centre at (u + 0.5, v + 0.5)). Lines without a name
+are grouped by their coordinates, as OpenDroneMap does. ``#`` starts a comment.
+
+:func:`triangulate_gcps` places each target in the model frame from its observations in the registered
+images (linear triangulation, then observations more than ``max_error_px`` off are dropped and it is
+triangulated again); :func:`gcp_similarity` fits the 7-parameter similarity from model to survey with the
+one solver of :mod:`gsrecon.fusion.similarity`, and measures each target left out of the fit (the honest
+check of how well the model is placed: the fit's own residuals flatter it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+
+import numpy as np
+
+from gsrecon.core.errors import InputDataError
+
+GCP_FILE = "gcp_list.txt"
+
+
+@dataclasses.dataclass
+class ControlPoint:
+    name: str
+    xyz: np.ndarray                                   # surveyed position, the file's frame
+    observations: list = dataclasses.field(default_factory=list)   # (image_name, u, v)
+
+
+def read_gcp_list(path) -> tuple[str, dict[str, ControlPoint]]:
+    """(coordinate-system line, control points by name) of an OpenDroneMap ``gcp_list.txt``."""
+    path = pathlib.Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputDataError(f"{path}: cannot read the control-point file ({e})") from None
+    body = [(i + 1, ln.split("#", 1)[0].strip()) for i, ln in enumerate(lines)]
+    body = [(n, ln) for n, ln in body if ln]
+    if not body:
+        raise InputDataError(f"{path}: empty control-point file (expected a coordinate-system line, then "
+                             "'geo_x geo_y geo_z im_x im_y image_name [gcp_name]' lines)")
+    crs, rows = body[0][1], body[1:]
+    if len(crs.split()) >= 6 and _numbers(crs.split()[:5]) is not None:
+        raise InputDataError(f"{path}: line {body[0][0]}: the first line must name the coordinate system, "
+                             "not an observation")
+    points: dict[str, ControlPoint] = {}
+    for n, ln in rows:
+        f = ln.split()
+        vals = _numbers(f[:5]) if len(f) >= 6 else None
+        if vals is None or not np.isfinite(vals).all():
+            raise InputDataError(f"{path}: line {n}: expected 'geo_x geo_y geo_z im_x im_y image_name "
+                                 f"[gcp_name]', got {ln!r}")
+        xyz, uv = np.array(vals[:3]), vals[3:5]
+        name = f[6] if len(f) >= 7 else "gcp@" + ",".join(f"{v:.3f}" for v in xyz)
+        cp = points.setdefault(name, ControlPoint(name, xyz))
+        if np.abs(cp.xyz - xyz).max() > 1e-6:
+            raise InputDataError(f"{path}: line {n}: control point {name!r} given two positions "
+                                 f"({cp.xyz.tolist()} and {xyz.tolist()})")
+        cp.observations.append((f[5], float(uv[0]), float(uv[1])))
+    if not points:
+        raise InputDataError(f"{path}: no observations after the coordinate-system line")
+    return crs, points
+
+
+def _numbers(fields: list[str]) -> list[float] | None:
+    try:
+        return [float(v) for v in fields]
+    except ValueError:
+        return None
+
+
+def gcp_list_text(crs: str, points: list[ControlPoint]) -> str:
+    """The ``gcp_list.txt`` text of ``points`` (one line per observation)."""
+    lines = [crs]
+    for cp in points:
+        for image, u, v in cp.observations:
+            lines.append(f"{cp.xyz[0]:.4f} {cp.xyz[1]:.4f} {cp.xyz[2]:.4f} {u:.3f} {v:.3f} {image} {cp.name}")
+    return "\n".join(lines) + "\n"
+
+
+def _projections(rec) -> dict[str, np.ndarray]:
+    """3x4 projection matrix (pixels, COLMAP's convention) of each registered image, by name."""
+    out = {}
+    for im in rec.images.values():
+        if im.has_pose:
+            K = rec.cameras[im.camera_id].calibration_matrix()
+            out[im.name] = K @ im.cam_from_world().matrix()[:3, :4]
+    return out
+
+
+def triangulate(P: list[np.ndarray], uv: np.ndarray) -> np.ndarray:
+    """Linear (DLT) triangulation of one point from its pixels ``uv`` [n, 2] in views ``P``."""
+    rows = []
+    for Pi, (u, v) in zip(P, uv):
+        rows.append(u * Pi[2] - Pi[0])
+        rows.append(v * Pi[2] - Pi[1])
+    A = np.asarray(rows)
+    A /= np.linalg.norm(A, axis=1, keepdims=True)
+    X = np.linalg.svd(A)[2][-1]
+    return X[:3] / X[3]
+
+
+def reprojection_px(P: list[np.ndarray], uv: np.ndarray, X: np.ndarray) -> np.ndarray:
+    h = np.array([Pi @ np.r_[X, 1.0] for Pi in P])
+    return np.linalg.norm(h[:, :2] / h[:, 2:3] - uv, axis=1)
+
+
+@dataclasses.dataclass
+class PlacedPoint:
+    name: str
+    model_xyz: np.ndarray
+    survey_xyz: np.ndarray
+    n_observations: int
+    rms_px: float
+
+
+def triangulate_gcps(rec, points: dict[str, ControlPoint], *, max_error_px: float = 4.0,
+                     min_views: int = 2) -> tuple[list[PlacedPoint], dict[str, str]]:
+    """Each control point in the model frame from its observations in registered images: (placed points,
+    why each other point was left out). Observations farther than ``max_error_px`` from the first
+    triangulation are dropped (a wrong click) and the point triangulated again from the rest."""
+    proj = _projections(rec)
+    placed, skipped = [], {}
+    for cp in points.values():
+        obs = [(proj[name], (u, v)) for name, u, v in cp.observations if name in proj]
+        if len(obs) < min_views:
+            skipped[cp.name] = f"seen in {len(obs)} registered image(s), {min_views} needed"
+            continue
+        P, uv = [o[0] for o in obs], np.array([o[1] for o in obs])
+        X = triangulate(P, uv)
+        err = reprojection_px(P, uv, X)
+        keep = err <= max(max_error_px, np.median(err))   # never drops more than half on the first pass
+        if keep.sum() < min_views:
+            skipped[cp.name] = f"observations disagree (reprojection errors {np.round(err, 1).tolist()} px)"
+            continue
+        if not keep.all():
+            P, uv = [p for p, k in zip(P, keep) if k], uv[keep]
+            X = triangulate(P, uv)
+            err = reprojection_px(P, uv, X)
+        if err.max() > max_error_px:
+            skipped[cp.name] = f"observations disagree (reprojection errors {np.round(err, 1).tolist()} px)"
+            continue
+        placed.append(PlacedPoint(cp.name, X, cp.xyz.copy(), len(P), float(np.sqrt(np.mean(err ** 2)))))
+    return placed, skipped
+
+
+@dataclasses.dataclass
+class GcpFit:
+    fit: object                           # SimilarityFit (model -> survey)
+    residuals_m: dict                     # name -> |fitted - surveyed| with every point in the fit
+    check_m: dict                         # name -> |fitted - surveyed| with that point left out of the fit
+
+    @property
+    def check_rmse_m(self) -> float | None:
+        v = [e for e in self.check_m.values() if e is not None]
+        return float(np.sqrt(np.mean(np.square(v)))) if v else None
+
+
+def gcp_similarity(placed: list[PlacedPoint]) -> GcpFit:
+    """The similarity model -> survey through the placed points (>= 3), each point's residual, and each
+    point's error when it is left out of the fit (with >= 4 points: 3 must remain)."""
+    from gsrecon.fusion.similarity import solve_similarity
+
+    src = np.array([p.model_xyz for p in placed])
+    dst = np.array([p.survey_xyz for p in placed])
+    names = [p.name for p in placed]
+    fit = solve_similarity(src, dst, names=names)
+    res = fit.residuals
+    check: dict[str, float | None] = {}
+    for i, name in enumerate(names):
+        if len(placed) < 4:
+            check[name] = None
+            continue
+        rest = np.arange(len(placed)) != i
+        try:
+            loo = solve_similarity(src[rest], dst[rest], names=[n for n, r in zip(names, rest) if r])
+        except InputDataError:            # the others alone are collinear
+            check[name] = None
+            continue
+        check[name] = float(np.linalg.norm(loo.transform.apply(src[i:i + 1])[0] - dst[i]))
+    return GcpFit(fit, {n: float(r) for n, r in zip(names, res)}, check)
