@@ -5,10 +5,11 @@ cloud metrics (Table 1 of the splatting paper) against the town's ground-truth s
         [--ablation] [--export-ablation] [--json docs/bench/fit_tiny.json]
     python tools/bench_fit.py --preset demo --blocks 2 --config configs/demo.yaml --work W --export-ablation
 
-Stages: synth (cached in WORK), sfm (pycolmap from the images, georeferenced by the noisy GPS
-centres; or --known-poses), partition, fit, export, evaluate. The cloud is evaluated as
-georeferenced and, separately, after a scaled ICP onto the reference (what remains is the
-reconstruction's own error, without the georeferencing error of GPS-only control).
+Stages: synth (cached in WORK), sfm (pycolmap from the images, georeferenced by the town's ground
+control points, else by the noisy GPS centres; or --known-poses), partition, fit, export, evaluate.
+The cloud is evaluated as georeferenced, as the GPS centres alone would place the same model
+(``gps_only``, when control points were used) and after a scaled ICP onto the reference (what
+remains is the reconstruction's own error, without any georeferencing error).
 ``--ablation`` also fits with propagation off (same budget) and reports both;
 ``--export-ablation`` also exports the fit at its training resolution and with two agreeing views.
 """
@@ -50,6 +51,19 @@ def aligned(pred_xyz, gt_xyz):
     return moved, {"scale": T.scale, "rotation_deg": angle, "translation_m": [float(v) for v in T.t]}
 
 
+def gps_placement(sfm_dir: pathlib.Path, cameras_json: pathlib.Path):
+    """The similarity that would move this (control-point georeferenced) model to where its GPS camera
+    centres alone put it: the GPS-only georeferencing of the same model, for comparison."""
+    from gsrecon.fusion.similarity import solve_similarity
+    from gsrecon.sfm.colmap import load_model
+
+    rec, _ = load_model(sfm_dir)
+    gps = {im["name"]: im["gps"] for im in json.loads(cameras_json.read_text())["images"]}
+    pairs = [(im.projection_center(), gps[im.name]) for im in rec.images.values()
+             if im.has_pose and im.name in gps]
+    return solve_similarity(np.array([a for a, _ in pairs]), np.array([b for _, b in pairs])).transform
+
+
 def run(args) -> dict:
     from gsrecon.core.io.clouds import read_ply
     from gsrecon.sfm import PartitionConfig, SfmConfig, partition, run_sfm
@@ -77,6 +91,7 @@ def run(args) -> dict:
         res = run_sfm(town / "images", sfm, SfmConfig(known_poses=args.known_poses))
         times["sfm"] = time.perf_counter() - t
         registered, georef = f"{res.n_registered}/{res.n_images}", res.georef_rmse_m
+        info = json.loads((sfm / "sfm.json").read_text())
         t = time.perf_counter()
         part = partition(sfm, work / "part", PartitionConfig(blocks_x=args.blocks, blocks_y=args.blocks))
         times["partition"] = time.perf_counter() - t
@@ -90,7 +105,9 @@ def run(args) -> dict:
            "threads": int(os.environ.get("GSRECON_NUM_THREADS", os.cpu_count() or 1)),
            "preset": args.preset, "seed": args.seed, "quality": args.quality, "config": args.config,
            "known_poses": args.known_poses,
-           "registered": registered, "georef_rmse_m": georef, "blocks": usable, "sparse": evaluate(read_ply(sfm / "points.ply").xyz, gt), "runs": {}}
+           "registered": registered, "georef_rmse_m": georef,
+           "georeferencing": {k: v for k, v in info.get("georeferencing", {}).items() if k != "transform"},
+           "blocks": usable, "sparse": evaluate(read_ply(sfm / "points.ply").xyz, gt), "runs": {}}
     base = quality_config(args.quality, log_images_every=0)
     if args.config:                         # a run YAML's fit section (e.g. the demo's cut-down draft)
         from gsrecon.pipeline import load_run_config
@@ -105,8 +122,13 @@ def run(args) -> dict:
         seconds = time.perf_counter() - t
         pred = read_ply(path).xyz
         moved, T = aligned(pred, gt)
-        return {"export_s": seconds, "points": ex.n_points, "georeferenced": evaluate(pred, gt),
-                "after_icp": evaluate(moved, gt), "icp": T}
+        row = {"export_s": seconds, "points": ex.n_points, "georeferenced": evaluate(pred, gt),
+               "after_icp": evaluate(moved, gt), "icp": T}
+        if gps is not None:
+            row["gps_only"] = evaluate(gps.apply(pred), gt)
+        return row
+
+    gps = gps_placement(sfm, town / "cameras.json") if out["georeferencing"].get("method") == "gcp" else None
 
     for name, prop in variants.items():
         cfg = base if prop is None else dataclasses.replace(base, propagation=prop)
