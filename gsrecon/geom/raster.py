@@ -89,6 +89,11 @@ def _relax(est: np.ndarray, hole: np.ndarray, sweeps: int, where: tuple | None =
         where = np.nonzero(hole)
     if where is not None and len(where[0]) * 4 < hole.size:
         return _relax_sparse(est, where, sweeps)
+    return _relax_dense(est, hole, sweeps)
+
+
+def _relax_dense(est: np.ndarray, hole: np.ndarray, sweeps: int) -> np.ndarray:
+    """:func:`_relax` on the whole raster (padded views, the hole pixels written)."""
     p = np.pad(est, 1, mode="edge")
     inner = p[1:-1, 1:-1]
     avg = np.empty_like(est)
@@ -131,6 +136,26 @@ def _halve(a: np.ndarray) -> np.ndarray:
     return a.reshape(a.shape[0] // 2, 2, a.shape[1] // 2, 2).sum(axis=(1, 3))
 
 
+def _pyramid(raster: np.ndarray) -> list:
+    """(sum of known values, count of known pixels) per level, halving until no level has holes or it
+    is 2 pixels wide; level 0 is the raster itself (NaN = unknown)."""
+    ok = np.isfinite(raster)
+    val, w = np.where(ok, raster, 0.0), ok.astype(np.float64)
+    levels = [(val, w)]
+    while max(val.shape) > 2 and (w == 0).any():
+        val, w = _halve(val), _halve(w)
+        levels.append((val, w))
+    return levels
+
+
+def _coarsest_fill(levels: list) -> np.ndarray:
+    """The coarsest level filled: its known means, holes from their mean, then 50 membrane sweeps."""
+    val, w = levels[-1]
+    est = np.where(w > 0, val / np.maximum(w, 1e-12), np.nan)
+    est = np.where(np.isnan(est), np.nanmean(est), est)
+    return _relax(est, w == 0, 50)
+
+
 def fill_smooth(raster: np.ndarray, sweeps: int = 8) -> np.ndarray:
     """Fill NaN pixels with a membrane interpolation of the known ones (push-pull pyramid + relaxation).
 
@@ -144,16 +169,8 @@ def fill_smooth(raster: np.ndarray, sweeps: int = 8) -> np.ndarray:
         return raster.copy()
     if not ok.any():
         return np.zeros_like(raster, dtype=np.float64)
-    val = np.where(ok, raster, 0.0)
-    w = ok.astype(np.float64)
-    levels = [(val, w)]
-    while max(val.shape) > 2 and (w == 0).any():
-        val, w = _halve(val), _halve(w)
-        levels.append((val, w))
-    val, w = levels[-1]
-    est = np.where(w > 0, val / np.maximum(w, 1e-12), np.nan)
-    est = np.where(np.isnan(est), np.nanmean(est), est)
-    est = _relax(est, w == 0, 50)
+    levels = _pyramid(raster)
+    est = _coarsest_fill(levels)
     for i in range(len(levels) - 2, -1, -1):
         val, w = levels[i]
         hole = w == 0
@@ -166,30 +183,17 @@ def fill_smooth(raster: np.ndarray, sweeps: int = 8) -> np.ndarray:
 
 
 def fill_smooth_reference(raster: np.ndarray, sweeps: int = 8) -> np.ndarray:
-    """:func:`fill_smooth` as first written (the reference its test compares with)."""
+    """:func:`fill_smooth` with whole-raster up-sampling and sweeps (as first written): the reference
+    its test compares with."""
     ok = np.isfinite(raster)
-    if ok.all():
-        return raster.copy()
-    if not ok.any():
-        return np.zeros_like(raster, dtype=np.float64)
-    val = np.where(ok, raster, 0.0)
-    w = ok.astype(np.float64)
-    levels = [(val, w)]
-    while max(val.shape) > 2 and (w == 0).any():
-        h, wd = val.shape
-        v2 = np.pad(val, ((0, h % 2), (0, wd % 2)))
-        w2 = np.pad(w, ((0, h % 2), (0, wd % 2)))
-        val = v2.reshape(v2.shape[0] // 2, 2, v2.shape[1] // 2, 2).sum(axis=(1, 3))
-        w = w2.reshape(w2.shape[0] // 2, 2, w2.shape[1] // 2, 2).sum(axis=(1, 3))
-        levels.append((val, w))
-    val, w = levels[-1]
-    est = np.where(w > 0, val / np.maximum(w, 1e-12), np.nan)
-    est = np.where(np.isnan(est), np.nanmean(est), est)
-    est = _relax(est, w == 0, 50)
+    if ok.all() or not ok.any():
+        return fill_smooth(raster)
+    levels = _pyramid(raster)
+    est = _coarsest_fill(levels)
     for val, w in reversed(levels[:-1]):
         h, wd = val.shape
         up = np.repeat(np.repeat(est, 2, axis=0), 2, axis=1)[:h, :wd]
-        est = _relax(np.where(w > 0, val / np.maximum(w, 1e-12), up), w == 0, sweeps)
+        est = _relax_dense(np.where(w > 0, val / np.maximum(w, 1e-12), up), w == 0, sweeps)
     return np.where(ok, raster, est)
 
 
