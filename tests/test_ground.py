@@ -273,6 +273,8 @@ def test_threaded_raster_helpers_match_their_references():
     xy = rng.uniform(-5, 105, (200_000, 2))                           # some outside: clipped
     col, row, _ = g.world_to_index(xy[:, 0], xy[:, 1])
     assert np.array_equal(R.cell_index(g, xy), np.clip(row, 0, 199) * 200 + np.clip(col, 0, 199))
+    raster = rng.normal(size=(200, 200))
+    assert np.array_equal(R.sample_bilinear(raster, g, xy), R.Bilinear(g, xy)(raster))    # chunked = one pass
 
 
 def test_low_outliers_cluster():

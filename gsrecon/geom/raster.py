@@ -235,8 +235,15 @@ def _median3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 
 def sample_bilinear(raster: np.ndarray, grid: RasterGrid, xy: np.ndarray) -> np.ndarray:
-    """Bilinear value at each (x, y), pixel centres as nodes; edge values beyond the border."""
-    return Bilinear(grid, xy)(raster)
+    """Bilinear value at each (x, y), pixel centres as nodes; edge values beyond the border.
+    :class:`Bilinear` in chunks of 32 k points on all threads (the same values, in cache)."""
+    out = np.empty(len(xy))
+
+    def part(sl: slice) -> None:
+        out[sl] = Bilinear(grid, xy[sl])(raster)
+
+    map_chunks(part, len(xy))
+    return out
 
 
 def slope(raster: np.ndarray, gsd_m: float) -> np.ndarray:
