@@ -30,6 +30,8 @@ def test_gcp_list_round_trip_and_unnamed_lines(tmp_path):
     ("EPSG:1\n1 2 x 4 5 a.jpg p\n", "line 2: expected"),
     ("EPSG:1\n1 2 3 4 5 a.jpg p\n1 2 4 4 5 b.jpg p\n", "line 3: control point 'p' given two positions"),
     ("EPSG:1\n# nothing\n", "no observations"),
+    ("EPSG:4326\n8.5 47.3 400 4 5 a.jpg p\n", "line 1: 'EPSG:4326' is geographic"),
+    ("+proj=longlat +datum=WGS84\n8.5 47.3 400 4 5 a.jpg p\n", "is geographic"),
 ])
 def test_bad_gcp_files_name_the_file_and_line(tmp_path, text, msg):
     p = tmp_path / "gcp_list.txt"

@@ -51,6 +51,10 @@ def read_gcp_list(path) -> tuple[str, dict[str, ControlPoint]]:
     if len(crs.split()) >= 6 and _numbers(crs.split()[:5]) is not None:
         raise InputDataError(f"{path}: line {body[0][0]}: the first line must name the coordinate system, "
                              "not an observation")
+    low = crs.lower().replace(" ", "")
+    if "epsg:4326" in low or "longlat" in low or "latlong" in low:
+        raise InputDataError(f"{path}: line {body[0][0]}: {crs!r} is geographic (degrees); the similarity "
+                             "needs a projected metric frame (e.g. UTM: 'WGS84 UTM 32N' or an EPSG code in metres)")
     points: dict[str, ControlPoint] = {}
     for n, ln in rows:
         f = ln.split()
