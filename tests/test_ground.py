@@ -189,6 +189,40 @@ def test_incremental_retest_matches_classifying_every_point_each_round(steep_als
         assert np.array_equal(ours, rounds[k - 1]), k
 
 
+def _terraces(n: int, density: float, seed: int = 0):
+    """Regular terraces (4 m risers over 5 m every 25 m on a 10 % slope) with 12 m box buildings 8 m
+    tall on a 40 m lattice, random point order: (xyz, ground truth)."""
+    rng = np.random.default_rng(seed)
+    side = float(np.sqrt(n / density))
+    xy = rng.uniform(0, side, (n, 2))
+    z = 0.1 * xy[:, 0] + 3 * np.sin(xy[:, 1] / 60) + rng.normal(0, 0.05, n)
+    z += 4.0 * (np.floor(xy[:, 0] / 25.0) + np.clip((xy[:, 0] % 25.0 - 20.0) / 5.0, 0, 1))
+    roof = ((xy[:, 0] % 40) < 12) & ((xy[:, 1] % 40) < 12)
+    return np.column_stack([xy, z + np.where(roof, 8.0, 0.0)]), ~roof
+
+
+def test_windowed_late_rounds_match_whole_raster_rounds(monkeypatch):
+    """From the third round on, the re-test may re-make its DTM on the tiles around what changed only.
+    The fill of a window sees only the window, so the result may differ from whole-raster rounds; on
+    terraces where the filter settles it does not. (On the tiny steep town the levelling passes never
+    settle — each moves 0.5-2 % of the points — and its error swings between 0.04 % and 1.7 % with any
+    perturbation: the thread count, or the window size. It is no place to compare two fast paths.)"""
+    import gsrecon.geom.ground as G
+
+    calls = []
+    real = G._windowed_dtm
+    monkeypatch.setattr(G, "_windowed_dtm", lambda *a: calls.append(1) or real(*a))
+    xyz, truth = _terraces(300_000, 10.0)
+    whole = ground_filter(xyz, GroundConfig(retest_window_px=0))
+    assert not calls
+    for px in (16, 64):
+        windowed = ground_filter(xyz, GroundConfig(retest_window_px=px))
+        assert calls, f"no round was windowed with {px}-pixel tiles"
+        calls.clear()
+        assert (windowed.ground != whole.ground).sum() <= 10, px
+    assert filter_errors(whole.ground, truth)["total"] < 1e-3
+
+
 def test_one_per_cell_is_one_fair_draw_per_cell():
     rng = np.random.default_rng(6)
     g = RasterGrid(x0=0.0, y0=100.0, gsd_m=1.0, width=100, height=100)

@@ -65,6 +65,8 @@ class GroundConfig:
     level_smooth_cells: int = 5
     retest: bool = True                     # DTM re-test after every CSF pass
     retest_iterations: int = 10
+    retest_window_px: int = 64              # late re-test rounds re-make the DTM on tiles this size around
+                                            # what changed (0 = always the whole raster)
     retest_cell_m: float | None = None      # None = max(0.5, min(1, spacing))
     slope_tolerance_above: float = 0.5      # k_above (m per unit slope)
     slope_tolerance_below: float = 2.0      # k_below
@@ -85,6 +87,8 @@ class GroundConfig:
                 raise InputDataError(f"ground.{name} must be positive, got {v}")
         if self.rigidness is not None and self.rigidness not in (1, 2, 3):
             raise InputDataError(f"ground.rigidness must be 1, 2 or 3, got {self.rigidness}")
+        if self.retest_window_px < 0 or 0 < self.retest_window_px < 8:
+            raise InputDataError("ground.retest_window_px must be 0 (whole raster) or at least 8")
         if self.passes < 0 or self.retest_iterations < 1:
             raise InputDataError("ground.passes must be >= 0 and ground.retest_iterations >= 1")
         if not 0 <= self.pass_change_stop < 1:
@@ -448,22 +452,51 @@ def retest_round(z: np.ndarray, dtm: np.ndarray, sample: R.Bilinear, candidates:
 
 
 def retest(xyz: np.ndarray, ground: np.ndarray, *, cells: R.SortedCells, t0: float, k_above: float,
-           k_below: float, iterations: int) -> tuple[np.ndarray, np.ndarray | None]:
+           k_below: float, iterations: int, window_px: int = 0,
+           max_active: float = 0.25) -> tuple[np.ndarray, np.ndarray | None]:
     """Grow/prune ``ground`` against its own DTM (``cells``: ``xyz`` sorted on the DTM grid), until
-    nothing changes or ``iterations`` rounds: (ground, its re-test DTM, or None when the rounds ran out
-    or no ground is left).
+    nothing changes or ``iterations`` rounds: (ground, its re-test DTM, or None when the rounds ran out,
+    no ground is left or the DTM was last updated in windows).
 
     After the first round only the points whose bounds changed are classified again: a point's test
     reads the bound rasters at the four pixels around it, so points whose four pixels kept their
-    bounds keep their class (the same result as classifying every point each round)."""
+    bounds keep their class (the same result as classifying every point each round).
+
+    ``window_px`` > 0: from the third round on, when the pixels whose median changed lie in at most
+    ``max_active`` of the ``window_px`` tiles, the DTM is re-made only on those tiles (each group of
+    touching tiles with a margin of half a tile: :func:`_windowed_dtm`). On steep terrain the late
+    rounds move a front of a few hundred points up the slopes, and re-filling the whole raster for
+    them is most of the filter's time; the fill of a window sees only the window, so the result is
+    close to, not the same as, the whole-raster rounds (tested)."""
     g = ground.copy()
     tol = dict(t0=t0, k_above=k_above, k_below=k_below)
-    bounds = node = None
-    for _ in range(iterations):
+    bounds = node = med = dtm = None
+    windowed = False
+    for round_no in range(iterations):
         if not g.any():
             break
-        dtm = retest_dtm(cells, g)
-        new_bounds = retest_bounds(dtm, cells.grid.gsd_m, **tol)
+        new_med = cells.median(g)
+        update = None
+        if window_px > 0 and round_no >= 2:
+            tiles = _active_tiles(new_med, med, window_px, max_active)
+            if tiles is not None:
+                update = _windowed_dtm(new_med, dtm, tiles, window_px)
+        if update is None:
+            dtm = R.median3x3(_fill(new_med, "upper"))
+            new_bounds = retest_bounds(dtm, cells.grid.gsd_m, **tol)
+        else:
+            windowed = True
+            dtm, boxes = update
+            new_bounds = (bounds[0].copy(), bounds[1].copy())
+            h, w = dtm.shape
+            for r0, r1, c0, c1 in boxes:
+                # the box and the ring around it (their slopes read the box), from 2 pixels around
+                a0, a1, b0, b1 = max(r0 - 1, 0), min(r1 + 1, h), max(c0 - 1, 0), min(c1 + 1, w)
+                A0, A1, B0, B1 = max(r0 - 2, 0), min(r1 + 2, h), max(c0 - 2, 0), min(c1 + 2, w)
+                lo, hi = retest_bounds(dtm[A0:A1, B0:B1], cells.grid.gsd_m, **tol)
+                new_bounds[0][a0:a1, b0:b1] = lo[a0 - A0:a1 - A0, b0 - B0:b1 - B0]
+                new_bounds[1][a0:a1, b0:b1] = hi[a0 - A0:a1 - A0, b0 - B0:b1 - B0]
+        med = new_med
         if bounds is None:
             new = classify_points(xyz, new_bounds, cells.grid)[0]
         else:
@@ -479,9 +512,48 @@ def retest(xyz: np.ndarray, ground: np.ndarray, *, cells: R.SortedCells, t0: flo
             new[again] = classify_points(xyz[again], new_bounds, cells.grid)[0]
         bounds = new_bounds
         if np.array_equal(new, g):
-            return g, dtm
+            return g, (None if windowed else dtm)
         g = new
     return g, None
+
+
+def _active_tiles(med: np.ndarray, previous: np.ndarray | None, tile: int, max_active: float):
+    """Tiles (bool [rows, cols] of ``tile`` pixels) holding a pixel whose median changed; None when
+    they are more than ``max_active`` of all (then the whole raster is re-made)."""
+    if previous is None:
+        return None
+    changed = ~((med == previous) | (np.isnan(med) & np.isnan(previous)))
+    h, w = med.shape
+    rows, cols = -(-h // tile), -(-w // tile)
+    active = np.zeros((rows, cols), dtype=bool)
+    r, c = np.nonzero(changed)
+    active[r // tile, c // tile] = True
+    return active if active.mean() <= max_active else None
+
+
+def _windowed_dtm(med: np.ndarray, dtm: np.ndarray, active: np.ndarray, tile: int):
+    """The re-test DTM re-made on the ``active`` tiles: each group of touching tiles is filled and
+    median-filtered in its bounding box plus half a tile of margin, and its box (without the margin)
+    written back. Returns (DTM, boxes (r0, r1, c0, c1) written), or None when a window holds no
+    ground (then the whole raster is re-made)."""
+    from scipy import ndimage
+
+    labels, _ = ndimage.label(active, structure=np.ones((3, 3)))
+    h, w = med.shape
+    m = tile // 2
+    out = dtm.copy()
+    boxes = []
+    for sl in ndimage.find_objects(labels):
+        r0, r1 = sl[0].start * tile, min(sl[0].stop * tile, h)
+        c0, c1 = sl[1].start * tile, min(sl[1].stop * tile, w)
+        R0, R1, C0, C1 = max(r0 - m, 0), min(r1 + m, h), max(c0 - m, 0), min(c1 + m, w)
+        crop = med[R0:R1, C0:C1]
+        if not np.isfinite(crop).any():
+            return None
+        d = R.median3x3(_fill(crop, "upper"))
+        out[r0:r1, c0:c1] = d[r0 - R0:r1 - R0, c0 - C0:c1 - C0]
+        boxes.append((r0, r1, c0, c1))
+    return out, boxes
 
 
 def ground_noise(xyz: np.ndarray, ground: np.ndarray, cell_m: float, max_points: int = 1_000_000,
@@ -647,8 +719,8 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
         if not cfg.retest:
             return g
         with clock("retest"):
-            g, last_dtm = retest(sub, g, cells=rcells, t0=p.height_tolerance_m,
-                                 iterations=cfg.retest_iterations, **tol)
+            g, last_dtm = retest(sub, g, cells=rcells, t0=p.height_tolerance_m, iterations=cfg.retest_iterations,
+                                 window_px=cfg.retest_window_px, **tol)
         return g
 
     g0 = cloth(sub[:, 2], params)
