@@ -8,7 +8,8 @@ import pytest
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.geom import raster as R
-from gsrecon.geom.ground import (GROUND, OTHER, GroundConfig, classify_points, csf_cloth, csf_ground, csf_tiled,
+from gsrecon.geom.ground import (GROUND, OTHER, GroundConfig, _package_openmp, classify_points, cloth_tiles,
+                                 csf_cloth, csf_ground, csf_tiled, one_cloth_thread,
                                  filter_errors, ground_filter, low_outliers, retest, retest_bounds, retest_dtm,
                                  retest_round)
 from gsrecon.synth import preset
@@ -121,38 +122,51 @@ def test_tiled_cloth_matches_whole_cloth():
     assert (tiled == ~roof).mean() > 0.995
 
 
-_SAME_MASKS = """
-import json, sys
-import numpy as np
-from gsrecon.geom.ground import csf_ground
-xyz = np.load(sys.argv[1])
-out = []
-for kw in (dict(resolution=1.0, rigidness=1, slope_smooth=True), dict(resolution=0.7, rigidness=3),
-           dict(resolution=1.0, rigidness=1, slope_smooth=True, detrend=True)):
-    ours = csf_ground(xyz, **kw)
-    package = csf_ground(xyz, package_classification=True, **kw)
-    out.append([int((ours != package).sum()), float(ours.mean())])
-print(json.dumps(out))
-"""
-
-
-def test_cloth_classification_is_the_packages(steep_als, tmp_path):
+def test_cloth_classification_is_the_packages(steep_als):
     """Our classification against the exported cloth (fast path) gives the package's own masks
-    (``do_filtering``, the reference), slope post-processing included. Compared with one OpenMP thread:
-    with several, the package's cloth itself differs from run to run in a few dozen points."""
-    import os
-    import subprocess
-    import sys
-
-    np.save(tmp_path / "xyz.npy", steep_als.xyz)
-    run = subprocess.run([sys.executable, "-c", _SAME_MASKS, str(tmp_path / "xyz.npy")], capture_output=True,
-                         text=True, check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
-    for differ, share in json.loads(run.stdout.strip().splitlines()[-1]):
-        assert differ == 0 and 0.1 < share < 0.95
-    cloth = csf_cloth(steep_als.xyz, resolution=1.0)
-    lo, hi = steep_als.xyz[:, :2].min(axis=0), steep_als.xyz[:, :2].max(axis=0)
+    (``do_filtering``, the reference), slope post-processing included; both run the cloth on one
+    OpenMP thread (:func:`one_cloth_thread`), so the two cloths are the same."""
+    xyz = steep_als.xyz
+    for kw in (dict(resolution=1.0, rigidness=1, slope_smooth=True), dict(resolution=0.7, rigidness=3),
+               dict(resolution=1.0, rigidness=1, slope_smooth=True, detrend=True)):
+        ours = csf_ground(xyz, **kw)
+        package = csf_ground(xyz, package_classification=True, **kw)
+        assert (ours != package).sum() == 0 and 0.1 < ours.mean() < 0.95, kw
+    cloth = csf_cloth(xyz, resolution=1.0)
+    lo, hi = xyz[:, :2].min(axis=0), xyz[:, :2].max(axis=0)
     assert cloth.x0 < lo[0] and cloth.y0 < lo[1] and cloth.step == 1.0
     assert cloth.x0 + (cloth.heights.shape[1] - 1) > hi[0] and cloth.y0 + (cloth.heights.shape[0] - 1) > hi[1]
+
+
+def test_cloth_does_not_depend_on_the_thread_count(steep_als, monkeypatch):
+    """The package's cloth on several OpenMP threads differs with their count (its parallel constraint
+    loop races); pinned to one, the cloth and the filter's classes are the same for any
+    ``GSRECON_NUM_THREADS``, and tiles run in parallel processes give the serial result."""
+    lib = _package_openmp()
+    assert lib is not None, "the CSF package's OpenMP runtime was not found"
+    xyz = steep_als.xyz
+    before = lib.omp_get_max_threads()
+    with one_cloth_thread():
+        assert lib.omp_get_max_threads() == 1
+    assert lib.omp_get_max_threads() == before
+    lib.omp_set_num_threads(3)          # as a machine with 3 cores would leave it
+    try:
+        a = csf_cloth(xyz, resolution=1.0, rigidness=1, slope_smooth=True).heights
+    finally:
+        lib.omp_set_num_threads(before)
+    b = csf_cloth(xyz, resolution=1.0, rigidness=1, slope_smooth=True).heights
+    assert np.array_equal(a, b)
+    kw = dict(resolution=1.0, rigidness=1, slope_smooth=True, detrend=True)
+    tiles = cloth_tiles(xyz[:, :2], 25.0, 10.0)
+    assert tiles is not None and len(tiles) >= 4
+    serial = csf_tiled(xyz, tiles=tiles, workers=1, **kw)
+    assert np.array_equal(csf_tiled(xyz, tiles=tiles, workers=3, **kw), serial)
+    cfg = GroundConfig(tile_m=25.0)
+    classes = {}
+    for n in ("1", "2"):
+        monkeypatch.setenv("GSRECON_NUM_THREADS", n)
+        classes[n] = ground_filter(xyz, cfg).ground
+    assert np.array_equal(classes["1"], classes["2"])
 
 
 def test_chunked_classification_matches_the_reference_round():

@@ -227,6 +227,56 @@ class Cloth:
         return top + ay * (bot - top)
 
 
+def _package_openmp():
+    """The OpenMP runtime the CSF package runs on (the libgomp its wheel bundles, else the system's), as a
+    ctypes library, or None when neither can be found (a build without OpenMP)."""
+    global _OPENMP
+    if _OPENMP is None:
+        import ctypes
+        import ctypes.util
+        import glob
+
+        import CSF
+
+        here = os.path.dirname(os.path.abspath(CSF.__file__))
+        paths = sorted(glob.glob(os.path.join(here, "cloth_simulation_filter.libs", "libgomp*")))
+        paths += [p for p in [ctypes.util.find_library("gomp")] if p]
+        _OPENMP = False
+        for path in paths:
+            try:
+                lib = ctypes.CDLL(path)
+                lib.omp_set_num_threads, lib.omp_get_max_threads     # noqa: B018 - both must exist
+            except (OSError, AttributeError):
+                continue
+            _OPENMP = lib
+            break
+    return _OPENMP or None
+
+
+_OPENMP = None
+
+
+@contextlib.contextmanager
+def one_cloth_thread():
+    """Run the CSF package on one OpenMP thread inside the block (the previous count is restored).
+
+    The package's parallel constraint loop moves particles that its neighbours' threads move too, so
+    with several threads the cloth depends on the thread count and, in a few dozen points, on the run
+    (up to 0.7 m of cloth height on a steep test cloud with 1 against 2 threads). With one thread it is
+    the same on every machine. The filter gets its parallelism from running cloth tiles in separate
+    processes instead (:func:`csf_tiled`)."""
+    lib = _package_openmp()
+    if lib is None:
+        yield
+        return
+    before = lib.omp_get_max_threads()
+    lib.omp_set_num_threads(1)
+    try:
+        yield
+    finally:
+        lib.omp_set_num_threads(before)
+
+
 def _csf(xyz: np.ndarray, resolution: float, rigidness: int, threshold: float, slope_smooth: bool,
          iterations: int, time_step: float):
     import CSF
@@ -259,7 +309,7 @@ def csf_cloth(xyz: np.ndarray, *, resolution: float = 0.5, rigidness: int = 3, t
         pts[:, 2] -= _plane_at(coef, pts)
     csf = _csf(pts, resolution, rigidness, threshold, slope_smooth, iterations, time_step)
     del pts
-    with _silenced_stdout():
+    with _silenced_stdout(), one_cloth_thread():
         p = np.asarray(csf.do_cloth_export(), dtype=np.float64).reshape(-1, 3)
     if coef is not None:
         p[:, 2] += _plane_at(coef, p)
@@ -299,7 +349,7 @@ def csf_ground(xyz: np.ndarray, *, resolution: float = 0.5, rigidness: int = 3, 
         pts[:, 2] -= _plane_at(trend_plane(pts), pts)
     csf = _csf(pts, **kw)
     ground, other = CSF.VecInt(), CSF.VecInt()
-    with _silenced_stdout():
+    with _silenced_stdout(), one_cloth_thread():
         csf.do_filtering(ground, other, exportCloth=False)
     mask = np.zeros(len(xyz), dtype=bool)
     mask[np.fromiter(ground, dtype=np.int64, count=len(ground))] = True
@@ -334,24 +384,57 @@ def cloth_tiles(xy: np.ndarray, tile_m: float = 250.0, margin_m: float = 10.0) -
 
 
 def csf_tiled(xyz: np.ndarray, *, tile_m: float = 250.0, margin_m: float = 10.0, tiles: list | None = None,
-              **csf_kw) -> np.ndarray:
+              workers: int = 1, **csf_kw) -> np.ndarray:
     """:func:`csf_ground` on square tiles of ``tile_m`` with ``margin_m`` of overlap on each side; each
     point takes the class from the tile whose core holds it (``tiles``: :func:`cloth_tiles` of these
     points, when the caller runs the same points several times).
 
     The package's run time grows faster than its cloth (1 km2 at 1 m in one piece: 14 s; as 16 tiles
     of 250 m: 6 s). Tiles keep every run small; the margin keeps the cloth's free edges away from the
-    cores. (The package already runs on all cores, with OpenMP: tiles in parallel processes would only
-    compete for them.)
+    cores. Each cloth runs on one OpenMP thread (:func:`one_cloth_thread`); ``workers`` > 1 runs that
+    many tiles at once in child processes (the package holds the GIL), with the same result as one
+    after the other.
     """
     if tiles is None:
         tiles = cloth_tiles(xyz[:, :2], tile_m, margin_m)
     if tiles is None:
         return csf_ground(xyz, **csf_kw)
     mask = np.zeros(len(xyz), dtype=bool)
-    for idx, core in tiles:
-        mask[idx[core]] = csf_ground(xyz[idx], **csf_kw)[core]
+    for (idx, core), tile_mask in zip(tiles, _map_tiles(xyz, tiles, csf_kw, workers)):
+        mask[idx[core]] = tile_mask[core]
     return mask
+
+
+def _tile_ground(pts: np.ndarray, csf_kw: dict) -> np.ndarray:
+    return csf_ground(pts, **csf_kw)
+
+
+def _map_tiles(xyz: np.ndarray, tiles: list, csf_kw: dict, workers: int):
+    """:func:`csf_ground` of each tile's points, in tile order; on ``workers`` forked processes, at most
+    two tiles per worker in flight (so that the tiles' copies of the points do not all exist at once)."""
+    import multiprocessing
+    import warnings
+
+    workers = min(workers, len(tiles))
+    if workers <= 1 or "fork" not in multiprocessing.get_all_start_methods():
+        for idx, _ in tiles:
+            yield csf_ground(xyz[idx], **csf_kw)
+        return
+    from collections import deque
+    from concurrent.futures import ProcessPoolExecutor
+
+    with warnings.catch_warnings():
+        # Python >= 3.12 warns that forking a process with threads may deadlock the child; the children
+        # here only run numpy and the package on one OpenMP thread, and take no lock of the parent's
+        warnings.filterwarnings("ignore", message=".*fork.*", category=DeprecationWarning)
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+            pending = deque()
+            for idx, _ in tiles:
+                pending.append(pool.submit(_tile_ground, xyz[idx], csf_kw))
+                if len(pending) >= 2 * workers:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
 
 
 # ---------------------------------------------------------------- parameter rule
@@ -673,7 +756,10 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
 
     Everything but the spacing and the last classification works on the working subset
     (:func:`working_subset`), so the cost per point of a dense cloud is a few array passes."""
+    from gsrecon.core.runtime import num_threads
+
     xyz = check_cloud("input", xyz, 10, "the ground filter")
+    workers = num_threads()
     secs: dict[str, float] = {}
     t = time.perf_counter()
     spacing = point_spacing(xyz)
@@ -710,7 +796,7 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
                   detrend=cfg.cloth_detrend)
         with clock("cloth"):
             pts = np.column_stack([sub[:, :2], z])
-            return csf_ground(pts, **kw) if tiles is None else csf_tiled(pts, tiles=tiles, **kw)
+            return csf_ground(pts, **kw) if tiles is None else csf_tiled(pts, tiles=tiles, workers=workers, **kw)
 
     last_dtm = None      # the re-test DTM of the current ground, when the last re-test converged
 
