@@ -392,7 +392,7 @@ def csf_tiled(xyz: np.ndarray, *, tile_m: float = 250.0, margin_m: float = 10.0,
     The package's run time grows faster than its cloth (1 km2 at 1 m in one piece: 14 s; as 16 tiles
     of 250 m: 6 s). Tiles keep every run small; the margin keeps the cloth's free edges away from the
     cores. Each cloth runs on one OpenMP thread (:func:`one_cloth_thread`); ``workers`` > 1 runs that
-    many tiles at once in child processes (the package holds the GIL), with the same result as one
+    many tiles at once in worker processes (the package holds the GIL), with the same result as one
     after the other.
     """
     if tiles is None:
@@ -405,36 +405,119 @@ def csf_tiled(xyz: np.ndarray, *, tile_m: float = 250.0, margin_m: float = 10.0,
     return mask
 
 
-def _tile_ground(pts: np.ndarray, csf_kw: dict) -> np.ndarray:
-    return csf_ground(pts, **csf_kw)
-
-
-def _map_tiles(xyz: np.ndarray, tiles: list, csf_kw: dict, workers: int):
-    """:func:`csf_ground` of each tile's points, in tile order; on ``workers`` forked processes, at most
-    two tiles per worker in flight (so that the tiles' copies of the points do not all exist at once)."""
-    import multiprocessing
-    import warnings
-
+def _map_tiles(xyz: np.ndarray, tiles: list, csf_kw: dict, workers: int) -> list:
+    """:func:`csf_ground` of each tile's points, in tile order: in this process, or on ``workers`` cloth
+    worker processes (:class:`_ClothWorkers`), one tile each at a time, the largest tiles first (edge
+    tiles are small: in the given order a large and a small tile would often share a turn)."""
     workers = min(workers, len(tiles))
-    if workers <= 1 or "fork" not in multiprocessing.get_all_start_methods():
-        for idx, _ in tiles:
-            yield csf_ground(xyz[idx], **csf_kw)
-        return
-    from collections import deque
-    from concurrent.futures import ProcessPoolExecutor
+    if workers <= 1:
+        return [csf_ground(xyz[idx], **csf_kw) for idx, _ in tiles]
+    pool = _ClothWorkers.get(workers)
+    order = sorted(range(len(tiles)), key=lambda i: -len(tiles[i][0]))
+    out: list = [None] * len(tiles)
+    for start in range(0, len(order), workers):
+        group = order[start:start + workers]
+        for k, i in enumerate(group):
+            pool.send(k, xyz[tiles[i][0]], csf_kw)
+        for k, i in enumerate(group):
+            out[i] = pool.receive(k)
+    return out
 
-    with warnings.catch_warnings():
-        # Python >= 3.12 warns that forking a process with threads may deadlock the child; the children
-        # here only run numpy and the package on one OpenMP thread, and take no lock of the parent's
-        warnings.filterwarnings("ignore", message=".*fork.*", category=DeprecationWarning)
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
-            pending = deque()
-            for idx, _ in tiles:
-                pending.append(pool.submit(_tile_ground, xyz[idx], csf_kw))
-                if len(pending) >= 2 * workers:
-                    yield pending.popleft().result()
-            while pending:
-                yield pending.popleft().result()
+
+class _ClothWorkers:
+    """Child processes that run :func:`csf_ground` on the tiles they are sent (``python -m
+    gsrecon.geom._cloth_worker``: a tile and its keyword arguments in on stdin, its ground mask out
+    on stdout). Started once per process and kept (a fresh interpreter takes about a second to import us).
+
+    Not ``multiprocessing``: a forked child inherits the parent's threads' locks (a process that has run
+    Ray holds gRPC's, and the child hangs), and spawned children re-run the user's main script."""
+
+    _pool: "_ClothWorkers | None" = None
+
+    def __init__(self):
+        self.procs = []
+
+    @classmethod
+    def get(cls, n: int) -> "_ClothWorkers":
+        if cls._pool is None:
+            import atexit
+
+            cls._pool = cls()
+            atexit.register(cls._pool.close)
+        pool = cls._pool
+        pool.procs = [p for p in pool.procs if p.poll() is None]
+        while len(pool.procs) < n:
+            pool.procs.append(pool._start())
+        return pool
+
+    @staticmethod
+    def _start():
+        import subprocess
+
+        root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "GSRECON_NUM_THREADS": "1",
+               "PYTHONPATH": os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])])}
+        return subprocess.Popen([sys.executable, "-m", "gsrecon.geom._cloth_worker"],
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+
+    def send(self, k: int, pts: np.ndarray, csf_kw: dict) -> None:
+        import json
+
+        head = json.dumps({"n": len(pts), "kw": csf_kw}).encode()
+        proc = self.procs[k]
+        try:
+            proc.stdin.write(len(head).to_bytes(8, "little") + head)
+            proc.stdin.write(np.ascontiguousarray(pts, dtype=np.float64).tobytes())
+            proc.stdin.flush()
+        except BrokenPipeError:
+            raise RuntimeError(f"cloth worker {proc.pid} exited with {proc.wait()} (see its message above)") from None
+
+    def receive(self, k: int) -> np.ndarray:
+        proc = self.procs[k]
+        n = int.from_bytes(_read_exactly(proc.stdout, 8, proc), "little")
+        return np.frombuffer(_read_exactly(proc.stdout, n, proc), dtype=np.uint8).astype(bool)
+
+    def close(self) -> None:
+        for proc in self.procs:
+            try:
+                proc.stdin.close()
+                proc.wait(timeout=10)
+            except Exception:      # noqa: BLE001 - at exit: a worker that will not stop is killed
+                proc.kill()
+        self.procs = []
+
+
+def _read_exactly(stream, n: int, proc=None) -> bytes:
+    buf = bytearray()
+    while len(buf) < n:
+        chunk = stream.read(n - len(buf))
+        if not chunk:
+            if proc is None:
+                raise EOFError
+            raise RuntimeError(f"cloth worker {proc.pid} exited with {proc.wait()} (see its message above)")
+        buf += chunk
+    return bytes(buf)
+
+
+def _cloth_worker() -> int:
+    """The loop of a cloth worker process (:class:`_ClothWorkers`). The package prints on the C-level
+    stdout, so the results go out on a copy of it and stdout itself goes to /dev/null."""
+    import json
+
+    out = os.fdopen(os.dup(1), "wb")
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    stdin = sys.stdin.buffer
+    while True:
+        try:
+            size = int.from_bytes(_read_exactly(stdin, 8), "little")
+        except EOFError:
+            return 0
+        head = json.loads(_read_exactly(stdin, size))
+        pts = np.frombuffer(_read_exactly(stdin, 24 * head["n"]), dtype=np.float64).reshape(-1, 3)
+        mask = csf_ground(pts, **head["kw"]).astype(np.uint8).tobytes()
+        out.write(len(mask).to_bytes(8, "little") + mask)
+        out.flush()
 
 
 # ---------------------------------------------------------------- parameter rule
@@ -913,3 +996,4 @@ def write_ground(out_dir, cloud, result: GroundResult, *, source: str = "", conf
              f"| time | {sum(result.seconds.values()):.1f} s |", ""]
     write_text(out / "report.md", "\n".join(lines))
     return report
+

@@ -7,7 +7,6 @@ the convention of the whole package, so a DTM made by the ground filter is the D
 from __future__ import annotations
 
 import numpy as np
-from scipy import ndimage
 
 from gsrecon.core.frames import RasterGrid
 
@@ -202,6 +201,8 @@ def fill_nearest(raster: np.ndarray) -> np.ndarray:
     ok = np.isfinite(raster)
     if ok.all() or not ok.any():
         return np.where(ok, raster, 0.0)
+    from scipy import ndimage
+
     idx = ndimage.distance_transform_edt(~ok, return_distances=False, return_indices=True)
     return raster[idx[0], idx[1]]
 
