@@ -141,7 +141,7 @@ def test_cloth_classification_is_the_packages(steep_als):
 def test_cloth_does_not_depend_on_the_thread_count(steep_als, monkeypatch):
     """The package's cloth on several OpenMP threads differs with their count (its parallel constraint
     loop races); pinned to one, the cloth and the filter's classes are the same for any
-    ``GSRECON_NUM_THREADS``, and tiles run in parallel processes give the serial result."""
+    ``GSRECON_NUM_THREADS``, and tiles run on several worker processes give the one-worker result."""
     lib = _package_openmp()
     assert lib is not None, "the CSF package's OpenMP runtime was not found"
     xyz = steep_als.xyz
@@ -159,8 +159,9 @@ def test_cloth_does_not_depend_on_the_thread_count(steep_als, monkeypatch):
     kw = dict(resolution=1.0, rigidness=1, slope_smooth=True, detrend=True)
     tiles = cloth_tiles(xyz[:, :2], 25.0, 10.0)
     assert tiles is not None and len(tiles) >= 4
-    serial = csf_tiled(xyz, tiles=tiles, workers=1, **kw)
-    assert np.array_equal(csf_tiled(xyz, tiles=tiles, workers=3, **kw), serial)
+    one = csf_tiled(xyz, tiles=tiles, workers=1, **kw)           # one worker process, a tile at a time
+    assert np.array_equal(csf_tiled(xyz, tiles=tiles, workers=3, **kw), one)
+    assert (csf_tiled(xyz, tiles=tiles, **kw) != one).mean() < 0.01   # in this process: the same method
     cfg = GroundConfig(tile_m=25.0)
     classes = {}
     for n in ("1", "2"):

@@ -370,30 +370,37 @@ def cloth_tiles(xy: np.ndarray, tile_m: float = 250.0, margin_m: float = 10.0) -
     key = by * nbx + bx
     order = _stable_argsort(key, nbx * nby)
     start = np.searchsorted(key[order], np.arange(nbx * nby + 1))
+    # the extent split into equal tiles of at most ``per`` buckets a side (not ``per`` from the corner and
+    # a sliver at the far edge): tiles of one size keep the cloth workers evenly loaded
+    px = -(-nbx // -(-nbx // per))
+    py = -(-nby // -(-nby // per))
     tiles = []
-    for ty in range(0, nby, per):
-        for tx in range(0, nbx, per):
-            rows = range(max(ty - 1, 0), min(ty + per + 1, nby))
-            idx = np.concatenate([order[start[r * nbx + max(tx - 1, 0)]:start[r * nbx + min(tx + per + 1, nbx)]]
+    for ty in range(0, nby, py):
+        for tx in range(0, nbx, px):
+            rows = range(max(ty - 1, 0), min(ty + py + 1, nby))
+            idx = np.concatenate([order[start[r * nbx + max(tx - 1, 0)]:start[r * nbx + min(tx + px + 1, nbx)]]
                                   for r in rows])
             ix, iy = bx[idx], by[idx]
-            core = (ix >= tx) & (ix < tx + per) & (iy >= ty) & (iy < ty + per)
+            core = (ix >= tx) & (ix < tx + px) & (iy >= ty) & (iy < ty + py)
             if len(idx) >= 10 and core.any():
                 tiles.append((idx, core))
     return tiles
 
 
 def csf_tiled(xyz: np.ndarray, *, tile_m: float = 250.0, margin_m: float = 10.0, tiles: list | None = None,
-              workers: int = 1, **csf_kw) -> np.ndarray:
+              workers: int = 0, **csf_kw) -> np.ndarray:
     """:func:`csf_ground` on square tiles of ``tile_m`` with ``margin_m`` of overlap on each side; each
     point takes the class from the tile whose core holds it (``tiles``: :func:`cloth_tiles` of these
     points, when the caller runs the same points several times).
 
     The package's run time grows faster than its cloth (1 km2 at 1 m in one piece: 14 s; as 16 tiles
     of 250 m: 6 s). Tiles keep every run small; the margin keeps the cloth's free edges away from the
-    cores. Each cloth runs on one OpenMP thread (:func:`one_cloth_thread`); ``workers`` > 1 runs that
-    many tiles at once in worker processes (the package holds the GIL), with the same result as one
-    after the other.
+    cores. Each cloth runs on one OpenMP thread (:func:`one_cloth_thread`). ``workers`` 0 runs the tiles
+    in this process; ``workers`` >= 1 on that many worker processes at once (the package holds the GIL),
+    fresh interpreters whose floating-point state nothing else has touched: the same classes for any
+    number of workers, on every machine. (In a process that has run other work — the full test suite —
+    the in-process cloth came out different in a few points from the workers'; the cloth amplifies the
+    last bit.)
     """
     if tiles is None:
         tiles = cloth_tiles(xyz[:, :2], tile_m, margin_m)
@@ -406,12 +413,12 @@ def csf_tiled(xyz: np.ndarray, *, tile_m: float = 250.0, margin_m: float = 10.0,
 
 
 def _map_tiles(xyz: np.ndarray, tiles: list, csf_kw: dict, workers: int) -> list:
-    """:func:`csf_ground` of each tile's points, in tile order: in this process, or on ``workers`` cloth
-    worker processes (:class:`_ClothWorkers`), one tile each at a time, the largest tiles first (edge
+    """:func:`csf_ground` of each tile's points, in tile order: in this process (``workers`` 0), or on
+    ``workers`` cloth worker processes (:class:`_ClothWorkers`), one tile each at a time, the largest tiles first (edge
     tiles are small: in the given order a large and a small tile would often share a turn)."""
-    workers = min(workers, len(tiles))
-    if workers <= 1:
+    if workers <= 0:
         return [csf_ground(xyz[idx], **csf_kw) for idx, _ in tiles]
+    workers = min(workers, len(tiles))
     pool = _ClothWorkers.get(workers)
     order = sorted(range(len(tiles)), key=lambda i: -len(tiles[i][0]))
     out: list = [None] * len(tiles)
@@ -879,7 +886,9 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
                   detrend=cfg.cloth_detrend)
         with clock("cloth"):
             pts = np.column_stack([sub[:, :2], z])
-            return csf_ground(pts, **kw) if tiles is None else csf_tiled(pts, tiles=tiles, workers=workers, **kw)
+            # every cloth runs in a worker process, the whole cloud as one tile when it fits in one
+            whole = [(np.arange(len(pts)), np.ones(len(pts), dtype=bool))]
+            return csf_tiled(pts, tiles=tiles or whole, workers=workers, **kw)
 
     last_dtm = None      # the re-test DTM of the current ground, when the last re-test converged
 
