@@ -263,7 +263,7 @@ def one_cloth_thread():
     The package's parallel constraint loop moves particles that its neighbours' threads move too, so
     with several threads the cloth depends on the thread count and, in a few dozen points, on the run
     (up to 0.7 m of cloth height on a steep test cloud with 1 against 2 threads). With one thread it is
-    the same on every machine. The filter gets its parallelism from running cloth tiles in separate
+    the same on every machine. The filter gets its parallelism from running cloth tiles in worker
     processes instead (:func:`csf_tiled`)."""
     lib = _package_openmp()
     if lib is None:
@@ -414,8 +414,8 @@ def csf_tiled(xyz: np.ndarray, *, tile_m: float = 250.0, margin_m: float = 10.0,
 
 def _map_tiles(xyz: np.ndarray, tiles: list, csf_kw: dict, workers: int) -> list:
     """:func:`csf_ground` of each tile's points, in tile order: in this process (``workers`` 0), or on
-    ``workers`` cloth worker processes (:class:`_ClothWorkers`), one tile each at a time, the largest tiles first (edge
-    tiles are small: in the given order a large and a small tile would often share a turn)."""
+    ``workers`` cloth worker processes (:class:`_ClothWorkers`), one tile each at a time, the largest
+    first (so that a large and a small tile seldom share a turn)."""
     if workers <= 0:
         return [csf_ground(xyz[idx], **csf_kw) for idx, _ in tiles]
     workers = min(workers, len(tiles))
@@ -434,7 +434,7 @@ def _map_tiles(xyz: np.ndarray, tiles: list, csf_kw: dict, workers: int) -> list
 class _ClothWorkers:
     """Child processes that run :func:`csf_ground` on the tiles they are sent (``python -m
     gsrecon.geom._cloth_worker``: a tile and its keyword arguments in on stdin, its ground mask out
-    on stdout). Started once per process and kept (a fresh interpreter takes about a second to import us).
+    on stdout). Started once per process and kept (a fresh interpreter takes about 0.2 s to import us).
 
     Not ``multiprocessing``: a forked child inherits the parent's threads' locks (a process that has run
     Ray holds gRPC's, and the child hangs), and spawned children re-run the user's main script."""
