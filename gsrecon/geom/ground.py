@@ -436,8 +436,8 @@ class _ClothWorkers:
     gsrecon.geom._cloth_worker``: a tile and its keyword arguments in on stdin, its ground mask out
     on stdout). Started once per process and kept (a fresh interpreter takes about 0.2 s to import us).
 
-    Not ``multiprocessing``: a forked child inherits the parent's threads' locks (a process that has run
-    Ray holds gRPC's, and the child hangs), and spawned children re-run the user's main script."""
+    Not ``multiprocessing``: a forked child inherits the parent's threads' locks (forked workers hung in our
+    test suite, after Ray and torch had run there), and spawned children re-run the user's main script."""
 
     _pool: "_ClothWorkers | None" = None
 
