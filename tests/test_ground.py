@@ -8,8 +8,8 @@ import pytest
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.geom import raster as R
-from gsrecon.geom.ground import (GROUND, OTHER, GroundConfig, _package_openmp, classify_points, cloth_tiles,
-                                 csf_cloth, csf_ground, csf_tiled, one_cloth_thread,
+from gsrecon.geom.ground import (GROUND, OTHER, GroundConfig, classify_points, cloth_tiles,
+                                 csf_cloth, csf_ground, csf_tiled, one_cloth_thread, openmp_runtimes,
                                  filter_errors, ground_filter, low_outliers, retest, retest_bounds, retest_dtm,
                                  retest_round)
 from gsrecon.synth import preset
@@ -141,27 +141,39 @@ def test_cloth_classification_is_the_packages(steep_als):
 def test_cloth_does_not_depend_on_the_thread_count(steep_als, monkeypatch):
     """The package's cloth on several OpenMP threads differs with their count (its parallel constraint
     loop races); pinned to one, the cloth and the filter's classes are the same for any
-    ``GSRECON_NUM_THREADS``, and tiles run on several worker processes give the one-worker result."""
-    lib = _package_openmp()
-    assert lib is not None, "the CSF package's OpenMP runtime was not found"
+    ``GSRECON_NUM_THREADS``, tiles run on several worker processes give the one-worker result, and tiles
+    run in this process give it too, whatever torch's thread count (torch's libgomp, loaded globally, is
+    the runtime the package's loops bind to here: pinning only the package's own copy left 44-60 points
+    of this cloud that changed from run to run with torch on 3 threads)."""
+    import torch
+
+    libs = openmp_runtimes()
+    assert len(libs) >= 2, "the CSF package's OpenMP runtime (and torch's) were not found"
     xyz = steep_als.xyz
-    before = lib.omp_get_max_threads()
-    with one_cloth_thread():
-        assert lib.omp_get_max_threads() == 1
-    assert lib.omp_get_max_threads() == before
-    lib.omp_set_num_threads(3)          # as a machine with 3 cores would leave it
-    try:
-        a = csf_cloth(xyz, resolution=1.0, rigidness=1, slope_smooth=True).heights
-    finally:
-        lib.omp_set_num_threads(before)
-    b = csf_cloth(xyz, resolution=1.0, rigidness=1, slope_smooth=True).heights
-    assert np.array_equal(a, b)
     kw = dict(resolution=1.0, rigidness=1, slope_smooth=True, detrend=True)
     tiles = cloth_tiles(xyz[:, :2], 25.0, 10.0)
     assert tiles is not None and len(tiles) >= 4
     one = csf_tiled(xyz, tiles=tiles, workers=1, **kw)           # one worker process, a tile at a time
     assert np.array_equal(csf_tiled(xyz, tiles=tiles, workers=3, **kw), one)
-    assert (csf_tiled(xyz, tiles=tiles, **kw) != one).mean() < 0.01   # in this process: the same method
+    before = [lib.omp_get_max_threads() for lib in libs]
+    torch_threads = torch.get_num_threads()
+    torch.set_num_threads(3)                 # as a torch user on a 3-core machine would leave it
+    try:
+        with one_cloth_thread():
+            assert [lib.omp_get_max_threads() for lib in libs] == [1] * len(libs)
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 3
+        for lib in libs:
+            lib.omp_set_num_threads(3)
+        a = csf_cloth(xyz, resolution=1.0, rigidness=1, slope_smooth=True).heights
+        for _ in range(2):                   # the race showed in a different set of points each run
+            assert np.array_equal(csf_tiled(xyz, tiles=tiles, **kw), one)
+    finally:
+        torch.set_num_threads(torch_threads)
+        for lib, n in zip(libs, before):
+            lib.omp_set_num_threads(n)
+    b = csf_cloth(xyz, resolution=1.0, rigidness=1, slope_smooth=True).heights
+    assert np.array_equal(a, b)
     cfg = GroundConfig(tile_m=25.0)
     classes = {}
     for n in ("1", "2"):

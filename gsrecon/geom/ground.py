@@ -227,54 +227,74 @@ class Cloth:
         return top + ay * (bot - top)
 
 
-def _package_openmp():
-    """The OpenMP runtime the CSF package runs on (the libgomp its wheel bundles, else the system's), as a
-    ctypes library, or None when neither can be found (a build without OpenMP)."""
-    global _OPENMP
-    if _OPENMP is None:
-        import ctypes
+def openmp_runtimes() -> list:
+    """Every OpenMP runtime the CSF package's parallel loops may run on, as ctypes libraries: each one
+    mapped into this process (libgomp, libomp, libiomp; read from ``/proc/self/maps``) and the libgomp
+    the package's wheel bundles. Empty for a build without OpenMP.
+
+    Not just the bundled copy: the package's loops bind to the first ``GOMP_parallel`` in the process's
+    global scope, and torch loads its own libgomp there (``RTLD_GLOBAL``). With torch imported before the
+    first cloth, the package ran on torch's runtime and its thread count (seen with ``LD_DEBUG=bindings``),
+    and a pin on the bundled copy alone did nothing."""
+    import glob
+
+    import CSF
+
+    here = os.path.dirname(os.path.abspath(CSF.__file__))
+    paths = sorted(glob.glob(os.path.join(here, "cloth_simulation_filter.libs", "libgomp*")))
+    try:
+        with open("/proc/self/maps") as maps:
+            for line in maps:
+                path = line.rsplit(None, 1)[-1]
+                if path.startswith("/") and os.path.basename(path).startswith(("libgomp", "libomp", "libiomp")):
+                    paths.append(path)
+    except OSError:                 # not Linux: the bundled copy, else the system's
         import ctypes.util
-        import glob
 
-        import CSF
-
-        here = os.path.dirname(os.path.abspath(CSF.__file__))
-        paths = sorted(glob.glob(os.path.join(here, "cloth_simulation_filter.libs", "libgomp*")))
         paths += [p for p in [ctypes.util.find_library("gomp")] if p]
-        _OPENMP = False
-        for path in paths:
-            try:
-                lib = ctypes.CDLL(path)
-                lib.omp_set_num_threads, lib.omp_get_max_threads     # noqa: B018 - both must exist
-            except (OSError, AttributeError):
-                continue
-            _OPENMP = lib
-            break
-    return _OPENMP or None
+    libs = []
+    for path in dict.fromkeys(paths):
+        lib = _OPENMP.get(path)
+        if lib is None:
+            lib = _OPENMP[path] = _load_openmp(path)
+        if lib:
+            libs.append(lib)
+    return libs
 
 
-_OPENMP = None
+def _load_openmp(path: str):
+    import ctypes
+
+    try:
+        lib = ctypes.CDLL(path)     # a runtime already mapped: the same one (dlopen matches the file)
+        lib.omp_set_num_threads, lib.omp_get_max_threads     # noqa: B018 - both must exist
+    except (OSError, AttributeError):
+        return False
+    return lib
+
+
+_OPENMP: dict = {}
 
 
 @contextlib.contextmanager
 def one_cloth_thread():
-    """Run the CSF package on one OpenMP thread inside the block (the previous count is restored).
+    """Run the CSF package on one OpenMP thread inside the block (the previous counts are restored).
 
     The package's parallel constraint loop moves particles that its neighbours' threads move too, so
     with several threads the cloth depends on the thread count and, in a few dozen points, on the run
     (up to 0.7 m of cloth height on a steep test cloud with 1 against 2 threads). With one thread it is
-    the same on every machine. The filter gets its parallelism from running cloth tiles in worker
-    processes instead (:func:`csf_tiled`)."""
-    lib = _package_openmp()
-    if lib is None:
-        yield
-        return
-    before = lib.omp_get_max_threads()
-    lib.omp_set_num_threads(1)
+    the same on every machine. The count is set on every runtime of :func:`openmp_runtimes` (it is the
+    calling thread's setting: other threads' torch work keeps its own). The filter gets its parallelism
+    from running cloth tiles in worker processes instead (:func:`csf_tiled`)."""
+    libs = openmp_runtimes()
+    before = [lib.omp_get_max_threads() for lib in libs]
+    for lib in libs:
+        lib.omp_set_num_threads(1)
     try:
         yield
     finally:
-        lib.omp_set_num_threads(before)
+        for lib, n in zip(libs, before):
+            lib.omp_set_num_threads(n)
 
 
 def _csf(xyz: np.ndarray, resolution: float, rigidness: int, threshold: float, slope_smooth: bool,
@@ -396,11 +416,8 @@ def csf_tiled(xyz: np.ndarray, *, tile_m: float = 250.0, margin_m: float = 10.0,
     The package's run time grows faster than its cloth (1 km2 at 1 m in one piece: 14 s; as 16 tiles
     of 250 m: 6 s). Tiles keep every run small; the margin keeps the cloth's free edges away from the
     cores. Each cloth runs on one OpenMP thread (:func:`one_cloth_thread`). ``workers`` 0 runs the tiles
-    in this process; ``workers`` >= 1 on that many worker processes at once (the package holds the GIL),
-    fresh interpreters whose floating-point state nothing else has touched: the same classes for any
-    number of workers, on every machine. (In a process that has run other work — the full test suite —
-    the in-process cloth came out different in a few points from the workers'; the cloth amplifies the
-    last bit.)
+    in this process; ``workers`` >= 1 on that many worker processes at once (the package holds the GIL).
+    Both give the same classes, for any number of workers, on every machine (``tests/test_ground.py``).
     """
     if tiles is None:
         tiles = cloth_tiles(xyz[:, :2], tile_m, margin_m)
