@@ -453,8 +453,10 @@ class _ClothWorkers:
     gsrecon.geom._cloth_worker``: a tile and its keyword arguments in on stdin, its ground mask out
     on stdout). Started once per process and kept (a fresh interpreter takes about 0.2 s to import us).
 
-    Not ``multiprocessing``: a forked child inherits the parent's threads' locks (forked workers hung in our
-    test suite, after Ray and torch had run there), and spawned children re-run the user's main script."""
+    Not ``multiprocessing``: spawned children re-run the user's main script, and a forked child of a process
+    whose OpenMP pool runs hangs in its first parallel region with more than one thread (libgomp is not
+    fork-safe; forked workers hung in our test suite while the package still ran on torch's runtime
+    unpinned). A fresh interpreter starts from a clean state whatever the parent ran."""
 
     _pool: "_ClothWorkers | None" = None
 
