@@ -13,7 +13,8 @@ from gsrecon.core.io.cityjson import check_solid, solid_to_trimesh
 from gsrecon.eval.buildings import plane_matches
 from gsrecon.geom.footprint import roof_solid, solid_from_mesh
 from gsrecon.geom.buildings import BuildingsConfig, lod22_solid, roof_planes_of
-from gsrecon.geom.roofs import PartitionConfig, RoofPartition, fix_pinches, partition_mesh, partition_roof, plane_z
+from gsrecon.geom.roofs import (Edge, PartitionConfig, RoofPartition, fix_pinches, merge_close_edges, partition_mesh,
+                                partition_roof, plane_z)
 from gsrecon.synth.buildings import make_building, union_solid
 from gsrecon.synth.truth import roof_planes
 
@@ -57,10 +58,6 @@ def _solid(fp, pts, z_base):
 
 
 CASES = [("gable", "L", 1), ("hip", "L", 2), ("gable", "T", 3), ("hip", "U", 4), ("gable", "U", 5), ("flat", "T", 6)]
-# where the faces do not match yet: on the gable T the main roof's face on the wing's side is one face in
-# truth, its two halves joined by a strip (0.15 m²) above the wing's ridge end; the model gives that strip
-# to the wing's planes, so the halves stay two faces of half the true face each (IoU < 0.5) — issue #5
-EXTRA_FACES = {("gable", "T", 3)}
 
 
 @pytest.mark.parametrize("roof, footprint, seed", CASES)
@@ -83,10 +80,13 @@ def test_non_convex_roofs_come_out_as_their_sloped_faces(roof, footprint, seed):
     assert solid_to_trimesh(solid).volume == pytest.approx(true_vol, rel=0.02)
 
 
-@pytest.mark.parametrize("roof, footprint, seed", [
-    pytest.param(*c, marks=pytest.mark.xfail(strict=True, reason="main roof split in two faces, issue #5")) if c in EXTRA_FACES
-    else c for c in CASES])
+@pytest.mark.parametrize("roof, footprint, seed", CASES)
 def test_non_convex_roof_faces_match_the_truth(roof, footprint, seed):
+    """Face for face against the truth. On the gable T the wing's ridge ends 0.29 m below the main
+    ridge, and each face of the main roof is one face whose halves either side of the wing are joined by
+    a strip (0.15 m²) across the wing's ridge end. The strips lie between two valleys that run parallel,
+    0.29 m apart (one wing face with the near main face, the other wing face with the far one): the
+    partition must keep the two lines (``merge_close_edges``), or the halves come out as two faces."""
     spec, fp, z = _truth(roof, footprint, seed)
     pts = _scan(fp, z, np.random.default_rng(seed))
     _, _, solid = _solid(fp, pts, spec.base_z)
@@ -147,6 +147,23 @@ def test_partition_bad_input():
         partition_mesh(part, [_plane([0, 0, 1], [0, 0, 5])], 4.8)
     with pytest.raises(Exception):
         PartitionConfig(neighbour_m=0)
+
+
+def test_close_parallel_edges_merge_only_when_they_join_the_same_planes():
+    """Near-duplicate lines merge (a plane found twice gives its ridge twice); two parallel valleys of
+    different plane pairs 0.29 m apart stay two lines."""
+    t = math.tan(math.radians(30))
+    a, a2 = _plane([0, -t, 1], [0, 0, 6]), _plane([0, -t * 1.01, 1], [0, 0.02, 6])     # one plane, fitted twice
+    b, c, d = _plane([0, t, 1], [0, 8, 6]), _plane([-t, 0, 1], [0, 0, 6]), _plane([t, 0, 1], [12, 0, 6])
+    planes = [a, b, c, d, a2]
+    fp = shapely.box(0, 0, 12, 8)
+    x = np.array([1.0, 0.0])
+    ridge, again = Edge(0, 1, "meet", np.array([0, 4.0]), x, 100), Edge(4, 1, "meet", np.array([0, 4.1]), x, 50)
+    valley = Edge(0, 2, "meet", np.array([0, 2.0]), x, 80)
+    other = Edge(1, 3, "meet", np.array([0, 2.29]), x, 60)        # parallel, 0.29 m off, other planes
+    kept = merge_close_edges([ridge, again, valley, other], fp, 3.0, 0.3, planes)
+    assert [(e.i, e.j) for e in kept] == [(0, 1), (0, 2), (1, 3)]
+    assert len(merge_close_edges([ridge, again, valley, other], fp, 3.0, 0.3)) == 2   # by geometry alone: merged
 
 
 def test_pinched_vertex_is_relabelled():

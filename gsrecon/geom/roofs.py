@@ -230,18 +230,35 @@ def _step(i, j, mids, xyz, on_i, on_j, theta, cfg, spacing_m) -> Edge:
     return Edge(i, j, "step", centre, direction, len(mids))
 
 
-def merge_close_edges(edges: list[Edge], footprint, angle_deg: float, offset_m: float) -> list[Edge]:
+def merge_close_edges(edges: list[Edge], footprint, angle_deg: float, offset_m: float,
+                      planes: list[tuple[np.ndarray, float]] | None = None) -> list[Edge]:
     """Edges whose lines run within ``angle_deg`` and ``offset_m`` of each other across the footprint
-    are one line (the one traced by more boundary pairs): near-duplicates would only cut slivers."""
+    are one line (the one traced by more boundary pairs): near-duplicates would only cut slivers.
+
+    Two common edges ("meet": exact intersection lines) are one line only when they are the
+    intersection of the same two planes, up to ``angle_deg`` between their normals (``planes`` given):
+    a plane found twice gives its ridge twice. Where a wing's ridge ends just below a main ridge, the
+    valley of one wing face with the main roof's near face and the valley of the other wing face with
+    the far face run parallel, a few decimetres apart (0.29 m on the gable T of ``tests/test_roofs.py``);
+    taken for one line they lose the strips of the main roof's faces between them."""
     c = np.array(footprint.centroid.coords[0])
     ring = np.asarray(footprint.exterior.coords)
     reach = float(np.max(np.linalg.norm(ring - c, axis=1)))
     cos_lim = math.cos(math.radians(angle_deg))
+
+    def same_plane(a: int, b: int) -> bool:
+        return a == b or float(planes[a][0] @ planes[b][0]) >= cos_lim
+
+    def same_pair(e: Edge, k: Edge) -> bool:
+        if planes is None or e.kind != "meet" or k.kind != "meet":
+            return True
+        return (same_plane(e.i, k.i) and same_plane(e.j, k.j)) or (same_plane(e.i, k.j) and same_plane(e.j, k.i))
+
     kept: list[Edge] = []
     for e in sorted(edges, key=lambda e: -e.pairs):
         dup = False
         for k in kept:
-            if abs(float(e.direction @ k.direction)) < cos_lim:
+            if abs(float(e.direction @ k.direction)) < cos_lim or not same_pair(e, k):
                 continue
             nrm = np.array([-k.direction[1], k.direction[0]])
             # offsets of e's line from k's at the two ends of the footprint's reach
@@ -476,7 +493,7 @@ def partition_roof(footprint, planes: list[tuple[np.ndarray, float]], xyz: np.nd
     from gsrecon.geom.ground import point_spacing
 
     edges = edges_between(planes, xyz, labels, theta, cfg, point_spacing(xyz))
-    lines = merge_close_edges(edges, footprint, cfg.merge_deg, cfg.merge_m)
+    lines = merge_close_edges(edges, footprint, cfg.merge_deg, cfg.merge_m, planes)
     cells = arrangement(footprint, lines)
     if not cells:
         raise InputDataError("roof partition: the footprint has no cells")
