@@ -282,7 +282,7 @@ def one_cloth_thread():
 
     The package's parallel constraint loop moves particles that its neighbours' threads move too, so
     with several threads the cloth depends on the thread count and, in a few dozen points, on the run
-    (up to 0.7 m of cloth height on a steep test cloud with 1 against 2 threads). With one thread it is
+    (up to 0.7 m of cloth height on a steep test cloud with 1 against 3 threads). With one thread it is
     the same on every machine. The count is set on every runtime of :func:`openmp_runtimes` (it is the
     calling thread's setting: other threads' torch work keeps its own). The filter gets its parallelism
     from running cloth tiles in worker processes instead (:func:`csf_tiled`)."""
