@@ -8,7 +8,7 @@ import pytest
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.geom import raster as R
-from gsrecon.geom.ground import (GROUND, OTHER, GroundConfig, classify_points, cloth_tiles,
+from gsrecon.geom.ground import (GROUND, OTHER, GroundConfig, TiledCloth, classify_points, cloth_tiles,
                                  csf_cloth, csf_ground, csf_tiled, one_cloth_thread, openmp_runtimes,
                                  filter_errors, ground_filter, low_outliers, retest, retest_bounds, retest_dtm,
                                  retest_round)
@@ -180,6 +180,37 @@ def test_cloth_does_not_depend_on_the_thread_count(steep_als, monkeypatch):
         monkeypatch.setenv("GSRECON_NUM_THREADS", n)
         classes[n] = ground_filter(xyz, cfg).ground
     assert np.array_equal(classes["1"], classes["2"])
+
+
+def test_started_cloth_gives_the_same_mask_whatever_runs_meanwhile(steep_als):
+    """:class:`TiledCloth` sends the first tiles and returns; the filter sorts its grids while the
+    workers run the cloth. The mask must be the in-process one (the reference) for one tile or several,
+    one worker or two, with numpy work in between. A cloth abandoned for another, and a worker that
+    dies mid-tile, are errors, not a stale mask or a hang."""
+    import gsrecon.geom.ground as G
+
+    xyz = steep_als.xyz
+    kw = dict(resolution=1.0, rigidness=1, slope_smooth=True, detrend=True)
+    tiles = cloth_tiles(xyz[:, :2], 25.0, 10.0)
+    ref_tiled = csf_tiled(xyz, tiles=tiles, **kw)
+    ref_whole = csf_ground(xyz, **kw)
+    for workers in (1, 2):
+        several = TiledCloth(xyz, tiles=tiles, workers=workers, **kw)
+        np.sort(np.random.default_rng(0).random(2_000_000))          # the caller's own work
+        assert np.array_equal(several.result(), ref_tiled)
+        one = TiledCloth(xyz, workers=workers, **kw)                  # fits in one 250 m tile
+        assert np.array_equal(one.result(), ref_whole)
+    abandoned = TiledCloth(xyz, tiles=tiles, workers=2, **kw)
+    second = TiledCloth(xyz, workers=2, **kw)        # would otherwise read the first one's masks
+    assert np.array_equal(second.result(), ref_whole)
+    with pytest.raises(RuntimeError, match="abandoned"):
+        abandoned.result()
+    pool = G._ClothWorkers.get(1)
+    run = TiledCloth(xyz, workers=1, **kw)
+    pool.procs[0].kill()
+    with pytest.raises(RuntimeError, match=r"cloth worker \d+ exited"):
+        run.result()
+    assert np.array_equal(TiledCloth(xyz, workers=1, **kw).result(), ref_whole)   # a fresh worker takes over
 
 
 def test_chunked_classification_matches_the_reference_round():

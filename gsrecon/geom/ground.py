@@ -120,7 +120,8 @@ class GroundResult:
     dtm: np.ndarray             # [H, W] float64, NaN = nodata
     grid: RasterGrid
     params: GroundParameters
-    seconds: dict
+    seconds: dict               # per step, adding up to the filter's time: "cloth" is the time it waited
+                                # for the cloth (the first one runs while this process sorts its grids)
     changed: list = dataclasses.field(default_factory=list)   # per step (re-tested cloth, each levelling
                                                                # pass): share of working points re-classified
 
@@ -419,33 +420,57 @@ def csf_tiled(xyz: np.ndarray, *, tile_m: float = 250.0, margin_m: float = 10.0,
     in this process; ``workers`` >= 1 on that many worker processes at once (the package holds the GIL).
     Both give the same classes, for any number of workers, on every machine (``tests/test_ground.py``).
     """
-    if tiles is None:
-        tiles = cloth_tiles(xyz[:, :2], tile_m, margin_m)
-    if tiles is None:
-        return csf_ground(xyz, **csf_kw)
-    mask = np.zeros(len(xyz), dtype=bool)
-    for (idx, core), tile_mask in zip(tiles, _map_tiles(xyz, tiles, csf_kw, workers)):
-        mask[idx[core]] = tile_mask[core]
-    return mask
+    return TiledCloth(xyz, tile_m=tile_m, margin_m=margin_m, tiles=tiles, workers=workers, **csf_kw).result()
 
 
-def _map_tiles(xyz: np.ndarray, tiles: list, csf_kw: dict, workers: int) -> list:
-    """:func:`csf_ground` of each tile's points, in tile order: in this process (``workers`` 0), or on
-    ``workers`` cloth worker processes (:class:`_ClothWorkers`), one tile each at a time, the largest
-    first (so that a large and a small tile seldom share a turn)."""
-    if workers <= 0:
-        return [csf_ground(xyz[idx], **csf_kw) for idx, _ in tiles]
-    workers = min(workers, len(tiles))
-    pool = _ClothWorkers.get(workers)
-    order = sorted(range(len(tiles)), key=lambda i: -len(tiles[i][0]))
-    out: list = [None] * len(tiles)
-    for start in range(0, len(order), workers):
-        group = order[start:start + workers]
+class TiledCloth:
+    """:func:`csf_tiled`, started: with ``workers`` >= 1 the first tiles are on their way to the worker
+    processes when the constructor returns, and :meth:`result` collects the mask. In between, the
+    caller's own work runs while the workers run the cloth (on two cores with one tile, the second core
+    is otherwise idle). The mask is the same as :func:`csf_tiled`'s, whatever runs in between. The
+    workers serve one started cloth at a time: starting another before this one's :meth:`result`
+    abandons this one (its workers are restarted, and its :meth:`result` raises)."""
+
+    def __init__(self, xyz: np.ndarray, *, tile_m: float = 250.0, margin_m: float = 10.0,
+                 tiles: list | None = None, workers: int = 0, **csf_kw):
+        if tiles is None:
+            tiles = cloth_tiles(xyz[:, :2], tile_m, margin_m)
+        if tiles is None:           # one tile: the whole cloud, no margin to drop
+            tiles = [(np.arange(len(xyz)), np.ones(len(xyz), dtype=bool))]
+        self._xyz, self._tiles, self._kw = xyz, tiles, csf_kw
+        self._workers = min(workers, len(tiles))
+        # the largest tiles first, so that a large and a small tile seldom share a turn
+        self._order = sorted(range(len(tiles)), key=lambda i: -len(tiles[i][0]))
+        self._pool = None
+        if self._workers > 0:
+            self._pool = _ClothWorkers.get(self._workers)
+            self._pool.owner = self
+            self._send(self._order[:self._workers])
+
+    def _send(self, group: list) -> None:
         for k, i in enumerate(group):
-            pool.send(k, xyz[tiles[i][0]], csf_kw)
-        for k, i in enumerate(group):
-            out[i] = pool.receive(k)
-    return out
+            self._pool.send(k, self._xyz[self._tiles[i][0]], self._kw)
+
+    def result(self) -> np.ndarray:
+        """The ground mask: each point's class from the tile whose core holds it."""
+        xyz, tiles, n = self._xyz, self._tiles, self._workers
+        if n <= 0:
+            masks = [csf_ground(xyz[idx], **self._kw) for idx, _ in tiles]
+        else:               # one tile per worker at a time
+            if self._pool.owner is not self:
+                raise RuntimeError("this cloth was abandoned: another cloth was started in this process "
+                                   "before its result was collected (one started cloth at a time)")
+            masks: list = [None] * len(tiles)
+            for start in range(0, len(self._order), n):
+                group = self._order[start:start + n]
+                if start:
+                    self._send(group)
+                for k, i in enumerate(group):
+                    masks[i] = self._pool.receive(k)
+        mask = np.zeros(len(xyz), dtype=bool)
+        for (idx, core), tile_mask in zip(tiles, masks):
+            mask[idx[core]] = tile_mask[core]
+        return mask
 
 
 class _ClothWorkers:
@@ -462,6 +487,9 @@ class _ClothWorkers:
 
     def __init__(self):
         self.procs = []
+        self.writers: dict = {}     # worker index -> the thread writing its tile
+        self.pending: set = set()   # workers with a tile sent and its mask not read yet
+        self.owner = None           # the TiledCloth whose tiles they are
 
     @classmethod
     def get(cls, n: int) -> "_ClothWorkers":
@@ -471,6 +499,14 @@ class _ClothWorkers:
             cls._pool = cls()
             atexit.register(cls._pool.close)
         pool = cls._pool
+        for k in list(pool.pending):    # a tile sent and never collected (its caller failed, or started
+            pool.procs[k].kill()        # another cloth first): that worker's next answer would be stale
+            pool.procs[k].wait()
+        for writer in pool.writers.values():    # their pipes are closed now: the writes end
+            writer.join()
+        pool.writers.clear()
+        pool.pending.clear()
+        pool.owner = None
         pool.procs = [p for p in pool.procs if p.poll() is None]
         while len(pool.procs) < n:
             pool.procs.append(pool._start())
@@ -487,21 +523,34 @@ class _ClothWorkers:
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
 
     def send(self, k: int, pts: np.ndarray, csf_kw: dict) -> None:
+        """Sends a tile to worker ``k`` and returns at once: a thread writes it (the pipe holds 64 kB, so a
+        write waits for the worker to read, and a worker still starting reads nothing for 0.3 s)."""
         import json
+        import threading
 
         head = json.dumps({"n": len(pts), "kw": csf_kw}).encode()
+        data = np.ascontiguousarray(pts, dtype=np.float64)
         proc = self.procs[k]
-        try:
-            proc.stdin.write(len(head).to_bytes(8, "little") + head)
-            proc.stdin.write(np.ascontiguousarray(pts, dtype=np.float64).tobytes())
-            proc.stdin.flush()
-        except BrokenPipeError:
-            raise RuntimeError(f"cloth worker {proc.pid} exited with {proc.wait()} (see its message above)") from None
+
+        def write():
+            try:
+                proc.stdin.write(len(head).to_bytes(8, "little") + head)
+                proc.stdin.write(memoryview(data).cast("B"))
+                proc.stdin.flush()
+            except (OSError, ValueError):
+                pass            # the worker died (receive() says so) or the pool closed at exit
+
+        self.pending.add(k)
+        self.writers[k] = threading.Thread(target=write, daemon=True)
+        self.writers[k].start()
 
     def receive(self, k: int) -> np.ndarray:
         proc = self.procs[k]
+        self.writers.pop(k).join()
         n = int.from_bytes(_read_exactly(proc.stdout, 8, proc), "little")
-        return np.frombuffer(_read_exactly(proc.stdout, n, proc), dtype=np.uint8).astype(bool)
+        mask = np.frombuffer(_read_exactly(proc.stdout, n, proc), dtype=np.uint8).astype(bool)
+        self.pending.discard(k)
+        return mask
 
     def close(self) -> None:
         for proc in self.procs:
@@ -871,6 +920,11 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
     workers = num_threads()
     secs: dict[str, float] = {}
     t = time.perf_counter()
+    if cfg.method == "csf":
+        # the cloth workers boot (0.3 s: a fresh interpreter importing numpy and the package) while
+        # this process reads the cloud; a cloud of one tile needs one
+        ext = np.ptp(xyz[:, :2], axis=0)
+        _ClothWorkers.get(workers if max(ext) > cfg.tile_m + 2 * cfg.tile_margin_m else 1)
     spacing = point_spacing(xyz)
     w = working_subset(xyz, cfg)
     secs["subset"] = time.perf_counter() - t
@@ -895,19 +949,20 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
 
     with clock("sort"):
         tiles = cloth_tiles(sub[:, :2], cfg.tile_m, max(cfg.tile_margin_m, 10 * params.cloth_resolution_m))
-        rgrid = R.grid_for(sub, params.retest_cell_m)
-        rcells = R.SortedCells(rgrid, sub[:, :2], sub[:, 2])
     tol = dict(k_above=cfg.slope_tolerance_above, k_below=cfg.slope_tolerance_below)
 
-    def cloth(z: np.ndarray, p: GroundParameters) -> np.ndarray:
+    def start_cloth(z: np.ndarray, p: GroundParameters) -> TiledCloth:
+        """Every cloth runs in worker processes (the whole cloud as one tile when it fits in one)."""
         kw = dict(resolution=p.cloth_resolution_m, rigidness=p.rigidness, threshold=p.class_threshold_m,
                   slope_smooth=cfg.slope_smooth, iterations=cfg.cloth_iterations, time_step=cfg.time_step,
                   detrend=cfg.cloth_detrend)
         with clock("cloth"):
-            pts = np.column_stack([sub[:, :2], z])
-            # every cloth runs in a worker process, the whole cloud as one tile when it fits in one
-            whole = [(np.arange(len(pts)), np.ones(len(pts), dtype=bool))]
-            return csf_tiled(pts, tiles=tiles or whole, workers=workers, **kw)
+            return TiledCloth(np.column_stack([sub[:, :2], z]), tiles=tiles, workers=max(workers, 1), **kw)
+
+    def cloth(z: np.ndarray, p: GroundParameters) -> np.ndarray:
+        run = start_cloth(z, p)
+        with clock("cloth"):
+            return run.result()
 
     last_dtm = None      # the re-test DTM of the current ground, when the last re-test converged
 
@@ -920,18 +975,26 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
                                  window_px=cfg.retest_window_px, **tol)
         return g
 
-    g0 = cloth(sub[:, 2], params)
-    g = test(g0, params)
-    changed = [float((g != g0).mean())]      # share of the working points each step re-classified
+    first = start_cloth(sub[:, 2], params)
+    # while the workers run the first cloth: what does not depend on its classes (on two cores with
+    # one tile, or with the last tiles' turn, the second core would idle)
     with clock("sort"):
+        from scipy import ndimage          # 0.5 s to import, once per process
+
+        rgrid = R.grid_for(sub, params.retest_cell_m)
+        rcells = R.SortedCells(rgrid, sub[:, :2], sub[:, 2])
         grid = R.grid_for(xyz, cfg.dtm_gsd_m, margin_cells=0)
         dcells = R.SortedCells(grid, sub[:, :2], sub[:, 2])     # the output DTM's (and often the noise's) cells
+    with clock("dtm"):              # the output DTM's nodata: farther than dtm_max_gap_m from any point
+        far = ndimage.distance_transform_edt(R.cell_count(grid, occupied) == 0) * cfg.dtm_gsd_m > cfg.dtm_max_gap_m
+    with clock("cloth"):
+        g0 = first.result()
+    g = test(g0, params)
+    changed = [float((g != g0).mean())]      # share of the working points each step re-classified
     if cfg.height_tolerance_m is None or cfg.class_threshold_m is None:
         with clock("noise"):
             noise = ground_noise(sub, g, 2 * params.retest_cell_m, cells=dcells)
         params = dataclasses.replace(params, **_noise_rule(cfg, noise))
-
-    from scipy import ndimage
 
     lcells = lsample = None          # the levelling DTM's point lookups, made when a pass first runs
     for _ in range(cfg.passes):
@@ -960,15 +1023,13 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
                                         rgrid, ~low)
     secs["classify"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    if ground.any():
-        # from the working subset: one random point per half-cloth cell, as unbiased as all of them
-        dtm = _fill(dcells.median(g), "smooth") if cfg.retest else dtm_from_ground(xyz, ground, grid)
-        far = ndimage.distance_transform_edt(R.cell_count(grid, occupied) == 0) * cfg.dtm_gsd_m
-        dtm[far > cfg.dtm_max_gap_m] = np.nan
-    else:
-        dtm = np.full((grid.height, grid.width), np.nan)
-    secs["dtm"] = time.perf_counter() - t
+    with clock("dtm"):
+        if ground.any():
+            # from the working subset: one random point per half-cloth cell, as unbiased as all of them
+            dtm = _fill(dcells.median(g), "smooth") if cfg.retest else dtm_from_ground(xyz, ground, grid)
+            dtm[far] = np.nan
+        else:
+            dtm = np.full((grid.height, grid.width), np.nan)
     return GroundResult(ground=ground, low_noise=low | below, dtm=dtm, grid=grid, params=params, seconds=secs,
                         changed=changed)
 
