@@ -198,6 +198,7 @@ def test_started_cloth_gives_the_same_mask_whatever_runs_meanwhile(steep_als):
         several = TiledCloth(xyz, tiles=tiles, workers=workers, **kw)
         np.sort(np.random.default_rng(0).random(2_000_000))          # the caller's own work
         assert np.array_equal(several.result(), ref_tiled)
+        assert several.result() is several.result()                    # collected once
         one = TiledCloth(xyz, workers=workers, **kw)                  # fits in one 250 m tile
         assert np.array_equal(one.result(), ref_whole)
     abandoned = TiledCloth(xyz, tiles=tiles, workers=2, **kw)

@@ -442,6 +442,7 @@ class TiledCloth:
         # the largest tiles first, so that a large and a small tile seldom share a turn
         self._order = sorted(range(len(tiles)), key=lambda i: -len(tiles[i][0]))
         self._pool = None
+        self._mask = None
         if self._workers > 0:
             self._pool = _ClothWorkers.get(self._workers)
             self._pool.owner = self
@@ -453,6 +454,8 @@ class TiledCloth:
 
     def result(self) -> np.ndarray:
         """The ground mask: each point's class from the tile whose core holds it."""
+        if self._mask is not None:
+            return self._mask
         xyz, tiles, n = self._xyz, self._tiles, self._workers
         if n <= 0:
             masks = [csf_ground(xyz[idx], **self._kw) for idx, _ in tiles]
@@ -467,9 +470,11 @@ class TiledCloth:
                     self._send(group)
                 for k, i in enumerate(group):
                     masks[i] = self._pool.receive(k)
+            self._pool.owner = None
         mask = np.zeros(len(xyz), dtype=bool)
         for (idx, core), tile_mask in zip(tiles, masks):
             mask[idx[core]] = tile_mask[core]
+        self._mask = mask
         return mask
 
 
