@@ -377,11 +377,15 @@ def csf_ground(xyz: np.ndarray, *, resolution: float = 0.5, rigidness: int = 3, 
     return mask
 
 
+def fits_one_tile(extent: np.ndarray, tile_m: float, margin_m: float) -> bool:
+    """Whether a cloud of this xy ``extent`` is one tile of :func:`cloth_tiles` (a tile and its margins)."""
+    return bool(max(extent) <= tile_m + 2 * margin_m)
+
+
 def cloth_tiles(xy: np.ndarray, tile_m: float = 250.0, margin_m: float = 10.0) -> list | None:
     """The tiles :func:`csf_tiled` runs: (indices, core mask) per tile; None when one tile covers all."""
     lo, hi = R.bounds(xy)
-    ext = hi - lo
-    if max(ext) <= tile_m + 2 * margin_m:
+    if fits_one_tile(hi - lo, tile_m, margin_m):
         return None
     # buckets of margin size, so that a tile plus its margin is a block of whole buckets
     per = max(1, int(round(tile_m / margin_m)))
@@ -435,12 +439,11 @@ class TiledCloth:
                  tiles: list | None = None, workers: int = 0, **csf_kw):
         if tiles is None:
             tiles = cloth_tiles(xyz[:, :2], tile_m, margin_m)
-        if tiles is None:           # one tile: the whole cloud, no margin to drop
-            tiles = [(np.arange(len(xyz)), np.ones(len(xyz), dtype=bool))]
-        self._xyz, self._tiles, self._kw = xyz, tiles, csf_kw
-        self._workers = min(workers, len(tiles))
+        self._whole = tiles is None     # one tile: the cloud itself, no copy and no margin to drop
+        self._xyz, self._tiles, self._kw = xyz, tiles or [None], csf_kw
+        self._workers = min(workers, len(self._tiles))
         # the largest tiles first, so that a large and a small tile seldom share a turn
-        self._order = sorted(range(len(tiles)), key=lambda i: -len(tiles[i][0]))
+        self._order = [0] if self._whole else sorted(range(len(tiles)), key=lambda i: -len(tiles[i][0]))
         self._pool = None
         self._mask = None
         if self._workers > 0:
@@ -448,17 +451,20 @@ class TiledCloth:
             self._pool.owner = self
             self._send(self._order[:self._workers])
 
+    def _points(self, i: int) -> np.ndarray:
+        return self._xyz if self._whole else self._xyz[self._tiles[i][0]]
+
     def _send(self, group: list) -> None:
         for k, i in enumerate(group):
-            self._pool.send(k, self._xyz[self._tiles[i][0]], self._kw)
+            self._pool.send(k, self._points(i), self._kw)
 
     def result(self) -> np.ndarray:
         """The ground mask: each point's class from the tile whose core holds it."""
         if self._mask is not None:
             return self._mask
-        xyz, tiles, n = self._xyz, self._tiles, self._workers
+        tiles, n = self._tiles, self._workers
         if n <= 0:
-            masks = [csf_ground(xyz[idx], **self._kw) for idx, _ in tiles]
+            masks = [csf_ground(self._points(i), **self._kw) for i in range(len(tiles))]
         else:               # one tile per worker at a time
             if self._pool.owner is not self:
                 raise RuntimeError("this cloth was abandoned: another cloth was started in this process "
@@ -471,9 +477,12 @@ class TiledCloth:
                 for k, i in enumerate(group):
                     masks[i] = self._pool.receive(k)
             self._pool.owner = None
-        mask = np.zeros(len(xyz), dtype=bool)
-        for (idx, core), tile_mask in zip(tiles, masks):
-            mask[idx[core]] = tile_mask[core]
+        if self._whole:
+            mask = masks[0]
+        else:
+            mask = np.zeros(len(self._xyz), dtype=bool)
+            for (idx, core), tile_mask in zip(tiles, masks):
+                mask[idx[core]] = tile_mask[core]
         self._mask = mask
         return mask
 
@@ -928,8 +937,8 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
     if cfg.method == "csf":
         # the cloth workers boot (0.3 s: a fresh interpreter importing numpy and the package) while
         # this process reads the cloud; a cloud of one tile needs one
-        ext = np.ptp(xyz[:, :2], axis=0)
-        _ClothWorkers.get(workers if max(ext) > cfg.tile_m + 2 * cfg.tile_margin_m else 1)
+        lo, hi = R.bounds(xyz)
+        _ClothWorkers.get(1 if fits_one_tile(hi - lo, cfg.tile_m, cfg.tile_margin_m) else workers)
     spacing = point_spacing(xyz)
     w = working_subset(xyz, cfg)
     secs["subset"] = time.perf_counter() - t
