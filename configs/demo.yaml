@@ -10,4 +10,4 @@ fit:
   iterations: 800
   downscale: 4
   densify: {max_gaussians: 20000}
-stages: [synth, check, sfm, partition, fit, export, segment, ground, buildings, uav-buildings, fusion, cfd]
+stages: [synth, check, sfm, partition, fit, export, segment, ground, buildings, uav-ground, uav-buildings, fusion, cfd]

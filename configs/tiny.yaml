@@ -4,4 +4,4 @@ synth:
   seed: 0
 fit:
   quality: draft
-stages: [synth, check, sfm, partition, fit, export, segment, ground, buildings, uav-buildings, fusion, cfd]
+stages: [synth, check, sfm, partition, fit, export, segment, ground, buildings, uav-ground, uav-buildings, fusion, cfd]

@@ -11,6 +11,7 @@ from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.io.cityjson import check_solid, validate_cityjson
 from gsrecon.geom.buildings import BuildingsConfig, reconstruct
 from gsrecon.geom.footprint import dominant_orientation, prism, regularize, roof_solid
+from helpers import no_ground
 
 
 @pytest.mark.parametrize("shape, corners", [("rect", 4), ("L", 6), ("T", 8)])
@@ -137,22 +138,22 @@ def test_bad_input(tmp_path, capsys):
     degrees = np.column_stack([8.5 + rng.uniform(0, 0.01, 500), 47.3 + rng.uniform(0, 0.01, 500),
                                rng.uniform(400, 420, 500)])
     with pytest.raises(InputDataError, match="degrees"):
-        reconstruct(degrees)
+        reconstruct(degrees, no_ground(len(degrees)))
     with pytest.raises(InputDataError, match="NaN"):
-        reconstruct(np.full((20, 3), np.nan))
+        reconstruct(np.full((20, 3), np.nan), no_ground(20))
     with pytest.raises(InputDataError, match="needs at least 10"):
-        reconstruct(np.zeros((0, 3)))
+        reconstruct(np.zeros((0, 3)), no_ground(0))
     with pytest.raises(ConfigError, match="not a method"):
         BuildingsConfig(method="mesh")
     with pytest.raises(InputDataError, match="orthophoto"):
-        reconstruct(np.zeros((20, 3)) + np.arange(20)[:, None], BuildingsConfig(method="lines"))
+        reconstruct(np.zeros((20, 3)) + np.arange(20)[:, None], no_ground(20), BuildingsConfig(method="lines"))
     from gsrecon.core.frames import RasterGrid
 
     xy = rng.uniform(0, 50, (3000, 2))
     cloud = np.column_stack([xy, np.zeros(len(xy))])
     far = RasterGrid(x0=1e5, y0=1e5, gsd_m=0.5, width=10, height=10)
     with pytest.raises(InputDataError, match="does not overlap"):
-        reconstruct(cloud, tree_mask=np.zeros((10, 10), np.uint8), mask_grid=far)
+        reconstruct(cloud, no_ground(len(cloud)), tree_mask=np.zeros((10, 10), np.uint8), mask_grid=far)
     bad = tmp_path / "empty.ply"
     bad.write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\nend_header\n")
     assert main(["buildings", str(bad), "--out", str(tmp_path / "o")]) == 2

@@ -15,7 +15,7 @@ def test_stages_lists_built_and_unbuilt(capsys):
     assert main(["stages"]) == 0
     rows = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()[2:]}
     assert rows["fit"].split()[1] == "yes" and rows["export"].split()[1] == "yes"
-    assert "not yet (no issue yet)" in rows["cfd"]
+    assert "not yet (#24)" in rows["cfd"]
 
 
 def test_run_twice_skips_and_reports(tmp_path, capsys):
@@ -24,7 +24,7 @@ def test_run_twice_skips_and_reports(tmp_path, capsys):
     out = tmp_path / "runs" / "t"
     assert main(["run", "--config", str(cfg), "--out", str(out), "-q", *SMALL]) == 0
     text = capsys.readouterr().out
-    assert "not built yet (no issue yet)" in text and "results in" in text
+    assert "not built yet (#24)" in text and "results in" in text
     m = json.loads((out / "synth" / "manifest.json").read_text())
     assert m["stage"] == "synth" and m["config"]["seed"] == 2 and m["config"]["lots_x"] == 1
     assert m["summary"]["n_buildings"] == 1
@@ -82,7 +82,7 @@ def test_run_images_to_buildings_chain(tmp_path, capsys):
     the wiring and the artefacts, not the quality, which tools/bench_fit.py measures)."""
     cfg = tmp_path / "run.yaml"
     cfg.write_text("synth: {preset: tiny, seed: 1}\n"
-                   "stages: [synth, sfm, partition, fit, export, segment, uav-buildings]\n"
+                   "stages: [synth, sfm, partition, fit, export, segment, uav-ground, uav-buildings]\n"
                    "sfm: {known_poses: true}\npartition: {blocks_x: 1, blocks_y: 1}\n"
                    "fit: {quality: draft, iterations: 20, downscale: 4, checkpoint_every: 10}\n")
     out = tmp_path / "runs" / "chain"

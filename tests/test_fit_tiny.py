@@ -14,7 +14,8 @@ from gsrecon.core.io.clouds import read_ply
 from gsrecon.core.io.rasters import read_geotiff
 from gsrecon.sfm import PartitionConfig, SfmConfig, partition, run_sfm
 from gsrecon.splat.export import ExportConfig, OrthoConfig, export_dense, export_ortho
-from gsrecon.splat.fit import fit, quality_config
+from gsrecon.splat.config import quality_config
+from gsrecon.splat.fit import fit
 from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians
 from gsrecon.splat.strategy import DensifyConfig
 
@@ -61,7 +62,8 @@ def test_fit_writes_every_block_and_a_summary(fitted, tiny_town):
     assert res.summary()["fitted"] == 2
     # the scene's held-out images (one in 8, from inside the flight: none on the hull of the
     # camera centres) are in no block's training set, and the merged blocks are scored on them
-    from gsrecon.splat.fit import camera_centres, interior_views
+    from gsrecon.splat.artifacts import camera_centres
+    from gsrecon.splat.block import interior_views
 
     centres = camera_centres(out.parent / "sfm")
     assert len(info["holdout"]) == 3 and set(info["holdout"]) <= set(interior_views(sorted(centres), centres))
@@ -143,7 +145,8 @@ def test_fit_refuses_a_blocks_file_without_usable_blocks(blocks, tmp_path):
 
 
 def test_export_renders_depth_maps_twice_as_fine_as_trained_by_default(fitted):
-    from gsrecon.splat.export import block_views, read_fit
+    from gsrecon.splat.artifacts import read_fit
+    from gsrecon.splat.export import block_views
 
     out, _ = fitted
     info = read_fit(out)

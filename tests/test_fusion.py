@@ -12,7 +12,7 @@ from gsrecon.fusion import (FuseConfig, MeshConfig, PointPairs, RegisterConfig, 
                             angles_to_rotation, fuse, mesh_cloud, precision_table, read_pairs, register,
                             solve_similarity)
 from gsrecon.fusion.mesh import sample_mesh
-from gsrecon.fusion.similarity import rotation_to_angles
+from gsrecon.core.similarity import rotation_to_angles
 
 
 def random_similarity(rng, scale_range=(0.8, 1.2), shift=1000.0) -> Similarity:

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from gsrecon.core.errors import InputDataError
-from gsrecon.fusion.similarity import Similarity, angles_to_rotation
-from gsrecon.sfm.gcp import (ControlPoint, PlacedPoint, gcp_list_text, gcp_similarity, read_gcp_list,
-                             reprojection_px, triangulate)
+from gsrecon.core.similarity import Similarity, angles_to_rotation
+from gsrecon.core.io.gcps import ControlPoint, gcp_list_text, read_gcp_list
+from gsrecon.sfm.gcp import PlacedPoint, gcp_similarity, reprojection_px, triangulate
 
 
 def test_gcp_list_round_trip_and_unnamed_lines(tmp_path):

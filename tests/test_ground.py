@@ -5,13 +5,16 @@ import json
 import numpy as np
 import pytest
 
+from gsrecon.core.cells import one_per_cell
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
+from gsrecon.eval.ground import filter_errors
 from gsrecon.geom import raster as R
-from gsrecon.geom.ground import (GROUND, OTHER, GroundConfig, TiledCloth, classify_points, cloth_tiles,
-                                 csf_cloth, csf_ground, csf_tiled, one_cloth_thread, openmp_runtimes,
-                                 filter_errors, ground_filter, low_outliers, retest, retest_bounds, retest_dtm,
-                                 retest_round)
+from gsrecon.geom.ground import GROUND, LOW_NOISE as LOW_NOISE_CLASS, OTHER, GroundConfig, ground_filter
+from gsrecon.geom.ground.cloth_pool import TiledCloth, cloth_tiles, csf_tiled
+from gsrecon.geom.ground.csf import csf_cloth, csf_ground, one_cloth_thread, openmp_runtimes
+from gsrecon.geom.ground.lownoise import low_outliers
+from gsrecon.geom.ground.retest import classify_points, retest, retest_bounds, retest_dtm, retest_round
 from gsrecon.synth import preset
 from gsrecon.synth.generate import synthesize_als
 from gsrecon.synth.sensors import GROUND as ASPRS_GROUND, LOW_NOISE
@@ -187,7 +190,7 @@ def test_started_cloth_gives_the_same_mask_whatever_runs_meanwhile(steep_als):
     workers run the cloth. The mask must be the in-process one (the reference) for one tile or several,
     one worker or two, with numpy work in between. A cloth abandoned for another, and a worker that
     dies mid-tile, are errors, not a stale mask or a hang."""
-    import gsrecon.geom.ground as G
+    import gsrecon.geom.ground.cloth_pool as G
 
     xyz = steep_als.xyz
     kw = dict(resolution=1.0, rigidness=1, slope_smooth=True, detrend=True)
@@ -266,7 +269,7 @@ def test_windowed_late_rounds_match_whole_raster_rounds(monkeypatch):
     terraces where the filter settles it does not. (On the tiny steep town the levelling passes never
     settle — each moves 0.5-2 % of the points — and its error swings between 0.04 % and 1.7 % with any
     perturbation: the thread count, or the window size. It is no place to compare two fast paths.)"""
-    import gsrecon.geom.ground as G
+    import gsrecon.geom.ground.retest as G
 
     calls = []
     real = G._windowed_dtm
@@ -296,7 +299,7 @@ def test_one_per_cell_is_one_fair_draw_per_cell():
     rank = np.empty(len(xy), dtype=np.int64)
     rank[by_cell] = np.arange(len(xy)) - first[key[by_cell]]
     for max_blocks in (1 << 18, 8000):                  # a full permutation; runs of 5 points
-        pick = R.one_per_cell(g, xy, rng, max_blocks=max_blocks)
+        pick = one_per_cell(R.cell_index(g, xy), rng, g.height * g.width, max_blocks=max_blocks)
         assert np.array_equal(np.sort(key[pick]), np.unique(key)) and np.all(np.diff(pick) > 0)
         # the chosen point's rank in z among its cell's points is uniform: mean (count - 1) / 2
         several = counts[key[pick]] >= 2
@@ -460,7 +463,7 @@ def test_cli_ground(tmp_path, flat_als):
     assert len(las.points) == len(flat_als)
     np.testing.assert_allclose(np.asarray(las.x), flat_als.xyz[:, 0], atol=1e-3)   # input order kept
     cls = np.asarray(las.classification)
-    assert set(np.unique(cls)) <= {GROUND, OTHER}
+    assert set(np.unique(cls)) <= {GROUND, OTHER, LOW_NOISE_CLASS}
     e = filter_errors(cls == GROUND, _truth(flat_als))
     assert e["total"] < 0.005
     dtm, grid = read_geotiff(out / "dtm.tif")

@@ -12,7 +12,10 @@ from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.cityjson import check_solid, solid_to_trimesh
 from gsrecon.eval.buildings import plane_matches
 from gsrecon.geom.footprint import roof_solid, solid_from_mesh
-from gsrecon.geom.buildings import BuildingsConfig, lod22_solid, roof_planes_of
+from gsrecon.geom.buildings import BuildingsConfig, thin_xy
+from gsrecon.geom.buildings_io import roof_planes_of
+from gsrecon.geom.chimneys import ChimneyConfig
+from gsrecon.geom.lod22 import Lod22Config, lod22_solid
 from gsrecon.geom.roofs import (Edge, PartitionConfig, RoofPartition, fix_pinches, merge_close_edges, partition_mesh,
                                 partition_roof, plane_z)
 from gsrecon.synth.buildings import make_building, union_solid
@@ -52,7 +55,7 @@ def _scan(fp, z, rng, density=12.0, noise=0.03):
 
 
 def _solid(fp, pts, z_base):
-    m = lod22_solid("b", fp, z_base, pts, BuildingsConfig())
+    m = lod22_solid("b", fp, z_base, thin_xy(pts, BuildingsConfig().thin_cell_m))
     assert m.solid is not None, m.note
     return m.partition, m.planes, m.solid
 
@@ -197,7 +200,7 @@ def test_chimney_becomes_a_box_on_the_roof():
         return out
 
     pts = _scan(fp, z, rng, density=12.0)
-    m = lod22_solid("b", fp, spec.base_z, pts, BuildingsConfig())
+    m = lod22_solid("b", fp, spec.base_z, thin_xy(pts, BuildingsConfig().thin_cell_m))
     assert m.solid is not None and check_solid(m.solid) == [] and m.chimneys == 1, m.note
     top = chimney.planes[0].c0
     truth = shapely.Polygon(chimney.corners)
@@ -209,5 +212,6 @@ def test_chimney_becomes_a_box_on_the_roof():
     # (IoU 0.35 here), not its exact outline
     assert flat[0].intersection(truth).area / flat[0].union(truth).area > 0.3
     # without chimneys the same roof has just its two gable faces
-    m0 = lod22_solid("b", fp, spec.base_z, pts, BuildingsConfig(chimney_min_points=0))
+    m0 = lod22_solid("b", fp, spec.base_z, thin_xy(pts, BuildingsConfig().thin_cell_m),
+                     Lod22Config(chimneys=ChimneyConfig(min_points=0)))
     assert m0.chimneys == 0 and m0.solid.semantics.count("RoofSurface") == 2

@@ -12,7 +12,7 @@ from gsrecon.core.io.clouds import read_ply
 from gsrecon.eval.cloud import cloud_metrics
 from gsrecon.sfm import PartitionConfig, SfmConfig, partition, run_sfm
 from gsrecon.sfm.colmap import _georeference, load_model, sparse_cloud
-from gsrecon.sfm.gcp import ControlPoint, read_gcp_list
+from gsrecon.core.io.gcps import ControlPoint, read_gcp_list
 
 
 @pytest.fixture(scope="module")

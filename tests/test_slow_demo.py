@@ -10,7 +10,7 @@ pytestmark = pytest.mark.slow
 def test_demo_town_end_to_end(tmp_path):
     import pycolmap
 
-    from gsrecon.pipeline import check_synth
+    from gsrecon.synth.check import check_synth
     from gsrecon.synth import preset, synthesize
 
     synthesize(preset("demo", seed=0), tmp_path)

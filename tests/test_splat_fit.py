@@ -9,8 +9,10 @@ import torch
 
 from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.frames import RasterGrid, look_at
-from gsrecon.splat.export import ExportConfig, crop_box, gaussian_points, render_ortho
-from gsrecon.splat.fit import FitConfig, quality_config, split_views, train
+from gsrecon.splat.artifacts import crop_box
+from gsrecon.splat.block import split_views, train
+from gsrecon.splat.config import FitConfig, quality_config
+from gsrecon.splat.export import ExportConfig, gaussian_points, render_ortho
 from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians, View
 from gsrecon.splat.lightning import evaluate_views, pl, view_order
 from gsrecon.splat.losses import depth_normals, depth_to_points, expected_depth, psnr, ssim

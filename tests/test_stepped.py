@@ -143,7 +143,7 @@ def test_plane_outline_is_the_rotated_rectangle():
     local = rng.uniform((0, 0), (12, 6), (800, 2))
     pts = np.column_stack([_rot(local), 5.0 + rng.normal(0, 0.02, len(local))])
     truth = shapely.Polygon(_rot([(0, 0), (12, 0), (12, 6), (0, 6)]))
-    from gsrecon.geom.ground import point_spacing
+    from gsrecon.geom.raster import point_spacing
 
     (poly, idx), = S.plane_outlines(pts, truth.buffer(2.0), THETA, point_spacing(pts), S.StepConfig())
     assert len(idx) == len(pts)

@@ -167,7 +167,7 @@ def test_cameras_json_conventions(tiny_town):
 def test_control_points_are_surveyed_targets_marked_where_cameras_see_them(tiny_town):
     """gcp_list.txt: targets on open ground spread over the flight, each marked in the images that
     see it at its projection (0.5 px click noise), its surveyed position within the survey noise."""
-    from gsrecon.sfm.gcp import read_gcp_list
+    from gsrecon.core.io.gcps import read_gcp_list
 
     crs, points = read_gcp_list(tiny_town / "gcp_list.txt")
     truth = {g["name"]: g for g in json.loads((tiny_town / "gt/gcps.json").read_text())["gcps"]}

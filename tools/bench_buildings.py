@@ -67,14 +67,17 @@ def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path,
     from gsrecon.core.io.clouds import read_cloud
     from gsrecon.core.io.rasters import read_raster
     from gsrecon.eval.buildings import evaluate_buildings
-    from gsrecon.geom.buildings import reconstruct, write_buildings
+    from gsrecon.geom.buildings import reconstruct
+    from gsrecon.geom.buildings_io import write_buildings
+    from gsrecon.geom.ground import ground_filter
 
     cloud = read_cloud(cloud_path)
     mask, grid = read_raster(town_dir / "ortho" / "trees.png", sidecar=town_dir / "ortho" / "ortho.json")
     t = time.perf_counter()
     ortho, ortho_grid = read_raster(town_dir / "ortho" / "ortho.tif")
-    res = reconstruct(cloud.xyz, cfg, tree_mask=mask, mask_grid=grid, ortho=ortho, ortho_grid=ortho_grid)
-    seconds = time.perf_counter() - t
+    res = reconstruct(cloud.xyz, ground_filter(cloud.xyz), cfg, tree_mask=mask, mask_grid=grid, ortho=ortho,
+                      ortho_grid=ortho_grid)
+    seconds = time.perf_counter() - t          # the ground filter included
     rep = write_buildings(out, res, source=str(cloud_path), config=cfg)
     m = evaluate_buildings(out, town_dir)
     from gsrecon.core.io.cityjson import validate_cityjson
@@ -94,6 +97,7 @@ def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path,
 def throughput(lots: list[int], methods: list[str], seed: int = 201) -> list[dict]:
     """Time of ``reconstruct`` (ground filter included) on ALS-only ``large`` towns of N x N lots."""
     from gsrecon.geom.buildings import BuildingsConfig, reconstruct
+    from gsrecon.geom.ground import ground_filter
     from gsrecon.synth import preset as preset_cfg
     from gsrecon.synth.generate import synthesize_als
 
@@ -102,8 +106,11 @@ def throughput(lots: list[int], methods: list[str], seed: int = 201) -> list[dic
         als = synthesize_als(preset_cfg("large", seed=seed, lots_x=n, lots_y=n, park_lots=max(1, n * n // 12)))
         for method in methods:
             t = time.perf_counter()
-            res = reconstruct(als.xyz, BuildingsConfig(method=method))
+            ground = ground_filter(als.xyz)
+            ground_s = time.perf_counter() - t
+            res = reconstruct(als.xyz, ground, BuildingsConfig(method=method))
             seconds = time.perf_counter() - t
+            res.seconds = {"ground": ground_s, **res.seconds}
             models = res.models
             row = {"lots": f"{n}x{n}", "points": len(als), "method": method, "candidates": len(res.records),
                    "models": len(models), "valid": sum(1 for r in models if not r.problems),

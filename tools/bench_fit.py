@@ -41,7 +41,7 @@ def evaluate(pred_xyz, gt_xyz, thresholds=(0.2, 0.5)):
 def aligned(pred_xyz, gt_xyz):
     """pred moved by a scaled ICP onto gt (identity start), and the similarity found."""
     from gsrecon.fusion.register import RegisterConfig, icp
-    from gsrecon.fusion.similarity import Similarity
+    from gsrecon.core.similarity import Similarity
 
     cfg = RegisterConfig(icp_thresholds_m=(1.0, 0.5, 0.25), icp_method="point_to_point", voxel_m=0.25,
                          icp_max_iterations=300, icp_tolerance_m=1e-3)
@@ -54,7 +54,7 @@ def aligned(pred_xyz, gt_xyz):
 def gps_placement(sfm_dir: pathlib.Path, cameras_json: pathlib.Path):
     """The similarity that would move this (control-point georeferenced) model to where its GPS camera
     centres alone put it: the GPS-only georeferencing of the same model, for comparison."""
-    from gsrecon.fusion.similarity import solve_similarity
+    from gsrecon.core.similarity import solve_similarity
     from gsrecon.sfm.colmap import load_model
 
     rec, _ = load_model(sfm_dir)
@@ -68,7 +68,8 @@ def run(args) -> dict:
     from gsrecon.core.io.clouds import read_ply
     from gsrecon.sfm import PartitionConfig, SfmConfig, partition, run_sfm
     from gsrecon.splat.export import ExportConfig, export_dense
-    from gsrecon.splat.fit import fit, quality_config
+    from gsrecon.splat.config import quality_config
+    from gsrecon.splat.fit import fit
     from gsrecon.splat.propagation import PropagationConfig
     from gsrecon.synth import preset, synthesize
 

@@ -26,7 +26,8 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from gsrecon.core.io.clouds import read_las  # noqa: E402
 from gsrecon.core.runtime import num_threads  # noqa: E402
-from gsrecon.geom.ground import csf_ground, filter_errors, ground_filter  # noqa: E402
+from gsrecon.eval.ground import filter_errors  # noqa: E402
+from gsrecon.geom.ground import csf_ground, ground_filter  # noqa: E402
 
 
 def _fmt(e: dict) -> str:

@@ -50,14 +50,16 @@ def face_agreement(pred: np.ndarray, truth: np.ndarray) -> float:
 
 def run_roof(path: pathlib.Path) -> dict:
     from gsrecon.core.io.cityjson import check_solid
-    from gsrecon.geom.buildings import BuildingsConfig, lod22_solid
+    from gsrecon.geom.buildings import BuildingsConfig, thin_xy
+    from gsrecon.geom.lod22 import lod22_solid
 
     xyz = np.loadtxt(path)[:, :3]
     row = {"roof": f"{path.parent.parent.name}/{path.stem}", "points": len(xyz)}
     fp = roof_footprint(xyz)
     if fp is None:
         return {**row, "status": "no footprint"}
-    m = lod22_solid(path.stem, fp, float(xyz[:, 2].min()) - 3.0, xyz, BuildingsConfig())
+    cfg = BuildingsConfig()
+    m = lod22_solid(path.stem, fp, float(xyz[:, 2].min()) - 3.0, thin_xy(xyz, cfg.thin_cell_m), cfg.lod22, cfg.roofplanes)
     if m.solid is None:
         return {**row, "status": m.note}
     row.update(status="ok", valid=not check_solid(m.solid), roof_faces=m.solid.semantics.count("RoofSurface"),

@@ -12,6 +12,7 @@ import numpy as np
 
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.atomic import read_json, require_file
+from gsrecon.core.io.cityjson import read_cityjson, solid_to_trimesh
 
 
 def _polygon(ring):
@@ -24,8 +25,6 @@ def _polygon(ring):
 def gt_footprints(city_json) -> dict:
     """Building id -> footprint (union of its GroundSurface faces in xy) from a CityJSON file."""
     import shapely
-
-    from gsrecon.core.io.cityjson import read_cityjson
 
     out = {}
     for b in read_cityjson(city_json):
@@ -127,8 +126,6 @@ def geometry_metrics(pred_mesh, gt_mesh, *, cell_m: float = 0.5, samples_per_m2:
 def _meshes(city_json) -> dict:
     """Building id -> trimesh of its solid, for the solids that can be triangulated (the others are left
     out: their geometry measures are None, and ``gsrecon validate`` says what is wrong with them)."""
-    from gsrecon.core.io.cityjson import read_cityjson, solid_to_trimesh
-
     out = {}
     for b in read_cityjson(city_json):
         try:

@@ -7,6 +7,7 @@ import dataclasses
 
 import numpy as np
 
+from gsrecon.core.cells import cell_keys
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.clouds import PointCloud
 
@@ -27,14 +28,6 @@ class FuseResult:
     input_per_source: list[int]
 
 
-def voxel_keys(xyz: np.ndarray, size: float) -> np.ndarray:
-    """One int64 key per point for the cube of edge ``size`` that holds it."""
-    k = np.floor(xyz / size).astype(np.int64)
-    k -= k.min(axis=0)
-    dims = k.max(axis=0) + 1
-    return (k[:, 0] * dims[1] + k[:, 1]) * dims[2] + k[:, 2]
-
-
 def fuse(clouds: list[PointCloud], cfg: FuseConfig = FuseConfig()) -> FuseResult:
     if len(clouds) < 1:
         raise InputDataError("fuse needs at least one cloud")
@@ -49,7 +42,7 @@ def fuse(clouds: list[PointCloud], cfg: FuseConfig = FuseConfig()) -> FuseResult
     if all("rgb" in c.fields for c in clouds):
         rgb = np.concatenate([c.fields["rgb"] for c in clouds])
     # 1. per cell, the densest source wins; others are kept only if within the ratio
-    cell = voxel_keys(xyz, cfg.preference_voxel_m)
+    cell = cell_keys(xyz, cfg.preference_voxel_m)
     ncl = len(clouds)
     uniq, inv = np.unique(cell, return_inverse=True)
     counts = np.zeros((len(uniq), ncl), dtype=np.int64)
@@ -60,7 +53,7 @@ def fuse(clouds: list[PointCloud], cfg: FuseConfig = FuseConfig()) -> FuseResult
     rgb = rgb[keep] if rgb is not None else None
     # 2. voxel downsampling per source (merges duplicates); keep the point nearest the voxel mean
     if cfg.voxel_m > 0:
-        key = voxel_keys(xyz, cfg.voxel_m) * ncl + src
+        key = cell_keys(xyz, cfg.voxel_m) * ncl + src
         order = np.argsort(key, kind="stable")
         k_sorted = key[order]
         first = np.r_[True, k_sorted[1:] != k_sorted[:-1]]

@@ -16,8 +16,10 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
+from gsrecon.core.cells import cell_keys, one_per_cell
 from gsrecon.core.errors import GsreconError, check_cloud
-from gsrecon.fusion.similarity import Similarity, solve_similarity
+from gsrecon.core.similarity import Similarity, solve_similarity
+from gsrecon.eval.cloud import distance_stats
 
 log = logging.getLogger(__name__)
 
@@ -192,10 +194,7 @@ def icp(source: np.ndarray, target: np.ndarray, init: Similarity, cfg: RegisterC
 
 def _voxel_down(xyz: np.ndarray, voxel: float) -> np.ndarray:
     """The first point of every occupied voxel, in input order."""
-    from gsrecon.fusion.fuse import voxel_keys
-
-    _, idx = np.unique(voxel_keys(xyz, voxel), return_index=True)
-    return xyz[np.sort(idx)]
+    return xyz[one_per_cell(cell_keys(xyz, voxel))]
 
 
 def _fpfh(xyz: np.ndarray, cfg: RegisterConfig):
@@ -295,7 +294,6 @@ def register(source_xyz, target_xyz, cfg: RegisterConfig = RegisterConfig(), *, 
     if residuals is not None:
         residuals["after_icp_error_m"] = np.linalg.norm(T.apply(pairs.source) - pairs.target, axis=1).tolist()
     # cloud-to-cloud distances after registration: over all source points, and over the overlap
-    from gsrecon.eval.cloud import distance_stats
 
     d, _ = tree.query(T.apply(src), workers=-1)
     overlap = d <= cfg.icp_thresholds_m[-1]

@@ -15,7 +15,7 @@ import numpy as np
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.geom import raster as R
-
+from gsrecon.geom.raster import point_spacing
 
 # ---------------------------------------------------------------- noise
 
@@ -33,15 +33,6 @@ class NoiseConfig:
             raise InputDataError(f"noise.min_fraction must be in [0, 1), got {self.min_fraction}")
 
 
-def hisa_intervals(z: np.ndarray, bin_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Height-interval statistics: (edges, counts) of ``bin_m`` intervals from min(z) to max(z)."""
-    lo, hi = float(z.min()), float(z.max())
-    n = max(1, int(np.ceil((hi - lo) / bin_m + 1e-9)))
-    edges = lo + bin_m * np.arange(n + 1)
-    counts = np.bincount(np.minimum(((z - lo) / bin_m).astype(np.int64), n - 1), minlength=n)
-    return edges, counts
-
-
 def hisa_outliers(z: np.ndarray, bin_m: float = 3.0, min_fraction: float = 0.0005) -> np.ndarray:
     """Points in the sparse *tail* intervals: walking down from the top and up from the bottom, every
     interval with fewer than ``min_fraction`` of the points is noise, until the first dense one.
@@ -51,7 +42,7 @@ def hisa_outliers(z: np.ndarray, bin_m: float = 3.0, min_fraction: float = 0.000
     """
     if len(z) == 0:
         return np.zeros(0, dtype=bool)
-    edges, counts = hisa_intervals(z, bin_m)
+    idx, counts = R.height_bins(z, bin_m)
     sparse = counts < max(1.0, min_fraction * len(z))
     n = len(counts)
     lo = 0
@@ -60,7 +51,6 @@ def hisa_outliers(z: np.ndarray, bin_m: float = 3.0, min_fraction: float = 0.000
     hi = n - 1
     while hi >= lo and sparse[hi]:
         hi -= 1
-    idx = np.minimum(((z - edges[0]) / bin_m).astype(np.int64), n - 1)
     return (idx < lo) | (idx > hi)
 
 
@@ -155,8 +145,6 @@ def cluster_candidates(xyz: np.ndarray, height: np.ndarray, cfg: CandidateConfig
     if len(tall) == 0:
         return []
     if cfg.eps_m is None or cfg.hull_edge_spacings:
-        from gsrecon.geom.ground import point_spacing
-
         spacing_m = spacing_m or point_spacing(xyz[tall])
     eps = cfg.eps_m or 2.5 * spacing_m
     labels = DBSCAN(eps=eps, min_samples=cfg.min_samples).fit_predict(xyz[tall, :2] - xyz[tall, :2].min(axis=0))

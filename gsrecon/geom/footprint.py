@@ -15,6 +15,7 @@ import numpy as np
 
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.cityjson import BuildingSolid, quantize_solid
+from gsrecon.core.mesh import merge_vertices, planar_faces
 
 
 def dominant_orientation(coords: np.ndarray) -> float:
@@ -175,8 +176,6 @@ def solid_from_manifold(bid: str, m, attributes: dict | None = None, lod: str = 
 def solid_from_mesh(bid: str, verts: np.ndarray, tris: np.ndarray, attributes: dict | None = None,
                     lod: str = "2.2") -> BuildingSolid:
     """A closed triangle mesh as a BuildingSolid: coplanar triangle groups become faces, typed by normal."""
-    from gsrecon.core.mesh import merge_vertices, planar_faces
-
     verts, tris = merge_vertices(verts, tris)
     faces, _, fplanes = planar_faces(verts, tris, angle_tol=1e-6, dist_tol=1e-4)
     semantics = ["GroundSurface" if n[2] < -0.99 else "RoofSurface" if n[2] > 0.05 else "WallSurface"

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from gsrecon.core.frames import RasterGrid
+from gsrecon.core.runtime import num_threads
 
 
 def bounds(xyz: np.ndarray, dims: int = 2) -> tuple[np.ndarray, np.ndarray]:
@@ -31,8 +32,6 @@ def map_chunks(fn, n: int, chunk: int = 1 << 15) -> None:
     work that writes disjoint slices of its outputs and spends its time in numpy (which releases the GIL):
     the result is the sequential one, bit for bit, in 1.6x less time on 2 cores."""
     from concurrent.futures import ThreadPoolExecutor
-
-    from gsrecon.core.runtime import num_threads
 
     parts = [slice(i, min(i + chunk, n)) for i in range(0, n, chunk)]
     workers = min(num_threads(), len(parts))
@@ -335,26 +334,20 @@ class Bilinear:
         return top + self.fr * (bot - top)
 
 
-def one_per_cell(grid: RasterGrid, xy: np.ndarray, rng: np.random.Generator, max_blocks: int = 1 << 18) -> np.ndarray:
-    """Sorted indices of one point drawn at random in every occupied pixel (linear time, no sort of N).
+def point_spacing(xyz: np.ndarray) -> float:
+    """Mean point spacing sqrt(occupied area / points); the area is counted in cells twice the
+    spacing of the bounding box, so that gaps (water, missing strips) do not count and cells of
+    sparse clouds are not mostly empty."""
+    lo, hi = bounds(xyz)
+    ext = hi - lo
+    cell = max(2.0 * float(np.sqrt(max(ext[0] * ext[1], 1e-6) / len(xyz))), 0.05)
+    grid = RasterGrid.covering(lo[0], lo[1], hi[0], hi[1], cell)     # grid_for without a second bounds pass
+    occupied = int((cell_count(grid, xyz[:, :2]) > 0).sum())
+    return float(np.sqrt(occupied * cell ** 2 / len(xyz)))
 
-    Each pixel's winner is its last point in a shuffled order. Up to ``max_blocks`` points that order
-    is a full random permutation; beyond, the points go in runs of ``ceil(N / max_blocks)`` consecutive
-    indices, the runs in random order and the same random order inside every run. Any global order
-    correlates with z by chance when the cloud comes sorted by z (by about 1/sqrt(number of runs)):
-    262 k runs make that 0.2 %, and reading runs instead of single points halves the cost at 10 M."""
-    key = cell_index(grid, xy)
-    n = len(key)
-    run = max(1, -(-n // max_blocks))
-    nb = -(-n // run)
-    if run == 1:
-        order = rng.permutation(n)
-    else:
-        order = (rng.permutation(nb)[:, None] * run + rng.permutation(run)[None, :]).ravel()
-        if nb * run != n:
-            order = order[order < n]
-    winner = np.full(grid.height * grid.width, -1, dtype=np.int64)
-    winner[key[order]] = order        # repeated pixels: the last in the shuffled order wins
-    chosen = np.zeros(n, dtype=bool)
-    chosen[winner[winner >= 0]] = True
-    return np.flatnonzero(chosen)
+
+def height_bins(z: np.ndarray, bin_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The HISA histogram (height-interval statistics): each point's ``bin_m`` interval counted from
+    min(z), and the point count of every interval."""
+    k = np.floor((z - z.min()) / bin_m).astype(np.int64)
+    return k, np.bincount(k)

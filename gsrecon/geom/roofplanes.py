@@ -14,6 +14,7 @@ import math
 import numpy as np
 
 from gsrecon.core.errors import InputDataError, check_cloud
+from gsrecon.geom.raster import point_spacing
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,8 +98,6 @@ def extract_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(
 
     xyz = check_cloud("building", xyz, 3, "plane extraction")
     if spacing_m is None:
-        from gsrecon.geom.ground import point_spacing
-
         spacing_m = point_spacing(xyz)
     eps = cfg.eps_m or 2.5 * spacing_m
     rng = np.random.default_rng(cfg.seed)
@@ -149,8 +148,6 @@ def grow_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(),
 
     xyz = check_cloud("building", xyz, 3, "plane extraction")
     if spacing_m is None:
-        from gsrecon.geom.ground import point_spacing
-
         spacing_m = point_spacing(xyz)
     origin = xyz.mean(axis=0)
     local = xyz - origin

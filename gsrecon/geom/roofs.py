@@ -37,7 +37,8 @@ import math
 import numpy as np
 
 from gsrecon.core.errors import ConfigError, InputDataError
-
+from gsrecon.geom.footprint import dominant_orientation
+from gsrecon.geom.raster import point_spacing
 
 _MERGE_M = 1e-3   # arrangement nodes closer than this are one mesh vertex
 
@@ -481,8 +482,6 @@ def partition_roof(footprint, planes: list[tuple[np.ndarray, float]], xyz: np.nd
                    cfg: PartitionConfig = PartitionConfig(), theta: float | None = None) -> RoofPartition:
     """The footprint cut into one region per roof plane used. ``xyz`` are the building's points,
     ``labels`` their plane index (-1: on no plane)."""
-    from gsrecon.geom.footprint import dominant_orientation
-
     if not planes:
         raise InputDataError("roof partition: no roof planes")
     if footprint.geom_type != "Polygon":
@@ -490,7 +489,6 @@ def partition_roof(footprint, planes: list[tuple[np.ndarray, float]], xyz: np.nd
     if theta is None:
         theta = dominant_orientation(np.asarray(footprint.exterior.coords))
     labels = expand_labels(xyz, labels, planes, cfg.expand_distance_m, cfg.neighbour_m)
-    from gsrecon.geom.ground import point_spacing
 
     edges = edges_between(planes, xyz, labels, theta, cfg, point_spacing(xyz))
     lines = merge_close_edges(edges, footprint, cfg.merge_deg, cfg.merge_m, planes)

@@ -37,6 +37,12 @@ import math
 import numpy as np
 
 from gsrecon.core.errors import ConfigError, InputDataError
+from gsrecon.geom.candidates import ortho_crop
+from gsrecon.geom.footprint import dominant_orientation, regularize
+from gsrecon.geom.model import RoofModel, capped_fit, checked_solid, rmse
+from gsrecon.geom.raster import height_bins, point_spacing
+from gsrecon.geom.roofplanes import RoofPlaneConfig, extract_roof_planes
+from gsrecon.geom.roofs import Edge, RoofPartition, arrangement
 
 UP = np.array([0.0, 0.0, 1.0])
 _GRID_M = 0.01       # plane outlines and the footprint are noded on this grid
@@ -113,8 +119,6 @@ def detect_segments(image: np.ndarray, grid, footprint, margin_m: float) -> np.n
     """Line segments [K, 4] (x1, y1, x2, y2, metres) that OpenCV's LSD finds in the orthophoto crop around
     ``footprint``; empty when the orthophoto does not cover it."""
     import cv2
-
-    from gsrecon.geom.candidates import ortho_crop
 
     cropped = ortho_crop(image, grid, footprint, margin_m)
     if cropped is None:
@@ -232,8 +236,6 @@ def refine_lines(segments: np.ndarray, footprint, theta: float, cfg: StepConfig)
 
 def cells_from_lines(footprint, lines: list[Line]) -> list:
     """The refined lines extended across the footprint and intersected: cells tiling it."""
-    from gsrecon.geom.roofs import Edge, arrangement
-
     return arrangement(footprint, [Edge(-1, -1, "line", ln.point, ln.direction, 0) for ln in lines])
 
 
@@ -242,8 +244,8 @@ def cells_from_lines(footprint, lines: list[Line]) -> list:
 
 def roof_intervals(z: np.ndarray, interval_m: float, min_count: int) -> np.ndarray:
     """HISA roof intervals: True for points in a ``interval_m`` z bin holding at least ``min_count``."""
-    k = np.floor((z - z.min()) / interval_m).astype(np.int64)
-    return np.bincount(k)[k] >= min_count
+    k, counts = height_bins(z, interval_m)
+    return counts[k] >= min_count
 
 
 def plane_mask_outline(xy: np.ndarray, pixel_m: float, close_px: int, theta: float = 0.0):
@@ -287,9 +289,6 @@ def plane_outlines(pts: np.ndarray, footprint, theta: float, spacing: float, cfg
     """Model B's roof planes: (regularised outline clipped to the footprint, point indices), highest
     plane first."""
     import shapely
-
-    from gsrecon.geom.footprint import regularize
-    from gsrecon.geom.roofplanes import RoofPlaneConfig, extract_roof_planes
 
     plane_cfg = plane_cfg or RoofPlaneConfig()
     n = len(pts)
@@ -464,10 +463,7 @@ def merge_blocks(cells: list, source: np.ndarray, samples: list[np.ndarray], sta
 def stepped_solid(bid: str, fp, z_base: float, cells: list, labels: np.ndarray, heights: list[float],
                   pts: np.ndarray, method: str, min_height_m: float = 0.5):
     """The LoD1.3 solid of blocks (cells with block ``labels``, each extruded to its height) and its
-    fit to the building's points, as a ``buildings.RoofModel``."""
-    from gsrecon.geom.buildings import RoofModel, checked_solid
-    from gsrecon.geom.roofs import RoofPartition
-
+    fit to the building's points, as a :class:`~gsrecon.geom.model.RoofModel`."""
     heights = [max(float(z), z_base + min_height_m) for z in heights]
     planes = [(UP, -z) for z in heights]
     part = RoofPartition(cells, np.asarray(labels), [])
@@ -480,17 +476,13 @@ def stepped_solid(bid: str, fp, z_base: float, cells: list, labels: np.ndarray, 
         return RoofModel(None, f"{method}: no point over the blocks: LoD1.2 box")
     resid = np.full(len(pts), np.nan)
     resid[over] = pts[over, 2] - np.asarray(heights)[k[over]]
-    rmse = float(np.sqrt(np.mean(resid[over] ** 2)))
-    fit = float(np.mean(np.minimum(np.abs(resid[over]), 1.0)))
-    return RoofModel(solid, f"LoD1.3 ({method}): {len(heights)} block(s) from {len(cells)} cells", rmse, part,
-                     planes, fit, mesh, resid)
+    return RoofModel(solid, f"LoD1.3 ({method}): {len(heights)} block(s) from {len(cells)} cells",
+                     rmse(resid, over), part, planes, capped_fit(resid, over), mesh, resid)
 
 
 def lines_model(bid: str, fp, z_base: float, pts: np.ndarray, image: np.ndarray, grid, cfg: StepConfig):
     """Model A for one building: orthophoto lines -> cells -> mode heights -> blocks -> LoD1.3."""
     import shapely
-
-    from gsrecon.geom.footprint import dominant_orientation
 
     theta = dominant_orientation(np.asarray(fp.exterior.coords))
     lines = refine_lines(detect_segments(image, grid, fp, cfg.crop_margin_m), fp, theta, cfg)
@@ -511,10 +503,6 @@ def lines_model(bid: str, fp, z_base: float, pts: np.ndarray, image: np.ndarray,
 
 def planes_model(bid: str, fp, z_base: float, pts: np.ndarray, cfg: StepConfig, plane_cfg=None):
     """Model B for one building: HISA intervals -> RANSAC planes -> outlines -> prisms -> LoD1.3."""
-    from gsrecon.geom.footprint import dominant_orientation
-    from gsrecon.geom.ground import point_spacing
-    from gsrecon.geom.buildings import RoofModel
-
     theta = dominant_orientation(np.asarray(fp.exterior.coords))
     spacing = point_spacing(pts)
     outlines = plane_outlines(pts, fp, theta, spacing, cfg, plane_cfg)

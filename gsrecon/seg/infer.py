@@ -16,7 +16,10 @@ from typing import Literal
 import numpy as np
 
 from gsrecon.core.errors import InputDataError
+from gsrecon.core.io.atomic import write_json
+from gsrecon.core.io.rasters import read_geotiff_grid, read_image, read_raster, write_geotiff, write_image
 from gsrecon.core.runtime import num_threads
+from gsrecon.seg.export import load_checkpoint
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,8 +47,6 @@ class _Runner:
             self.kind = "onnx"
         else:
             import torch
-
-            from gsrecon.seg.export import load_checkpoint
 
             torch.set_num_threads(num_threads())
             self.model = load_checkpoint(model_path)
@@ -203,8 +204,6 @@ def segment(ortho_path, model_path, out_path, cfg: SegmentConfig = SegmentConfig
     georeferencing carried over. PNG/JPEG input (with an optional JSON sidecar) is read whole;
     PNG output is assembled in memory (uint8) and gets the sidecar when the input had one.
     """
-    from gsrecon.core.io.rasters import read_geotiff_grid, read_image, read_raster, write_geotiff, write_image
-
     ortho_path, out_path = pathlib.Path(ortho_path), pathlib.Path(out_path)
     if not ortho_path.exists():
         raise InputDataError(f"{ortho_path}: file not found")
@@ -244,8 +243,6 @@ def segment(ortho_path, model_path, out_path, cfg: SegmentConfig = SegmentConfig
                 result[y:y + len(block)] = convert(block)
             write_image(out_path, result)
             if grid is not None:
-                from gsrecon.core.io.atomic import write_json
-
                 write_json(out_path.with_suffix(".json"), grid.to_json())
     finally:
         if hasattr(source, "close"):

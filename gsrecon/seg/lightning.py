@@ -6,8 +6,13 @@ from __future__ import annotations
 import lightning as L
 import torch
 import torchmetrics
-from torchmetrics.classification import (BinaryAccuracy, BinaryAUROC, BinaryAveragePrecision, BinaryF1Score,
-                                         BinaryJaccardIndex)
+from torchmetrics.classification import (
+    BinaryAccuracy,
+    BinaryAUROC,
+    BinaryAveragePrecision,
+    BinaryF1Score,
+    BinaryJaccardIndex,
+)
 
 from gsrecon.core.errors import InputDataError
 from gsrecon.seg.data import TileDataset, discover, split_tiles

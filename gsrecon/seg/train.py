@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
+from gsrecon.core.runtime import configure_threads
+from gsrecon.seg.lightning import TreeSegDataModule, TreeSegModule
+
 
 def cli_main(args: list[str] | None = None):
-    from lightning.pytorch.cli import LightningCLI
-
-    from gsrecon.core.runtime import configure_threads
-    from gsrecon.seg.lightning import TreeSegDataModule, TreeSegModule
-
     import torch  # noqa: F401  (threads are applied to torch once it is loaded)
+    from lightning.pytorch.cli import LightningCLI
 
     configure_threads()
     return LightningCLI(TreeSegModule, TreeSegDataModule, seed_everything_default=0, args=args,

@@ -1,5 +1,5 @@
 """``gsrecon sfm``: SIFT features, matching and incremental mapping with pycolmap, then
-georeferencing by the 7-parameter similarity (the one solver of :mod:`gsrecon.fusion.similarity`)
+georeferencing by the 7-parameter similarity (the one solver of :mod:`gsrecon.core.similarity`)
 from ground control points (``gcp_list.txt``, :mod:`gsrecon.sfm.gcp`) when there are at least three,
 else from known camera centres (GPS).
 
@@ -25,7 +25,10 @@ import numpy as np
 from gsrecon.core.errors import GsreconError, InputDataError
 from gsrecon.core.io.atomic import read_json, write_json
 from gsrecon.core.io.clouds import PointCloud, write_ply
+from gsrecon.core.io.gcps import GCP_FILE, read_gcp_list
 from gsrecon.core.runtime import num_threads
+from gsrecon.core.similarity import solve_similarity
+from gsrecon.sfm.gcp import gcp_similarity, triangulate_gcps
 
 log = logging.getLogger(__name__)
 
@@ -109,8 +112,6 @@ def _known_cameras(images_dir: pathlib.Path, cameras_json: pathlib.Path | None):
 
 
 def _control_points(images_dir: pathlib.Path, gcp_file, cfg: SfmConfig):
-    from gsrecon.sfm.gcp import GCP_FILE, read_gcp_list
-
     if gcp_file is not None:
         if not pathlib.Path(gcp_file).is_file():
             raise InputDataError(f"{gcp_file}: control-point file not found")
@@ -223,9 +224,6 @@ def _georeference(rec, known: dict | None, gcps: dict | None, cfg: SfmConfig) ->
     are what a survey measures to centimetres), else by the known camera centres (GPS: decimetres to
     metres). Returns what was used and how well it fits (``sfm.json``'s ``georeferencing``)."""
     import pycolmap
-
-    from gsrecon.fusion.similarity import solve_similarity
-    from gsrecon.sfm.gcp import gcp_similarity, triangulate_gcps
 
     out: dict = {"method": None}
     fit = None

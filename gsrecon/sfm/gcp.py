@@ -1,93 +1,20 @@
-"""Ground control points: surveyed targets marked in the photographs, for absolute orientation.
-
-The file is OpenDroneMap's ``gcp_list.txt``: a first line naming the coordinate system, then one line per
-observation of a target in one image::
-
-    geo_x geo_y geo_z im_x im_y image_name [gcp_name] [anything else]
-
-``im_x im_y`` are pixel coordinates from the image's top-left corner, in the convention of COLMAP and of
-``../shared/ARCHITECTURE.md`` (pixel (u, v) has its centre at (u + 0.5, v + 0.5)). Lines without a name
-are grouped by their coordinates, as OpenDroneMap does. ``#`` starts a comment.
-
-:func:`triangulate_gcps` places each target in the model frame from its observations in the registered
-images (linear triangulation, then observations more than ``max_error_px`` off are dropped and it is
-triangulated again); :func:`gcp_similarity` fits the 7-parameter similarity from model to survey with the
-one solver of :mod:`gsrecon.fusion.similarity`, and measures each target left out of the fit (the honest
+"""Ground control points for absolute orientation: :func:`triangulate_gcps` places each target of a
+``gcp_list.txt`` (read by :mod:`gsrecon.core.io.gcps`) in the model frame from its observations in the
+registered images (linear triangulation, then observations more than ``max_error_px`` off are dropped and
+it is triangulated again); :func:`gcp_similarity` fits the 7-parameter similarity from model to survey with
+the one solver of :mod:`gsrecon.core.similarity`, and measures each target left out of the fit (the honest
 check of how well the model is placed: the fit's own residuals flatter it).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import pathlib
 
 import numpy as np
 
 from gsrecon.core.errors import InputDataError
-
-GCP_FILE = "gcp_list.txt"
-
-
-@dataclasses.dataclass
-class ControlPoint:
-    name: str
-    xyz: np.ndarray                                   # surveyed position, the file's frame
-    observations: list = dataclasses.field(default_factory=list)   # (image_name, u, v)
-
-
-def read_gcp_list(path) -> tuple[str, dict[str, ControlPoint]]:
-    """(coordinate-system line, control points by name) of an OpenDroneMap ``gcp_list.txt``."""
-    path = pathlib.Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputDataError(f"{path}: cannot read the control-point file ({e})") from None
-    body = [(i + 1, ln.split("#", 1)[0].strip()) for i, ln in enumerate(lines)]
-    body = [(n, ln) for n, ln in body if ln]
-    if not body:
-        raise InputDataError(f"{path}: empty control-point file (expected a coordinate-system line, then "
-                             "'geo_x geo_y geo_z im_x im_y image_name [gcp_name]' lines)")
-    crs, rows = body[0][1], body[1:]
-    if len(crs.split()) >= 6 and _numbers(crs.split()[:5]) is not None:
-        raise InputDataError(f"{path}: line {body[0][0]}: the first line must name the coordinate system, "
-                             "not an observation")
-    low = crs.lower().replace(" ", "")
-    if "epsg:4326" in low or "longlat" in low or "latlong" in low:
-        raise InputDataError(f"{path}: line {body[0][0]}: {crs!r} is geographic (degrees); the similarity "
-                             "needs a projected metric frame (e.g. UTM: 'WGS84 UTM 32N' or an EPSG code in metres)")
-    points: dict[str, ControlPoint] = {}
-    for n, ln in rows:
-        f = ln.split()
-        vals = _numbers(f[:5]) if len(f) >= 6 else None
-        if vals is None or not np.isfinite(vals).all():
-            raise InputDataError(f"{path}: line {n}: expected 'geo_x geo_y geo_z im_x im_y image_name "
-                                 f"[gcp_name]', got {ln!r}")
-        xyz, uv = np.array(vals[:3]), vals[3:5]
-        name = f[6] if len(f) >= 7 else "gcp@" + ",".join(f"{v:.3f}" for v in xyz)
-        cp = points.setdefault(name, ControlPoint(name, xyz))
-        if np.abs(cp.xyz - xyz).max() > 1e-6:
-            raise InputDataError(f"{path}: line {n}: control point {name!r} given two positions "
-                                 f"({cp.xyz.tolist()} and {xyz.tolist()})")
-        cp.observations.append((f[5], float(uv[0]), float(uv[1])))
-    if not points:
-        raise InputDataError(f"{path}: no observations after the coordinate-system line")
-    return crs, points
-
-
-def _numbers(fields: list[str]) -> list[float] | None:
-    try:
-        return [float(v) for v in fields]
-    except ValueError:
-        return None
-
-
-def gcp_list_text(crs: str, points: list[ControlPoint]) -> str:
-    """The ``gcp_list.txt`` text of ``points`` (one line per observation)."""
-    lines = [crs]
-    for cp in points:
-        for image, u, v in cp.observations:
-            lines.append(f"{cp.xyz[0]:.4f} {cp.xyz[1]:.4f} {cp.xyz[2]:.4f} {u:.3f} {v:.3f} {image} {cp.name}")
-    return "\n".join(lines) + "\n"
+from gsrecon.core.io.gcps import ControlPoint
+from gsrecon.core.similarity import solve_similarity
 
 
 def _projections(rec) -> dict[str, np.ndarray]:
@@ -171,8 +98,6 @@ class GcpFit:
 def gcp_similarity(placed: list[PlacedPoint]) -> GcpFit:
     """The similarity model -> survey through the placed points (>= 3), each point's residual, and each
     point's error when it is left out of the fit (with >= 4 points: 3 must remain)."""
-    from gsrecon.fusion.similarity import solve_similarity
-
     src = np.array([p.model_xyz for p in placed])
     dst = np.array([p.survey_xyz for p in placed])
     names = [p.name for p in placed]

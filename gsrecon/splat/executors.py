@@ -1,6 +1,6 @@
 """Executors of per-block training: blocks as Ray tasks on a local or remote Ray cluster.
 
-The task body is :func:`gsrecon.splat.fit.fit_block`, the very function the in-process executor
+The task body is :func:`gsrecon.splat.block.fit_block`, the very function the in-process executor
 calls, so both give the same outputs for the same seed. A task that dies with its worker (node
 lost, out of memory) is retried ``max_retries`` times and resumes from the block's last
 checkpoint; an exception raised by the block itself (bad input) is not retried.
@@ -12,6 +12,8 @@ import dataclasses
 import logging
 import os
 import pathlib
+
+from gsrecon.splat.block import fit_block
 
 log = logging.getLogger(__name__)
 
@@ -30,7 +32,6 @@ def fit_blocks_ray(blocks: list[dict], sfm_dir, out, cfg, *, holdout=(), images_
         import ray
     except ImportError as e:  # pragma: no cover - ray is a dependency
         raise RuntimeError("--executor ray needs the 'ray' package (pip install ray)") from e
-    from gsrecon.splat.fit import fit_block
 
     started = False
     if not ray.is_initialized():

@@ -33,8 +33,16 @@ from typing import Literal
 import numpy as np
 
 from gsrecon.core.errors import ConfigError, InputDataError
-from gsrecon.core.io.atomic import read_json, write_json
+from gsrecon.core.frames import RasterGrid
+from gsrecon.core.io.atomic import write_json
 from gsrecon.core.io.clouds import PointCloud, write_cloud
+from gsrecon.core.io.rasters import write_geotiff
+from gsrecon.splat.artifacts import crop_box, load_block_gaussians, merged_gaussians, read_blocks, read_fit
+from gsrecon.splat.losses import depth_to_points, expected_depth
+from gsrecon.splat.projection import quat_to_rotmat
+from gsrecon.splat.propagation import PropagationConfig, nearest_sources, propagate
+from gsrecon.splat.rasterizer import rasterize
+from gsrecon.splat.views import load_views
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,63 +87,9 @@ class OrthoConfig:
             raise ConfigError("ortho: gsd_m > 0, tile_px >= 16, 0 < min_alpha <= 1 required")
 
 
-def read_fit(fit_dir) -> dict:
-    fit_dir = pathlib.Path(fit_dir)
-    data = read_json(fit_dir / "fit.json")
-    blocks = [b for b in data.get("blocks", []) if b.get("status") == "ok" and b.get("gaussians")]
-    if not blocks:
-        raise InputDataError(f"{fit_dir / 'fit.json'}: no fitted block to export")
-    for b in blocks:
-        if not (fit_dir / b["gaussians"]).exists():
-            raise InputDataError(f"{fit_dir / b['gaussians']}: Gaussian file missing (was the fit interrupted?)")
-    return {**data, "blocks": blocks, "_dir": fit_dir}
-
-
-def crop_box(block: dict, blocks: list[dict]) -> list[float]:
-    """The box a fitted block keeps when blocks are merged: its core box, with every side that no
-    other fitted block continues opened to infinity, so the scene's outer blocks keep what their
-    views saw beyond the sparse points' bounding box (or beside a block that could not be fitted)."""
-    x0, y0, x1, y1 = block["core_box"]
-    tol = 1e-6 * max(1.0, x1 - x0, y1 - y0)
-    others = [b["core_box"] for b in blocks]       # a box never continues itself
-
-    def continued(side: int) -> bool:
-        # side 0 = west (xmin), 1 = south, 2 = east, 3 = north; a neighbour starts where this one ends
-        lo, hi = (1, 3) if side in (0, 2) else (0, 2)                   # the extent along the side
-        for o in others:
-            if abs(o[(side + 2) % 4] - block["core_box"][side]) <= tol and \
-                    min(o[hi], block["core_box"][hi]) - max(o[lo], block["core_box"][lo]) > tol:
-                return True
-        return False
-
-    inf = float("inf")
-    return [x0 if continued(0) else -inf, y0 if continued(1) else -inf,
-            x1 if continued(2) else inf, y1 if continued(3) else inf]
-
-
-def load_block_gaussians(fit: dict, block: dict, crop: bool = True):
-    """The block's Gaussians in its local frame (origin in ``block['origin']``), cropped to its
-    :func:`crop_box` when ``crop``."""
-    import torch
-
-    from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians
-
-    origin = np.asarray(block["origin"], dtype=np.float64)
-    g = Gaussians.from_ply(fit["_dir"] / block["gaussians"], origin=origin)
-    if crop:
-        box = np.asarray(crop_box(block, fit["blocks"])) - np.array([origin[0], origin[1], origin[0], origin[1]])
-        m = g.means.detach()
-        keep = (m[:, 0] >= box[0]) & (m[:, 0] < box[2]) & (m[:, 1] >= box[1]) & (m[:, 1] < box[3])
-        with torch.no_grad():
-            g = Gaussians(*(getattr(g, n)[keep] for n in PARAM_NAMES), max_sh_degree=g.max_sh_degree)
-    return g, origin
-
-
 def gaussian_points(g, origin, cfg: ExportConfig) -> PointCloud:
     """Filtered centres (plus disc samples) of one block's Gaussians as a georeferenced cloud."""
     import torch
-
-    from gsrecon.splat.projection import quat_to_rotmat
 
     with torch.no_grad():
         s = g.scales
@@ -169,9 +123,6 @@ def block_views(fit: dict, block: dict, downscale: int = 0):
     """The training views of a fitted block, with the images down-sampled by ``downscale`` (0:
     half the training down-sampling, at most full resolution: the Gaussians render finer than
     they were trained, and the propagation then matches patches of the finer images)."""
-    from gsrecon.splat.fit import read_blocks
-    from gsrecon.splat.views import load_views
-
     blocks = read_blocks(fit["blocks_json"])
     src = next((b for b in blocks["blocks"] if b["id"] == block["block_id"]), None)
     if src is None:
@@ -186,9 +137,6 @@ def block_views(fit: dict, block: dict, downscale: int = 0):
 def depth_points(g, views, cfg: ExportConfig) -> PointCloud:
     """Multi-view consistent points of the propagated depth maps of ``views`` (local frame)."""
     import torch
-
-    from gsrecon.splat.losses import depth_to_points, expected_depth
-    from gsrecon.splat.propagation import PropagationConfig, nearest_sources, propagate
 
     pc = PropagationConfig(passes=cfg.passes)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -270,35 +218,10 @@ def export_dense(fit_dir, out, cfg: ExportConfig = ExportConfig()) -> ExportResu
     return ExportResult(len(cloud), per_block, pathlib.Path(out))
 
 
-def merged_gaussians(fit: dict):
-    """All blocks' Gaussians of a fit (:func:`read_fit`), each cropped to its :func:`crop_box`, in one
-    local frame (the first block's origin); returns (gaussians, origin)."""
-    import torch
-
-    from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians
-
-    parts, origin = [], None
-    for b in fit["blocks"]:
-        g, o = load_block_gaussians(fit, b, crop=True)
-        if origin is None:
-            origin = o
-        with torch.no_grad():
-            g.means.data += torch.tensor(o - origin, dtype=torch.float32)
-        parts.append(g)
-    degree = min(p.max_sh_degree for p in parts)
-    with torch.no_grad():
-        tensors = [torch.cat([getattr(p, n) if n != "sh_rest" else p.sh_rest[:, :(degree + 1) ** 2 - 1]
-                              for p in parts]) for n in PARAM_NAMES]
-    return Gaussians(*tensors, max_sh_degree=degree), origin
-
-
 def render_ortho(gaussians, origin, grid, cfg: OrthoConfig = OrthoConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Render ``grid`` (a :class:`RasterGrid` in the georeferenced frame) from above: returns the
     orthophoto [H, W, 3] uint8, the DSM [H, W] float32 (NaN where empty) and alpha [H, W]."""
     import torch
-
-    from gsrecon.splat.losses import expected_depth
-    from gsrecon.splat.rasterizer import rasterize
 
     with torch.no_grad():
         zc = float(gaussians.means[:, 2].max()) + 10.0
@@ -330,9 +253,6 @@ def render_ortho(gaussians, origin, grid, cfg: OrthoConfig = OrthoConfig()) -> t
 def export_ortho(fit_dir, out_dir, cfg: OrthoConfig = OrthoConfig(), bounds=None) -> dict:
     """Write ``out_dir/ortho.tif`` and ``out_dir/dsm.tif`` covering ``bounds`` (xmin, ymin, xmax,
     ymax; default the union of the blocks' core boxes)."""
-    from gsrecon.core.frames import RasterGrid
-    from gsrecon.core.io.rasters import write_geotiff
-
     fit = read_fit(fit_dir)
     if bounds is None:
         boxes = np.array([b["core_box"] for b in fit["blocks"]])

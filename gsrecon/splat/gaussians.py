@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from gsrecon.core.errors import InputDataError
+from gsrecon.core.io.atomic import atomic_path
 from gsrecon.splat.rasterizer import rasterize
 from gsrecon.splat.result import RasterResult
 from gsrecon.splat.sh import C0, eval_sh, num_sh_bases
@@ -139,8 +140,6 @@ class Gaussians(torch.nn.Module):
         """3DGS PLY layout (x y z nx ny nz f_dc_* f_rest_* opacity scale_* rot_*), raw parameters;
         positions shifted back by ``origin`` to the georeferenced frame (float64 on disk)."""
         from plyfile import PlyData, PlyElement
-
-        from gsrecon.core.io.atomic import atomic_path
 
         with torch.no_grad():
             xyz = self.means.double().cpu().numpy() + np.asarray(origin, dtype=np.float64)

@@ -19,9 +19,9 @@ except ImportError:  # pragma: no cover - lightning is a dependency
     import pytorch_lightning as pl
 
 from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians, View
-from gsrecon.splat.losses import (depth_normals, expected_depth, normal_loss, photometric_loss, psnr,
-                                  scale_loss, ssim)
+from gsrecon.splat.losses import depth_normals, expected_depth, normal_loss, photometric_loss, psnr, scale_loss, ssim
 from gsrecon.splat.propagation import nearest_sources, new_gaussians, propagate
+from gsrecon.splat.sh import sh_degree_at
 from gsrecon.splat.strategy import Densifier, replace_parameters
 
 
@@ -65,7 +65,7 @@ class SplatModule(pl.LightningModule):
         return torch.utils.data.DataLoader(range(self.cfg.iterations), batch_size=None, shuffle=False)
 
     def sh_degree(self, it: int) -> int:
-        return min(self.gaussians.max_sh_degree, (it - 1) // max(self.cfg.sh_interval, 1))
+        return sh_degree_at(it, self.gaussians.max_sh_degree, self.cfg.sh_interval)
 
     def losses(self, view: View, it: int) -> tuple[torch.Tensor, dict, object]:
         c = self.cfg

@@ -25,7 +25,8 @@ import torch
 import torch.nn.functional as F
 
 from gsrecon.core.errors import ConfigError
-from gsrecon.splat.gaussians import View
+from gsrecon.splat.gaussians import View, rgb_to_sh_dc
+from gsrecon.splat.sh import num_sh_bases
 
 
 @dataclasses.dataclass(frozen=True)
@@ -267,9 +268,6 @@ def new_gaussians(ref: View, prop: Propagated, depth: torch.Tensor, alpha: torch
                   generator: torch.Generator, max_sh_degree: int) -> dict[str, torch.Tensor] | None:
     """Raw parameters of Gaussians at the back-projected pixels where the propagated depth
     disagrees with the rendered one (or nothing was rendered); None when there are none."""
-    from gsrecon.splat.gaussians import rgb_to_sh_dc
-    from gsrecon.splat.sh import num_sh_bases
-
     z = depth[..., 0]
     rendered = alpha[..., 0] > 0.5
     rel = (prop.depth - z).abs() / prop.depth.clamp_min(1e-6)

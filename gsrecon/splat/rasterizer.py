@@ -33,7 +33,7 @@ import math
 import torch
 
 from gsrecon.splat._inputs import check_inputs
-from gsrecon.splat.projection import ALPHA_MIN, ALPHA_MAX, T_MIN, pixel_radii, project_gaussians
+from gsrecon.splat.projection import ALPHA_MAX, ALPHA_MIN, T_MIN, pixel_radii, project_gaussians
 from gsrecon.splat.result import RasterResult
 
 CHUNK_K = 32            # Gaussians per item

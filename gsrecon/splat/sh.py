@@ -21,6 +21,12 @@ def num_sh_bases(degree: int) -> int:
     return (degree + 1) ** 2
 
 
+def sh_degree_at(iteration: int, max_degree: int, interval: int) -> int:
+    """The SH degree a fit uses at ``iteration`` (1-based): raised by one every ``interval`` iterations,
+    up to ``max_degree`` (the 3DGS schedule)."""
+    return min(max_degree, (iteration - 1) // max(interval, 1))
+
+
 def sh_basis(degree: int, dirs: torch.Tensor) -> torch.Tensor:
     """Basis functions [..., (degree+1)^2] at unit directions ``dirs`` [..., 3]."""
     if not 0 <= degree <= 3:

@@ -15,6 +15,7 @@ import torch
 
 from gsrecon.core.errors import ConfigError
 from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians
+from gsrecon.splat.projection import quat_to_rotmat
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,8 +131,6 @@ class Densifier:
             extra[k].append(getattr(g, k).data[clone])
         # split: two children sampled from the parent, scales shrunk; the parent is removed
         if split.any():
-            from gsrecon.splat.projection import quat_to_rotmat
-
             s = g.scales[split]
             R = quat_to_rotmat(g.quats[split])
             for _ in range(2):

@@ -9,6 +9,8 @@ import numpy as np
 import torch
 
 from gsrecon.core.errors import InputDataError
+from gsrecon.core.io.rasters import read_image
+from gsrecon.sfm.colmap import load_model
 from gsrecon.splat.gaussians import View
 
 
@@ -30,9 +32,6 @@ def load_views(sfm_dir, names: list[str], *, images_dir=None, downscale: int = 1
     """The registered images ``names`` of the SfM model in ``sfm_dir`` as :class:`View` s
     (``model``: the ``load_model(sfm_dir)`` pair, when the caller has read it already)."""
     import cv2
-
-    from gsrecon.core.io.rasters import read_image
-    from gsrecon.sfm.colmap import load_model
 
     rec, info = model or load_model(sfm_dir)
     folder = pathlib.Path(images_dir or info.get("images_dir") or "")
@@ -71,8 +70,6 @@ def load_views(sfm_dir, names: list[str], *, images_dir=None, downscale: int = 1
 
 def block_points(sfm_dir, point_ids: list[int], origin=np.zeros(3), model=None) -> tuple[np.ndarray, np.ndarray]:
     """xyz (shifted by ``origin``) and rgb in [0, 1] of the sparse points ``point_ids``."""
-    from gsrecon.sfm.colmap import load_model
-
     rec, _ = model or load_model(sfm_dir)
     pts = [rec.points3D[int(i)] for i in point_ids if int(i) in rec.points3D]
     if not pts:

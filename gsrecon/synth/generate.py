@@ -25,6 +25,7 @@ from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.atomic import atomic_path, write_json, write_text
 from gsrecon.core.io.cityjson import write_cityjson
 from gsrecon.core.io.clouds import write_las, write_ply
+from gsrecon.core.io.gcps import GCP_FILE, gcp_list_text
 from gsrecon.core.io.rasters import write_geotiff, write_image
 from gsrecon.core.runtime import progress
 from gsrecon.synth import render, scene as scene_mod, sensors, truth
@@ -121,8 +122,6 @@ def synthesize(cfg: SynthConfig, out: str | pathlib.Path) -> SynthResult:
     # ground control: the survey and its marks in the photographs
     gcp_truth, survey = truth.control_points(sc, r, poses, K, np.random.default_rng([cfg.seed, 5]))
     if survey:
-        from gsrecon.sfm.gcp import GCP_FILE, gcp_list_text
-
         write_text(out / GCP_FILE, gcp_list_text(LOCAL_FRAME, survey))
         write_json(out / "gt" / "gcps.json", {"frame": LOCAL_FRAME, "gcps": gcp_truth,
                                                "survey_sigma_m": [cfg.gcp_sigma_m, cfg.gcp_sigma_m, cfg.gcp_sigma_z_m],

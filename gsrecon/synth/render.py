@@ -16,7 +16,7 @@ import numpy as np
 
 from gsrecon.core.frames import pixel_rays
 from gsrecon.synth.noise import ValueNoise
-from gsrecon.synth.scene import CAR, CROWN, ROOF, TERRAIN, TRUNK, WALL, BUILDING_GROUND, Scene
+from gsrecon.synth.scene import BUILDING_GROUND, CAR, CROWN, ROOF, TERRAIN, TRUNK, WALL, Scene
 
 SKY = np.array([0.68, 0.78, 0.92])
 AMBIENT, DIFFUSE = 0.38, 0.72

@@ -7,6 +7,7 @@ import numpy as np
 
 from gsrecon.core.frames import project
 from gsrecon.core.io.clouds import PointCloud
+from gsrecon.core.io.gcps import ControlPoint
 from gsrecon.core.runtime import progress
 from gsrecon.synth.render import Renderer
 from gsrecon.synth.scene import BUILDING_GROUND, TERRAIN, Scene
@@ -107,11 +108,9 @@ def control_points(scene: Scene, renderer: Renderer, poses: list[CameraPose], K:
     chosen, up to ``gcp_count``, among crossings at least 3 cameras see.
 
     Returns (truth: name and exact position of each, the survey as written to ``gcp_list.txt``:
-    :class:`~gsrecon.sfm.gcp.ControlPoint` with the surveyed position (``gcp_sigma_m`` noise) and
+    :class:`~gsrecon.core.io.gcps.ControlPoint` with the surveyed position (``gcp_sigma_m`` noise) and
     every image that sees the target, marked at its projection plus ``gcp_click_sigma_px`` noise).
     The targets are not painted into the photographs: the marks stand for an operator's clicks."""
-    from gsrecon.sfm.gcp import ControlPoint
-
     cfg = scene.cfg
     if cfg.gcp_count == 0:
         return [], []

@@ -13,7 +13,7 @@ import numpy as np
 
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
-from gsrecon.core.io.atomic import atomic_path, require_file
+from gsrecon.core.io.atomic import atomic_path, read_json, require_file
 
 _PIXEL_SCALE, _TIEPOINT, _GEOKEYS, _NODATA = 33550, 33922, 34735, 42113
 USER_DEFINED = 32767
@@ -115,8 +115,6 @@ def read_image(path, *, grayscale: bool = False) -> np.ndarray:
 
 def read_raster(path, sidecar=None) -> tuple[np.ndarray, RasterGrid]:
     """A georeferenced raster: a GeoTIFF, or an image with a JSON sidecar (``X.json`` by default)."""
-    from gsrecon.core.io.atomic import read_json
-
     path = pathlib.Path(path)
     if path.suffix.lower() in (".tif", ".tiff"):
         return read_geotiff(path)

@@ -1,0 +1,56 @@
+"""The cloud stages: ``ground`` and ``buildings``."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from gsrecon.cli.common import command, run_stage, stage_config
+from gsrecon.core.errors import ConfigError
+from gsrecon.geom.buildings import LOD_OF, LODS
+
+
+def cmd_ground(args) -> int:
+    run_stage("ground", {"cloud": args.cloud}, args.out, stage_config(args, "ground"))
+    return 0
+
+
+def cmd_buildings(args) -> int:
+    cfg = stage_config(args, "buildings")
+    method = args.method
+    if args.lod:
+        implied = "lines" if args.lod == "1.3" and args.ortho else LODS[args.lod]
+        if method and LOD_OF[method] != args.lod:
+            raise ConfigError(f"--method {method} builds LoD{LOD_OF[method]}, not the --lod {args.lod} asked for")
+        method = method or implied
+    if method:
+        cfg = dataclasses.replace(cfg, method=method)
+    # without --ground the ground stage runs first, with the ground section of --config
+    ground_cfg = None if args.ground else stage_config(args, "ground") if args.config else None
+    inputs = {"cloud": args.cloud, "ground": args.ground, "tree_mask": args.tree_mask,
+              "tree_mask_grid": args.tree_mask_grid, "ortho": args.ortho, "ortho_grid": args.ortho_grid}
+    report = run_stage("buildings", inputs, args.out, cfg, ground_cfg=ground_cfg)
+    return 0 if not report.failed else 1
+
+
+def register(sub) -> None:
+    gr = command(sub, "ground", cmd_ground, "ground / non-ground classification and DTM (CSF + re-test)")
+    gr.add_argument("cloud", help=".las, .laz or .ply")
+    gr.add_argument("--out", required=True, help="folder for ground.las, dtm.tif, report.json/.md")
+
+    bu = command(sub, "buildings", cmd_buildings,
+                 "building solids from a cloud (LoD2.2 over the roof planes, LoD1.2 boxes where that fails)")
+    bu.add_argument("cloud", help=".las, .laz or .ply in a projected metric frame")
+    bu.add_argument("--out", required=True, help="folder for buildings.city.json/.obj/.stl, footprints.geojson, ...")
+    bu.add_argument("--ground", help="the cloud's ground result (a folder written by gsrecon ground); without it "
+                                     "the ground stage runs first, into OUT/ground")
+    bu.add_argument("--tree-mask", help="tree mask raster (GeoTIFF, or PNG with a JSON grid sidecar)")
+    bu.add_argument("--tree-mask-grid", help="the PNG mask's grid JSON (default: MASK.json)")
+    bu.add_argument("--ortho", help="orthophoto in the cloud's frame (GeoTIFF, or an image with a JSON grid "
+                                    "sidecar): the lines method reads roof lines from it")
+    bu.add_argument("--ortho-grid", help="the orthophoto image's grid JSON (default: ORTHO.json)")
+    bu.add_argument("--lod", choices=["1.2", "1.3", "2.2"],
+                    help="level of detail: 1.2 boxes, 1.3 stepped blocks (lines with --ortho, else planes), "
+                         "2.2 sloped roofs (default)")
+    bu.add_argument("--method", choices=list(LOD_OF),
+                    help="boxes (LoD1.2), lines (orthophoto roof lines, LoD1.3), planes (roof-plane outlines, "
+                         "LoD1.3), lod22 (roof-plane partition, LoD2.2; the default)")

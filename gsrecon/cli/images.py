@@ -1,0 +1,112 @@
+"""The image stages: ``sfm``, ``partition``, ``fit``, ``export``, ``segment``, and the tree model's
+``train-treeseg`` and ``export-onnx``."""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+
+from gsrecon.cli.common import command, run_stage, stage_config
+from gsrecon.seg.export import export_onnx, load_checkpoint
+from gsrecon.seg.train import cli_main
+from gsrecon.splat.executors import RayConfig
+
+
+def cmd_sfm(args) -> int:
+    cfg = stage_config(args, "sfm", values={"known_poses": True} if args.known_poses else None)
+    run_stage("sfm", {"images": args.images, "cameras": args.cameras, "gcps": args.gcps}, args.out, cfg)
+    return 0
+
+
+def cmd_partition(args) -> int:
+    run_stage("partition", {"sfm": args.sfm}, args.out, stage_config(args, "partition"))
+    return 0
+
+
+def cmd_fit(args) -> int:
+    cfg = stage_config(args, "fit", preset=args.quality)
+    ray_cfg = RayConfig(address=args.ray_address, cpus_per_task=args.ray_cpus, gpus_per_task=args.ray_gpus)
+    report = run_stage("fit", {"blocks": args.blocks, "images": args.images}, args.out, cfg, block_id=args.block,
+                       resume=not args.restart, executor=args.executor, ray_cfg=ray_cfg)
+    st = report.summary["scene_test"]
+    if st.get("n_views"):
+        print(f"held-out views of the merged blocks: {st['n_views']}, PSNR {st['psnr_db']:.2f} dB, "
+              f"SSIM {st['ssim']:.3f}")
+    return 0
+
+
+def cmd_export(args) -> int:
+    if not args.out and not args.ortho:
+        raise SystemExit("gsrecon export: give --out DENSE.ply and/or --ortho DIR")
+    parts = tuple(p for p, given in (("dense", args.out), ("ortho", args.ortho)) if given)
+    out = pathlib.Path(args.ortho or pathlib.Path(args.out).parent)
+    run_stage("export", {"fit": args.fit}, out, stage_config(args, "export"),
+              dense=pathlib.Path(args.out) if args.out else None,
+              ortho_dir=pathlib.Path(args.ortho) if args.ortho else None, gsd_m=args.gsd, parts=parts)
+    return 0
+
+
+def cmd_segment(args) -> int:
+    out = pathlib.Path(args.out)
+    run_stage("segment", {"ortho": args.ortho, "model": args.model}, out.parent, stage_config(args, "segment"),
+              mask=out)
+    return 0
+
+
+def cmd_train_treeseg(args) -> int:
+    cli_main(args.lightning_args)
+    return 0
+
+
+def cmd_export_onnx(args) -> int:
+    worst = export_onnx(load_checkpoint(args.checkpoint), args.out, opset=args.opset)
+    print(f"exported {args.checkpoint} -> {args.out} (ONNX Runtime vs PyTorch: max |diff| {worst:.2e})")
+    return 0
+
+
+def register(sub) -> None:
+    sf = command(sub, "sfm", cmd_sfm, "images -> georeferenced sparse model (pycolmap)")
+    sf.add_argument("images")
+    sf.add_argument("--out", required=True)
+    sf.add_argument("--cameras", help="cameras.json with K, poses and GPS centres (default: IMAGES/../cameras.json)")
+    sf.add_argument("--known-poses", action="store_true", help="skip mapping; triangulate from the given poses")
+    sf.add_argument("--gcps", help="ground control points, OpenDroneMap gcp_list.txt (default: "
+                                   "IMAGES/../gcp_list.txt when present)")
+
+    pa = command(sub, "partition", cmd_partition, "split the sparse model into blocks and assign images")
+    pa.add_argument("sfm", help="folder written by gsrecon sfm")
+    pa.add_argument("--out", required=True)
+
+    fi = command(sub, "fit", cmd_fit, "per-block Gaussian-splatting training (Lightning, checkpoints, TensorBoard)")
+    fi.add_argument("blocks", help="blocks.json written by gsrecon partition (or its folder)")
+    fi.add_argument("--out", required=True, help="folder for fit.json and one folder per block")
+    fi.add_argument("--block", help="fit only this block id")
+    fi.add_argument("--quality", choices=["draft", "default", "high"], help="iteration and densification budget")
+    fi.add_argument("--images", help="images folder (default: the one recorded by gsrecon sfm)")
+    fi.add_argument("--executor", choices=["local", "ray"], default="local")
+    fi.add_argument("--restart", action="store_true", help="ignore existing checkpoints")
+    fi.add_argument("--ray-address", help="Ray cluster to join (default: start a local instance)")
+    fi.add_argument("--ray-cpus", type=int, default=1, help="CPUs per block task")
+    fi.add_argument("--ray-gpus", type=float, default=0.0, help="GPUs per block task")
+
+    ex = command(sub, "export", cmd_export, "dense cloud, true orthophoto and DSM from fitted blocks")
+    ex.add_argument("fit", help="folder written by gsrecon fit")
+    ex.add_argument("--out", help="dense cloud (.ply, .las, .laz)")
+    ex.add_argument("--ortho", help="folder for ortho.tif, dsm.tif, ortho.json")
+    ex.add_argument("--gsd", type=float, default=0.1, help="orthophoto / DSM ground sample distance (m)")
+
+    sg = command(sub, "segment", cmd_segment, "tree mask of an orthophoto (sliding window, ONNX Runtime or PyTorch)")
+    sg.add_argument("ortho")
+    sg.add_argument("--model", required=True, help=".onnx (ONNX Runtime) or a checkpoint (PyTorch)")
+    sg.add_argument("--out", required=True, help=".tif keeps the georeferencing; .png writes a sidecar .json")
+
+    tt = sub.add_parser("train-treeseg", help="train the tree U-Net (LightningCLI: fit --config configs/treeseg.yaml)",
+                        add_help=False)
+    tt.add_argument("lightning_args", nargs=argparse.REMAINDER)
+    tt.set_defaults(func=cmd_train_treeseg, quiet=False, verbose=False)
+
+    eo = command(sub, "export-onnx", cmd_export_onnx, "checkpoint -> ONNX, checked against PyTorch with ONNX Runtime",
+                 config=False)
+    eo.add_argument("checkpoint")
+    eo.add_argument("--out", required=True)
+    eo.add_argument("--opset", type=int, default=17)

@@ -1,0 +1,121 @@
+"""The buildings stage's files: CityJSON, OBJ, STL, footprints GeoJSON, ``planes.json`` and the report."""
+
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+import shapely
+import trimesh
+
+from gsrecon.core.config import to_dict
+from gsrecon.core.frames import RasterGrid
+from gsrecon.core.io import write_json
+from gsrecon.core.io.atomic import atomic_path
+from gsrecon.core.io.cityjson import BuildingSolid, face_normal, solid_to_trimesh, triangulate_face, write_cityjson
+from gsrecon.core.io.rasters import write_geotiff
+from gsrecon.geom import candidates as C
+from gsrecon.geom.buildings import BuildingsConfig, BuildingsResult
+
+
+def _join_rings(rings: list[list[int]]) -> list[int]:
+    """One ring through rings that share vertices, joined at a shared vertex each (a figure of eight where
+    two pieces of one plane touch at a point, as the ground truth's faces are)."""
+    out, rest = list(rings[0]), [list(r) for r in rings[1:]]
+    while rest:
+        for k, r in enumerate(rest):
+            shared = set(out) & set(r)
+            if shared:
+                v = min(shared)
+                i, j = out.index(v), r.index(v)
+                out = out[i:] + out[:i] + r[j:] + r[:j]
+                rest.pop(k)
+                break
+        else:
+            raise ValueError("rings share no vertex")
+    return out
+
+
+def roof_planes_of(solid: BuildingSolid, building_id: str, n_points: int) -> list[dict]:
+    """The roof planes of a solid in the ``planes.json`` format: its roof faces, where pieces of one plane
+    touch at a vertex (two halves of a main roof split by a wing's ridge end) joined into one plane, as
+    the ground truth has them."""
+    V = solid.vertices
+    faces = []
+    for f, sem in zip(solid.faces, solid.semantics):
+        if sem == "RoofSurface":
+            n = face_normal(V[f[0]])
+            area = sum(0.5 * float(np.linalg.norm(np.cross(V[b] - V[a], V[c] - V[a])))
+                       for a, b, c in triangulate_face(V, f))
+            faces.append((f[0], n, float(-(n @ V[f[0]].mean(axis=0))), area))
+    parent = list(range(len(faces)))
+
+    def root(i):
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    for i in range(len(faces)):
+        for j in range(i + 1, len(faces)):
+            (ri, ni, di, _), (rj, nj, dj, _) = faces[i], faces[j]
+            if float(ni @ nj) > 1 - 1e-6 and abs(di - dj) < 1e-3 and set(ri) & set(rj):
+                parent[root(j)] = root(i)
+    out = []
+    for g in sorted({root(i) for i in range(len(faces))}):
+        members = [faces[i] for i in range(len(faces)) if root(i) == g]
+        ring = _join_rings([m[0] for m in members])
+        n = members[0][1]
+        out.append({"building_id": building_id, "normal": [float(x) for x in n], "d": members[0][2],
+                    "polygon": [[float(x) for x in V[v]] for v in ring],
+                    "area_m2": round(sum(m[3] for m in members), 4), "n_points": n_points})
+    return out
+
+
+def planes_json(result: BuildingsResult) -> dict:
+    """The roof planes of the models in the ground truth's ``planes.json`` format."""
+    planes = []
+    for r in result.models:
+        if r.solid.lod != "1.2":
+            planes += roof_planes_of(r.solid, r.id, r.n_points)
+            continue
+        ring = np.asarray(r.footprint.exterior.coords)[:-1]
+        planes.append({"building_id": r.id, "normal": [0.0, 0.0, 1.0], "d": -r.z_roof,
+                       "polygon": [[float(x), float(y), r.z_roof] for x, y in ring],
+                       "area_m2": round(float(r.footprint.area), 4), "n_points": r.n_points})
+    return {"planes": planes}
+
+
+def write_buildings(out_dir, result: BuildingsResult, *, source: str = "", config: BuildingsConfig | None = None,
+                    ortho: np.ndarray | None = None, ortho_grid: RasterGrid | None = None) -> dict:
+    """``buildings.city.json``, ``buildings.obj``, ``buildings.stl``, ``footprints.geojson``,
+    ``planes.json`` and ``report.json`` in ``out_dir`` (each written whole or not at all); with an
+    orthophoto, ``crops/ID.tif`` — each building's crop (footprint + 1 m), georeferenced."""
+
+
+    out = pathlib.Path(out_dir)
+    models = result.models
+    write_cityjson(out / "buildings.city.json", [r.solid for r in models],
+                   metadata={"title": "gsrecon buildings", "source": source})
+    meshes = [solid_to_trimesh(r.solid) for r in models]
+    mesh = trimesh.util.concatenate(meshes) if meshes else trimesh.Trimesh()
+    for ext in ("obj", "stl"):
+        with atomic_path(out / f"buildings.{ext}") as tmp:
+            mesh.export(str(tmp), file_type=ext)
+    features = [{"type": "Feature", "properties": r.to_json(),
+                 "geometry": shapely.geometry.mapping(r.footprint) if r.footprint is not None else None}
+                for r in result.records]
+    write_json(out / "footprints.geojson", {"type": "FeatureCollection", "features": features})
+    write_json(out / "planes.json", planes_json(result))
+    crops = 0
+    if ortho is not None and ortho_grid is not None:
+        for r in result.records:
+            cropped = C.ortho_crop(ortho, ortho_grid, r.footprint) if r.footprint is not None else None
+            if cropped is not None:
+                write_geotiff(out / "crops" / f"{r.id}.tif", *cropped)
+                crops += 1
+    report = {"source": source, "crops": crops, "buildings": len(result.records), "models": len(models),
+              "valid": sum(1 for r in models if not r.problems), "ground_share": result.ground_share,
+              "removed": result.removed, "seconds": result.seconds, "records": [r.to_json() for r in result.records],
+              "config": to_dict(config) if config else None}
+    write_json(out / "report.json", report)
+    return report

@@ -1,0 +1,107 @@
+"""Chimneys on a LoD2.2 roof: compact clusters of points standing above the roof model, each a box
+unioned into the solid (manifold3d) where the solid stays valid."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import manifold3d
+import numpy as np
+import shapely
+from sklearn.cluster import DBSCAN
+
+from gsrecon.core.errors import InputDataError
+from gsrecon.core.io.cityjson import check_solid
+from gsrecon.geom.footprint import dominant_orientation, solid_from_manifold
+from gsrecon.geom.model import RoofModel
+from gsrecon.geom.roofs import plane_z
+
+
+@dataclasses.dataclass(frozen=True)
+class ChimneyConfig:
+    min_points: int = 3                # points above the roof that make a chimney (0 = no chimneys)
+    min_height_m: float = 0.5
+    min_side_m: float = 0.3
+    max_side_m: float = 2.0
+
+
+def chimney_boxes(pts: np.ndarray, residual: np.ndarray, theta: float, cfg: ChimneyConfig) -> list[tuple]:
+    """Chimneys as (footprint polygon, top z): compact clusters of points standing more than
+    ``min_height_m`` above the roof model, at one height. Each top is a square-ish box aligned with
+    the building: per axis the mid-range of its points, the size their range x (n + 1) / (n - 1) (the
+    unbiased bounds of n uniform samples), at least ``min_side_m``."""
+
+    hi = np.flatnonzero(np.nan_to_num(residual, nan=-np.inf) > cfg.min_height_m)
+    if len(hi) < cfg.min_points:
+        return []
+    lab = DBSCAN(eps=1.0, min_samples=cfg.min_points).fit_predict(pts[hi, :2])
+    c, s = np.cos(theta), np.sin(theta)
+    R = np.array([[c, -s], [s, c]])
+    out = []
+    for k in np.unique(lab[lab >= 0]):
+        p = pts[hi[lab == k]]
+        top = float(np.median(p[:, 2]))
+        p = p[np.abs(p[:, 2] - top) <= 0.15]   # the top's points (those on its sides are not uniform)
+        n = len(p)
+        if n < cfg.min_points:
+            continue
+        uv = p[:, :2] @ R                      # building-aligned coordinates
+        lo, up = uv.min(axis=0), uv.max(axis=0)
+        if (up - lo).max() > cfg.max_side_m:
+            continue
+        size = np.maximum((up - lo) * (n + 1) / (n - 1), cfg.min_side_m)
+        mid = (lo + up) / 2
+        corners = np.array([mid + np.array([a, b]) * size / 2 for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+        out.append((shapely.Polygon(corners @ R.T), top))
+    return out
+
+
+def _ring_samples(poly, step: float = 0.25) -> np.ndarray:
+    ring = poly.exterior
+    return np.array([ring.interpolate(d).coords[0] for d in np.arange(0.0, ring.length, step)])
+
+
+def add_chimneys(bid: str, model: RoofModel, pts: np.ndarray, fp, cfg: ChimneyConfig) -> RoofModel:
+    """The model with its chimney boxes unioned in (manifold3d); a chimney that would break the solid is
+    left out."""
+    import shapely
+
+    boxes = chimney_boxes(pts, model.residual, dominant_orientation(np.asarray(fp.exterior.coords)), cfg)
+    if not boxes:
+        return model
+    v, t = model.mesh
+    solid_m = manifold3d.Manifold(manifold3d.Mesh64(vert_properties=np.ascontiguousarray(v, dtype=np.float64),
+                                                    tri_verts=np.ascontiguousarray(t, dtype=np.uint32)))
+    if solid_m.is_empty():
+        return model
+    added = 0
+    for poly, top in boxes:
+        if not fp.contains(poly):
+            continue
+        ring = np.asarray(shapely.orient_polygons(poly).exterior.coords)[:-1]
+        k = model.partition.plane_of(ring)
+        if (k < 0).any():
+            continue
+        roof = min(float(plane_z(*model.planes[kk], ring[i:i + 1])[0]) for i, kk in enumerate(k))
+        # a chimney stands above every roof around it; points above their own cell only (a step put a
+        # little off, a mislabelled cell) are not one
+        around = _ring_samples(poly.buffer(0.5, join_style="mitre"))
+        ka = model.partition.plane_of(around)
+        near_roof = max((float(plane_z(*model.planes[kk], around[i:i + 1])[0]) for i, kk in enumerate(ka) if kk >= 0),
+                        default=roof)
+        if top < near_roof + 0.3:
+            continue
+        bottom = roof - 0.5
+        box = manifold3d.Manifold.extrude(manifold3d.CrossSection([ring]), top - bottom).translate((0.0, 0.0, bottom))
+        trial = solid_m + box
+        try:
+            sol = solid_from_manifold(bid, trial)
+        except (InputDataError, ValueError):
+            continue
+        if check_solid(sol):
+            continue
+        solid_m, added = trial, added + 1
+        model = dataclasses.replace(model, solid=sol)
+    if added:
+        model = dataclasses.replace(model, chimneys=added, note=model.note + f", {added} chimney(s)")
+    return model

@@ -1,0 +1,178 @@
+"""LoD2.2 of one building: roof planes grown from its points, strips and coplanar patches merged, the
+planes' partition of the footprint (:mod:`gsrecon.geom.roofs`) made a checked solid, the closest valid
+model kept (:func:`lod22_solid`), and its chimneys added (:mod:`gsrecon.geom.chimneys`)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from gsrecon.core.errors import InputDataError
+from gsrecon.geom.chimneys import ChimneyConfig, add_chimneys
+from gsrecon.geom.model import RESIDUAL_CAP_M, RoofModel, capped_fit, checked_solid, rmse
+from gsrecon.geom.raster import point_spacing
+from gsrecon.geom.roofplanes import RoofPlane, RoofPlaneConfig, fit_plane, grow_roof_planes
+from gsrecon.geom.roofs import PartitionConfig, partition_roof, plane_z
+
+
+@dataclasses.dataclass(frozen=True)
+class Lod22Config:
+    min_plane_area_m2: float = 6.0     # smaller roof patches (chimneys, dormers) are not roof planes
+    small_plane_area_m2: float = 3.0   # also tried with planes down to this size; the closer valid model wins
+    max_roof_rmse_m: float = 0.3       # a model farther (RMSE, residuals capped at 1 m) falls back to a box,
+                                       # unless it is within half the box's own RMSE
+    coplanar_deg: float = 5.0          # a smaller patch this parallel to a plane, and on it, joins it
+    min_plane_width_m: float = 1.0     # narrower planes (ridge/valley strips) are not roof faces
+    plane_penalty_m: float = 0.003     # model choice: each plane must lower the mean residual this much
+    partition: PartitionConfig = dataclasses.field(default_factory=PartitionConfig)
+    chimneys: ChimneyConfig = dataclasses.field(default_factory=ChimneyConfig)
+
+
+def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: Lod22Config = Lod22Config(),
+                plane_cfg: RoofPlaneConfig = RoofPlaneConfig()) -> RoofModel:
+    """LoD2.2 of one building (its footprint ``fp``, base height and points): the roof planes' partition
+    of the footprint (``geom.roofs``), tried with the coplanar-merged planes down to
+    ``small_plane_area_m2``, with those of at least ``min_plane_area_m2``, and with the unmerged patches
+    down to ``small_plane_area_m2``; the valid model closer to all the building's points over it
+    (``fit_m``) is kept, then its chimneys are added."""
+    spacing = point_spacing(pts)
+    found = grow_roof_planes(pts, plane_cfg, spacing_m=spacing)
+    best, notes = None, []
+    tol = plane_cfg.distance_m
+    wide = _drop_strips(found, pts, cfg.min_plane_width_m, tol)
+    for area, merge in [(a, True) for a in sorted({cfg.small_plane_area_m2, cfg.min_plane_area_m2})] + \
+            [(cfg.small_plane_area_m2, False)]:
+        planes = _merge_coplanar(wide, pts, spacing, area, cfg.coplanar_deg, tol, merge=merge)
+        if not planes:
+            continue
+        m = _partition_solid(bid, fp, z_base, pts, planes, cfg)
+        if m.solid is None:
+            notes.append(m.note)
+        elif best is None or _score(m, cfg) < _score(best, cfg):
+            best = m
+    if best is not None:
+        return add_chimneys(bid, best, pts, fp, cfg.chimneys) if cfg.chimneys.min_points else best
+    return RoofModel(None, notes[-1] if notes else "no roof plane found: LoD1.2 box")
+
+
+def _partition_solid(bid: str, fp, z_base: float, pts: np.ndarray, planes: list, cfg: Lod22Config) -> RoofModel:
+    """LoD2.2 from the planes' partition of the footprint (``geom.roofs``)."""
+    labels = np.full(len(pts), -1, dtype=np.int64)
+    for k, p in enumerate(planes):
+        labels[p.index] = k
+    pl = [(p.normal, p.d) for p in planes]
+    try:
+        part = partition_roof(fp, pl, pts, labels, cfg.partition)
+    except (InputDataError, ValueError) as e:
+        return RoofModel(None, f"roof planes did not make a solid ({e}): LoD1.2 box")
+    solid, mesh, why = checked_solid(bid, part, pl, z_base)
+    if solid is None:
+        return RoofModel(None, f"roof planes {why}: LoD1.2 box")
+    k = part.plane_of(pts[:, :2])
+    over = k >= 0
+    if not (over & (labels >= 0)).any():
+        return RoofModel(None, "no roof point over the model: LoD1.2 box")
+    resid = np.full(len(pts), np.nan)
+    for kk in np.unique(k[over]):
+        sel = k == kk
+        resid[sel] = pts[sel, 2] - plane_z(*pl[kk], pts[sel, :2])
+    ok = over & (labels >= 0)
+    # the check uses residuals capped (RESIDUAL_CAP_M): a wrong model misses many points
+    capped = float(np.sqrt(np.mean(np.minimum(np.abs(resid[ok]), RESIDUAL_CAP_M) ** 2)))
+    # ... and the box it would replace is the yardstick: a noisy stepped roof may sit 0.3 m off its
+    # points and still be far closer than one flat top
+    z_box = float(np.median(pts[ok, 2]))
+    box = float(np.sqrt(np.mean(np.minimum(np.abs(pts[ok, 2] - z_box), RESIDUAL_CAP_M) ** 2)))
+    if capped > cfg.max_roof_rmse_m and capped > 0.5 * box:
+        return RoofModel(None, f"roof model {capped:.2f} m RMSE (residuals capped at 1 m) from its points, the "
+                               f"box {box:.2f} m: LoD1.2 box")
+    # every point over the model, not only those of its own planes: a model that leaves a face out
+    # must not look better for it
+    n_steps = sum(e.kind == "step" for e in part.edges)
+    return RoofModel(solid, f"LoD2.2 from {len(part.regions)} of {len(planes)} roof planes ({part.n_cells} cells, "
+                            f"{n_steps} steps)", rmse(resid, ok), part, pl, capped_fit(resid, over), mesh, resid)
+
+
+def _plane_width(xyz: np.ndarray, normal: np.ndarray) -> float:
+    """Width of a plane's points across their long axis, in the plane (sqrt(12) x the minor std):
+    strips along a ridge or a valley that RANSAC joins into a plane are narrow; roof faces are not."""
+    c = xyz - xyz.mean(axis=0)
+    c = c - np.outer(c @ normal, normal)
+    sv = np.linalg.svd(c, compute_uv=False)
+    return float(np.sqrt(12.0) * sv[1] / np.sqrt(max(len(xyz), 1)))
+
+
+def _drop_strips(found: list, pts: np.ndarray, min_width_m: float, tol_m: float) -> list:
+    """The planes without the strips along ridges and valleys that RANSAC joins into a plane: narrower
+    than ``min_width_m`` *and* with most of their points (within ``tol_m``) on the wider planes. A narrow roof of its
+    own (a low part between two high wings) keeps its plane."""
+    wide = [p for p in found if _plane_width(pts[p.index], p.normal) >= min_width_m]
+    out = []
+    for p in found:
+        if any(p is w for w in wide):
+            out.append(p)
+            continue
+        q = pts[p.index]
+        on_wide = np.zeros(len(q), dtype=bool)
+        for w in wide:
+            on_wide |= np.abs(q @ w.normal + w.d) <= tol_m
+        if on_wide.mean() < 0.5:
+            out.append(p)
+    return out
+
+
+# two patches are one plane when this share of their points lies close to the plane fitted to both
+# (10 cm noise on one plane: 0.87 within 0.15 m; a 0.3 m step: 0.5; a 0.2 m step: 0.69)
+_COPLANAR_SHARE = 0.8
+_COPLANAR_SIGMAS = 2.5        # ... within this many times the patches' RMSE (at most the plane tolerance)
+
+
+def _merge_coplanar(found: list, pts: np.ndarray, spacing: float, min_area: float, coplanar_deg: float,
+                    tol_m: float, merge: bool = True) -> list:
+    """One plane per roof plane: patches lying on a larger plane (normal within ``coplanar_deg``, median
+    distance within ``tol_m``, the plane tolerance) join it — a plane the building splits into disjoint faces
+    (a wing's gable end crossing the main roof, a main roof split by a higher wing) is one plane, not
+    several with steps between them. What remains under ``min_area`` (m² of roof face, from the point
+    count and the slope) is dropped. Merged planes are refitted. ``merge=False``: only the area filter."""
+    def area(idx, normal):   # the face's own area: n x spacing² in plan, stretched by the slope
+        return len(idx) * spacing ** 2 / max(abs(float(normal[2])), 0.2)
+
+    cos_lim = np.cos(np.radians(coplanar_deg))
+
+    def one_plane(p, q) -> bool:
+        """q lies on p, or one plane explains both about as well as each its own (in a noisy cloud
+        RANSAC's inlier slab splits one flat roof into two patches tilted a degree or two apart)."""
+        if float(np.median(np.abs(pts[q.index] @ p.normal + p.d))) <= tol_m:
+            return True
+        idx = np.concatenate([p.index, q.index])
+        n, d, _ = fit_plane(pts[idx])
+        # the tolerance follows the patches' own scatter: in a clean cloud a crease between two planes
+        # a few degrees apart must not pass for noise
+        tol = min(tol_m, _COPLANAR_SIGMAS * max(p.rmse_m, q.rmse_m))
+        return float(np.mean(np.abs(pts[idx] @ n + d) <= tol)) >= _COPLANAR_SHARE
+
+    groups: list[list] = []          # [plane, [index arrays]]
+    for q in sorted(found, key=lambda p: -len(p.index)):
+        for g in (groups if merge else []):
+            p = g[0]
+            if float(p.normal @ q.normal) >= cos_lim and one_plane(p, q):
+                g[1].append(q.index)
+                break
+        else:
+            groups.append([q, [q.index]])
+    out = []
+    for p, parts in groups:
+        idx = np.concatenate(parts)
+        if len(parts) > 1:
+            n, d, r = fit_plane(pts[idx])
+            p = RoofPlane(n, d, idx, r)
+        if area(idx, p.normal) >= min_area:
+            out.append(p)
+    return out
+
+
+def _score(m: RoofModel, cfg: Lod22Config) -> float:
+    """Model choice: the mean capped residual over every point, plus ``plane_penalty_m`` per plane used —
+    a plane has to explain points, not noise, to be worth its face."""
+    return m.fit_m + cfg.plane_penalty_m * len(m.partition.regions)

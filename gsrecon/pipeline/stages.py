@@ -1,0 +1,260 @@
+"""The stage table: every stage of the package as one :class:`~gsrecon.pipeline.stage.Stage` entry, with the
+``run`` that ``gsrecon STAGE`` and ``gsrecon run`` both call. A ``run`` reads its inputs, calls the stage's
+library function, writes its files in its folder and returns a :class:`~gsrecon.pipeline.stage.StageReport`;
+scoring against a truth is the pipeline's (:mod:`gsrecon.pipeline.run`), not the stage's."""
+
+from __future__ import annotations
+
+import logging
+import pathlib
+import time
+
+from gsrecon.core.errors import InputDataError
+from gsrecon.core.io import write_json
+from gsrecon.core.io.clouds import PointCloud, read_cloud
+from gsrecon.core.io.rasters import read_raster
+from gsrecon.geom.buildings import BuildingsConfig, reconstruct
+from gsrecon.geom.buildings_io import write_buildings
+from gsrecon.geom.ground import GroundConfig, GroundResult, ground_filter, read_ground, write_ground
+from gsrecon.pipeline.stage import Stage, StageReport, path_or_none
+from gsrecon.seg.infer import SegmentConfig, segment
+from gsrecon.sfm.colmap import SfmConfig, run_sfm
+from gsrecon.sfm.partition import PartitionConfig, partition
+from gsrecon.splat.config import FitConfig, quality_config
+from gsrecon.splat.executors import RayConfig
+from gsrecon.splat.export import ExportConfig, OrthoConfig, export_dense, export_ortho
+from gsrecon.splat.fit import fit
+from gsrecon.synth import SynthConfig, preset, synthesize
+from gsrecon.synth.check import check_synth
+
+log = logging.getLogger(__name__)
+
+
+def _without(d: dict, *keys: str) -> dict:
+    return {k: v for k, v in d.items() if k not in keys}
+
+
+# ---------------------------------------------------------------- synth, check
+
+def run_synth(inputs: dict, out: pathlib.Path, cfg: SynthConfig) -> StageReport:
+    res = synthesize(cfg, out)
+    return StageReport({"preset": cfg.preset, "seed": cfg.seed, **_without(res.summary(), "out", "timings_s")},
+                       dict(res.timings_s))
+
+
+def _synth_line(r: StageReport) -> str:
+    s = r.summary
+    return (f"synthetic town ({s['preset']}, seed {s['seed']}): {s['n_images']} images, {s['n_buildings']} buildings, "
+            f"{s['n_trees']} trees, {s['n_als_points']} ALS points, {s['n_tls_points']} TLS points")
+
+
+def run_check(inputs: dict, out: pathlib.Path, cfg=None) -> StageReport:
+    result = check_synth(pathlib.Path(inputs["synth"]))
+    write_json(out / "check.json", result)
+    problems = result["missing"] + result["cityjson_problems"]
+    return StageReport(result, failed=f"{problems[:3]}" if not result["ok"] else "")
+
+
+# ---------------------------------------------------------------- images
+
+def run_sfm_stage(inputs: dict, out: pathlib.Path, cfg: SfmConfig) -> StageReport:
+    if out.is_dir() and not any(out.iterdir()):
+        out.rmdir()                   # run_sfm writes its folder atomically
+    res = run_sfm(inputs["images"], out, cfg, cameras_json=path_or_none(inputs.get("cameras")),
+                  gcp_file=path_or_none(inputs.get("gcps")))
+    return StageReport(_without(res.summary(), "out", "timings_s"), dict(res.timings_s))
+
+
+def _sfm_line(r: StageReport) -> str:
+    s = r.summary
+    geo = ""
+    if s["georef_method"] == "gcp":
+        check = f", left-out check RMSE {s['gcp_check_rmse_m']:.3f} m" if s["gcp_check_rmse_m"] is not None else ""
+        geo = f", georeferenced by control points (residual RMSE {s['georef_rmse_m']:.3f} m{check})"
+    elif s["georef_method"] == "camera_centres":
+        geo = f", georeferenced by camera centres (residual RMSE {s['georef_rmse_m']:.3f} m)"
+    other = f"; other (smaller) models not kept: {s['other_models']} registered images" if s["other_models"] else ""
+    return f"registered {s['n_registered']}/{s['n_images']} images, {s['n_points']} points{geo}{other}"
+
+
+def run_partition(inputs: dict, out: pathlib.Path, cfg: PartitionConfig) -> StageReport:
+    res = partition(inputs["sfm"], out, cfg)
+    rows = [{"block": b["id"], "images": b["n_images"], "points": b["n_points"], "status": b["status"]}
+            for b in res.blocks]
+    return StageReport({"blocks": len(res.blocks), "usable": len(res.usable), "outliers": res.n_outliers},
+                       table=(["block", "images", "points", "status"], rows))
+
+
+def _partition_line(r: StageReport) -> str:
+    s = r.summary
+    return f"{s['usable']} of {s['blocks']} blocks usable; {s['outliers']} outlier points removed"
+
+
+def run_fit(inputs: dict, out: pathlib.Path, cfg: FitConfig, *, block_id: str | None = None, resume: bool = True,
+            executor: str = "local", ray_cfg: RayConfig | None = None) -> StageReport:
+    res = fit(inputs["blocks"], out, cfg, block_id=block_id, images_dir=path_or_none(inputs.get("images")),
+              resume=resume, executor=executor, ray_cfg=ray_cfg)
+    rows = [{"block": b.block_id, "status": b.status, "gaussians": b.n_gaussians, "train": b.n_train,
+             "test": b.n_test, "test_psnr_db": b.test.get("psnr_db"), "test_ssim": b.test.get("ssim"),
+             "seconds": b.seconds} for b in res.blocks]
+    return StageReport({**res.summary(), "quality": cfg.quality, "scene_test": res.scene_test},
+                       table=(["block", "status", "gaussians", "train", "test", "test_psnr_db", "test_ssim",
+                               "seconds"], rows))
+
+
+def _fit_line(r: StageReport) -> str:
+    s = r.summary
+    psnr = s.get("test_psnr_db")
+    held = f"held-out PSNR {psnr:.1f} dB" if psnr is not None else "no held-out views"
+    return f"{s['fitted']}/{s['blocks']} blocks, {s['gaussians']} Gaussians, {held} ({s['quality']})"
+
+
+def run_export(inputs: dict, out: pathlib.Path, cfg: ExportConfig, *, dense: pathlib.Path | None = None,
+               ortho_dir: pathlib.Path | None = None, gsd_m: float = 0.1, parts: tuple = ("dense", "ortho")
+               ) -> StageReport:
+    """The dense cloud (``out/dense.ply`` unless ``dense`` names another file) and the orthophoto + DSM
+    (``out/ortho.tif``, ``dsm.tif`` unless ``ortho_dir``), of the parts asked for."""
+    summary = {}
+    if "dense" in parts:
+        path = dense or out / "dense.ply"
+        res = export_dense(inputs["fit"], path, cfg)
+        summary.update(points=res.n_points, per_block=res.per_block, dense=str(path))
+    if "ortho" in parts:
+        info = export_ortho(inputs["fit"], ortho_dir or out, OrthoConfig(gsd_m=gsd_m))
+        summary.update(ortho_coverage=info["coverage"], ortho_grid=info["grid"], ortho=str(ortho_dir or out))
+    return StageReport(summary)
+
+
+def _export_line(r: StageReport) -> str:
+    s, parts = r.summary, []
+    if "points" in s:
+        parts.append(f"dense cloud {s['points']} points ({', '.join(f'{k}: {v}' for k, v in s['per_block'].items())})")
+    if "ortho_grid" in s:
+        g = s["ortho_grid"]
+        parts.append(f"orthophoto + DSM {g['width']}x{g['height']} px at {g['gsd_m']} m, "
+                     f"{s['ortho_coverage']:.0%} covered")
+    return "; ".join(parts)
+
+
+def run_segment(inputs: dict, out: pathlib.Path, cfg: SegmentConfig, *, mask: pathlib.Path | None = None
+                ) -> StageReport:
+    """The tree mask of ``inputs['ortho']`` by ``inputs['model']``: ``out/trees.tif`` unless ``mask`` names
+    another file (.tif keeps the georeferencing; .png writes a JSON grid sidecar)."""
+    path = mask or out / "trees.tif"
+    t0 = time.perf_counter()
+    info = segment(inputs["ortho"], inputs["model"], path, cfg)
+    dt = time.perf_counter() - t0
+    return StageReport({**info, "mask": str(path), "mpix_per_s": info["width"] * info["height"] / dt / 1e6},
+                       {"segment": round(dt, 3)})
+
+
+def _segment_line(r: StageReport) -> str:
+    s = r.summary
+    return (f"segmented {s['width']}x{s['height']} px with {s['runtime']} ({s['mpix_per_s']:.2f} MPix/s); "
+            f"tree share {s['tree_fraction']:.1%}")
+
+
+# ---------------------------------------------------------------- clouds
+
+def run_ground(inputs: dict, out: pathlib.Path, cfg: GroundConfig) -> StageReport:
+    """``ground.las``, ``dtm.tif`` and the report of ``inputs['cloud']`` (a path or a :class:`PointCloud`);
+    the :class:`GroundResult` travels on in memory to the buildings of the same run."""
+    cloud, source = _cloud(inputs)
+    try:
+        res = ground_filter(cloud.xyz, cfg)
+    except InputDataError as e:
+        raise InputDataError(f"{source}: {e}") from None
+    rep = write_ground(out, cloud, res, source=source, config=cfg)
+    summary = _without(rep, "config", "outputs")
+    return StageReport(summary, {k: round(v, 3) for k, v in res.seconds.items()}, result=res)
+
+
+def _ground_line(r: StageReport) -> str:
+    s, p = r.summary, r.summary["parameters"]
+    return (f"ground {s['ground']} / {s['points']} points ({100 * s['ground_share']:.1f} %), low noise "
+            f"{s['low_noise']}; spacing {p['spacing_m']:.2f} m -> cloth {p['cloth_resolution_m']:.2f} m, "
+            f"rigidness {p['rigidness']}")
+
+
+def _cloud(inputs: dict) -> tuple[PointCloud, str]:
+    """The input cloud (a path, or a :class:`PointCloud` with its ``source`` name) and its name for messages."""
+    value = inputs["cloud"]
+    if isinstance(value, PointCloud):
+        return value, inputs.get("source", "cloud")
+    return read_cloud(value), str(value)
+
+
+def ground_of(value, cloud: PointCloud, source: str, out: pathlib.Path, cfg: GroundConfig | None = None
+              ) -> GroundResult:
+    """The ground result the buildings stage stands on: one from this run (in memory), a ground folder, or
+    (None) the ground stage (with ``cfg``) run now on the same cloud into ``out/ground``, saying so."""
+    if isinstance(value, GroundResult):
+        return value
+    if value is not None:
+        return read_ground(value, len(cloud))
+    log.warning("no ground result given: running the ground stage first, into %s", out / "ground")
+    return run_ground({"cloud": cloud, "source": source}, out / "ground", cfg or GroundConfig()).result
+
+
+def run_buildings(inputs: dict, out: pathlib.Path, cfg: BuildingsConfig, *, ground_cfg: GroundConfig | None = None
+                  ) -> StageReport:
+    """Solids of ``inputs['cloud']`` on its ground result (``ground``: a ground folder or this run's result;
+    without one the ground stage runs first, with ``ground_cfg``), with the optional tree mask (``tree_mask``,
+    ``tree_mask_grid`` for a PNG's JSON grid) and orthophoto (``ortho``, ``ortho_grid``)."""
+    cloud, source = _cloud(inputs)
+    ground = ground_of(inputs.get("ground"), cloud, source, out, ground_cfg)
+    mask = grid = ortho = ortho_grid = None
+    if inputs.get("tree_mask"):
+        mask, grid = read_raster(inputs["tree_mask"], sidecar=path_or_none(inputs.get("tree_mask_grid")))
+    if inputs.get("ortho"):
+        ortho, ortho_grid = read_raster(inputs["ortho"], sidecar=path_or_none(inputs.get("ortho_grid")))
+        if ortho.ndim not in (2, 3):
+            raise InputDataError(f"{inputs['ortho']}: an orthophoto must be a grey or colour image, "
+                                 f"got shape {ortho.shape}")
+    try:
+        res = reconstruct(cloud.xyz, ground, cfg, rgb=cloud.fields.get("rgb"), tree_mask=mask, mask_grid=grid,
+                          ortho=ortho, ortho_grid=ortho_grid)
+    except InputDataError as e:
+        raise InputDataError(f"{source}: {e}") from None
+    rep = write_buildings(out, res, source=source, config=cfg, ortho=ortho, ortho_grid=ortho_grid)
+    rows = [r.to_json() for r in res.records]
+    summary = {"method": cfg.method, "models": rep["models"], "valid": rep["valid"], "candidates": rep["buildings"],
+               "lod22": sum(1 for r in res.models if r.solid.lod == "2.2")}
+    return StageReport(summary, {k: round(v, 3) for k, v in res.seconds.items()},
+                       table=(["id", "status", "n_points", "height_m", "rmse_m", "coverage", "footprint_area_m2",
+                               "valid"], rows), failed="" if rep["valid"] == rep["models"] else "invalid solids")
+
+
+def _buildings_line(r: StageReport) -> str:
+    s = r.summary
+    return (f"{s['method']}: {s['models']} models ({s['valid']} valid solids, {s['lod22']} LoD2.2) of "
+            f"{s['candidates']} candidates")
+
+
+STAGES: dict[str, Stage] = {s.name: s for s in [
+    Stage("synth", "synthetic UAV town + ground truth", SynthConfig, (), ("images/", "cameras.json", "ortho/",
+          "lidar/", "gt/"), run_synth, _synth_line, preset=("preset", preset)),
+    Stage("check", "ground-truth validity (CityJSON schema, watertight solids, outputs present)", None, ("synth",),
+          ("check.json",), run_check, lambda r: "ok" if r.summary["ok"] else "FAILED"),
+    Stage("sfm", "pycolmap SfM, georeferencing", SfmConfig, ("images", "cameras?", "gcps?"),
+          ("sfm.json", "sparse/"), run_sfm_stage, _sfm_line),
+    Stage("partition", "block partition", PartitionConfig, ("sfm",), ("blocks.json",), run_partition,
+          _partition_line),
+    Stage("fit", "per-block Gaussian splatting (Lightning, densification, GaussianPro propagation)", FitConfig,
+          ("blocks", "images?"), ("fit.json", "BLOCK/gaussians.ply"), run_fit, _fit_line,
+          preset=("quality", quality_config)),
+    Stage("export", "dense cloud, true orthophoto and DSM from the fitted blocks", ExportConfig, ("fit",),
+          ("dense.ply", "ortho.tif", "dsm.tif", "ortho.json"), run_export, _export_line),
+    Stage("segment", "tree mask of an orthophoto (U-Net, ONNX Runtime)", SegmentConfig, ("ortho", "model"),
+          ("trees.tif",), run_segment, _segment_line),
+    Stage("ground", "ground filter (CSF + levelling + DTM re-test) and DTM", GroundConfig, ("cloud",),
+          ("ground.las", "dtm.tif", "report.json", "report.md"), run_ground, _ground_line),
+    Stage("buildings", "building solids on the ground result (LoD2.2 over the roof planes' partition, LoD1.2 "
+                       "boxes where that fails; LoD1.3 stepped blocks)", BuildingsConfig,
+          ("cloud", "ground?", "tree_mask?", "tree_mask_grid?", "ortho?", "ortho_grid?"),
+          ("buildings.city.json", "buildings.obj", "buildings.stl", "footprints.geojson", "planes.json",
+           "report.json"), run_buildings, _buildings_line),
+    Stage("fusion", "TLS + UAV registration, fusion, mesh", None, ("tls", "uav"), (), None,
+          issue="#6: the register, fuse and mesh commands; not chained in run"),
+    Stage("cfd", "CFD domain, OpenFOAM case, comfort", None, ("buildings",), (), None, issue="#24"),
+]}

@@ -1,0 +1,17 @@
+"""Generators and stand-ins shared by the test modules."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gsrecon.core.frames import RasterGrid
+from gsrecon.geom.ground import GroundParameters, GroundResult
+
+
+def no_ground(n: int) -> GroundResult:
+    """A ground result for ``n`` points with no ground point and a flat 1-pixel DTM at z = 0: for the
+    buildings stage's bad-input checks, which fire before the ground is used."""
+    params = GroundParameters(spacing_m=1.0, slope_p90=0.0, noise_m=0.0, cloth_resolution_m=1.0, rigidness=3,
+                              class_threshold_m=0.5, height_tolerance_m=0.3, retest_cell_m=1.0)
+    return GroundResult(ground=np.zeros(n, dtype=bool), low_noise=np.zeros(n, dtype=bool), dtm=np.zeros((1, 1)),
+                        grid=RasterGrid(x0=0.0, y0=1.0, gsd_m=1.0, width=1, height=1), params=params, seconds={})
