@@ -25,6 +25,7 @@ demo: install
 	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/gsrecon run --config configs/demo.yaml --out runs/demo
 
 test: install
+	$(BIN)/lint-imports
 	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python -m pytest -q -m "not slow"
 
 test-slow: install

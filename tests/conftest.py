@@ -11,13 +11,31 @@ configure_threads()
 
 
 @pytest.fixture(scope="session")
-def tiny_town(tmp_path_factory) -> pathlib.Path:
-    """The ``tiny`` synthetic town (seed 0), generated once per test session."""
-    from gsrecon.synth import preset, synthesize
+def town(tmp_path_factory):
+    """``town(seed, preset="tiny", **overrides)``: the synthetic town of that config, made once per test run
+    through the pipeline's synth step (so its folder carries the stage's manifest); returns its folder.
+    Tests read it and never write into it; ``helpers.run_with_town`` copies it into a run folder."""
+    from gsrecon.pipeline.run import RunConfig, run
+    from gsrecon.synth import preset
 
-    out = tmp_path_factory.mktemp("tiny_town")
-    synthesize(preset("tiny", seed=0), out)
-    return out
+    made: dict = {}
+
+    def make(seed: int = 0, preset_name: str = "tiny", **overrides) -> pathlib.Path:
+        key = (preset_name, seed, tuple(sorted(overrides.items())))
+        if key not in made:
+            root = tmp_path_factory.mktemp(f"town_{preset_name}_{seed}")
+            rows = run(RunConfig(synth=preset(preset_name, seed=seed, **overrides), stages=("synth",)), root)
+            assert rows[0]["status"] == "done", rows
+            made[key] = root / "synth"
+        return made[key]
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def tiny_town(town) -> pathlib.Path:
+    """The ``tiny`` synthetic town (seed 0)."""
+    return town(0)
 
 
 @pytest.fixture(scope="session")

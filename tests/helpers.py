@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import pathlib
+import shutil
+
 import numpy as np
 
 from gsrecon.core.frames import RasterGrid
@@ -15,3 +18,18 @@ def no_ground(n: int) -> GroundResult:
                               class_threshold_m=0.5, height_tolerance_m=0.3, retest_cell_m=1.0)
     return GroundResult(ground=np.zeros(n, dtype=bool), low_noise=np.zeros(n, dtype=bool), dtm=np.zeros((1, 1)),
                         grid=RasterGrid(x0=0.0, y0=1.0, gsd_m=1.0, width=1, height=1), params=params, seconds={})
+
+
+def plane(normal, point) -> tuple[np.ndarray, float]:
+    """The plane (unit normal n, d) with n·x + d = 0 through ``point``."""
+    n = np.asarray(normal, dtype=float)
+    n /= np.linalg.norm(n)
+    return n, -float(n @ np.asarray(point, dtype=float))
+
+
+def run_with_town(town_dir: pathlib.Path, run_dir: pathlib.Path) -> pathlib.Path:
+    """A run folder whose synth step is ``town_dir`` (a copy, with its manifest: ``gsrecon run`` with the
+    same synth config skips the step)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(town_dir, run_dir / "synth")
+    return run_dir

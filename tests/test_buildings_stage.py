@@ -11,7 +11,7 @@ from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.io.cityjson import check_solid, validate_cityjson
 from gsrecon.geom.buildings import BuildingsConfig, reconstruct
 from gsrecon.geom.footprint import dominant_orientation, prism, regularize, roof_solid
-from helpers import no_ground
+from helpers import no_ground, plane
 
 
 @pytest.mark.parametrize("shape, corners", [("rect", 4), ("L", 6), ("T", 8)])
@@ -43,20 +43,14 @@ def test_prism_is_valid_solid():
         prism("b2", shapely.box(0, 0, 1, 1), 5.0, 5.0)
 
 
-def _plane(normal, point):
-    n = np.asarray(normal, dtype=float)
-    n /= np.linalg.norm(n)
-    return n, -float(n @ np.asarray(point, dtype=float))
-
-
 def test_roof_solid_gable_and_hip():
     t = np.tan(np.radians(30))
-    gable = [_plane([0, -t, 1], [0, 0, 6]), _plane([0, t, 1], [0, 8, 6])]
+    gable = [plane([0, -t, 1], [0, 0, 6]), plane([0, t, 1], [0, 8, 6])]
     g = roof_solid("g", shapely.box(0, 0, 12, 8), 0.0, gable, 20.0)
     assert check_solid(g) == [] and g.lod == "2.2"
     assert g.semantics.count("RoofSurface") == 2 and g.semantics.count("WallSurface") == 4
     assert g.vertices[:, 2].max() == pytest.approx(6 + 4 * t, abs=5e-4)  # the ridge (on the file's 1 mm grid)
-    hip = gable + [_plane([-t, 0, 1], [0, 0, 6]), _plane([t, 0, 1], [12, 0, 6])]
+    hip = gable + [plane([-t, 0, 1], [0, 0, 6]), plane([t, 0, 1], [12, 0, 6])]
     h = roof_solid("h", shapely.box(0, 0, 12, 8), 0.0, hip, 20.0)
     assert check_solid(h) == [] and h.semantics.count("RoofSurface") == 4
     import trimesh
@@ -70,12 +64,9 @@ def test_roof_solid_gable_and_hip():
 
 
 @pytest.fixture(scope="module")
-def town_buildings(tmp_path_factory):
-    from gsrecon.synth import preset, synthesize
-
-    town = tmp_path_factory.mktemp("town5")
-    synthesize(preset("tiny", seed=5, oblique_count=0, supersample=1, tls_angular_step_deg=3), town)
-    out = town / "b"
+def town_buildings(town, tmp_path_factory):
+    town = town(5, oblique_count=0, supersample=1, tls_angular_step_deg=3)
+    out = tmp_path_factory.mktemp("b5") / "b"
     rc = main(["buildings", str(town / "lidar" / "als.las"), "--out", str(out), "-q", "--method", "boxes",
                "--tree-mask", str(town / "ortho" / "trees.png"), "--tree-mask-grid", str(town / "ortho" / "ortho.json")])
     return town, out, rc
@@ -84,6 +75,8 @@ def town_buildings(tmp_path_factory):
 def test_buildings_cli_outputs(town_buildings):
     town, out, rc = town_buildings
     assert rc == 0
+    # without --ground the ground stage ran first, into OUT/ground, on the same points
+    assert (out / "ground" / "ground.las").exists() and (out / "ground" / "dtm.tif").exists()
     for name in ("buildings.city.json", "buildings.obj", "buildings.stl", "footprints.geojson", "planes.json",
                  "report.json"):
         assert (out / name).exists(), name
@@ -113,7 +106,7 @@ def test_lod22_method(town_buildings, tmp_path):
     town, boxes, _ = town_buildings
     out = tmp_path / "b22"
     assert main(["buildings", str(town / "lidar" / "als.las"), "--out", str(out), "-q", "--method", "lod22",
-                 "--tree-mask", str(town / "ortho" / "trees.png"),
+                 "--ground", str(boxes / "ground"), "--tree-mask", str(town / "ortho" / "trees.png"),
                  "--tree-mask-grid", str(town / "ortho" / "ortho.json")]) == 0
     assert validate_cityjson(out / "buildings.city.json") == []
     doc = json.loads((out / "buildings.city.json").read_text())
@@ -168,6 +161,7 @@ def test_lod13_stepped_methods(town_buildings, tmp_path, extra):
     out = tmp_path / "b13"
     extra = [str(town / "ortho" / "ortho.tif") if a == "ORTHO" else a for a in extra]
     assert main(["buildings", str(town / "lidar" / "als.las"), "--out", str(out), "-q", *extra,
+                 "--ground", str(boxes / "ground"),
                  "--tree-mask", str(town / "ortho" / "trees.png"),
                  "--tree-mask-grid", str(town / "ortho" / "ortho.json")]) == 0
     assert validate_cityjson(out / "buildings.city.json") == []
@@ -216,3 +210,19 @@ def test_geometry_metrics_against_itself_and_shifted():
     assert m["height_rmse_m"] == pytest.approx(1.0, abs=1e-3)
     # the taller box's faces: its roof 1 m off, the top metre of its walls up to 1 m off, the rest on
     assert 0.3 < m["surface_rmse_m"] < 1.0 and m["surface_p95_m"] == pytest.approx(1.0, abs=0.05)
+
+
+def test_ground_result_of_another_cloud_is_refused(town_buildings, tmp_path, capsys):
+    """``--ground`` must be the ground of the same points: another cloud's is a clear error, nothing written."""
+    from gsrecon.core.io.clouds import read_las, write_las
+
+    town, boxes, _ = town_buildings
+    als = read_las(town / "lidar" / "als.las")
+    fewer = tmp_path / "fewer.las"
+    write_las(fewer, als.subset(np.arange(len(als)) % 2 == 0))
+    assert main(["buildings", str(fewer), "--out", str(tmp_path / "x"), "--ground", str(boxes / "ground")]) == 2
+    err = capsys.readouterr().err
+    assert "another cloud" in err and "ground.las" in err
+    assert not (tmp_path / "x" / "buildings.city.json").exists()
+    assert main(["buildings", str(fewer), "--out", str(tmp_path / "y"), "--ground", str(tmp_path)]) == 2
+    assert "not a ground result" in capsys.readouterr().err

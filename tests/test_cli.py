@@ -6,6 +6,7 @@ import sys
 
 
 from gsrecon.cli import main
+from helpers import run_with_town
 
 SMALL = ["--set", "synth.lots_x=1", "--set", "synth.lots_y=1", "--set", "synth.oblique_count=0",
          "--set", "synth.supersample=1", "--set", "synth.tls_angular_step_deg=3"]
@@ -34,6 +35,7 @@ def test_run_twice_skips_and_reports(tmp_path, capsys):
     assert ground["total"] < 0.01 and (out / "ground" / "ground.las").exists() and (out / "ground" / "dtm.tif").exists()
     bm = json.loads((out / "buildings" / "metrics.json").read_text())
     assert len(bm["buildings"]) == 1 and bm["mean_footprint_iou"] > 0.8
+    assert not (out / "buildings" / "ground").exists()           # the ground step's result, not a second one
     assert main(["run", "--config", str(cfg), "--out", str(out), "-q", *SMALL]) == 0
     assert "up to date (skipped)" in capsys.readouterr().out
 
@@ -77,18 +79,19 @@ def test_console_entry_point_and_module():
     assert r.returncode == 0 and r.stdout.startswith("gsrecon ")
 
 
-def test_run_images_to_buildings_chain(tmp_path, capsys):
-    """sfm -> partition -> fit -> export -> segment -> uav-buildings wired in `run` (a 20-iteration fit:
-    the wiring and the artefacts, not the quality, which tools/bench_fit.py measures)."""
+def test_run_images_to_buildings_chain(tiny_town, tmp_path, capsys):
+    """sfm -> partition -> fit -> export -> segment -> uav-ground -> uav-buildings wired in `run` (a
+    20-iteration fit: the wiring and the artefacts, not the quality, which tools/bench_fit.py measures)."""
     cfg = tmp_path / "run.yaml"
-    cfg.write_text("synth: {preset: tiny, seed: 1}\n"
+    cfg.write_text("synth: {preset: tiny, seed: 0}\n"
                    "stages: [synth, sfm, partition, fit, export, segment, uav-ground, uav-buildings]\n"
                    "sfm: {known_poses: true}\npartition: {blocks_x: 1, blocks_y: 1}\n"
                    "fit: {quality: draft, iterations: 20, downscale: 4, checkpoint_every: 10}\n")
-    out = tmp_path / "runs" / "chain"
+    out = run_with_town(tiny_town, tmp_path / "runs" / "chain")
     assert main(["run", "--config", str(cfg), "--out", str(out), "-q"]) == 0
     text = capsys.readouterr().out
     assert "failed" not in text, text
+    assert "synth          up to date (skipped)" in text, text      # the copied town is the run's
     ex = json.loads((out / "export" / "metrics.json").read_text())
     assert ex["n_pred"] > 1000 and 0 < ex["fscore"]["0.5"] <= 1
     assert (out / "export" / "ortho.tif").exists() and (out / "export" / "dsm.tif").exists()
@@ -101,11 +104,11 @@ def test_run_images_to_buildings_chain(tmp_path, capsys):
     assert "buildings" in bm and (out / "uav-buildings" / "buildings.city.json").exists()
 
 
-def test_run_segments_the_true_orthophoto_when_nothing_is_exported(tmp_path, capsys):
+def test_run_segments_the_true_orthophoto_when_nothing_is_exported(tiny_town, tmp_path, capsys):
     """Without an export stage the tree mask comes from the town's true orthophoto, scored on its grid."""
     cfg = tmp_path / "run.yaml"
-    cfg.write_text("synth: {preset: tiny, seed: 2}\nstages: [synth, segment]\n")
-    out = tmp_path / "runs" / "seg"
+    cfg.write_text("synth: {preset: tiny, seed: 0}\nstages: [synth, segment]\n")
+    out = run_with_town(tiny_town, tmp_path / "runs" / "seg")
     assert main(["run", "--config", str(cfg), "--out", str(out), "-q"]) == 0
     assert "failed" not in capsys.readouterr().out
     seg = json.loads((out / "segment" / "metrics.json").read_text())

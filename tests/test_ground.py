@@ -33,30 +33,42 @@ def steep_als():
     return synthesize_als(preset("tiny", seed=3, **STEEP))
 
 
+@pytest.fixture(scope="module")
+def flat_ground(flat_als):
+    """The default filter's result on the flat town (computed once; tests only read it)."""
+    return ground_filter(flat_als.xyz)
+
+
+@pytest.fixture(scope="module")
+def steep_ground(steep_als):
+    """The default filter's result on the steep town (computed once; tests only read it)."""
+    return ground_filter(steep_als.xyz)
+
+
 def _truth(als):
     return als.fields["classification"] == ASPRS_GROUND
 
 
-def test_flat_town_errors(flat_als):
-    res = ground_filter(flat_als.xyz)
+def test_flat_town_errors(flat_als, flat_ground):
+    res = flat_ground
     e = filter_errors(res.ground, _truth(flat_als))
     assert e["total"] < 0.005 and e["type1"] < 0.005 and e["type2"] < 0.01, e
     assert e["kappa"] > 0.98
 
 
-def test_steep_terraces_beat_plain_csf(steep_als):
+def test_steep_terraces_beat_plain_csf(steep_als, steep_ground):
     """Risers of 4 m over 5 m on a 27 % slope: the package defaults lose a large share of the ground."""
     truth = _truth(steep_als)
-    ours = filter_errors(ground_filter(steep_als.xyz).ground, truth)
+    ours = filter_errors(steep_ground.ground, truth)
     plain = filter_errors(csf_ground(steep_als.xyz), truth)
     assert plain["type1"] > 0.2, plain             # the case the extra passes are for
     assert ours["total"] < 0.03 and ours["type2"] < 0.01, ours
     assert ours["total"] < plain["total"] / 5
 
 
-def test_low_noise_never_ground(steep_als):
+def test_low_noise_never_ground(steep_als, steep_ground):
     cls = steep_als.fields["classification"]
-    res = ground_filter(steep_als.xyz)
+    res = steep_ground
     low = cls == LOW_NOISE
     assert low.sum() >= 20
     # every below-ground return is reported as low noise or at least not taken as ground
@@ -65,10 +77,10 @@ def test_low_noise_never_ground(steep_als):
     assert (res.low_noise & res.ground).sum() == 0
 
 
-def test_dtm_follows_terrain(steep_als):
+def test_dtm_follows_terrain(steep_ground):
     from gsrecon.synth.scene import build_scene
 
-    res = ground_filter(steep_als.xyz)
+    res = steep_ground
     scene = build_scene(preset("tiny", seed=3, **STEEP))
     x, y = res.grid.centres()
     ok = np.isfinite(res.dtm)
@@ -81,9 +93,9 @@ def test_dtm_follows_terrain(steep_als):
     assert np.percentile(np.abs(err), 95) < 0.6   # under buildings: interpolated
 
 
-def test_deterministic_and_input_order(flat_als):
-    a = ground_filter(flat_als.xyz)
-    b = ground_filter(flat_als.xyz)
+def test_deterministic_and_input_order(flat_als, flat_ground):
+    a = flat_ground
+    b = ground_filter(flat_als.xyz)              # a second run
     assert np.array_equal(a.ground, b.ground)
     perm = np.random.default_rng(0).permutation(len(flat_als))
     c = ground_filter(flat_als.xyz[perm])
@@ -91,9 +103,9 @@ def test_deterministic_and_input_order(flat_als):
     assert (c.ground != a.ground[perm]).mean() < 0.002
 
 
-def test_parameter_rule_follows_the_data(flat_als, steep_als):
-    f = ground_filter(flat_als.xyz).params
-    s = ground_filter(steep_als.xyz).params
+def test_parameter_rule_follows_the_data(flat_als, flat_ground, steep_ground):
+    f = flat_ground.params
+    s = steep_ground.params
     assert f.rigidness > s.rigidness == 1
     assert s.slope_p90 > 0.15 and f.slope_p90 < s.slope_p90
     # spacing of an 8 pt/m2 scan: about 0.35 m; cloth resolution at least 1 m
@@ -321,12 +333,12 @@ def test_sorted_cells_medians_are_the_per_cell_medians():
         assert med.ravel()[k] == expect or (np.isnan(expect) and np.isnan(med.ravel()[k]))
 
 
-def test_levelling_runs_only_where_the_cloth_misses(flat_als, steep_als):
+def test_levelling_runs_only_where_the_cloth_misses(flat_ground, steep_ground):
     """A flat town's first re-test confirms the cloth, so no levelling pass runs; on the terraces the
     re-test moves far more than 0.1 % of the points, and levelling goes on until a pass changes little."""
-    flat = ground_filter(flat_als.xyz)
+    flat = flat_ground
     assert len(flat.changed) == 1 and flat.changed[0] < 0.001
-    steep = ground_filter(steep_als.xyz)
+    steep = steep_ground
     assert len(steep.changed) >= 2 and steep.changed[0] > 0.01
     assert steep.changed[-1] < 0.001 or len(steep.changed) == 1 + GroundConfig().passes
 
@@ -483,3 +495,21 @@ def test_cli_ground_bad_file(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "broken.las" in err
     assert not (tmp_path / "o" / "ground.las").exists()
+
+
+def test_ground_result_read_back_is_the_one_written(tmp_path, steep_als, steep_ground):
+    """``read_ground`` gives back what the stage computed (the buildings stage stands on either): classes,
+    low noise, the DTM to the bit, its grid and the parameters; a result of another size is refused."""
+    from gsrecon.geom.ground import read_ground, write_ground
+
+    assert steep_ground.low_noise.any() and not (steep_ground.low_noise & steep_ground.ground).any()
+    write_ground(tmp_path, steep_als, steep_ground)
+    back = read_ground(tmp_path, len(steep_als))
+    assert np.array_equal(back.ground, steep_ground.ground)
+    assert np.array_equal(back.low_noise, steep_ground.low_noise)
+    assert np.array_equal(back.dtm, steep_ground.dtm, equal_nan=True) and back.grid == steep_ground.grid
+    assert back.params == steep_ground.params
+    with pytest.raises(InputDataError, match="another cloud"):
+        read_ground(tmp_path, len(steep_als) + 1)
+    with pytest.raises(InputDataError, match="not a ground result"):
+        read_ground(tmp_path / "none")

@@ -16,16 +16,12 @@ from gsrecon.geom.buildings import BuildingsConfig, thin_xy
 from gsrecon.geom.buildings_io import roof_planes_of
 from gsrecon.geom.chimneys import ChimneyConfig
 from gsrecon.geom.lod22 import Lod22Config, lod22_solid
-from gsrecon.geom.roofs import (Edge, PartitionConfig, RoofPartition, fix_pinches, merge_close_edges, partition_mesh,
+from gsrecon.geom.roofmesh import partition_mesh
+from gsrecon.geom.roofs import (Edge, PartitionConfig, RoofPartition, fix_pinches, merge_close_edges,
                                 partition_roof, plane_z)
 from gsrecon.synth.buildings import make_building, union_solid
 from gsrecon.synth.truth import roof_planes
-
-
-def _plane(normal, point):
-    n = np.asarray(normal, dtype=float)
-    n /= np.linalg.norm(n)
-    return n, -float(n @ np.asarray(point, dtype=float))
+from helpers import plane
 
 
 def _truth(roof, footprint, seed):
@@ -102,9 +98,9 @@ def test_non_convex_roof_faces_match_the_truth(roof, footprint, seed):
 def test_partition_equals_the_lower_envelope_on_a_convex_footprint(kind):
     """The reference: on one convex part the roof is the minimum of its planes (manifold3d cuts)."""
     t = math.tan(math.radians(30))
-    planes = [_plane([0, -t, 1], [0, 0, 6]), _plane([0, t, 1], [0, 8, 6])]
+    planes = [plane([0, -t, 1], [0, 0, 6]), plane([0, t, 1], [0, 8, 6])]
     if kind == "hip":
-        planes += [_plane([-t, 0, 1], [0, 0, 6]), _plane([t, 0, 1], [12, 0, 6])]
+        planes += [plane([-t, 0, 1], [0, 0, 6]), plane([t, 0, 1], [12, 0, 6])]
     fp = shapely.box(0, 0, 12, 8)
     rng = np.random.default_rng(0)
     xy = rng.uniform((0, 0), (12, 8), (1500, 2))
@@ -123,7 +119,7 @@ def test_partition_equals_the_lower_envelope_on_a_convex_footprint(kind):
 
 def test_stepped_roof_gets_a_step_wall():
     fp = shapely.box(0, 0, 16, 8)
-    low, high = _plane([0, 0, 1], [0, 0, 6]), _plane([0, 0, 1], [0, 0, 9])
+    low, high = plane([0, 0, 1], [0, 0, 6]), plane([0, 0, 1], [0, 0, 9])
     rng = np.random.default_rng(1)
     xy = rng.uniform((0, 0), (16, 8), (1500, 2))
     labels = (xy[:, 0] > 7.0).astype(int)               # the upper level starts at x = 7
@@ -144,10 +140,10 @@ def test_partition_bad_input():
         partition_roof(fp, [], pts, np.full(100, -1))
     multi = shapely.union_all([shapely.box(0, 0, 1, 1), shapely.box(5, 5, 6, 6)])
     with pytest.raises(InputDataError, match="MultiPolygon"):
-        partition_roof(multi, [_plane([0, 0, 1], [0, 0, 5])], pts, np.zeros(100, dtype=int))
-    part = partition_roof(fp, [_plane([0, 0, 1], [0, 0, 5])], pts, np.zeros(100, dtype=int))
+        partition_roof(multi, [plane([0, 0, 1], [0, 0, 5])], pts, np.zeros(100, dtype=int))
+    part = partition_roof(fp, [plane([0, 0, 1], [0, 0, 5])], pts, np.zeros(100, dtype=int))
     with pytest.raises(InputDataError, match="within 0.5 m of the base"):
-        partition_mesh(part, [_plane([0, 0, 1], [0, 0, 5])], 4.8)
+        partition_mesh(part, [plane([0, 0, 1], [0, 0, 5])], 4.8)
     with pytest.raises(Exception):
         PartitionConfig(neighbour_m=0)
 
@@ -156,8 +152,8 @@ def test_close_parallel_edges_merge_only_when_they_join_the_same_planes():
     """Near-duplicate lines merge (a plane found twice gives its ridge twice); two parallel valleys of
     different plane pairs 0.29 m apart stay two lines."""
     t = math.tan(math.radians(30))
-    a, a2 = _plane([0, -t, 1], [0, 0, 6]), _plane([0, -t * 1.01, 1], [0, 0.02, 6])     # one plane, fitted twice
-    b, c, d = _plane([0, t, 1], [0, 8, 6]), _plane([-t, 0, 1], [0, 0, 6]), _plane([t, 0, 1], [12, 0, 6])
+    a, a2 = plane([0, -t, 1], [0, 0, 6]), plane([0, -t * 1.01, 1], [0, 0.02, 6])     # one plane, fitted twice
+    b, c, d = plane([0, t, 1], [0, 8, 6]), plane([-t, 0, 1], [0, 0, 6]), plane([t, 0, 1], [12, 0, 6])
     planes = [a, b, c, d, a2]
     fp = shapely.box(0, 0, 12, 8)
     x = np.array([1.0, 0.0])
@@ -174,7 +170,7 @@ def test_pinched_vertex_is_relabelled():
     touch itself along the vertical edge there (not a manifold); fix_pinches relabels one cell."""
     fp = shapely.box(0, 0, 10, 10)
     cells = [shapely.box(0, 0, 5, 5), shapely.box(5, 0, 10, 5), shapely.box(5, 5, 10, 10), shapely.box(0, 5, 5, 10)]
-    planes = [_plane([0, 0, 1], [0, 0, 10]), _plane([0, 0, 1], [0, 0, 5])]
+    planes = [plane([0, 0, 1], [0, 0, 10]), plane([0, 0, 1], [0, 0, 5])]
     lab = np.array([0, 1, 0, 1])
     pinched = RoofPartition(cells, lab, [])
     assert check_solid(solid_from_mesh("p", *partition_mesh(pinched, planes, 0.0)))    # the test can fail

@@ -10,7 +10,7 @@ import shapely
 from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.cityjson import check_solid, solid_to_trimesh
-from gsrecon.geom import stepped as S
+from gsrecon.geom import rooflines as L, stepped as S
 
 THETA = math.radians(20.0)
 
@@ -77,7 +77,7 @@ def test_lines_model_reads_the_step_from_the_orthophoto():
     rng = np.random.default_rng(2)
     fp, pts = _building(rng)
     img, grid = _ortho(fp)
-    m = S.lines_model("b", fp, 0.0, pts, img, grid, S.StepConfig())
+    m = L.lines_model("b", fp, 0.0, pts, img, grid, S.StepConfig())
     _check_model(m, fp)
     assert "lines" in m.note
 
@@ -87,7 +87,7 @@ def test_lines_model_without_lines_is_one_block():
     fp, pts = _building(rng)
     blank = np.full((50, 50, 3), 128, np.uint8)                      # the orthophoto shows nothing
     grid = RasterGrid(x0=fp.bounds[0] - 1, y0=fp.bounds[3] + 1, gsd_m=0.5, width=50, height=50)
-    m = S.lines_model("b", fp, 0.0, pts, blank, grid, S.StepConfig())
+    m = L.lines_model("b", fp, 0.0, pts, blank, grid, S.StepConfig())
     assert m.solid is not None and check_solid(m.solid) == [] and len(m.planes) == 1
 
 
@@ -102,21 +102,21 @@ def test_refine_lines_merges_bridges_and_drops():
         [0.5, 0.2, 19.5, 0.2],        # the outline: dropped
         [25.0, 5.0, 30.0, 5.0],       # off the building: dropped
     ])
-    lines = S.refine_lines(segs, fp, 0.0, S.StepConfig())
+    lines = L.refine_lines(segs, fp, 0.0, S.StepConfig())
     assert len(lines) == 2
     horiz = [ln for ln in lines if abs(ln.direction[1]) < 1e-9]
     vert = [ln for ln in lines if abs(ln.direction[0]) < 1e-9]
     assert len(horiz) == 1 and len(vert) == 1                        # snapped to the building's axes
     assert horiz[0].length == pytest.approx(12.0, abs=0.1) and abs(horiz[0].point[1] - 5.1) < 0.1
     assert abs(vert[0].point[0] - 15.0) < 0.05
-    cells = S.cells_from_lines(fp, lines)
+    cells = L.cells_from_lines(fp, lines)
     assert len(cells) == 4 and sum(c.area for c in cells) == pytest.approx(200.0)
 
 
 def test_dominant_directions_snap_to_the_footprint_axes():
     ang = np.array([0.02, -0.03, 0.01, math.pi / 2 + 0.02, math.pi / 2 - 0.01, 0.8])
     w = np.array([5.0, 4.0, 3.0, 4.0, 3.0, 0.5])
-    dirs = S.dominant_directions(ang % math.pi, w, math.radians(8), theta=0.0)
+    dirs = L.dominant_directions(ang % math.pi, w, math.radians(8), theta=0.0)
     assert dirs == pytest.approx([0.0, math.pi / 2])                 # 0.8 rad: under 10 % of the length
 
 
@@ -153,7 +153,7 @@ def test_plane_outline_is_the_rotated_rectangle():
     ring = np.asarray(poly.exterior.coords)
     d = np.diff(ring, axis=0)
     length = np.hypot(d[:, 0], d[:, 1])
-    off_axis = S._angle_diff(2 * (np.arctan2(d[:, 1], d[:, 0]) - THETA), 0) / 2
+    off_axis = L._angle_diff(2 * (np.arctan2(d[:, 1], d[:, 0]) - THETA), 0) / 2
     assert length[off_axis < math.radians(1)].sum() > 0.9 * length.sum()
 
 

@@ -13,7 +13,8 @@ from gsrecon.core.errors import InputDataError
 from gsrecon.core.io import write_json, write_text
 from gsrecon.core.io.atomic import atomic_path
 from gsrecon.core.io.clouds import read_cloud, write_cloud
-from gsrecon.eval.cloud import cloud_to_mesh, distance_stats, distances
+from gsrecon.core.stats import distance_stats
+from gsrecon.eval.cloud import cloud_to_mesh, distances
 from gsrecon.fusion import (
     FuseConfig,
     MeshConfig,

@@ -69,13 +69,6 @@ def cloud_metrics(pred: np.ndarray, ref: np.ndarray, thresholds=(0.05, 0.2, 0.5)
                         P, R, F, len(pred), len(ref), n_outside)
 
 
-def distance_stats(d: np.ndarray) -> dict:
-    """mean, RMSE and 95th percentile of distances."""
-    d = np.asarray(d, dtype=np.float64)
-    return {"mean_m": float(d.mean()), "rmse_m": float(np.sqrt((d**2).mean())),
-            "p95_m": float(np.percentile(d, 95)), "n": int(len(d))}
-
-
 def cloud_to_mesh(points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Exact distance from each point to a triangle mesh (Open3D RaycastingScene)."""
     import open3d as o3d

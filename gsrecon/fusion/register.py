@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from gsrecon.core.cells import cell_keys, one_per_cell
 from gsrecon.core.errors import GsreconError, check_cloud
 from gsrecon.core.similarity import Similarity, solve_similarity
-from gsrecon.eval.cloud import distance_stats
+from gsrecon.core.stats import distance_stats
 
 log = logging.getLogger(__name__)
 

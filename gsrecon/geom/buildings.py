@@ -24,7 +24,7 @@ from gsrecon.core.cells import cell_keys, one_per_cell
 from gsrecon.core.errors import ConfigError, InputDataError, check_cloud
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.cityjson import BuildingSolid, check_solid
-from gsrecon.geom import candidates as C, raster as R, stepped
+from gsrecon.geom import candidates as C, raster as R, rooflines, stepped
 from gsrecon.geom.footprint import prism, regularize
 from gsrecon.geom.ground import GroundResult
 from gsrecon.geom.lod22 import Lod22Config, lod22_solid
@@ -46,7 +46,7 @@ def _planes(bid, fp, z_base, pts, cfg, ortho, ortho_grid) -> RoofModel:
 
 
 def _lines(bid, fp, z_base, pts, cfg, ortho, ortho_grid) -> RoofModel:
-    return stepped.lines_model(bid, fp, z_base, pts, ortho, ortho_grid, cfg.stepped)
+    return rooflines.lines_model(bid, fp, z_base, pts, ortho, ortho_grid, cfg.stepped)
 
 
 # the methods: the model of one building from its footprint, base height and (thinned) points; a model

@@ -189,5 +189,5 @@ def roof_solid(bid: str, poly, z_base: float, planes: list[tuple[np.ndarray, flo
     """LoD2.2 for a convex roof: the footprint prism cut below every roof plane, i.e. the roof is the
     lower envelope of the planes — exact for shed, gable, hip, pyramid, mansard and flat roofs over one
     convex part. Faces are the mesh's coplanar triangle groups. The slow reference (manifold3d CSG) for
-    ``geom.roofs.partition_mesh``, which builds any footprint's roof directly."""
+    ``geom.roofmesh.partition_mesh``, which builds any footprint's roof directly."""
     return solid_from_manifold(bid, roof_manifold(poly, z_base, planes, z_cap), attributes)

@@ -10,7 +10,7 @@ import numpy as np
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.cityjson import BuildingSolid, check_solid
 from gsrecon.geom.footprint import solid_from_mesh
-from gsrecon.geom.roofs import partition_mesh
+from gsrecon.geom.roofmesh import partition_mesh
 
 RESIDUAL_CAP_M = 1.0   # residuals are capped here when models are compared: a step put 0.1 m off leaves a
                        # sliver of points 3 m off, which would dominate although the model is right

@@ -181,8 +181,8 @@ def fill_smooth(raster: np.ndarray, sweeps: int = 8) -> np.ndarray:
 
 
 def fill_smooth_reference(raster: np.ndarray, sweeps: int = 8) -> np.ndarray:
-    """:func:`fill_smooth` with whole-raster up-sampling and sweeps (as first written): the reference
-    its test compares with."""
+    """:func:`fill_smooth` with whole-raster up-sampling and sweeps, the plain form of the same
+    fill: the reference its test compares with."""
     ok = np.isfinite(raster)
     if ok.all() or not ok.any():
         return fill_smooth(raster)

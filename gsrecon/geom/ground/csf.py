@@ -61,8 +61,8 @@ def openmp_runtimes() -> list:
 
     Not just the bundled copy: the package's loops bind to the first ``GOMP_parallel`` in the process's
     global scope, and torch loads its own libgomp there (``RTLD_GLOBAL``). With torch imported before the
-    first cloth, the package ran on torch's runtime and its thread count (seen with ``LD_DEBUG=bindings``),
-    and a pin on the bundled copy alone did nothing."""
+    first cloth, the package runs on torch's runtime and its thread count (``LD_DEBUG=bindings`` shows it),
+    so the pin must reach that runtime too."""
     import glob
 
     import CSF
