@@ -114,3 +114,31 @@ def test_run_segments_the_true_orthophoto_when_nothing_is_exported(tiny_town, tm
     seg = json.loads((out / "segment" / "metrics.json").read_text())
     assert not seg["rendered"] and seg["ortho"].endswith("synth/ortho/ortho.tif")
     assert seg["scored_share"] == 1.0 and seg["dice"] > 0.8
+
+
+def test_run_config_and_stage_list_come_from_the_stage_table(capsys):
+    """One table: `RunConfig`'s sections are the config sections of the steps, every step runs a stage of
+    the table, `gsrecon stages` lists every step, and an unknown key is answered with the table's keys."""
+    import dataclasses
+
+    from gsrecon.core.errors import ConfigError
+    from gsrecon.pipeline import STAGES, STEPS, RunConfig, load_run_config
+
+    sections = {s.section for s in STEPS if s.section}
+    assert {f.name for f in dataclasses.fields(RunConfig)} == sections | {"segment_model", "stages"}
+    for step in STEPS:
+        stage = STAGES[step.stage]
+        assert step.section is None or stage.config is getattr(RunConfig(), step.section).__class__
+        assert stage.built == (stage.run is not None) and (stage.built or stage.issue)
+    assert main(["stages"]) == 0
+    listed = [line.split()[0] for line in capsys.readouterr().out.splitlines()[2:]]
+    assert listed == [s.name for s in STEPS]
+    try:
+        load_run_config(None, {"nosuch": 1})
+    except ConfigError as e:
+        assert all(name in str(e) for name in sections)
+    else:
+        raise AssertionError("an unknown key must be refused")
+    # the presets of the table: the run's defaults are the demo town and a draft fit
+    assert RunConfig().synth.preset == "demo" and RunConfig().fit.quality == "draft"
+    assert load_run_config(None, {"fit": {"quality": "high"}}).fit.iterations == STAGES["fit"].preset[1]("high").iterations

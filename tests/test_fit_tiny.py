@@ -18,6 +18,7 @@ from gsrecon.splat.config import quality_config
 from gsrecon.splat.fit import fit
 from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians
 from gsrecon.splat.strategy import DensifyConfig
+from tolerances import tol
 
 
 def tiny_cfg(**kw):
@@ -115,7 +116,7 @@ def test_ray_executor_matches_the_in_process_run(blocks, fitted, tmp_path):
         r = Gaussians.from_ply(tmp_path / "ray" / b.block_id / "gaussians.ply")
         assert len(a) == len(r), b.block_id
         for n in PARAM_NAMES:
-            assert torch.allclose(getattr(a, n), getattr(r, n), atol=1e-4), (b.block_id, n)
+            assert torch.allclose(getattr(a, n), getattr(r, n), atol=tol("ray_vs_local")), (b.block_id, n)
 
 
 def test_cli_fit_export_and_errors(blocks, tmp_path, capsys):

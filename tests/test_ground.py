@@ -18,6 +18,7 @@ from gsrecon.geom.ground.retest import classify_points, retest, retest_bounds, r
 from gsrecon.synth import preset
 from gsrecon.synth.generate import synthesize_als
 from gsrecon.synth.sensors import GROUND as ASPRS_GROUND, LOW_NOISE
+from tolerances import tol
 
 STEEP = dict(terrain_slope=(0.25, 0.1), terrain_relief_m=3.0, terrain_terrace_m=4.0,
              terrain_terrace_width_m=25.0, als_noise_fraction=0.003)
@@ -473,7 +474,7 @@ def test_cli_ground(tmp_path, flat_als):
     assert main(["ground", str(src), "--out", str(out), "--quiet"]) == 0
     las = laspy.read(str(out / "ground.las"))
     assert len(las.points) == len(flat_als)
-    np.testing.assert_allclose(np.asarray(las.x), flat_als.xyz[:, 0], atol=1e-3)   # input order kept
+    np.testing.assert_allclose(np.asarray(las.x), flat_als.xyz[:, 0], atol=tol("las_input_order"))   # input order kept
     cls = np.asarray(las.classification)
     assert set(np.unique(cls)) <= {GROUND, OTHER, LOW_NOISE_CLASS}
     e = filter_errors(cls == GROUND, _truth(flat_als))

@@ -6,6 +6,7 @@ from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io import atomic_path, read_json, write_json
 from gsrecon.core.io.clouds import PointCloud, read_cloud, read_las, read_ply, write_cloud, write_las, write_ply
 from gsrecon.core.io.rasters import read_geotiff, read_image, read_raster, write_geotiff, write_image
+from tolerances import tol
 
 
 def cloud(n=50, seed=0):
@@ -29,7 +30,7 @@ def test_las_round_trip_mm(tmp_path):
     c = cloud()
     write_las(tmp_path / "a.las", c)
     r = read_las(tmp_path / "a.las")
-    np.testing.assert_allclose(r.xyz, c.xyz, atol=0.0006)
+    np.testing.assert_allclose(r.xyz, c.xyz, atol=tol("las_mm"))
     np.testing.assert_array_equal(r.fields["classification"], c.fields["classification"])
     np.testing.assert_array_equal(r.fields["rgb"], c.fields["rgb"])
 

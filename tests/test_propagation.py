@@ -11,6 +11,7 @@ import torch
 from gsrecon.core.frames import look_at, pixel_rays
 from gsrecon.splat.gaussians import View
 from gsrecon.splat.propagation import PropagationConfig, _Scorer, nearest_sources, new_gaussians, propagate
+from tolerances import tol
 
 W, H, F = 64, 48, 80.0
 K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
@@ -107,7 +108,7 @@ def test_fast_costs_equal_the_reference(scene):
     assert (ref_ncc == -1).any() and (ref_ncc > -1).any()
     # a reference patch that leaves the reference image has no NCC (NaN) in both
     assert (torch.isnan(fast) == torch.isnan(ref_ncc)).all() and not torch.isnan(ref_ncc).all()
-    assert torch.allclose(fast, ref_ncc, atol=2e-4, equal_nan=True)
+    assert torch.allclose(fast, ref_ncc, atol=tol("propagation_ncc"), equal_nan=True)
 
 
 def test_nearest_sources_by_camera_centre(scene):

@@ -9,6 +9,7 @@ from gsrecon.core.io.rasters import write_image
 from gsrecon.seg import UNet, UNetConfig, soft_dice_loss
 from gsrecon.seg.data import load_pair, split_tiles, discover
 from gsrecon.seg.model import count_flops, count_parameters
+from tolerances import tol
 
 
 @pytest.mark.parametrize("cfg", [UNetConfig(base_channels=8, depth=3), UNetConfig.plain(base_channels=8, depth=3)])
@@ -105,13 +106,13 @@ def test_onnx_export_parity(tmp_path):
     torch.manual_seed(0)
     net = UNet(UNetConfig(base_channels=8, depth=3)).eval()
     worst = export_onnx(net, tmp_path / "m.onnx")
-    assert worst <= 1e-4
+    assert worst <= tol("onnx_vs_torch")
     torch.save({"config": {"base_channels": 8, "depth": 3}, "state_dict": net.state_dict()}, tmp_path / "m.pt")
     img = (np.random.default_rng(0).random((200, 232, 3)) * 255).astype(np.uint8)
     cfg = SegmentConfig(tile_px=96, overlap_px=32, batch_size=3)
     p_onnx = predict(img, _Runner(tmp_path / "m.onnx"), cfg)
     p_torch = predict(img, _Runner(tmp_path / "m.pt"), cfg)
-    np.testing.assert_allclose(p_onnx, p_torch, atol=1e-4)
+    np.testing.assert_allclose(p_onnx, p_torch, atol=tol("onnx_vs_torch"))
     assert p_torch.shape == img.shape[:2]
 
 
@@ -142,7 +143,7 @@ def test_tiled_prediction_equals_whole_image_away_from_borders(tmp_path):
 
     mask = ok_1d(img.shape[0])[:, None] & ok_1d(img.shape[1])[None, :]
     assert mask.mean() > 0.1
-    np.testing.assert_allclose(tiled[mask], whole[mask], atol=1e-5)
+    np.testing.assert_allclose(tiled[mask], whole[mask], atol=tol("tiled_vs_whole"))
     assert np.abs(tiled - whole).max() > 1e-4  # near tile borders they do differ: the test can fail
 
 
@@ -191,7 +192,7 @@ def test_streamed_geotiff_segmentation_equals_in_memory(tiny_town, tmp_path):
     segment(tiny_town / "ortho/ortho.tif", tmp_path / "m.pt", tmp_path / "p.tif", cfg)
     streamed, _ = read_geotiff(tmp_path / "p.tif")
     img, _ = read_geotiff(tiny_town / "ortho/ortho.tif")
-    np.testing.assert_allclose(streamed, predict(img, _Runner(tmp_path / "m.pt"), cfg), atol=1e-6)
+    np.testing.assert_allclose(streamed, predict(img, _Runner(tmp_path / "m.pt"), cfg), atol=tol("streamed_vs_memory"))
 
 
 def test_mask_metrics_on_another_grid():

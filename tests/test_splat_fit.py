@@ -17,6 +17,7 @@ from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians, View
 from gsrecon.splat.lightning import evaluate_views, pl, view_order
 from gsrecon.splat.losses import depth_normals, depth_to_points, expected_depth, psnr, ssim
 from gsrecon.splat.strategy import DensifyConfig, Densifier, replace_parameters
+from tolerances import tol
 
 
 def checker_plane(n=24, size=8.0, z=0.0, seed=0):
@@ -112,7 +113,7 @@ def test_resume_reaches_the_same_result_as_an_uninterrupted_run(scene, tmp_path)
     for n in PARAM_NAMES:
         a, b = getattr(full.gaussians, n), getattr(resumed.gaussians, n)
         assert a.shape == b.shape, n
-        assert torch.allclose(a, b, atol=1e-6, rtol=0), (n, float((a - b).abs().max()))
+        assert torch.allclose(a, b, atol=tol("resume"), rtol=0), (n, float((a - b).abs().max()))
     # and a restart from scratch without resume repeats the uninterrupted run (determinism)
     again = train(perturbed(truth), views, cfg, extent=6.0, out=tmp_path / "again", logger=False, resume=False)
     assert torch.equal(again.gaussians.means, full.gaussians.means)
@@ -168,7 +169,7 @@ def test_ply_round_trip_keeps_every_parameter(tmp_path):
     h = Gaussians.from_ply(tmp_path / "g.ply", origin=(1000.0, 2000.0, 5.0))
     assert h.max_sh_degree == g.max_sh_degree
     for n in PARAM_NAMES:
-        assert torch.allclose(getattr(g, n), getattr(h, n), atol=1e-5), n
+        assert torch.allclose(getattr(g, n), getattr(h, n), atol=tol("gaussian_ply")), n
     with pytest.raises(InputDataError, match="not a Gaussian PLY"):
         from gsrecon.core.io.clouds import PointCloud, write_ply
 

@@ -8,12 +8,11 @@ import torch
 from gsrecon.core.errors import InputDataError, ShapeError
 from gsrecon.splat import rasterize, rasterize_dense
 from gsrecon.splat.projection import project_gaussians
+from tolerances import tol
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
-# float32 tolerances: both paths evaluate alpha with the same operations; they differ only in the
-# order of float sums (per-item partial sums vs one matmul) and in products of transmittance.
-# Measured worst over the random scenes below: 2.4e-6 (images, depth ~5 m), 7.7e-7 relative to max |grad|.
-TOL = {"image": 2e-5, "grad_rel": 1e-4}
+# float32 tolerances, with their evidence: tests/tolerances.py
+TOL = {"image": tol("raster_image"), "grad_rel": tol("raster_grad_rel")}
 OUTPUTS = ["color", "alpha", "depth", "normal"]
 
 

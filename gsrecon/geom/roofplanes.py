@@ -1,9 +1,9 @@
 """Roof planes of one building's points: sequential RANSAC (Open3D) with DBSCAN splitting of each
 plane's inliers into connected patches, least-squares refit, walls and small patches dropped.
 
-This is step 7's plane extraction (gaussian-splatting-buildings-cfd §2.3: RANSAC, then DBSCAN with
-point density to keep real planes). Bounding the planes by regularised polygons and intersecting them
-into LoD2.2 solids is the next step of issue #5.
+The plane extraction of gaussian-splatting-buildings-cfd §2.3 (RANSAC, then DBSCAN with point density to
+keep real planes). The LoD2.2 solids are built over these planes' partition of the footprint
+(:mod:`gsrecon.geom.roofs`, :mod:`gsrecon.geom.lod22`).
 """
 
 from __future__ import annotations
