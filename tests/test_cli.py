@@ -142,3 +142,14 @@ def test_run_config_and_stage_list_come_from_the_stage_table(capsys):
     # the presets of the table: the run's defaults are the demo town and a draft fit
     assert RunConfig().synth.preset == "demo" and RunConfig().fit.quality == "draft"
     assert load_run_config(None, {"fit": {"quality": "high"}}).fit.iterations == STAGES["fit"].preset[1]("high").iterations
+
+
+def test_run_names_the_missing_step(tiny_town, tmp_path, capsys):
+    """buildings stand on the ground step's result: without that step in the run, the row says so."""
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text("synth: {preset: tiny, seed: 0}\nstages: [synth, buildings]\n")
+    out = run_with_town(tiny_town, tmp_path / "runs" / "nog")
+    assert main(["run", "--config", str(cfg), "--out", str(out), "-q"]) == 1
+    text = capsys.readouterr().out
+    assert "failed: no ground.las from the ground step (ground is not in this run's stages)" in text, text
+    assert not (out / "buildings").exists()

@@ -246,8 +246,17 @@ def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = No
     return RunConfig(**sections, segment_model=model, stages=stages)
 
 
-def _missing(inputs: dict) -> list[str]:
-    return [str(v) for v in inputs.values() if isinstance(v, pathlib.Path) and not v.exists()]
+def _missing(inputs: dict) -> list[pathlib.Path]:
+    return [v for v in inputs.values() if isinstance(v, pathlib.Path) and not v.exists()]
+
+
+def _missing_text(ctx: RunContext, path: pathlib.Path) -> str:
+    """What a missing input means: the output of an earlier step (name it), or a file of the run's own."""
+    for step in STEPS:
+        if ctx.dir(step.name) in path.parents:
+            ran = "is not in this run's stages" if step.name not in ctx.cfg.stages else "did not write it"
+            return f"no {path.name} from the {step.name} step ({step.name} {ran})"
+    return f"missing input {path}"
 
 
 def run_step(ctx: RunContext, step: Step) -> dict:
@@ -259,9 +268,9 @@ def run_step(ctx: RunContext, step: Step) -> dict:
         return row
     inputs = step.inputs(ctx)
     hashed = step.hashed(ctx)
-    missing = _missing({**{k: v for k, v in inputs.items()}, **hashed})
+    missing = _missing({**inputs, **hashed})
     if missing:
-        row["status"] = f"failed: missing input {missing[0]}"
+        row["status"] = f"failed: {_missing_text(ctx, missing[0])}"
         return row
     config = step.manifest_config(ctx) if step.manifest_config else getattr(ctx.cfg, step.section)
     t0 = time.perf_counter()

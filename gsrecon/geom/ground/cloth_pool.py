@@ -130,8 +130,8 @@ class _ClothWorkers:
 
     Not ``multiprocessing``: spawned children re-run the user's main script, and a forked child of a process
     whose OpenMP pool runs hangs in its first parallel region with more than one thread (libgomp is not
-    fork-safe; forked workers hung in our test suite while the package still ran on torch's runtime
-    unpinned). A fresh interpreter starts from a clean state whatever the parent ran."""
+    fork-safe, and with torch imported the package runs on torch's runtime). A fresh interpreter starts
+    from a clean state whatever the parent ran."""
 
     _pool: "_ClothWorkers | None" = None
 
