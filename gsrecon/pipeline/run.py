@@ -253,7 +253,7 @@ def _missing(inputs: dict) -> list[pathlib.Path]:
 def _missing_text(ctx: RunContext, path: pathlib.Path) -> str:
     """What a missing input means: the output of an earlier step (name it), or a file of the run's own."""
     for step in STEPS:
-        if ctx.dir(step.name) in path.parents:
+        if path == ctx.dir(step.name) or ctx.dir(step.name) in path.parents:
             ran = "is not in this run's stages" if step.name not in ctx.cfg.stages else "did not write it"
             return f"no {path.name} from the {step.name} step ({step.name} {ran})"
     return f"missing input {path}"
@@ -268,7 +268,7 @@ def run_step(ctx: RunContext, step: Step) -> dict:
         return row
     inputs = step.inputs(ctx)
     hashed = step.hashed(ctx)
-    missing = _missing({**inputs, **hashed})
+    missing = _missing(hashed) + _missing(inputs)
     if missing:
         row["status"] = f"failed: {_missing_text(ctx, missing[0])}"
         return row
