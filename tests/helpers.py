@@ -33,3 +33,14 @@ def run_with_town(town_dir: pathlib.Path, run_dir: pathlib.Path) -> pathlib.Path
     run_dir.mkdir(parents=True, exist_ok=True)
     shutil.copytree(town_dir, run_dir / "synth")
     return run_dir
+
+
+def scan(bounds, n: int, z, rng: np.random.Generator, noise: float = 0.03, inside=None) -> np.ndarray:
+    """``n`` points drawn uniformly in the xy box ``bounds`` (xmin, ymin, xmax, ymax), those inside the shapely
+    polygon ``inside`` kept, at height ``z(xy)`` plus Gaussian noise: a roof's lidar points, [N, 3]."""
+    import shapely
+
+    xy = rng.uniform(bounds[:2], bounds[2:], (n, 2))
+    if inside is not None:
+        xy = xy[shapely.contains_xy(inside, xy[:, 0], xy[:, 1])]
+    return np.column_stack([xy, z(xy) + rng.normal(0, noise, len(xy))])

@@ -21,7 +21,7 @@ from gsrecon.geom.roofs import (Edge, PartitionConfig, RoofPartition, fix_pinche
                                 partition_roof, plane_z)
 from gsrecon.synth.buildings import make_building, union_solid
 from gsrecon.synth.truth import roof_planes
-from helpers import plane
+from helpers import plane, scan
 
 
 def _truth(roof, footprint, seed):
@@ -44,10 +44,7 @@ def _truth(roof, footprint, seed):
 
 def _scan(fp, z, rng, density=12.0, noise=0.03):
     xmin, ymin, xmax, ymax = fp.bounds
-    n = int(density * (xmax - xmin) * (ymax - ymin))
-    xy = rng.uniform((xmin, ymin), (xmax, ymax), (n, 2))
-    xy = xy[shapely.contains_xy(fp, xy[:, 0], xy[:, 1])]
-    return np.column_stack([xy, z(xy) + rng.normal(0, noise, len(xy))])
+    return scan(fp.bounds, int(density * (xmax - xmin) * (ymax - ymin)), z, rng, noise, inside=fp)
 
 
 def _solid(fp, pts, z_base):

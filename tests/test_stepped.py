@@ -11,6 +11,7 @@ from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.cityjson import check_solid, solid_to_trimesh
 from gsrecon.geom import rooflines as L, stepped as S
+from helpers import scan
 
 THETA = math.radians(20.0)
 
@@ -24,9 +25,8 @@ def _building(rng, density=10.0, noise=0.03):
     """A 16 x 10 m building turned by 20 degrees: a 6 m block (x < 7 in its own frame) and a 9 m one,
     and its points."""
     fp = shapely.Polygon(_rot([(0, 0), (16, 0), (16, 10), (0, 10)]))
-    local = rng.uniform((0, 0), (16, 10), (int(density * 160), 2))
-    z = np.where(local[:, 0] > 7.0, 9.0, 6.0) + rng.normal(0, noise, len(local))
-    return fp, np.column_stack([_rot(local), z])
+    local = scan((0, 0, 16, 10), int(density * 160), lambda xy: np.where(xy[:, 0] > 7.0, 9.0, 6.0), rng, noise)
+    return fp, np.column_stack([_rot(local[:, :2]), local[:, 2]])
 
 
 def _true_height(xy):
