@@ -131,7 +131,7 @@ def _score_buildings(ctx: RunContext, folder: pathlib.Path, report: StageReport)
     return {"gt_buildings": len(m["buildings"]), "footprint_iou": m["mean_footprint_iou"], "plane_f1": m["planes"]["f1"]}
 
 
-def _score_text(step: str, s: dict) -> str:
+def _score_text(s: dict) -> str:
     if "accuracy_m" in s:
         return (f"accuracy {s['accuracy_m']:.3f} m, completeness {s['completeness_m']:.3f} m, F(0.5 m) "
                 f"{s['fscore_0.5']:.3f}, F(0.2 m) {s['fscore_0.2']:.3f}")
@@ -282,21 +282,21 @@ def run_step(ctx: RunContext, step: Step) -> dict:
             report = entry.run(inputs, st.folder, getattr(ctx.cfg, step.section) if step.section else None)
             if step.score is not None and ctx.truth:
                 report.summary["score"] = step.score(ctx, st.folder, report)
+            if report.failed:
+                report.summary["failed"] = report.failed
             st.timings.update(report.timings)
             st.summary.update(report.summary)
         if report.result is not None:
             ctx.results[step.name] = report.result
         summary = report.summary
         row["status"] = "done"
-        if report.failed:
-            row["status"] = f"FAILED: {report.failed}"
+    if summary.get("failed"):
+        row["status"] = f"FAILED: {summary['failed']}"
     row["seconds"] = round(time.perf_counter() - t0, 1)
     row["folder"] = str(ctx.dir(step.name))
     line = entry.summary(StageReport(summary)) if summary else ""
-    score = _score_text(step.name, summary.get("score") or {})
+    score = _score_text(summary.get("score") or {})
     row["what"] = f"{step.what}: " + "; ".join(p for p in (line, score) if p) if (line or score) else step.what
-    if step.name == "check" and summary and not summary.get("ok", False):
-        row["status"] = f"FAILED: {(summary.get('missing', []) + summary.get('cityjson_problems', []))[:3]}"
     return row
 
 
