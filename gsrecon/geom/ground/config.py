@@ -93,7 +93,7 @@ class GroundParameters:
 @dataclasses.dataclass
 class GroundResult:
     ground: np.ndarray          # bool per input point
-    low_noise: np.ndarray       # bool per input point (removed before the cloth; never ground)
+    low_noise: np.ndarray       # bool per input point (kept off the cloth; never ground)
     dtm: np.ndarray             # [H, W] float64, NaN = nodata
     grid: RasterGrid
     params: GroundParameters

@@ -60,7 +60,7 @@ def openmp_runtimes() -> list:
     the package's wheel bundles. Empty for a build without OpenMP.
 
     Not just the bundled copy: the package's loops bind to the first ``GOMP_parallel`` in the process's
-    global scope, and torch loads its own libgomp there (``RTLD_GLOBAL``). With torch imported before the
+    global scope, and torch loads its own libgomp there (``RTLD_GLOBAL``). With torch imported ahead of the
     first cloth, the package runs on torch's runtime and its thread count (``LD_DEBUG=bindings`` shows it),
     so the pin must reach that runtime too."""
     import glob
