@@ -174,7 +174,8 @@ def test_lod13_stepped_methods(town_buildings, tmp_path, extra):
         from gsrecon.core.io.rasters import read_raster
 
         assert len(crops) == len(attrs)
-        img, grid = read_raster(crops[0])
+        img_r = read_raster(crops[0])
+        img, grid = img_r.array, img_r.grid
         fp = json.loads((out / "footprints.geojson").read_text())["features"][0]["geometry"]["coordinates"][0]
         xmin, ymin, xmax, ymax = grid.bounds
         assert img.ndim == 3 and all(xmin <= x <= xmax and ymin <= y <= ymax for x, y in fp)

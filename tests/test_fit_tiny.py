@@ -88,13 +88,16 @@ def test_export_crops_blocks_to_their_core_boxes_and_renders_ortho(fitted, tiny_
     n0 = res.per_block["block_0_0"]
     assert (x[:n0] < boxes[0][2] + 1e-6).all() and (x[n0:] >= boxes[1][0] - 1e-6).all()
     oinfo = export_ortho(out, tmp_path / "ortho", OrthoConfig(gsd_m=0.5), bounds=(-20.0, -20.0, 20.0, 20.0))
-    ortho, grid = read_geotiff(tmp_path / "ortho/ortho.tif")
-    dsm, _ = read_geotiff(tmp_path / "ortho/dsm.tif")
+    ortho_r = read_geotiff(tmp_path / "ortho/ortho.tif")
+    ortho, grid = ortho_r.array, ortho_r.grid
+    dsm_r = read_geotiff(tmp_path / "ortho/dsm.tif")
+    dsm, _ = dsm_r.array, dsm_r.grid
     assert ortho.shape[:2] == dsm.shape == (grid.height, grid.width) == (80, 80)
     assert oinfo["coverage"] > 0.9
     # in the right place and orientation: the rendered orthophoto matches the true one pixel for
     # pixel (a 24-iteration fit is blurry), far better than the truth flipped or shifted
-    truth, tgrid = read_geotiff(tiny_town / "ortho/ortho.tif")
+    truth_r = read_geotiff(tiny_town / "ortho/ortho.tif")
+    truth, tgrid = truth_r.array, truth_r.grid
     c, r, inside = tgrid.world_to_index(*grid.pixel_to_world(*np.meshgrid(np.arange(80), np.arange(80))))
     assert inside.all()
     grey = ortho.astype(float).mean(-1)
@@ -103,7 +106,8 @@ def test_export_crops_blocks_to_their_core_boxes_and_renders_ortho(fitted, tiny_
     assert corr > 0.5, corr
     for wrong in (ref[::-1], ref[:, ::-1], np.roll(ref, 8, axis=0)):
         assert np.corrcoef(grey.ravel(), wrong.ravel())[0, 1] < corr - 0.2
-    dsm_truth, _ = read_geotiff(tiny_town / "ortho/dsm.tif")
+    dsm_truth_r = read_geotiff(tiny_town / "ortho/dsm.tif")
+    dsm_truth, _ = dsm_truth_r.array, dsm_truth_r.grid
     assert np.nanmedian(np.abs(dsm - dsm_truth[r, c])) < np.nanmedian(np.abs(dsm - dsm_truth[r, c][::-1]))
 
 

@@ -479,7 +479,8 @@ def test_cli_ground(tmp_path, flat_als):
     assert set(np.unique(cls)) <= {GROUND, OTHER, LOW_NOISE_CLASS}
     e = filter_errors(cls == GROUND, _truth(flat_als))
     assert e["total"] < 0.005
-    dtm, grid = read_geotiff(out / "dtm.tif")
+    dtm_r = read_geotiff(out / "dtm.tif")
+    dtm, grid = dtm_r.array, dtm_r.grid
     assert dtm.shape == (grid.height, grid.width) and np.isfinite(dtm).mean() > 0.9
     rep = json.loads((out / "report.json").read_text())
     assert rep["points"] == len(flat_als) and rep["parameters"]["rigidness"] in (1, 2, 3)

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from gsrecon.core.crs import parse_crs
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io import atomic_path, read_json, write_json
@@ -49,26 +50,29 @@ def test_cloud_format_errors(tmp_path):
 def test_geotiff_round_trip(tmp_path):
     g = RasterGrid(x0=2600000.0, y0=1200100.0, gsd_m=0.25, width=7, height=5)
     rgb = np.random.default_rng(1).integers(0, 256, (5, 7, 3)).astype(np.uint8)
-    write_geotiff(tmp_path / "o.tif", rgb, g)
-    arr, g2 = read_geotiff(tmp_path / "o.tif")
-    np.testing.assert_array_equal(arr, rgb)
-    assert g2 == g
+    write_geotiff(tmp_path / "o.tif", rgb, g, crs=parse_crs("EPSG:2056"))
+    r = read_geotiff(tmp_path / "o.tif")
+    np.testing.assert_array_equal(r.array, rgb)
+    assert r.grid == g and r.crs.to_epsg() == 2056 and r.valid is None
     dsm = np.random.default_rng(2).normal(size=(5, 7)).astype(np.float32)
     dsm[0, 0] = np.nan
-    write_geotiff(tmp_path / "d.tif", dsm, g, nodata=float("nan"))
-    arr, _ = read_raster(tmp_path / "d.tif")
-    np.testing.assert_array_equal(arr, dsm)
+    write_geotiff(tmp_path / "d.tif", dsm, g, crs=None, nodata=float("nan"))
+    r = read_raster(tmp_path / "d.tif")
+    np.testing.assert_array_equal(r.array, dsm)
+    assert r.crs is None and np.isnan(r.nodata) and r.valid.sum() == dsm.size - 1 and not r.valid[0, 0]
 
 
 def test_geotiff_shape_mismatch_and_plain_tiff(tmp_path):
     g = RasterGrid(0, 10, 1.0, 4, 4)
     with pytest.raises(InputDataError, match="does not match grid"):
-        write_geotiff(tmp_path / "x.tif", np.zeros((3, 4)), g)
-    import tifffile
+        write_geotiff(tmp_path / "x.tif", np.zeros((3, 4)), g, crs=None)
+    import rasterio
 
-    tifffile.imwrite(tmp_path / "plain.tif", np.zeros((4, 4), np.uint8))
-    with pytest.raises(InputDataError, match="no GeoTIFF transform"):
+    with rasterio.open(tmp_path / "plain.tif", "w", driver="GTiff", width=4, height=4, count=1, dtype="uint8") as ds:
+        ds.write(np.full((1, 4, 4), 7, np.uint8))
+    with pytest.raises(InputDataError, match="plain.tif: the TIFF has no georeferencing"):
         read_geotiff(tmp_path / "plain.tif")
+    assert (read_image(tmp_path / "plain.tif") == 7).all()      # its pixels still read (a label mask)
 
 
 def test_image_with_sidecar(tmp_path):
@@ -77,8 +81,7 @@ def test_image_with_sidecar(tmp_path):
     with pytest.raises(InputDataError, match="no georeferencing"):
         read_raster(tmp_path / "o.png")
     write_json(tmp_path / "o.json", {"x0": 0, "y0": 6, "gsd_m": 1, "width": 8, "height": 6})
-    arr, g = read_raster(tmp_path / "o.png")
-    np.testing.assert_array_equal(arr, img)
+    np.testing.assert_array_equal(read_raster(tmp_path / "o.png").array, img)
     write_json(tmp_path / "o.json", {"x0": 0, "y0": 6, "gsd_m": 1, "width": 9, "height": 6})
     with pytest.raises(InputDataError, match="9x6"):
         read_raster(tmp_path / "o.png")

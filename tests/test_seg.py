@@ -169,8 +169,10 @@ def test_cli_export_and_segment_keep_georeferencing(tiny_town, tmp_path, capsys)
     ortho = tiny_town / "ortho" / "ortho.tif"
     assert main(["segment", str(ortho), "--model", str(tmp_path / "m.onnx"), "--out", str(tmp_path / "mask.tif"),
                  "--set", "tile_px=128", "--set", "overlap_px=32", "-q"]) == 0
-    mask, grid = read_geotiff(tmp_path / "mask.tif")
-    img, grid_in = read_geotiff(ortho)
+    mask_r = read_geotiff(tmp_path / "mask.tif")
+    mask, grid = mask_r.array, mask_r.grid
+    img_r = read_geotiff(ortho)
+    img, grid_in = img_r.array, img_r.grid
     assert grid == grid_in and mask.shape == img.shape[:2] and set(np.unique(mask)) <= {0, 255}
     assert main(["segment", str(ortho), "--model", str(tmp_path / "m.pt"), "--out", str(tmp_path / "p.png"),
                  "--set", "output=probability", "--set", "tile_px=128", "-q"]) == 0
@@ -190,8 +192,10 @@ def test_streamed_geotiff_segmentation_equals_in_memory(tiny_town, tmp_path):
     torch.save({"config": {"base_channels": 8, "depth": 3}, "state_dict": net.state_dict()}, tmp_path / "m.pt")
     cfg = SegmentConfig(tile_px=96, overlap_px=32, output="probability")
     segment(tiny_town / "ortho/ortho.tif", tmp_path / "m.pt", tmp_path / "p.tif", cfg)
-    streamed, _ = read_geotiff(tmp_path / "p.tif")
-    img, _ = read_geotiff(tiny_town / "ortho/ortho.tif")
+    streamed_r = read_geotiff(tmp_path / "p.tif")
+    streamed, _ = streamed_r.array, streamed_r.grid
+    img_r = read_geotiff(tiny_town / "ortho/ortho.tif")
+    img, _ = img_r.array, img_r.grid
     np.testing.assert_allclose(streamed, predict(img, _Runner(tmp_path / "m.pt"), cfg), atol=tol("streamed_vs_memory"))
 
 

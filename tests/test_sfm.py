@@ -27,6 +27,10 @@ def true_centres(tiny_town):
     return {im["name"]: np.asarray(im["center"]) for im in cams["images"]}, cams
 
 
+def gps_of(cams):
+    return {im["name"]: im["gps"] for im in cams["images"]}
+
+
 def _centre_errors(rec, truth):
     return np.array([np.linalg.norm(im.projection_center() - truth[im.name])
                      for im in rec.images.values() if im.has_pose])
@@ -57,7 +61,7 @@ def test_registers_and_georeferences(tiny_town, sfm_dir):
     # the same model placed by the GPS centres alone (the fallback): 24 noisy centres average out to
     # well inside their noise, but the scene lands farther from the truth than with the targets
     # (sparse points: median 0.26 m against 0.16 m, within 0.2 m: 34 % against 67 %)
-    gps = _georeference(rec, cams, None, SfmConfig())
+    gps = _georeference(rec, gps_of(cams), None, SfmConfig())
     assert gps["method"] == "camera_centres" and gps["rmse_m"] < 3.0
     assert np.median(_centre_errors(rec, truth)) < 0.6
     m_gps = cloud_metrics(sparse_cloud(rec).xyz, gt, thresholds=(0.2, 0.5))
@@ -70,11 +74,11 @@ def test_too_few_control_points_fall_back_to_gps(tiny_town, sfm_dir):
     _, points = read_gcp_list(tiny_town / "gcp_list.txt")
     _, cams = true_centres(tiny_town)
     two = dict(list(points.items())[:2])
-    geo = _georeference(rec, cams, two, SfmConfig())
+    geo = _georeference(rec, gps_of(cams), two, SfmConfig())
     assert geo["method"] == "camera_centres" and geo["gcps_used"] == list(two)
     # a target marked in one image only cannot be placed, and says so
     one = {n: ControlPoint(n, cp.xyz, cp.observations[:1]) for n, cp in list(points.items())[:3]}
-    geo = _georeference(rec, cams, one, SfmConfig())
+    geo = _georeference(rec, gps_of(cams), one, SfmConfig())
     assert geo["method"] == "camera_centres" and all("seen in 1 registered image" in v
                                                      for v in geo["gcps_skipped"].values())
     with pytest.raises(InputDataError, match="control-point file not found"):
@@ -109,18 +113,24 @@ def test_partition_blocks(sfm_dir, tmp_path):
     assert any(b["status"].startswith("too few images") for b in strict.blocks)
 
 
-def test_bad_image_folders(tiny_town, tmp_path):
+def test_bad_image_folders(tiny_town, tmp_path, caplog):
     few = tmp_path / "few"
     few.mkdir()
     for p in sorted((tiny_town / "images").glob("*.jpg"))[:2]:
         shutil.copy(p, few)
-    with pytest.raises(InputDataError, match="at least 3 images, found 2"):
+    with pytest.raises(InputDataError, match="at least 3 readable images, found 2"):
         run_sfm(few, tmp_path / "o1")
     bad = tmp_path / "bad"
     shutil.copytree(few, bad)
     (bad / "zz_broken.jpg").write_bytes(b"not a jpeg")
-    with pytest.raises(InputDataError, match="zz_broken.jpg: not a readable image"):
+    good = next(bad.glob("*.jpg")).read_bytes()
+    (bad / "zz_truncated.jpg").write_bytes(good[: len(good) // 2])
+    # unreadable photos are left out, each named in a warning; too few remain here
+    with caplog.at_level("WARNING"), pytest.raises(InputDataError, match="at least 3 readable images, found 2 "
+                                                                           r"\(2 unreadable\)"):
         run_sfm(bad, tmp_path / "o2")
+    assert "zz_broken.jpg: not a readable image" in caplog.text and "zz_truncated.jpg: not a readable image" \
+        in caplog.text
     mixed = tmp_path / "mixed"
     shutil.copytree(few, mixed)
     import cv2

@@ -60,8 +60,10 @@ def test_planes_json_format(tiny_town):
 def test_orthophoto_dsm_and_georeferencing(tiny_town):
     meta = json.loads((tiny_town / "ortho/ortho.json").read_text())
     grid = RasterGrid.from_json(meta)
-    ortho, g_tif = read_geotiff(tiny_town / "ortho/ortho.tif")
-    dsm, g_dsm = read_geotiff(tiny_town / "ortho/dsm.tif")
+    ortho_r = read_geotiff(tiny_town / "ortho/ortho.tif")
+    ortho, g_tif = ortho_r.array, ortho_r.grid
+    dsm_r = read_geotiff(tiny_town / "ortho/dsm.tif")
+    dsm, g_dsm = dsm_r.array, dsm_r.grid
     assert g_tif == grid == g_dsm and ortho.shape == (grid.height, grid.width, 3)
     # the DSM at the centre of every large roof plane equals the plane's height there
     planes = json.loads((tiny_town / "gt/planes.json").read_text())["planes"]

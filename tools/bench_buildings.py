@@ -72,9 +72,11 @@ def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path,
     from gsrecon.geom.ground import ground_filter
 
     cloud = read_cloud(cloud_path)
-    mask, grid = read_raster(town_dir / "ortho" / "trees.png", sidecar=town_dir / "ortho" / "ortho.json")
+    mask_r = read_raster(town_dir / "ortho" / "trees.png", sidecar=town_dir / "ortho" / "ortho.json")
+    mask, grid = mask_r.array, mask_r.grid
     t = time.perf_counter()
-    ortho, ortho_grid = read_raster(town_dir / "ortho" / "ortho.tif")
+    ortho_r = read_raster(town_dir / "ortho" / "ortho.tif")
+    ortho, ortho_grid = ortho_r.array, ortho_r.grid
     res = reconstruct(cloud.xyz, ground_filter(cloud.xyz), cfg, tree_mask=mask, mask_grid=grid, ortho=ortho,
                       ortho_grid=ortho_grid)
     seconds = time.perf_counter() - t          # the ground filter included

@@ -35,22 +35,22 @@ def make_ortho(src: str, n: int, out: str) -> float:
     from gsrecon.core.frames import RasterGrid
     from gsrecon.core.io.rasters import read_raster, write_geotiff
 
-    img, grid = read_raster(src)
+    img_r = read_raster(src)
+    img, grid = img_r.array, img_r.grid
     reps_y, reps_x = -(-n // img.shape[0]), -(-n // img.shape[1])
     tiles = [[img if (i + j) % 2 == 0 else img[:, ::-1] for j in range(reps_x)] for i in range(reps_y)]
     big = np.ascontiguousarray(np.concatenate([np.concatenate(row, axis=1) for row in tiles], axis=0)[:n, :n])
-    write_geotiff(out, big, RasterGrid(grid.x0, grid.y0, grid.gsd_m, n, n))
+    write_geotiff(out, big, RasterGrid(grid.x0, grid.y0, grid.gsd_m, n, n), crs=img_r.crs)
     return big.nbytes / 2**20
 
 
 def run_one(spec: dict) -> dict:
     """`gsrecon segment` file to file (streamed GeoTIFF in and out), timed; peak RSS rise."""
-    import tifffile
-
+    from gsrecon.core.io.rasters import geotiff_info
     from gsrecon.seg.infer import SegmentConfig, _Runner, segment
 
     _Runner(spec["model"])  # load the runtime libraries before the baseline
-    tifffile.imread(spec["ortho_big"], aszarr=True).close()
+    geotiff_info(spec["ortho_big"])  # load GDAL before the baseline
     cfg = SegmentConfig(tile_px=spec["tile"], overlap_px=spec["overlap"])
     base = _vmhwm_mb()
     times = []

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pathlib
 
 from gsrecon.cli.common import add_common, command, table
+from gsrecon.core.crs import common_crs, require_metric
 from gsrecon.core.io import write_json
 from gsrecon.core.io.clouds import read_cloud
 from gsrecon.core.io.rasters import read_image
@@ -26,7 +27,10 @@ def cmd_evaluate(args) -> int:
     if gt.is_dir():
         gt = gt / "gt" / "surface.ply" if (gt / "gt").is_dir() else gt / "surface.ply"
     thresholds = tuple(float(t) for t in args.thresholds.split(","))
-    m = cloud_metrics(read_cloud(args.pred).xyz, read_cloud(gt).xyz, thresholds)
+    pred, ref = read_cloud(args.pred), read_cloud(gt)
+    require_metric(pred.crs, str(args.pred), "scoring at thresholds in metres")
+    common_crs({str(args.pred): pred.crs, str(gt): ref.crs})
+    m = cloud_metrics(pred.xyz, ref.xyz, thresholds)
     rows = [{"threshold_m": t, "precision": m.precision[t], "recall": m.recall[t], "fscore": m.fscore[t]}
             for t in thresholds]
     print(f"accuracy mean {m.accuracy_mean_m:.4f} m (median {m.accuracy_median_m:.4f}), completeness mean "

@@ -38,6 +38,7 @@ def cmd_register(args) -> int:
     write_json(out / "transform.json", {**reg.to_json(), "source": str(args.source), "target": str(args.target),
                                         "config": to_dict(cfg)})
     src.xyz = reg.transform.apply(src.xyz)
+    src.crs = tgt.crs            # registered: the source now lies in the target's frame
     write_cloud(out / ("registered" + pathlib.Path(args.source).suffix.lower()), src)
     a, b, g = reg.transform.angles_deg()
     print(f"scale {reg.transform.scale:.6f}  angles (deg) alpha {a:.4f} beta {b:.4f} gamma {g:.4f}  "

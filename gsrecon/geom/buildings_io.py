@@ -9,6 +9,7 @@ import shapely
 import trimesh
 
 from gsrecon.core.config import to_dict
+from gsrecon.core.crs import cityjson_reference, write_sidecar
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io import write_json
 from gsrecon.core.io.atomic import atomic_path
@@ -86,32 +87,39 @@ def planes_json(result: BuildingsResult) -> dict:
 
 
 def write_buildings(out_dir, result: BuildingsResult, *, source: str = "", config: BuildingsConfig | None = None,
-                    ortho: np.ndarray | None = None, ortho_grid: RasterGrid | None = None) -> dict:
+                    ortho: np.ndarray | None = None, ortho_grid: RasterGrid | None = None, crs=None) -> dict:
     """``buildings.city.json``, ``buildings.obj``, ``buildings.stl``, ``footprints.geojson``,
     ``planes.json`` and ``report.json`` in ``out_dir`` (each written whole or not at all); with an
-    orthophoto, ``crops/ID.tif`` — each building's crop (footprint + 1 m), georeferenced."""
-
-
+    orthophoto, ``crops/ID.tif`` — each building's crop (footprint + 1 m), georeferenced. ``crs`` (the
+    cloud's) goes into each: CityJSON ``metadata.referenceSystem``, the GeoJSON ``crs`` member, the
+    crops' GeoTIFF keys, and ``.prj`` sidecars for OBJ and STL."""
     out = pathlib.Path(out_dir)
     models = result.models
-    write_cityjson(out / "buildings.city.json", [r.solid for r in models],
-                   metadata={"title": "gsrecon buildings", "source": source})
+    meta = {"title": "gsrecon buildings", "source": source}
+    if cityjson_reference(crs):
+        meta["referenceSystem"] = cityjson_reference(crs)
+    write_cityjson(out / "buildings.city.json", [r.solid for r in models], metadata=meta)
     meshes = [solid_to_trimesh(r.solid) for r in models]
     mesh = trimesh.util.concatenate(meshes) if meshes else trimesh.Trimesh()
     for ext in ("obj", "stl"):
         with atomic_path(out / f"buildings.{ext}") as tmp:
             mesh.export(str(tmp), file_type=ext)
+        write_sidecar(out / f"buildings.{ext}", crs)
     features = [{"type": "Feature", "properties": r.to_json(),
                  "geometry": shapely.geometry.mapping(r.footprint) if r.footprint is not None else None}
                 for r in result.records]
-    write_json(out / "footprints.geojson", {"type": "FeatureCollection", "features": features})
+    geojson = {"type": "FeatureCollection", "features": features}
+    code = crs.to_epsg(min_confidence=90) if crs is not None else None
+    if code:   # the pre-RFC 7946 member that QGIS and GDAL read for a projected CRS
+        geojson["crs"] = {"type": "name", "properties": {"name": f"urn:ogc:def:crs:EPSG::{code}"}}
+    write_json(out / "footprints.geojson", geojson)
     write_json(out / "planes.json", planes_json(result))
     crops = 0
     if ortho is not None and ortho_grid is not None:
         for r in result.records:
             cropped = C.ortho_crop(ortho, ortho_grid, r.footprint) if r.footprint is not None else None
             if cropped is not None:
-                write_geotiff(out / "crops" / f"{r.id}.tif", *cropped)
+                write_geotiff(out / "crops" / f"{r.id}.tif", *cropped, crs=crs)
                 crops += 1
     report = {"source": source, "crops": crops, "buildings": len(result.records), "models": len(models),
               "valid": sum(1 for r in models if not r.problems), "ground_share": result.ground_share,

@@ -105,11 +105,13 @@ def _score_export(ctx: RunContext, folder: pathlib.Path, report: StageReport) ->
 
 def _score_segment(ctx: RunContext, folder: pathlib.Path, report: StageReport) -> dict:
     ortho, rendered = _segment_ortho(ctx)
-    pred, grid = read_geotiff(folder / "trees.tif")
-    gt, gt_grid = read_raster(ctx.synth / "ortho" / "trees.png", sidecar=ctx.synth / "ortho" / "ortho.json")
+    pred_r = read_geotiff(folder / "trees.tif")
+    pred, grid = pred_r.array, pred_r.grid
+    gt_r = read_raster(ctx.synth / "ortho" / "trees.png", sidecar=ctx.synth / "ortho" / "ortho.json")
+    gt, gt_grid = gt_r.array, gt_r.grid
     gt = gt[..., 0] if gt.ndim == 3 else gt
     # a rendered orthophoto is scored where the fitted scene covers it (its DSM is finite there)
-    valid = np.isfinite(read_geotiff(ortho.parent / "dsm.tif")[0]) if rendered else None
+    valid = np.isfinite(read_geotiff(ortho.parent / "dsm.tif").array) if rendered else None
     m = mask_metrics_on_grid(pred, grid, gt, gt_grid, valid)
     write_json(folder / "metrics.json", {"ortho": str(ortho), "rendered": rendered, "model": ctx.cfg.segment_model,
                                          **m})

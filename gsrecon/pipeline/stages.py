@@ -9,6 +9,7 @@ import logging
 import pathlib
 import time
 
+from gsrecon.core.crs import common_crs, crs_label, parse_crs, require_metric
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io import write_json
 from gsrecon.core.io.clouds import PointCloud, read_cloud
@@ -62,7 +63,9 @@ def run_sfm_stage(inputs: dict, out: pathlib.Path, cfg: SfmConfig) -> StageRepor
         out.rmdir()                   # run_sfm writes its folder atomically
     res = run_sfm(inputs["images"], out, cfg, cameras_json=path_or_none(inputs.get("cameras")),
                   gcp_file=path_or_none(inputs.get("gcps")))
-    return StageReport(_without(res.summary(), "out", "timings_s"), dict(res.timings_s))
+    summary = _without(res.summary(), "out", "timings_s")
+    summary["crs_label"] = crs_label(parse_crs(res.crs)) if res.crs else "no CRS"
+    return StageReport(summary, dict(res.timings_s))
 
 
 def _sfm_line(r: StageReport) -> str:
@@ -72,9 +75,16 @@ def _sfm_line(r: StageReport) -> str:
         check = f", left-out check RMSE {s['gcp_check_rmse_m']:.3f} m" if s["gcp_check_rmse_m"] is not None else ""
         geo = f", georeferenced by control points (residual RMSE {s['georef_rmse_m']:.3f} m{check})"
     elif s["georef_method"] == "camera_centres":
-        geo = f", georeferenced by camera centres (residual RMSE {s['georef_rmse_m']:.3f} m)"
+        src = {"exif_gps": "the photos' GPS", "cameras.json": "cameras.json"}.get(s["centres_from"], "known centres")
+        geo = f", georeferenced by camera centres from {src} (residual RMSE {s['georef_rmse_m']:.3f} m)"
+    elif s["georef_method"] == "known_poses":
+        geo = ", placed by the known poses"
+    else:
+        geo = ", NOT GEOREFERENCED (arbitrary scale; metric stages will refuse it)"
+    crs = f" in {s['crs_label']}" if s["georef_method"] else ""
+    skipped = f"; {len(s['skipped_images'])} unreadable image(s) left out" if s["skipped_images"] else ""
     other = f"; other (smaller) models not kept: {s['other_models']} registered images" if s["other_models"] else ""
-    return f"registered {s['n_registered']}/{s['n_images']} images, {s['n_points']} points{geo}{other}"
+    return f"registered {s['n_registered']}/{s['n_images']} images, {s['n_points']} points{geo}{crs}{skipped}{other}"
 
 
 def run_partition(inputs: dict, out: pathlib.Path, cfg: PartitionConfig) -> StageReport:
@@ -159,7 +169,7 @@ def _segment_line(r: StageReport) -> str:
 def run_ground(inputs: dict, out: pathlib.Path, cfg: GroundConfig) -> StageReport:
     """``ground.las``, ``dtm.tif`` and the report of ``inputs['cloud']`` (a path or a :class:`PointCloud`);
     the :class:`GroundResult` travels on in memory to the buildings of the same run."""
-    cloud, source = _cloud(inputs)
+    cloud, source = _cloud(inputs, "ground filtering")
     try:
         res = ground_filter(cloud.xyz, cfg)
     except InputDataError as e:
@@ -176,12 +186,14 @@ def _ground_line(r: StageReport) -> str:
             f"rigidness {p['rigidness']}")
 
 
-def _cloud(inputs: dict) -> tuple[PointCloud, str]:
-    """The input cloud (a path, or a :class:`PointCloud` with its ``source`` name) and its name for messages."""
+def _cloud(inputs: dict, purpose: str) -> tuple[PointCloud, str]:
+    """The input cloud (a path, or a :class:`PointCloud` with its ``source`` name) and its name for messages,
+    refused if it is not metric (an SfM model nothing placed, or degrees)."""
     value = inputs["cloud"]
-    if isinstance(value, PointCloud):
-        return value, inputs.get("source", "cloud")
-    return read_cloud(value), str(value)
+    cloud, source = (value, inputs.get("source", "cloud")) if isinstance(value, PointCloud) else \
+        (read_cloud(value), str(value))
+    require_metric(cloud.crs, source, purpose)
+    return cloud, source
 
 
 def ground_of(value, cloud: PointCloud, source: str, out: pathlib.Path, cfg: GroundConfig | None = None
@@ -201,22 +213,26 @@ def run_buildings(inputs: dict, out: pathlib.Path, cfg: BuildingsConfig, *, grou
     """Solids of ``inputs['cloud']`` on its ground result (``ground``: a ground folder or this run's result;
     without one the ground stage runs first, with ``ground_cfg``), with the optional tree mask (``tree_mask``,
     ``tree_mask_grid`` for a PNG's JSON grid) and orthophoto (``ortho``, ``ortho_grid``)."""
-    cloud, source = _cloud(inputs)
-    ground = ground_of(inputs.get("ground"), cloud, source, out, ground_cfg)
+    cloud, source = _cloud(inputs, "building reconstruction")
     mask = grid = ortho = ortho_grid = None
+    crss = {source: cloud.crs}
     if inputs.get("tree_mask"):
-        mask, grid = read_raster(inputs["tree_mask"], sidecar=path_or_none(inputs.get("tree_mask_grid")))
+        mask_r = read_raster(inputs["tree_mask"], sidecar=path_or_none(inputs.get("tree_mask_grid")))
+        mask, grid, crss[str(inputs["tree_mask"])] = mask_r.array, mask_r.grid, mask_r.crs
     if inputs.get("ortho"):
-        ortho, ortho_grid = read_raster(inputs["ortho"], sidecar=path_or_none(inputs.get("ortho_grid")))
+        ortho_r = read_raster(inputs["ortho"], sidecar=path_or_none(inputs.get("ortho_grid")))
+        ortho, ortho_grid, crss[str(inputs["ortho"])] = ortho_r.array, ortho_r.grid, ortho_r.crs
         if ortho.ndim not in (2, 3):
             raise InputDataError(f"{inputs['ortho']}: an orthophoto must be a grey or colour image, "
                                  f"got shape {ortho.shape}")
+    crs = common_crs(crss)
+    ground = ground_of(inputs.get("ground"), cloud, source, out, ground_cfg)
     try:
         res = reconstruct(cloud.xyz, ground, cfg, rgb=cloud.fields.get("rgb"), tree_mask=mask, mask_grid=grid,
                           ortho=ortho, ortho_grid=ortho_grid)
     except InputDataError as e:
         raise InputDataError(f"{source}: {e}") from None
-    rep = write_buildings(out, res, source=source, config=cfg, ortho=ortho, ortho_grid=ortho_grid)
+    rep = write_buildings(out, res, source=source, config=cfg, ortho=ortho, ortho_grid=ortho_grid, crs=crs)
     rows = [r.to_json() for r in res.records]
     summary = {"method": cfg.method, "models": rep["models"], "valid": rep["valid"], "candidates": rep["buildings"],
                "lod22": sum(1 for r in res.models if r.solid.lod == "2.2")}

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from gsrecon.core.errors import InputDataError
-from gsrecon.core.io.rasters import read_image, read_raster
+from gsrecon.core.io.rasters import read_image
 
 IMAGE_SUFFIXES = (".tif", ".tiff", ".png", ".jpg", ".jpeg")
 
@@ -42,10 +42,7 @@ def load_mask(path) -> np.ndarray:
 
 def load_pair(image_path, mask_path) -> LabelledImage:
     image_path, mask_path = pathlib.Path(image_path), pathlib.Path(mask_path)
-    if image_path.suffix.lower() in (".tif", ".tiff"):
-        img, _ = read_raster(image_path)
-    else:
-        img = read_image(image_path)
+    img = read_image(image_path)
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=2)
     img = img[..., :3].astype(np.uint8)

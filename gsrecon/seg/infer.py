@@ -2,9 +2,11 @@
 
 Tiles of ``tile_px`` overlap by ``overlap_px``; each tile's probabilities are weighted by a
 ramp that falls towards the tile edges (edges see less context) and blended. Work proceeds
-in strips of tile rows; a GeoTIFF is read strip by strip (tifffile + zarr) and the mask written
-tile by tile, so memory is bounded by tile size x image width, whatever the height. Runs an
-ONNX model with ONNX Runtime (CPU by default) or a PyTorch checkpoint.
+in strips of tile rows; a GeoTIFF (any GDAL reads: JPEG, LZW, Deflate... compressed, tiled or striped)
+is read strip by strip and the mask written tile by tile, so memory is bounded by tile size x image
+width, whatever the height. The mask carries the orthophoto's grid and CRS; pixels the orthophoto marks
+as nodata (or masked) are "no tree" in the mask and NaN in a probability map. Runs an ONNX model with
+ONNX Runtime (CPU by default) or a PyTorch checkpoint.
 """
 
 from __future__ import annotations
@@ -15,9 +17,11 @@ from typing import Literal
 
 import numpy as np
 
+from gsrecon.core.crs import crs_text
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.atomic import write_json
-from gsrecon.core.io.rasters import read_geotiff_grid, read_image, read_raster, write_geotiff, write_image
+from gsrecon.core.io.rasters import (TIFF_SUFFIXES, GeoTiffReader, read_image, read_raster, write_geotiff,
+                                     write_grid_sidecar, write_image)
 from gsrecon.core.runtime import num_threads
 from gsrecon.seg.export import load_checkpoint
 
@@ -75,7 +79,7 @@ def _ramp(n: int, overlap: int) -> np.ndarray:
 
 
 class ArraySource:
-    """Rows of an in-memory RGB image."""
+    """Rows of an in-memory RGB image (every pixel valid)."""
 
     def __init__(self, image: np.ndarray):
         self.image = image
@@ -84,29 +88,32 @@ class ArraySource:
     def rows(self, y0: int, y1: int) -> np.ndarray:
         return np.asarray(self.image[y0:y1, :, :3])
 
+    def valid(self, y0: int, y1: int) -> np.ndarray | None:
+        return None
+
 
 class GeoTiffSource:
-    """Rows of a GeoTIFF read lazily, strip by strip (tifffile as a zarr store): the orthophoto is
+    """Rows of a GeoTIFF read on demand (:class:`~gsrecon.core.io.rasters.GeoTiffReader`): the orthophoto is
     never held whole."""
 
     def __init__(self, path):
-        import tifffile
-        import zarr
-
-        self._store = tifffile.imread(str(path), aszarr=True)
-        self.z = zarr.open(self._store, mode="r")
-        if self.z.ndim not in (2, 3):
-            raise InputDataError(f"{path}: expected an [H, W] or [H, W, C] raster, got shape {self.z.shape}")
-        self.shape = tuple(self.z.shape[:2])
+        self.reader = GeoTiffReader(path)
+        self.shape = self.reader.shape
+        self.info = self.reader.info
 
     def rows(self, y0: int, y1: int) -> np.ndarray:
-        a = np.asarray(self.z[y0:y1])
+        a, _ = self.reader.read(y0, y1)
         if a.ndim == 2:
             a = np.repeat(a[..., None], 3, axis=2)
+        if a.dtype != np.uint8:
+            raise InputDataError(f"{self.reader.path}: the model reads 8-bit RGB, the orthophoto is {a.dtype}")
         return a[..., :3]
 
+    def valid(self, y0: int, y1: int) -> np.ndarray | None:
+        return self.reader.valid(y0, y1)
+
     def close(self):
-        self._store.close()
+        self.reader.close()
 
 
 def predict_rows(source, runner: _Runner, cfg: SegmentConfig):
@@ -182,12 +189,12 @@ def _tiles(strips, width: int):
             yield pad[:, x:x + t]
 
 
-def _rechunk(blocks, rows_per_strip: int, convert):
+def _rechunk(blocks, rows_per_strip: int):
     """Re-cut row blocks into strips of exactly ``rows_per_strip`` rows (the last may be shorter)."""
     pending = []
     n = 0
     for _, block in blocks:
-        pending.append(convert(block))
+        pending.append(block)
         n += len(block)
         while n >= rows_per_strip:
             cat = np.concatenate(pending)
@@ -200,51 +207,61 @@ def _rechunk(blocks, rows_per_strip: int, convert):
 def segment(ortho_path, model_path, out_path, cfg: SegmentConfig = SegmentConfig()) -> dict:
     """Segment the orthophoto at ``ortho_path`` and write the mask.
 
-    GeoTIFF in and out: streamed strip by strip (memory independent of the image size), the
-    georeferencing carried over. PNG/JPEG input (with an optional JSON sidecar) is read whole;
-    PNG output is assembled in memory (uint8) and gets the sidecar when the input had one.
+    GeoTIFF in and out: streamed strip by strip (memory independent of the image size), the grid and CRS
+    carried over. PNG/JPEG input (with an optional JSON sidecar) is read whole; PNG output is assembled in
+    memory (uint8) and gets the sidecar when the input had a grid.
     """
     ortho_path, out_path = pathlib.Path(ortho_path), pathlib.Path(out_path)
     if not ortho_path.exists():
         raise InputDataError(f"{ortho_path}: file not found")
     runner = _Runner(model_path)
-    tif_in = ortho_path.suffix.lower() in (".tif", ".tiff")
-    grid = None
-    if tif_in:
-        grid = read_geotiff_grid(ortho_path)
+    grid = crs = None
+    if ortho_path.suffix.lower() in TIFF_SUFFIXES:
         source = GeoTiffSource(ortho_path)
+        grid, crs = source.info.grid, source.info.crs
     else:
         if ortho_path.with_suffix(".json").exists():
-            image, grid = read_raster(ortho_path)
+            r = read_raster(ortho_path)
+            image, grid, crs = r.array, r.grid, r.crs
         else:
             image = read_image(ortho_path)
         source = ArraySource(image if image.ndim == 3 else np.repeat(image[..., None], 3, axis=2))
     H, W = source.shape
-    positives = 0
+    counts = {"trees": 0, "valid": 0}
+    probability = cfg.output == "probability"
+    tif_out = out_path.suffix.lower() in TIFF_SUFFIXES
 
-    def convert(block):
-        nonlocal positives
-        positives += int((block >= cfg.threshold).sum())
-        if cfg.output == "probability":
-            return block.astype(np.float32) if out_path.suffix.lower() in (".tif", ".tiff") else \
-                np.round(block * 255).astype(np.uint8)
-        return ((block >= cfg.threshold).astype(np.uint8) * 255)
+    def convert(y, block):
+        valid = source.valid(y, y + len(block))
+        trees = block >= cfg.threshold
+        if valid is not None:
+            trees &= valid
+        counts["trees"] += int(trees.sum())
+        counts["valid"] += int(valid.sum()) if valid is not None else block.size
+        if probability:
+            p = block.astype(np.float32) if tif_out else np.round(block * 255).astype(np.uint8)
+            if valid is not None:
+                p = np.where(valid, p, np.nan if tif_out else 0).astype(p.dtype)
+            return p
+        return trees.astype(np.uint8) * 255
 
     try:
-        if out_path.suffix.lower() in (".tif", ".tiff"):
+        if tif_out:
             if grid is None:
                 raise InputDataError(f"{ortho_path}: no georeferencing to carry into {out_path.name}; write a .png")
-            dtype = np.float32 if cfg.output == "probability" else np.uint8
-            write_geotiff(out_path, _tiles(_rechunk(predict_rows(source, runner, cfg), OUT_TILE, convert), W), grid,
-                          shape=(H, W), dtype=dtype, tile=OUT_TILE)
+            dtype = np.float32 if probability else np.uint8
+            blocks = ((y, convert(y, b)) for y, b in predict_rows(source, runner, cfg))
+            write_geotiff(out_path, _tiles(_rechunk(blocks, OUT_TILE), W), grid, crs=crs,
+                          nodata=float("nan") if probability else None, shape=(H, W), dtype=dtype, tile=OUT_TILE)
         else:
             result = np.empty((H, W), dtype=np.uint8)
             for y, block in predict_rows(source, runner, cfg):
-                result[y:y + len(block)] = convert(block)
+                result[y:y + len(block)] = convert(y, block)
             write_image(out_path, result)
             if grid is not None:
-                write_json(out_path.with_suffix(".json"), grid.to_json())
+                write_grid_sidecar(out_path.with_suffix(".json"), grid, crs)
     finally:
         if hasattr(source, "close"):
             source.close()
-    return {"width": W, "height": H, "tree_fraction": positives / (H * W), "runtime": runner.kind}
+    return {"width": W, "height": H, "tree_fraction": counts["trees"] / max(1, counts["valid"]),
+            "valid_fraction": counts["valid"] / (H * W), "runtime": runner.kind, "crs": crs_text(crs)}

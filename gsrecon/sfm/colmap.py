@@ -1,7 +1,10 @@
 """``gsrecon sfm``: SIFT features, matching and incremental mapping with pycolmap, then
 georeferencing by the 7-parameter similarity (the one solver of :mod:`gsrecon.core.similarity`)
 from ground control points (``gcp_list.txt``, :mod:`gsrecon.sfm.gcp`) when there are at least three,
-else from known camera centres (GPS).
+else from known camera centres: ``cameras.json`` beside the images (the synthetic town), or the photos'
+own EXIF/XMP GPS, projected to the UTM zone of the site (or ``crs``). ``sfm.json`` records the CRS and
+how the model was placed; a model nothing placed carries :data:`~gsrecon.core.crs.SFM_ARBITRARY`, which
+the metric stages refuse.
 
 Outputs in ``out/``: ``sparse/`` (COLMAP binary model: cameras, images with their 2D keypoints
 and the 3D point each observes, points), ``points.ply`` (sparse points, colour, reprojection
@@ -22,10 +25,12 @@ from typing import Literal
 
 import numpy as np
 
+from gsrecon.core.crs import SFM_ARBITRARY, crs_label, crs_text, parse_crs, utm_crs
 from gsrecon.core.errors import GsreconError, InputDataError
 from gsrecon.core.io.atomic import read_json, write_json
 from gsrecon.core.io.clouds import PointCloud, write_ply
-from gsrecon.core.io.gcps import GCP_FILE, read_gcp_list
+from gsrecon.core.io.gcps import GCP_FILE, gcp_crs, read_gcp_list
+from gsrecon.core.io.photos import Photo, read_photo
 from gsrecon.core.runtime import num_threads
 from gsrecon.core.similarity import solve_similarity
 from gsrecon.sfm.gcp import gcp_similarity, triangulate_gcps
@@ -48,7 +53,9 @@ class SfmConfig:
     exhaustive_max_images: int = 120       # auto: exhaustive up to this many images, sequential above
     sequential_overlap: int = 15
     min_registered_ratio: float = 0.5      # fewer registered images is an error
-    georeference: bool = True              # use control points, else known camera centres (cameras.json "gps")
+    georeference: bool = True              # use control points, else known camera centres (cameras.json, EXIF GPS)
+    gps: bool = True                       # use the photos' EXIF/XMP GPS as camera centres (without cameras.json)
+    crs: str = ""                          # projected CRS for GPS positions ("EPSG:32632"); "" = UTM zone of the site
     gcps: bool = True                      # use IMAGES/../gcp_list.txt (or the --gcps file) when present
     gcp_max_error_px: float = 4.0          # a control point's observations must agree to this (pixels)
     use_known_intrinsics: bool = True      # fix K from cameras.json when present
@@ -68,6 +75,9 @@ class SfmResult:
     timings_s: dict
     georef_method: str | None = None       # "gcp", "camera_centres", "known_poses" or None
     gcp_check_rmse_m: float | None = None  # control points left out of the fit one at a time
+    crs: str | None = None                 # the model's CRS (crs_text)
+    centres_from: str | None = None        # "cameras.json" or "exif_gps" where camera centres were used
+    skipped_images: dict = dataclasses.field(default_factory=dict)  # name -> why it was left out
 
     def summary(self) -> dict:
         d = dataclasses.asdict(self)
@@ -82,23 +92,48 @@ def list_images(folder: pathlib.Path) -> list[pathlib.Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
 
 
-def check_images(paths: list[pathlib.Path], folder: pathlib.Path) -> tuple[int, int]:
-    """Every image readable and of one size; at least 3. Returns (width, height)."""
-    import cv2
-
-    if len(paths) < 3:
-        raise InputDataError(f"{folder}: SfM needs at least 3 images, found {len(paths)}")
-    sizes = {}
+def check_images(paths: list[pathlib.Path], folder: pathlib.Path) -> tuple[int, int, list[Photo], dict]:
+    """Decode every image (with its EXIF/XMP); an unreadable one is left out, loudly. At least 3 must remain,
+    all of one size. Returns (width, height, photos, {name: why left out})."""
+    photos, skipped = [], {}
     for p in paths:
-        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise InputDataError(f"{p}: not a readable image")
-        sizes.setdefault((img.shape[1], img.shape[0]), []).append(p.name)
+        try:
+            photos.append(read_photo(p))
+        except InputDataError as e:
+            log.warning("%s; left out of SfM", e)
+            skipped[p.name] = str(e)
+    if len(photos) < 3:
+        raise InputDataError(f"{folder}: SfM needs at least 3 readable images, found {len(photos)}"
+                             + (f" ({len(skipped)} unreadable)" if skipped else ""))
+    sizes: dict = {}
+    for ph in photos:
+        sizes.setdefault((ph.width, ph.height), []).append(ph.name)
     if len(sizes) > 1:
         desc = "; ".join(f"{w}x{h}: {names[0]}" + (f" and {len(names) - 1} more" if len(names) > 1 else "")
                          for (w, h), names in sizes.items())
         raise InputDataError(f"{folder}: images of mixed sizes ({desc}); one camera size per run")
-    return next(iter(sizes))
+    turned = [ph.name for ph in photos if ph.orientation != 1]
+    if turned:
+        log.warning("%d image(s) carry an EXIF orientation other than 1 (%s ...): SfM uses the pixels as stored",
+                    len(turned), turned[0])
+    return (*next(iter(sizes)), photos, skipped)
+
+
+def gps_centres(photos: list[Photo], crs=None) -> tuple[dict, object]:
+    """The photos' GPS positions as camera centres ``{name: [x, y, z]}`` in ``crs`` (default: the UTM zone
+    of their median position), heights as the GPS recorded them; and that CRS."""
+    from pyproj import Transformer
+
+    located = [ph for ph in photos if ph.has_gps]
+    if not located:
+        return {}, None
+    lon = np.array([ph.lon_deg for ph in located])
+    lat = np.array([ph.lat_deg for ph in located])
+    target = parse_crs(crs, "crs") if crs else utm_crs(float(np.median(lon)), float(np.median(lat)))
+    if target.is_geographic:
+        raise InputDataError(f"crs: {crs_label(target)} is geographic (degrees); give a projected CRS in metres")
+    x, y = Transformer.from_crs("EPSG:4326", target, always_xy=True).transform(lon, lat)
+    return {ph.name: [float(a), float(b), float(ph.alt_m)] for ph, a, b in zip(located, x, y)}, target
 
 
 def _known_cameras(images_dir: pathlib.Path, cameras_json: pathlib.Path | None):
@@ -112,14 +147,34 @@ def _known_cameras(images_dir: pathlib.Path, cameras_json: pathlib.Path | None):
 
 
 def _control_points(images_dir: pathlib.Path, gcp_file, cfg: SfmConfig):
-    if gcp_file is not None:
-        if not pathlib.Path(gcp_file).is_file():
-            raise InputDataError(f"{gcp_file}: control-point file not found")
-        return pathlib.Path(gcp_file), read_gcp_list(gcp_file)[1]
+    """(path, control points, their CRS) of the GCP file in use, or Nones."""
     path = images_dir.parent / GCP_FILE
-    if cfg.gcps and cfg.georeference and path.is_file():
-        return path, read_gcp_list(path)[1]
-    return None, None
+    if gcp_file is not None:
+        path = pathlib.Path(gcp_file)
+        if not path.is_file():
+            raise InputDataError(f"{gcp_file}: control-point file not found")
+    elif not (cfg.gcps and cfg.georeference and path.is_file()):
+        return None, None, None
+    header, points = read_gcp_list(path)
+    return path, points, gcp_crs(header, str(path))
+
+
+def _known_centres(known: dict | None, photos: list[Photo], cfg: SfmConfig, gcp_frame) -> tuple[dict, object, str | None]:
+    """Camera centres to georeference by, their CRS and where they come from: ``cameras.json`` when it is
+    there, else the photos' GPS (in ``cfg.crs``, the control points' projected CRS, or the site's UTM zone)."""
+    if known is not None:
+        centres = {im["name"]: im.get("gps", im.get("center")) for im in known.get("images", [])}
+        return {k: v for k, v in centres.items() if v is not None}, parse_crs(known.get("crs"), "cameras.json"), \
+            "cameras.json"
+    if not cfg.gps:
+        return {}, None, None
+    target = cfg.crs or (gcp_frame if gcp_frame is not None and gcp_frame.is_projected else None)
+    centres, crs = gps_centres(photos, target)
+    missing = len(photos) - len(centres)
+    if centres and missing:
+        log.warning("%d of %d photos have no GPS position; georeferencing uses the other %d", missing,
+                    len(photos), len(centres))
+    return centres, crs, ("exif_gps" if centres else None)
 
 
 def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None, gcp_file=None) -> SfmResult:
@@ -130,9 +185,11 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
     images_dir = pathlib.Path(images_dir)
     out = pathlib.Path(out)
     paths = list_images(images_dir)
-    width, height = check_images(paths, images_dir)
+    width, height, photos, skipped = check_images(paths, images_dir)
+    paths = [p for p in paths if p.name not in skipped]
     known = _known_cameras(images_dir, cameras_json)
-    gcp_path, gcps = _control_points(images_dir, gcp_file, cfg)
+    gcp_path, gcps, gcp_frame = _control_points(images_dir, gcp_file, cfg)
+    centres, centres_crs, centres_from = _known_centres(known, photos, cfg, gcp_frame)
     if cfg.known_poses and known is None:
         raise InputDataError(f"--known-poses needs {images_dir.parent / 'cameras.json'} with poses")
     timings = {}
@@ -146,6 +203,10 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
         if known is not None and cfg.use_known_intrinsics and cfg.camera_model == "PINHOLE":
             K = np.asarray(known["K"])
             reader.camera_params = ",".join(str(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+        elif known is None and photos[0].focal_px() and cfg.camera_model in ("PINHOLE", "SIMPLE_PINHOLE"):
+            f = photos[0].focal_px()           # the EXIF 35 mm equivalent: a prior that bundle adjustment refines
+            reader.camera_params = ",".join(str(v) for v in ((f, f) if cfg.camera_model == "PINHOLE" else (f,))
+                                            + (width / 2, height / 2))
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.num_threads = num_threads()
         extraction.max_image_size = cfg.max_image_size_px
@@ -189,19 +250,33 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
             raise SfmError(f"only {n_reg} of {len(paths)} images registered (minimum "
                            f"{cfg.min_registered_ratio:.0%}); more overlap or texture is needed")
         georef = {"method": "known_poses"} if cfg.known_poses else {"method": None}
-        if cfg.georeference and not cfg.known_poses and (known is not None or gcps):
-            georef = _georeference(rec, known, gcps, cfg)
+        if cfg.georeference and not cfg.known_poses and (centres or gcps):
+            georef = _georeference(rec, centres, gcps, cfg)
             if gcp_path is not None:
                 georef["gcp_file"] = str(gcp_path)
         georeferenced = georef["method"] is not None
         georef_rmse = georef.get("rmse_m")
+        crs = {"gcp": gcp_frame, "camera_centres": centres_crs, "known_poses": centres_crs}.get(georef["method"])
+        if georef["method"] == "camera_centres":
+            georef["centres_from"] = centres_from
+        if not georeferenced:
+            crs = SFM_ARBITRARY
+            log.warning("THE MODEL IS NOT GEOREFERENCED: no control points and no camera positions (GPS) were "
+                        "usable, so its scale is arbitrary; metric stages (ground, buildings, evaluation in "
+                        "metres) will refuse it")
+        elif crs is None:
+            log.warning("the model is placed in the control points' or cameras' frame, but that frame names no "
+                        "CRS: outputs will carry none")
+        georef["crs"] = crs_label(crs)
         sparse = work / "sparse"
         sparse.mkdir()
         rec.write(str(sparse))
         write_ply(work / "points.ply", sparse_cloud(rec))
         info = {"images_dir": str(images_dir.resolve()), "n_images": len(paths), "n_registered": n_reg, "n_points": rec.num_points3D(),
                 "image_size": [width, height], "georeferenced": georeferenced, "georef_rmse_m": georef_rmse,
-                "georeferencing": georef,
+                "crs": crs_text(crs), "georeferencing": georef, "skipped_images": skipped,
+                "photos": {"with_gps": sum(ph.has_gps for ph in photos), "camera": photos[0].model,
+                           "focal_35mm": photos[0].focal_35mm},
                 "other_models_registered": others, "matcher": "exhaustive" if exhaustive else "sequential",
                 "unregistered": sorted(set(p.name for p in paths) - {im.name for im in rec.images.values()
                                                                       if im.has_pose}),
@@ -216,10 +291,11 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
         shutil.rmtree(work, ignore_errors=True)
         raise
     return SfmResult(out, len(paths), n_reg, info["n_points"], georeferenced, georef_rmse, others, timings,
-                     georef["method"], georef.get("gcp_check_rmse_m"))
+                     georef["method"], georef.get("gcp_check_rmse_m"), crs_text(crs), georef.get("centres_from"),
+                     skipped)
 
 
-def _georeference(rec, known: dict | None, gcps: dict | None, cfg: SfmConfig) -> dict:
+def _georeference(rec, centres: dict, gcps: dict | None, cfg: SfmConfig) -> dict:
     """Move ``rec`` into the surveyed frame: by the control points when at least three are placed (they
     are what a survey measures to centimetres), else by the known camera centres (GPS: decimetres to
     metres). Returns what was used and how well it fits (``sfm.json``'s ``georeferencing``)."""
@@ -245,7 +321,7 @@ def _georeference(rec, known: dict | None, gcps: dict | None, cfg: SfmConfig) ->
                            gcp_reprojection_px={p.name: p.rms_px for p in placed})
         else:
             log.warning("only %d control point(s) placed, 3 needed: georeferencing by camera centres", len(placed))
-    gps = {im["name"]: im.get("gps", im.get("center")) for im in (known or {}).get("images", [])}
+    gps = centres
     names, est, ref = [], [], []
     for im in rec.images.values():
         if im.has_pose and gps.get(im.name) is not None:
@@ -258,7 +334,10 @@ def _georeference(rec, known: dict | None, gcps: dict | None, cfg: SfmConfig) ->
         if len(names) < 3:
             raise SfmError(f"georeferencing needs >= 3 registered images with known centres, got {len(names)}")
         fit = solve_similarity(np.asarray(est), np.asarray(ref), names=names)
-        out.update(method="camera_centres", rmse_m=float(fit.rmse), cameras_used=len(names))
+        d = fit.transform.apply(np.asarray(est)) - np.asarray(ref)
+        out.update(method="camera_centres", rmse_m=float(fit.rmse), cameras_used=len(names),
+                   camera_residual_median_m=float(np.median(np.linalg.norm(d, axis=1))),
+                   camera_residuals_m={n: [round(float(v), 3) for v in r] for n, r in zip(names, d)})
     elif names:     # how far the known centres lie from where the control points put the cameras
         d = fit.transform.apply(np.asarray(est)) - np.asarray(ref)
         out["camera_centre_rmse_m"] = float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))

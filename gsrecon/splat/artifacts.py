@@ -8,6 +8,7 @@ import pathlib
 import numpy as np
 import torch
 
+from gsrecon.core.crs import parse_crs
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.atomic import read_json
 from gsrecon.sfm.colmap import load_model
@@ -104,3 +105,9 @@ def merged_gaussians(fit: dict):
         tensors = [torch.cat([getattr(p, n) if n != "sh_rest" else p.sh_rest[:, :(degree + 1) ** 2 - 1]
                               for p in parts]) for n in PARAM_NAMES]
     return Gaussians(*tensors, max_sh_degree=degree), origin
+
+
+def model_crs(fit: dict):
+    """The CRS of the SfM model a fit stands on (``sfm.json``), None where it names none."""
+    sfm_json = pathlib.Path(fit["sfm"]) / "sfm.json"
+    return parse_crs(read_json(sfm_json).get("crs"), str(sfm_json)) if sfm_json.is_file() else None

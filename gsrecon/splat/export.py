@@ -37,7 +37,7 @@ from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.atomic import write_json
 from gsrecon.core.io.clouds import PointCloud, write_cloud
 from gsrecon.core.io.rasters import write_geotiff
-from gsrecon.splat.artifacts import crop_box, load_block_gaussians, merged_gaussians, read_blocks, read_fit
+from gsrecon.splat.artifacts import crop_box, load_block_gaussians, merged_gaussians, model_crs, read_blocks, read_fit
 from gsrecon.splat.losses import depth_to_points, expected_depth
 from gsrecon.splat.projection import quat_to_rotmat
 from gsrecon.splat.propagation import PropagationConfig, nearest_sources, propagate
@@ -213,7 +213,8 @@ def export_dense(fit_dir, out, cfg: ExportConfig = ExportConfig()) -> ExportResu
     if len(xyz) == 0:
         raise InputDataError(f"{fit_dir}: no Gaussian passes the export filters (min_opacity "
                              f"{cfg.min_opacity}, max_scale_m {cfg.max_scale_m})")
-    cloud = PointCloud(xyz, {k: np.concatenate([c.fields[k] for c in clouds]) for k in ("rgb", "normals")})
+    cloud = PointCloud(xyz, {k: np.concatenate([c.fields[k] for c in clouds]) for k in ("rgb", "normals")},
+                       crs=model_crs(fit))
     write_cloud(out, cloud)
     return ExportResult(len(cloud), per_block, pathlib.Path(out))
 
@@ -261,8 +262,9 @@ def export_ortho(fit_dir, out_dir, cfg: OrthoConfig = OrthoConfig(), bounds=None
     g, origin = merged_gaussians(fit)
     ortho, dsm, alpha = render_ortho(g, origin, grid, cfg)
     out_dir = pathlib.Path(out_dir)
-    write_geotiff(out_dir / "ortho.tif", ortho, grid)
-    write_geotiff(out_dir / "dsm.tif", dsm, grid, nodata=float("nan"))
+    crs = model_crs(fit)
+    write_geotiff(out_dir / "ortho.tif", ortho, grid, crs=crs)
+    write_geotiff(out_dir / "dsm.tif", dsm, grid, crs=crs, nodata=float("nan"))
     info = {"grid": grid.to_json(), "gsd_m": cfg.gsd_m, "coverage": float((alpha >= cfg.min_alpha).mean()),
             "config": dataclasses.asdict(cfg)}
     write_json(out_dir / "ortho.json", info)

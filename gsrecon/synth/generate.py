@@ -22,6 +22,7 @@ from gsrecon import __version__
 from gsrecon.core.config import to_dict
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
+from gsrecon.core.crs import SYNTH_TOWN, SYNTH_TOWN_NAME, crs_text, write_sidecar
 from gsrecon.core.io.atomic import atomic_path, write_json, write_text
 from gsrecon.core.io.cityjson import write_cityjson
 from gsrecon.core.io.clouds import write_las, write_ply
@@ -60,13 +61,13 @@ def write_ortho(sc, r, out: pathlib.Path) -> None:
     grid = RasterGrid.covering(xmin, ymin, xmax, ymax, cfg.ortho_gsd_m)
     z_top = float(sc.vertices[:, 2].max()) + 10.0
     ortho, dsm, sem = r.render_ortho(grid, z_top)
-    write_geotiff(out / "ortho" / "ortho.tif", ortho, grid)
-    write_json(out / "ortho" / "ortho.json", {**grid.to_json(), "frame": LOCAL_FRAME,
+    write_geotiff(out / "ortho" / "ortho.tif", ortho, grid, crs=SYNTH_TOWN)
+    write_json(out / "ortho" / "ortho.json", {**grid.to_json(), "frame": LOCAL_FRAME, "crs": crs_text(SYNTH_TOWN),
                                               "convention": "pixel (col, row) centre = (x0 + (col + 0.5) * gsd_m, "
                                                             "y0 - (row + 0.5) * gsd_m)"})
     trees_mask = np.isin(sem, [scene_mod.CROWN, scene_mod.TRUNK]).astype(np.uint8) * 255
     write_image(out / "ortho" / "trees.png", trees_mask)
-    write_geotiff(out / "ortho" / "dsm.tif", dsm, grid, nodata=float("nan"))
+    write_geotiff(out / "ortho" / "dsm.tif", dsm, grid, crs=SYNTH_TOWN, nodata=float("nan"))
 
 
 def synthesize_ortho(cfg: SynthConfig, out: str | pathlib.Path) -> None:
@@ -113,7 +114,7 @@ def synthesize(cfg: SynthConfig, out: str | pathlib.Path) -> SynthResult:
                        "center": pose.center.tolist(), "gps": (pose.center + gps_rng.normal(0, sigma)).tolist()})
     write_json(out / "cameras.json", {
         "camera_model": "PINHOLE", "width": cfg.image_width_px, "height": cfg.image_height_px,
-        "K": K.tolist(), "distortion": [], "frame": LOCAL_FRAME,
+        "K": K.tolist(), "distortion": [], "frame": LOCAL_FRAME, "crs": crs_text(SYNTH_TOWN),
         "convention": "viewmat is world->camera (OpenCV: +x right, +y down, +z forward); "
                       "pixel (u, v) has its centre at (u + 0.5, v + 0.5)",
         "gps_sigma_m": [cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.gps_sigma_z_m], "images": images})
@@ -122,7 +123,7 @@ def synthesize(cfg: SynthConfig, out: str | pathlib.Path) -> SynthResult:
     # ground control: the survey and its marks in the photographs
     gcp_truth, survey = truth.control_points(sc, r, poses, K, np.random.default_rng([cfg.seed, 5]))
     if survey:
-        write_text(out / GCP_FILE, gcp_list_text(LOCAL_FRAME, survey))
+        write_text(out / GCP_FILE, gcp_list_text(SYNTH_TOWN_NAME, survey))
         write_json(out / "gt" / "gcps.json", {"frame": LOCAL_FRAME, "gcps": gcp_truth,
                                                "survey_sigma_m": [cfg.gcp_sigma_m, cfg.gcp_sigma_m, cfg.gcp_sigma_z_m],
                                                "click_sigma_px": cfg.gcp_click_sigma_px})
@@ -134,9 +135,11 @@ def synthesize(cfg: SynthConfig, out: str | pathlib.Path) -> SynthResult:
 
     # lidar
     als = sensors.simulate_als(sc, r, np.random.default_rng([cfg.seed, 2]))
+    als.crs = SYNTH_TOWN
     write_las(out / "lidar" / "als.las", als)
     t = lap("als", t)
     tls = sensors.simulate_tls(sc, r, np.random.default_rng([cfg.seed, 3]))
+    tls.crs = SYNTH_TOWN
     write_ply(out / "lidar" / "tls.ply", tls)
     t = lap("tls", t)
 
@@ -152,7 +155,9 @@ def synthesize(cfg: SynthConfig, out: str | pathlib.Path) -> SynthResult:
 
     with atomic_path(gt / "terrain.ply") as tmp:
         trimesh.Trimesh(sc.terrain_vertices, sc.terrain_triangles, process=False).export(str(tmp))
+    write_sidecar(gt / "terrain.ply", SYNTH_TOWN)
     surf = truth.surface_cloud(sc, r, poses, K, np.random.default_rng([cfg.seed, 4]))
+    surf.crs = SYNTH_TOWN
     write_ply(gt / "surface_all.ply", surf)
     seen = surf.subset(surf.fields["n_views"] >= 2)
     write_ply(gt / "surface.ply", seen)

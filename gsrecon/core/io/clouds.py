@@ -1,25 +1,47 @@
-"""Point clouds on disk: PLY (plyfile) and LAS/LAZ (laspy).
+"""Point clouds on disk: PLY (plyfile, CRS in a ``.prj`` sidecar) and LAS/LAZ (laspy, CRS in the WKT
+or GeoTIFF-key VLRs).
 
 In memory a cloud is a :class:`PointCloud`: float64 ``xyz`` [N, 3] plus named per-point
 attributes (``rgb`` uint8 [N, 3], ``normals`` float32 [N, 3], ``classification`` uint8
-[N], and any scalar field).
+[N], and any scalar field), its CRS, and, for a cloud read from LAS/LAZ, the file's own point
+records and header (``las``). A cloud written from one read from LAS is those records, with their
+VLRs, EVLRs and every dimension (extra bytes included), changed only where the stage changed them:
+the classification, or the coordinates of a moved cloud.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import pathlib
 
 import numpy as np
 
+from gsrecon.core.crs import crs_label, parse_crs, read_sidecar, write_sidecar
 from gsrecon.core.errors import InputDataError, check_shape
 from gsrecon.core.io.atomic import atomic_path, require_file
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class LasRecords:
+    """The point records and header of a LAS/LAZ file, kept so that a derived cloud writes them back."""
+
+    header: object   # laspy.LasHeader (VLRs inside)
+    points: object   # laspy.ScaleAwarePointRecord
+    evlrs: list
+
+    def subset(self, index) -> "LasRecords":
+        return LasRecords(self.header, self.points[index], self.evlrs)
 
 
 @dataclasses.dataclass
 class PointCloud:
     xyz: np.ndarray  # [N, 3] float64, metres
     fields: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # each [N] or [N, k]
+    crs: object = None                 # pyproj CRS; None where the source named none
+    las: LasRecords | None = None      # the LAS/LAZ records this cloud was read from
 
     def __post_init__(self):
         self.xyz = np.asarray(self.xyz, dtype=np.float64)
@@ -32,7 +54,8 @@ class PointCloud:
         return len(self.xyz)
 
     def subset(self, mask_or_index) -> "PointCloud":
-        return PointCloud(self.xyz[mask_or_index], {k: v[mask_or_index] for k, v in self.fields.items()})
+        return PointCloud(self.xyz[mask_or_index], {k: v[mask_or_index] for k, v in self.fields.items()}, self.crs,
+                          self.las.subset(mask_or_index) if self.las is not None else None)
 
 
 _VEC = {"rgb": ("red", "green", "blue"), "normals": ("nx", "ny", "nz")}
@@ -75,6 +98,7 @@ def write_ply(path, cloud: PointCloud) -> None:
         data[name] = arr
     with atomic_path(path) as tmp:
         PlyData([PlyElement.describe(data, "vertex")], byte_order="<").write(str(tmp))
+    write_sidecar(path, cloud.crs)
 
 
 def read_ply(path) -> PointCloud:
@@ -99,39 +123,83 @@ def read_ply(path) -> PointCloud:
     for n in names:
         if n not in used:
             fields[n] = np.asarray(v[n])
-    return PointCloud(xyz, fields)
+    return PointCloud(xyz, fields, read_sidecar(path))
 
 
 def write_las(path, cloud: PointCloud, scale: float = 0.001) -> None:
-    """LAS 1.4 point format 7 (xyz, returns, classification, RGB); LAZ when the suffix is .laz."""
+    """LAS/LAZ by suffix. A cloud read from LAS writes its own records back (:class:`LasRecords`); any other
+    is LAS 1.4 point format 7 (xyz, returns, classification, RGB, GPS time) with its CRS as a WKT VLR."""
     import laspy
 
-    header = laspy.LasHeader(point_format=7, version="1.4")
-    mins = cloud.xyz.min(axis=0) if len(cloud) else np.zeros(3)
-    header.offsets = np.floor(mins)
-    header.scales = np.array([scale, scale, scale])
-    las = laspy.LasData(header)
-    las.x, las.y, las.z = cloud.xyz[:, 0], cloud.xyz[:, 1], cloud.xyz[:, 2]
-    f = cloud.fields
-    if "classification" in f:
-        las.classification = np.asarray(f["classification"], dtype=np.uint8)
-    if "rgb" in f:
-        rgb = np.asarray(f["rgb"], dtype=np.uint16) * 257  # LAS colour is 16 bit
-        las.red, las.green, las.blue = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    for key in ("intensity", "return_number", "number_of_returns", "gps_time"):
-        if key in f:
-            setattr(las, key, f[key])
+    if cloud.las is not None:
+        las = _derived_las(cloud)
+    else:
+        header = laspy.LasHeader(point_format=7, version="1.4")
+        mins = cloud.xyz.min(axis=0) if len(cloud) else np.zeros(3)
+        header.offsets = np.floor(mins)
+        header.scales = np.array([scale, scale, scale])
+        if cloud.crs is not None:
+            header.add_crs(cloud.crs)
+        las = laspy.LasData(header)
+        las.x, las.y, las.z = cloud.xyz[:, 0], cloud.xyz[:, 1], cloud.xyz[:, 2]
+        f = cloud.fields
+        if "classification" in f:
+            las.classification = np.asarray(f["classification"], dtype=np.uint8)
+        if "rgb" in f:
+            rgb = np.asarray(f["rgb"], dtype=np.uint16) * 257  # LAS colour is 16 bit
+            las.red, las.green, las.blue = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+        for key in ("intensity", "return_number", "number_of_returns", "gps_time"):
+            if key in f:
+                setattr(las, key, f[key])
     with atomic_path(path) as tmp:
         las.write(str(tmp))
 
 
-def read_las(path) -> PointCloud:
+def _derived_las(cloud: PointCloud):
+    """The source records with this cloud's classification (and its coordinates, where it was moved)."""
+    import copy
+
     import laspy
+
+    rec = cloud.las
+    las = laspy.LasData(copy.deepcopy(rec.header), points=rec.points.copy())
+    las.evlrs = list(rec.evlrs)
+    if "classification" in cloud.fields:
+        cls = np.asarray(cloud.fields["classification"])
+        if las.header.point_format.id < 6 and cls.size and cls.max() > 31:
+            raise InputDataError(f"class {int(cls.max())} does not fit LAS point format {las.header.point_format.id} "
+                                 f"(classes 0-31)")
+        las.classification = cls.astype(np.uint8)
+    old = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)
+    tol = np.asarray(las.header.scales) / 2 + 1e-9
+    if len(cloud) and (np.abs(old - cloud.xyz) > tol).any():
+        las.header.offsets = np.floor(cloud.xyz.min(axis=0))
+        las.x, las.y, las.z = cloud.xyz[:, 0], cloud.xyz[:, 1], cloud.xyz[:, 2]
+    return las
+
+
+def las_crs(header, path):
+    """The CRS of a LAS header's VLRs (WKT or GeoTIFF keys), or None; a malformed one warns."""
+    try:
+        crs = header.parse_crs()
+    except Exception as e:   # laspy/pyproj raise several types for odd VLRs
+        log.warning("%s: the CRS records cannot be read (%s); treating the cloud as having no CRS", path, e)
+        return None
+    return parse_crs(crs, str(path)) if crs is not None else None
+
+
+def read_las(path) -> PointCloud:
+    """Every point with its records kept (:class:`LasRecords`) and the CRS of its VLRs."""
+    import laspy
+    from laspy.errors import LaspyException, PointFormatNotSupported
 
     path = require_file(path)
     try:
         las = laspy.read(str(path))
-    except Exception as e:
+    except PointFormatNotSupported as e:
+        raise InputDataError(f"{path}: LAS point format {e.args[0] if e.args else '?'} is unknown (LAS 1.4 defines "
+                             f"formats 0-10); the file is damaged or not LAS") from None
+    except (LaspyException, OSError, ValueError, EOFError) as e:
         raise InputDataError(f"{path}: not a readable LAS/LAZ file ({e})") from None
     xyz = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)
     fields = {"classification": np.asarray(las.classification, dtype=np.uint8)}
@@ -142,7 +210,10 @@ def read_las(path) -> PointCloud:
     for key in ("intensity", "return_number", "number_of_returns"):
         if key in dims:
             fields[key] = np.asarray(las[key])
-    return PointCloud(xyz, fields)
+    crs = las_crs(las.header, path)
+    if crs is None:
+        log.warning("%s: no CRS in the LAS header; outputs from it will have none (give --crs to assign one)", path)
+    return PointCloud(xyz, fields, crs, LasRecords(las.header, las.points, list(getattr(las, "evlrs", None) or [])))
 
 
 def read_cloud(path) -> PointCloud:

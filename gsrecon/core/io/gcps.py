@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
+import re
 
 import numpy as np
 
+from gsrecon.core.crs import SYNTH_TOWN, SYNTH_TOWN_NAME, parse_crs
 from gsrecon.core.errors import InputDataError
 
 GCP_FILE = "gcp_list.txt"
@@ -65,6 +67,17 @@ def read_gcp_list(path) -> tuple[str, dict[str, ControlPoint]]:
     if not points:
         raise InputDataError(f"{path}: no observations after the coordinate-system line")
     return crs, points
+
+
+def gcp_crs(header: str, source: str):
+    """The CRS a GCP file's first line names: OpenDroneMap's ``WGS84 UTM 32N``, ``EPSG:XXXX``, a PROJ string,
+    WKT, or the synthetic town's frame."""
+    m = re.fullmatch(r"WGS\s*84\s+UTM\s+(\d{1,2})\s*([NS])", header.strip(), re.IGNORECASE)
+    if m:
+        return parse_crs(f"EPSG:{(32600 if m.group(2).upper() == 'N' else 32700) + int(m.group(1))}", source)
+    if header.strip() == SYNTH_TOWN_NAME:
+        return SYNTH_TOWN
+    return parse_crs(header.strip(), f"{source}: line 1")
 
 
 def _numbers(fields: list[str]) -> list[float] | None:

@@ -1,32 +1,185 @@
-"""Rasters on disk: GeoTIFF (tifffile, with GeoTIFF tags readable by GDAL), PNG/JPEG
-images (OpenCV), and the JSON sidecar holding a :class:`~gsrecon.core.frames.RasterGrid`.
+"""Rasters on disk: GeoTIFF through rasterio (GDAL), PNG/JPEG images (OpenCV) with a JSON sidecar.
 
-GeoTIFFs are written PixelIsArea with ModelTiepoint (0, 0) -> (x0, y0) and
-ModelPixelScale (gsd, gsd): exactly the transform of :class:`RasterGrid`.
+Reading takes any GeoTIFF GDAL reads: JPEG, LZW, Deflate, ZSTD or WebP compression, tiled or striped,
+BigTIFF, COG with overviews, nodata values, internal masks and alpha bands, PixelIsPoint (GDAL moves the
+transform to pixel corners) and the CRS. Large orthophotos are read in row strips
+(:class:`GeoTiffReader`), never whole.
+
+Writing gives a Cloud-Optimised GeoTIFF: tiled, Deflate with a predictor, overviews, BigTIFF where the
+size needs it, and the CRS and nodata of the raster. A north-up transform with square pixels is the
+:class:`~gsrecon.core.frames.RasterGrid` convention; anything else is refused with the reason.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import pathlib
+import warnings
 
 import numpy as np
 
+from gsrecon.core.crs import crs_label, crs_text, parse_crs
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
-from gsrecon.core.io.atomic import atomic_path, read_json, require_file
+from gsrecon.core.io.atomic import atomic_path, read_json, require_file, write_json
+from gsrecon.core.runtime import num_threads
 
-_PIXEL_SCALE, _TIEPOINT, _GEOKEYS, _NODATA = 33550, 33922, 34735, 42113
-USER_DEFINED = 32767
+log = logging.getLogger(__name__)
+TIFF_SUFFIXES = (".tif", ".tiff")
+COG_BLOCK = 512
 
 
-def write_geotiff(path, array, grid: RasterGrid, *, epsg: int | None = None, nodata: float | None = None,
+@dataclasses.dataclass
+class Raster:
+    """Pixels on a grid: ``array`` [H, W] or [H, W, C]; ``valid`` [H, W] bool (None: every pixel)."""
+
+    array: np.ndarray
+    grid: RasterGrid
+    crs: object = None  # pyproj CRS, or None where the file has none
+    nodata: float | None = None
+    valid: np.ndarray | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class RasterInfo:
+    path: str
+    grid: RasterGrid
+    crs: object
+    nodata: float | None
+    count: int
+    dtype: str
+    compression: str | None
+
+
+def _crs_of(ds, path):
+    if ds.crs is None:
+        return None
+    return parse_crs(ds.crs.to_wkt(), str(path))
+
+
+def _grid_of(ds, path) -> RasterGrid:
+    t = ds.transform
+    if t.is_identity and not ds.gcps[0]:
+        raise InputDataError(f"{path}: the TIFF has no georeferencing (no geotransform); a GeoTIFF is needed")
+    if abs(t.b) > 1e-12 or abs(t.d) > 1e-12:
+        raise InputDataError(f"{path}: the raster is rotated (transform {tuple(t)[:6]}); gsrecon needs a north-up "
+                             f"raster: warp it with `gdalwarp` first")
+    if t.a <= 0 or t.e >= 0:
+        raise InputDataError(f"{path}: the raster is not north-up (pixel size {t.a}, {t.e}); warp it first")
+    if abs(t.a + t.e) > 1e-6 * t.a:
+        raise InputDataError(f"{path}: pixels are not square ({t.a} x {-t.e}); resample with "
+                             f"`gdalwarp -tr {t.a} {t.a}`")
+    return RasterGrid(x0=t.c, y0=t.f, gsd_m=float(t.a), width=ds.width, height=ds.height)
+
+
+def _open(path):
+    import rasterio
+    from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
+
+    path = require_file(path)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            return rasterio.open(str(path))
+    except RasterioIOError as e:
+        raise InputDataError(f"{path}: not a readable raster ({e})") from None
+
+
+class GeoTiffReader:
+    """An open GeoTIFF: its :class:`RasterInfo`, and rows read on demand (``with GeoTiffReader(p) as r``)."""
+
+    def __init__(self, path):
+        self.path = pathlib.Path(path)
+        self.ds = _open(path)
+        try:
+            self.info = RasterInfo(str(path), _grid_of(self.ds, path), _crs_of(self.ds, path), self.ds.nodata,
+                                   self.ds.count, self.ds.dtypes[0],
+                                   self.ds.compression.name if self.ds.compression else None)
+        except Exception:
+            self.ds.close()
+            raise
+        if self.info.crs is None:
+            log.warning("%s: the GeoTIFF has no CRS; outputs from it will have none (give --crs to assign one)",
+                        path)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self):
+        self.ds.close()
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.info.grid.height, self.info.grid.width
+
+    def _window(self, row0: int, row1: int | None):
+        from rasterio.windows import Window
+
+        row1 = self.ds.height if row1 is None else row1
+        return Window(0, row0, self.ds.width, row1 - row0)
+
+    def _decode(self, what: str, fn, win):
+        from rasterio.errors import RasterioIOError
+
+        try:
+            return fn(window=win)
+        except RasterioIOError as e:
+            raise InputDataError(f"{self.path}: {what} of rows {win.row_off}..{win.row_off + win.height} cannot be "
+                                 f"decoded ({e})") from None
+
+    def read(self, row0: int = 0, row1: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Rows ``[row0, row1)``: (pixels [h, W] or [h, W, C], valid [h, W] bool)."""
+        win = self._window(row0, row1)
+        a = self._decode("pixels", self.ds.read, win)
+        valid = self._decode("the mask", self.ds.dataset_mask, win) > 0
+        if a.dtype.kind == "f":
+            valid &= np.isfinite(a).all(axis=0)
+        return (a[0] if len(a) == 1 else np.moveaxis(a, 0, -1)), valid
+
+    def valid(self, row0: int = 0, row1: int | None = None) -> np.ndarray:
+        """Which pixels of rows ``[row0, row1)`` hold data (nodata, masks, alpha and NaN aside)."""
+        if self.ds.nodata is None and self.ds.dtypes[0][0] != "f" and not self._has_mask():
+            return np.ones((self._window(row0, row1).height, self.ds.width), dtype=bool)
+        return self.read(row0, row1)[1]
+
+    def _has_mask(self) -> bool:
+        from rasterio.enums import MaskFlags
+
+        return any(MaskFlags.all_valid not in flags for flags in self.ds.mask_flag_enums)
+
+
+def geotiff_info(path) -> RasterInfo:
+    """Grid, CRS, nodata, bands and compression of a GeoTIFF, without reading its pixels."""
+    with GeoTiffReader(path) as r:
+        return r.info
+
+
+def read_geotiff(path) -> Raster:
+    with GeoTiffReader(path) as r:
+        array, valid = r.read()
+        return Raster(array, r.info.grid, r.info.crs, r.info.nodata, None if valid.all() else valid)
+
+
+def _resampling(dtype, bands: int) -> str:
+    """Overviews: class masks keep their classes, images and heights average."""
+    return "NEAREST" if np.dtype(dtype).kind in "iub" and bands == 1 else "AVERAGE"
+
+
+def write_geotiff(path, array, grid: RasterGrid, *, crs, nodata: float | None = None,
                   shape: tuple | None = None, dtype=None, tile: int | None = None) -> None:
-    """Write ``array`` ([H, W] or [H, W, C]) as a GeoTIFF on ``grid``; ``epsg`` None = local frame.
+    """Write ``array`` ([H, W] or [H, W, C]) on ``grid`` in ``crs`` (a pyproj CRS, None: none known) as a COG.
 
     ``array`` may also be an iterator of ``tile`` x ``tile`` tiles in row-major order (give ``shape``
     and ``dtype``): the raster is then written without ever being held whole.
     """
-    import tifffile
+    import rasterio
+    from rasterio.shutil import copy as rio_copy
+    from rasterio.transform import Affine
+    from rasterio.windows import Window
 
     streaming = not isinstance(array, np.ndarray) and shape is not None
     if not streaming:
@@ -34,57 +187,40 @@ def write_geotiff(path, array, grid: RasterGrid, *, epsg: int | None = None, nod
         shape, dtype = array.shape, array.dtype
     if tuple(shape[:2]) != (grid.height, grid.width):
         raise InputDataError(f"{path}: array {tuple(shape[:2])} does not match grid {grid.height}x{grid.width}")
-    geokeys = [1, 1, 0, 3,
-               1024, 0, 1, 1,  # GTModelType = projected
-               1025, 0, 1, 1,  # GTRasterType = PixelIsArea
-               3072, 0, 1, int(epsg) if epsg else USER_DEFINED]  # ProjectedCSType
-    tags = [(_PIXEL_SCALE, "d", 3, (grid.gsd_m, grid.gsd_m, 0.0), True),
-            (_TIEPOINT, "d", 6, (0.0, 0.0, 0.0, grid.x0, grid.y0, 0.0), True),
-            (_GEOKEYS, "H", len(geokeys), tuple(geokeys), True)]
-    if nodata is not None:
-        tags.append((_NODATA, "s", 0, str(nodata), True))
-    photometric = "rgb" if len(shape) == 3 and shape[2] in (3, 4) else "minisblack"
+    dtype = np.dtype(dtype)
+    crs = parse_crs(crs, f"{path}: crs")
+    if dtype == np.bool_:
+        array, dtype = (array.astype(np.uint8) if not streaming else array), np.dtype(np.uint8)
+    bands = shape[2] if len(shape) == 3 else 1
+    block = tile or COG_BLOCK
+    profile = dict(driver="GTiff", width=grid.width, height=grid.height, count=bands, dtype=dtype.name,
+                   transform=Affine(grid.gsd_m, 0.0, grid.x0, 0.0, -grid.gsd_m, grid.y0),
+                   crs=rasterio.crs.CRS.from_wkt(crs.to_wkt()) if crs is not None else None, nodata=nodata,
+                   tiled=True, blockxsize=block, blockysize=block, compress="DEFLATE", bigtiff="IF_SAFER")
+    if bands in (3, 4) and dtype == np.uint8:
+        profile["photometric"] = "RGB"
+    path = pathlib.Path(path)
     with atomic_path(path) as tmp:
-        if streaming:
-            tifffile.imwrite(str(tmp), data=array, shape=tuple(shape), dtype=dtype, photometric=photometric,
-                             extratags=tags, compression="zlib", tile=(tile, tile))
-        else:
-            tifffile.imwrite(str(tmp), array, photometric=photometric, extratags=tags, compression="zlib")
+        stage = tmp.with_name(tmp.stem + ".stage.tif")
+        try:
+            with rasterio.open(str(stage), "w", **profile) as ds:
+                if streaming:
+                    tiles_x = -(-grid.width // block)
+                    for i, t in enumerate(array):
+                        r0, c0 = (i // tiles_x) * block, (i % tiles_x) * block
+                        h, w = min(block, grid.height - r0), min(block, grid.width - c0)
+                        t = np.asarray(t)[:h, :w]
+                        ds.write(t[None] if t.ndim == 2 else np.moveaxis(t, -1, 0), window=Window(c0, r0, w, h))
+                else:
+                    ds.write(array[None] if array.ndim == 2 else np.moveaxis(array, -1, 0))
+            rio_copy(str(stage), str(tmp), driver="COG", COMPRESS="DEFLATE", PREDICTOR="YES",
+                     BLOCKSIZE=str(block), BIGTIFF="IF_SAFER", NUM_THREADS=str(num_threads()),
+                     OVERVIEW_RESAMPLING=_resampling(dtype, bands))
+        finally:
+            stage.unlink(missing_ok=True)
 
 
-def read_geotiff_grid(path) -> RasterGrid:
-    """The :class:`RasterGrid` of a GeoTIFF, without reading its pixels."""
-    import tifffile
-
-    path = require_file(path)
-    try:
-        with tifffile.TiffFile(str(path)) as tif:
-            page = tif.pages[0]
-            tags = page.tags
-            if _PIXEL_SCALE not in tags or _TIEPOINT not in tags:
-                raise InputDataError(f"{path}: TIFF has no GeoTIFF transform (ModelPixelScale/ModelTiepoint)")
-            sx, sy = tags[_PIXEL_SCALE].value[:2]
-            tp = tags[_TIEPOINT].value
-            h, w = page.shape[:2]
-    except InputDataError:
-        raise
-    except Exception as e:
-        raise InputDataError(f"{path}: not a readable TIFF ({e})") from None
-    if abs(sx - sy) > 1e-9 * max(sx, sy):
-        raise InputDataError(f"{path}: pixels are not square ({sx} x {sy})")
-    return RasterGrid(x0=tp[3] - tp[0] * sx, y0=tp[4] + tp[1] * sy, gsd_m=float(sx), width=w, height=h)
-
-
-def read_geotiff(path) -> tuple[np.ndarray, RasterGrid]:
-    import tifffile
-
-    grid = read_geotiff_grid(path)
-    try:
-        array = tifffile.imread(str(path))
-    except Exception as e:
-        raise InputDataError(f"{path}: not a readable TIFF ({e})") from None
-    return array, grid
-
+# ---- plain images, and images with a JSON grid sidecar ---------------------------------------------
 
 def write_image(path, array: np.ndarray, *, jpeg_quality: int = 92) -> None:
     """PNG or JPEG by suffix; ``array`` is [H, W] or [H, W, 3] RGB uint8."""
@@ -103,27 +239,46 @@ def write_image(path, array: np.ndarray, *, jpeg_quality: int = 92) -> None:
 
 
 def read_image(path, *, grayscale: bool = False) -> np.ndarray:
-    """RGB uint8 [H, W, 3] (or [H, W] with ``grayscale``); clear error for unreadable files."""
+    """The pixels of an image file, georeferenced or not: RGB uint8 [H, W, 3] (or [H, W] with
+    ``grayscale``; a one-band TIFF stays [H, W]); clear error for unreadable files."""
     import cv2
 
     path = require_file(path)
+    if path.suffix.lower() in TIFF_SUFFIXES:
+        with _open(path) as ds:
+            a = ds.read()
+        a = a[0] if len(a) == 1 else np.moveaxis(a[:3], 0, -1)
+        if grayscale and a.ndim == 3:
+            return cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2GRAY)
+        return a
     img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
     if img is None:
         raise InputDataError(f"{path}: not a readable image")
     return img if grayscale else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def read_raster(path, sidecar=None) -> tuple[np.ndarray, RasterGrid]:
+def write_grid_sidecar(path, grid: RasterGrid, crs) -> None:
+    """The JSON sidecar that georeferences a PNG/JPEG: its grid and CRS."""
+    write_json(path, {**grid.to_json(), "crs": crs_text(crs)})
+
+
+def read_raster(path, sidecar=None) -> Raster:
     """A georeferenced raster: a GeoTIFF, or an image with a JSON sidecar (``X.json`` by default)."""
     path = pathlib.Path(path)
-    if path.suffix.lower() in (".tif", ".tiff"):
+    if path.suffix.lower() in TIFF_SUFFIXES:
         return read_geotiff(path)
     sidecar = pathlib.Path(sidecar) if sidecar else path.with_suffix(".json")
     if not sidecar.exists():
         raise InputDataError(f"{path}: no georeferencing: expected a GeoTIFF or a sidecar {sidecar.name}")
     array = read_image(path)
-    grid = RasterGrid.from_json(read_json(sidecar), source=str(sidecar))
+    meta = read_json(sidecar)
+    grid = RasterGrid.from_json(meta, source=str(sidecar))
     if array.shape[:2] != (grid.height, grid.width):
         raise InputDataError(f"{path}: image is {array.shape[1]}x{array.shape[0]} but {sidecar.name} says "
                              f"{grid.width}x{grid.height}")
-    return array, grid
+    return Raster(array, grid, parse_crs(meta.get("crs"), str(sidecar)))
+
+
+def describe(info: RasterInfo) -> str:
+    return (f"{info.grid.width}x{info.grid.height} px, {info.count} band(s) {info.dtype}, "
+            f"{info.grid.gsd_m:g} m, {crs_label(info.crs)}, {info.compression or 'uncompressed'}")

@@ -3,6 +3,7 @@ and the ground result read back from them."""
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 
 import numpy as np
@@ -19,13 +20,14 @@ GROUND_FILES = ("ground.las", "dtm.tif", "report.json", "report.md")
 
 
 def write_ground(out_dir, cloud, result: GroundResult, *, source: str = "", config: GroundConfig | None = None) -> dict:
-    """``ground.las`` (every input point, input order, ASPRS class 2 ground, 7 low noise, 1 other),
+    """``ground.las`` (every input point in input order: a LAS input's own records with only the class
+    changed, ASPRS 2 ground, 7 low noise, 1 other),
     ``dtm.tif`` (float64, NaN nodata: :func:`read_ground` gives back the very DTM), ``report.json``/``.md``."""
     out = pathlib.Path(out_dir)
-    fields = {k: v for k, v in cloud.fields.items() if k != "classification"}
-    fields["classification"] = result.classification
-    write_las(out / "ground.las", PointCloud(cloud.xyz, fields))
-    write_geotiff(out / "dtm.tif", np.asarray(result.dtm, dtype=np.float64), result.grid, nodata=float("nan"))
+    write_las(out / "ground.las", dataclasses.replace(cloud, fields={**cloud.fields,
+                                                                     "classification": result.classification}))
+    write_geotiff(out / "dtm.tif", np.asarray(result.dtm, dtype=np.float64), result.grid, crs=cloud.crs,
+                  nodata=float("nan"))
     report = {"source": source, **result.summary(), "config": to_dict(config) if config else None,
               "outputs": {"cloud": "ground.las", "dtm": "dtm.tif"}}
     write_json(out / "report.json", report)
@@ -62,7 +64,8 @@ def read_ground(folder, n_points: int | None = None) -> GroundResult:
     if n_points is not None and len(cls) != n_points:
         raise InputDataError(f"{folder / 'ground.las'}: {len(cls)} points, but the cloud has {n_points}: "
                              f"the ground result belongs to another cloud")
-    dtm, grid = read_geotiff(folder / "dtm.tif")
+    dtm_r = read_geotiff(folder / "dtm.tif")
+    dtm, grid = dtm_r.array, dtm_r.grid
     try:
         params = GroundParameters(**report["parameters"])
     except (KeyError, TypeError) as e:
