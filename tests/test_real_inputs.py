@@ -359,3 +359,73 @@ def test_sfm_of_photos_with_gps_is_placed_in_utm(tiny_town, tmp_path):
     rec, _ = load_model(tmp_path / "sfm")
     err = [np.linalg.norm(im.projection_center() - true[im.name]) for im in rec.images.values() if im.has_pose]
     assert np.median(err) < 1.0                       # the GPS noise (0.5 m) averages out
+
+
+# ---- gsrecon run on the user's data -----------------------------------------------------------------
+
+def _rows(out: str) -> dict:
+    """The run table's status column by step."""
+    rows = {}
+    for line in out.splitlines():
+        parts = line.split(None, 1)
+        if len(parts) == 2 and parts[0] in ("sfm", "partition", "fit", "export", "segment", "ground", "buildings",
+                                            "uav-ground", "uav-buildings", "fusion", "cfd"):
+            rows[parts[0]] = parts[1]
+    return rows
+
+
+def test_run_on_photos_without_gps_goes_on_and_metric_stages_refuse(tiny_town, tmp_path, tiny_model, capsys):
+    import shutil
+
+    photos = tmp_path / "photos"           # the photos alone: no cameras.json, no control points, no EXIF GPS
+    shutil.copytree(tiny_town / "images", photos)
+    run = tmp_path / "run"
+    rc = main(["run", "--images", str(photos), "--out", str(run), "-q", "--set", "fit.iterations=6",
+               "--set", "fit.checkpoint_every=3", "--set", "export.source=centres", "--set", "export.min_opacity=0",
+               "--set", f"segment_model={tiny_model}",
+               "--set", "stages=[sfm,partition,fit,export,segment,ground,uav-ground,uav-buildings]"])
+    out, err = capsys.readouterr()
+    rows = _rows(out)
+    assert rc == 1
+    assert "THE MODEL IS NOT GEOREFERENCED" in err
+    assert rows["sfm"].startswith("done") and "NOT GEOREFERENCED" in rows["sfm"]
+    for step in ("partition", "fit", "export", "segment"):        # the image chain goes on
+        assert rows[step].startswith("done"), (step, rows[step])
+    assert rows["ground"].startswith("skipped: no lidar given (--lidar)")
+    assert rows["uav-ground"].startswith("FAILED:") and "the model is not georeferenced" in rows["uav-ground"]
+    assert rows["uav-buildings"].startswith("failed: no ground.las from the uav-ground step")
+    info = json.loads((run / "sfm" / "sfm.json").read_text())
+    assert not info["georeferenced"] and parse_crs(info["crs"]).name == SFM_ARBITRARY.name
+    assert read_sidecar(run / "export" / "dense.ply").name == SFM_ARBITRARY.name
+    assert not (run / "uav-ground").exists(), "a refused step leaves no folder"
+
+
+def test_run_on_lidar_and_an_orthophoto_in_another_crs(tmp_path, tiny_model, capsys):
+    lidar = lidar_file(tmp_path / "survey.laz", n=3000)
+    ortho = gdal_tiff(tmp_path / "ortho.tif", orthophoto(), crs="EPSG:32632", compress="JPEG")
+    rc = main(["run", "--lidar", str(lidar), "--ortho", str(ortho), "--out", str(tmp_path / "run"), "-q",
+               "--set", f"segment_model={tiny_model}"])
+    out, err = capsys.readouterr()
+    rows = _rows(out)
+    assert rc == 1
+    for step in ("sfm", "partition", "fit", "export", "uav-ground", "uav-buildings"):
+        assert rows[step].startswith("skipped: no images given (--images)"), (step, rows[step])
+    assert rows["fusion"].startswith("skipped: no tls given (--tls)")
+    assert rows["segment"].startswith("done") and rows["ground"].startswith("done")
+    assert rows["buildings"].startswith("FAILED:")
+    assert "survey.laz is in EPSG:2056" in err and "trees.tif is in EPSG:32632" in err
+    assert geotiff_info(tmp_path / "run" / "segment" / "trees.tif").crs.to_epsg() == 32632
+    assert read_las(tmp_path / "run" / "ground" / "ground.las").crs.to_epsg() == 2056
+
+
+def test_run_names_bad_inputs(tmp_path, capsys):
+    assert main(["run", "--images", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r")]) == 2
+    assert "--images" in capsys.readouterr().err and "nowhere" in capsys.readouterr().err + "nowhere"
+    assert main(["run", "--lidar", str(tmp_path / "none.laz"), "--out", str(tmp_path / "r")]) == 2
+    assert "--lidar" in capsys.readouterr().err
+    (tmp_path / "a.las").write_bytes(b"x")
+    assert main(["run", "--lidar", str(tmp_path / "a.las"), "--crs", "EPSG:99999999", "--out", str(tmp_path / "r")]) == 2
+    assert "--crs" in capsys.readouterr().err
+    assert main(["run", "--lidar", str(tmp_path / "a.las"), "--set", "stages=[synth]", "--out", str(tmp_path / "r")]) == 2
+    assert "synth" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

@@ -6,12 +6,16 @@ import pathlib
 import time
 
 from gsrecon.cli.common import command, print_config, table
-from gsrecon.core.config import parse_overrides
+from gsrecon.core.config import merge, parse_overrides
 from gsrecon.pipeline.run import STEPS, load_run_config, run
 
 
 def cmd_run(args) -> int:
-    cfg = load_run_config(args.config, parse_overrides(args.set))
+    overrides = parse_overrides(args.set)
+    given = {k: getattr(args, k) for k in ("images", "gcps", "lidar", "tls", "ortho", "crs") if getattr(args, k)}
+    if given:
+        overrides = merge(overrides, {"input": given})
+    cfg = load_run_config(args.config, overrides)
     print_config("run", cfg)
     t0 = time.perf_counter()
     rows = run(cfg, args.out)
@@ -35,4 +39,11 @@ def cmd_stages(args) -> int:
 def register(sub) -> None:
     r = command(sub, "run", cmd_run, "run the pipeline stages in one run folder")
     r.add_argument("--out", required=True, help="run folder, e.g. runs/demo")
+    data = r.add_argument_group("the user's data (without any: the synthetic town)")
+    data.add_argument("--images", help="folder of photos (georeferenced by their EXIF/XMP GPS or --gcps)")
+    data.add_argument("--gcps", help="ground control points (OpenDroneMap gcp_list.txt)")
+    data.add_argument("--lidar", help="airborne lidar (LAS/LAZ/PLY): ground and buildings")
+    data.add_argument("--tls", help="terrestrial scan (LAS/LAZ/PLY)")
+    data.add_argument("--ortho", help="orthophoto (GeoTIFF) for the tree mask")
+    data.add_argument("--crs", help="CRS to work in, e.g. EPSG:2056 (default: the lidar's, else the photos' UTM zone)")
     command(sub, "stages", cmd_stages, "list the stages: built or not, config section, inputs, outputs", config=False)

@@ -1,10 +1,17 @@
-"""``gsrecon run``: the stages chained in one run folder.
+"""``gsrecon run``: the stages chained in one run folder, on the synthetic town or on the user's own data.
 
 :data:`STEPS` is the run order: each step runs one stage of :data:`~gsrecon.pipeline.stages.STAGES` in its
 own folder, with its inputs taken from the folders of the steps before it (the ground result travels in
 memory within a run), and scores the outcome against the synthetic town's truth where one exists. A step
 whose manifest matches its config and inputs is skipped (:mod:`gsrecon.core.workspace`); a stage not built
-yet is listed as such and never faked. :class:`RunConfig` has one section per stage that a step runs.
+yet is listed as such and never faked. :class:`RunConfig` has one section per stage that a step runs and
+an ``input`` section (:class:`RunInputs`, or ``--images/--gcps/--lidar/--tls/--ortho``).
+
+Without inputs the run synthesises a town and works on its files. With them, every step that applies
+runs on the user's data: photos give sfm -> partition -> fit -> export -> segment and the dense cloud's
+ground and buildings; a lidar file gives ground -> buildings; an orthophoto is what segment reads. A step
+whose input is absent is listed as skipped, with the reason. The photos' GPS is projected into
+``input.crs``, else the lidar's CRS, else the site's UTM zone, so that the chains meet in one frame.
 """
 
 from __future__ import annotations
@@ -12,14 +19,17 @@ from __future__ import annotations
 import dataclasses
 import logging
 import pathlib
+import shutil
 import time
 from typing import Callable
 
 import numpy as np
 
-from gsrecon.core.config import ConfigError, merge, read_yaml
+from gsrecon.core.config import ConfigError, from_dict, merge, read_yaml
+from gsrecon.core.crs import crs_text, parse_crs
+from gsrecon.core.errors import GsreconError, InputDataError
 from gsrecon.core.io import write_json
-from gsrecon.core.io.clouds import read_las, read_ply
+from gsrecon.core.io.clouds import las_crs, read_las, read_ply
 from gsrecon.core.io.rasters import read_geotiff, read_raster
 from gsrecon.core.workspace import Workspace
 from gsrecon.eval.buildings import evaluate_buildings
@@ -37,6 +47,27 @@ DEFAULT_SEGMENT_MODEL = "models/treeseg-synth.onnx"
 
 
 @dataclasses.dataclass(frozen=True)
+class RunInputs:
+    """The user's data (paths); all empty: the synthetic town."""
+
+    images: str = ""   # folder of photos (EXIF/XMP GPS georeferences them)
+    gcps: str = ""     # ground control points (OpenDroneMap gcp_list.txt)
+    lidar: str = ""    # airborne lidar, LAS/LAZ/PLY
+    tls: str = ""      # terrestrial scan
+    ortho: str = ""    # an orthophoto (GeoTIFF) for the tree mask
+    crs: str = ""      # the CRS to work in ("EPSG:2056"); default: the lidar's, else the photos' UTM zone
+
+    def given(self) -> dict:
+        return {k: v for k, v in dataclasses.asdict(self).items() if v and k != "crs"}
+
+
+# where each kind of input lies in the synthetic town
+SYNTH_FILES = {"images": "images", "cameras": "cameras.json", "gcps": "gcp_list.txt", "lidar": "lidar/als.las",
+               "tls": "lidar/tls.ply", "ortho": "ortho/ortho.tif"}
+INPUT_FLAGS = {"images": "--images", "gcps": "--gcps", "lidar": "--lidar", "tls": "--tls", "ortho": "--ortho"}
+
+
+@dataclasses.dataclass(frozen=True)
 class Step:
     """One row of a run: ``stage`` run in the folder ``name`` with the config section ``section``.
     ``inputs(ctx)`` gives the stage's inputs (paths, or in-memory results of this run), ``hashed(ctx)`` the
@@ -51,6 +82,8 @@ class Step:
     hashed: Callable[["RunContext"], dict] = lambda ctx: {}
     manifest_config: Callable[["RunContext"], object] | None = None
     score: Callable[["RunContext", pathlib.Path, StageReport], dict | None] | None = None
+    needs: tuple = ()        # kinds of input (RunInputs fields) without which the step does not apply
+    config: Callable[["RunContext"], object] | None = None   # the stage config, where the run adjusts it
 
     @property
     def entry(self) -> Stage:
@@ -71,9 +104,45 @@ class RunContext:
         return self.dir("synth")
 
     @property
+    def synthetic(self) -> bool:
+        """Whether the run works on the synthetic town (no user inputs)."""
+        return not self.cfg.input.given()
+
+    @property
     def truth(self) -> bool:
         """Whether this run has the synthetic town's truth to score against."""
-        return "synth" in self.cfg.stages and (self.synth / "gt").is_dir()
+        return self.synthetic and "synth" in self.cfg.stages and (self.synth / "gt").is_dir()
+
+    def source(self, kind: str) -> pathlib.Path | None:
+        """The input of ``kind``: the user's file, or the synthetic town's (control points only where the town
+        has them), or None."""
+        user = getattr(self.cfg.input, kind, "")
+        if user:
+            return pathlib.Path(user)
+        if not self.synthetic or kind not in SYNTH_FILES:
+            return None
+        path = self.synth / SYNTH_FILES[kind]
+        return path if kind != "gcps" or path.is_file() else None
+
+    def skip_reason(self, step: "Step") -> str | None:
+        for kind in step.needs:
+            if self.source(kind) is None:
+                return f"no {kind} given ({INPUT_FLAGS.get(kind, kind)})"
+        return None
+
+    def work_crs(self):
+        """The CRS the photos' GPS is projected into: ``input.crs``, else the lidar's (a projected one), else
+        None (the photos' UTM zone)."""
+        if self.cfg.input.crs:
+            return parse_crs(self.cfg.input.crs, "input.crs")
+        lidar = self.source("lidar")
+        if lidar is not None and not self.synthetic and lidar.suffix.lower() in (".las", ".laz") and lidar.is_file():
+            import laspy
+
+            with laspy.open(str(lidar)) as f:
+                crs = las_crs(f.header, lidar)
+            return crs if crs is not None and crs.is_projected else None
+        return None
 
     def ground(self, step: str):
         """The ground result of ``step``: in memory when it ran in this run, else its folder."""
@@ -84,12 +153,38 @@ def _ground_files(ctx: RunContext, step: str) -> dict:
     return {"ground_las": ctx.dir(step) / "ground.las", "dtm": ctx.dir(step) / "dtm.tif"}
 
 
-def _segment_ortho(ctx: RunContext) -> tuple[pathlib.Path, bool]:
-    """The orthophoto the tree mask comes from: the one rendered from the fitted scene when this run
-    exports one (the images-only chain), else the town's true orthophoto."""
-    if "export" in ctx.cfg.stages:
+def _segment_ortho(ctx: RunContext) -> tuple[pathlib.Path | None, bool]:
+    """The orthophoto the tree mask comes from: the user's (``--ortho``), else the one rendered from the
+    fitted scene when this run exports one, else the town's true orthophoto (None: there is none)."""
+    if ctx.cfg.input.ortho:
+        return pathlib.Path(ctx.cfg.input.ortho), False
+    if "export" in ctx.cfg.stages and ctx.source("images") is not None:
         return ctx.dir("export") / "ortho.tif", True
-    return ctx.synth / "ortho" / "ortho.tif", False
+    return ctx.source("ortho"), False
+
+
+def _segment_skip(ctx: RunContext) -> str | None:
+    return None if _segment_ortho(ctx)[0] is not None else "no orthophoto (--ortho, or --images to render one)"
+
+
+def _lidar_tree_mask(ctx: RunContext) -> dict:
+    """The tree mask the lidar's buildings use: the town's true mask, else this run's segmented one."""
+    if ctx.synthetic:
+        return {"tree_mask": ctx.synth / "ortho" / "trees.png", "tree_mask_grid": ctx.synth / "ortho" / "ortho.json"}
+    if "segment" in ctx.cfg.stages and _segment_ortho(ctx)[0] is not None:
+        return {"tree_mask": ctx.dir("segment") / "trees.tif"}
+    return {}
+
+
+def _sfm_inputs(ctx: RunContext) -> dict:
+    files = {"images": ctx.source("images"), "cameras": ctx.source("cameras"), "gcps": ctx.source("gcps")}
+    return {k: v for k, v in files.items() if v is not None}
+
+
+def _sfm_config(ctx: RunContext):
+    crs = ctx.work_crs()
+    cfg = ctx.cfg.sfm
+    return dataclasses.replace(cfg, crs=cfg.crs or (crs_text(crs) if crs is not None else ""))
 
 
 # ---------------------------------------------------------------- scoring against the synthetic truth
@@ -159,20 +254,17 @@ STEPS: list[Step] = [
          inputs=lambda ctx: {"synth": ctx.synth},
          hashed=lambda ctx: {"buildings": ctx.synth / "gt" / "buildings.city.json"},
          manifest_config=lambda ctx: {"synth": str(ctx.synth)}),
-    Step("sfm", "sfm", "pycolmap SfM, georeferencing", "sfm",
-         inputs=lambda ctx: {"images": ctx.synth / "images", "cameras": ctx.synth / "cameras.json",
-                             **({"gcps": ctx.synth / "gcp_list.txt"} if (ctx.synth / "gcp_list.txt").is_file()
-                                else {})},
-         hashed=lambda ctx: {k: v for k, v in {"images": ctx.synth / "images", "cameras": ctx.synth / "cameras.json",
-                                               "gcps": ctx.synth / "gcp_list.txt"}.items()
-                             if k != "gcps" or v.is_file()}),
-    Step("partition", "partition", "block partition", "partition",
+    Step("sfm", "sfm", "pycolmap SfM, georeferencing", "sfm", needs=("images",),
+         inputs=_sfm_inputs, hashed=_sfm_inputs, config=_sfm_config,
+         manifest_config=_sfm_config),
+    Step("partition", "partition", "block partition", "partition", needs=("images",),
          inputs=lambda ctx: {"sfm": ctx.dir("sfm")}, hashed=lambda ctx: {"sfm": ctx.dir("sfm") / "sfm.json"}),
     Step("fit", "fit", "per-block Gaussian splatting (Lightning, densification, GaussianPro propagation)", "fit",
-         inputs=lambda ctx: {"blocks": ctx.dir("partition") / "blocks.json"},
+         needs=("images",), inputs=lambda ctx: {"blocks": ctx.dir("partition") / "blocks.json"},
          hashed=lambda ctx: {"blocks": ctx.dir("partition") / "blocks.json"}),
     Step("export", "export", "dense cloud, true orthophoto and DSM from the fitted blocks", "export",
-         inputs=lambda ctx: {"fit": ctx.dir("fit")}, hashed=lambda ctx: {"fit": ctx.dir("fit") / "fit.json"},
+         needs=("images",), inputs=lambda ctx: {"fit": ctx.dir("fit")},
+         hashed=lambda ctx: {"fit": ctx.dir("fit") / "fit.json"},
          manifest_config=lambda ctx: {"export": ctx.cfg.export, "ortho_gsd_m": ctx.cfg.synth.ortho_gsd_m},
          score=_score_export),
     Step("segment", "segment", "tree mask of the orthophoto (U-Net, ONNX Runtime)", "segment",
@@ -181,27 +273,25 @@ STEPS: list[Step] = [
          manifest_config=lambda ctx: {"config": ctx.cfg.segment, "model": ctx.cfg.segment_model},
          score=_score_segment),
     Step("ground", "ground", "ground filter of the airborne lidar (CSF + levelling + DTM re-test)", "ground",
-         inputs=lambda ctx: {"cloud": ctx.synth / "lidar" / "als.las"},
-         hashed=lambda ctx: {"als": ctx.synth / "lidar" / "als.las"}, score=_score_ground),
-    Step("buildings", "buildings", "building solids from the airborne lidar, its ground and the town's true tree "
-                                   "mask", "buildings",
-         inputs=lambda ctx: {"cloud": ctx.synth / "lidar" / "als.las", "ground": ctx.ground("ground"),
-                             "tree_mask": ctx.synth / "ortho" / "trees.png",
-                             "tree_mask_grid": ctx.synth / "ortho" / "ortho.json"},
-         hashed=lambda ctx: {"als": ctx.synth / "lidar" / "als.las", "trees": ctx.synth / "ortho" / "trees.png",
-                             **_ground_files(ctx, "ground")},
+         needs=("lidar",), inputs=lambda ctx: {"cloud": ctx.source("lidar")},
+         hashed=lambda ctx: {"als": ctx.source("lidar")}, score=_score_ground),
+    Step("buildings", "buildings", "building solids from the airborne lidar, its ground and the tree mask",
+         "buildings", needs=("lidar",),
+         inputs=lambda ctx: {"cloud": ctx.source("lidar"), "ground": ctx.ground("ground"), **_lidar_tree_mask(ctx)},
+         hashed=lambda ctx: {"als": ctx.source("lidar"), **_ground_files(ctx, "ground"),
+                             **{k: v for k, v in _lidar_tree_mask(ctx).items() if k == "tree_mask"}},
          score=_score_buildings),
-    Step("uav-ground", "ground", "ground filter of the images-only dense cloud", "ground",
+    Step("uav-ground", "ground", "ground filter of the images-only dense cloud", "ground", needs=("images",),
          inputs=lambda ctx: {"cloud": ctx.dir("export") / "dense.ply"},
          hashed=lambda ctx: {"dense": ctx.dir("export") / "dense.ply"}),
     Step("uav-buildings", "buildings", "building solids from the images-only dense cloud, its ground and the "
-                                       "segmented tree mask", "buildings",
+                                       "segmented tree mask", "buildings", needs=("images",),
          inputs=lambda ctx: {"cloud": ctx.dir("export") / "dense.ply", "ground": ctx.ground("uav-ground"),
                              "tree_mask": ctx.dir("segment") / "trees.tif"},
          hashed=lambda ctx: {"dense": ctx.dir("export") / "dense.ply", "trees": ctx.dir("segment") / "trees.tif",
                              **_ground_files(ctx, "uav-ground")},
          score=_score_buildings),
-    Step("fusion", "fusion", "TLS + UAV registration, fusion, mesh (gsrecon register/fuse/mesh)"),
+    Step("fusion", "fusion", "TLS + UAV registration, fusion, mesh (gsrecon register/fuse/mesh)", needs=("tls",)),
     Step("cfd", "cfd", "CFD domain, OpenFOAM case, comfort"),
 ]
 STEP_NAMES = [s.name for s in STEPS]
@@ -217,18 +307,21 @@ RunConfig = dataclasses.make_dataclass(
     "RunConfig",
     [(name, STAGES[name].config, dataclasses.field(default_factory=lambda name=name: _section_default(name)))
      for name in SECTIONS]
-    + [("segment_model", str, dataclasses.field(default=DEFAULT_SEGMENT_MODEL)),
+    + [("input", RunInputs, dataclasses.field(default_factory=RunInputs)),
+       ("segment_model", str, dataclasses.field(default=DEFAULT_SEGMENT_MODEL)),
        ("stages", tuple, dataclasses.field(default=tuple(STEP_NAMES)))],
     frozen=True)
 RunConfig.__module__ = __name__
 RunConfig.__doc__ = ("The run's configuration: one section per stage config (" + ", ".join(SECTIONS) +
-                     "), the tree model (segment_model) and the steps to run (stages).")
-RUN_KEYS = SECTIONS + ["segment_model", "stages"]
+                     "), the user's data (input), the tree model (segment_model) and the steps to run (stages).")
+RUN_KEYS = SECTIONS + ["input", "segment_model", "stages"]
+USER_DATA_STEPS = [n for n in STEP_NAMES if n not in ("synth", "check")]
 
 
 def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = None) -> RunConfig:
     """A :class:`RunConfig` from YAML: one mapping per section (``synth: {preset: NAME, ...}``,
-    ``fit: {quality: NAME, ...}``), ``segment_model: PATH``, ``stages: [...]``."""
+    ``fit: {quality: NAME, ...}``), ``input: {images: DIR, lidar: FILE, ...}``, ``segment_model: PATH``,
+    ``stages: [...]`` (default: every step; with inputs, every step but synth and check)."""
     data = read_yaml(path) if path else {}
     if overrides:
         data = merge(data, overrides)
@@ -238,14 +331,32 @@ def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = No
         raise ConfigError(f"unknown config key {unknown[0]!r} in {source}; valid keys: {', '.join(sorted(RUN_KEYS))}")
     sections = {name: STAGES[name].make_config(data.get(name), source=source, prefix=f"{name}.",
                                                default_preset=DEFAULT_PRESETS.get(name)) for name in SECTIONS}
-    stages = tuple(data.get("stages", STEP_NAMES))
+    inputs = from_dict(RunInputs, data.get("input") or {}, source=source, prefix="input.")
+    stages = tuple(data.get("stages", USER_DATA_STEPS if inputs.given() else STEP_NAMES))
     for s in stages:
         if s not in STEP_NAMES:
             raise ConfigError(f"unknown stage {s!r} in {source}; choose from {', '.join(STEP_NAMES)}")
+    if inputs.given() and {"synth", "check"} & set(stages):
+        raise ConfigError(f"{source}: the stages synth and check make the synthetic town; they do not run on "
+                          f"the user's data ({', '.join(INPUT_FLAGS[k] for k in inputs.given())})")
+    check_inputs(inputs)
     model = data.get("segment_model", DEFAULT_SEGMENT_MODEL)
     if not isinstance(model, str):
         raise ConfigError(f"'segment_model' in {source}: expected a path string, got {model!r}")
-    return RunConfig(**sections, segment_model=model, stages=stages)
+    return RunConfig(**sections, input=inputs, segment_model=model, stages=stages)
+
+
+def check_inputs(inputs: RunInputs) -> None:
+    """Every input named exists and is of the right kind; a clear error naming the flag otherwise."""
+    for kind, value in inputs.given().items():
+        path = pathlib.Path(value)
+        if kind == "images":
+            if not path.is_dir():
+                raise InputDataError(f"--images {path}: not a folder of photos")
+        elif not path.is_file():
+            raise InputDataError(f"{INPUT_FLAGS[kind]} {path}: file not found")
+    if inputs.crs:
+        parse_crs(inputs.crs, "--crs")
 
 
 def _missing(inputs: dict) -> list[pathlib.Path]:
@@ -265,6 +376,10 @@ def run_step(ctx: RunContext, step: Step) -> dict:
     """Run (or skip) one step; returns its row of the run table."""
     entry = step.entry
     row = {"stage": step.name, "what": step.what, "seconds": None}
+    reason = ctx.skip_reason(step) or (_segment_skip(ctx) if step.name == "segment" else None)
+    if reason:
+        row["status"] = f"skipped: {reason}"
+        return row
     if not entry.built:
         row["status"] = f"not built yet ({entry.issue})"
         return row
@@ -280,14 +395,21 @@ def run_step(ctx: RunContext, step: Step) -> dict:
         row["status"] = "up to date (skipped)"
         summary = (ctx.ws.manifest(step.name) or {}).get("summary", {})
     else:
-        with ctx.ws.stage(step.name, config, hashed) as st:
-            report = entry.run(inputs, st.folder, getattr(ctx.cfg, step.section) if step.section else None)
-            if step.score is not None and ctx.truth:
-                report.summary["score"] = step.score(ctx, st.folder, report)
-            if report.failed:
-                report.summary["failed"] = report.failed
-            st.timings.update(report.timings)
-            st.summary.update(report.summary)
+        try:
+            with ctx.ws.stage(step.name, config, hashed) as st:
+                cfg = step.config(ctx) if step.config else getattr(ctx.cfg, step.section) if step.section else None
+                report = entry.run(inputs, st.folder, cfg)
+                if step.score is not None and ctx.truth:
+                    report.summary["score"] = step.score(ctx, st.folder, report)
+                if report.failed:
+                    report.summary["failed"] = report.failed
+                st.timings.update(report.timings)
+                st.summary.update(report.summary)
+        except GsreconError as e:        # the stage refused its input: say why, keep no half-written folder
+            log.error("%s: %s", step.name, e)
+            shutil.rmtree(ctx.dir(step.name), ignore_errors=True)
+            row.update(status=f"FAILED: {e}", seconds=round(time.perf_counter() - t0, 1))
+            return row
         if report.result is not None:
             ctx.results[step.name] = report.result
         summary = report.summary
