@@ -1,0 +1,180 @@
+"""Real data in, real data out: the figures of docs/real-data.md.
+
+    python tools/bench_real_data.py brighton [--data ../shared/data] [--run runs/brighton] [--json docs/bench/real_brighton.json]
+    python tools/bench_real_data.py swiss    [--data ../shared/data] [--out runs/swiss]    [--json docs/bench/real_swiss.json]
+
+``brighton``: ``gsrecon run --images brighton_uav/images --config configs/brighton.yaml`` (a draft fit on the
+CPU), then our dense cloud against OpenDroneMap's ``model.laz`` of the same photos and GPS: as georeferenced
+(median distance: placement), and after a similarity ICP of ours onto theirs (median distance, and the share
+of their points within 0.25 m of ours: shape and completeness). Also per step time, images registered, the
+georeferencing and the CRS of every output.
+
+``swiss``: every GeoTIFF under ``detectree_swiss/`` read; the orthophotos through ``gsrecon segment``
+unconverted, and the lidar through ``gsrecon ground``; the CRS of every output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from gsrecon.core.crs import crs_label, parse_crs, read_sidecar  # noqa: E402
+from gsrecon.core.errors import InputDataError  # noqa: E402
+from gsrecon.core.io.clouds import read_cloud, read_las  # noqa: E402
+from gsrecon.core.io.rasters import describe, geotiff_info, read_image  # noqa: E402
+from gsrecon.core.runtime import num_threads  # noqa: E402
+
+GSRECON = [sys.executable, "-m", "gsrecon"]
+
+
+def machine() -> dict:
+    return {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(), "threads": num_threads(),
+            "python": platform.python_version()}
+
+
+def _gsrecon(*args) -> float:
+    t0 = time.perf_counter()
+    subprocess.run([*GSRECON, *map(str, args)], check=True, cwd=ROOT)
+    return time.perf_counter() - t0
+
+
+def output_crs(run: pathlib.Path) -> dict:
+    """The CRS each output of a run carries, read back from the file itself."""
+    out = {}
+    for path in sorted(run.rglob("*")):
+        rel = str(path.relative_to(run))
+        if "/BLOCK" in rel or "block_" in rel or rel.startswith(("fit/", "partition/")) or path.is_dir():
+            continue
+        suffix = path.suffix.lower()
+        try:
+            if suffix in (".tif", ".tiff"):
+                out[rel] = crs_label(geotiff_info(path).crs)
+            elif suffix in (".las", ".laz"):
+                out[rel] = crs_label(read_las(path).crs)
+            elif suffix in (".ply", ".obj", ".stl"):
+                out[rel] = crs_label(read_sidecar(path))
+            elif path.name.endswith(".city.json"):
+                out[rel] = json.loads(path.read_text()).get("metadata", {}).get("referenceSystem") or "none"
+            elif path.name == "sfm.json":
+                out[rel] = crs_label(parse_crs(json.loads(path.read_text()).get("crs")))
+        except InputDataError as e:
+            out[rel] = f"unreadable: {e}"
+    return out
+
+
+def compare_clouds(ours_path: pathlib.Path, theirs_path: pathlib.Path, within_m: float = 0.25, seed: int = 0) -> dict:
+    """Ours against theirs as placed, then after a similarity ICP of ours onto theirs."""
+    from scipy.spatial import cKDTree
+
+    from gsrecon.core.similarity import Similarity
+    from gsrecon.fusion.register import RegisterConfig, icp
+
+    ours, theirs = read_cloud(ours_path), read_cloud(theirs_path)
+    rng = np.random.default_rng(seed)
+    tree_theirs = cKDTree(theirs.xyz)
+    d0 = tree_theirs.query(ours.xyz, workers=-1)[0]
+    cfg = RegisterConfig(voxel_m=0.25, icp_thresholds_m=(5.0, 2.0, 1.0, 0.5, 0.25), icp_max_iterations=100,
+                         expected_overlap=0.3, icp_max_points=100_000)
+    sub = theirs.xyz if len(theirs) <= 400_000 else theirs.xyz[rng.choice(len(theirs), 400_000, replace=False)]
+    T, m, iterations = icp(ours.xyz, sub, Similarity.identity(), cfg, rng=rng)
+    moved = T.apply(ours.xyz)
+    d1 = tree_theirs.query(moved, workers=-1)[0]
+    back = cKDTree(moved).query(theirs.xyz, workers=-1)[0]
+    return {"ours_points": len(ours), "theirs_points": len(theirs), "ours_crs": crs_label(ours.crs),
+            "theirs_crs": crs_label(theirs.crs),
+            "as_placed": {"median_m": float(np.median(d0)), "p90_m": float(np.percentile(d0, 90))},
+            "icp": {"scale": T.scale, "translation_m": T.t.tolist(), "angles_deg": list(T.angles_deg()),
+                    "iterations": iterations, "median_m": float(np.median(d1)),
+                    "p90_m": float(np.percentile(d1, 90)),
+                    f"theirs_within_{within_m}_m": float((back <= within_m).mean()),
+                    f"ours_within_{within_m}_m": float((d1 <= within_m).mean())}}
+
+
+def brighton(data: pathlib.Path, run: pathlib.Path) -> dict:
+    images = data / "brighton_uav" / "images"
+    rc = subprocess.run([*GSRECON, "run", "--images", images, "--config", "configs/brighton.yaml", "--out", run],
+                        cwd=ROOT).returncode
+    steps = {}
+    for manifest in sorted(run.glob("*/manifest.json")):
+        m = json.loads(manifest.read_text())
+        steps[manifest.parent.name] = {"seconds": m["timings_s"].get("total"), "summary": m.get("summary", {})}
+    sfm = json.loads((run / "sfm" / "sfm.json").read_text())
+    geo = sfm["georeferencing"]
+    res = {"run_exit_code": rc, "steps_s": {k: v["seconds"] for k, v in steps.items()},
+           "sfm": {"registered": sfm["n_registered"], "images": sfm["n_images"], "points": sfm["n_points"],
+                   "method": geo.get("method"), "centres_from": geo.get("centres_from"), "crs": geo.get("crs"),
+                   "rmse_m": geo.get("rmse_m"), "camera_residual_median_m": geo.get("camera_residual_median_m")},
+           "fit": steps.get("fit", {}).get("summary", {}).get("scene_test"),
+           "failed": {k: v["summary"].get("failed") for k, v in steps.items() if v["summary"].get("failed")},
+           "output_crs": output_crs(run)}
+    dense = run / "export" / "dense.ply"
+    if dense.is_file():
+        res["vs_odm"] = compare_clouds(dense, data / "brighton_uav" / "model.laz")
+    return res
+
+
+def swiss(data: pathlib.Path, out: pathlib.Path) -> dict:
+    root = data / "detectree_swiss"
+    tiffs = sorted(root.rglob("*.tif"))
+    rows = []
+    for p in tiffs:
+        rel = str(p.relative_to(root))
+        row = {"file": rel}
+        try:
+            info = geotiff_info(p)
+            row.update(read="georeferenced", describe=describe(info))
+        except InputDataError as e:         # the label masks: pixels only
+            read_image(p)
+            row.update(read="pixels only", why=str(e).split(": ", 1)[-1])
+        if row["read"] == "georeferenced" and info.count >= 3:
+            mask = out / "segment" / rel
+            row["segment_s"] = round(_gsrecon("segment", p, "--model", "models/treeseg-synth.onnx", "--out", mask,
+                                              "-q"), 2)
+            row["mask_crs"] = crs_label(geotiff_info(mask).crs)
+        rows.append(row)
+    lidar = root / "lidar" / "lidar.laz"
+    ground_s = _gsrecon("ground", lidar, "--out", out / "ground", "-q")
+    src, derived = read_las(lidar), read_las(out / "ground" / "ground.las")
+    same = all(src.las.points.array[n].tobytes() == derived.las.points.array[n].tobytes()
+               for n in src.las.points.array.dtype.names if n not in ("classification", "raw_classification"))
+    return {"tiffs": len(tiffs), "read": sum(1 for r in rows if r["read"]), "segmented": sum("mask_crs" in r for r in rows),
+            "masks_in_input_crs": all(r["mask_crs"] == crs_label(geotiff_info(root / r["file"]).crs)
+                                      for r in rows if "mask_crs" in r),
+            "rows": rows,
+            "lidar": {"points": len(src), "crs": crs_label(src.crs), "ground_s": round(ground_s, 1),
+                      "ground_las_crs": crs_label(derived.crs), "dtm_crs": crs_label(geotiff_info(out / "ground" / "dtm.tif").crs),
+                      "records_kept_but_class": same,
+                      "vlrs_kept": [v.record_id for v in derived.las.header.vlrs] == [v.record_id for v in src.las.header.vlrs]}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("what", choices=["brighton", "swiss"])
+    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data"))
+    ap.add_argument("--run", default=None, help="run folder (default runs/brighton or runs/swiss)")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    data = pathlib.Path(args.data)
+    run = pathlib.Path(args.run or ROOT / "runs" / args.what).resolve()
+    t0 = time.perf_counter()
+    res = brighton(data, run) if args.what == "brighton" else swiss(data, run)
+    res = {"what": args.what, **machine(), "wall_s": round(time.perf_counter() - t0, 1), **res}
+    text = json.dumps(res, indent=1)
+    print(text)
+    if args.json:
+        pathlib.Path(args.json).write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
