@@ -9,7 +9,7 @@ import pytest
 
 from gsrecon.cli import main
 from gsrecon.core.crs import (SFM_ARBITRARY, SYNTH_TOWN, common_crs, parse_crs, read_sidecar, require_metric,
-                              same_crs, utm_crs, write_sidecar)
+                              same_crs, transform_points, utm_crs, write_sidecar)
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.clouds import PointCloud, read_cloud, read_las, write_las, write_ply
@@ -161,8 +161,8 @@ def tiny_model(tmp_path_factory):
 # ---- point clouds --------------------------------------------------------------------------------
 
 def lidar_file(path, n=6000, seed=0, point_format=6):
-    """A LAS 1.4 survey as a provider ships it: WKT CRS VLR, a private VLR, extra bytes, GPS time, scan angle,
-    point source ids; a gentle slope with one 8 m block of a building on it."""
+    """A LAS 1.4 survey as a provider ships it: WKT CRS VLR, a private VLR and EVLR, extra bytes, GPS time, scan
+    angle, point source ids; a gentle slope with one 8 m block of a building on it."""
     import laspy
 
     rng = np.random.default_rng(seed)
@@ -186,6 +186,8 @@ def lidar_file(path, n=6000, seed=0, point_format=6):
     las.user_data = rng.integers(0, 255, n).astype(np.uint8)
     las.reflectance = rng.normal(-10, 2, n).astype(np.float32)
     las.classification = np.full(n, 1, np.uint8)
+    las.evlrs = laspy.vlrs.vlrlist.VLRList([laspy.VLR(user_id="provider", record_id=77, description="waveform index",
+                                                          record_data=b"\x01" * 70_000)])
     las.write(str(path))
     return path
 
@@ -200,6 +202,7 @@ def test_ground_keeps_every_vlr_and_point_attribute(tmp_path, suffix):
     assert b.header.point_format.id == a.header.point_format.id and b.header.version == a.header.version
     assert [(v.user_id, v.record_id, v.record_data_bytes()) for v in b.header.vlrs] == \
         [(v.user_id, v.record_id, v.record_data_bytes()) for v in a.header.vlrs]
+    assert [(v.record_id, v.record_data) for v in b.evlrs] == [(77, b"\x01" * 70_000)]
     assert "reflectance" in b.point_format.extra_dimension_names
     pa, pb = a.points.array, b.points.array
     assert pa.dtype == pb.dtype and len(pa) == len(pb)
@@ -429,3 +432,33 @@ def test_run_names_bad_inputs(tmp_path, capsys):
     assert main(["run", "--lidar", str(tmp_path / "a.las"), "--set", "stages=[synth]", "--out", str(tmp_path / "r")]) == 2
     assert "synth" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+def test_crs_flag_assigns_a_missing_crs_and_reprojects_a_different_one(tmp_path, capsys):
+    import laspy
+
+    src = lidar_file(tmp_path / "survey.las", n=3000)
+    # reprojected: every point moved from LV95 to UTM 32N, the records' CRS VLR rewritten, the rest kept
+    assert main(["ground", str(src), "--crs", "EPSG:32632", "--out", str(tmp_path / "g"), "-q"]) == 0
+    assert "reprojecting the points from EPSG:2056" in capsys.readouterr().err
+    a, b = laspy.read(str(src)), laspy.read(str(tmp_path / "g" / "ground.las"))
+    assert b.header.parse_crs().to_epsg() == 32632
+    expect = transform_points(np.column_stack([a.x, a.y, a.z]), parse_crs(LV95), parse_crs("EPSG:32632"))
+    np.testing.assert_allclose(np.column_stack([b.x, b.y, b.z]), expect, atol=2e-3)
+    assert 300_000 < float(np.mean(b.x)) < 500_000 and (np.asarray(b.gps_time) == np.asarray(a.gps_time)).all()
+    assert geotiff_info(tmp_path / "g" / "dtm.tif").crs.to_epsg() == 32632
+    # assigned: a cloud without a CRS takes the one given
+    bare = read_las(src)
+    write_ply(tmp_path / "bare.ply", PointCloud(bare.xyz, {}))
+    assert main(["ground", str(tmp_path / "bare.ply"), "--crs", LV95, "--out", str(tmp_path / "g2"), "-q"]) == 0
+    assert read_las(tmp_path / "g2" / "ground.las").crs.to_epsg() == 2056
+    # a raster in another CRS is warped to the work CRS rather than refused
+    from gsrecon.core.io.rasters import Raster, warp
+
+    r = Raster(orthophoto(), GRID, parse_crs(LV95))
+    w = warp(r, parse_crs("EPSG:32632"))
+    assert w.crs.to_epsg() == 32632 and w.grid.gsd_m == GRID.gsd_m and w.valid.mean() > 0.5
+    cx, cy = GRID.pixel_to_world(150, 100)
+    (ux, uy, _), = transform_points([[cx, cy, 0.0]], parse_crs(LV95), parse_crs("EPSG:32632"))
+    col, row, inside = w.grid.world_to_index(ux, uy)
+    assert inside and np.abs(w.array[row, col].astype(int) - r.array[100, 150]).max() <= 25

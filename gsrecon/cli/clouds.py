@@ -9,8 +9,12 @@ from gsrecon.core.errors import ConfigError
 from gsrecon.geom.buildings import LOD_OF, LODS
 
 
+CRS_HELP = ("the CRS to work in, e.g. EPSG:2056: given to inputs that name none, the others reprojected "
+            "(default: the inputs' own, which must agree)")
+
+
 def cmd_ground(args) -> int:
-    run_stage("ground", {"cloud": args.cloud}, args.out, stage_config(args, "ground"))
+    run_stage("ground", {"cloud": args.cloud, "crs": args.crs}, args.out, stage_config(args, "ground"))
     return 0
 
 
@@ -26,7 +30,7 @@ def cmd_buildings(args) -> int:
         cfg = dataclasses.replace(cfg, method=method)
     # without --ground the ground stage runs first, with the ground section of --config
     ground_cfg = None if args.ground else stage_config(args, "ground") if args.config else None
-    inputs = {"cloud": args.cloud, "ground": args.ground, "tree_mask": args.tree_mask,
+    inputs = {"cloud": args.cloud, "crs": args.crs, "ground": args.ground, "tree_mask": args.tree_mask,
               "tree_mask_grid": args.tree_mask_grid, "ortho": args.ortho, "ortho_grid": args.ortho_grid}
     report = run_stage("buildings", inputs, args.out, cfg, ground_cfg=ground_cfg)
     return 0 if not report.failed else 1
@@ -36,6 +40,7 @@ def register(sub) -> None:
     gr = command(sub, "ground", cmd_ground, "ground / non-ground classification and DTM (CSF + re-test)")
     gr.add_argument("cloud", help=".las, .laz or .ply")
     gr.add_argument("--out", required=True, help="folder for ground.las, dtm.tif, report.json/.md")
+    gr.add_argument("--crs", help=CRS_HELP)
 
     bu = command(sub, "buildings", cmd_buildings,
                  "building solids from a cloud (LoD2.2 over the roof planes, LoD1.2 boxes where that fails)")
@@ -48,6 +53,7 @@ def register(sub) -> None:
     bu.add_argument("--ortho", help="orthophoto in the cloud's frame (GeoTIFF, or an image with a JSON grid "
                                     "sidecar): the lines method reads roof lines from it")
     bu.add_argument("--ortho-grid", help="the orthophoto image's grid JSON (default: ORTHO.json)")
+    bu.add_argument("--crs", help=CRS_HELP)
     bu.add_argument("--lod", choices=["1.2", "1.3", "2.2"],
                     help="level of detail: 1.2 boxes, 1.3 stepped blocks (lines with --ortho, else planes), "
                          "2.2 sloped roofs (default)")

@@ -48,7 +48,8 @@ def cmd_export(args) -> int:
 
 def cmd_segment(args) -> int:
     out = pathlib.Path(args.out)
-    run_stage("segment", {"ortho": args.ortho, "model": args.model}, out.parent, stage_config(args, "segment"),
+    run_stage("segment", {"ortho": args.ortho, "model": args.model, "crs": args.crs}, out.parent,
+              stage_config(args, "segment"),
               mask=out)
     return 0
 
@@ -99,6 +100,7 @@ def register(sub) -> None:
     sg.add_argument("ortho")
     sg.add_argument("--model", required=True, help=".onnx (ONNX Runtime) or a checkpoint (PyTorch)")
     sg.add_argument("--out", required=True, help=".tif keeps the georeferencing; .png writes a sidecar .json")
+    sg.add_argument("--crs", help="the CRS of an orthophoto that names none, e.g. EPSG:2056")
 
     tt = sub.add_parser("train-treeseg", help="train the tree U-Net (LightningCLI: fit --config configs/treeseg.yaml)",
                         add_help=False)

@@ -119,6 +119,32 @@ def require_metric(crs, source: str, what: str) -> None:
                              f"CRS in metres: reproject it, or pass --crs EPSG:XXXX")
 
 
+def transform_points(xyz, src, dst):
+    """``xyz`` [N, 3] from ``src`` to ``dst`` (x, y by the projection; z as the transformation gives it)."""
+    import numpy as np
+    from pyproj import Transformer
+
+    if src is None or dst is None or src.is_engineering or dst.is_engineering:
+        raise InputDataError(f"cannot reproject from {crs_label(src)} to {crs_label(dst)}: a local frame or a "
+                             f"missing CRS has no relation to another")
+    t = Transformer.from_crs(src, dst, always_xy=True)
+    xyz = np.asarray(xyz, dtype=np.float64)
+    x, y, z = t.transform(xyz[:, 0], xyz[:, 1], xyz[:, 2])
+    return np.column_stack([x, y, z])
+
+
+def adopt(crs, target, source: str, kind: str = "points"):
+    """What to do with an input in ``crs`` when the work is in ``target`` (``--crs``): ``"keep"`` (the same,
+    or no target), ``"assign"`` (the input names none) or ``"reproject"`` (logged)."""
+    if target is None or same_crs(crs, target):
+        return "keep"
+    if crs is None:
+        log.info("%s: no CRS of its own; taken to be %s (--crs)", source, crs_label(target))
+        return "assign"
+    log.warning("%s: reprojecting the %s from %s to %s (--crs)", source, kind, crs_label(crs), crs_label(target))
+    return "reproject"
+
+
 def utm_crs(lon_deg: float, lat_deg: float):
     """The WGS 84 UTM zone containing (lon, lat): where photos' GPS positions are projected."""
     if not (-180 <= lon_deg <= 180 and -80 <= lat_deg <= 84):

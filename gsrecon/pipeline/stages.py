@@ -5,15 +5,16 @@ scoring against a truth is the pipeline's (:mod:`gsrecon.pipeline.run`), not the
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import pathlib
 import time
 
-from gsrecon.core.crs import common_crs, crs_label, parse_crs, require_metric
+from gsrecon.core.crs import adopt, common_crs, crs_label, parse_crs, require_metric, transform_points
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io import write_json
 from gsrecon.core.io.clouds import PointCloud, read_cloud
-from gsrecon.core.io.rasters import read_raster
+from gsrecon.core.io.rasters import Raster, read_raster, warp
 from gsrecon.geom.buildings import BuildingsConfig, reconstruct
 from gsrecon.geom.buildings_io import write_buildings
 from gsrecon.geom.ground import GroundConfig, GroundResult, ground_filter, read_ground, write_ground
@@ -152,7 +153,7 @@ def run_segment(inputs: dict, out: pathlib.Path, cfg: SegmentConfig, *, mask: pa
     another file (.tif keeps the georeferencing; .png writes a JSON grid sidecar)."""
     path = mask or out / "trees.tif"
     t0 = time.perf_counter()
-    info = segment(inputs["ortho"], inputs["model"], path, cfg)
+    info = segment(inputs["ortho"], inputs["model"], path, cfg, crs=_target_crs(inputs))
     dt = time.perf_counter() - t0
     return StageReport({**info, "mask": str(path), "mpix_per_s": info["width"] * info["height"] / dt / 1e6},
                        {"segment": round(dt, 3)})
@@ -186,14 +187,38 @@ def _ground_line(r: StageReport) -> str:
             f"rigidness {p['rigidness']}")
 
 
+def _target_crs(inputs: dict):
+    """``inputs['crs']`` (``--crs``): the CRS to work in, where the inputs must be brought to."""
+    return parse_crs(inputs.get("crs"), "--crs") if inputs.get("crs") else None
+
+
 def _cloud(inputs: dict, purpose: str) -> tuple[PointCloud, str]:
-    """The input cloud (a path, or a :class:`PointCloud` with its ``source`` name) and its name for messages,
-    refused if it is not metric (an SfM model nothing placed, or degrees)."""
+    """The input cloud (a path, or a :class:`PointCloud` with its ``source`` name) in the work CRS (``crs``:
+    assigned where it has none, reprojected where it differs) and its name for messages; refused if it is
+    not metric (an SfM model nothing placed, or degrees)."""
     value = inputs["cloud"]
     cloud, source = (value, inputs.get("source", "cloud")) if isinstance(value, PointCloud) else \
         (read_cloud(value), str(value))
+    target = _target_crs(inputs)
+    action = adopt(cloud.crs, target, source, "points")
+    if action == "assign":
+        cloud = dataclasses.replace(cloud, crs=target)
+    elif action == "reproject":
+        require_metric(cloud.crs if cloud.crs.is_geographic else None, source, "reprojection")
+        cloud = dataclasses.replace(cloud, xyz=transform_points(cloud.xyz, cloud.crs, target), crs=target)
     require_metric(cloud.crs, source, purpose)
     return cloud, source
+
+
+def _raster(path, sidecar, target) -> Raster:
+    """A raster input in the work CRS (assigned where it has none, warped where it differs)."""
+    r = read_raster(path, sidecar=path_or_none(sidecar))
+    action = adopt(r.crs, target, str(path), "raster")
+    if action == "assign":
+        r.crs = target
+    elif action == "reproject":
+        r = warp(r, target)
+    return r
 
 
 def ground_of(value, cloud: PointCloud, source: str, out: pathlib.Path, cfg: GroundConfig | None = None
@@ -216,11 +241,12 @@ def run_buildings(inputs: dict, out: pathlib.Path, cfg: BuildingsConfig, *, grou
     cloud, source = _cloud(inputs, "building reconstruction")
     mask = grid = ortho = ortho_grid = None
     crss = {source: cloud.crs}
+    target = _target_crs(inputs)
     if inputs.get("tree_mask"):
-        mask_r = read_raster(inputs["tree_mask"], sidecar=path_or_none(inputs.get("tree_mask_grid")))
+        mask_r = _raster(inputs["tree_mask"], inputs.get("tree_mask_grid"), target)
         mask, grid, crss[str(inputs["tree_mask"])] = mask_r.array, mask_r.grid, mask_r.crs
     if inputs.get("ortho"):
-        ortho_r = read_raster(inputs["ortho"], sidecar=path_or_none(inputs.get("ortho_grid")))
+        ortho_r = _raster(inputs["ortho"], inputs.get("ortho_grid"), target)
         ortho, ortho_grid, crss[str(inputs["ortho"])] = ortho_r.array, ortho_r.grid, ortho_r.crs
         if ortho.ndim not in (2, 3):
             raise InputDataError(f"{inputs['ortho']}: an orthophoto must be a grey or colour image, "

@@ -12,18 +12,21 @@ ONNX Runtime (CPU by default) or a PyTorch checkpoint.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import pathlib
 from typing import Literal
 
 import numpy as np
 
-from gsrecon.core.crs import crs_text
+from gsrecon.core.crs import crs_label, crs_text, same_crs
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.atomic import write_json
 from gsrecon.core.io.rasters import (TIFF_SUFFIXES, GeoTiffReader, read_image, read_raster, write_geotiff,
                                      write_grid_sidecar, write_image)
 from gsrecon.core.runtime import num_threads
 from gsrecon.seg.export import load_checkpoint
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,28 +207,33 @@ def _rechunk(blocks, rows_per_strip: int):
         yield np.concatenate(pending)
 
 
-def segment(ortho_path, model_path, out_path, cfg: SegmentConfig = SegmentConfig()) -> dict:
+def segment(ortho_path, model_path, out_path, cfg: SegmentConfig = SegmentConfig(), *, crs=None) -> dict:
     """Segment the orthophoto at ``ortho_path`` and write the mask.
 
     GeoTIFF in and out: streamed strip by strip (memory independent of the image size), the grid and CRS
-    carried over. PNG/JPEG input (with an optional JSON sidecar) is read whole; PNG output is assembled in
+    carried over (``crs``: the CRS of an orthophoto that names none; one that names another is kept, with
+    a warning, as the mask lies on the orthophoto's grid). PNG/JPEG input (with an optional JSON sidecar) is read whole; PNG output is assembled in
     memory (uint8) and gets the sidecar when the input had a grid.
     """
     ortho_path, out_path = pathlib.Path(ortho_path), pathlib.Path(out_path)
     if not ortho_path.exists():
         raise InputDataError(f"{ortho_path}: file not found")
     runner = _Runner(model_path)
-    grid = crs = None
+    grid = given = None
     if ortho_path.suffix.lower() in TIFF_SUFFIXES:
         source = GeoTiffSource(ortho_path)
-        grid, crs = source.info.grid, source.info.crs
+        grid, given = source.info.grid, source.info.crs
     else:
         if ortho_path.with_suffix(".json").exists():
             r = read_raster(ortho_path)
-            image, grid, crs = r.array, r.grid, r.crs
+            image, grid, given = r.array, r.grid, r.crs
         else:
             image = read_image(ortho_path)
         source = ArraySource(image if image.ndim == 3 else np.repeat(image[..., None], 3, axis=2))
+    if crs is not None and given is not None and not same_crs(crs, given):
+        log.warning("%s is in %s, not %s (--crs): the mask keeps the orthophoto's grid and CRS", ortho_path,
+                    crs_label(given), crs_label(crs))
+    crs = given if given is not None else crs
     H, W = source.shape
     counts = {"trees": 0, "valid": 0}
     probability = cfg.output == "probability"

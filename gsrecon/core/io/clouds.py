@@ -17,7 +17,7 @@ import pathlib
 
 import numpy as np
 
-from gsrecon.core.crs import crs_label, parse_crs, read_sidecar, write_sidecar
+from gsrecon.core.crs import parse_crs, read_sidecar, same_crs, write_sidecar
 from gsrecon.core.errors import InputDataError, check_shape
 from gsrecon.core.io.atomic import atomic_path, require_file
 
@@ -30,7 +30,7 @@ class LasRecords:
 
     header: object   # laspy.LasHeader (VLRs inside)
     points: object   # laspy.ScaleAwarePointRecord
-    evlrs: list
+    evlrs: object    # laspy.VLRList or None
 
     def subset(self, index) -> "LasRecords":
         return LasRecords(self.header, self.points[index], self.evlrs)
@@ -163,13 +163,16 @@ def _derived_las(cloud: PointCloud):
 
     rec = cloud.las
     las = laspy.LasData(copy.deepcopy(rec.header), points=rec.points.copy())
-    las.evlrs = list(rec.evlrs)
+    if rec.evlrs:
+        las.evlrs = copy.deepcopy(rec.evlrs)
     if "classification" in cloud.fields:
         cls = np.asarray(cloud.fields["classification"])
         if las.header.point_format.id < 6 and cls.size and cls.max() > 31:
             raise InputDataError(f"class {int(cls.max())} does not fit LAS point format {las.header.point_format.id} "
                                  f"(classes 0-31)")
         las.classification = cls.astype(np.uint8)
+    if cloud.crs is not None and not same_crs(las_crs(las.header, "the source records"), cloud.crs):
+        las.header.add_crs(cloud.crs)        # reprojected or assigned: the CRS records say so
     old = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)
     tol = np.asarray(las.header.scales) / 2 + 1e-9
     if len(cloud) and (np.abs(old - cloud.xyz) > tol).any():
@@ -213,7 +216,7 @@ def read_las(path) -> PointCloud:
     crs = las_crs(las.header, path)
     if crs is None:
         log.warning("%s: no CRS in the LAS header; outputs from it will have none (give --crs to assign one)", path)
-    return PointCloud(xyz, fields, crs, LasRecords(las.header, las.points, list(getattr(las, "evlrs", None) or [])))
+    return PointCloud(xyz, fields, crs, LasRecords(las.header, las.points, las.evlrs))
 
 
 def read_cloud(path) -> PointCloud:

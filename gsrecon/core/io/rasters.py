@@ -164,6 +164,32 @@ def read_geotiff(path) -> Raster:
         return Raster(array, r.info.grid, r.info.crs, r.info.nodata, None if valid.all() else valid)
 
 
+def warp(raster: Raster, dst_crs) -> Raster:
+    """``raster`` reprojected to ``dst_crs`` on a north-up grid of the same pixel size (classes by nearest
+    neighbour, images and heights bilinear); pixels it does not cover are invalid."""
+    import rasterio
+    from rasterio.transform import Affine
+    from rasterio.warp import Resampling, calculate_default_transform, reproject
+
+    src_crs = rasterio.crs.CRS.from_wkt(raster.crs.to_wkt())
+    dst = rasterio.crs.CRS.from_wkt(dst_crs.to_wkt())
+    g = raster.grid
+    transform, width, height = calculate_default_transform(src_crs, dst, g.width, g.height, *g.bounds,
+                                                           resolution=g.gsd_m)
+    bands = raster.array[None] if raster.array.ndim == 2 else np.moveaxis(raster.array, -1, 0)
+    out = np.zeros((len(bands), height, width), dtype=bands.dtype)
+    src_valid = np.ones(bands.shape[1:], np.uint8) if raster.valid is None else raster.valid.astype(np.uint8)
+    valid = np.zeros((height, width), np.uint8)
+    src_t = Affine(g.gsd_m, 0, g.x0, 0, -g.gsd_m, g.y0)
+    method = Resampling.nearest if _resampling(bands.dtype, len(bands)) == "NEAREST" else Resampling.bilinear
+    reproject(bands, out, src_transform=src_t, src_crs=src_crs, dst_transform=transform, dst_crs=dst,
+              resampling=method)
+    reproject(src_valid, valid, src_transform=src_t, src_crs=src_crs, dst_transform=transform, dst_crs=dst,
+              resampling=Resampling.nearest)
+    grid = RasterGrid(x0=transform.c, y0=transform.f, gsd_m=g.gsd_m, width=width, height=height)
+    return Raster(out[0] if len(out) == 1 else np.moveaxis(out, 0, -1), grid, dst_crs, raster.nodata, valid > 0)
+
+
 def _resampling(dtype, bands: int) -> str:
     """Overviews: class masks keep their classes, images and heights average."""
     return "NEAREST" if np.dtype(dtype).kind in "iub" and bands == 1 else "AVERAGE"
