@@ -427,9 +427,10 @@ def test_run_names_bad_inputs(tmp_path, capsys):
     assert main(["run", "--lidar", str(tmp_path / "none.laz"), "--out", str(tmp_path / "r")]) == 2
     assert "--lidar" in capsys.readouterr().err
     (tmp_path / "a.las").write_bytes(b"x")
-    assert main(["run", "--lidar", str(tmp_path / "a.las"), "--crs", "EPSG:99999999", "--out", str(tmp_path / "r")]) == 2
+    lidar = ["run", "--lidar", str(tmp_path / "a.las"), "--out", str(tmp_path / "r")]
+    assert main([*lidar, "--crs", "EPSG:99999999"]) == 2
     assert "--crs" in capsys.readouterr().err
-    assert main(["run", "--lidar", str(tmp_path / "a.las"), "--set", "stages=[synth]", "--out", str(tmp_path / "r")]) == 2
+    assert main([*lidar, "--set", "stages=[synth]"]) == 2
     assert "synth" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
 

@@ -1,7 +1,8 @@
 """Real data in, real data out: the figures of docs/real-data.md.
 
-    python tools/bench_real_data.py brighton [--data ../shared/data] [--run runs/brighton] [--json docs/bench/real_brighton.json]
-    python tools/bench_real_data.py swiss    [--data ../shared/data] [--out runs/swiss]    [--json docs/bench/real_swiss.json]
+    python tools/bench_real_data.py brighton [--data ../shared/data] [--run runs/brighton]
+                                             [--json docs/bench/real_brighton.json]
+    python tools/bench_real_data.py swiss    [--data ../shared/data] [--run runs/swiss] [--json docs/bench/real_swiss.json]
 
 ``brighton``: ``gsrecon run --images brighton_uav/images --config configs/brighton.yaml`` (a draft fit on the
 CPU), then our dense cloud against OpenDroneMap's ``model.laz`` of the same photos and GPS: as georeferenced
@@ -148,14 +149,17 @@ def swiss(data: pathlib.Path, out: pathlib.Path) -> dict:
     src, derived = read_las(lidar), read_las(out / "ground" / "ground.las")
     same = all(src.las.points.array[n].tobytes() == derived.las.points.array[n].tobytes()
                for n in src.las.points.array.dtype.names if n not in ("classification", "raw_classification"))
-    return {"tiffs": len(tiffs), "read": sum(1 for r in rows if r["read"]), "segmented": sum("mask_crs" in r for r in rows),
+    return {"tiffs": len(tiffs), "read": sum(1 for r in rows if r["read"]),
+            "segmented": sum("mask_crs" in r for r in rows),
             "masks_in_input_crs": all(r["mask_crs"] == crs_label(geotiff_info(root / r["file"]).crs)
                                       for r in rows if "mask_crs" in r),
             "rows": rows,
             "lidar": {"points": len(src), "crs": crs_label(src.crs), "ground_s": round(ground_s, 1),
-                      "ground_las_crs": crs_label(derived.crs), "dtm_crs": crs_label(geotiff_info(out / "ground" / "dtm.tif").crs),
+                      "ground_las_crs": crs_label(derived.crs),
+                      "dtm_crs": crs_label(geotiff_info(out / "ground" / "dtm.tif").crs),
                       "records_kept_but_class": same,
-                      "vlrs_kept": [v.record_id for v in derived.las.header.vlrs] == [v.record_id for v in src.las.header.vlrs]}}
+                      "vlrs_kept": [v.record_id for v in derived.las.header.vlrs] ==
+                                   [v.record_id for v in src.las.header.vlrs]}}
 
 
 def main() -> None:

@@ -20,7 +20,6 @@ import numpy as np
 
 from gsrecon.core.crs import crs_label, crs_text, same_crs
 from gsrecon.core.errors import InputDataError
-from gsrecon.core.io.atomic import write_json
 from gsrecon.core.io.rasters import (TIFF_SUFFIXES, GeoTiffReader, read_image, read_raster, write_geotiff,
                                      write_grid_sidecar, write_image)
 from gsrecon.core.runtime import num_threads

@@ -159,7 +159,8 @@ def _control_points(images_dir: pathlib.Path, gcp_file, cfg: SfmConfig):
     return path, points, gcp_crs(header, str(path))
 
 
-def _known_centres(known: dict | None, photos: list[Photo], cfg: SfmConfig, gcp_frame) -> tuple[dict, object, str | None]:
+def _known_centres(known: dict | None, photos: list[Photo], cfg: SfmConfig, gcp_frame
+                   ) -> tuple[dict, object, str | None]:
     """Camera centres to georeference by, their CRS and where they come from: ``cameras.json`` when it is
     there, else the photos' GPS (in ``cfg.crs``, the control points' projected CRS, or the site's UTM zone)."""
     if known is not None:

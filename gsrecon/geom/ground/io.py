@@ -12,7 +12,7 @@ from gsrecon.core.config import to_dict
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io import write_json, write_text
 from gsrecon.core.io.atomic import read_json
-from gsrecon.core.io.clouds import PointCloud, read_las, write_las
+from gsrecon.core.io.clouds import read_las, write_las
 from gsrecon.core.io.rasters import read_geotiff, write_geotiff
 from gsrecon.geom.ground.config import GROUND, LOW_NOISE, GroundConfig, GroundParameters, GroundResult
 
