@@ -108,3 +108,30 @@ def test_icp_that_cannot_converge_says_so(clouds):
     with pytest.raises(RegistrationError, match="did not converge in 1 iterations"):
         register(read_ply(d / "uav.ply").xyz, read_ply(d / "tls.ply").xyz, RegisterConfig(icp_max_iterations=1),
                  pairs=read_pairs(d / "pairs.csv"))
+
+
+def test_run_fuses_a_scan_in_one_crs_from_where_it_lies(tiny_town, tmp_path, capsys):
+    """The town's terrestrial scan and airborne lidar share its frame: ICP only, no feature search."""
+    from gsrecon.core.crs import SYNTH_TOWN, read_sidecar, same_crs
+
+    out = tmp_path / "run"
+    assert main(["run", "--lidar", str(tiny_town / "lidar" / "als.las"), "--tls", str(tiny_town / "lidar" / "tls.ply"),
+                 "--out", str(out), "--set", "stages=[fusion]", "--set", "fusion.mesh.poisson_depth=7", "-q"]) == 0
+    rep = json.loads((out / "fusion" / "report.json").read_text())
+    assert rep["coarse"] == "given (one CRS)"
+    # the airborne lidar's point spacing sets the ICP's finest correspondence distance (twice it)
+    assert abs(rep["scale"] - 1) < 0.01 and np.abs(rep["translation_m"]).max() < 0.1, rep
+    assert rep["kept_per_source"]["tls"] > 0 and rep["kept_per_source"]["uav"] > 0 and rep["mesh_triangles"] > 1000
+    for name in ("fused.ply", "registered.ply", "mesh.ply"):
+        assert same_crs(read_sidecar(out / "fusion" / name), SYNTH_TOWN), name
+
+
+def test_run_registers_a_scan_in_its_own_frame_by_pairs(clouds, tmp_path, capsys):
+    d, truth = clouds               # uav.ply is the moved cloud here; the pairs map it onto tls.ply
+    out = tmp_path / "run"
+    assert main(["run", "--tls", str(d / "uav.ply"), "--lidar", str(d / "tls.ply"), "--pairs", str(d / "pairs.csv"),
+                 "--out", str(out), "--set", "stages=[fusion]", "--set", "fusion.mesh.poisson_depth=6", "-q"]) == 0
+    t = json.loads((out / "fusion" / "transform.json").read_text())
+    assert t["coarse"]["method"] == "point pairs"
+    M = np.asarray(t["matrix"])
+    np.testing.assert_allclose(M, truth.inverse().matrix, atol=5e-3 * max(1, np.abs(truth.inverse().t).max()))

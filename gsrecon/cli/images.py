@@ -13,7 +13,8 @@ from gsrecon.splat.executors import RayConfig
 
 
 def cmd_sfm(args) -> int:
-    cfg = stage_config(args, "sfm", values={"known_poses": True} if args.known_poses else None)
+    values = {**({"known_poses": True} if args.known_poses else {}), **({"crs": args.crs} if args.crs else {})}
+    cfg = stage_config(args, "sfm", values=values or None)
     run_stage("sfm", {"images": args.images, "cameras": args.cameras, "gcps": args.gcps}, args.out, cfg)
     return 0
 
@@ -73,6 +74,7 @@ def register(sub) -> None:
     sf.add_argument("--known-poses", action="store_true", help="skip mapping; triangulate from the given poses")
     sf.add_argument("--gcps", help="ground control points, OpenDroneMap gcp_list.txt (default: "
                                    "IMAGES/../gcp_list.txt when present)")
+    sf.add_argument("--crs", help="projected CRS for the photos' GPS, e.g. EPSG:2056 (default: the site's UTM zone)")
 
     pa = command(sub, "partition", cmd_partition, "split the sparse model into blocks and assign images")
     pa.add_argument("sfm", help="folder written by gsrecon sfm")

@@ -12,7 +12,8 @@ from gsrecon.pipeline.run import STEPS, load_run_config, run
 
 def cmd_run(args) -> int:
     overrides = parse_overrides(args.set)
-    given = {k: getattr(args, k) for k in ("images", "gcps", "lidar", "tls", "ortho", "crs") if getattr(args, k)}
+    given = {k: getattr(args, k) for k in ("images", "gcps", "lidar", "tls", "pairs", "ortho", "crs")
+             if getattr(args, k)}
     if given:
         overrides = merge(overrides, {"input": given})
     cfg = load_run_config(args.config, overrides)
@@ -43,7 +44,9 @@ def register(sub) -> None:
     data.add_argument("--images", help="folder of photos (georeferenced by their EXIF/XMP GPS or --gcps)")
     data.add_argument("--gcps", help="ground control points (OpenDroneMap gcp_list.txt)")
     data.add_argument("--lidar", help="airborne lidar (LAS/LAZ/PLY): ground and buildings")
-    data.add_argument("--tls", help="terrestrial scan (LAS/LAZ/PLY)")
+    data.add_argument("--tls", help="terrestrial scan (LAS/LAZ/PLY): registered onto the UAV cloud or the lidar")
+    data.add_argument("--pairs", help="homonymous points of the scan and the UAV cloud (CSV), for a scan in its "
+                                      "own frame")
     data.add_argument("--ortho", help="orthophoto (GeoTIFF) for the tree mask")
     data.add_argument("--crs", help="CRS to work in, e.g. EPSG:2056 (default: the lidar's, else the photos' UTM zone)")
     command(sub, "stages", cmd_stages, "list the stages: built or not, config section, inputs, outputs", config=False)

@@ -267,11 +267,12 @@ def _coarse_features(source, target, cfg, seed):
     return best
 
 
-def register(source_xyz, target_xyz, cfg: RegisterConfig = RegisterConfig(), *, pairs=None,
+def register(source_xyz, target_xyz, cfg: RegisterConfig = RegisterConfig(), *, pairs=None, init=None,
              target_normals=None, seed: int = 0) -> Registration:
     """Register ``source_xyz`` onto ``target_xyz`` (both [N, 3], metres of the target frame).
 
-    ``pairs``: optional :class:`~gsrecon.fusion.pairs.PointPairs` for the coarse step.
+    The coarse step: ``pairs`` (:class:`~gsrecon.fusion.pairs.PointPairs`), else ``init`` (a
+    :class:`Similarity`, e.g. the identity for two clouds already in one CRS), else FPFH + RANSAC.
     Raises InputDataError for unusable clouds and RegistrationError when alignment fails.
     """
     src = _check_cloud("source", source_xyz)
@@ -283,6 +284,8 @@ def register(source_xyz, target_xyz, cfg: RegisterConfig = RegisterConfig(), *, 
         coarse_T = fit.transform
         method = "point pairs"
         residuals = {"names": pairs.names, "error_m": fit.residuals.tolist(), "rmse_m": fit.rmse}
+    elif init is not None:
+        coarse_T, method = init, "given (one CRS)"
     else:
         coarse_T, _ = coarse_features(src, tgt, cfg, seed)
         method = "fpfh+ransac" + (" with scale search" if cfg.scale_search else "")

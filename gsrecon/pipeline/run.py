@@ -54,6 +54,7 @@ class RunInputs:
     gcps: str = ""     # ground control points (OpenDroneMap gcp_list.txt)
     lidar: str = ""    # airborne lidar, LAS/LAZ/PLY
     tls: str = ""      # terrestrial scan
+    pairs: str = ""    # homonymous points of the scan and the UAV cloud (CSV: name,xs,ys,zs,xt,yt,zt)
     ortho: str = ""    # an orthophoto (GeoTIFF) for the tree mask
     crs: str = ""      # the CRS to work in ("EPSG:2056"); default: the lidar's, else the photos' UTM zone
 
@@ -64,7 +65,8 @@ class RunInputs:
 # where each kind of input lies in the synthetic town
 SYNTH_FILES = {"images": "images", "cameras": "cameras.json", "gcps": "gcp_list.txt", "lidar": "lidar/als.las",
                "tls": "lidar/tls.ply", "ortho": "ortho/ortho.tif"}
-INPUT_FLAGS = {"images": "--images", "gcps": "--gcps", "lidar": "--lidar", "tls": "--tls", "ortho": "--ortho"}
+INPUT_FLAGS = {"images": "--images", "gcps": "--gcps", "lidar": "--lidar", "tls": "--tls", "pairs": "--pairs",
+               "ortho": "--ortho"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +85,7 @@ class Step:
     manifest_config: Callable[["RunContext"], object] | None = None
     score: Callable[["RunContext", pathlib.Path, StageReport], dict | None] | None = None
     needs: tuple = ()        # kinds of input (RunInputs fields) without which the step does not apply
+    skip: Callable[["RunContext"], str | None] | None = None   # another reason it does not apply
     config: Callable[["RunContext"], object] | None = None   # the stage config, where the run adjusts it
 
     @property
@@ -128,7 +131,7 @@ class RunContext:
         for kind in step.needs:
             if self.source(kind) is None:
                 return f"no {kind} given ({INPUT_FLAGS.get(kind, kind)})"
-        return None
+        return step.skip(self) if step.skip else None
 
     def work_crs(self):
         """The CRS the photos' GPS is projected into: ``input.crs``, else the lidar's (a projected one), else
@@ -174,6 +177,13 @@ def _lidar_tree_mask(ctx: RunContext) -> dict:
     if "segment" in ctx.cfg.stages and _segment_ortho(ctx)[0] is not None:
         return {"tree_mask": ctx.dir("segment") / "trees.tif"}
     return {}
+
+
+def _fusion_target(ctx: RunContext) -> pathlib.Path | None:
+    """What the scan is registered onto: this run's dense cloud from the photos, else the lidar."""
+    if "export" in ctx.cfg.stages and ctx.source("images") is not None:
+        return ctx.dir("export") / "dense.ply"
+    return ctx.source("lidar")
 
 
 def _sfm_inputs(ctx: RunContext) -> dict:
@@ -228,6 +238,13 @@ def _score_buildings(ctx: RunContext, folder: pathlib.Path, report: StageReport)
     return {"gt_buildings": len(m["buildings"]), "footprint_iou": m["mean_footprint_iou"], "plane_f1": m["planes"]["f1"]}
 
 
+def _score_fusion(ctx: RunContext, folder: pathlib.Path, report: StageReport) -> dict:
+    m = cloud_metrics(read_ply(folder / "fused.ply").xyz, read_ply(ctx.synth / "gt" / "surface.ply").xyz, (0.2, 0.5))
+    write_json(folder / "metrics.json", {"reference": "synth/gt/surface.ply", **m.to_json()})
+    return {"accuracy_m": m.accuracy_mean_m, "completeness_m": m.completeness_mean_m, "fscore_0.5": m.fscore[0.5],
+            "fscore_0.2": m.fscore[0.2]}
+
+
 def _score_text(s: dict) -> str:
     if "accuracy_m" in s:
         return (f"accuracy {s['accuracy_m']:.3f} m, completeness {s['completeness_m']:.3f} m, F(0.5 m) "
@@ -272,7 +289,7 @@ STEPS: list[Step] = [
                              "crs": ctx.cfg.input.crs},
          hashed=lambda ctx: {"ortho": _segment_ortho(ctx)[0], "model": pathlib.Path(ctx.cfg.segment_model)},
          manifest_config=lambda ctx: {"config": ctx.cfg.segment, "model": ctx.cfg.segment_model},
-         score=_score_segment),
+         score=_score_segment, skip=_segment_skip),
     Step("ground", "ground", "ground filter of the airborne lidar (CSF + levelling + DTM re-test)", "ground",
          needs=("lidar",), inputs=lambda ctx: {"cloud": ctx.source("lidar"), "crs": ctx.cfg.input.crs},
          hashed=lambda ctx: {"als": ctx.source("lidar")}, score=_score_ground),
@@ -293,7 +310,14 @@ STEPS: list[Step] = [
          hashed=lambda ctx: {"dense": ctx.dir("export") / "dense.ply", "trees": ctx.dir("segment") / "trees.tif",
                              **_ground_files(ctx, "uav-ground")},
          score=_score_buildings),
-    Step("fusion", "fusion", "TLS + UAV registration, fusion, mesh (gsrecon register/fuse/mesh)", needs=("tls",)),
+    Step("fusion", "fusion", "the terrestrial scan registered onto the UAV cloud (or the lidar), fused, meshed",
+         "fusion", needs=("tls",), skip=lambda ctx: None if _fusion_target(ctx) else "no UAV cloud or lidar to "
+                                                                                     "register the scan onto",
+         inputs=lambda ctx: {"tls": ctx.source("tls"), "uav": _fusion_target(ctx), "crs": ctx.cfg.input.crs,
+                             **({"pairs": pathlib.Path(ctx.cfg.input.pairs)} if ctx.cfg.input.pairs else {})},
+         hashed=lambda ctx: {"tls": ctx.source("tls"), "uav": _fusion_target(ctx),
+                             **({"pairs": pathlib.Path(ctx.cfg.input.pairs)} if ctx.cfg.input.pairs else {})},
+         score=_score_fusion),
     Step("cfd", "cfd", "CFD domain, OpenFOAM case, comfort"),
 ]
 STEP_NAMES = [s.name for s in STEPS]
@@ -378,7 +402,7 @@ def run_step(ctx: RunContext, step: Step) -> dict:
     """Run (or skip) one step; returns its row of the run table."""
     entry = step.entry
     row = {"stage": step.name, "what": step.what, "seconds": None}
-    reason = ctx.skip_reason(step) or (_segment_skip(ctx) if step.name == "segment" else None)
+    reason = ctx.skip_reason(step)
     if reason:
         row["status"] = f"skipped: {reason}"
         return row

@@ -10,11 +10,15 @@ import logging
 import pathlib
 import time
 
-from gsrecon.core.crs import adopt, common_crs, crs_label, parse_crs, require_metric, transform_points
+from gsrecon.core.config import to_dict
+from gsrecon.core.crs import adopt, common_crs, crs_label, parse_crs, require_metric, transform_points, write_sidecar
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io import write_json
-from gsrecon.core.io.clouds import PointCloud, read_cloud
+from gsrecon.core.io.atomic import atomic_path
+from gsrecon.core.io.clouds import PointCloud, read_cloud, write_cloud
 from gsrecon.core.io.rasters import Raster, read_raster, warp
+from gsrecon.fusion.chain import FusionConfig, fuse_scan
+from gsrecon.fusion.pairs import read_pairs
 from gsrecon.geom.buildings import BuildingsConfig, reconstruct
 from gsrecon.geom.buildings_io import write_buildings
 from gsrecon.geom.ground import GroundConfig, GroundResult, ground_filter, read_ground, write_ground
@@ -273,6 +277,48 @@ def _buildings_line(r: StageReport) -> str:
             f"{s['candidates']} candidates")
 
 
+# ---------------------------------------------------------------- fusion
+
+def run_fusion(inputs: dict, out: pathlib.Path, cfg: FusionConfig) -> StageReport:
+    """The scan ``inputs['tls']`` registered onto ``inputs['uav']`` (paths or clouds; ``pairs``: a homonymous
+    points file), fused and meshed: ``transform.json``, ``registered.ply``, ``fused.ply``, ``mesh.EXT``,
+    ``report.json``."""
+    # the scan keeps its own frame (a local scanner frame is not the work CRS): registration moves it
+    tls, tls_name = _cloud({"cloud": inputs["tls"], "source": "tls"}, "registration")
+    uav, uav_name = _cloud({"cloud": inputs["uav"], "source": "uav", "crs": inputs.get("crs")}, "registration")
+    pairs = read_pairs(inputs["pairs"]) if inputs.get("pairs") else None
+    t0 = time.perf_counter()
+    try:
+        res = fuse_scan(tls, uav, cfg, pairs=pairs)
+    except InputDataError as e:
+        raise InputDataError(f"{tls_name} onto {uav_name}: {e}") from None
+    seconds = {"fusion": round(time.perf_counter() - t0, 3)}
+    reg = res.registration
+    write_json(out / "transform.json", {**reg.to_json(), "source": tls_name, "target": uav_name})
+    write_cloud(out / "registered.ply", dataclasses.replace(res.registered, las=None))
+    write_cloud(out / "fused.ply", res.fused.cloud)
+    mesh_path = out / f"mesh.{cfg.mesh_format}"
+    with atomic_path(mesh_path) as tmp:
+        res.mesh.to_trimesh().export(str(tmp), file_type=cfg.mesh_format)
+    write_sidecar(mesh_path, uav.crs)
+    summary = {"coarse": reg.coarse_method, "icp_rmse_m": reg.fine.rmse, "icp_fitness": reg.fine.fitness,
+               "scale": reg.transform.scale, "translation_m": reg.transform.t.tolist(),
+               "fused_points": len(res.fused.cloud), "kept_per_source": dict(zip(("tls", "uav"),
+                                                                                 res.fused.kept_per_source)),
+               "mesh_vertices": len(res.mesh.vertices), "mesh_triangles": len(res.mesh.triangles),
+               "crs": crs_label(uav.crs)}
+    write_json(out / "report.json", {**summary, "source": tls_name, "target": uav_name,
+                                     "cloud_to_cloud": reg.cloud_to_cloud, "config": to_dict(cfg)})
+    return StageReport(summary, seconds)
+
+
+def _fusion_line(r: StageReport) -> str:
+    s = r.summary
+    return (f"scan registered ({s['coarse']} + ICP: RMSE {s['icp_rmse_m']:.3f} m, fitness {s['icp_fitness']:.2f}), "
+            f"fused {s['fused_points']} points (scan {s['kept_per_source']['tls']}, UAV {s['kept_per_source']['uav']}), "
+            f"mesh {s['mesh_triangles']} triangles")
+
+
 STAGES: dict[str, Stage] = {s.name: s for s in [
     Stage("synth", "synthetic UAV town + ground truth", SynthConfig, (), ("images/", "cameras.json", "ortho/",
           "lidar/", "gt/"), run_synth, _synth_line, preset=("preset", preset)),
@@ -296,7 +342,8 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
           ("cloud", "ground?", "tree_mask?", "tree_mask_grid?", "ortho?", "ortho_grid?"),
           ("buildings.city.json", "buildings.obj", "buildings.stl", "footprints.geojson", "planes.json",
            "report.json"), run_buildings, _buildings_line),
-    Stage("fusion", "TLS + UAV registration, fusion, mesh", None, ("tls", "uav"), (), None,
-          issue="#6: the register, fuse and mesh commands; not chained in run"),
+    Stage("fusion", "terrestrial scan registered onto the UAV cloud (pairs, one CRS, or features + ICP), fused, "
+                    "meshed", FusionConfig, ("tls", "uav", "pairs?"),
+          ("transform.json", "registered.ply", "fused.ply", "mesh.ply", "report.json"), run_fusion, _fusion_line),
     Stage("cfd", "CFD domain, OpenFOAM case, comfort", None, ("buildings",), (), None, issue="#24"),
 ]}
