@@ -37,6 +37,7 @@ from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.atomic import write_json
 from gsrecon.core.io.clouds import PointCloud, write_cloud
 from gsrecon.core.io.rasters import write_geotiff
+from gsrecon.core.runtime import progress
 from gsrecon.splat.artifacts import crop_box, load_block_gaussians, merged_gaussians, model_crs, read_blocks, read_fit
 from gsrecon.splat.losses import depth_to_points, expected_depth
 from gsrecon.splat.projection import quat_to_rotmat
@@ -142,7 +143,7 @@ def depth_points(g, views, cfg: ExportConfig) -> PointCloud:
     gen = torch.Generator().manual_seed(cfg.seed)
     maps = []
     with torch.no_grad():
-        for v in views:
+        for v in progress(views, desc="depth maps", unit="view"):
             r = g.render(v)
             d = expected_depth(r.depth, r.alpha)
             p = propagate(v, d, r.normal, r.alpha, nearest_sources(v, views, pc.n_sources), pc, gen)
