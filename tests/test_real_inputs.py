@@ -356,6 +356,7 @@ def test_sfm_of_photos_with_gps_is_placed_in_utm(tiny_town, tmp_path):
     assert res.georef_method == "camera_centres" and geo["centres_from"] == "exif_gps"
     assert parse_crs(info["crs"]).to_epsg() == utm.to_epsg() and "EPSG:32632" in geo["crs"]
     assert geo["rmse_m"] < 3.0 and len(geo["camera_residuals_m"]) == res.n_registered
+    assert read_sidecar(tmp_path / "sfm" / "points.ply").to_epsg() == utm.to_epsg()
     true = {im["name"]: np.asarray(im["center"]) + offset for im in cams["images"]}
     from gsrecon.sfm.colmap import load_model
 

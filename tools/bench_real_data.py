@@ -74,8 +74,11 @@ def output_crs(run: pathlib.Path) -> dict:
     return out
 
 
-def compare_clouds(ours_path: pathlib.Path, theirs_path: pathlib.Path, within_m: float = 0.25, seed: int = 0) -> dict:
-    """Ours against theirs as placed, then after a similarity ICP of ours onto theirs."""
+def compare_clouds(ours_path: pathlib.Path, theirs_path: pathlib.Path, within_m: float = 0.25, seed: int = 0,
+                   sample: int = 100_000, with_scale: bool = True) -> dict:
+    """Ours against theirs as placed, then after a similarity ICP of ours onto theirs. Distances as placed are
+    those of ``sample`` of our points to every 5th of theirs (metres apart, a nearest-neighbour search of the
+    whole clouds takes hours); after the ICP, all of ours and all of theirs."""
     from scipy.spatial import cKDTree
 
     from gsrecon.core.similarity import Similarity
@@ -83,18 +86,21 @@ def compare_clouds(ours_path: pathlib.Path, theirs_path: pathlib.Path, within_m:
 
     ours, theirs = read_cloud(ours_path), read_cloud(theirs_path)
     rng = np.random.default_rng(seed)
-    tree_theirs = cKDTree(theirs.xyz)
-    d0 = tree_theirs.query(ours.xyz, workers=-1)[0]
-    cfg = RegisterConfig(voxel_m=0.25, icp_thresholds_m=(5.0, 2.0, 1.0, 0.5, 0.25), icp_max_iterations=100,
-                         expected_overlap=0.3, icp_max_points=100_000)
-    sub = theirs.xyz if len(theirs) <= 400_000 else theirs.xyz[rng.choice(len(theirs), 400_000, replace=False)]
-    T, m, iterations = icp(ours.xyz, sub, Similarity.identity(), cfg, rng=rng)
+    pick = rng.choice(len(ours), min(sample, len(ours)), replace=False)
+    coarse_target = theirs.xyz[::5]
+    d0, nearest = cKDTree(coarse_target).query(ours.xyz[pick], workers=-1)
+    # the ICP starts from the median offset to the nearest of their points (a translation), then refines
+    shift = np.median(coarse_target[nearest] - ours.xyz[pick], axis=0)
+    cfg = RegisterConfig(voxel_m=0.25, icp_thresholds_m=(3.0, 1.0, 0.5), icp_max_iterations=300,
+                         expected_overlap=0.3, icp_max_points=sample, icp_with_scale=with_scale)
+    T, m, iterations = icp(ours.xyz[pick], coarse_target, Similarity(1.0, np.eye(3), shift), cfg, rng=rng)
     moved = T.apply(ours.xyz)
-    d1 = tree_theirs.query(moved, workers=-1)[0]
+    d1 = cKDTree(theirs.xyz).query(moved, workers=-1)[0]
     back = cKDTree(moved).query(theirs.xyz, workers=-1)[0]
     return {"ours_points": len(ours), "theirs_points": len(theirs), "ours_crs": crs_label(ours.crs),
             "theirs_crs": crs_label(theirs.crs),
-            "as_placed": {"median_m": float(np.median(d0)), "p90_m": float(np.percentile(d0, 90))},
+            "as_placed": {"median_m": float(np.median(d0)), "p90_m": float(np.percentile(d0, 90)),
+                          "median_offset_m": shift.tolist(), "sampled": len(pick), "of_theirs": len(coarse_target)},
             "icp": {"scale": T.scale, "translation_m": T.t.tolist(), "angles_deg": list(T.angles_deg()),
                     "iterations": iterations, "median_m": float(np.median(d1)),
                     "p90_m": float(np.percentile(d1, 90)),
@@ -121,7 +127,8 @@ def brighton(data: pathlib.Path, run: pathlib.Path) -> dict:
            "output_crs": output_crs(run)}
     dense = run / "export" / "dense.ply"
     if dense.is_file():
-        res["vs_odm"] = compare_clouds(dense, data / "brighton_uav" / "model.laz")
+        res["vs_odm"] = {"similarity": compare_clouds(dense, data / "brighton_uav" / "model.laz"),
+                         "rigid": compare_clouds(dense, data / "brighton_uav" / "model.laz", with_scale=False)}
     return res
 
 

@@ -272,7 +272,7 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
         sparse = work / "sparse"
         sparse.mkdir()
         rec.write(str(sparse))
-        write_ply(work / "points.ply", sparse_cloud(rec))
+        write_ply(work / "points.ply", dataclasses.replace(sparse_cloud(rec), crs=crs))
         info = {"images_dir": str(images_dir.resolve()), "n_images": len(paths), "n_registered": n_reg, "n_points": rec.num_points3D(),
                 "image_size": [width, height], "georeferenced": georeferenced, "georef_rmse_m": georef_rmse,
                 "crs": crs_text(crs), "georeferencing": georef, "skipped_images": skipped,
