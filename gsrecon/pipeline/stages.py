@@ -333,17 +333,17 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
           preset=("quality", quality_config)),
     Stage("export", "dense cloud, true orthophoto and DSM from the fitted blocks", ExportConfig, ("fit",),
           ("dense.ply", "ortho.tif", "dsm.tif", "ortho.json"), run_export, _export_line),
-    Stage("segment", "tree mask of an orthophoto (U-Net, ONNX Runtime)", SegmentConfig, ("ortho", "model"),
+    Stage("segment", "tree mask of an orthophoto (U-Net, ONNX Runtime)", SegmentConfig, ("ortho", "model", "crs?"),
           ("trees.tif",), run_segment, _segment_line),
-    Stage("ground", "ground filter (CSF + levelling + DTM re-test) and DTM", GroundConfig, ("cloud",),
+    Stage("ground", "ground filter (CSF + levelling + DTM re-test) and DTM", GroundConfig, ("cloud", "crs?"),
           ("ground.las", "dtm.tif", "report.json", "report.md"), run_ground, _ground_line),
     Stage("buildings", "building solids on the ground result (LoD2.2 over the roof planes' partition, LoD1.2 "
                        "boxes where that fails; LoD1.3 stepped blocks)", BuildingsConfig,
-          ("cloud", "ground?", "tree_mask?", "tree_mask_grid?", "ortho?", "ortho_grid?"),
+          ("cloud", "ground?", "tree_mask?", "tree_mask_grid?", "ortho?", "ortho_grid?", "crs?"),
           ("buildings.city.json", "buildings.obj", "buildings.stl", "footprints.geojson", "planes.json",
            "report.json"), run_buildings, _buildings_line),
     Stage("fusion", "terrestrial scan registered onto the UAV cloud (pairs, one CRS, or features + ICP), fused, "
-                    "meshed", FusionConfig, ("tls", "uav", "pairs?"),
+                    "meshed", FusionConfig, ("tls", "uav", "pairs?", "crs?"),
           ("transform.json", "registered.ply", "fused.ply", "mesh.ply", "report.json"), run_fusion, _fusion_line),
     Stage("cfd", "CFD domain, OpenFOAM case, comfort", None, ("buildings",), (), None, issue="#24"),
 ]}
