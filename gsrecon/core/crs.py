@@ -22,6 +22,7 @@ from pyproj import CRS
 from pyproj.exceptions import CRSError
 
 from gsrecon.core.errors import InputDataError
+from gsrecon.core.io.atomic import write_text
 
 log = logging.getLogger(__name__)
 
@@ -176,8 +177,6 @@ def sidecar_path(path) -> pathlib.Path:
 
 def write_sidecar(path, crs) -> None:
     """Write ``crs`` (WKT) beside ``path``; without a CRS, remove a stale sidecar."""
-    from gsrecon.core.io.atomic import write_text
-
     side = sidecar_path(path)
     if crs is None:
         side.unlink(missing_ok=True)
