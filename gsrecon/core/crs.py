@@ -161,13 +161,6 @@ def cityjson_reference(crs) -> str | None:
     return f"https://www.opengis.net/def/crs/EPSG/0/{code}" if code else None
 
 
-def crs_from_cityjson(value: str | None, source: str):
-    if not value:
-        return None
-    code = value.rstrip("/").split("/")[-1]
-    return parse_crs(f"EPSG:{code}" if code.isdigit() else value, source)
-
-
 # ---- sidecars for formats without a CRS of their own (PLY, OBJ, STL) -------------------------------
 
 def sidecar_path(path) -> pathlib.Path:
