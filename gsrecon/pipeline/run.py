@@ -186,6 +186,12 @@ def _fusion_target(ctx: RunContext) -> pathlib.Path | None:
     return ctx.source("lidar")
 
 
+def _fusion_files(ctx: RunContext) -> dict:
+    """The scan, the cloud it is registered onto, and the pairs file where one is given."""
+    files = {"tls": ctx.source("tls"), "uav": _fusion_target(ctx)}
+    return {**files, "pairs": pathlib.Path(ctx.cfg.input.pairs)} if ctx.cfg.input.pairs else files
+
+
 def _sfm_inputs(ctx: RunContext) -> dict:
     files = {"images": ctx.source("images"), "cameras": ctx.source("cameras"), "gcps": ctx.source("gcps")}
     return {k: v for k, v in files.items() if v is not None}
@@ -313,10 +319,7 @@ STEPS: list[Step] = [
     Step("fusion", "fusion", "the terrestrial scan registered onto the UAV cloud (or the lidar), fused, meshed",
          "fusion", needs=("tls",), skip=lambda ctx: None if _fusion_target(ctx) else "no UAV cloud or lidar to "
                                                                                      "register the scan onto",
-         inputs=lambda ctx: {"tls": ctx.source("tls"), "uav": _fusion_target(ctx), "crs": ctx.cfg.input.crs,
-                             **({"pairs": pathlib.Path(ctx.cfg.input.pairs)} if ctx.cfg.input.pairs else {})},
-         hashed=lambda ctx: {"tls": ctx.source("tls"), "uav": _fusion_target(ctx),
-                             **({"pairs": pathlib.Path(ctx.cfg.input.pairs)} if ctx.cfg.input.pairs else {})},
+         inputs=lambda ctx: {**_fusion_files(ctx), "crs": ctx.cfg.input.crs}, hashed=_fusion_files,
          score=_score_fusion),
     Step("cfd", "cfd", "CFD domain, OpenFOAM case, comfort"),
 ]
