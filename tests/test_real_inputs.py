@@ -13,7 +13,7 @@ from gsrecon.core.crs import (SFM_ARBITRARY, SYNTH_TOWN, common_crs, parse_crs, 
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.clouds import PointCloud, read_cloud, read_las, write_las, write_ply
-from gsrecon.core.io.photos import read_photo
+from gsrecon.core.io.photos import Photo, read_photo
 from gsrecon.core.io.rasters import GeoTiffReader, geotiff_info, read_geotiff, write_geotiff
 from gsrecon.sfm.colmap import gps_centres
 
@@ -283,7 +283,7 @@ def _dms(value):
     return (Fraction(d), Fraction(m), s)
 
 
-def photo_with_gps(path, lat, lon, alt, *, image=None, xmp=True, focal_35mm=20):
+def photo_with_gps(path, lat, lon, alt, *, image=None, xmp=True, focal_35mm=20, pitch_deg=-89.9):
     """A JPEG (``image``'s pixels, or noise) with the EXIF a DJI drone writes (GPS, focal lengths) and,
     optionally, DJI's XMP."""
     from PIL import Image
@@ -300,8 +300,8 @@ def photo_with_gps(path, lat, lon, alt, *, image=None, xmp=True, focal_35mm=20):
     packet = (b'<x:xmpmeta xmlns:x="adobe:ns:meta/"><rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#">'
               b'<rdf:Description xmlns:drone-dji="http://www.dji.com/drone-dji/1.0/" '
               b'drone-dji:AbsoluteAltitude="+198.31" drone-dji:RelativeAltitude="+39.80" '
-              b'drone-dji:GimbalYawDegree="+45.00" drone-dji:GimbalPitchDegree="-89.90" '
-              b'drone-dji:GimbalRollDegree="+0.00"/></rdf:RDF></x:xmpmeta>')
+              b'drone-dji:GimbalYawDegree="+45.00" drone-dji:GimbalPitchDegree="%+.2f" '
+              b'drone-dji:GimbalRollDegree="+0.00"/></rdf:RDF></x:xmpmeta>' % pitch_deg)
     image.save(path, exif=exif, quality=95, **({"xmp": packet} if xmp else {}))
     return path
 
@@ -349,7 +349,7 @@ def test_sfm_of_photos_with_gps_is_placed_in_utm(tiny_town, tmp_path):
         x, y, z = np.asarray(im["gps"]) + offset
         lon, lat = to_geo.transform(x, y)
         photo_with_gps(images / im["name"], lat, lon, z, image=Image.open(tiny_town / "images" / im["name"]),
-                       xmp=False, focal_35mm=focal_35mm)
+                       focal_35mm=focal_35mm, pitch_deg=-90.0 if im["kind"] == "nadir" else -55.0)
     res = run_sfm(images, tmp_path / "sfm")
     info = json.loads((tmp_path / "sfm" / "sfm.json").read_text())
     geo = info["georeferencing"]
@@ -357,12 +357,33 @@ def test_sfm_of_photos_with_gps_is_placed_in_utm(tiny_town, tmp_path):
     assert parse_crs(info["crs"]).to_epsg() == utm.to_epsg() and "EPSG:32632" in geo["crs"]
     assert geo["rmse_m"] < 3.0 and len(geo["camera_residuals_m"]) == res.n_registered
     assert read_sidecar(tmp_path / "sfm" / "points.ply").to_epsg() == utm.to_epsg()
+    lens = info["intrinsics"]             # the obliques determine the focal length: refined from the EXIF prior
+    assert not lens["focal_fixed"] and "oblique" in lens["focal_rule"]
+    assert lens["focal_prior_px"] == pytest.approx(cams["K"][0][0], rel=0.02)
+    assert abs(lens["focal_change"]) < 0.03
     true = {im["name"]: np.asarray(im["center"]) + offset for im in cams["images"]}
     from gsrecon.sfm.colmap import load_model
 
     rec, _ = load_model(tmp_path / "sfm")
     err = [np.linalg.norm(im.projection_center() - true[im.name]) for im in rec.images.values() if im.has_pose]
     assert np.median(err) < 1.0                       # the GPS noise (0.5 m) averages out
+
+
+def test_focal_length_is_kept_fixed_for_a_nadir_block_only():
+    """Nadir photos of a flat site cannot tell focal length from flying height; obliques can."""
+    from gsrecon.sfm.colmap import SfmConfig, _focal_prior
+
+    def photos(*pitches, f35=20.0):
+        return [Photo(f"p{i}.jpg", 4000, 2250, gimbal_pitch_deg=p, focal_35mm=f35) for i, p in enumerate(pitches)]
+
+    f, fixed, why = _focal_prior(photos(-89.9, -90.0, -85.5), SfmConfig())
+    assert f == pytest.approx(20 / 36 * 4000) and fixed and "nadir" in why
+    f, fixed, why = _focal_prior(photos(-90.0, -60.0), SfmConfig())
+    assert not fixed and "oblique" in why and "30.0 deg" in why
+    assert not _focal_prior(photos(-90.0, None), SfmConfig())[1]          # a photo without gimbal angles
+    assert _focal_prior(photos(-60.0), SfmConfig(refine_focal="no"))[1]
+    assert not _focal_prior(photos(-90.0), SfmConfig(refine_focal="yes"))[1]
+    assert _focal_prior(photos(-90.0, f35=None), SfmConfig()) == (None, False, None)
 
 
 # ---- gsrecon run on the user's data -----------------------------------------------------------------

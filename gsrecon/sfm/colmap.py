@@ -59,6 +59,8 @@ class SfmConfig:
     gcps: bool = True                      # use IMAGES/../gcp_list.txt (or the --gcps file) when present
     gcp_max_error_px: float = 4.0          # a control point's observations must agree to this (pixels)
     use_known_intrinsics: bool = True      # fix K from cameras.json when present
+    refine_focal: Literal["auto", "yes", "no"] = "auto"  # auto: keep the EXIF focal fixed for a nadir block
+    nadir_max_tilt_deg: float = 10.0       # auto: a block is nadir when every gimbal pitch is this close to -90
     known_poses: bool = False              # skip mapping: triangulate from the poses in cameras.json
     seed: int = 0
 
@@ -178,6 +180,36 @@ def _known_centres(known: dict | None, photos: list[Photo], cfg: SfmConfig, gcp_
     return centres, crs, ("exif_gps" if centres else None)
 
 
+def _camera_params(model: str, f: float, width: int, height: int) -> tuple:
+    """COLMAP's parameter list of ``model`` with focal length ``f``, the principal point at the centre and
+    no distortion."""
+    cx, cy = width / 2, height / 2
+    return {"PINHOLE": (f, f, cx, cy), "SIMPLE_PINHOLE": (f, cx, cy), "SIMPLE_RADIAL": (f, cx, cy, 0.0),
+            "OPENCV": (f, f, cx, cy, 0.0, 0.0, 0.0, 0.0)}[model]
+
+
+def _focal_prior(photos: list[Photo], cfg: SfmConfig) -> tuple[float | None, bool, str | None]:
+    """The focal length (pixels) the photos' EXIF gives, whether bundle adjustment keeps it fixed, and why.
+
+    Over a near-planar site seen straight down, focal length and flying height trade against each other:
+    bundle adjustment fits both equally well with the focal length tens of percent off, and the model
+    comes out stretched in height (the GPS similarity fixes the horizontal scale, not that ratio). So in
+    ``auto`` the EXIF focal length stays fixed when every photo's gimbal pitch says nadir, and is refined
+    otherwise (oblique views determine it)."""
+    f = photos[0].focal_px()
+    if f is None:
+        return None, False, None
+    if cfg.refine_focal != "auto":
+        return f, cfg.refine_focal == "no", f"refine_focal: {cfg.refine_focal}"
+    pitches = [ph.gimbal_pitch_deg for ph in photos]
+    if any(p is None for p in pitches):
+        return f, False, "no gimbal pitch in the photos: refined"
+    tilt = max(abs(p + 90.0) for p in pitches)
+    if tilt <= cfg.nadir_max_tilt_deg:
+        return f, True, f"nadir block (gimbal within {tilt:.1f} deg of straight down): kept fixed"
+    return f, False, f"oblique photos (up to {tilt:.1f} deg from nadir): refined"
+
+
 def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None, gcp_file=None) -> SfmResult:
     """SfM of the images in ``images_dir`` into ``out``; ``gcp_file``: an OpenDroneMap ``gcp_list.txt``
     (default: ``images_dir/../gcp_list.txt`` when present and ``cfg.gcps``)."""
@@ -193,6 +225,7 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
     centres, centres_crs, centres_from = _known_centres(known, photos, cfg, gcp_frame)
     if cfg.known_poses and known is None:
         raise InputDataError(f"--known-poses needs {images_dir.parent / 'cameras.json'} with poses")
+    focal_prior, focal_fixed, focal_why = _focal_prior(photos, cfg) if known is None else (None, False, None)
     timings = {}
     out.parent.mkdir(parents=True, exist_ok=True)
     work = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
@@ -204,10 +237,9 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
         if known is not None and cfg.use_known_intrinsics and cfg.camera_model == "PINHOLE":
             K = np.asarray(known["K"])
             reader.camera_params = ",".join(str(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
-        elif known is None and photos[0].focal_px() and cfg.camera_model in ("PINHOLE", "SIMPLE_PINHOLE"):
-            f = photos[0].focal_px()           # the EXIF 35 mm equivalent: a prior that bundle adjustment refines
-            reader.camera_params = ",".join(str(v) for v in ((f, f) if cfg.camera_model == "PINHOLE" else (f,))
-                                            + (width / 2, height / 2))
+        elif focal_prior is not None:
+            reader.camera_params = ",".join(str(v) for v in _camera_params(cfg.camera_model, focal_prior, width,
+                                                                         height))
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.num_threads = num_threads()
         extraction.max_image_size = cfg.max_image_size_px
@@ -236,6 +268,8 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
             if known is not None and cfg.use_known_intrinsics and cfg.camera_model == "PINHOLE":
                 opts.ba_refine_focal_length = False
                 opts.ba_refine_principal_point = False
+            elif focal_fixed:
+                opts.ba_refine_focal_length = False
             recs = pycolmap.incremental_mapping(db, images_dir, work / "models", options=opts)
             if not recs:
                 raise SfmError(f"{images_dir}: no model could be built (too few matches between the images)")
@@ -250,6 +284,7 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
         if n_reg < cfg.min_registered_ratio * len(paths):
             raise SfmError(f"only {n_reg} of {len(paths)} images registered (minimum "
                            f"{cfg.min_registered_ratio:.0%}); more overlap or texture is needed")
+        intrinsics = _intrinsics_report(rec, focal_prior, focal_fixed, focal_why)
         georef = {"method": "known_poses"} if cfg.known_poses else {"method": None}
         if cfg.georeference and not cfg.known_poses and (centres or gcps):
             georef = _georeference(rec, centres, gcps, cfg)
@@ -278,7 +313,7 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
                 "crs": crs_text(crs), "georeferencing": georef, "skipped_images": skipped,
                 "photos": {"with_gps": sum(ph.has_gps for ph in photos), "camera": photos[0].model,
                            "focal_35mm": photos[0].focal_35mm},
-                "other_models_registered": others, "matcher": "exhaustive" if exhaustive else "sequential",
+                "intrinsics": intrinsics, "other_models_registered": others, "matcher": "exhaustive" if exhaustive else "sequential",
                 "unregistered": sorted(set(p.name for p in paths) - {im.name for im in rec.images.values()
                                                                       if im.has_pose}),
                 "timings_s": timings, "config": dataclasses.asdict(cfg)}
@@ -294,6 +329,23 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
     return SfmResult(out, len(paths), n_reg, info["n_points"], georeferenced, georef_rmse, others, timings,
                      georef["method"], georef.get("gcp_check_rmse_m"), crs_text(crs), georef.get("centres_from"),
                      skipped)
+
+
+def _intrinsics_report(rec, prior: float | None, fixed: bool, why: str | None) -> dict:
+    """The camera the model ended with, against the EXIF prior; a refined focal length far from the prior
+    is warned about (in a nadir block it means a model stretched or squashed in height)."""
+    cam = next(iter(rec.cameras.values()))
+    out = {"model": cam.model.name, "params": [round(float(v), 6) for v in cam.params],
+           "focal_px": round(float(cam.focal_length_x), 3)}
+    if prior is not None:
+        change = float(cam.focal_length_x) / prior - 1.0
+        out.update(focal_prior_px=round(prior, 3), focal_fixed=fixed, focal_rule=why,
+                   focal_change=round(change, 4))
+        if not fixed and abs(change) > 0.10:
+            log.warning("bundle adjustment moved the focal length %+.0f%% from the EXIF prior (%.0f -> %.0f px): "
+                        "if the photos look straight down at a flat site, the model's heights are off by about "
+                        "as much; refine_focal: no keeps the prior", 100 * change, prior, cam.focal_length_x)
+    return out
 
 
 def _georeference(rec, centres: dict, gcps: dict | None, cfg: SfmConfig) -> dict:
