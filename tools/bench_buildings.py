@@ -3,14 +3,14 @@ model-to-truth surface distance (issue #5's measures), on the simulated airborne
 building points dropped).
 
     python tools/bench_buildings.py --seeds 71-76 --work /tmp/bench_buildings [--noise 0.10 --drop 0.3]
-        [--method lod22|planes|lines|boxes] [--json docs/bench/buildings_tiny.json]
+        [--method lod22|planes|lines|boxes] [--no-mask] [--classes] [--json docs/bench/buildings_tiny.json]
     python tools/bench_buildings.py --throughput 6,12 --method boxes,planes,lod22 [--json J]
 
 Towns are generated in WORK (``gsrecon synth --preset PRESET --seed S``; cached). The degraded lidar is
 simulated again with ``als_range_noise_m = NOISE`` (same town, same pulses) and then a random ``DROP``
-share of its building-class points removed. Every run uses the town's true tree mask and orthophoto
-(the ``lines`` method reads its roof lines from it) and the default ``BuildingsConfig`` (one rule for
-every town). Use seeds that were not used to develop the method.
+share of its building-class points removed. Every run uses the town's orthophoto (the ``lines`` method
+reads its roof lines from it), its true tree mask unless ``--no-mask``, the lidar's classes only with
+``--classes``, and the default ``BuildingsConfig`` (one rule for every town). Use seeds that were not used to develop the method.
 """
 
 from __future__ import annotations
@@ -63,7 +63,8 @@ def degraded_lidar(preset: str, seed: int, noise: float, drop: float, out: pathl
 GEOMETRY = ("mean_height_rmse_m", "mean_surface_rmse_m", "mean_surface_p95_m")
 
 
-def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path, cfg) -> dict:
+def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path, cfg, *, mask: bool = True,
+            classes: bool = False) -> dict:
     from gsrecon.core.io.clouds import read_cloud
     from gsrecon.core.io.rasters import read_raster
     from gsrecon.eval.buildings import evaluate_buildings
@@ -72,13 +73,16 @@ def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path,
     from gsrecon.geom.ground import ground_filter
 
     cloud = read_cloud(cloud_path)
-    mask_r = read_raster(town_dir / "ortho" / "trees.png", sidecar=town_dir / "ortho" / "ortho.json")
-    mask, grid = mask_r.array, mask_r.grid
+    tree_mask = grid = None
+    if mask:
+        mask_r = read_raster(town_dir / "ortho" / "trees.png", sidecar=town_dir / "ortho" / "ortho.json")
+        tree_mask, grid = mask_r.array, mask_r.grid
     t = time.perf_counter()
     ortho_r = read_raster(town_dir / "ortho" / "ortho.tif")
     ortho, ortho_grid = ortho_r.array, ortho_r.grid
-    res = reconstruct(cloud.xyz, ground_filter(cloud.xyz), cfg, tree_mask=mask, mask_grid=grid, ortho=ortho,
-                      ortho_grid=ortho_grid)
+    res = reconstruct(cloud.xyz, ground_filter(cloud.xyz), cfg, tree_mask=tree_mask, mask_grid=grid, ortho=ortho,
+                      ortho_grid=ortho_grid, number_of_returns=cloud.fields.get("number_of_returns"),
+                      classes=cloud.fields.get("classification") if classes else None)
     seconds = time.perf_counter() - t          # the ground filter included
     rep = write_buildings(out, res, source=str(cloud_path), config=cfg)
     m = evaluate_buildings(out, town_dir)
@@ -136,6 +140,8 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", type=float, default=0.10, help="range noise of the degraded lidar (m)")
     ap.add_argument("--drop", type=float, default=0.3, help="share of building points dropped")
     ap.add_argument("--method", default="lod22")
+    ap.add_argument("--no-mask", action="store_true", help="withhold the true tree mask (the point rule alone)")
+    ap.add_argument("--classes", action="store_true", help="give the lidar's ASPRS classes (default: stripped)")
     ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="BuildingsConfig override (repeatable)")
     ap.add_argument("--json", type=pathlib.Path)
     args = ap.parse_args(argv)
@@ -157,10 +163,12 @@ def main(argv=None) -> int:
     rows = []
     for seed in args.seeds:
         td = town(args.preset, seed, args.work)
-        clean = run_one(td / "lidar" / "als.las", td, args.work / f"out_s{seed}_{args.method}_clean", cfg)
+        kw = {"mask": not args.no_mask, "classes": args.classes}
+        tag = f"{args.method}{'_nomask' if args.no_mask else ''}{'_classes' if args.classes else ''}"
+        clean = run_one(td / "lidar" / "als.las", td, args.work / f"out_s{seed}_{tag}_clean", cfg, **kw)
         deg_path = degraded_lidar(args.preset, seed, args.noise, args.drop,
                                   args.work / f"{args.preset}_s{seed}_n{args.noise:g}_d{args.drop:g}.las")
-        degraded = run_one(deg_path, td, args.work / f"out_s{seed}_{args.method}_degraded", cfg)
+        degraded = run_one(deg_path, td, args.work / f"out_s{seed}_{tag}_degraded", cfg, **kw)
         rows.append({"seed": seed, "clean": clean, "degraded": degraded})
         print(f"seed {seed}: F1 {clean['mean_plane_f1']:.3f} (degraded {degraded['mean_plane_f1']:.3f}), "
               f"footprint IoU {clean['mean_footprint_iou']:.3f} ({degraded['mean_footprint_iou']:.3f}), "
@@ -186,7 +194,8 @@ def main(argv=None) -> int:
         write_json(args.json, {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                                            "threads": os.environ.get("GSRECON_NUM_THREADS")},
                                "args": {"seeds": args.seeds, "preset": args.preset, "noise": args.noise,
-                                        "drop": args.drop, "method": args.method, "set": args.set or []},
+                                        "drop": args.drop, "method": args.method, "set": args.set or [],
+                                        "tree_mask": not args.no_mask, "classes": args.classes},
                                "summary": summary, "rows": rows})
     return 0
 

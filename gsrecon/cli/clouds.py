@@ -28,6 +28,8 @@ def cmd_buildings(args) -> int:
         method = method or implied
     if method:
         cfg = dataclasses.replace(cfg, method=method)
+    if args.classes:
+        cfg = dataclasses.replace(cfg, classes=args.classes)
     # without --ground the ground stage runs first, with the ground section of --config
     ground_cfg = None if args.ground else stage_config(args, "ground") if args.config else None
     inputs = {"cloud": args.cloud, "crs": args.crs, "ground": args.ground, "tree_mask": args.tree_mask,
@@ -60,3 +62,7 @@ def register(sub) -> None:
     bu.add_argument("--method", choices=list(LOD_OF),
                     help="boxes (LoD1.2), lines (orthophoto roof lines, LoD1.3), planes (roof-plane outlines, "
                          "LoD1.3), lod22 (roof-plane partition, LoD2.2; the default)")
+    bu.add_argument("--classes", choices=["auto", "use", "ignore"],
+                    help="the cloud's ASPRS classes (6 building, 3-5 vegetation): auto uses them when they are "
+                         "plausible (the default), use requires them, ignore tells trees from roofs by the "
+                         "points alone")

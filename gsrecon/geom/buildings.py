@@ -31,6 +31,7 @@ from gsrecon.geom.lod22 import Lod22Config, lod22_solid
 from gsrecon.geom.model import RoofModel
 from gsrecon.geom.roofplanes import RoofPlaneConfig
 from gsrecon.geom.stepped import StepConfig
+from gsrecon.geom.vegetation import BUILDING_CLASSES, VEGETATION_CLASSES, VegetationConfig, class_use, point_vegetation
 
 
 def _boxes(bid, fp, z_base, pts, cfg, ortho, ortho_grid) -> RoofModel:
@@ -60,12 +61,15 @@ LOD_OF = {"boxes": "1.2", "lines": "1.3", "planes": "1.3", "lod22": "2.2"}
 @dataclasses.dataclass(frozen=True)
 class BuildingsConfig:
     method: str = "lod22"              # lod22 falls back to boxes building by building, saying why
+    classes: str = "auto"              # the cloud's ASPRS classes: auto (when plausible), use, ignore
+    vegetation: VegetationConfig = dataclasses.field(default_factory=VegetationConfig)  # the point rule
     noise: C.NoiseConfig = dataclasses.field(default_factory=C.NoiseConfig)
     candidates: C.CandidateConfig = dataclasses.field(default_factory=C.CandidateConfig)
     vdvi_threshold: float = 0.05       # points with a green/blue/red VDVI above it are dropped (colour clouds)
     use_vdvi: bool = False             # off by default: green roofs are green too; the tree mask is the tool
     regularize_tolerance_m: float = 0.5
     regularize_angle_deg: float = 15.0
+    max_rmse_m: float = 0.5            # a model whose roof points lie farther (RMSE) is a "poor fit", not "ok"
     thin_cell_m: float = 0.2           # denser clouds thinned to one point per cell this size before modelling
                                        # (0: off)
     roofplanes: RoofPlaneConfig = dataclasses.field(default_factory=RoofPlaneConfig)   # lod22 and planes
@@ -80,7 +84,8 @@ class BuildingsConfig:
 @dataclasses.dataclass
 class BuildingRecord:
     id: str
-    status: str                       # "ok" or why there is no model
+    status: str                       # "ok"; "fallback ...", "poor fit ..." or "invalid solid" (a model
+                                      # with a problem); else why there is no model
     n_points: int
     solid: BuildingSolid | None
     footprint: object | None          # shapely Polygon of the model (or of the cluster when no model)
@@ -95,6 +100,7 @@ class BuildingRecord:
         return {"id": self.id, "status": self.status, "n_points": self.n_points, "height_m": self.height_m,
                 "z_base": self.z_base, "z_roof": self.z_roof, "rmse_m": self.rmse_m, "coverage": self.coverage,
                 "footprint_area_m2": float(self.footprint.area) if self.footprint is not None else None,
+                "model": self.solid is not None, "lod": self.solid.lod if self.solid is not None else None,
                 "valid": self.solid is not None and not self.problems, "problems": self.problems}
 
 
@@ -104,6 +110,7 @@ class BuildingsResult:
     ground_share: float
     removed: dict
     seconds: dict
+    classes: dict = dataclasses.field(default_factory=dict)   # ClassUse.to_json(): whether classes were used
 
     @property
     def models(self) -> list[BuildingRecord]:
@@ -124,10 +131,15 @@ def _coverage(poly, xy: np.ndarray, cell: float = 1.0) -> float:
 def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = BuildingsConfig(), *,
                 rgb: np.ndarray | None = None, tree_mask: np.ndarray | None = None,
                 mask_grid: RasterGrid | None = None, ortho: np.ndarray | None = None,
-                ortho_grid: RasterGrid | None = None) -> BuildingsResult:
+                ortho_grid: RasterGrid | None = None, classes: np.ndarray | None = None,
+                number_of_returns: np.ndarray | None = None) -> BuildingsResult:
     """Building records from a metric cloud ``xyz`` ([N, 3], z up) and its ground result (the ground
     stage's, on the same points); ``ortho`` (an orthophoto in the same frame, with its grid) is what the
-    ``lines`` method reads its roof lines from."""
+    ``lines`` method reads its roof lines from.
+
+    Vegetation is removed by the cloud's ASPRS ``classes`` where ``cfg.classes`` uses them (then only
+    class-6 points make buildings), else by :func:`~gsrecon.geom.vegetation.point_vegetation` (roughness,
+    ``number_of_returns``), and by the tree mask and VDVI where given."""
     xyz = check_cloud("input", xyz, 10, "building reconstruction")
     if len(ground.ground) != len(xyz):
         raise InputDataError(f"the ground result classifies {len(ground.ground)} points, the cloud has {len(xyz)}: "
@@ -157,7 +169,20 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
         veg |= (v["green"] > cfg.vdvi_threshold) | (v["blue"] > cfg.vdvi_threshold) | (v["red"] > cfg.vdvi_threshold)
     dtm = R.fill_smooth(g.dtm)
     h = C.height_above(xyz, dtm, g.grid)
-    h_masked = np.where(g.ground | noise | veg, -np.inf, h)
+    use = class_use(classes, h, cfg.classes, cfg.candidates.min_height_m)
+    if use.used:
+        veg |= np.isin(classes, VEGETATION_CLASSES)
+        not_building = ~np.isin(classes, BUILDING_CLASSES)
+    rule_veg = None
+    if not use.used and cfg.vegetation.points:
+        tall = np.flatnonzero((h >= cfg.candidates.min_height_m) & ~(g.ground | noise | veg))
+        rule = point_vegetation(xyz[tall], cfg.vegetation, number_of_returns=None if number_of_returns is None
+                                else np.asarray(number_of_returns)[tall])
+        rule_veg = tall[rule]
+        veg[rule_veg] = True
+    if not use.used:
+        not_building = np.zeros(len(xyz), dtype=bool)
+    h_masked = np.where(g.ground | noise | veg | not_building, -np.inf, h)
     cands = C.cluster_candidates(xyz, h_masked, cfg.candidates)
     secs["candidates"] = time.perf_counter() - t
 
@@ -196,17 +221,31 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
         problems = check_solid(solid)
         cov = _coverage(fp, inner)
         n_roof = solid.semantics.count("RoofSurface")
+        status = model_status(solid.lod, LOD_OF[cfg.method], rmse, cfg.max_rmse_m, problems, note)
         solid.attributes.update({"measuredHeight": round(z_roof - z_base, 3),
                                  "roofType": {"1.2": "flat (LoD1.2)", "1.3": f"stepped ({n_roof} blocks)"}.get(
                                      solid.lod, f"planes ({n_roof})"),
-                                 "roofPlanes": n_roof, "rmse_m": round(rmse, 3), "status": "ok", "lod": solid.lod,
+                                 "roofPlanes": n_roof, "rmse_m": round(rmse, 3), "status": status, "lod": solid.lod,
                                  "coverage": round(cov, 3), "method": cfg.method, "note": note})
-        records.append(BuildingRecord(c.id, "ok" if not problems else "invalid solid", n, solid, fp,
-                                      z_roof - z_base, z_base, z_roof, rmse, cov, problems))
+        records.append(BuildingRecord(c.id, status, n, solid, fp, z_roof - z_base, z_base, z_roof, rmse, cov,
+                                      problems))
     secs["models"] = time.perf_counter() - t
     return BuildingsResult(records, float(g.ground.mean()),
-                           {"ground": int(g.ground.sum()), "noise": int(noise.sum()), "vegetation": int(veg.sum())},
-                           secs)
+                           {"ground": int(g.ground.sum()), "noise": int(noise.sum()), "vegetation": int(veg.sum()),
+                            "not_building_class": int((not_building & ~(g.ground | noise | veg)).sum())},
+                           secs, use.to_json())
+
+
+def model_status(lod: str, asked_lod: str, rmse: float, max_rmse: float, problems: list, note: str) -> str:
+    """A model's status: ``ok`` only for a valid solid at the LoD asked for whose roof points lie within
+    ``max_rmse`` (RMSE) of it; a lower LoD (``fallback``) or a larger RMSE (``poor fit``) says so."""
+    if problems:
+        return "invalid solid"
+    if lod < asked_lod:
+        return f"fallback to LoD{lod} ({note})" if note else f"fallback to LoD{lod}"
+    if rmse > max_rmse:
+        return f"poor fit (roof RMSE {rmse:.2f} m > {max_rmse} m)"
+    return "ok"
 
 
 def thin_xy(pts: np.ndarray, cell_m: float) -> np.ndarray:

@@ -123,7 +123,7 @@ def write_buildings(out_dir, result: BuildingsResult, *, source: str = "", confi
                 crops += 1
     report = {"source": source, "crops": crops, "buildings": len(result.records), "models": len(models),
               "valid": sum(1 for r in models if not r.problems), "ground_share": result.ground_share,
-              "removed": result.removed, "seconds": result.seconds, "records": [r.to_json() for r in result.records],
+              "removed": result.removed, "classes": result.classes, "seconds": result.seconds, "records": [r.to_json() for r in result.records],
               "config": to_dict(config) if config else None}
     write_json(out / "report.json", report)
     return report

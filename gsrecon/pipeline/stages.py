@@ -259,13 +259,17 @@ def run_buildings(inputs: dict, out: pathlib.Path, cfg: BuildingsConfig, *, grou
     ground = ground_of(inputs.get("ground"), cloud, source, out, ground_cfg)
     try:
         res = reconstruct(cloud.xyz, ground, cfg, rgb=cloud.fields.get("rgb"), tree_mask=mask, mask_grid=grid,
-                          ortho=ortho, ortho_grid=ortho_grid)
+                          ortho=ortho, ortho_grid=ortho_grid, classes=cloud.fields.get("classification"),
+                          number_of_returns=cloud.fields.get("number_of_returns"))
     except InputDataError as e:
         raise InputDataError(f"{source}: {e}") from None
     rep = write_buildings(out, res, source=source, config=cfg, ortho=ortho, ortho_grid=ortho_grid, crs=crs)
     rows = [r.to_json() for r in res.records]
     summary = {"method": cfg.method, "models": rep["models"], "valid": rep["valid"], "candidates": rep["buildings"],
-               "lod22": sum(1 for r in res.models if r.solid.lod == "2.2")}
+               "lod22": sum(1 for r in res.models if r.solid.lod == "2.2"), "ok": sum(r.status == "ok" for r in res.models),
+               "fallback": sum(r.status.startswith("fallback") for r in res.models),
+               "poor_fit": sum(r.status.startswith("poor fit") for r in res.models),
+               "classes_used": res.classes.get("used"), "classes": res.classes.get("reason")}
     return StageReport(summary, {k: round(v, 3) for k, v in res.seconds.items()},
                        table=(["id", "status", "n_points", "height_m", "rmse_m", "coverage", "footprint_area_m2",
                                "valid"], rows), failed="" if rep["valid"] == rep["models"] else "invalid solids")
@@ -273,8 +277,9 @@ def run_buildings(inputs: dict, out: pathlib.Path, cfg: BuildingsConfig, *, grou
 
 def _buildings_line(r: StageReport) -> str:
     s = r.summary
-    return (f"{s['method']}: {s['models']} models ({s['valid']} valid solids, {s['lod22']} LoD2.2) of "
-            f"{s['candidates']} candidates")
+    return (f"{s['method']}: {s['models']} models ({s['valid']} valid solids, {s['lod22']} LoD2.2; {s['ok']} ok, "
+            f"{s['fallback']} fallback, {s['poor_fit']} poor fit) of {s['candidates']} candidates; classes: "
+            f"{'used' if s['classes_used'] else 'not used'} ({s['classes']})")
 
 
 # ---------------------------------------------------------------- fusion

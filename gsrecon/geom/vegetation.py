@@ -1,0 +1,151 @@
+"""Vegetation told from roofs by the points alone, and by the cloud's own classes where it has them.
+
+:func:`point_vegetation` is the one rule for a cloud without classes and without a tree mask. A roof is
+made of planes; a crown is not, and a laser pulse goes into it:
+
+- **roughness**: the RMS distance of a point's ``neighbors`` nearest points to their best plane (the
+  smallest eigenvalue of their covariance). On a roof face it is the sensor's noise (centimetres); in a
+  crown, decimetres. A point rougher than ``max_roughness_m`` is vegetation-like.
+- **returns**: a point of a pulse that returned more than once (``number_of_returns > 1``) is evidence of
+  a penetrable surface. Where the cloud's return numbers say something (some pulses returned once, some
+  more), a point is vegetation-like when it is a multiple return rougher than half ``max_roughness_m``, or
+  any point rougher than twice ``max_roughness_m``: a roof of old tiles or with small structures can be
+  rough, but the laser does not go into it. Clouds without return numbers (photogrammetry) rely on
+  roughness alone: rougher than ``max_roughness_m``.
+- **vote**: a point is vegetation when more than ``vote`` of its neighbours (itself included) are
+  vegetation-like, which removes isolated rough points on roofs (chimneys, ridge points) and isolated
+  smooth points in crowns.
+- **roof readmission**: a vegetation point whose neighbourhood holds at least ``roof_share`` roof points,
+  and which lies within ``max_roughness_m`` of their plane, is a roof point again: ridges and eaves, where
+  a neighbourhood spans two faces or a face and a wall, stay with their roof.
+
+:func:`class_masks` reads ASPRS classes (2 ground, 3–5 vegetation, 6 building) and says whether they are
+plausible: building points exist and stand above the ground.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import numpy as np
+
+from gsrecon.core.errors import ConfigError, InputDataError
+
+GROUND_CLASSES, VEGETATION_CLASSES, BUILDING_CLASSES = (2,), (3, 4, 5), (6,)
+
+
+@dataclasses.dataclass(frozen=True)
+class VegetationConfig:
+    points: bool = True               # the point rule where no classes are used
+    neighbors: int = 16
+    max_roughness_m: float = 0.10
+    returns: bool = True              # multiple returns as evidence, where the cloud has return numbers
+    vote: float = 0.5
+    roof_share: float = 0.5
+
+    def __post_init__(self):
+        if self.neighbors < 4:
+            raise ConfigError(f"vegetation.neighbors must be >= 4, got {self.neighbors}")
+        if not self.max_roughness_m > 0:
+            raise ConfigError(f"vegetation.max_roughness_m must be positive, got {self.max_roughness_m}")
+        for name in ("vote", "roof_share"):
+            if not 0 <= getattr(self, name) < 1:
+                raise ConfigError(f"vegetation.{name} must be in [0, 1), got {getattr(self, name)}")
+
+
+def _neighbourhoods(xyz: np.ndarray, k: int) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    from gsrecon.core.runtime import num_threads
+
+    local = xyz - xyz.min(axis=0)
+    return cKDTree(local).query(local, k=min(k, len(xyz)), workers=num_threads())[1]
+
+
+def _plane_stats(xyz: np.ndarray, idx: np.ndarray, weights: np.ndarray | None = None):
+    """Per point: the (weighted) centroid, unit normal and RMS distance of its neighbours ``idx`` to their
+    plane. ``weights`` [N] selects which neighbours count (0/1); a neighbourhood with fewer than three has
+    roughness inf."""
+    P = xyz[idx] - xyz[idx[:, :1]]                             # near each point: float64 stays exact
+    w = np.ones(idx.shape, dtype=np.float64) if weights is None else weights[idx].astype(np.float64)
+    n = w.sum(axis=1)
+    safe = np.maximum(n, 1.0)
+    centre = np.einsum("nk,nki->ni", w, P) / safe[:, None]
+    Q = (P - centre[:, None, :]) * np.sqrt(w)[:, :, None]
+    evals, evecs = np.linalg.eigh(np.einsum("nki,nkj->nij", Q, Q) / safe[:, None, None])
+    rough = np.sqrt(np.maximum(evals[:, 0], 0.0))
+    rough[n < 3] = np.inf
+    return centre, evecs[:, :, 0], rough
+
+
+def point_vegetation(xyz: np.ndarray, cfg: VegetationConfig = VegetationConfig(), *,
+                     number_of_returns: np.ndarray | None = None) -> np.ndarray:
+    """True for the points of ``xyz`` (the points above the ground that could be roofs or crowns) that the
+    rule of this module calls vegetation."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if len(xyz) < cfg.neighbors:
+        return np.zeros(len(xyz), dtype=bool)
+    idx = _neighbourhoods(xyz, cfg.neighbors)
+    _, _, rough = _plane_stats(xyz, idx)
+    tau = cfg.max_roughness_m
+    like = rough > tau
+    if cfg.returns and number_of_returns is not None:
+        multi = np.asarray(number_of_returns) > 1
+        if multi.any() and not multi.all():               # a field that says something
+            like = (multi & (rough > tau / 2)) | (rough > 2 * tau)
+    veg = like[idx].mean(axis=1) > cfg.vote
+    # ridges and eaves: a vegetation point on the plane of the roof points around it is a roof point
+    roof = ~veg
+    share = roof[idx].mean(axis=1)
+    ask = np.flatnonzero(veg & (share >= cfg.roof_share))
+    if len(ask):
+        centre, normal, r = _plane_stats(xyz, idx[ask], roof)
+        dist = np.abs(np.einsum("ni,ni->n", centre, normal))   # the point itself is at the origin
+        back = (r <= cfg.max_roughness_m) & (dist <= cfg.max_roughness_m)
+        veg[ask[back]] = False
+    return veg
+
+
+@dataclasses.dataclass(frozen=True)
+class ClassUse:
+    """What the cloud's classes are used for: ``mode`` as asked, ``used`` whether they are, and why."""
+    mode: str
+    used: bool
+    reason: str
+    counts: dict
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def class_use(classes: np.ndarray | None, height: np.ndarray, mode: Literal["auto", "use", "ignore"],
+              min_height_m: float, min_points: int = 50) -> ClassUse:
+    """Whether the building stage uses the cloud's ASPRS classes. ``use`` requires them (an error when
+    there are no plausible building points), ``ignore`` never uses them, ``auto`` uses them when they are
+    plausible: at least ``min_points`` class-6 points, most of them ``min_height_m`` above the ground."""
+    if mode not in ("auto", "use", "ignore"):
+        raise ConfigError(f"buildings.classes {mode!r}: choose auto, use or ignore")
+    if classes is None:
+        if mode == "use":
+            raise InputDataError("the cloud has no classification field; --classes use needs one")
+        return ClassUse(mode, False, "the cloud has no classes", {})
+    c = np.asarray(classes)
+    counts = {"ground": int(np.isin(c, GROUND_CLASSES).sum()), "vegetation": int(np.isin(c, VEGETATION_CLASSES).sum()),
+              "building": int(np.isin(c, BUILDING_CLASSES).sum())}
+    if mode == "ignore":
+        return ClassUse(mode, False, "--classes ignore", counts)
+    b = np.isin(c, BUILDING_CLASSES)
+    why = None
+    if counts["building"] < min_points:
+        why = f"{counts['building']} building (class 6) points, fewer than {min_points}"
+    else:
+        above = float((height[b] >= min_height_m).mean())
+        if above < 0.5:
+            why = (f"only {above:.0%} of the building (class 6) points stand {min_height_m} m above the ground: "
+                   f"the classes do not look like ASPRS building classes")
+    if why is not None:
+        if mode == "use":
+            raise InputDataError(f"--classes use, but the cloud has {why}" if why[0].isdigit() else f"--classes use, but {why}")
+        return ClassUse(mode, False, why, counts)
+    return ClassUse(mode, True, "ASPRS classes 6 (building) and 3-5 (vegetation) used", counts)
