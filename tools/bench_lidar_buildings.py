@@ -35,13 +35,13 @@ def run_mode(cloud: pathlib.Path, out: pathlib.Path, mode: str, sets: list[str])
     t = time.perf_counter()
     rc = subprocess.run(cmd, cwd=ROOT).returncode
     seconds = time.perf_counter() - t
-    manifest = json.loads((out / "manifest.json").read_text()) if (out / "manifest.json").is_file() else {}
+    report = json.loads((out / "report.json").read_text()) if (out / "report.json").is_file() else {}
     las = read_las(cloud)
     score = score_against_classes(out, las.xyz, las.fields["classification"])
-    stages = manifest.get("timings_s", {})
+    stages = {k: round(v, 2) for k, v in report.get("seconds", {}).items()}
     models = score["models"]
     return {"mode": mode, "exit_code": rc, "seconds": round(seconds, 1), "stages_s": stages,
-            "summary": manifest.get("summary", {}), "score": score,
+            "classes": report.get("classes"), "candidates": report.get("buildings"), "score": score,
             "buildings_per_s": round(models / stages["models"], 2) if stages.get("models") else None}
 
 

@@ -31,7 +31,8 @@ from gsrecon.geom.lod22 import Lod22Config, lod22_solid
 from gsrecon.geom.model import RoofModel
 from gsrecon.geom.roofplanes import RoofPlaneConfig
 from gsrecon.geom.stepped import StepConfig
-from gsrecon.geom.vegetation import BUILDING_CLASSES, VEGETATION_CLASSES, VegetationConfig, class_use, point_vegetation
+from gsrecon.geom.vegetation import (BUILDING_CLASSES, VEGETATION_CLASSES, VegetationConfig, class_use,
+                                     point_vegetation, rule_applies)
 
 
 def _boxes(bid, fp, z_base, pts, cfg, ortho, ortho_grid) -> RoofModel:
@@ -174,7 +175,7 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
         veg |= np.isin(classes, VEGETATION_CLASSES)
         not_building = ~np.isin(classes, BUILDING_CLASSES)
     rule_veg = None
-    if not use.used and cfg.vegetation.points:
+    if not use.used and rule_applies(cfg.vegetation, tree_mask is not None, number_of_returns is not None):
         tall = np.flatnonzero((h >= cfg.candidates.min_height_m) & ~(g.ground | noise | veg))
         rule = point_vegetation(xyz[tall], cfg.vegetation, number_of_returns=None if number_of_returns is None
                                 else np.asarray(number_of_returns)[tall])

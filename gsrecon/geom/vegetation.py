@@ -1,7 +1,9 @@
 """Vegetation told from roofs by the points alone, and by the cloud's own classes where it has them.
 
-:func:`point_vegetation` is the one rule for a cloud without classes and without a tree mask. A roof is
-made of planes; a crown is not, and a laser pulse goes into it:
+:func:`point_vegetation` is the one rule for a cloud whose classes are not used. It runs on lidar (a cloud
+with return numbers) and on any cloud without a tree mask (``points: auto``; ``always``/``never`` force it); a
+photogrammetric cloud with a tree mask keeps to the mask. A roof is made of planes; a crown is not, and a
+laser pulse goes into it:
 
 - **roughness**: the RMS distance of a point's ``neighbors`` nearest points to their best plane (the
   smallest eigenvalue of their covariance). On a roof face it is the sensor's noise (centimetres); in a
@@ -37,7 +39,7 @@ GROUND_CLASSES, VEGETATION_CLASSES, BUILDING_CLASSES = (2,), (3, 4, 5), (6,)
 
 @dataclasses.dataclass(frozen=True)
 class VegetationConfig:
-    points: bool = True               # the point rule where no classes are used
+    points: Literal["auto", "always", "never"] = "auto"   # the point rule where no classes are used
     neighbors: int = 16
     max_roughness_m: float = 0.10
     returns: bool = True              # multiple returns as evidence, where the cloud has return numbers
@@ -45,6 +47,8 @@ class VegetationConfig:
     roof_share: float = 0.5
 
     def __post_init__(self):
+        if self.points not in ("auto", "always", "never"):
+            raise ConfigError(f"vegetation.points {self.points!r}: choose auto, always or never")
         if self.neighbors < 4:
             raise ConfigError(f"vegetation.neighbors must be >= 4, got {self.neighbors}")
         if not self.max_roughness_m > 0:
@@ -52,6 +56,11 @@ class VegetationConfig:
         for name in ("vote", "roof_share"):
             if not 0 <= getattr(self, name) < 1:
                 raise ConfigError(f"vegetation.{name} must be in [0, 1), got {getattr(self, name)}")
+
+
+def rule_applies(cfg: VegetationConfig, has_tree_mask: bool, has_returns: bool) -> bool:
+    """Whether :func:`point_vegetation` runs (``cfg.points``; ``auto``: on lidar, or without a tree mask)."""
+    return cfg.points == "always" or (cfg.points == "auto" and (has_returns or not has_tree_mask))
 
 
 def _neighbourhoods(xyz: np.ndarray, k: int) -> np.ndarray:

@@ -64,7 +64,8 @@ class SynthConfig:
     als_altitude_m: float = 300.0
     als_max_scan_deg: float = 20.0
     als_range_noise_m: float = 0.03
-    als_penetration: float = 0.4         # share of pulses on tree crowns that also return from below
+    als_penetration: float = 0.7         # share of pulses on tree crowns that also return from below
+    als_crown_depth_m: float = 0.6       # a crown is a volume: first returns from leaves up to this deep in it
     als_noise_fraction: float = 0.0005   # isolated low/high outliers
     # terrestrial lidar
     tls_angular_step_deg: float = 0.5
@@ -85,6 +86,8 @@ class SynthConfig:
             raise ConfigError("synth.gcp_count and the gcp noise levels must be >= 0")
         if self.terrain_terrace_m < 0:
             raise ConfigError(f"synth.terrain_terrace_m must be >= 0, got {self.terrain_terrace_m}")
+        if self.als_crown_depth_m < 0 or not 0 <= self.als_penetration <= 1:
+            raise ConfigError("synth.als_crown_depth_m must be >= 0 and synth.als_penetration in [0, 1]")
         for name in ("lots_x", "lots_y", "image_width_px", "image_height_px", "supersample"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"synth.{name} must be >= 1, got {getattr(self, name)}")

@@ -80,7 +80,11 @@ def _classify(scene: Scene, tri: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def simulate_als(scene: Scene, renderer: Renderer, rng: np.random.Generator) -> PointCloud:
     """Airborne lidar: north-south strips, scan angle up to ``als_max_scan_deg``, range noise,
-    first + last returns through tree crowns, and a few isolated low/high outliers."""
+    first + last returns through tree crowns, and a few isolated low/high outliers.
+
+    A crown is a volume of leaves, not the surface of its mesh: a pulse's first return comes from up to
+    ``als_crown_depth_m`` inside it (uniformly), which makes crowns as rough at the scale of a few points
+    as real ones (swissSURFACE3D: 0.17 m median roughness of 16 neighbours, roofs 0.04 m)."""
     c = scene.cfg
     xmin, ymin, xmax, ymax = scene.bounds
     spacing = 1.0 / math.sqrt(c.als_density_per_m2)
@@ -105,6 +109,7 @@ def simulate_als(scene: Scene, renderer: Renderer, rng: np.random.Generator) -> 
     ret = np.ones(len(pts), dtype=np.uint8)
     # pulses on crowns: some energy reaches what is below (last return from the scene without trees)
     on_crown = scene.tri_semantic[tri] == CROWN
+    pts[on_crown] += dirs[v][on_crown] * rng.uniform(0.0, c.als_crown_depth_m, (int(on_crown.sum()), 1))
     through = on_crown & (rng.random(len(pts)) < c.als_penetration)
     extra_pts = np.zeros((0, 3))
     extra_tri = np.zeros(0, dtype=np.int64)

@@ -1,0 +1,155 @@
+"""Trees told from roofs: the cloud's ASPRS classes when it has them, the point rule when it has not
+(gsrecon.geom.vegetation), the statuses of weak models, and the score against a classified cloud."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from gsrecon.cli import main
+from gsrecon.core.errors import ConfigError, InputDataError
+from gsrecon.geom.buildings import model_status
+from gsrecon.geom.vegetation import VegetationConfig, class_use, point_vegetation
+
+
+def gable(rng, x0, y0, length=14.0, width=9.0, eave=6.0, ridge=8.5, density=12.0, noise=0.03):
+    """Lidar on a gable roof (ridge along x), class 6, single returns."""
+    n = int(length * width * density)
+    xy = rng.uniform(0, 1, (n, 2)) * [length, width]
+    z = ridge - (ridge - eave) * np.abs(xy[:, 1] - width / 2) / (width / 2) + rng.normal(0, noise, n)
+    return np.column_stack([xy + [x0, y0], z])
+
+
+def crown(rng, cx, cy, cz, r=3.2, density=12.0):
+    """Lidar on a tree crown: first returns on a rough upper shell, second returns inside it and on the
+    ground below; class 5."""
+    n = int(2 * np.pi * r * r * density)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d[:, 2] = np.abs(d[:, 2])
+    first = np.array([cx, cy, cz]) + d * r * rng.uniform(0.8, 1.15, (n, 1))
+    inner = np.array([cx, cy, cz]) + d * r * rng.uniform(0.2, 0.8, (n, 1))
+    return first, inner
+
+
+def site(rng=None):
+    """A flat site with two gable roofs and three crowns, one touching a roof's eave: (xyz, classes,
+    number_of_returns)."""
+    rng = rng or np.random.default_rng(0)
+    g = rng.uniform(0, 60, (12_000, 2))
+    parts = [(np.column_stack([g, rng.normal(0, 0.03, len(g))]), 2, 1)]
+    parts += [(gable(rng, 8, 10), 6, 1), (gable(rng, 34, 36, length=16, width=10), 6, 1)]
+    for cx, cy, cz in ((15, 24.0, 7.0), (45, 15, 6.5), (30, 50, 7.5)):     # the first touches the first roof
+        first, inner = crown(rng, cx, cy, cz)
+        parts += [(first, 5, 2), (inner, 5, 2)]
+    xyz = np.concatenate([p for p, _, _ in parts])
+    cls = np.concatenate([np.full(len(p), c, np.uint8) for p, c, _ in parts])
+    nr = np.concatenate([np.full(len(p), r, np.uint8) for p, _, r in parts])
+    return xyz, cls, nr
+
+
+def site_las(path, *, classes=True):
+    import laspy
+
+    xyz, cls, nr = site()
+    header = laspy.LasHeader(point_format=1, version="1.4")
+    header.offsets, header.scales = [2_600_000.0, 1_200_000.0, 0.0], [0.001, 0.001, 0.001]
+    from gsrecon.core.crs import parse_crs
+
+    header.add_crs(parse_crs("EPSG:2056"))
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = xyz[:, 0] + 2_600_000.0, xyz[:, 1] + 1_200_000.0, xyz[:, 2]
+    las.classification = cls if classes else np.ones(len(cls), np.uint8)
+    las.number_of_returns = nr
+    las.return_number = np.where(nr > 1, 1 + (np.arange(len(nr)) % 2), 1).astype(np.uint8)
+    las.write(str(path))
+    return path
+
+
+@pytest.mark.parametrize("returns", [True, False])
+def test_point_rule_tells_crowns_from_roofs(returns):
+    xyz, cls, nr = site()
+    tall = xyz[:, 2] > 2.5
+    veg = point_vegetation(xyz[tall], VegetationConfig(), number_of_returns=nr[tall] if returns else None)
+    c = cls[tall]
+    assert veg[c == 5].mean() > 0.9, "crown points kept as roofs"
+    assert veg[c == 6].mean() < 0.03, "roof points taken for vegetation"
+
+
+def test_point_rule_keeps_a_rough_roof_that_the_laser_does_not_enter():
+    """Old tiles, small structures: a roof rougher than max_roughness_m but of single returns is a roof
+    where return numbers say something, and vegetation where the cloud has none."""
+    rng = np.random.default_rng(3)
+    roof = gable(rng, 0, 0, noise=0.14)
+    first, inner = crown(rng, 30, 5, 7.0)
+    xyz = np.concatenate([roof, first, inner])
+    nr = np.r_[np.ones(len(roof)), np.full(len(first) + len(inner), 2)].astype(np.uint8)
+    with_returns = point_vegetation(xyz, number_of_returns=nr)
+    assert with_returns[:len(roof)].mean() < 0.05 and with_returns[len(roof):].mean() > 0.9
+    assert point_vegetation(xyz)[:len(roof)].mean() > 0.5          # roughness alone cannot tell
+
+
+def test_class_use_modes():
+    h = np.r_[np.zeros(100), np.full(100, 6.0)]
+    cls = np.r_[np.full(100, 2), np.full(100, 6)].astype(np.uint8)
+    assert class_use(cls, h, "auto", 2.5).used and class_use(cls, h, "use", 2.5).used
+    assert not class_use(cls, h, "ignore", 2.5).used
+    unclassified = np.ones(200, np.uint8)
+    auto = class_use(unclassified, h, "auto", 2.5)
+    assert not auto.used and "fewer than 50" in auto.reason
+    with pytest.raises(InputDataError, match="--classes use, but the cloud has 0 building"):
+        class_use(unclassified, h, "use", 2.5)
+    flat = class_use(np.full(200, 6, np.uint8), np.zeros(200), "auto", 2.5)    # "buildings" lying on the ground
+    assert not flat.used and "do not look like ASPRS" in flat.reason
+    with pytest.raises(InputDataError, match="no classification field"):
+        class_use(None, h, "use", 2.5)
+    with pytest.raises(ConfigError, match="choose auto, use or ignore"):
+        class_use(cls, h, "sometimes", 2.5)
+    with pytest.raises(ConfigError):
+        VegetationConfig(vote=1.5)
+    with pytest.raises(ConfigError, match="choose auto, always or never"):
+        VegetationConfig(points="yes")
+    from gsrecon.geom.vegetation import rule_applies
+
+    auto = VegetationConfig()
+    assert rule_applies(auto, True, True) and rule_applies(auto, False, False)
+    assert not rule_applies(auto, True, False)              # a photogrammetric cloud with a tree mask
+    assert rule_applies(VegetationConfig(points="always"), True, False)
+    assert not rule_applies(VegetationConfig(points="never"), False, True)
+
+
+def test_model_status_says_fallback_and_poor_fit():
+    assert model_status("2.2", "2.2", 0.1, 0.5, [], "") == "ok"
+    assert model_status("1.2", "2.2", 0.1, 0.5, [], "no roof plane found").startswith("fallback to LoD1.2 (no roof")
+    assert model_status("2.2", "2.2", 0.8, 0.5, [], "") == "poor fit (roof RMSE 0.80 m > 0.5 m)"
+    assert model_status("2.2", "2.2", 0.1, 0.5, ["open shell"], "") == "invalid solid"
+
+
+@pytest.mark.parametrize("mode", ["auto", "ignore"])
+def test_buildings_on_a_classified_site_with_and_without_its_classes(tmp_path, mode, capsys):
+    from gsrecon.core.io.clouds import read_las
+    from gsrecon.eval.classified import score_against_classes
+
+    cloud = site_las(tmp_path / "site.las")
+    out = tmp_path / mode
+    assert main(["buildings", str(cloud), "--out", str(out), "--classes", mode, "-q"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["classes"]["used"] == (mode == "auto")
+    assert ("classes: used" if mode == "auto" else "classes: not used") in capsys.readouterr().out
+    fps = json.loads((out / "footprints.geojson").read_text())["features"]
+    models = [f for f in fps if f["properties"]["model"]]
+    assert len(models) == 2, [f["properties"]["status"] for f in fps]        # the crowns are no buildings
+    las = read_las(cloud)
+    score = score_against_classes(out, las.xyz, las.fields["classification"])
+    assert score["recall"] > 0.95 and score["vegetation_area_share"] < 0.03
+    assert score["distance_median_m"] < 0.1
+
+
+def test_classes_use_on_an_unclassified_cloud_is_a_clear_error(tmp_path, capsys):
+    cloud = site_las(tmp_path / "plain.las", classes=False)
+    rc = main(["buildings", str(cloud), "--out", str(tmp_path / "out"), "--classes", "use", "-q"])
+    err = capsys.readouterr().err
+    assert rc != 0 and "plain.las" in err and "--classes use, but the cloud has 0 building (class 6)" in err
+    assert "Traceback" not in err and not (tmp_path / "out" / "buildings.city.json").exists()
