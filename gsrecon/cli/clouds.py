@@ -33,7 +33,8 @@ def cmd_buildings(args) -> int:
     # without --ground the ground stage runs first, with the ground section of --config
     ground_cfg = None if args.ground else stage_config(args, "ground") if args.config else None
     inputs = {"cloud": args.cloud, "crs": args.crs, "ground": args.ground, "tree_mask": args.tree_mask,
-              "tree_mask_grid": args.tree_mask_grid, "ortho": args.ortho, "ortho_grid": args.ortho_grid}
+              "tree_mask_grid": args.tree_mask_grid, "ortho": args.ortho, "ortho_grid": args.ortho_grid,
+              "footprints": args.footprints, "footprint_id": args.footprint_id}
     report = run_stage("buildings", inputs, args.out, cfg, ground_cfg=ground_cfg)
     return 0 if not report.failed else 1
 
@@ -62,6 +63,9 @@ def register(sub) -> None:
     bu.add_argument("--method", choices=list(LOD_OF),
                     help="boxes (LoD1.2), lines (orthophoto roof lines, LoD1.3), planes (roof-plane outlines, "
                          "LoD1.3), lod22 (roof-plane partition, LoD2.2; the default)")
+    bu.add_argument("--footprints", help="the user's building footprints (GeoJSON, GeoPackage, Shapefile, ...) in "
+                                         "the cloud's CRS: each gets a model within it, or a reason why not")
+    bu.add_argument("--footprint-id", default="id", help="the footprints' id field, kept in CityJSON (default: id)")
     bu.add_argument("--classes", choices=["auto", "use", "ignore"],
                     help="the cloud's ASPRS classes (6 building, 3-5 vegetation): auto uses them when they are "
                          "plausible (the default), use requires them, ignore tells trees from roofs by the "

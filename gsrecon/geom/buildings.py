@@ -24,6 +24,7 @@ from gsrecon.core.cells import cell_keys, one_per_cell
 from gsrecon.core.errors import ConfigError, InputDataError, check_cloud
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.cityjson import BuildingSolid, check_solid
+from gsrecon.core.io.vectors import Footprints
 from gsrecon.geom import candidates as C, raster as R, rooflines, stepped
 from gsrecon.geom.footprint import prism, regularize
 from gsrecon.geom.ground import GroundResult
@@ -96,13 +97,17 @@ class BuildingRecord:
     rmse_m: float | None              # roof points to the model's roof
     coverage: float | None            # share of the footprint's 1 m cells holding points
     problems: list[str] = dataclasses.field(default_factory=list)
+    footprint_id: str | None = None   # the user's footprint this record models (--footprints)
+    footprint_repair: str | None = None
 
     def to_json(self) -> dict:
         return {"id": self.id, "status": self.status, "n_points": self.n_points, "height_m": self.height_m,
                 "z_base": self.z_base, "z_roof": self.z_roof, "rmse_m": self.rmse_m, "coverage": self.coverage,
                 "footprint_area_m2": float(self.footprint.area) if self.footprint is not None else None,
                 "model": self.solid is not None, "lod": self.solid.lod if self.solid is not None else None,
-                "valid": self.solid is not None and not self.problems, "problems": self.problems}
+                "valid": self.solid is not None and not self.problems, "problems": self.problems,
+                **({"footprint_id": self.footprint_id, "footprint_repair": self.footprint_repair}
+                   if self.footprint_id is not None else {})}
 
 
 @dataclasses.dataclass
@@ -133,14 +138,19 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
                 rgb: np.ndarray | None = None, tree_mask: np.ndarray | None = None,
                 mask_grid: RasterGrid | None = None, ortho: np.ndarray | None = None,
                 ortho_grid: RasterGrid | None = None, classes: np.ndarray | None = None,
-                number_of_returns: np.ndarray | None = None) -> BuildingsResult:
+                number_of_returns: np.ndarray | None = None, footprints: Footprints | None = None
+                ) -> BuildingsResult:
     """Building records from a metric cloud ``xyz`` ([N, 3], z up) and its ground result (the ground
     stage's, on the same points); ``ortho`` (an orthophoto in the same frame, with its grid) is what the
     ``lines`` method reads its roof lines from.
 
     Vegetation is removed by the cloud's ASPRS ``classes`` where ``cfg.classes`` uses them (then only
     class-6 points make buildings), else by :func:`~gsrecon.geom.vegetation.point_vegetation` (roughness,
-    ``number_of_returns``), and by the tree mask and VDVI where given."""
+    ``number_of_returns``), and by the tree mask and VDVI where given.
+
+    With ``footprints`` (the user's, in the cloud's frame) each footprint is a building: its points above
+    the ground (vegetation removed) are modelled within it, as given, and a footprint without enough points
+    gets a record saying so; without them, buildings are DBSCAN clusters with regularised outlines."""
     xyz = check_cloud("input", xyz, 10, "building reconstruction")
     if len(ground.ground) != len(xyz):
         raise InputDataError(f"the ground result classifies {len(ground.ground)} points, the cloud has {len(xyz)}: "
@@ -184,57 +194,95 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
     if not use.used:
         not_building = np.zeros(len(xyz), dtype=bool)
     h_masked = np.where(g.ground | noise | veg | not_building, -np.inf, h)
-    cands = C.cluster_candidates(xyz, h_masked, cfg.candidates)
+    cands = C.cluster_candidates(xyz, h_masked, cfg.candidates) if footprints is None else []
     secs["candidates"] = time.perf_counter() - t
 
     t = time.perf_counter()
     records = []
-    for c in cands:
-        n = len(c.index)
-
-        def no_model(status, footprint):
-            records.append(BuildingRecord(c.id, status, n, None, footprint, None, None, None, None, None))
-
-        if not c.ok:
-            no_model(c.status, c.footprint)
-            continue
-        try:
-            fp = regularize(c.footprint, cfg.regularize_tolerance_m, cfg.regularize_angle_deg)
-        except InputDataError as e:
-            no_model(f"no footprint ({e})", c.footprint)
-            continue
-        ring = np.asarray(fp.exterior.coords)
-        inner = xyz[c.index, :2]
-        z_base = float(min(R.sample_bilinear(dtm, g.grid, ring).min(), R.sample_bilinear(dtm, g.grid, inner).min()))
-        zr = xyz[c.index, 2]
-        z_roof = float(np.median(zr))
-        m = METHODS[cfg.method](c.id, fp, z_base, thin_xy(xyz[c.index], cfg.thin_cell_m), cfg, ortho, ortho_grid)
-        solid, note, rmse = m.solid, m.note, m.rmse_m
-        if solid is None:
-            try:
-                solid = prism(c.id, fp, z_base, z_roof)
-            except InputDataError as e:
-                no_model(str(e), fp)
+    if footprints is None:
+        for c in cands:
+            if not c.ok:
+                records.append(_no_model(c.id, c.status, len(c.index), c.footprint))
                 continue
-            rmse = float(np.sqrt(np.mean((zr - z_roof) ** 2)))
-        else:
-            z_roof = float(solid.vertices[:, 2].max())
-        problems = check_solid(solid)
-        cov = _coverage(fp, inner)
-        n_roof = solid.semantics.count("RoofSurface")
-        status = model_status(solid.lod, LOD_OF[cfg.method], rmse, cfg.max_rmse_m, problems, note)
-        solid.attributes.update({"measuredHeight": round(z_roof - z_base, 3),
-                                 "roofType": {"1.2": "flat (LoD1.2)", "1.3": f"stepped ({n_roof} blocks)"}.get(
-                                     solid.lod, f"planes ({n_roof})"),
-                                 "roofPlanes": n_roof, "rmse_m": round(rmse, 3), "status": status, "lod": solid.lod,
-                                 "coverage": round(cov, 3), "method": cfg.method, "note": note})
-        records.append(BuildingRecord(c.id, status, n, solid, fp, z_roof - z_base, z_base, z_roof, rmse, cov,
-                                      problems))
+            try:
+                fp = regularize(c.footprint, cfg.regularize_tolerance_m, cfg.regularize_angle_deg)
+            except InputDataError as e:
+                records.append(_no_model(c.id, f"no footprint ({e})", len(c.index), c.footprint))
+                continue
+            records.append(_model(c.id, fp, c.index, xyz, dtm, g.grid, cfg, ortho, ortho_grid))
+    else:
+        records = _footprint_models(footprints, xyz, h_masked, dtm, g.grid, cfg, ortho, ortho_grid)
     secs["models"] = time.perf_counter() - t
     return BuildingsResult(records, float(g.ground.mean()),
                            {"ground": int(g.ground.sum()), "noise": int(noise.sum()), "vegetation": int(veg.sum()),
                             "not_building_class": int((not_building & ~(g.ground | noise | veg)).sum())},
                            secs, use.to_json())
+
+
+def _no_model(bid: str, status: str, n: int, footprint) -> BuildingRecord:
+    return BuildingRecord(bid, status, n, None, footprint, None, None, None, None, None)
+
+
+def _model(bid: str, fp, index: np.ndarray, xyz: np.ndarray, dtm: np.ndarray, grid: RasterGrid,
+           cfg: BuildingsConfig, ortho, ortho_grid) -> BuildingRecord:
+    """The record of one building: its model over footprint ``fp`` from the points ``xyz[index]``, by
+    ``cfg.method``; the LoD1.2 box where the method gives no solid."""
+    n = len(index)
+    ring = np.asarray(fp.exterior.coords)
+    inner = xyz[index, :2]
+    z_base = float(min(R.sample_bilinear(dtm, grid, ring).min(), R.sample_bilinear(dtm, grid, inner).min()))
+    zr = xyz[index, 2]
+    z_roof = float(np.median(zr))
+    m = METHODS[cfg.method](bid, fp, z_base, thin_xy(xyz[index], cfg.thin_cell_m), cfg, ortho, ortho_grid)
+    solid, note, rmse = m.solid, m.note, m.rmse_m
+    if solid is None:
+        try:
+            solid = prism(bid, fp, z_base, z_roof)
+        except InputDataError as e:
+            return _no_model(bid, str(e), n, fp)
+        rmse = float(np.sqrt(np.mean((zr - z_roof) ** 2)))
+    else:
+        z_roof = float(solid.vertices[:, 2].max())
+    problems = check_solid(solid)
+    cov = _coverage(fp, inner)
+    n_roof = solid.semantics.count("RoofSurface")
+    status = model_status(solid.lod, LOD_OF[cfg.method], rmse, cfg.max_rmse_m, problems, note)
+    solid.attributes.update({"measuredHeight": round(z_roof - z_base, 3),
+                             "roofType": {"1.2": "flat (LoD1.2)", "1.3": f"stepped ({n_roof} blocks)"}.get(
+                                 solid.lod, f"planes ({n_roof})"),
+                             "roofPlanes": n_roof, "rmse_m": round(rmse, 3), "status": status, "lod": solid.lod,
+                             "coverage": round(cov, 3), "method": cfg.method, "note": note})
+    return BuildingRecord(bid, status, n, solid, fp, z_roof - z_base, z_base, z_roof, rmse, cov, problems)
+
+
+def _footprint_models(footprints: Footprints, xyz: np.ndarray, h_masked: np.ndarray, dtm: np.ndarray,
+                      grid: RasterGrid, cfg: BuildingsConfig, ortho, ortho_grid) -> list[BuildingRecord]:
+    """One record per user footprint: the building points inside it (STRtree query) modelled within it."""
+    tall = np.flatnonzero(h_masked >= cfg.candidates.min_height_m)
+    tree = shapely.STRtree(footprints.polygons)
+    pt, poly = tree.query(shapely.points(xyz[tall, :2]), predicate="within")
+    order = np.argsort(poly, kind="stable")
+    pt, poly = pt[order], poly[order]
+    starts = np.searchsorted(poly, np.arange(len(footprints) + 1))
+    records = []
+    for k, (fid, fp) in enumerate(zip(footprints.ids, footprints.polygons)):
+        index = np.sort(tall[pt[starts[k]:starts[k + 1]]])
+        if len(index) < cfg.candidates.min_points:
+            rec = _no_model(fid, f"too few points ({len(index)} < {cfg.candidates.min_points} above "
+                                 f"{cfg.candidates.min_height_m} m inside the footprint)", len(index), fp)
+        else:
+            rec = _model(fid, fp, index, xyz, dtm, grid, cfg, ortho, ortho_grid)
+        rec.footprint_id, rec.footprint_repair = fid, footprints.repaired.get(fid)
+        if rec.solid is not None:
+            rec.solid.attributes["footprint_id"] = fid
+            if fid in footprints.repaired:
+                rec.solid.attributes["footprint_repair"] = footprints.repaired[fid]
+        records.append(rec)
+    for fid, why in footprints.left_out.items():
+        rec = _no_model(fid, f"footprint left out ({why})", 0, None)
+        rec.footprint_id = fid
+        records.append(rec)
+    return records
 
 
 def model_status(lod: str, asked_lod: str, rmse: float, max_rmse: float, problems: list, note: str) -> str:

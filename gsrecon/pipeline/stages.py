@@ -10,6 +10,8 @@ import logging
 import pathlib
 import time
 
+import numpy as np
+
 from gsrecon.core.config import to_dict
 from gsrecon.core.crs import adopt, common_crs, crs_label, parse_crs, require_metric, transform_points, write_sidecar
 from gsrecon.core.errors import InputDataError
@@ -17,6 +19,7 @@ from gsrecon.core.io import write_json
 from gsrecon.core.io.atomic import atomic_path
 from gsrecon.core.io.clouds import PointCloud, read_cloud, write_cloud
 from gsrecon.core.io.rasters import Raster, read_raster, warp
+from gsrecon.core.io.vectors import Footprints, describe_footprints, read_footprints
 from gsrecon.fusion.chain import FusionConfig, fuse_scan
 from gsrecon.fusion.pairs import read_pairs
 from gsrecon.geom.buildings import BuildingsConfig, reconstruct
@@ -225,6 +228,25 @@ def _raster(path, sidecar, target) -> Raster:
     return r
 
 
+def _footprints(path, id_field: str, target) -> Footprints:
+    """The user's footprints in the work CRS (assigned where the file names none, reprojected where it
+    differs and ``--crs`` asks for it)."""
+    import shapely
+
+    fps = read_footprints(path, id_field)
+    action = adopt(fps.crs, target, str(path), "footprints")
+    if action == "reproject":
+        src = fps.crs
+        fps.polygons = [shapely.transform(p, lambda xy: transform_points(
+            np.column_stack([xy, np.zeros(len(xy))]), src, target)[:, :2]) for p in fps.polygons]
+    if action != "keep":
+        fps.crs = target
+    log.info("%s", describe_footprints(fps))
+    for fid, why in fps.repaired.items():
+        log.warning("%s: footprint %s %s", path, fid, why)
+    return fps
+
+
 def ground_of(value, cloud: PointCloud, source: str, out: pathlib.Path, cfg: GroundConfig | None = None
               ) -> GroundResult:
     """The ground result the buildings stage stands on: one from this run (in memory), a ground folder, or
@@ -255,12 +277,16 @@ def run_buildings(inputs: dict, out: pathlib.Path, cfg: BuildingsConfig, *, grou
         if ortho.ndim not in (2, 3):
             raise InputDataError(f"{inputs['ortho']}: an orthophoto must be a grey or colour image, "
                                  f"got shape {ortho.shape}")
+    footprints = None
+    if inputs.get("footprints"):
+        footprints = _footprints(inputs["footprints"], inputs.get("footprint_id") or "id", target)
+        crss[str(inputs["footprints"])] = footprints.crs
     crs = common_crs(crss)
     ground = ground_of(inputs.get("ground"), cloud, source, out, ground_cfg)
     try:
         res = reconstruct(cloud.xyz, ground, cfg, rgb=cloud.fields.get("rgb"), tree_mask=mask, mask_grid=grid,
                           ortho=ortho, ortho_grid=ortho_grid, classes=cloud.fields.get("classification"),
-                          number_of_returns=cloud.fields.get("number_of_returns"))
+                          number_of_returns=cloud.fields.get("number_of_returns"), footprints=footprints)
     except InputDataError as e:
         raise InputDataError(f"{source}: {e}") from None
     rep = write_buildings(out, res, source=source, config=cfg, ortho=ortho, ortho_grid=ortho_grid, crs=crs)
@@ -344,7 +370,8 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
           ("ground.las", "dtm.tif", "report.json", "report.md"), run_ground, _ground_line),
     Stage("buildings", "building solids on the ground result (LoD2.2 over the roof planes' partition, LoD1.2 "
                        "boxes where that fails; LoD1.3 stepped blocks)", BuildingsConfig,
-          ("cloud", "ground?", "tree_mask?", "tree_mask_grid?", "ortho?", "ortho_grid?", "crs?"),
+          ("cloud", "ground?", "tree_mask?", "tree_mask_grid?", "ortho?", "ortho_grid?", "crs?", "footprints?",
+           "footprint_id?"),
           ("buildings.city.json", "buildings.obj", "buildings.stl", "footprints.geojson", "planes.json",
            "report.json"), run_buildings, _buildings_line),
     Stage("fusion", "terrestrial scan registered onto the UAV cloud (pairs, one CRS, or features + ICP), fused, "

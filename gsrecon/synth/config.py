@@ -64,7 +64,7 @@ class SynthConfig:
     als_altitude_m: float = 300.0
     als_max_scan_deg: float = 20.0
     als_range_noise_m: float = 0.03
-    als_penetration: float = 0.7         # share of pulses on tree crowns that also return from below
+    als_penetration: float = 0.4         # share of pulses on tree crowns that also return from below
     als_crown_depth_m: float = 0.6       # a crown is a volume: first returns from leaves up to this deep in it
     als_noise_fraction: float = 0.0005   # isolated low/high outliers
     # terrestrial lidar

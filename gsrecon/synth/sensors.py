@@ -84,7 +84,8 @@ def simulate_als(scene: Scene, renderer: Renderer, rng: np.random.Generator) -> 
 
     A crown is a volume of leaves, not the surface of its mesh: a pulse's first return comes from up to
     ``als_crown_depth_m`` inside it (uniformly), which makes crowns as rough at the scale of a few points
-    as real ones (swissSURFACE3D: 0.17 m median roughness of 16 neighbours, roofs 0.04 m)."""
+    as real ones (swissSURFACE3D: 0.17 m median roughness of 16 neighbours, roofs 0.04 m). The depth draws
+    from a stream of its own, so the town's other points are those of a cloud without it."""
     c = scene.cfg
     xmin, ymin, xmax, ymax = scene.bounds
     spacing = 1.0 / math.sqrt(c.als_density_per_m2)
@@ -109,7 +110,9 @@ def simulate_als(scene: Scene, renderer: Renderer, rng: np.random.Generator) -> 
     ret = np.ones(len(pts), dtype=np.uint8)
     # pulses on crowns: some energy reaches what is below (last return from the scene without trees)
     on_crown = scene.tri_semantic[tri] == CROWN
-    pts[on_crown] += dirs[v][on_crown] * rng.uniform(0.0, c.als_crown_depth_m, (int(on_crown.sum()), 1))
+    # the leaf depth draws from a stream of its own: the other draws stay as they were
+    crown_rng = np.random.default_rng([c.seed, 29])
+    pts[on_crown] += dirs[v][on_crown] * crown_rng.uniform(0.0, c.als_crown_depth_m, (int(on_crown.sum()), 1))
     through = on_crown & (rng.random(len(pts)) < c.als_penetration)
     extra_pts = np.zeros((0, 3))
     extra_tri = np.zeros(0, dtype=np.int64)
