@@ -62,3 +62,29 @@ def test_directory_inputs_are_hashed(tmp_path):
     assert run_stage(ws, Cfg(), {"images": d}, calls) == "skipped"
     (d / "b.jpg").write_bytes(b"2")
     assert run_stage(ws, Cfg(), {"images": d}, calls) == "ran"
+
+
+def test_a_resumable_stage_goes_on_from_an_interrupted_attempt(tmp_path):
+    """A fit killed after some blocks keeps their files (and checkpoints) for the next run with the same
+    config and inputs; with another config, or for a stage that is not resumable, the folder is cleared."""
+    ws = Workspace(tmp_path / "run")
+
+    def attempt(cfg, resumable, fail):
+        with ws.stage("s", cfg, {}, resumable=resumable) as st:
+            seen = sorted(p.name for p in st.folder.iterdir() if not p.name.startswith("."))
+            (st.folder / f"part{len(seen)}.txt").write_text("done")
+            if fail:
+                raise RuntimeError("killed")
+        return seen
+
+    with pytest.raises(RuntimeError):
+        attempt(Cfg(1), True, True)
+    assert attempt(Cfg(1), True, False) == ["part0.txt"]          # went on from the first part
+    m = json.loads((ws.stage_dir("s") / MANIFEST).read_text())
+    assert sorted(m["outputs"]) == ["part0.txt", "part1.txt"]     # the attempt record is not an output
+    with pytest.raises(RuntimeError):
+        attempt(Cfg(1), True, True)                               # after a finished run: cleared, as before
+    assert attempt(Cfg(2), True, False) == []                     # another config: cleared
+    with pytest.raises(RuntimeError):
+        attempt(Cfg(3), False, True)
+    assert attempt(Cfg(3), False, False) == []                    # not resumable: cleared

@@ -25,6 +25,7 @@ from gsrecon.core.io.atomic import write_json
 log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.json"
+ATTEMPT = ".attempt.json"        # a resumable stage's config and inputs while it runs
 
 
 def hash_path(path: pathlib.Path) -> str:
@@ -96,19 +97,28 @@ class Workspace:
         return True
 
     @contextlib.contextmanager
-    def stage(self, name: str, config, inputs: dict[str, pathlib.Path] | None = None):
+    def stage(self, name: str, config, inputs: dict[str, pathlib.Path] | None = None, *, resumable: bool = False):
         """Run a stage: clears an unfinished folder, yields a :class:`StageRun`, writes the manifest.
 
-        The manifest is only written when the body finishes without an exception.
+        The manifest is only written when the body finishes without an exception. A ``resumable`` stage
+        (one that checkpoints, like the fit) keeps the folder of an interrupted attempt with the same config
+        and inputs (``ATTEMPT``), so that it goes on from its checkpoints; any other folder is cleared.
         """
         folder = self.stage_dir(name)
-        if folder.exists():
-            shutil.rmtree(folder)
-        folder.mkdir(parents=True)
         run = StageRun(name, folder, to_dict(config), {k: hash_path(p) for k, p in (inputs or {}).items()})
+        attempt = {"config": run.config, "inputs": run.inputs}
+        same = resumable and (folder / ATTEMPT).is_file() and json.loads((folder / ATTEMPT).read_text()) == \
+            json.loads(json.dumps(attempt))
+        if folder.exists() and not same:
+            shutil.rmtree(folder)
+        if same:
+            log.info("stage %s: going on from the interrupted attempt in %s", name, folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        write_json(folder / ATTEMPT, attempt)
         started = time.time()
         t0 = time.perf_counter()
         yield run
+        (folder / ATTEMPT).unlink(missing_ok=True)
         outputs = {str(p.relative_to(folder)): p.stat().st_size
                    for p in sorted(folder.rglob("*")) if p.is_file() and p.name != MANIFEST}
         write_json(folder / MANIFEST, {

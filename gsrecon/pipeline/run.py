@@ -425,7 +425,7 @@ def run_step(ctx: RunContext, step: Step) -> dict:
         summary = (ctx.ws.manifest(step.name) or {}).get("summary", {})
     else:
         try:
-            with ctx.ws.stage(step.name, config, hashed) as st:
+            with ctx.ws.stage(step.name, config, hashed, resumable=entry.resumable) as st:
                 cfg = step.config(ctx) if step.config else getattr(ctx.cfg, step.section) if step.section else None
                 report = entry.run(inputs, st.folder, cfg)
                 if step.score is not None and ctx.truth:

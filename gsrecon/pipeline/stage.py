@@ -40,6 +40,7 @@ class Stage:
     summary: Callable[[StageReport], str] = lambda report: ""
     preset: tuple[str, Callable[[str], Any]] | None = None
     issue: str = ""
+    resumable: bool = False
 
     @property
     def built(self) -> bool:

@@ -361,7 +361,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
           _partition_line),
     Stage("fit", "per-block Gaussian splatting (Lightning, densification, GaussianPro propagation)", FitConfig,
           ("blocks", "images?"), ("fit.json", "BLOCK/gaussians.ply"), run_fit, _fit_line,
-          preset=("quality", quality_config)),
+          preset=("quality", quality_config), resumable=True),
     Stage("export", "dense cloud, true orthophoto and DSM from the fitted blocks", ExportConfig, ("fit",),
           ("dense.ply", "ortho.tif", "dsm.tif", "ortho.json"), run_export, _export_line),
     Stage("segment", "tree mask of an orthophoto (U-Net, ONNX Runtime)", SegmentConfig, ("ortho", "model", "crs?"),
