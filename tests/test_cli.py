@@ -36,6 +36,8 @@ def test_run_twice_skips_and_reports(tmp_path, capsys):
     bm = json.loads((out / "buildings" / "metrics.json").read_text())
     assert len(bm["buildings"]) == 1 and bm["mean_footprint_iou"] > 0.8
     assert not (out / "buildings" / "ground").exists()           # the ground step's result, not a second one
+    report = json.loads((out / "buildings" / "report.json").read_text())
+    assert report["classes"]["used"] is False                    # the town's lidar classes are its truth
     assert main(["run", "--config", str(cfg), "--out", str(out), "-q", *SMALL]) == 0
     assert "up to date (skipped)" in capsys.readouterr().out
 

@@ -203,6 +203,15 @@ def _sfm_config(ctx: RunContext):
     return dataclasses.replace(cfg, crs=cfg.crs or (crs_text(crs) if crs is not None else ""))
 
 
+def _buildings_config(ctx: RunContext):
+    """The buildings config; on the synthetic town, whose lidar classes are its truth, the classes are not
+    read (``classes: auto`` becomes ``ignore``): the run scores what the methods find, not the truth."""
+    cfg = ctx.cfg.buildings
+    if ctx.synthetic and cfg.classes == "auto":
+        return dataclasses.replace(cfg, classes="ignore")
+    return cfg
+
+
 # ---------------------------------------------------------------- scoring against the synthetic truth
 
 def _score_export(ctx: RunContext, folder: pathlib.Path, report: StageReport) -> dict:
@@ -305,7 +314,7 @@ STEPS: list[Step] = [
                              "crs": ctx.cfg.input.crs},
          hashed=lambda ctx: {"als": ctx.source("lidar"), **_ground_files(ctx, "ground"),
                              **{k: v for k, v in _lidar_tree_mask(ctx).items() if k == "tree_mask"}},
-         score=_score_buildings),
+         score=_score_buildings, config=_buildings_config, manifest_config=_buildings_config),
     Step("uav-ground", "ground", "ground filter of the images-only dense cloud", "ground", needs=("images",),
          inputs=lambda ctx: {"cloud": ctx.dir("export") / "dense.ply", "crs": ctx.cfg.input.crs},
          hashed=lambda ctx: {"dense": ctx.dir("export") / "dense.ply"}),
