@@ -471,7 +471,8 @@ def test_cli_ground(tmp_path, flat_als):
     src = tmp_path / "als.las"
     write_las(src, flat_als)
     out = tmp_path / "g"
-    assert main(["ground", str(src), "--out", str(out), "--quiet"]) == 0
+    # the town's lidar carries its true classes: the filter is what is tested here
+    assert main(["ground", str(src), "--out", str(out), "--quiet", "--classes", "ignore"]) == 0
     las = laspy.read(str(out / "ground.las"))
     assert len(las.points) == len(flat_als)
     np.testing.assert_allclose(np.asarray(las.x), flat_als.xyz[:, 0], atol=tol("las_input_order"))   # input order kept

@@ -11,7 +11,8 @@ import pytest
 from gsrecon.cli import main
 from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.geom.buildings import model_status
-from gsrecon.geom.vegetation import VegetationConfig, class_use, point_vegetation
+from gsrecon.geom.classes import class_use, ground_class_use
+from gsrecon.geom.vegetation import VegetationConfig, point_vegetation
 
 
 def gable(rng, x0, y0, length=14.0, width=9.0, eave=6.0, ridge=8.5, density=12.0, noise=0.03):
@@ -153,3 +154,23 @@ def test_classes_use_on_an_unclassified_cloud_is_a_clear_error(tmp_path, capsys)
     err = capsys.readouterr().err
     assert rc != 0 and "plain.las" in err and "--classes use, but the cloud has 0 building (class 6)" in err
     assert "Traceback" not in err and not (tmp_path / "out" / "buildings.city.json").exists()
+
+
+def test_ground_takes_the_providers_class_2_when_there_is_one(tmp_path, capsys):
+    from gsrecon.core.io.clouds import read_las
+
+    cloud = site_las(tmp_path / "site.las")
+    assert main(["ground", str(cloud), "--out", str(tmp_path / "g"), "-q"]) == 0
+    assert "the cloud's own classes" in capsys.readouterr().out
+    out = read_las(tmp_path / "g" / "ground.las")
+    src = read_las(cloud)
+    assert np.array_equal(out.fields["classification"] == 2, src.fields["classification"] == 2)
+    assert main(["ground", str(cloud), "--out", str(tmp_path / "f"), "--classes", "ignore", "-q"]) == 0
+    assert "cloth" in capsys.readouterr().out                     # the filter ran
+    plain = site_las(tmp_path / "plain.las", classes=False)
+    assert main(["ground", str(plain), "--out", str(tmp_path / "p"), "-q"]) == 0
+    assert "cloth" in capsys.readouterr().out                     # no class 2: the filter
+    rc = main(["ground", str(plain), "--out", str(tmp_path / "u"), "--classes", "use", "-q"])
+    err = capsys.readouterr().err
+    assert rc != 0 and "--classes use, but the cloud has 0 ground (class 2) points" in err
+    assert ground_class_use(np.full(1000, 2), "auto").used and not ground_class_use(np.ones(1000), "auto").used

@@ -14,7 +14,10 @@ CRS_HELP = ("the CRS to work in, e.g. EPSG:2056: given to inputs that name none,
 
 
 def cmd_ground(args) -> int:
-    run_stage("ground", {"cloud": args.cloud, "crs": args.crs}, args.out, stage_config(args, "ground"))
+    cfg = stage_config(args, "ground")
+    if args.classes:
+        cfg = dataclasses.replace(cfg, classes=args.classes)
+    run_stage("ground", {"cloud": args.cloud, "crs": args.crs}, args.out, cfg)
     return 0
 
 
@@ -44,6 +47,9 @@ def register(sub) -> None:
     gr.add_argument("cloud", help=".las, .laz or .ply")
     gr.add_argument("--out", required=True, help="folder for ground.las, dtm.tif, report.json/.md")
     gr.add_argument("--crs", help=CRS_HELP)
+    gr.add_argument("--classes", choices=["auto", "use", "ignore"],
+                    help="the cloud's class 2 (ground): auto takes it when at least 1 %% of the points carry it "
+                         "(the default), use requires it, ignore runs the ground filter")
 
     bu = command(sub, "buildings", cmd_buildings,
                  "building solids from a cloud (LoD2.2 over the roof planes, LoD1.2 boxes where that fails)")

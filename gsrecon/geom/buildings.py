@@ -32,8 +32,8 @@ from gsrecon.geom.lod22 import Lod22Config, lod22_solid
 from gsrecon.geom.model import RoofModel
 from gsrecon.geom.roofplanes import RoofPlaneConfig
 from gsrecon.geom.stepped import StepConfig
-from gsrecon.geom.vegetation import (BUILDING_CLASSES, VEGETATION_CLASSES, VegetationConfig, class_use,
-                                     point_vegetation, rule_applies)
+from gsrecon.geom.classes import BUILDING_CLASSES, VEGETATION_CLASSES, class_use
+from gsrecon.geom.vegetation import VegetationConfig, point_vegetation, rule_applies
 
 
 def _boxes(bid, fp, z_base, pts, cfg, ortho, ortho_grid) -> RoofModel:

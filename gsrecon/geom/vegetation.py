@@ -32,10 +32,7 @@ from typing import Literal
 
 import numpy as np
 
-from gsrecon.core.errors import ConfigError, InputDataError
-
-GROUND_CLASSES, VEGETATION_CLASSES, BUILDING_CLASSES = (2,), (3, 4, 5), (6,)
-
+from gsrecon.core.errors import ConfigError
 
 @dataclasses.dataclass(frozen=True)
 class VegetationConfig:
@@ -114,47 +111,3 @@ def point_vegetation(xyz: np.ndarray, cfg: VegetationConfig = VegetationConfig()
         back = (r <= cfg.max_roughness_m) & (dist <= cfg.max_roughness_m)
         veg[ask[back]] = False
     return veg
-
-
-@dataclasses.dataclass(frozen=True)
-class ClassUse:
-    """What the cloud's classes are used for: ``mode`` as asked, ``used`` whether they are, and why."""
-    mode: str
-    used: bool
-    reason: str
-    counts: dict
-
-    def to_json(self) -> dict:
-        return dataclasses.asdict(self)
-
-
-def class_use(classes: np.ndarray | None, height: np.ndarray, mode: Literal["auto", "use", "ignore"],
-              min_height_m: float, min_points: int = 50) -> ClassUse:
-    """Whether the building stage uses the cloud's ASPRS classes. ``use`` requires them (an error when
-    there are no plausible building points), ``ignore`` never uses them, ``auto`` uses them when they are
-    plausible: at least ``min_points`` class-6 points, most of them ``min_height_m`` above the ground."""
-    if mode not in ("auto", "use", "ignore"):
-        raise ConfigError(f"buildings.classes {mode!r}: choose auto, use or ignore")
-    if classes is None:
-        if mode == "use":
-            raise InputDataError("the cloud has no classification field; --classes use needs one")
-        return ClassUse(mode, False, "the cloud has no classes", {})
-    c = np.asarray(classes)
-    counts = {"ground": int(np.isin(c, GROUND_CLASSES).sum()), "vegetation": int(np.isin(c, VEGETATION_CLASSES).sum()),
-              "building": int(np.isin(c, BUILDING_CLASSES).sum())}
-    if mode == "ignore":
-        return ClassUse(mode, False, "--classes ignore", counts)
-    b = np.isin(c, BUILDING_CLASSES)
-    why = None
-    if counts["building"] < min_points:
-        why = f"{counts['building']} building (class 6) points, fewer than {min_points}"
-    else:
-        above = float((height[b] >= min_height_m).mean())
-        if above < 0.5:
-            why = (f"only {above:.0%} of the building (class 6) points stand {min_height_m} m above the ground: "
-                   f"the classes do not look like ASPRS building classes")
-    if why is not None:
-        if mode == "use":
-            raise InputDataError(f"--classes use, but the cloud has {why}" if why[0].isdigit() else f"--classes use, but {why}")
-        return ClassUse(mode, False, why, counts)
-    return ClassUse(mode, True, "ASPRS classes 6 (building) and 3-5 (vegetation) used", counts)

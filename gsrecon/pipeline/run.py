@@ -203,6 +203,12 @@ def _sfm_config(ctx: RunContext):
     return dataclasses.replace(cfg, crs=cfg.crs or (crs_text(crs) if crs is not None else ""))
 
 
+def _ground_config(ctx: RunContext):
+    """The ground config; on the synthetic town the lidar's classes (its truth) are not read."""
+    cfg = ctx.cfg.ground
+    return dataclasses.replace(cfg, classes="ignore") if ctx.synthetic and cfg.classes == "auto" else cfg
+
+
 def _buildings_config(ctx: RunContext):
     """The buildings config; on the synthetic town, whose lidar classes are its truth, the classes are not
     read (``classes: auto`` becomes ``ignore``): the run scores what the methods find, not the truth."""
@@ -307,7 +313,8 @@ STEPS: list[Step] = [
          score=_score_segment, skip=_segment_skip),
     Step("ground", "ground", "ground filter of the airborne lidar (CSF + levelling + DTM re-test)", "ground",
          needs=("lidar",), inputs=lambda ctx: {"cloud": ctx.source("lidar"), "crs": ctx.cfg.input.crs},
-         hashed=lambda ctx: {"als": ctx.source("lidar")}, score=_score_ground),
+         hashed=lambda ctx: {"als": ctx.source("lidar")}, score=_score_ground, config=_ground_config,
+         manifest_config=_ground_config),
     Step("buildings", "buildings", "building solids from the airborne lidar, its ground and the tree mask",
          "buildings", needs=("lidar",),
          inputs=lambda ctx: {"cloud": ctx.source("lidar"), "ground": ctx.ground("ground"), **_lidar_tree_mask(ctx),

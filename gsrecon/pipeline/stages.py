@@ -24,7 +24,8 @@ from gsrecon.fusion.chain import FusionConfig, fuse_scan
 from gsrecon.fusion.pairs import read_pairs
 from gsrecon.geom.buildings import BuildingsConfig, reconstruct
 from gsrecon.geom.buildings_io import write_buildings
-from gsrecon.geom.ground import GroundConfig, GroundResult, ground_filter, read_ground, write_ground
+from gsrecon.geom.classes import ground_class_use
+from gsrecon.geom.ground import GroundConfig, GroundResult, ground_filter, ground_from_classes, read_ground, write_ground
 from gsrecon.pipeline.stage import Stage, StageReport, path_or_none
 from gsrecon.seg.infer import SegmentConfig, segment
 from gsrecon.sfm.colmap import SfmConfig, run_sfm
@@ -179,18 +180,22 @@ def run_ground(inputs: dict, out: pathlib.Path, cfg: GroundConfig) -> StageRepor
     the :class:`GroundResult` travels on in memory to the buildings of the same run."""
     cloud, source = _cloud(inputs, "ground filtering")
     try:
-        res = ground_filter(cloud.xyz, cfg)
+        use = ground_class_use(cloud.fields.get("classification"), cfg.classes)
+        res = ground_from_classes(cloud.xyz, cloud.fields["classification"], cfg) if use.used else \
+            ground_filter(cloud.xyz, cfg)
     except InputDataError as e:
         raise InputDataError(f"{source}: {e}") from None
     rep = write_ground(out, cloud, res, source=source, config=cfg)
-    summary = _without(rep, "config", "outputs")
+    summary = {**_without(rep, "config", "outputs"), "classes_used": use.used, "classes": use.reason}
     return StageReport(summary, {k: round(v, 3) for k, v in res.seconds.items()}, result=res)
 
 
 def _ground_line(r: StageReport) -> str:
     s, p = r.summary, r.summary["parameters"]
-    return (f"ground {s['ground']} / {s['points']} points ({100 * s['ground_share']:.1f} %), low noise "
-            f"{s['low_noise']}; spacing {p['spacing_m']:.2f} m -> cloth {p['cloth_resolution_m']:.2f} m, "
+    head = f"ground {s['ground']} / {s['points']} points ({100 * s['ground_share']:.1f} %), low noise {s['low_noise']}"
+    if s.get("classes_used"):
+        return f"{head}; the cloud's own classes ({s['classes']})"
+    return (f"{head}; spacing {p['spacing_m']:.2f} m -> cloth {p['cloth_resolution_m']:.2f} m, "
             f"rigidness {p['rigidness']}")
 
 

@@ -25,14 +25,15 @@ spans more than one interval (then per tile, ``hisa_tile_m``).
 
 Modules: ``config`` (config, parameters, result), ``lownoise``, ``csf`` (the package on one cloud),
 ``cloth_pool`` (tiles in worker processes), ``rule`` (the parameter rule), ``retest`` (DTM and re-test),
-``hisa``, ``filter`` (:func:`ground_filter`), ``io`` (:func:`write_ground`, :func:`read_ground`).
+``hisa``, ``filter`` (:func:`ground_filter`; :func:`ground_from_classes` for a cloud whose provider
+classified its ground), ``io`` (:func:`write_ground`, :func:`read_ground`).
 """
 
 from gsrecon.geom.ground.config import GROUND, LOW_NOISE, OTHER, GroundConfig, GroundParameters, GroundResult
 from gsrecon.geom.ground.csf import csf_ground
-from gsrecon.geom.ground.filter import ground_filter
+from gsrecon.geom.ground.filter import ground_filter, ground_from_classes
 from gsrecon.geom.ground.hisa import hisa_ground
 from gsrecon.geom.ground.io import read_ground, write_ground
 
 __all__ = ["GROUND", "LOW_NOISE", "OTHER", "GroundConfig", "GroundParameters", "GroundResult", "csf_ground",
-           "ground_filter", "hisa_ground", "read_ground", "write_ground"]
+           "ground_filter", "ground_from_classes", "hisa_ground", "read_ground", "write_ground"]

@@ -21,6 +21,7 @@ LOW_NOISE = 7
 @dataclasses.dataclass(frozen=True)
 class GroundConfig:
     method: str = "csf"                     # csf (the cloth, levelled and re-tested) or hisa (lowest interval)
+    classes: str = "auto"                   # the cloud's class 2: auto (when plausible), use, ignore
     hisa_bin_m: float = 2.0                 # hisa: z interval (the paper's 2 m)
     hisa_min_fraction: float = 0.01         # hisa: the lowest interval holding this share of the points is ground
     hisa_tile_m: float = 0.0                # hisa: 0 = one histogram for the whole cloud (the paper's, flat
@@ -54,6 +55,8 @@ class GroundConfig:
     dtm_max_gap_m: float = 10.0             # DTM pixels farther than this from any point are nodata
 
     def __post_init__(self):
+        if self.classes not in ("auto", "use", "ignore"):
+            raise InputDataError(f"ground.classes {self.classes!r}: choose auto, use or ignore")
         if self.method not in ("csf", "hisa"):
             raise InputDataError(f"ground.method must be 'csf' or 'hisa', got {self.method!r}")
         if not (self.hisa_bin_m > 0 and 0 < self.hisa_min_fraction < 1 and self.hisa_tile_m >= 0):

@@ -176,3 +176,24 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
             dtm = np.full((grid.height, grid.width), np.nan)
     return GroundResult(ground=ground, low_noise=low | below, dtm=dtm, grid=grid, params=params, seconds=secs,
                         changed=changed)
+
+
+def ground_from_classes(xyz: np.ndarray, classes: np.ndarray, cfg: GroundConfig = GroundConfig()) -> GroundResult:
+    """The ground result of a cloud its provider classified: class 2 is the ground, class 7 low noise; the
+    DTM is the per-pixel median of the ground points, gaps filled, nodata farther than ``dtm_max_gap_m``
+    from any point (as :func:`ground_filter`'s). The parameters record the spacing; the cloth's are None."""
+    from scipy import ndimage
+
+    from gsrecon.geom.classes import GROUND_CLASSES, LOW_NOISE_CLASSES  # noqa: I001
+
+    xyz = check_cloud("input", xyz, 10, "the ground stage")
+    t = time.perf_counter()
+    ground = np.isin(classes, GROUND_CLASSES)
+    low = np.isin(classes, LOW_NOISE_CLASSES)
+    grid = R.grid_for(xyz, cfg.dtm_gsd_m, margin_cells=0)
+    dtm = dtm_from_ground(xyz, ground, grid)
+    far = ndimage.distance_transform_edt(R.cell_count(grid, xyz[~low, :2]) == 0) * cfg.dtm_gsd_m > cfg.dtm_max_gap_m
+    dtm[far] = np.nan
+    params = GroundParameters(point_spacing(xyz), None, None, None, 0, None, None, None)   # no cloth ran
+    return GroundResult(ground=ground, low_noise=low & ~ground, dtm=dtm, grid=grid, params=params,
+                        seconds={"classes": time.perf_counter() - t})

@@ -36,16 +36,18 @@ def write_ground(out_dir, cloud, result: GroundResult, *, source: str = "", conf
              "| | |", "|---|---|",
              f"| points | {report['points']} |", f"| ground | {report['ground']} ({100 * report['ground_share']:.1f} %) |",
              f"| other | {report['other']} (of which low noise {report['low_noise']}) |",
-             f"| point spacing | {p.spacing_m:.2f} m |", f"| terrain slope p90 | {p.slope_p90:.2f} |",
-             f"| ground noise (robust sigma) | {p.noise_m:.3f} m |",
-             f"| cloth resolution / rigidness / class threshold | {p.cloth_resolution_m:.2f} m / {p.rigidness} / "
-             f"{p.class_threshold_m:.2f} m |",
-             f"| re-test cell / height tolerance | {p.retest_cell_m:.2f} m / {p.height_tolerance_m:.2f} m |",
-             f"| points re-classified per step (re-tested cloth, then each levelling pass) | "
-             f"{', '.join(f'{100 * c:.2f} %' for c in result.changed) or '-'} |",
-             f"| DTM | {result.grid.width} x {result.grid.height} px at {result.grid.gsd_m} m, "
-             f"{report['dtm']['valid_pixels']} valid |",
-             f"| time | {sum(result.seconds.values()):.1f} s |", ""]
+             f"| point spacing | {p.spacing_m:.2f} m |"]
+    if p.cloth_resolution_m is None:
+        lines += ["| method | the cloud's own classes (2 ground, 7 low noise) |"]
+    else:
+        lines += [f"| terrain slope p90 | {p.slope_p90:.2f} |", f"| ground noise (robust sigma) | {p.noise_m:.3f} m |",
+                  f"| cloth resolution / rigidness / class threshold | {p.cloth_resolution_m:.2f} m / {p.rigidness} / "
+                  f"{p.class_threshold_m:.2f} m |",
+                  f"| re-test cell / height tolerance | {p.retest_cell_m:.2f} m / {p.height_tolerance_m:.2f} m |",
+                  f"| points re-classified per step (re-tested cloth, then each levelling pass) | "
+                  f"{', '.join(f'{100 * c:.2f} %' for c in result.changed) or '-'} |"]
+    lines += [f"| DTM | {result.grid.width} x {result.grid.height} px at {result.grid.gsd_m} m, "
+              f"{report['dtm']['valid_pixels']} valid |", f"| time | {sum(result.seconds.values()):.1f} s |", ""]
     write_text(out / "report.md", "\n".join(lines))
     return report
 
