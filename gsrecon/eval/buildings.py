@@ -144,7 +144,7 @@ def evaluate_buildings(pred_dir, gt_dir) -> dict:
         gt_dir = gt_dir / "gt"
     fps = read_json(require_file(pred_dir / "footprints.geojson"))
     pred_fp = {f["properties"]["id"]: shapely.geometry.shape(f["geometry"]) for f in fps.get("features", [])
-               if f.get("geometry") and f["properties"].get("model")}
+               if f.get("geometry") and f["properties"].get("model", f["properties"].get("status") == "ok")}
     gt_fp = gt_footprints(require_file(gt_dir / "buildings.city.json"))
     if not gt_fp:
         raise InputDataError(f"{gt_dir / 'buildings.city.json'}: no building footprints")

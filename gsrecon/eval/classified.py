@@ -60,7 +60,7 @@ def score_against_classes(buildings_dir, xyz: np.ndarray, classes: np.ndarray, *
     veg = tall & np.isin(classes, VEGETATION)
     fps = read_json(require_file(buildings_dir / "footprints.geojson"))
     models = {f["properties"]["id"]: shapely.geometry.shape(f["geometry"]) for f in fps.get("features", [])
-              if f.get("geometry") and f["properties"].get("model")}
+              if f.get("geometry") and f["properties"].get("model", f["properties"].get("status") == "ok")}
     solids = {b.id: b for b in read_cityjson(require_file(buildings_dir / "buildings.city.json"))}
     union = shapely.union_all(list(models.values())) if models else shapely.Polygon()
     inside = np.zeros(len(xyz), dtype=bool)

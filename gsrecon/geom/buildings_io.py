@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pathlib
+import re
 
 import numpy as np
 import shapely
@@ -119,11 +120,12 @@ def write_buildings(out_dir, result: BuildingsResult, *, source: str = "", confi
         for r in result.records:
             cropped = C.ortho_crop(ortho, ortho_grid, r.footprint) if r.footprint is not None else None
             if cropped is not None:
-                write_geotiff(out / "crops" / f"{r.id}.tif", *cropped, crs=crs)
+                write_geotiff(out / "crops" / f"{re.sub(r'[^A-Za-z0-9._-]', '_', r.id)}.tif", *cropped, crs=crs)
                 crops += 1
     report = {"source": source, "crops": crops, "buildings": len(result.records), "models": len(models),
               "valid": sum(1 for r in models if not r.problems), "ground_share": result.ground_share,
-              "removed": result.removed, "classes": result.classes, "seconds": result.seconds, "records": [r.to_json() for r in result.records],
+              "removed": result.removed, "classes": result.classes, "seconds": result.seconds,
+              "records": [r.to_json() for r in result.records],
               "config": to_dict(config) if config else None}
     write_json(out / "report.json", report)
     return report

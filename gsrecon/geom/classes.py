@@ -55,7 +55,8 @@ def class_use(classes: np.ndarray | None, height: np.ndarray, mode: Literal["aut
                    f"the classes do not look like ASPRS building classes")
     if why is not None:
         if mode == "use":
-            raise InputDataError(f"--classes use, but the cloud has {why}" if why[0].isdigit() else f"--classes use, but {why}")
+            raise InputDataError(f"--classes use, but the cloud has {why}" if why[0].isdigit()
+                                 else f"--classes use, but {why}")
         return ClassUse(mode, False, why, counts)
     return ClassUse(mode, True, "ASPRS classes 6 (building) and 3-5 (vegetation) used", counts)
 

@@ -25,7 +25,8 @@ from gsrecon.fusion.pairs import read_pairs
 from gsrecon.geom.buildings import BuildingsConfig, reconstruct
 from gsrecon.geom.buildings_io import write_buildings
 from gsrecon.geom.classes import ground_class_use
-from gsrecon.geom.ground import GroundConfig, GroundResult, ground_filter, ground_from_classes, read_ground, write_ground
+from gsrecon.geom.ground import (GroundConfig, GroundResult, ground_filter, ground_from_classes, read_ground,
+                                 write_ground)
 from gsrecon.pipeline.stage import Stage, StageReport, path_or_none
 from gsrecon.seg.infer import SegmentConfig, segment
 from gsrecon.sfm.colmap import SfmConfig, run_sfm
@@ -297,7 +298,8 @@ def run_buildings(inputs: dict, out: pathlib.Path, cfg: BuildingsConfig, *, grou
     rep = write_buildings(out, res, source=source, config=cfg, ortho=ortho, ortho_grid=ortho_grid, crs=crs)
     rows = [r.to_json() for r in res.records]
     summary = {"method": cfg.method, "models": rep["models"], "valid": rep["valid"], "candidates": rep["buildings"],
-               "lod22": sum(1 for r in res.models if r.solid.lod == "2.2"), "ok": sum(r.status == "ok" for r in res.models),
+               "lod22": sum(1 for r in res.models if r.solid.lod == "2.2"),
+               "ok": sum(r.status == "ok" for r in res.models),
                "fallback": sum(r.status.startswith("fallback") for r in res.models),
                "poor_fit": sum(r.status.startswith("poor fit") for r in res.models),
                "classes_used": res.classes.get("used"), "classes": res.classes.get("reason")}
