@@ -108,6 +108,21 @@ def compare_clouds(ours_path: pathlib.Path, theirs_path: pathlib.Path, within_m:
                     f"ours_within_{within_m}_m": float((d1 <= within_m).mean())}}
 
 
+def flying_height(sfm_dir: pathlib.Path, images: pathlib.Path) -> dict:
+    """The cameras' median height above the median sparse point (on Brighton: the beach) against DJI's
+    relative altitude (above the take-off point): a stretched or squashed model shows here."""
+    from gsrecon.core.io.photos import read_photo
+    from gsrecon.sfm.colmap import load_model
+
+    rec, _ = load_model(sfm_dir)
+    cams = np.median([im.projection_center()[2] for im in rec.images.values() if im.has_pose])
+    ground = np.median(read_cloud(sfm_dir / "points.ply").xyz[:, 2])
+    rel = [read_photo(p).rel_alt_m for p in sorted(images.iterdir()) if p.suffix.lower() in (".jpg", ".jpeg")]
+    rel = [r for r in rel if r is not None]
+    return {"cameras_above_sparse_median_m": float(cams - ground),
+            "dji_relative_altitude_median_m": float(np.median(rel)) if rel else None}
+
+
 def brighton(data: pathlib.Path, run: pathlib.Path) -> dict:
     images = data / "brighton_uav" / "images"
     rc = subprocess.run([*GSRECON, "run", "--images", images, "--config", "configs/brighton.yaml", "--out", run],
@@ -121,10 +136,12 @@ def brighton(data: pathlib.Path, run: pathlib.Path) -> dict:
     res = {"run_exit_code": rc, "steps_s": {k: v["seconds"] for k, v in steps.items()},
            "sfm": {"registered": sfm["n_registered"], "images": sfm["n_images"], "points": sfm["n_points"],
                    "method": geo.get("method"), "centres_from": geo.get("centres_from"), "crs": geo.get("crs"),
-                   "rmse_m": geo.get("rmse_m"), "camera_residual_median_m": geo.get("camera_residual_median_m")},
+                   "rmse_m": geo.get("rmse_m"), "camera_residual_median_m": geo.get("camera_residual_median_m"),
+                   "intrinsics": sfm.get("intrinsics")},
            "fit": steps.get("fit", {}).get("summary", {}).get("scene_test"),
            "failed": {k: v["summary"].get("failed") for k, v in steps.items() if v["summary"].get("failed")},
            "output_crs": output_crs(run)}
+    res["heights"] = flying_height(run / "sfm", images)
     dense = run / "export" / "dense.ply"
     if dense.is_file():
         res["vs_odm"] = {"similarity": compare_clouds(dense, data / "brighton_uav" / "model.laz"),
