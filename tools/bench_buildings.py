@@ -63,6 +63,27 @@ def degraded_lidar(preset: str, seed: int, noise: float, drop: float, out: pathl
 GEOMETRY = ("mean_height_rmse_m", "mean_surface_rmse_m", "mean_surface_p95_m")
 
 
+def pooled_f1(buildings: list[dict]) -> dict:
+    """Roof-plane precision, recall and F1 pooled over ``buildings`` (their predicted, correct, true and
+    matched plane counts summed), rather than the mean of per-building F1."""
+    pred = sum(b["predicted"] for b in buildings)
+    correct = sum(b["correct"] for b in buildings)
+    gt = sum(b["ground_truth"] for b in buildings)
+    matched = sum(b["gt_matched"] for b in buildings)
+    P = correct / pred if pred else 0.0
+    R = matched / gt if gt else 0.0
+    return {"precision": P, "recall": R, "f1": 2 * P * R / (P + R) if P + R else 0.0, "buildings": len(buildings)}
+
+
+def by_kind(rows: list[dict], variant: str) -> dict:
+    """Pooled F1 per roof type x footprint kind over every town's buildings: which type is worst."""
+    kinds: dict = {}
+    for r in rows:
+        for b in r[variant]["buildings"]:
+            kinds.setdefault(b["kind"], []).append(b)
+    return {k: pooled_f1(v) for k, v in sorted(kinds.items())}
+
+
 def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path, cfg, *, mask: bool = True,
             classes: bool = False) -> dict:
     from gsrecon.core.io.clouds import read_cloud
@@ -181,13 +202,19 @@ def main(argv=None) -> int:
                    **{k: float(np.mean([r[v][k] for r in rows])) for k in GEOMETRY},
                    "valid": sum(r[v]["valid"] for r in rows), "models": sum(r[v]["models"] for r in rows),
                    "file_problems": sum(len(r[v]["file_problems"]) for r in rows),
-                   "buildings_gt": sum(len(r[v]["buildings"]) for r in rows)} for v in ("clean", "degraded")}
+                   "buildings_gt": sum(len(r[v]["buildings"]) for r in rows),
+                   "pooled": pooled_f1([b for r in rows for b in r[v]["buildings"]]),
+                   "by_kind": by_kind(rows, v)} for v in ("clean", "degraded")}
     for v, s in summary.items():
         print(f"{v}: mean roof-plane F1 {s['mean_plane_f1']:.3f}, footprint IoU {s['mean_footprint_iou']:.3f}, "
               f"roof height RMSE {s['mean_height_rmse_m']:.3f} m, surface distance RMSE {s['mean_surface_rmse_m']:.3f} m "
               f"(p95 {s['mean_surface_p95_m']:.3f} m), "
               f"{s['valid']}/{s['models']} valid solids for {s['buildings_gt']} true buildings, "
-              f"{s['file_problems']} problem(s) in the written CityJSON")
+              f"{s['file_problems']} problem(s) in the written CityJSON; pooled F1 {s['pooled']['f1']:.3f}")
+    print("roof type x footprint: pooled F1 clean (degraded), buildings")
+    for kind, k in summary["clean"]["by_kind"].items():
+        print(f"  {kind:24s} {k['f1']:.3f} ({summary['degraded']['by_kind'].get(kind, {}).get('f1', float('nan')):.3f})"
+              f", {k['buildings']}")
     if args.json:
         from gsrecon.core.io import write_json
 
