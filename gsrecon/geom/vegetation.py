@@ -11,9 +11,10 @@ laser pulse goes into it:
 - **returns**: a point of a pulse that returned more than once (``number_of_returns > 1``) is evidence of
   a penetrable surface. Where the cloud's return numbers say something (some pulses returned once, some
   more), a point is vegetation-like when it is a multiple return rougher than half ``max_roughness_m``, or
-  any point rougher than twice ``max_roughness_m``: a roof of old tiles or with small structures can be
-  rough, but the laser does not go into it. Clouds without return numbers (photogrammetry) rely on
-  roughness alone: rougher than ``max_roughness_m``.
+  a point rougher than twice ``max_roughness_m`` where the laser entered nearby (at least ``entered`` of
+  its neighbours are multiple returns): a roof of old tiles, a steep face or a small structure can be
+  rough, but no pulse goes into it. Clouds without return numbers (photogrammetry) rely on roughness
+  alone: rougher than ``max_roughness_m``.
 - **vote**: a point is vegetation when more than ``vote`` of its neighbours (itself included) are
   vegetation-like, which removes isolated rough points on roofs (chimneys, ridge points) and isolated
   smooth points in crowns.
@@ -42,6 +43,7 @@ class VegetationConfig:
     returns: bool = True              # multiple returns as evidence, where the cloud has return numbers
     vote: float = 0.5
     roof_share: float = 0.5
+    entered: float = 0.25             # share of multiple returns among the neighbours: the laser went in
 
     def __post_init__(self):
         if self.points not in ("auto", "always", "never"):
@@ -50,7 +52,7 @@ class VegetationConfig:
             raise ConfigError(f"vegetation.neighbors must be >= 4, got {self.neighbors}")
         if not self.max_roughness_m > 0:
             raise ConfigError(f"vegetation.max_roughness_m must be positive, got {self.max_roughness_m}")
-        for name in ("vote", "roof_share"):
+        for name in ("vote", "roof_share", "entered"):
             if not 0 <= getattr(self, name) < 1:
                 raise ConfigError(f"vegetation.{name} must be in [0, 1), got {getattr(self, name)}")
 
@@ -99,7 +101,8 @@ def point_vegetation(xyz: np.ndarray, cfg: VegetationConfig = VegetationConfig()
     if cfg.returns and number_of_returns is not None:
         multi = np.asarray(number_of_returns) > 1
         if multi.any() and not multi.all():               # a field that says something
-            like = (multi & (rough > tau / 2)) | (rough > 2 * tau)
+            entered = multi[idx].mean(axis=1) >= cfg.entered
+            like = (multi & (rough > tau / 2)) | ((rough > 2 * tau) & entered)
     veg = like[idx].mean(axis=1) > cfg.vote
     # ridges and eaves: a vegetation point on the plane of the roof points around it is a roof point
     roof = ~veg
