@@ -29,41 +29,48 @@ class ClassUse:
         return dataclasses.asdict(self)
 
 
+def _no_classes(classes, mode: str, key: str) -> ClassUse | None:
+    """The answer for a cloud without a classification field (None when it has one)."""
+    if mode not in MODES:
+        raise ConfigError(f"{key} {mode!r}: choose auto, use or ignore")
+    if classes is not None:
+        return None
+    if mode == "use":
+        raise InputDataError("the cloud has no classification field; --classes use needs one")
+    return ClassUse(mode, False, "the cloud has no classes", {})
+
+
+def _verdict(mode: str, why: str | None, counts: dict, used: str) -> ClassUse:
+    """``ignore``: not used; else used unless ``why`` (what makes the classes implausible), which is an
+    error in ``use`` mode."""
+    if mode == "ignore":
+        return ClassUse(mode, False, "--classes ignore", counts)
+    if why is None:
+        return ClassUse(mode, True, used, counts)
+    if mode == "use":
+        raise InputDataError(f"--classes use, but the cloud has {why}")
+    return ClassUse(mode, False, why, counts)
+
+
 def class_use(classes: np.ndarray | None, height: np.ndarray, mode: Literal["auto", "use", "ignore"],
               min_height_m: float, min_points: int = 50) -> ClassUse:
     """Whether the building stage uses the cloud's ASPRS classes. ``use`` requires them (an error when
     there are no plausible building points), ``ignore`` never uses them, ``auto`` uses them when they are
     plausible: at least ``min_points`` class-6 points, most of them ``min_height_m`` above the ground."""
-    check_mode(mode, "buildings.classes")
-    if classes is None:
-        if mode == "use":
-            raise InputDataError("the cloud has no classification field; --classes use needs one")
-        return ClassUse(mode, False, "the cloud has no classes", {})
+    none = _no_classes(classes, mode, "buildings.classes")
+    if none is not None:
+        return none
     c = np.asarray(classes)
-    counts = {"ground": int(np.isin(c, GROUND_CLASSES).sum()), "vegetation": int(np.isin(c, VEGETATION_CLASSES).sum()),
-              "building": int(np.isin(c, BUILDING_CLASSES).sum())}
-    if mode == "ignore":
-        return ClassUse(mode, False, "--classes ignore", counts)
     b = np.isin(c, BUILDING_CLASSES)
+    counts = {"ground": int(np.isin(c, GROUND_CLASSES).sum()), "vegetation": int(np.isin(c, VEGETATION_CLASSES).sum()),
+              "building": int(b.sum())}
     why = None
     if counts["building"] < min_points:
         why = f"{counts['building']} building (class 6) points, fewer than {min_points}"
-    else:
-        above = float((height[b] >= min_height_m).mean())
-        if above < 0.5:
-            why = (f"only {above:.0%} of the building (class 6) points stand {min_height_m} m above the ground: "
-                   f"the classes do not look like ASPRS building classes")
-    if why is not None:
-        if mode == "use":
-            raise InputDataError(f"--classes use, but the cloud has {why}" if why[0].isdigit()
-                                 else f"--classes use, but {why}")
-        return ClassUse(mode, False, why, counts)
-    return ClassUse(mode, True, "ASPRS classes 6 (building) and 3-5 (vegetation) used", counts)
-
-
-def check_mode(mode: str, key: str) -> None:
-    if mode not in MODES:
-        raise ConfigError(f"{key} {mode!r}: choose auto, use or ignore")
+    elif (above := float((height[b] >= min_height_m).mean())) < 0.5:
+        why = (f"only {above:.0%} of its building (class 6) points {min_height_m} m above the ground: the classes "
+               f"do not look like ASPRS building classes")
+    return _verdict(mode, why, counts, "ASPRS classes 6 (building) and 3-5 (vegetation) used")
 
 
 def ground_class_use(classes: np.ndarray | None, mode: Literal["auto", "use", "ignore"],
@@ -71,19 +78,12 @@ def ground_class_use(classes: np.ndarray | None, mode: Literal["auto", "use", "i
     """Whether the ground stage takes the cloud's class 2 as its ground: in ``auto`` when at least
     ``min_points`` and ``min_share`` of the points are class 2 (a cloud classified by its provider);
     ``use`` requires it."""
-    check_mode(mode, "ground.classes")
-    if classes is None:
-        if mode == "use":
-            raise InputDataError("the cloud has no classification field; --classes use needs one")
-        return ClassUse(mode, False, "the cloud has no classes", {})
+    none = _no_classes(classes, mode, "ground.classes")
+    if none is not None:
+        return none
     c = np.asarray(classes)
     n = int(np.isin(c, GROUND_CLASSES).sum())
     counts = {"ground": n, "low_noise": int(np.isin(c, LOW_NOISE_CLASSES).sum()), "points": len(c)}
-    if mode == "ignore":
-        return ClassUse(mode, False, "--classes ignore", counts)
-    if n < max(min_points, min_share * len(c)):
-        why = f"{n} ground (class 2) points, fewer than {max(min_points, int(min_share * len(c)))}"
-        if mode == "use":
-            raise InputDataError(f"--classes use, but the cloud has {why}")
-        return ClassUse(mode, False, why, counts)
-    return ClassUse(mode, True, "ASPRS class 2 (ground) and 7 (low noise) used", counts)
+    need = max(min_points, int(min_share * len(c)))
+    why = f"{n} ground (class 2) points, fewer than {need}" if n < need else None
+    return _verdict(mode, why, counts, "ASPRS class 2 (ground) and 7 (low noise) used")

@@ -14,6 +14,7 @@ from gsrecon.core.cells import one_per_cell
 from gsrecon.core.errors import check_cloud
 from gsrecon.core.runtime import num_threads
 from gsrecon.geom import raster as R
+from gsrecon.geom.classes import GROUND_CLASSES, LOW_NOISE_CLASSES
 from gsrecon.geom.ground.cloth_pool import TiledCloth, cloth_tiles, fits_one_tile, start_workers
 from gsrecon.geom.ground.config import GroundConfig, GroundParameters, GroundResult
 from gsrecon.geom.ground.hisa import hisa_filter
@@ -183,8 +184,6 @@ def ground_from_classes(xyz: np.ndarray, classes: np.ndarray, cfg: GroundConfig 
     DTM is the per-pixel median of the ground points, gaps filled, nodata farther than ``dtm_max_gap_m``
     from any point (as :func:`ground_filter`'s). The parameters record the spacing; the cloth's are None."""
     from scipy import ndimage
-
-    from gsrecon.geom.classes import GROUND_CLASSES, LOW_NOISE_CLASSES  # noqa: I001
 
     xyz = check_cloud("input", xyz, 10, "the ground stage")
     t = time.perf_counter()
