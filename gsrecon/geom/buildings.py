@@ -32,7 +32,7 @@ from gsrecon.geom.lod22 import Lod22Config, lod22_solid
 from gsrecon.geom.model import RoofModel
 from gsrecon.geom.roofplanes import RoofPlaneConfig
 from gsrecon.geom.stepped import StepConfig
-from gsrecon.geom.classes import BUILDING_CLASSES, VEGETATION_CLASSES, class_use
+from gsrecon.geom.classes import BUILDING_CLASSES, VEGETATION_CLASSES, check_mode, class_use
 from gsrecon.geom.vegetation import VegetationConfig, point_vegetation, rule_applies
 
 
@@ -79,6 +79,7 @@ class BuildingsConfig:
     stepped: StepConfig = dataclasses.field(default_factory=StepConfig)   # lines and planes (LoD1.3)
 
     def __post_init__(self):
+        check_mode(self.classes, "buildings.classes")
         if self.method not in METHODS:
             raise ConfigError(f"buildings.method {self.method!r} is not a method; choose from {', '.join(METHODS)}")
 
@@ -181,18 +182,14 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
     dtm = R.fill_smooth(g.dtm)
     h = C.height_above(xyz, dtm, g.grid)
     use = class_use(classes, h, cfg.classes, cfg.candidates.min_height_m)
+    not_building = np.zeros(len(xyz), dtype=bool)
     if use.used:
         veg |= np.isin(classes, VEGETATION_CLASSES)
         not_building = ~np.isin(classes, BUILDING_CLASSES)
-    rule_veg = None
-    if not use.used and rule_applies(cfg.vegetation, tree_mask is not None, number_of_returns is not None):
+    elif rule_applies(cfg.vegetation, tree_mask is not None, number_of_returns is not None):
         tall = np.flatnonzero((h >= cfg.candidates.min_height_m) & ~(g.ground | noise | veg))
-        rule = point_vegetation(xyz[tall], cfg.vegetation, number_of_returns=None if number_of_returns is None
-                                else np.asarray(number_of_returns)[tall])
-        rule_veg = tall[rule]
-        veg[rule_veg] = True
-    if not use.used:
-        not_building = np.zeros(len(xyz), dtype=bool)
+        returns = None if number_of_returns is None else np.asarray(number_of_returns)[tall]
+        veg[tall[point_vegetation(xyz[tall], cfg.vegetation, number_of_returns=returns)]] = True
     h_masked = np.where(g.ground | noise | veg | not_building, -np.inf, h)
     cands = C.cluster_candidates(xyz, h_masked, cfg.candidates) if footprints is None else []
     secs["candidates"] = time.perf_counter() - t

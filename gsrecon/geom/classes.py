@@ -29,10 +29,15 @@ class ClassUse:
         return dataclasses.asdict(self)
 
 
-def _no_classes(classes, mode: str, key: str) -> ClassUse | None:
-    """The answer for a cloud without a classification field (None when it has one)."""
+def check_mode(mode: str, key: str) -> None:
+    """A config's ``classes`` key is one of :data:`MODES`."""
     if mode not in MODES:
         raise ConfigError(f"{key} {mode!r}: choose auto, use or ignore")
+
+
+def _no_classes(classes, mode: str, key: str) -> ClassUse | None:
+    """The answer for a cloud without a classification field (None when it has one)."""
+    check_mode(mode, key)
     if classes is not None:
         return None
     if mode == "use":

@@ -35,13 +35,11 @@ class Footprints:
 
 def _polygonal(geom):
     """The polygonal part of ``geom`` as one Polygon (the largest piece), or None."""
-    import shapely
-
     parts = [g for g in getattr(geom, "geoms", [geom]) if g.geom_type in ("Polygon", "MultiPolygon")]
     polys = [p for g in parts for p in getattr(g, "geoms", [g]) if not p.is_empty and p.area > 0]
     if not polys:
         return None
-    return max(polys, key=lambda p: p.area) if len(polys) > 1 else shapely.Polygon(polys[0])
+    return max(polys, key=lambda p: p.area)
 
 
 def read_footprints(path, id_field: str = "id") -> Footprints:

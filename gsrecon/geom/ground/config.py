@@ -8,6 +8,7 @@ import numpy as np
 
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
+from gsrecon.geom.classes import check_mode
 
 GROUND = 2   # ASPRS classes written to ground.las
 
@@ -55,8 +56,7 @@ class GroundConfig:
     dtm_max_gap_m: float = 10.0             # DTM pixels farther than this from any point are nodata
 
     def __post_init__(self):
-        if self.classes not in ("auto", "use", "ignore"):
-            raise InputDataError(f"ground.classes {self.classes!r}: choose auto, use or ignore")
+        check_mode(self.classes, "ground.classes")
         if self.method not in ("csf", "hisa"):
             raise InputDataError(f"ground.method must be 'csf' or 'hisa', got {self.method!r}")
         if not (self.hisa_bin_m > 0 and 0 < self.hisa_min_fraction < 1 and self.hisa_tile_m >= 0):
