@@ -89,12 +89,12 @@ def test_training_steps_reduce_the_loss(tiny_town, tmp_path):
     from gsrecon.seg.losses import dice_bce_loss
 
     with torch.no_grad():
-        before = dice_bce_loss(model(x), y).item()
+        before = dice_bce_loss(model(x), y[:, :1]).item()
     trainer = L.Trainer(max_epochs=8, accelerator="cpu", logger=False, enable_checkpointing=False,
                         enable_progress_bar=False, default_root_dir=str(tmp_path))
     trainer.fit(model, dm)
     with torch.no_grad():
-        after = dice_bce_loss(model.eval()(x), y).item()
+        after = dice_bce_loss(model.eval()(x), y[:, :1]).item()
     assert after < before * 0.9, (before, after)
     assert "val/dice" in trainer.callback_metrics and "val/pr_auc" in trainer.callback_metrics
 

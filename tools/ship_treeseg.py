@@ -7,15 +7,12 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import pathlib
 import sys
 
 
 def main(argv=None) -> int:
-    import torch
-
-    from gsrecon.seg.export import export_onnx, load_checkpoint
+    from gsrecon.seg.export import export_onnx, load_checkpoint, save_weights
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run")
@@ -30,8 +27,7 @@ def main(argv=None) -> int:
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     worst = export_onnx(model, out.with_suffix(".onnx"))
-    torch.save({"config": dataclasses.asdict(model.cfg), "state_dict": model.state_dict(), "source": str(best)},
-               out.with_suffix(".pt"))
+    save_weights(model, out.with_suffix(".pt"), source=str(best))
     print(f"{best} -> {out.with_suffix('.onnx')} (parity {worst:.1e}), {out.with_suffix('.pt')}")
     return 0
 

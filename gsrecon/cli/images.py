@@ -7,6 +7,7 @@ import argparse
 import pathlib
 
 from gsrecon.cli.common import command, run_stage, stage_config
+from gsrecon.geom.canopy import canopy_labels
 from gsrecon.seg.export import export_onnx, load_checkpoint
 from gsrecon.seg.train import cli_main
 from gsrecon.splat.executors import RayConfig
@@ -49,14 +50,15 @@ def cmd_export(args) -> int:
 
 def cmd_segment(args) -> int:
     out = pathlib.Path(args.out)
+    values = {"bands": [int(b) for b in args.bands.split(",")]} if args.bands else None
     run_stage("segment", {"ortho": args.ortho, "model": args.model, "crs": args.crs}, out.parent,
-              stage_config(args, "segment"),
+              stage_config(args, "segment", values=values),
               mask=out)
     return 0
 
 
 def cmd_train_treeseg(args) -> int:
-    cli_main(args.lightning_args)
+    cli_main(args.lightning_args, point_labeller=canopy_labels)
     return 0
 
 
@@ -103,6 +105,7 @@ def register(sub) -> None:
     sg.add_argument("--model", required=True, help=".onnx (ONNX Runtime) or a checkpoint (PyTorch)")
     sg.add_argument("--out", required=True, help=".tif keeps the georeferencing; .png writes a sidecar .json")
     sg.add_argument("--crs", help="the CRS of an orthophoto that names none, e.g. EPSG:2056")
+    sg.add_argument("--bands", help="the orthophoto's bands to read as R,G,B (1-based), e.g. 1,2,3 for RGBA or RGBN")
 
     tt = sub.add_parser("train-treeseg", help="train the tree U-Net (LightningCLI: fit --config configs/treeseg.yaml)",
                         add_help=False)

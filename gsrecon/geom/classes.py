@@ -92,3 +92,19 @@ def ground_class_use(classes: np.ndarray | None, mode: Literal["auto", "use", "i
     need = max(min_points, int(min_share * len(c)))
     why = f"{n} ground (class 2) points, fewer than {need}" if n < need else None
     return _verdict(mode, why, counts, "ASPRS class 2 (ground) and 7 (low noise) used")
+
+
+def canopy_class_use(classes: np.ndarray | None, mode: Literal["auto", "use", "ignore"],
+                     min_points: int = 50) -> ClassUse:
+    """Whether canopy labels come from the cloud's classes: the ground (class 2) is plausible as for
+    :func:`ground_class_use`, and at least ``min_points`` points are vegetation (classes 3–5)."""
+    none = _no_classes(classes, mode, "canopy.classes")
+    if none is not None:
+        return none
+    c = np.asarray(classes)
+    ground = ground_class_use(c, "auto")
+    counts = {**ground.counts, "vegetation": int(np.isin(c, VEGETATION_CLASSES).sum())}
+    why = None if ground.used else ground.reason
+    if why is None and counts["vegetation"] < min_points:
+        why = f"{counts['vegetation']} vegetation (class 3-5) points, fewer than {min_points}"
+    return _verdict(mode, why, counts, "ASPRS classes 2 (ground) and 3-5 (vegetation) used")

@@ -1,37 +1,107 @@
 """Labelled orthophotos -> training tiles, split by area, with joint image + mask augmentation.
 
-A data root is either a ``gsrecon synth`` folder (``ortho/ortho.tif`` + ``ortho/trees.png``) or a
-folder with ``images/NAME.{tif,png,jpg}`` and ``masks/NAME.png`` of the same size. Masks hold
-{0, 1} or {0, 255}.
+Two kinds of data:
 
-Split by area: in every image the right-most ``val_fraction`` of the columns is validation; a
-training tile lies entirely left of it, a validation tile entirely inside it, so no pixel is on
-both sides.
+- a **root**: a ``gsrecon synth`` folder (``ortho/ortho.tif`` + ``ortho/trees.png``) or a folder with
+  ``images/NAME.{tif,png,jpg}`` and ``masks/NAME.png`` of the same size;
+- a **pair**: a user's orthophoto (GeoTIFF, or an image) and its label, which is one of
+  - a mask raster: a GeoTIFF on the orthophoto's grid and CRS, or an image of the same size;
+  - crown or canopy polygons (GeoJSON, GeoPackage, Shapefile), rasterised onto the orthophoto's grid;
+  - a classified point cloud (LAS/LAZ/PLY), turned into a canopy mask by the ``point_labeller`` the entry
+    point gives (:func:`gsrecon.geom.canopy.canopy_labels`).
+
+Masks hold {0, 1} or {0, 255}. Pixels the orthophoto marks as nodata, and pixels a label leaves
+unlabelled, are left out of the loss and the metrics (``valid``). With a training GSD every image is
+resampled to it (pixel areas averaged) so that one model sees one scale.
+
+Split by area. ``columns``: in every image the right-most ``val_fraction`` of the columns is validation.
+``blocks``: the image is cut into square blocks of ``block_px``; blocks are ranked by their tree share and
+every ``1/val_fraction``-th is validation, so that validation sees trees wherever the image has them. A
+training tile lies inside training area, a validation tile inside validation area: no pixel is on both sides.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import pathlib
+from typing import Callable, Literal
 
 import numpy as np
 import torch
 
+from gsrecon.core.crs import crs_label, same_crs
 from gsrecon.core.errors import InputDataError
-from gsrecon.core.io.rasters import read_image
+from gsrecon.core.frames import RasterGrid
+from gsrecon.core.io.rasters import TIFF_SUFFIXES, GeoTiffReader, read_image
 
 IMAGE_SUFFIXES = (".tif", ".tiff", ".png", ".jpg", ".jpeg")
+VECTOR_SUFFIXES = (".geojson", ".json", ".gpkg", ".shp", ".fgb")
+CLOUD_SUFFIXES = (".las", ".laz", ".ply")
+
+# (cloud path, orthophoto grid, orthophoto CRS) -> an object with ``mask`` and ``valid`` [H, W] bool arrays
+PointLabeller = Callable[[pathlib.Path, RasterGrid, object], object]
 
 
 @dataclasses.dataclass
 class LabelledImage:
     name: str
-    image: np.ndarray   # [H, W, 3] uint8
-    mask: np.ndarray    # [H, W] uint8 in {0, 1}
+    image: np.ndarray               # [H, W, 3] uint8
+    mask: np.ndarray                # [H, W] uint8 in {0, 1}
+    valid: np.ndarray | None = None  # [H, W] bool: labelled and not nodata (None: every pixel)
+    gsd_m: float | None = None
+    real: bool = False              # a user's data (a pair), not a synthetic town
 
 
-def load_mask(path) -> np.ndarray:
-    m = read_image(path, grayscale=True)
+@dataclasses.dataclass(frozen=True)
+class Ortho:
+    image: np.ndarray               # [H, W, 3] uint8
+    valid: np.ndarray | None
+    grid: RasterGrid | None
+    crs: object
+
+
+def select_bands(array: np.ndarray, path, bands: tuple[int, ...] | None = None) -> np.ndarray:
+    """The model's three RGB bands of ``array`` ([H, W] or [H, W, C] uint8): ``bands`` (1-based) where given;
+    otherwise the image must have exactly three. Anything else is refused with what to do."""
+    a = array[..., None] if array.ndim == 2 else array
+    n = a.shape[2]
+    if bands is not None:
+        if len(bands) != 3 or min(bands) < 1 or max(bands) > n:
+            raise InputDataError(f"{path}: --bands {','.join(map(str, bands))} does not pick 3 of its {n} bands")
+        a = a[..., [b - 1 for b in bands]]
+    elif n != 3:
+        hint = {1: "a single band (greyscale)", 4: "4 bands (RGBA or RGB + near-infrared)"}.get(n, f"{n} bands")
+        raise InputDataError(f"{path}: the orthophoto has {hint}; the model reads 3 (RGB): name them with "
+                             f"--bands, e.g. --bands 1,2,3")
+    if a.dtype != np.uint8:
+        raise InputDataError(f"{path}: the model reads 8-bit RGB, the orthophoto is {a.dtype}")
+    return np.ascontiguousarray(a)
+
+
+def read_ortho(path, bands: tuple[int, ...] | None = None) -> Ortho:
+    """An orthophoto whole: a GeoTIFF with its grid, CRS and valid pixels; an image (or a TIFF without
+    georeferencing) with neither."""
+    path = pathlib.Path(path)
+    if path.suffix.lower() in TIFF_SUFFIXES:
+        try:
+            reader = GeoTiffReader(path)
+        except InputDataError as e:
+            if "no georeferencing" not in str(e):
+                raise
+        else:
+            with reader:
+                a, valid = reader.read()
+                return Ortho(select_bands(a, path, bands), None if valid.all() else valid, reader.info.grid,
+                             reader.info.crs)
+        import rasterio
+
+        with rasterio.open(str(path)) as ds:
+            a = np.moveaxis(ds.read(), 0, -1)
+        return Ortho(select_bands(a, path, bands), None, None, None)
+    return Ortho(select_bands(read_image(path), path, bands), None, None, None)
+
+
+def _binary(m: np.ndarray, path) -> np.ndarray:
     values = set(np.unique(m).tolist())
     if values <= {0, 1}:
         return m.astype(np.uint8)
@@ -40,17 +110,97 @@ def load_mask(path) -> np.ndarray:
     raise InputDataError(f"{path}: mask values must be {{0, 1}} or {{0, 255}}, found {sorted(values)[:6]}")
 
 
-def load_pair(image_path, mask_path) -> LabelledImage:
-    image_path, mask_path = pathlib.Path(image_path), pathlib.Path(mask_path)
-    img = read_image(image_path)
-    if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, axis=2)
-    img = img[..., :3].astype(np.uint8)
-    mask = load_mask(mask_path)
-    if mask.shape != img.shape[:2]:
-        raise InputDataError(f"{mask_path}: mask is {mask.shape[1]}x{mask.shape[0]} but {image_path.name} is "
-                             f"{img.shape[1]}x{img.shape[0]}")
-    return LabelledImage(image_path.stem if image_path.stem != "ortho" else image_path.parent.parent.name, img, mask)
+def load_mask(path) -> np.ndarray:
+    return _binary(read_image(path, grayscale=True), path)
+
+
+def _mask_label(path: pathlib.Path, ortho: Ortho, image_path: pathlib.Path) -> tuple[np.ndarray, np.ndarray | None]:
+    if path.suffix.lower() in TIFF_SUFFIXES:
+        try:
+            reader = GeoTiffReader(path)
+        except InputDataError as e:
+            if "no georeferencing" not in str(e):
+                raise
+        else:
+            with reader:
+                info = reader.info
+                if ortho.grid is not None:
+                    if info.grid != ortho.grid:
+                        raise InputDataError(f"{path}: the label's grid ({info.grid.width}x{info.grid.height} px of "
+                                             f"{info.grid.gsd_m:g} m at {info.grid.x0:.2f}, {info.grid.y0:.2f}) is not "
+                                             f"{image_path.name}'s ({ortho.grid.width}x{ortho.grid.height} px of "
+                                             f"{ortho.grid.gsd_m:g} m at {ortho.grid.x0:.2f}, {ortho.grid.y0:.2f}); "
+                                             f"resample it onto the orthophoto's grid")
+                    if info.crs is not None and ortho.crs is not None and not same_crs(info.crs, ortho.crs):
+                        raise InputDataError(f"{path}: the label is in {crs_label(info.crs)}, {image_path.name} in "
+                                             f"{crs_label(ortho.crs)}")
+                a, valid = reader.read()
+                if a.ndim != 2:
+                    raise InputDataError(f"{path}: a mask has one band, this raster {a.shape[2]}")
+                return _binary(np.where(valid, a, 0), path), (None if valid.all() else valid)
+    m = load_mask(path)
+    if m.shape != ortho.image.shape[:2]:
+        raise InputDataError(f"{path}: mask is {m.shape[1]}x{m.shape[0]} but {image_path.name} is "
+                             f"{ortho.image.shape[1]}x{ortho.image.shape[0]}")
+    return m, None
+
+
+def rasterise_polygons(polygons: list, grid: RasterGrid) -> np.ndarray:
+    """[H, W] uint8: 1 where a pixel's centre lies in one of ``polygons`` (shapely, grid coordinates)."""
+    from rasterio.features import rasterize
+    from rasterio.transform import Affine
+
+    if not polygons:
+        return np.zeros((grid.height, grid.width), np.uint8)
+    return rasterize([(p, 1) for p in polygons], out_shape=(grid.height, grid.width), fill=0, dtype="uint8",
+                     transform=Affine(grid.gsd_m, 0, grid.x0, 0, -grid.gsd_m, grid.y0))
+
+
+def _polygon_label(path: pathlib.Path, ortho: Ortho, image_path: pathlib.Path) -> np.ndarray:
+    from gsrecon.core.io.vectors import read_polygons
+
+    if ortho.grid is None:
+        raise InputDataError(f"{image_path}: polygons need a georeferenced orthophoto (a GeoTIFF) to be rasterised on")
+    polygons, crs = read_polygons(path)
+    if not polygons:
+        raise InputDataError(f"{path}: no polygons")
+    if crs is not None and ortho.crs is not None and not same_crs(crs, ortho.crs):
+        raise InputDataError(f"{path}: the polygons are in {crs_label(crs)}, {image_path.name} in "
+                             f"{crs_label(ortho.crs)}; reproject them (e.g. ogr2ogr -t_srs)")
+    return rasterise_polygons(polygons, ortho.grid)
+
+
+def load_pair(image_path, label_path, *, bands: tuple[int, ...] | None = None,
+              point_labeller: PointLabeller | None = None, real: bool = False) -> LabelledImage:
+    """An orthophoto and its label (a mask raster, polygons or a classified point cloud, by suffix)."""
+    image_path, label_path = pathlib.Path(image_path), pathlib.Path(label_path)
+    for p in (image_path, label_path):
+        if not p.exists():
+            raise InputDataError(f"{p}: file not found")
+    ortho = read_ortho(image_path, bands)
+    kind = label_path.suffix.lower()
+    valid = ortho.valid
+    if kind in IMAGE_SUFFIXES:
+        mask, label_valid = _mask_label(label_path, ortho, image_path)
+    elif kind in VECTOR_SUFFIXES:
+        mask, label_valid = _polygon_label(label_path, ortho, image_path), None
+    elif kind in CLOUD_SUFFIXES:
+        if ortho.grid is None:
+            raise InputDataError(f"{image_path}: labels from a point cloud need a georeferenced orthophoto")
+        if point_labeller is None:
+            raise InputDataError(f"{label_path}: labels from point clouds are made by gsrecon's entry points "
+                                 f"(gsrecon train-treeseg, train/treeseg.py)")
+        canopy = point_labeller(label_path, ortho.grid, ortho.crs)
+        mask, label_valid = canopy.mask.astype(np.uint8), canopy.valid
+    else:
+        raise InputDataError(f"{label_path}: unknown label kind {kind!r}: a mask ({', '.join(IMAGE_SUFFIXES)}), "
+                             f"polygons ({', '.join(VECTOR_SUFFIXES)}) or a point cloud ({', '.join(CLOUD_SUFFIXES)})")
+    if label_valid is not None:
+        valid = label_valid if valid is None else valid & label_valid
+    if valid is not None and not valid.any():
+        raise InputDataError(f"{label_path}: no pixel of {image_path.name} is labelled")
+    name = image_path.stem if image_path.stem != "ortho" else image_path.parent.parent.name
+    return LabelledImage(name, ortho.image, mask, valid, ortho.grid.gsd_m if ortho.grid else None, real)
 
 
 def discover(root) -> list[LabelledImage]:
@@ -71,57 +221,114 @@ def discover(root) -> list[LabelledImage]:
     raise InputDataError(f"{root}: expected a synth folder (ortho/ortho.tif, ortho/trees.png) or images/ and masks/")
 
 
-def tile_origins(width: int, height: int, tile: int, stride: int, x_lo: int, x_hi: int) -> list[tuple[int, int]]:
-    """Top-left corners of tiles lying inside columns [x_lo, x_hi)."""
-    if x_hi - x_lo < tile or height < tile:
+def resample_to(im: LabelledImage, gsd_m: float) -> LabelledImage:
+    """``im`` at ``gsd_m``: pixel areas averaged (a mask pixel is tree where most of its area is, and
+    labelled where all of it is); unchanged where it has no GSD or already has this one."""
+    import cv2
+
+    if im.gsd_m is None or abs(im.gsd_m - gsd_m) <= 1e-6 * gsd_m:
+        return im
+    H, W = im.mask.shape
+    size = (max(1, int(round(W * im.gsd_m / gsd_m))), max(1, int(round(H * im.gsd_m / gsd_m))))
+    interp = cv2.INTER_AREA if gsd_m > im.gsd_m else cv2.INTER_LINEAR
+    image = cv2.resize(im.image, size, interpolation=interp)
+    mask = (cv2.resize(im.mask.astype(np.float32), size, interpolation=interp) >= 0.5).astype(np.uint8)
+    valid = None
+    if im.valid is not None:
+        valid = cv2.resize(im.valid.astype(np.float32), size, interpolation=interp) >= 1.0 - 1e-6
+    return dataclasses.replace(im, image=image, mask=mask, valid=valid, gsd_m=gsd_m)
+
+
+def tile_origins(width: int, height: int, tile: int, stride: int, x_lo: int, x_hi: int,
+                 y_lo: int = 0, y_hi: int | None = None) -> list[tuple[int, int]]:
+    """Top-left corners of tiles lying inside columns [x_lo, x_hi) and rows [y_lo, y_hi)."""
+    y_hi = height if y_hi is None else y_hi
+    if x_hi - x_lo < tile or y_hi - y_lo < tile:
         return []
     xs = list(range(x_lo, x_hi - tile + 1, stride))
     if xs[-1] != x_hi - tile:
         xs.append(x_hi - tile)
-    ys = list(range(0, height - tile + 1, stride))
-    if ys[-1] != height - tile:
-        ys.append(height - tile)
+    ys = list(range(y_lo, y_hi - tile + 1, stride))
+    if ys[-1] != y_hi - tile:
+        ys.append(y_hi - tile)
     return [(x, y) for y in ys for x in xs]
 
 
+def _jpeg(img: np.ndarray, quality: int) -> np.ndarray:
+    import cv2
+
+    u8 = np.clip(np.round(img * 255), 0, 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(u8[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].astype(np.float32) / 255.0
+
+
+def photometric_real(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """What real orthophotos do that synthetic ones do not: illumination and white balance (gamma, per-band
+    gain), haze, blur, sensor noise and JPEG artefacts. ``img`` [h, w, 3] float in [0, 1]."""
+    import cv2
+
+    img = np.clip(img, 0, 1) ** rng.uniform(0.7, 1.4)
+    img = img * rng.uniform(0.8, 1.2, 3)[None, None]
+    if rng.random() < 0.3:                                   # haze: a veil towards a light grey
+        img = img * (1 - (a := rng.uniform(0.0, 0.25))) + a * rng.uniform(0.6, 0.9)
+    if rng.random() < 0.3:
+        img = cv2.GaussianBlur(np.ascontiguousarray(img, dtype=np.float32), (0, 0), rng.uniform(0.3, 1.2))
+    if rng.random() < 0.3:
+        img = img + rng.normal(0, rng.uniform(0.005, 0.03), img.shape)
+    img = np.clip(img, 0, 1).astype(np.float32)
+    if rng.random() < 0.5:
+        img = _jpeg(img, int(rng.integers(35, 90)))
+    return img
+
+
 class TileDataset(torch.utils.data.Dataset):
-    """Tiles of labelled images; ``augment`` applies flips, 90-degree turns, colour jitter, scale."""
+    """Tiles of labelled images; ``augment`` applies flips, 90-degree turns, colour jitter and scale
+    (``scale_range``: the GSD jitter); ``photometric="real"`` adds :func:`photometric_real`.
+
+    Items: ``(image [3, t, t], target [2, t, t])``; target channel 0 the label, 1 the weight (0 = nodata)."""
 
     def __init__(self, images: list[LabelledImage], tiles: list[tuple[int, int, int]], tile: int, augment: bool,
-                 seed: int = 0):
+                 seed: int = 0, *, photometric: Literal["basic", "real"] = "basic",
+                 scale_range: tuple[float, float] = (0.8, 1.25)):
         self.images, self.tiles, self.tile, self.augment, self.seed = images, tiles, tile, augment, seed
+        self.photometric, self.scale_range = photometric, scale_range
         self.epoch = 0
 
     def __len__(self):
         return len(self.tiles)
 
     def __getitem__(self, i):
+        import cv2
+
         k, x, y = self.tiles[i]
         im, t = self.images[k], self.tile
+        valid = im.valid if im.valid is not None else None
         rng = np.random.default_rng([self.seed, self.epoch, i])
         if self.augment and rng.random() < 0.5:  # scale: crop a larger/smaller window and resize to the tile
-            s = rng.uniform(0.8, 1.25)
+            s = rng.uniform(*self.scale_range)
             w = int(round(t * s))
             H, W = im.mask.shape
             w = min(w, H, W)
             x0 = int(np.clip(x + (t - w) // 2, 0, W - w))
             y0 = int(np.clip(y + (t - w) // 2, 0, H - w))
-            import cv2
-
             img = cv2.resize(im.image[y0:y0 + w, x0:x0 + w], (t, t), interpolation=cv2.INTER_LINEAR)
             msk = cv2.resize(im.mask[y0:y0 + w, x0:x0 + w], (t, t), interpolation=cv2.INTER_NEAREST)
+            wgt = (cv2.resize(valid[y0:y0 + w, x0:x0 + w].astype(np.uint8), (t, t), interpolation=cv2.INTER_NEAREST)
+                   if valid is not None else None)
         else:
             img = im.image[y:y + t, x:x + t]
             msk = im.mask[y:y + t, x:x + t]
+            wgt = valid[y:y + t, x:x + t] if valid is not None else None
         img = img.astype(np.float32) / 255.0
-        msk = msk.astype(np.float32)
+        target = np.stack([msk.astype(np.float32),
+                           np.ones((t, t), np.float32) if wgt is None else wgt.astype(np.float32)], axis=-1)
         if self.augment:
             if rng.random() < 0.5:
-                img, msk = img[:, ::-1], msk[:, ::-1]
+                img, target = img[:, ::-1], target[:, ::-1]
             if rng.random() < 0.5:
-                img, msk = img[::-1], msk[::-1]
+                img, target = img[::-1], target[::-1]
             k90 = int(rng.integers(4))
-            img, msk = np.rot90(img, k90), np.rot90(msk, k90)
+            img, target = np.rot90(img, k90), np.rot90(target, k90)
             # colour jitter: brightness, contrast, saturation
             img = img * rng.uniform(0.85, 1.15)
             mean = img.mean()
@@ -129,16 +336,46 @@ class TileDataset(torch.utils.data.Dataset):
             grey = img.mean(axis=2, keepdims=True)
             img = (img - grey) * rng.uniform(0.85, 1.15) + grey
             img = np.clip(img, 0, 1)
-        x_t = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
-        y_t = torch.from_numpy(np.ascontiguousarray(msk))[None]
+            if self.photometric == "real":
+                img = photometric_real(img, rng)
+        x_t = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1), dtype=np.float32))
+        y_t = torch.from_numpy(np.ascontiguousarray(target.transpose(2, 0, 1)))
         return x_t, y_t
 
 
-def split_tiles(images: list[LabelledImage], tile: int, stride: int, val_fraction: float):
+def _area_split(im: LabelledImage, tile: int, stride: int, val_fraction: float, split: str,
+                block_px: int | None) -> tuple[list, list]:
+    """``(train, val)`` tile origins ``(x, y)`` of one image."""
+    H, W = im.mask.shape
+    if split == "columns":
+        cut = int(round(W * (1 - val_fraction)))
+        return tile_origins(W, H, tile, stride, 0, cut), tile_origins(W, H, tile, stride, cut, W)
+    b = block_px or 2 * tile
+    blocks = [(x, y) for y in range(0, H - tile + 1, b) for x in range(0, W - tile + 1, b)]
+    labelled = im.valid if im.valid is not None else np.ones((H, W), bool)
+    share = [(im.mask[y:y + b, x:x + b] * labelled[y:y + b, x:x + b]).sum() / max(1, labelled[y:y + b, x:x + b].sum())
+             for x, y in blocks]
+    every = max(2, int(round(1 / max(val_fraction, 1e-6))))
+    is_val = np.zeros(len(blocks), bool)
+    is_val[np.argsort(share, kind="stable")[::-1][every // 2::every]] = True
+    train, val = [], []
+    for (x, y), v in zip(blocks, is_val):
+        # a block's tiles; the last block of a row or column runs to the image's edge
+        x_hi = W if x + b + tile > W else x + b
+        y_hi = H if y + b + tile > H else y + b
+        (val if v else train).extend(tile_origins(W, H, tile, stride, x, x_hi, y, y_hi))
+    return train, val
+
+
+def split_tiles(images: list[LabelledImage], tile: int, stride: int, val_fraction: float,
+                split: Literal["columns", "blocks"] = "columns", block_px: int | None = None,
+                min_labelled: float = 0.1):
+    """``(train, val)`` lists of ``(image index, x, y)`` tiles, split by area (module docstring); tiles with
+    less than ``min_labelled`` of their pixels labelled are left out."""
     train, val = [], []
     for k, im in enumerate(images):
-        H, W = im.mask.shape
-        split = int(round(W * (1 - val_fraction)))
-        train += [(k, x, y) for x, y in tile_origins(W, H, tile, stride, 0, split)]
-        val += [(k, x, y) for x, y in tile_origins(W, H, tile, stride, split, W)]
+        t, v = _area_split(im, tile, stride, val_fraction, split, block_px)
+        keep = lambda x, y: im.valid is None or im.valid[y:y + tile, x:x + tile].mean() >= min_labelled  # noqa: E731
+        train += [(k, x, y) for x, y in t if keep(x, y)]
+        val += [(k, x, y) for x, y in v if keep(x, y)]
     return train, val

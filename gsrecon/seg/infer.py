@@ -7,6 +7,13 @@ is read strip by strip and the mask written tile by tile, so memory is bounded b
 width, whatever the height. The mask carries the orthophoto's grid and CRS; pixels the orthophoto marks
 as nodata (or masked) are "no tree" in the mask and NaN in a probability map. Runs an ONNX model with
 ONNX Runtime (CPU by default) or a PyTorch checkpoint.
+
+GSD-aware: a model that records its training GSD (:class:`~gsrecon.seg.export.ModelMeta`) sees the
+orthophoto at that GSD. Each tile is cut from the orthophoto at the ground size the model's tile covers,
+resampled to the model's pixels (areas averaged when shrinking, bilinear when enlarging), and its
+probabilities resampled back onto the orthophoto's grid before blending; within 5 % of the model's GSD
+nothing is resampled. The model reads three bands: an orthophoto with another count (RGBA, RGB + near
+infrared, greyscale) is refused unless ``bands`` names the three to use.
 """
 
 from __future__ import annotations
@@ -23,18 +30,21 @@ from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.rasters import (TIFF_SUFFIXES, GeoTiffReader, read_image, read_raster, write_geotiff,
                                      write_grid_sidecar, write_image)
 from gsrecon.core.runtime import num_threads
-from gsrecon.seg.export import load_checkpoint
+from gsrecon.seg.data import select_bands
+from gsrecon.seg.export import ModelMeta, load_checkpoint
 
 log = logging.getLogger(__name__)
+GSD_TOLERANCE = 0.05    # relative: closer than this to the model's GSD, the orthophoto is not resampled
 
 
 @dataclasses.dataclass(frozen=True)
 class SegmentConfig:
-    tile_px: int = 256      # measured fastest on 2 CPU threads (cache); Dice unchanged vs 512
-    overlap_px: int = 32
+    tile_px: int = 256      # model pixels; measured fastest on 2 CPU threads (cache); Dice unchanged vs 512
+    overlap_px: int = 32    # model pixels
     batch_size: int = 8
     threshold: float = 0.5
     output: Literal["mask", "probability"] = "mask"
+    bands: tuple[int, ...] | None = None    # 1-based bands of the orthophoto to read as R, G, B
 
 
 class _Runner:
@@ -51,6 +61,7 @@ class _Runner:
             self.sess = ort.InferenceSession(str(model_path), opts, providers=["CPUExecutionProvider"])
             self.multiple = 16
             self.kind = "onnx"
+            self.meta = ModelMeta.from_props(self.sess.get_modelmeta().custom_metadata_map)
         else:
             import torch
 
@@ -58,6 +69,7 @@ class _Runner:
             self.model = load_checkpoint(model_path)
             self.multiple = 2 ** self.model.cfg.depth
             self.kind = "torch"
+            self.meta = self.model.meta
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """[B, 3, H, W] float32 -> probabilities [B, H, W]."""
@@ -69,6 +81,45 @@ class _Runner:
             with torch.no_grad():
                 logits = self.model(torch.from_numpy(x)).numpy()
         return 1.0 / (1.0 + np.exp(-logits[:, 0]))
+
+
+class _Resampled:
+    """A runner that takes tiles of ``t_in`` orthophoto pixels, shows them to ``runner`` at ``t_model``
+    pixels and returns the probabilities at ``t_in`` again."""
+
+    def __init__(self, runner: _Runner, t_in: int, t_model: int):
+        self.runner, self.t_in, self.t_model = runner, t_in, t_model
+        self.multiple = 1
+        self.kind = runner.kind
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        import cv2
+
+        down = cv2.INTER_AREA if self.t_model < self.t_in else cv2.INTER_LINEAR
+        xm = np.stack([cv2.resize(np.ascontiguousarray(t.transpose(1, 2, 0)), (self.t_model, self.t_model),
+                                  interpolation=down) for t in x]).transpose(0, 3, 1, 2)
+        p = self.runner(np.ascontiguousarray(xm, dtype=np.float32))
+        return np.stack([cv2.resize(q, (self.t_in, self.t_in), interpolation=cv2.INTER_LINEAR) for q in p])
+
+
+def at_model_gsd(runner: _Runner, cfg: SegmentConfig, gsd_m: float | None, source: str = "the orthophoto"):
+    """``(runner, cfg, scale)`` that segment an orthophoto of ``gsd_m`` at the model's GSD: tile and overlap
+    in orthophoto pixels, and the orthophoto-to-model pixel ratio (1.0: not resampled)."""
+    if cfg.tile_px % runner.multiple:
+        raise InputDataError(f"tile_px must be a multiple of {runner.multiple}")
+    model_gsd = runner.meta.gsd_m
+    if model_gsd is None or gsd_m is None:
+        if model_gsd is not None:
+            log.warning("%s has no ground sample distance: taken to be the model's, %g m", source, model_gsd)
+        return runner, cfg, 1.0
+    scale = gsd_m / model_gsd
+    if abs(scale - 1.0) <= GSD_TOLERANCE:
+        return runner, cfg, 1.0
+    t_in = max(4, int(round(cfg.tile_px / scale)))
+    overlap = int(round(cfg.overlap_px / scale))
+    log.info("%s at %g m, the model at %g m: tiles of %d px resampled to %d", source, gsd_m, model_gsd, t_in,
+             cfg.tile_px)
+    return _Resampled(runner, t_in, cfg.tile_px), dataclasses.replace(cfg, tile_px=t_in, overlap_px=overlap), scale
 
 
 def _ramp(n: int, overlap: int) -> np.ndarray:
@@ -98,18 +149,20 @@ class GeoTiffSource:
     """Rows of a GeoTIFF read on demand (:class:`~gsrecon.core.io.rasters.GeoTiffReader`): the orthophoto is
     never held whole."""
 
-    def __init__(self, path):
+    def __init__(self, path, bands: tuple[int, ...] | None = None):
         self.reader = GeoTiffReader(path)
         self.shape = self.reader.shape
         self.info = self.reader.info
+        self.bands = bands
+        try:
+            self.rows(0, 1)                     # the band count and type checked before any work
+        except InputDataError:
+            self.reader.close()
+            raise
 
     def rows(self, y0: int, y1: int) -> np.ndarray:
         a, _ = self.reader.read(y0, y1)
-        if a.ndim == 2:
-            a = np.repeat(a[..., None], 3, axis=2)
-        if a.dtype != np.uint8:
-            raise InputDataError(f"{self.reader.path}: the model reads 8-bit RGB, the orthophoto is {a.dtype}")
-        return a[..., :3]
+        return select_bands(a, self.reader.path, self.bands)
 
     def valid(self, y0: int, y1: int) -> np.ndarray | None:
         return self.reader.valid(y0, y1)
@@ -170,8 +223,10 @@ def predict_rows(source, runner: _Runner, cfg: SegmentConfig):
         wacc[-done:] = 0
 
 
-def predict(image: np.ndarray, runner: _Runner, cfg: SegmentConfig) -> np.ndarray:
-    """Tree probability [H, W] float32 for an RGB uint8 image [H, W, 3] held in memory."""
+def predict(image: np.ndarray, runner: _Runner, cfg: SegmentConfig, gsd_m: float | None = None) -> np.ndarray:
+    """Tree probability [H, W] float32 for an RGB uint8 image [H, W, 3] held in memory, of ``gsd_m``
+    (None: the model's)."""
+    runner, cfg, _ = at_model_gsd(runner, cfg, gsd_m) if gsd_m is not None else (runner, cfg, 1.0)
     out = np.empty(image.shape[:2], dtype=np.float32)
     for y, block in predict_rows(ArraySource(image), runner, cfg):
         out[y:y + len(block)] = block
@@ -220,7 +275,7 @@ def segment(ortho_path, model_path, out_path, cfg: SegmentConfig = SegmentConfig
     runner = _Runner(model_path)
     grid = given = None
     if ortho_path.suffix.lower() in TIFF_SUFFIXES:
-        source = GeoTiffSource(ortho_path)
+        source = GeoTiffSource(ortho_path, cfg.bands)
         grid, given = source.info.grid, source.info.crs
     else:
         if ortho_path.with_suffix(".json").exists():
@@ -228,7 +283,8 @@ def segment(ortho_path, model_path, out_path, cfg: SegmentConfig = SegmentConfig
             image, grid, given = r.array, r.grid, r.crs
         else:
             image = read_image(ortho_path)
-        source = ArraySource(image if image.ndim == 3 else np.repeat(image[..., None], 3, axis=2))
+        source = ArraySource(select_bands(image, ortho_path, cfg.bands))
+    runner, cfg, scale = at_model_gsd(runner, cfg, grid.gsd_m if grid else None, str(ortho_path))
     if crs is not None and given is not None and not same_crs(crs, given):
         log.warning("%s is in %s, not %s (--crs): the mask keeps the orthophoto's grid and CRS", ortho_path,
                     crs_label(given), crs_label(crs))
@@ -271,4 +327,6 @@ def segment(ortho_path, model_path, out_path, cfg: SegmentConfig = SegmentConfig
         if hasattr(source, "close"):
             source.close()
     return {"width": W, "height": H, "tree_fraction": counts["trees"] / max(1, counts["valid"]),
-            "valid_fraction": counts["valid"] / (H * W), "runtime": runner.kind, "crs": crs_text(crs)}
+            "valid_fraction": counts["valid"] / (H * W), "runtime": runner.kind, "crs": crs_text(crs),
+            "model_gsd_m": getattr(getattr(runner, "runner", runner), "meta", ModelMeta()).gsd_m,
+            "resampled": scale != 1.0}

@@ -33,38 +33,69 @@ class Footprints:
         return len(self.ids)
 
 
+def _polygon_parts(geom) -> list:
+    """The non-empty Polygons of ``geom`` (multi-polygons and collections split)."""
+    parts = [g for g in getattr(geom, "geoms", [geom]) if g.geom_type in ("Polygon", "MultiPolygon")]
+    return [p for g in parts for p in getattr(g, "geoms", [g]) if not p.is_empty and p.area > 0]
+
+
 def _polygonal(geom):
     """The polygonal part of ``geom`` as one Polygon (the largest piece), or None."""
-    parts = [g for g in getattr(geom, "geoms", [geom]) if g.geom_type in ("Polygon", "MultiPolygon")]
-    polys = [p for g in parts for p in getattr(g, "geoms", [g]) if not p.is_empty and p.area > 0]
+    polys = _polygon_parts(geom)
     if not polys:
         return None
     return max(polys, key=lambda p: p.area)
 
 
-def read_footprints(path, id_field: str = "id") -> Footprints:
-    """The footprints of ``path``; :class:`InputDataError` naming the file when it cannot be read, has no
-    ``id_field``, repeats an id or holds no polygon."""
+def _read_layer(path, what: str):
+    """``(fields, values, wkb, crs)`` of the first layer of ``path``; the CRS is None where the file names
+    none, or where GeoJSON's default WGS 84 lies over coordinates that are not degrees."""
     import pyogrio
-    import shapely
 
     path = pathlib.Path(path)
     if not path.exists():
-        raise InputDataError(f"{path}: footprint file not found")
+        raise InputDataError(f"{path}: {what} file not found")
     try:
         info = pyogrio.read_info(str(path))
         meta, _, wkb, values = pyogrio.raw.read(str(path))
     except Exception as e:          # pyogrio raises DataSourceError, DataLayerError, ... and GDAL's own
         raise InputDataError(f"{path}: not a readable vector file ({e})") from None
-    fields = [str(f) for f in meta["fields"]]
-    if id_field not in fields:
-        raise InputDataError(f"{path}: no field {id_field!r} to identify the footprints (fields: "
-                             f"{', '.join(fields) or 'none'}); name one with --footprint-id")
     crs = parse_crs(meta["crs"], str(path)) if meta.get("crs") else None
     bounds = info.get("total_bounds")
     if crs is not None and crs.is_geographic and bounds is not None and np.all(np.isfinite(bounds)) and (
             max(abs(bounds[0]), abs(bounds[2])) > 180 or max(abs(bounds[1]), abs(bounds[3])) > 90):
         crs = None                  # GeoJSON's default WGS 84 over coordinates that are not degrees
+    return [str(f) for f in meta["fields"]], values, wkb, crs
+
+
+def read_polygons(path) -> tuple[list, object]:
+    """Every polygon of ``path`` (multi-polygons split, invalid ones repaired with ``shapely.make_valid``),
+    and the file's CRS (None where it names none): crown or canopy outlines, say."""
+    import shapely
+
+    _, _, wkb, crs = _read_layer(path, "polygon")
+    polys = []
+    for blob in wkb:
+        geom = shapely.from_wkb(blob) if blob is not None else None
+        if geom is None or geom.is_empty:
+            continue
+        geom = shapely.force_2d(geom)
+        if not geom.is_valid:
+            geom = shapely.make_valid(geom)
+        polys += _polygon_parts(geom)
+    return polys, crs
+
+
+def read_footprints(path, id_field: str = "id") -> Footprints:
+    """The footprints of ``path``; :class:`InputDataError` naming the file when it cannot be read, has no
+    ``id_field``, repeats an id or holds no polygon."""
+    import shapely
+
+    path = pathlib.Path(path)
+    fields, values, wkb, crs = _read_layer(path, "footprint")
+    if id_field not in fields:
+        raise InputDataError(f"{path}: no field {id_field!r} to identify the footprints (fields: "
+                             f"{', '.join(fields) or 'none'}); name one with --footprint-id")
     raw_ids = values[fields.index(id_field)]
     out = Footprints([], [], crs, str(path))
     seen = set()
