@@ -15,8 +15,9 @@ unlabelled, are left out of the loss and the metrics (``valid``). With a trainin
 resampled to it (pixel areas averaged) so that one model sees one scale.
 
 Split by area. ``columns``: in every image the right-most ``val_fraction`` of the columns is validation.
-``blocks``: the image is cut into square blocks of ``block_px``; blocks are ranked by their tree share and
-every ``1/val_fraction``-th is validation, so that validation sees trees wherever the image has them. A
+``blocks``: every image is cut into square blocks of ``block_px``; the blocks of all images are ranked by
+their tree share and every ``1/val_fraction``-th is validation, so that validation sees as many trees as
+training, and a small image may be validation whole. A
 training tile lies inside training area, a validation tile inside validation area: no pixel is on both sides.
 """
 
@@ -343,39 +344,45 @@ class TileDataset(torch.utils.data.Dataset):
         return x_t, y_t
 
 
-def _area_split(im: LabelledImage, tile: int, stride: int, val_fraction: float, split: str,
-                block_px: int | None) -> tuple[list, list]:
-    """``(train, val)`` tile origins ``(x, y)`` of one image."""
+def _blocks(im: LabelledImage, tile: int, b: int) -> list[tuple[int, int, int, int, float]]:
+    """``(x0, x1, y0, y1, tree share)`` of the square blocks of ``im``; the last block of a row or column
+    runs to the image's edge."""
     H, W = im.mask.shape
-    if split == "columns":
-        cut = int(round(W * (1 - val_fraction)))
-        return tile_origins(W, H, tile, stride, 0, cut), tile_origins(W, H, tile, stride, cut, W)
-    b = block_px or 2 * tile
-    blocks = [(x, y) for y in range(0, H - tile + 1, b) for x in range(0, W - tile + 1, b)]
     labelled = im.valid if im.valid is not None else np.ones((H, W), bool)
-    share = [(im.mask[y:y + b, x:x + b] * labelled[y:y + b, x:x + b]).sum() / max(1, labelled[y:y + b, x:x + b].sum())
-             for x, y in blocks]
-    every = max(2, int(round(1 / max(val_fraction, 1e-6))))
-    is_val = np.zeros(len(blocks), bool)
-    is_val[np.argsort(share, kind="stable")[::-1][every // 2::every]] = True
-    train, val = [], []
-    for (x, y), v in zip(blocks, is_val):
-        # a block's tiles; the last block of a row or column runs to the image's edge
-        x_hi = W if x + b + tile > W else x + b
-        y_hi = H if y + b + tile > H else y + b
-        (val if v else train).extend(tile_origins(W, H, tile, stride, x, x_hi, y, y_hi))
-    return train, val
+    out = []
+    for y in range(0, H - tile + 1, b):
+        for x in range(0, W - tile + 1, b):
+            x1 = W if x + b + tile > W else x + b
+            y1 = H if y + b + tile > H else y + b
+            n = labelled[y:y1, x:x1].sum()
+            out.append((x, x1, y, y1, float((im.mask[y:y1, x:x1] * labelled[y:y1, x:x1]).sum() / max(1, n))))
+    return out
 
 
 def split_tiles(images: list[LabelledImage], tile: int, stride: int, val_fraction: float,
                 split: Literal["columns", "blocks"] = "columns", block_px: int | None = None,
                 min_labelled: float = 0.1):
-    """``(train, val)`` lists of ``(image index, x, y)`` tiles, split by area (module docstring); tiles with
-    less than ``min_labelled`` of their pixels labelled are left out."""
+    """``(train, val)`` lists of ``(image index, x, y)`` tiles, split by area (module docstring: blocks are
+    ranked over all images); tiles with less than ``min_labelled`` of their pixels labelled are left out."""
     train, val = [], []
-    for k, im in enumerate(images):
-        t, v = _area_split(im, tile, stride, val_fraction, split, block_px)
-        keep = lambda x, y: im.valid is None or im.valid[y:y + tile, x:x + tile].mean() >= min_labelled  # noqa: E731
-        train += [(k, x, y) for x, y in t if keep(x, y)]
-        val += [(k, x, y) for x, y in v if keep(x, y)]
+
+    def add(k, im, origins, to):
+        to += [(k, x, y) for x, y in origins
+               if im.valid is None or im.valid[y:y + tile, x:x + tile].mean() >= min_labelled]
+
+    if split == "columns":
+        for k, im in enumerate(images):
+            H, W = im.mask.shape
+            cut = int(round(W * (1 - val_fraction)))
+            add(k, im, tile_origins(W, H, tile, stride, 0, cut), train)
+            add(k, im, tile_origins(W, H, tile, stride, cut, W), val)
+        return train, val
+    b = block_px or 2 * tile
+    blocks = [(k, *blk) for k, im in enumerate(images) for blk in _blocks(im, tile, b)]
+    every = max(2, int(round(1 / max(val_fraction, 1e-6))))
+    order = sorted(range(len(blocks)), key=lambda i: -blocks[i][5])     # stable: ties keep image order
+    is_val = set(order[every // 2::every])
+    for i, (k, x0, x1, y0, y1, _) in enumerate(blocks):
+        H, W = images[k].mask.shape
+        add(k, images[k], tile_origins(W, H, tile, stride, x0, x1, y0, y1), val if i in is_val else train)
     return train, val
