@@ -20,6 +20,7 @@ model:
   lr: 0.003
   dice_weight: 1.0
   bce_weight: 0.5
+  gsd_m: 0.1
 data:
   roots: [data/treeseg/seed_100, data/treeseg/seed_101, data/treeseg/seed_102, data/treeseg/seed_103,
          data/treeseg/seed_104, data/treeseg/seed_105, data/treeseg/seed_106, data/treeseg/seed_107,

@@ -155,6 +155,13 @@ def test_block_split_never_shares_pixels_and_validates_where_trees_are():
     assert not (used == 3).any()
     assert all(valid[y:y + 64, x:x + 64].mean() >= 0.1 for _, x, y in train + val)
     assert any(mask[y:y + 64, x:x + 64].any() for _, x, y in val)
+    pseudo = LabelledImage("p", np.zeros((H, W, 3), np.uint8), mask, None, train_only=True)
+    train2, val2 = split_tiles([im, pseudo], 64, 32, 0.25, "blocks", 128)
+    from gsrecon.seg.data import tile_origins
+
+    assert all(k == 0 for k, _, _ in val2)                     # never validation, all of it training
+    assert sorted((x, y) for k, x, y in train2 if k == 1) == sorted(tile_origins(W, H, 64, 32, 0, W))
+    assert sorted(t for t in val2) == sorted(val)        # the pseudo-labelled image changes no validation
 
 
 def test_real_photometric_augmentation_is_seeded_and_in_range():

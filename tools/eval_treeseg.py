@@ -55,7 +55,7 @@ def main(argv=None) -> int:
         green_b = np.array([b.spec.roof_material == "green" for b in sc.buildings])
         green = (sem == ROOF) & (obj >= 0) & green_b[np.clip(obj, 0, len(green_b) - 1)]
         gt = np.isin(sem, [CROWN, TRUNK])
-        pred = predict(ortho, runner, SegmentConfig()) >= 0.5
+        pred = predict(ortho, runner, SegmentConfig(), gsd_m=cfg.ortho_gsd_m) >= 0.5   # at the model's GSD
         m = mask_metrics(pred, gt)
         lawn = sem == TERRAIN
         m.update({"seed": seed, "green_roof_px": int(green.sum()),

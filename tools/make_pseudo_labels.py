@@ -2,13 +2,16 @@
 """Pseudo-labels for unlabelled orthophotos: a model's confident pixels as labels, the rest unlabelled.
 
     python tools/make_pseudo_labels.py --model runs/treeseg-real-r1.pt --out data/treeseg-pseudo \\
+        --config configs/treeseg-real.yaml --run runs/treeseg-real-r2 \\
         ../shared/data/detectree_swiss/img/*.tif --exclude 1091-322_00,1091-322_05,1091-322_11,1091-322_19
 
 For each orthophoto the model's tree probability p (``gsrecon segment``'s tiling, at the model's GSD) becomes a
 label GeoTIFF on the orthophoto's grid: 1 where p >= --high, 0 where p <= --low, nodata (255) between, so
-the uncertain pixels stay out of the loss. Writes ``OUT/NAME.tif`` and ``OUT/pairs.yaml`` (the
-``data.pairs`` entries for a training config). Orthophotos named in --exclude (the test tiles) are skipped
-and reported: no pixel of them may be used.
+the uncertain pixels stay out of the loss. Writes ``OUT/NAME.tif`` and ``OUT/config.yaml``: the next round's
+overrides of ``--config`` (its ``data.pairs`` with the pseudo-labelled ones added as ``train_only``, never
+validation; ``model.init_from`` the model given; the run folder ``--run``), used as
+``train/treeseg.py fit --config CONFIG --config OUT/config.yaml``. Orthophotos named in --exclude (the test
+tiles) are skipped and reported: no pixel of them may be used.
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ def main(argv=None) -> int:
     ap.add_argument("--low", type=float, default=0.2)
     ap.add_argument("--high", type=float, default=0.8)
     ap.add_argument("--exclude", default="", help="comma-separated names (file stems) never to label")
+    ap.add_argument("--config", required=True, help="the training config of this round")
+    ap.add_argument("--run", required=True, help="run folder of the next round")
     args = ap.parse_args(argv)
     exclude = {e for e in args.exclude.split(",") if e}
     out = pathlib.Path(args.out)
@@ -55,10 +60,15 @@ def main(argv=None) -> int:
         if o.valid is not None:
             label[~o.valid] = 255
         write_geotiff(out / f"{path.stem}.tif", label, o.grid, crs=o.crs, nodata=255)
-        pairs.append({"image": str(path), "label": str(out / f"{path.stem}.tif")})
+        pairs.append({"image": str(path), "label": str(out / f"{path.stem}.tif"), "train_only": True})
         print(f"{path.stem}: tree {np.mean(label == 1):.3f}, not tree {np.mean(label == 0):.3f}, "
               f"unlabelled {np.mean(label == 255):.3f}")
-    (out / "pairs.yaml").write_text(yaml.safe_dump({"pairs": pairs}, sort_keys=False))
+    base = yaml.safe_load(pathlib.Path(args.config).read_text())
+    trainer = {"default_root_dir": args.run, "logger": {**base["trainer"]["logger"],
+                                                        "init_args": {"save_dir": args.run, "name": "tb"}}}
+    nxt = {"trainer": trainer, "model": {"init_from": args.model},
+           "data": {"pairs": list(base["data"].get("pairs") or []) + pairs}}
+    (out / "config.yaml").write_text(yaml.safe_dump(nxt, sort_keys=False))
     print(f"{len(pairs)} pseudo-labelled, skipped (excluded): {', '.join(sorted(skipped)) or 'none'}")
     return 0
 

@@ -17,7 +17,8 @@ resampled to it (pixel areas averaged) so that one model sees one scale.
 Split by area. ``columns``: in every image the right-most ``val_fraction`` of the columns is validation.
 ``blocks``: every image is cut into square blocks of ``block_px``; the blocks of all images are ranked by
 their tree share and every ``1/val_fraction``-th is validation, so that validation sees as many trees as
-training, and a small image may be validation whole. A
+training, and a small image may be validation whole. An image marked ``train_only`` (pseudo-labels) is
+never validation. A
 training tile lies inside training area, a validation tile inside validation area: no pixel is on both sides.
 """
 
@@ -51,6 +52,7 @@ class LabelledImage:
     valid: np.ndarray | None = None  # [H, W] bool: labelled and not nodata (None: every pixel)
     gsd_m: float | None = None
     real: bool = False              # a user's data (a pair), not a synthetic town
+    train_only: bool = False        # never validation (pseudo-labels: a model's own answers)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -370,15 +372,18 @@ def split_tiles(images: list[LabelledImage], tile: int, stride: int, val_fractio
         to += [(k, x, y) for x, y in origins
                if im.valid is None or im.valid[y:y + tile, x:x + tile].mean() >= min_labelled]
 
-    if split == "columns":
-        for k, im in enumerate(images):
-            H, W = im.mask.shape
+    for k, im in enumerate(images):
+        H, W = im.mask.shape
+        if im.train_only:
+            add(k, im, tile_origins(W, H, tile, stride, 0, W), train)
+        elif split == "columns":
             cut = int(round(W * (1 - val_fraction)))
             add(k, im, tile_origins(W, H, tile, stride, 0, cut), train)
             add(k, im, tile_origins(W, H, tile, stride, cut, W), val)
+    if split == "columns":
         return train, val
     b = block_px or 2 * tile
-    blocks = [(k, *blk) for k, im in enumerate(images) for blk in _blocks(im, tile, b)]
+    blocks = [(k, *blk) for k, im in enumerate(images) if not im.train_only for blk in _blocks(im, tile, b)]
     every = max(2, int(round(1 / max(val_fraction, 1e-6))))
     order = sorted(range(len(blocks)), key=lambda i: -blocks[i][5])     # stable: ties keep image order
     is_val = set(order[every // 2::every])

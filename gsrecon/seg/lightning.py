@@ -122,7 +122,8 @@ class TreeSegModule(L.LightningModule):
 
 class TreeSegDataModule(L.LightningDataModule):
     """Training and validation tiles from ``roots`` (synthetic towns, image/mask folders) and ``pairs``
-    (a user's orthophotos and labels: ``{"image": ..., "label": ...}``; :mod:`gsrecon.seg.data`).
+    (a user's orthophotos and labels: ``{"image": ..., "label": ..., "bands": [1, 2, 3]?, "train_only": bool?}``;
+    :mod:`gsrecon.seg.data`).
 
     ``gsd_m``: every image resampled to this GSD (None: as they are). ``real_fraction``: with both kinds,
     the share of training tiles drawn from the pairs (sampled with replacement, ``epoch_tiles`` per epoch;
@@ -149,7 +150,9 @@ class TreeSegDataModule(L.LightningDataModule):
             if not isinstance(p, dict) or "image" not in p or "label" not in p:
                 raise InputDataError(f"treeseg data: a pair is {{image: ORTHO, label: MASK|POLYGONS|CLOUD}}, got {p!r}")
             bands = tuple(p["bands"]) if p.get("bands") else None
-            real.append(load_pair(p["image"], p["label"], bands=bands, point_labeller=self.point_labeller, real=True))
+            im = load_pair(p["image"], p["label"], bands=bands, point_labeller=self.point_labeller, real=True)
+            im.train_only = bool(p.get("train_only", False))
+            real.append(im)
         if not synth and not real:
             raise InputDataError("treeseg data: no roots and no pairs given (an empty label set)")
         if not any(int(im.mask.sum()) for im in synth + real):
