@@ -42,3 +42,29 @@ treeseg-model: install
 	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python train/treeseg.py fit --config configs/treeseg.yaml --trainer.enable_progress_bar false
 	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python tools/ship_treeseg.py runs/treeseg --out models/treeseg-synth
 	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python tools/eval_treeseg.py --model models/treeseg-synth.onnx --seeds 900-903 --out models/treeseg-synth.eval.json
+
+# Reproduce models/treeseg-real.{onnx,pt}, its model card figures and docs/bench/treeseg_real.json (about
+# 20 minutes on 2 cores): the synthetic towns, the fine-tuned model (configs/treeseg-real.yaml), the
+# real-only model beside it (same config, no synthetic weights or towns), the synthetic test and the Swiss
+# test tiles. Needs ../shared/data/detectree_swiss. The detectree anchor: `make treeseg-anchor` first.
+.PHONY: treeseg-real-model treeseg-anchor
+SWISS := ../shared/data/detectree_swiss
+treeseg-real-model: install
+	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python tools/make_treeseg_data.py --seeds 100-115 --out data/treeseg
+	rm -rf runs/treeseg-real runs/treeseg-real-only
+	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python train/treeseg.py fit --config configs/treeseg-real.yaml --trainer.enable_progress_bar false
+	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python tools/ship_treeseg.py runs/treeseg-real --out models/treeseg-real
+	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python train/treeseg.py fit --config configs/treeseg-real.yaml \
+	  --data.roots '[]' --model.init_from null --data.real_fraction 0 --trainer.default_root_dir runs/treeseg-real-only \
+	  --trainer.logger.init_args.save_dir runs/treeseg-real-only --trainer.enable_progress_bar false
+	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python tools/ship_treeseg.py runs/treeseg-real-only --out runs/treeseg-real-only/model
+	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python tools/eval_treeseg.py --model models/treeseg-real.onnx --seeds 900-903 --out models/treeseg-real.eval.json
+	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python tools/bench_treeseg_real.py --model synthetic=models/treeseg-synth.onnx \
+	  --model fine-tuned=models/treeseg-real.onnx --model real-only=runs/treeseg-real-only/model.onnx \
+	  $$(test -d runs/detectree && echo --detectree runs/detectree) --lidar-labels --json docs/bench/treeseg_real.json
+
+# detectree (GPL-3.0) in an environment of its own, never a dependency: its masks of the Swiss test tiles
+treeseg-anchor:
+	test -x .venv-detectree/bin/python || $(PYTHON) -m venv .venv-detectree
+	.venv-detectree/bin/python -m pip install -q detectree
+	.venv-detectree/bin/python tools/detectree_anchor.py --data $(SWISS) --out runs/detectree

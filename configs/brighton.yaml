@@ -6,4 +6,4 @@ fit:
   iterations: 800
   downscale: 8
   densify: {max_gaussians: 20000}
-segment_model: models/treeseg-synth.onnx
+segment_model: models/treeseg-real.onnx

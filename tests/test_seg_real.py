@@ -249,3 +249,17 @@ def test_segment_refuses_other_band_counts_and_writes_nothing(tmp_path, capsys):
     assert main(["segment", str(rgba), "--model", str(tmp_path / "m.pt"), "--out", str(out), "--bands", "1,2,3",
                  "--set", "tile_px=64", "-q"]) == 0
     assert out.exists()
+
+
+def test_runs_on_a_users_data_default_to_the_real_model(tmp_path):
+    import pathlib
+
+    from gsrecon.pipeline.run import DEFAULT_SEGMENT_MODEL, REAL_SEGMENT_MODEL, load_run_config
+    from gsrecon.seg.export import read_onnx_meta
+
+    ortho = _ortho(tmp_path)
+    assert load_run_config(None).segment_model == DEFAULT_SEGMENT_MODEL
+    assert load_run_config(None, {"input": {"ortho": str(ortho)}}).segment_model == REAL_SEGMENT_MODEL
+    root = pathlib.Path(__file__).resolve().parents[1]
+    assert read_onnx_meta(root / REAL_SEGMENT_MODEL).gsd_m == 0.5
+    assert read_onnx_meta(root / DEFAULT_SEGMENT_MODEL).gsd_m == 0.1

@@ -43,7 +43,8 @@ from gsrecon.pipeline.stages import STAGES
 log = logging.getLogger(__name__)
 
 DEFAULT_PRESETS = {"synth": "demo", "fit": "draft"}      # the run's defaults (the demo town, a draft fit)
-DEFAULT_SEGMENT_MODEL = "models/treeseg-synth.onnx"
+DEFAULT_SEGMENT_MODEL = "models/treeseg-synth.onnx"       # the synthetic town's (0.1 m)
+REAL_SEGMENT_MODEL = "models/treeseg-real.onnx"           # a user's orthophotos (0.5 m, fine-tuned on real data)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -366,7 +367,8 @@ USER_DATA_STEPS = [n for n in STEP_NAMES if n not in ("synth", "check")]
 def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = None) -> RunConfig:
     """A :class:`RunConfig` from YAML: one mapping per section (``synth: {preset: NAME, ...}``,
     ``fit: {quality: NAME, ...}``), ``input: {images: DIR, lidar: FILE, ...}``, ``segment_model: PATH``,
-    ``stages: [...]`` (default: every step; with inputs, every step but synth and check)."""
+    ``stages: [...]`` (default: every step; with inputs, every step but synth and check). The tree model defaults
+to the synthetic town's, and with the user's inputs to the one fine-tuned on real orthophotos."""
     data = read_yaml(path) if path else {}
     if overrides:
         data = merge(data, overrides)
@@ -385,7 +387,7 @@ def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = No
         raise ConfigError(f"{source}: the stages synth and check make the synthetic town; they do not run on "
                           f"the user's data ({', '.join(INPUT_FLAGS[k] for k in inputs.given())})")
     check_inputs(inputs)
-    model = data.get("segment_model", DEFAULT_SEGMENT_MODEL)
+    model = data.get("segment_model", REAL_SEGMENT_MODEL if inputs.given() else DEFAULT_SEGMENT_MODEL)
     if not isinstance(model, str):
         raise ConfigError(f"'segment_model' in {source}: expected a path string, got {model!r}")
     return RunConfig(**sections, input=inputs, segment_model=model, stages=stages)

@@ -126,8 +126,8 @@ class TreeSegDataModule(L.LightningDataModule):
     :mod:`gsrecon.seg.data`).
 
     ``gsd_m``: every image resampled to this GSD (None: as they are). ``real_fraction``: with both kinds,
-    the share of training tiles drawn from the pairs (sampled with replacement, ``epoch_tiles`` per epoch;
-    0: in proportion to their tile counts). Validation: the pairs' tiles where there are pairs (loader 0),
+    the share of training tiles drawn from the pairs (0: in proportion to their tile counts). ``epoch_tiles``:
+    tiles per epoch, drawn with replacement (0: each tile once, shuffled). Validation: the pairs' tiles where there are pairs (loader 0),
     the roots' tiles as loader 1 (loader 0 without pairs). ``photometric="real"`` adds the augmentations real
     imagery needs (:func:`gsrecon.seg.data.photometric_real`); ``scale_range`` is the GSD jitter."""
 
@@ -190,9 +190,10 @@ class TreeSegDataModule(L.LightningDataModule):
     def train_dataloader(self):
         h = self.hparams
         g = torch.Generator().manual_seed(h.seed)
-        if self.weights is not None:
+        if self.weights is not None or h.epoch_tiles:
             n = h.epoch_tiles or len(self.train_set)
-            sampler = torch.utils.data.WeightedRandomSampler(self.weights, n, replacement=True, generator=g)
+            w = self.weights if self.weights is not None else torch.ones(len(self.train_set), dtype=torch.double)
+            sampler = torch.utils.data.WeightedRandomSampler(w, n, replacement=True, generator=g)
             return torch.utils.data.DataLoader(self.train_set, batch_size=h.batch_size, sampler=sampler,
                                                num_workers=h.num_workers)
         return torch.utils.data.DataLoader(self.train_set, batch_size=h.batch_size, shuffle=True,
