@@ -14,6 +14,7 @@ attributes). The files are written by :mod:`gsrecon.geom.buildings_io`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Callable
 
@@ -25,6 +26,7 @@ from gsrecon.core.errors import ConfigError, InputDataError, check_cloud
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.cityjson import BuildingSolid, check_solid
 from gsrecon.core.io.vectors import Footprints
+from gsrecon.core.parallel import ParallelConfig, map_ordered
 from gsrecon.geom import candidates as C, raster as R, rooflines, stepped
 from gsrecon.geom.footprint import prism, regularize
 from gsrecon.geom.ground import GroundResult
@@ -77,6 +79,7 @@ class BuildingsConfig:
     roofplanes: RoofPlaneConfig = dataclasses.field(default_factory=RoofPlaneConfig)   # lod22 and planes
     lod22: Lod22Config = dataclasses.field(default_factory=Lod22Config)
     stepped: StepConfig = dataclasses.field(default_factory=StepConfig)   # lines and planes (LoD1.3)
+    parallel: ParallelConfig = dataclasses.field(default_factory=ParallelConfig)   # buildings in workers / Ray
 
     def __post_init__(self):
         check_mode(self.classes, "buildings.classes")
@@ -206,9 +209,12 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
             except InputDataError as e:
                 records.append(_no_model(c.id, f"no footprint ({e})", len(c.index), c.footprint))
                 continue
-            records.append(_model(c.id, fp, c.index, xyz, dtm, g.grid, cfg, ortho, ortho_grid))
+            records.append(_job(c.id, fp, c.index, xyz, dtm, g.grid, cfg, ortho, ortho_grid))
     else:
-        records = _footprint_models(footprints, xyz, h_masked, dtm, g.grid, cfg, ortho, ortho_grid)
+        records = _footprint_jobs(footprints, xyz, h_masked, dtm, g.grid, cfg, ortho, ortho_grid)
+    records = _run_jobs(records, cfg)
+    if footprints is not None:
+        _footprint_attributes(records, footprints)
     secs["models"] = time.perf_counter() - t
     return BuildingsResult(records, float(g.ground.mean()),
                            {"ground": int(g.ground.sum()), "noise": int(noise.sum()), "vegetation": int(veg.sum()),
@@ -220,17 +226,47 @@ def _no_model(bid: str, status: str, n: int, footprint) -> BuildingRecord:
     return BuildingRecord(bid, status, n, None, footprint, None, None, None, None, None)
 
 
-def _model(bid: str, fp, index: np.ndarray, xyz: np.ndarray, dtm: np.ndarray, grid: RasterGrid,
-           cfg: BuildingsConfig, ortho, ortho_grid) -> BuildingRecord:
-    """The record of one building: its model over footprint ``fp`` from the points ``xyz[index]``, by
-    ``cfg.method``; the LoD1.2 box where the method gives no solid."""
-    n = len(index)
+@dataclasses.dataclass
+class _Job:
+    """One building to model, with all it needs: its points, base height and orthophoto crop."""
+    id: str
+    footprint: object
+    pts: np.ndarray
+    z_base: float
+    ortho: np.ndarray | None
+    ortho_grid: RasterGrid | None
+
+
+def _job(bid: str, fp, index: np.ndarray, xyz: np.ndarray, dtm: np.ndarray, grid: RasterGrid, cfg: BuildingsConfig,
+         ortho, ortho_grid) -> _Job:
+    """The job of one building: its points ``xyz[index]`` over footprint ``fp``, its base (the lowest DTM
+    height under the footprint's outline and points), and the orthophoto around it (the ``lines`` method's,
+    with more margin than it crops itself, so that it sees the same pixels)."""
     ring = np.asarray(fp.exterior.coords)
-    inner = xyz[index, :2]
-    z_base = float(min(R.sample_bilinear(dtm, grid, ring).min(), R.sample_bilinear(dtm, grid, inner).min()))
-    zr = xyz[index, 2]
+    z_base = float(min(R.sample_bilinear(dtm, grid, ring).min(), R.sample_bilinear(dtm, grid, xyz[index, :2]).min()))
+    if ortho is not None and ortho_grid is not None:
+        cropped = C.ortho_crop(ortho, ortho_grid, fp, cfg.stepped.crop_margin_m + 2 * ortho_grid.gsd_m)
+        if cropped is not None:
+            ortho, ortho_grid = cropped
+    return _Job(bid, fp, xyz[index], z_base, ortho, ortho_grid)
+
+
+def _run_jobs(items: list, cfg: BuildingsConfig) -> list[BuildingRecord]:
+    """Records in the order of ``items``: jobs modelled (:func:`~gsrecon.core.parallel.map_ordered` with
+    ``cfg.parallel``), records passed through."""
+    jobs = [x for x in items if isinstance(x, _Job)]
+    done = iter(map_ordered(functools.partial(_model, cfg=cfg), jobs, cfg.parallel))
+    return [next(done) if isinstance(x, _Job) else x for x in items]
+
+
+def _model(job: _Job, cfg: BuildingsConfig) -> BuildingRecord:
+    """The record of one building: its model over its footprint from its points, by ``cfg.method``; the
+    LoD1.2 box where the method gives no solid."""
+    bid, fp, pts, z_base = job.id, job.footprint, job.pts, job.z_base
+    n = len(pts)
+    zr = pts[:, 2]
     z_roof = float(np.median(zr))
-    m = METHODS[cfg.method](bid, fp, z_base, thin_xy(xyz[index], cfg.thin_cell_m), cfg, ortho, ortho_grid)
+    m = METHODS[cfg.method](bid, fp, z_base, thin_xy(pts, cfg.thin_cell_m), cfg, job.ortho, job.ortho_grid)
     solid, note, rmse = m.solid, m.note, m.rmse_m
     if solid is None:
         try:
@@ -241,7 +277,7 @@ def _model(bid: str, fp, index: np.ndarray, xyz: np.ndarray, dtm: np.ndarray, gr
     else:
         z_roof = float(solid.vertices[:, 2].max())
     problems = check_solid(solid)
-    cov = _coverage(fp, inner)
+    cov = _coverage(fp, pts[:, :2])
     n_roof = solid.semantics.count("RoofSurface")
     status = model_status(solid.lod, LOD_OF[cfg.method], rmse, cfg.max_rmse_m, problems, note)
     solid.attributes.update({"measuredHeight": round(z_roof - z_base, 3),
@@ -252,34 +288,38 @@ def _model(bid: str, fp, index: np.ndarray, xyz: np.ndarray, dtm: np.ndarray, gr
     return BuildingRecord(bid, status, n, solid, fp, z_roof - z_base, z_base, z_roof, rmse, cov, problems)
 
 
-def _footprint_models(footprints: Footprints, xyz: np.ndarray, h_masked: np.ndarray, dtm: np.ndarray,
-                      grid: RasterGrid, cfg: BuildingsConfig, ortho, ortho_grid) -> list[BuildingRecord]:
-    """One record per user footprint: the building points inside it (STRtree query) modelled within it."""
+def _footprint_jobs(footprints: Footprints, xyz: np.ndarray, h_masked: np.ndarray, dtm: np.ndarray,
+                    grid: RasterGrid, cfg: BuildingsConfig, ortho, ortho_grid) -> list:
+    """One job (or record, without enough points) per user footprint: the building points inside it
+    (STRtree query), modelled within it; then one record per footprint left out."""
     tall = np.flatnonzero(h_masked >= cfg.candidates.min_height_m)
     tree = shapely.STRtree(footprints.polygons)
     pt, poly = tree.query(shapely.points(xyz[tall, :2]), predicate="within")
     order = np.argsort(poly, kind="stable")
     pt, poly = pt[order], poly[order]
     starts = np.searchsorted(poly, np.arange(len(footprints) + 1))
-    records = []
+    items = []
     for k, (fid, fp) in enumerate(zip(footprints.ids, footprints.polygons)):
         index = np.sort(tall[pt[starts[k]:starts[k + 1]]])
         if len(index) < cfg.candidates.min_points:
-            rec = _no_model(fid, f"too few points ({len(index)} < {cfg.candidates.min_points} above "
-                                 f"{cfg.candidates.min_height_m} m inside the footprint)", len(index), fp)
+            items.append(_no_model(fid, f"too few points ({len(index)} < {cfg.candidates.min_points} above "
+                                        f"{cfg.candidates.min_height_m} m inside the footprint)", len(index), fp))
         else:
-            rec = _model(fid, fp, index, xyz, dtm, grid, cfg, ortho, ortho_grid)
+            items.append(_job(fid, fp, index, xyz, dtm, grid, cfg, ortho, ortho_grid))
+    for fid, why in footprints.left_out.items():
+        items.append(_no_model(fid, f"footprint left out ({why})", 0, None))
+    return items
+
+
+def _footprint_attributes(records: list[BuildingRecord], footprints: Footprints) -> None:
+    """Each record of a user footprint names it (and its repair)."""
+    for rec in records:
+        fid = rec.id
         rec.footprint_id, rec.footprint_repair = fid, footprints.repaired.get(fid)
         if rec.solid is not None:
             rec.solid.attributes["footprint_id"] = fid
             if fid in footprints.repaired:
                 rec.solid.attributes["footprint_repair"] = footprints.repaired[fid]
-        records.append(rec)
-    for fid, why in footprints.left_out.items():
-        rec = _no_model(fid, f"footprint left out ({why})", 0, None)
-        rec.footprint_id = fid
-        records.append(rec)
-    return records
 
 
 def model_status(lod: str, asked_lod: str, rmse: float, max_rmse: float, problems: list, note: str) -> str:

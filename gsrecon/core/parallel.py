@@ -1,0 +1,87 @@
+"""Independent work items run in order, in this process, in worker processes, or as Ray tasks: one code path.
+
+:func:`map_ordered` returns ``[fn(item) for item in items]`` whatever the executor, so a parallel run gives
+the outputs of the sequential one. ``fn`` must be a module-level function and the items picklable. Worker
+processes are spawned (never forked: a parent that loaded torch or OpenMP must not be copied) and each
+gets ``GSRECON_NUM_THREADS / workers`` threads. Ray joins ``ray_address`` (a cluster) or starts a local
+instance, which it shuts down afterwards.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+from typing import Callable, Literal
+
+from gsrecon.core.errors import ConfigError
+from gsrecon.core.runtime import num_threads
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class ParallelConfig:
+    workers: int = 1                                   # 1: in this process
+    executor: Literal["processes", "ray"] = "processes"
+    ray_address: str | None = None                     # None: a local Ray instance; "auto" or "ray://host:port"
+    chunk: int = 8                                     # items per task
+
+    def __post_init__(self):
+        if self.workers < 1:
+            raise ConfigError(f"parallel.workers must be at least 1, got {self.workers}")
+        if self.executor not in ("processes", "ray"):
+            raise ConfigError(f"parallel.executor {self.executor!r}: choose processes or ray")
+        if self.chunk < 1:
+            raise ConfigError(f"parallel.chunk must be at least 1, got {self.chunk}")
+
+
+def _init_worker(threads: int) -> None:
+    os.environ["GSRECON_NUM_THREADS"] = str(threads)
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+
+
+def _run_chunk(fn: Callable, chunk: list) -> list:
+    return [fn(x) for x in chunk]
+
+
+def map_ordered(fn: Callable, items: list, cfg: ParallelConfig = ParallelConfig()) -> list:
+    """``[fn(x) for x in items]``, run as ``cfg`` says (module docstring)."""
+    items = list(items)
+    if not items:
+        return []
+    if cfg.executor == "processes" and (cfg.workers == 1 or len(items) == 1):
+        return [fn(x) for x in items]
+    chunks = [items[i:i + cfg.chunk] for i in range(0, len(items), cfg.chunk)]
+    if cfg.executor == "processes":
+        import concurrent.futures
+        import functools
+        import multiprocessing
+
+        threads = max(1, num_threads() // cfg.workers)
+        with concurrent.futures.ProcessPoolExecutor(max_workers=min(cfg.workers, len(chunks)),
+                                                    mp_context=multiprocessing.get_context("spawn"),
+                                                    initializer=_init_worker, initargs=(threads,)) as pool:
+            parts = list(pool.map(functools.partial(_run_chunk, fn), chunks))
+    else:
+        parts = _ray_map(fn, chunks, cfg)
+    return [r for part in parts for r in part]
+
+
+def _ray_map(fn: Callable, chunks: list, cfg: ParallelConfig) -> list:
+    import ray
+
+    started = False
+    if not ray.is_initialized():
+        kwargs = dict(include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+        if cfg.ray_address:
+            ray.init(address=cfg.ray_address, **kwargs)
+        else:
+            ray.init(num_cpus=cfg.workers, **kwargs)
+        started = True
+    try:
+        task = ray.remote(num_cpus=1)(_run_chunk)
+        return ray.get([task.remote(fn, c) for c in chunks])
+    finally:
+        if started:
+            ray.shutdown()

@@ -1,0 +1,51 @@
+"""Buildings modelled in worker processes and as Ray tasks give the records of the sequential run."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from gsrecon.core.errors import ConfigError
+from gsrecon.core.parallel import ParallelConfig, map_ordered
+
+
+def _square(x):
+    return x * x
+
+
+def test_map_ordered_keeps_the_order_and_checks_its_config():
+    items = list(range(23))
+    want = [x * x for x in items]
+    assert map_ordered(_square, items) == want
+    assert map_ordered(_square, items, ParallelConfig(workers=2, chunk=5)) == want
+    assert map_ordered(_square, []) == []
+    with pytest.raises(ConfigError, match="workers must be at least 1"):
+        ParallelConfig(workers=0)
+    with pytest.raises(ConfigError, match="choose processes or ray"):
+        ParallelConfig(executor="threads")
+
+
+def _signature(res):
+    out = []
+    for r in res.records:
+        v = None if r.solid is None else np.round(np.asarray(r.solid.vertices), 9)
+        out.append((r.id, r.status, r.n_points,
+                    None if v is None else v.tobytes(), None if r.solid is None else r.solid.faces,
+                    r.rmse_m, r.coverage))
+    return out
+
+
+@pytest.mark.parametrize("executor", ["processes", "ray"])
+def test_parallel_buildings_equal_the_sequential_run(town, executor):
+    from gsrecon.core.io.clouds import read_las
+    from gsrecon.geom.buildings import BuildingsConfig, reconstruct
+    from gsrecon.geom.ground import ground_filter
+
+    als = read_las(town(5, oblique_count=0, supersample=1, tls_angular_step_deg=3) / "lidar" / "als.las")
+    ground = ground_filter(als.xyz)
+    cfg = BuildingsConfig(classes="ignore")
+    seq = reconstruct(als.xyz, ground, cfg, number_of_returns=als.fields.get("number_of_returns"))
+    assert len(seq.models) >= 3
+    par_cfg = dataclasses.replace(cfg, parallel=ParallelConfig(workers=2, executor=executor, chunk=2))
+    par = reconstruct(als.xyz, ground, par_cfg, number_of_returns=als.fields.get("number_of_returns"))
+    assert _signature(par) == _signature(seq)
