@@ -88,3 +88,23 @@ def test_chimney_and_dormer_faces_are_tagged():
     kinds = [p.kind for p in m.spec.parts]
     if "dormer" in kinds:
         assert "dormer" in parts
+
+
+def test_chimneys_take_a_mesh_with_a_vertex_under_two_indices(monkeypatch):
+    """A closed cube whose corner appears twice (two indices, one point): valid for trimesh's check, four
+    open edges for manifold3d. Chimneys merge the vertices first (on swissSURFACE3D this ended in a
+    ManifoldError traceback)."""
+    import shapely
+
+    from gsrecon.geom import chimneys
+    from gsrecon.geom.model import RoofModel
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1],
+                  [0, 0, 0]], float)
+    t = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [8, 1, 5], [8, 5, 4], [1, 2, 6], [1, 6, 5],
+                  [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
+    model = RoofModel(solid=object(), note="LoD2.2", mesh=(v, t), residual=np.zeros(1))
+    # a box outside the footprint: the mesh is built, no chimney is added
+    monkeypatch.setattr(chimneys, "chimney_boxes", lambda *a, **k: [(shapely.box(5, 5, 5.2, 5.2), 2.0)])
+    out = chimneys.add_chimneys("b", model, np.zeros((1, 3)), shapely.box(0, 0, 1, 1), chimneys.ChimneyConfig())
+    assert out.solid is model.solid and out.chimneys == 0 and out.note == "LoD2.2"

@@ -121,8 +121,13 @@ def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path,
             "buildings": [{**b, "kind": kinds.get(b["gt"], "")} for b in m["buildings"]]}
 
 
-def throughput(lots: list[int], methods: list[str], seed: int = 201) -> list[dict]:
-    """Time of ``reconstruct`` (ground filter included) on ALS-only ``large`` towns of N x N lots."""
+def throughput(lots: list[int], methods: list[str], seed: int = 201, workers: list[int] = (1,)) -> list[dict]:
+    """Time of ``reconstruct`` (ground filter included) on ALS-only ``large`` towns of N x N lots, with the
+    buildings modelled by each count of worker processes; peak RSS of this process (the workers' own is
+    not in it)."""
+    import resource
+
+    from gsrecon.core.parallel import ParallelConfig
     from gsrecon.geom.buildings import BuildingsConfig, reconstruct
     from gsrecon.geom.ground import ground_filter
     from gsrecon.synth import preset as preset_cfg
@@ -131,20 +136,21 @@ def throughput(lots: list[int], methods: list[str], seed: int = 201) -> list[dic
     rows = []
     for n in lots:
         als = synthesize_als(preset_cfg("large", seed=seed, lots_x=n, lots_y=n, park_lots=max(1, n * n // 12)))
-        for method in methods:
+        for method, w in [(m, w) for m in methods for w in workers]:
             t = time.perf_counter()
             ground = ground_filter(als.xyz)
             ground_s = time.perf_counter() - t
-            res = reconstruct(als.xyz, ground, BuildingsConfig(method=method))
+            res = reconstruct(als.xyz, ground, BuildingsConfig(method=method, parallel=ParallelConfig(workers=w)))
             seconds = time.perf_counter() - t
             res.seconds = {"ground": ground_s, **res.seconds}
             models = res.models
-            row = {"lots": f"{n}x{n}", "points": len(als), "method": method, "candidates": len(res.records),
+            row = {"lots": f"{n}x{n}", "points": len(als), "method": method, "workers": w,
+                   "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024), "candidates": len(res.records),
                    "models": len(models), "valid": sum(1 for r in models if not r.problems),
                    "seconds": round(seconds, 2), "stages_s": {k: round(v, 2) for k, v in res.seconds.items()},
                    "buildings_per_s": round(len(models) / res.seconds["models"], 2) if res.seconds["models"] else None}
             rows.append(row)
-            print(f"{row['lots']} lots, {row['points']:,} points, {method}: {row['models']} models "
+            print(f"{row['lots']} lots, {row['points']:,} points, {method}, {w} worker(s): {row['models']} models "
                   f"({row['valid']} valid) of {row['candidates']} candidates in {seconds:.1f} s "
                   f"(ground {res.seconds['ground']:.1f}, candidates {res.seconds['candidates']:.1f}, "
                   f"models {res.seconds['models']:.1f} s: {row['buildings_per_s']} buildings/s)", flush=True)
@@ -156,6 +162,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=seeds_arg, help="e.g. 71-76 or 71,73")
     ap.add_argument("--throughput", help="instead: time on ALS-only 'large' towns of N x N lots, e.g. 6,12 "
                                          "(--method may list several, comma-separated)")
+    ap.add_argument("--workers", default="1", help="with --throughput: worker process counts, e.g. 1,2")
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--work", type=pathlib.Path, default=pathlib.Path("bench_buildings_work"))
     ap.add_argument("--noise", type=float, default=0.10, help="range noise of the degraded lidar (m)")
@@ -167,7 +174,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=pathlib.Path)
     args = ap.parse_args(argv)
     if args.throughput:
-        rows = throughput([int(x) for x in args.throughput.split(",")], args.method.split(","))
+        rows = throughput([int(x) for x in args.throughput.split(",")], args.method.split(","),
+                          workers=[int(x) for x in args.workers.split(",")])
         if args.json:
             from gsrecon.core.io import write_json
 

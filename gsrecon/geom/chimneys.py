@@ -70,8 +70,15 @@ def add_chimneys(bid: str, model: RoofModel, pts: np.ndarray, fp, cfg: ChimneyCo
     if not boxes:
         return model
     v, t = model.mesh
-    solid_m = manifold3d.Manifold(manifold3d.Mesh64(vert_properties=np.ascontiguousarray(v, dtype=np.float64),
-                                                    tri_verts=np.ascontiguousarray(t, dtype=np.uint32)))
+    # coincident vertices under two indices (partition corners met twice) are one for trimesh's check,
+    # four open edges for manifold3d
+    v, inv = np.unique(np.round(np.asarray(v, dtype=np.float64), 9), axis=0, return_inverse=True)
+    t = inv.reshape(-1)[np.asarray(t)]
+    try:
+        solid_m = manifold3d.Manifold(manifold3d.Mesh64(vert_properties=np.ascontiguousarray(v, dtype=np.float64),
+                                                        tri_verts=np.ascontiguousarray(t, dtype=np.uint32)))
+    except manifold3d.ManifoldError as e:     # a valid solid manifold3d cannot take (an edge of 4 faces)
+        return dataclasses.replace(model, note=model.note + f", {len(boxes)} chimney(s) left out (manifold3d: {e})")
     if solid_m.is_empty():
         return model
     added = 0
