@@ -9,6 +9,7 @@ instance, which it shuts down afterwards.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import os
@@ -68,20 +69,28 @@ def map_ordered(fn: Callable, items: list, cfg: ParallelConfig = ParallelConfig(
     return [r for part in parts for r in part]
 
 
-def _ray_map(fn: Callable, chunks: list, cfg: ParallelConfig) -> list:
+@contextlib.contextmanager
+def ray_session(address: str | None, num_cpus: int):
+    """Ray, joined at ``address`` (a cluster) or started here with ``num_cpus`` (and shut down after); an
+    instance already running is used as it is."""
     import ray
 
     started = False
     if not ray.is_initialized():
         kwargs = dict(include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
-        if cfg.ray_address:
-            ray.init(address=cfg.ray_address, **kwargs)
+        if address:
+            ray.init(address=address, **kwargs)
         else:
-            ray.init(num_cpus=cfg.workers, **kwargs)
+            ray.init(num_cpus=num_cpus, **kwargs)
         started = True
     try:
-        task = ray.remote(num_cpus=1)(_run_chunk)
-        return ray.get([task.remote(fn, c) for c in chunks])
+        yield ray
     finally:
         if started:
             ray.shutdown()
+
+
+def _ray_map(fn: Callable, chunks: list, cfg: ParallelConfig) -> list:
+    with ray_session(cfg.ray_address, cfg.workers) as ray:
+        task = ray.remote(num_cpus=1)(_run_chunk)
+        return ray.get([task.remote(fn, c) for c in chunks])

@@ -35,6 +35,7 @@ from gsrecon.core.crs import crs_label, same_crs
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.rasters import TIFF_SUFFIXES, GeoTiffReader, read_image
+from gsrecon.core.io.vectors import read_polygons
 
 IMAGE_SUFFIXES = (".tif", ".tiff", ".png", ".jpg", ".jpeg")
 VECTOR_SUFFIXES = (".geojson", ".json", ".gpkg", ".shp", ".fgb")
@@ -81,17 +82,23 @@ def select_bands(array: np.ndarray, path, bands: tuple[int, ...] | None = None) 
     return np.ascontiguousarray(a)
 
 
+def _georeferenced(path) -> GeoTiffReader | None:
+    """``path`` opened as a GeoTIFF, or None for a TIFF without georeferencing (other errors raise)."""
+    try:
+        return GeoTiffReader(path)
+    except InputDataError as e:
+        if "no georeferencing" not in str(e):
+            raise
+    return None
+
+
 def read_ortho(path, bands: tuple[int, ...] | None = None) -> Ortho:
     """An orthophoto whole: a GeoTIFF with its grid, CRS and valid pixels; an image (or a TIFF without
     georeferencing) with neither."""
     path = pathlib.Path(path)
     if path.suffix.lower() in TIFF_SUFFIXES:
-        try:
-            reader = GeoTiffReader(path)
-        except InputDataError as e:
-            if "no georeferencing" not in str(e):
-                raise
-        else:
+        reader = _georeferenced(path)
+        if reader is not None:
             with reader:
                 a, valid = reader.read()
                 return Ortho(select_bands(a, path, bands), None if valid.all() else valid, reader.info.grid,
@@ -118,29 +125,24 @@ def load_mask(path) -> np.ndarray:
 
 
 def _mask_label(path: pathlib.Path, ortho: Ortho, image_path: pathlib.Path) -> tuple[np.ndarray, np.ndarray | None]:
-    if path.suffix.lower() in TIFF_SUFFIXES:
-        try:
-            reader = GeoTiffReader(path)
-        except InputDataError as e:
-            if "no georeferencing" not in str(e):
-                raise
-        else:
-            with reader:
-                info = reader.info
-                if ortho.grid is not None:
-                    if info.grid != ortho.grid:
-                        raise InputDataError(f"{path}: the label's grid ({info.grid.width}x{info.grid.height} px of "
-                                             f"{info.grid.gsd_m:g} m at {info.grid.x0:.2f}, {info.grid.y0:.2f}) is not "
-                                             f"{image_path.name}'s ({ortho.grid.width}x{ortho.grid.height} px of "
-                                             f"{ortho.grid.gsd_m:g} m at {ortho.grid.x0:.2f}, {ortho.grid.y0:.2f}); "
-                                             f"resample it onto the orthophoto's grid")
-                    if info.crs is not None and ortho.crs is not None and not same_crs(info.crs, ortho.crs):
-                        raise InputDataError(f"{path}: the label is in {crs_label(info.crs)}, {image_path.name} in "
-                                             f"{crs_label(ortho.crs)}")
-                a, valid = reader.read()
-                if a.ndim != 2:
-                    raise InputDataError(f"{path}: a mask has one band, this raster {a.shape[2]}")
-                return _binary(np.where(valid, a, 0), path), (None if valid.all() else valid)
+    reader = _georeferenced(path) if path.suffix.lower() in TIFF_SUFFIXES else None
+    if reader is not None:
+        with reader:
+            info = reader.info
+            if ortho.grid is not None:
+                if info.grid != ortho.grid:
+                    raise InputDataError(f"{path}: the label's grid ({info.grid.width}x{info.grid.height} px of "
+                                         f"{info.grid.gsd_m:g} m at {info.grid.x0:.2f}, {info.grid.y0:.2f}) is not "
+                                         f"{image_path.name}'s ({ortho.grid.width}x{ortho.grid.height} px of "
+                                         f"{ortho.grid.gsd_m:g} m at {ortho.grid.x0:.2f}, {ortho.grid.y0:.2f}); "
+                                         f"resample it onto the orthophoto's grid")
+                if info.crs is not None and ortho.crs is not None and not same_crs(info.crs, ortho.crs):
+                    raise InputDataError(f"{path}: the label is in {crs_label(info.crs)}, {image_path.name} in "
+                                         f"{crs_label(ortho.crs)}")
+            a, valid = reader.read()
+            if a.ndim != 2:
+                raise InputDataError(f"{path}: a mask has one band, this raster {a.shape[2]}")
+            return _binary(np.where(valid, a, 0), path), (None if valid.all() else valid)
     m = load_mask(path)
     if m.shape != ortho.image.shape[:2]:
         raise InputDataError(f"{path}: mask is {m.shape[1]}x{m.shape[0]} but {image_path.name} is "
@@ -160,8 +162,6 @@ def rasterise_polygons(polygons: list, grid: RasterGrid) -> np.ndarray:
 
 
 def _polygon_label(path: pathlib.Path, ortho: Ortho, image_path: pathlib.Path) -> np.ndarray:
-    from gsrecon.core.io.vectors import read_polygons
-
     if ortho.grid is None:
         raise InputDataError(f"{image_path}: polygons need a georeferenced orthophoto (a GeoTIFF) to be rasterised on")
     polygons, crs = read_polygons(path)

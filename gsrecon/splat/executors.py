@@ -13,6 +13,7 @@ import logging
 import os
 import pathlib
 
+from gsrecon.core.parallel import ray_session
 from gsrecon.splat.block import fit_block
 
 log = logging.getLogger(__name__)
@@ -33,14 +34,11 @@ def fit_blocks_ray(blocks: list[dict], sfm_dir, out, cfg, *, holdout=(), images_
     except ImportError as e:  # pragma: no cover - ray is a dependency
         raise RuntimeError("--executor ray needs the 'ray' package (pip install ray)") from e
 
-    started = False
-    if not ray.is_initialized():
-        kwargs = dict(include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
-        if ray_cfg.address:
-            ray.init(address=ray_cfg.address, **kwargs)
-        else:
-            ray.init(num_cpus=max(ray_cfg.cpus_per_task, os.cpu_count() or 1), **kwargs)
-        started = True
+    with ray_session(ray_cfg.address, max(ray_cfg.cpus_per_task, os.cpu_count() or 1)):
+        return _fit_on_ray(ray, blocks, sfm_dir, out, cfg, holdout, images_dir, resume, ray_cfg)
+
+
+def _fit_on_ray(ray, blocks, sfm_dir, out, cfg, holdout, images_dir, resume, ray_cfg: RayConfig) -> list:
     out = pathlib.Path(out).resolve()
     env = {"GSRECON_NUM_THREADS": str(ray_cfg.cpus_per_task), "GSRECON_QUIET": "1"}
 
@@ -50,10 +48,6 @@ def fit_blocks_ray(blocks: list[dict], sfm_dir, out, cfg, *, holdout=(), images_
         return fit_block(block, sfm_dir, out / block["id"], cfg, holdout=holdout, images_dir=images_dir,
                          resume=resume, progress_bar=False)
 
-    try:
-        refs = [_task.remote(b) for b in blocks]
-        log.info("submitted %d blocks to Ray (%s)", len(refs), ray_cfg.address or "local instance")
-        return ray.get(refs)
-    finally:
-        if started:
-            ray.shutdown()
+    refs = [_task.remote(b) for b in blocks]
+    log.info("submitted %d blocks to Ray (%s)", len(refs), ray_cfg.address or "local instance")
+    return ray.get(refs)
