@@ -263,3 +263,18 @@ def test_runs_on_a_users_data_default_to_the_real_model(tmp_path):
     root = pathlib.Path(__file__).resolve().parents[1]
     assert read_onnx_meta(root / REAL_SEGMENT_MODEL).gsd_m == 0.5
     assert read_onnx_meta(root / DEFAULT_SEGMENT_MODEL).gsd_m == 0.1
+
+
+def test_training_on_bad_labels_is_one_error_line_and_writes_nothing(tmp_path, capsys):
+    from gsrecon.cli import main
+
+    ortho = _ortho(tmp_path)
+    write_geotiff(tmp_path / "utm.tif", _square_mask(), GRID, crs=UTM)
+    cfg = tmp_path / "bad.yaml"
+    run = tmp_path / "run"
+    cfg.write_text(json.dumps({"trainer": {"max_epochs": 1, "accelerator": "cpu", "default_root_dir": str(run)},
+                               "data": {"pairs": [{"image": str(ortho), "label": str(tmp_path / "utm.tif")}],
+                                        "tile_px": 32}}))
+    assert main(["train-treeseg", "fit", "--config", str(cfg)]) == 2
+    assert "utm.tif: the label is in" in capsys.readouterr().err
+    assert not run.exists()

@@ -1,7 +1,9 @@
-"""Train the tree-segmentation U-Net: ``python train/treeseg.py fit --config configs/treeseg.yaml``."""
+"""Train the tree-segmentation U-Net: ``python train/treeseg.py fit --config configs/treeseg.yaml``
+(the same as ``gsrecon train-treeseg fit --config ...``: bad data is a one-line error, not a traceback)."""
 
-from gsrecon.geom.canopy import canopy_labels
-from gsrecon.seg.train import cli_main
+import sys
+
+from gsrecon.cli import main
 
 if __name__ == "__main__":
-    cli_main(point_labeller=canopy_labels)
+    sys.exit(main(["train-treeseg", *sys.argv[1:]]))

@@ -141,6 +141,7 @@ class TreeSegDataModule(L.LightningDataModule):
                  scale_range: tuple[float, float] = (0.8, 1.25)):
         super().__init__()
         self.save_hyperparameters()
+        self._loaded = self._images()    # bad data fails here, before a trainer writes anything
 
     def _images(self):
         h = self.hparams
@@ -164,7 +165,7 @@ class TreeSegDataModule(L.LightningDataModule):
 
     def setup(self, stage=None):
         h = self.hparams
-        synth, real = self._images()
+        synth, real = self._loaded
         images = real + synth
         train, val = split_tiles(images, h.tile_px, h.stride_px, h.val_fraction, h.split, h.block_px)
         if not train or not val:
