@@ -278,3 +278,24 @@ def test_training_on_bad_labels_is_one_error_line_and_writes_nothing(tmp_path, c
     assert main(["train-treeseg", "fit", "--config", str(cfg)]) == 2
     assert "utm.tif: the label is in" in capsys.readouterr().err
     assert not run.exists()
+
+
+def test_canopy_command_writes_labels_the_data_module_reads(tiny_town, tmp_path, capsys):
+    from gsrecon.cli import main
+    from gsrecon.core.io.rasters import read_geotiff
+    from gsrecon.seg.data import load_mask
+
+    out = tmp_path / "canopy"
+    ortho = tiny_town / "ortho" / "ortho.tif"
+    assert main(["canopy", str(tiny_town / "lidar" / "als.las"), "--ortho", str(ortho), "--out", str(out),
+                 "-q"]) == 0
+    lab = read_geotiff(out / "canopy.tif")
+    assert set(np.unique(lab.array)) <= {0, 1, 255} and lab.nodata == 255
+    im = load_pair(ortho, out / "canopy.tif")
+    truth = load_mask(tiny_town / "ortho" / "trees.png").astype(bool)
+    v = im.valid if im.valid is not None else np.ones(truth.shape, bool)
+    tp = (im.mask.astype(bool) & truth & v).sum()
+    assert 2 * tp / (im.mask[v].sum() + truth[v].sum()) >= 0.90       # issue #22: labels from lidar, Dice >= 0.90
+    assert main(["canopy", str(tmp_path / "none.las"), "--ortho", str(ortho), "--out", str(tmp_path / "x"),
+                 "-q"]) == 2
+    assert "none.las" in capsys.readouterr().err and not (tmp_path / "x").exists()

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import pathlib
 
 from gsrecon.cli.common import command, run_stage, stage_config
@@ -57,6 +58,14 @@ def cmd_segment(args) -> int:
     return 0
 
 
+def cmd_canopy(args) -> int:
+    cfg = stage_config(args, "canopy")
+    if args.classes:
+        cfg = dataclasses.replace(cfg, classes=args.classes)
+    run_stage("canopy", {"cloud": args.cloud, "ortho": args.ortho}, args.out, cfg)
+    return 0
+
+
 def cmd_train_treeseg(args) -> int:
     cli_main(args.lightning_args, point_labeller=canopy_labels)
     return 0
@@ -106,6 +115,12 @@ def register(sub) -> None:
     sg.add_argument("--out", required=True, help=".tif keeps the georeferencing; .png writes a sidecar .json")
     sg.add_argument("--crs", help="the CRS of an orthophoto that names none, e.g. EPSG:2056")
     sg.add_argument("--bands", help="the orthophoto's bands to read as R,G,B (1-based), e.g. 1,2,3 for RGBA or RGBN")
+
+    ca = command(sub, "canopy", cmd_canopy, "tree-canopy labels from classified lidar on an orthophoto's grid")
+    ca.add_argument("cloud", help=".las, .laz or .ply (ASPRS classes 2 and 3-5 used where plausible)")
+    ca.add_argument("--ortho", required=True, help="the orthophoto (GeoTIFF) whose grid and CRS the labels take")
+    ca.add_argument("--out", required=True, help="folder for canopy.tif and report.json")
+    ca.add_argument("--classes", choices=["auto", "use", "ignore"], help="the cloud's classes (default auto)")
 
     tt = sub.add_parser("train-treeseg", help="train the tree U-Net (LightningCLI: fit --config configs/treeseg.yaml)",
                         add_help=False)

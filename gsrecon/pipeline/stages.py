@@ -18,12 +18,13 @@ from gsrecon.core.errors import InputDataError
 from gsrecon.core.io import write_json
 from gsrecon.core.io.atomic import atomic_path
 from gsrecon.core.io.clouds import PointCloud, read_cloud, write_cloud
-from gsrecon.core.io.rasters import Raster, read_raster, warp
+from gsrecon.core.io.rasters import Raster, geotiff_info, read_raster, warp, write_geotiff
 from gsrecon.core.io.vectors import Footprints, describe_footprints, read_footprints
 from gsrecon.fusion.chain import FusionConfig, fuse_scan
 from gsrecon.fusion.pairs import read_pairs
 from gsrecon.geom.buildings import BuildingsConfig, reconstruct
 from gsrecon.geom.buildings_io import write_buildings
+from gsrecon.geom.canopy import CanopyConfig, canopy_labels
 from gsrecon.geom.classes import ground_class_use
 from gsrecon.geom.ground import (GroundConfig, GroundResult, ground_filter, ground_from_classes, read_ground,
                                  write_ground)
@@ -172,6 +173,29 @@ def _segment_line(r: StageReport) -> str:
     s = r.summary
     return (f"segmented {s['width']}x{s['height']} px with {s['runtime']} ({s['mpix_per_s']:.2f} MPix/s); "
             f"tree share {s['tree_fraction']:.1%}")
+
+
+def run_canopy(inputs: dict, out: pathlib.Path, cfg: CanopyConfig) -> StageReport:
+    """Tree-canopy labels of ``inputs['cloud']`` on the grid and CRS of the orthophoto ``inputs['ortho']``:
+    ``canopy.tif`` (1 canopy, 0 not, 255 unlabelled) and ``report.json``; a training label for the tree U-Net."""
+    info = geotiff_info(inputs["ortho"])
+    if info.crs is None:
+        raise InputDataError(f"{inputs['ortho']}: the orthophoto names no CRS; the cloud cannot be placed on it")
+    t0 = time.perf_counter()
+    c = canopy_labels(inputs["cloud"], info.grid, info.crs, cfg)
+    label = np.where(c.valid, c.mask.astype(np.uint8), 255).astype(np.uint8)
+    write_geotiff(out / "canopy.tif", label, info.grid, crs=info.crs, nodata=255)
+    dt = time.perf_counter() - t0
+    summary = {**c.info, "grid": info.grid.to_json(), "crs": crs_label(info.crs)}
+    write_json(out / "report.json", summary)
+    return StageReport(summary, {"canopy": round(dt, 3)})
+
+
+def _canopy_line(r: StageReport) -> str:
+    s = r.summary
+    how = "the cloud's classes" if s["classes"]["used"] else f"the point rule ({s['classes']['reason']})"
+    return (f"canopy {s['canopy_share']:.1%} of the {s['valid_share']:.0%} of the orthophoto labelled, by {how}; "
+            f"point spacing {s['spacing_m']} m")
 
 
 # ---------------------------------------------------------------- clouds
@@ -373,6 +397,8 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
           ("dense.ply", "ortho.tif", "dsm.tif", "ortho.json"), run_export, _export_line),
     Stage("segment", "tree mask of an orthophoto (U-Net, ONNX Runtime)", SegmentConfig, ("ortho", "model", "crs?"),
           ("trees.tif",), run_segment, _segment_line),
+    Stage("canopy", "tree-canopy labels from classified lidar on an orthophoto's grid (U-Net training labels)",
+          CanopyConfig, ("cloud", "ortho"), ("canopy.tif", "report.json"), run_canopy, _canopy_line),
     Stage("ground", "ground filter (CSF + levelling + DTM re-test) and DTM", GroundConfig, ("cloud", "crs?"),
           ("ground.las", "dtm.tif", "report.json", "report.md"), run_ground, _ground_line),
     Stage("buildings", "building solids on the ground result (LoD2.2 over the roof planes' partition, LoD1.2 "
