@@ -40,7 +40,7 @@ GSD_TOLERANCE = 0.05    # relative: closer than this to the model's GSD, the ort
 @dataclasses.dataclass(frozen=True)
 class SegmentConfig:
     tile_px: int = 256      # model pixels; measured fastest on 2 CPU threads (cache); Dice unchanged vs 512
-    overlap_px: int = 16    # model pixels; Dice on the synthetic test towns the same as with 32 (0.9739), 25 % faster
+    overlap_px: int = 32    # model pixels; 16 is 25 % faster, but Dice on the demo's rendered orthophoto drops 0.707 -> 0.648
     batch_size: int = 8
     threshold: float = 0.5
     output: Literal["mask", "probability"] = "mask"
