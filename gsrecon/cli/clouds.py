@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from gsrecon.cli.common import command, run_stage, stage_config
+from gsrecon.cli.common import command, flag_values, run_stage, stage_config
 from gsrecon.core.errors import ConfigError
 from gsrecon.geom.buildings import LOD_OF, LODS
 
@@ -14,15 +14,13 @@ CRS_HELP = ("the CRS to work in, e.g. EPSG:2056: given to inputs that name none,
 
 
 def cmd_ground(args) -> int:
-    cfg = stage_config(args, "ground")
-    if args.classes:
-        cfg = dataclasses.replace(cfg, classes=args.classes)
+    cfg = stage_config(args, "ground", values=flag_values(args, "classes"))
     run_stage("ground", {"cloud": args.cloud, "crs": args.crs}, args.out, cfg)
     return 0
 
 
 def cmd_buildings(args) -> int:
-    cfg = stage_config(args, "buildings")
+    cfg = stage_config(args, "buildings", values=flag_values(args, "classes"))
     method = args.method
     if args.lod:
         implied = "lines" if args.lod == "1.3" and args.ortho else LODS[args.lod]
@@ -31,8 +29,6 @@ def cmd_buildings(args) -> int:
         method = method or implied
     if method:
         cfg = dataclasses.replace(cfg, method=method)
-    if args.classes:
-        cfg = dataclasses.replace(cfg, classes=args.classes)
     # without --ground the ground stage runs first, with the ground section of --config
     ground_cfg = None if args.ground else stage_config(args, "ground") if args.config else None
     inputs = {"cloud": args.cloud, "crs": args.crs, "ground": args.ground, "tree_mask": args.tree_mask,

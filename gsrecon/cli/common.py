@@ -66,6 +66,11 @@ def config_data(args, section: str, values: dict | None = None) -> tuple[dict, s
     return data, source or "command line"
 
 
+def flag_values(args, *names: str) -> dict:
+    """The config keys that command-line flags of these ``names`` set (the ones given)."""
+    return {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
+
+
 def stage_config(args, name: str, *, preset: str | None = None, default_preset: str | None = None,
                  values: dict | None = None):
     """The config of stage ``name`` of the table (:func:`config_data`), on the preset ``preset`` (``--preset``,

@@ -4,10 +4,9 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import pathlib
 
-from gsrecon.cli.common import command, run_stage, stage_config
+from gsrecon.cli.common import command, flag_values, run_stage, stage_config
 from gsrecon.geom.canopy import canopy_labels
 from gsrecon.seg.export import export_onnx, load_checkpoint
 from gsrecon.seg.train import cli_main
@@ -59,9 +58,7 @@ def cmd_segment(args) -> int:
 
 
 def cmd_canopy(args) -> int:
-    cfg = stage_config(args, "canopy")
-    if args.classes:
-        cfg = dataclasses.replace(cfg, classes=args.classes)
+    cfg = stage_config(args, "canopy", values=flag_values(args, "classes"))
     run_stage("canopy", {"cloud": args.cloud, "ortho": args.ortho}, args.out, cfg)
     return 0
 
