@@ -1,5 +1,6 @@
 """Fusion: similarity solver, registration (pairs and automatic), fusion, meshing, precision."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -220,3 +221,24 @@ def test_precision_table_hand_case():
     assert "| AB |" in t.to_markdown() and t.to_csv().splitlines()[1].startswith("AB,5.0100,5.0000,0.0100,")
     with pytest.raises(InputDataError, match="point 'D' is measured but not on the model"):
         precision_table(pts, [("A", "D", 1.0), ("A", "B", 5.0)])
+
+
+def test_icp_out_of_iterations_keeps_a_creep_and_refuses_a_drift(caplog):
+    """ICP that runs out of iterations is kept when its last step moved less than 1 % of the threshold
+    (nearest neighbours trading places: a demo run failed on a 0.3 mm-a-step creep at 0.1 m), and refused
+    when it was still moving."""
+    import logging
+
+    from gsrecon.fusion.register import icp
+
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 20, (4000, 2))
+    target = np.column_stack([xy, 0.3 * np.sin(xy[:, 0]) + 0.2 * np.cos(0.7 * xy[:, 1])])
+    source = target[rng.permutation(len(target))[:3000]] + rng.normal(0, 0.005, (3000, 3))
+    never = RegisterConfig(icp_thresholds_m=(0.1,), icp_max_iterations=6, icp_tolerance_m=0.0, voxel_m=0.2)
+    with caplog.at_level(logging.WARNING, logger="gsrecon.fusion.register"):
+        T, m, _ = icp(source, target, Similarity.identity(), never)
+    assert "kept, a creep" in caplog.text and m.rmse < 0.02
+    far = Similarity(1.0, np.eye(3), np.array([0.05, 0.0, 0.0]))
+    with pytest.raises(RegistrationError, match=r"did not converge in 1 iterations at threshold 0.1 m \(the last step moved"):
+        icp(source, target, far, dataclasses.replace(never, icp_max_iterations=1))

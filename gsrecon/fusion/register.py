@@ -22,6 +22,7 @@ from gsrecon.core.similarity import Similarity, solve_similarity
 from gsrecon.core.stats import distance_stats
 
 log = logging.getLogger(__name__)
+CREEP_SHARE = 0.01   # ICP out of iterations: kept when its last step moved less than this share of the threshold
 
 
 class RegistrationError(GsreconError):
@@ -183,8 +184,15 @@ def icp(source: np.ndarray, target: np.ndarray, init: Similarity, cfg: RegisterC
                 break
             prev_x = x
         if not converged:
-            raise RegistrationError(f"ICP did not converge in {cfg.icp_max_iterations} iterations at threshold "
-                                    f"{thr} m; raise icp_max_iterations or check the overlap")
+            last = motion(x)
+            if last > CREEP_SHARE * thr:
+                raise RegistrationError(f"ICP did not converge in {cfg.icp_max_iterations} iterations at threshold "
+                                        f"{thr} m (the last step moved {last * 1000:.1f} mm); raise "
+                                        f"icp_max_iterations or check the overlap")
+            # a creep: nearest neighbours trading places move it a fraction of a millimetre a step
+            log.warning("ICP at threshold %g m still moved %.2f mm in its last of %d iterations (tolerance %.2f mm): "
+                        "kept, a creep below %.0f %% of the threshold", thr, last * 1000, cfg.icp_max_iterations,
+                        cfg.icp_tolerance_m * 1000, CREEP_SHARE * 100)
     m = metrics(T.apply(src), tree, target, cfg.icp_thresholds_m[-1])
     if m.fitness < 0.5 * cfg.expected_overlap:
         raise RegistrationError(f"ICP converged but only {m.fitness:.1%} of the source lies within "
