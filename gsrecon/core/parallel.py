@@ -11,14 +11,12 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import logging
 import os
 from typing import Callable, Literal
 
 from gsrecon.core.errors import ConfigError
 from gsrecon.core.runtime import num_threads
 
-log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -52,7 +52,6 @@ class LabelledImage:
     mask: np.ndarray                # [H, W] uint8 in {0, 1}
     valid: np.ndarray | None = None  # [H, W] bool: labelled and not nodata (None: every pixel)
     gsd_m: float | None = None
-    real: bool = False              # a user's data (a pair), not a synthetic town
     train_only: bool = False        # never validation (pseudo-labels: a model's own answers)
 
 
@@ -174,7 +173,7 @@ def _polygon_label(path: pathlib.Path, ortho: Ortho, image_path: pathlib.Path) -
 
 
 def load_pair(image_path, label_path, *, bands: tuple[int, ...] | None = None,
-              point_labeller: PointLabeller | None = None, real: bool = False) -> LabelledImage:
+              point_labeller: PointLabeller | None = None, train_only: bool = False) -> LabelledImage:
     """An orthophoto and its label (a mask raster, polygons or a classified point cloud, by suffix)."""
     image_path, label_path = pathlib.Path(image_path), pathlib.Path(label_path)
     for p in (image_path, label_path):
@@ -203,7 +202,8 @@ def load_pair(image_path, label_path, *, bands: tuple[int, ...] | None = None,
     if valid is not None and not valid.any():
         raise InputDataError(f"{label_path}: no pixel of {image_path.name} is labelled")
     name = image_path.stem if image_path.stem != "ortho" else image_path.parent.parent.name
-    return LabelledImage(name, ortho.image, mask, valid, ortho.grid.gsd_m if ortho.grid else None, real)
+    return LabelledImage(name, ortho.image, mask, valid, ortho.grid.gsd_m if ortho.grid else None,
+                         train_only=train_only)
 
 
 def discover(root) -> list[LabelledImage]:

@@ -273,6 +273,7 @@ def segment(ortho_path, model_path, out_path, cfg: SegmentConfig = SegmentConfig
     if not ortho_path.exists():
         raise InputDataError(f"{ortho_path}: file not found")
     runner = _Runner(model_path)
+    meta = runner.meta
     grid = given = None
     if ortho_path.suffix.lower() in TIFF_SUFFIXES:
         source = GeoTiffSource(ortho_path, cfg.bands)
@@ -328,5 +329,5 @@ def segment(ortho_path, model_path, out_path, cfg: SegmentConfig = SegmentConfig
             source.close()
     return {"width": W, "height": H, "tree_fraction": counts["trees"] / max(1, counts["valid"]),
             "valid_fraction": counts["valid"] / (H * W), "runtime": runner.kind, "crs": crs_text(crs),
-            "model_gsd_m": getattr(getattr(runner, "runner", runner), "meta", ModelMeta()).gsd_m,
+            "model_gsd_m": meta.gsd_m,
             "resampled": scale != 1.0}

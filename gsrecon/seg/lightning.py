@@ -151,9 +151,8 @@ class TreeSegDataModule(L.LightningDataModule):
             if not isinstance(p, dict) or "image" not in p or "label" not in p:
                 raise InputDataError(f"treeseg data: a pair is {{image: ORTHO, label: MASK|POLYGONS|CLOUD}}, got {p!r}")
             bands = tuple(p["bands"]) if p.get("bands") else None
-            im = load_pair(p["image"], p["label"], bands=bands, point_labeller=self.point_labeller, real=True)
-            im.train_only = bool(p.get("train_only", False))
-            real.append(im)
+            real.append(load_pair(p["image"], p["label"], bands=bands, point_labeller=self.point_labeller,
+                                  train_only=bool(p.get("train_only", False))))
         if not synth and not real:
             raise InputDataError("treeseg data: no roots and no pairs given (an empty label set)")
         if not any(int(im.mask.sum()) for im in synth + real):
