@@ -7,6 +7,10 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.gsrecon-installed
 # Threads for torch/numpy work; override with `make test THREADS=4`.
 THREADS ?= 2
+# torch goes in first, so that the project's `torch>=2.5` is already met: 2.13.0 has a CPU build on
+# these machines' disk (/opt/wheels, about 1 GB installed, against 5.5 GB for a CUDA build).
+# Elsewhere pip takes it from PyPI; `make install TORCH=torch` takes the newest.
+TORCH ?= torch==2.13.0
 
 .PHONY: demo test test-slow sysdeps install clean
 
@@ -16,6 +20,7 @@ sysdeps:
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q '$(TORCH)'
 	$(BIN)/python -m pip install -q -e '.[test]'
 	@touch $(STAMP)
 

@@ -106,11 +106,9 @@ class TreeSegModule(L.LightningModule):
         logger = self.logger
         if self._val_example is not None and every and self.current_epoch % every == 0 and \
                 hasattr(getattr(logger, "experiment", None), "add_image"):
-            import torchvision
-
             x, y, p = self._val_example
             rows = [torch.cat([x[i], y[i].expand(3, -1, -1), p[i].expand(3, -1, -1)], dim=2) for i in range(len(x))]
-            grid = torchvision.utils.make_grid(torch.stack(rows), nrow=1)
+            grid = torch.cat(rows, dim=1)  # one example a row: image | label | prediction
             logger.experiment.add_image("val/image_label_prediction", grid, self.current_epoch)
 
     def configure_optimizers(self):
