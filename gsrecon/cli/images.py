@@ -10,6 +10,7 @@ from gsrecon.cli.common import command, flag_values, run_stage, stage_config
 from gsrecon.geom.canopy import canopy_labels
 from gsrecon.seg.export import export_onnx, load_checkpoint
 from gsrecon.seg.train import cli_main
+from gsrecon.splat.device import DEVICES
 from gsrecon.splat.executors import RayConfig
 
 
@@ -26,7 +27,7 @@ def cmd_partition(args) -> int:
 
 
 def cmd_fit(args) -> int:
-    cfg = stage_config(args, "fit", preset=args.quality)
+    cfg = stage_config(args, "fit", preset=args.quality, values={"device": args.device} if args.device else None)
     ray_cfg = RayConfig(address=args.ray_address, cpus_per_task=args.ray_cpus, gpus_per_task=args.ray_gpus)
     report = run_stage("fit", {"blocks": args.blocks, "images": args.images}, args.out, cfg, block_id=args.block,
                        resume=not args.restart, executor=args.executor, ray_cfg=ray_cfg)
@@ -42,7 +43,8 @@ def cmd_export(args) -> int:
         raise SystemExit("gsrecon export: give --out DENSE.ply and/or --ortho DIR")
     parts = tuple(p for p, given in (("dense", args.out), ("ortho", args.ortho)) if given)
     out = pathlib.Path(args.ortho or pathlib.Path(args.out).parent)
-    run_stage("export", {"fit": args.fit}, out, stage_config(args, "export"),
+    values = {"device": args.device} if args.device else None
+    run_stage("export", {"fit": args.fit}, out, stage_config(args, "export", values=values),
               dense=pathlib.Path(args.out) if args.out else None,
               ortho_dir=pathlib.Path(args.ortho) if args.ortho else None, gsd_m=args.gsd, parts=parts)
     return 0
@@ -94,6 +96,7 @@ def register(sub) -> None:
     fi.add_argument("--block", help="fit only this block id")
     fi.add_argument("--quality", choices=["draft", "default", "high"], help="iteration and densification budget")
     fi.add_argument("--images", help="images folder (default: the one recorded by gsrecon sfm)")
+    fi.add_argument("--device", help=f"torch device: {DEVICES} (default: the config's, auto)")
     fi.add_argument("--executor", choices=["local", "ray"], default="local")
     fi.add_argument("--restart", action="store_true", help="ignore existing checkpoints")
     fi.add_argument("--ray-address", help="Ray cluster to join (default: start a local instance)")
@@ -105,6 +108,7 @@ def register(sub) -> None:
     ex.add_argument("--out", help="dense cloud (.ply, .las, .laz)")
     ex.add_argument("--ortho", help="folder for ortho.tif, dsm.tif, ortho.json")
     ex.add_argument("--gsd", type=float, default=0.1, help="orthophoto / DSM ground sample distance (m)")
+    ex.add_argument("--device", help=f"torch device of the depth maps: {DEVICES} (default: the config's, auto)")
 
     sg = command(sub, "segment", cmd_segment, "tree mask of an orthophoto (sliding window, ONNX Runtime or PyTorch)")
     sg.add_argument("ortho")

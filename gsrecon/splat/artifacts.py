@@ -98,7 +98,7 @@ def merged_gaussians(fit: dict):
         if origin is None:
             origin = o
         with torch.no_grad():
-            g.means.data += torch.tensor(o - origin, dtype=torch.float32)
+            g.means.data += torch.tensor(o - origin, dtype=torch.float32, device=g.means.device)
         parts.append(g)
     degree = min(p.max_sh_degree for p in parts)
     with torch.no_grad():

@@ -20,6 +20,7 @@ from gsrecon.core.io.atomic import write_json
 from gsrecon.core.runtime import configure_threads
 from gsrecon.sfm.colmap import load_model
 from gsrecon.splat.config import FitConfig
+from gsrecon.splat.device import resolve_device, trainer_device
 from gsrecon.splat.gaussians import Gaussians
 from gsrecon.splat.lightning import SplatModule, evaluate_views, pl
 from gsrecon.splat.views import block_points, load_views, local_origin
@@ -96,7 +97,9 @@ def train(gaussians, views, cfg: FitConfig, extent: float, out, *, resume: bool 
                                               save_top_k=1, auto_insert_metric_name=False)]
     tb = pl.loggers.TensorBoardLogger(str(out), name="tb", version=0) if logger else False
     # the run ends at max_steps; epochs are not a unit here (a resumed run starts a new one)
-    trainer = pl.Trainer(max_steps=cfg.iterations, max_epochs=-1, accelerator="cpu", devices=1, logger=tb,
+    device = resolve_device(cfg.device)
+    log.info("fitting on %s", device)
+    trainer = pl.Trainer(max_steps=cfg.iterations, max_epochs=-1, **trainer_device(device), logger=tb,
                          callbacks=callbacks, enable_progress_bar=progress_bar, enable_model_summary=False,
                          num_sanity_val_steps=0, log_every_n_steps=10)
     last = ckpt_dir / "last.ckpt"
@@ -133,9 +136,9 @@ def fit_block(block: dict, sfm_dir, out, cfg: FitConfig, *, holdout=(), images_d
     extent = 0.5 * math.hypot(box[2] - box[0], box[3] - box[1])
     gaussians = Gaussians.from_points(xyz, rgb, max_sh_degree=cfg.max_sh_degree, init_opacity=cfg.init_opacity)
     module = train(gaussians, train_views, cfg, extent, out, resume=resume, logger=logger, progress_bar=progress_bar)
-    g = module.gaussians
+    g = module.gaussians.to(resolve_device(cfg.device))   # the trainer hands the module back on the CPU
     metrics = evaluate_views(g, test_views, sh_degree=module.sh_degree(cfg.iterations), tile_size=cfg.tile_size)
-    g.to_ply(out / "gaussians.ply", origin=origin)
+    g.cpu().to_ply(out / "gaussians.ply", origin=origin)
     seconds = time.perf_counter() - t0
     result = BlockFit(block["id"], len(g), len(train_views), len(test_views), metrics, round(seconds, 2),
                       [float(v) for v in origin])

@@ -35,6 +35,7 @@ class FitConfig:
     checkpoint_every: int = 500
     log_images_every: int = 500        # TensorBoard image pairs, depth and normal (0 = never)
     seed: int = 0
+    device: str = "auto"               # auto (a CUDA GPU if torch sees one), cpu, cuda or cuda:N
 
     def __post_init__(self):
         if self.iterations < 1 or self.downscale < 1:

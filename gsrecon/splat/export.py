@@ -39,6 +39,7 @@ from gsrecon.core.io.clouds import PointCloud, write_cloud
 from gsrecon.core.io.rasters import write_geotiff
 from gsrecon.core.runtime import progress
 from gsrecon.splat.artifacts import crop_box, load_block_gaussians, merged_gaussians, model_crs, read_blocks, read_fit
+from gsrecon.splat.device import resolve_device
 from gsrecon.splat.losses import depth_to_points, expected_depth
 from gsrecon.splat.projection import quat_to_rotmat
 from gsrecon.splat.propagation import PropagationConfig, nearest_sources, propagate
@@ -63,6 +64,7 @@ class ExportConfig:
     passes: int = 3                   # red-black propagation passes per depth map
     crop: bool = True                 # keep each block's core box only
     seed: int = 0
+    device: str = "auto"              # where the depth maps are rendered and propagated (gsrecon.splat.device)
 
     def __post_init__(self):
         if not 0 <= self.min_opacity < 1 or self.max_scale_m <= 0 or self.disc_samples < 0:
@@ -142,6 +144,9 @@ def depth_points(g, views, cfg: ExportConfig) -> PointCloud:
     pc = PropagationConfig(passes=cfg.passes)
     gen = torch.Generator().manual_seed(cfg.seed)
     maps = []
+    dev = resolve_device(cfg.device)
+    g = g.to(dev)
+    views = [v.to(dev) for v in views]
     with torch.no_grad():
         for v in progress(views, desc="depth maps", unit="view"):
             r = g.render(v)
@@ -159,7 +164,7 @@ def depth_points(g, views, cfg: ExportConfig) -> PointCloud:
                 continue
             P = depth_to_points(depth[..., None], v.K)[on]
             X = (P - v.viewmat[:3, 3]) @ v.viewmat[:3, :3]                  # camera -> world
-            agree = torch.zeros(len(X), dtype=torch.int64)
+            agree = torch.zeros(len(X), dtype=torch.int64, device=dev)
             for s in nearest_sources(v, views, cfg.n_neighbours):
                 j = index[s.name]
                 c = X @ s.viewmat[:3, :3].T + s.viewmat[:3, 3]
@@ -172,10 +177,10 @@ def depth_points(g, views, cfg: ExportConfig) -> PointCloud:
                 dj[inside] = maps[j][0][w[inside], u[inside]]
                 agree += (inside & (dj > 0) & ((z - dj).abs() < cfg.consistency_rel * dj)).long()
             keep = agree >= cfg.min_views
-            xyz.append(X[keep].double())
+            xyz.append(X[keep].double().cpu())
             n = normal[on][keep]
-            nrm.append(torch.where(n[:, 2:3] < 0, -n, n))
-            rgb.append(v.image[on][keep])
+            nrm.append(torch.where(n[:, 2:3] < 0, -n, n).cpu())
+            rgb.append(v.image[on][keep].cpu())
     if not xyz:
         return PointCloud(np.zeros((0, 3)), {"rgb": np.zeros((0, 3), np.uint8), "normals": np.zeros((0, 3), np.float32)})
     return PointCloud(torch.cat(xyz).numpy(), {"rgb": np.round(torch.cat(rgb).numpy() * 255).astype(np.uint8),

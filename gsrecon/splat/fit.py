@@ -66,8 +66,10 @@ def fit(blocks_json, out, cfg: FitConfig = FitConfig(), *, block_id: str | None 
         results = [fit_block(b, sfm_dir, out / b["id"], cfg, holdout=holdout, images_dir=images_dir, resume=resume)
                    for b in blocks]
     elif executor == "ray":
+        ray_cfg = ray_cfg or RayConfig()
+        _check_ray_device(cfg.device, ray_cfg)
         results = fit_blocks_ray(blocks, sfm_dir.resolve(), out, cfg, holdout=holdout, resume=resume,
-                                 ray_cfg=ray_cfg or RayConfig(),
+                                 ray_cfg=ray_cfg,
                                  images_dir=pathlib.Path(images_dir).resolve() if images_dir else None)
     else:
         raise ConfigError(f"unknown executor {executor!r}; choose from local, ray")
@@ -89,6 +91,17 @@ def fit(blocks_json, out, cfg: FitConfig = FitConfig(), *, block_id: str | None 
         res.scene_test = {"n_views": 0, "note": "one block fitted" if block_id else "no image held out"}
     write_json(out / "fit.json", {**info, "scene_test": res.scene_test, "summary": res.summary()})
     return res
+
+
+def _check_ray_device(device: str, ray_cfg: RayConfig) -> None:
+    """A Ray task sees the GPUs it reserves and no others."""
+    d = (device or "auto").lower()
+    if d.startswith("cuda") and ray_cfg.gpus_per_task <= 0:
+        raise ConfigError(f"fit.device {device!r} on Ray needs GPUs reserved per task (--ray-gpus, "
+                          "RayConfig.gpus_per_task > 0): a task sees only the GPUs it reserves")
+    if d == "cpu" and ray_cfg.gpus_per_task > 0:
+        log.warning("each Ray task reserves %.2g GPU but fit.device is cpu: the GPUs stay idle",
+                    ray_cfg.gpus_per_task)
 
 
 def evaluate_scene(fit_dir, names: list[str], *, images_dir=None) -> dict:

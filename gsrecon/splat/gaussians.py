@@ -42,6 +42,11 @@ class View:
     def height(self) -> int:
         return int(self.image.shape[0])
 
+    def to(self, device) -> "View":
+        """This view with its tensors on ``device``."""
+        return dataclasses.replace(self, image=self.image.to(device), viewmat=self.viewmat.to(device),
+                                   K=self.K.to(device))
+
     @property
     def center(self) -> torch.Tensor:
         R, t = self.viewmat[:3, :3], self.viewmat[:3, 3]

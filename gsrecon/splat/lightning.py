@@ -29,7 +29,7 @@ def view_order(it: int, n_views: int, seed: int) -> int:
     """Index of the training view of iteration ``it`` (1-based): each epoch a seeded permutation."""
     epoch, pos = divmod(it - 1, n_views)
     g = torch.Generator().manual_seed(seed * 100_003 + epoch)
-    return int(torch.randperm(n_views, generator=g)[pos])
+    return int(torch.randperm(n_views, generator=g, device=g.device)[pos])
 
 
 def means_lr(it: int, cfg, extent: float) -> float:
@@ -49,7 +49,7 @@ class SplatModule(pl.LightningModule):
         self.cfg = cfg
         self.extent = float(extent)
         self.densifier = Densifier(cfg.densify, extent)
-        self.background = torch.zeros(3)
+        self.register_buffer("background", torch.zeros(3), persistent=False)
         # per view: (world normals [H, W, 3], valid [H, W, 1]) of its last propagation (L_normal targets)
         self.propagated: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
 
@@ -60,6 +60,11 @@ class SplatModule(pl.LightningModule):
                "opacity_logits": c.lr_opacity, "sh_dc": c.lr_sh, "sh_rest": c.lr_sh / 20.0}
         return torch.optim.Adam([{"params": [getattr(self.gaussians, n)], "lr": lrs[n], "name": n}
                                  for n in PARAM_NAMES], eps=1e-15)
+
+    def on_fit_start(self) -> None:
+        # the trainer has moved the Gaussians to its device; the views and the restored normals follow
+        self.views = [v.to(self.device) for v in self.views]
+        self.propagated = {k: (n.to(self.device), v.to(self.device)) for k, (n, v) in self.propagated.items()}
 
     def train_dataloader(self):
         return torch.utils.data.DataLoader(range(self.cfg.iterations), batch_size=None, shuffle=False)
@@ -91,6 +96,21 @@ class SplatModule(pl.LightningModule):
 
     def training_step(self, batch, batch_idx):
         it = self.global_step + 1
+        view, loss, parts, res, stats = self.step(it)
+        for k in ("cloned", "split", "pruned", "propagated"):
+            if k in stats:
+                self.log(f"densify/{k}", float(stats[k]))
+        self.log("train/loss", loss.detach(), prog_bar=True)
+        for k, v in parts.items():
+            self.log(f"train/{k}", v)
+        self.log("train/n_gaussians", float(len(self.gaussians)), prog_bar=True)
+        if self.cfg.log_images_every and it % self.cfg.log_images_every == 0:
+            self._log_images(view, res, it)
+        return loss.detach()
+
+    def step(self, it: int):
+        """Iteration ``it``: render, losses, backward, optimiser step, densification and propagation
+        (the tensor work, on the module's device); returns (view, loss, loss parts, render, counts)."""
         c = self.cfg
         view = self.views[view_order(it, len(self.views), c.seed)]
         opt = self.optimizers()
@@ -109,16 +129,7 @@ class SplatModule(pl.LightningModule):
         pc = c.propagation
         if pc.interval and pc.start_iter < it <= pc.stop_iter and it % pc.interval == 0:
             stats["propagated"] = self._propagate(view, res, raw, gen)
-        for k in ("cloned", "split", "pruned", "propagated"):
-            if k in stats:
-                self.log(f"densify/{k}", float(stats[k]))
-        self.log("train/loss", loss.detach(), prog_bar=True)
-        for k, v in parts.items():
-            self.log(f"train/{k}", v)
-        self.log("train/n_gaussians", float(len(self.gaussians)), prog_bar=True)
-        if c.log_images_every and it % c.log_images_every == 0:
-            self._log_images(view, res, it)
-        return loss.detach()
+        return view, loss, parts, res, stats
 
     @torch.no_grad()
     def _propagate(self, view: View, res, optimizer, gen: torch.Generator) -> int:
@@ -169,7 +180,7 @@ class SplatModule(pl.LightningModule):
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         shapes = checkpoint["gaussian_shapes"]
         for n in PARAM_NAMES:
-            setattr(self.gaussians, n, torch.nn.Parameter(torch.zeros(shapes[n])))
+            setattr(self.gaussians, n, torch.nn.Parameter(torch.zeros(shapes[n], device=self.device)))
         self.densifier.load_state_dict(checkpoint["densifier"])
         self.propagated = dict(checkpoint.get("propagated", {}))
 
@@ -178,7 +189,9 @@ class SplatModule(pl.LightningModule):
 def evaluate_views(gaussians: Gaussians, views: list[View], *, sh_degree: int, tile_size: int = 8) -> dict:
     """PSNR / SSIM / L1 over ``views`` (the held-out ones)."""
     rows = []
+    dev = gaussians.means.device
     for v in views:
+        v = v.to(dev)
         res = gaussians.render(v, sh_degree=sh_degree, tile_size=tile_size)
         img = res.color.clamp(0, 1)
         rows.append({"name": v.name, "psnr_db": psnr(img, v.image), "ssim": float(ssim(img, v.image)),

@@ -11,6 +11,8 @@ L = (1 - lambda) L1 + lambda (1 - SSIM) + beta L_normal + gamma L_scale
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
@@ -26,7 +28,7 @@ def ssim(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 def psnr(pred: torch.Tensor, target: torch.Tensor) -> float:
     mse = float(((pred.clamp(0, 1) - target) ** 2).mean())
-    return 10.0 * torch.log10(torch.tensor(1.0 / max(mse, 1e-12))).item()
+    return 10.0 * math.log10(1.0 / max(mse, 1e-12))
 
 
 def photometric_loss(pred: torch.Tensor, target: torch.Tensor, lambda_ssim: float = 0.2) -> torch.Tensor:
@@ -41,8 +43,8 @@ def expected_depth(depth: torch.Tensor, alpha: torch.Tensor, min_alpha: float = 
 def depth_to_points(depth: torch.Tensor, K: torch.Tensor, camera_model: str = "pinhole") -> torch.Tensor:
     """Camera-space points [H, W, 3] of a depth map [H, W, 1] (pixel centres at u + 0.5)."""
     H, W = depth.shape[:2]
-    v, u = torch.meshgrid(torch.arange(H, dtype=depth.dtype) + 0.5, torch.arange(W, dtype=depth.dtype) + 0.5,
-                          indexing="ij")
+    kw = dict(dtype=depth.dtype, device=depth.device)
+    v, u = torch.meshgrid(torch.arange(H, **kw) + 0.5, torch.arange(W, **kw) + 0.5, indexing="ij")
     z = depth[..., 0]
     if camera_model == "ortho":
         x = (u - K[0, 2]) / K[0, 0]
@@ -69,7 +71,7 @@ def depth_normals(depth: torch.Tensor, K: torch.Tensor, viewmat: torch.Tensor,
     valid[[0, -1], :] = False
     n = n / norm.clamp_min(1e-12)
     # face the camera: camera-space view ray is +z for ortho, the point itself for pinhole
-    ray = P if camera_model == "pinhole" else torch.zeros_like(P) + torch.tensor([0.0, 0.0, 1.0])
+    ray = P if camera_model == "pinhole" else torch.zeros_like(P) + torch.tensor([0.0, 0.0, 1.0], device=P.device)
     n = torch.where((n * ray).sum(-1, keepdim=True) > 0, -n, n)
     n_world = n @ viewmat[:3, :3]          # R^T n, row-vector form
     return n_world, valid

@@ -66,10 +66,10 @@ def gray(img: torch.Tensor) -> torch.Tensor:
     return (0.299 * img[..., 0] + 0.587 * img[..., 1] + 0.114 * img[..., 2])
 
 
-def pixel_grid(h: int, w: int) -> torch.Tensor:
+def pixel_grid(h: int, w: int, device=None) -> torch.Tensor:
     """Homogeneous pixel centres [H, W, 3]."""
-    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32) + 0.5, torch.arange(w, dtype=torch.float32) + 0.5,
-                          indexing="ij")
+    kw = dict(dtype=torch.float32, device=device)
+    v, u = torch.meshgrid(torch.arange(h, **kw) + 0.5, torch.arange(w, **kw) + 0.5, indexing="ij")
     return torch.stack([u, v, torch.ones_like(u)], dim=-1)
 
 
@@ -90,8 +90,8 @@ def plane_depth(n: torch.Tensor, d: torch.Tensor, rays: torch.Tensor) -> torch.T
 def _shift(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
     """t[y + dy, x + dx] with edge replication (t is [H, W, ...])."""
     H, W = t.shape[:2]
-    ys = (torch.arange(H) + dy).clamp(0, H - 1)
-    xs = (torch.arange(W) + dx).clamp(0, W - 1)
+    ys = (torch.arange(H, device=t.device) + dy).clamp(0, H - 1)
+    xs = (torch.arange(W, device=t.device) + dx).clamp(0, W - 1)
     return t[ys][:, xs]
 
 
@@ -102,7 +102,7 @@ class _Scorer:
         self.H, self.W = ref.height, ref.width
         self.Kinv = torch.linalg.inv(ref.K)
         self.ref_gray = gray(ref.image)
-        offs = torch.arange(-radius, radius + 1, 2, dtype=torch.float32)
+        offs = torch.arange(-radius, radius + 1, 2, dtype=torch.float32, device=ref.image.device)
         oy, ox = torch.meshgrid(offs, offs, indexing="ij")
         self.offsets = torch.stack([ox.ravel(), oy.ravel()], -1)          # [P, 2]
         self.src = []
@@ -116,7 +116,7 @@ class _Scorer:
         # image, before the -1 shift), and their change over the patch offsets [3, P]
         self.src_grid = []
         for A, b, img, w, h in self.src:
-            norm = torch.tensor([2.0 / w, 2.0 / h, 1.0])
+            norm = torch.tensor([2.0 / w, 2.0 / h, 1.0], device=A.device)
             An, bn = A * norm[:, None], b * norm
             self.src_grid.append((An, bn, An[:, :2] @ self.offsets.T, img))
 
@@ -196,7 +196,7 @@ def _safe(d: torch.Tensor) -> torch.Tensor:
 
 
 def _random_normal_perturbation(n: torch.Tensor, max_deg: float, gen: torch.Generator) -> torch.Tensor:
-    r = torch.randn(n.shape, generator=gen) * math.radians(max_deg)
+    r = torch.randn(n.shape, generator=gen, device=gen.device).to(n.device) * math.radians(max_deg)
     return F.normalize(n + r, dim=-1)
 
 
@@ -207,7 +207,8 @@ def propagate(ref: View, depth: torch.Tensor, normal_world: torch.Tensor, alpha:
     ``normal_world`` [H, W, 3] and ``alpha`` [H, W, 1], scored against ``sources``."""
     H, W = ref.height, ref.width
     scorer = _Scorer(ref, sources, cfg.patch_radius_px)
-    pix_h = pixel_grid(H, W)
+    dev = depth.device
+    pix_h = pixel_grid(H, W, dev)
     rays = pix_h @ scorer.Kinv.T                                           # K^-1 p~
     R = ref.viewmat[:3, :3]
     n = F.normalize(normal_world[..., :3], dim=-1) @ R.T                   # camera space
@@ -215,9 +216,9 @@ def propagate(ref: View, depth: torch.Tensor, normal_world: torch.Tensor, alpha:
     z = depth[..., 0].clone()
     has = (alpha[..., 0] > 0.5) & (z > 0)
     # pixels with nothing rendered start with a fronto-parallel plane at the median depth
-    zmed = z[has].median() if has.any() else torch.tensor(1.0)
+    zmed = z[has].median() if has.any() else torch.tensor(1.0, device=dev)
     z = torch.where(has, z, zmed)
-    n = torch.where(has[..., None], n, torch.tensor([0.0, 0.0, -1.0]))
+    n = torch.where(has[..., None], n, torch.tensor([0.0, 0.0, -1.0], device=dev))
     d = -z * (n * rays).sum(-1)
     pix = pix_h[..., :2].reshape(-1, 2)
     ref_patch = scorer.ref_patches(pix)
@@ -235,7 +236,7 @@ def propagate(ref: View, depth: torch.Tensor, normal_world: torch.Tensor, alpha:
 
     cost = score(n, d)[0]
     n, d, rays_f = n.reshape(-1, 3), d.reshape(-1), rays.reshape(-1, 3)
-    red = ((torch.arange(H)[:, None] + torch.arange(W)[None]) % 2 == 0).reshape(-1)
+    red = ((torch.arange(H, device=dev)[:, None] + torch.arange(W, device=dev)[None]) % 2 == 0).reshape(-1)
     offsets = [(0, 1), (0, -1), (1, 0), (-1, 0), (0, cfg.far_px), (0, -cfg.far_px), (cfg.far_px, 0), (-cfg.far_px, 0)]
     for _ in range(cfg.passes):
         for colour in (red, ~red):
@@ -245,7 +246,8 @@ def propagate(ref: View, depth: torch.Tensor, normal_world: torch.Tensor, alpha:
             for _k in range(cfg.n_random):
                 pn = _random_normal_perturbation(n, cfg.perturb_normal_deg, generator)
                 zz = plane_depth(n, d, rays_f)
-                pz = zz * (1 + cfg.perturb_depth_ratio * (2 * torch.rand(zz.shape, generator=generator) - 1))
+                u = torch.rand(zz.shape, generator=generator, device=generator.device).to(dev)
+                pz = zz * (1 + cfg.perturb_depth_ratio * (2 * u - 1))
                 cands.append((pn, -pz * (pn * rays_f).sum(-1)))
             for cn, cd in cands:
                 # a neighbour's plane (or a perturbation), evaluated at this colour's pixels
@@ -276,9 +278,9 @@ def new_gaussians(ref: View, prop: Propagated, depth: torch.Tensor, alpha: torch
     if len(idx) == 0:
         return None
     if len(idx) > cfg.max_new:
-        idx = idx[torch.randperm(len(idx), generator=generator)[:cfg.max_new]]
+        idx = idx[torch.randperm(len(idx), generator=generator, device=generator.device).to(idx.device)[:cfg.max_new]]
     H, W = z.shape
-    pix = pixel_grid(H, W).reshape(-1, 3)[idx]
+    pix = pixel_grid(H, W, z.device).reshape(-1, 3)[idx]
     Kinv = torch.linalg.inv(ref.K)
     zc = prop.depth.reshape(-1)[idx]
     Xc = (pix @ Kinv.T) * zc[:, None]
@@ -293,17 +295,18 @@ def new_gaussians(ref: View, prop: Propagated, depth: torch.Tensor, alpha: torch
     m = len(idx)
     o = cfg.new_opacity
     return {"means": Xw, "log_scales": torch.log(scales), "quats": q,
-            "opacity_logits": torch.full((m,), math.log(o / (1 - o))),
-            "sh_dc": rgb_to_sh_dc(rgb)[:, None, :], "sh_rest": torch.zeros(m, num_sh_bases(max_sh_degree) - 1, 3)}
+            "opacity_logits": torch.full((m,), math.log(o / (1 - o)), device=z.device),
+            "sh_dc": rgb_to_sh_dc(rgb)[:, None, :],
+            "sh_rest": torch.zeros(m, num_sh_bases(max_sh_degree) - 1, 3, device=z.device)}
 
 
 def _quat_z_to(n: torch.Tensor) -> torch.Tensor:
     """Quaternions (w, x, y, z) rotating +z onto unit vectors ``n`` [M, 3]."""
-    z = torch.tensor([0.0, 0.0, 1.0]).expand_as(n)
+    z = torch.tensor([0.0, 0.0, 1.0], device=n.device).expand_as(n)
     axis = torch.cross(z, n, dim=-1)
     w = 1.0 + (z * n).sum(-1, keepdim=True)
     q = torch.cat([w, axis], -1)
     # n = -z: any axis perpendicular to z
     flip = w[:, 0] < 1e-6
-    q[flip] = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    q[flip] = torch.tensor([0.0, 1.0, 0.0, 0.0], device=n.device)
     return F.normalize(q, dim=-1)

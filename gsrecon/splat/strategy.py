@@ -69,21 +69,25 @@ class Densifier:
     def __init__(self, cfg: DensifyConfig, scene_extent: float):
         self.cfg = cfg
         self.extent = float(scene_extent)
-        self.grad_sum = torch.zeros(0)
-        self.count = torch.zeros(0)
-        self.max_radius = torch.zeros(0)
+        self._zeros(0, torch.device("cpu"))
 
-    def _fit(self, n: int) -> None:
+    def _zeros(self, n: int, device: torch.device) -> None:
+        self.grad_sum = torch.zeros(n, device=device)
+        self.count = torch.zeros(n, device=device)
+        self.max_radius = torch.zeros(n, device=device)
+
+    def _fit(self, n: int, device: torch.device) -> None:
         if self.grad_sum.shape[0] != n:
-            self.grad_sum = torch.zeros(n)
-            self.count = torch.zeros(n)
-            self.max_radius = torch.zeros(n)
+            self._zeros(n, device)
+        elif self.grad_sum.device != device:      # restored from a checkpoint onto another device
+            self.grad_sum, self.count, self.max_radius = (t.to(device) for t in
+                                                          (self.grad_sum, self.count, self.max_radius))
 
     def accumulate(self, means2d_grad: torch.Tensor, radii: torch.Tensor, width: int, height: int) -> None:
         n = means2d_grad.shape[0]
-        self._fit(n)
+        self._fit(n, means2d_grad.device)
         seen = (radii > 0).all(dim=-1)
-        g = means2d_grad.detach() * torch.tensor([width / 2.0, height / 2.0])
+        g = means2d_grad.detach() * torch.tensor([width / 2.0, height / 2.0], device=means2d_grad.device)
         self.grad_sum[seen] += g[seen].norm(dim=-1)
         self.count[seen] += 1
         self.max_radius = torch.maximum(self.max_radius, radii.max(dim=-1).values.float())
@@ -92,7 +96,7 @@ class Densifier:
         """New Gaussians were appended (by propagation): they start with empty statistics."""
         if self.grad_sum.shape[0] == 0:
             return
-        z = torch.zeros(n_new)
+        z = torch.zeros(n_new, device=self.grad_sum.device)
         self.grad_sum = torch.cat([self.grad_sum, z])
         self.count = torch.cat([self.count, z])
         self.max_radius = torch.cat([self.max_radius, z])
@@ -112,7 +116,8 @@ class Densifier:
     def densify_and_prune(self, g: Gaussians, optimizer, generator: torch.Generator, *, prune_big: bool) -> dict:
         cfg = self.cfg
         n = len(g)
-        self._fit(n)
+        dev = g.means.device
+        self._fit(n, dev)
         grad = self.grad_sum / self.count.clamp_min(1)
         high = grad >= cfg.grad_threshold
         big = g.scales.max(dim=-1).values > cfg.clone_scale_ratio * self.extent
@@ -122,7 +127,7 @@ class Densifier:
         # respect the budget: keep the highest gradients
         if int(clone.sum() + split.sum()) > room:
             order = torch.argsort(torch.where(high, grad, torch.full_like(grad, -1.0)), descending=True)
-            allowed = torch.zeros(n, dtype=torch.bool)
+            allowed = torch.zeros(n, dtype=torch.bool, device=dev)
             allowed[order[:room]] = True
             clone &= allowed
             split &= allowed
@@ -134,7 +139,7 @@ class Densifier:
             s = g.scales[split]
             R = quat_to_rotmat(g.quats[split])
             for _ in range(2):
-                z = torch.randn(s.shape, generator=generator) * s
+                z = torch.randn(s.shape, generator=generator, device=generator.device).to(dev) * s
                 extra["means"].append(g.means[split] + (R @ z[..., None])[..., 0])
                 extra["log_scales"].append(torch.log(s / cfg.split_factor))
                 for k in ("quats", "opacity_logits", "sh_dc", "sh_rest"):
@@ -145,9 +150,7 @@ class Densifier:
             prune |= g.scales.max(dim=-1).values > cfg.prune_scale_ratio * self.extent
         keep = ~prune
         replace_parameters(g, optimizer, keep, extra)
-        self.grad_sum = torch.zeros(len(g))
-        self.count = torch.zeros(len(g))
-        self.max_radius = torch.zeros(len(g))
+        self._zeros(len(g), dev)
         return {"cloned": int(clone.sum()), "split": int(split.sum()), "pruned": int((prune & ~split).sum()),
                 "n": len(g)}
 
