@@ -69,6 +69,7 @@ def run(args) -> dict:
     from gsrecon.sfm import PartitionConfig, SfmConfig, partition, run_sfm
     from gsrecon.splat.export import ExportConfig, export_dense
     from gsrecon.splat.config import quality_config
+    from gsrecon.splat.device import resolve_device
     from gsrecon.splat.fit import fit
     from gsrecon.splat.propagation import PropagationConfig
     from gsrecon.synth import preset, synthesize
@@ -114,6 +115,10 @@ def run(args) -> dict:
         from gsrecon.pipeline import load_run_config
 
         base = dataclasses.replace(load_run_config(args.config).fit, log_images_every=0)
+    if args.device:
+        base = dataclasses.replace(base, device=args.device)
+    out["device"] = str(resolve_device(base.device))
+    export_cfg = ExportConfig(device=base.device)
 
     def export_scored(fit_dir, path, ecfg) -> dict:
         """Export ``fit_dir`` with ``ecfg``; time, points and the cloud metrics as georeferenced
@@ -141,13 +146,13 @@ def run(args) -> dict:
             t = time.perf_counter()
             summary = fit(work / "part", work / f"fit_{name}", cfg, resume=False).summary()
             t_fit = time.perf_counter() - t
-        row = export_scored(work / f"fit_{name}", work / f"dense_{name}.ply", ExportConfig())
+        row = export_scored(work / f"fit_{name}", work / f"dense_{name}.ply", export_cfg)
         out["runs"][name] = {"fit_s": t_fit, "summary": summary, **row}
         if args.export_ablation and name == "propagation":
             out["export_ablation"] = {
                 "trained resolution, 2 agreeing views":
                     export_scored(work / f"fit_{name}", work / "dense_ablation.ply",
-                                  ExportConfig(downscale=cfg.downscale, min_views=2)),
+                                  dataclasses.replace(export_cfg, downscale=cfg.downscale, min_views=2)),
                 "twice the resolution, 2 agreeing views":
                     export_scored(work / f"fit_{name}", work / "dense_ablation.ply", ExportConfig(min_views=2)),
                 "twice the resolution, 1 agreeing view (default)": row}
@@ -166,6 +171,7 @@ def main(argv=None) -> int:
     p.add_argument("--export-ablation", action="store_true",
                    help="also export at the training resolution and with 2 agreeing views")
     p.add_argument("--config", help="take the fit settings from this run YAML's fit section (e.g. configs/demo.yaml)")
+    p.add_argument("--device", help="the fit's and the export's torch device (auto, cpu, cuda[:N]; default: the config's)")
     p.add_argument("--work", required=True)
     p.add_argument("--reuse", action="store_true", help="reuse the SfM, partition and finished fits in WORK")
     p.add_argument("--json")
