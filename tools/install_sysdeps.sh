@@ -1,10 +1,14 @@
 #!/usr/bin/env bash
-# System libraries gsrecon needs that pip cannot provide.
+# System libraries and programs gsrecon needs that pip cannot provide.
 # open3d's compiled module links against libusb-1.0 (Debian package libusb-1.0-0).
+# The cfd stage calls OpenFOAM's programs (Debian package openfoam: OpenFOAM v1912 with OpenMPI).
 set -euo pipefail
 missing=()
 if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
   missing+=(libusb-1.0-0)
+fi
+if ! command -v simpleFoam >/dev/null 2>&1; then
+  missing+=(openfoam)
 fi
 if [ ${#missing[@]} -eq 0 ]; then
   exit 0
@@ -19,4 +23,4 @@ else
 fi
 export DEBIAN_FRONTEND=noninteractive
 $SUDO apt-get update -qq
-$SUDO apt-get install -y -qq "${missing[@]}"
+$SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}"

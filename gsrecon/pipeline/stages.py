@@ -6,12 +6,16 @@ scoring against a truth is the pipeline's (:mod:`gsrecon.pipeline.run`), not the
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import pathlib
+import shutil
 import time
 
 import numpy as np
 
+from gsrecon.cfd.case import CfdConfig, load_geometry, write_case
+from gsrecon.cfd.run import run_case
 from gsrecon.core.config import to_dict
 from gsrecon.core.crs import adopt, common_crs, crs_label, parse_crs, require_metric, transform_points, write_sidecar
 from gsrecon.core.errors import InputDataError
@@ -381,6 +385,45 @@ def _fusion_line(r: StageReport) -> str:
             f"mesh {s['mesh_triangles']} triangles")
 
 
+# ---------------------------------------------------------------- cfd
+
+def run_cfd(inputs: dict, out: pathlib.Path, cfg: CfdConfig, *, restart: bool = False) -> StageReport:
+    """The wind around the buildings ``inputs['buildings']`` (a CityJSON file or the buildings stage's folder;
+    ``dtm``: the ground's DTM, whose median under the buildings is the ground height): per direction of
+    ``cfg.directions_deg`` the OpenFOAM case ``wind_DDD/`` written, meshed, checked and solved, with
+    ``results.csv`` (speed and speed ratio at the monitoring points); ``cfd.json`` lists them. A case already
+    written with the same config is resumed from its latest written time."""
+    geom = load_geometry(inputs["buildings"], dtm=inputs.get("dtm"))
+    rows, timings = [], {}
+    for d in cfg.directions_deg:
+        case = out / f"wind_{round(d) % 360:03d}"
+        info = case / "case.json"
+        same = info.is_file() and json.loads(info.read_text()).get("config") == json.loads(json.dumps(to_dict(cfg)))
+        if restart or not same:
+            shutil.rmtree(case, ignore_errors=True)
+            write_case(case, geom, d, cfg)
+        res = run_case(case, np_=cfg.processes)
+        rows.append({"direction_deg": d, "case": case.name, **res.summary()})
+        timings.update({f"{case.name} {k}": v for k, v in res.timings.items()})
+    summary = {"directions": len(rows), "buildings": len(geom.ids), "tallest_m": round(geom.tallest_m, 2),
+               "cells": max(r["cells"] for r in rows), "converged": sum(bool(r["converged"]) for r in rows),
+               "residual_drop_min_orders": min((r["residual_drop_min_orders"] for r in rows
+                                                if r["residual_drop_min_orders"] is not None), default=None),
+               "ratio_max": max(r["ratio_max"] or 0 for r in rows)}
+    write_json(out / "cfd.json", {"summary": summary, "cases": rows, "buildings": str(inputs["buildings"]),
+                                  "config": to_dict(cfg)})
+    return StageReport(summary, timings, table=(["direction_deg", "case", "cells", "iterations", "converged",
+                                                 "residual_drop_min_orders", "ratio_median", "ratio_max",
+                                                 "seconds"], rows))
+
+
+def _cfd_line(r: StageReport) -> str:
+    s = r.summary
+    return (f"{s['directions']} wind direction(s) around {s['buildings']} buildings (H {s['tallest_m']} m): "
+            f"up to {s['cells']} cells, {s['converged']} converged, residuals down >= "
+            f"{s['residual_drop_min_orders']} orders, speed ratio up to {s['ratio_max']}")
+
+
 STAGES: dict[str, Stage] = {s.name: s for s in [
     Stage("synth", "synthetic UAV town + ground truth", SynthConfig, (), ("images/", "cameras.json", "ortho/",
           "lidar/", "gt/"), run_synth, _synth_line, preset=("preset", preset)),
@@ -410,5 +453,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
     Stage("fusion", "terrestrial scan registered onto the UAV cloud (pairs, one CRS, or features + ICP), fused, "
                     "meshed", FusionConfig, ("tls", "uav", "pairs?", "crs?"),
           ("transform.json", "registered.ply", "fused.ply", "mesh.ply", "report.json"), run_fusion, _fusion_line),
-    Stage("cfd", "CFD domain, OpenFOAM case, comfort", None, ("buildings",), (), None, issue="#24"),
+    Stage("cfd", "urban wind: OpenFOAM cases per wind direction (best-practice domain, k-omega SST), meshed, "
+                 "checked, solved; speed ratios at the monitoring points", CfdConfig, ("buildings", "dtm?"),
+          ("cfd.json",), run_cfd, _cfd_line, issue="#24", resumable=True),
 ]}

@@ -1,0 +1,73 @@
+"""Urban wind: ``cfd`` (OpenFOAM cases per wind direction, meshed and solved) and ``cfd-gci`` (the grid
+convergence index over three meshes of one direction)."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+
+from gsrecon.cfd.gci import gci_table
+from gsrecon.cli.common import command, run_stage, stage_config, table
+from gsrecon.core.errors import InputDataError
+from gsrecon.core.io import write_json
+
+
+def cmd_cfd(args) -> int:
+    values = {}
+    if args.directions:
+        values["directions_deg"] = [float(d) for d in args.directions.split(",")]
+    for key in ("cells", "iterations", "processes"):
+        if getattr(args, key) is not None:
+            values[key] = getattr(args, key)
+    cfg = stage_config(args, "cfd", values=values or None)
+    run_stage("cfd", {"buildings": args.buildings, "dtm": args.dtm}, args.out, cfg, restart=args.restart)
+    return 0
+
+
+def _solved(case: pathlib.Path) -> tuple[dict, dict]:
+    info, res = case / "case.json", case / "results.json"
+    if not info.is_file() or not res.is_file():
+        raise InputDataError(f"{case}: not a solved gsrecon CFD case (needs case.json and results.json; run "
+                             f"`gsrecon cfd` with --cells coarse, base and fine)")
+    return json.loads(info.read_text()), json.loads(res.read_text())
+
+
+def cmd_gci(args) -> int:
+    cases = [pathlib.Path(c) for c in (args.coarse, args.base, args.fine)]
+    (ic, rc), (ib, rb), (if_, rf) = (_solved(c) for c in cases)
+    if not (ic["probes_case"] == ib["probes_case"] == if_["probes_case"]):
+        raise InputDataError(f"{', '.join(map(str, cases))}: the three cases have different monitoring points "
+                             f"(they must be the same buildings, direction and monitor spacing)")
+    ratios = (ic["mesh"]["cell_m"] / ib["mesh"]["cell_m"], ib["mesh"]["cell_m"] / if_["mesh"]["cell_m"])
+    if abs(ratios[0] - ratios[1]) > 0.02 * ratios[1] or min(ratios) <= 1:
+        raise InputDataError(f"the cell sizes {ic['mesh']['cell_m']:.3f}, {ib['mesh']['cell_m']:.3f}, "
+                             f"{if_['mesh']['cell_m']:.3f} m do not shrink by one ratio r > 1 (coarse, base, fine)")
+    r = float(np.mean(ratios))
+    out = gci_table({"speed": rf["speeds_ms"]}, {"speed": rb["speeds_ms"]}, {"speed": rc["speeds_ms"]}, r)
+    rows = [{"variable": k, **v["summary"]} for k, v in out.items()]
+    print(table(rows, ["variable", "n", "monotone", "oscillatory", "converged", "gci_fine_max_pct",
+                       "gci_fine_median_pct", "p_median"]))
+    write_json(args.out, {"r": r, "cells": [rc["summary"]["cells"], rb["summary"]["cells"], rf["summary"]["cells"]],
+                          "cases": [str(c) for c in cases], "variables": out})
+    print(f"GCI over {rows[0]['n']} points, r = {r:.3f} -> {args.out}")
+    return 0
+
+
+def register(sub) -> None:
+    c = command(sub, "cfd", cmd_cfd, "urban wind: OpenFOAM cases per wind direction around the buildings, solved")
+    c.add_argument("buildings", help="the buildings stage's folder or a CityJSON file of closed solids")
+    c.add_argument("--out", required=True, help="folder for one case per direction (wind_DDD/) and cfd.json")
+    c.add_argument("--dtm", help="the ground's DTM (GeoTIFF): the ground height under the buildings")
+    c.add_argument("--directions", help="where the wind comes from, degrees clockwise from north, e.g. 270,0")
+    c.add_argument("--cells", choices=["coarse", "base", "fine"], help="the mesh of the GCI sequence")
+    c.add_argument("--iterations", type=int, help="simpleFoam's iteration cap")
+    c.add_argument("--processes", type=int, help="MPI ranks")
+    c.add_argument("--restart", action="store_true", help="write the cases again instead of resuming them")
+    g = command(sub, "cfd-gci", cmd_gci, "grid convergence index over three solved cases (coarse, base, fine)",
+                config=False)
+    g.add_argument("coarse")
+    g.add_argument("base")
+    g.add_argument("fine")
+    g.add_argument("--out", required=True, help="gci.json")

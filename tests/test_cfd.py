@@ -1,0 +1,193 @@
+"""Urban wind: the GCI on analytic sequences, the domain of the guidelines, the OpenFOAM dictionaries, bad
+inputs, and OpenFOAM itself on the empty-domain homogeneity test and the tiny town's coarse case."""
+
+import json
+import math
+import os
+import shutil
+
+import numpy as np
+import pytest
+import trimesh
+
+from gsrecon.cfd import foam
+from gsrecon.cfd.case import (CfdConfig, case_geometry, flow_rotation, graded_layers, load_geometry, log_law,
+                              plan_domain, write_empty_case)
+from gsrecon.cfd.gci import gci, gci_table
+from gsrecon.cfd.run import run_case
+from gsrecon.cli import main
+from gsrecon.core.errors import ConfigError, InputDataError
+from gsrecon.core.frames import RasterGrid
+from gsrecon.core.io.cityjson import BuildingSolid, write_cityjson
+from gsrecon.core.io.rasters import write_geotiff
+
+HAVE_FOAM = shutil.which("simpleFoam") is not None
+needs_foam = pytest.mark.skipif(not HAVE_FOAM and not os.environ.get("CI"),
+                                reason=f"OpenFOAM is not installed ({foam.INSTALL}); in CI its absence fails")
+
+
+def test_gci_recovers_the_order_and_the_exact_value_of_an_analytic_sequence():
+    r, p, f_exact, C = 1.3, 2.0, 4.0, 0.5
+    h = np.array([1.0, r, r * r])                       # fine, base, coarse
+    f = f_exact + C * h ** p
+    g = gci(*f, r)
+    assert g.convergence == "monotone"
+    assert g.p == pytest.approx(p, rel=1e-9)
+    assert g.extrapolated == pytest.approx(f_exact, rel=1e-9)
+    # G_B / (r^p G_F) of an exact power law: e_BC / (r^p e_FB) = f_F / f_B (Roache's check, 1 as f_F -> f_B)
+    assert g.asymptotic_ratio == pytest.approx(f[0] / f[1], rel=1e-9)
+    e_fb = abs((f[1] - f[0]) / f[0])
+    assert g.gci_fine_pct == pytest.approx(100 * 1.25 * e_fb / (r ** p - 1))      # eq. 17
+    assert g.gci_coarse_pct == pytest.approx(r ** p * g.gci_base_pct)               # eq. 19
+    # by hand: f = 4.5, 4.845, 5.42805; p = 2; G_F = 125 * (0.345 / 4.5) / 0.69
+    assert g.gci_fine_pct == pytest.approx(125 * (0.345 / 4.5) / 0.69, rel=1e-9)
+
+
+def test_gci_tells_oscillatory_and_converged_points():
+    assert gci(1.0, 1.1, 1.05, 1.3).convergence == "oscillatory"
+    assert math.isnan(gci(1.0, 1.1, 1.05, 1.3).p)
+    c = gci(2.0, 2.0, 2.1, 1.3)
+    assert c.convergence == "converged" and c.gci_fine_pct == 0
+    with pytest.raises(InputDataError, match="r > 1"):
+        gci(1, 2, 3, 1.0)
+    t = gci_table({"u": [4.5, 1.0]}, {"u": [4.845, 1.1]}, {"u": [5.42805, 1.05]}, 1.3)["u"]["summary"]
+    assert (t["n"], t["monotone"], t["oscillatory"]) == (2, 1, 1)
+
+
+def box(x0, y0, x1, y1, z0, z1) -> trimesh.Trimesh:
+    m = trimesh.creation.box(extents=(x1 - x0, y1 - y0, z1 - z0))
+    m.apply_translation(((x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2))
+    return m
+
+
+def test_the_domain_follows_the_guidelines_and_grows_for_blockage():
+    cfg = CfdConfig()
+    b = box(-5, -5, 5, 5, 0, 10)
+    d = plan_domain([b], cfg)
+    H, R = 10.0, math.hypot(5, 5) + 5.0
+    assert d.tallest_m == H and d.radius_m == pytest.approx(R)
+    assert d.x == pytest.approx((-R - 5 * H, R + 15 * H))
+    assert d.y == pytest.approx((-R - 5 * H, R + 5 * H))
+    assert d.z_top == pytest.approx(6 * H)
+    assert d.blockage == pytest.approx(100 / (2 * (R + 5 * H) * 6 * H))
+    assert not d.enlarged
+    wide = box(-5, -100, 5, 100, 0, 10)                 # a wall across the flow
+    d = plan_domain([wide], cfg)
+    assert d.enlarged and d.blockage <= cfg.max_blockage * 1.001
+
+
+def test_wind_directions_rotate_the_flow_onto_plus_x():
+    assert np.allclose(flow_rotation(270) @ [1, 0], [1, 0])          # a west wind blows east
+    assert np.allclose(flow_rotation(0) @ [0, -1], [1, 0])           # a north wind blows south
+    assert np.allclose(flow_rotation(45) @ [-1, -1] / math.sqrt(2), [1, 0])
+
+
+def test_the_inflow_is_the_log_law_through_the_reference_speed():
+    cfg = CfdConfig(u_ref_ms=5.0, z_ref_m=10.0, z0_m=0.1)
+    assert log_law(10.0, cfg) == pytest.approx(5.0)
+    n, grading = graded_layers(60.0, 1.0, 4.0)
+    assert n > 60 / 4 and grading[0][2] == pytest.approx(1.2 ** (math.ceil(math.log(4) / math.log(1.2)) - 1))
+    assert sum(g[0] for g in grading) == pytest.approx(1.0) and sum(g[1] for g in grading) == pytest.approx(1.0)
+
+
+def test_dictionaries_are_openfoam_syntax(tmp_path):
+    foam.write_dict(tmp_path / "d", {"a": 1.5, "b": (1, 0, 0), "c": {"type": "slip", "on": True},
+                                     "#includeEtc": foam.Raw('"x.cfg"'), "div((nuEff*dev2(T(grad(U)))))": "x"})
+    text = (tmp_path / "d").read_text()
+    assert "FoamFile" in text and "a" in text and "1.5;" in text
+    assert "(1 0 0);" in text and "type" in text and "true;" in text
+    assert '#includeEtc "x.cfg"' in text
+    assert "div((nuEff*dev2(T(grad(U))))) x;" in text
+
+
+def _solid(bid: str, x0, y0, x1, y1, z0, z1, *, open_top=False) -> BuildingSolid:
+    v = np.array([[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0],
+                  [x0, y0, z1], [x1, y0, z1], [x1, y1, z1], [x0, y1, z1]], float)
+    faces = [[[0, 3, 2, 1]], [[4, 5, 6, 7]], [[0, 1, 5, 4]], [[1, 2, 6, 5]], [[2, 3, 7, 6]], [[3, 0, 4, 7]]]
+    sem = ["GroundSurface", "RoofSurface"] + ["WallSurface"] * 4
+    if open_top:
+        faces, sem = faces[:1] + faces[2:], sem[:1] + sem[2:]
+    return BuildingSolid(bid, v, faces, sem)
+
+
+def test_bad_geometry_is_a_clear_error(tmp_path):
+    write_cityjson(tmp_path / "open.city.json", [_solid("b1", 0, 0, 10, 10, 0, 8, open_top=True)])
+    with pytest.raises(InputDataError, match="building b1 is not a closed solid"):
+        load_geometry(tmp_path / "open.city.json")
+    write_cityjson(tmp_path / "ok.city.json", [_solid("b1", 0, 0, 10, 10, 0, 8), _solid("b2", 50, 0, 60, 10, 0, 8)])
+    grid = RasterGrid(-5.0, 20.0, 1.0, 30, 30)                  # covers x -5..25: b2 lies outside
+    write_geotiff(tmp_path / "dtm.tif", np.zeros((30, 30), np.float32), grid, crs=None)
+    with pytest.raises(InputDataError, match="building b2 lies outside the terrain"):
+        load_geometry(tmp_path / "ok.city.json", dtm=tmp_path / "dtm.tif")
+    with pytest.raises(InputDataError, match="no such CityJSON"):
+        load_geometry(tmp_path / "missing")
+    with pytest.raises(ConfigError, match="cfd.cells"):
+        CfdConfig(cells="medium")
+
+
+def test_missing_openfoam_names_the_install_command(monkeypatch, tmp_path):
+    monkeypatch.setattr(foam.shutil, "which", lambda name: None)
+    with pytest.raises(InputDataError, match="apt-get install -y openfoam"):
+        foam.run_program(tmp_path, "blockMesh")
+
+
+@needs_foam
+def test_the_empty_domain_keeps_its_inflow_profile(tmp_path):
+    """The guidelines' homogeneity test: the ABL over flat ground, no buildings, 300 m long."""
+    case = tmp_path / "empty"
+    info = write_empty_case(case, CfdConfig(iterations=300), length_m=300, width_m=60, height_m=60, scale_m=10)
+    res = run_case(case)
+    assert res.converged
+    zs = info["heights_m"]
+    inlet, outlet = res.speeds[:len(zs)], res.speeds[len(zs):]
+    for z in (2.0, 10.0):
+        i = zs.index(z)
+        assert abs(outlet[i] / inlet[i] - 1) <= 0.05, (z, inlet[i], outlet[i])
+
+
+@needs_foam
+def test_the_tiny_towns_coarse_case_meshes_checks_and_converges(tiny_town, tmp_path, capsys):
+    out = tmp_path / "cfd"
+    rc = main(["cfd", str(tiny_town / "gt"), "--out", str(out), "--iterations", "150", "--set", "cell_m=8", "-q"])
+    assert rc == 0, capsys.readouterr().err
+    case = out / "wind_270"
+    assert "Mesh OK." in (case / "log.checkMesh").read_text()
+    res = json.loads((case / "results.json").read_text())
+    s = res["summary"]
+    assert s["cells"] <= 20_000 and s["iterations"] >= 50
+    assert s["residual_drop_min_orders"] >= 2
+    assert s["points"] >= 20 and 0 < s["ratio_median"] < 1.5
+    rows = (case / "results.csv").read_text().splitlines()
+    assert len(rows) == s["points"] + 1
+    info = json.loads((case / "case.json").read_text())
+    assert info["domain"]["blockage"] <= 0.03 + 1e-9
+    # a second call resumes the solved case: nothing is meshed again
+    t_mesh = (case / "log.snappyHexMesh").stat().st_mtime
+    assert main(["cfd", str(tiny_town / "gt"), "--out", str(out), "--iterations", "150", "--set", "cell_m=8",
+                 "-q"]) == 0
+    assert (case / "log.snappyHexMesh").stat().st_mtime == t_mesh
+
+
+@needs_foam
+def test_a_mesher_failure_is_a_clear_error(tiny_town, tmp_path, capsys):
+    geom = load_geometry(tiny_town / "gt")
+    from gsrecon.cfd.case import write_case
+
+    case = tmp_path / "bad"
+    write_case(case, geom, 270.0, CfdConfig(cell_m=8, iterations=10))
+    text = (case / "system/snappyHexMeshDict").read_text()
+    (case / "system/snappyHexMeshDict").write_text(text.replace("castellatedMeshControls", "castellatedMeshControlz"))
+    with pytest.raises(foam.OpenFoamError, match="snappyHexMesh failed on"):
+        run_case(case)
+    assert main(["cfd", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o"), "-q"]) == 2
+    assert "no such CityJSON" in capsys.readouterr().err
+
+
+def test_case_geometry_moves_the_buildings_to_the_origin():
+    from gsrecon.cfd.case import Geometry
+
+    g = Geometry(["a"], [box(100, 200, 110, 210, 5, 15)], ground_z=5.0)
+    meshes, R, centre = case_geometry(g, 0.0)
+    v = meshes[0].vertices
+    assert np.allclose(centre, [105, 205, 5])
+    assert v[:, 2].min() == pytest.approx(0) and np.allclose(v[:, :2].mean(0), 0, atol=1e-9)
