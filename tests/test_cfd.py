@@ -46,6 +46,8 @@ def test_gci_recovers_the_order_and_the_exact_value_of_an_analytic_sequence():
 def test_gci_tells_oscillatory_and_converged_points():
     assert gci(1.0, 1.1, 1.05, 1.3).convergence == "oscillatory"
     assert math.isnan(gci(1.0, 1.1, 1.05, 1.3).p)
+    d = gci(1.0, 1.2, 1.3, 1.3)                         # the change grows as the mesh is refined
+    assert d.convergence == "divergent" and d.p < 0 and math.isnan(d.gci_fine_pct)
     c = gci(2.0, 2.0, 2.1, 1.3)
     assert c.convergence == "converged" and c.gci_fine_pct == 0
     with pytest.raises(InputDataError, match="r > 1"):

@@ -11,8 +11,9 @@ sizes grow by a constant ratio r:
 
 and, as Roache recommends, the Richardson extrapolation f_exact = f_F + (f_F - f_B) / (r^p - 1) and the
 asymptotic-range check G_B / (r^p G_F), which is 1 when the three meshes are in the asymptotic range.
-Convergence is ``monotone`` when (f_C - f_B) / (f_B - f_F) > 0 (p is then defined), ``oscillatory``
-when it is negative, and ``converged`` when the fine and base values agree to rounding.
+Convergence is ``monotone`` when (f_C - f_B) / (f_B - f_F) > 1 (p > 0), ``divergent`` when that ratio lies
+in (0, 1] (the change grows with refinement), ``oscillatory`` when it is negative, and ``converged`` when
+the fine and base values agree to rounding; the index is given for monotone points only.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ class Gci:
     f_base: float
     f_coarse: float
     r: float
-    convergence: str             # monotone | oscillatory | converged
+    convergence: str             # monotone | divergent | oscillatory | converged
     p: float                     # observed order (NaN unless monotone)
     gci_fine_pct: float          # G_F
     gci_base_pct: float          # G_B
@@ -63,8 +64,8 @@ def gci(f_fine: float, f_base: float, f_coarse: float, r: float, *, fs: float = 
         return Gci(*f, r, "oscillatory", nan, nan, nan, nan, nan, nan)
     p = math.log(ratio) / math.log(r)
     rp = r ** p
-    if abs(rp - 1) < 1e-12:
-        return Gci(*f, r, "oscillatory", p, nan, nan, nan, nan, nan)
+    if ratio <= 1 + 1e-12:          # the change grows as the mesh is refined: no order, no index
+        return Gci(*f, r, "divergent", p, nan, nan, nan, nan, nan)
     g_f = 100 * fs * _rel(f[1], f[0]) / (rp - 1)
     g_b = 100 * fs * _rel(f[2], f[1]) / (rp - 1)
     g_c = rp * g_b
@@ -92,6 +93,7 @@ def gci_table(fine: dict, base: dict, coarse: dict, r: float) -> dict:
         out[name] = {"points": [g.to_json() for g in rows],
                      "summary": {"n": len(rows), "monotone": len(mono),
                                  "oscillatory": sum(g.convergence == "oscillatory" for g in rows),
+                                 "divergent": sum(g.convergence == "divergent" for g in rows),
                                  "converged": sum(g.convergence == "converged" for g in rows),
                                  "gci_fine_max_pct": float(gf.max()) if len(gf) else None,
                                  "gci_fine_median_pct": float(np.median(gf)) if len(gf) else None,

@@ -47,7 +47,7 @@ def cmd_gci(args) -> int:
     r = float(np.mean(ratios))
     out = gci_table({"speed": rf["speeds_ms"]}, {"speed": rb["speeds_ms"]}, {"speed": rc["speeds_ms"]}, r)
     rows = [{"variable": k, **v["summary"]} for k, v in out.items()]
-    print(table(rows, ["variable", "n", "monotone", "oscillatory", "converged", "gci_fine_max_pct",
+    print(table(rows, ["variable", "n", "monotone", "divergent", "oscillatory", "converged", "gci_fine_max_pct",
                        "gci_fine_median_pct", "p_median"]))
     write_json(args.out, {"r": r, "cells": [rc["summary"]["cells"], rb["summary"]["cells"], rf["summary"]["cells"]],
                           "cases": [str(c) for c in cases], "variables": out})

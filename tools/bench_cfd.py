@@ -1,0 +1,78 @@
+"""The cfd stage's figures (docs/cfd.md): the empty-domain homogeneity test and one town's cases.
+
+    python tools/bench_cfd.py --work /tmp/bench_cfd [--town runs/demo/synth/gt] [--cells coarse,base,fine]
+        [--iterations 300] [--json docs/bench/cfd.json]
+
+Homogeneity: the ABL over flat ground, 300 m x 60 m x 60 m, meshed as for 10 m buildings; the speed at 2, 5,
+10 and 20 m half a cell from the inlet and from the outlet. Town (a CityJSON file or a buildings folder, default
+the tiny synthetic town made in WORK): one case per mesh of ``--cells`` for the west wind (``WORK/town_CELLS``),
+each step's time; their GCI: ``gsrecon cfd-gci WORK/town_coarse WORK/town_base WORK/town_fine --out F``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import time
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--work", required=True)
+    p.add_argument("--town", help="buildings (CityJSON or folder); default: the tiny synthetic town's truth")
+    p.add_argument("--cells", default="coarse")
+    p.add_argument("--iterations", type=int, default=300)
+    p.add_argument("--cell-m", type=float, default=0.0, help="the base mesh's background cell (0: H / 3)")
+    p.add_argument("--json")
+    args = p.parse_args(argv)
+    os.environ.setdefault("GSRECON_QUIET", "1")
+    from gsrecon.cfd.case import CfdConfig, load_geometry, write_case, write_empty_case
+    from gsrecon.cfd.run import run_case
+    from gsrecon.core.runtime import configure_threads
+
+    configure_threads()
+    work = pathlib.Path(args.work)
+    out = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count()}
+    info = write_empty_case(work / "empty", CfdConfig(iterations=args.iterations), length_m=300, width_m=60,
+                            height_m=60, scale_m=10)
+    res = run_case(work / "empty", restart=True)
+    zs = info["heights_m"]
+    out["homogeneity"] = {"cells": res.cells, "iterations": res.iterations, "converged": res.converged,
+                          "seconds": res.timings,
+                          "rows": [{"z_m": z, "inlet_ms": round(float(res.speeds[i]), 4),
+                                    "outlet_ms": round(float(res.speeds[len(zs) + i]), 4),
+                                    "change": round(float(res.speeds[len(zs) + i] / res.speeds[i] - 1), 4)}
+                                   for i, z in enumerate(zs)]}
+    town = pathlib.Path(args.town) if args.town else None
+    if town is None:
+        from gsrecon.synth import preset, synthesize
+
+        town = work / "town_tiny_0"
+        if not (town / "gt/buildings.city.json").exists():
+            synthesize(preset("tiny", seed=0), town)
+        town = town / "gt"
+    geom = load_geometry(town)
+    cases = {}
+    for cells in args.cells.split(","):
+        cfg = CfdConfig(cells=cells, iterations=args.iterations, cell_m=args.cell_m)
+        case = work / f"town_{cells}"
+        t = time.perf_counter()
+        write_case(case, geom, 270.0, cfg)
+        r = run_case(case, restart=True)
+        cases[cells] = {**r.summary(), "timings": r.timings, "wall_s": round(time.perf_counter() - t, 1),
+                        "speeds": r.speeds.tolist()}
+    out["town"] = {"buildings": str(town), "tallest_m": geom.tallest_m,
+                   "cases": {k: {kk: vv for kk, vv in v.items() if kk != "speeds"} for k, v in cases.items()}}
+    print(json.dumps(out, indent=1))
+    if args.json:
+        from gsrecon.core.io.atomic import write_json
+
+        write_json(args.json, out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
