@@ -31,6 +31,7 @@ def main(argv=None) -> int:
     os.environ.setdefault("GSRECON_QUIET", "1")
     from gsrecon.cfd.case import CfdConfig, load_geometry, write_case, write_empty_case
     from gsrecon.cfd.run import run_case
+    from gsrecon.core.io.atomic import write_json
     from gsrecon.core.runtime import configure_threads
 
     configure_threads()
@@ -66,11 +67,9 @@ def main(argv=None) -> int:
                         "speeds": r.speeds.tolist()}
     out["town"] = {"buildings": str(town), "tallest_m": geom.tallest_m,
                    "cases": {k: {kk: vv for kk, vv in v.items() if kk != "speeds"} for k, v in cases.items()}}
-    print(json.dumps(out, indent=1))
     if args.json:
-        from gsrecon.core.io.atomic import write_json
-
         write_json(args.json, out)
+    print(json.dumps(out, indent=1))
     return 0
 
 

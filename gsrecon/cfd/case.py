@@ -42,7 +42,11 @@ import shapely
 import trimesh
 
 from gsrecon.cfd.foam import Raw, write_dict
+from gsrecon.core.crs import parse_crs
 from gsrecon.core.errors import ConfigError, InputDataError
+from gsrecon.core.io.atomic import read_json
+from gsrecon.core.io.cityjson import read_cityjson, solid_to_trimesh
+from gsrecon.core.io.rasters import read_geotiff
 
 log = logging.getLogger(__name__)
 
@@ -424,9 +428,6 @@ def load_geometry(path, *, dtm=None) -> Geometry:
     """The buildings of a CityJSON file (or of the ``buildings.city.json`` in a folder), each checked to be
     a closed solid, and the ground height: the median of the DTM (a GeoTIFF) under their footprints, else
     their lowest vertex. An open solid, or a building outside the DTM, is an error naming it."""
-    from gsrecon.core.io.cityjson import read_cityjson, solid_to_trimesh
-    from gsrecon.core.io.atomic import read_json
-
     path = pathlib.Path(path)
     if path.is_dir():
         path = path / "buildings.city.json"
@@ -446,8 +447,6 @@ def load_geometry(path, *, dtm=None) -> Geometry:
     ref = read_json(path).get("metadata", {}).get("referenceSystem")
     crs_wkt = None
     if ref:
-        from gsrecon.core.crs import parse_crs
-
         crs_wkt = parse_crs(f"EPSG:{str(ref).rstrip('/').split('/')[-1]}", str(path)).to_wkt()
     allv = np.concatenate([m.vertices for m in meshes])
     ground = float(allv[:, 2].min())
@@ -457,8 +456,6 @@ def load_geometry(path, *, dtm=None) -> Geometry:
 
 
 def _dtm_ground(dtm, solids, meshes) -> float:
-    from gsrecon.core.io.rasters import read_geotiff
-
     r = read_geotiff(dtm)
     z = np.asarray(r.array, dtype=np.float64)
     heights = []
