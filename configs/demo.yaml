@@ -10,4 +10,8 @@ fit:
   iterations: 800
   downscale: 4
   densify: {max_gaussians: 20000}
+# the coarse wind case, one direction (west), background cells of 8 m x 1.3 (docs/cfd.md)
+cfd:
+  cell_m: 8
+  iterations: 300
 stages: [synth, check, sfm, partition, fit, export, segment, ground, buildings, uav-ground, uav-buildings, fusion, cfd]

@@ -193,3 +193,59 @@ def test_case_geometry_moves_the_buildings_to_the_origin():
     v = meshes[0].vertices
     assert np.allclose(centre, [105, 205, 5])
     assert v[:, 2].min() == pytest.approx(0) and np.allclose(v[:, :2].mean(0), 0, atol=1e-9)
+
+
+def test_weibull_fit_recovers_known_shape_and_scale():
+    from gsrecon.cfd.comfort import fit_weibull
+
+    rng = np.random.default_rng(0)
+    for k, c in ((2.0, 4.5), (1.4, 3.0)):
+        v = c * rng.weibull(k, 20_000)
+        w = fit_weibull(v, location="zero")
+        assert abs(w.k / k - 1) < 0.03 and abs(w.c / c - 1) < 0.03, (k, c, w)
+        w3 = fit_weibull(v)                                   # location fitted (eq. 20): near zero here
+        assert abs(w3.c / c - 1) < 0.05 and w3.mu < 0.1 * c
+
+
+def test_a_point_of_known_exceedance_gets_its_category():
+    from gsrecon.cfd.comfort import ComfortConfig, Weibull, categories, exceedance
+
+    # one direction, A = 1, k = 2, c = 4 m/s, mu = 0; a point at ratio 0.5: P(V_ped > v) = exp(-(v / 2)^2)
+    climate = {270.0: (1.0, Weibull(2.0, 4.0, 0.0))}
+    ratios = {270.0: np.array([0.5, 1.5])}
+    p = exceedance(ratios, climate, 3.6)
+    assert p[0] == pytest.approx(math.exp(-(1.8 ** 2)))
+    cats = categories(ratios, climate, ComfortConfig(records="hourly"))
+    # by hand, point 0: 8760 exp(-(1.8)^2) = 342.6 > 52 times at 3.6 m/s: not I; 8760 exp(-(2.7)^2) = 5.9
+    # <= 52 at 5.4, 8760 exp(-(3.8)^2) = 0.0047 <= 12 at 7.6, and ~0 at 15.2: category II
+    assert cats["category"][0] == "II"
+    # point 1 (ratio 1.5, V_station = V / 1.5): 8760 exp(-(12.5/6)^2) = 113 > 12 at 12.5 m/s: category V
+    assert cats["category"][1] == "V"
+    nen = categories(ratios, climate, ComfortConfig(criteria="nen8100"))
+    # P(V > 5) at point 0 = exp(-(2.5)^2) = 0.19 %: class A; at point 1 = exp(-(5/6)^2) = 50 %: class E
+    assert list(nen["category"]) == ["A", "E"]
+
+
+def test_station_files_are_checked(tmp_path):
+    from gsrecon.cfd.comfort import read_station
+
+    (tmp_path / "s.csv").write_text("direction,speed_ms\n270,4\n")
+    with pytest.raises(InputDataError, match="missing column.*direction_deg"):
+        read_station(tmp_path / "s.csv")
+    (tmp_path / "t.csv").write_text("direction_deg,speed_ms\n270,fast\n")
+    with pytest.raises(InputDataError, match="line 2"):
+        read_station(tmp_path / "t.csv")
+
+
+def test_every_direction_samples_the_same_world_points(tmp_path):
+    from gsrecon.cfd.case import Geometry, write_case
+
+    g = Geometry(["a", "b"], [box(0, 0, 10, 10, 0, 12), box(30, 5, 40, 20, 0, 8)], ground_z=0.0)
+    cfg = CfdConfig(monitor_spacing_m=4.0)
+    a = write_case(tmp_path / "w270", g, 270.0, cfg)
+    b = write_case(tmp_path / "w0", g, 0.0, cfg)
+    assert len(a["probes_world"]) > 20
+    assert np.allclose(a["probes_world"], b["probes_world"])
+    R = np.asarray(b["rotation"])
+    local = np.asarray(b["probes_case"])[:, :2]
+    assert np.allclose(local @ R, np.asarray(b["probes_world"])[:, :2] - np.asarray(b["origin"])[:2])

@@ -16,16 +16,16 @@ def test_stages_lists_built_and_unbuilt(capsys):
     assert main(["stages"]) == 0
     rows = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()[2:]}
     assert rows["fit"].split()[1] == "yes" and rows["export"].split()[1] == "yes"
-    assert "not yet (#24)" in rows["cfd"]
+    assert rows["cfd"].split()[1] == "yes"
 
 
 def test_run_twice_skips_and_reports(tmp_path, capsys):
     cfg = tmp_path / "run.yaml"
-    cfg.write_text("synth: {preset: tiny, seed: 2}\nstages: [synth, check, ground, buildings, cfd]\n")
+    cfg.write_text("synth: {preset: tiny, seed: 2}\nstages: [synth, check, ground, buildings]\n")
     out = tmp_path / "runs" / "t"
     assert main(["run", "--config", str(cfg), "--out", str(out), "-q", *SMALL]) == 0
     text = capsys.readouterr().out
-    assert "not built yet (#24)" in text and "results in" in text
+    assert "results in" in text
     m = json.loads((out / "synth" / "manifest.json").read_text())
     assert m["stage"] == "synth" and m["config"]["seed"] == 2 and m["config"]["lots_x"] == 1
     assert m["summary"]["n_buildings"] == 1

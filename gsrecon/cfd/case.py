@@ -224,8 +224,8 @@ def graded_layers(height: float, first: float, cell: float, growth: float = 1.2)
 
 
 def monitor_points(meshes: list[trimesh.Trimesh], dom: Domain, spacing: float, height: float) -> np.ndarray:
-    """Points ``height`` above the ground on a grid of ``spacing`` inside the densified zone, outside
-    every building by at least half a spacing (case frame)."""
+    """Points ``height`` above the ground on a grid of ``spacing`` inside the densified zone (radius
+    ``dom.radius_m`` about the origin), outside every building of ``meshes`` by at least half a spacing."""
     r = dom.radius_m
     g = np.arange(-r, r + 1e-9, spacing)
     X, Y = np.meshgrid(g, g)
@@ -262,12 +262,15 @@ def write_case(case, geom: Geometry, direction_deg: float, cfg: CfdConfig) -> di
     _write_mesh_dicts(case, dom, sizes, (nx, ny, nz), grading)
     # the same points on every mesh of a GCI sequence: the spacing does not follow ``cells``
     spacing = cfg.monitor_spacing_m or 2 * (cfg.building_cell_m or dom.tallest_m / 6)
-    probes = monitor_points(meshes, dom, spacing, cfg.probe_height_m)
-    if len(probes) == 0:
+    # a north-up grid about the centre, the same world points for every direction, rotated into this case
+    north, _, _ = case_geometry(geom, 270.0)
+    grid = monitor_points(north, dom, spacing, cfg.probe_height_m)
+    if len(grid) == 0:
         raise InputDataError(f"no monitoring point: a grid of {spacing:.1f} m finds no open ground within "
                              f"{dom.radius_m:.1f} m of the buildings' centre (set cfd.monitor_spacing_m smaller)")
+    probes = np.column_stack([grid[:, :2] @ R.T, grid[:, 2]])
     _write_physics(case, cfg, probes)
-    world = np.column_stack([probes[:, :2] @ R + centre[:2], probes[:, 2] + centre[2]])   # R^-1 = R^T
+    world = np.column_stack([grid[:, :2] + centre[:2], grid[:, 2] + centre[2]])
     info = {"direction_deg": direction_deg, "cells": cfg.cells, "rotation": R.tolist(), "origin": centre.tolist(),
             "crs_wkt": geom.crs_wkt, "buildings": geom.ids, "domain": dataclasses.asdict(dom),
             "mesh": {**dataclasses.asdict(sizes), "background": [nx, ny, nz],

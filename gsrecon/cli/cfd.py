@@ -3,13 +3,15 @@ convergence index over three meshes of one direction)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 
 import numpy as np
 
+from gsrecon.cfd.comfort import ComfortConfig, comfort
 from gsrecon.cfd.gci import gci_table
-from gsrecon.cli.common import command, run_stage, stage_config, table
+from gsrecon.cli.common import command, command_config, print_config, run_stage, stage_config, table
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io import write_json
 
@@ -55,6 +57,24 @@ def cmd_gci(args) -> int:
     return 0
 
 
+STATION = pathlib.Path(__file__).resolve().parents[1] / "cfd" / "station_synthetic.csv"
+
+
+def cmd_comfort(args) -> int:
+    cfg = command_config(ComfortConfig, args, "comfort")
+    if args.records:
+        cfg = dataclasses.replace(cfg, records=args.records)
+    if args.criteria:
+        cfg = dataclasses.replace(cfg, criteria=args.criteria)
+    print_config("comfort", cfg)
+    info = comfort(args.cfd, args.wind or STATION, args.out, cfg)
+    print(table(info["climate"], ["direction_deg", "mean_speed_ms", "A", "c", "k", "mu"]))
+    cats = ", ".join(f"{k}: {v}" for k, v in info["categories"].items())
+    print(f"comfort at {info['points']} points ({cfg.criteria}; {info['share_of_records_simulated']:.0%} of the "
+          f"{info['records']} records in simulated sectors): {cats} -> {args.out}")
+    return 0
+
+
 def register(sub) -> None:
     c = command(sub, "cfd", cmd_cfd, "urban wind: OpenFOAM cases per wind direction around the buildings, solved")
     c.add_argument("buildings", help="the buildings stage's folder or a CityJSON file of closed solids")
@@ -65,6 +85,13 @@ def register(sub) -> None:
     c.add_argument("--iterations", type=int, help="simpleFoam's iteration cap")
     c.add_argument("--processes", type=int, help="MPI ranks")
     c.add_argument("--restart", action="store_true", help="write the cases again instead of resuming them")
+    m = command(sub, "cfd-comfort", cmd_comfort, "pedestrian comfort at the monitoring points from a station's "
+                                                 "wind records (Weibull per direction, eq. 20)")
+    m.add_argument("cfd", help="the folder gsrecon cfd wrote (cfd.json and its solved cases)")
+    m.add_argument("--wind", help="station CSV (direction_deg, speed_ms); default: the shipped synthetic year")
+    m.add_argument("--out", required=True, help="folder for comfort.csv and comfort.json")
+    m.add_argument("--records", choices=["hourly", "daily"], help="hourly means or daily maxima")
+    m.add_argument("--criteria", choices=["paper", "nen8100"], help="Table 4 of the paper, or NEN 8100")
     g = command(sub, "cfd-gci", cmd_gci, "grid convergence index over three solved cases (coarse, base, fine)",
                 config=False)
     g.add_argument("coarse")

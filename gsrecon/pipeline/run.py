@@ -283,6 +283,20 @@ def _score_text(s: dict) -> str:
     return ""
 
 
+def _cfd_source(ctx: RunContext) -> tuple[str, str] | None:
+    """(buildings step, its ground step) whose solids the wind flows around: the lidar's, else the images'."""
+    if "buildings" in ctx.cfg.stages and ctx.source("lidar") is not None:
+        return "buildings", "ground"
+    if "uav-buildings" in ctx.cfg.stages and ctx.source("images") is not None and "export" in ctx.cfg.stages:
+        return "uav-buildings", "uav-ground"
+    return None
+
+
+def _cfd_files(ctx: RunContext) -> dict:
+    b, g = _cfd_source(ctx)
+    return {"buildings": ctx.dir(b) / "buildings.city.json", "dtm": ctx.dir(g) / "dtm.tif"}
+
+
 def _synth_file(rel: str) -> Callable[[RunContext], pathlib.Path]:
     return lambda ctx: ctx.synth / rel
 
@@ -338,7 +352,9 @@ STEPS: list[Step] = [
                                                                                      "register the scan onto",
          inputs=lambda ctx: {**_fusion_files(ctx), "crs": ctx.cfg.input.crs}, hashed=_fusion_files,
          score=_score_fusion),
-    Step("cfd", "cfd", "CFD domain, OpenFOAM case, comfort"),
+    Step("cfd", "cfd", "urban wind around the buildings (an OpenFOAM case per wind direction, solved)", "cfd",
+         skip=lambda ctx: None if _cfd_source(ctx) else "no buildings step in this run",
+         inputs=lambda ctx: _cfd_files(ctx), hashed=lambda ctx: _cfd_files(ctx)),
 ]
 STEP_NAMES = [s.name for s in STEPS]
 SECTIONS = list(dict.fromkeys(s.section for s in STEPS if s.section))
