@@ -249,3 +249,25 @@ def test_every_direction_samples_the_same_world_points(tmp_path):
     R = np.asarray(b["rotation"])
     local = np.asarray(b["probes_case"])[:, :2]
     assert np.allclose(local @ R, np.asarray(b["probes_world"])[:, :2] - np.asarray(b["origin"])[:2])
+
+
+def test_kriging_a_smooth_field_beats_nothing_and_keeps_off_the_buildings():
+    from gsrecon.cfd.grid import GridConfig, wind_grid
+
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(0, 100, (60, 2))
+    field = lambda x, y: 0.5 + 0.004 * x + 0.002 * y + 0.05 * np.sin(x / 20)  # noqa: E731
+    v = field(xy[:, 0], xy[:, 1])
+    g = wind_grid(xy, v, GridConfig(gsd_m=5.0, models=("linear", "gaussian", "spherical")),
+                  valid=lambda x, y: ~((x > 40) & (x < 60) & (y > 40) & (y < 60)))
+    assert g.model in ("linear", "gaussian", "spherical")
+    assert g.loo[g.model]["rmse"] <= min(g.loo[m]["rmse"] for m in ("linear", "gaussian", "spherical"))
+    assert g.loo[g.model]["rmse"] < 0.1 * v.std()                 # far better than the mean
+    assert g.loo["linear_interpolation"]["n"] < 60                 # hull points have no linear prediction
+    X, Y = g.grid.centres()
+    inner = (X > 10) & (X < 90) & (Y > 10) & (Y < 90) & np.isfinite(g.values)
+    assert np.abs(g.values[inner] - field(X[inner], Y[inner])).max() < 0.02
+    hole = (X > 40) & (X < 60) & (Y > 40) & (Y < 60)
+    assert np.isnan(g.values[hole]).all()
+    with pytest.raises(InputDataError, match="at least 10"):
+        wind_grid(xy[:5], v[:5])

@@ -42,7 +42,7 @@ import shapely
 import trimesh
 
 from gsrecon.cfd.foam import Raw, write_dict
-from gsrecon.core.crs import parse_crs
+from gsrecon.core.crs import parse_crs, read_sidecar
 from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.io.atomic import read_json
 from gsrecon.core.io.cityjson import read_cityjson, solid_to_trimesh
@@ -451,6 +451,8 @@ def load_geometry(path, *, dtm=None) -> Geometry:
     crs_wkt = None
     if ref:
         crs_wkt = parse_crs(f"EPSG:{str(ref).rstrip('/').split('/')[-1]}", str(path)).to_wkt()
+    elif read_sidecar(path.with_name("buildings.stl")) is not None:     # a CRS without an EPSG code
+        crs_wkt = read_sidecar(path.with_name("buildings.stl")).to_wkt()
     allv = np.concatenate([m.vertices for m in meshes])
     ground = float(allv[:, 2].min())
     if dtm is not None:

@@ -8,12 +8,17 @@ import json
 import pathlib
 
 import numpy as np
+import shapely
+from pyproj import CRS
 
+from gsrecon.cfd.case import load_geometry
 from gsrecon.cfd.comfort import ComfortConfig, comfort
 from gsrecon.cfd.gci import gci_table
+from gsrecon.cfd.grid import GridConfig, wind_grid
 from gsrecon.cli.common import command, command_config, print_config, run_stage, stage_config, table
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io import write_json
+from gsrecon.core.io.rasters import write_geotiff
 
 
 def cmd_cfd(args) -> int:
@@ -75,6 +80,44 @@ def cmd_comfort(args) -> int:
     return 0
 
 
+def cmd_grid(args) -> int:
+    cfg = command_config(GridConfig, args, "grid")
+    if args.gsd:
+        cfg = dataclasses.replace(cfg, gsd_m=args.gsd)
+    print_config("grid", cfg)
+    cfd_dir, out = pathlib.Path(args.cfd), pathlib.Path(args.out)
+    index = cfd_dir / "cfd.json"
+    if not index.is_file():
+        raise InputDataError(f"{cfd_dir}: not a cfd stage folder (no cfd.json; run `gsrecon cfd` first)")
+    run = json.loads(index.read_text())
+    cases = [c for c in run["cases"] if args.direction is None or float(c["direction_deg"]) == args.direction]
+    if not cases:
+        raise InputDataError(f"{index}: no case for the direction {args.direction}")
+    geom = load_geometry(run["buildings"])
+    rows = []
+    for c in cases:
+        case = cfd_dir / c["case"]
+        info, res = _solved(case)
+        pts = np.asarray(info["probes_world"])
+        zone = shapely.Point(*info["origin"][:2]).buffer(info["domain"]["radius_m"])
+        foot = shapely.union_all([shapely.MultiPoint([tuple(p) for p in m.vertices[:, :2]]).convex_hull
+                                  for m in geom.meshes])
+        area = zone.difference(foot)
+        g = wind_grid(pts[:, :2], res["ratios"], cfg, valid=lambda x, y: shapely.contains_xy(area, x, y))
+        crs = CRS.from_wkt(info["crs_wkt"]) if info.get("crs_wkt") else None
+        name = f"ratio_{c['case'].split('_')[-1]}.tif"
+        write_geotiff(out / name, g.values, g.grid, crs=crs, nodata=float("nan"))
+        rows.append({"direction_deg": c["direction_deg"], "raster": name, "model": g.model,
+                     "parameters": g.parameters, "loo": g.loo})
+    write_json(out / "grid.json", {"config": dataclasses.asdict(cfg), "rasters": rows})
+    flat = [{"direction_deg": r["direction_deg"], "model": r["model"],
+             "kriging_loo_rmse": r["loo"][r["model"]]["rmse"],
+             "linear_loo_rmse": r["loo"]["linear_interpolation"]["rmse"]} for r in rows]
+    print(table(flat, ["direction_deg", "model", "kriging_loo_rmse", "linear_loo_rmse"]))
+    print(f"{len(rows)} speed-ratio raster(s) at {cfg.gsd_m:g} m -> {out}")
+    return 0
+
+
 def register(sub) -> None:
     c = command(sub, "cfd", cmd_cfd, "urban wind: OpenFOAM cases per wind direction around the buildings, solved")
     c.add_argument("buildings", help="the buildings stage's folder or a CityJSON file of closed solids")
@@ -92,6 +135,12 @@ def register(sub) -> None:
     m.add_argument("--out", required=True, help="folder for comfort.csv and comfort.json")
     m.add_argument("--records", choices=["hourly", "daily"], help="hourly means or daily maxima")
     m.add_argument("--criteria", choices=["paper", "nen8100"], help="Table 4 of the paper, or NEN 8100")
+    k = command(sub, "cfd-grid", cmd_grid, "the speed ratio at pedestrian level on a raster (ordinary kriging "
+                                           "of the monitoring points; variogram by leave-one-out)")
+    k.add_argument("cfd", help="the folder gsrecon cfd wrote")
+    k.add_argument("--out", required=True, help="folder for ratio_DDD.tif and grid.json")
+    k.add_argument("--direction", type=float, help="only this wind direction (default: every case)")
+    k.add_argument("--gsd", type=float, help="raster cell (m), default 2")
     g = command(sub, "cfd-gci", cmd_gci, "grid convergence index over three solved cases (coarse, base, fine)",
                 config=False)
     g.add_argument("coarse")

@@ -1,0 +1,114 @@
+"""``gsrecon cfd-grid``: the wind at pedestrian level on a raster, by ordinary kriging of the monitoring
+points (pykrige), as the splatting paper does for its web map.
+
+The variogram model is chosen among ``models`` by leave-one-out: each point is predicted from all the others
+(the variogram fitted again without it), and the model of the smallest RMSE is used on the whole raster.
+Linear interpolation (scipy's Delaunay ``LinearNDInterpolator``) is scored by the same leave-one-out for
+comparison; points outside the others' hull have no linear prediction and are left out of its score. The
+raster follows the package convention (:class:`gsrecon.core.frames.RasterGrid`), north up, in the case's CRS;
+cells beyond the monitoring zone or inside a building are nodata.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from gsrecon.core.errors import ConfigError, InputDataError
+from gsrecon.core.frames import RasterGrid
+
+MODELS = ("linear", "power", "gaussian", "spherical", "exponential")
+
+
+@dataclasses.dataclass(frozen=True)
+class GridConfig:
+    gsd_m: float = 2.0
+    models: tuple[str, ...] = MODELS    # variogram models tried (leave-one-out picks one)
+    nlags: int = 6
+
+    def __post_init__(self):
+        if self.gsd_m <= 0:
+            raise ConfigError(f"grid.gsd_m must be > 0, got {self.gsd_m}")
+        bad = [m for m in self.models if m not in MODELS]
+        if bad or not self.models:
+            raise ConfigError(f"grid.models: unknown {bad} (choose from {', '.join(MODELS)})")
+
+
+def _krige(xy, v, model: str, nlags: int):
+    from pykrige.ok import OrdinaryKriging
+
+    return OrdinaryKriging(xy[:, 0], xy[:, 1], v, variogram_model=model, nlags=nlags, verbose=False,
+                           enable_plotting=False)
+
+
+def loo_kriging(xy: np.ndarray, v: np.ndarray, model: str, nlags: int = 6) -> np.ndarray:
+    """Leave-one-out predictions of ordinary kriging with ``model``."""
+    out = np.empty(len(v))
+    keep = np.ones(len(v), bool)
+    for i in range(len(v)):
+        keep[i] = False
+        ok = _krige(xy[keep], v[keep], model, nlags)
+        z, _ = ok.execute("points", xy[i:i + 1, 0], xy[i:i + 1, 1])
+        out[i] = float(np.asarray(z)[0])
+        keep[i] = True
+    return out
+
+
+def loo_linear(xy: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Leave-one-out predictions of linear interpolation (NaN outside the others' hull)."""
+    from scipy.interpolate import LinearNDInterpolator
+
+    out = np.empty(len(v))
+    keep = np.ones(len(v), bool)
+    for i in range(len(v)):
+        keep[i] = False
+        out[i] = float(LinearNDInterpolator(xy[keep], v[keep])(xy[i:i + 1])[0])
+        keep[i] = True
+    return out
+
+
+def _scores(pred: np.ndarray, v: np.ndarray) -> dict:
+    ok = np.isfinite(pred)
+    e = pred[ok] - v[ok]
+    return {"n": int(ok.sum()), "rmse": float(np.sqrt(np.mean(e ** 2))) if ok.any() else None,
+            "mae": float(np.mean(np.abs(e))) if ok.any() else None}
+
+
+@dataclasses.dataclass
+class WindGrid:
+    grid: RasterGrid
+    values: np.ndarray          # [H, W] float32, NaN off the zone
+    variance: np.ndarray        # [H, W] kriging variance
+    model: str
+    parameters: list
+    loo: dict                   # model -> scores, and "linear"
+
+
+def wind_grid(xy, values, cfg: GridConfig = GridConfig(), *, valid=None) -> WindGrid:
+    """Krige ``values`` at points ``xy`` [P, 2] (world x, y) onto a raster covering them; ``valid(x, y)``
+    (arrays of cell centres) -> bool says which cells get a value."""
+    xy = np.asarray(xy, dtype=np.float64)
+    v = np.asarray(values, dtype=np.float64)
+    if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) != len(v):
+        raise InputDataError(f"kriging needs [P, 2] points and P values, got {list(xy.shape)} and {len(v)}")
+    if len(v) < 10:
+        raise InputDataError(f"kriging needs at least 10 monitoring points, got {len(v)}")
+    if not np.isfinite(v).all():
+        raise InputDataError("kriging: the values hold NaN or inf")
+    loo = {m: _scores(loo_kriging(xy, v, m, cfg.nlags), v) for m in cfg.models}
+    best = min(loo, key=lambda m: loo[m]["rmse"] if loo[m]["rmse"] is not None else math.inf)
+    loo["linear_interpolation"] = _scores(loo_linear(xy, v), v)
+    lo, hi = xy.min(0), xy.max(0)
+    grid = RasterGrid.covering(lo[0], lo[1], hi[0], hi[1], cfg.gsd_m)
+    X, Y = grid.centres()
+    on = np.ones(X.shape, bool) if valid is None else np.asarray(valid(X, Y), bool)
+    ok = _krige(xy, v, best, cfg.nlags)
+    z, s2 = ok.execute("points", X[on], Y[on])
+    values_r = np.full(X.shape, np.nan, np.float32)
+    var_r = np.full(X.shape, np.nan, np.float32)
+    values_r[on] = np.asarray(z, dtype=np.float32)
+    var_r[on] = np.asarray(s2, dtype=np.float32)
+    params = [float(p) for p in np.atleast_1d(ok.variogram_model_parameters)]
+    return WindGrid(grid, values_r, var_r, best, params, loo)
