@@ -24,12 +24,14 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import math
 import pathlib
 
 import numpy as np
 
 from gsrecon.core.errors import ConfigError, InputDataError
+from gsrecon.core.io.atomic import atomic_path, write_json
 
 TABLE4 = {"I": (3.6, 5.4, 15.2), "II": (5.4, 7.6, 15.2), "III": (7.6, 9.9, 15.2), "IV": (9.9, 12.5, 15.2)}
 TABLE4_TIMES = (52, 12, 1)          # times a year each threshold may be exceeded
@@ -170,10 +172,6 @@ def comfort(cfd_dir, station, out_dir, cfg: ComfortConfig = ComfortConfig()) -> 
     """Comfort at the monitoring points of the solved cases of ``cfd_dir`` (the cfd stage's folder) under the
     station's wind climate: ``comfort.csv`` (per point: position, ratio per direction, what the criteria
     need, category) and ``comfort.json`` (the climate, the paper's Table 5, and the categories' counts)."""
-    import json
-
-    from gsrecon.core.io.atomic import atomic_path, write_json
-
     cfd_dir, out_dir = pathlib.Path(cfd_dir), pathlib.Path(out_dir)
     index = cfd_dir / "cfd.json"
     if not index.is_file():
