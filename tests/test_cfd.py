@@ -168,6 +168,20 @@ def test_the_tiny_towns_coarse_case_meshes_checks_and_converges(tiny_town, tmp_p
     assert main(["cfd", str(tiny_town / "gt"), "--out", str(out), "--iterations", "150", "--set", "cell_m=8",
                  "-q"]) == 0
     assert (case / "log.snappyHexMesh").stat().st_mtime == t_mesh
+    # comfort under the shipped synthetic station year, and the speed-ratio raster
+    assert main(["cfd-comfort", str(out), "--out", str(tmp_path / "comfort"), "-q"]) == 0
+    c = json.loads((tmp_path / "comfort" / "comfort.json").read_text())
+    assert c["records"] == 8760 and 0 < c["share_of_records_simulated"] < 1
+    assert sum(c["categories"].values()) == c["points"] == s["points"]
+    assert [r["direction_deg"] for r in c["climate"]] == [270.0]
+    assert main(["cfd-grid", str(out), "--out", str(tmp_path / "grid"), "-q"]) == 0
+    gj = json.loads((tmp_path / "grid" / "grid.json").read_text())["rasters"][0]
+    assert gj["raster"] == "ratio_270.tif" and gj["loo"][gj["model"]]["rmse"] < 0.2
+    from gsrecon.core.io.rasters import read_geotiff
+
+    r = read_geotiff(tmp_path / "grid" / "ratio_270.tif")
+    vals = np.asarray(r.array, float)
+    assert np.isfinite(vals).mean() > 0.3 and np.nanmax(vals) < 1.5
 
 
 @needs_foam
