@@ -150,7 +150,9 @@ def test_the_empty_domain_keeps_its_inflow_profile(tmp_path):
 @needs_foam
 def test_the_tiny_towns_coarse_case_meshes_checks_and_converges(tiny_town, tmp_path, capsys):
     out = tmp_path / "cfd"
-    rc = main(["cfd", str(tiny_town / "gt"), "--out", str(out), "--iterations", "150", "--set", "cell_m=8", "-q"])
+    trees = ["--trees", str(tiny_town / "gt" / "trees.json")]
+    rc = main(["cfd", str(tiny_town / "gt"), "--out", str(out), "--iterations", "150", "--set", "cell_m=8", *trees,
+               "-q"])
     assert rc == 0, capsys.readouterr().err
     case = out / "wind_270"
     assert "Mesh OK." in (case / "log.checkMesh").read_text()
@@ -163,10 +165,12 @@ def test_the_tiny_towns_coarse_case_meshes_checks_and_converges(tiny_town, tmp_p
     assert len(rows) == s["points"] + 1
     info = json.loads((case / "case.json").read_text())
     assert info["domain"]["blockage"] <= 0.03 + 1e-9
+    assert info["trees"] > 0 and "cellZoneSet trees now size" in (case / "log.topoSet").read_text()
+    assert "Porosity region canopy" in (case / "log.simpleFoam").read_text()
     # a second call resumes the solved case: nothing is meshed again
     t_mesh = (case / "log.snappyHexMesh").stat().st_mtime
     assert main(["cfd", str(tiny_town / "gt"), "--out", str(out), "--iterations", "150", "--set", "cell_m=8",
-                 "-q"]) == 0
+                 *trees, "-q"]) == 0
     assert (case / "log.snappyHexMesh").stat().st_mtime == t_mesh
     # comfort under the shipped synthetic station year, and the speed-ratio raster
     assert main(["cfd-comfort", str(out), "--out", str(tmp_path / "comfort"), "-q"]) == 0
@@ -249,6 +253,26 @@ def test_station_files_are_checked(tmp_path):
     (tmp_path / "t.csv").write_text("direction_deg,speed_ms\n270,fast\n")
     with pytest.raises(InputDataError, match="line 2"):
         read_station(tmp_path / "t.csv")
+
+
+def test_tree_crowns_become_a_drag_zone(tmp_path):
+    from gsrecon.cfd.case import Geometry, read_trees, write_case
+
+    (tmp_path / "trees.json").write_text(json.dumps({"trees": [
+        {"id": "t1", "crown_center": [20.0, -5.0, 6.0], "crown_radii_m": [3.0, 2.0, 2.5]}]}))
+    crowns = read_trees(tmp_path / "trees.json")
+    assert crowns.tolist() == [[20.0, -5.0, 2.5, 3.5, 8.5]]
+    g = Geometry(["a"], [box(0, 0, 10, 10, 0, 12)], ground_z=0.0, trees=crowns)
+    info = write_case(tmp_path / "c", g, 270.0, CfdConfig(tree_drag_cd=0.25, leaf_area_density=2.0))
+    assert info["trees"] == 1
+    topo = (tmp_path / "c/system/topoSetDict").read_text()
+    assert "cylinderToCell" in topo and "radius 2.500" in topo and "setToCellZone" in topo
+    assert "(1 1 1)" in (tmp_path / "c/constant/fvOptions").read_text()             # f = 2 C_d a = 1
+    off = write_case(tmp_path / "d", g, 270.0, CfdConfig(trees=False))
+    assert off["trees"] == 0 and not (tmp_path / "d/system/topoSetDict").exists()
+    (tmp_path / "bad.json").write_text(json.dumps({"trees": [{"id": "t9", "crown_center": [1, 2]}]}))
+    with pytest.raises(InputDataError, match="tree t9 needs crown_center"):
+        read_trees(tmp_path / "bad.json")
 
 
 def test_every_direction_samples_the_same_world_points(tmp_path):

@@ -79,6 +79,9 @@ class CfdConfig:
     monitor_spacing_m: float = 0.0      # monitoring points on a grid in the densified zone; 0: twice the base
                                         # mesh's cell at the buildings
     processes: int = 1                  # MPI ranks of snappyHexMesh and simpleFoam
+    trees: bool = True                  # tree crowns (when given) as canopy drag
+    tree_drag_cd: float = 0.2           # canopy drag coefficient C_d
+    leaf_area_density: float = 1.0      # a, m2 of leaves per m3 of crown
 
     def __post_init__(self):
         if self.cells not in CELLS:
@@ -121,6 +124,7 @@ class Geometry:
     meshes: list[trimesh.Trimesh]
     ground_z: float
     crs_wkt: str | None = None
+    trees: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 5)))   # [T, 5]: x, y, r, z0, z1
 
     @property
     def tallest_m(self) -> float:
@@ -270,15 +274,55 @@ def write_case(case, geom: Geometry, direction_deg: float, cfg: CfdConfig) -> di
                              f"{dom.radius_m:.1f} m of the buildings' centre (set cfd.monitor_spacing_m smaller)")
     probes = np.column_stack([grid[:, :2] @ R.T, grid[:, 2]])
     _write_physics(case, cfg, probes)
+    crowns = _write_trees(case, geom, R, centre, cfg)
     world = np.column_stack([grid[:, :2] + centre[:2], grid[:, 2] + centre[2]])
     info = {"direction_deg": direction_deg, "cells": cfg.cells, "rotation": R.tolist(), "origin": centre.tolist(),
             "crs_wkt": geom.crs_wkt, "buildings": geom.ids, "domain": dataclasses.asdict(dom),
             "mesh": {**dataclasses.asdict(sizes), "background": [nx, ny, nz],
                      "background_cells": nx * ny * nz},
-            "u_star_ms": friction_velocity(cfg), "config": dataclasses.asdict(cfg),
+            "u_star_ms": friction_velocity(cfg), "config": dataclasses.asdict(cfg), "trees": crowns,
             "probes_case": probes.tolist(), "probes_world": world.tolist()}
     (case / "case.json").write_text(json.dumps(info, indent=1))
     return info
+
+
+def _write_trees(case: pathlib.Path, geom: Geometry, R: np.ndarray, centre: np.ndarray, cfg: CfdConfig) -> int:
+    """Tree crowns as vertical cylinders of cells (``system/topoSetDict``, the cell zone ``trees``) with the
+    canopy drag S_u = -C_d a |U| U (``constant/fvOptions``: explicitPorositySource, Darcy-Forchheimer with
+    d = 0 and f = 2 C_d a in every direction). Returns the number of crowns."""
+    if not cfg.trees or len(geom.trees) == 0:
+        return 0
+    actions = []
+    for i, (x, y, r, z0, z1) in enumerate(geom.trees):
+        cx, cy = (np.array([x, y]) - centre[:2]) @ R.T
+        actions.append(f"    {{ name treeCells; type cellSet; action {'new' if i == 0 else 'add'}; source cylinderToCell; "
+                       f"p1 ({cx:.3f} {cy:.3f} {z0 - centre[2]:.3f}); p2 ({cx:.3f} {cy:.3f} {z1 - centre[2]:.3f}); "
+                       f"radius {r:.3f}; }}")
+    actions.append("    { name trees; type cellZoneSet; action new; source setToCellZone; set treeCells; }")
+    write_dict(case / "system/topoSetDict", {"actions": Raw("(\n" + "\n".join(actions) + "\n)")})
+    f = 2 * cfg.tree_drag_cd * cfg.leaf_area_density
+    write_dict(case / "constant/fvOptions", {"canopy": {
+        "type": "explicitPorositySource",
+        "explicitPorositySourceCoeffs": {
+            "selectionMode": "cellZone", "cellZone": "trees", "type": "DarcyForchheimer",
+            "d": (0, 0, 0), "f": (f, f, f),
+            "coordinateSystem": {"origin": (0, 0, 0), "rotation": {"type": "none"}}}}})
+    return len(geom.trees)
+
+
+def read_trees(path) -> np.ndarray:
+    """Tree crowns [T, 5] (x, y, radius, bottom z, top z) of a trees.json (``gsrecon synth``'s truth layout:
+    ``crown_center`` and ``crown_radii_m`` per tree)."""
+    doc = read_json(path)
+    rows = []
+    for t in doc.get("trees", []):
+        try:
+            (x, y, z), (rx, ry, rz) = t["crown_center"], t["crown_radii_m"]
+        except (KeyError, TypeError, ValueError):
+            raise InputDataError(f"{path}: tree {t.get('id', len(rows))} needs crown_center [x, y, z] and "
+                                 f"crown_radii_m [rx, ry, rz]") from None
+        rows.append((x, y, 0.5 * (rx + ry), z - rz, z + rz))
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 5)
 
 
 def write_empty_case(case, cfg: CfdConfig, *, length_m: float, width_m: float, height_m: float,
@@ -427,7 +471,7 @@ def _write_physics(case: pathlib.Path, cfg: CfdConfig, probes: np.ndarray) -> No
                                                   "coeffs": {"n": (cfg.processes, 1, 1), "order": "xyz"}})
 
 
-def load_geometry(path, *, dtm=None) -> Geometry:
+def load_geometry(path, *, dtm=None, trees=None) -> Geometry:
     """The buildings of a CityJSON file (or of the ``buildings.city.json`` in a folder), each checked to be
     a closed solid, and the ground height: the median of the DTM (a GeoTIFF) under their footprints, else
     their lowest vertex. An open solid, or a building outside the DTM, is an error naming it."""
@@ -457,7 +501,8 @@ def load_geometry(path, *, dtm=None) -> Geometry:
     ground = float(allv[:, 2].min())
     if dtm is not None:
         ground = _dtm_ground(dtm, solids, meshes)
-    return Geometry([s.id for s in solids], meshes, ground, crs_wkt)
+    crowns = read_trees(trees) if trees is not None else np.zeros((0, 5))
+    return Geometry([s.id for s in solids], meshes, ground, crs_wkt, crowns)
 
 
 def _dtm_ground(dtm, solids, meshes) -> float:

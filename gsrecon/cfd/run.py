@@ -74,6 +74,8 @@ def mesh_case(case, *, np_: int = 1) -> dict:
     for step in MESH_STEPS:
         args = ("-overwrite",) if step == "snappyHexMesh" else ()
         timings[step] = run_program(case, step, *args).seconds
+    if (case / "system/topoSetDict").is_file():          # the tree crowns' cell zone
+        timings["topoSet"] = run_program(case, "topoSet").seconds
     check = (case / "log.checkMesh").read_text(errors="replace")
     m = re.search(r"Failed (\d+) mesh checks", check)
     if m:

@@ -293,8 +293,13 @@ def _cfd_source(ctx: RunContext) -> tuple[str, str] | None:
 
 
 def _cfd_files(ctx: RunContext) -> dict:
+    """The buildings and their DTM; on the synthetic town also its tree crowns (as the lidar's buildings take
+    its true tree mask)."""
     b, g = _cfd_source(ctx)
-    return {"buildings": ctx.dir(b) / "buildings.city.json", "dtm": ctx.dir(g) / "dtm.tif"}
+    files = {"buildings": ctx.dir(b) / "buildings.city.json", "dtm": ctx.dir(g) / "dtm.tif"}
+    if ctx.truth:
+        files["trees"] = ctx.synth / "gt" / "trees.json"
+    return files
 
 
 def _synth_file(rel: str) -> Callable[[RunContext], pathlib.Path]:

@@ -393,7 +393,7 @@ def run_cfd(inputs: dict, out: pathlib.Path, cfg: CfdConfig, *, restart: bool = 
     ``cfg.directions_deg`` the OpenFOAM case ``wind_DDD/`` written, meshed, checked and solved, with
     ``results.csv`` (speed and speed ratio at the monitoring points); ``cfd.json`` lists them. A case already
     written with the same config is resumed from its latest written time."""
-    geom = load_geometry(inputs["buildings"], dtm=inputs.get("dtm"))
+    geom = load_geometry(inputs["buildings"], dtm=inputs.get("dtm"), trees=inputs.get("trees"))
     rows, timings = [], {}
     for d in cfg.directions_deg:
         case = out / f"wind_{round(d) % 360:03d}"
@@ -454,6 +454,6 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
                     "meshed", FusionConfig, ("tls", "uav", "pairs?", "crs?"),
           ("transform.json", "registered.ply", "fused.ply", "mesh.ply", "report.json"), run_fusion, _fusion_line),
     Stage("cfd", "urban wind: OpenFOAM cases per wind direction (best-practice domain, k-omega SST), meshed, "
-                 "checked, solved; speed ratios at the monitoring points", CfdConfig, ("buildings", "dtm?"),
+                 "checked, solved; speed ratios at the monitoring points", CfdConfig, ("buildings", "dtm?", "trees?"),
           ("cfd.json",), run_cfd, _cfd_line, issue="#24", resumable=True),
 ]}
