@@ -4,6 +4,7 @@ inputs, and OpenFOAM itself on the empty-domain homogeneity test and the tiny to
 import json
 import math
 import os
+import pathlib
 import shutil
 
 import numpy as np
@@ -134,9 +135,10 @@ def test_missing_openfoam_names_the_install_command(monkeypatch, tmp_path):
 
 
 @needs_foam
-def test_the_empty_domain_keeps_its_inflow_profile(tmp_path):
+def test_the_empty_domain_keeps_its_inflow_profile(tmp_path, monkeypatch):
     """The guidelines' homogeneity test: the ABL over flat ground, no buildings, 300 m long."""
-    case = tmp_path / "empty"
+    monkeypatch.chdir(tmp_path)
+    case = pathlib.Path("runs/empty")                   # a relative case folder, as `gsrecon run` gives
     info = write_empty_case(case, CfdConfig(iterations=300), length_m=300, width_m=60, height_m=60, scale_m=10)
     res = run_case(case)
     assert res.converged

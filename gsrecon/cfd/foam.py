@@ -117,7 +117,7 @@ def run_program(case, program: str, *args: str, np: int = 1, log_name: str | Non
     """Run OpenFOAM's ``program`` on ``case`` (under ``mpirun -np np`` with ``-parallel`` when np > 1),
     writing its output to ``case/log.NAME``; ``on_line(line)`` sees every line as it comes. A non-zero exit
     is an :class:`OpenFoamError` with the log's last lines."""
-    case = pathlib.Path(case)
+    case = pathlib.Path(case).resolve()        # the program runs in the case folder
     require(program)
     cmd = [program, "-case", str(case), *args]
     if np > 1:
