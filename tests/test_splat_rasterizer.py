@@ -76,10 +76,23 @@ def test_fast_matches_dense_reference(seed, camera_model, device):
     assert_match(*render_both(params, vm, K, w, h, camera_model=camera_model, background=bg))
 
 
-@pytest.mark.parametrize("tile_size", [1, 4, 7, 8, 16, 32])
+@pytest.mark.parametrize("tile_size", [1, 4, 7, 8, 16, 32, None])
 def test_tile_size_does_not_change_the_image(tile_size):
     params, vm, K = random_scene(300, 45, 37, 11)
     assert_match(*render_both(params, vm, K, 45, 37, tile_size=tile_size))
+
+
+def test_the_default_tile_size_follows_the_gaussians_size():
+    from gsrecon.splat.rasterizer import choose_tile_size
+
+    def chosen(scale):
+        (means, quats, scales, opac, _), vm, K = random_scene(3000, 256, 256, 3, scale=scale)
+        p = project_gaussians(means, quats / quats.norm(dim=-1, keepdim=True), scales, vm, K, "pinhole",
+                              0.01, 1e10, 0.3)
+        return choose_tile_size(p.means2d, p.cov2d, opac, p.valid, 256, 256)
+
+    assert chosen((0.002, 0.006)) == 4          # about a pixel: small tiles evaluate fewer empty pixels
+    assert chosen((0.3, 0.6)) == 16             # tens of pixels: large tiles bin fewer pairs
 
 
 def test_opaque_scene_early_termination_matches():

@@ -80,6 +80,21 @@ def reset_peak() -> None:
         pass
 
 
+def tile_sizes(text: str) -> list:
+    """``--tile-sizes``: integers, or ``auto`` (the rasterizer's default: chosen per render)."""
+    return [None if s.strip() == "auto" else int(s) for s in text.split(",")]
+
+
+def chosen_tile_size(params, vm, K, W, H) -> int:
+    """The tile size ``rasterize(tile_size=None)`` picks for this scene."""
+    from gsrecon.splat.projection import project_gaussians
+    from gsrecon.splat.rasterizer import choose_tile_size
+
+    means, quats, scales, opac, _ = params
+    p = project_gaussians(means, quats / quats.norm(dim=-1, keepdim=True), scales, vm, K, "pinhole", 0.01, 1e10, 0.3)
+    return choose_tile_size(p.means2d, p.cov2d, opac, p.valid, W, H)
+
+
 def run_one(spec: dict) -> dict:
     """Time one configuration (called in a subprocess)."""
     import torch
@@ -120,6 +135,8 @@ def run_one(spec: dict) -> dict:
             fwd.append(t1 - t0)
             full.append(t2 - t0)
     scale = H / rows
+    if spec["impl"] == "fast" and spec["tile_size"] is None:
+        spec = {**spec, "chosen_tile_size": chosen_tile_size(params, vm, K, W, rows)}
     return {**spec, "rows_timed": rows, "fwd_s": statistics.median(fwd) * scale,
             "fwd_bwd_s": statistics.median(full) * scale, "pairs": pairs * scale,
             "peak_mb": peak_memory_mb(dev) - base,
@@ -186,7 +203,7 @@ def main(argv=None) -> int:
         return 0
     rows = []
     if args.garden:
-        for ts in map(int, args.tile_sizes.split(",")):
+        for ts in tile_sizes(args.tile_sizes):
             rows += garden(args.garden, args.threads, args.device, ts, args.reps)
         for r in rows:
             print(f"garden cam {r['camera']} {r['width']}x{r['height']} N={r['n']} tile {r['tile_size']}: "
@@ -196,7 +213,7 @@ def main(argv=None) -> int:
         for size in args.sizes.split(","):
             W, H = map(int, size.split("x"))
             for n in map(int, args.counts.split(",")):
-                impls = [("fast", ts) for ts in map(int, args.tile_sizes.split(","))]
+                impls = [("fast", ts) for ts in tile_sizes(args.tile_sizes)]
                 if not args.no_dense:
                     impls.append(("dense", 0))
                 for impl, ts in impls:
@@ -215,7 +232,8 @@ def main(argv=None) -> int:
                     if "skipped" in r:
                         print(f"{impl:5s} N={n:7d} {size:9s} skipped: {r['skipped']}", flush=True)
                         continue
-                    print(f"{impl:5s} ts={ts:2d} N={n:7d} {size:9s} fwd {r['fwd_s']:8.3f} s  fwd+bwd "
+                    label = f"auto({r['chosen_tile_size']})" if ts is None and impl == "fast" else f"{ts:2d}"
+                    print(f"{impl:5s} ts={label} N={n:7d} {size:9s} fwd {r['fwd_s']:8.3f} s  fwd+bwd "
                           f"{r['fwd_bwd_s']:8.3f} s  peak {r['peak_mb']:7.0f} MB  "
                           f"{r['pairs'] / r['fwd_bwd_s'] / 1e6:7.1f} M pairs/s"
                           + ("  (dense timed on %d rows, scaled)" % r["rows_timed"] if r["extrapolated"] else ""),

@@ -186,7 +186,7 @@ def plan_domain(meshes: list[trimesh.Trimesh], cfg: CfdConfig) -> Domain:
     enlarged = block > cfg.max_blockage
     if enlarged:
         f = math.sqrt(block / cfg.max_blockage)
-        log.warning("cfd: blockage %.1f %% > %.1f %%: the sides and the top are moved out by %.2fx",
+        log.warning("cfd: blockage %.2f %% > %.2f %%: the sides and the top are moved out by %.3fx",
                     100 * block, 100 * cfg.max_blockage, f)
         half, top = half * f, top * f
         block = blockage_ratio(meshes, 2 * half, top)

@@ -186,7 +186,7 @@ class SplatModule(pl.LightningModule):
 
 
 @torch.no_grad()
-def evaluate_views(gaussians: Gaussians, views: list[View], *, sh_degree: int, tile_size: int = 8) -> dict:
+def evaluate_views(gaussians: Gaussians, views: list[View], *, sh_degree: int, tile_size: int | None = 8) -> dict:
     """PSNR / SSIM / L1 over ``views`` (the held-out ones)."""
     rows = []
     dev = gaussians.means.device

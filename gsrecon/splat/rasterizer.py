@@ -59,6 +59,48 @@ class TilePlan:
         return self.n_tx * self.n_ty
 
 
+def _pixel_boxes(means2d, cov2d, opacities, valid, width: int, height: int):
+    """Per Gaussian the pixel bounding box (u0, u1, v0, v1) of its opacity-aware radius, whether it draws
+    anything, and the radius [N, 2]."""
+    r = pixel_radii(cov2d, opacities)
+    # pixel u is covered when |u + 0.5 - mx| <= rx
+    u0 = torch.ceil(means2d[:, 0] - r[:, 0] - 0.5).clamp(0, width - 1)
+    u1 = torch.floor(means2d[:, 0] + r[:, 0] - 0.5).clamp(-1, width - 1)
+    v0 = torch.ceil(means2d[:, 1] - r[:, 1] - 0.5).clamp(0, height - 1)
+    v1 = torch.floor(means2d[:, 1] + r[:, 1] - 0.5).clamp(-1, height - 1)
+    on = valid & (r[:, 0] > 0) & (u0 <= u1) & (v0 <= v1) \
+        & (means2d[:, 0] - r[:, 0] - 0.5 <= width) & (means2d[:, 1] - r[:, 1] - 0.5 <= height)
+    return u0, u1, v0, v1, on, r
+
+
+TILE_SIZES = (4, 8, 16)
+PAIR_COST = 10.0      # one tile-Gaussian pair (binning, sort, gathers) in units of one compositing slot
+
+
+@torch.no_grad()
+def choose_tile_size(means2d, cov2d, opacities, valid, width: int, height: int, chunk: int = CHUNK_K,
+                     sizes=TILE_SIZES) -> int:
+    """The tile size of the least predicted work: compositing slots (items x tile pixels x ``chunk``) plus
+    ``PAIR_COST`` per tile-Gaussian pair. The pairs per size come from each Gaussian's tile span, O(N) with no
+    binning; the items from a Poisson guess of the tiles' counts: the occupied tiles n (1 - exp(-pairs / n)),
+    each one item at least, else the pairs over ``chunk`` plus half an item of padding per occupied tile. Small Gaussians favour small tiles (fewer pixels evaluated per Gaussian), large ones large
+    tiles (fewer pairs). ``tools/bench_rasterizer.py --tile-sizes auto,16,8,4`` compares the choice with every
+    fixed size."""
+    u0, u1, v0, v1, on, _ = _pixel_boxes(means2d, cov2d, opacities, valid, width, height)
+    u0, u1, v0, v1 = u0[on], u1[on], v0[on], v1[on]
+    best, best_cost = sizes[-1], math.inf
+    for ts in sizes:
+        n_tiles = math.ceil(width / ts) * math.ceil(height / ts)
+        span = (torch.floor(u1 / ts) - torch.floor(u0 / ts) + 1) * (torch.floor(v1 / ts) - torch.floor(v0 / ts) + 1)
+        n_pairs = float(span.sum())
+        occupied = n_tiles * -math.expm1(-n_pairs / n_tiles)
+        items = max(n_pairs / chunk + 0.5 * occupied, occupied)
+        cost = items * ts * ts * chunk + PAIR_COST * n_pairs
+        if cost < best_cost:
+            best, best_cost = ts, cost
+    return best
+
+
 def bin_tiles(means2d: torch.Tensor, cov2d: torch.Tensor, opacities: torch.Tensor, depths: torch.Tensor,
               valid: torch.Tensor, width: int, height: int, tile_size: int, chunk: int = CHUNK_K) -> TilePlan:
     """Assign visible Gaussians to the tiles their bounding boxes touch, sorted by depth."""
@@ -66,14 +108,7 @@ def bin_tiles(means2d: torch.Tensor, cov2d: torch.Tensor, opacities: torch.Tenso
         dev = means2d.device
         N = means2d.shape[0]
         n_tx, n_ty = math.ceil(width / tile_size), math.ceil(height / tile_size)
-        r = pixel_radii(cov2d, opacities)
-        # pixel u is covered when |u + 0.5 - mx| <= rx
-        u0 = torch.ceil(means2d[:, 0] - r[:, 0] - 0.5).clamp(0, width - 1)
-        u1 = torch.floor(means2d[:, 0] + r[:, 0] - 0.5).clamp(-1, width - 1)
-        v0 = torch.ceil(means2d[:, 1] - r[:, 1] - 0.5).clamp(0, height - 1)
-        v1 = torch.floor(means2d[:, 1] + r[:, 1] - 0.5).clamp(-1, height - 1)
-        on = valid & (r[:, 0] > 0) & (u0 <= u1) & (v0 <= v1) \
-            & (means2d[:, 0] - r[:, 0] - 0.5 <= width) & (means2d[:, 1] - r[:, 1] - 0.5 <= height)
+        u0, u1, v0, v1, on, r = _pixel_boxes(means2d, cov2d, opacities, valid, width, height)
         radii = torch.where(on[:, None], torch.ceil(r), torch.zeros_like(r)).to(torch.int32)
         idx = torch.nonzero(on).squeeze(1)
         tx0 = (u0[idx] // tile_size).long()
@@ -272,7 +307,7 @@ class _Composite(torch.autograd.Function):
 
 def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height, *,
               camera_model="pinhole", background=None, near=0.01, far=1e10, eps2d=0.3,
-              tile_size=16, max_batch_elems: int = MAX_BATCH_ELEMS) -> RasterResult:
+              tile_size: int | None = 16, max_batch_elems: int = MAX_BATCH_ELEMS) -> RasterResult:
     """Render N Gaussians to an image (differentiable in means, quats, scales, opacities, colors).
 
     Args:
@@ -283,7 +318,9 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height
         background: [C] colour behind the Gaussians (default 0).
         near, far: camera-space z range of the means that are drawn.
         eps2d: added to the diagonal of every Sigma2D (EWA low-pass), in px^2.
-        tile_size: tile edge in pixels.
+        tile_size: tile edge in pixels; None chooses it from the projected Gaussians
+            (:func:`choose_tile_size`; not the default: on gsplat's garden scene it picks a size 30-90 %
+            slower than 16, docs/benchmarks.md). The image does not depend on it beyond float rounding.
 
     Returns a :class:`RasterResult`; ``result.means2d.grad`` holds d loss / d means2d after backward.
 
@@ -292,12 +329,15 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height
         scales, opacities outside [0, 1], width or height < 1.
     """
     check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, height, camera_model, background)
-    if not isinstance(tile_size, int) or tile_size < 1:
-        raise ValueError(f"tile_size must be a positive integer, got {tile_size!r}")
+    if tile_size is not None and (not isinstance(tile_size, int) or tile_size < 1):
+        raise ValueError(f"tile_size must be a positive integer or None, got {tile_size!r}")
     proj = project_gaussians(means, quats, scales, viewmat, K, camera_model, near, far, eps2d)
     means2d = proj.means2d
     if means2d.requires_grad:
         means2d.retain_grad()
+    if tile_size is None:
+        tile_size = choose_tile_size(means2d.detach(), proj.cov2d.detach(), opacities.detach(), proj.valid,
+                                     width, height)
     plan = bin_tiles(means2d.detach(), proj.cov2d.detach(), opacities.detach(), proj.depths.detach(),
                      proj.valid, width, height, tile_size)
     C = colors.shape[1]
