@@ -12,8 +12,9 @@ import pytest
 import trimesh
 
 from gsrecon.cfd import foam
-from gsrecon.cfd.case import (CfdConfig, case_geometry, flow_rotation, graded_layers, load_geometry, log_law,
-                              plan_domain, write_empty_case)
+from gsrecon.cfd.case import (CfdConfig, case_geometry, flow_rotation, graded_layers, log_law, plan_domain,
+                              write_case, write_empty_case)
+from gsrecon.cfd.geometry import Geometry, load_geometry, read_trees
 from gsrecon.cfd.gci import gci, gci_table
 from gsrecon.cfd.run import run_case
 from gsrecon.cli import main
@@ -193,8 +194,6 @@ def test_the_tiny_towns_coarse_case_meshes_checks_and_converges(tiny_town, tmp_p
 @needs_foam
 def test_a_mesher_failure_is_a_clear_error(tiny_town, tmp_path, capsys):
     geom = load_geometry(tiny_town / "gt")
-    from gsrecon.cfd.case import write_case
-
     case = tmp_path / "bad"
     write_case(case, geom, 270.0, CfdConfig(cell_m=8, iterations=10))
     text = (case / "system/snappyHexMeshDict").read_text()
@@ -206,8 +205,6 @@ def test_a_mesher_failure_is_a_clear_error(tiny_town, tmp_path, capsys):
 
 
 def test_case_geometry_moves_the_buildings_to_the_origin():
-    from gsrecon.cfd.case import Geometry
-
     g = Geometry(["a"], [box(100, 200, 110, 210, 5, 15)], ground_z=5.0)
     meshes, R, centre = case_geometry(g, 0.0)
     v = meshes[0].vertices
@@ -258,8 +255,6 @@ def test_station_files_are_checked(tmp_path):
 
 
 def test_tree_crowns_become_a_drag_zone(tmp_path):
-    from gsrecon.cfd.case import Geometry, read_trees, write_case
-
     (tmp_path / "trees.json").write_text(json.dumps({"trees": [
         {"id": "t1", "crown_center": [20.0, -5.0, 6.0], "crown_radii_m": [3.0, 2.0, 2.5]}]}))
     crowns = read_trees(tmp_path / "trees.json")
@@ -278,8 +273,6 @@ def test_tree_crowns_become_a_drag_zone(tmp_path):
 
 
 def test_every_direction_samples_the_same_world_points(tmp_path):
-    from gsrecon.cfd.case import Geometry, write_case
-
     g = Geometry(["a", "b"], [box(0, 0, 10, 10, 0, 12), box(30, 5, 40, 20, 0, 8)], ground_z=0.0)
     cfg = CfdConfig(monitor_spacing_m=4.0)
     a = write_case(tmp_path / "w270", g, 270.0, cfg)

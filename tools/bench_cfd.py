@@ -29,7 +29,8 @@ def main(argv=None) -> int:
     p.add_argument("--json")
     args = p.parse_args(argv)
     os.environ.setdefault("GSRECON_QUIET", "1")
-    from gsrecon.cfd.case import CfdConfig, load_geometry, write_case, write_empty_case
+    from gsrecon.cfd.case import CfdConfig, write_case, write_empty_case
+    from gsrecon.cfd.geometry import load_geometry
     from gsrecon.cfd.run import run_case
     from gsrecon.core.io.atomic import write_json
     from gsrecon.core.runtime import configure_threads

@@ -11,7 +11,7 @@ import numpy as np
 import shapely
 from pyproj import CRS
 
-from gsrecon.cfd.case import load_geometry
+from gsrecon.cfd.geometry import load_geometry
 from gsrecon.cfd.comfort import ComfortConfig, comfort
 from gsrecon.cfd.gci import gci_table
 from gsrecon.cfd.grid import GridConfig, wind_grid

@@ -14,7 +14,8 @@ import time
 
 import numpy as np
 
-from gsrecon.cfd.case import CfdConfig, load_geometry, write_case
+from gsrecon.cfd.case import CfdConfig, write_case
+from gsrecon.cfd.geometry import load_geometry
 from gsrecon.cfd.run import run_case
 from gsrecon.core.config import to_dict
 from gsrecon.core.crs import adopt, common_crs, crs_label, parse_crs, require_metric, transform_points, write_sidecar
