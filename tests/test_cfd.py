@@ -129,6 +129,18 @@ def test_bad_geometry_is_a_clear_error(tmp_path):
         CfdConfig(cells="medium")
 
 
+def test_a_failed_mesh_check_is_a_clear_error(tmp_path):
+    from gsrecon.cfd.run import checked_cells
+
+    log = tmp_path / "log.checkMesh"
+    log.write_text("Mesh stats\n    cells:            51685\n ***Max skewness = 4.91, 6 highly skew faces detected\n"
+                   "\nFailed 1 mesh checks.\n")
+    with pytest.raises(foam.OpenFoamError, match="checkMesh failed 1 check.*Max skewness = 4.91"):
+        checked_cells(log)
+    log.write_text("Mesh stats\n    cells:            9784\n\nMesh OK.\n")
+    assert checked_cells(log) == 9784
+
+
 def test_missing_openfoam_names_the_install_command(monkeypatch, tmp_path):
     monkeypatch.setattr(foam.shutil, "which", lambda name: None)
     with pytest.raises(InputDataError, match="apt-get install -y openfoam"):

@@ -76,14 +76,20 @@ def mesh_case(case, *, np_: int = 1) -> dict:
         timings[step] = run_program(case, step, *args).seconds
     if (case / "system/topoSetDict").is_file():          # the tree crowns' cell zone
         timings["topoSet"] = run_program(case, "topoSet").seconds
-    check = (case / "log.checkMesh").read_text(errors="replace")
+    return {"timings": timings, "cells": checked_cells(case / "log.checkMesh")}
+
+
+def checked_cells(log_path) -> int:
+    """The cell count of a checkMesh log; a failed check is an :class:`OpenFoamError` naming the checks."""
+    log_path = pathlib.Path(log_path)
+    check = log_path.read_text(errors="replace")
     m = re.search(r"Failed (\d+) mesh checks", check)
     if m:
         bad = [s.strip() for s in check.splitlines() if s.strip().startswith("***")]
-        raise OpenFoamError(f"checkMesh failed {m.group(1)} check(s) on {case}: " + "; ".join(bad)
-                            + f" (see {case / 'log.checkMesh'})")
+        raise OpenFoamError(f"checkMesh failed {m.group(1)} check(s) on {log_path.parent}: " + "; ".join(bad)
+                            + f" (see {log_path})")
     cells = re.search(r"^\s*cells:\s+(\d+)", check, re.M)
-    return {"timings": timings, "cells": int(cells.group(1)) if cells else 0}
+    return int(cells.group(1)) if cells else 0
 
 
 def run_case(case, *, np_: int = 1, restart: bool = False) -> CaseRun:
@@ -103,7 +109,7 @@ def run_case(case, *, np_: int = 1, restart: bool = False) -> CaseRun:
         return done
     timings = {}
     if _has_mesh(case) and not restart:
-        cells = int(re.search(r"^\s*cells:\s+(\d+)", (case / "log.checkMesh").read_text(), re.M).group(1))
+        cells = checked_cells(case / "log.checkMesh")
     else:
         if info.get("empty"):
             timings["blockMesh"] = run_program(case, "blockMesh").seconds
