@@ -201,6 +201,16 @@ def test_the_tiny_towns_coarse_case_meshes_checks_and_converges(tiny_town, tmp_p
     r = read_geotiff(tmp_path / "grid" / "ratio_270.tif")
     vals = np.asarray(r.array, float)
     assert np.isfinite(vals).mean() > 0.3 and np.nanmax(vals) < 1.5
+    from PIL import Image
+
+    from gsrecon.cfd.pictures import CATEGORY_RGB, NODATA_RGB
+
+    pic = np.asarray(Image.open(tmp_path / "grid" / "ratio_270.png").convert("RGB"))
+    assert pic.shape[:2] == (4 * vals.shape[0], 4 * vals.shape[1])
+    assert (pic[::4, ::4][~np.isfinite(vals)] == NODATA_RGB).all()             # off the zone and in buildings
+    cp = np.asarray(Image.open(tmp_path / "comfort" / "comfort.png").convert("RGB")).reshape(-1, 3)
+    for cat in c["categories"]:                                               # every category drawn
+        assert (cp == CATEGORY_RGB[cat]).all(1).any(), cat
 
 
 @needs_foam

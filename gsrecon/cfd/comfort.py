@@ -29,8 +29,12 @@ import math
 import pathlib
 
 import numpy as np
+import shapely
 
+from gsrecon.cfd.geometry import load_geometry
+from gsrecon.cfd.pictures import comfort_picture
 from gsrecon.core.errors import ConfigError, InputDataError
+from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.atomic import atomic_path, write_json
 
 TABLE4 = {"I": (3.6, 5.4, 15.2), "II": (5.4, 7.6, 15.2), "III": (7.6, 9.9, 15.2), "IV": (9.9, 12.5, 15.2)}
@@ -171,12 +175,14 @@ def categories(ratios: dict[float, np.ndarray], climate: dict, cfg: ComfortConfi
 def comfort(cfd_dir, station, out_dir, cfg: ComfortConfig = ComfortConfig()) -> dict:
     """Comfort at the monitoring points of the solved cases of ``cfd_dir`` (the cfd stage's folder) under the
     station's wind climate: ``comfort.csv`` (per point: position, ratio per direction, what the criteria
-    need, category) and ``comfort.json`` (the climate, the paper's Table 5, and the categories' counts)."""
+    need, category), ``comfort.json`` (the climate, the paper's Table 5, and the categories' counts) and
+    ``comfort.png`` (the points by category over the buildings)."""
     cfd_dir, out_dir = pathlib.Path(cfd_dir), pathlib.Path(out_dir)
     index = cfd_dir / "cfd.json"
     if not index.is_file():
         raise InputDataError(f"{cfd_dir}: not a cfd stage folder (no cfd.json; run `gsrecon cfd` first)")
-    cases = json.loads(index.read_text())["cases"]
+    run = json.loads(index.read_text())
+    cases, run_buildings = run["cases"], run["buildings"]
     ratios, world = {}, None
     for c in cases:
         case = cfd_dir / c["case"]
@@ -205,6 +211,7 @@ def comfort(cfd_dir, station, out_dir, cfg: ComfortConfig = ComfortConfig()) -> 
     idx = nearest_direction(d, list(ratios), cfg.sector_deg)
     table5 = [{"direction_deg": t, "mean_speed_ms": float(s[idx == list(ratios).index(t)].mean()),
                "A": a, "c": w.c, "k": w.k, "mu": w.mu} for t, (a, w) in climate.items()]
+    _picture(run_buildings, world, cats["category"], out_dir / "comfort.png")
     names, counts = np.unique(cats["category"], return_counts=True)
     info = {"station": str(station), "records": int(len(s)), "config": dataclasses.asdict(cfg),
             "climate": table5, "directions_without_records": dropped,
@@ -212,3 +219,14 @@ def comfort(cfd_dir, station, out_dir, cfg: ComfortConfig = ComfortConfig()) -> 
             "categories": {str(n): int(c) for n, c in zip(names, counts)}, "points": int(len(world))}
     write_json(out_dir / "comfort.json", info)
     return info
+
+
+def _picture(buildings, world: np.ndarray, categories, path) -> None:
+    """``comfort.png``: the points by category over the buildings' footprints (2 m cells, 4 px each)."""
+    geom = load_geometry(buildings)
+    foot = [shapely.MultiPoint([tuple(p) for p in m.vertices[:, :2]]).convex_hull for m in geom.meshes]
+    xy = world[:, :2]
+    allx = np.concatenate([xy] + [np.asarray(f.exterior.coords) for f in foot])
+    lo, hi = allx.min(0) - 5, allx.max(0) + 5
+    grid = RasterGrid.covering(lo[0], lo[1], hi[0], hi[1], 2.0)
+    comfort_picture(xy, categories, grid, path, footprints=foot)

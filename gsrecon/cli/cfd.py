@@ -15,6 +15,7 @@ from gsrecon.cfd.geometry import load_geometry
 from gsrecon.cfd.comfort import ComfortConfig, comfort
 from gsrecon.cfd.gci import gci_table
 from gsrecon.cfd.grid import GridConfig, wind_grid
+from gsrecon.cfd.pictures import ratio_picture
 from gsrecon.cli.common import command, command_config, print_config, run_stage, stage_config, table
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io import write_json
@@ -108,6 +109,7 @@ def cmd_grid(args) -> int:
         crs = CRS.from_wkt(info["crs_wkt"]) if info.get("crs_wkt") else None
         name = f"ratio_{c['case'].split('_')[-1]}.tif"
         write_geotiff(out / name, g.values, g.grid, crs=crs, nodata=float("nan"))
+        ratio_picture(g.values, out / name.replace(".tif", ".png"))
         rows.append({"direction_deg": c["direction_deg"], "raster": name, "model": g.model,
                      "parameters": g.parameters, "loo": g.loo})
     write_json(out / "grid.json", {"config": dataclasses.asdict(cfg), "rasters": rows})
