@@ -42,7 +42,7 @@ import shapely
 import trimesh
 
 from gsrecon.cfd.foam import Raw, write_dict
-from gsrecon.cfd.geometry import Geometry
+from gsrecon.cfd.geometry import Geometry, footprints
 from gsrecon.core.errors import ConfigError, InputDataError
 
 log = logging.getLogger(__name__)
@@ -217,8 +217,7 @@ def monitor_points(meshes: list[trimesh.Trimesh], dom: Domain, spacing: float, h
     X, Y = np.meshgrid(g, g)
     pts = np.column_stack([X.ravel(), Y.ravel()])
     pts = pts[np.hypot(pts[:, 0], pts[:, 1]) <= r - 0.25 * spacing]
-    foot = shapely.union_all([shapely.MultiPoint([tuple(p) for p in m.vertices[:, :2]]).convex_hull
-                              for m in meshes]).buffer(0.5 * spacing)
+    foot = shapely.union_all(footprints(meshes)).buffer(0.5 * spacing)
     keep = ~shapely.contains_xy(foot, pts[:, 0], pts[:, 1])
     pts = pts[keep]
     return np.column_stack([pts, np.full(len(pts), height)])

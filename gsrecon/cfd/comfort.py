@@ -29,10 +29,10 @@ import math
 import pathlib
 
 import numpy as np
-import shapely
 
-from gsrecon.cfd.geometry import load_geometry
+from gsrecon.cfd.geometry import footprints, load_geometry
 from gsrecon.cfd.pictures import comfort_picture
+from gsrecon.cfd.run import read_cfd_run
 from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.atomic import atomic_path, write_json
@@ -178,10 +178,7 @@ def comfort(cfd_dir, station, out_dir, cfg: ComfortConfig = ComfortConfig()) -> 
     need, category), ``comfort.json`` (the climate, the paper's Table 5, and the categories' counts) and
     ``comfort.png`` (the points by category over the buildings)."""
     cfd_dir, out_dir = pathlib.Path(cfd_dir), pathlib.Path(out_dir)
-    index = cfd_dir / "cfd.json"
-    if not index.is_file():
-        raise InputDataError(f"{cfd_dir}: not a cfd stage folder (no cfd.json; run `gsrecon cfd` first)")
-    run = json.loads(index.read_text())
+    run = read_cfd_run(cfd_dir)
     cases, run_buildings = run["cases"], run["buildings"]
     ratios, world = {}, None
     for c in cases:
@@ -224,7 +221,7 @@ def comfort(cfd_dir, station, out_dir, cfg: ComfortConfig = ComfortConfig()) -> 
 def _picture(buildings, world: np.ndarray, categories, path) -> None:
     """``comfort.png``: the points by category over the buildings' footprints (2 m cells, 4 px each)."""
     geom = load_geometry(buildings)
-    foot = [shapely.MultiPoint([tuple(p) for p in m.vertices[:, :2]]).convex_hull for m in geom.meshes]
+    foot = footprints(geom.meshes)
     xy = world[:, :2]
     allx = np.concatenate([xy] + [np.asarray(f.exterior.coords) for f in foot])
     lo, hi = allx.min(0) - 5, allx.max(0) + 5

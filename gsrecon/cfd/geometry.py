@@ -7,6 +7,7 @@ import dataclasses
 import pathlib
 
 import numpy as np
+import shapely
 import trimesh
 
 from gsrecon.core.crs import parse_crs, read_sidecar
@@ -29,6 +30,11 @@ class Geometry:
     @property
     def tallest_m(self) -> float:
         return max(float(m.vertices[:, 2].max()) - self.ground_z for m in self.meshes)
+
+
+def footprints(meshes: list[trimesh.Trimesh]) -> list:
+    """Each mesh's footprint: the convex hull of its vertices in x, y (shapely polygons)."""
+    return [shapely.MultiPoint([tuple(p) for p in m.vertices[:, :2]]).convex_hull for m in meshes]
 
 
 def load_geometry(path, *, dtm=None, trees=None) -> Geometry:

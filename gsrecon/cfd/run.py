@@ -104,9 +104,9 @@ def run_case(case, *, np_: int = 1, restart: bool = False) -> CaseRun:
         for t in _written_times(case):
             shutil.rmtree(case / _time_name(case, t))
         shutil.rmtree(case / "postProcessing", ignore_errors=True)
-    done = _finished(case, int(cfg["iterations"])) if not restart else None
-    if done is not None:
-        return done
+    stored = _finished(case, int(cfg["iterations"])) if not restart else None
+    if stored is not None:
+        return stored
     timings = {}
     if _has_mesh(case) and not restart:
         cells = checked_cells(case / "log.checkMesh")
@@ -160,6 +160,14 @@ def run_case(case, *, np_: int = 1, restart: bool = False) -> CaseRun:
     res = CaseRun(case, cells, done, converged, drop, timings, speeds, ratios)
     _write_results(case, info, res)
     return res
+
+
+def read_cfd_run(cfd_dir) -> dict:
+    """``cfd.json`` of the cfd stage's folder ``cfd_dir`` (its cases and buildings); a clear error elsewhere."""
+    index = pathlib.Path(cfd_dir) / "cfd.json"
+    if not index.is_file():
+        raise InputDataError(f"{cfd_dir}: not a cfd stage folder (no cfd.json; run `gsrecon cfd` first)")
+    return json.loads(index.read_text())
 
 
 def _finished(case: pathlib.Path, total: int) -> CaseRun | None:

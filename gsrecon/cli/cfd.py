@@ -11,11 +11,12 @@ import numpy as np
 import shapely
 from pyproj import CRS
 
-from gsrecon.cfd.geometry import load_geometry
+from gsrecon.cfd.geometry import footprints, load_geometry
 from gsrecon.cfd.comfort import ComfortConfig, comfort
 from gsrecon.cfd.gci import gci_table
 from gsrecon.cfd.grid import GridConfig, wind_grid
 from gsrecon.cfd.pictures import ratio_picture
+from gsrecon.cfd.run import read_cfd_run
 from gsrecon.cli.common import command, command_config, print_config, run_stage, stage_config, table
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io import write_json
@@ -88,22 +89,17 @@ def cmd_grid(args) -> int:
         cfg = dataclasses.replace(cfg, gsd_m=args.gsd)
     print_config("grid", cfg)
     cfd_dir, out = pathlib.Path(args.cfd), pathlib.Path(args.out)
-    index = cfd_dir / "cfd.json"
-    if not index.is_file():
-        raise InputDataError(f"{cfd_dir}: not a cfd stage folder (no cfd.json; run `gsrecon cfd` first)")
-    run = json.loads(index.read_text())
+    run = read_cfd_run(cfd_dir)
     cases = [c for c in run["cases"] if args.direction is None or float(c["direction_deg"]) == args.direction]
     if not cases:
-        raise InputDataError(f"{index}: no case for the direction {args.direction}")
-    geom = load_geometry(run["buildings"])
+        raise InputDataError(f"{cfd_dir / 'cfd.json'}: no case for the direction {args.direction}")
+    foot = shapely.union_all(footprints(load_geometry(run["buildings"]).meshes))
     rows = []
     for c in cases:
         case = cfd_dir / c["case"]
         info, res = _solved(case)
         pts = np.asarray(info["probes_world"])
         zone = shapely.Point(*info["origin"][:2]).buffer(info["domain"]["radius_m"])
-        foot = shapely.union_all([shapely.MultiPoint([tuple(p) for p in m.vertices[:, :2]]).convex_hull
-                                  for m in geom.meshes])
         area = zone.difference(foot)
         g = wind_grid(pts[:, :2], res["ratios"], cfg, valid=lambda x, y: shapely.contains_xy(area, x, y))
         crs = CRS.from_wkt(info["crs_wkt"]) if info.get("crs_wkt") else None
