@@ -44,3 +44,20 @@ def tiny_scene():
     from gsrecon.synth.scene import build_scene
 
     return build_scene(preset("tiny", seed=0))
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tiny_town, tmp_path_factory) -> pathlib.Path:
+    """A finished run of the tiny town, made once: synth (the town copied in), segment (its true orthophoto),
+    ground and buildings (its lidar), viewer (where CesiumJS is installed) and report. Tests read it."""
+    from gsrecon.pipeline.run import load_run_config, run
+    from helpers import run_with_town
+
+    out = run_with_town(tiny_town, tmp_path_factory.mktemp("tiny_run") / "run")
+    cfg = load_run_config(None, {"synth": {"preset": "tiny", "seed": 0},
+                                 "stages": ["synth", "segment", "ground", "buildings", "viewer", "report"]})
+    rows = run(cfg, out)
+    bad = [r for r in rows if r["status"] not in ("done", "up to date (skipped)")
+           and not (r["stage"] == "viewer" and r["status"].startswith("skipped: CesiumJS not found"))]
+    assert not bad, bad
+    return out

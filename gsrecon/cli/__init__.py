@@ -12,11 +12,11 @@ import os
 import sys
 
 from gsrecon import __version__
-from gsrecon.cli import cfd, clouds, evaluate, fusion, images, run, town
+from gsrecon.cli import cfd, clouds, evaluate, fusion, images, run, show, town
 from gsrecon.core.errors import GsreconError
 from gsrecon.core.runtime import configure_threads, setup_logging
 
-GROUPS = (town, images, clouds, fusion, cfd, evaluate, run)
+GROUPS = (town, images, clouds, fusion, cfd, evaluate, run, show)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -25,12 +25,41 @@ class CloudMetrics:
     n_pred: int
     n_ref: int
     n_outside: int = 0   # predicted points left out: outside the reference's area
+    # the distance histograms (``edges_m``, counts of ``accuracy`` and ``completeness``; the last bin holds
+    # every distance beyond the last edge) and the precision/recall/F-score curve over ``threshold_m``
+    histogram: dict = dataclasses.field(default_factory=dict)
+    curve: dict = dataclasses.field(default_factory=dict)
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
         for k in ("precision", "recall", "fscore"):
             d[k] = {f"{t:g}": v for t, v in d[k].items()}
         return d
+
+
+CURVE_STEP_M = 0.02       # the histogram's bin width and the curve's threshold step
+CURVE_MAX_M = 1.0
+
+
+def _fscore(p: float, r: float) -> float:
+    return 2 * p * r / (p + r) if p + r > 0 else 0.0
+
+
+def distance_summary(acc: np.ndarray, comp: np.ndarray) -> tuple[dict, dict]:
+    """The histograms of the accuracy and completeness distances (bins of ``CURVE_STEP_M`` up to
+    ``CURVE_MAX_M``, the last one open) and the precision/recall/F-score at every bin edge."""
+    edges = np.round(np.arange(0.0, CURVE_MAX_M + CURVE_STEP_M / 2, CURVE_STEP_M), 6)
+    clip = edges[-1] - CURVE_STEP_M / 2
+    hist = {"edges_m": edges.tolist(),
+            "accuracy": np.histogram(np.minimum(acc, clip), edges)[0].tolist(),
+            "completeness": np.histogram(np.minimum(comp, clip), edges)[0].tolist()}
+    acc_s, comp_s = np.sort(acc), np.sort(comp)
+    t = edges[1:]
+    p = np.searchsorted(acc_s, t, side="left") / max(len(acc_s), 1)
+    r = np.searchsorted(comp_s, t, side="left") / max(len(comp_s), 1)
+    curve = {"threshold_m": t.tolist(), "precision": p.tolist(), "recall": r.tolist(),
+             "fscore": [_fscore(a, b) for a, b in zip(p, r)]}
+    return hist, curve
 
 
 def distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -64,9 +93,10 @@ def cloud_metrics(pred: np.ndarray, ref: np.ndarray, thresholds=(0.05, 0.2, 0.5)
     comp = distances(ref, pred)
     P = {t: float((acc < t).mean()) for t in thresholds}
     R = {t: float((comp < t).mean()) for t in thresholds}
-    F = {t: (2 * P[t] * R[t] / (P[t] + R[t]) if P[t] + R[t] > 0 else 0.0) for t in thresholds}
+    F = {t: _fscore(P[t], R[t]) for t in thresholds}
+    hist, curve = distance_summary(acc, comp)
     return CloudMetrics(float(acc.mean()), float(np.median(acc)), float(comp.mean()), float(np.median(comp)),
-                        P, R, F, len(pred), len(ref), n_outside)
+                        P, R, F, len(pred), len(ref), n_outside, hist, curve)
 
 
 def cloud_to_mesh(points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:

@@ -31,6 +31,7 @@ from gsrecon.core.errors import GsreconError, InputDataError
 from gsrecon.core.io import write_json
 from gsrecon.core.io.clouds import las_crs, read_las, read_ply
 from gsrecon.core.io.rasters import read_geotiff, read_raster
+from gsrecon.core.run_folder import RUN_TABLE
 from gsrecon.core.workspace import Workspace
 from gsrecon.eval.buildings import evaluate_buildings
 from gsrecon.eval.cloud import cloud_metrics
@@ -39,6 +40,7 @@ from gsrecon.eval.masks import mask_metrics_on_grid
 from gsrecon.geom.ground import GroundResult
 from gsrecon.pipeline.stage import Stage, StageReport
 from gsrecon.pipeline.stages import STAGES
+from gsrecon.viewer.site import cesium_missing
 
 log = logging.getLogger(__name__)
 
@@ -302,6 +304,11 @@ def _cfd_files(ctx: RunContext) -> dict:
     return files
 
 
+def _run_table(ctx: RunContext) -> dict:
+    path = ctx.ws.root / RUN_TABLE
+    return {"run_table": path} if path.is_file() else {}
+
+
 def _synth_file(rel: str) -> Callable[[RunContext], pathlib.Path]:
     return lambda ctx: ctx.synth / rel
 
@@ -360,6 +367,12 @@ STEPS: list[Step] = [
     Step("cfd", "cfd", "urban wind around the buildings (an OpenFOAM case per wind direction, solved)", "cfd",
          skip=lambda ctx: None if _cfd_source(ctx) else "no buildings step in this run",
          inputs=lambda ctx: _cfd_files(ctx), hashed=lambda ctx: _cfd_files(ctx)),
+    # the run seen: made again whenever the run's table changed (every run; they take seconds)
+    Step("viewer", "viewer", "web viewer of the run (CesiumJS, offline)", "viewer",
+         inputs=lambda ctx: {"run": ctx.ws.root, "order": STEP_NAMES}, hashed=_run_table,
+         skip=lambda ctx: cesium_missing(ctx.cfg.viewer.cesium)),
+    Step("report", "report", "HTML run report", "report",
+         inputs=lambda ctx: {"run": ctx.ws.root, "order": STEP_NAMES}, hashed=_run_table),
 ]
 STEP_NAMES = [s.name for s in STEPS]
 SECTIONS = list(dict.fromkeys(s.section for s in STEPS if s.section))
@@ -493,6 +506,12 @@ def run_step(ctx: RunContext, step: Step) -> dict:
 
 
 def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
-    """Run the configured steps in ``out``; returns one row per step for the report."""
+    """Run the configured steps in ``out``; returns one row per step, also written to ``out/run.json`` after
+    each step (the report step, the last, reads the rows of the steps before it)."""
     ctx = RunContext(cfg, Workspace(out))
-    return [run_step(ctx, step) for step in STEPS if step.name in cfg.stages]
+    rows: list[dict] = []
+    for step in STEPS:
+        if step.name in cfg.stages:
+            rows.append(run_step(ctx, step))
+            write_json(ctx.ws.root / RUN_TABLE, {"steps": STEP_NAMES, "rows": rows})
+    return rows

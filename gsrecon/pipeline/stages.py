@@ -34,6 +34,7 @@ from gsrecon.geom.classes import ground_class_use
 from gsrecon.geom.ground import (GroundConfig, GroundResult, ground_filter, ground_from_classes, read_ground,
                                  write_ground)
 from gsrecon.pipeline.stage import Stage, StageReport, path_or_none
+from gsrecon.report import ReportConfig, write_report
 from gsrecon.seg.infer import SegmentConfig, segment
 from gsrecon.sfm.colmap import SfmConfig, run_sfm
 from gsrecon.sfm.partition import PartitionConfig, partition
@@ -43,6 +44,7 @@ from gsrecon.splat.export import ExportConfig, OrthoConfig, export_dense, export
 from gsrecon.splat.fit import fit
 from gsrecon.synth import SynthConfig, preset, synthesize
 from gsrecon.synth.check import check_synth
+from gsrecon.viewer import ViewerConfig, write_site
 
 log = logging.getLogger(__name__)
 
@@ -425,6 +427,33 @@ def _cfd_line(r: StageReport) -> str:
             f"{s['residual_drop_min_orders']} orders, speed ratio up to {s['ratio_max']}")
 
 
+# ---------------------------------------------------------------- seeing the run
+
+SERVE_HINT = "gsrecon serve {site} --port 8000"
+
+
+def run_viewer(inputs: dict, out: pathlib.Path, cfg: ViewerConfig) -> StageReport:
+    """The viewer site of the run folder ``inputs['run']`` (``order``: its steps in run order) in ``out``."""
+    res = write_site(inputs["run"], out, cfg, order=inputs.get("order", ()))
+    return StageReport({**res.summary(), "serve": SERVE_HINT.format(site=out)})
+
+
+def _viewer_line(r: StageReport) -> str:
+    s = r.summary
+    return f"{len(s['layers'])} layers ({', '.join(s['layers'])}) -> {s['site']}/index.html; serve: {s['serve']}"
+
+
+def run_report(inputs: dict, out: pathlib.Path, cfg: ReportConfig) -> StageReport:
+    """The HTML report of the run folder ``inputs['run']`` (``order``: its steps in run order) in ``out``."""
+    res = write_report(inputs["run"], out, cfg, order=inputs.get("order", ()))
+    return StageReport(res.summary())
+
+
+def _report_line(r: StageReport) -> str:
+    s = r.summary
+    return f"{s['figures']} figures of {s['stages']} stages -> {s['page']}"
+
+
 STAGES: dict[str, Stage] = {s.name: s for s in [
     Stage("synth", "synthetic UAV town + ground truth", SynthConfig, (), ("images/", "cameras.json", "ortho/",
           "lidar/", "gt/"), run_synth, _synth_line, preset=("preset", preset)),
@@ -457,4 +486,9 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
     Stage("cfd", "urban wind: OpenFOAM cases per wind direction (best-practice domain, k-omega SST), meshed, "
                  "checked, solved; speed ratios at the monitoring points", CfdConfig, ("buildings", "dtm?", "trees?"),
           ("cfd.json",), run_cfd, _cfd_line, issue="#24", resumable=True),
+    Stage("viewer", "web viewer: a static CesiumJS site of the buildings (3D Tiles), cloud, orthophoto and wind "
+                    "rasters, offline", ViewerConfig, ("run", "order?"), ("index.html", "site.json", "tiles/",
+                                                                           "Cesium/"), run_viewer, _viewer_line),
+    Stage("report", "HTML run report: the stage table, pictures of every stage's results, per-building tables",
+          ReportConfig, ("run", "order?"), ("index.html", "img/"), run_report, _report_line),
 ]}

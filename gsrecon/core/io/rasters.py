@@ -249,19 +249,31 @@ def write_geotiff(path, array, grid: RasterGrid, *, crs, nodata: float | None = 
 # ---- plain images, and images with a JSON grid sidecar ---------------------------------------------
 
 def write_image(path, array: np.ndarray, *, jpeg_quality: int = 92) -> None:
-    """PNG or JPEG by suffix; ``array`` is [H, W] or [H, W, 3] RGB uint8."""
+    """PNG or JPEG by suffix; ``array`` is [H, W], [H, W, 3] RGB or (PNG) [H, W, 4] RGBA, uint8."""
     import cv2
 
     path = pathlib.Path(path)
     array = np.asarray(array)
     if array.ndim == 3:
-        array = cv2.cvtColor(array, cv2.COLOR_RGB2BGR)
+        array = cv2.cvtColor(array, cv2.COLOR_RGBA2BGRA if array.shape[2] == 4 else cv2.COLOR_RGB2BGR)
     params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if path.suffix.lower() in (".jpg", ".jpeg") else []
     ok, buf = cv2.imencode(path.suffix.lower(), array, params)
     if not ok:
         raise InputDataError(f"{path}: OpenCV could not encode the image")
     with atomic_path(path) as tmp:
         tmp.write_bytes(buf.tobytes())
+
+
+def to_rgb8(array: np.ndarray) -> np.ndarray:
+    """An image's first three bands as [H, W, 3] uint8 for display: 8-bit as it is, a grey band repeated,
+    other types stretched between their 2nd and 98th percentiles."""
+    a = array if array.ndim == 3 else array[..., None]
+    a = a[..., :3] if a.shape[2] >= 3 else a[..., :1].repeat(3, axis=2)
+    if a.dtype == np.uint8:
+        return a
+    f = a.astype(np.float32)
+    lo, hi = np.nanpercentile(f, 2), np.nanpercentile(f, 98)
+    return (np.clip((f - lo) / max(hi - lo, 1e-9), 0, 1) * 255).astype(np.uint8)
 
 
 def read_image(path, *, grayscale: bool = False) -> np.ndarray:
