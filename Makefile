@@ -5,6 +5,8 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.gsrecon-installed
+# CesiumJS for the viewer (package.json, package-lock.json): node_modules/cesium/Build/Cesium
+NODE_STAMP := node_modules/.gsrecon-installed
 # Threads for torch/numpy work; override with `make test THREADS=4`.
 THREADS ?= 2
 # torch goes in first, so that the project's `torch>=2.5` is already met: 2.13.0 has a CPU build on
@@ -24,14 +26,18 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[test]'
 	@touch $(STAMP)
 
-install: sysdeps $(STAMP)
+$(NODE_STAMP): package.json package-lock.json
+	npm ci --no-audit --no-fund --loglevel=error
+	@touch $(NODE_STAMP)
+
+install: sysdeps $(STAMP) $(NODE_STAMP)
 
 demo: install
 	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/gsrecon run --config configs/demo.yaml --out runs/demo
 
 test: install
 	$(BIN)/lint-imports
-	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python -m pytest -q -m "not slow"
+	GSRECON_NUM_THREADS=$(THREADS) GSRECON_REQUIRE_BROWSER=1 $(BIN)/python -m pytest -q -m "not slow"
 
 test-slow: install
 	GSRECON_NUM_THREADS=$(THREADS) $(BIN)/python -m pytest -q -m slow

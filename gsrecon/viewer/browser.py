@@ -44,9 +44,10 @@ class PageLoad:
     state: dict                # window.gsrecon without its objects (probes, canvas)
     console: list[dict]        # the browser's console entries (level, message)
     urls: list[str]            # every URL the page requested
+    picked: list               # what a click shows at each probe, then at the window's corner (2, 2)
 
 
-def _driver(logs: bool):
+def _driver(logs: bool = True):
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
@@ -73,7 +74,8 @@ def _wait_ready(driver, timeout_s: float) -> str:
 
 
 def load(url: str, timeout_s: float = 180.0) -> PageLoad:
-    """Open ``url``, wait for ``document.title == 'READY'`` (or ``ERROR...``), take a screenshot."""
+    """Open ``url``, wait for ``document.title == 'READY'`` (or ``ERROR...``), take a screenshot, and ask the
+    page what a click at each roof probe would show."""
     why = missing()
     if why:
         raise InputDataError(why)
@@ -89,28 +91,15 @@ def load(url: str, timeout_s: float = 180.0) -> PageLoad:
         state = driver.execute_script(
             "return window.gsrecon ? {probes: window.gsrecon.probes, canvas: window.gsrecon.canvas, "
             "panel: window.gsrecon.panel} : null") or {}
+        picked = driver.execute_script(
+            "const g = window.gsrecon; if (!g) return [];"
+            "return g.probes.map((p) => g.pickAt(p.x, p.y)).concat([g.pickAt(2, 2)]);")
         console = [{"level": e["level"], "message": e["message"]} for e in driver.get_log("browser")]
         urls = []
         for entry in driver.get_log("performance"):
             msg = json.loads(entry["message"])["message"]
             if msg.get("method") == "Network.requestWillBeSent":
                 urls.append(msg["params"]["request"]["url"])
-        return PageLoad(title, seconds, image, state, console, urls)
-    finally:
-        driver.quit()
-
-
-def pick(url: str, points: list[tuple[float, float]], timeout_s: float = 180.0) -> list:
-    """The attributes ``window.gsrecon.pickAt`` gives at window ``points`` once the page is ready."""
-    why = missing()
-    if why:
-        raise InputDataError(why)
-    driver = _driver(logs=False)
-    try:
-        driver.get(url)
-        if _wait_ready(driver, timeout_s) != "READY":
-            raise InputDataError(f"{url}: the page did not get ready in {timeout_s:g} s")
-        return [driver.execute_script("return window.gsrecon.pickAt(arguments[0], arguments[1]);", x, y)
-                for x, y in points]
+        return PageLoad(title, seconds, image, state, console, urls, picked)
     finally:
         driver.quit()
