@@ -14,4 +14,5 @@ fit:
 cfd:
   cell_m: 8
   iterations: 300
-stages: [synth, check, sfm, partition, fit, export, segment, ground, buildings, uav-ground, uav-buildings, fusion, cfd]
+stages: [synth, check, sfm, partition, fit, export, segment, ground, buildings, uav-ground, uav-buildings, fusion, cfd,
+         viewer, report]

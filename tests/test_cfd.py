@@ -200,6 +200,9 @@ def test_the_tiny_towns_coarse_case_meshes_checks_and_converges(tiny_town, tmp_p
 
     r = read_geotiff(tmp_path / "grid" / "ratio_270.tif")
     vals = np.asarray(r.array, float)
+    # the cfd stage kriged the same raster itself (the default grid config), and lists it
+    assert json.loads((out / "cfd.json").read_text())["rasters"][0]["raster"] == "ratio_270.tif"
+    np.testing.assert_array_equal(read_geotiff(out / "ratio_270.tif").array, r.array)
     assert np.isfinite(vals).mean() > 0.3 and np.nanmax(vals) < 1.5
     from PIL import Image
 

@@ -4,6 +4,7 @@ refused; the figures against a truth written from the scores' own data."""
 
 import html.parser
 import json
+import os
 import re
 
 import numpy as np
@@ -16,6 +17,7 @@ from gsrecon.core.run_folder import RunFolder
 from gsrecon.eval.cloud import cloud_metrics
 from gsrecon.report import write_report
 from gsrecon.report.page import format_value
+from gsrecon.viewer import browser
 
 
 class _Page(html.parser.HTMLParser):
@@ -131,3 +133,18 @@ def test_cloud_figures_come_from_the_scores_histogram_and_curve(tmp_path):
     res = write_report(run, run / "report")
     assert [f.file for f in res.figures] == ["cloud_eval_export.png"]
     assert (run / "report" / "img" / "cloud_eval_export.png").is_file()
+
+
+def test_the_report_opens_from_disk_without_a_network(tiny_run):
+    """In Chromium from file://: every picture decodes, no request leaves the report's folder, no error."""
+    why = browser.missing()
+    if why:
+        if os.environ.get("CI") or os.environ.get("GSRECON_REQUIRE_BROWSER"):
+            pytest.fail(f"the browser test must run here: {why}")
+        pytest.skip(why)
+    page = (tiny_run / "report" / "index.html").resolve()
+    doc = browser.load_document(page.as_uri(), scroll_to=("buildings",))
+    assert len(doc.images) == 8 and all(ok for _, ok in doc.images), doc.images
+    assert all(u.startswith(page.parent.as_uri()) for u in doc.urls), doc.urls
+    assert not [c for c in doc.console if c["level"] == "SEVERE"], doc.console
+    assert doc.image.std() > 5 and doc.sections["buildings"].std() > 5

@@ -130,14 +130,17 @@ def test_viewer_in_chromium_shows_the_buildings_offline(loaded):
     probes = [q for q in page.state["probes"] if 3 <= q["x"] < 1277 and 3 <= q["y"] < 717
               and not (panel["left"] <= q["x"] <= panel["right"] and panel["top"] <= q["y"] <= panel["bottom"])]
     assert len(probes) >= 3, page.state
-    hits = 0
-    for q in probes:
+    def roof_coloured(image, q) -> bool:
         x, y = int(q["x"]), int(q["y"])
-        patch = img[y - 2:y + 3, x - 2:x + 3].reshape(-1, 3)
-        ratio = patch / roof
-        hits += bool(((ratio.min(axis=1) > 0.5) & (ratio.max(axis=1) < 1.15)
-                      & (np.ptp(ratio, axis=1) < 0.25)).mean() > 0.5)
+        ratio = image[y - 2:y + 3, x - 2:x + 3].reshape(-1, 3) / roof
+        return bool(((ratio.min(axis=1) > 0.5) & (ratio.max(axis=1) < 1.15) & (np.ptp(ratio, axis=1) < 0.25))
+                    .mean() > 0.5)
+
+    hits = sum(roof_coloured(img, q) for q in probes)
     assert hits >= 0.8 * len(probes), (hits, len(probes))
+    # the colour is the buildings': the same view without them has it at none of the points
+    assert page.without_buildings is not None
+    assert sum(roof_coloured(page.without_buildings.astype(int), q) for q in probes) == 0
     assert server.requests and all(r["status"] == 200 for r in server.requests), server.requests
     assert all(r["host"].startswith("127.0.0.1:") for r in server.requests)
     outside = [u for u in page.urls if not u.startswith((server.url, "data:", "blob:"))]

@@ -13,11 +13,18 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pathlib
 
 import numpy as np
+import shapely
+from pyproj import CRS
 
+from gsrecon.cfd.geometry import footprints, load_geometry
+from gsrecon.cfd.pictures import ratio_picture
+from gsrecon.cfd.run import solved_case
 from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.frames import RasterGrid
+from gsrecon.core.io.rasters import write_geotiff
 
 MODELS = ("linear", "power", "gaussian", "spherical", "exponential")
 
@@ -112,3 +119,25 @@ def wind_grid(xy, values, cfg: GridConfig = GridConfig(), *, valid=None) -> Wind
     var_r[on] = np.asarray(s2, dtype=np.float32)
     params = [float(p) for p in np.atleast_1d(ok.variogram_model_parameters)]
     return WindGrid(grid, values_r, var_r, best, params, loo)
+
+
+def ratio_rasters(cfd_dir, cases: list[dict], buildings, out, cfg: GridConfig = GridConfig()) -> list[dict]:
+    """The kriged speed-ratio raster of each solved case of ``cases`` (rows of ``cfd.json``) of the cfd folder
+    ``cfd_dir`` around ``buildings`` (the solids the cases were made of), in ``out`` as ``ratio_DDD.tif`` (GeoTIFF in the case's CRS, NaN off the monitoring zone and
+    in the buildings) and ``ratio_DDD.png``; returns a row per raster (model, variogram, leave-one-out)."""
+    cfd_dir, out = pathlib.Path(cfd_dir), pathlib.Path(out)
+    foot = shapely.union_all(footprints(load_geometry(buildings).meshes))
+    rows = []
+    for c in cases:
+        info, res = solved_case(cfd_dir / c["case"])
+        pts = np.asarray(info["probes_world"])
+        zone = shapely.Point(*info["origin"][:2]).buffer(info["domain"]["radius_m"])
+        area = zone.difference(foot)
+        g = wind_grid(pts[:, :2], res["ratios"], cfg, valid=lambda x, y: shapely.contains_xy(area, x, y))
+        crs = CRS.from_wkt(info["crs_wkt"]) if info.get("crs_wkt") else None
+        name = f"ratio_{c['case'].split('_')[-1]}.tif"
+        write_geotiff(out / name, g.values, g.grid, crs=crs, nodata=float("nan"))
+        ratio_picture(g.values, out / name.replace(".tif", ".png"))
+        rows.append({"direction_deg": c["direction_deg"], "raster": name, "model": g.model,
+                     "parameters": g.parameters, "loo": g.loo})
+    return rows

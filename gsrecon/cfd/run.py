@@ -162,6 +162,14 @@ def run_case(case, *, np_: int = 1, restart: bool = False) -> CaseRun:
     return res
 
 
+def solved_case(case: pathlib.Path) -> tuple[dict, dict]:
+    info, res = case / "case.json", case / "results.json"
+    if not info.is_file() or not res.is_file():
+        raise InputDataError(f"{case}: not a solved gsrecon CFD case (needs case.json and results.json; run "
+                             f"`gsrecon cfd` with --cells coarse, base and fine)")
+    return json.loads(info.read_text()), json.loads(res.read_text())
+
+
 def read_cfd_run(cfd_dir) -> dict:
     """``cfd.json`` of the cfd stage's folder ``cfd_dir`` (its cases and buildings); a clear error elsewhere."""
     index = pathlib.Path(cfd_dir) / "cfd.json"

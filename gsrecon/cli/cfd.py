@@ -4,23 +4,17 @@ convergence index over three meshes of one direction)."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import pathlib
 
 import numpy as np
-import shapely
-from pyproj import CRS
 
-from gsrecon.cfd.geometry import footprints, load_geometry
 from gsrecon.cfd.comfort import ComfortConfig, comfort
 from gsrecon.cfd.gci import gci_table
-from gsrecon.cfd.grid import GridConfig, wind_grid
-from gsrecon.cfd.pictures import ratio_picture
-from gsrecon.cfd.run import read_cfd_run
+from gsrecon.cfd.grid import GridConfig, ratio_rasters
+from gsrecon.cfd.run import read_cfd_run, solved_case
 from gsrecon.cli.common import command, command_config, print_config, run_stage, stage_config, table
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io import write_json
-from gsrecon.core.io.rasters import write_geotiff
 
 
 def cmd_cfd(args) -> int:
@@ -36,17 +30,9 @@ def cmd_cfd(args) -> int:
     return 0
 
 
-def _solved(case: pathlib.Path) -> tuple[dict, dict]:
-    info, res = case / "case.json", case / "results.json"
-    if not info.is_file() or not res.is_file():
-        raise InputDataError(f"{case}: not a solved gsrecon CFD case (needs case.json and results.json; run "
-                             f"`gsrecon cfd` with --cells coarse, base and fine)")
-    return json.loads(info.read_text()), json.loads(res.read_text())
-
-
 def cmd_gci(args) -> int:
     cases = [pathlib.Path(c) for c in (args.coarse, args.base, args.fine)]
-    (ic, rc), (ib, rb), (if_, rf) = (_solved(c) for c in cases)
+    (ic, rc), (ib, rb), (if_, rf) = (solved_case(c) for c in cases)
     if not (ic["probes_case"] == ib["probes_case"] == if_["probes_case"]):
         raise InputDataError(f"{', '.join(map(str, cases))}: the three cases have different monitoring points "
                              f"(they must be the same buildings, direction and monitor spacing)")
@@ -93,21 +79,7 @@ def cmd_grid(args) -> int:
     cases = [c for c in run["cases"] if args.direction is None or float(c["direction_deg"]) == args.direction]
     if not cases:
         raise InputDataError(f"{cfd_dir / 'cfd.json'}: no case for the direction {args.direction}")
-    foot = shapely.union_all(footprints(load_geometry(run["buildings"]).meshes))
-    rows = []
-    for c in cases:
-        case = cfd_dir / c["case"]
-        info, res = _solved(case)
-        pts = np.asarray(info["probes_world"])
-        zone = shapely.Point(*info["origin"][:2]).buffer(info["domain"]["radius_m"])
-        area = zone.difference(foot)
-        g = wind_grid(pts[:, :2], res["ratios"], cfg, valid=lambda x, y: shapely.contains_xy(area, x, y))
-        crs = CRS.from_wkt(info["crs_wkt"]) if info.get("crs_wkt") else None
-        name = f"ratio_{c['case'].split('_')[-1]}.tif"
-        write_geotiff(out / name, g.values, g.grid, crs=crs, nodata=float("nan"))
-        ratio_picture(g.values, out / name.replace(".tif", ".png"))
-        rows.append({"direction_deg": c["direction_deg"], "raster": name, "model": g.model,
-                     "parameters": g.parameters, "loo": g.loo})
+    rows = ratio_rasters(cfd_dir, cases, run["buildings"], out, cfg)
     write_json(out / "grid.json", {"config": dataclasses.asdict(cfg), "rasters": rows})
     flat = [{"direction_deg": r["direction_deg"], "model": r["model"],
              "kriging_loo_rmse": r["loo"][r["model"]]["rmse"],

@@ -22,6 +22,13 @@ def cmd_run(args) -> int:
     rows = run(cfg, args.out)
     print(table(rows, ["stage", "status", "seconds", "what"]))
     print(f"results in {pathlib.Path(args.out).resolve()}  ({time.perf_counter() - t0:.0f} s)")
+    done = {r["stage"] for r in rows if r.get("status") in ("done", "up to date (skipped)")}
+    out = pathlib.Path(args.out)
+    if "report" in done:
+        print(f"report: {(out / 'report' / 'index.html').resolve()}  (opens from disk)")
+    if "viewer" in done:
+        print(f"viewer: {(out / 'viewer').resolve()}  (serve it: gsrecon serve {out / 'viewer'} --port 8000, "
+              f"then open http://127.0.0.1:8000/)")
     failed = [r for r in rows if str(r.get("status", "")).startswith(("FAILED", "failed"))]
     return 1 if failed else 0
 

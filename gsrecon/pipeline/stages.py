@@ -16,6 +16,7 @@ import numpy as np
 
 from gsrecon.cfd.case import CfdConfig, write_case
 from gsrecon.cfd.geometry import load_geometry
+from gsrecon.cfd.grid import ratio_rasters
 from gsrecon.cfd.run import run_case
 from gsrecon.core.config import to_dict
 from gsrecon.core.crs import adopt, common_crs, crs_label, parse_crs, require_metric, transform_points, write_sidecar
@@ -394,7 +395,8 @@ def run_cfd(inputs: dict, out: pathlib.Path, cfg: CfdConfig, *, restart: bool = 
     """The wind around the buildings ``inputs['buildings']`` (a CityJSON file or the buildings stage's folder;
     ``dtm``: the ground's DTM, whose median under the buildings is the ground height): per direction of
     ``cfg.directions_deg`` the OpenFOAM case ``wind_DDD/`` written, meshed, checked and solved, with
-    ``results.csv`` (speed and speed ratio at the monitoring points); ``cfd.json`` lists them. A case already
+    ``results.csv`` (speed and speed ratio at the monitoring points) and the kriged raster of the ratio,
+    ``ratio_DDD.tif`` (2 m; ``gsrecon cfd-grid`` for other settings); ``cfd.json`` lists them. A case already
     written with the same config is resumed from its latest written time."""
     geom = load_geometry(inputs["buildings"], dtm=inputs.get("dtm"), trees=inputs.get("trees"))
     rows, timings = [], {}
@@ -408,13 +410,21 @@ def run_cfd(inputs: dict, out: pathlib.Path, cfg: CfdConfig, *, restart: bool = 
         res = run_case(case, np_=cfg.processes)
         rows.append({"direction_deg": d, "case": case.name, **res.summary()})
         timings.update({f"{case.name} {k}": v for k, v in res.timings.items()})
+    t0 = time.perf_counter()
+    try:
+        rasters = ratio_rasters(out, rows, inputs["buildings"], out)
+    except InputDataError as e:        # too few points to krige: the cases stand, without a raster
+        log.warning("cfd: no speed-ratio raster: %s", e)
+        rasters = []
+    timings["ratio rasters"] = round(time.perf_counter() - t0, 3)
     summary = {"directions": len(rows), "buildings": len(geom.ids), "tallest_m": round(geom.tallest_m, 2),
+               "rasters": len(rasters),
                "cells": max(r["cells"] for r in rows), "converged": sum(bool(r["converged"]) for r in rows),
                "residual_drop_min_orders": min((r["residual_drop_min_orders"] for r in rows
                                                 if r["residual_drop_min_orders"] is not None), default=None),
                "ratio_max": max(r["ratio_max"] or 0 for r in rows)}
     write_json(out / "cfd.json", {"summary": summary, "cases": rows, "buildings": str(inputs["buildings"]),
-                                  "config": to_dict(cfg)})
+                                  "config": to_dict(cfg), "rasters": rasters})
     return StageReport(summary, timings, table=(["direction_deg", "case", "cells", "iterations", "converged",
                                                  "residual_drop_min_orders", "ratio_median", "ratio_max",
                                                  "seconds"], rows))

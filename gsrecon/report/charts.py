@@ -176,7 +176,7 @@ def fit_views(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
         figs.append(Figure("Fit", name, "Held-out PSNR per view",
                            f"{len(views)} views never trained on: mean {np.mean(psnr):.2f} dB, SSIM "
                            f"{rf.summary('fit').get('test_ssim', float('nan')):.3f}."))
-    pairs = sorted((rf.root / "fit").glob("*/test_views/*_render.png"))
+    pairs = sorted((rf.root / "fit" / "test_views").glob("*_render.png"))
     for render in pairs[:2]:
         true = render.with_name(render.name.replace("_render.png", "_true.png"))
         if not true.is_file():
@@ -189,10 +189,9 @@ def fit_views(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
         for a in (a1, a2):
             a.axis("off")
         stem = render.name.replace("_render.png", "")
-        block = render.parent.parent.name
-        name = save(fig, out, f"fit_pair_{block}_{stem}")
+        name = save(fig, out, f"fit_pair_{stem}")
         psnr = next((v["psnr_db"] for v in views if v["name"].rsplit(".", 1)[0] == stem), None)
-        figs.append(Figure("Fit", name, f"Held-out view {stem} ({block})",
+        figs.append(Figure("Fit", name, f"Held-out view {stem}",
                            "Rendered from the fitted Gaussians beside the photo" +
                            (f": PSNR {psnr:.2f} dB." if psnr is not None else ".")))
     return figs

@@ -99,6 +99,11 @@ def building_table(rf: RunFolder, step: str) -> str:
     return (f"<h3>Buildings of the {esc(step)} step</h3><table><tr>{head}</tr>" + "".join(body) + "</table>")
 
 
+def section_id(section: str) -> str:
+    """The anchor of a section (``#buildings``)."""
+    return "-".join(section.lower().split())
+
+
 SECTIONS = ("Orthophoto and trees", "Surface", "Ground", "Buildings", "Evaluation", "Fit", "Wind")
 
 
@@ -106,7 +111,7 @@ def page(rf: RunFolder, figures: list[Figure], *, title: str, notes: list[str]) 
     parts = [f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{esc(title)}</title>"
              f"<style>{STYLE}</style></head><body>", f"<h1>{esc(title)}</h1>",
              f'<p class="note">Run folder {esc(rf.root.resolve())}. ' + " ".join(esc(n) for n in notes) + "</p>",
-             "<h2>Stages</h2>", stage_table(rf)]
+             '<h2 id="stages">Stages</h2>', stage_table(rf)]
     if (rf.root / "viewer" / "index.html").is_file():
         parts.insert(3, f'<p>The 3D viewer of this run: <a href="../viewer/index.html">viewer/index.html</a>, which '
                         f"a browser loads from a server, not from disk: <code>gsrecon serve "
@@ -117,7 +122,7 @@ def page(rf: RunFolder, figures: list[Figure], *, title: str, notes: list[str]) 
         tables = [t for t in tables if t]
         if not figs and not tables:
             continue
-        parts.append(f"<h2>{esc(section)}</h2>")
+        parts.append(f'<h2 id="{section_id(section)}">{esc(section)}</h2>')
         for f in figs:
             parts.append(f'<div class="fig"><figure><img src="img/{esc(f.file)}" alt="{esc(f.title)}">'
                          f"<figcaption><b>{esc(f.title)}.</b> {esc(f.caption)}</figcaption></figure></div>")

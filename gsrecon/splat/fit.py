@@ -111,4 +111,5 @@ def evaluate_scene(fit_dir, names: list[str], *, images_dir=None) -> dict:
     g, origin = merged_gaussians(info)
     views = load_views(info["sfm"], names, images_dir=images_dir, downscale=cfg["downscale"], origin=origin)
     degree = sh_degree_at(cfg["iterations"], cfg["max_sh_degree"], cfg["sh_interval"])
-    return evaluate_views(g, views, sh_degree=degree, tile_size=cfg["tile_size"])
+    return evaluate_views(g, views, sh_degree=degree, tile_size=cfg["tile_size"],
+                          save_dir=pathlib.Path(fit_dir) / "test_views")

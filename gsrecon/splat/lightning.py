@@ -10,6 +10,7 @@ holds the Gaussians (any count), the Adam moments and the densifier's accumulato
 from __future__ import annotations
 
 import math
+import pathlib
 
 import torch
 
@@ -18,6 +19,7 @@ try:
 except ImportError:  # pragma: no cover - lightning is a dependency
     import pytorch_lightning as pl
 
+from gsrecon.core.io.rasters import write_image
 from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians, View
 from gsrecon.splat.losses import depth_normals, expected_depth, normal_loss, photometric_loss, psnr, scale_loss, ssim
 from gsrecon.splat.propagation import nearest_sources, new_gaussians, propagate
@@ -186,14 +188,21 @@ class SplatModule(pl.LightningModule):
 
 
 @torch.no_grad()
-def evaluate_views(gaussians: Gaussians, views: list[View], *, sh_degree: int, tile_size: int | None = 8) -> dict:
-    """PSNR / SSIM / L1 over ``views`` (the held-out ones)."""
+def evaluate_views(gaussians: Gaussians, views: list[View], *, sh_degree: int, tile_size: int | None = 8,
+                   save_dir=None, save: int = 2) -> dict:
+    """PSNR / SSIM / L1 over ``views`` (the held-out ones); with ``save_dir``, the first ``save`` views'
+    renders and photos as ``NAME_render.png`` and ``NAME_true.png`` there (the report shows them)."""
     rows = []
     dev = gaussians.means.device
-    for v in views:
+    for i, v in enumerate(views):
         v = v.to(dev)
         res = gaussians.render(v, sh_degree=sh_degree, tile_size=tile_size)
         img = res.color.clamp(0, 1)
+        if save_dir is not None and i < save:
+            stem = pathlib.Path(save_dir) / pathlib.Path(v.name).stem
+            stem.parent.mkdir(parents=True, exist_ok=True)
+            for suffix, pic in (("_render.png", img), ("_true.png", v.image)):
+                write_image(f"{stem}{suffix}", (pic.clamp(0, 1) * 255).round().byte().cpu().numpy())
         rows.append({"name": v.name, "psnr_db": psnr(img, v.image), "ssim": float(ssim(img, v.image)),
                      "l1": float((img - v.image).abs().mean())})
     if not rows:

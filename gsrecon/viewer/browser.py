@@ -45,6 +45,7 @@ class PageLoad:
     console: list[dict]        # the browser's console entries (level, message)
     urls: list[str]            # every URL the page requested
     picked: list               # what a click shows at each probe, then at the window's corner (2, 2)
+    without_buildings: np.ndarray | None = None   # the same view with the buildings hidden
 
 
 def _driver(logs: bool = True):
@@ -74,8 +75,8 @@ def _wait_ready(driver, timeout_s: float) -> str:
 
 
 def load(url: str, timeout_s: float = 180.0) -> PageLoad:
-    """Open ``url``, wait for ``document.title == 'READY'`` (or ``ERROR...``), take a screenshot, and ask the
-    page what a click at each roof probe would show."""
+    """Open ``url``, wait for ``document.title == 'READY'`` (or ``ERROR...``), take a screenshot, ask the
+    page what a click at each roof probe would show, and take the same view with the buildings hidden."""
     why = missing()
     if why:
         raise InputDataError(why)
@@ -94,12 +95,61 @@ def load(url: str, timeout_s: float = 180.0) -> PageLoad:
         picked = driver.execute_script(
             "const g = window.gsrecon; if (!g) return [];"
             "return g.probes.map((p) => g.pickAt(p.x, p.y)).concat([g.pickAt(2, 2)]);")
+        without = None
+        if state:
+            driver.execute_async_script("const done = arguments[arguments.length - 1];"
+                                        "window.gsrecon.showBuildings(false).then(done);")
+            without = np.asarray(Image.open(io.BytesIO(driver.get_screenshot_as_png())).convert("RGB"))
         console = [{"level": e["level"], "message": e["message"]} for e in driver.get_log("browser")]
         urls = []
         for entry in driver.get_log("performance"):
             msg = json.loads(entry["message"])["message"]
             if msg.get("method") == "Network.requestWillBeSent":
                 urls.append(msg["params"]["request"]["url"])
-        return PageLoad(title, seconds, image, state, console, urls, picked)
+        return PageLoad(title, seconds, image, state, console, urls, picked, without)
+    finally:
+        driver.quit()
+
+
+@dataclasses.dataclass
+class DocumentLoad:
+    images: list[tuple[str, bool]]   # every <img>: its URL, whether it decoded
+    console: list[dict]
+    urls: list[str]
+    image: np.ndarray                # the first screen
+    sections: dict[str, np.ndarray]  # a screenshot with each asked-for element scrolled to the top
+
+
+def load_document(url: str, *, scroll_to: tuple[str, ...] = (), timeout_s: float = 60.0) -> DocumentLoad:
+    """Open a plain page (the report, from ``file://``), wait until it and its images are loaded, and take a
+    screenshot of its first screen and of each element id of ``scroll_to`` scrolled to the top."""
+    why = missing()
+    if why:
+        raise InputDataError(why)
+    from PIL import Image
+
+    driver = _driver(logs=True)
+    try:
+        driver.get(url)
+        t0 = time.perf_counter()
+        js = "return document.readyState === 'complete' && [...document.images].every((i) => i.complete);"
+        while not driver.execute_script(js) and time.perf_counter() - t0 < timeout_s:
+            time.sleep(0.2)
+        images = [tuple(x) for x in driver.execute_script(
+            "return [...document.images].map((i) => [i.src, i.complete && i.naturalWidth > 0]);")]
+
+        def shot():
+            return np.asarray(Image.open(io.BytesIO(driver.get_screenshot_as_png())).convert("RGB"))
+
+        first = shot()
+        sections = {}
+        for element in scroll_to:
+            driver.execute_script("document.getElementById(arguments[0]).scrollIntoView();", element)
+            sections[element] = shot()
+        console = [{"level": e["level"], "message": e["message"]} for e in driver.get_log("browser")]
+        urls = [json.loads(e["message"])["message"]["params"]["request"]["url"]
+                for e in driver.get_log("performance")
+                if json.loads(e["message"])["message"].get("method") == "Network.requestWillBeSent"]
+        return DocumentLoad(images, console, urls, first, sections)
     finally:
         driver.quit()

@@ -2,8 +2,8 @@
 the network (NaturalEarthII shipped with Cesium, the ellipsoid as terrain, no geocoder or layer picker),
 adds the 3D Tiles and imagery layers, frames the site, and sets ``document.title`` to ``READY`` once every
 tileset and the globe are loaded. ``window.gsrecon`` then holds the window positions of the buildings'
-roof probes and ``pickAt(x, y)``, the attributes of the building under a window position (what a click
-shows)."""
+roof probes, ``pickAt(x, y)``, the attributes of the building under a window position (what a click
+shows), and ``showBuildings(flag)``, which shows or hides the buildings and resolves once redrawn."""
 
 INDEX_HTML = """<!DOCTYPE html>
 <html lang="en">
@@ -114,7 +114,12 @@ APP_JS = r"""'use strict';
     });
   }
   const panel = document.getElementById('panel').getBoundingClientRect();
-  window.gsrecon = { site, viewer, probes, pickAt,
+  const showBuildings = (show) => new Promise((resolve) => {
+    tilesets.filter((t) => t.layer.features).forEach((t) => { t.ts.show = show; });
+    const r = scene.postRender.addEventListener(() => { r(); resolve(true); });
+    scene.requestRender();
+  });
+  window.gsrecon = { site, viewer, probes, pickAt, showBuildings,
     panel: { left: panel.left, top: panel.top, right: panel.right, bottom: panel.bottom },
     canvas: { width: scene.canvas.width, height: scene.canvas.height,
               clientWidth: scene.canvas.clientWidth, clientHeight: scene.canvas.clientHeight } };
