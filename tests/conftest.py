@@ -49,13 +49,15 @@ def tiny_scene():
 @pytest.fixture(scope="session")
 def tiny_run(tiny_town, tmp_path_factory) -> pathlib.Path:
     """A finished run of the tiny town, made once: synth (the town copied in), segment (its true orthophoto),
-    ground and buildings (its lidar), viewer (where CesiumJS is installed) and report. Tests read it."""
+    ground and buildings (its lidar), the coarse west-wind case where OpenFOAM is installed, viewer (where
+    CesiumJS is) and report. Tests read it."""
     from gsrecon.pipeline.run import load_run_config, run
-    from helpers import run_with_town
+    from helpers import RUN_FOAM, run_with_town
 
     out = run_with_town(tiny_town, tmp_path_factory.mktemp("tiny_run") / "run")
-    cfg = load_run_config(None, {"synth": {"preset": "tiny", "seed": 0},
-                                 "stages": ["synth", "segment", "ground", "buildings", "viewer", "report"]})
+    stages = ["synth", "segment", "ground", "buildings"] + (["cfd"] if RUN_FOAM else []) + ["viewer", "report"]
+    cfg = load_run_config(None, {"synth": {"preset": "tiny", "seed": 0}, "stages": stages,
+                                 "cfd": {"cell_m": 8, "iterations": 150}})
     rows = run(cfg, out)
     bad = [r for r in rows if r["status"] not in ("done", "up to date (skipped)")
            and not (r["stage"] == "viewer" and r["status"].startswith("skipped: CesiumJS not found"))]

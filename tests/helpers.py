@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import pathlib
 import shutil
 
@@ -9,6 +10,10 @@ import numpy as np
 
 from gsrecon.core.frames import RasterGrid
 from gsrecon.geom.ground import GroundParameters, GroundResult
+
+
+HAVE_FOAM = shutil.which("simpleFoam") is not None
+RUN_FOAM = HAVE_FOAM or bool(os.environ.get("CI"))        # in CI a missing OpenFOAM fails, not skips
 
 
 def no_ground(n: int) -> GroundResult:

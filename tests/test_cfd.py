@@ -3,9 +3,7 @@ inputs, and OpenFOAM itself on the empty-domain homogeneity test and the tiny to
 
 import json
 import math
-import os
 import pathlib
-import shutil
 
 import numpy as np
 import pytest
@@ -22,9 +20,9 @@ from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.cityjson import BuildingSolid, write_cityjson
 from gsrecon.core.io.rasters import write_geotiff
+from helpers import RUN_FOAM
 
-HAVE_FOAM = shutil.which("simpleFoam") is not None
-needs_foam = pytest.mark.skipif(not HAVE_FOAM and not os.environ.get("CI"),
+needs_foam = pytest.mark.skipif(not RUN_FOAM,
                                 reason=f"OpenFOAM is not installed ({foam.INSTALL}); in CI its absence fails")
 
 

@@ -20,6 +20,7 @@ from gsrecon.viewer.place import DEFAULT_ORIGIN, Placement
 from gsrecon.viewer.serve import SiteServer
 from gsrecon.viewer.site import cesium_missing, find_cesium
 from gsrecon.viewer.tiles import SURFACE_RGBA
+from helpers import RUN_FOAM
 
 NO_CESIUM = cesium_missing()
 
@@ -63,6 +64,8 @@ def test_viewer_tiles_are_valid_and_placed_at_the_default_origin(site, tiny_run)
         if layer["kind"] == "imagery":
             w, s, e, nn = layer["rect"]
             assert w < DEFAULT_ORIGIN[0] < e and s < DEFAULT_ORIGIN[1] < nn
+    overlays = {lyr["url"] for lyr in doc["layers"] if lyr["kind"] == "imagery"}
+    assert overlays == {"overlays/ortho.png"} | ({"overlays/ratio_270.png"} if RUN_FOAM else set())
     for page in ("index.html", "app.js"):
         assert not re.search(r"https?://", (site / page).read_text()), page
     assert (site / "Cesium" / "Cesium.js").is_file()

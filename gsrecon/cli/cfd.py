@@ -15,6 +15,7 @@ from gsrecon.cfd.run import read_cfd_run, solved_case
 from gsrecon.cli.common import command, command_config, print_config, run_stage, stage_config, table
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io import write_json
+from gsrecon.pipeline.run import SYNTH_STATION
 
 
 def cmd_cfd(args) -> int:
@@ -51,7 +52,6 @@ def cmd_gci(args) -> int:
     return 0
 
 
-STATION = pathlib.Path(__file__).resolve().parents[1] / "cfd" / "station_synthetic.csv"
 
 
 def cmd_comfort(args) -> int:
@@ -61,7 +61,7 @@ def cmd_comfort(args) -> int:
     if args.criteria:
         cfg = dataclasses.replace(cfg, criteria=args.criteria)
     print_config("comfort", cfg)
-    info = comfort(args.cfd, args.wind or STATION, args.out, cfg)
+    info = comfort(args.cfd, args.wind or SYNTH_STATION, args.out, cfg)
     print(table(info["climate"], ["direction_deg", "mean_speed_ms", "A", "c", "k", "mu"]))
     cats = ", ".join(f"{k}: {v}" for k, v in info["categories"].items())
     print(f"comfort at {info['points']} points ({cfg.criteria}; {info['share_of_records_simulated']:.0%} of the "

@@ -46,7 +46,8 @@ log = logging.getLogger(__name__)
 
 DEFAULT_PRESETS = {"synth": "demo", "fit": "draft"}      # the run's defaults (the demo town, a draft fit)
 DEFAULT_SEGMENT_MODEL = "models/treeseg-synth.onnx"       # the synthetic town's (0.1 m)
-REAL_SEGMENT_MODEL = "models/treeseg-real.onnx"           # a user's orthophotos (0.5 m, fine-tuned on real data)
+REAL_SEGMENT_MODEL = "models/treeseg-real.onnx"
+SYNTH_STATION = pathlib.Path(__file__).resolve().parents[1] / "cfd" / "station_synthetic.csv"   # the demo's wind           # a user's orthophotos (0.5 m, fine-tuned on real data)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -296,11 +297,13 @@ def _cfd_source(ctx: RunContext) -> tuple[str, str] | None:
 
 def _cfd_files(ctx: RunContext) -> dict:
     """The buildings and their DTM; on the synthetic town also its tree crowns (as the lidar's buildings take
-    its true tree mask)."""
+    its true tree mask) and the synthetic station year, for the comfort at the points."""
     b, g = _cfd_source(ctx)
     files = {"buildings": ctx.dir(b) / "buildings.city.json", "dtm": ctx.dir(g) / "dtm.tif"}
     if ctx.truth:
         files["trees"] = ctx.synth / "gt" / "trees.json"
+    if ctx.synthetic:
+        files["wind"] = SYNTH_STATION
     return files
 
 

@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from gsrecon.cfd.case import CfdConfig, write_case
+from gsrecon.cfd.comfort import ComfortConfig, comfort
 from gsrecon.cfd.geometry import load_geometry
 from gsrecon.cfd.grid import ratio_rasters
 from gsrecon.cfd.run import run_case
@@ -396,7 +397,8 @@ def run_cfd(inputs: dict, out: pathlib.Path, cfg: CfdConfig, *, restart: bool = 
     ``dtm``: the ground's DTM, whose median under the buildings is the ground height): per direction of
     ``cfg.directions_deg`` the OpenFOAM case ``wind_DDD/`` written, meshed, checked and solved, with
     ``results.csv`` (speed and speed ratio at the monitoring points) and the kriged raster of the ratio,
-    ``ratio_DDD.tif`` (2 m; ``gsrecon cfd-grid`` for other settings); ``cfd.json`` lists them. A case already
+    ``ratio_DDD.tif`` (2 m; ``gsrecon cfd-grid`` for other settings); ``cfd.json`` lists them. With
+    ``wind`` (a station's records) also the pedestrian comfort at the points, in ``comfort/``. A case already
     written with the same config is resumed from its latest written time."""
     geom = load_geometry(inputs["buildings"], dtm=inputs.get("dtm"), trees=inputs.get("trees"))
     rows, timings = [], {}
@@ -423,8 +425,14 @@ def run_cfd(inputs: dict, out: pathlib.Path, cfg: CfdConfig, *, restart: bool = 
                "residual_drop_min_orders": min((r["residual_drop_min_orders"] for r in rows
                                                 if r["residual_drop_min_orders"] is not None), default=None),
                "ratio_max": max(r["ratio_max"] or 0 for r in rows)}
-    write_json(out / "cfd.json", {"summary": summary, "cases": rows, "buildings": str(inputs["buildings"]),
-                                  "config": to_dict(cfg), "rasters": rasters})
+    index = {"summary": summary, "cases": rows, "buildings": str(inputs["buildings"]), "config": to_dict(cfg),
+             "rasters": rasters}
+    write_json(out / "cfd.json", index)
+    if inputs.get("wind"):             # a station's records: the comfort at the points
+        info = comfort(out, inputs["wind"], out / "comfort", ComfortConfig())
+        summary.update(comfort_points=info["points"], comfort_share_of_records=info["share_of_records_simulated"])
+        write_json(out / "cfd.json", {**index, "comfort": {"station": str(inputs["wind"]),
+                                                           "categories": info["categories"]}})
     return StageReport(summary, timings, table=(["direction_deg", "case", "cells", "iterations", "converged",
                                                  "residual_drop_min_orders", "ratio_median", "ratio_max",
                                                  "seconds"], rows))
@@ -494,7 +502,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
                     "meshed", FusionConfig, ("tls", "uav", "pairs?", "crs?"),
           ("transform.json", "registered.ply", "fused.ply", "mesh.ply", "report.json"), run_fusion, _fusion_line),
     Stage("cfd", "urban wind: OpenFOAM cases per wind direction (best-practice domain, k-omega SST), meshed, "
-                 "checked, solved; speed ratios at the monitoring points", CfdConfig, ("buildings", "dtm?", "trees?"),
+                 "checked, solved; speed ratios at the monitoring points", CfdConfig, ("buildings", "dtm?", "trees?", "wind?"),
           ("cfd.json",), run_cfd, _cfd_line, issue="#24", resumable=True),
     Stage("viewer", "web viewer: a static CesiumJS site of the buildings (3D Tiles), cloud, orthophoto and wind "
                     "rasters, offline", ViewerConfig, ("run", "order?"), ("index.html", "site.json", "tiles/",

@@ -8,6 +8,7 @@ import csv
 import json
 import pathlib
 
+import matplotlib
 import matplotlib.colors
 import numpy as np
 
@@ -206,11 +207,14 @@ def wind(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
         if not res:
             continue
         fig, ax = new_figure(9, 8)
-        for _, geom in fps:
-            for ring in polygon_rings(geom):
-                ax.fill(ring[:, 0], ring[:, 1], facecolor="#444444", edgecolor="black", linewidth=0.6)
+        raster = rf.file("cfd", f"ratio_{case['case'].split('_')[-1]}.tif")
+        if raster is not None:             # the kriged raster under the points
+            r = read_raster(raster)
+            ax.imshow(np.asarray(r.array, float), cmap="viridis", vmin=0, vmax=1.5, extent=extent(r.grid),
+                      interpolation="nearest", alpha=0.85)
+        _footprint_shapes(ax, fps)
         sc = ax.scatter(res["x"], res["y"], c=res["ratio"], cmap="viridis", vmin=0, vmax=1.5, s=30,
-                        edgecolors="none")
+                        edgecolors="white", linewidths=0.5)
         fig.colorbar(sc, ax=ax, shrink=0.7, label="wind-speed ratio V / V_ref")
         d = float(case["direction_deg"])
         _arrow(ax, d)
@@ -219,14 +223,49 @@ def wind(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
         figs.append(Figure("Wind", name, f"Wind-speed ratio, wind from {d:g} deg",
                            f"{case['case']}: speed ratio at pedestrian height at {len(res['x'])} monitoring points "
                            f"(median {np.median(res['ratio']):.3f}, max {res['ratio'].max():.3f}); "
-                           f"{case.get('cells')} cells, converged: {case.get('converged')}."))
-    comfort = rf.file("cfd", "comfort/comfort.png")
-    if comfort is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "comfort.png").write_bytes(comfort.read_bytes())
-        figs.append(Figure("Wind", "comfort.png", "Pedestrian comfort", "cfd/comfort/comfort.png: the comfort "
-                           "categories at the monitoring points."))
+                           f"{case.get('cells')} cells, converged: {case.get('converged')}"
+                           + ("; under them the kriged raster." if raster is not None else ".")))
+    figs += _comfort(rf, fps, out)
     return figs
+
+
+COMFORT_ORDER = ("I", "II", "III", "IV", "V", "A", "B", "C", "D", "E")    # Table 4 / NEN 8100, calm to windy
+
+
+def _comfort(rf: RunFolder, fps, out: pathlib.Path) -> list[Figure]:
+    """The comfort category at each monitoring point (``cfd/comfort/comfort.csv``) over the footprints."""
+    path = rf.file("cfd", "comfort/comfort.csv")
+    if path is None:
+        return []
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        return []
+    info = rf.json("cfd", "comfort/comfort.json") or {}
+    x, y = np.array([float(r["x"]) for r in rows]), np.array([float(r["y"]) for r in rows])
+    cats = np.array([r["category"] for r in rows])
+    used = [c for c in COMFORT_ORDER if c in set(cats)]
+    ramp = matplotlib.colormaps["RdYlGn_r"]
+    fig, ax = new_figure(9, 8)
+    _footprint_shapes(ax, fps)
+    for c in used:
+        rank = COMFORT_ORDER.index(c) % 5
+        sel = cats == c
+        ax.scatter(x[sel], y[sel], color=ramp(0.1 + 0.2 * rank), s=30, label=f"{c} ({sel.sum()})")
+    ax.legend(title="category", fontsize=8)
+    _finish(ax, "pedestrian comfort")
+    name = save(fig, out, "comfort")
+    share = info.get("share_of_records_simulated")
+    return [Figure("Wind", name, "Pedestrian comfort at the monitoring points",
+                   f"Categories under the station's wind climate ({info.get('config', {}).get('criteria', '')}); "
+                   + (f"the simulated directions hold {100 * share:.0f} % of its records." if share is not None
+                      else ""))]
+
+
+def _footprint_shapes(ax, fps) -> None:
+    for _, geom in fps:
+        for ring in polygon_rings(geom):
+            ax.fill(ring[:, 0], ring[:, 1], facecolor="#444444", edgecolor="black", linewidth=0.6)
 
 
 def _arrow(ax, direction_deg: float) -> None:
