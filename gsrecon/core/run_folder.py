@@ -60,6 +60,15 @@ class RunFolder:
         path = self.root / step / rel
         return path if step in self.manifests and path.is_file() else None
 
+    def each(self, rel: str) -> list[tuple[str, pathlib.Path]]:
+        """(step, path) of every finished step that has ``STEP/REL``, in run order."""
+        return [(step, self.root / step / rel) for step in self.manifests if (self.root / step / rel).is_file()]
+
+    def each_json(self, rel: str, key: str) -> list[tuple[str, dict]]:
+        """(step, document) of every finished step whose JSON ``STEP/REL`` holds a non-empty ``key``."""
+        docs = [(step, _read(path)) for step, path in self.each(rel)]
+        return [(step, d) for step, d in docs if d and d.get(key)]
+
     def json(self, step: str, rel: str) -> dict | None:
         path = self.file(step, rel)
         return _read(path) if path is not None else None

@@ -36,10 +36,7 @@ def models(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     figs = []
-    for step in rf.steps:
-        path = rf.file(step, "buildings.city.json")
-        if path is None:
-            continue
+    for step, path in rf.each("buildings.city.json"):
         solids = read_cityjson(path)
         if not solids:
             continue
@@ -78,10 +75,7 @@ def models(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
 
 def cloud_eval(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
     figs = []
-    for step in rf.steps:
-        m = rf.json(step, "metrics.json")
-        if not m or "histogram" not in m or not m["histogram"]:
-            continue
+    for step, m in rf.each_json("metrics.json", "histogram"):
         h, c = m["histogram"], m["curve"]
         edges = np.asarray(h["edges_m"])
         fig, (a1, a2) = new_figure(13, 4.5, ncols=2)
@@ -116,10 +110,7 @@ def cloud_eval(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
 
 def buildings_eval(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
     figs = []
-    for step in rf.steps:
-        m = rf.json(step, "metrics.json")
-        if not m or "buildings" not in m or not m["buildings"]:
-            continue
+    for step, m in rf.each_json("metrics.json", "buildings"):
         rows = m["buildings"]
         names = [r["gt"] for r in rows]
         x = np.arange(len(rows))

@@ -65,7 +65,7 @@ def ortho_trees(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
 def hillshades(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
     figs = []
     sources = [("export", "dsm.tif", "DSM of the fitted scene")] + \
-              [(s, "dtm.tif", f"DTM of the {s} step") for s in rf.steps if rf.file(s, "dtm.tif")]
+              [(s, "dtm.tif", f"DTM of the {s} step") for s, _ in rf.each("dtm.tif")]
     for step, rel, what in sources:
         path = rf.file(step, rel)
         if path is None:
@@ -96,10 +96,7 @@ def _sample(n: int) -> np.ndarray:
 
 def ground_classes(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
     figs = []
-    for step in rf.steps:
-        path = rf.file(step, "ground.las")
-        if path is None:
-            continue
+    for step, path in rf.each("ground.las"):
         cloud = read_cloud(path)
         cls = cloud.fields.get("classification")
         if cls is None:
@@ -159,10 +156,7 @@ def read_footprints_geojson(path) -> list[tuple[dict, object]]:
 
 def footprints(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
     figs = []
-    for step in rf.steps:
-        path = rf.file(step, "footprints.geojson")
-        if path is None:
-            continue
+    for step, path in rf.each("footprints.geojson"):
         fps = read_footprints_geojson(path)
         fig, ax = new_figure(9, 8)
         under = _background(ax, rf)

@@ -84,12 +84,10 @@ def _run_crs(rf: RunFolder, building_files: list[pathlib.Path], ortho: pathlib.P
 
 
 def _ground_height(rf: RunFolder, solids) -> float:
-    for step in rf.steps:
-        dtm = rf.file(step, "dtm.tif")
-        if dtm is not None:
-            z = read_raster(dtm).array.astype(float)
-            if np.isfinite(z).any():
-                return float(np.nanmedian(z))
+    for _, dtm in rf.each("dtm.tif"):
+        z = read_raster(dtm).array.astype(float)
+        if np.isfinite(z).any():
+            return float(np.nanmedian(z))
     if solids:
         return float(np.percentile(np.concatenate([b.vertices[:, 2] for b in solids]), 1))
     return 0.0
