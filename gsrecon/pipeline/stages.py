@@ -174,7 +174,8 @@ def run_segment(inputs: dict, out: pathlib.Path, cfg: SegmentConfig, *, mask: pa
     t0 = time.perf_counter()
     info = segment(inputs["ortho"], inputs["model"], path, cfg, crs=_target_crs(inputs))
     dt = time.perf_counter() - t0
-    return StageReport({**info, "mask": str(path), "mpix_per_s": info["width"] * info["height"] / dt / 1e6},
+    return StageReport({**info, "mask": str(path), "ortho": str(pathlib.Path(inputs["ortho"]).resolve()),
+                        "mpix_per_s": info["width"] * info["height"] / dt / 1e6},
                        {"segment": round(dt, 3)})
 
 

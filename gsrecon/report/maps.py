@@ -38,6 +38,7 @@ def _background(ax, rf: RunFolder) -> bool:
 
 def _finish(ax, title: str) -> None:
     ax.set_aspect("equal")
+    ax.ticklabel_format(useOffset=False, style="plain")      # projected coordinates as they are
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title(title)

@@ -53,6 +53,19 @@ class SiteResult:
                 "buildings": sum(len(lyr.get("features", [])) for lyr in self.layers), "placement": self.note}
 
 
+# ASPRS classes: ground, low/medium/high vegetation, building, water; the rest grey
+CLASS_RGB = {2: (166, 118, 72), 3: (140, 200, 90), 4: (70, 160, 60), 5: (30, 110, 40), 6: (214, 39, 40),
+             9: (60, 120, 220)}
+
+
+def class_colours(classes: np.ndarray) -> np.ndarray:
+    """[N, 3] uint8 colours of ASPRS classes (:data:`CLASS_RGB`, grey for the others)."""
+    out = np.full((len(classes), 3), 170, np.uint8)
+    for k, rgb in CLASS_RGB.items():
+        out[np.asarray(classes) == k] = rgb
+    return out
+
+
 def find_cesium(explicit: str = "") -> pathlib.Path:
     """The CesiumJS ``Build/Cesium`` folder: ``explicit``, else ``$GSRECON_CESIUM``, else ``node_modules``
     in the working folder or beside the gsrecon package."""
@@ -206,6 +219,8 @@ def write_site(run_dir, out, cfg: ViewerConfig = ViewerConfig(), *, order=()) ->
         idx = np.sort(np.random.default_rng(0).choice(len(c), cfg.max_points, replace=False)) \
             if len(c) > cfg.max_points else np.arange(len(c))
         rgb = c.fields.get("rgb")
+        if rgb is None and "classification" in c.fields:       # a lidar without colours: by its classes
+            rgb = class_colours(c.fields["classification"])
         folder = out / "tiles" / "cloud"
         folder.mkdir(parents=True, exist_ok=True)
         bounds = points_glb(c.xyz[idx], rgb[idx] if rgb is not None else None, placement, folder / "cloud.glb")
