@@ -202,12 +202,13 @@ def wind(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
         if not res:
             continue
         fig, ax = new_figure(9, 8)
+        under = _background(ax, rf)
         raster = rf.file("cfd", f"ratio_{case['case'].split('_')[-1]}.tif")
         if raster is not None:             # the kriged raster under the points
             r = read_raster(raster)
             ax.imshow(np.asarray(r.array, float), cmap="viridis", vmin=0, vmax=1.5, extent=extent(r.grid),
-                      interpolation="nearest", alpha=0.85)
-        _footprint_shapes(ax, fps)
+                      interpolation="nearest", alpha=0.6 if under else 0.85)
+        _footprint_shapes(ax, fps, filled=not under)
         sc = ax.scatter(res["x"], res["y"], c=res["ratio"], cmap="viridis", vmin=0, vmax=1.5, s=30,
                         edgecolors="white", linewidths=0.5)
         fig.colorbar(sc, ax=ax, shrink=0.7, label="wind-speed ratio V / V_ref")
@@ -219,7 +220,8 @@ def wind(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
                            f"{case['case']}: speed ratio at pedestrian height at {len(res['x'])} monitoring points "
                            f"(median {np.median(res['ratio']):.3f}, max {res['ratio'].max():.3f}); "
                            f"{case.get('cells')} cells, converged: {case.get('converged')}"
-                           + ("; under them the kriged raster." if raster is not None else ".")))
+                           + ("; under them the kriged raster" if raster is not None else "")
+                           + (", over the orthophoto." if under else ".")))
     figs += _comfort(rf, fps, out)
     return figs
 
@@ -242,11 +244,13 @@ def _comfort(rf: RunFolder, fps, out: pathlib.Path) -> list[Figure]:
     used = [c for c in COMFORT_ORDER if c in set(cats)]
     ramp = matplotlib.colormaps["RdYlGn_r"]
     fig, ax = new_figure(9, 8)
-    _footprint_shapes(ax, fps)
+    under = _background(ax, rf)
+    _footprint_shapes(ax, fps, filled=not under)
     for c in used:
         rank = COMFORT_ORDER.index(c) % 5
         sel = cats == c
-        ax.scatter(x[sel], y[sel], color=ramp(0.1 + 0.2 * rank), s=30, label=f"{c} ({sel.sum()})")
+        ax.scatter(x[sel], y[sel], color=ramp(0.1 + 0.2 * rank), s=30, edgecolors="black", linewidths=0.4,
+                   label=f"{c} ({sel.sum()})")
     ax.legend(title="category", fontsize=8)
     _finish(ax, "pedestrian comfort")
     name = save(fig, out, "comfort")
@@ -257,10 +261,12 @@ def _comfort(rf: RunFolder, fps, out: pathlib.Path) -> list[Figure]:
                       else ""))]
 
 
-def _footprint_shapes(ax, fps) -> None:
+def _footprint_shapes(ax, fps, *, filled: bool = True) -> None:
+    """The footprints: grey blocks, or (over an orthophoto) their outlines."""
     for _, geom in fps:
         for ring in polygon_rings(geom):
-            ax.fill(ring[:, 0], ring[:, 1], facecolor="#444444", edgecolor="black", linewidth=0.6)
+            ax.fill(ring[:, 0], ring[:, 1], facecolor="#444444" if filled else "none", edgecolor="black",
+                    linewidth=0.6 if filled else 1.2)
 
 
 def _arrow(ax, direction_deg: float) -> None:
