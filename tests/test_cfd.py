@@ -212,6 +212,21 @@ def test_the_tiny_towns_coarse_case_meshes_checks_and_converges(tiny_town, tmp_p
     cp = np.asarray(Image.open(tmp_path / "comfort" / "comfort.png").convert("RGB")).reshape(-1, 3)
     for cat in c["categories"]:                                               # every category drawn
         assert (cp == CATEGORY_RGB[cat]).all(1).any(), cat
+    # over the town's orthophoto: its pixels under the points' discs, the same categories drawn
+    assert main(["cfd-comfort", str(out), "--out", str(tmp_path / "comfort_ortho"), "--ortho",
+                 str(tiny_town / "ortho" / "ortho.tif"), "-q"]) == 0
+    co = np.asarray(Image.open(tmp_path / "comfort_ortho" / "comfort.png").convert("RGB"))
+    white = lambda a: (a.reshape(-1, 3) == 255).all(1).mean()                  # noqa: E731
+    assert co.reshape(-1, 3).shape == cp.shape and white(co) < white(cp) - 0.2   # the ortho fills the middle
+    from gsrecon.cfd.pictures import sample_rgb
+    from gsrecon.core.io.rasters import read_raster
+
+    ortho = read_raster(tiny_town / "ortho" / "ortho.tif")
+    g = ortho.grid
+    one = RasterGrid(g.x0, g.y0, g.gsd_m * 4, g.width // 4, g.height // 4)
+    np.testing.assert_array_equal(sample_rgb(ortho, one, 4)[:, :, :], ortho.array[:4 * one.height, :4 * one.width, :3])
+    for cat in c["categories"]:
+        assert (co.reshape(-1, 3) == CATEGORY_RGB[cat]).all(1).any(), cat
 
 
 @needs_foam

@@ -36,6 +36,7 @@ from gsrecon.cfd.run import read_cfd_run
 from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.atomic import atomic_path, write_json
+from gsrecon.core.io.rasters import read_raster
 
 TABLE4 = {"I": (3.6, 5.4, 15.2), "II": (5.4, 7.6, 15.2), "III": (7.6, 9.9, 15.2), "IV": (9.9, 12.5, 15.2)}
 TABLE4_TIMES = (52, 12, 1)          # times a year each threshold may be exceeded
@@ -172,11 +173,12 @@ def categories(ratios: dict[float, np.ndarray], climate: dict, cfg: ComfortConfi
     return {**{f"times_per_year_{v:g}": t for v, t in times.items()}, "category": cat.astype(str)}
 
 
-def comfort(cfd_dir, station, out_dir, cfg: ComfortConfig = ComfortConfig()) -> dict:
+def comfort(cfd_dir, station, out_dir, cfg: ComfortConfig = ComfortConfig(), *, ortho=None) -> dict:
     """Comfort at the monitoring points of the solved cases of ``cfd_dir`` (the cfd stage's folder) under the
     station's wind climate: ``comfort.csv`` (per point: position, ratio per direction, what the criteria
     need, category), ``comfort.json`` (the climate, the paper's Table 5, and the categories' counts) and
-    ``comfort.png`` (the points by category over the buildings)."""
+    ``comfort.png`` (the points by category over the buildings, or over the orthophoto ``ortho``: a GeoTIFF in
+    the cases' CRS)."""
     cfd_dir, out_dir = pathlib.Path(cfd_dir), pathlib.Path(out_dir)
     run = read_cfd_run(cfd_dir)
     cases, run_buildings = run["cases"], run["buildings"]
@@ -208,7 +210,7 @@ def comfort(cfd_dir, station, out_dir, cfg: ComfortConfig = ComfortConfig()) -> 
     idx = nearest_direction(d, list(ratios), cfg.sector_deg)
     table5 = [{"direction_deg": t, "mean_speed_ms": float(s[idx == list(ratios).index(t)].mean()),
                "A": a, "c": w.c, "k": w.k, "mu": w.mu} for t, (a, w) in climate.items()]
-    _picture(run_buildings, world, cats["category"], out_dir / "comfort.png")
+    _picture(run_buildings, world, cats["category"], out_dir / "comfort.png", ortho)
     names, counts = np.unique(cats["category"], return_counts=True)
     info = {"station": str(station), "records": int(len(s)), "config": dataclasses.asdict(cfg),
             "climate": table5, "directions_without_records": dropped,
@@ -218,12 +220,14 @@ def comfort(cfd_dir, station, out_dir, cfg: ComfortConfig = ComfortConfig()) -> 
     return info
 
 
-def _picture(buildings, world: np.ndarray, categories, path) -> None:
-    """``comfort.png``: the points by category over the buildings' footprints (2 m cells, 4 px each)."""
+def _picture(buildings, world: np.ndarray, categories, path, ortho=None) -> None:
+    """``comfort.png``: the points by category over the buildings' footprints (2 m cells, 4 px each), and
+    over the orthophoto ``ortho`` where one is given."""
     geom = load_geometry(buildings)
     foot = footprints(geom.meshes)
     xy = world[:, :2]
     allx = np.concatenate([xy] + [np.asarray(f.exterior.coords) for f in foot])
     lo, hi = allx.min(0) - 5, allx.max(0) + 5
     grid = RasterGrid.covering(lo[0], lo[1], hi[0], hi[1], 2.0)
-    comfort_picture(xy, categories, grid, path, footprints=foot)
+    comfort_picture(xy, categories, grid, path, footprints=foot,
+                    background=read_raster(ortho) if ortho is not None else None)

@@ -1,5 +1,5 @@
 """Pictures of the wind at pedestrian level (Pillow): the speed-ratio raster in colour, and the comfort
-categories of the monitoring points drawn over it. North up, one raster cell per ``scale`` x ``scale`` pixels."""
+categories of the monitoring points over the buildings or an orthophoto. North up, one raster cell per ``scale`` x ``scale`` pixels."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from PIL import Image, ImageDraw
 
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.atomic import atomic_path
+from gsrecon.core.io.rasters import to_rgb8
 
 # a perceptual ramp (dark blue -> teal -> green -> yellow), linearly interpolated between its stops
 RAMP = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=np.float64)
@@ -39,15 +40,36 @@ def ratio_picture(values: np.ndarray, path, *, lo: float = 0.0, hi: float | None
         img.save(tmp, format="PNG")
 
 
-def comfort_picture(xy: np.ndarray, categories, grid: RasterGrid, path, *, footprints=(), scale: int = 4) -> None:
+def sample_rgb(raster, grid: RasterGrid, scale: int) -> np.ndarray:
+    """An orthophoto (a :class:`~gsrecon.core.io.rasters.Raster` in the grid's CRS) sampled (nearest) at the
+    pixel centres of ``grid`` drawn ``scale`` x ``scale``; white where it has no pixel."""
+    fine = RasterGrid(grid.x0, grid.y0, grid.gsd_m / scale, grid.width * scale, grid.height * scale)
+    X, Y = fine.centres()
+    g = raster.grid
+    col = np.floor((X - g.x0) / g.gsd_m).astype(np.int64)
+    row = np.floor((g.y0 - Y) / g.gsd_m).astype(np.int64)
+    inside = (col >= 0) & (col < g.width) & (row >= 0) & (row < g.height)
+    out = np.full((*X.shape, 3), 255, np.uint8)
+    out[inside] = to_rgb8(raster.array[row[inside], col[inside]][:, None])[:, 0]
+    return out
+
+
+def comfort_picture(xy: np.ndarray, categories, grid: RasterGrid, path, *, footprints=(), scale: int = 4,
+                    background=None) -> None:
     """The monitoring points ``xy`` [P, 2] (world) as discs coloured by category, with the buildings'
-    ``footprints`` (shapely polygons) in grey, on white."""
-    img = Image.new("RGB", (grid.width * scale, grid.height * scale), (255, 255, 255))
+    ``footprints`` (shapely polygons) in grey on white, or outlined over the orthophoto ``background``."""
+    if background is not None:
+        img = Image.fromarray(sample_rgb(background, grid, scale))
+    else:
+        img = Image.new("RGB", (grid.width * scale, grid.height * scale), (255, 255, 255))
     draw = ImageDraw.Draw(img)
     for poly in footprints:
         c, w = grid.world_to_pixel(*np.asarray(poly.exterior.coords).T)
-        draw.polygon([(float(a), float(b)) for a, b in zip((c + 0.5) * scale, (w + 0.5) * scale)],
-                     fill=(150, 150, 150))
+        ring = [(float(a), float(b)) for a, b in zip((c + 0.5) * scale, (w + 0.5) * scale)]
+        if background is not None:
+            draw.polygon(ring, outline=(20, 20, 20), width=2)
+        else:
+            draw.polygon(ring, fill=(150, 150, 150))
     col, row = grid.world_to_pixel(xy[:, 0], xy[:, 1])
     r = max(2, scale)
     for c, w, cat in zip((np.asarray(col) + 0.5) * scale, (np.asarray(row) + 0.5) * scale, categories):

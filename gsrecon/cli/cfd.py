@@ -61,7 +61,7 @@ def cmd_comfort(args) -> int:
     if args.criteria:
         cfg = dataclasses.replace(cfg, criteria=args.criteria)
     print_config("comfort", cfg)
-    info = comfort(args.cfd, args.wind or SYNTH_STATION, args.out, cfg)
+    info = comfort(args.cfd, args.wind or SYNTH_STATION, args.out, cfg, ortho=args.ortho)
     print(table(info["climate"], ["direction_deg", "mean_speed_ms", "A", "c", "k", "mu"]))
     cats = ", ".join(f"{k}: {v}" for k, v in info["categories"].items())
     print(f"comfort at {info['points']} points ({cfg.criteria}; {info['share_of_records_simulated']:.0%} of the "
@@ -107,6 +107,7 @@ def register(sub) -> None:
     m.add_argument("--out", required=True, help="folder for comfort.csv and comfort.json")
     m.add_argument("--records", choices=["hourly", "daily"], help="hourly means or daily maxima")
     m.add_argument("--criteria", choices=["paper", "nen8100"], help="Table 4 of the paper, or NEN 8100")
+    m.add_argument("--ortho", help="an orthophoto (GeoTIFF in the cases' CRS) under comfort.png")
     k = command(sub, "cfd-grid", cmd_grid, "the speed ratio at pedestrian level on a raster (ordinary kriging "
                                            "of the monitoring points; variogram by leave-one-out)")
     k.add_argument("cfd", help="the folder gsrecon cfd wrote")

@@ -297,13 +297,17 @@ def _cfd_source(ctx: RunContext) -> tuple[str, str] | None:
 
 def _cfd_files(ctx: RunContext) -> dict:
     """The buildings and their DTM; on the synthetic town also its tree crowns (as the lidar's buildings take
-    its true tree mask) and the synthetic station year, for the comfort at the points."""
+    its true tree mask), the synthetic station year for the comfort at the points, and the orthophoto its
+    comfort map is drawn over."""
     b, g = _cfd_source(ctx)
     files = {"buildings": ctx.dir(b) / "buildings.city.json", "dtm": ctx.dir(g) / "dtm.tif"}
     if ctx.truth:
         files["trees"] = ctx.synth / "gt" / "trees.json"
     if ctx.synthetic:
         files["wind"] = SYNTH_STATION
+        ortho = _segment_ortho(ctx)[0]
+        if ortho is not None:
+            files["ortho"] = ortho
     return files
 
 

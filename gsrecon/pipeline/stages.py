@@ -399,7 +399,8 @@ def run_cfd(inputs: dict, out: pathlib.Path, cfg: CfdConfig, *, restart: bool = 
     ``cfg.directions_deg`` the OpenFOAM case ``wind_DDD/`` written, meshed, checked and solved, with
     ``results.csv`` (speed and speed ratio at the monitoring points) and the kriged raster of the ratio,
     ``ratio_DDD.tif`` (2 m; ``gsrecon cfd-grid`` for other settings); ``cfd.json`` lists them. With
-    ``wind`` (a station's records) also the pedestrian comfort at the points, in ``comfort/``. A case already
+    ``wind`` (a station's records) also the pedestrian comfort at the points, in ``comfort/`` (its map over
+    the orthophoto ``ortho`` where one is given). A case already
     written with the same config is resumed from its latest written time."""
     geom = load_geometry(inputs["buildings"], dtm=inputs.get("dtm"), trees=inputs.get("trees"))
     rows, timings = [], {}
@@ -430,7 +431,7 @@ def run_cfd(inputs: dict, out: pathlib.Path, cfg: CfdConfig, *, restart: bool = 
              "rasters": rasters}
     write_json(out / "cfd.json", index)
     if inputs.get("wind"):             # a station's records: the comfort at the points
-        info = comfort(out, inputs["wind"], out / "comfort", ComfortConfig())
+        info = comfort(out, inputs["wind"], out / "comfort", ComfortConfig(), ortho=inputs.get("ortho"))
         summary.update(comfort_points=info["points"], comfort_share_of_records=info["share_of_records_simulated"])
         write_json(out / "cfd.json", {**index, "comfort": {"station": str(inputs["wind"]),
                                                            "categories": info["categories"]}})
@@ -503,7 +504,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
                     "meshed", FusionConfig, ("tls", "uav", "pairs?", "crs?"),
           ("transform.json", "registered.ply", "fused.ply", "mesh.ply", "report.json"), run_fusion, _fusion_line),
     Stage("cfd", "urban wind: OpenFOAM cases per wind direction (best-practice domain, k-omega SST), meshed, "
-                 "checked, solved; speed ratios at the monitoring points", CfdConfig, ("buildings", "dtm?", "trees?", "wind?"),
+                 "checked, solved; speed ratios at the monitoring points", CfdConfig, ("buildings", "dtm?", "trees?", "wind?", "ortho?"),
           ("cfd.json",), run_cfd, _cfd_line, issue="#24", resumable=True),
     Stage("viewer", "web viewer: a static CesiumJS site of the buildings (3D Tiles), cloud, orthophoto and wind "
                     "rasters, offline", ViewerConfig, ("run", "order?"), ("index.html", "site.json", "tiles/",
