@@ -279,6 +279,13 @@ def test_a_point_of_known_exceedance_gets_its_category():
     nen = categories(ratios, climate, ComfortConfig(criteria="nen8100"))
     # P(V > 5) at point 0 = exp(-(2.5)^2) = 0.19 %: class A; at point 1 = exp(-(5/6)^2) = 50 %: class E
     assert list(nen["category"]) == ["A", "E"]
+    # Lawson LDDC at ratios 0.5, 1.0, 1.5 (P(V_ped > v) = exp(-(v / 2)^2), exp(-(v / 4)^2), exp(-(v / 6)^2)):
+    # P(> 4) = 1.8 % <= 5 %: A (sitting); P(> 6) = 10.5 % but P(> 8) = 1.8 %: C (strolling); P(> 10) = 6.2 %:
+    # E. Safety: P(> 15) = exp(-6.25) = 0.19 % > 0.022 % at ratio 1.5, P(> 20) = 0.0015 % is not
+    law = categories({270.0: np.array([0.5, 1.0, 1.5])}, climate, ComfortConfig(criteria="lawson"))
+    assert list(law["category"]) == ["A", "C", "E"]
+    assert list(law["safety"]) == ["safe", "safe", "unsafe for frail pedestrians and cyclists"]
+    assert law["p_10"][2] == pytest.approx(math.exp(-(10 / 6) ** 2))
 
 
 def test_station_files_are_checked(tmp_path):

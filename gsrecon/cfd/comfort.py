@@ -18,6 +18,10 @@ Criteria:
   P x 365 days), else V.
 * ``nen8100`` (NEN 8100): comfort class A..E by P(V > 5 m/s) below 2.5, 5, 10, 20 %, else E; danger
   "limited risk" above 0.05 % and "dangerous" above 0.3 % for P(V > 15 m/s).
+* ``lawson`` (Lawson LDDC): A sitting, B standing, C strolling, D business walking where the speed exceeded
+  5 % of the time is at most 4, 6, 8, 10 m/s, else E uncomfortable; safety: "unsafe for frail pedestrians
+  and cyclists" where 15 m/s is exceeded more than 0.022 % of the time (about 2 hours a year), "unsafe for
+  all" for 20 m/s. The mean speed stands for the gust-equivalent mean (RANS gives no gusts).
 """
 
 from __future__ import annotations
@@ -42,12 +46,17 @@ TABLE4 = {"I": (3.6, 5.4, 15.2), "II": (5.4, 7.6, 15.2), "III": (7.6, 9.9, 15.2)
 TABLE4_TIMES = (52, 12, 1)          # times a year each threshold may be exceeded
 NEN_CLASSES = (("A", 0.025), ("B", 0.05), ("C", 0.10), ("D", 0.20))
 PER_YEAR = {"hourly": 8760, "daily": 365}
+LAWSON_CLASSES = (("A", 4.0), ("B", 6.0), ("C", 8.0), ("D", 10.0))   # sitting, standing, strolling, walking
+LAWSON_COMFORT_P = 0.05
+LAWSON_SAFETY = ((20.0, "unsafe for all"), (15.0, "unsafe for frail pedestrians and cyclists"))
+LAWSON_SAFETY_P = 0.00022
+CRITERIA = ("paper", "nen8100", "lawson")
 
 
 @dataclasses.dataclass(frozen=True)
 class ComfortConfig:
     records: str = "hourly"          # hourly means | daily maxima
-    criteria: str = "paper"          # paper (Table 4) | nen8100
+    criteria: str = "paper"          # paper (Table 4) | nen8100 | lawson (LDDC)
     location: str = "fit"            # the Weibull location: fit (eq. 20) | zero
     min_records: int = 20            # a direction with fewer records is dropped (with a warning)
     sector_deg: float = 30.0         # a record counts for the simulated direction within half of this
@@ -55,8 +64,8 @@ class ComfortConfig:
     def __post_init__(self):
         if self.records not in PER_YEAR:
             raise ConfigError(f"comfort.records must be hourly or daily, got {self.records!r}")
-        if self.criteria not in ("paper", "nen8100"):
-            raise ConfigError(f"comfort.criteria must be paper or nen8100, got {self.criteria!r}")
+        if self.criteria not in CRITERIA:
+            raise ConfigError(f"comfort.criteria must be one of {', '.join(CRITERIA)}, got {self.criteria!r}")
         if not 0 < self.sector_deg <= 360:
             raise ConfigError(f"comfort.sector_deg must be in (0, 360], got {self.sector_deg}")
         if self.location not in ("fit", "zero"):
@@ -163,6 +172,15 @@ def categories(ratios: dict[float, np.ndarray], climate: dict, cfg: ComfortConfi
         cls = np.array([next((c for c, lim in NEN_CLASSES if p < lim), "E") for p in p5])
         danger = np.where(p15 > 0.003, "dangerous", np.where(p15 > 0.0005, "limited risk", "none"))
         return {"p_5": p5, "p_15": p15, "category": cls, "danger": danger}
+    if cfg.criteria == "lawson":
+        p = {v: exceedance(ratios, climate, v) for v in [v for _, v in LAWSON_CLASSES] + [15.0, 20.0]}
+        cls = np.full(len(p[4.0]), "E", dtype=object)
+        for name, v in reversed(LAWSON_CLASSES):      # the calmest class whose speed holds wins
+            cls[p[v] <= LAWSON_COMFORT_P] = name
+        safety = np.full(len(cls), "safe", dtype=object)
+        for v, label in reversed(LAWSON_SAFETY):      # 20 m/s overrides 15 m/s
+            safety[p[v] > LAWSON_SAFETY_P] = label
+        return {**{f"p_{v:g}": q for v, q in p.items()}, "category": cls.astype(str), "safety": safety.astype(str)}
     n = PER_YEAR[cfg.records]
     speeds = sorted({v for t in TABLE4.values() for v in t})
     times = {v: exceedance(ratios, climate, v) * n for v in speeds}

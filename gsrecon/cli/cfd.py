@@ -106,7 +106,8 @@ def register(sub) -> None:
     m.add_argument("--wind", help="station CSV (direction_deg, speed_ms); default: the shipped synthetic year")
     m.add_argument("--out", required=True, help="folder for comfort.csv and comfort.json")
     m.add_argument("--records", choices=["hourly", "daily"], help="hourly means or daily maxima")
-    m.add_argument("--criteria", choices=["paper", "nen8100"], help="Table 4 of the paper, or NEN 8100")
+    m.add_argument("--criteria", choices=["paper", "nen8100", "lawson"],
+                   help="Table 4 of the paper, NEN 8100, or Lawson LDDC")
     m.add_argument("--ortho", help="an orthophoto (GeoTIFF in the cases' CRS) under comfort.png")
     k = command(sub, "cfd-grid", cmd_grid, "the speed ratio at pedestrian level on a raster (ordinary kriging "
                                            "of the monitoring points; variogram by leave-one-out)")
