@@ -10,7 +10,7 @@ from PIL import Image, ImageDraw
 
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.atomic import atomic_path
-from gsrecon.core.io.rasters import to_rgb8
+from gsrecon.core.io.rasters import sample_nearest, to_rgb8
 
 # a perceptual ramp (dark blue -> teal -> green -> yellow), linearly interpolated between its stops
 RAMP = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=np.float64)
@@ -44,13 +44,9 @@ def sample_rgb(raster, grid: RasterGrid, scale: int) -> np.ndarray:
     """An orthophoto (a :class:`~gsrecon.core.io.rasters.Raster` in the grid's CRS) sampled (nearest) at the
     pixel centres of ``grid`` drawn ``scale`` x ``scale``; white where it has no pixel."""
     fine = RasterGrid(grid.x0, grid.y0, grid.gsd_m / scale, grid.width * scale, grid.height * scale)
-    X, Y = fine.centres()
-    g = raster.grid
-    col = np.floor((X - g.x0) / g.gsd_m).astype(np.int64)
-    row = np.floor((g.y0 - Y) / g.gsd_m).astype(np.int64)
-    inside = (col >= 0) & (col < g.width) & (row >= 0) & (row < g.height)
-    out = np.full((*X.shape, 3), 255, np.uint8)
-    out[inside] = to_rgb8(raster.array[row[inside], col[inside]][:, None])[:, 0]
+    values, inside = sample_nearest(raster, *fine.centres())
+    out = np.full((*inside.shape, 3), 255, np.uint8)
+    out[inside] = to_rgb8(values[:, None])[:, 0]
     return out
 
 

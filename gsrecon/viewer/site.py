@@ -13,14 +13,16 @@ import os
 import pathlib
 import shutil
 
+import matplotlib
 import numpy as np
+import shapely
 
 from gsrecon.core.crs import read_sidecar
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.atomic import write_json, write_text
 from gsrecon.core.io.cityjson import read_cityjson
 from gsrecon.core.io.clouds import read_cloud
-from gsrecon.core.io.rasters import read_raster, to_rgb8, write_image
+from gsrecon.core.io.rasters import read_raster, sample_nearest, to_rgb8, write_image
 from gsrecon.core.run_folder import RunFolder
 from gsrecon.viewer.page import APP_JS, INDEX_HTML
 from gsrecon.viewer.place import Placement
@@ -118,8 +120,6 @@ def _probe(b, placement: Placement) -> list[float] | None:
             best, area = ring, a
     if best is None:
         return None
-    import shapely
-
     poly = shapely.Polygon(best[:, :2])
     p = poly.representative_point() if poly.is_valid else shapely.Point(best[:, :2].mean(axis=0))
     z = float(best[np.argmin(np.hypot(best[:, 0] - p.x, best[:, 1] - p.y)), 2])
@@ -152,15 +152,9 @@ def overlay(raster, placement: Placement, path: pathlib.Path, rgba, max_px: int)
     lat = n - (np.arange(height) + 0.5) * (n - s) / height
     LON, LAT = np.meshgrid(lon, lat)
     xy = placement.from_lonlat(np.column_stack([LON.ravel(), LAT.ravel()]))
-    col = np.floor((xy[:, 0] - g.x0) / g.gsd_m).astype(np.int64)
-    row = np.floor((g.y0 - xy[:, 1]) / g.gsd_m).astype(np.int64)
-    inside = (col >= 0) & (col < g.width) & (row >= 0) & (row < g.height)
+    values, inside = sample_nearest(raster, xy[:, 0], xy[:, 1])
     out = np.zeros((width * height, 4), np.uint8)
-    values = raster.array[row[inside], col[inside]]
-    colours = rgba(values)
-    if raster.valid is not None:
-        colours[~raster.valid[row[inside], col[inside]], 3] = 0
-    out[inside] = colours
+    out[inside] = rgba(values)
     write_image(path, out.reshape(height, width, 4))
     return [float(w), float(s), float(e), float(n)]
 
@@ -171,8 +165,6 @@ def _ortho_rgba(values: np.ndarray) -> np.ndarray:
 
 
 def _ratio_rgba(values: np.ndarray) -> np.ndarray:
-    import matplotlib
-
     v = np.asarray(values, dtype=float)
     rgba = (matplotlib.colormaps["viridis"](np.clip(np.nan_to_num(v) / 1.5, 0, 1)) * 255).astype(np.uint8)
     rgba[:, 3] = np.where(np.isfinite(v), 200, 0)

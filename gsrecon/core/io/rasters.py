@@ -264,6 +264,19 @@ def write_image(path, array: np.ndarray, *, jpeg_quality: int = 92) -> None:
         tmp.write_bytes(buf.tobytes())
 
 
+def sample_nearest(raster: Raster, x, y) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels of ``raster`` under the world points (``x``, ``y``, arrays of one shape), nearest: (values of
+    the points inside it, [N, ...] in the order of ``inside``), and ``inside`` (bool, the points' shape; a
+    point on an invalid pixel is not inside)."""
+    g = raster.grid
+    col = np.floor((np.asarray(x, dtype=np.float64) - g.x0) / g.gsd_m).astype(np.int64)
+    row = np.floor((g.y0 - np.asarray(y, dtype=np.float64)) / g.gsd_m).astype(np.int64)
+    inside = (col >= 0) & (col < g.width) & (row >= 0) & (row < g.height)
+    if raster.valid is not None:
+        inside[inside] = raster.valid[row[inside], col[inside]]
+    return raster.array[row[inside], col[inside]], inside
+
+
 def to_rgb8(array: np.ndarray) -> np.ndarray:
     """An image's first three bands as [H, W, 3] uint8 for display: 8-bit as it is, a grey band repeated,
     other types stretched between their 2nd and 98th percentiles."""
