@@ -349,3 +349,38 @@ def test_kriging_a_smooth_field_beats_nothing_and_keeps_off_the_buildings():
     assert np.isnan(g.values[hole]).all()
     with pytest.raises(InputDataError, match="at least 10"):
         wind_grid(xy[:5], v[:5])
+
+
+def test_crowns_from_the_true_mask_match_the_true_trees(tiny_run):
+    """The tiny town's true tree mask with its true DSM over the ground step's DTM gives its four crowns: the
+    discs overlap the true ones (IoU > 0.9) and the tops are within 0.5 m; a patch on flat ground is no tree."""
+    import dataclasses
+
+    import shapely
+
+    from gsrecon.cfd.geometry import crowns_from_mask, read_trees, write_trees
+    from gsrecon.core.io.rasters import read_raster
+
+    town = tiny_run / "synth"
+    mask = read_raster(town / "ortho" / "trees.png", sidecar=town / "ortho" / "ortho.json")
+    dsm, dtm = read_raster(town / "ortho" / "dsm.tif"), read_raster(tiny_run / "ground" / "dtm.tif")
+    crowns = crowns_from_mask(mask, dsm, dtm)
+    truth = read_trees(town / "gt" / "trees.json")
+    assert len(crowns) == len(truth) == 4
+
+    def discs(a):
+        return shapely.union_all([shapely.Point(x, y).buffer(r) for x, y, r, _, _ in a])
+
+    a, b = discs(crowns), discs(truth)
+    assert a.intersection(b).area / a.union(b).area > 0.9
+    order = [int(np.argmin(np.hypot(*(truth[:, :2] - c[:2]).T))) for c in crowns]
+    assert np.abs(crowns[:, 4] - truth[order, 4]).max() < 0.5
+    assert (crowns[:, 3] < crowns[:, 4]).all()
+    write_trees(tiny_run.parent / "crowns.json", crowns)
+    np.testing.assert_allclose(read_trees(tiny_run.parent / "crowns.json"), crowns, atol=1e-9)
+    flat = dataclasses.replace(dsm, array=np.zeros_like(dsm.array))
+    assert len(crowns_from_mask(mask, flat, dataclasses.replace(flat))) == 0      # no height: no tree
+    g = read_raster(tiny_run / "ground" / "dsm.tif").array
+    z = read_raster(tiny_run / "ground" / "dtm.tif").array
+    both = np.isfinite(g) & np.isfinite(z)
+    assert both.mean() > 0.9 and (g[both] >= z[both] - 0.5).mean() > 0.99     # the lidar's surface over its DTM

@@ -9,12 +9,13 @@ import pathlib
 import numpy as np
 import shapely
 import trimesh
+from scipy import ndimage
 
 from gsrecon.core.crs import parse_crs, read_sidecar
 from gsrecon.core.errors import InputDataError
-from gsrecon.core.io.atomic import read_json
+from gsrecon.core.io.atomic import read_json, write_json
 from gsrecon.core.io.cityjson import read_cityjson, solid_to_trimesh
-from gsrecon.core.io.rasters import read_geotiff
+from gsrecon.core.io.rasters import read_geotiff, sample_nearest
 
 
 @dataclasses.dataclass
@@ -102,3 +103,51 @@ def read_trees(path) -> np.ndarray:
                                  f"crown_radii_m [rx, ry, rz]") from None
         rows.append((x, y, 0.5 * (rx + ry), z - rz, z + rz))
     return np.asarray(rows, dtype=np.float64).reshape(-1, 5)
+
+
+CROWN_BASE = 0.35          # the crown starts at this share of the tree's height above the ground
+
+
+def crowns_from_mask(mask, dsm, dtm, *, min_area_m2: float = 4.0, min_height_m: float = 2.0) -> np.ndarray:
+    """Tree crowns [T, 5] (x, y, radius, bottom z, top z) of a tree mask (a
+    :class:`~gsrecon.core.io.rasters.Raster`, trees > 0): each connected patch of at least ``min_area_m2``
+    becomes one crown at its centroid with the radius of a disc of its area, its top the 95th percentile
+    of the DSM over the patch, its ground the DTM's median there, and its base :data:`CROWN_BASE` of the
+    height up; a patch lower than ``min_height_m`` above the ground (a hedge, a lawn taken for trees) is
+    left out. Rasters are read where they cover the patch (nearest pixel) in one CRS. Touching crowns
+    make one patch: its cylinder has their area."""
+    m = np.asarray(mask.array)
+    m = (m[..., 0] if m.ndim == 3 else m) > 0
+    if mask.valid is not None:
+        m &= mask.valid
+    labels, n = ndimage.label(m)
+    if n == 0:
+        return np.zeros((0, 5))
+    g = mask.grid
+    rows = []
+    for k, sl in enumerate(ndimage.find_objects(labels), start=1):
+        r, c = np.nonzero(labels[sl] == k)
+        area = len(r) * g.gsd_m ** 2
+        if area < min_area_m2:
+            continue
+        x = g.x0 + (c + sl[1].start + 0.5) * g.gsd_m
+        y = g.y0 - (r + sl[0].start + 0.5) * g.gsd_m
+        top, _ = sample_nearest(dsm, x, y)
+        ground, _ = sample_nearest(dtm, x, y)
+        top, ground = top[np.isfinite(top)], ground[np.isfinite(ground)]
+        if len(top) == 0 or len(ground) == 0:
+            continue
+        z_top, z_ground = float(np.percentile(top, 95)), float(np.median(ground))
+        if z_top - z_ground < min_height_m:
+            continue
+        rows.append((float(x.mean()), float(y.mean()), float(np.sqrt(area / np.pi)),
+                     z_ground + CROWN_BASE * (z_top - z_ground), z_top))
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 5)
+
+
+def write_trees(path, crowns: np.ndarray, *, source: str = "") -> None:
+    """Crowns [T, 5] as a trees.json that :func:`read_trees` reads back (the synthetic town's layout: an
+    ellipsoid of radii (r, r, half the crown's depth) about the crown's centre)."""
+    trees = [{"id": f"t{i + 1:04d}", "crown_center": [x, y, 0.5 * (z0 + z1)],
+              "crown_radii_m": [r, r, 0.5 * (z1 - z0)]} for i, (x, y, r, z0, z1) in enumerate(crowns.tolist())]
+    write_json(path, {"source": source, "trees": trees})

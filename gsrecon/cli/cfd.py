@@ -26,7 +26,8 @@ def cmd_cfd(args) -> int:
         if getattr(args, key) is not None:
             values[key] = getattr(args, key)
     cfg = stage_config(args, "cfd", values=values or None)
-    run_stage("cfd", {"buildings": args.buildings, "dtm": args.dtm, "trees": args.trees}, args.out, cfg,
+    run_stage("cfd", {"buildings": args.buildings, "dtm": args.dtm, "trees": args.trees,
+                      "tree_mask": args.tree_mask, "dsm": args.dsm}, args.out, cfg,
               restart=args.restart)
     return 0
 
@@ -95,6 +96,8 @@ def register(sub) -> None:
     c.add_argument("--out", required=True, help="folder for one case per direction (wind_DDD/) and cfd.json")
     c.add_argument("--dtm", help="the ground's DTM (GeoTIFF): the ground height under the buildings")
     c.add_argument("--trees", help="tree crowns (a trees.json: crown_center, crown_radii_m per tree) as canopy drag")
+    c.add_argument("--tree-mask", help="a tree mask (GeoTIFF, trees > 0) whose patches become crowns (with --dsm)")
+    c.add_argument("--dsm", help="the surface heights for the crowns of --tree-mask (a ground step's dsm.tif)")
     c.add_argument("--directions", help="where the wind comes from, degrees clockwise from north, e.g. 270,0")
     c.add_argument("--cells", choices=["coarse", "base", "fine"], help="the mesh of the GCI sequence")
     c.add_argument("--iterations", type=int, help="simpleFoam's iteration cap")

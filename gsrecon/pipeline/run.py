@@ -296,13 +296,15 @@ def _cfd_source(ctx: RunContext) -> tuple[str, str] | None:
 
 
 def _cfd_files(ctx: RunContext) -> dict:
-    """The buildings and their DTM; on the synthetic town also its tree crowns (as the lidar's buildings take
-    its true tree mask), the synthetic station year for the comfort at the points, and the orthophoto its
+    """The buildings and their DTM; the tree crowns: the synthetic town's true ones (as the lidar's buildings
+    take its true tree mask), else the segmented mask's with the ground step's DSM; the synthetic station year for the comfort at the points, and the orthophoto its
     comfort map is drawn over."""
     b, g = _cfd_source(ctx)
     files = {"buildings": ctx.dir(b) / "buildings.city.json", "dtm": ctx.dir(g) / "dtm.tif"}
     if ctx.truth:
         files["trees"] = ctx.synth / "gt" / "trees.json"
+    elif "segment" in ctx.cfg.stages and _segment_ortho(ctx)[0] is not None:     # crowns from the tree mask
+        files.update(tree_mask=ctx.dir("segment") / "trees.tif", dsm=ctx.dir(g) / "dsm.tif")
     if ctx.synthetic:
         files["wind"] = SYNTH_STATION
         ortho = _segment_ortho(ctx)[0]

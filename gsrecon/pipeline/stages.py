@@ -16,7 +16,7 @@ import numpy as np
 
 from gsrecon.cfd.case import CfdConfig, write_case
 from gsrecon.cfd.comfort import ComfortConfig, comfort
-from gsrecon.cfd.geometry import load_geometry
+from gsrecon.cfd.geometry import crowns_from_mask, load_geometry, write_trees
 from gsrecon.cfd.grid import ratio_rasters
 from gsrecon.cfd.run import run_case
 from gsrecon.core.config import to_dict
@@ -211,7 +211,7 @@ def _canopy_line(r: StageReport) -> str:
 # ---------------------------------------------------------------- clouds
 
 def run_ground(inputs: dict, out: pathlib.Path, cfg: GroundConfig) -> StageReport:
-    """``ground.las``, ``dtm.tif`` and the report of ``inputs['cloud']`` (a path or a :class:`PointCloud`);
+    """``ground.las``, ``dtm.tif``, ``dsm.tif`` and the report of ``inputs['cloud']`` (a path or a :class:`PointCloud`);
     the :class:`GroundResult` travels on in memory to the buildings of the same run."""
     cloud, source = _cloud(inputs, "ground filtering")
     try:
@@ -401,8 +401,20 @@ def run_cfd(inputs: dict, out: pathlib.Path, cfg: CfdConfig, *, restart: bool = 
     ``ratio_DDD.tif`` (2 m; ``gsrecon cfd-grid`` for other settings); ``cfd.json`` lists them. With
     ``wind`` (a station's records) also the pedestrian comfort at the points, in ``comfort/`` (its map over
     the orthophoto ``ortho`` where one is given). A case already
-    written with the same config is resumed from its latest written time."""
-    geom = load_geometry(inputs["buildings"], dtm=inputs.get("dtm"), trees=inputs.get("trees"))
+    written with the same config is resumed from its latest written time. Trees: the crowns of ``trees``
+    (a trees.json), else of the tree mask ``tree_mask`` with the heights of ``dsm`` over ``dtm``
+    (``trees.json`` written here)."""
+    trees = inputs.get("trees")
+    if not trees and inputs.get("tree_mask"):
+        if not (inputs.get("dsm") and inputs.get("dtm")):
+            raise InputDataError(f"{inputs['tree_mask']}: tree crowns from a mask need a DSM and a DTM "
+                                 f"(--dsm, --dtm) for their heights")
+        crowns = crowns_from_mask(read_raster(inputs["tree_mask"]), read_raster(inputs["dsm"]),
+                                  read_raster(inputs["dtm"]))
+        trees = out / "trees.json"
+        write_trees(trees, crowns, source=str(inputs["tree_mask"]))
+        log.info("cfd: %d tree crowns from %s", len(crowns), inputs["tree_mask"])
+    geom = load_geometry(inputs["buildings"], dtm=inputs.get("dtm"), trees=trees)
     rows, timings = [], {}
     for d in cfg.directions_deg:
         case = out / f"wind_{round(d) % 360:03d}"
@@ -493,7 +505,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
     Stage("canopy", "tree-canopy labels from classified lidar on an orthophoto's grid (U-Net training labels)",
           CanopyConfig, ("cloud", "ortho"), ("canopy.tif", "report.json"), run_canopy, _canopy_line),
     Stage("ground", "ground filter (CSF + levelling + DTM re-test) and DTM", GroundConfig, ("cloud", "crs?"),
-          ("ground.las", "dtm.tif", "report.json", "report.md"), run_ground, _ground_line),
+          ("ground.las", "dtm.tif", "dsm.tif", "report.json", "report.md"), run_ground, _ground_line),
     Stage("buildings", "building solids on the ground result (LoD2.2 over the roof planes' partition, LoD1.2 "
                        "boxes where that fails; LoD1.3 stepped blocks)", BuildingsConfig,
           ("cloud", "ground?", "tree_mask?", "tree_mask_grid?", "ortho?", "ortho_grid?", "crs?", "footprints?",
@@ -504,7 +516,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
                     "meshed", FusionConfig, ("tls", "uav", "pairs?", "crs?"),
           ("transform.json", "registered.ply", "fused.ply", "mesh.ply", "report.json"), run_fusion, _fusion_line),
     Stage("cfd", "urban wind: OpenFOAM cases per wind direction (best-practice domain, k-omega SST), meshed, "
-                 "checked, solved; speed ratios at the monitoring points", CfdConfig, ("buildings", "dtm?", "trees?", "wind?", "ortho?"),
+                 "checked, solved; speed ratios at the monitoring points", CfdConfig, ("buildings", "dtm?", "trees?", "tree_mask?", "dsm?", "wind?", "ortho?"),
           ("cfd.json",), run_cfd, _cfd_line, issue="#24", resumable=True),
     Stage("viewer", "web viewer: a static CesiumJS site of the buildings (3D Tiles), cloud, orthophoto and wind "
                     "rasters, offline", ViewerConfig, ("run", "order?"), ("index.html", "site.json", "tiles/",

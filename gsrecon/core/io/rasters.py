@@ -268,10 +268,7 @@ def sample_nearest(raster: Raster, x, y) -> tuple[np.ndarray, np.ndarray]:
     """The pixels of ``raster`` under the world points (``x``, ``y``, arrays of one shape), nearest: (values of
     the points inside it, [N, ...] in the order of ``inside``), and ``inside`` (bool, the points' shape; a
     point on an invalid pixel is not inside)."""
-    g = raster.grid
-    col = np.floor((np.asarray(x, dtype=np.float64) - g.x0) / g.gsd_m).astype(np.int64)
-    row = np.floor((g.y0 - np.asarray(y, dtype=np.float64)) / g.gsd_m).astype(np.int64)
-    inside = (col >= 0) & (col < g.width) & (row >= 0) & (row < g.height)
+    col, row, inside = raster.grid.world_to_index(x, y)
     if raster.valid is not None:
         inside[inside] = raster.valid[row[inside], col[inside]]
     return raster.array[row[inside], col[inside]], inside

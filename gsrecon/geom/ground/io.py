@@ -16,20 +16,32 @@ from gsrecon.core.io.clouds import read_las, write_las
 from gsrecon.core.io.rasters import read_geotiff, write_geotiff
 from gsrecon.geom.ground.config import GROUND, LOW_NOISE, GroundConfig, GroundParameters, GroundResult
 
-GROUND_FILES = ("ground.las", "dtm.tif", "report.json", "report.md")
+GROUND_FILES = ("ground.las", "dtm.tif", "dsm.tif", "report.json", "report.md")
+
+
+def surface_max(xyz: np.ndarray, grid) -> np.ndarray:
+    """The highest point per cell of ``grid`` ([H, W] float64, NaN where no point falls): a DSM."""
+    col, row, ok = grid.world_to_index(xyz[:, 0], xyz[:, 1])
+    dsm = np.full((grid.height, grid.width), np.nan)
+    np.fmax.at(dsm, (row[ok], col[ok]), xyz[ok, 2])
+    return dsm
 
 
 def write_ground(out_dir, cloud, result: GroundResult, *, source: str = "", config: GroundConfig | None = None) -> dict:
     """``ground.las`` (every input point in input order: a LAS input's own records with only the class
     changed, ASPRS 2 ground, 7 low noise, 1 other),
-    ``dtm.tif`` (float64, NaN nodata: :func:`read_ground` gives back the very DTM), ``report.json``/``.md``."""
+    ``dtm.tif`` (float64, NaN nodata: :func:`read_ground` gives back the very DTM), ``dsm.tif`` (the highest
+    point that is not low noise per DTM cell, NaN where none), ``report.json``/``.md``."""
     out = pathlib.Path(out_dir)
     write_las(out / "ground.las", dataclasses.replace(cloud, fields={**cloud.fields,
                                                                      "classification": result.classification}))
     write_geotiff(out / "dtm.tif", np.asarray(result.dtm, dtype=np.float64), result.grid, crs=cloud.crs,
                   nodata=float("nan"))
+    keep = result.classification != LOW_NOISE
+    write_geotiff(out / "dsm.tif", surface_max(cloud.xyz[keep], result.grid), result.grid, crs=cloud.crs,
+                  nodata=float("nan"))
     report = {"source": source, **result.summary(), "config": to_dict(config) if config else None,
-              "outputs": {"cloud": "ground.las", "dtm": "dtm.tif"}}
+              "outputs": {"cloud": "ground.las", "dtm": "dtm.tif", "dsm": "dsm.tif"}}
     write_json(out / "report.json", report)
     p = result.params
     lines = ["# Ground filter report", "", f"source: `{source}`", "",
@@ -57,7 +69,7 @@ def read_ground(folder, n_points: int | None = None) -> GroundResult:
     DTM and its grid from ``dtm.tif``, parameters and timings from ``report.json``). ``n_points``: the cloud
     it is for must have that many points."""
     folder = pathlib.Path(folder)
-    missing = [f for f in GROUND_FILES[:3] if not (folder / f).is_file()]
+    missing = [f for f in ("ground.las", "dtm.tif", "report.json") if not (folder / f).is_file()]
     if missing:
         raise InputDataError(f"{folder}: not a ground result (missing {', '.join(missing)}; "
                              f"write one with `gsrecon ground CLOUD --out {folder}`)")
