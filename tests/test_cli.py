@@ -1,6 +1,7 @@
 """The command line: subcommands, errors a user can cause, and `run` with manifests."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -155,3 +156,22 @@ def test_run_names_the_missing_step(tiny_town, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "failed: no ground.las from the ground step (ground is not in this run's stages)" in text, text
     assert not (out / "buildings").exists()
+
+
+def test_a_step_from_an_older_gsrecon_without_a_declared_output_runs_again(tiny_town, tmp_path, capsys):
+    """A ground folder whose manifest matches but which lacks a file the stage table declares (dsm.tif, which
+    an older gsrecon did not write) is not current: the step runs again and writes it."""
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text("synth: {preset: tiny, seed: 0}\nstages: [synth, ground]\n")
+    out = run_with_town(tiny_town, tmp_path / "runs" / "old")
+    assert main(["run", "--config", str(cfg), "--out", str(out), "-q"]) == 0
+    m = json.loads((out / "ground" / "manifest.json").read_text())
+    (out / "ground" / "dsm.tif").unlink()
+    del m["outputs"]["dsm.tif"]
+    (out / "ground" / "manifest.json").write_text(json.dumps(m))
+    capsys.readouterr()
+    assert main(["run", "--config", str(cfg), "--out", str(out), "-q"]) == 0
+    text = capsys.readouterr().out
+    assert re.search(r"^ground\s+done", text, re.M) and (out / "ground" / "dsm.tif").is_file(), text
+    assert main(["run", "--config", str(cfg), "--out", str(out), "-q"]) == 0
+    assert re.search(r"^ground\s+up to date \(skipped\)", capsys.readouterr().out, re.M)

@@ -59,7 +59,8 @@ def test_report_of_the_tiny_run_has_every_figure_its_stages_support(tiny_run):
     report = tiny_run / "report"
     page = _parse(report / "index.html")
     names = {src.split("/")[-1] for src in page.images}
-    expected = {"ortho_trees.png", "hillshade_ground.png", "ground_ground.png", "ground_errors_ground.png",
+    expected = {"ortho_trees.png", "hillshade_ground_dsm.png", "hillshade_ground_dtm.png", "ground_ground.png",
+                "ground_errors_ground.png",
                 "footprints_buildings.png", "models_buildings.png", "buildings_eval_buildings.png",
                 "segment_eval.png"} | ({"wind_wind_270.png", "comfort.png"} if RUN_FOAM else set())
     assert names == expected, names ^ expected
@@ -145,7 +146,7 @@ def test_the_report_opens_from_disk_without_a_network(tiny_run):
         pytest.skip(why)
     page = (tiny_run / "report" / "index.html").resolve()
     doc = browser.load_document(page.as_uri(), scroll_to=("buildings",))
-    assert len(doc.images) == 8 + 2 * RUN_FOAM and all(ok for _, ok in doc.images), doc.images
+    assert len(doc.images) == 9 + 2 * RUN_FOAM and all(ok for _, ok in doc.images), doc.images
     assert all(u.startswith(page.parent.as_uri()) for u in doc.urls), doc.urls
     assert not [c for c in doc.console if c["level"] == "SEVERE"], doc.console
     assert doc.image.std() > 5 and doc.sections["buildings"].std() > 5

@@ -462,6 +462,13 @@ def _missing_text(ctx: RunContext, path: pathlib.Path) -> str:
     return f"missing input {path}"
 
 
+def _outputs_missing(ctx: RunContext, step: Step) -> list[str]:
+    """The files the stage table says the step writes (plain names; ``BLOCK/``, ``mesh.EXT`` stand for
+    several) that its folder lacks: a folder written by an older gsrecon that wrote fewer is not current."""
+    return [o for o in step.entry.outputs if "/" not in o and o == o.lower()
+            and not (ctx.dir(step.name) / o).is_file()]
+
+
 def run_step(ctx: RunContext, step: Step) -> dict:
     """Run (or skip) one step; returns its row of the run table."""
     entry = step.entry
@@ -481,7 +488,7 @@ def run_step(ctx: RunContext, step: Step) -> dict:
         return row
     config = step.manifest_config(ctx) if step.manifest_config else getattr(ctx.cfg, step.section)
     t0 = time.perf_counter()
-    if ctx.ws.is_current(step.name, config, hashed):
+    if ctx.ws.is_current(step.name, config, hashed) and not _outputs_missing(ctx, step):
         row["status"] = "up to date (skipped)"
         summary = (ctx.ws.manifest(step.name) or {}).get("summary", {})
     else:

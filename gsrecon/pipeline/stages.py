@@ -514,7 +514,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
            "report.json"), run_buildings, _buildings_line),
     Stage("fusion", "terrestrial scan registered onto the UAV cloud (pairs, one CRS, or features + ICP), fused, "
                     "meshed", FusionConfig, ("tls", "uav", "pairs?", "crs?"),
-          ("transform.json", "registered.ply", "fused.ply", "mesh.ply", "report.json"), run_fusion, _fusion_line),
+          ("transform.json", "registered.ply", "fused.ply", "mesh.EXT", "report.json"), run_fusion, _fusion_line),
     Stage("cfd", "urban wind: OpenFOAM cases per wind direction (best-practice domain, k-omega SST), meshed, "
                  "checked, solved; speed ratios at the monitoring points", CfdConfig, ("buildings", "dtm?", "trees?", "tree_mask?", "dsm?", "wind?", "ortho?"),
           ("cfd.json",), run_cfd, _cfd_line, issue="#24", resumable=True),

@@ -66,7 +66,8 @@ def ortho_trees(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
 def hillshades(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
     figs = []
     sources = [("export", "dsm.tif", "DSM of the fitted scene")] + \
-              [(s, "dtm.tif", f"DTM of the {s} step") for s, _ in rf.each("dtm.tif")]
+              [(s, rel, f"{rel[:3].upper()} of the {s} step") for s in rf.steps if s != "export"
+               for rel in ("dsm.tif", "dtm.tif") if rf.file(s, rel)]
     for step, rel, what in sources:
         path = rf.file(step, rel)
         if path is None:
@@ -84,7 +85,7 @@ def hillshades(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
         im = ax.imshow(z, cmap="terrain", alpha=0.35, vmin=lo, vmax=hi, extent=extent(r.grid))
         fig.colorbar(im, ax=ax, shrink=0.7, label="height (m)")
         _finish(ax, what)
-        name = save(fig, out, f"hillshade_{step}")
+        name = save(fig, out, f"hillshade_{step}_{rel[:3]}")
         figs.append(Figure("Surface", name, f"{what}: hillshade",
                            f"{step}/{rel}: {r.grid.width}x{r.grid.height} px at {r.grid.gsd_m:g} m, heights "
                            f"{lo:.1f} to {hi:.1f} m (1st to 99th percentile)."))
