@@ -384,3 +384,30 @@ def test_crowns_from_the_true_mask_match_the_true_trees(tiny_run):
     z = read_raster(tiny_run / "ground" / "dtm.tif").array
     both = np.isfinite(g) & np.isfinite(z)
     assert both.mean() > 0.9 and (g[both] >= z[both] - 0.5).mean() > 0.99     # the lidar's surface over its DTM
+
+
+def test_local_kriging_with_every_point_is_pykriges_kriging():
+    """The fast path of large cases (the variogram fitted once, each value from its nearest points) with all
+    the points as neighbours gives pykrige's ordinary kriging: values and variances to 1e-9. (The gaussian
+    model's system is ill-conditioned: the two solvers differ there by up to 0.04, so it is not compared.)
+    Beyond LOCAL_FROM points the raster comes from the neighbours and stays close to a smooth truth."""
+    from gsrecon.cfd.grid import LOCAL_FROM, GridConfig, _krige, local_kriging, wind_grid
+
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 100, (150, 2))
+    v = np.sin(xy[:, 0] / 20) + np.cos(xy[:, 1] / 15) + rng.normal(0, 0.05, 150)
+    targets = rng.uniform(0, 100, (300, 2))
+    for model in ("linear", "power", "spherical", "exponential"):
+        ok = _krige(xy, v, model, 6)
+        z, s2 = ok.execute("points", targets[:, 0], targets[:, 1])
+        zl, sl = local_kriging(ok, xy, v, targets, k=len(v))
+        np.testing.assert_allclose(zl, np.asarray(z), atol=1e-9)
+        np.testing.assert_allclose(sl, np.asarray(s2), atol=1e-9)
+    n = LOCAL_FROM + 200
+    xy = rng.uniform(0, 200, (n, 2))
+    truth = lambda x, y: 0.5 + 0.3 * np.sin(x / 40) * np.cos(y / 50)        # noqa: E731
+    g = wind_grid(xy, truth(xy[:, 0], xy[:, 1]), GridConfig(gsd_m=5.0, models=("spherical",)))
+    X, Y = g.grid.centres()
+    inner = (X > 20) & (X < 180) & (Y > 20) & (Y < 180)
+    assert np.nanmax(np.abs(g.values[inner] - truth(X[inner], Y[inner]))) < 0.02
+    assert g.loo["spherical"]["rmse"] < 0.01

@@ -17,6 +17,7 @@ import pathlib
 
 import numpy as np
 import shapely
+from scipy.spatial import cKDTree
 from pyproj import CRS
 
 from gsrecon.cfd.geometry import footprints, load_geometry
@@ -50,8 +51,45 @@ def _krige(xy, v, model: str, nlags: int):
                            enable_plotting=False)
 
 
+LOCAL_FROM = 400            # beyond this many points: the variogram fitted once, kriging from neighbours
+NEIGHBOURS = 48            # the points a local prediction uses
+
+
+def local_kriging(ok, xy: np.ndarray, v: np.ndarray, targets: np.ndarray, k: int = NEIGHBOURS, *,
+                  leave_out_self: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Ordinary kriging at ``targets`` [M, 2] from the ``k`` nearest of the points ``xy`` (values ``v``), with
+    the variogram ``ok`` fitted (a pykrige ``OrdinaryKriging``); ``leave_out_self``: the targets are the
+    points themselves, each predicted without itself (leave-one-out). Returns (values, variances). With
+    ``k`` = all the points it is pykrige's own ordinary kriging (tested)."""
+    tree = cKDTree(xy)
+    k = min(k, len(v) - (1 if leave_out_self else 0))
+    _, idx = tree.query(targets, k=k + 1 if leave_out_self else k)
+    idx = np.atleast_2d(idx)
+    if leave_out_self:
+        idx = idx[:, 1:]
+    gamma = lambda h: ok.variogram_function(ok.variogram_model_parameters, h)   # noqa: E731
+    out, var = np.empty(len(targets)), np.empty(len(targets))
+    for start in range(0, len(targets), 2048):             # batches of [B, k + 1, k + 1] systems
+        nb = idx[start:start + 2048]
+        p = xy[nb]                                            # [B, k, 2]
+        a = np.ones((len(nb), k + 1, k + 1))
+        a[:, :k, :k] = gamma(np.linalg.norm(p[:, :, None] - p[:, None], axis=-1))
+        a[:, np.arange(k), np.arange(k)] = 0.0                # γ(0) = 0 (a nugget only between distinct points)
+        a[:, k, k] = 0.0
+        b = np.ones((len(nb), k + 1))
+        b[:, :k] = gamma(np.linalg.norm(p - targets[start:start + 2048, None], axis=-1))
+        w = np.linalg.solve(a, b[..., None])[..., 0]
+        out[start:start + 2048] = (w[:, :k] * v[nb]).sum(axis=1)
+        var[start:start + 2048] = (w * b).sum(axis=1)
+    return out, var
+
+
 def loo_kriging(xy: np.ndarray, v: np.ndarray, model: str, nlags: int = 6) -> np.ndarray:
-    """Leave-one-out predictions of ordinary kriging with ``model``."""
+    """Leave-one-out predictions of ordinary kriging with ``model``: the variogram fitted again without each
+    point, or, beyond :data:`LOCAL_FROM` points, fitted once and each point predicted from its
+    :data:`NEIGHBOURS` nearest others (:func:`local_kriging`)."""
+    if len(v) > LOCAL_FROM:
+        return local_kriging(_krige(xy, v, model, nlags), xy, v, xy, leave_out_self=True)[0]
     out = np.empty(len(v))
     keep = np.ones(len(v), bool)
     for i in range(len(v)):
@@ -112,7 +150,10 @@ def wind_grid(xy, values, cfg: GridConfig = GridConfig(), *, valid=None) -> Wind
     X, Y = grid.centres()
     on = np.ones(X.shape, bool) if valid is None else np.asarray(valid(X, Y), bool)
     ok = _krige(xy, v, best, cfg.nlags)
-    z, s2 = ok.execute("points", X[on], Y[on])
+    if len(v) > LOCAL_FROM:
+        z, s2 = local_kriging(ok, xy, v, np.column_stack([X[on], Y[on]]))
+    else:
+        z, s2 = ok.execute("points", X[on], Y[on])
     values_r = np.full(X.shape, np.nan, np.float32)
     var_r = np.full(X.shape, np.nan, np.float32)
     values_r[on] = np.asarray(z, dtype=np.float32)
