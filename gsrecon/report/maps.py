@@ -10,6 +10,7 @@ import pathlib
 
 import matplotlib
 import matplotlib.colors
+import matplotlib.ticker
 import numpy as np
 
 from gsrecon.core.io.clouds import read_cloud
@@ -39,6 +40,8 @@ def _background(ax, rf: RunFolder) -> bool:
 def _finish(ax, title: str) -> None:
     ax.set_aspect("equal")
     ax.ticklabel_format(useOffset=False, style="plain")      # projected coordinates as they are
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(5))
+    ax.yaxis.set_major_locator(matplotlib.ticker.MaxNLocator(6))
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title(title)
@@ -210,8 +213,9 @@ def wind(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
             ax.imshow(np.asarray(r.array, float), cmap="viridis", vmin=0, vmax=1.5, extent=extent(r.grid),
                       interpolation="nearest", alpha=0.6 if under else 0.85)
         _footprint_shapes(ax, fps, filled=not under)
-        sc = ax.scatter(res["x"], res["y"], c=res["ratio"], cmap="viridis", vmin=0, vmax=1.5, s=30,
-                        edgecolors="white", linewidths=0.5)
+        few = len(res["x"]) <= 400           # many points: small dots, the raster shows through
+        sc = ax.scatter(res["x"], res["y"], c=res["ratio"], cmap="viridis", vmin=0, vmax=1.5, s=30 if few else 6,
+                        edgecolors="white" if few else "none", linewidths=0.5)
         fig.colorbar(sc, ax=ax, shrink=0.7, label="wind-speed ratio V / V_ref")
         d = float(case["direction_deg"])
         _arrow(ax, d)
