@@ -23,21 +23,15 @@ import shutil
 import time
 from typing import Callable
 
-import numpy as np
 
 from gsrecon.core.config import ConfigError, from_dict, merge, read_yaml
 from gsrecon.core.crs import crs_text, parse_crs
 from gsrecon.core.errors import GsreconError, InputDataError
 from gsrecon.core.io import write_json
-from gsrecon.core.io.clouds import las_crs, read_las, read_ply
-from gsrecon.core.io.rasters import read_geotiff, read_raster
+from gsrecon.core.io.clouds import las_crs
 from gsrecon.core.run_folder import RUN_TABLE
 from gsrecon.core.workspace import Workspace
-from gsrecon.eval.buildings import evaluate_buildings
-from gsrecon.eval.cloud import cloud_metrics
-from gsrecon.eval.ground import filter_errors
-from gsrecon.eval.masks import mask_metrics_on_grid
-from gsrecon.geom.ground import GroundResult
+from gsrecon.pipeline import scores
 from gsrecon.pipeline.stage import Stage, StageReport
 from gsrecon.pipeline.stages import STAGES
 from gsrecon.viewer.site import cesium_missing
@@ -46,8 +40,8 @@ log = logging.getLogger(__name__)
 
 DEFAULT_PRESETS = {"synth": "demo", "fit": "draft"}      # the run's defaults (the demo town, a draft fit)
 DEFAULT_SEGMENT_MODEL = "models/treeseg-synth.onnx"       # the synthetic town's (0.1 m)
-REAL_SEGMENT_MODEL = "models/treeseg-real.onnx"
-SYNTH_STATION = pathlib.Path(__file__).resolve().parents[1] / "cfd" / "station_synthetic.csv"   # the demo's wind           # a user's orthophotos (0.5 m, fine-tuned on real data)
+REAL_SEGMENT_MODEL = "models/treeseg-real.onnx"           # a user's orthophotos (0.5 m, fine-tuned on real data)
+SYNTH_STATION = pathlib.Path(__file__).resolve().parents[1] / "cfd" / "station_synthetic.csv"   # the demo's wind
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,6 +145,15 @@ class RunContext:
             return crs if crs is not None and crs.is_projected else None
         return None
 
+    def segment_ortho(self) -> tuple[pathlib.Path | None, bool]:
+        """The orthophoto the tree mask comes from: the user's (``--ortho``), else the one rendered from the
+        fitted scene when this run exports one, else the town's true orthophoto (None: there is none)."""
+        if self.cfg.input.ortho:
+            return pathlib.Path(self.cfg.input.ortho), False
+        if "export" in self.cfg.stages and self.source("images") is not None:
+            return self.dir("export") / "ortho.tif", True
+        return self.source("ortho"), False
+
     def ground(self, step: str):
         """The ground result of ``step``: in memory when it ran in this run, else its folder."""
         return self.results.get(step) or self.dir(step)
@@ -160,25 +163,15 @@ def _ground_files(ctx: RunContext, step: str) -> dict:
     return {"ground_las": ctx.dir(step) / "ground.las", "dtm": ctx.dir(step) / "dtm.tif"}
 
 
-def _segment_ortho(ctx: RunContext) -> tuple[pathlib.Path | None, bool]:
-    """The orthophoto the tree mask comes from: the user's (``--ortho``), else the one rendered from the
-    fitted scene when this run exports one, else the town's true orthophoto (None: there is none)."""
-    if ctx.cfg.input.ortho:
-        return pathlib.Path(ctx.cfg.input.ortho), False
-    if "export" in ctx.cfg.stages and ctx.source("images") is not None:
-        return ctx.dir("export") / "ortho.tif", True
-    return ctx.source("ortho"), False
-
-
 def _segment_skip(ctx: RunContext) -> str | None:
-    return None if _segment_ortho(ctx)[0] is not None else "no orthophoto (--ortho, or --images to render one)"
+    return None if ctx.segment_ortho()[0] is not None else "no orthophoto (--ortho, or --images to render one)"
 
 
 def _lidar_tree_mask(ctx: RunContext) -> dict:
     """The tree mask the lidar's buildings use: the town's true mask, else this run's segmented one."""
     if ctx.synthetic:
         return {"tree_mask": ctx.synth / "ortho" / "trees.png", "tree_mask_grid": ctx.synth / "ortho" / "ortho.json"}
-    if "segment" in ctx.cfg.stages and _segment_ortho(ctx)[0] is not None:
+    if "segment" in ctx.cfg.stages and ctx.segment_ortho()[0] is not None:
         return {"tree_mask": ctx.dir("segment") / "trees.tif"}
     return {}
 
@@ -222,70 +215,6 @@ def _buildings_config(ctx: RunContext):
     return cfg
 
 
-# ---------------------------------------------------------------- scoring against the synthetic truth
-
-def _score_export(ctx: RunContext, folder: pathlib.Path, report: StageReport) -> dict:
-    m = cloud_metrics(read_ply(folder / "dense.ply").xyz, read_ply(ctx.synth / "gt" / "surface.ply").xyz,
-                      (0.2, 0.5))
-    write_json(folder / "metrics.json", {"reference": "synth/gt/surface.ply", **m.to_json(),
-                                         "ortho_coverage": report.summary["ortho_coverage"]})
-    return {"accuracy_m": m.accuracy_mean_m, "completeness_m": m.completeness_mean_m, "fscore_0.5": m.fscore[0.5],
-            "fscore_0.2": m.fscore[0.2]}
-
-
-def _score_segment(ctx: RunContext, folder: pathlib.Path, report: StageReport) -> dict:
-    ortho, rendered = _segment_ortho(ctx)
-    pred_r = read_geotiff(folder / "trees.tif")
-    pred, grid = pred_r.array, pred_r.grid
-    gt_r = read_raster(ctx.synth / "ortho" / "trees.png", sidecar=ctx.synth / "ortho" / "ortho.json")
-    gt, gt_grid = gt_r.array, gt_r.grid
-    gt = gt[..., 0] if gt.ndim == 3 else gt
-    # a rendered orthophoto is scored where the fitted scene covers it (its DSM is finite there)
-    valid = np.isfinite(read_geotiff(ortho.parent / "dsm.tif").array) if rendered else None
-    m = mask_metrics_on_grid(pred, grid, gt, gt_grid, valid)
-    write_json(folder / "metrics.json", {"ortho": str(ortho), "rendered": rendered, "model": ctx.cfg.segment_model,
-                                         **m})
-    return {"dice": m["dice"], "accuracy": m["accuracy"], "rendered_ortho": rendered, "scored_share": m["scored_share"]}
-
-
-def _score_ground(ctx: RunContext, folder: pathlib.Path, report: StageReport) -> dict:
-    als = read_las(ctx.synth / "lidar" / "als.las")
-    res = report.result if isinstance(report.result, GroundResult) else None
-    ground = res.ground if res is not None else read_las(folder / "ground.las").fields["classification"] == 2
-    e = filter_errors(ground, als.fields["classification"] == 2)
-    write_json(folder / "metrics.json", e)
-    return {"total_error": e["total"], "type1": e["type1"], "type2": e["type2"], "kappa": e["kappa"]}
-
-
-def _score_buildings(ctx: RunContext, folder: pathlib.Path, report: StageReport) -> dict:
-    m = evaluate_buildings(folder, ctx.synth)
-    write_json(folder / "metrics.json", m)
-    return {"gt_buildings": len(m["buildings"]), "footprint_iou": m["mean_footprint_iou"], "plane_f1": m["planes"]["f1"]}
-
-
-def _score_fusion(ctx: RunContext, folder: pathlib.Path, report: StageReport) -> dict:
-    m = cloud_metrics(read_ply(folder / "fused.ply").xyz, read_ply(ctx.synth / "gt" / "surface.ply").xyz, (0.2, 0.5))
-    write_json(folder / "metrics.json", {"reference": "synth/gt/surface.ply", **m.to_json()})
-    return {"accuracy_m": m.accuracy_mean_m, "completeness_m": m.completeness_mean_m, "fscore_0.5": m.fscore[0.5],
-            "fscore_0.2": m.fscore[0.2]}
-
-
-def _score_text(s: dict) -> str:
-    if "accuracy_m" in s:
-        return (f"accuracy {s['accuracy_m']:.3f} m, completeness {s['completeness_m']:.3f} m, F(0.5 m) "
-                f"{s['fscore_0.5']:.3f}, F(0.2 m) {s['fscore_0.2']:.3f}")
-    if "dice" in s:
-        src = "rendered from the fitted scene" if s.get("rendered_ortho") else "true orthophoto"
-        return f"({src}) Dice {s['dice']:.3f}, accuracy {s['accuracy']:.4f} against the true mask"
-    if "total_error" in s:
-        return (f"total error {100 * s['total_error']:.2f} % (type I {100 * s['type1']:.2f} %, type II "
-                f"{100 * s['type2']:.2f} %) against its classes")
-    if "plane_f1" in s:
-        return (f"{s['gt_buildings']} true buildings, footprint IoU {s['footprint_iou']:.3f}, "
-                f"roof-plane F1 {s['plane_f1']:.2f}")
-    return ""
-
-
 def _cfd_source(ctx: RunContext) -> tuple[str, str] | None:
     """(buildings step, its ground step) whose solids the wind flows around: the lidar's, else the images'."""
     if "buildings" in ctx.cfg.stages and ctx.source("lidar") is not None:
@@ -303,11 +232,11 @@ def _cfd_files(ctx: RunContext) -> dict:
     files = {"buildings": ctx.dir(b) / "buildings.city.json", "dtm": ctx.dir(g) / "dtm.tif"}
     if ctx.truth:
         files["trees"] = ctx.synth / "gt" / "trees.json"
-    elif "segment" in ctx.cfg.stages and _segment_ortho(ctx)[0] is not None:     # crowns from the tree mask
+    elif "segment" in ctx.cfg.stages and ctx.segment_ortho()[0] is not None:     # crowns from the tree mask
         files.update(tree_mask=ctx.dir("segment") / "trees.tif", dsm=ctx.dir(g) / "dsm.tif")
     if ctx.synthetic:
         files["wind"] = SYNTH_STATION
-        ortho = _segment_ortho(ctx)[0]
+        ortho = ctx.segment_ortho()[0]
         if ortho is not None:
             files["ortho"] = ortho
     return files
@@ -340,16 +269,16 @@ STEPS: list[Step] = [
          needs=("images",), inputs=lambda ctx: {"fit": ctx.dir("fit")},
          hashed=lambda ctx: {"fit": ctx.dir("fit") / "fit.json"},
          manifest_config=lambda ctx: {"export": ctx.cfg.export, "ortho_gsd_m": ctx.cfg.synth.ortho_gsd_m},
-         score=_score_export),
+         score=scores.score_export),
     Step("segment", "segment", "tree mask of the orthophoto (U-Net, ONNX Runtime)", "segment",
-         inputs=lambda ctx: {"ortho": _segment_ortho(ctx)[0], "model": pathlib.Path(ctx.cfg.segment_model),
+         inputs=lambda ctx: {"ortho": ctx.segment_ortho()[0], "model": pathlib.Path(ctx.cfg.segment_model),
                              "crs": ctx.cfg.input.crs},
-         hashed=lambda ctx: {"ortho": _segment_ortho(ctx)[0], "model": pathlib.Path(ctx.cfg.segment_model)},
+         hashed=lambda ctx: {"ortho": ctx.segment_ortho()[0], "model": pathlib.Path(ctx.cfg.segment_model)},
          manifest_config=lambda ctx: {"config": ctx.cfg.segment, "model": ctx.cfg.segment_model},
-         score=_score_segment, skip=_segment_skip),
+         score=scores.score_segment, skip=_segment_skip),
     Step("ground", "ground", "ground filter of the airborne lidar (CSF + levelling + DTM re-test)", "ground",
          needs=("lidar",), inputs=lambda ctx: {"cloud": ctx.source("lidar"), "crs": ctx.cfg.input.crs},
-         hashed=lambda ctx: {"als": ctx.source("lidar")}, score=_score_ground, config=_ground_config,
+         hashed=lambda ctx: {"als": ctx.source("lidar")}, score=scores.score_ground, config=_ground_config,
          manifest_config=_ground_config),
     Step("buildings", "buildings", "building solids from the airborne lidar, its ground and the tree mask",
          "buildings", needs=("lidar",),
@@ -357,7 +286,7 @@ STEPS: list[Step] = [
                              "crs": ctx.cfg.input.crs},
          hashed=lambda ctx: {"als": ctx.source("lidar"), **_ground_files(ctx, "ground"),
                              **{k: v for k, v in _lidar_tree_mask(ctx).items() if k == "tree_mask"}},
-         score=_score_buildings, config=_buildings_config, manifest_config=_buildings_config),
+         score=scores.score_buildings, config=_buildings_config, manifest_config=_buildings_config),
     Step("uav-ground", "ground", "ground filter of the images-only dense cloud", "ground", needs=("images",),
          inputs=lambda ctx: {"cloud": ctx.dir("export") / "dense.ply", "crs": ctx.cfg.input.crs},
          hashed=lambda ctx: {"dense": ctx.dir("export") / "dense.ply"}),
@@ -367,12 +296,12 @@ STEPS: list[Step] = [
                              "tree_mask": ctx.dir("segment") / "trees.tif", "crs": ctx.cfg.input.crs},
          hashed=lambda ctx: {"dense": ctx.dir("export") / "dense.ply", "trees": ctx.dir("segment") / "trees.tif",
                              **_ground_files(ctx, "uav-ground")},
-         score=_score_buildings),
+         score=scores.score_buildings),
     Step("fusion", "fusion", "the terrestrial scan registered onto the UAV cloud (or the lidar), fused, meshed",
          "fusion", needs=("tls",), skip=lambda ctx: None if _fusion_target(ctx) else "no UAV cloud or lidar to "
                                                                                      "register the scan onto",
          inputs=lambda ctx: {**_fusion_files(ctx), "crs": ctx.cfg.input.crs}, hashed=_fusion_files,
-         score=_score_fusion),
+         score=scores.score_fusion),
     Step("cfd", "cfd", "urban wind around the buildings (an OpenFOAM case per wind direction, solved)", "cfd",
          skip=lambda ctx: None if _cfd_source(ctx) else "no buildings step in this run",
          inputs=lambda ctx: _cfd_files(ctx), hashed=lambda ctx: _cfd_files(ctx)),
@@ -516,7 +445,7 @@ def run_step(ctx: RunContext, step: Step) -> dict:
     row["seconds"] = round(time.perf_counter() - t0, 1)
     row["folder"] = str(ctx.dir(step.name))
     line = entry.summary(StageReport(summary)) if summary else ""
-    score = _score_text(summary.get("score") or {})
+    score = scores.score_text(summary.get("score") or {})
     row["what"] = f"{step.what}: " + "; ".join(p for p in (line, score) if p) if (line or score) else step.what
     return row
 
