@@ -1,7 +1,8 @@
 """The stage table: every stage of the package as one :class:`~gsrecon.pipeline.stage.Stage` entry, with the
 ``run`` that ``gsrecon STAGE`` and ``gsrecon run`` both call. A ``run`` reads its inputs, calls the stage's
 library function, writes its files in its folder and returns a :class:`~gsrecon.pipeline.stage.StageReport`;
-scoring against a truth is the pipeline's (:mod:`gsrecon.pipeline.run`), not the stage's."""
+scoring against a truth is the pipeline's (:mod:`gsrecon.pipeline.scores`), not the stage's. The cfd, viewer and
+report stages' runs are in :mod:`gsrecon.pipeline.stages_results`."""
 
 from __future__ import annotations
 
