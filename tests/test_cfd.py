@@ -411,3 +411,21 @@ def test_local_kriging_with_every_point_is_pykriges_kriging():
     inner = (X > 20) & (X < 180) & (Y > 20) & (Y < 180)
     assert np.nanmax(np.abs(g.values[inner] - truth(X[inner], Y[inner]))) < 0.02
     assert g.loo["spherical"]["rmse"] < 0.01
+
+
+def test_local_leave_one_out_of_linear_interpolation_is_the_exact_one(monkeypatch):
+    """Beyond LOCAL_FROM points each point's linear leave-one-out comes from its nearest others only: where
+    both give a value it is the exact one (re-triangulating all the others) at 98 % of the points, and it
+    gives one at all but a few hull points more."""
+    import gsrecon.cfd.grid as grid
+
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(0, 100, (300, 2))
+    v = np.sin(xy[:, 0] / 20) + np.cos(xy[:, 1] / 15)
+    monkeypatch.setattr(grid, "LOCAL_FROM", 10 ** 9)
+    exact = grid.loo_linear(xy, v)
+    monkeypatch.setattr(grid, "LOCAL_FROM", 0)
+    local = grid.loo_linear(xy, v)
+    both = np.isfinite(exact) & np.isfinite(local)
+    assert (np.abs(exact[both] - local[both]) < 1e-9).mean() > 0.98
+    assert np.isfinite(local).sum() >= np.isfinite(exact).sum() - 0.03 * len(v)

@@ -101,10 +101,19 @@ def loo_kriging(xy: np.ndarray, v: np.ndarray, model: str, nlags: int = 6) -> np
     return out
 
 
+LINEAR_NEIGHBOURS = 24     # the points a local leave-one-out triangulation holds
+
+
 def loo_linear(xy: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Leave-one-out predictions of linear interpolation (NaN outside the others' hull)."""
+    """Leave-one-out predictions of linear interpolation (NaN outside the others' hull): the others
+    triangulated again without each point, or, beyond :data:`LOCAL_FROM` points, only its
+    :data:`LINEAR_NEIGHBOURS` nearest others (the triangles that fill its place lie among them)."""
     from scipy.interpolate import LinearNDInterpolator
 
+    if len(v) > LOCAL_FROM:
+        _, idx = cKDTree(xy).query(xy, k=LINEAR_NEIGHBOURS + 1)
+        return np.array([float(LinearNDInterpolator(xy[nb[1:]], v[nb[1:]])(xy[i:i + 1])[0])
+                         for i, nb in enumerate(idx)])
     out = np.empty(len(v))
     keep = np.ones(len(v), bool)
     for i in range(len(v)):
