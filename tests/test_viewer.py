@@ -35,6 +35,8 @@ def _glb_json(path):
 @pytest.fixture(scope="module")
 def site(tiny_run):
     if NO_CESIUM:
+        if os.environ.get("CI") or os.environ.get("GSRECON_REQUIRE_BROWSER"):
+            pytest.fail(f"the viewer must be tested here: {NO_CESIUM}")
         pytest.skip(NO_CESIUM)
     return tiny_run / "viewer"
 

@@ -49,9 +49,6 @@ class RunFolder:
     def steps(self) -> list[str]:
         return list(self.manifests)
 
-    def has(self, step: str) -> bool:
-        return step in self.manifests
-
     def summary(self, step: str) -> dict:
         return self.manifests.get(step, {}).get("summary", {})
 

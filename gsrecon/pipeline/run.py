@@ -451,8 +451,8 @@ def run_step(ctx: RunContext, step: Step) -> dict:
 
 
 def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
-    """Run the configured steps in ``out``; returns one row per step, also written to ``out/run.json`` after
-    each step (the report step, the last, reads the rows of the steps before it)."""
+    """Run the configured steps in ``out``; returns one row per step. ``out/run.json`` holds the rows of the
+    steps done so far, rewritten after each one: the viewer and report steps read it."""
     ctx = RunContext(cfg, Workspace(out))
     rows: list[dict] = []
     for step in STEPS:

@@ -72,12 +72,13 @@ def find_cesium(explicit: str = "") -> pathlib.Path:
     """The CesiumJS ``Build/Cesium`` folder: ``explicit``, else ``$GSRECON_CESIUM``, else ``node_modules``
     in the working folder or beside the gsrecon package."""
     here = pathlib.Path(__file__).resolve().parents[2]
-    candidates = [explicit, os.environ.get("GSRECON_CESIUM", "")] if explicit or os.environ.get("GSRECON_CESIUM") \
-        else [pathlib.Path.cwd() / "node_modules/cesium/Build/Cesium", here / "node_modules/cesium/Build/Cesium"]
+    build = "node_modules/cesium/Build/Cesium"
+    candidates = [c for c in (explicit, os.environ.get("GSRECON_CESIUM", "")) if c] or \
+        [pathlib.Path.cwd() / build, here / build]
     for c in candidates:
-        if c and (pathlib.Path(c) / "Cesium.js").is_file():
+        if (pathlib.Path(c) / "Cesium.js").is_file():
             return pathlib.Path(c)
-    raise InputDataError(f"CesiumJS not found ({', '.join(str(c) for c in candidates if c)} has no Cesium.js): "
+    raise InputDataError(f"CesiumJS not found ({', '.join(map(str, candidates))} has no Cesium.js): "
                          f"{CESIUM_HINT}")
 
 
@@ -90,12 +91,13 @@ def cesium_missing(explicit: str = "") -> str | None:
     return None
 
 
-def _run_crs(rf: RunFolder, building_files: list[pathlib.Path], ortho: pathlib.Path | None):
+def _run_crs(building_files: list[pathlib.Path], ortho):
+    """The CRS of the buildings (their sidecar), else of the orthophoto (a Raster or None)."""
     for f in building_files:
         crs = read_sidecar(f)
         if crs is not None:
             return crs
-    return read_raster(ortho).crs if ortho is not None else None
+    return ortho.crs if ortho is not None else None
 
 
 def _ground_height(rf: RunFolder, solids) -> float:
@@ -179,7 +181,8 @@ def write_site(run_dir, out, cfg: ViewerConfig = ViewerConfig(), *, order=()) ->
     building_steps = [s for s in rf.steps if rf.file(s, "buildings.city.json")]
     building_files = [rf.file(s, "buildings.city.json") for s in building_steps]
     cloud = next((rf.file(s, f) for s, f in CLOUD_STEPS if rf.file(s, f)), None)
-    ortho = rf.orthophoto()
+    ortho_path = rf.orthophoto()
+    ortho = read_raster(ortho_path) if ortho_path is not None else None     # read once: placement, overlay
     ratios = sorted(rf.root.glob("*/ratio_*.tif"))
     if not building_files and cloud is None and ortho is None:
         raise InputDataError(f"{rf.root}: nothing to show: no buildings, cloud or orthophoto in the run folder")
@@ -189,10 +192,10 @@ def write_site(run_dir, out, cfg: ViewerConfig = ViewerConfig(), *, order=()) ->
     if xy is None:
         xy = read_cloud(cloud).xyz[:, :2] if cloud is not None else None
     if xy is None:
-        g = read_raster(ortho).grid
+        g = ortho.grid
         xy = np.array([[g.x0, g.y0 - g.height * g.gsd_m], [g.x0 + g.width * g.gsd_m, g.y0]])
     centre = tuple(float(v) for v in (xy.min(axis=0) + xy.max(axis=0)) / 2)
-    placement = Placement(_run_crs(rf, building_files, ortho), centre, _ground_height(rf, every))
+    placement = Placement(_run_crs(building_files, ortho), centre, _ground_height(rf, every))
     for sub in ("tiles", "overlays"):
         shutil.rmtree(out / sub, ignore_errors=True)
     layers = []
@@ -221,7 +224,7 @@ def write_site(run_dir, out, cfg: ViewerConfig = ViewerConfig(), *, order=()) ->
                        "kind": "tiles", "url": "tiles/cloud/tileset.json", "show": not layers})
     (out / "overlays").mkdir(parents=True, exist_ok=True)
     if ortho is not None:
-        rect = overlay(read_raster(ortho), placement, out / "overlays" / "ortho.png", _ortho_rgba, cfg.overlay_px)
+        rect = overlay(ortho, placement, out / "overlays" / "ortho.png", _ortho_rgba, cfg.overlay_px)
         layers.append({"name": "orthophoto", "kind": "imagery", "url": "overlays/ortho.png", "rect": rect,
                        "show": True, "alpha": 1.0})
     for r in ratios:
