@@ -21,12 +21,12 @@ refinement inside the cylinder and at the buildings' surfaces, down to the wante
 length of the mesh by r = ``refinement_ratio`` (1.3), so the three meshes of the GCI share their
 refinement ratio.
 
-Physics. Steady RANS, k-ω SST, simpleFoam. Inlet: the log-law ABL of friction velocity
-u* = κ U_ref / ln((z_ref + z0) / z0) (``atmBoundaryLayerInletVelocity`` and ``…InletK``; ω = u* /
-(κ √Cμ (z + z0)) by ``exprFixedValue``, which v1912 needs since it has no ω inlet condition). Outlet:
-fixed pressure. Sides and top: slip. Ground: rough wall functions (``nutkAtmRoughWallFunction``, z0);
-buildings: smooth wall functions. Second-order (linear-upwind) convection, SIMPLE with residual control
-at ``tolerance``.
+Terrain. With a DTM the ground follows its relief inside the densified zone and fades to flat beyond it
+(:mod:`gsrecon.cfd.terrain`); the buildings' bases are sunk below the ground under them. Without one the
+ground is flat at the buildings' ground height.
+
+Physics (:mod:`gsrecon.cfd.physics`). Steady RANS with simpleFoam: k-ω SST, or k-ε with the Lopes da
+Costa canopy sources; the log-law ABL inflow; the trees as canopies.
 """
 
 from __future__ import annotations
@@ -41,68 +41,14 @@ import numpy as np
 import shapely
 import trimesh
 
+from gsrecon.cfd.config import CELLS, CfdConfig, friction_velocity, log_law  # noqa: F401 (the case's API)
 from gsrecon.cfd.foam import Raw, write_dict
 from gsrecon.cfd.geometry import Geometry, footprints
-from gsrecon.core.errors import ConfigError, InputDataError
+from gsrecon.cfd.physics import write_canopies, write_physics
+from gsrecon.cfd.terrain import case_terrain, dtm_sampler, sink_bases, terrain_mesh
+from gsrecon.core.errors import InputDataError
 
 log = logging.getLogger(__name__)
-
-KAPPA = 0.41
-CMU = 0.09
-NU_AIR = 1.5e-5
-CELLS = {"coarse": 1, "base": 0, "fine": -1}     # exponent of the refinement ratio on every mesh length
-
-
-@dataclasses.dataclass(frozen=True)
-class CfdConfig:
-    directions_deg: tuple[float, ...] = (270.0,)   # where the wind comes from, clockwise from north
-    cells: str = "coarse"                          # coarse | base | fine (lengths x r, x 1, / r)
-    refinement_ratio: float = 1.3
-    cell_m: float = 0.0                 # background cell of the base mesh; 0: H / 3
-    building_cell_m: float = 0.0        # wanted cell at the buildings on the base mesh; 0: H / 6
-    first_cell_m: float = 0.0           # first cell above the ground on the base mesh; 0: cell_m / 4
-    upwind_h: float = 5.0
-    side_h: float = 5.0
-    downstream_h: float = 15.0
-    height_h: float = 6.0
-    max_blockage: float = 0.03
-    u_ref_ms: float = 5.0               # reference speed at z_ref_m (the paper's 5 m/s at 10 m)
-    z_ref_m: float = 10.0
-    z0_m: float = 0.1                   # aerodynamic roughness of the terrain
-    iterations: int = 500
-    tolerance: float = 1e-4             # residual control (the paper's 1e-6 is for long runs)
-    write_every: int = 100              # iterations between written times (a killed run resumes from the last)
-    probe_height_m: float = 2.0         # pedestrian level
-    monitor_spacing_m: float = 0.0      # monitoring points on a grid in the densified zone; 0: twice the base
-                                        # mesh's cell at the buildings
-    processes: int = 1                  # MPI ranks of snappyHexMesh and simpleFoam
-    trees: bool = True                  # tree crowns (when given) as canopy drag
-    tree_drag_cd: float = 0.2           # canopy drag coefficient C_d
-    leaf_area_density: float = 1.0      # a, m2 of leaves per m3 of crown
-
-    def __post_init__(self):
-        if self.cells not in CELLS:
-            raise ConfigError(f"cfd.cells must be one of {', '.join(CELLS)}, got {self.cells!r}")
-        if not self.directions_deg:
-            raise ConfigError("cfd.directions_deg needs at least one direction")
-        if self.refinement_ratio <= 1 or self.u_ref_ms <= 0 or self.z0_m <= 0 or self.z_ref_m <= 0:
-            raise ConfigError("cfd: refinement_ratio > 1, u_ref_ms > 0, z0_m > 0, z_ref_m > 0 required")
-        if min(self.upwind_h, self.side_h, self.downstream_h, self.height_h) <= 0:
-            raise ConfigError("cfd: the domain's upwind_h, side_h, downstream_h and height_h must be > 0")
-        if self.iterations < 1 or self.write_every < 1 or self.processes < 1:
-            raise ConfigError("cfd: iterations, write_every and processes must be >= 1")
-        if min(self.cell_m, self.building_cell_m, self.first_cell_m, self.monitor_spacing_m) < 0:
-            raise ConfigError("cfd: cell sizes and the monitor spacing must be >= 0 (0: from H)")
-
-
-def friction_velocity(cfg: CfdConfig) -> float:
-    return KAPPA * cfg.u_ref_ms / math.log((cfg.z_ref_m + cfg.z0_m) / cfg.z0_m)
-
-
-def log_law(z, cfg: CfdConfig):
-    """The inflow's speed at heights ``z`` above the ground (m/s)."""
-    return friction_velocity(cfg) / KAPPA * np.log((np.asarray(z, float) + cfg.z0_m) / cfg.z0_m)
-
 
 def flow_rotation(direction_deg: float) -> np.ndarray:
     """The 2x2 rotation taking world (east, north) to the case frame, where the wind from
@@ -241,9 +187,19 @@ def write_case(case, geom: Geometry, direction_deg: float, cfg: CfdConfig) -> di
     nx = max(1, round((dom.x[1] - dom.x[0]) / sizes.cell_m))
     ny = max(1, round((dom.y[1] - dom.y[0]) / sizes.cell_m))
     nz, grading = graded_layers(dom.z_top, sizes.first_cell_m, sizes.cell_m)
+    case.mkdir(parents=True, exist_ok=True)
+    terrain = None
+    if cfg.terrain and geom.dtm is not None:
+        terrain = case_terrain(dtm_sampler(geom.dtm), R, centre, x=dom.x, y=dom.y, n=(nx, ny),
+                               inner_m=dom.radius_m, width_m=cfg.terrain_blend_h * dom.tallest_m)
+        terrain.save(case / "terrain.npz")
+    ground = terrain.at if terrain is not None else (lambda x, y: np.zeros(np.shape(x)))
+    meshes = sink_bases(meshes, ground, max(0.5, sizes.first_cell_m))
     tri = case / "constant" / "triSurface"
     tri.mkdir(parents=True, exist_ok=True)
     trimesh.util.concatenate(meshes).export(str(tri / "buildings.stl"), file_type="stl_ascii")
+    if terrain is not None:                                  # the ground's shape, for the record and viewers
+        terrain_mesh(terrain).export(str(case / "terrain.stl"), file_type="stl_ascii")
     _write_mesh_dicts(case, dom, sizes, (nx, ny, nz), grading)
     # the same points on every mesh of a GCI sequence: the spacing does not follow ``cells``
     spacing = cfg.monitor_spacing_m or 2 * (cfg.building_cell_m or dom.tallest_m / 6)
@@ -254,41 +210,25 @@ def write_case(case, geom: Geometry, direction_deg: float, cfg: CfdConfig) -> di
         raise InputDataError(f"no monitoring point: a grid of {spacing:.1f} m finds no open ground within "
                              f"{dom.radius_m:.1f} m of the buildings' centre (set cfd.monitor_spacing_m smaller)")
     probes = np.column_stack([grid[:, :2] @ R.T, grid[:, 2]])
-    _write_physics(case, cfg, probes)
-    crowns = _write_trees(case, geom, R, centre, cfg)
-    world = np.column_stack([grid[:, :2] + centre[:2], grid[:, 2] + centre[2]])
+    probes[:, 2] += ground(probes[:, 0], probes[:, 1])        # probe_height_m above the terrain
+    write_physics(case, cfg, probes)
+    crowns = np.zeros((0, 5))
+    if len(geom.trees):
+        xy = (geom.trees[:, :2] - centre[:2]) @ R.T
+        crowns = np.column_stack([xy, geom.trees[:, 2], geom.trees[:, 3:5] - centre[2]])
+    n_trees = write_canopies(case, crowns, cfg, ground)
+    world = np.column_stack([grid[:, :2] + centre[:2], probes[:, 2] + centre[2]])
     info = {"direction_deg": direction_deg, "cells": cfg.cells, "rotation": R.tolist(), "origin": centre.tolist(),
             "crs_wkt": geom.crs_wkt, "buildings": geom.ids, "domain": dataclasses.asdict(dom),
             "mesh": {**dataclasses.asdict(sizes), "background": [nx, ny, nz],
                      "background_cells": nx * ny * nz},
-            "u_star_ms": friction_velocity(cfg), "config": dataclasses.asdict(cfg), "trees": crowns,
+            "terrain": {"relief_m": round(terrain.relief_m, 3), "blend_m": cfg.terrain_blend_h * dom.tallest_m}
+            if terrain is not None else None,
+            "u_star_ms": friction_velocity(cfg), "config": dataclasses.asdict(cfg), "trees": n_trees,
+            "footprints_case": [list(f.exterior.coords) for f in footprints(meshes) if f.area > 0],
             "probes_case": probes.tolist(), "probes_world": world.tolist()}
     (case / "case.json").write_text(json.dumps(info, indent=1))
     return info
-
-
-def _write_trees(case: pathlib.Path, geom: Geometry, R: np.ndarray, centre: np.ndarray, cfg: CfdConfig) -> int:
-    """Tree crowns as vertical cylinders of cells (``system/topoSetDict``, the cell zone ``trees``) with the
-    canopy drag S_u = -C_d a |U| U (``constant/fvOptions``: explicitPorositySource, Darcy-Forchheimer with
-    d = 0 and f = 2 C_d a in every direction). Returns the number of crowns."""
-    if not cfg.trees or len(geom.trees) == 0:
-        return 0
-    actions = []
-    for i, (x, y, r, z0, z1) in enumerate(geom.trees):
-        cx, cy = (np.array([x, y]) - centre[:2]) @ R.T
-        actions.append(f"    {{ name treeCells; type cellSet; action {'new' if i == 0 else 'add'}; source cylinderToCell; "
-                       f"p1 ({cx:.3f} {cy:.3f} {z0 - centre[2]:.3f}); p2 ({cx:.3f} {cy:.3f} {z1 - centre[2]:.3f}); "
-                       f"radius {r:.3f}; }}")
-    actions.append("    { name trees; type cellZoneSet; action new; source setToCellZone; set treeCells; }")
-    write_dict(case / "system/topoSetDict", {"actions": Raw("(\n" + "\n".join(actions) + "\n)")})
-    f = 2 * cfg.tree_drag_cd * cfg.leaf_area_density
-    write_dict(case / "constant/fvOptions", {"canopy": {
-        "type": "explicitPorositySource",
-        "explicitPorositySourceCoeffs": {
-            "selectionMode": "cellZone", "cellZone": "trees", "type": "DarcyForchheimer",
-            "d": (0, 0, 0), "f": (f, f, f),
-            "coordinateSystem": {"origin": (0, 0, 0), "rotation": {"type": "none"}}}}})
-    return len(geom.trees)
 
 
 def write_empty_case(case, cfg: CfdConfig, *, length_m: float, width_m: float, height_m: float,
@@ -305,7 +245,7 @@ def write_empty_case(case, cfg: CfdConfig, *, length_m: float, width_m: float, h
     dx = length_m / nx
     zs = [z for z in (2.0, 5.0, 10.0, 20.0) if z < height_m]
     probes = np.array([(x, 0.0, z) for x in (0.5 * dx, length_m - 0.5 * dx) for z in zs])
-    _write_physics(case, cfg, probes)
+    write_physics(case, cfg, probes)
     info = {"empty": True, "domain": dataclasses.asdict(dom), "heights_m": zs,
             "mesh": {**dataclasses.asdict(sizes), "background": [nx, ny, nz], "background_cells": nx * ny * nz},
             "u_star_ms": friction_velocity(cfg), "config": dataclasses.asdict(cfg), "probes_case": probes.tolist()}
@@ -360,78 +300,3 @@ def _write_mesh_dicts(case: pathlib.Path, dom: Domain, sizes: MeshSizes, n: tupl
         "writeFlags": Raw("()"),
         "mergeTolerance": 1e-6,
     })
-
-
-def _write_physics(case: pathlib.Path, cfg: CfdConfig, probes: np.ndarray) -> None:
-    us = friction_velocity(cfg)
-    k_in = us ** 2 / math.sqrt(CMU)
-    z0 = cfg.z0_m
-    abl = {"flowDir": (1, 0, 0), "zDir": (0, 0, 1), "Uref": cfg.u_ref_ms, "Zref": cfg.z_ref_m,
-           "z0": Raw(f"uniform {z0:g}"), "zGround": Raw("uniform 0")}
-    slip = {"type": "slip"}
-    walls = ("ground", "buildings")
-
-    def field(name, cls, dims, internal, inlet, outlet, wall):
-        bf = {"inlet": inlet, "outlet": outlet, "sides": slip, "top": slip}
-        bf.update({w: wall(w) for w in walls})
-        write_dict(case / "0" / name, {"dimensions": Raw(dims), "internalField": Raw(internal), "boundaryField": bf},
-                   cls=cls, location="0")
-
-    u_init = f"uniform ({cfg.u_ref_ms:g} 0 0)"
-    field("U", "volVectorField", "[0 1 -1 0 0 0 0]", u_init,
-          {"type": "atmBoundaryLayerInletVelocity", **abl, "value": Raw(u_init)},
-          {"type": "inletOutlet", "inletValue": Raw("uniform (0 0 0)"), "value": Raw(u_init)},
-          lambda w: {"type": "noSlip"})
-    field("p", "volScalarField", "[0 2 -2 0 0 0 0]", "uniform 0", {"type": "zeroGradient"},
-          {"type": "fixedValue", "value": Raw("uniform 0")}, lambda w: {"type": "zeroGradient"})
-    field("k", "volScalarField", "[0 2 -2 0 0 0 0]", f"uniform {k_in:.6g}",
-          {"type": "atmBoundaryLayerInletK", **abl, "value": Raw(f"uniform {k_in:.6g}")},
-          {"type": "inletOutlet", "inletValue": Raw(f"uniform {k_in:.6g}"), "value": Raw(f"uniform {k_in:.6g}")},
-          lambda w: {"type": "kqRWallFunction", "value": Raw(f"uniform {k_in:.6g}")})
-    om = us / (KAPPA * math.sqrt(CMU))
-    w_init = om / (cfg.z_ref_m + z0)
-    field("omega", "volScalarField", "[0 0 -1 0 0 0 0]", f"uniform {w_init:.6g}",
-          {"type": "exprFixedValue", "value": Raw(f"uniform {w_init:.6g}"),
-           "valueExpr": Raw(f'"{om:.8g} / (pos().z() + {z0:g})"')},
-          {"type": "inletOutlet", "inletValue": Raw(f"uniform {w_init:.6g}"), "value": Raw(f"uniform {w_init:.6g}")},
-          lambda w: {"type": "omegaWallFunction", "value": Raw(f"uniform {w_init:.6g}")})
-    field("nut", "volScalarField", "[0 2 -1 0 0 0 0]", "uniform 0", {"type": "calculated", "value": Raw("uniform 0")},
-          {"type": "calculated", "value": Raw("uniform 0")},
-          lambda w: ({"type": "nutkAtmRoughWallFunction", "z0": Raw(f"uniform {z0:g}"), "value": Raw("uniform 0")}
-                     if w == "ground" else {"type": "nutkWallFunction", "value": Raw("uniform 0")}))
-    write_dict(case / "constant/transportProperties", {"transportModel": "Newtonian", "nu": NU_AIR})
-    write_dict(case / "constant/turbulenceProperties", {
-        "simulationType": "RAS", "RAS": {"RASModel": "kOmegaSST", "turbulence": "on", "printCoeffs": "off"}})
-    probe_list = Raw("(\n" + "\n".join(f"        ({x:.4f} {y:.4f} {z:.4f})" for x, y, z in probes) + "\n    )")
-    write_dict(case / "system/controlDict", {
-        "application": "simpleFoam", "libs": Raw('("libatmosphericModels.so")'),
-        "startFrom": "latestTime", "startTime": 0, "stopAt": "endTime", "endTime": cfg.iterations, "deltaT": 1,
-        "writeControl": "timeStep", "writeInterval": min(cfg.write_every, cfg.iterations), "purgeWrite": 2, "writeFormat": "ascii",
-        "writePrecision": 8, "writeCompression": "off", "timeFormat": "general", "timePrecision": 6,
-        "runTimeModifiable": "false",
-        "functions": {"probes": {"type": "probes", "libs": Raw('("libsampling.so")'), "writeControl": "timeStep",
-                                 "writeInterval": 1,
-                                 "fields": Raw("(U k)"), "probeLocations": probe_list}},
-    })
-    grads = {"default": Raw("Gauss linear")}
-    grads.update({f"grad({f})": Raw("cellLimited Gauss linear 1") for f in ("U", "k", "omega")})
-    write_dict(case / "system/fvSchemes", {
-        "ddtSchemes": {"default": "steadyState"}, "gradSchemes": grads,
-        "divSchemes": {"default": "none", "div(phi,U)": Raw("bounded Gauss linearUpwind grad(U)"),
-                       "div(phi,k)": Raw("bounded Gauss linearUpwind grad(k)"),
-                       "div(phi,omega)": Raw("bounded Gauss linearUpwind grad(omega)"),
-                       "div((nuEff*dev2(T(grad(U)))))": Raw("Gauss linear")},
-        "laplacianSchemes": {"default": Raw("Gauss linear limited corrected 0.33")},
-        "interpolationSchemes": {"default": "linear"}, "snGradSchemes": {"default": Raw("limited corrected 0.33")},
-        "wallDist": {"method": "meshWave"}})
-    smooth = {"solver": "smoothSolver", "smoother": "GaussSeidel", "tolerance": 1e-8, "relTol": 0.1, "nSweeps": 1}
-    tol = cfg.tolerance
-    write_dict(case / "system/fvSolution", {
-        "solvers": {"p": {"solver": "GAMG", "smoother": "GaussSeidel", "tolerance": 1e-7, "relTol": 0.1},
-                    '"(U|k|omega)"': smooth},
-        "SIMPLE": {"nNonOrthogonalCorrectors": 0, "consistent": "yes",
-                   "residualControl": {"p": tol, "U": tol, '"(k|omega)"': tol}},
-        "relaxationFactors": {"fields": {"p": 1.0}, "equations": {"U": 0.9, '"(k|omega)"': 0.7}},
-    })
-    write_dict(case / "system/decomposeParDict", {"numberOfSubdomains": cfg.processes, "method": "hierarchical",
-                                                  "coeffs": {"n": (cfg.processes, 1, 1), "order": "xyz"}})

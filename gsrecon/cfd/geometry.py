@@ -15,18 +15,20 @@ from gsrecon.core.crs import parse_crs, read_sidecar
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.atomic import read_json, write_json
 from gsrecon.core.io.cityjson import read_cityjson, solid_to_trimesh
-from gsrecon.core.io.rasters import read_geotiff, sample_nearest
+from gsrecon.core.io.rasters import Raster, read_geotiff, sample_nearest
 
 
 @dataclasses.dataclass
 class Geometry:
-    """Building meshes in the world frame (one per building, closed) and the ground height."""
+    """Building meshes in the world frame (one per building, closed), the ground height, the tree crowns and
+    the terrain (a DTM raster) where given."""
 
     ids: list[str]
     meshes: list[trimesh.Trimesh]
     ground_z: float
     crs_wkt: str | None = None
     trees: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 5)))   # [T, 5]: x, y, r, z0, z1
+    dtm: Raster | None = None           # the terrain, when a DTM was given
 
     @property
     def tallest_m(self) -> float:
@@ -66,14 +68,15 @@ def load_geometry(path, *, dtm=None, trees=None) -> Geometry:
         crs_wkt = read_sidecar(path.with_name("buildings.stl")).to_wkt()
     allv = np.concatenate([m.vertices for m in meshes])
     ground = float(allv[:, 2].min())
+    terrain = None
     if dtm is not None:
-        ground = _dtm_ground(dtm, solids, meshes)
+        terrain = read_geotiff(dtm)
+        ground = _dtm_ground(dtm, terrain, solids, meshes)
     crowns = read_trees(trees) if trees is not None else np.zeros((0, 5))
-    return Geometry([s.id for s in solids], meshes, ground, crs_wkt, crowns)
+    return Geometry([s.id for s in solids], meshes, ground, crs_wkt, crowns, terrain)
 
 
-def _dtm_ground(dtm, solids, meshes) -> float:
-    r = read_geotiff(dtm)
+def _dtm_ground(dtm, r: Raster, solids, meshes) -> float:
     z = np.asarray(r.array, dtype=np.float64)
     heights = []
     for s, m in zip(solids, meshes):

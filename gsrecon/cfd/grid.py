@@ -1,5 +1,7 @@
-"""``gsrecon cfd-grid``: the wind at pedestrian level on a raster, by ordinary kriging of the monitoring
-points (pykrige), as the splatting paper does for its web map.
+"""``gsrecon cfd-grid``: the wind at pedestrian level on a raster, by ordinary kriging (pykrige) of the
+pedestrian-level cells (each case's ``sample.csv``: the cell-centre speeds ``probe_height_m`` above the
+ground faces of the densified zone; a case without one, the monitoring points), as the splatting paper does
+for its web map.
 
 The variogram model is chosen among ``models`` by leave-one-out: each point is predicted from all the others
 (the variogram fitted again without it), and the model of the smallest RMSE is used on the whole raster.
@@ -22,7 +24,7 @@ from pyproj import CRS
 
 from gsrecon.cfd.geometry import footprints, load_geometry
 from gsrecon.cfd.pictures import ratio_picture
-from gsrecon.cfd.run import solved_case
+from gsrecon.cfd.run import read_sample, solved_case
 from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.rasters import write_geotiff
@@ -180,14 +182,18 @@ def ratio_rasters(cfd_dir, cases: list[dict], buildings, out, cfg: GridConfig = 
     rows = []
     for c in cases:
         info, res = solved_case(cfd_dir / c["case"])
-        pts = np.asarray(info["probes_world"])
+        sample = read_sample(cfd_dir / c["case"])
+        if sample is not None and len(sample) >= 10:      # the pedestrian-level cells
+            xy, ratios, source = sample[:, :2], sample[:, 4], "pedestrian-level cells"
+        else:
+            xy, ratios, source = np.asarray(info["probes_world"])[:, :2], res["ratios"], "monitoring points"
         zone = shapely.Point(*info["origin"][:2]).buffer(info["domain"]["radius_m"])
         area = zone.difference(foot)
-        g = wind_grid(pts[:, :2], res["ratios"], cfg, valid=lambda x, y: shapely.contains_xy(area, x, y))
+        g = wind_grid(xy, ratios, cfg, valid=lambda x, y: shapely.contains_xy(area, x, y))
         crs = CRS.from_wkt(info["crs_wkt"]) if info.get("crs_wkt") else None
         name = f"ratio_{c['case'].split('_')[-1]}.tif"
         write_geotiff(out / name, g.values, g.grid, crs=crs, nodata=float("nan"))
         ratio_picture(g.values, out / name.replace(".tif", ".png"))
-        rows.append({"direction_deg": c["direction_deg"], "raster": name, "model": g.model,
-                     "parameters": g.parameters, "loo": g.loo})
+        rows.append({"direction_deg": c["direction_deg"], "raster": name, "points": int(len(ratios)),
+                     "source": source, "model": g.model, "parameters": g.parameters, "loo": g.loo})
     return rows

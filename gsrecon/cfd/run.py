@@ -19,10 +19,14 @@ import math
 import pathlib
 import re
 import shutil
+import time
 
 import numpy as np
+import shapely
 
 from gsrecon.cfd.foam import OpenFoamError, parse_residuals, run_program
+from gsrecon.cfd.physics import PEDESTRIAN
+from gsrecon.cfd.terrain import follow_terrain
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.atomic import atomic_path, write_json
 from gsrecon.core.runtime import progress
@@ -40,6 +44,7 @@ class CaseRun:
     timings: dict
     speeds: np.ndarray           # [P] |U| at the monitoring points
     ratios: np.ndarray           # [P] |U| / u_ref
+    sample_points: int = 0       # cells of the pedestrian-level sample in the densified zone (sample.csv)
 
     def summary(self) -> dict:
         drops = [v for v in self.residual_drop.values() if v is not None]
@@ -48,6 +53,7 @@ class CaseRun:
                 "points": int(len(self.ratios)),
                 "ratio_median": round(float(np.median(self.ratios)), 4) if len(self.ratios) else None,
                 "ratio_max": round(float(self.ratios.max()), 4) if len(self.ratios) else None,
+                "sample_points": self.sample_points,
                 "seconds": round(sum(self.timings.values()), 1)}
 
 
@@ -74,6 +80,10 @@ def mesh_case(case, *, np_: int = 1) -> dict:
     for step in MESH_STEPS:
         args = ("-overwrite",) if step == "snappyHexMesh" else ()
         timings[step] = run_program(case, step, *args).seconds
+        if step == "blockMesh" and (case / "terrain.npz").is_file():      # the background onto the terrain
+            t0 = time.perf_counter()
+            follow_terrain(case)
+            timings["terrain"] = round(time.perf_counter() - t0, 2)
     if (case / "system/topoSetDict").is_file():          # the tree crowns' cell zone
         timings["topoSet"] = run_program(case, "topoSet").seconds
     return {"timings": timings, "cells": checked_cells(case / "log.checkMesh")}
@@ -157,7 +167,8 @@ def run_case(case, *, np_: int = 1, restart: bool = False) -> CaseRun:
         raise OpenFoamError(f"{case}: simpleFoam sampled {len(speeds)} of the {len(info['probes_case'])} monitoring "
                             f"points (the others fell outside the mesh, inside a building's cells)")
     ratios = speeds / float(cfg["u_ref_ms"])
-    res = CaseRun(case, cells, done, converged, drop, timings, speeds, ratios)
+    sample = 0 if info.get("empty") else write_sample(case, info)
+    res = CaseRun(case, cells, done, converged, drop, timings, speeds, ratios, sample)
     _write_results(case, info, res)
     return res
 
@@ -188,7 +199,7 @@ def _finished(case: pathlib.Path, total: int) -> CaseRun | None:
     if not (s["converged"] or s["iterations"] >= total):
         return None
     return CaseRun(case, s["cells"], s["iterations"], s["converged"], r["residual_drop_orders"], r["timings"],
-                   np.asarray(r["speeds_ms"]), np.asarray(r["ratios"]))
+                   np.asarray(r["speeds_ms"]), np.asarray(r["ratios"]), s.get("sample_points", 0))
 
 
 def _time_name(case: pathlib.Path, t: float) -> str:
@@ -219,6 +230,50 @@ def read_probe_speeds(case) -> np.ndarray:
         raise OpenFoamError(f"{root}: the probe files hold no values")
     vecs = np.array([[float(v) for v in m.split()] for m in VEC.findall(last)])
     return np.linalg.norm(vecs, axis=1)
+
+
+def read_pedestrian(case) -> np.ndarray:
+    """The pedestrian-level sample of the last written time: [S, 6] rows of the ground face's centre (case
+    frame) and the velocity of the cell ``probe_height_m`` above it."""
+    root = pathlib.Path(case) / "postProcessing" / PEDESTRIAN
+    files = sorted(root.glob("*/U_ped.raw"), key=lambda p: float(p.parent.name))
+    if not files:
+        raise OpenFoamError(f"{case}: simpleFoam wrote no pedestrian-level sample ({root}/*/U_ped.raw)")
+    rows = np.loadtxt(files[-1], comments="#", ndmin=2)
+    if rows.shape[1] != 6:
+        raise OpenFoamError(f"{files[-1]}: expected columns x y z U_x U_y U_z, got {rows.shape[1]}")
+    return rows
+
+
+def write_sample(case: pathlib.Path, info: dict) -> int:
+    """``sample.csv``: the pedestrian-level sample inside the densified zone and off the buildings'
+    footprints, in the world frame (z: the sample's height), with its speed and speed ratio. Returns its
+    row count."""
+    rows = read_pedestrian(case)
+    cfg = info["config"]
+    xy = rows[:, :2]
+    keep = np.hypot(xy[:, 0], xy[:, 1]) <= info["domain"]["radius_m"]
+    foot = shapely.union_all([shapely.Polygon(p) for p in info.get("footprints_case", [])])
+    keep &= ~shapely.contains_xy(foot, xy[:, 0], xy[:, 1])
+    rows = rows[keep]
+    R, origin = np.asarray(info["rotation"]), np.asarray(info["origin"])
+    world = np.column_stack([rows[:, :2] @ R + origin[:2], rows[:, 2] + float(cfg["probe_height_m"]) + origin[2]])
+    speed = np.linalg.norm(rows[:, 3:6], axis=1)
+    with atomic_path(case / "sample.csv") as tmp:
+        with open(tmp, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["x", "y", "z", "speed_ms", "ratio"])
+            for p, s in zip(world, speed):
+                w.writerow([f"{p[0]:.3f}", f"{p[1]:.3f}", f"{p[2]:.3f}", f"{s:.4f}", f"{s / float(cfg['u_ref_ms']):.4f}"])
+    return int(len(rows))
+
+
+def read_sample(case) -> np.ndarray | None:
+    """``sample.csv`` of a solved case as [S, 5] (x, y, z, speed, ratio); None where the case has none."""
+    path = pathlib.Path(case) / "sample.csv"
+    if not path.is_file():
+        return None
+    return np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
 
 
 def _write_results(case: pathlib.Path, info: dict, res: CaseRun) -> None:
