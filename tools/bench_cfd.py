@@ -1,12 +1,16 @@
 """The cfd stage's figures (docs/cfd.md): the empty-domain homogeneity test and one town's cases.
 
-    python tools/bench_cfd.py --work /tmp/bench_cfd [--town runs/demo/synth/gt] [--cells coarse,base,fine]
-        [--iterations 300] [--json docs/bench/cfd.json]
+    python tools/bench_cfd.py --work /tmp/bench_cfd [--town runs/demo/buildings --dtm runs/demo/ground/dtm.tif
+        --trees runs/demo/synth/gt/trees.json] [--cells coarse,base,fine] [--cell-m 6 --building-cell-m 1.5]
+        [--iterations 1000] [--processes 2] [--comfort-directions 0,40,...] [--json docs/bench/cfd.json]
 
 Homogeneity: the ABL over flat ground, 300 m x 60 m x 60 m, meshed as for 10 m buildings; the speed at 2, 5,
 10 and 20 m half a cell from the inlet and from the outlet. Town (a CityJSON file or a buildings folder, default
 the tiny synthetic town made in WORK): one case per mesh of ``--cells`` for the west wind (``WORK/town_CELLS``),
-each step's time; their GCI: ``gsrecon cfd-gci WORK/town_coarse WORK/town_base WORK/town_fine --out F``.
+each step's time; with all three, their GCI (``WORK/gci.json``, as ``gsrecon cfd-gci``) and the base case's
+speed-ratio raster (``WORK/ratio_base.tif``, ``.png``). ``--comfort-directions``: the cfd stage for those
+directions on the base mesh of the default cells (``--comfort-cell-m``) and the comfort under the shipped
+synthetic station year, each direction's sector 360 / n wide (``WORK/comfort/``).
 """
 
 from __future__ import annotations
@@ -26,12 +30,23 @@ def main(argv=None) -> int:
     p.add_argument("--cells", default="coarse")
     p.add_argument("--iterations", type=int, default=300)
     p.add_argument("--cell-m", type=float, default=0.0, help="the base mesh's background cell (0: H / 3)")
+    p.add_argument("--building-cell-m", type=float, default=0.0, help="the base mesh's cell at the buildings (0: H / 6)")
+    p.add_argument("--dtm", help="the terrain (GeoTIFF)")
+    p.add_argument("--trees", help="tree crowns (trees.json)")
+    p.add_argument("--processes", type=int, default=1, help="MPI ranks")
+    p.add_argument("--comfort-directions", help="e.g. 0,40,80,120,160,200,240,280,320")
+    p.add_argument("--comfort-cell-m", type=float, default=8.0)
     p.add_argument("--json")
     args = p.parse_args(argv)
     os.environ.setdefault("GSRECON_QUIET", "1")
     from gsrecon.cfd.case import CfdConfig, write_case, write_empty_case
     from gsrecon.cfd.geometry import load_geometry
+    from gsrecon.cfd.comfort import ComfortConfig, comfort
+    from gsrecon.cfd.gci import case_gci
+    from gsrecon.cfd.grid import ratio_rasters
     from gsrecon.cfd.run import run_case
+    from gsrecon.pipeline.run import SYNTH_STATION
+    from gsrecon.pipeline.stages_results import run_cfd
     from gsrecon.core.io.atomic import write_json
     from gsrecon.core.runtime import configure_threads
 
@@ -56,18 +71,37 @@ def main(argv=None) -> int:
         if not (town / "gt/buildings.city.json").exists():
             synthesize(preset("tiny", seed=0), town)
         town = town / "gt"
-    geom = load_geometry(town)
+    geom = load_geometry(town, dtm=args.dtm, trees=args.trees)
     cases = {}
     for cells in args.cells.split(","):
-        cfg = CfdConfig(cells=cells, iterations=args.iterations, cell_m=args.cell_m)
+        cfg = CfdConfig(cells=cells, iterations=args.iterations, cell_m=args.cell_m,
+                        building_cell_m=args.building_cell_m, processes=args.processes)
         case = work / f"town_{cells}"
         t = time.perf_counter()
         write_case(case, geom, 270.0, cfg)
-        r = run_case(case, restart=True)
+        r = run_case(case, restart=True, np_=args.processes)
         cases[cells] = {**r.summary(), "timings": r.timings, "wall_s": round(time.perf_counter() - t, 1),
                         "speeds": r.speeds.tolist()}
     out["town"] = {"buildings": str(town), "tallest_m": geom.tallest_m,
                    "cases": {k: {kk: vv for kk, vv in v.items() if kk != "speeds"} for k, v in cases.items()}}
+    if {"coarse", "base", "fine"} <= set(cases):
+        doc = case_gci(work / "town_coarse", work / "town_base", work / "town_fine")
+        write_json(work / "gci.json", doc)
+        out["town"]["gci"] = {"r": doc["r"], "cells": doc["cells"], **doc["variables"]["speed"]["summary"]}
+        rows = ratio_rasters(work, [{"case": "town_base", "direction_deg": 270.0}], town, work)
+        out["town"]["raster"] = {k: rows[0][k] for k in ("raster", "points", "source", "model")}
+        out["town"]["raster"]["loo_rmse"] = {m: v["rmse"] for m, v in rows[0]["loo"].items()}
+    if args.comfort_directions:
+        dirs = tuple(float(d) for d in args.comfort_directions.split(","))
+        cfg = CfdConfig(directions_deg=dirs, cells="base", iterations=args.iterations, cell_m=args.comfort_cell_m,
+                        processes=args.processes)
+        t = time.perf_counter()
+        rep = run_cfd({"buildings": town, "dtm": args.dtm, "trees": args.trees}, work / "comfort9", cfg)
+        info = comfort(work / "comfort9", SYNTH_STATION, work / "comfort",
+                       ComfortConfig(sector_deg=360.0 / len(dirs)))
+        out["comfort"] = {"directions": list(dirs), "cases": rep.table[1], "wall_s": round(time.perf_counter() - t, 1),
+                          "points": info["points"], "share_of_records_simulated": info["share_of_records_simulated"],
+                          "categories": info["categories"], "climate": info["climate"]}
     if args.json:
         write_json(args.json, out)
     print(json.dumps(out, indent=1))

@@ -20,9 +20,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pathlib
 
 import numpy as np
 
+from gsrecon.cfd.run import solved_case
 from gsrecon.core.errors import InputDataError
 
 FS = 1.25
@@ -99,3 +101,25 @@ def gci_table(fine: dict, base: dict, coarse: dict, r: float) -> dict:
                                  "gci_fine_median_pct": float(np.median(gf)) if len(gf) else None,
                                  "p_median": float(np.median([g.p for g in mono])) if mono else None}}
     return out
+
+
+def case_gci(coarse, base, fine) -> dict:
+    """The GCI of the speed at the monitoring points of three solved cases (``gsrecon cfd`` with ``--cells``
+    coarse, base and fine): their refinement ratio r from the background cells, and :func:`gci_table`. The
+    cases must share their monitoring points in plan (on terrain their heights follow each mesh's ground)
+    and shrink by one ratio."""
+    cases = [pathlib.Path(c) for c in (coarse, base, fine)]
+    (ic, rc), (ib, rb), (if_, rf) = (solved_case(c) for c in cases)
+    plan = [np.asarray(i["probes_case"], dtype=np.float64)[:, :2] for i in (ic, ib, if_)]
+    if not (plan[0].shape == plan[1].shape == plan[2].shape and np.allclose(plan[0], plan[1], atol=1e-3)
+            and np.allclose(plan[1], plan[2], atol=1e-3)):
+        raise InputDataError(f"{', '.join(map(str, cases))}: the three cases have different monitoring points "
+                             f"(they must be the same buildings, direction and monitor spacing)")
+    ratios = (ic["mesh"]["cell_m"] / ib["mesh"]["cell_m"], ib["mesh"]["cell_m"] / if_["mesh"]["cell_m"])
+    if abs(ratios[0] - ratios[1]) > 0.02 * ratios[1] or min(ratios) <= 1:
+        raise InputDataError(f"the cell sizes {ic['mesh']['cell_m']:.3f}, {ib['mesh']['cell_m']:.3f}, "
+                             f"{if_['mesh']['cell_m']:.3f} m do not shrink by one ratio r > 1 (coarse, base, fine)")
+    r = float(np.mean(ratios))
+    out = gci_table({"speed": rf["speeds_ms"]}, {"speed": rb["speeds_ms"]}, {"speed": rc["speeds_ms"]}, r)
+    return {"r": r, "cells": [rc["summary"]["cells"], rb["summary"]["cells"], rf["summary"]["cells"]],
+            "cases": [str(c) for c in cases], "variables": out}

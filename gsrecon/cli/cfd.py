@@ -6,12 +6,10 @@ from __future__ import annotations
 import dataclasses
 import pathlib
 
-import numpy as np
-
 from gsrecon.cfd.comfort import ComfortConfig, comfort
-from gsrecon.cfd.gci import gci_table
+from gsrecon.cfd.gci import case_gci
 from gsrecon.cfd.grid import GridConfig, ratio_rasters
-from gsrecon.cfd.run import read_cfd_run, solved_case
+from gsrecon.cfd.run import read_cfd_run
 from gsrecon.cli.common import command, command_config, print_config, run_stage, stage_config, table
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io import write_json
@@ -33,26 +31,13 @@ def cmd_cfd(args) -> int:
 
 
 def cmd_gci(args) -> int:
-    cases = [pathlib.Path(c) for c in (args.coarse, args.base, args.fine)]
-    (ic, rc), (ib, rb), (if_, rf) = (solved_case(c) for c in cases)
-    if not (ic["probes_case"] == ib["probes_case"] == if_["probes_case"]):
-        raise InputDataError(f"{', '.join(map(str, cases))}: the three cases have different monitoring points "
-                             f"(they must be the same buildings, direction and monitor spacing)")
-    ratios = (ic["mesh"]["cell_m"] / ib["mesh"]["cell_m"], ib["mesh"]["cell_m"] / if_["mesh"]["cell_m"])
-    if abs(ratios[0] - ratios[1]) > 0.02 * ratios[1] or min(ratios) <= 1:
-        raise InputDataError(f"the cell sizes {ic['mesh']['cell_m']:.3f}, {ib['mesh']['cell_m']:.3f}, "
-                             f"{if_['mesh']['cell_m']:.3f} m do not shrink by one ratio r > 1 (coarse, base, fine)")
-    r = float(np.mean(ratios))
-    out = gci_table({"speed": rf["speeds_ms"]}, {"speed": rb["speeds_ms"]}, {"speed": rc["speeds_ms"]}, r)
-    rows = [{"variable": k, **v["summary"]} for k, v in out.items()]
+    doc = case_gci(args.coarse, args.base, args.fine)
+    rows = [{"variable": k, **v["summary"]} for k, v in doc["variables"].items()]
     print(table(rows, ["variable", "n", "monotone", "divergent", "oscillatory", "converged", "gci_fine_max_pct",
                        "gci_fine_median_pct", "p_median"]))
-    write_json(args.out, {"r": r, "cells": [rc["summary"]["cells"], rb["summary"]["cells"], rf["summary"]["cells"]],
-                          "cases": [str(c) for c in cases], "variables": out})
-    print(f"GCI over {rows[0]['n']} points, r = {r:.3f} -> {args.out}")
+    write_json(args.out, doc)
+    print(f"GCI over {rows[0]['n']} points, r = {doc['r']:.3f} -> {args.out}")
     return 0
-
-
 
 
 def cmd_comfort(args) -> int:

@@ -416,8 +416,9 @@ STAGES: dict[str, Stage] = {s.name: s for s in [
     Stage("fusion", "terrestrial scan registered onto the UAV cloud (pairs, one CRS, or features + ICP), fused, "
                     "meshed", FusionConfig, ("tls", "uav", "pairs?", "crs?"),
           ("transform.json", "registered.ply", "fused.ply", "mesh.EXT", "report.json"), run_fusion, _fusion_line),
-    Stage("cfd", "urban wind: OpenFOAM cases per wind direction (best-practice domain, k-omega SST), meshed, "
-                 "checked, solved; speed ratios at the monitoring points", CfdConfig, ("buildings", "dtm?", "trees?", "tree_mask?", "dsm?", "wind?", "ortho?"),
+    Stage("cfd", "urban wind: OpenFOAM cases per wind direction (best-practice domain on the DTM's terrain, "
+                 "k-omega SST or k-epsilon with canopy sources), meshed, checked, solved; speed ratios at "
+                 "pedestrian level, kriged", CfdConfig, ("buildings", "dtm?", "trees?", "tree_mask?", "dsm?", "wind?", "ortho?"),
           ("cfd.json",), run_cfd, cfd_line, issue="#24", resumable=True),
     Stage("viewer", "web viewer: a static CesiumJS site of the buildings (3D Tiles), cloud, orthophoto and wind "
                     "rasters, offline", ViewerConfig, ("run", "order?"), ("index.html", "site.json", "tiles/",
