@@ -429,3 +429,16 @@ def test_local_leave_one_out_of_linear_interpolation_is_the_exact_one(monkeypatc
     both = np.isfinite(exact) & np.isfinite(local)
     assert (np.abs(exact[both] - local[both]) < 1e-9).mean() > 0.98
     assert np.isfinite(local).sum() >= np.isfinite(exact).sum() - 0.03 * len(v)
+
+
+def test_unsteadiness_is_the_spread_of_the_last_iterations():
+    from gsrecon.cfd.run import unsteadiness
+
+    it = np.arange(1000)[:, None]
+    series = np.concatenate([np.full((1000, 1), 2.0),                              # steady
+                             2.0 + 0.1 * np.sin(2 * np.pi * it / 25),              # oscillating wake
+                             np.where(it < 500, 5.0, 3.0)], axis=1)                # settled before the tail
+    u = unsteadiness(series)
+    assert u["iterations"] == 200
+    assert u["max_ms"] == pytest.approx(0.1 / math.sqrt(2), rel=1e-3)
+    assert u["median_ms"] == pytest.approx(0.0, abs=1e-12)

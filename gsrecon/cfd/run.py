@@ -24,7 +24,7 @@ import time
 import numpy as np
 import shapely
 
-from gsrecon.cfd.foam import OpenFoamError, parse_residuals, run_program
+from gsrecon.cfd.foam import RESIDUAL, OpenFoamError, parse_residuals, run_program
 from gsrecon.cfd.physics import PEDESTRIAN
 from gsrecon.cfd.terrain import follow_terrain
 from gsrecon.core.errors import InputDataError
@@ -45,6 +45,7 @@ class CaseRun:
     speeds: np.ndarray           # [P] |U| at the monitoring points
     ratios: np.ndarray           # [P] |U| / u_ref
     sample_points: int = 0       # cells of the pedestrian-level sample in the densified zone (sample.csv)
+    unsteadiness: dict = dataclasses.field(default_factory=dict)   # the probes' movement at the end
 
     def summary(self) -> dict:
         drops = [v for v in self.residual_drop.values() if v is not None]
@@ -54,6 +55,7 @@ class CaseRun:
                 "ratio_median": round(float(np.median(self.ratios)), 4) if len(self.ratios) else None,
                 "ratio_max": round(float(self.ratios.max()), 4) if len(self.ratios) else None,
                 "sample_points": self.sample_points,
+                "probe_sd_median_ms": self.unsteadiness.get("median_ms"),
                 "seconds": round(sum(self.timings.values()), 1)}
 
 
@@ -143,6 +145,10 @@ def run_case(case, *, np_: int = 1, restart: bool = False) -> CaseRun:
                 return
             bar.update(max(0, t - _seen[0]))
             _seen[0] = t
+        elif "Solving for p," in s:              # the pressure's initial residual beside the bar
+            m = RESIDUAL.search(s)
+            if m:
+                bar.set_postfix_str(f"p residual {float(m.group(2)):.1e}", refresh=False)
 
     try:
         if np_ > 1:
@@ -162,13 +168,14 @@ def run_case(case, *, np_: int = 1, restart: bool = False) -> CaseRun:
         for f in ("Ux", "Uy", "Uz", "p", "k", "omega"):
             a, b = rows[0].get(f), rows[-1].get(f)
             drop[f] = math.log10(a / b) if a and b and a > 0 and b > 0 else None
-    speeds = read_probe_speeds(case)
+    series = read_probe_series(case)
+    speeds = series[-1]
     if len(speeds) != len(info["probes_case"]):
         raise OpenFoamError(f"{case}: simpleFoam sampled {len(speeds)} of the {len(info['probes_case'])} monitoring "
                             f"points (the others fell outside the mesh, inside a building's cells)")
     ratios = speeds / float(cfg["u_ref_ms"])
     sample = 0 if info.get("empty") else write_sample(case, info)
-    res = CaseRun(case, cells, done, converged, drop, timings, speeds, ratios, sample)
+    res = CaseRun(case, cells, done, converged, drop, timings, speeds, ratios, sample, unsteadiness(series))
     _write_results(case, info, res)
     return res
 
@@ -199,7 +206,8 @@ def _finished(case: pathlib.Path, total: int) -> CaseRun | None:
     if not (s["converged"] or s["iterations"] >= total):
         return None
     return CaseRun(case, s["cells"], s["iterations"], s["converged"], r["residual_drop_orders"], r["timings"],
-                   np.asarray(r["speeds_ms"]), np.asarray(r["ratios"]), s.get("sample_points", 0))
+                   np.asarray(r["speeds_ms"]), np.asarray(r["ratios"]), s.get("sample_points", 0),
+                   r.get("unsteadiness", {}))
 
 
 def _time_name(case: pathlib.Path, t: float) -> str:
@@ -215,21 +223,37 @@ def _time_name(case: pathlib.Path, t: float) -> str:
 VEC = re.compile(r"\(([^()]+)\)")
 
 
-def read_probe_speeds(case) -> np.ndarray:
-    """|U| at every probe at the last time the ``probes`` function object wrote (all its time folders)."""
+def read_probe_series(case) -> np.ndarray:
+    """|U| at every probe at every iteration the ``probes`` function object wrote (all its time folders, a
+    resumed run's included): [T, P]."""
     root = pathlib.Path(case) / "postProcessing" / "probes"
     files = sorted(root.glob("*/U"), key=lambda p: float(p.parent.name))
     if not files:
         raise OpenFoamError(f"{case}: simpleFoam wrote no probe values (postProcessing/probes/*/U)")
-    last = None
+    rows = {}
     for f in files:
         for line in f.read_text().splitlines():
             if line.strip() and not line.startswith("#"):
-                last = line
-    if last is None:
+                vecs = np.array([[float(v) for v in m.split()] for m in VEC.findall(line)])
+                rows[float(line.split(None, 1)[0])] = np.linalg.norm(vecs, axis=1)
+    if not rows:
         raise OpenFoamError(f"{root}: the probe files hold no values")
-    vecs = np.array([[float(v) for v in m.split()] for m in VEC.findall(last)])
-    return np.linalg.norm(vecs, axis=1)
+    return np.stack([rows[k] for k in sorted(rows)])
+
+
+def read_probe_speeds(case) -> np.ndarray:
+    """|U| at every probe at the last iteration."""
+    return read_probe_series(case)[-1]
+
+
+def unsteadiness(series: np.ndarray, share: float = 0.2) -> dict:
+    """How much the probe speeds still move over the last ``share`` of the iterations (a run stopped at its
+    cap oscillates about a state): the standard deviation of each point's speed there, its median and
+    maximum, in m/s: the iterative error the mesh changes of a GCI must exceed."""
+    tail = series[-max(2, int(round(share * len(series)))):]
+    sd = tail.std(axis=0)
+    return {"iterations": int(len(tail)), "median_ms": round(float(np.median(sd)), 5),
+            "max_ms": round(float(sd.max()), 5)}
 
 
 def read_pedestrian(case) -> np.ndarray:
@@ -286,5 +310,5 @@ def _write_results(case: pathlib.Path, info: dict, res: CaseRun) -> None:
             for i, (p, q, s, r) in enumerate(zip(world, local, res.speeds, res.ratios)):
                 w.writerow([i, *(f"{v:.3f}" for v in p), *(f"{v:.3f}" for v in q), f"{s:.4f}", f"{r:.4f}"])
     write_json(case / "results.json", {"summary": res.summary(), "timings": res.timings,
-                                       "residual_drop_orders": res.residual_drop,
+                                       "residual_drop_orders": res.residual_drop, "unsteadiness": res.unsteadiness,
                                        "speeds_ms": res.speeds.tolist(), "ratios": res.ratios.tolist()})
