@@ -121,7 +121,8 @@ def _write_control(case: pathlib.Path, cfg: CfdConfig, probes: np.ndarray) -> No
         "timePrecision": 6, "runTimeModifiable": "false",
         "functions": {
             "probes": {"type": "probes", "libs": Raw('("libsampling.so")'), "writeControl": "timeStep",
-                       "writeInterval": 1, "fields": Raw("(U k)"), "probeLocations": probe_list},
+                       "writeInterval": 1, "fields": Raw("(U k)"), "interpolationScheme": "cellPoint",
+                       "probeLocations": probe_list},
             PEDESTRIAN: {"type": "surfaces", "libs": Raw('("libsampling.so")'), "writeControl": "writeTime",
                          "surfaceFormat": "raw", "fields": Raw("(U)"), "interpolationScheme": "cell",
                          "surfaces": Raw(sample)}},
