@@ -57,3 +57,34 @@ def test_schema_violations(tmp_path):
     doc["CityObjects"]["b1"]["geometry"][0]["semantics"]["values"] = [[0, 1]]
     (tmp_path / "bad3.json").write_text(json.dumps(doc))
     assert any("semantic values" in p for p in validate_cityjson(tmp_path / "bad3.json"))
+
+
+def test_convex_faces_fan_as_the_constrained_delaunay_reference_covers_them():
+    from gsrecon.core.io.cityjson import _cdt_triangles, _strictly_convex, face_rings_2d, triangulate_face
+
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        # a convex polygon (points on an ellipse) on a random tilted plane
+        k = int(rng.integers(4, 9))
+        t = np.sort(rng.uniform(0, 2 * np.pi, k))
+        xy = np.column_stack([3 * np.cos(t), 2 * np.sin(t)])
+        a, b = rng.normal(size=2) * 0.4
+        v = np.column_stack([xy, a * xy[:, 0] + b * xy[:, 1] + 5.0])
+        face = [list(range(k))]
+        rings = face_rings_2d(v, face)
+        assert _strictly_convex(rings[0])
+        fan, ref = triangulate_face(v, face), _cdt_triangles(face, rings)     # fast path, GEOS reference
+        assert len(fan) == len(ref) == k - 2
+
+        def area_normal(tris):
+            p = v[np.asarray(tris)]
+            return 0.5 * np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]).sum(axis=0)
+
+        np.testing.assert_allclose(area_normal(fan), area_normal(ref), atol=1e-9)   # same area, same side
+    # a vertex on an edge (collinear) or a concave ring goes to the reference
+    square = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [2, 2, 0], [0, 2, 0]], float)
+    assert not _strictly_convex(face_rings_2d(square, [[0, 1, 2, 3, 4]])[0])
+    assert len(triangulate_face(square, [[0, 1, 2, 3, 4]])) == 3
+    ell = np.array([[0, 0, 0], [2, 0, 0], [2, 1, 0], [1, 1, 0], [1, 2, 0], [0, 2, 0]], float)
+    assert not _strictly_convex(face_rings_2d(ell, [list(range(6))])[0])
+    assert len(triangulate_face(ell, [list(range(6))])) == 4

@@ -208,3 +208,16 @@ def test_chimney_becomes_a_box_on_the_roof():
     m0 = lod22_solid("b", fp, spec.base_z, thin_xy(pts, BuildingsConfig().thin_cell_m),
                      Lod22Config(chimneys=ChimneyConfig(min_points=0)))
     assert m0.chimneys == 0 and m0.solid.semantics.count("RoofSurface") == 2
+
+
+def test_boundary_pieces_are_dbscans_single_linkage_clusters():
+    from sklearn.cluster import DBSCAN
+
+    from gsrecon.geom.roofs import pieces_within
+
+    rng = np.random.default_rng(3)
+    for n, eps in [(1, 0.5), (7, 0.5), (300, 0.6), (800, 1.2)]:
+        pts = rng.uniform(0, 20, size=(n, 2))
+        ref = DBSCAN(eps=eps, min_samples=1).fit_predict(pts)            # the slow reference
+        np.testing.assert_array_equal(pieces_within(pts, eps), ref)
+    assert pieces_within(np.zeros((0, 2)), 1.0).shape == (0,)

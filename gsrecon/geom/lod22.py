@@ -41,11 +41,14 @@ def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: Lod22Config =
     best, notes = None, []
     tol = plane_cfg.distance_m
     wide = _drop_strips(found, pts, cfg.min_plane_width_m, tol)
+    tried = set()
     for area, merge in [(a, True) for a in sorted({cfg.small_plane_area_m2, cfg.min_plane_area_m2})] + \
             [(cfg.small_plane_area_m2, False)]:
         planes = _merge_coplanar(wide, pts, spacing, area, cfg.coplanar_deg, tol, merge=merge)
-        if not planes:
+        key = frozenset((np.sort(p.index).tobytes(), np.asarray(p.normal).tobytes(), float(p.d)) for p in planes)
+        if not planes or key in tried:          # the same planes as a variant already tried: the same model
             continue
+        tried.add(key)
         m = _partition_solid(bid, fp, z_base, pts, planes, cfg)
         if m.solid is None:
             notes.append(m.note)

@@ -35,6 +35,9 @@ import functools
 import math
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.geom.footprint import dominant_orientation
@@ -158,6 +161,19 @@ def boundary_pairs(xy: np.ndarray, labels: np.ndarray, radius: float) -> dict:
     return out
 
 
+def pieces_within(points: np.ndarray, eps: float) -> np.ndarray:
+    """Labels of the connected pieces of ``points`` [N, D] linked within ``eps`` (DBSCAN with one sample
+    per core, the same labels: numbered by their first point), by a k-d tree's pairs and the graph's
+    components, without DBSCAN's per-call overhead on the few hundred points of a boundary."""
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    pairs = cKDTree(points).query_pairs(eps, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    return labels.astype(np.int64)
+
+
 def edges_between(planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, labels: np.ndarray,
                   theta: float, cfg: PartitionConfig, spacing_m: float) -> list[Edge]:
     """The common edges and steps of every pair of neighbouring planes. Two planes may border each
@@ -166,8 +182,6 @@ def edges_between(planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, label
     line it is a common edge, else a step. A step stands on the edge of the *upper* plane's points (a
     lidar or camera sees a wall's top edge, while the lower roof beside it lies partly in the wall's
     shadow), half a point spacing beyond them."""
-    from sklearn.cluster import DBSCAN
-
     xy = xyz[:, :2]
     edges = []
     tan_par = math.tan(math.radians(cfg.parallel_deg))
@@ -178,7 +192,7 @@ def edges_between(planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, label
         g = np.array([gi[0] - gj[0], gi[1] - gj[1]])
         c = gi[2] - gj[2]
         gn = float(np.hypot(*g))
-        pieces = DBSCAN(eps=cfg.neighbour_m, min_samples=1).fit_predict(mids)
+        pieces = pieces_within(mids, cfg.neighbour_m)
         met = False
         for piece in np.unique(pieces):
             m = mids[pieces == piece]
@@ -302,14 +316,18 @@ def label_cells(cells: list, planes: list[tuple[np.ndarray, float]], xyz: np.nda
     from scipy.spatial import cKDTree
 
     n_planes = len(planes)
-    data = np.zeros((len(cells), n_planes))
+    # every point's capped residual to every plane, summed per cell it lies inside (the cells do not
+    # overlap; a point on a boundary is inside none)
+    resid = np.minimum(np.abs(xyz[:, 2, None] - np.stack([plane_z(n, d, xyz[:, :2]) for n, d in planes], axis=1)),
+                       cfg.residual_cap_m)                                          # [N, P]
+    pt, owner = shapely.STRtree(cells).query(shapely.points(xyz[:, :2]), predicate="within")
+    data = np.stack([np.bincount(owner, weights=resid[pt, j], minlength=len(cells)) for j in range(n_planes)],
+                    axis=1) if n_planes else np.zeros((len(cells), 0))
+    count = np.bincount(owner, minlength=len(cells))
     tree = cKDTree(xyz[:, :2])
     k = min(cfg.nearest_points, len(xyz))
     for ci, cell in enumerate(cells):
-        inside = np.flatnonzero(shapely.contains_xy(cell, xyz[:, 0], xyz[:, 1]))
-        p = xyz[inside]
-        data[ci] = [np.minimum(np.abs(p[:, 2] - plane_z(n, d, p[:, :2])), cfg.residual_cap_m).sum() for n, d in planes]
-        if len(inside) < cfg.min_cell_points:          # initial guess only: no data term to speak of
+        if count[ci] < cfg.min_cell_points:          # initial guess only: no data term to speak of
             rp = cell.representative_point()
             _, nn = tree.query([rp.x, rp.y], k=k)
             q = xyz[np.atleast_1d(nn)]

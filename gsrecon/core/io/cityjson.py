@@ -261,20 +261,38 @@ def face_rings_2d(vertices: np.ndarray, face: list[list[int]]) -> list[np.ndarra
 def triangulate_face(vertices: np.ndarray, face: list[list[int]]) -> list[tuple[int, int, int]]:
     """Triangles (vertex indices, same orientation as the face) of a planar polygon with holes.
 
-    Uses a constrained Delaunay triangulation (shapely/GEOS) in the face's plane; no
-    vertex is added, so neighbouring faces stay conforming.
+    A strictly convex face without holes (a wall, most roof faces) is a fan from its first vertex; any
+    other uses a constrained Delaunay triangulation (shapely/GEOS) in the face's plane. No vertex is
+    added, so neighbouring faces stay conforming.
     """
-    import shapely
-
     rings2d = face_rings_2d(vertices, face)
     if rings2d is None:
         raise InputDataError("degenerate face (no area: all its vertices on one line)")
+    if len(face[0]) == 3 and len(face) == 1:
+        return [tuple(face[0])]
+    if len(face) == 1 and _strictly_convex(rings2d[0]):     # walls, most roof faces: a fan, no GEOS
+        r = face[0]
+        return [(r[0], r[i], r[i + 1]) for i in range(1, len(r) - 1)]
+    return _cdt_triangles(face, rings2d)
+
+
+def _strictly_convex(xy: np.ndarray) -> bool:
+    """A ring turning left at every vertex by more than a sliver (CCW, no collinear vertex)."""
+    e = np.roll(xy, -1, axis=0) - xy
+    cross = e[:, 0] * np.roll(e[:, 1], -1) - e[:, 1] * np.roll(e[:, 0], -1)
+    scale = float(np.max(np.abs(e))) ** 2
+    return bool(scale > 0 and (cross > 1e-9 * scale).all())
+
+
+def _cdt_triangles(face: list[list[int]], rings2d: list[np.ndarray]) -> list[tuple[int, int, int]]:
+    """Triangles of any planar polygon with holes: GEOS's constrained Delaunay triangulation in the face's
+    plane, mapped back to the face's vertices."""
+    import shapely
+
     lookup = {}
     for ring, xy in zip(face, rings2d):
         for idx, (x, y) in zip(ring, xy):
             lookup[(round(float(x), 7), round(float(y), 7))] = idx
-    if len(face[0]) == 3 and len(face) == 1:
-        return [tuple(face[0])]
     poly = shapely.Polygon(rings2d[0], rings2d[1:])
     try:
         tris = shapely.constrained_delaunay_triangles(poly)
