@@ -153,3 +153,24 @@ def test_the_lopes_da_costa_canopy_slows_the_wind_under_the_crowns(tiny_town, tm
     assert speeds[True].mean() < 0.95 * speeds[False].mean()
     info = json.loads((tmp_path / "trees_True/case.json").read_text())
     assert info["trees"] == len(geom.trees)
+
+
+def test_buildings_from_a_mesh_file_one_per_body(tmp_path):
+    from pyproj import CRS
+
+    from gsrecon.core.crs import write_sidecar
+
+    trimesh.util.concatenate([box(30, 0, 40, 10, 0, 8), box(0, 0, 10, 10, 0, 12)]).export(str(tmp_path / "b.stl"))
+    write_sidecar(tmp_path / "b.stl", CRS.from_epsg(2056))
+    g = load_geometry(tmp_path / "b.stl")
+    assert g.ids == ["b0001", "b0002"] and g.tallest_m == pytest.approx(12.0)
+    assert g.meshes[0].bounds[0, 0] == pytest.approx(0.0) and "2056" in g.crs_wkt
+    info = write_case(tmp_path / "c", g, 270.0, CfdConfig())
+    assert info["buildings"] == ["b0001", "b0002"]
+    m = box(0, 0, 10, 10, 0, 12)
+    trimesh.Trimesh(m.vertices, m.faces[:-2]).export(str(tmp_path / "open.stl"))      # a roof triangle short
+    with pytest.raises(Exception, match=r"open.stl: building b0001 is not a closed solid"):
+        load_geometry(tmp_path / "open.stl")
+    (tmp_path / "junk.obj").write_text("this is not a mesh\n")
+    with pytest.raises(Exception, match="junk.obj"):
+        load_geometry(tmp_path / "junk.obj")

@@ -1,4 +1,4 @@
-"""The geometry a CFD case is built around: the buildings' closed solids (CityJSON), the ground height under
+"""The geometry a CFD case is built around: the buildings' closed solids (CityJSON or a mesh file), the ground height under
 them (a DTM) and the tree crowns, in the world frame and CRS of the run."""
 
 from __future__ import annotations
@@ -40,50 +40,69 @@ def footprints(meshes: list[trimesh.Trimesh]) -> list:
     return [shapely.MultiPoint([tuple(p) for p in m.vertices[:, :2]]).convex_hull for m in meshes]
 
 
+MESH_SUFFIXES = (".stl", ".obj", ".ply")
+
+
 def load_geometry(path, *, dtm=None, trees=None) -> Geometry:
-    """The buildings of a CityJSON file (or of the ``buildings.city.json`` in a folder), each checked to be
-    a closed solid, and the ground height: the median of the DTM (a GeoTIFF) under their footprints, else
-    their lowest vertex. An open solid, or a building outside the DTM, is an error naming it."""
+    """The buildings of a CityJSON file (or of the ``buildings.city.json`` in a folder), or of a mesh file
+    (STL, OBJ, PLY: each connected body one building, ids ``b0001``…, the CRS from its ``.prj`` sidecar),
+    each checked to be a closed solid, and the ground height: the median of the DTM (a GeoTIFF) under
+    them, else their lowest vertex. An open solid, or a building outside the DTM, is an error naming it."""
     path = pathlib.Path(path)
     if path.is_dir():
         path = path / "buildings.city.json"
     if not path.is_file():
-        raise InputDataError(f"{path}: no such CityJSON file (give the buildings stage's folder or its "
-                             f"buildings.city.json)")
-    solids = read_cityjson(path)
-    if not solids:
-        raise InputDataError(f"{path}: no building with a Solid geometry")
-    meshes = []
-    for s in solids:
-        m = solid_to_trimesh(s)
+        raise InputDataError(f"{path}: no such CityJSON or mesh file (give the buildings stage's folder, its "
+                             f"buildings.city.json, or an STL/OBJ/PLY of closed solids)")
+    if path.suffix.lower() in MESH_SUFFIXES:
+        ids, meshes, crs = _mesh_buildings(path)
+        crs_wkt = crs.to_wkt() if crs is not None else None
+    else:
+        solids = read_cityjson(path)
+        if not solids:
+            raise InputDataError(f"{path}: no building with a Solid geometry")
+        ids, meshes = [s.id for s in solids], [solid_to_trimesh(s) for s in solids]
+        ref = read_json(path).get("metadata", {}).get("referenceSystem")
+        crs_wkt = None
+        if ref:
+            crs_wkt = parse_crs(f"EPSG:{str(ref).rstrip('/').split('/')[-1]}", str(path)).to_wkt()
+        elif read_sidecar(path.with_name("buildings.stl")) is not None:     # a CRS without an EPSG code
+            crs_wkt = read_sidecar(path.with_name("buildings.stl")).to_wkt()
+    for bid, m in zip(ids, meshes):
         if not m.is_watertight or m.volume <= 0:
-            raise InputDataError(f"{path}: building {s.id} is not a closed solid ({len(m.faces)} triangles, "
+            raise InputDataError(f"{path}: building {bid} is not a closed solid ({len(m.faces)} triangles, "
                                  f"watertight {m.is_watertight}); snappyHexMesh needs closed buildings")
-        meshes.append(m)
-    ref = read_json(path).get("metadata", {}).get("referenceSystem")
-    crs_wkt = None
-    if ref:
-        crs_wkt = parse_crs(f"EPSG:{str(ref).rstrip('/').split('/')[-1]}", str(path)).to_wkt()
-    elif read_sidecar(path.with_name("buildings.stl")) is not None:     # a CRS without an EPSG code
-        crs_wkt = read_sidecar(path.with_name("buildings.stl")).to_wkt()
     allv = np.concatenate([m.vertices for m in meshes])
     ground = float(allv[:, 2].min())
     terrain = None
     if dtm is not None:
         terrain = read_geotiff(dtm)
-        ground = _dtm_ground(dtm, terrain, solids, meshes)
+        ground = _dtm_ground(dtm, terrain, ids, meshes)
     crowns = read_trees(trees) if trees is not None else np.zeros((0, 5))
-    return Geometry([s.id for s in solids], meshes, ground, crs_wkt, crowns, terrain)
+    return Geometry(ids, meshes, ground, crs_wkt, crowns, terrain)
 
 
-def _dtm_ground(dtm, r: Raster, solids, meshes) -> float:
+def _mesh_buildings(path: pathlib.Path):
+    """The connected bodies of a mesh file as buildings, and the file's CRS (its sidecar)."""
+    try:
+        mesh = trimesh.load(str(path), force="mesh", process=True)
+    except Exception as e:                      # trimesh raises many kinds on a broken file
+        raise InputDataError(f"{path}: not a readable mesh ({type(e).__name__}: {e})") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise InputDataError(f"{path}: the file holds no triangles")
+    bodies = mesh.split(only_watertight=False, repair=False)     # trimesh would otherwise fill holes
+    bodies = sorted(bodies, key=lambda b: (float(b.bounds[0, 0]), float(b.bounds[0, 1])))
+    return [f"b{i + 1:04d}" for i in range(len(bodies))], list(bodies), read_sidecar(path)
+
+
+def _dtm_ground(dtm, r: Raster, ids, meshes) -> float:
     z = np.asarray(r.array, dtype=np.float64)
     heights = []
-    for s, m in zip(solids, meshes):
+    for bid, m in zip(ids, meshes):
         col, row, inside = r.grid.world_to_index(m.vertices[:, 0], m.vertices[:, 1])
         if not inside.all():
             xmin, ymin, xmax, ymax = r.grid.bounds
-            raise InputDataError(f"{dtm}: building {s.id} lies outside the terrain (the DTM covers x "
+            raise InputDataError(f"{dtm}: building {bid} lies outside the terrain (the DTM covers x "
                                  f"{xmin:.1f}..{xmax:.1f}, y {ymin:.1f}..{ymax:.1f})")
         heights.append(z[row, col])
     h = np.concatenate(heights)

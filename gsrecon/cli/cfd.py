@@ -77,9 +77,11 @@ def cmd_grid(args) -> int:
 
 def register(sub) -> None:
     c = command(sub, "cfd", cmd_cfd, "urban wind: OpenFOAM cases per wind direction around the buildings, solved")
-    c.add_argument("buildings", help="the buildings stage's folder or a CityJSON file of closed solids")
+    c.add_argument("buildings", help="the buildings stage's folder, a CityJSON file of closed solids, or an "
+                                     "STL/OBJ/PLY whose bodies are the buildings")
     c.add_argument("--out", required=True, help="folder for one case per direction (wind_DDD/) and cfd.json")
-    c.add_argument("--dtm", help="the ground's DTM (GeoTIFF): the ground height under the buildings")
+    c.add_argument("--dtm", help="the ground's DTM (GeoTIFF): the ground height under the buildings and the "
+                                 "terrain's relief")
     c.add_argument("--trees", help="tree crowns (a trees.json: crown_center, crown_radii_m per tree) as canopy drag")
     c.add_argument("--tree-mask", help="a tree mask (GeoTIFF, trees > 0) whose patches become crowns (with --dsm)")
     c.add_argument("--dsm", help="the surface heights for the crowns of --tree-mask (a ground step's dsm.tif)")

@@ -29,9 +29,11 @@ log = logging.getLogger(__name__)
 
 def run_cfd(inputs: dict, out: pathlib.Path, cfg: CfdConfig, *, restart: bool = False) -> StageReport:
     """The wind around the buildings ``inputs['buildings']`` (a CityJSON file or the buildings stage's folder;
-    ``dtm``: the ground's DTM, whose median under the buildings is the ground height): per direction of
+    ``dtm``: the ground's DTM, whose median under the buildings is the ground height and whose relief is
+    the case's terrain): per direction of
     ``cfg.directions_deg`` the OpenFOAM case ``wind_DDD/`` written, meshed, checked and solved, with
-    ``results.csv`` (speed and speed ratio at the monitoring points) and the kriged raster of the ratio,
+    ``results.csv`` (speed and speed ratio at the monitoring points), ``sample.csv`` (the pedestrian-level
+    cells) and the kriged raster of the ratio,
     ``ratio_DDD.tif`` (2 m; ``gsrecon cfd-grid`` for other settings); ``cfd.json`` lists them. With
     ``wind`` (a station's records) also the pedestrian comfort at the points, in ``comfort/`` (its map over
     the orthophoto ``ortho`` where one is given). A case already
