@@ -11,7 +11,7 @@ from gsrecon.cfd import foam
 from gsrecon.cfd.case import CfdConfig, write_case
 from gsrecon.cfd.geometry import Geometry, load_geometry
 from gsrecon.cfd.run import read_sample, run_case
-from gsrecon.cfd.terrain import (TerrainGrid, blend, case_terrain, dtm_sampler, follow_terrain, read_points,
+from gsrecon.cfd.terrain import (DtmSampler, TerrainGrid, blend, case_terrain, follow_terrain, read_points,
                                  sink_bases, write_points)
 from gsrecon.core.errors import ConfigError
 from gsrecon.core.frames import RasterGrid
@@ -42,9 +42,10 @@ def test_the_terrain_is_the_dtm_inside_the_zone_and_flat_at_the_edges():
     X, Y = grid.centres()
     Z = 10.0 + 0.05 * X + 0.02 * Y
     Z[:20, :20] = np.nan                                        # a gap: filled from its nearest pixels
-    sample = dtm_sampler(Raster(Z, grid, valid=np.isfinite(Z)))
+    sample = DtmSampler(Raster(Z, grid, valid=np.isfinite(Z)))
     assert sample(np.array([0.5]), np.array([-0.5]))[0] == pytest.approx(10.0 + 0.05 * 0.5 - 0.02 * 0.5, abs=1e-9)
     assert np.isfinite(sample(np.array([-199.5]), np.array([199.5]))).all()
+    assert sample.covers(np.array([0.0, 250.0]), np.array([0.0, 0.0])).tolist() == [True, False]
     R = np.array([[0.0, -1.0], [1.0, 0.0]])                     # a quarter turn: world -> case
     centre = np.array([5.0, -3.0, 10.0])
     t = case_terrain(sample, R, centre, x=(-120.0, 180.0), y=(-90.0, 90.0), n=(60, 36), inner_m=40.0, width_m=30.0)
@@ -120,7 +121,7 @@ def test_a_case_on_sloping_terrain_meshes_and_samples_two_metres_above_it(tiny_t
     res = run_case(tmp_path / "case")
     assert "Mesh OK." in (tmp_path / "case/log.checkMesh").read_text()
     assert res.converged and min(v for v in res.residual_drop.values() if v is not None) >= 2
-    sample = dtm_sampler(read_geotiff(tmp_path / "dtm.tif"))
+    sample = DtmSampler(read_geotiff(tmp_path / "dtm.tif"))
     # the monitoring points and the pedestrian-level cells: 2 m above the terrain (its bilinear form on
     # the 2.7 m background cells)
     p = np.asarray(info["probes_world"])

@@ -16,6 +16,7 @@ synthetic station year, each direction's sector 360 / n wide (``WORK/comfort/``)
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import pathlib
@@ -37,6 +38,7 @@ def main(argv=None) -> int:
     p.add_argument("--comfort-directions", help="e.g. 0,40,80,120,160,200,240,280,320")
     p.add_argument("--comfort-cell-m", type=float, default=8.0)
     p.add_argument("--json")
+    p.add_argument("--resume", action="store_true", help="keep the cases WORK holds solved with the same config")
     args = p.parse_args(argv)
     os.environ.setdefault("GSRECON_QUIET", "1")
     from gsrecon.cfd.case import CfdConfig, write_case, write_empty_case
@@ -53,9 +55,16 @@ def main(argv=None) -> int:
     configure_threads()
     work = pathlib.Path(args.work)
     out = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count()}
-    info = write_empty_case(work / "empty", CfdConfig(iterations=args.iterations), length_m=300, width_m=60,
-                            height_m=60, scale_m=10)
-    res = run_case(work / "empty", restart=True)
+    def solved(case: pathlib.Path, cfg) -> bool:     # --resume: a case solved before with this config is kept
+        return args.resume and (case / "results.json").is_file() and \
+            json.loads((case / "case.json").read_text())["config"] == json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+    empty_cfg = CfdConfig(iterations=args.iterations)
+    if solved(work / "empty", empty_cfg):
+        info = json.loads((work / "empty" / "case.json").read_text())
+    else:
+        info = write_empty_case(work / "empty", empty_cfg, length_m=300, width_m=60, height_m=60, scale_m=10)
+    res = run_case(work / "empty", restart=not solved(work / "empty", empty_cfg))
     zs = info["heights_m"]
     out["homogeneity"] = {"cells": res.cells, "iterations": res.iterations, "converged": res.converged,
                           "seconds": res.timings,
@@ -78,9 +87,12 @@ def main(argv=None) -> int:
                         building_cell_m=args.building_cell_m, processes=args.processes)
         case = work / f"town_{cells}"
         t = time.perf_counter()
-        write_case(case, geom, 270.0, cfg)
-        r = run_case(case, restart=True, np_=args.processes)
-        cases[cells] = {**r.summary(), "timings": r.timings, "wall_s": round(time.perf_counter() - t, 1),
+        keep = solved(case, cfg)
+        if not keep:
+            write_case(case, geom, 270.0, cfg)
+        r = run_case(case, restart=not keep, np_=args.processes)
+        cases[cells] = {**r.summary(), "timings": r.timings, "resumed": keep,
+                        "wall_s": round(sum(r.timings.values()) if keep else time.perf_counter() - t, 1),
                         "speeds": r.speeds.tolist()}
     out["town"] = {"buildings": str(town), "tallest_m": geom.tallest_m,
                    "cases": {k: {kk: vv for kk, vv in v.items() if kk != "speeds"} for k, v in cases.items()}}
@@ -88,6 +100,13 @@ def main(argv=None) -> int:
         doc = case_gci(work / "town_coarse", work / "town_base", work / "town_fine")
         write_json(work / "gci.json", doc)
         out["town"]["gci"] = {"r": doc["r"], "cells": doc["cells"], **doc["variables"]["speed"]["summary"]}
+        world = json.loads((work / "town_base" / "case.json").read_text())["probes_world"]
+        r4 = lambda v: None if v is None else round(v, 4)                        # noqa: E731
+        out["town"]["gci_points"] = {               # per monitoring point, compact (WORK/gci.json has all)
+            "columns": ["x", "y", "f_coarse", "f_base", "f_fine", "convergence", "p", "gci_fine_pct"],
+            "rows": [[round(w[0], 2), round(w[1], 2), r4(g["f_coarse"]), r4(g["f_base"]), r4(g["f_fine"]),
+                      g["convergence"], r4(g["p"]), r4(g["gci_fine_pct"])]
+                     for w, g in zip(world, doc["variables"]["speed"]["points"])]}
         rows = ratio_rasters(work, [{"case": "town_base", "direction_deg": 270.0}], town, work)
         out["town"]["raster"] = {k: rows[0][k] for k in ("raster", "points", "source", "model")}
         out["town"]["raster"]["loo_rmse"] = {m: v["rmse"] for m, v in rows[0]["loo"].items()}

@@ -45,7 +45,7 @@ from gsrecon.cfd.config import CELLS, CfdConfig, friction_velocity, log_law  # n
 from gsrecon.cfd.foam import Raw, write_dict
 from gsrecon.cfd.geometry import Geometry, footprints
 from gsrecon.cfd.physics import write_canopies, write_physics
-from gsrecon.cfd.terrain import case_terrain, dtm_sampler, sink_bases, terrain_mesh
+from gsrecon.cfd.terrain import DtmSampler, case_terrain, sink_bases, terrain_mesh
 from gsrecon.core.errors import InputDataError
 
 log = logging.getLogger(__name__)
@@ -190,7 +190,7 @@ def write_case(case, geom: Geometry, direction_deg: float, cfg: CfdConfig) -> di
     case.mkdir(parents=True, exist_ok=True)
     terrain = None
     if cfg.terrain and geom.dtm is not None:
-        terrain = case_terrain(dtm_sampler(geom.dtm), R, centre, x=dom.x, y=dom.y, n=(nx, ny),
+        terrain = case_terrain(DtmSampler(geom.dtm), R, centre, x=dom.x, y=dom.y, n=(nx, ny),
                                inner_m=dom.radius_m, width_m=cfg.terrain_blend_h * dom.tallest_m)
         terrain.save(case / "terrain.npz")
     ground = terrain.at if terrain is not None else (lambda x, y: np.zeros(np.shape(x)))

@@ -207,7 +207,8 @@ def comfort(cfd_dir, station, out_dir, cfg: ComfortConfig = ComfortConfig(), *, 
         pts = np.asarray(json.loads((case / "case.json").read_text())["probes_world"])
         if world is None:
             world = pts
-        elif pts.shape != world.shape or not np.allclose(pts, world, atol=1e-6):
+        # the same points in plan; on terrain each direction's mesh sets their heights a little apart
+        elif pts.shape != world.shape or not np.allclose(pts[:, :2], world[:, :2], atol=1e-3):
             raise InputDataError(f"{case}: its monitoring points differ from the other directions' (write the "
                                  f"cases again with one gsrecon version)")
         ratios[float(c["direction_deg"])] = np.asarray(res["ratios"])

@@ -1,5 +1,5 @@
-"""The geometry a CFD case is built around: the buildings' closed solids (CityJSON or a mesh file), the ground height under
-them (a DTM) and the tree crowns, in the world frame and CRS of the run."""
+"""The geometry a CFD case is built around: the buildings' closed solids (CityJSON or a mesh file), the
+ground under them (a DTM) and the tree crowns, in the world frame and CRS of the run."""
 
 from __future__ import annotations
 

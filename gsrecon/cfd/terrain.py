@@ -17,6 +17,7 @@ under a building whose base stands above the ground around it.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import pathlib
 import re
 
@@ -26,6 +27,8 @@ from scipy import ndimage
 
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.atomic import atomic_path
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass
@@ -61,30 +64,35 @@ class TerrainGrid:
         return cls(*map(float, d["origin"]), *map(float, d["step"]), d["heights"])
 
 
-def dtm_sampler(dtm):
-    """A function (world x, y arrays) -> the DTM's bilinear height (``dtm``: a
-    :class:`~gsrecon.core.io.rasters.Raster`): pixel centres as nodes, NaN/nodata pixels filled from their
-    nearest valid pixel, edge values beyond the raster."""
-    z = np.asarray(dtm.array, np.float64)
-    z = z[..., 0] if z.ndim == 3 else z
-    bad = ~np.isfinite(z)
-    if dtm.valid is not None:
-        bad |= ~np.asarray(dtm.valid, bool)
-    if bad.all():
-        raise InputDataError("the DTM holds no valid height")
-    if bad.any():
-        idx = ndimage.distance_transform_edt(bad, return_distances=False, return_indices=True)
-        z = z[tuple(idx)]
-    g = dtm.grid
+class DtmSampler:
+    """The DTM's bilinear height at world points (``dtm``: a :class:`~gsrecon.core.io.rasters.Raster`):
+    pixel centres as nodes, NaN/nodata pixels filled from their nearest valid pixel, the edge's values
+    beyond the raster."""
 
-    def sample(x, y) -> np.ndarray:
+    def __init__(self, dtm):
+        z = np.asarray(dtm.array, np.float64)
+        z = z[..., 0] if z.ndim == 3 else z
+        bad = ~np.isfinite(z)
+        if dtm.valid is not None:
+            bad |= ~np.asarray(dtm.valid, bool)
+        if bad.all():
+            raise InputDataError("the DTM holds no valid height")
+        if bad.any():
+            idx = ndimage.distance_transform_edt(bad, return_distances=False, return_indices=True)
+            z = z[tuple(idx)]
+        self.z, self.grid = z, dtm.grid
+
+    def __call__(self, x, y) -> np.ndarray:
         x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        g = self.grid
         col = (x - g.x0) / g.gsd_m - 0.5
         row = (g.y0 - y) / g.gsd_m - 0.5
-        out = ndimage.map_coordinates(z, [row.ravel(), col.ravel()], order=1, mode="nearest")
-        return out.reshape(x.shape)
+        return ndimage.map_coordinates(self.z, [row.ravel(), col.ravel()], order=1, mode="nearest").reshape(x.shape)
 
-    return sample
+    def covers(self, x, y) -> np.ndarray:
+        xmin, ymin, xmax, ymax = self.grid.bounds
+        x, y = np.asarray(x), np.asarray(y)
+        return (x >= xmin) & (x <= xmax) & (y >= ymin) & (y <= ymax)
 
 
 def blend(rho, inner_m: float, width_m: float) -> np.ndarray:
@@ -103,7 +111,13 @@ def case_terrain(sample, R: np.ndarray, centre: np.ndarray, *, x, y, n: tuple[in
     X, Y = np.meshgrid(xs, ys)
     world = np.column_stack([X.ravel(), Y.ravel()]) @ R + centre[:2]       # R.T maps world -> case
     h = (sample(world[:, 0], world[:, 1]) - centre[2]).reshape(X.shape)
-    h *= blend(np.hypot(X, Y), inner_m, width_m)
+    w = blend(np.hypot(X, Y), inner_m, width_m)
+    zone = w.ravel() > 0
+    covered = sample.covers(world[zone, 0], world[zone, 1]).mean() if hasattr(sample, "covers") and zone.any() else 1.0
+    if covered < 0.99:
+        log.warning("cfd: the DTM covers %.0f %% of the terrain the case follows (the densified zone and its "
+                    "blend); beyond its edge the terrain repeats the edge's heights", 100 * covered)
+    h *= w
     return TerrainGrid(float(xs[0]), float(ys[0]), float(xs[1] - xs[0]) if n[0] else 1.0,
                        float(ys[1] - ys[0]) if n[1] else 1.0, h)
 
