@@ -419,9 +419,10 @@ def _best_plane(planes, p: np.ndarray, cap: float) -> int:
 def _sample_line(line, n: int = 5) -> np.ndarray:
     import shapely
 
-    pts = [np.asarray(g.interpolate(t, normalized=True).coords[0]) for g in shapely.get_parts(line)
-           if g.length > 0 for t in np.linspace(0, 1, n)]
-    return np.asarray(pts).reshape(-1, 2)
+    t = np.linspace(0, 1, n)
+    pts = [shapely.get_coordinates(shapely.line_interpolate_point(g, t, normalized=True))
+           for g in shapely.get_parts(line) if g.length > 0]
+    return np.concatenate(pts).reshape(-1, 2) if pts else np.zeros((0, 2))
 
 
 def _pinched(order_heights: list[float], tol: float = 1e-6) -> bool:

@@ -15,6 +15,7 @@ Validation has two layers:
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -251,11 +252,15 @@ def face_rings_2d(vertices: np.ndarray, face: list[list[int]]) -> list[np.ndarra
     n = face_normal(vertices[np.asarray(face[0])])
     if not np.linalg.norm(n) > 0:
         return None
-    a = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
-    u = np.cross(a, n)
-    u /= np.linalg.norm(u)
-    v = np.cross(n, u)
-    return [np.stack([vertices[np.asarray(r)] @ u, vertices[np.asarray(r)] @ v], axis=1) for r in face]
+    # u = a x n for a the x (or y) axis, v = n x u: written out (np.cross costs more than the rest)
+    if abs(n[0]) < 0.9:
+        u = np.array([0.0, -n[2], n[1]])
+    else:
+        u = np.array([n[2], 0.0, -n[0]])
+    u /= math.sqrt(u @ u)
+    v = np.array([n[1] * u[2] - n[2] * u[1], n[2] * u[0] - n[0] * u[2], n[0] * u[1] - n[1] * u[0]])
+    uv = np.column_stack([u, v])
+    return [vertices[np.asarray(r)] @ uv for r in face]
 
 
 def triangulate_face(vertices: np.ndarray, face: list[list[int]]) -> list[tuple[int, int, int]]:
