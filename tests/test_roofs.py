@@ -17,8 +17,8 @@ from gsrecon.geom.buildings_io import roof_planes_of
 from gsrecon.geom.chimneys import ChimneyConfig
 from gsrecon.geom.lod22 import Lod22Config, lod22_solid
 from gsrecon.geom.roofmesh import partition_mesh
-from gsrecon.geom.roofs import (Edge, PartitionConfig, RoofPartition, fix_pinches, merge_close_edges,
-                                partition_roof, plane_z)
+from gsrecon.geom.roofpartition import fix_pinches, partition_roof
+from gsrecon.geom.roofs import Edge, PartitionConfig, RoofPartition, merge_close_edges, plane_z
 from gsrecon.synth.buildings import make_building, union_solid
 from gsrecon.synth.truth import roof_planes
 from helpers import plane, scan

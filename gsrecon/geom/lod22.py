@@ -13,7 +13,8 @@ from gsrecon.geom.chimneys import ChimneyConfig, add_chimneys
 from gsrecon.geom.model import RESIDUAL_CAP_M, RoofModel, capped_fit, checked_solid, rmse
 from gsrecon.geom.raster import point_spacing
 from gsrecon.geom.roofplanes import RoofPlane, RoofPlaneConfig, fit_plane, grow_roof_planes
-from gsrecon.geom.roofs import PartitionConfig, partition_roof, plane_z
+from gsrecon.geom.roofpartition import partition_roof
+from gsrecon.geom.roofs import PartitionConfig, plane_z
 
 
 @dataclasses.dataclass(frozen=True)
