@@ -178,7 +178,7 @@ def _lopes_da_costa(case: pathlib.Path, crowns: np.ndarray, cfg: CfdConfig, grou
         table = Raw(f"table ((0 0) ({max(base - 1e-3, 0):.4f} 0) ({base:.4f} {a:g}) (1 {a:g}))")
         options[name] = {"type": "explicitPorositySource", "explicitPorositySourceCoeffs": {
             "selectionMode": "all", "type": "powerLawLopesdaCosta",
-            "Cd": cfg.tree_drag_cd, "C1": 2.0, "Sigma": table, "Av": table,
+            "Cd": cfg.tree_drag_cd, "C1": 2.0, "Sigma": table,
             "zDir": (0, 0, 1), "searchSpan": round(float(z1 - g) + 2.0, 3),
             "topSurface": f"{name}.stl", "groundPatches": Raw("(ground)"),
             "betap": cfg.canopy_beta_p, "betad": cfg.canopy_beta_d,

@@ -101,7 +101,7 @@ def blend(rho, inner_m: float, width_m: float) -> np.ndarray:
     return 0.5 * (1.0 + np.cos(np.pi * t))
 
 
-def case_terrain(sample, R: np.ndarray, centre: np.ndarray, *, x, y, n: tuple[int, int], inner_m: float,
+def case_terrain(sample: DtmSampler, R: np.ndarray, centre: np.ndarray, *, x, y, n: tuple[int, int], inner_m: float,
                  width_m: float) -> TerrainGrid:
     """The terrain at the background's vertices (``n`` = (nx, ny) cells over ``x`` and ``y``, the case
     frame of rotation ``R`` about the world point ``centre``): ``sample`` (world x, y -> height) minus the
@@ -113,7 +113,7 @@ def case_terrain(sample, R: np.ndarray, centre: np.ndarray, *, x, y, n: tuple[in
     h = (sample(world[:, 0], world[:, 1]) - centre[2]).reshape(X.shape)
     w = blend(np.hypot(X, Y), inner_m, width_m)
     zone = w.ravel() > 0
-    covered = sample.covers(world[zone, 0], world[zone, 1]).mean() if hasattr(sample, "covers") and zone.any() else 1.0
+    covered = sample.covers(world[zone, 0], world[zone, 1]).mean() if zone.any() else 1.0
     if covered < 0.99:
         log.warning("cfd: the DTM covers %.0f %% of the terrain the case follows (the densified zone and its "
                     "blend); beyond its edge the terrain repeats the edge's heights", 100 * covered)
