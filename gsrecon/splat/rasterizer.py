@@ -103,88 +103,148 @@ def choose_tile_size(means2d, cov2d, opacities, valid, width: int, height: int, 
 
 def bin_tiles(means2d: torch.Tensor, cov2d: torch.Tensor, opacities: torch.Tensor, depths: torch.Tensor,
               valid: torch.Tensor, width: int, height: int, tile_size: int, chunk: int = CHUNK_K) -> TilePlan:
-    """Assign visible Gaussians to the tiles their bounding boxes touch, sorted by depth."""
+    """Assign visible Gaussians to the tiles their bounding boxes touch, sorted by depth.
+
+    The visible Gaussians are ordered by depth first (ties in input order), their (tile, Gaussian)
+    pairs are generated in that order, and one stable sort by tile (int32 keys) puts the pairs
+    tile-major with each tile's list front to back."""
     with torch.no_grad():
         dev = means2d.device
-        N = means2d.shape[0]
         n_tx, n_ty = math.ceil(width / tile_size), math.ceil(height / tile_size)
         u0, u1, v0, v1, on, r = _pixel_boxes(means2d, cov2d, opacities, valid, width, height)
         radii = torch.where(on[:, None], torch.ceil(r), torch.zeros_like(r)).to(torch.int32)
         idx = torch.nonzero(on).squeeze(1)
-        tx0 = (u0[idx] // tile_size).long()
-        tx1 = (u1[idx] // tile_size).long()
-        ty0 = (v0[idx] // tile_size).long()
-        ty1 = (v1[idx] // tile_size).long()
-        w = tx1 - tx0 + 1
-        counts = w * (ty1 - ty0 + 1)
+        idx = idx[torch.argsort(depths[idx], stable=True)]              # front to back
+        box = torch.stack([u0, u1, v0, v1], 1).index_select(0, idx)
+        tiles = torch.div(box, tile_size, rounding_mode="floor").to(torch.int32)  # tx0, tx1, ty0, ty1
+        w = tiles[:, 1] - tiles[:, 0] + 1
+        counts = w * (tiles[:, 3] - tiles[:, 2] + 1)
         n_pairs = int(counts.sum())
         empty = torch.zeros(0, chunk, dtype=torch.long, device=dev)
         if n_pairs == 0:
             return TilePlan(tile_size, n_tx, n_ty, empty, empty[:, 0], empty[:, 0], 0, 0, radii)
-        sel = torch.repeat_interleave(torch.arange(len(idx), device=dev), counts)
-        start = torch.cumsum(counts, 0) - counts
-        off = torch.arange(n_pairs, device=dev) - start[sel]
-        tile = (ty0[sel] + off // w[sel]) * n_tx + tx0[sel] + off % w[sel]
-        gid = idx[sel]
-        rank = torch.empty(N, dtype=torch.long, device=dev)
-        rank[torch.argsort(depths, stable=True)] = torch.arange(N, device=dev)
-        order = torch.argsort(tile * N + rank[gid])   # the one sort: by tile, then depth
-        tile, gid = tile[order], gid[order]
+        sel = torch.repeat_interleave(torch.arange(len(idx), device=dev, dtype=torch.int32), counts,
+                                      output_size=n_pairs)
+        start = torch.cumsum(counts, 0, dtype=torch.int32) - counts
+        # per pair: its Gaussian's (tx0, ty0, width, first pair), one gather
+        per = torch.stack([tiles[:, 0], tiles[:, 2], w, start], 1).index_select(0, sel)
+        off = torch.arange(n_pairs, device=dev, dtype=torch.int32) - per[:, 3]
+        row = torch.div(off, per[:, 2], rounding_mode="floor")
+        tile = (per[:, 1] + row) * n_tx + per[:, 0] + (off - row * per[:, 2])
+        tile, order = torch.sort(tile, stable=True)                   # the one sort: by tile, depth kept
+        gid = idx.index_select(0, sel.index_select(0, order))
+        tile = tile.long()
         per_tile = torch.bincount(tile, minlength=n_tx * n_ty)
-        tile_start = torch.cumsum(per_tile, 0) - per_tile
-        pos = torch.arange(n_pairs, device=dev) - tile_start[tile]
         items_per_tile = (per_tile + chunk - 1) // chunk
         item_start = torch.cumsum(items_per_tile, 0) - items_per_tile
         n_items = int(items_per_tile.sum())
-        item_gauss = torch.full((n_items, chunk), -1, dtype=torch.long, device=dev)
-        item_gauss[item_start[tile] + pos // chunk, pos % chunk] = gid
-        item_tile = torch.repeat_interleave(torch.arange(n_tx * n_ty, device=dev), items_per_tile)
-        item_chunk = torch.arange(n_items, device=dev) - item_start[item_tile]
-        return TilePlan(tile_size, n_tx, n_ty, item_gauss, item_tile, item_chunk, int(items_per_tile.max()),
-                        n_pairs, radii)
+        # pair j of the sorted list goes to slot j - (first pair of its tile) of its tile's items
+        shift = item_start * chunk - (torch.cumsum(per_tile, 0) - per_tile)
+        item_gauss = torch.full((n_items * chunk,), -1, dtype=torch.long, device=dev)
+        item_gauss.index_copy_(0, torch.arange(n_pairs, device=dev) + shift.index_select(0, tile), gid)
+        item_tile = torch.repeat_interleave(torch.arange(n_tx * n_ty, device=dev), items_per_tile,
+                                            output_size=n_items)
+        item_chunk = torch.arange(n_items, device=dev) - item_start.index_select(0, item_tile)
+        return TilePlan(tile_size, n_tx, n_ty, item_gauss.view(n_items, chunk), item_tile, item_chunk,
+                        int(items_per_tile.max()), n_pairs, radii)
 
 
-def _tile_pixels(plan: TilePlan, items: torch.Tensor, dtype) -> torch.Tensor:
-    """Pixel centres [B, P, 2] of the tiles of ``items``."""
-    ts = plan.tile_size
-    dev = items.device
-    t = plan.item_tile[items]
-    oy, ox = torch.meshgrid(torch.arange(ts, device=dev), torch.arange(ts, device=dev), indexing="ij")
-    off = torch.stack([ox.reshape(-1), oy.reshape(-1)], -1).to(dtype) + 0.5      # [P, 2]
-    origin = torch.stack([(t % plan.n_tx) * ts, (t // plan.n_tx) * ts], -1).to(dtype)
-    return origin[:, None, :] + off[None]
+class _Work:
+    """Working buffers of one render, reused from batch to batch: a fresh multi-megabyte tensor per
+    elementwise op costs more in page faults than the op itself."""
+
+    def __init__(self, like: torch.Tensor):
+        self._like = like
+        self._bufs: dict = {}
+
+    def get(self, name: str, shape, dtype=None) -> torch.Tensor:
+        dtype = dtype or self._like.dtype
+        n = math.prod(shape)
+        buf = self._bufs.get(name)
+        if buf is None or buf.numel() < n:
+            buf = torch.empty(n, dtype=dtype, device=self._like.device)
+            self._bufs[name] = buf
+        return buf[:n].view(shape)
+
+
+class _Basis:
+    """The tile's pixel centres as monomials, in coordinates centred on the tile: ``monomials`` [6, P]
+    (1, x, y, x^2, xy, y^2) and ``affine`` [1, P, 3] (1, x, y)."""
+
+    def __init__(self, ts: int, dtype, device):
+        self.monomials = _monomials(ts, dtype, device)
+        self.affine = self.monomials[:3].t().contiguous()[None]
+
+
+def _monomials(ts: int, dtype, device) -> torch.Tensor:
+    """Pixel-centre monomials [6, P] (1, x, y, x^2, xy, y^2) in coordinates centred on the tile."""
+    oy, ox = torch.meshgrid(torch.arange(ts, device=device), torch.arange(ts, device=device), indexing="ij")
+    x = ox.reshape(-1).to(dtype) + 0.5 - ts / 2
+    y = oy.reshape(-1).to(dtype) + 0.5 - ts / 2
+    return torch.stack([torch.ones_like(x), x, y, x * x, x * y, y * y], 0)
 
 
 class _ItemEval:
-    """alpha of the (pixel, Gaussian) slots of a batch of items [B, P, K], and what backward needs."""
+    """The (pixel, Gaussian) slots [B, P, K] of a batch of items: alpha, transmittance and weights.
 
-    def __init__(self, plan, items, means2d, conics, opacities, T_start):
-        g = plan.item_gauss[items]                      # [B, K]
-        self.present = g >= 0
+    Each Gaussian's exponent is a sum of two squares of functions affine in the pixel position
+    (the Cholesky factor of its conic): -1/2 d^T Q d = -(u^2 + v^2), so one small matrix product
+    gives u and v at every slot. Coordinates are centred on the item's tile, which keeps the affine
+    terms as small as the pixels' distances from the Gaussian. Padding slots get log o = -inf,
+    hence alpha 0, hence weight 0: no mask is needed downstream.
+    """
+
+    def __init__(self, plan, items, table, T_start, basis, work: _Work):
+        ts = plan.tile_size
+        K = plan.item_gauss.shape[1]
+        B, P = len(items), ts * ts
+        g = plan.item_gauss.index_select(0, items)      # [B, K]
+        present = g >= 0
         self.g = g.clamp_min(0)
-        pix = _tile_pixels(plan, items, means2d.dtype)  # [B, P, 2]
-        m = means2d[self.g]                             # [B, K, 2]
-        self.dx = pix[:, :, None, 0] - m[:, None, :, 0]
-        self.dy = pix[:, :, None, 1] - m[:, None, :, 1]
-        a, b, c = conics[self.g].unbind(-1)             # [B, K]
-        self.a, self.b, self.c = a[:, None], b[:, None], c[:, None]
-        power = (self.a * self.dx).mul_(self.dx)
-        power.add_((self.c * self.dy).mul_(self.dy)).mul_(-0.5)
-        power.sub_((self.b * self.dx).mul_(self.dy))
+        # one gather of every parameter: means2d (2), conics (3), opacity (1), features (F)
+        row = table.index_select(0, self.g.reshape(-1)).reshape(B, K, -1)
+        self.feats = row[..., 6:]
+        t = plan.item_tile.index_select(0, items)
+        centre = torch.stack([(t % plan.n_tx) * ts, (t // plan.n_tx) * ts], -1).to(table.dtype) + ts / 2
+        self.mx = row[..., 0] - centre[:, None, 0]      # [B, K] tile-centred means
+        self.my = row[..., 1] - centre[:, None, 1]
+        self.a, self.b, self.c = row[..., 2], row[..., 3], row[..., 4]
+        l11 = torch.sqrt(self.a.clamp_min(1e-30))
+        l21 = self.b / l11
+        l22 = torch.sqrt((self.c - l21 * l21).clamp_min(0.0))
+        h = math.sqrt(0.5)
+        coef = work.get("coef", (B, 3, 2 * K))            # u = coef[0] + coef[1] x + coef[2] y, v likewise
+        coef[:, 0, :K] = -h * (l11 * self.mx + l21 * self.my)
+        coef[:, 1, :K] = h * l11
+        coef[:, 2, :K] = h * l21
+        coef[:, 0, K:] = -h * l22 * self.my
+        coef[:, 1, K:] = 0.0
+        coef[:, 2, K:] = h * l22
+        uv = torch.bmm(basis.affine.expand(B, P, 3), coef, out=work.get("uv", (B, P, 2 * K)))
+        u, v = uv[..., :K], uv[..., K:]
+        q = torch.mul(u, u, out=work.get("alpha", (B, P, K)))
+        q.addcmul_(v, v)
+        o = row[..., 5]
+        self.o = torch.where(present, o, torch.ones_like(o))
+        log_o = torch.where(present, torch.log(o), torch.full_like(o, -math.inf))
         # exp of very negative numbers hits the slow denormal path (10x); such slots have
         # alpha << 1/255 and are skipped anyway, so clamping them changes nothing
-        self.e = power.clamp_(min=-20.0).exp_()
-        raw = self.e * opacities[self.g][:, None]
-        self.use = (raw >= ALPHA_MIN) & self.present[:, None, :]
-        self.free = self.use & (raw < ALPHA_MAX)        # not clamped: alpha depends on o and power
-        self.alpha = raw.clamp_(max=ALPHA_MAX).mul_(self.use)
-        self.one_minus = 1.0 - self.alpha
-        local = torch.cumprod(self.one_minus, dim=-1)
-        # T before / after each contribution, from the item's starting transmittance
-        self.T_incl = local.mul_(T_start[..., None])
-        self.T_excl = torch.cat([T_start[..., None], self.T_incl[..., :-1]], dim=-1)
-        self.keep = (self.T_incl >= T_MIN) & self.use
-        self.w = self.alpha * self.T_excl * self.keep
+        raw = torch.sub(log_o[:, None, :], q, out=q).clamp_(min=-25.0).exp_()
+        # masks are float 0/1 tensors: comparisons into bool tensors, masked_fill_ and where run
+        # 10-20x slower than a float multiply here
+        use = torch.ge(raw, ALPHA_MIN, out=work.get("use", (B, P, K)))
+        self.alpha = raw.clamp_(max=ALPHA_MAX).mul_(use)
+        # [T_start, 1 - alpha_1, ...] and its running product: T before (excl) and after (incl) each slot
+        lead = work.get("one_minus", (B, P, K + 1))
+        lead[..., 0] = T_start
+        self.one_minus = torch.sub(_ONE.to(raw), self.alpha, out=lead[..., 1:])
+        T = torch.cumprod(lead, dim=-1, out=work.get("T", (B, P, K + 1)))
+        self.T_excl, self.T_incl = T[..., :-1], T[..., 1:]
+        self.keep = torch.ge(self.T_incl, T_MIN, out=work.get("keep", (B, P, K)))
+        self.w = torch.mul(self.alpha, self.T_excl, out=work.get("w", (B, P, K))).mul_(self.keep)
+
+
+_ONE = torch.ones(())
 
 
 def _rounds(plan: TilePlan, max_elems: int):
@@ -234,6 +294,9 @@ class _Composite(torch.autograd.Function):
         active = torch.zeros(I, dtype=torch.bool, device=feats.device)
         rounds = _rounds(plan, max_elems)
         alive = torch.ones(plan.n_tiles, dtype=torch.bool, device=feats.device)
+        basis = _Basis(plan.tile_size, feats.dtype, feats.device)
+        work = _Work(feats)
+        table = torch.cat([means2d, conics, opacities[:, None], feats], 1)
         for batches in rounds:
             for items in batches:
                 items = items[alive[plan.item_tile[items]]]   # tiles whose pixels are all done are skipped
@@ -243,9 +306,9 @@ class _Composite(torch.autograd.Function):
                 Ts = T_carry[t]
                 T_start[items] = Ts
                 active[items] = True
-                ev = _ItemEval(plan, items, means2d, conics, opacities, Ts)
-                f = feats[ev.g] * ev.present[..., None]
-                F_carry[t] += torch.einsum("bpk,bkf->bpf", ev.w, f)
+                ev = _ItemEval(plan, items, table, Ts, basis, work)
+                # matrix products are laid out with the pixels last: small outputs [B, P, F] are slow
+                F_carry[t] += torch.bmm(ev.feats.transpose(1, 2), ev.w.transpose(1, 2)).transpose(1, 2)
                 A_carry[t] += ev.w.sum(-1)
                 T_carry[t] = ev.T_incl[..., -1]
             alive = (T_carry >= T_MIN).any(dim=1)
@@ -263,46 +326,51 @@ class _Composite(torch.autograd.Function):
         TN_t = 1.0 - A_carry
         # g . S, with S = sum of what lies behind (later contributions + T_N * background)
         gS = (gO_t * bg).sum(-1) * TN_t
-        g_m = torch.zeros_like(means2d)
-        g_con = torch.zeros_like(conics)
-        g_o = torch.zeros_like(opacities)
-        g_f = torch.zeros_like(feats)
+        coef_A = gA_t * TN_t              # the alpha output's share: d acc / d alpha_i = T_N / (1 - alpha_i)
         F = feats.shape[1]
+        # per (item, Gaussian slot): d/d means2d (2), conics (3), opacity (1) and the features (F)
+        per_slot = feats.new_zeros(plan.item_gauss.shape[0], plan.item_gauss.shape[1], 6 + F)
+        basis = _Basis(plan.tile_size, feats.dtype, feats.device)
+        work = _Work(feats)
+        table = torch.cat([means2d, conics, opacities[:, None], feats], 1)
         for batches in reversed(ctx.rounds):
             for items in batches:
                 items = items[active[items]]
                 if len(items) == 0:
                     continue
                 t = plan.item_tile[items]
-                ev = _ItemEval(plan, items, means2d, conics, opacities, T_start[items])
-                f = feats[ev.g] * ev.present[..., None]                  # [B, K, F]
+                ev = _ItemEval(plan, items, table, T_start[items], basis, work)
+                B, P, K = ev.w.shape
+                f = ev.feats                                             # [B, K, F]
                 gO = gO_t[t]                                             # [B, P, F]
-                s = torch.einsum("bpf,bkf->bpk", gO, f)                  # g . f_k
-                ws = ev.w * s
-                tot = ws.sum(-1, keepdim=True)
-                gSi = gS[t][..., None] + tot - torch.cumsum(ws, dim=-1)  # g . S_i
-                gS[t] += tot[..., 0]
-                coef = (gA_t[t] * TN_t[t])[..., None]
-                grad_alpha = (ev.T_excl * s - (gSi - coef) / ev.one_minus) * ev.keep
-                gi = ev.g.reshape(-1)
-                g_f.index_add_(0, gi, torch.einsum("bpk,bpf->bkf", ev.w, gO).reshape(-1, F))
-                free = ev.free & ev.keep
-                g_pow = grad_alpha * ev.alpha * free
-                go = (grad_alpha * ev.e * free).sum(1)                   # [B, K]
-                gdx = g_pow * ev.dx
-                gdy = g_pow * ev.dy
-                ga = -0.5 * (gdx * ev.dx).sum(1)
-                gb = -(gdx * ev.dy).sum(1)
-                gc = -0.5 * (gdy * ev.dy).sum(1)
-                sdx, sdy = gdx.sum(1), gdy.sum(1)
-                gmx = ev.a[:, 0] * sdx + ev.b[:, 0] * sdy
-                gmy = ev.b[:, 0] * sdx + ev.c[:, 0] * sdy
-                pm = ev.present.reshape(-1, 1).to(g_m.dtype)
-                g_o.index_add_(0, gi, go.reshape(-1) * pm[:, 0])
-                g_con.index_add_(0, gi, torch.stack([ga, gb, gc], -1).reshape(-1, 3) * pm)
-                g_m.index_add_(0, gi, torch.stack([gmx, gmy], -1).reshape(-1, 2) * pm)
+                s = torch.bmm(gO, f.transpose(1, 2), out=work.get("s", (B, P, K)))   # g . f_k
+                cs = torch.cumsum(torch.mul(ev.w, s, out=work.get("ws", (B, P, K))), dim=-1,
+                                  out=work.get("cs", (B, P, K)))
+                tot = cs[..., -1].clone()
+                # g . S_i - the alpha share, for every slot: (g.S_after_item + tot - share) - cumsum
+                gS_t = gS[t]
+                rest = torch.sub((gS_t + tot - coef_A[t])[..., None], cs, out=cs)
+                gS[t] = gS_t + tot
+                # d L / d alpha = T_excl (g . f) - (g . S_i - share) / (1 - alpha), within the stop rule
+                grad_alpha = s.mul_(ev.T_excl).sub_(rest.div_(ev.one_minus)).mul_(ev.keep)
+                free = torch.lt(ev.alpha, ALPHA_MAX, out=work.get("free", (B, P, K)))
+                g_pow = grad_alpha.mul_(ev.alpha).mul_(free)         # d L / d power (0 where clamped or unused)
+                g_f = torch.bmm(gO.transpose(1, 2), ev.w).transpose(1, 2)     # [B, K, F]
+                # moments of d L / d power over the tile's pixels, then the chain rule per Gaussian
+                G1, Gx, Gy, Gxx, Gxy, Gyy = torch.matmul(basis.monomials, g_pow).unbind(1)
+                mx, my = ev.mx, ev.my
+                sdx = Gx - mx * G1                                       # sum g dx, with dx = x - mx
+                sdy = Gy - my * G1
+                sxx = Gxx - 2 * mx * Gx + mx * mx * G1
+                sxy = Gxy - mx * Gy - my * Gx + mx * my * G1
+                syy = Gyy - 2 * my * Gy + my * my * G1
+                per_slot[items] = torch.cat([torch.stack([ev.a * sdx + ev.b * sdy, ev.b * sdx + ev.c * sdy,
+                                                          -0.5 * sxx, -sxy, -0.5 * syy, G1 / ev.o], -1), g_f], -1)
+        # one scatter of every item's gradients onto its Gaussians (padding and skipped items hold zeros)
+        g_all = feats.new_zeros(len(opacities), 6 + F).index_add_(
+            0, plan.item_gauss.clamp_min(0).reshape(-1), per_slot.reshape(-1, 6 + F))
         g_bg = (gO_t * TN_t[..., None]).sum(dim=(0, 1))
-        return g_m, g_con, g_o, g_f, g_bg, None, None, None, None
+        return g_all[:, 0:2], g_all[:, 2:5], g_all[:, 5], g_all[:, 6:], g_bg, None, None, None, None
 
 
 def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height, *,
