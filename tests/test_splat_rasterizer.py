@@ -95,6 +95,20 @@ def test_the_default_tile_size_follows_the_gaussians_size():
     assert chosen((0.3, 0.6)) == 16             # tens of pixels: large tiles bin fewer pairs
 
 
+
+def test_overdraw_moves_the_choice_to_larger_tiles(monkeypatch):
+    """Under heavy overdraw a tile stops after the front of its list, so most pairs are binned but never
+    composited: the choice must weigh that (gsplat's garden scene, docs/benchmarks.md)."""
+    from gsrecon.splat import rasterizer
+
+    (means, quats, scales, opac, _), vm, K = random_scene(20000, 128, 128, 3, scale=(0.15, 0.3))
+    p = project_gaussians(means, quats / quats.norm(dim=-1, keepdim=True), scales, vm, K, "pinhole",
+                          0.01, 1e10, 0.3)
+    args = (p.means2d, p.cov2d, opac, p.valid, 128, 128)
+    assert rasterizer.choose_tile_size(*args) == 16
+    monkeypatch.setattr(rasterizer, "REACH", 1e9)    # as if every tile composited its whole list
+    assert rasterizer.choose_tile_size(*args) == 8
+
 def test_opaque_scene_early_termination_matches():
     """Many opaque Gaussians: pixels reach T < 1e-4 and whole tiles stop early."""
     params, vm, K = random_scene(600, 48, 32, 5, scale=(0.2, 0.6))
@@ -252,3 +266,24 @@ def test_bad_input_is_a_clear_value_error(fn, change, match):
     with pytest.raises(ValueError, match=match) as e:
         fn(**args, **kw)
     assert isinstance(e.value, (ShapeError, InputDataError))
+
+
+def test_the_thread_count_does_not_change_a_bit():
+    """A Ray worker (one thread) and the in-process fit (two) must take the same steps: no product may
+    split its sums by thread, including the one-item batches at the end of a round."""
+    params, vm, K = random_scene(3000, 160, 120, 2, scale=(0.01, 0.05))
+    threads = torch.get_num_threads()
+    out = {}
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            for ts in (4, 8, 16):
+                p = [x.clone().requires_grad_(True) for x in params]
+                r = rasterize(*p, vm, K, 160, 120, tile_size=ts, background=torch.tensor([0.1, 0.2, 0.3]))
+                (r.color.square().sum() + r.depth.sum() + r.alpha.sum() + r.normal.sum()).backward()
+                out[n, ts] = [r.color.detach(), r.depth.detach()] + [x.grad for x in p]
+    finally:
+        torch.set_num_threads(threads)
+    for ts in (4, 8, 16):
+        for a, b in zip(out[1, ts], out[2, ts]):
+            assert torch.equal(a, b), ts

@@ -10,7 +10,7 @@ TOLERANCES = {
     # splatting
     "raster_image": (2e-5, "float32 sums in another order (per-item partial sums vs one matmul), products of "
                            "transmittance; depth ~5 m", 2.9e-6),
-    "raster_grad_rel": (1e-4, "the same, relative to max |grad|", 7.7e-7),
+    "raster_grad_rel": (1e-4, "the same, relative to max |grad| (the second moments of the backward in float64)", 3.5e-6),
     "resume": (1e-6, "a resumed fit takes exactly the steps of an uninterrupted one", 0.0),
     "gaussian_ply": (1e-5, "3DGS PLY stores float32; positions shifted by a float64 origin", 0.0),
     "ray_vs_local": (1e-4, "the same fit_block in a Ray worker (1 thread) and in-process (2 threads)", 0.0),

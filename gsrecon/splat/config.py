@@ -31,7 +31,7 @@ class FitConfig:
     densify: DensifyConfig = dataclasses.field(default_factory=DensifyConfig)
     propagation: PropagationConfig = dataclasses.field(default_factory=lambda: PropagationConfig(interval=100))
     holdout_every: int = 8             # one image in n of the scene held out of training (0 = none), see split_views
-    tile_size: int | None = 8          # rasterizer tile edge (px); None: chosen per render (choose_tile_size)
+    tile_size: int | None = None       # rasterizer tile edge (px); None: chosen per render (choose_tile_size)
     checkpoint_every: int = 500
     log_images_every: int = 500        # TensorBoard image pairs, depth and normal (0 = never)
     seed: int = 0

@@ -83,7 +83,7 @@ class OrthoConfig:
     gsd_m: float = 0.1
     min_alpha: float = 0.5
     tile_px: int = 512
-    tile_size: int | None = 8         # None: chosen per tile of the orthophoto (choose_tile_size)
+    tile_size: int | None = None      # None: chosen per tile of the orthophoto (choose_tile_size)
 
     def __post_init__(self):
         if self.gsd_m <= 0 or self.tile_px < 16 or not 0 < self.min_alpha <= 1:

@@ -134,7 +134,7 @@ class Gaussians(torch.nn.Module):
             dirs = view.viewmat[2, :3][None].expand_as(self.means)
         return torch.clamp(eval_sh(degree, coeffs, dirs) + 0.5, min=0.0)
 
-    def render(self, view: View, *, sh_degree: int = 0, background=None, tile_size: int | None = 8,
+    def render(self, view: View, *, sh_degree: int = 0, background=None, tile_size: int | None = None,
                width: int | None = None, height: int | None = None, K=None) -> RasterResult:
         return rasterize(self.means, self.quats, self.scales, self.opacities, self.colors(view, sh_degree),
                          view.viewmat, view.K if K is None else K, width or view.width, height or view.height,

@@ -188,7 +188,7 @@ class SplatModule(pl.LightningModule):
 
 
 @torch.no_grad()
-def evaluate_views(gaussians: Gaussians, views: list[View], *, sh_degree: int, tile_size: int | None = 8,
+def evaluate_views(gaussians: Gaussians, views: list[View], *, sh_degree: int, tile_size: int | None = None,
                    save_dir=None, save: int = 2) -> dict:
     """PSNR / SSIM / L1 over ``views`` (the held-out ones); with ``save_dir``, the first ``save`` views'
     renders and photos as ``NAME_render.png`` and ``NAME_true.png`` there (the report shows them)."""

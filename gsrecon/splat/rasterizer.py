@@ -6,22 +6,31 @@ Pipeline:
    normals per Gaussian.
 2. :func:`bin_tiles` (no grad): per-axis pixel bounding boxes from the opacity-aware radius
    (lossless: every pixel with alpha >= 1/255 lies inside), one (tile, Gaussian) pair per
-   touched tile, **one sort** of int64 keys ``tile * N + depth_rank``. Each tile's sorted list
-   is cut into *items* of ``K`` Gaussians (padded with -1).
+   touched tile, generated in depth order, then **one stable sort** by tile. Each tile's sorted
+   list is cut into *items* of ``K`` Gaussians (padded with -1). The tile size is chosen per
+   render by default (:func:`choose_tile_size`).
 3. :class:`_Composite` (a custom ``autograd.Function``), vectorised over items and Gaussians.
    Items are processed *round by round*: round c holds chunk c of every tile (so no two items of
    a round share a tile), in batches bounded by ``max_batch_elems``. A per-tile-pixel
    transmittance carried from round to round keeps the front-to-back order across chunks;
    weights w = alpha T drop alpha < 1/255 and everything from the contribution that would take
    T below 1e-4; tiles whose pixels are all below 1e-4 skip their remaining rounds.
+   Per (pixel, Gaussian) slot the work is a handful of in-place passes over reused buffers
+   (:class:`_ItemEval`): the exponent is -(u^2 + v^2) with u, v affine in the pixel (the
+   Cholesky factor of the conic), all u, v of a batch from one small matrix product, in
+   coordinates centred on the tile.
    The forward pass keeps only each item's starting transmittance [items, tile pixels]. The
    backward pass walks the rounds in reverse, recomputes alpha per item, and carries
    g . S (the upstream gradient dotted with what lies behind: later contributions and the
-   background) per pixel, so nothing per (pixel, Gaussian) pair is stored.
+   background) per pixel, so nothing per (pixel, Gaussian) pair is stored. The gradients of the
+   means and conics come from six moments of d loss / d exponent over the tile's pixels (one
+   matrix product), and every item's gradients reach their Gaussians in one scatter.
+   Results do not depend on the CPU thread count (:func:`_bmm`).
 
-Memory: besides the output, O(items x tile pixels) floats for the saved per-item state, plus
-O(batch_items x tile pixels x K) floats of working memory, bounded by ``max_batch_elems``
-(default 2^21 floats, ~8 MB per working tensor, ~25 live working tensors in backward).
+Memory: besides the output, O(items x tile pixels) floats for the saved per-item state and, in
+backward, O(items x K x (6 + features)) for the per-slot gradients, plus O(batch_items x tile
+pixels x K) floats of working memory, bounded by ``max_batch_elems`` (default 2^21 floats, ~8 MB
+per working buffer, about a dozen buffers reused from batch to batch).
 Peak memory therefore grows with (pixels + tile-Gaussian pairs), never pixels x Gaussians.
 """
 
@@ -74,20 +83,35 @@ def _pixel_boxes(means2d, cov2d, opacities, valid, width: int, height: int):
 
 
 TILE_SIZES = (4, 8, 16)
-PAIR_COST = 10.0      # one tile-Gaussian pair (binning, sort, gathers) in units of one compositing slot
+PAIR_COST = 7.0       # one tile-Gaussian pair (binning, sort, gathers) in units of one compositing slot
+REACH = 1.4           # optical depth composited before a tile stops, in units of ln(1 / T_MIN)
 
 
 @torch.no_grad()
 def choose_tile_size(means2d, cov2d, opacities, valid, width: int, height: int, chunk: int = CHUNK_K,
                      sizes=TILE_SIZES) -> int:
-    """The tile size of the least predicted work: compositing slots (items x tile pixels x ``chunk``) plus
-    ``PAIR_COST`` per tile-Gaussian pair. The pairs per size come from each Gaussian's tile span, O(N) with no
-    binning; the items from a Poisson guess of the tiles' counts: the occupied tiles n (1 - exp(-pairs / n)),
-    each one item at least, else the pairs over ``chunk`` plus half an item of padding per occupied tile. Small Gaussians favour small tiles (fewer pixels evaluated per Gaussian), large ones large
-    tiles (fewer pairs). ``tools/bench_rasterizer.py --tile-sizes auto,16,8,4`` compares the choice with every
-    fixed size."""
+    """The tile size of the least predicted work: compositing slots (items composited x tile pixels x
+    ``chunk``) plus ``PAIR_COST`` per tile-Gaussian pair, both in O(N) with no binning.
+
+    - Pairs per size: each Gaussian's tile span.
+    - Items: a Poisson guess of the tiles' counts: the occupied tiles n (1 - exp(-pairs / n)), each one item
+      at least, else the pairs over ``chunk`` plus half an item of padding per occupied tile.
+    - Items composited: a tile stops once its pixels are opaque, so under heavy overdraw only the front of
+      its list is composited. The share is the optical depth a pixel needs, ``REACH`` ln(1 / T_MIN), over
+      the scene's mean alpha mass per pixel (sum of o 2 pi sqrt(det Sigma2D), each clipped to its box on
+      the image), at most 1; at least one item per occupied tile.
+
+    Small Gaussians favour small tiles (fewer pixels evaluated per Gaussian); large ones, and overdraw, large
+    tiles (fewer pairs, most of them never composited). ``PAIR_COST`` and ``REACH`` were fitted to the timed
+    scenes of ``tools/bench_rasterizer.py --tile-sizes auto,16,8,4`` (random scenes and gsplat's garden),
+    which compares the choice with every fixed size."""
     u0, u1, v0, v1, on, _ = _pixel_boxes(means2d, cov2d, opacities, valid, width, height)
     u0, u1, v0, v1 = u0[on], u1[on], v0[on], v1[on]
+    cov = cov2d[on]
+    mass = 2 * math.pi * torch.sqrt((cov[:, 0] * cov[:, 2] - cov[:, 1] ** 2).clamp_min(0))
+    mass = torch.minimum(mass, (u1 - u0 + 1) * (v1 - v0 + 1)) * opacities[on]
+    depth = float(mass.sum()) / (width * height)
+    reach = min(1.0, REACH * math.log(1 / T_MIN) / depth) if depth > 0 else 1.0
     best, best_cost = sizes[-1], math.inf
     for ts in sizes:
         n_tiles = math.ceil(width / ts) * math.ceil(height / ts)
@@ -95,7 +119,8 @@ def choose_tile_size(means2d, cov2d, opacities, valid, width: int, height: int, 
         n_pairs = float(span.sum())
         occupied = n_tiles * -math.expm1(-n_pairs / n_tiles)
         items = max(n_pairs / chunk + 0.5 * occupied, occupied)
-        cost = items * ts * ts * chunk + PAIR_COST * n_pairs
+        composited = max(reach * items, occupied)
+        cost = composited * ts * ts * chunk + PAIR_COST * n_pairs
         if cost < best_cost:
             best, best_cost = ts, cost
     return best
@@ -173,6 +198,7 @@ class _Basis:
 
     def __init__(self, ts: int, dtype, device):
         self.monomials = _monomials(ts, dtype, device)
+        self.monomials64 = _monomials(ts, torch.float64, device)
         self.affine = self.monomials[:3].t().contiguous()[None]
 
 
@@ -182,6 +208,20 @@ def _monomials(ts: int, dtype, device) -> torch.Tensor:
     x = ox.reshape(-1).to(dtype) + 0.5 - ts / 2
     y = oy.reshape(-1).to(dtype) + 0.5 - ts / 2
     return torch.stack([torch.ones_like(x), x, y, x * x, x * y, y * y], 0)
+
+
+def _bmm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """torch.bmm, the same for any CPU thread count. A batch smaller than the thread count lets the BLAS
+    split one product's sum across threads, and the result then depends on the threads (a Ray worker
+    with one thread against the in-process fit with two): such products run on one thread."""
+    threads = torch.get_num_threads()
+    if a.device.type != "cpu" or a.shape[0] >= threads:
+        return torch.bmm(a, b)
+    torch.set_num_threads(1)
+    try:
+        return torch.bmm(a, b)
+    finally:
+        torch.set_num_threads(threads)
 
 
 class _ItemEval:
@@ -220,7 +260,7 @@ class _ItemEval:
         coef[:, 0, K:] = -h * l22 * self.my
         coef[:, 1, K:] = 0.0
         coef[:, 2, K:] = h * l22
-        uv = torch.bmm(basis.affine.expand(B, P, 3), coef, out=work.get("uv", (B, P, 2 * K)))
+        uv = _bmm(basis.affine.expand(B, P, 3), coef)
         u, v = uv[..., :K], uv[..., K:]
         q = torch.mul(u, u, out=work.get("alpha", (B, P, K)))
         q.addcmul_(v, v)
@@ -308,7 +348,7 @@ class _Composite(torch.autograd.Function):
                 active[items] = True
                 ev = _ItemEval(plan, items, table, Ts, basis, work)
                 # matrix products are laid out with the pixels last: small outputs [B, P, F] are slow
-                F_carry[t] += torch.bmm(ev.feats.transpose(1, 2), ev.w.transpose(1, 2)).transpose(1, 2)
+                F_carry[t] += _bmm(ev.feats.transpose(1, 2), ev.w.transpose(1, 2)).transpose(1, 2)
                 A_carry[t] += ev.w.sum(-1)
                 T_carry[t] = ev.T_incl[..., -1]
             alive = (T_carry >= T_MIN).any(dim=1)
@@ -343,7 +383,7 @@ class _Composite(torch.autograd.Function):
                 B, P, K = ev.w.shape
                 f = ev.feats                                             # [B, K, F]
                 gO = gO_t[t]                                             # [B, P, F]
-                s = torch.bmm(gO, f.transpose(1, 2), out=work.get("s", (B, P, K)))   # g . f_k
+                s = _bmm(gO, f.transpose(1, 2))                                   # g . f_k
                 cs = torch.cumsum(torch.mul(ev.w, s, out=work.get("ws", (B, P, K))), dim=-1,
                                   out=work.get("cs", (B, P, K)))
                 tot = cs[..., -1].clone()
@@ -355,15 +395,20 @@ class _Composite(torch.autograd.Function):
                 grad_alpha = s.mul_(ev.T_excl).sub_(rest.div_(ev.one_minus)).mul_(ev.keep)
                 free = torch.lt(ev.alpha, ALPHA_MAX, out=work.get("free", (B, P, K)))
                 g_pow = grad_alpha.mul_(ev.alpha).mul_(free)         # d L / d power (0 where clamped or unused)
-                g_f = torch.bmm(gO.transpose(1, 2), ev.w).transpose(1, 2)     # [B, K, F]
-                # moments of d L / d power over the tile's pixels, then the chain rule per Gaussian
-                G1, Gx, Gy, Gxx, Gxy, Gyy = torch.matmul(basis.monomials, g_pow).unbind(1)
-                mx, my = ev.mx, ev.my
+                g_f = _bmm(gO.transpose(1, 2), ev.w).transpose(1, 2)         # [B, K, F]
+                # moments of d L / d power over the tile's pixels, then the chain rule per Gaussian, in
+                # float64: the monomials reach (ts / 2)^2 and the moments about the Gaussian's centre are
+                # differences of them (float32 would lose ~ts^2 / sigma^2 ulps there)
+                f64 = torch.float64
+                G1, Gx, Gy, Gxx, Gxy, Gyy = _bmm(basis.monomials64.expand(B, 6, P),
+                                                 work.get("g64", (B, P, K), f64).copy_(g_pow)).unbind(1)
+                mx, my = ev.mx.to(f64), ev.my.to(f64)
                 sdx = Gx - mx * G1                                       # sum g dx, with dx = x - mx
                 sdy = Gy - my * G1
                 sxx = Gxx - 2 * mx * Gx + mx * mx * G1
                 sxy = Gxy - mx * Gy - my * Gx + mx * my * G1
                 syy = Gyy - 2 * my * Gy + my * my * G1
+                sdx, sdy, sxx, sxy, syy, G1 = (v.to(g_pow.dtype) for v in (sdx, sdy, sxx, sxy, syy, G1))
                 per_slot[items] = torch.cat([torch.stack([ev.a * sdx + ev.b * sdy, ev.b * sdx + ev.c * sdy,
                                                           -0.5 * sxx, -sxy, -0.5 * syy, G1 / ev.o], -1), g_f], -1)
         # one scatter of every item's gradients onto its Gaussians (padding and skipped items hold zeros)
@@ -375,7 +420,7 @@ class _Composite(torch.autograd.Function):
 
 def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height, *,
               camera_model="pinhole", background=None, near=0.01, far=1e10, eps2d=0.3,
-              tile_size: int | None = 16, max_batch_elems: int = MAX_BATCH_ELEMS) -> RasterResult:
+              tile_size: int | None = None, max_batch_elems: int = MAX_BATCH_ELEMS) -> RasterResult:
     """Render N Gaussians to an image (differentiable in means, quats, scales, opacities, colors).
 
     Args:
@@ -386,9 +431,8 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height
         background: [C] colour behind the Gaussians (default 0).
         near, far: camera-space z range of the means that are drawn.
         eps2d: added to the diagonal of every Sigma2D (EWA low-pass), in px^2.
-        tile_size: tile edge in pixels; None chooses it from the projected Gaussians
-            (:func:`choose_tile_size`; not the default: on gsplat's garden scene it picks a size 30-90 %
-            slower than 16, docs/benchmarks.md). The image does not depend on it beyond float rounding.
+        tile_size: tile edge in pixels; None (the default) chooses it from the projected Gaussians
+            (:func:`choose_tile_size`, among 4, 8 and 16). The image does not depend on it beyond float rounding.
 
     Returns a :class:`RasterResult`; ``result.means2d.grad`` holds d loss / d means2d after backward.
 

@@ -19,7 +19,7 @@ from gsrecon.splat.result import RasterResult
 
 def rasterize_dense(means, quats, scales, opacities, colors, viewmat, K, width, height, *,
                     camera_model="pinhole", background=None, near=0.01, far=1e10, eps2d=0.3,
-                    tile_size=16) -> RasterResult:
+                    tile_size=None) -> RasterResult:
     """Same signature and result as :func:`gsrecon.splat.rasterize` (``tile_size`` unused)."""
     check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, height, camera_model, background)
     proj = project_gaussians(means, quats, scales, viewmat, K, camera_model, near, far, eps2d)
