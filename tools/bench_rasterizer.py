@@ -12,6 +12,7 @@ camera, fewer rows) and scaled by rows: its cost is exactly linear in the pixel 
     python tools/bench_rasterizer.py --out docs/bench_rasterizer.json          # CPU, all sizes
     python tools/bench_rasterizer.py --counts 100000 --sizes 256x256 --tile-sizes 16,8,4
     python tools/bench_rasterizer.py --garden ../shared/data/gsplat_garden/test_garden.npz
+    python tools/bench_rasterizer.py --profile --counts 100000 --sizes 256x256 --tile-sizes auto
 """
 
 from __future__ import annotations
@@ -143,6 +144,34 @@ def run_one(spec: dict) -> dict:
             "extrapolated": rows < H}
 
 
+def profile_one(n: int, W: int, H: int, tile_size, threads: int) -> dict:
+    """Shares of one forward + backward (after a warm-up): the rasterizer's named steps, by torch.profiler."""
+    import torch
+    from torch.profiler import ProfilerActivity, profile, record_function
+
+    from gsrecon.splat import rasterize
+
+    torch.set_num_threads(threads)
+    params, vm, K = make_scene(n, W, H, 0, "cpu")
+
+    def once():
+        p = [t.clone().requires_grad_(True) for t in params]
+        r = rasterize(*p, vm, K, W, H, tile_size=tile_size)
+        (r.color.sum() + r.depth.sum() + r.alpha.sum()).backward()
+
+    once()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        with record_function("total"):
+            once()
+    times = {e.key: e.cpu_time_total for e in prof.key_averages()}
+    total = times["total"]
+    names = {"gsrecon.project": "projection (forward)", "gsrecon.bin_tiles": "tile choice + binning",
+             "_Composite": "compositing, forward", "_CompositeBackward": "compositing, backward"}
+    shares = {label: times.get(key, 0.0) / total for key, label in names.items()}
+    shares["the rest (projection backward, autograd)"] = 1.0 - sum(shares.values())
+    return shares
+
+
 def garden(path: str, threads: int, device: str, tile_size: int, reps: int) -> list[dict]:
     """The real 138k-point garden SfM cloud (gsplat's test scene) with 3DGS-style initial scales."""
     import numpy as np
@@ -196,10 +225,18 @@ def main(argv=None) -> int:
     ap.add_argument("--no-dense", action="store_true")
     ap.add_argument("--garden", help="path to gsplat's test_garden.npz")
     ap.add_argument("--out", help="write the rows as JSON here")
+    ap.add_argument("--profile", action="store_true",
+                    help="where one forward + backward spends its time (the first count and size, the first tile size)")
     ap.add_argument("--one", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.one:
         print(json.dumps(run_one(json.loads(args.one))))
+        return 0
+    if args.profile:
+        W, H = map(int, args.sizes.split(",")[0].split("x"))
+        shares = profile_one(int(args.counts.split(",")[0]), W, H, tile_sizes(args.tile_sizes)[0], args.threads)
+        for name, share in shares.items():
+            print(f"{name:28s} {100 * share:5.1f} %")
         return 0
     rows = []
     if args.garden:

@@ -443,15 +443,17 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height
     check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, height, camera_model, background)
     if tile_size is not None and (not isinstance(tile_size, int) or tile_size < 1):
         raise ValueError(f"tile_size must be a positive integer or None, got {tile_size!r}")
-    proj = project_gaussians(means, quats, scales, viewmat, K, camera_model, near, far, eps2d)
+    with torch.profiler.record_function("gsrecon.project"):
+        proj = project_gaussians(means, quats, scales, viewmat, K, camera_model, near, far, eps2d)
     means2d = proj.means2d
     if means2d.requires_grad:
         means2d.retain_grad()
-    if tile_size is None:
-        tile_size = choose_tile_size(means2d.detach(), proj.cov2d.detach(), opacities.detach(), proj.valid,
-                                     width, height)
-    plan = bin_tiles(means2d.detach(), proj.cov2d.detach(), opacities.detach(), proj.depths.detach(),
-                     proj.valid, width, height, tile_size)
+    with torch.profiler.record_function("gsrecon.bin_tiles"):   # named in profiles (bench_rasterizer --profile)
+        if tile_size is None:
+            tile_size = choose_tile_size(means2d.detach(), proj.cov2d.detach(), opacities.detach(), proj.valid,
+                                         width, height)
+        plan = bin_tiles(means2d.detach(), proj.cov2d.detach(), opacities.detach(), proj.depths.detach(),
+                         proj.valid, width, height, tile_size)
     C = colors.shape[1]
     feats = torch.cat([colors, proj.depths[:, None], proj.normals], dim=1)
     bg = torch.zeros(C + 4, dtype=feats.dtype, device=feats.device)
