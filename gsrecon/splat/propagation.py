@@ -155,11 +155,13 @@ class _Scorer:
         for A, b, A_off, img in self.src_grid:
             centre = ph @ A.T                                               # [M, 3]
             gx, gy, z = (centre[:, r:r + 1] + A_off[r][None] - b[r] * cq for r in range(3))
-            ok = z > 1e-6
-            z = torch.where(ok, z, torch.ones_like(z))
-            gx, gy = gx / z - 1, gy / z - 1                                # in [-1, 1] inside the image
-            off = torch.where(ok, torch.maximum(gx.abs(), gy.abs()), torch.full_like(gx, 2.0))
-            bad = off.amax(-1) > 1                                         # a sample outside, or behind
+            # a patch with a sample behind the source camera is bad whatever its samples: those are
+            # divided by a clamped z only to stay finite (reductions and float ops here; bool [M, P]
+            # masks and torch.where are several times slower on the CPU)
+            behind = z.amin(-1) <= 1e-6
+            z = z.clamp_min(1e-6)
+            gx, gy = gx.div_(z).sub_(1), gy.div_(z).sub_(1)                  # in [-1, 1] inside the image
+            bad = (torch.maximum(gx.abs(), gy.abs()).amax(-1) > 1) | behind   # a sample outside, or behind
             s = F.grid_sample(img, torch.stack([gx, gy], -1)[None], mode="bilinear", padding_mode="zeros",
                               align_corners=False)[0, 0]
             ss = (s * s).sum(-1) - s.sum(-1) ** 2 / P
