@@ -193,13 +193,13 @@ class _Work:
 
 
 class _Basis:
-    """The tile's pixel centres as monomials, in coordinates centred on the tile: ``monomials`` [6, P]
-    (1, x, y, x^2, xy, y^2) and ``affine`` [1, P, 3] (1, x, y)."""
+    """The tile's pixel centres as monomials, in coordinates centred on the tile: ``monomials64`` [6, P]
+    (1, x, y, x^2, xy, y^2) in float64 for the backward's moments, and ``affine`` [1, P, 3] (1, x, y) in
+    the render's dtype."""
 
     def __init__(self, ts: int, dtype, device):
-        self.monomials = _monomials(ts, dtype, device)
         self.monomials64 = _monomials(ts, torch.float64, device)
-        self.affine = self.monomials[:3].t().contiguous()[None]
+        self.affine = self.monomials64[:3].t().to(dtype).contiguous()[None]
 
 
 def _monomials(ts: int, dtype, device) -> torch.Tensor:
@@ -277,14 +277,12 @@ class _ItemEval:
         # [T_start, 1 - alpha_1, ...] and its running product: T before (excl) and after (incl) each slot
         lead = work.get("one_minus", (B, P, K + 1))
         lead[..., 0] = T_start
-        self.one_minus = torch.sub(_ONE.to(raw), self.alpha, out=lead[..., 1:])
+        self.one_minus = torch.mul(self.alpha, -1.0, out=lead[..., 1:]).add_(1.0)
         T = torch.cumprod(lead, dim=-1, out=work.get("T", (B, P, K + 1)))
         self.T_excl, self.T_incl = T[..., :-1], T[..., 1:]
         self.keep = torch.ge(self.T_incl, T_MIN, out=work.get("keep", (B, P, K)))
         self.w = torch.mul(self.alpha, self.T_excl, out=work.get("w", (B, P, K))).mul_(self.keep)
 
-
-_ONE = torch.ones(())
 
 
 def _rounds(plan: TilePlan, max_elems: int):
