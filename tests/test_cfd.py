@@ -1,5 +1,5 @@
 """Urban wind: the GCI on analytic sequences, the domain of the guidelines, the OpenFOAM dictionaries, bad
-inputs, and OpenFOAM itself on the empty-domain homogeneity test and the tiny town's coarse case."""
+inputs, and OpenFOAM itself on the empty-domain homogeneity test and the tiny run's coarse case."""
 
 import json
 import math
@@ -161,12 +161,13 @@ def test_the_empty_domain_keeps_its_inflow_profile(tmp_path, monkeypatch):
 
 
 @needs_foam
-def test_the_tiny_towns_coarse_case_meshes_checks_and_converges(tiny_town, tmp_path, capsys):
+def test_the_tiny_runs_coarse_case_meshes_checks_converges_and_resumes(tiny_run, tiny_town, tmp_path, capsys):
+    """The run's cfd step (its buildings over its DTM, the town's true crowns, cell 8 m, 150 iterations), then
+    `gsrecon cfd` with the same inputs and config on a copy of it: resumed, nothing meshed again."""
+    import shutil
+
     out = tmp_path / "cfd"
-    trees = ["--trees", str(tiny_town / "gt" / "trees.json")]
-    rc = main(["cfd", str(tiny_town / "gt"), "--out", str(out), "--iterations", "150", "--set", "cell_m=8", *trees,
-               "-q"])
-    assert rc == 0, capsys.readouterr().err
+    shutil.copytree(tiny_run / "cfd", out)
     case = out / "wind_270"
     assert "Mesh OK." in (case / "log.checkMesh").read_text()
     res = json.loads((case / "results.json").read_text())
@@ -180,11 +181,12 @@ def test_the_tiny_towns_coarse_case_meshes_checks_and_converges(tiny_town, tmp_p
     assert info["domain"]["blockage"] <= 0.03 + 1e-9
     assert info["trees"] > 0 and "cellZoneSet trees now size" in (case / "log.topoSet").read_text()
     assert "Porosity region canopy" in (case / "log.simpleFoam").read_text()
-    # a second call resumes the solved case: nothing is meshed again
     t_mesh = (case / "log.snappyHexMesh").stat().st_mtime
-    assert main(["cfd", str(tiny_town / "gt"), "--out", str(out), "--iterations", "150", "--set", "cell_m=8",
-                 *trees, "-q"]) == 0
+    assert main(["cfd", str(tiny_run / "buildings"), "--dtm", str(tiny_run / "ground" / "dtm.tif"),
+                 "--trees", str(tiny_town / "gt" / "trees.json"), "--out", str(out), "--iterations", "150",
+                 "--set", "cell_m=8", "-q"]) == 0, capsys.readouterr().err
     assert (case / "log.snappyHexMesh").stat().st_mtime == t_mesh
+    assert json.loads((case / "results.json").read_text())["summary"] == s
     # comfort under the shipped synthetic station year, and the speed-ratio raster
     assert main(["cfd-comfort", str(out), "--out", str(tmp_path / "comfort"), "-q"]) == 0
     c = json.loads((tmp_path / "comfort" / "comfort.json").read_text())
@@ -216,8 +218,12 @@ def test_the_tiny_towns_coarse_case_meshes_checks_and_converges(tiny_town, tmp_p
     assert main(["cfd-comfort", str(out), "--out", str(tmp_path / "comfort_ortho"), "--ortho",
                  str(tiny_town / "ortho" / "ortho.tif"), "-q"]) == 0
     co = np.asarray(Image.open(tmp_path / "comfort_ortho" / "comfort.png").convert("RGB"))
-    white = lambda a: (a.reshape(-1, 3) == 255).all(1).mean()                  # noqa: E731
-    assert co.reshape(-1, 3).shape == cp.shape and white(co) < white(cp) - 0.2   # the ortho fills the middle
+    def white_middle(a):                               # the white share of the picture's middle third
+        h, w = a.shape[:2]
+        return (a[h // 3:2 * h // 3, w // 3:2 * w // 3].reshape(-1, 3) == 255).all(1).mean()
+
+    plain = np.asarray(Image.open(tmp_path / "comfort" / "comfort.png").convert("RGB"))
+    assert co.shape == plain.shape and white_middle(plain) > 0.1 and white_middle(co) == 0   # the ortho fills it
     from gsrecon.cfd.pictures import sample_rgb
     from gsrecon.core.io.rasters import read_raster
 

@@ -89,7 +89,8 @@ def test_run_images_to_buildings_chain(tiny_town, tmp_path, capsys):
     cfg.write_text("synth: {preset: tiny, seed: 0}\n"
                    "stages: [synth, sfm, partition, fit, export, segment, uav-ground, uav-buildings]\n"
                    "sfm: {known_poses: true}\npartition: {blocks_x: 1, blocks_y: 1}\n"
-                   "fit: {quality: draft, iterations: 20, downscale: 4, checkpoint_every: 10}\n")
+                   "fit: {quality: draft, iterations: 20, downscale: 4, checkpoint_every: 10}\n"
+                   "export: {downscale: 4, passes: 1}\n")
     out = run_with_town(tiny_town, tmp_path / "runs" / "chain")
     assert main(["run", "--config", str(cfg), "--out", str(out), "-q"]) == 0
     text = capsys.readouterr().out

@@ -130,8 +130,8 @@ def test_cli_fit_export_and_errors(blocks, tmp_path, capsys):
     assert rc == 0 and "block_1_0" in capsys.readouterr().out
     info = json.loads((out / "fit.json").read_text())
     assert [b["block_id"] for b in info["blocks"]] == ["block_1_0"] and info["config"]["iterations"] == 6
-    assert main(["export", str(out), "--out", str(tmp_path / "d.las"), "--set", "min_opacity=0.05",
-                 "--set", "max_scale_m=10", "-q"]) == 0
+    assert main(["export", str(out), "--out", str(tmp_path / "d.las"), "--set", "source=centres",
+                 "--set", "min_opacity=0.05", "--set", "max_scale_m=10", "-q"]) == 0
     assert (tmp_path / "d.las").exists()
     assert main(["fit", str(blocks / "part"), "--out", str(tmp_path / "x"), "--block", "block_9_9", "-q"]) == 2
     assert "no block 'block_9_9'" in capsys.readouterr().err
@@ -168,10 +168,12 @@ def test_depth_export_is_multi_view_consistent_and_beats_the_centres(fitted, tin
     out, _ = fitted
     gt = read_ply(tiny_town / "gt/surface.ply").xyz
     centres = export_dense(out, tmp_path / "c.ply", ExportConfig(source="centres", min_opacity=0.1, max_scale_m=5.0))
-    # at the training resolution (the default renders twice as fine: slower, same rules)
-    depth = export_dense(out, tmp_path / "d.ply", ExportConfig(source="depth", downscale=4))
-    strict = export_dense(out, tmp_path / "s.ply", ExportConfig(source="depth", downscale=4, min_views=2))
-    loose = export_dense(out, tmp_path / "l.ply", ExportConfig(source="depth", downscale=4, consistency_rel=0.05))
+    # at the training resolution (the default renders twice as fine: slower, same rules), one propagation pass
+    # (the default's three refine the same maps): the three differ only in the consistency check
+    depth = export_dense(out, tmp_path / "d.ply", ExportConfig(source="depth", downscale=4, passes=1))
+    strict = export_dense(out, tmp_path / "s.ply", ExportConfig(source="depth", downscale=4, passes=1, min_views=2))
+    loose = export_dense(out, tmp_path / "l.ply", ExportConfig(source="depth", downscale=4, passes=1,
+                                                               consistency_rel=0.05))
     assert loose.n_points > depth.n_points > strict.n_points > 1000     # the consistency check removes points
     assert centres.n_points > 0
     mc = cloud_metrics(read_ply(tmp_path / "c.ply").xyz, gt, (0.5,))
