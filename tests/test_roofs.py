@@ -221,3 +221,49 @@ def test_boundary_pieces_are_dbscans_single_linkage_clusters():
         ref = DBSCAN(eps=eps, min_samples=1).fit_predict(pts)            # the slow reference
         np.testing.assert_array_equal(pieces_within(pts, eps), ref)
     assert pieces_within(np.zeros((0, 2)), 1.0).shape == (0,)
+
+
+def test_linked_components_are_scipys_connected_components():
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from gsrecon.geom.roofs import linked_components
+
+    rng = np.random.default_rng(5)
+    chain = np.arange(199)
+    cases = [(1, [], []), (5, [], []), (200, chain[::-1] + 1, chain[::-1])]       # no edge; a path, hooked backwards
+    cases += [(n, *rng.integers(0, n, size=(2, m))) for n, m in [(50, 20), (300, 280), (1000, 3000)]]
+    for n, a, b in cases:
+        graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
+        ref = connected_components(graph, directed=False)[1]                   # the reference
+        np.testing.assert_array_equal(linked_components(n, np.asarray(a), np.asarray(b)), ref)
+
+
+def test_boundary_jumps_are_the_pairwise_integrals():
+    """Every pair of touching cells at once, against one GEOS intersection and 5 samples per line part at a
+    time (the slow reference)."""
+    from gsrecon.geom.roofs import Edge, _boundary_jumps, arrangement, plane_z
+
+    fp = shapely.Polygon([(0, 0), (12, 0), (12, 8), (6, 8), (6, 12), (0, 12)])
+    edges = [Edge(0, 1, "step", np.array([6.0, 0.0]), np.array([0.0, 1.0]), 10),
+             Edge(0, 2, "meet", np.array([0.0, 4.0]), np.array([1.0, 0.0]), 10)]
+    cells = arrangement(fp, edges)
+    planes = [(np.array([0.0, 0.0, 1.0]), -6.0), (np.array([0.0, -0.5, 1.0]) / np.sqrt(1.25), -7.0),
+              (np.array([0.3, 0.0, 1.0]) / np.sqrt(1.09), -5.0)]
+    fast = _boundary_jumps(cells, planes, 1.0)
+    ref = {}
+    for a, cell in enumerate(cells):
+        for b in range(a + 1, len(cells)):
+            if not cell.touches(cells[b]):
+                continue
+            line = cell.boundary.intersection(cells[b].boundary)
+            if line.length < 1e-6:
+                continue
+            xy = np.concatenate([shapely.get_coordinates(shapely.line_interpolate_point(g, np.linspace(0, 1, 5),
+                                                                                       normalized=True))
+                                 for g in shapely.get_parts(line) if g.length > 0])
+            z = np.stack([plane_z(n, d, xy) for n, d in planes])
+            ref[a, b] = np.minimum(np.abs(z[:, None] - z[None]), 1.0).mean(axis=2) * line.length
+    assert len(cells) == 4 and sorted(fast) == sorted(ref) and len(ref) >= 4
+    for k in ref:
+        np.testing.assert_allclose(fast[k], ref[k], rtol=1e-12, atol=1e-12)

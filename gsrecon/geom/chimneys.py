@@ -14,7 +14,7 @@ from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.cityjson import check_solid
 from gsrecon.geom.footprint import dominant_orientation, solid_from_manifold
 from gsrecon.geom.model import RoofModel
-from gsrecon.geom.roofs import plane_z
+from gsrecon.geom.roofs import plane_height
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,12 +89,12 @@ def add_chimneys(bid: str, model: RoofModel, pts: np.ndarray, fp, cfg: ChimneyCo
         k = model.partition.plane_of(ring)
         if (k < 0).any():
             continue
-        roof = min(float(plane_z(*model.planes[kk], ring[i:i + 1])[0]) for i, kk in enumerate(k))
+        roof = min(plane_height(*model.planes[kk], *ring[i]) for i, kk in enumerate(k))
         # a chimney stands above every roof around it; points above their own cell only (a step put a
         # little off, a mislabelled cell) are not one
         around = _ring_samples(poly.buffer(0.5, join_style="mitre"))
         ka = model.partition.plane_of(around)
-        near_roof = max((float(plane_z(*model.planes[kk], around[i:i + 1])[0]) for i, kk in enumerate(ka) if kk >= 0),
+        near_roof = max((plane_height(*model.planes[kk], *around[i]) for i, kk in enumerate(ka) if kk >= 0),
                         default=roof)
         if top < near_roof + 0.3:
             continue

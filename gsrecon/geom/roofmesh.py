@@ -8,7 +8,7 @@ import shapely
 from scipy.spatial import cKDTree
 
 from gsrecon.core.errors import InputDataError
-from gsrecon.geom.roofs import RoofPartition, plane_z
+from gsrecon.geom.roofs import RoofPartition, plane_height
 
 _MERGE_M = 1e-3   # arrangement nodes closer than this are one mesh vertex
 
@@ -68,7 +68,7 @@ def partition_mesh(part: RoofPartition, planes: list[tuple[np.ndarray, float]], 
 
     def h(c, v):
         n, d = planes[lab[c]]
-        return float(plane_z(n, d, np.asarray(xy[v])[None])[0])
+        return plane_height(n, d, *xy[v])
 
     # roofs that cross along a shared edge: insert the crossing point into both cells' rings
     split = {}

@@ -12,7 +12,7 @@ from gsrecon.core.errors import InputDataError
 from gsrecon.geom.footprint import dominant_orientation
 from gsrecon.geom.raster import point_spacing
 from gsrecon.geom.roofs import (PartitionConfig, RoofPartition, arrangement, edges_between, expand_labels,
-                                label_cells, merge_close_edges, plane_z)
+                                label_cells, merge_close_edges, plane_height)
 
 
 def _pinched(order_heights: list[float], tol: float = 1e-6) -> bool:
@@ -39,28 +39,40 @@ def fix_pinches(footprint, cells: list, lab: np.ndarray, planes: list, max_passe
     for ci, cell in enumerate(cells):
         for p in np.asarray(cell.exterior.coords)[:-1]:
             at.setdefault((round(p[0], 6), round(p[1], 6)), []).append(ci)
+    # the cells around each vertex in angular order, the outside (-1) among them: each cell's piece of a
+    # 5 cm disk there, every vertex and cell at once (one GEOS call per step)
+    verts = list(at)
+    if not verts:
+        return lab
+    xy = np.asarray(verts, dtype=np.float64)
+    on_edge = shapely.distance(footprint.exterior, shapely.points(xy)) < 1e-6
+    verts = [v for v, e in zip(verts, on_edge) if len(at[v]) >= 3 or e]
+    if not verts:
+        return lab
+    disks = shapely.buffer(shapely.points(np.asarray(verts, dtype=np.float64)), 0.05, quad_segs=16)
+    vi = np.repeat(np.arange(len(verts)), [len(at[v]) for v in verts])
+    ci = np.concatenate([at[v] for v in verts])
+    pieces = shapely.intersection(np.asarray(cells, dtype=object)[ci], disks[vi])
+    empty = shapely.is_empty(pieces)
+    pxy = np.full((len(pieces), 2), np.nan)
+    pxy[~empty] = shapely.get_coordinates(shapely.centroid(pieces[~empty]))
+    gaps = shapely.difference(disks, footprint)
+    gap_area = shapely.area(gaps)
+    outside = gap_area > 1e-8
+    gxy = np.full((len(gaps), 2), np.nan)
+    gxy[outside] = shapely.get_coordinates(shapely.centroid(gaps[outside]))
     rings = {}
-    for v, incident in at.items():
-        if len(incident) < 3 and not footprint.exterior.distance(shapely.Point(v)) < 1e-6:
-            continue
-        disk = shapely.Point(v).buffer(0.05)
-        items = []
-        for ci in incident:
-            piece = cells[ci].intersection(disk)
-            if piece.is_empty:
-                continue
-            c = piece.centroid
-            items.append((math.atan2(c.y - v[1], c.x - v[0]), ci))
-        gap = disk.difference(footprint)
-        if gap.area > 1e-8:
-            c = gap.centroid
-            items.append((math.atan2(c.y - v[1], c.x - v[0]), -1))
+    start = np.r_[0, np.cumsum([len(at[v]) for v in verts])]
+    for k, v in enumerate(verts):
+        items = [(math.atan2(pxy[j, 1] - v[1], pxy[j, 0] - v[0]), int(ci[j])) for j in range(start[k], start[k + 1])
+                 if not empty[j]]
+        if outside[k]:
+            items.append((math.atan2(gxy[k, 1] - v[1], gxy[k, 0] - v[0]), -1))
         if len(items) >= 4:
-            rings[v] = [ci for _, ci in sorted(items)]
+            rings[v] = [c for _, c in sorted(items)]
 
     def heights(v, order, labels):
-        xy = np.asarray(v, dtype=np.float64)[None]
-        return [-np.inf if ci < 0 else float(plane_z(*planes[labels[ci]], xy)[0]) for ci in order]
+        return [-np.inf if ci < 0 else plane_height(*planes[labels[ci]], *v) for ci in order]
 
     for _ in range(max_passes):
         changed = False

@@ -36,8 +36,6 @@ import functools
 import math
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from gsrecon.core.errors import ConfigError
@@ -107,6 +105,11 @@ def plane_z(normal: np.ndarray, d: float, xy: np.ndarray) -> np.ndarray:
     return -(xy @ np.asarray(normal[:2]) + d) / normal[2]
 
 
+def plane_height(normal: np.ndarray, d: float, x: float, y: float) -> float:
+    """:func:`plane_z` at one point, in Python floats (a numpy call per vertex costs 20x more)."""
+    return -(float(x) * float(normal[0]) + float(y) * float(normal[1]) + float(d)) / float(normal[2])
+
+
 def _gradient(normal, d):
     """(gx, gy, c) with z = c + gx x + gy y."""
     return -normal[0] / normal[2], -normal[1] / normal[2], -d / normal[2]
@@ -162,15 +165,37 @@ def boundary_pairs(xy: np.ndarray, labels: np.ndarray, radius: float) -> dict:
 
 def pieces_within(points: np.ndarray, eps: float) -> np.ndarray:
     """Labels of the connected pieces of ``points`` [N, D] linked within ``eps`` (DBSCAN with one sample
-    per core, the same labels: numbered by their first point), by a k-d tree's pairs and the graph's
-    components, without DBSCAN's per-call overhead on the few hundred points of a boundary."""
+    per core, the same labels: numbered by their first point), by a k-d tree's pairs and
+    :func:`linked_components`, without DBSCAN's (or a sparse graph's) per-call overhead on the few hundred
+    points of a boundary."""
     n = len(points)
     if n == 0:
         return np.zeros(0, dtype=np.int64)
     pairs = cKDTree(points).query_pairs(eps, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, labels = connected_components(graph, directed=False)
-    return labels.astype(np.int64)
+    return linked_components(n, pairs[:, 0], pairs[:, 1])
+
+
+def linked_components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Component label of each of ``n`` nodes linked by the edges (a[k], b[k]), numbered in the order of
+    each component's first node (scipy's ``connected_components`` labels): every root takes the smallest
+    root it is linked to, then every node jumps to its root, until no edge links two roots."""
+    lab = np.arange(n)
+    a, b = np.asarray(a, dtype=np.int64), np.asarray(b, dtype=np.int64)
+    while len(a):
+        ra, rb = lab[a], lab[b]
+        split = ra != rb
+        if not split.any():
+            break
+        ra, rb = ra[split], rb[split]
+        low = np.minimum(ra, rb)
+        np.minimum.at(lab, ra, low)                 # roots point to themselves: hook each onto the lower
+        np.minimum.at(lab, rb, low)
+        while True:                                 # pointer jumping to the roots
+            up = lab[lab]
+            if np.array_equal(up, lab):
+                break
+            lab = up
+    return np.unique(lab, return_inverse=True)[1].astype(np.int64)
 
 
 def edges_between(planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, labels: np.ndarray,
@@ -333,21 +358,7 @@ def label_cells(cells: list, planes: list[tuple[np.ndarray, float]], xyz: np.nda
             data[ci] += 1e-6 * np.array([np.abs(q[:, 2] - plane_z(n, d, q[:, :2])).mean() for n, d in planes])
     area = sum(c.area for c in cells)
     density = len(xyz) / max(area, 1e-9)
-    # jump[(a, b)][la, lb]: integral of |z_la - z_lb| along the boundary a|b
-    strtree = shapely.STRtree(cells)
-    jumps = {}
-    for a, cell in enumerate(cells):
-        for b in strtree.query(cell, predicate="touches"):
-            b = int(b)
-            if b <= a:
-                continue
-            line = cell.boundary.intersection(cells[b].boundary)
-            if line.length < 1e-6:
-                continue
-            xy = _sample_line(line)
-            z = np.stack([plane_z(n, d, xy) for n, d in planes])          # [P, S]
-            jumps[a, b] = np.minimum(np.abs(z[:, None, :] - z[None, :, :]), cfg.residual_cap_m).mean(axis=2) \
-                * line.length
+    jumps = _boundary_jumps(cells, planes, cfg.residual_cap_m)
     neigh = {a: [] for a in range(len(cells))}
     for (a, b), J in jumps.items():
         neigh[a].append((b, J))
@@ -390,6 +401,39 @@ def label_cells(cells: list, planes: list[tuple[np.ndarray, float]], xyz: np.nda
     return lab
 
 
+def _boundary_jumps(cells: list, planes: list[tuple[np.ndarray, float]], cap: float) -> dict:
+    """(a, b) with a < b for every two cells that share a boundary line -> [P, P]: the mean over 5 points
+    along each part of the line of min(|z_la - z_lb|, ``cap``), times the line's length. Every pair at
+    once: one GEOS call per step, the planes' heights at every sample in one pass."""
+    import shapely
+
+    cells_arr = np.asarray(cells, dtype=object)
+    a, b = shapely.STRtree(cells_arr).query(cells_arr, predicate="touches")
+    keep = b > a
+    order = np.argsort(a[keep], kind="stable")             # by cell, each cell's neighbours in query order
+    a, b = a[keep][order], b[keep][order]
+    bnd = shapely.boundary(cells_arr)
+    lines = shapely.intersection(bnd[a], bnd[b])
+    length = shapely.length(lines)
+    on = length >= 1e-6
+    a, b, lines, length = a[on], b[on], lines[on], length[on]
+    if not len(a):
+        return {}
+    parts, owner = shapely.get_parts(lines, return_index=True)
+    real = shapely.length(parts) > 0
+    parts, owner = parts[real], owner[real]
+    t = np.linspace(0, 1, 5)
+    xy = shapely.get_coordinates(shapely.line_interpolate_point(np.repeat(parts, len(t)), np.tile(t, len(parts)),
+                                                                normalized=True))
+    owner = np.repeat(owner, len(t))                           # the pair of each sample
+    z = np.stack([plane_z(n, d, xy) for n, d in planes], axis=1)                       # [S, P]
+    jump = np.minimum(np.abs(z[:, :, None] - z[:, None, :]), cap)                      # [S, P, P]
+    start = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+    count = np.diff(np.r_[start, len(owner)])
+    mean = np.add.reduceat(jump, start, axis=0) / count[:, None, None]
+    return {(int(a[k]), int(b[k])): mean[i] * length[k] for i, k in enumerate(owner[start])}
+
+
 def _components(lab: np.ndarray, neigh: dict) -> list[np.ndarray]:
     """Connected groups of same-label cells."""
     seen = np.zeros(len(lab), dtype=bool)
@@ -414,11 +458,3 @@ def _best_plane(planes, p: np.ndarray, cap: float) -> int:
     cost = [np.minimum(np.abs(p[:, 2] - plane_z(n, d, p[:, :2])), cap).mean() for n, d in planes]
     return int(np.argmin(cost))
 
-
-def _sample_line(line, n: int = 5) -> np.ndarray:
-    import shapely
-
-    t = np.linspace(0, 1, n)
-    pts = [shapely.get_coordinates(shapely.line_interpolate_point(g, t, normalized=True))
-           for g in shapely.get_parts(line) if g.length > 0]
-    return np.concatenate(pts).reshape(-1, 2) if pts else np.zeros((0, 2))
