@@ -54,17 +54,6 @@ def test_growing_and_ransac_agree_on_a_hip_roof():
         assert overlap > 0.8
 
 
-@pytest.mark.parametrize("kind", ["flat", "gable", "hip"])
-def test_ring_growth_is_the_point_by_point_growth(kind):
-    """The vectorised growth takes the same points in the same order as the scalar loop: equal planes."""
-    pts = _roof(kind, np.random.default_rng(7), noise=0.05)
-    fast, ref = grow_roof_planes(pts), grow_roof_planes(pts, scalar=True)
-    assert len(fast) == len(ref) > 0
-    for p, q in zip(fast, ref):
-        np.testing.assert_array_equal(p.index, q.index)
-        assert np.array_equal(p.normal, q.normal) and p.d == q.d and p.rmse_m == q.rmse_m
-
-
 def test_deterministic():
     pts = _roof("hip", np.random.default_rng(2))
     a = extract_roof_planes(pts)

@@ -138,21 +138,12 @@ def extract_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(
     return planes
 
 
-def _dot3(a: np.ndarray, b: np.ndarray) -> float:
-    """a . b of two 3-vectors, summed left to right (as the vectorised growth sums them)."""
-    return float(a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
-
-
 def grow_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(),
-                     spacing_m: float | None = None, *, scalar: bool = False) -> list[RoofPlane]:
+                     spacing_m: float | None = None) -> list[RoofPlane]:
     """Planes by region growing: seeds in order of flatness (k-NN PCA curvature); a neighbour joins
     when its own normal is within ``normal_deg`` of the region's plane and it lies within
     ``distance_m`` of it; the plane is refitted as the region grows. Faces steeper than
-    ``max_slope_deg`` and regions under ``min_points`` are dropped.
-
-    Each ring of the growth is tested at once (the frontier's neighbours in order, each kept at its first
-    appearance: the order, and so the refits, of the point-by-point loop); ``scalar=True`` runs that loop,
-    the reference the tests compare with."""
+    ``max_slope_deg`` and regions under ``min_points`` are dropped."""
     from scipy.spatial import cKDTree
 
     xyz = check_cloud("building", xyz, 3, "plane extraction")
@@ -170,9 +161,6 @@ def grow_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(),
     curvature = w[:, 0] / np.maximum(w.sum(axis=1), 1e-12)
     radius = 2.5 * spacing_m
     neigh = tree.query_ball_point(local, r=radius)
-    counts = np.fromiter((len(x) for x in neigh), dtype=np.int64, count=len(neigh))
-    flat = np.concatenate([np.asarray(x, dtype=np.int64) for x in neigh]) if len(neigh) else np.zeros(0, np.int64)
-    indptr = np.concatenate([[0], np.cumsum(counts)])
     cos_n = math.cos(math.radians(cfg.normal_deg))
     cos_max = math.cos(math.radians(cfg.max_slope_deg))
     label = np.full(len(xyz), -1, dtype=np.int64)
@@ -185,31 +173,16 @@ def grow_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(),
         n, c = normals[seed].copy(), local[seed].copy()
         frontier = [seed]
         refit_at = 10
-        while len(frontier):
-            if scalar:
-                nxt = []
-                for i in frontier:
-                    for j in neigh[i]:
-                        if label[j] != -1:
-                            continue
-                        if abs(_dot3(normals[j], n)) >= cos_n and abs(_dot3(local[j] - c, n)) <= cfg.distance_m:
-                            label[j] = -2
-                            region.append(j)
-                            nxt.append(j)
-            else:
-                f = np.asarray(frontier)
-                lens = counts[f]
-                at = np.repeat(indptr[f] - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens) + np.arange(lens.sum())
-                cand = flat[at]
-                cand = cand[label[cand] == -1]
-                d = local[cand] - c
-                ok = (np.abs(normals[cand, 0] * n[0] + normals[cand, 1] * n[1] + normals[cand, 2] * n[2]) >= cos_n) \
-                    & (np.abs(d[:, 0] * n[0] + d[:, 1] * n[1] + d[:, 2] * n[2]) <= cfg.distance_m)
-                cand = cand[ok]
-                _, first = np.unique(cand, return_index=True)
-                nxt = cand[np.sort(first)]
-                label[nxt] = -2
-                region.extend(nxt.tolist())
+        while frontier:
+            nxt = []
+            for i in frontier:
+                for j in neigh[i]:
+                    if label[j] != -1:
+                        continue
+                    if abs(float(normals[j] @ n)) >= cos_n and abs(float((local[j] - c) @ n)) <= cfg.distance_m:
+                        label[j] = -2
+                        region.append(j)
+                        nxt.append(j)
             frontier = nxt
             if len(region) >= refit_at:
                 n, d, _ = fit_plane(local[region])
