@@ -210,35 +210,6 @@ def test_chimney_becomes_a_box_on_the_roof():
     assert m0.chimneys == 0 and m0.solid.semantics.count("RoofSurface") == 2
 
 
-def test_boundary_pieces_are_dbscans_single_linkage_clusters():
-    from sklearn.cluster import DBSCAN
-
-    from gsrecon.geom.roofs import pieces_within
-
-    rng = np.random.default_rng(3)
-    for n, eps in [(1, 0.5), (7, 0.5), (300, 0.6), (800, 1.2)]:
-        pts = rng.uniform(0, 20, size=(n, 2))
-        ref = DBSCAN(eps=eps, min_samples=1).fit_predict(pts)            # the slow reference
-        np.testing.assert_array_equal(pieces_within(pts, eps), ref)
-    assert pieces_within(np.zeros((0, 2)), 1.0).shape == (0,)
-
-
-def test_linked_components_are_scipys_connected_components():
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    from gsrecon.geom.roofs import linked_components
-
-    rng = np.random.default_rng(5)
-    chain = np.arange(199)
-    cases = [(1, [], []), (5, [], []), (200, chain[::-1] + 1, chain[::-1])]       # no edge; a path, hooked backwards
-    cases += [(n, *rng.integers(0, n, size=(2, m))) for n, m in [(50, 20), (300, 280), (1000, 3000)]]
-    for n, a, b in cases:
-        graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
-        ref = connected_components(graph, directed=False)[1]                   # the reference
-        np.testing.assert_array_equal(linked_components(n, np.asarray(a), np.asarray(b)), ref)
-
-
 def test_boundary_jumps_are_the_pairwise_integrals():
     """Every pair of touching cells at once, against one GEOS intersection and 5 samples per line part at a
     time (the slow reference)."""

@@ -8,8 +8,8 @@ import dataclasses
 import manifold3d
 import numpy as np
 import shapely
-from sklearn.cluster import DBSCAN
 
+from gsrecon.core.cluster import dbscan
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.cityjson import check_solid
 from gsrecon.geom.footprint import dominant_orientation, solid_from_manifold
@@ -34,7 +34,7 @@ def chimney_boxes(pts: np.ndarray, residual: np.ndarray, theta: float, cfg: Chim
     hi = np.flatnonzero(np.nan_to_num(residual, nan=-np.inf) > cfg.min_height_m)
     if len(hi) < cfg.min_points:
         return []
-    lab = DBSCAN(eps=1.0, min_samples=cfg.min_points).fit_predict(pts[hi, :2])
+    lab = dbscan(pts[hi, :2], 1.0, cfg.min_points)
     c, s = np.cos(theta), np.sin(theta)
     R = np.array([[c, -s], [s, c]])
     out = []

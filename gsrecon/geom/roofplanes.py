@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from gsrecon.core.cluster import dbscan
 from gsrecon.core.errors import InputDataError, check_cloud
 from gsrecon.geom.raster import point_spacing
 
@@ -94,7 +95,6 @@ def extract_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(
                         spacing_m: float | None = None) -> list[RoofPlane]:
     """Planes of a building's points, largest first."""
     import open3d as o3d
-    from sklearn.cluster import DBSCAN
 
     xyz = check_cloud("building", xyz, 3, "plane extraction")
     if spacing_m is None:
@@ -120,7 +120,7 @@ def extract_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(
         agree = np.abs(point_normals[inl] @ normal) >= cos_normal
         inl = inl[agree]
         took = False
-        labels = (DBSCAN(eps=eps, min_samples=3).fit_predict(local[inl, :2]) if len(inl) >= cfg.min_points
+        labels = (dbscan(local[inl, :2], eps, 3) if len(inl) >= cfg.min_points
                   else np.zeros(0, dtype=np.int64))
         for lab in np.unique(labels[labels >= 0]):
             idx = inl[labels == lab]

@@ -36,8 +36,8 @@ import functools
 import math
 
 import numpy as np
-from scipy.spatial import cKDTree
 
+from gsrecon.core.cluster import pieces_within
 from gsrecon.core.errors import ConfigError
 
 
@@ -161,41 +161,6 @@ def boundary_pairs(xy: np.ndarray, labels: np.ndarray, radius: float) -> dict:
         m = key == k
         out[(int(labels[a[m][0]]), int(labels[b[m][0]]))] = (mids[m], np.unique(a[m]), np.unique(b[m]))
     return out
-
-
-def pieces_within(points: np.ndarray, eps: float) -> np.ndarray:
-    """Labels of the connected pieces of ``points`` [N, D] linked within ``eps`` (DBSCAN with one sample
-    per core, the same labels: numbered by their first point), by a k-d tree's pairs and
-    :func:`linked_components`, without DBSCAN's (or a sparse graph's) per-call overhead on the few hundred
-    points of a boundary."""
-    n = len(points)
-    if n == 0:
-        return np.zeros(0, dtype=np.int64)
-    pairs = cKDTree(points).query_pairs(eps, output_type="ndarray")
-    return linked_components(n, pairs[:, 0], pairs[:, 1])
-
-
-def linked_components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Component label of each of ``n`` nodes linked by the edges (a[k], b[k]), numbered in the order of
-    each component's first node (scipy's ``connected_components`` labels): every root takes the smallest
-    root it is linked to, then every node jumps to its root, until no edge links two roots."""
-    lab = np.arange(n)
-    a, b = np.asarray(a, dtype=np.int64), np.asarray(b, dtype=np.int64)
-    while len(a):
-        ra, rb = lab[a], lab[b]
-        split = ra != rb
-        if not split.any():
-            break
-        ra, rb = ra[split], rb[split]
-        low = np.minimum(ra, rb)
-        np.minimum.at(lab, ra, low)                 # roots point to themselves: hook each onto the lower
-        np.minimum.at(lab, rb, low)
-        while True:                                 # pointer jumping to the roots
-            up = lab[lab]
-            if np.array_equal(up, lab):
-                break
-            lab = up
-    return np.unique(lab, return_inverse=True)[1].astype(np.int64)
 
 
 def edges_between(planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, labels: np.ndarray,
