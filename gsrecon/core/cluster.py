@@ -47,8 +47,8 @@ def dbscan(points: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
     """scikit-learn's ``DBSCAN(eps, min_samples).fit_predict(points)``: a point with at least
     ``min_samples`` points within ``eps`` (itself included) is a core point; core points linked within
     ``eps`` make a cluster, numbered in the order of their first core point; a point that is not core takes
-    the first of those clusters with a core point within ``eps`` of it (scikit-learn expands each cluster
-    whole before the next), or -1 (noise)."""
+    the lowest-numbered cluster with a core point within ``eps`` of it (scikit-learn expands one cluster
+    whole, then the next), or -1 (noise)."""
     n = len(points)
     if n == 0:
         return np.zeros(0, dtype=np.int64)
@@ -60,8 +60,7 @@ def dbscan(points: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
     labels = np.full(n, -1, dtype=np.int64)
     if not core.any():
         return labels
-    ids, first = np.unique(comp[core], return_inverse=True)       # components of core points, in order
-    labels[core] = first
+    labels[core] = np.unique(comp[core], return_inverse=True)[1]      # components of core points, in order
     # border points: the lowest cluster among their core neighbours
     ends = np.concatenate([np.column_stack([a, b]), np.column_stack([b, a])])   # (border, core) candidates
     ends = ends[~core[ends[:, 0]] & core[ends[:, 1]]]

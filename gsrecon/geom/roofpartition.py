@@ -44,13 +44,15 @@ def fix_pinches(footprint, cells: list, lab: np.ndarray, planes: list, max_passe
     verts = list(at)
     if not verts:
         return lab
-    xy = np.asarray(verts, dtype=np.float64)
-    on_edge = shapely.distance(footprint.exterior, shapely.points(xy)) < 1e-6
-    verts = [v for v, e in zip(verts, on_edge) if len(at[v]) >= 3 or e]
-    if not verts:
+    points = shapely.points(np.asarray(verts, dtype=np.float64))
+    keep = shapely.distance(footprint.exterior, points) < 1e-6             # on the outline, or met by 3 cells
+    keep |= np.array([len(at[v]) >= 3 for v in verts])
+    if not keep.any():
         return lab
-    disks = shapely.buffer(shapely.points(np.asarray(verts, dtype=np.float64)), 0.05, quad_segs=16)
-    vi = np.repeat(np.arange(len(verts)), [len(at[v]) for v in verts])
+    verts = [v for v, k in zip(verts, keep) if k]
+    disks = shapely.buffer(points[keep], 0.05, quad_segs=16)
+    n_cells = np.array([len(at[v]) for v in verts])
+    vi = np.repeat(np.arange(len(verts)), n_cells)
     ci = np.concatenate([at[v] for v in verts])
     pieces = shapely.intersection(np.asarray(cells, dtype=object)[ci], disks[vi])
     empty = shapely.is_empty(pieces)
@@ -62,7 +64,7 @@ def fix_pinches(footprint, cells: list, lab: np.ndarray, planes: list, max_passe
     gxy = np.full((len(gaps), 2), np.nan)
     gxy[outside] = shapely.get_coordinates(shapely.centroid(gaps[outside]))
     rings = {}
-    start = np.r_[0, np.cumsum([len(at[v]) for v in verts])]
+    start = np.r_[0, np.cumsum(n_cells)]
     for k, v in enumerate(verts):
         items = [(math.atan2(pxy[j, 1] - v[1], pxy[j, 0] - v[0]), int(ci[j])) for j in range(start[k], start[k + 1])
                  if not empty[j]]

@@ -422,4 +422,3 @@ def _components(lab: np.ndarray, neigh: dict) -> list[np.ndarray]:
 def _best_plane(planes, p: np.ndarray, cap: float) -> int:
     cost = [np.minimum(np.abs(p[:, 2] - plane_z(n, d, p[:, :2])), cap).mean() for n, d in planes]
     return int(np.argmin(cost))
-
