@@ -133,7 +133,7 @@ def test_run_config_and_stage_list_come_from_the_stage_table(capsys):
     for step in STEPS:
         stage = STAGES[step.stage]
         assert step.section is None or stage.config is getattr(RunConfig(), step.section).__class__
-        assert stage.built == (stage.run is not None) and (stage.built or stage.issue)
+        assert stage.built == (stage.runner is not None) and (stage.built or stage.issue)
     assert main(["stages"]) == 0
     listed = [line.split()[0] for line in capsys.readouterr().out.splitlines()[2:]]
     assert listed == [s.name for s in STEPS]

@@ -7,15 +7,14 @@ run the same on a GPU where torch sees one, and are skipped elsewhere."""
 
 import pytest
 import torch
+from test_splat_fit import checker_plane, perturbed, small_cfg, toy_views
 
 from gsrecon.core.errors import ConfigError
 from gsrecon.splat import block
+from gsrecon.splat.config import DensifyConfig, ExportConfig, PropagationConfig
 from gsrecon.splat.device import resolve_device, trainer_device
-from gsrecon.splat.export import ExportConfig, depth_points
+from gsrecon.splat.export import depth_points
 from gsrecon.splat.lightning import SplatModule, evaluate_views
-from gsrecon.splat.propagation import PropagationConfig
-from gsrecon.splat.strategy import DensifyConfig
-from test_splat_fit import checker_plane, perturbed, small_cfg, toy_views
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="torch sees no CUDA GPU")
 
@@ -100,7 +99,7 @@ def test_fit_and_export_on_cuda_agree_with_the_cpu(tmp_path):
 
 
 def test_ray_tasks_must_reserve_the_gpus_a_cuda_fit_uses(caplog):
-    from gsrecon.splat.executors import RayConfig
+    from gsrecon.splat.config import RayConfig
     from gsrecon.splat.fit import _check_ray_device
 
     with pytest.raises(ConfigError, match="--ray-gpus"):

@@ -7,22 +7,21 @@ import json
 import numpy as np
 import pytest
 import torch
+from tolerances import tol
 
 from gsrecon.cli import main
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.clouds import read_ply
 from gsrecon.core.io.rasters import read_geotiff
 from gsrecon.sfm import PartitionConfig, SfmConfig, partition, run_sfm
-from gsrecon.splat.export import ExportConfig, OrthoConfig, export_dense, export_ortho
-from gsrecon.splat.config import quality_config
+from gsrecon.splat.config import DensifyConfig, ExportConfig, OrthoConfig, quality_config
+from gsrecon.splat.export import export_dense, export_ortho
 from gsrecon.splat.fit import fit
 from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians
-from gsrecon.splat.strategy import DensifyConfig
-from tolerances import tol
 
 
 def tiny_cfg(**kw):
-    from gsrecon.splat.propagation import PropagationConfig
+    from gsrecon.splat.config import PropagationConfig
 
     base = dict(iterations=24, downscale=4, sh_interval=10, normal_from_iter=5, checkpoint_every=12,
                 log_images_every=0, holdout_every=8,

@@ -7,11 +7,12 @@ import math
 import numpy as np
 import pytest
 import torch
+from tolerances import tol
 
 from gsrecon.core.frames import look_at, pixel_rays
+from gsrecon.splat.config import PropagationConfig
 from gsrecon.splat.gaussians import View
-from gsrecon.splat.propagation import PropagationConfig, _Scorer, nearest_sources, new_gaussians, propagate
-from tolerances import tol
+from gsrecon.splat.propagation import _Scorer, nearest_sources, new_gaussians, propagate
 
 W, H, F = 64, 48, 80.0
 K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])

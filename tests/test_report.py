@@ -15,7 +15,7 @@ from gsrecon.cli import main
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.run_folder import RunFolder
 from gsrecon.eval.cloud import cloud_metrics
-from gsrecon.report import write_report
+from gsrecon.report.write import write_report
 from gsrecon.report.page import format_value
 from gsrecon.viewer import browser
 from helpers import RUN_FOAM

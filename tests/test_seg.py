@@ -101,7 +101,8 @@ def test_training_steps_reduce_the_loss(tiny_town, tmp_path):
 
 def test_onnx_export_parity(tmp_path):
     from gsrecon.seg.export import export_onnx
-    from gsrecon.seg.infer import SegmentConfig, _Runner, predict
+    from gsrecon.seg.infer import _Runner, predict
+    from gsrecon.seg.config import SegmentConfig
 
     torch.manual_seed(0)
     net = UNet(UNetConfig(base_channels=8, depth=3)).eval()
@@ -120,7 +121,8 @@ def test_tiled_prediction_equals_whole_image_away_from_borders(tmp_path):
     """With a network of small receptive field (depth 1: radius about 10 px), every pixel that lies
     at least ``margin`` px inside every tile covering it, and inside the image, gets exactly the value
     of the whole-image prediction: blending adds no seams."""
-    from gsrecon.seg.infer import SegmentConfig, _Runner, predict
+    from gsrecon.seg.infer import _Runner, predict
+    from gsrecon.seg.config import SegmentConfig
 
     torch.manual_seed(0)
     net = UNet(UNetConfig(base_channels=8, depth=1)).eval()
@@ -185,7 +187,8 @@ def test_cli_export_and_segment_keep_georeferencing(tiny_town, tmp_path, capsys)
 
 def test_streamed_geotiff_segmentation_equals_in_memory(tiny_town, tmp_path):
     from gsrecon.core.io.rasters import read_geotiff
-    from gsrecon.seg.infer import SegmentConfig, _Runner, predict, segment
+    from gsrecon.seg.infer import _Runner, predict, segment
+    from gsrecon.seg.config import SegmentConfig
 
     torch.manual_seed(2)
     net = UNet(UNetConfig(base_channels=8, depth=3)).eval()

@@ -214,7 +214,8 @@ def test_mixed_data_module_fine_tunes_and_logs_both_validations(tiny_town, tmp_p
 
 def test_onnx_records_the_gsd_and_segment_resamples_to_it(tmp_path):
     from gsrecon.seg.export import ModelMeta, export_onnx, read_onnx_meta
-    from gsrecon.seg.infer import SegmentConfig, _Runner, predict
+    from gsrecon.seg.infer import _Runner, predict
+    from gsrecon.seg.config import SegmentConfig
 
     import cv2
 

@@ -6,18 +6,18 @@ import math
 import numpy as np
 import pytest
 import torch
+from tolerances import tol
 
 from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.frames import RasterGrid, look_at
 from gsrecon.splat.artifacts import crop_box
 from gsrecon.splat.block import split_views, train
-from gsrecon.splat.config import FitConfig, quality_config
-from gsrecon.splat.export import ExportConfig, gaussian_points, render_ortho
+from gsrecon.splat.config import DensifyConfig, ExportConfig, FitConfig, quality_config
+from gsrecon.splat.export import gaussian_points, render_ortho
 from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians, View
 from gsrecon.splat.lightning import evaluate_views, pl, view_order
 from gsrecon.splat.losses import depth_normals, depth_to_points, expected_depth, psnr, ssim
-from gsrecon.splat.strategy import DensifyConfig, Densifier, replace_parameters
-from tolerances import tol
+from gsrecon.splat.strategy import Densifier, replace_parameters
 
 
 def checker_plane(n=24, size=8.0, z=0.0, seed=0):

@@ -18,7 +18,7 @@ from gsrecon.pipeline.run import load_run_config, run
 from gsrecon.viewer import browser
 from gsrecon.viewer.place import DEFAULT_ORIGIN, Placement
 from gsrecon.viewer.serve import SiteServer
-from gsrecon.viewer.site import cesium_missing, find_cesium
+from gsrecon.viewer.config import cesium_missing, find_cesium
 from gsrecon.viewer.tiles import SURFACE_RGBA
 from helpers import RUN_FOAM
 

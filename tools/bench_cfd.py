@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     from gsrecon.cfd.grid import ratio_rasters
     from gsrecon.cfd.run import run_case
     from gsrecon.pipeline.run import SYNTH_STATION
-    from gsrecon.pipeline.stages_results import run_cfd
+    from gsrecon.pipeline.runs.cfd import run_cfd
     from gsrecon.core.io.atomic import write_json
     from gsrecon.core.runtime import configure_threads
 

@@ -40,8 +40,8 @@ def evaluate(pred_xyz, gt_xyz, thresholds=(0.2, 0.5)):
 
 def aligned(pred_xyz, gt_xyz):
     """pred moved by a scaled ICP onto gt (identity start), and the similarity found."""
-    from gsrecon.fusion.register import RegisterConfig, icp
     from gsrecon.core.similarity import Similarity
+    from gsrecon.fusion.register import RegisterConfig, icp
 
     cfg = RegisterConfig(icp_thresholds_m=(1.0, 0.5, 0.25), icp_method="point_to_point", voxel_m=0.25,
                          icp_max_iterations=300, icp_tolerance_m=1e-3)
@@ -67,11 +67,10 @@ def gps_placement(sfm_dir: pathlib.Path, cameras_json: pathlib.Path):
 def run(args) -> dict:
     from gsrecon.core.io.clouds import read_ply
     from gsrecon.sfm import PartitionConfig, SfmConfig, partition, run_sfm
-    from gsrecon.splat.export import ExportConfig, export_dense
-    from gsrecon.splat.config import quality_config
+    from gsrecon.splat.config import ExportConfig, PropagationConfig, quality_config
     from gsrecon.splat.device import resolve_device
+    from gsrecon.splat.export import export_dense
     from gsrecon.splat.fit import fit
-    from gsrecon.splat.propagation import PropagationConfig
     from gsrecon.synth import preset, synthesize
 
     work = pathlib.Path(args.work)

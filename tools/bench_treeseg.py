@@ -47,7 +47,8 @@ def make_ortho(src: str, n: int, out: str) -> float:
 def run_one(spec: dict) -> dict:
     """`gsrecon segment` file to file (streamed GeoTIFF in and out), timed; peak RSS rise."""
     from gsrecon.core.io.rasters import geotiff_info
-    from gsrecon.seg.infer import SegmentConfig, _Runner, segment
+    from gsrecon.seg.infer import _Runner, segment
+    from gsrecon.seg.config import SegmentConfig
 
     _Runner(spec["model"])  # load the runtime libraries before the baseline
     geotiff_info(spec["ortho_big"])  # load GDAL before the baseline

@@ -21,7 +21,8 @@ import numpy as np
 def main(argv=None) -> int:
     from gsrecon.core.frames import RasterGrid
     from gsrecon.eval.masks import mask_metrics
-    from gsrecon.seg.infer import SegmentConfig, _Runner, predict
+    from gsrecon.seg.infer import _Runner, predict
+    from gsrecon.seg.config import SegmentConfig
     from gsrecon.synth import preset
     from gsrecon.synth.render import Renderer
     from gsrecon.synth.scene import CROWN, ROOF, TERRAIN, TRUNK, build_scene

@@ -28,7 +28,8 @@ def main(argv=None) -> int:
 
     from gsrecon.core.io.rasters import write_geotiff
     from gsrecon.seg.data import read_ortho
-    from gsrecon.seg.infer import SegmentConfig, _Runner, predict
+    from gsrecon.seg.infer import _Runner, predict
+    from gsrecon.seg.config import SegmentConfig
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("orthos", nargs="+")

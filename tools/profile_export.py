@@ -25,7 +25,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from gsrecon.core.runtime import configure_threads
-    from gsrecon.splat.export import ExportConfig, block_views, depth_points, load_block_gaussians, read_fit
+    from gsrecon.splat.config import ExportConfig
+    from gsrecon.splat.export import block_views, depth_points, load_block_gaussians, read_fit
 
     configure_threads()
     cfg = ExportConfig()

@@ -76,7 +76,7 @@ def cmd_grid(args) -> int:
 
 
 def register(sub) -> None:
-    c = command(sub, "cfd", cmd_cfd, "urban wind: OpenFOAM cases per wind direction around the buildings, solved")
+    c = command(sub, "cfd", cmd_cfd)
     c.add_argument("buildings", help="the buildings stage's folder, a CityJSON file of closed solids, or an "
                                      "STL/OBJ/PLY whose bodies are the buildings")
     c.add_argument("--out", required=True, help="folder for one case per direction (wind_DDD/) and cfd.json")
@@ -90,8 +90,7 @@ def register(sub) -> None:
     c.add_argument("--iterations", type=int, help="simpleFoam's iteration cap")
     c.add_argument("--processes", type=int, help="MPI ranks")
     c.add_argument("--restart", action="store_true", help="write the cases again instead of resuming them")
-    m = command(sub, "cfd-comfort", cmd_comfort, "pedestrian comfort at the monitoring points from a station's "
-                                                 "wind records (Weibull per direction, eq. 20)")
+    m = command(sub, "cfd-comfort", cmd_comfort)
     m.add_argument("cfd", help="the folder gsrecon cfd wrote (cfd.json and its solved cases)")
     m.add_argument("--wind", help="station CSV (direction_deg, speed_ms); default: the shipped synthetic year")
     m.add_argument("--out", required=True, help="folder for comfort.csv and comfort.json")
@@ -99,14 +98,12 @@ def register(sub) -> None:
     m.add_argument("--criteria", choices=["paper", "nen8100", "lawson"],
                    help="Table 4 of the paper, NEN 8100, or Lawson LDDC")
     m.add_argument("--ortho", help="an orthophoto (GeoTIFF in the cases' CRS) under comfort.png")
-    k = command(sub, "cfd-grid", cmd_grid, "the speed ratio at pedestrian level on a raster (ordinary kriging "
-                                           "of the monitoring points; variogram by leave-one-out)")
+    k = command(sub, "cfd-grid", cmd_grid)
     k.add_argument("cfd", help="the folder gsrecon cfd wrote")
     k.add_argument("--out", required=True, help="folder for ratio_DDD.tif and grid.json")
     k.add_argument("--direction", type=float, help="only this wind direction (default: every case)")
     k.add_argument("--gsd", type=float, help="raster cell (m), default 2")
-    g = command(sub, "cfd-gci", cmd_gci, "grid convergence index over three solved cases (coarse, base, fine)",
-                config=False)
+    g = command(sub, "cfd-gci", cmd_gci, config=False)
     g.add_argument("coarse")
     g.add_argument("base")
     g.add_argument("fine")

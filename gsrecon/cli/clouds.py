@@ -39,7 +39,7 @@ def cmd_buildings(args) -> int:
 
 
 def register(sub) -> None:
-    gr = command(sub, "ground", cmd_ground, "ground / non-ground classification and DTM (CSF + re-test)")
+    gr = command(sub, "ground", cmd_ground)
     gr.add_argument("cloud", help=".las, .laz or .ply")
     gr.add_argument("--out", required=True, help="folder for ground.las, dtm.tif, report.json/.md")
     gr.add_argument("--crs", help=CRS_HELP)
@@ -47,8 +47,7 @@ def register(sub) -> None:
                     help="the cloud's class 2 (ground): auto takes it when at least 1 %% of the points carry it "
                          "(the default), use requires it, ignore runs the ground filter")
 
-    bu = command(sub, "buildings", cmd_buildings,
-                 "building solids from a cloud (LoD2.2 over the roof planes, LoD1.2 boxes where that fails)")
+    bu = command(sub, "buildings", cmd_buildings)
     bu.add_argument("cloud", help=".las, .laz or .ply in a projected metric frame")
     bu.add_argument("--out", required=True, help="folder for buildings.city.json/.obj/.stl, footprints.geojson, ...")
     bu.add_argument("--ground", help="the cloud's ground result (a folder written by gsrecon ground); without it "

@@ -10,6 +10,7 @@ import time
 
 import yaml
 
+from gsrecon.cli.commands import help_of
 from gsrecon.core.config import from_dict, merge, parse_overrides, read_yaml, to_dict
 from gsrecon.pipeline.stage import StageReport
 from gsrecon.pipeline.stages import STAGES
@@ -27,9 +28,10 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--verbose", "-v", action="store_true", help="debug logging")
 
 
-def command(sub, name: str, func, help: str, *, config: bool = True, **kw) -> argparse.ArgumentParser:
-    """A subcommand with the shared options (``--config``/``--set`` when it has a config, ``-q``/``-v``)."""
-    p = sub.add_parser(name, help=help, **kw)
+def command(sub, name: str, func, help: str | None = None, *, config: bool = True, **kw) -> argparse.ArgumentParser:
+    """A subcommand with the shared options (``--config``/``--set`` when it has a config, ``-q``/``-v``); its
+    help line is the command table's (:data:`gsrecon.cli.commands.COMMANDS`) unless ``help`` gives one."""
+    p = sub.add_parser(name, help=help or help_of(name), **kw)
     if config:
         add_config(p)
     add_common(p)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pathlib
 
+from gsrecon.cli.commands import help_of
 from gsrecon.cli.common import add_common, command, table
 from gsrecon.core.crs import common_crs, require_metric
 from gsrecon.core.io import write_json
@@ -59,7 +60,7 @@ def cmd_evaluate_buildings(args) -> int:
 
 
 def register(sub) -> None:
-    ev = sub.add_parser("evaluate", help="metrics against ground truth")
+    ev = sub.add_parser("evaluate", help=help_of("evaluate"))
     evs = ev.add_subparsers(dest="what", required=True)
     ec = evs.add_parser("cloud", help="accuracy, completeness, precision/recall/F-score of a cloud")
     ec.add_argument("--pred", required=True)

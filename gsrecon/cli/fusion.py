@@ -120,26 +120,25 @@ def _has_faces(path: pathlib.Path) -> bool:
 
 
 def register(sub) -> None:
-    rg = command(sub, "register", cmd_register, "register a source cloud onto a target (similarity + ICP)")
+    rg = command(sub, "register", cmd_register)
     rg.add_argument("--source", required=True)
     rg.add_argument("--target", required=True)
     rg.add_argument("--pairs", help="CSV name,xs,ys,zs,xt,yt,zt of homonymous points")
     rg.add_argument("--out", required=True, help="folder for transform.json and the registered cloud")
 
-    fu = command(sub, "fuse", cmd_fuse, "fuse registered clouds (denser source wins per cell)")
+    fu = command(sub, "fuse", cmd_fuse)
     fu.add_argument("clouds", nargs="+")
     fu.add_argument("--out", required=True)
 
-    me = command(sub, "mesh", cmd_mesh, "mesh a cloud (Poisson or ball pivoting)")
+    me = command(sub, "mesh", cmd_mesh)
     me.add_argument("cloud")
     me.add_argument("--out", required=True, help=".ply, .obj or .stl")
 
-    pr = command(sub, "precision", cmd_precision, "model vs field distances: delta and sigma (Table 1 layout)",
-                 config=False)
+    pr = command(sub, "precision", cmd_precision, config=False)
     pr.add_argument("--model", required=True, help="CSV name,x,y,z of points picked on the model")
     pr.add_argument("--measured", required=True, help="CSV from,to,measured_m of field distances")
     pr.add_argument("--out", help="write OUT.csv and OUT.md")
 
-    di = command(sub, "distances", cmd_distances, "cloud-to-cloud or cloud-to-mesh distances", config=False)
+    di = command(sub, "distances", cmd_distances, config=False)
     di.add_argument("a", help="cloud")
     di.add_argument("b", help="reference cloud, or mesh (.obj/.stl/.ply with faces)")

@@ -1,17 +1,12 @@
-"""The image stages: ``sfm``, ``partition``, ``fit``, ``export``, ``segment``, and the tree model's
-``train-treeseg`` and ``export-onnx``."""
+"""The image stages: ``sfm``, ``partition``, ``fit``, ``export``, ``segment``, and ``canopy`` (the tree
+model's labels from lidar)."""
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 
 from gsrecon.cli.common import command, flag_values, run_stage, stage_config
-from gsrecon.geom.canopy import canopy_labels
-from gsrecon.seg.export import export_onnx, load_checkpoint
-from gsrecon.seg.train import cli_main
-from gsrecon.splat.device import DEVICES
-from gsrecon.splat.executors import RayConfig
+from gsrecon.splat.config import DEVICES, RayConfig
 
 
 def cmd_sfm(args) -> int:
@@ -65,19 +60,8 @@ def cmd_canopy(args) -> int:
     return 0
 
 
-def cmd_train_treeseg(args) -> int:
-    cli_main(args.lightning_args, point_labeller=canopy_labels)
-    return 0
-
-
-def cmd_export_onnx(args) -> int:
-    worst = export_onnx(load_checkpoint(args.checkpoint), args.out, opset=args.opset)
-    print(f"exported {args.checkpoint} -> {args.out} (ONNX Runtime vs PyTorch: max |diff| {worst:.2e})")
-    return 0
-
-
 def register(sub) -> None:
-    sf = command(sub, "sfm", cmd_sfm, "images -> georeferenced sparse model (pycolmap)")
+    sf = command(sub, "sfm", cmd_sfm)
     sf.add_argument("images")
     sf.add_argument("--out", required=True)
     sf.add_argument("--cameras", help="cameras.json with K, poses and GPS centres (default: IMAGES/../cameras.json)")
@@ -86,11 +70,11 @@ def register(sub) -> None:
                                    "IMAGES/../gcp_list.txt when present)")
     sf.add_argument("--crs", help="projected CRS for the photos' GPS, e.g. EPSG:2056 (default: the site's UTM zone)")
 
-    pa = command(sub, "partition", cmd_partition, "split the sparse model into blocks and assign images")
+    pa = command(sub, "partition", cmd_partition)
     pa.add_argument("sfm", help="folder written by gsrecon sfm")
     pa.add_argument("--out", required=True)
 
-    fi = command(sub, "fit", cmd_fit, "per-block Gaussian-splatting training (Lightning, checkpoints, TensorBoard)")
+    fi = command(sub, "fit", cmd_fit)
     fi.add_argument("blocks", help="blocks.json written by gsrecon partition (or its folder)")
     fi.add_argument("--out", required=True, help="folder for fit.json and one folder per block")
     fi.add_argument("--block", help="fit only this block id")
@@ -103,33 +87,22 @@ def register(sub) -> None:
     fi.add_argument("--ray-cpus", type=int, default=1, help="CPUs per block task")
     fi.add_argument("--ray-gpus", type=float, default=0.0, help="GPUs per block task")
 
-    ex = command(sub, "export", cmd_export, "dense cloud, true orthophoto and DSM from fitted blocks")
+    ex = command(sub, "export", cmd_export)
     ex.add_argument("fit", help="folder written by gsrecon fit")
     ex.add_argument("--out", help="dense cloud (.ply, .las, .laz)")
     ex.add_argument("--ortho", help="folder for ortho.tif, dsm.tif, ortho.json")
     ex.add_argument("--gsd", type=float, default=0.1, help="orthophoto / DSM ground sample distance (m)")
     ex.add_argument("--device", help=f"torch device of the depth maps: {DEVICES} (default: the config's, auto)")
 
-    sg = command(sub, "segment", cmd_segment, "tree mask of an orthophoto (sliding window, ONNX Runtime or PyTorch)")
+    sg = command(sub, "segment", cmd_segment)
     sg.add_argument("ortho")
     sg.add_argument("--model", required=True, help=".onnx (ONNX Runtime) or a checkpoint (PyTorch)")
     sg.add_argument("--out", required=True, help=".tif keeps the georeferencing; .png writes a sidecar .json")
     sg.add_argument("--crs", help="the CRS of an orthophoto that names none, e.g. EPSG:2056")
     sg.add_argument("--bands", help="the orthophoto's bands to read as R,G,B (1-based), e.g. 1,2,3 for RGBA or RGBN")
 
-    ca = command(sub, "canopy", cmd_canopy, "tree-canopy labels from classified lidar on an orthophoto's grid")
+    ca = command(sub, "canopy", cmd_canopy)
     ca.add_argument("cloud", help=".las, .laz or .ply (ASPRS classes 2 and 3-5 used where plausible)")
     ca.add_argument("--ortho", required=True, help="the orthophoto (GeoTIFF) whose grid and CRS the labels take")
     ca.add_argument("--out", required=True, help="folder for canopy.tif and report.json")
     ca.add_argument("--classes", choices=["auto", "use", "ignore"], help="the cloud's classes (default auto)")
-
-    tt = sub.add_parser("train-treeseg", help="train the tree U-Net (LightningCLI: fit --config configs/treeseg.yaml)",
-                        add_help=False)
-    tt.add_argument("lightning_args", nargs=argparse.REMAINDER)
-    tt.set_defaults(func=cmd_train_treeseg, quiet=False, verbose=False)
-
-    eo = command(sub, "export-onnx", cmd_export_onnx, "checkpoint -> ONNX, checked against PyTorch with ONNX Runtime",
-                 config=False)
-    eo.add_argument("checkpoint")
-    eo.add_argument("--out", required=True)
-    eo.add_argument("--opset", type=int, default=17)

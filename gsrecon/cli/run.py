@@ -45,7 +45,7 @@ def cmd_stages(args) -> int:
 
 
 def register(sub) -> None:
-    r = command(sub, "run", cmd_run, "run the pipeline stages in one run folder")
+    r = command(sub, "run", cmd_run)
     r.add_argument("--out", required=True, help="run folder, e.g. runs/demo")
     data = r.add_argument_group("the user's data (without any: the synthetic town)")
     data.add_argument("--images", help="folder of photos (georeferenced by their EXIF/XMP GPS or --gcps)")
@@ -56,4 +56,4 @@ def register(sub) -> None:
                                       "own frame")
     data.add_argument("--ortho", help="orthophoto (GeoTIFF) for the tree mask")
     data.add_argument("--crs", help="CRS to work in, e.g. EPSG:2056 (default: the lidar's, else the photos' UTM zone)")
-    command(sub, "stages", cmd_stages, "list the stages: built or not, config section, inputs, outputs", config=False)
+    command(sub, "stages", cmd_stages, config=False)

@@ -40,14 +40,14 @@ def cmd_serve(args) -> int:
 
 
 def register(sub) -> None:
-    r = command(sub, "report", cmd_report, "HTML report of a run folder (stage table, pictures, building tables)")
+    r = command(sub, "report", cmd_report)
     r.add_argument("run", help="a run folder (gsrecon run --out RUN)")
     r.add_argument("--out", help="the report's folder (default: RUN/report)")
-    v = command(sub, "viewer", cmd_viewer, "offline web viewer (CesiumJS) of a run folder")
+    v = command(sub, "viewer", cmd_viewer)
     v.add_argument("run", help="a run folder (gsrecon run --out RUN)")
     v.add_argument("--out", required=True, help="the site's folder")
     v.add_argument("--serve", type=int, metavar="PORT", help="then serve the site on http://127.0.0.1:PORT/")
     v.add_argument("--cesium", help="a CesiumJS Build/Cesium folder (default: GSRECON_CESIUM, else node_modules)")
-    s = command(sub, "serve", cmd_serve, "serve a viewer site on http://127.0.0.1:PORT/", config=False)
+    s = command(sub, "serve", cmd_serve, config=False)
     s.add_argument("site", help="a viewer site (gsrecon viewer ... --out SITE, or RUN/viewer)")
     s.add_argument("--port", type=int, default=8000)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from gsrecon.cli.commands import help_of
 from gsrecon.cli.common import add_common, add_config, command, run_stage, stage_config
 from gsrecon.core.io.cityjson import validate_cityjson
 from gsrecon.synth.config import PRESETS
@@ -25,7 +26,7 @@ def cmd_validate(args) -> int:
 
 
 def register(sub) -> None:
-    s = sub.add_parser("synth", help="write a synthetic UAV town and its ground truth")
+    s = sub.add_parser("synth", help=help_of("synth"))
     s.add_argument("--preset", choices=sorted(PRESETS), default=None)
     s.add_argument("--seed", type=int, default=None)
     add_config(s)
@@ -33,7 +34,6 @@ def register(sub) -> None:
     add_common(s)
     s.set_defaults(func=cmd_synth)
 
-    v = command(sub, "validate", cmd_validate, "validate a CityJSON file (schema, references, watertight solids)",
-                config=False)
+    v = command(sub, "validate", cmd_validate, config=False)
     v.add_argument("file")
     v.add_argument("--schema-only", action="store_true")

@@ -34,7 +34,7 @@ from gsrecon.core.workspace import Workspace
 from gsrecon.pipeline import scores
 from gsrecon.pipeline.stage import Stage, StageReport
 from gsrecon.pipeline.stages import STAGES
-from gsrecon.viewer.site import cesium_missing
+from gsrecon.viewer.config import cesium_missing
 
 log = logging.getLogger(__name__)
 

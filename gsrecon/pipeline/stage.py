@@ -1,5 +1,6 @@
-"""A stage of the package as data: :class:`Stage` (name, config type, inputs, outputs, ``run``, summary) and
-:class:`StageReport`, what a ``run`` returns. The command line and ``gsrecon run`` call the same ``run``."""
+"""A stage of the package as data: :class:`Stage` (name, config type, inputs, outputs, where its ``run`` is,
+summary) and :class:`StageReport`, what a ``run`` returns. The command line and ``gsrecon run`` call the same
+``run``."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import pathlib
 from typing import Any, Callable
 
 from gsrecon.core.config import from_dict
+from gsrecon.core.lazy import resolve
 
 
 @dataclasses.dataclass
@@ -26,8 +28,10 @@ class StageReport:
 @dataclasses.dataclass(frozen=True)
 class Stage:
     """One stage. ``inputs`` name what ``run`` reads (``?`` marks an optional one), ``outputs`` the files it
-    writes in its folder. ``run(inputs, out_dir, cfg, **options) -> StageReport``; ``options`` are run
-    options of the command line that are not configuration (a block id, an executor). ``summary(report)`` is
+    writes in its folder. ``runner`` is where its run function is (``"module:function"``), imported when the
+    stage runs, so that the table, its configs and the command line load none of the stages' libraries
+    (:mod:`gsrecon.pipeline.runs`). ``run(inputs, out_dir, cfg, **options) -> StageReport``; ``options`` are
+    run options of the command line that are not configuration (a block id, an executor). ``summary(report)`` is
     the one line the command line and the run table print. ``preset``: the config key that names a preset,
     and the function that makes the preset's config (``synth.preset``, ``fit.quality``)."""
 
@@ -36,7 +40,7 @@ class Stage:
     config: type | None
     inputs: tuple[str, ...]
     outputs: tuple[str, ...]
-    run: Callable[..., StageReport] | None
+    runner: str | None
     summary: Callable[[StageReport], str] = lambda report: ""
     preset: tuple[str, Callable[[str], Any]] | None = None
     issue: str = ""
@@ -44,7 +48,13 @@ class Stage:
 
     @property
     def built(self) -> bool:
-        return self.run is not None
+        return self.runner is not None
+
+    def run(self, inputs: dict, out: pathlib.Path, cfg, **options) -> StageReport:
+        """The stage's run function (its module imported now) called on ``inputs``, writing into ``out``."""
+        if self.runner is None:
+            raise NotImplementedError(f"stage {self.name} is not built yet ({self.issue})")
+        return resolve(self.runner)(inputs, out, cfg, **options)
 
     def make_config(self, data: dict | None, *, source: str | None, prefix: str = "", default_preset: str | None = None):
         """The stage's config from a mapping (its section of a YAML file plus overrides): the preset named by

@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import pathlib
-from typing import Literal
 
 import numpy as np
 
@@ -30,21 +29,12 @@ from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.rasters import (TIFF_SUFFIXES, GeoTiffReader, read_image, read_raster, write_geotiff,
                                      write_grid_sidecar, write_image)
 from gsrecon.core.runtime import num_threads
+from gsrecon.seg.config import SegmentConfig
 from gsrecon.seg.data import select_bands
 from gsrecon.seg.export import ModelMeta, load_checkpoint
 
 log = logging.getLogger(__name__)
 GSD_TOLERANCE = 0.05    # relative: closer than this to the model's GSD, the orthophoto is not resampled
-
-
-@dataclasses.dataclass(frozen=True)
-class SegmentConfig:
-    tile_px: int = 256      # model pixels; measured fastest on 2 CPU threads (cache); Dice unchanged vs 512
-    overlap_px: int = 32    # model pixels; 16 is 25 % faster, but Dice on the demo's rendered orthophoto drops 0.707 -> 0.648
-    batch_size: int = 8
-    threshold: float = 0.5
-    output: Literal["mask", "probability"] = "mask"
-    bands: tuple[int, ...] | None = None    # 1-based bands of the orthophoto to read as R, G, B
 
 
 class _Runner:

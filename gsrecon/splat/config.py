@@ -1,4 +1,7 @@
-"""The fit's configuration: :class:`FitConfig` and its quality presets (``draft``, ``default``, ``high``)."""
+"""The splatting stages' configuration, free of torch so that the stage table and the command line read it
+at no cost: the fit's :class:`FitConfig` (with :class:`DensifyConfig` and :class:`PropagationConfig`) and its
+quality presets (``draft``, ``default``, ``high``), the export's :class:`ExportConfig` and :class:`OrthoConfig`,
+and the Ray executor's :class:`RayConfig`."""
 
 from __future__ import annotations
 
@@ -6,8 +9,56 @@ import dataclasses
 from typing import Literal
 
 from gsrecon.core.errors import ConfigError
-from gsrecon.splat.propagation import PropagationConfig
-from gsrecon.splat.strategy import DensifyConfig
+
+DEVICES = "auto, cpu, cuda or cuda:N"     # what a config's ``device`` may name (gsrecon.splat.device)
+
+
+@dataclasses.dataclass(frozen=True)
+class DensifyConfig:
+    start_iter: int = 100
+    stop_iter: int = 1500
+    interval: int = 100               # densify every this many iterations (the paper: 150)
+    grad_threshold: float = 0.0002    # mean NDC gradient that triggers clone/split
+    clone_scale_ratio: float = 0.01   # clone when the largest scale <= this x scene extent, else split
+    split_factor: float = 1.6         # split children have scales / this
+    prune_opacity: float = 0.005
+    prune_scale_ratio: float = 0.1    # prune Gaussians larger than this x scene extent
+    reset_interval: int = 1000        # opacity reset every this many iterations (0 = never)
+    reset_opacity: float = 0.01
+    max_gaussians: int = 300_000      # never grow beyond this many
+
+    def __post_init__(self):
+        if self.interval < 1 or self.start_iter < 0 or self.stop_iter < self.start_iter:
+            raise ConfigError("densify: interval >= 1 and 0 <= start_iter <= stop_iter required")
+        if self.grad_threshold <= 0 or not 0 < self.prune_opacity < 1:
+            raise ConfigError("densify: grad_threshold > 0 and 0 < prune_opacity < 1 required")
+
+
+
+@dataclasses.dataclass(frozen=True)
+class PropagationConfig:
+    interval: int = 0                 # propagate every this many iterations (0 = off)
+    start_iter: int = 300
+    stop_iter: int = 1200
+    n_sources: int = 3                # nearest views by camera centre used for scoring
+    passes: int = 3                   # red-black passes
+    patch_radius_px: int = 3          # patch (2r+1)^2 sampled with stride 2
+    far_px: int = 5
+    n_random: int = 2                 # random perturbations per pixel and pass
+    perturb_normal_deg: float = 10.0
+    perturb_depth_ratio: float = 0.02
+    ncc_min: float = 0.6
+    min_consistent: int = 2
+    rel_depth_threshold: float = 0.02
+    max_new: int = 4000               # new Gaussians per propagation
+    new_opacity: float = 0.3
+
+    def __post_init__(self):
+        if self.interval < 0 or self.passes < 1 or self.n_sources < 1:
+            raise ConfigError("propagation: interval >= 0, passes >= 1, n_sources >= 1 required")
+        if self.min_consistent > self.n_sources:
+            raise ConfigError("propagation.min_consistent cannot exceed n_sources")
+
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,3 +116,57 @@ def quality_config(quality: str, **overrides) -> FitConfig:
     if quality not in QUALITY:
         raise ConfigError(f"unknown fit quality {quality!r}; choose from {', '.join(QUALITY)}")
     return FitConfig(quality=quality, **{**QUALITY[quality], **overrides})
+
+
+@dataclasses.dataclass(frozen=True)
+class ExportConfig:
+    source: Literal["depth", "centres"] = "depth"
+    # centres
+    min_opacity: float = 0.5
+    max_scale_m: float = 1.0          # largest axis of a kept Gaussian
+    disc_samples: int = 0             # extra points per kept Gaussian on its disc
+    # depth
+    n_neighbours: int = 4             # views a depth point is checked in
+    min_views: int = 1                # ... and must agree with in at least this many
+    consistency_rel: float = 0.01     # relative depth agreement
+    pixel_stride: int = 1             # back-project every n-th pixel (per axis)
+    downscale: int = 0                # depth maps from the images down-sampled so; 0 = auto: twice the
+                                      # training resolution (half its down-sampling), at most full
+    passes: int = 3                   # red-black propagation passes per depth map
+    crop: bool = True                 # keep each block's core box only
+    seed: int = 0
+    device: str = "auto"              # where the depth maps are rendered and propagated (gsrecon.splat.device)
+
+    def __post_init__(self):
+        if not 0 <= self.min_opacity < 1 or self.max_scale_m <= 0 or self.disc_samples < 0:
+            raise ConfigError("export: 0 <= min_opacity < 1, max_scale_m > 0, disc_samples >= 0 required")
+        if self.source not in ("depth", "centres"):
+            raise ConfigError(f"export.source must be depth or centres, got {self.source!r}")
+        if self.min_views > self.n_neighbours or self.pixel_stride < 1 or self.consistency_rel <= 0:
+            raise ConfigError("export: min_views <= n_neighbours, pixel_stride >= 1, consistency_rel > 0 required")
+        if self.downscale < 0 or self.passes < 1:
+            raise ConfigError(f"export: downscale >= 0 (0 = auto) and passes >= 1 required, got "
+                              f"{self.downscale}, {self.passes}")
+
+
+
+@dataclasses.dataclass(frozen=True)
+class OrthoConfig:
+    gsd_m: float = 0.1
+    min_alpha: float = 0.5
+    tile_px: int = 512
+    tile_size: int | None = None      # None: chosen per tile of the orthophoto (choose_tile_size)
+
+    def __post_init__(self):
+        if self.gsd_m <= 0 or self.tile_px < 16 or not 0 < self.min_alpha <= 1:
+            raise ConfigError("ortho: gsd_m > 0, tile_px >= 16, 0 < min_alpha <= 1 required")
+
+
+
+@dataclasses.dataclass(frozen=True)
+class RayConfig:
+    address: str | None = None       # None: start a local instance; "auto" or "ray://host:port": join a cluster
+    cpus_per_task: int = 1
+    gpus_per_task: float = 0.0
+    max_retries: int = 2
+

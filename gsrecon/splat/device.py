@@ -11,8 +11,7 @@ from __future__ import annotations
 import torch
 
 from gsrecon.core.errors import ConfigError
-
-DEVICES = "auto, cpu, cuda or cuda:N"
+from gsrecon.splat.config import DEVICES
 
 
 def resolve_device(spec: str | None = "auto") -> torch.device:

@@ -8,23 +8,15 @@ checkpoint; an exception raised by the block itself (bad input) is not retried.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import os
 import pathlib
 
 from gsrecon.core.parallel import ray_session
 from gsrecon.splat.block import fit_block
+from gsrecon.splat.config import RayConfig
 
 log = logging.getLogger(__name__)
-
-
-@dataclasses.dataclass(frozen=True)
-class RayConfig:
-    address: str | None = None       # None: start a local instance; "auto" or "ray://host:port": join a cluster
-    cpus_per_task: int = 1
-    gpus_per_task: float = 0.0
-    max_retries: int = 2
 
 
 def fit_blocks_ray(blocks: list[dict], sfm_dir, out, cfg, *, holdout=(), images_dir=None, resume: bool = True,

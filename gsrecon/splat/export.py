@@ -28,66 +28,23 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
-from typing import Literal
 
 import numpy as np
 
-from gsrecon.core.errors import ConfigError, InputDataError
+from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.atomic import write_json
 from gsrecon.core.io.clouds import PointCloud, write_cloud
 from gsrecon.core.io.rasters import write_geotiff
 from gsrecon.core.runtime import progress
 from gsrecon.splat.artifacts import crop_box, load_block_gaussians, merged_gaussians, model_crs, read_blocks, read_fit
+from gsrecon.splat.config import ExportConfig, OrthoConfig, PropagationConfig
 from gsrecon.splat.device import resolve_device
 from gsrecon.splat.losses import depth_to_points, expected_depth
 from gsrecon.splat.projection import quat_to_rotmat
-from gsrecon.splat.propagation import PropagationConfig, nearest_sources, propagate
+from gsrecon.splat.propagation import nearest_sources, propagate
 from gsrecon.splat.rasterizer import rasterize
 from gsrecon.splat.views import load_views
-
-
-@dataclasses.dataclass(frozen=True)
-class ExportConfig:
-    source: Literal["depth", "centres"] = "depth"
-    # centres
-    min_opacity: float = 0.5
-    max_scale_m: float = 1.0          # largest axis of a kept Gaussian
-    disc_samples: int = 0             # extra points per kept Gaussian on its disc
-    # depth
-    n_neighbours: int = 4             # views a depth point is checked in
-    min_views: int = 1                # ... and must agree with in at least this many
-    consistency_rel: float = 0.01     # relative depth agreement
-    pixel_stride: int = 1             # back-project every n-th pixel (per axis)
-    downscale: int = 0                # depth maps from the images down-sampled so; 0 = auto: twice the
-                                      # training resolution (half its down-sampling), at most full
-    passes: int = 3                   # red-black propagation passes per depth map
-    crop: bool = True                 # keep each block's core box only
-    seed: int = 0
-    device: str = "auto"              # where the depth maps are rendered and propagated (gsrecon.splat.device)
-
-    def __post_init__(self):
-        if not 0 <= self.min_opacity < 1 or self.max_scale_m <= 0 or self.disc_samples < 0:
-            raise ConfigError("export: 0 <= min_opacity < 1, max_scale_m > 0, disc_samples >= 0 required")
-        if self.source not in ("depth", "centres"):
-            raise ConfigError(f"export.source must be depth or centres, got {self.source!r}")
-        if self.min_views > self.n_neighbours or self.pixel_stride < 1 or self.consistency_rel <= 0:
-            raise ConfigError("export: min_views <= n_neighbours, pixel_stride >= 1, consistency_rel > 0 required")
-        if self.downscale < 0 or self.passes < 1:
-            raise ConfigError(f"export: downscale >= 0 (0 = auto) and passes >= 1 required, got "
-                              f"{self.downscale}, {self.passes}")
-
-
-@dataclasses.dataclass(frozen=True)
-class OrthoConfig:
-    gsd_m: float = 0.1
-    min_alpha: float = 0.5
-    tile_px: int = 512
-    tile_size: int | None = None      # None: chosen per tile of the orthophoto (choose_tile_size)
-
-    def __post_init__(self):
-        if self.gsd_m <= 0 or self.tile_px < 16 or not 0 < self.min_alpha <= 1:
-            raise ConfigError("ortho: gsd_m > 0, tile_px >= 16, 0 < min_alpha <= 1 required")
 
 
 def gaussian_points(g, origin, cfg: ExportConfig) -> PointCloud:

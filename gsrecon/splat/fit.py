@@ -21,8 +21,8 @@ from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.io.atomic import write_json
 from gsrecon.splat.artifacts import camera_centres, merged_gaussians, read_blocks, read_fit
 from gsrecon.splat.block import BlockFit, fit_block, split_views
-from gsrecon.splat.config import FitConfig
-from gsrecon.splat.executors import RayConfig, fit_blocks_ray
+from gsrecon.splat.config import FitConfig, RayConfig
+from gsrecon.splat.executors import fit_blocks_ray
 from gsrecon.splat.lightning import evaluate_views
 from gsrecon.splat.sh import sh_degree_at
 from gsrecon.splat.views import load_views

@@ -24,34 +24,9 @@ import math
 import torch
 import torch.nn.functional as F
 
-from gsrecon.core.errors import ConfigError
+from gsrecon.splat.config import PropagationConfig
 from gsrecon.splat.gaussians import View, rgb_to_sh_dc
 from gsrecon.splat.sh import num_sh_bases
-
-
-@dataclasses.dataclass(frozen=True)
-class PropagationConfig:
-    interval: int = 0                 # propagate every this many iterations (0 = off)
-    start_iter: int = 300
-    stop_iter: int = 1200
-    n_sources: int = 3                # nearest views by camera centre used for scoring
-    passes: int = 3                   # red-black passes
-    patch_radius_px: int = 3          # patch (2r+1)^2 sampled with stride 2
-    far_px: int = 5
-    n_random: int = 2                 # random perturbations per pixel and pass
-    perturb_normal_deg: float = 10.0
-    perturb_depth_ratio: float = 0.02
-    ncc_min: float = 0.6
-    min_consistent: int = 2
-    rel_depth_threshold: float = 0.02
-    max_new: int = 4000               # new Gaussians per propagation
-    new_opacity: float = 0.3
-
-    def __post_init__(self):
-        if self.interval < 0 or self.passes < 1 or self.n_sources < 1:
-            raise ConfigError("propagation: interval >= 0, passes >= 1, n_sources >= 1 required")
-        if self.min_consistent > self.n_sources:
-            raise ConfigError("propagation.min_consistent cannot exceed n_sources")
 
 
 @dataclasses.dataclass

@@ -9,34 +9,11 @@ thresholds mean the same at every resolution, as in 3DGS and gsplat.
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 
-from gsrecon.core.errors import ConfigError
+from gsrecon.splat.config import DensifyConfig
 from gsrecon.splat.gaussians import PARAM_NAMES, Gaussians
 from gsrecon.splat.projection import quat_to_rotmat
-
-
-@dataclasses.dataclass(frozen=True)
-class DensifyConfig:
-    start_iter: int = 100
-    stop_iter: int = 1500
-    interval: int = 100               # densify every this many iterations (the paper: 150)
-    grad_threshold: float = 0.0002    # mean NDC gradient that triggers clone/split
-    clone_scale_ratio: float = 0.01   # clone when the largest scale <= this x scene extent, else split
-    split_factor: float = 1.6         # split children have scales / this
-    prune_opacity: float = 0.005
-    prune_scale_ratio: float = 0.1    # prune Gaussians larger than this x scene extent
-    reset_interval: int = 1000        # opacity reset every this many iterations (0 = never)
-    reset_opacity: float = 0.01
-    max_gaussians: int = 300_000      # never grow beyond this many
-
-    def __post_init__(self):
-        if self.interval < 1 or self.start_iter < 0 or self.stop_iter < self.start_iter:
-            raise ConfigError("densify: interval >= 1 and 0 <= start_iter <= stop_iter required")
-        if self.grad_threshold <= 0 or not 0 < self.prune_opacity < 1:
-            raise ConfigError("densify: grad_threshold > 0 and 0 < prune_opacity < 1 required")
 
 
 def replace_parameters(gaussians: Gaussians, optimizer: torch.optim.Optimizer, keep: torch.Tensor | None,

@@ -9,7 +9,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import os
 import pathlib
 import shutil
 
@@ -24,24 +23,15 @@ from gsrecon.core.io.cityjson import read_cityjson
 from gsrecon.core.io.clouds import read_cloud
 from gsrecon.core.io.rasters import read_raster, sample_nearest, to_rgb8, write_image
 from gsrecon.core.run_folder import RunFolder
+from gsrecon.viewer.config import ViewerConfig, find_cesium
 from gsrecon.viewer.page import APP_JS, INDEX_HTML
 from gsrecon.viewer.place import Placement
 from gsrecon.viewer.tiles import SURFACE_RGBA, buildings_glb, points_glb, write_tileset
 
 log = logging.getLogger(__name__)
 
-CESIUM_VERSION = "1.145.0"
-CESIUM_HINT = (f"install it with `npm install cesium@{CESIUM_VERSION}` in the gsrecon folder (`make install` "
-               f"does), or point GSRECON_CESIUM (or --cesium) at a CesiumJS Build/Cesium folder")
 CLOUD_STEPS = (("export", "dense.ply"), ("fusion", "fused.ply"), ("ground", "ground.las"),
                ("uav-ground", "ground.las"))
-
-
-@dataclasses.dataclass(frozen=True)
-class ViewerConfig:
-    max_points: int = 400_000       # points of the cloud layer (a deterministic subset beyond)
-    overlay_px: int = 2048          # the longer side of an imagery overlay
-    cesium: str = ""                # a CesiumJS Build/Cesium folder (default: GSRECON_CESIUM, node_modules)
 
 
 @dataclasses.dataclass
@@ -66,29 +56,6 @@ def class_colours(classes: np.ndarray) -> np.ndarray:
     for k, rgb in CLASS_RGB.items():
         out[np.asarray(classes) == k] = rgb
     return out
-
-
-def find_cesium(explicit: str = "") -> pathlib.Path:
-    """The CesiumJS ``Build/Cesium`` folder: ``explicit``, else ``$GSRECON_CESIUM``, else ``node_modules``
-    in the working folder or beside the gsrecon package."""
-    here = pathlib.Path(__file__).resolve().parents[2]
-    build = "node_modules/cesium/Build/Cesium"
-    candidates = [c for c in (explicit, os.environ.get("GSRECON_CESIUM", "")) if c] or \
-        [pathlib.Path.cwd() / build, here / build]
-    for c in candidates:
-        if (pathlib.Path(c) / "Cesium.js").is_file():
-            return pathlib.Path(c)
-    raise InputDataError(f"CesiumJS not found ({', '.join(map(str, candidates))} has no Cesium.js): "
-                         f"{CESIUM_HINT}")
-
-
-def cesium_missing(explicit: str = "") -> str | None:
-    """Why no viewer can be made here (CesiumJS not found), or None."""
-    try:
-        find_cesium(explicit)
-    except InputDataError as e:
-        return str(e)
-    return None
 
 
 def _run_crs(building_files: list[pathlib.Path], ortho):

@@ -1,0 +1,17 @@
+"""The segment stage's configuration, free of torch and ONNX Runtime (the stage table reads it)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+
+@dataclasses.dataclass(frozen=True)
+class SegmentConfig:
+    tile_px: int = 256      # model pixels; measured fastest on 2 CPU threads (cache); Dice unchanged vs 512
+    overlap_px: int = 32    # model pixels; 16 is 25 % faster, but Dice on the demo's rendered orthophoto drops 0.707 -> 0.648
+    batch_size: int = 8
+    threshold: float = 0.5
+    output: Literal["mask", "probability"] = "mask"
+    bands: tuple[int, ...] | None = None    # 1-based bands of the orthophoto to read as R, G, B
+
