@@ -262,3 +262,21 @@ def test_large_preset_scene_and_flight():
     assert len(s.buildings) == 36 - 3
     poses = flight_plan(s)
     assert 80 < len(poses) < 400
+
+
+def test_photographs_rendered_in_workers_are_the_ones_rendered_here(tmp_path):
+    """Photographs come out of spawned workers (each building the town from the config) byte for byte as
+    out of this process; the workers run under GSRECON_NUM_THREADS."""
+    from gsrecon.core.parallel import ParallelConfig, map_ordered
+    from gsrecon.synth import generate
+
+    cfg = preset("tiny", seed=2)
+    picks = [0, 7, 13]
+    for sub, workers in (("here", 1), ("workers", 2)):
+        tasks = [(cfg, i, str(tmp_path / sub / f"{i}.jpg")) for i in picks]
+        map_ordered(generate._photo, tasks, ParallelConfig(workers=workers, chunk=1))
+    generate._TOWN.clear()
+    for i in picks:
+        here, there = (tmp_path / "here" / f"{i}.jpg").read_bytes(), (tmp_path / "workers" / f"{i}.jpg").read_bytes()
+        assert here == there, i
+    assert len({(tmp_path / "here" / f"{i}.jpg").read_bytes() for i in picks}) == 3

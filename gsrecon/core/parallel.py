@@ -15,7 +15,7 @@ import os
 from typing import Callable, Literal
 
 from gsrecon.core.errors import ConfigError
-from gsrecon.core.runtime import num_threads
+from gsrecon.core.runtime import num_threads, progress
 
 
 
@@ -44,13 +44,15 @@ def _run_chunk(fn: Callable, chunk: list) -> list:
     return [fn(x) for x in chunk]
 
 
-def map_ordered(fn: Callable, items: list, cfg: ParallelConfig = ParallelConfig()) -> list:
-    """``[fn(x) for x in items]``, run as ``cfg`` says (module docstring)."""
+def map_ordered(fn: Callable, items: list, cfg: ParallelConfig = ParallelConfig(), *, desc: str = "",
+                unit: str = "it") -> list:
+    """``[fn(x) for x in items]``, run as ``cfg`` says (module docstring); with ``desc``, a progress bar
+    (per item in this process, per chunk in workers)."""
     items = list(items)
     if not items:
         return []
     if cfg.executor == "processes" and (cfg.workers == 1 or len(items) == 1):
-        return [fn(x) for x in items]
+        return [fn(x) for x in (progress(items, desc=desc, unit=unit) if desc else items)]
     chunks = [items[i:i + cfg.chunk] for i in range(0, len(items), cfg.chunk)]
     if cfg.executor == "processes":
         import concurrent.futures
@@ -61,7 +63,8 @@ def map_ordered(fn: Callable, items: list, cfg: ParallelConfig = ParallelConfig(
         with concurrent.futures.ProcessPoolExecutor(max_workers=min(cfg.workers, len(chunks)),
                                                     mp_context=multiprocessing.get_context("spawn"),
                                                     initializer=_init_worker, initargs=(threads,)) as pool:
-            parts = list(pool.map(functools.partial(_run_chunk, fn), chunks))
+            done = pool.map(functools.partial(_run_chunk, fn), chunks)
+            parts = list(progress(done, desc=desc, total=len(chunks), unit=unit) if desc else done)
     else:
         parts = _ray_map(fn, chunks, cfg)
     return [r for part in parts for r in part]

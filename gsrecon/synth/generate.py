@@ -28,13 +28,33 @@ from gsrecon.core.io.cityjson import write_cityjson
 from gsrecon.core.io.clouds import write_las, write_ply
 from gsrecon.core.io.gcps import GCP_FILE, gcp_list_text
 from gsrecon.core.io.rasters import write_geotiff, write_image
-from gsrecon.core.runtime import progress
+from gsrecon.core.parallel import ParallelConfig, map_ordered
+from gsrecon.core.runtime import num_threads
 from gsrecon.synth import render, scene as scene_mod, sensors, truth
 from gsrecon.synth.config import SynthConfig
 
 log = logging.getLogger(__name__)
 
 LOCAL_FRAME = "local projected frame: x east, y north, z up, metres"
+
+# the town a process renders photographs of: the parent's, or the one a worker built for the same config
+_TOWN: dict = {}
+
+
+def _photo(task: tuple[SynthConfig, int, str]) -> None:
+    """Render photograph ``i`` of the town of ``cfg`` and write it to ``path``. The photographs are rendered
+    in ``GSRECON_NUM_THREADS`` processes (texturing is single-threaded numpy); each worker builds the town
+    once, and the same seeds give the same files in any number of processes."""
+    cfg, i, path = task
+    if _TOWN.get("cfg") != cfg:
+        sc = scene_mod.build_scene(cfg)
+        _TOWN.update(cfg=cfg, renderer=render.Renderer(sc), poses=sensors.flight_plan(sc),
+                     K=sensors.camera_matrix(sc))
+    pose = _TOWN["poses"][i]
+    img = _TOWN["renderer"].render_image(pose.viewmat, _TOWN["K"], cfg.image_width_px, cfg.image_height_px,
+                                         cfg.supersample, rng=np.random.default_rng([cfg.seed, 100, i]),
+                                         noise_levels=cfg.image_noise)
+    write_image(pathlib.Path(path), img, jpeg_quality=cfg.jpeg_quality)
 
 
 @dataclasses.dataclass
@@ -105,10 +125,14 @@ def synthesize(cfg: SynthConfig, out: str | pathlib.Path) -> SynthResult:
     K = sensors.camera_matrix(sc)
     gps_rng = np.random.default_rng([cfg.seed, 1])
     images = []
-    for i, pose in enumerate(progress(poses, desc="rendering images", unit="img")):
-        img = r.render_image(pose.viewmat, K, cfg.image_width_px, cfg.image_height_px, cfg.supersample,
-                             rng=np.random.default_rng([cfg.seed, 100, i]), noise_levels=cfg.image_noise)
-        write_image(out / "images" / pose.name, img, jpeg_quality=cfg.jpeg_quality)
+    _TOWN.update(cfg=cfg, renderer=r, poses=poses, K=K)
+    try:
+        map_ordered(_photo, [(cfg, i, str(out / "images" / pose.name)) for i, pose in enumerate(poses)],
+                    ParallelConfig(workers=min(num_threads(), len(poses)), chunk=1), desc="rendering images",
+                    unit="img")
+    finally:
+        _TOWN.clear()
+    for pose in poses:
         sigma = np.array([cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.gps_sigma_z_m])
         images.append({"name": pose.name, "kind": pose.kind, "viewmat": pose.viewmat.tolist(),
                        "center": pose.center.tolist(), "gps": (pose.center + gps_rng.normal(0, sigma)).tolist()})
