@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.clouds import PointCloud, read_ply
@@ -210,6 +211,32 @@ def test_fused_mesh_is_closer_to_truth(tiny_town):
         # F-score at 0.2 m: the reference samples are 0.2 m apart
         score[name] = cloud_metrics(pts, gt, thresholds=(0.2,)).fscore[0.2]
     assert score["fused"] > score["tls"] and score["fused"] > score["uav"], score
+
+
+def test_poisson_takes_one_point_per_half_octree_cell_and_meshes_as_well_as_from_every_point(tiny_town):
+    """The mesher's sample: one point per cell of half the finest octree cell (every point within a cell
+    diagonal of a kept one, none two in a cell); ``sample_m: 0`` keeps every point (the reference). The
+    mesh of the sample scores within 0.02 of the reference's F(0.2 m) and 1 cm of its accuracy."""
+    from gsrecon.core.cells import cell_keys
+    from gsrecon.fusion.mesh import poisson_sample
+
+    rng = np.random.default_rng(6)
+    uav, tls, _, gt = building_clouds(tiny_town, rng)
+    fused = fuse([PointCloud(tls), PointCloud(uav)], FuseConfig(voxel_m=0.02)).cloud.xyz
+    cfg = MeshConfig(poisson_depth=8)
+    size = float(np.ptp(fused, axis=0).max()) / 2 ** 8 / 2
+    keep = poisson_sample(fused, cfg)
+    assert 0 < len(keep) < len(fused)
+    assert len(np.unique(cell_keys(fused[keep], size))) == len(keep)
+    d, _ = cKDTree(fused[keep]).query(fused)
+    assert d.max() <= size * np.sqrt(3) + 1e-9
+    np.testing.assert_array_equal(poisson_sample(fused, MeshConfig(sample_m=0)), np.arange(len(fused)))
+    scores = {}
+    for name, c in (("sample", cfg), ("every point", MeshConfig(poisson_depth=8, sample_m=0))):
+        m = cloud_metrics(sample_mesh(mesh_cloud(fused, c), 0.2), gt, thresholds=(0.2,))
+        scores[name] = (m.fscore[0.2], m.accuracy_mean_m)
+    assert scores["sample"][0] >= scores["every point"][0] - 0.02, scores
+    assert scores["sample"][1] <= scores["every point"][1] + 0.01, scores
 
 
 def test_precision_table_hand_case():

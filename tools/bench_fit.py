@@ -10,8 +10,13 @@ control points, else by the noisy GPS centres; or --known-poses), partition, fit
 The cloud is evaluated as georeferenced, as the GPS centres alone would place the same model
 (``gps_only``, when control points were used) and after a scaled ICP onto the reference (what
 remains is the reconstruction's own error, without any georeferencing error).
-``--ablation`` also fits with propagation off (same budget) and reports both;
-``--export-ablation`` also exports the fit at its training resolution and with two agreeing views.
+``--ablation`` also fits with propagation off (same budget) and reports both, each scored by its depth
+export and by its Gaussian-centre export (``source: centres``); ``--fit-seeds 0,1`` fits every variant
+once per seed (same town, same SfM); ``--export-ablation`` also exports the fit at its training
+resolution and with two agreeing views.
+
+    python tools/bench_fit.py --preset demo --blocks 2 --config configs/demo.yaml --work W --ablation \
+        --fit-seeds 0,1 --json docs/bench/fit_demo_ablation.json
 """
 
 from __future__ import annotations
@@ -135,26 +140,33 @@ def run(args) -> dict:
 
     gps = gps_placement(sfm, town / "cameras.json") if out["georeferencing"].get("method") == "gcp" else None
 
+    seeds = [int(v) for v in args.fit_seeds.split(",")]
     for name, prop in variants.items():
-        cfg = base if prop is None else dataclasses.replace(base, propagation=prop)
-        fit_json = work / f"fit_{name}" / "fit.json"
-        if args.reuse and fit_json.exists():      # a finished fit: its own figures
-            summary = json.loads(fit_json.read_text())["summary"]
-            t_fit = summary["seconds"]
-        else:
-            t = time.perf_counter()
-            summary = fit(work / "part", work / f"fit_{name}", cfg, resume=False).summary()
-            t_fit = time.perf_counter() - t
-        row = export_scored(work / f"fit_{name}", work / f"dense_{name}.ply", export_cfg)
-        out["runs"][name] = {"fit_s": t_fit, "summary": summary, **row}
-        if args.export_ablation and name == "propagation":
-            out["export_ablation"] = {
-                "trained resolution, 2 agreeing views":
-                    export_scored(work / f"fit_{name}", work / "dense_ablation.ply",
-                                  dataclasses.replace(export_cfg, downscale=cfg.downscale, min_views=2)),
-                "twice the resolution, 2 agreeing views":
-                    export_scored(work / f"fit_{name}", work / "dense_ablation.ply", ExportConfig(min_views=2)),
-                "twice the resolution, 1 agreeing view (default)": row}
+        for seed in seeds:
+            cfg = dataclasses.replace(base if prop is None else dataclasses.replace(base, propagation=prop),
+                                      seed=seed)
+            run_name = name if len(seeds) == 1 else f"{name}_seed{seed}"
+            fit_dir = work / f"fit_{run_name}"
+            if args.reuse and (fit_dir / "fit.json").exists():      # a finished fit: its own figures
+                summary = json.loads((fit_dir / "fit.json").read_text())["summary"]
+                t_fit = summary["seconds"]
+            else:
+                t = time.perf_counter()
+                summary = fit(work / "part", fit_dir, cfg, resume=False).summary()
+                t_fit = time.perf_counter() - t
+            row = export_scored(fit_dir, work / f"dense_{run_name}.ply", export_cfg)
+            out["runs"][run_name] = {"variant": name, "seed": seed, "fit_s": t_fit, "summary": summary, **row}
+            if args.ablation:
+                out["runs"][run_name]["centres"] = export_scored(
+                    fit_dir, work / f"centres_{run_name}.ply", dataclasses.replace(export_cfg, source="centres"))
+            if args.export_ablation and name == "propagation" and seed == seeds[0]:
+                out["export_ablation"] = {
+                    "trained resolution, 2 agreeing views":
+                        export_scored(fit_dir, work / "dense_ablation.ply",
+                                      dataclasses.replace(export_cfg, downscale=cfg.downscale, min_views=2)),
+                    "twice the resolution, 2 agreeing views":
+                        export_scored(fit_dir, work / "dense_ablation.ply", ExportConfig(min_views=2)),
+                    "twice the resolution, 1 agreeing view (default)": row}
     out["times_s"] = {k: round(v, 1) for k, v in times.items()}
     return out
 
@@ -166,7 +178,9 @@ def main(argv=None) -> int:
     p.add_argument("--quality", default="draft", choices=["draft", "default", "high"])
     p.add_argument("--blocks", type=int, default=1, help="blocks per axis")
     p.add_argument("--known-poses", action="store_true")
-    p.add_argument("--ablation", action="store_true", help="also fit without propagation")
+    p.add_argument("--ablation", action="store_true",
+                   help="also fit without propagation; score every fit by its depth and its centre export")
+    p.add_argument("--fit-seeds", default="0", help="fit every variant with each of these seeds (e.g. 0,1)")
     p.add_argument("--export-ablation", action="store_true",
                    help="also export at the training resolution and with 2 agreeing views")
     p.add_argument("--config", help="take the fit settings from this run YAML's fit section (e.g. configs/demo.yaml)")

@@ -1,5 +1,10 @@
 """Surface meshes from clouds: Poisson reconstruction (Open3D) with low-density trimming, or
-ball pivoting; cleaned of duplicates, degenerate faces and small components."""
+ball pivoting; cleaned of duplicates, degenerate faces and small components.
+
+Poisson takes one point per cell of half its octree's finest cell (``sample_m``; the cloud's longest side
+/ 2**depth / 2): points closer than that add nothing to a surface of that resolution, and the normals'
+consistent orientation (a minimum spanning tree over the k-nearest-neighbour graph) costs in proportion to
+the points. The normals are estimated on every point first."""
 
 from __future__ import annotations
 
@@ -8,6 +13,7 @@ from typing import Literal
 
 import numpy as np
 
+from gsrecon.core.cells import cell_keys, one_per_cell
 from gsrecon.core.errors import InputDataError
 
 
@@ -21,6 +27,8 @@ class MeshConfig:
     ball_radii_m: tuple[float, ...] = (0.1, 0.2, 0.4)
     min_component_triangles: int = 100
     trim_distance_m: float = 0.5       # drop Poisson faces farther than this from any input point
+    sample_m: float | None = None      # Poisson: one point per cell of this size; None: half the octree's finest
+                                       # cell; 0: every point
 
 
 @dataclasses.dataclass
@@ -45,13 +53,16 @@ def mesh_cloud(xyz: np.ndarray, cfg: MeshConfig = MeshConfig(), normals: np.ndar
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
     if normals is None:
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius_m, max_nn=30))
+    else:
+        pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+    if cfg.method == "poisson":
+        pcd = pcd.select_by_index(poisson_sample(xyz, cfg))
+    if normals is None:
         pcd.orient_normals_consistent_tangent_plane(cfg.orient_k)
         # building scenes: most surfaces face up or outwards; make the majority face up
         n = np.asarray(pcd.normals)
         if (n[:, 2] < 0).mean() > 0.5:
             pcd.normals = o3d.utility.Vector3dVector(-n)
-    else:
-        pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
     if cfg.method == "poisson":
         mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=cfg.poisson_depth)
         dens = np.asarray(dens)
@@ -77,6 +88,17 @@ def mesh_cloud(xyz: np.ndarray, cfg: MeshConfig = MeshConfig(), normals: np.ndar
     if len(mesh.triangles) == 0:
         raise InputDataError("meshing produced no triangles (too few or too scattered points)")
     return MeshResult(np.asarray(mesh.vertices).copy(), np.asarray(mesh.triangles).copy())
+
+
+def poisson_sample(xyz: np.ndarray, cfg: MeshConfig) -> np.ndarray:
+    """Indices of the points Poisson meshes: the first of each cell of ``cfg.sample_m`` (None: half the
+    finest octree cell of ``cfg.poisson_depth`` over the cloud's longest side; 0: every point)."""
+    size = cfg.sample_m
+    if size is None:
+        size = float(np.ptp(xyz, axis=0).max()) / 2 ** cfg.poisson_depth / 2
+    if size <= 0:
+        return np.arange(len(xyz))
+    return one_per_cell(cell_keys(xyz, size))
 
 
 def sample_mesh(m: MeshResult, spacing_m: float, seed: int = 0) -> np.ndarray:
