@@ -10,6 +10,7 @@ import torch
 from tolerances import tol
 
 from gsrecon.core.frames import look_at, pixel_rays
+from gsrecon.core.errors import ConfigError
 from gsrecon.splat.config import PropagationConfig
 from gsrecon.splat.gaussians import View
 from gsrecon.splat.propagation import _Scorer, nearest_sources, new_gaussians, propagate
@@ -116,3 +117,29 @@ def test_nearest_sources_by_camera_centre(scene):
     ref, _, sources = scene
     far = render((6.0, 0.0, 10.0))[0]
     assert [v.name for v in nearest_sources(ref, [far] + sources + [ref], 3)] == [v.name for v in sources]
+
+
+def test_search_seen_skips_pixels_too_few_sources_see_and_matches_the_full_search(scene, monkeypatch):
+    """``search="seen"``: only the pixels at least ``min_consistent`` sources see are searched; the full
+    search (``"all"``) is the reference it is compared with."""
+    ref, depth, sources = scene
+    z0, n0, alpha = noisy_start(depth)
+    scored = []
+    costs = _Scorer.costs
+    monkeypatch.setattr(_Scorer, "costs", lambda self, pix, *a: scored.append(len(pix)) or costs(self, pix, *a))
+
+    def run(search):
+        scored.clear()
+        p = propagate(ref, z0, n0, alpha, sources, PropagationConfig(passes=3, search=search),
+                      torch.Generator().manual_seed(0))
+        return p, sum(scored)
+
+    (full, n_full), (seen, n_seen) = run("all"), run("seen")
+    assert n_seen < 0.9 * n_full                                  # the image's edges are not searched
+    assert seen.valid.sum() >= 0.97 * full.valid.sum()
+    both = seen.valid & full.valid
+    assert ((seen.depth - full.depth).abs() / full.depth)[both].median() < 1e-4
+    rel = ((seen.depth - depth).abs() / depth)[seen.valid]
+    assert rel.median() < 0.004
+    with pytest.raises(ConfigError, match="search"):
+        PropagationConfig(search="some")

@@ -45,6 +45,7 @@ class PropagationConfig:
     patch_radius_px: int = 3          # patch (2r+1)^2 sampled with stride 2
     far_px: int = 5
     n_random: int = 2                 # random perturbations per pixel and pass
+    search: str = "all"               # "seen": only pixels that min_consistent sources see at the start
     perturb_normal_deg: float = 10.0
     perturb_depth_ratio: float = 0.02
     ncc_min: float = 0.6
@@ -56,6 +57,8 @@ class PropagationConfig:
     def __post_init__(self):
         if self.interval < 0 or self.passes < 1 or self.n_sources < 1:
             raise ConfigError("propagation: interval >= 0, passes >= 1, n_sources >= 1 required")
+        if self.search not in ("all", "seen"):
+            raise ConfigError(f"propagation.search must be all or seen, got {self.search!r}")
         if self.min_consistent > self.n_sources:
             raise ConfigError("propagation.min_consistent cannot exceed n_sources")
 
@@ -133,6 +136,7 @@ class ExportConfig:
     downscale: int = 0                # depth maps from the images down-sampled so; 0 = auto: twice the
                                       # training resolution (half its down-sampling), at most full
     passes: int = 3                   # red-black propagation passes per depth map
+    search: str = "seen"              # propagation.search of the depth maps ("all": every pixel)
     crop: bool = True                 # keep each block's core box only
     seed: int = 0
     device: str = "auto"              # where the depth maps are rendered and propagated (gsrecon.splat.device)
@@ -144,6 +148,8 @@ class ExportConfig:
             raise ConfigError(f"export.source must be depth or centres, got {self.source!r}")
         if self.min_views > self.n_neighbours or self.pixel_stride < 1 or self.consistency_rel <= 0:
             raise ConfigError("export: min_views <= n_neighbours, pixel_stride >= 1, consistency_rel > 0 required")
+        if self.search not in ("all", "seen"):
+            raise ConfigError(f"export.search must be all or seen, got {self.search!r}")
         if self.downscale < 0 or self.passes < 1:
             raise ConfigError(f"export: downscale >= 0 (0 = auto) and passes >= 1 required, got "
                               f"{self.downscale}, {self.passes}")

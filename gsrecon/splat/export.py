@@ -98,7 +98,7 @@ def depth_points(g, views, cfg: ExportConfig) -> PointCloud:
     """Multi-view consistent points of the propagated depth maps of ``views`` (local frame)."""
     import torch
 
-    pc = PropagationConfig(passes=cfg.passes)
+    pc = PropagationConfig(passes=cfg.passes, search=cfg.search)
     gen = torch.Generator().manual_seed(cfg.seed)
     maps = []
     dev = resolve_device(cfg.device)

@@ -211,13 +211,17 @@ def propagate(ref: View, depth: torch.Tensor, normal_world: torch.Tensor, alpha:
             ncc = scorer.costs(pix[sel], nn[sel], dd[sel], a[sel], aa[sel])
         return 1 - ncc.mean(0), ncc
 
-    cost = score(n, d)[0]
+    cost, ncc0 = score(n, d)
+    # search "seen": only the pixels that at least min_consistent sources see at the start (a source
+    # that does not see the whole patch scores -1); the others could only become valid by a plane that
+    # moves their patch into another view
+    seen = (ncc0 > -1).sum(0) >= cfg.min_consistent
     n, d, rays_f = n.reshape(-1, 3), d.reshape(-1), rays.reshape(-1, 3)
     red = ((torch.arange(H, device=dev)[:, None] + torch.arange(W, device=dev)[None]) % 2 == 0).reshape(-1)
     offsets = [(0, 1), (0, -1), (1, 0), (-1, 0), (0, cfg.far_px), (0, -cfg.far_px), (cfg.far_px, 0), (-cfg.far_px, 0)]
     for _ in range(cfg.passes):
         for colour in (red, ~red):
-            sel = torch.nonzero(colour).squeeze(1)
+            sel = torch.nonzero(colour & seen if cfg.search == "seen" else colour).squeeze(1)
             n2, d2 = n.reshape(H, W, 3), d.reshape(H, W)
             cands = [(_shift(n2, dy, dx).reshape(-1, 3), _shift(d2, dy, dx).reshape(-1)) for dy, dx in offsets]
             for _k in range(cfg.n_random):
