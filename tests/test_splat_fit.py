@@ -92,7 +92,15 @@ def test_training_improves_the_fit_and_densifies(scene, tmp_path):
         st = opt.state.get(p)
         assert st and st["exp_avg"].shape == p.shape
     assert (tmp_path / "checkpoints/last.ckpt").exists()
-    assert list((tmp_path / "tb").rglob("events.out.tfevents.*")), "no TensorBoard log written"
+    events = list((tmp_path / "tb").rglob("events.out.tfevents.*"))
+    assert events, "no TensorBoard log written"
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(events[0].parent))
+    acc.Reload()
+    # the per-step scalars are logged on the steps the trainer writes (every LOG_EVERY = 10)
+    steps = [e.step for e in acc.Scalars("train/loss")]
+    assert len(steps) == 4 and {"train/photometric", "train/n_gaussians"} <= set(acc.Tags()["scalars"])
 
 
 def test_resume_reaches_the_same_result_as_an_uninterrupted_run(scene, tmp_path):

@@ -22,7 +22,7 @@ from gsrecon.sfm.colmap import load_model
 from gsrecon.splat.config import FitConfig
 from gsrecon.splat.device import resolve_device, trainer_device
 from gsrecon.splat.gaussians import Gaussians
-from gsrecon.splat.lightning import SplatModule, evaluate_views, pl
+from gsrecon.splat.lightning import LOG_EVERY, SplatModule, evaluate_views, pl
 from gsrecon.splat.views import block_points, load_views, local_origin
 
 log = logging.getLogger(__name__)
@@ -101,7 +101,7 @@ def train(gaussians, views, cfg: FitConfig, extent: float, out, *, resume: bool 
     log.info("fitting on %s", device)
     trainer = pl.Trainer(max_steps=cfg.iterations, max_epochs=-1, **trainer_device(device), logger=tb,
                          callbacks=callbacks, enable_progress_bar=progress_bar, enable_model_summary=False,
-                         num_sanity_val_steps=0, log_every_n_steps=10)
+                         num_sanity_val_steps=0, log_every_n_steps=LOG_EVERY)
     last = ckpt_dir / "last.ckpt"
     ckpt = str(last) if resume and last.exists() else None
     if ckpt:

@@ -27,6 +27,11 @@ from gsrecon.splat.sh import sh_degree_at
 from gsrecon.splat.strategy import Densifier, replace_parameters
 
 
+# the trainer writes the logged scalars every LOG_EVERY steps (its log_every_n_steps); a self.log call
+# costs about a millisecond, so the per-step scalars are logged on those steps only
+LOG_EVERY = 10
+
+
 def view_order(it: int, n_views: int, seed: int) -> int:
     """Index of the training view of iteration ``it`` (1-based): each epoch a seeded permutation."""
     epoch, pos = divmod(it - 1, n_views)
@@ -102,10 +107,11 @@ class SplatModule(pl.LightningModule):
         for k in ("cloned", "split", "pruned", "propagated"):
             if k in stats:
                 self.log(f"densify/{k}", float(stats[k]))
-        self.log("train/loss", loss.detach(), prog_bar=True)
-        for k, v in parts.items():
-            self.log(f"train/{k}", v)
-        self.log("train/n_gaussians", float(len(self.gaussians)), prog_bar=True)
+        if it % LOG_EVERY == 0:
+            self.log("train/loss", loss.detach(), prog_bar=True)
+            for k, v in parts.items():
+                self.log(f"train/{k}", v)
+            self.log("train/n_gaussians", float(len(self.gaussians)), prog_bar=True)
         if self.cfg.log_images_every and it % self.cfg.log_images_every == 0:
             self._log_images(view, res, it)
         return loss.detach()
