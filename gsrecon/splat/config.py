@@ -35,6 +35,10 @@ class DensifyConfig:
 
 
 
+# which pixels the propagation searches: every one, or those that min_consistent source views see at the start
+SEARCHES = ("all", "seen")
+
+
 @dataclasses.dataclass(frozen=True)
 class PropagationConfig:
     interval: int = 0                 # propagate every this many iterations (0 = off)
@@ -57,8 +61,8 @@ class PropagationConfig:
     def __post_init__(self):
         if self.interval < 0 or self.passes < 1 or self.n_sources < 1:
             raise ConfigError("propagation: interval >= 0, passes >= 1, n_sources >= 1 required")
-        if self.search not in ("all", "seen"):
-            raise ConfigError(f"propagation.search must be all or seen, got {self.search!r}")
+        if self.search not in SEARCHES:
+            raise ConfigError(f"propagation.search must be one of {', '.join(SEARCHES)}, got {self.search!r}")
         if self.min_consistent > self.n_sources:
             raise ConfigError("propagation.min_consistent cannot exceed n_sources")
 
@@ -148,8 +152,8 @@ class ExportConfig:
             raise ConfigError(f"export.source must be depth or centres, got {self.source!r}")
         if self.min_views > self.n_neighbours or self.pixel_stride < 1 or self.consistency_rel <= 0:
             raise ConfigError("export: min_views <= n_neighbours, pixel_stride >= 1, consistency_rel > 0 required")
-        if self.search not in ("all", "seen"):
-            raise ConfigError(f"export.search must be all or seen, got {self.search!r}")
+        if self.search not in SEARCHES:
+            raise ConfigError(f"export.search must be one of {', '.join(SEARCHES)}, got {self.search!r}")
         if self.downscale < 0 or self.passes < 1:
             raise ConfigError(f"export: downscale >= 0 (0 = auto) and passes >= 1 required, got "
                               f"{self.downscale}, {self.passes}")
