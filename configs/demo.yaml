@@ -14,5 +14,11 @@ fit:
 cfd:
   cell_m: 8
   iterations: 300
+# the demo's quality targets (issue #23), checked and printed at the end of the run
+targets:
+  sfm.n_registered: ">= 64"
+  fit.test_psnr_db: ">= 28"
+  export.score.fscore_0.5: ">= 0.90"
+  export.score.accuracy_m: "<= 0.15"
 stages: [synth, check, sfm, partition, fit, export, segment, ground, buildings, uav-ground, uav-buildings, fusion, cfd,
          viewer, report]

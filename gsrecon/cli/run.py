@@ -7,6 +7,8 @@ import time
 
 from gsrecon.cli.common import command, print_config, table
 from gsrecon.core.config import merge, parse_overrides
+from gsrecon.core.io import read_json
+from gsrecon.core.run_folder import RUN_TABLE
 from gsrecon.pipeline.run import STEPS, load_run_config, run
 
 
@@ -24,6 +26,13 @@ def cmd_run(args) -> int:
     print(f"results in {pathlib.Path(args.out).resolve()}  ({time.perf_counter() - t0:.0f} s)")
     done = {r["stage"] for r in rows if r.get("status") in ("done", "up to date (skipped)")}
     out = pathlib.Path(args.out)
+    if cfg.targets:
+        targets = read_json(out / RUN_TABLE)["targets"]
+        print(table([{**t, "met": "met" if t["met"] else "NOT MET"} for t in targets],
+                    ["target", "measured", "met", "note"]))
+        missed = [t["target"] for t in targets if not t["met"]]
+        print(f"quality targets: {len(targets) - len(missed)}/{len(targets)} met"
+              + (f"; NOT MET: {', '.join(missed)}" if missed else ""))
     if "report" in done:
         print(f"report: {(out / 'report' / 'index.html').resolve()}  (opens from disk)")
     if "viewer" in done:

@@ -32,6 +32,7 @@ from gsrecon.core.io.clouds import las_crs
 from gsrecon.core.run_folder import RUN_TABLE
 from gsrecon.core.workspace import Workspace
 from gsrecon.pipeline import scores
+from gsrecon.pipeline.targets import check_targets, parse_targets
 from gsrecon.pipeline.stage import Stage, StageReport
 from gsrecon.pipeline.stages import STAGES
 from gsrecon.viewer.config import cesium_missing
@@ -327,12 +328,14 @@ RunConfig = dataclasses.make_dataclass(
      for name in SECTIONS]
     + [("input", RunInputs, dataclasses.field(default_factory=RunInputs)),
        ("segment_model", str, dataclasses.field(default=DEFAULT_SEGMENT_MODEL)),
-       ("stages", tuple, dataclasses.field(default=tuple(STEP_NAMES)))],
+       ("stages", tuple, dataclasses.field(default=tuple(STEP_NAMES))),
+       ("targets", tuple, dataclasses.field(default=()))],
     frozen=True)
 RunConfig.__module__ = __name__
 RunConfig.__doc__ = ("The run's configuration: one section per stage config (" + ", ".join(SECTIONS) +
-                     "), the user's data (input), the tree model (segment_model) and the steps to run (stages).")
-RUN_KEYS = SECTIONS + ["input", "segment_model", "stages"]
+                     "), the user's data (input), the tree model (segment_model), the steps to run (stages) and "
+                     "the quality targets checked at the end (targets, :mod:`gsrecon.pipeline.targets`).")
+RUN_KEYS = SECTIONS + ["input", "segment_model", "stages", "targets"]
 USER_DATA_STEPS = [n for n in STEP_NAMES if n not in ("synth", "check")]
 
 
@@ -362,7 +365,8 @@ to the synthetic town's, and with the user's inputs to the one fine-tuned on rea
     model = data.get("segment_model", REAL_SEGMENT_MODEL if inputs.given() else DEFAULT_SEGMENT_MODEL)
     if not isinstance(model, str):
         raise ConfigError(f"'segment_model' in {source}: expected a path string, got {model!r}")
-    return RunConfig(**sections, input=inputs, segment_model=model, stages=stages)
+    targets = parse_targets(data.get("targets"), STEP_NAMES, source)
+    return RunConfig(**sections, input=inputs, segment_model=model, stages=stages, targets=targets)
 
 
 def check_inputs(inputs: RunInputs) -> None:
@@ -452,11 +456,17 @@ def run_step(ctx: RunContext, step: Step) -> dict:
 
 def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
     """Run the configured steps in ``out``; returns one row per step. ``out/run.json`` holds the rows of the
-    steps done so far, rewritten after each one: the viewer and report steps read it."""
+    steps done so far, rewritten after each one (the viewer and report steps read it), and at the end the
+    quality targets of ``cfg.targets`` checked against the steps' summaries (``targets``)."""
     ctx = RunContext(cfg, Workspace(out))
     rows: list[dict] = []
     for step in STEPS:
         if step.name in cfg.stages:
             rows.append(run_step(ctx, step))
             write_json(ctx.ws.root / RUN_TABLE, {"steps": STEP_NAMES, "rows": rows})
+    if cfg.targets:
+        summaries = {r["stage"]: (ctx.ws.manifest(r["stage"]) or {}).get("summary")
+                     for r in rows if r.get("status") in ("done", "up to date (skipped)")}
+        write_json(ctx.ws.root / RUN_TABLE, {"steps": STEP_NAMES, "rows": rows,
+                                             "targets": check_targets(cfg.targets, summaries)})
     return rows
