@@ -129,7 +129,7 @@ def test_run_config_and_stage_list_come_from_the_stage_table(capsys):
     from gsrecon.pipeline import STAGES, STEPS, RunConfig, load_run_config
 
     sections = {s.section for s in STEPS if s.section}
-    assert {f.name for f in dataclasses.fields(RunConfig)} == sections | {"input", "segment_model", "stages"}
+    assert {f.name for f in dataclasses.fields(RunConfig)} == sections | {"input", "segment_model", "stages", "targets"}
     for step in STEPS:
         stage = STAGES[step.stage]
         assert step.section is None or stage.config is getattr(RunConfig(), step.section).__class__
