@@ -9,7 +9,7 @@ from gsrecon.cli.common import command, print_config, table
 from gsrecon.core.config import merge, parse_overrides
 from gsrecon.core.io import read_json
 from gsrecon.core.run_folder import RUN_TABLE
-from gsrecon.pipeline.run import STEPS, load_run_config, run
+from gsrecon.pipeline.run import FINISHED, STEPS, load_run_config, run
 
 
 def cmd_run(args) -> int:
@@ -24,7 +24,7 @@ def cmd_run(args) -> int:
     rows = run(cfg, args.out)
     print(table(rows, ["stage", "status", "seconds", "what"]))
     print(f"results in {pathlib.Path(args.out).resolve()}  ({time.perf_counter() - t0:.0f} s)")
-    done = {r["stage"] for r in rows if r.get("status") in ("done", "up to date (skipped)")}
+    done = {r["stage"] for r in rows if r.get("status") in FINISHED}
     out = pathlib.Path(args.out)
     if cfg.targets:
         targets = read_json(out / RUN_TABLE)["targets"]

@@ -337,6 +337,8 @@ RunConfig.__doc__ = ("The run's configuration: one section per stage config (" +
                      "the quality targets checked at the end (targets, :mod:`gsrecon.pipeline.targets`).")
 RUN_KEYS = SECTIONS + ["input", "segment_model", "stages", "targets"]
 USER_DATA_STEPS = [n for n in STEP_NAMES if n not in ("synth", "check")]
+UP_TO_DATE = "up to date (skipped)"
+FINISHED = ("done", UP_TO_DATE)        # the statuses of a step whose folder holds its outputs
 
 
 def load_run_config(path: str | pathlib.Path | None, overrides: dict | None = None) -> RunConfig:
@@ -422,7 +424,7 @@ def run_step(ctx: RunContext, step: Step) -> dict:
     config = step.manifest_config(ctx) if step.manifest_config else getattr(ctx.cfg, step.section)
     t0 = time.perf_counter()
     if ctx.ws.is_current(step.name, config, hashed) and not _outputs_missing(ctx, step):
-        row["status"] = "up to date (skipped)"
+        row["status"] = UP_TO_DATE
         summary = (ctx.ws.manifest(step.name) or {}).get("summary", {})
     else:
         try:
@@ -466,7 +468,7 @@ def run(cfg: RunConfig, out: str | pathlib.Path) -> list[dict]:
             write_json(ctx.ws.root / RUN_TABLE, {"steps": STEP_NAMES, "rows": rows})
     if cfg.targets:
         summaries = {r["stage"]: (ctx.ws.manifest(r["stage"]) or {}).get("summary")
-                     for r in rows if r.get("status") in ("done", "up to date (skipped)")}
+                     for r in rows if r.get("status") in FINISHED}
         write_json(ctx.ws.root / RUN_TABLE, {"steps": STEP_NAMES, "rows": rows,
                                              "targets": check_targets(cfg.targets, summaries)})
     return rows
