@@ -10,7 +10,7 @@ import torch
 from tolerances import tol
 
 from gsrecon.cli import main
-from gsrecon.core.errors import InputDataError
+from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.io.clouds import read_ply
 from gsrecon.core.io.rasters import read_geotiff
 from gsrecon.sfm import PartitionConfig, SfmConfig, partition, run_sfm
@@ -182,3 +182,30 @@ def test_depth_export_is_multi_view_consistent_and_beats_the_centres(fitted, tin
     cloud = read_ply(tmp_path / "d.ply")
     assert cloud.fields["rgb"].dtype == np.uint8 and np.allclose(np.linalg.norm(cloud.fields["normals"], axis=1), 1,
                                                                  atol=1e-3)
+
+
+def test_depth_export_searches_each_block_near_its_box_and_keeps_its_points(fitted, tiny_town, tmp_path,
+                                                                              monkeypatch):
+    """``crop_margin_m``: each block's depth maps are propagated only where the rendered surface lies near
+    the block's crop box; the export over every pixel (``crop_margin_m: null``) is the reference."""
+    from gsrecon.eval.cloud import cloud_metrics
+    from gsrecon.splat.propagation import _Scorer
+
+    out, _ = fitted
+    gt = read_ply(tiny_town / "gt/surface.ply").xyz
+    scored = []
+    costs = _Scorer.costs
+    monkeypatch.setattr(_Scorer, "costs", lambda self, pix, *a: scored.append(len(pix)) or costs(self, pix, *a))
+    runs = {}
+    for margin in (None, 2.0):
+        scored.clear()
+        res = export_dense(out, tmp_path / f"{margin}.ply", ExportConfig(downscale=4, passes=1, crop_margin_m=margin))
+        m = cloud_metrics(read_ply(tmp_path / f"{margin}.ply").xyz, gt, (0.2, 0.5))
+        runs[margin] = (sum(scored), res.n_points, m)
+    (n_all, pts_all, m_all), (n_box, pts_box, m_box) = runs[None], runs[2.0]
+    assert n_box < 0.8 * n_all                            # two blocks: each view searched about once
+    assert pts_box >= 0.98 * pts_all
+    assert m_box.fscore[0.5] >= m_all.fscore[0.5] - 0.005 and m_box.accuracy_mean_m <= m_all.accuracy_mean_m + 0.005
+    assert m_box.completeness_mean_m <= m_all.completeness_mean_m + 0.005
+    with pytest.raises(ConfigError, match="crop_margin_m"):
+        ExportConfig(crop_margin_m=-1.0)

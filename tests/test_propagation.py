@@ -143,3 +143,33 @@ def test_search_seen_skips_pixels_too_few_sources_see_and_matches_the_full_searc
     assert rel.median() < 0.004
     with pytest.raises(ConfigError, match="search"):
         PropagationConfig(search="some")
+
+
+@pytest.mark.parametrize("search", ["all", "seen"])
+def test_region_searches_only_its_pixels_and_matches_the_search_over_every_pixel(scene, monkeypatch, search):
+    """``region``: only its pixels are scored and can come back valid; an all-true region is the search
+    over every pixel exactly, and inside a smaller one, away from its edge, the planes are that search's."""
+    ref, depth, sources = scene
+    z0, n0, alpha = noisy_start(depth)
+    scored = []
+    costs = _Scorer.costs
+    monkeypatch.setattr(_Scorer, "costs", lambda self, pix, *a: scored.append(len(pix)) or costs(self, pix, *a))
+    cfg = PropagationConfig(passes=3, search=search)
+
+    def run(region):
+        scored.clear()
+        return propagate(ref, z0, n0, alpha, sources, cfg, torch.Generator().manual_seed(0), region), sum(scored)
+
+    (full, n_full), (every, _) = run(None), run(torch.ones(H, W, dtype=torch.bool))
+    for a, b in ((full.depth, every.depth), (full.normal, every.normal), (full.valid, every.valid)):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    region = torch.zeros(H, W, dtype=torch.bool)
+    region[8:40, 16:48] = True
+    part, n_part = run(region)
+    assert n_part < 0.6 * n_full
+    assert not part.valid[~region].any()
+    core = torch.zeros_like(region)
+    core[14:34, 22:42] = True                          # far_px + 1 inside the region's edge
+    both = part.valid & full.valid & core
+    assert both.sum() >= 0.95 * (full.valid & core).sum()
+    assert ((part.depth - full.depth).abs() / full.depth)[both].median() < 1e-4

@@ -142,6 +142,8 @@ class ExportConfig:
     passes: int = 3                   # red-black propagation passes per depth map
     search: str = "seen"              # propagation.search of the depth maps ("all": every pixel)
     crop: bool = True                 # keep each block's core box only
+    crop_margin_m: float | None = 2.0  # crop: propagate only where the rendered surface lies within this of
+                                      # the box, or nothing was rendered (None: everywhere)
     seed: int = 0
     device: str = "auto"              # where the depth maps are rendered and propagated (gsrecon.splat.device)
 
@@ -154,6 +156,8 @@ class ExportConfig:
             raise ConfigError("export: min_views <= n_neighbours, pixel_stride >= 1, consistency_rel > 0 required")
         if self.search not in SEARCHES:
             raise ConfigError(f"export.search must be one of {', '.join(SEARCHES)}, got {self.search!r}")
+        if self.crop_margin_m is not None and self.crop_margin_m < 0:
+            raise ConfigError(f"export.crop_margin_m must be >= 0 or null, got {self.crop_margin_m}")
         if self.downscale < 0 or self.passes < 1:
             raise ConfigError(f"export: downscale >= 0 (0 = auto) and passes >= 1 required, got "
                               f"{self.downscale}, {self.passes}")

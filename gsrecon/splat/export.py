@@ -94,8 +94,36 @@ def block_views(fit: dict, block: dict, downscale: int = 0):
                       origin=np.asarray(block["origin"]))
 
 
-def depth_points(g, views, cfg: ExportConfig) -> PointCloud:
-    """Multi-view consistent points of the propagated depth maps of ``views`` (local frame)."""
+def box_region(depth, alpha, view, box, margin_m: float):
+    """Pixels [H, W] of ``view`` whose rendered surface (``depth`` [H, W, 1], ``alpha``) lies within
+    ``margin_m`` of ``box`` (xmin, ymin, xmax, ymax; sides may be infinite) in x and y (the view's frame).
+    Where nothing was rendered (alpha <= 0.5) the surface may lie anywhere in the depths rendered
+    elsewhere in the view: such a pixel is kept when its ray between those depths may pass near the box."""
+    import torch
+
+    rendered = alpha[..., 0] > 0.5
+    if not rendered.any():
+        return torch.ones_like(rendered)
+    z = depth[..., 0][rendered]
+    x, y = [], []
+    for zz in (depth, torch.full_like(depth, float(z.min())), torch.full_like(depth, float(z.max()))):
+        X = (depth_to_points(zz, view.K) - view.viewmat[:3, 3]) @ view.viewmat[:3, :3]   # camera -> world
+        x.append(X[..., 0])
+        y.append(X[..., 1])
+    # rendered: the surface point; else the extent in x and y of the ray's segment between those depths
+    lo_x = torch.where(rendered, x[0], torch.minimum(x[1], x[2]))
+    hi_x = torch.where(rendered, x[0], torch.maximum(x[1], x[2]))
+    lo_y = torch.where(rendered, y[0], torch.minimum(y[1], y[2]))
+    hi_y = torch.where(rendered, y[0], torch.maximum(y[1], y[2]))
+    return ((hi_x >= box[0] - margin_m) & (lo_x <= box[2] + margin_m) & (hi_y >= box[1] - margin_m)
+            & (lo_y <= box[3] + margin_m))
+
+
+def depth_points(g, views, cfg: ExportConfig, box=None) -> PointCloud:
+    """Multi-view consistent points of the propagated depth maps of ``views`` (local frame). With ``box``
+    (the local frame's crop box), each depth map is propagated only where its rendered surface lies within
+    ``cfg.crop_margin_m`` of the box (:func:`box_region`): a view of several blocks is then searched about
+    once in all, not once per block."""
     import torch
 
     pc = PropagationConfig(passes=cfg.passes, search=cfg.search)
@@ -108,7 +136,8 @@ def depth_points(g, views, cfg: ExportConfig) -> PointCloud:
         for v in progress(views, desc="depth maps", unit="view"):
             r = g.render(v)
             d = expected_depth(r.depth, r.alpha)
-            p = propagate(v, d, r.normal, r.alpha, nearest_sources(v, views, pc.n_sources), pc, gen)
+            region = None if box is None else box_region(d, r.alpha, v, box, cfg.crop_margin_m)
+            p = propagate(v, d, r.normal, r.alpha, nearest_sources(v, views, pc.n_sources), pc, gen, region)
             maps.append((p.depth, p.normal @ v.viewmat[:3, :3], p.valid))
         index = {v.name: k for k, v in enumerate(views)}
         xyz, nrm, rgb = [], [], []
@@ -166,10 +195,13 @@ def export_dense(fit_dir, out, cfg: ExportConfig = ExportConfig()) -> ExportResu
             c = gaussian_points(g, origin, cfg)
         else:
             g, origin = load_block_gaussians(fit, b, crop=False)   # views see beyond the core box
-            c = depth_points(g, block_views(fit, b, cfg.downscale), cfg)
+            box = crop_box(b, fit["blocks"]) if cfg.crop else None
+            local = None if box is None or cfg.crop_margin_m is None else [box[0] - origin[0], box[1] - origin[1], box[2] - origin[0],
+                                              box[3] - origin[1]]
+            c = depth_points(g, block_views(fit, b, cfg.downscale), cfg, local)
             c = PointCloud(c.xyz + origin, c.fields)
             if cfg.crop:
-                c = crop_to_box(c, crop_box(b, fit["blocks"]))
+                c = crop_to_box(c, box)
         per_block[b["block_id"]] = len(c)
         clouds.append(c)
     xyz = np.concatenate([c.xyz for c in clouds])

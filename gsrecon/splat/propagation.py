@@ -179,9 +179,14 @@ def _random_normal_perturbation(n: torch.Tensor, max_deg: float, gen: torch.Gene
 
 @torch.no_grad()
 def propagate(ref: View, depth: torch.Tensor, normal_world: torch.Tensor, alpha: torch.Tensor,
-              sources: list[View], cfg: PropagationConfig, generator: torch.Generator) -> Propagated:
+              sources: list[View], cfg: PropagationConfig, generator: torch.Generator,
+              region: torch.Tensor | None = None) -> Propagated:
     """Propagate planes on ``ref`` from its rendered ``depth`` [H, W, 1] (alpha-normalised),
-    ``normal_world`` [H, W, 3] and ``alpha`` [H, W, 1], scored against ``sources``."""
+    ``normal_world`` [H, W, 3] and ``alpha`` [H, W, 1], scored against ``sources``. ``region`` [H, W]
+    (bool): the pixels to search and return (the others are not scored and come back invalid); None:
+    every pixel. The random perturbations drawn do not depend on the region, so away from its edge (a
+    few neighbour distances, over which planes travel in the passes) the planes are those of the search
+    over every pixel."""
     H, W = ref.height, ref.width
     scorer = _Scorer(ref, sources, cfg.patch_radius_px)
     dev = depth.device
@@ -211,17 +216,33 @@ def propagate(ref: View, depth: torch.Tensor, normal_world: torch.Tensor, alpha:
             ncc = scorer.costs(pix[sel], nn[sel], dd[sel], a[sel], aa[sel])
         return 1 - ncc.mean(0), ncc
 
-    cost, ncc0 = score(n, d)
+    inside = None if region is None else region.reshape(-1)
+    act = None if region is None else torch.nonzero(inside).squeeze(1)
+
+    def score_region(nn, dd):
+        """score() over the region, at full size: cost inf and NCC -1 outside it."""
+        if act is None:
+            return score(nn, dd)
+        c, ncc = score(nn, dd, act)
+        full_c = torch.full((H * W,), float("inf"), device=dev)
+        full_ncc = torch.full((ncc.shape[0], H * W), -1.0, device=dev)
+        full_c[act], full_ncc[:, act] = c, ncc
+        return full_c, full_ncc
+
+    cost, ncc0 = score_region(n, d)
     # search "seen": only the pixels that at least min_consistent sources see at the start (a source
     # that does not see the whole patch scores -1); the others could only become valid by a plane that
     # moves their patch into another view
     seen = (ncc0 > -1).sum(0) >= cfg.min_consistent
+    if inside is not None:
+        seen &= inside
     n, d, rays_f = n.reshape(-1, 3), d.reshape(-1), rays.reshape(-1, 3)
     red = ((torch.arange(H, device=dev)[:, None] + torch.arange(W, device=dev)[None]) % 2 == 0).reshape(-1)
     offsets = [(0, 1), (0, -1), (1, 0), (-1, 0), (0, cfg.far_px), (0, -cfg.far_px), (cfg.far_px, 0), (-cfg.far_px, 0)]
     for _ in range(cfg.passes):
         for colour in (red, ~red):
-            sel = torch.nonzero(colour & seen if cfg.search == "seen" else colour).squeeze(1)
+            searched = seen if cfg.search == "seen" else inside
+            sel = torch.nonzero(colour if searched is None else colour & searched).squeeze(1)
             n2, d2 = n.reshape(H, W, 3), d.reshape(H, W)
             cands = [(_shift(n2, dy, dx).reshape(-1, 3), _shift(d2, dy, dx).reshape(-1)) for dy, dx in offsets]
             for _k in range(cfg.n_random):
@@ -239,7 +260,7 @@ def propagate(ref: View, depth: torch.Tensor, normal_world: torch.Tensor, alpha:
                 d[upd] = cd[upd]
                 cost[upd] = c_cost[better]
     n, d, cost = n.reshape(H, W, 3), d.reshape(H, W), cost.reshape(H, W)
-    _, ncc = score(n, d)
+    _, ncc = score_region(n, d)
     consistent = (ncc > cfg.ncc_min).sum(0).reshape(H, W) >= cfg.min_consistent
     zp = plane_depth(n, d, rays)
     valid = consistent & (zp > 0) & ~flat_var.reshape(H, W)

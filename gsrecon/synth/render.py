@@ -165,10 +165,12 @@ class Renderer:
         fu, fv = np.mod(u / 2.6, 1.0), np.mod((v - 0.6) / 3.0, 1.0)
         win = (fu > 0.3) & (fu < 0.72) & (fv > 0.25) & (fv < 0.7) & (v > 1.0)
         frame = (fu > 0.27) & (fu < 0.75) & (fv > 0.22) & (fv < 0.73) & (v > 1.0) & ~win
-        plaster = self._facade[o] * (0.8 + 0.25 * fbm(p, 0.8, 4) + 0.1 * fbm(p, 6.0, 2))[:, None]
-        glass = np.array([0.12, 0.16, 0.22]) * (0.7 + 0.8 * fbm(p, 1.5, 2))[:, None]
-        out = np.where(win[:, None], glass, plaster)
-        return np.where(frame[:, None], 0.95, out)
+        # each part's noise only at its own points (the noise is pointwise)
+        out = np.full((len(p), 3), 0.95)                                                    # frames
+        m = ~win & ~frame
+        out[m] = self._facade[o[m]] * (0.8 + 0.25 * fbm(p[m], 0.8, 4) + 0.1 * fbm(p[m], 6.0, 2))[:, None]  # plaster
+        out[win] = np.array([0.12, 0.16, 0.22]) * (0.7 + 0.8 * fbm(p[win], 1.5, 2))[:, None]  # glass
+        return out
 
     def _roof_colour(self, p, n, o, tri):
         fbm = self.noise.fbm
@@ -182,13 +184,16 @@ class Renderer:
         rows = 0.78 + 0.22 * np.abs(np.sin(math.pi * s / 0.38))
         stagger = np.where(np.mod(np.floor(s / 0.38), 2) == 0, 0.0, 0.15)
         cols = 0.9 + 0.1 * (np.mod(t / 0.3 + stagger, 1.0) > 0.1)
-        weather = 0.7 + 0.45 * fbm(p, 0.45, 4) + 0.15 * fbm(p, 3.0, 2)
-        tiles = base * (rows * cols * weather)[:, None]
-        flat = base * (0.65 + 0.5 * fbm(p, 0.6, 5))[:, None]
-        green = base * (0.55 + 0.5 * fbm(p, 0.35, 5) + 0.35 * fbm(p, 2.5, 3))[:, None]
-        out = np.where((mat == 0)[:, None], tiles, np.where((mat == 1)[:, None], flat, green))
+        # each material's noise only at its own points (the noise is pointwise: the same values as over all)
+        shade = np.empty(len(p))
+        m = mat == 0
+        shade[m] = rows[m] * cols[m] * (0.7 + 0.45 * fbm(p[m], 0.45, 4) + 0.15 * fbm(p[m], 3.0, 2))
+        m = mat == 1
+        shade[m] = 0.65 + 0.5 * fbm(p[m], 0.6, 5)
+        m = mat == 2
+        shade[m] = 0.55 + 0.5 * fbm(p[m], 0.35, 5) + 0.35 * fbm(p[m], 2.5, 3)
         # chimneys and dormer cheeks keep the roof material; chimney tops are dark
-        return out
+        return base * shade[:, None]
 
     def shade(self, points, normals, tri, *, shadows: bool = True) -> np.ndarray:
         alb = self.albedo(points, normals, tri)
