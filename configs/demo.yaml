@@ -2,12 +2,12 @@
 synth:
   preset: demo
   seed: 0
-# a draft fit sized for a 2-core laptop (about 2 minutes per block): images at 1/4, 800
+# a draft fit sized for a 2-core laptop (about 50 s per block): images at 1/4, 600
 # iterations, at most 20 000 Gaussians per block. For a real fit set `quality: default` and drop
 # the three overrides (docs/fit.md)
 fit:
   quality: draft
-  iterations: 800
+  iterations: 600
   downscale: 4
   densify: {max_gaussians: 20000}
 # the coarse wind case, one direction (west), background cells of 8 m x 1.3 (docs/cfd.md)

@@ -1,10 +1,11 @@
 """The fusion stage's mesh on a run's fused cloud: time and the mesh against the synthetic town's surface,
 for each point sampling the mesher may take.
 
-    python tools/bench_mesh.py runs/demo [--sample auto,0] [--json docs/bench/mesh_demo.json]
+    python tools/bench_mesh.py runs/demo [--sample auto,0] [--orient scipy,open3d] [--json docs/bench/mesh_demo.json]
 
 ``--sample``: ``auto`` (the default of ``fusion.mesh.sample_m``: half the Poisson octree's finest cell), ``0``
-(every point) or a cell size in metres. Scores: area-uniform samples of the mesh (one per 5 cm²)
+(every point) or a cell size in metres. ``--orient``: the normals' orientation (``fusion.mesh.orient``):
+``scipy`` (the default) or ``open3d`` (the reference); every sample is meshed with every orientation. Scores: area-uniform samples of the mesh (one per 5 cm²)
 against ``synth/gt/surface.ply``: accuracy, completeness, F at 0.2 and 0.5 m.
 """
 
@@ -22,6 +23,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run", help="a run folder with fusion/fused.ply and synth/gt/surface.ply")
     p.add_argument("--sample", default="auto,0")
+    p.add_argument("--orient", default="scipy")
     p.add_argument("--json")
     args = p.parse_args(argv)
     from gsrecon.core.io.clouds import read_cloud
@@ -34,8 +36,9 @@ def main(argv=None) -> int:
     xyz = read_cloud(run / "fusion" / "fused.ply").xyz
     gt = read_cloud(run / "synth" / "gt" / "surface.ply").xyz
     rows = {}
-    for spec in args.sample.split(","):
-        cfg = dataclasses.replace(MeshConfig(), sample_m=None if spec == "auto" else float(spec))
+    for spec, orient in ((s, o) for s in args.sample.split(",") for o in args.orient.split(",")):
+        cfg = dataclasses.replace(MeshConfig(), sample_m=None if spec == "auto" else float(spec), orient=orient)
+        spec = f"sample={spec},orient={orient}"
         t = time.perf_counter()
         m = mesh_cloud(xyz, cfg)
         seconds = time.perf_counter() - t

@@ -4,7 +4,8 @@ ball pivoting; cleaned of duplicates, degenerate faces and small components.
 Poisson takes one point per cell of half its octree's finest cell (``sample_m``; the cloud's longest side
 / 2**depth / 2): points closer than that add nothing to a surface of that resolution, and the normals'
 consistent orientation (a minimum spanning tree over the k-nearest-neighbour graph) costs in proportion to
-the points. The normals are estimated on every point first."""
+the points. The normals are estimated on every point first, and oriented by a spanning tree over their
+neighbours (:mod:`gsrecon.fusion.orient`)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import numpy as np
 
 from gsrecon.core.cells import cell_keys, one_per_cell
 from gsrecon.core.errors import InputDataError
+from gsrecon.fusion.orient import orient_normals
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,6 +26,8 @@ class MeshConfig:
     density_quantile: float = 0.05     # Poisson vertices below this density quantile are removed
     normal_radius_m: float = 0.3
     orient_k: int = 15
+    orient: Literal["scipy", "open3d"] = "scipy"  # the normals' consistent orientation (gsrecon.fusion.orient),
+                                                # or Open3D's, the reference (one thread; 6x slower on the demo)
     ball_radii_m: tuple[float, ...] = (0.1, 0.2, 0.4)
     min_component_triangles: int = 100
     trim_distance_m: float = 0.5       # drop Poisson faces farther than this from any input point
@@ -58,11 +62,15 @@ def mesh_cloud(xyz: np.ndarray, cfg: MeshConfig = MeshConfig(), normals: np.ndar
     if cfg.method == "poisson":
         pcd = pcd.select_by_index(poisson_sample(xyz, cfg))
     if normals is None:
-        pcd.orient_normals_consistent_tangent_plane(cfg.orient_k)
-        # building scenes: most surfaces face up or outwards; make the majority face up
-        n = np.asarray(pcd.normals)
-        if (n[:, 2] < 0).mean() > 0.5:
-            pcd.normals = o3d.utility.Vector3dVector(-n)
+        if cfg.orient == "scipy":
+            pcd.normals = o3d.utility.Vector3dVector(orient_normals(np.asarray(pcd.points), np.asarray(pcd.normals),
+                                                                    cfg.orient_k))
+        else:
+            pcd.orient_normals_consistent_tangent_plane(cfg.orient_k)
+            # building scenes: most surfaces face up or outwards; make the majority face up
+            n = np.asarray(pcd.normals)
+            if (n[:, 2] < 0).mean() > 0.5:
+                pcd.normals = o3d.utility.Vector3dVector(-n)
     if cfg.method == "poisson":
         mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=cfg.poisson_depth)
         dens = np.asarray(dens)
