@@ -62,14 +62,6 @@ def plane_depth(n: torch.Tensor, d: torch.Tensor, rays: torch.Tensor) -> torch.T
                        torch.zeros_like(den))
 
 
-def _shift(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
-    """t[y + dy, x + dx] with edge replication (t is [H, W, ...])."""
-    H, W = t.shape[:2]
-    ys = (torch.arange(H, device=t.device) + dy).clamp(0, H - 1)
-    xs = (torch.arange(W, device=t.device) + dx).clamp(0, W - 1)
-    return t[ys][:, xs]
-
-
 class _Scorer:
     """NCC costs of planes at reference pixels against the source views."""
 
@@ -243,22 +235,30 @@ def propagate(ref: View, depth: torch.Tensor, normal_world: torch.Tensor, alpha:
         for colour in (red, ~red):
             searched = seen if cfg.search == "seen" else inside
             sel = torch.nonzero(colour if searched is None else colour & searched).squeeze(1)
-            n2, d2 = n.reshape(H, W, 3), d.reshape(H, W)
-            cands = [(_shift(n2, dy, dx).reshape(-1, 3), _shift(d2, dy, dx).reshape(-1)) for dy, dx in offsets]
+            # the candidates at this colour's pixels only: the neighbours' planes (edge-replicated), gathered
+            # before any update of this step, and perturbations of the pixels' own (drawn at every pixel, so
+            # that the random stream does not depend on which pixels are searched)
+            sy, sx = sel // W, sel % W
+            cands = []
+            for dy, dx in offsets:
+                nb = (sy + dy).clamp(0, H - 1) * W + (sx + dx).clamp(0, W - 1)
+                cands.append((n[nb], d[nb]))
             for _k in range(cfg.n_random):
                 pn = _random_normal_perturbation(n, cfg.perturb_normal_deg, generator)
                 zz = plane_depth(n, d, rays_f)
                 u = torch.rand(zz.shape, generator=generator, device=generator.device).to(dev)
                 pz = zz * (1 + cfg.perturb_depth_ratio * (2 * u - 1))
-                cands.append((pn, -pz * (pn * rays_f).sum(-1)))
+                cands.append((pn[sel], (-pz * (pn * rays_f).sum(-1))[sel]))
+            pix_s, a_s, aa_s, rays_s = pix[sel], a[sel], aa[sel], rays_f[sel]
+            n_s, d_s, cost_s = n[sel], d[sel], cost[sel]
             for cn, cd in cands:
                 # a neighbour's plane (or a perturbation), evaluated at this colour's pixels
-                c_cost, _ = score(cn, cd, sel)
-                better = (c_cost < cost[sel]) & (plane_depth(cn[sel], cd[sel], rays_f[sel]) > 0)
-                upd = sel[better]
-                n[upd] = cn[upd]
-                d[upd] = cd[upd]
-                cost[upd] = c_cost[better]
+                c_cost = 1 - scorer.costs(pix_s, cn, cd, a_s, aa_s).mean(0)
+                better = (c_cost < cost_s) & (plane_depth(cn, cd, rays_s) > 0)
+                n_s[better] = cn[better]
+                d_s[better] = cd[better]
+                cost_s[better] = c_cost[better]
+            n[sel], d[sel], cost[sel] = n_s, d_s, cost_s
     n, d, cost = n.reshape(H, W, 3), d.reshape(H, W), cost.reshape(H, W)
     _, ncc = score_region(n, d)
     consistent = (ncc > cfg.ncc_min).sum(0).reshape(H, W) >= cfg.min_consistent
