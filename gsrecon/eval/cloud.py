@@ -11,6 +11,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from gsrecon.core.errors import InputDataError
+from gsrecon.core.runtime import num_threads
 
 
 @dataclasses.dataclass
@@ -66,7 +67,7 @@ def distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Distance from every point of ``a`` to its nearest neighbour in ``b``."""
     if len(b) == 0:
         return np.full(len(a), np.inf)
-    return cKDTree(b).query(a, workers=-1)[0]
+    return cKDTree(b).query(a, workers=num_threads())[0]
 
 
 def cloud_metrics(pred: np.ndarray, ref: np.ndarray, thresholds=(0.05, 0.2, 0.5),

@@ -13,6 +13,7 @@ from typing import Literal
 
 from gsrecon.core.crs import same_crs
 from gsrecon.core.io.clouds import PointCloud
+from gsrecon.core.runtime import num_threads
 from gsrecon.core.similarity import Similarity
 from gsrecon.fusion.fuse import FuseConfig, FuseResult, fuse
 from gsrecon.fusion.mesh import MeshConfig, MeshResult, mesh_cloud
@@ -44,7 +45,7 @@ def spacing_aware(cfg: RegisterConfig, target_xyz, seed: int = 0) -> RegisterCon
     rng = np.random.default_rng(seed)
     xyz = np.asarray(target_xyz)
     sample = xyz if len(xyz) <= 20_000 else xyz[rng.choice(len(xyz), 20_000, replace=False)]
-    spacing = float(np.median(cKDTree(xyz).query(sample, k=2)[0][:, 1]))
+    spacing = float(np.median(cKDTree(xyz).query(sample, k=2, workers=num_threads())[0][:, 1]))
     floor = 2.0 * spacing
     if floor <= cfg.icp_thresholds_m[-1]:
         return cfg

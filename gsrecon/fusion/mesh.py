@@ -16,6 +16,7 @@ import numpy as np
 
 from gsrecon.core.cells import cell_keys, one_per_cell
 from gsrecon.core.errors import InputDataError
+from gsrecon.core.runtime import num_threads
 from gsrecon.fusion.orient import orient_normals
 
 
@@ -79,7 +80,7 @@ def mesh_cloud(xyz: np.ndarray, cfg: MeshConfig = MeshConfig(), normals: np.ndar
             from scipy.spatial import cKDTree
 
             v = np.asarray(mesh.vertices)
-            d, _ = cKDTree(xyz).query(v)
+            d, _ = cKDTree(xyz).query(v, workers=num_threads())
             mesh.remove_vertices_by_mask(d > cfg.trim_distance_m)
     else:
         mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_ball_pivoting(

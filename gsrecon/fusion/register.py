@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 
 from gsrecon.core.cells import cell_keys, one_per_cell
 from gsrecon.core.errors import GsreconError, check_cloud
+from gsrecon.core.runtime import num_threads
 from gsrecon.core.similarity import Similarity, solve_similarity
 from gsrecon.core.stats import distance_stats
 
@@ -93,7 +94,7 @@ def estimate_normals(xyz: np.ndarray, radius: float, max_nn: int = 30) -> np.nda
 
 
 def metrics(src: np.ndarray, tree: cKDTree, target: np.ndarray, threshold: float) -> StageMetrics:
-    d, _ = tree.query(src, distance_upper_bound=threshold)
+    d, _ = tree.query(src, distance_upper_bound=threshold, workers=num_threads())
     ok = np.isfinite(d)
     rmse = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("inf")
     return StageMetrics(rmse, float(ok.mean()), threshold)
@@ -124,7 +125,7 @@ def icp(source: np.ndarray, target: np.ndarray, init: Similarity, cfg: RegisterC
         for it in range(cfg.icp_max_iterations):
             total_it += 1
             p = T.apply(src)
-            d, j = tree.query(p, distance_upper_bound=thr)
+            d, j = tree.query(p, distance_upper_bound=thr, workers=num_threads())
             ok = np.isfinite(d)
             if ok.sum() < max(10, 0.02 * len(p)):
                 raise RegistrationError(
@@ -306,7 +307,7 @@ def register(source_xyz, target_xyz, cfg: RegisterConfig = RegisterConfig(), *, 
         residuals["after_icp_error_m"] = np.linalg.norm(T.apply(pairs.source) - pairs.target, axis=1).tolist()
     # cloud-to-cloud distances after registration: over all source points, and over the overlap
 
-    d, _ = tree.query(T.apply(src), workers=-1)
+    d, _ = tree.query(T.apply(src), workers=num_threads())
     overlap = d <= cfg.icp_thresholds_m[-1]
     c2c = {"all": distance_stats(d), "overlap": distance_stats(d[overlap]) if overlap.any() else None}
     return Registration(T, coarse, fine, method, its, residuals, c2c)
