@@ -196,8 +196,9 @@ def export_dense(fit_dir, out, cfg: ExportConfig = ExportConfig()) -> ExportResu
         else:
             g, origin = load_block_gaussians(fit, b, crop=False)   # views see beyond the core box
             box = crop_box(b, fit["blocks"]) if cfg.crop else None
-            local = None if box is None or cfg.crop_margin_m is None else [box[0] - origin[0], box[1] - origin[1], box[2] - origin[0],
-                                              box[3] - origin[1]]
+            local = None                                            # the box in the block's frame
+            if box is not None and cfg.crop_margin_m is not None:
+                local = [box[0] - origin[0], box[1] - origin[1], box[2] - origin[0], box[3] - origin[1]]
             c = depth_points(g, block_views(fit, b, cfg.downscale), cfg, local)
             c = PointCloud(c.xyz + origin, c.fields)
             if cfg.crop:
