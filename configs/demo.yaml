@@ -2,14 +2,18 @@
 synth:
   preset: demo
   seed: 0
-# a draft fit sized for a 2-core laptop (about 50 s per block): images at 1/4, 600
-# iterations, at most 20 000 Gaussians per block. For a real fit set `quality: default` and drop
-# the three overrides (docs/fit.md)
+# a draft fit sized for a 2-core laptop: images at 1/4, 600 iterations, at most 20 000 Gaussians per
+# block, two blocks at once (one thread each). For a real fit set `quality: default` and drop the
+# three budget overrides (docs/fit.md)
 fit:
   quality: draft
   iterations: 600
   downscale: 4
   densify: {max_gaussians: 20000}
+  workers: 2
+# the depth export, two blocks at once
+export:
+  workers: 2
 # the coarse wind case, one direction (west), background cells of 8 m x 1.3 (docs/cfd.md)
 cfd:
   cell_m: 8

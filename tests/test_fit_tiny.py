@@ -2,6 +2,7 @@
 artefacts, georeferencing of the outputs, core-box cropping, the Ray executor against the
 in-process one, the CLI and its errors. Quality figures come from tools/bench_fit.py."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -120,6 +121,34 @@ def test_ray_executor_matches_the_in_process_run(blocks, fitted, tmp_path):
         assert len(a) == len(r), b.block_id
         for n in PARAM_NAMES:
             assert torch.allclose(getattr(a, n), getattr(r, n), atol=tol("ray_vs_local")), (b.block_id, n)
+
+
+def test_blocks_in_worker_processes_match_the_in_process_run(blocks, fitted, tmp_path, monkeypatch):
+    """``workers: 2``: both blocks at once in spawned processes of one thread each give the in-process fit's
+    Gaussians (to float sums of another thread count) in block order, and the export's clouds too."""
+    from gsrecon.core.io.clouds import read_cloud
+
+    monkeypatch.setenv("GSRECON_NUM_THREADS", "2")
+    out, _ = fitted
+    res = fit(blocks / "part", tmp_path / "workers", tiny_cfg(workers=2))
+    assert [b.block_id for b in res.blocks] == ["block_0_0", "block_1_0"]
+    assert all(b.status == "ok" for b in res.blocks)
+    for b in res.blocks:
+        a = Gaussians.from_ply(out / b.block_id / "gaussians.ply")
+        w = Gaussians.from_ply(tmp_path / "workers" / b.block_id / "gaussians.ply")
+        assert len(a) == len(w), b.block_id
+        for n in PARAM_NAMES:
+            assert torch.allclose(getattr(a, n), getattr(w, n), atol=tol("workers_vs_local")), (b.block_id, n)
+    cfg = ExportConfig(downscale=4, passes=1)
+    one = export_dense(out, tmp_path / "one.ply", cfg)
+    two = export_dense(out, tmp_path / "two.ply", dataclasses.replace(cfg, workers=2))
+    assert two.per_block == one.per_block and two.n_points == one.n_points > 1000
+    a, b = read_cloud(tmp_path / "one.ply"), read_cloud(tmp_path / "two.ply")
+    np.testing.assert_allclose(a.xyz, b.xyz, atol=1e-3)
+    with pytest.raises(ConfigError, match="fit.workers"):
+        tiny_cfg(workers=0)
+    with pytest.raises(ConfigError, match="export.workers"):
+        ExportConfig(workers=0)
 
 
 def test_cli_fit_export_and_errors(blocks, tmp_path, capsys):

@@ -14,6 +14,7 @@ TOLERANCES = {
     "resume": (1e-6, "a resumed fit takes exactly the steps of an uninterrupted one", 0.0),
     "gaussian_ply": (1e-5, "3DGS PLY stores float32; positions shifted by a float64 origin", 0.0),
     "ray_vs_local": (1e-4, "the same fit_block in a Ray worker (1 thread) and in-process (2 threads)", 0.0),
+    "workers_vs_local": (1e-4, "the same fit_block in a worker process (1 thread) and in-process (2 threads)", 0.0),
     "propagation_ncc": (2e-4, "vectorised NCC against the per-patch-point reference: float32 sums", 2.2e-5),
     # tree segmentation
     "onnx_vs_torch": (1e-4, "ONNX Runtime's kernels against PyTorch eager, float32", 1.3e-6),

@@ -94,10 +94,13 @@ class FitConfig:
     log_images_every: int = 500        # TensorBoard image pairs, depth and normal (0 = never)
     seed: int = 0
     device: str = "auto"               # auto (a CUDA GPU if torch sees one), cpu, cuda or cuda:N
+    workers: int = 1                   # blocks fitted at once, in worker processes (1: in this process)
 
     def __post_init__(self):
         if self.iterations < 1 or self.downscale < 1:
             raise ConfigError("fit: iterations >= 1 and downscale >= 1 required")
+        if self.workers < 1:
+            raise ConfigError(f"fit.workers must be at least 1, got {self.workers}")
         if not 0 <= self.lambda_ssim <= 1:
             raise ConfigError(f"fit.lambda_ssim must be in [0, 1], got {self.lambda_ssim}")
         if not 0 <= self.max_sh_degree <= 3:
@@ -146,6 +149,7 @@ class ExportConfig:
                                       # the box, or nothing was rendered (None: everywhere)
     seed: int = 0
     device: str = "auto"              # where the depth maps are rendered and propagated (gsrecon.splat.device)
+    workers: int = 1                  # depth: blocks exported at once, in worker processes (1: in this process)
 
     def __post_init__(self):
         if not 0 <= self.min_opacity < 1 or self.max_scale_m <= 0 or self.disc_samples < 0:
@@ -158,6 +162,8 @@ class ExportConfig:
             raise ConfigError(f"export.search must be one of {', '.join(SEARCHES)}, got {self.search!r}")
         if self.crop_margin_m is not None and self.crop_margin_m < 0:
             raise ConfigError(f"export.crop_margin_m must be >= 0 or null, got {self.crop_margin_m}")
+        if self.workers < 1:
+            raise ConfigError(f"export.workers must be at least 1, got {self.workers}")
         if self.downscale < 0 or self.passes < 1:
             raise ConfigError(f"export: downscale >= 0 (0 = auto) and passes >= 1 required, got "
                               f"{self.downscale}, {self.passes}")

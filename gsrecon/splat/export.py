@@ -36,7 +36,8 @@ from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.atomic import write_json
 from gsrecon.core.io.clouds import PointCloud, write_cloud
 from gsrecon.core.io.rasters import write_geotiff
-from gsrecon.core.runtime import progress
+from gsrecon.core.parallel import ParallelConfig, map_ordered
+from gsrecon.core.runtime import configure_threads, progress
 from gsrecon.splat.artifacts import crop_box, load_block_gaussians, merged_gaussians, model_crs, read_blocks, read_fit
 from gsrecon.splat.config import ExportConfig, OrthoConfig, PropagationConfig
 from gsrecon.splat.device import resolve_device
@@ -185,26 +186,33 @@ class ExportResult:
     path: pathlib.Path
 
 
+def block_cloud(task: tuple) -> PointCloud:
+    """The georeferenced cloud of one fitted block ``(fit, block, cfg)`` (see :func:`export_dense`)."""
+    fit, b, cfg = task
+    configure_threads()
+    if cfg.source == "centres":
+        g, origin = load_block_gaussians(fit, b, crop=cfg.crop)
+        return gaussian_points(g, origin, cfg)
+    g, origin = load_block_gaussians(fit, b, crop=False)   # views see beyond the core box
+    box = crop_box(b, fit["blocks"]) if cfg.crop else None
+    local = None                                            # the box in the block's frame
+    if box is not None and cfg.crop_margin_m is not None:
+        local = [box[0] - origin[0], box[1] - origin[1], box[2] - origin[0], box[3] - origin[1]]
+    c = depth_points(g, block_views(fit, b, cfg.downscale), cfg, local)
+    c = PointCloud(c.xyz + origin, c.fields)
+    return crop_to_box(c, box) if cfg.crop else c
+
+
 def export_dense(fit_dir, out, cfg: ExportConfig = ExportConfig()) -> ExportResult:
-    """Merge the fitted blocks of ``fit_dir`` into one dense cloud at ``out`` (.ply, .las, .laz)."""
+    """Merge the fitted blocks of ``fit_dir`` into one dense cloud at ``out`` (.ply, .las, .laz). The depth
+    export runs ``cfg.workers`` blocks at once in worker processes (:func:`gsrecon.core.parallel.map_ordered`,
+    the same clouds in block order)."""
     fit = read_fit(fit_dir)
-    clouds, per_block = [], {}
-    for b in fit["blocks"]:
-        if cfg.source == "centres":
-            g, origin = load_block_gaussians(fit, b, crop=cfg.crop)
-            c = gaussian_points(g, origin, cfg)
-        else:
-            g, origin = load_block_gaussians(fit, b, crop=False)   # views see beyond the core box
-            box = crop_box(b, fit["blocks"]) if cfg.crop else None
-            local = None                                            # the box in the block's frame
-            if box is not None and cfg.crop_margin_m is not None:
-                local = [box[0] - origin[0], box[1] - origin[1], box[2] - origin[0], box[3] - origin[1]]
-            c = depth_points(g, block_views(fit, b, cfg.downscale), cfg, local)
-            c = PointCloud(c.xyz + origin, c.fields)
-            if cfg.crop:
-                c = crop_to_box(c, box)
-        per_block[b["block_id"]] = len(c)
-        clouds.append(c)
+    workers = min(cfg.workers, len(fit["blocks"])) if cfg.source == "depth" else 1
+    clouds = map_ordered(block_cloud, [(fit, b, cfg) for b in fit["blocks"]],
+                         ParallelConfig(workers=workers, chunk=1), desc="exporting blocks" if workers > 1 else "",
+                         unit="block")
+    per_block = {b["block_id"]: len(c) for b, c in zip(fit["blocks"], clouds)}
     xyz = np.concatenate([c.xyz for c in clouds])
     if len(xyz) == 0:
         raise InputDataError(f"{fit_dir}: no Gaussian passes the export filters (min_opacity "

@@ -19,6 +19,7 @@ from typing import Literal
 
 from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.io.atomic import write_json
+from gsrecon.core.parallel import ParallelConfig, map_ordered
 from gsrecon.splat.artifacts import camera_centres, merged_gaussians, read_blocks, read_fit
 from gsrecon.splat.block import BlockFit, fit_block, split_views
 from gsrecon.splat.config import FitConfig, RayConfig
@@ -63,8 +64,7 @@ def fit(blocks_json, out, cfg: FitConfig = FitConfig(), *, block_id: str | None 
     scene_images = sorted({n for b in data["blocks"] for n in b["images"]})
     _, holdout = split_views(scene_images, cfg.holdout_every, camera_centres(sfm_dir))
     if executor == "local":
-        results = [fit_block(b, sfm_dir, out / b["id"], cfg, holdout=holdout, images_dir=images_dir, resume=resume)
-                   for b in blocks]
+        results = fit_blocks_local(blocks, sfm_dir, out, cfg, holdout=holdout, images_dir=images_dir, resume=resume)
     elif executor == "ray":
         ray_cfg = ray_cfg or RayConfig()
         _check_ray_device(cfg.device, ray_cfg)
@@ -91,6 +91,29 @@ def fit(blocks_json, out, cfg: FitConfig = FitConfig(), *, block_id: str | None 
         res.scene_test = {"n_views": 0, "note": "one block fitted" if block_id else "no image held out"}
     write_json(out / "fit.json", {**info, "scene_test": res.scene_test, "summary": res.summary()})
     return res
+
+
+def _fit_task(task: tuple) -> BlockFit:
+    block, sfm_dir, out, cfg, holdout, images_dir, resume = task
+    return fit_block(block, sfm_dir, out, cfg, holdout=holdout, images_dir=images_dir, resume=resume,
+                     progress_bar=False)
+
+
+def fit_blocks_local(blocks: list[dict], sfm_dir, out, cfg: FitConfig, *, holdout=(), images_dir=None,
+                     resume: bool = True) -> list[BlockFit]:
+    """The blocks one after another in this process (``cfg.workers`` 1), or ``cfg.workers`` at a time in
+    spawned worker processes with ``GSRECON_NUM_THREADS // workers`` threads each
+    (:func:`gsrecon.core.parallel.map_ordered`). On a few CPU cores, blocks side by side use them better than
+    one block's threads do (docs/fit.md). The results come back in block order; a block's numbers depend
+    on its thread count only in the last bits of float sums."""
+    out = pathlib.Path(out)
+    workers = min(cfg.workers, len(blocks))
+    if workers <= 1:
+        return [fit_block(b, sfm_dir, out / b["id"], cfg, holdout=holdout, images_dir=images_dir, resume=resume)
+                for b in blocks]
+    tasks = [(b, sfm_dir, out / b["id"], cfg, tuple(holdout), images_dir, resume) for b in blocks]
+    return map_ordered(_fit_task, tasks, ParallelConfig(workers=workers, chunk=1), desc="fitting blocks",
+                       unit="block")
 
 
 def _check_ray_device(device: str, ray_cfg: RayConfig) -> None:
