@@ -270,13 +270,29 @@ def test_photographs_rendered_in_workers_are_the_ones_rendered_here(tmp_path):
     from gsrecon.core.parallel import ParallelConfig, map_ordered
     from gsrecon.synth import generate
 
+    from gsrecon.synth import render, sensors, truth
+
     cfg = preset("tiny", seed=2)
     picks = [0, 7, 13]
+    seen = {}
     for sub, workers in (("here", 1), ("workers", 2)):
         tasks = [(cfg, i, str(tmp_path / sub / f"{i}.jpg")) for i in picks]
-        map_ordered(generate._photo, tasks, ParallelConfig(workers=workers, chunk=1))
+        seen[sub] = map_ordered(generate._photo, tasks, ParallelConfig(workers=workers, chunk=1))
     generate._TOWN.clear()
     for i in picks:
         here, there = (tmp_path / "here" / f"{i}.jpg").read_bytes(), (tmp_path / "workers" / f"{i}.jpg").read_bytes()
         assert here == there, i
     assert len({(tmp_path / "here" / f"{i}.jpg").read_bytes() for i in picks}) == 3
+    # each photograph's task also says which ground-truth samples its camera sees: count_views' answer
+    sc = build_scene(cfg)
+    r = render.Renderer(sc)
+    pts, _, nrm = truth.surface_samples(sc, r)
+    poses, K = sensors.flight_plan(sc), sensors.camera_matrix(sc)
+    for k, i in enumerate(picks):
+        ref = np.zeros(len(pts), dtype=bool)
+        ref[truth.visible_in(r, pts, nrm, poses[i], K, cfg.image_width_px, cfg.image_height_px)[0]] = True
+        for sub in seen:
+            assert np.array_equal(np.unpackbits(seen[sub][k], count=len(pts)).astype(bool), ref), (sub, i)
+        assert 0 < ref.sum() < len(pts)
+    views = truth.count_views(r, pts, nrm, [poses[i] for i in picks], K, cfg.image_width_px, cfg.image_height_px)
+    assert np.array_equal(views, sum(np.unpackbits(b, count=len(pts)).astype(np.uint16) for b in seen["here"]))

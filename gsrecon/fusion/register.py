@@ -110,11 +110,13 @@ def _rot(w: np.ndarray) -> np.ndarray:
 
 
 def icp(source: np.ndarray, target: np.ndarray, init: Similarity, cfg: RegisterConfig,
-        target_normals: np.ndarray | None = None, rng: np.random.Generator | None = None):
-    """Coarse-to-fine ICP; returns (Similarity, StageMetrics, iterations). Raises RegistrationError."""
+        target_normals: np.ndarray | None = None, rng: np.random.Generator | None = None,
+        tree: cKDTree | None = None):
+    """Coarse-to-fine ICP; returns (Similarity, StageMetrics, iterations). Raises RegistrationError.
+    ``tree``: a ``cKDTree`` of ``target`` the caller already has."""
     rng = rng or np.random.default_rng(0)
     src = source if len(source) <= cfg.icp_max_points else source[rng.choice(len(source), cfg.icp_max_points, False)]
-    tree = cKDTree(target)
+    tree = cKDTree(target) if tree is None else tree
     if cfg.icp_method == "point_to_plane" and target_normals is None:
         target_normals = estimate_normals(target, cfg.normal_radius_voxels * cfg.voxel_m)
     T = init
@@ -302,7 +304,7 @@ def register(source_xyz, target_xyz, cfg: RegisterConfig = RegisterConfig(), *, 
     if coarse.fitness == 0.0:
         raise RegistrationError(f"after coarse alignment ({method}) no source point lies within "
                                 f"{cfg.icp_thresholds_m[0]} m of the target: the clouds do not overlap")
-    T, fine, its = icp(src, tgt, coarse_T, cfg, target_normals, np.random.default_rng(seed))
+    T, fine, its = icp(src, tgt, coarse_T, cfg, target_normals, np.random.default_rng(seed), tree)
     if residuals is not None:
         residuals["after_icp_error_m"] = np.linalg.norm(T.apply(pairs.source) - pairs.target, axis=1).tolist()
     # cloud-to-cloud distances after registration: over all source points, and over the overlap

@@ -41,20 +41,27 @@ LOCAL_FRAME = "local projected frame: x east, y north, z up, metres"
 _TOWN: dict = {}
 
 
-def _photo(task: tuple[SynthConfig, int, str]) -> None:
-    """Render photograph ``i`` of the town of ``cfg`` and write it to ``path``. The photographs are rendered
-    in ``GSRECON_NUM_THREADS`` processes (texturing is single-threaded numpy); each worker builds the town
-    once, and the same seeds give the same files in any number of processes."""
+def _photo(task: tuple[SynthConfig, int, str]) -> np.ndarray:
+    """Render photograph ``i`` of the town of ``cfg`` and write it to ``path``; return which of the town's
+    ground-truth surface samples the camera sees (:func:`gsrecon.synth.truth.visible_in`, bits packed by
+    ``np.packbits``). The photographs are rendered in ``GSRECON_NUM_THREADS`` processes (texturing is
+    single-threaded numpy); each worker builds the town and its samples once, and the same seeds give the
+    same files in any number of processes."""
     cfg, i, path = task
     if _TOWN.get("cfg") != cfg:
         sc = scene_mod.build_scene(cfg)
         _TOWN.update(cfg=cfg, renderer=render.Renderer(sc), poses=sensors.flight_plan(sc),
                      K=sensors.camera_matrix(sc))
-    pose = _TOWN["poses"][i]
-    img = _TOWN["renderer"].render_image(pose.viewmat, _TOWN["K"], cfg.image_width_px, cfg.image_height_px,
-                                         cfg.supersample, rng=np.random.default_rng([cfg.seed, 100, i]),
-                                         noise_levels=cfg.image_noise)
+    if "samples" not in _TOWN:
+        _TOWN["samples"] = truth.surface_samples(_TOWN["renderer"].scene, _TOWN["renderer"])
+    pose, K, r = _TOWN["poses"][i], _TOWN["K"], _TOWN["renderer"]
+    img = r.render_image(pose.viewmat, K, cfg.image_width_px, cfg.image_height_px, cfg.supersample,
+                         rng=np.random.default_rng([cfg.seed, 100, i]), noise_levels=cfg.image_noise)
     write_image(pathlib.Path(path), img, jpeg_quality=cfg.jpeg_quality)
+    pts, _, nrm = _TOWN["samples"]
+    seen = np.zeros(len(pts), dtype=bool)
+    seen[truth.visible_in(r, pts, nrm, pose, K, cfg.image_width_px, cfg.image_height_px)[0]] = True
+    return np.packbits(seen)
 
 
 @dataclasses.dataclass
@@ -125,13 +132,17 @@ def synthesize(cfg: SynthConfig, out: str | pathlib.Path) -> SynthResult:
     K = sensors.camera_matrix(sc)
     gps_rng = np.random.default_rng([cfg.seed, 1])
     images = []
-    _TOWN.update(cfg=cfg, renderer=r, poses=poses, K=K)
+    samples = truth.surface_samples(sc, r)
+    _TOWN.update(cfg=cfg, renderer=r, poses=poses, K=K, samples=samples)
     try:
-        map_ordered(_photo, [(cfg, i, str(out / "images" / pose.name)) for i, pose in enumerate(poses)],
-                    ParallelConfig(workers=min(num_threads(), len(poses)), chunk=1), desc="rendering images",
-                    unit="img")
+        visible = map_ordered(_photo, [(cfg, i, str(out / "images" / pose.name)) for i, pose in enumerate(poses)],
+                              ParallelConfig(workers=min(num_threads(), len(poses)), chunk=1),
+                              desc="rendering images", unit="img")
     finally:
         _TOWN.clear()
+    n_views = np.zeros(len(samples[0]), dtype=np.uint16)
+    for bits in visible:
+        n_views += np.unpackbits(bits, count=len(n_views)).astype(np.uint16)
     for pose in poses:
         sigma = np.array([cfg.gps_sigma_m, cfg.gps_sigma_m, cfg.gps_sigma_z_m])
         images.append({"name": pose.name, "kind": pose.kind, "viewmat": pose.viewmat.tolist(),
@@ -180,7 +191,7 @@ def synthesize(cfg: SynthConfig, out: str | pathlib.Path) -> SynthResult:
     with atomic_path(gt / "terrain.ply") as tmp:
         trimesh.Trimesh(sc.terrain_vertices, sc.terrain_triangles, process=False).export(str(tmp))
     write_sidecar(gt / "terrain.ply", SYNTH_TOWN)
-    surf = truth.surface_cloud(sc, r, poses, K, np.random.default_rng([cfg.seed, 4]))
+    surf = truth.surface_cloud(sc, r, poses, K, samples=samples, views=n_views)
     surf.crs = SYNTH_TOWN
     write_ply(gt / "surface_all.ply", surf)
     seen = surf.subset(surf.fields["n_views"] >= 2)

@@ -144,10 +144,21 @@ def control_points(scene: Scene, renderer: Renderer, poses: list[CameraPose], K:
     return truth, survey
 
 
-def surface_cloud(scene: Scene, renderer: Renderer, poses, K, rng) -> PointCloud:
+def surface_samples(scene: Scene, renderer: Renderer) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The town's ground-truth surface samples (:func:`sample_surfaces` at ``surface_spacing_m``, the seed's
+    own draws): points, triangles, normals. The same in every process."""
+    pts, tri = sample_surfaces(scene, scene.cfg.surface_spacing_m, np.random.default_rng([scene.cfg.seed, 4]))
+    return pts, tri, renderer.normals[tri]
+
+
+def surface_cloud(scene: Scene, renderer: Renderer, poses, K, *, samples=None,
+                  views: np.ndarray | None = None) -> PointCloud:
+    """:func:`surface_samples` (or ``samples``, what it returned) with their semantics and ``n_views``:
+    ``views`` when the caller counted them (the photographs' workers do,
+    :func:`gsrecon.synth.generate.synthesize`), else :func:`count_views`."""
     cfg = scene.cfg
-    pts, tri = sample_surfaces(scene, cfg.surface_spacing_m, rng)
-    nrm = renderer.normals[tri]
-    views = count_views(renderer, pts, nrm, poses, K, cfg.image_width_px, cfg.image_height_px)
+    pts, tri, nrm = surface_samples(scene, renderer) if samples is None else samples
+    if views is None:
+        views = count_views(renderer, pts, nrm, poses, K, cfg.image_width_px, cfg.image_height_px)
     return PointCloud(pts, {"normals": nrm.astype(np.float32), "semantic": scene.tri_semantic[tri],
                             "object": scene.tri_object[tri], "n_views": views})
