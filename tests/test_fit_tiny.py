@@ -114,13 +114,18 @@ def test_export_crops_blocks_to_their_core_boxes_and_renders_ortho(fitted, tiny_
 def test_ray_executor_matches_the_in_process_run(blocks, fitted, tmp_path):
     out, _ = fitted
     res = fit(blocks / "part", tmp_path / "ray", tiny_cfg(), executor="ray")
+    assert_same_gaussians(res, out, tmp_path / "ray", tol("ray_vs_local"))
+
+
+def assert_same_gaussians(res, ref_dir, other_dir, atol: float) -> None:
+    """Both blocks fitted, in block order, with every parameter of ``ref_dir``'s within ``atol``."""
     assert [b.block_id for b in res.blocks] == ["block_0_0", "block_1_0"]
     for b in res.blocks:
-        a = Gaussians.from_ply(out / b.block_id / "gaussians.ply")
-        r = Gaussians.from_ply(tmp_path / "ray" / b.block_id / "gaussians.ply")
-        assert len(a) == len(r), b.block_id
+        a = Gaussians.from_ply(ref_dir / b.block_id / "gaussians.ply")
+        o = Gaussians.from_ply(other_dir / b.block_id / "gaussians.ply")
+        assert b.status == "ok" and len(a) == len(o), b.block_id
         for n in PARAM_NAMES:
-            assert torch.allclose(getattr(a, n), getattr(r, n), atol=tol("ray_vs_local")), (b.block_id, n)
+            assert torch.allclose(getattr(a, n), getattr(o, n), atol=atol), (b.block_id, n)
 
 
 def test_blocks_in_worker_processes_match_the_in_process_run(blocks, fitted, tmp_path, monkeypatch):
@@ -131,14 +136,7 @@ def test_blocks_in_worker_processes_match_the_in_process_run(blocks, fitted, tmp
     monkeypatch.setenv("GSRECON_NUM_THREADS", "2")
     out, _ = fitted
     res = fit(blocks / "part", tmp_path / "workers", tiny_cfg(workers=2))
-    assert [b.block_id for b in res.blocks] == ["block_0_0", "block_1_0"]
-    assert all(b.status == "ok" for b in res.blocks)
-    for b in res.blocks:
-        a = Gaussians.from_ply(out / b.block_id / "gaussians.ply")
-        w = Gaussians.from_ply(tmp_path / "workers" / b.block_id / "gaussians.ply")
-        assert len(a) == len(w), b.block_id
-        for n in PARAM_NAMES:
-            assert torch.allclose(getattr(a, n), getattr(w, n), atol=tol("workers_vs_local")), (b.block_id, n)
+    assert_same_gaussians(res, out, tmp_path / "workers", tol("workers_vs_local"))
     cfg = ExportConfig(downscale=4, passes=1)
     one = export_dense(out, tmp_path / "one.ply", cfg)
     two = export_dense(out, tmp_path / "two.ply", dataclasses.replace(cfg, workers=2))

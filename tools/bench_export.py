@@ -12,25 +12,18 @@ recall / F at 0.2 and 0.5 m.
 
 from __future__ import annotations
 
-import argparse
-import os
 import pathlib
-import platform
-import statistics
 import tempfile
 import time
 
+from _variants import finish, variant_parser
+
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("run", help="a run folder with fit/ and synth/gt/surface.ply")
-    p.add_argument("--variant", action="append", metavar="KEY=VALUE[,KEY=VALUE]")
-    p.add_argument("--rounds", type=int, default=1)
-    p.add_argument("--json")
-    args = p.parse_args(argv)
+    args = variant_parser(__doc__, "a run folder with fit/ and synth/gt/surface.ply").parse_args(argv)
     from gsrecon.core.config import from_dict, load_config, to_dict
     from gsrecon.core.io.clouds import read_cloud
-    from gsrecon.core.runtime import configure_threads, num_threads
+    from gsrecon.core.runtime import configure_threads
     from gsrecon.eval.cloud import cloud_metrics
     from gsrecon.splat.config import ExportConfig
     from gsrecon.splat.export import export_dense
@@ -55,14 +48,7 @@ def main(argv=None) -> int:
                             **{f"{k}_{t}": round(getattr(m, k)[t], 4) for k in ("precision", "recall", "fscore")
                                for t in (0.2, 0.5)}})
                 print(v, row, flush=True)
-    for row in rows.values():
-        row["seconds_median"] = statistics.median(row["seconds"])
-    result = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-              "threads": num_threads(), "run": str(run), "rows": rows}
-    if args.json:
-        from gsrecon.core.io.atomic import write_json
-
-        write_json(args.json, result)
+    finish(rows, args)
     return 0
 
 

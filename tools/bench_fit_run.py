@@ -13,26 +13,20 @@ times, and the merged blocks' held-out PSNR / SSIM.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import os
 import pathlib
-import platform
-import statistics
 import tempfile
 import time
 
+from _variants import finish, variant_parser
+
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("run", help="a run folder with partition/blocks.json")
+    p = variant_parser(__doc__, "a run folder with partition/blocks.json")
     p.add_argument("--config", help="run YAML whose fit section is the base (e.g. configs/demo.yaml)")
-    p.add_argument("--variant", action="append", metavar="KEY=VALUE[,KEY=VALUE]")
-    p.add_argument("--rounds", type=int, default=1)
-    p.add_argument("--json")
     args = p.parse_args(argv)
     from gsrecon.core.config import from_dict, load_config, to_dict
-    from gsrecon.core.runtime import configure_threads, num_threads
+    from gsrecon.core.runtime import configure_threads
     from gsrecon.splat.config import FitConfig, quality_config
     from gsrecon.splat.fit import fit
 
@@ -60,14 +54,7 @@ def main(argv=None) -> int:
                            test_ssim=round(res.scene_test.get("ssim") or float("nan"), 4),
                            gaussians=res.summary()["gaussians"])
                 print(v, {key: row[key] for key in ("seconds", "test_psnr_db", "test_ssim", "gaussians")}, flush=True)
-    for row in rows.values():
-        row["seconds_median"] = statistics.median(row["seconds"])
-    result = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-              "threads": num_threads(), "run": str(run), "config": args.config, "rows": rows}
-    if args.json:
-        from gsrecon.core.io.atomic import write_json
-
-        write_json(args.json, result)
+    finish(rows, args, config=args.config)
     return 0
 
 
