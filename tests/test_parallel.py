@@ -25,6 +25,19 @@ def test_map_ordered_keeps_the_order_and_checks_its_config():
         ParallelConfig(executor="threads")
 
 
+def _worker_env(_):
+    import os
+
+    return os.environ.get("GSRECON_NUM_THREADS"), os.environ.get("GSRECON_QUIET")
+
+
+def test_worker_processes_split_the_threads_and_draw_no_bars_of_their_own(monkeypatch):
+    monkeypatch.setenv("GSRECON_NUM_THREADS", "4")
+    monkeypatch.delenv("GSRECON_QUIET", raising=False)
+    assert map_ordered(_worker_env, [0, 1], ParallelConfig(workers=2, chunk=1)) == [("2", "1")] * 2
+    assert map_ordered(_worker_env, [0]) == [("4", None)]      # in this process: as it was
+
+
 def _signature(res):
     out = []
     for r in res.records:

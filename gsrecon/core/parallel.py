@@ -3,8 +3,9 @@
 :func:`map_ordered` returns ``[fn(item) for item in items]`` whatever the executor, so a parallel run gives
 the outputs of the sequential one. ``fn`` must be a module-level function and the items picklable. Worker
 processes are spawned (never forked: a parent that loaded torch or OpenMP must not be copied) and each
-gets ``GSRECON_NUM_THREADS / workers`` threads. Ray joins ``ray_address`` (a cluster) or starts a local
-instance, which it shuts down afterwards.
+gets ``GSRECON_NUM_THREADS / workers`` threads and no progress bars of its own (``GSRECON_QUIET``: the
+parent's bar counts the chunks). Ray joins ``ray_address`` (a cluster) or starts a local instance, which it
+shuts down afterwards.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ class ParallelConfig:
 def _init_worker(threads: int) -> None:
     os.environ["GSRECON_NUM_THREADS"] = str(threads)
     os.environ["OMP_NUM_THREADS"] = str(threads)
+    os.environ["GSRECON_QUIET"] = "1"
 
 
 def _run_chunk(fn: Callable, chunk: list) -> list:
