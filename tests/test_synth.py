@@ -296,3 +296,15 @@ def test_photographs_rendered_in_workers_are_the_ones_rendered_here(tmp_path):
         assert 0 < ref.sum() < len(pts)
     views = truth.count_views(r, pts, nrm, [poses[i] for i in picks], K, cfg.image_width_px, cfg.image_height_px)
     assert np.array_equal(views, sum(np.unpackbits(b, count=len(pts)).astype(np.uint16) for b in seen["here"]))
+    # a process that answered for one town answers for the next one from that town's own samples
+    other = preset("tiny", seed=3)
+    generate._photo((cfg, 0, str(tmp_path / "first.jpg")))
+    bits = generate._photo((other, 0, str(tmp_path / "other.jpg")))
+    generate._TOWN.clear()
+    so = build_scene(other)
+    ro = render.Renderer(so)
+    po, _, no = truth.surface_samples(so, ro)
+    ref = np.zeros(len(po), dtype=bool)
+    ref[truth.visible_in(ro, po, no, sensors.flight_plan(so)[0], sensors.camera_matrix(so), other.image_width_px,
+                         other.image_height_px)[0]] = True
+    assert len(po) != len(pts) and np.array_equal(np.unpackbits(bits, count=len(po)).astype(bool), ref)

@@ -50,10 +50,9 @@ def _photo(task: tuple[SynthConfig, int, str]) -> np.ndarray:
     cfg, i, path = task
     if _TOWN.get("cfg") != cfg:
         sc = scene_mod.build_scene(cfg)
-        _TOWN.update(cfg=cfg, renderer=render.Renderer(sc), poses=sensors.flight_plan(sc),
-                     K=sensors.camera_matrix(sc))
-    if "samples" not in _TOWN:
-        _TOWN["samples"] = truth.surface_samples(_TOWN["renderer"].scene, _TOWN["renderer"])
+        r = render.Renderer(sc)
+        _TOWN.update(cfg=cfg, renderer=r, poses=sensors.flight_plan(sc), K=sensors.camera_matrix(sc),
+                     samples=truth.surface_samples(sc, r))
     pose, K, r = _TOWN["poses"][i], _TOWN["K"], _TOWN["renderer"]
     img = r.render_image(pose.viewmat, K, cfg.image_width_px, cfg.image_height_px, cfg.supersample,
                          rng=np.random.default_rng([cfg.seed, 100, i]), noise_levels=cfg.image_noise)
