@@ -5,6 +5,7 @@ import re
 import subprocess
 import sys
 
+import pytest
 
 from gsrecon.cli import main
 from helpers import run_with_town
@@ -104,6 +105,16 @@ def test_run_images_to_buildings_chain(tiny_town, tmp_path, capsys):
     seg = json.loads((out / "segment" / "metrics.json").read_text())
     assert seg["rendered"] and seg["ortho"] == str(out / "export" / "ortho.tif")   # images only, not the true ortho
     assert 0 < seg["scored_share"] <= 1
+    gm = json.loads((out / "uav-ground" / "metrics.json").read_text())      # against the town's surfaces
+    assert 0 < gm["labelled"] <= 1 and gm["points"] > 100 and -1 <= gm["kappa"] <= 1
+    assert 0 <= gm["building_as_ground"] <= 1
+    # the same score from the command line, off the written ground.las (millimetre coordinates)
+    assert main(["evaluate", "ground", "--pred", str(out / "uav-ground"), "--gt", str(out / "synth"),
+                 "--out", str(tmp_path / "g.json")]) == 0
+    assert json.loads((tmp_path / "g.json").read_text())["kappa"] == pytest.approx(gm["kappa"], abs=0.01)
+    capsys.readouterr()
+    assert main(["evaluate", "ground", "--pred", str(out / "export" / "dense.ply"), "--gt", str(out / "synth")]) == 2
+    assert "no ASPRS classes" in capsys.readouterr().err
     bm = json.loads((out / "uav-buildings" / "metrics.json").read_text())
     assert "buildings" in bm and (out / "uav-buildings" / "buildings.city.json").exists()
 

@@ -8,7 +8,7 @@ import pytest
 from gsrecon.core.cells import one_per_cell
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
-from gsrecon.eval.ground import filter_errors
+from gsrecon.eval.ground import filter_errors, surface_ground_errors
 from gsrecon.geom import raster as R
 from gsrecon.geom.ground import GROUND, LOW_NOISE as LOW_NOISE_CLASS, OTHER, GroundConfig, ground_filter
 from gsrecon.geom.ground.cloth_pool import TiledCloth, cloth_tiles, csf_tiled
@@ -55,6 +55,38 @@ def test_flat_town_errors(flat_als, flat_ground):
     e = filter_errors(res.ground, _truth(flat_als))
     assert e["total"] < 0.005 and e["type1"] < 0.005 and e["type2"] < 0.01, e
     assert e["kappa"] > 0.98
+
+
+def test_a_cloud_without_classes_is_scored_by_the_nearest_truth_surface():
+    """Each point takes its nearest truth sample's class within the distance; farther points are left out."""
+    from gsrecon.synth.scene import CROWN, ROOF, TERRAIN
+
+    g = np.mgrid[0:20:0.25, 0:20:0.25].reshape(2, -1).T
+    terrain = np.column_stack([g, np.zeros(len(g))])
+    roof = np.column_stack([g[(g < 5).all(1)] + 8, np.full(int((g < 5).all(1).sum()), 6.0)])
+    crown = np.column_stack([g[(g < 3).all(1)] + 1, np.full(int((g < 3).all(1).sum()), 4.0)])
+    surf = np.concatenate([terrain, roof, crown])
+    sem = np.concatenate([np.full(len(terrain), TERRAIN), np.full(len(roof), ROOF), np.full(len(crown), CROWN)])
+    rng = np.random.default_rng(0)
+    cloud = surf + rng.normal(0, 0.03, surf.shape)
+    far = np.array([[5.0, 5.0, 2.5], [15.0, 15.0, 9.0]])                 # floaters: left out
+    xyz = np.concatenate([cloud, far])
+    pred = np.concatenate([sem == TERRAIN, [True, False]])
+    e = surface_ground_errors(xyz, pred, surf, sem)
+    assert e["kappa"] == pytest.approx(1.0) and e["total"] == 0 and e["building_as_ground"] == 0
+    assert e["points"] == len(cloud) and e["labelled"] == pytest.approx(len(cloud) / len(xyz))
+    assert e["building_points"] == len(roof)
+    # a tenth of the roof taken as ground: type II and the building share say so
+    wrong = pred.copy()
+    hit = np.flatnonzero(sem == ROOF)[::10]
+    wrong[hit] = True
+    e = surface_ground_errors(xyz, wrong, surf, sem)
+    assert e["building_as_ground"] == pytest.approx(len(hit) / len(roof))
+    assert e["type2"] == pytest.approx(len(hit) / (len(roof) + len(crown))) and e["kappa"] < 1
+    with pytest.raises(InputDataError, match="ground flags"):
+        surface_ground_errors(xyz, pred[:-1], surf, sem)
+    with pytest.raises(InputDataError, match="within 0.5 m"):
+        surface_ground_errors(xyz + 100.0, pred, surf, sem)
 
 
 def test_steep_terraces_beat_plain_csf(steep_als, steep_ground):

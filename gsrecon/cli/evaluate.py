@@ -1,4 +1,4 @@
-"""``gsrecon evaluate cloud|mask|buildings``: metrics against a reference."""
+"""``gsrecon evaluate cloud|mask|buildings|ground``: metrics against a reference."""
 
 from __future__ import annotations
 
@@ -7,11 +7,13 @@ import pathlib
 from gsrecon.cli.commands import help_of
 from gsrecon.cli.common import add_common, command, table
 from gsrecon.core.crs import common_crs, require_metric
+from gsrecon.core.errors import InputDataError
 from gsrecon.core.io import write_json
 from gsrecon.core.io.clouds import read_cloud
 from gsrecon.core.io.rasters import read_image
 from gsrecon.eval.buildings import evaluate_buildings
 from gsrecon.eval.cloud import cloud_metrics
+from gsrecon.eval.ground import surface_ground_errors
 from gsrecon.eval.masks import mask_metrics
 
 
@@ -59,6 +61,26 @@ def cmd_evaluate_buildings(args) -> int:
     return 0
 
 
+def cmd_evaluate_ground(args) -> int:
+    pred = pathlib.Path(args.pred)
+    pred = pred / "ground.las" if pred.is_dir() else pred
+    gt = pathlib.Path(args.gt)
+    if gt.is_dir():
+        gt = gt / "gt" / "surface_all.ply" if (gt / "gt").is_dir() else gt / "surface_all.ply"
+    cloud, ref = read_cloud(pred), read_cloud(gt)
+    common_crs({str(pred): cloud.crs, str(gt): ref.crs})
+    if "classification" not in cloud.fields:
+        raise InputDataError(f"{pred}: no ASPRS classes (2 = ground): give the ground.las of gsrecon ground")
+    if "semantic" not in ref.fields:
+        raise InputDataError(f"{gt}: no 'semantic' field: give a synth folder (its gt/surface_all.ply)")
+    e = surface_ground_errors(cloud.xyz, cloud.fields["classification"] == 2, ref.xyz, ref.fields["semantic"],
+                              args.max_distance)
+    print(table([e], ["kappa", "total", "type1", "type2", "building_as_ground", "labelled", "points"]))
+    if args.out:
+        write_json(args.out, {"pred": str(pred), "gt": str(gt), **e})
+    return 0
+
+
 def register(sub) -> None:
     ev = sub.add_parser("evaluate", help=help_of("evaluate"))
     evs = ev.add_subparsers(dest="what", required=True)
@@ -79,3 +101,10 @@ def register(sub) -> None:
     eb.add_argument("--pred", required=True, help="folder written by gsrecon buildings")
     eb.add_argument("--gt", required=True, help="synth folder (or its gt/)")
     eb.add_argument("--out", help="write the metrics as JSON")
+    eg = command(evs, "ground", cmd_evaluate_ground, "ground-filter errors of a cloud without classes against the "
+                 "synthetic town's labelled surfaces", config=False)
+    eg.add_argument("--pred", required=True, help="ground.las written by gsrecon ground (or its folder)")
+    eg.add_argument("--gt", required=True, help="synth folder (uses gt/surface_all.ply) or a labelled PLY")
+    eg.add_argument("--max-distance", type=float, default=0.5,
+                    help="points farther than this from every truth sample are left out (m)")
+    eg.add_argument("--out", help="write the metrics as JSON")

@@ -1,10 +1,12 @@
-"""Ground-filter errors against reference classes (Sithole & Vosselman 2004)."""
+"""Ground-filter errors against reference classes (Sithole & Vosselman 2004), and against a labelled truth
+surface for a cloud without classes (the images-only dense cloud of a synthetic town)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from gsrecon.core.errors import InputDataError
+from gsrecon.core.runtime import num_threads
 
 
 def filter_errors(pred_ground: np.ndarray, ref_ground: np.ndarray) -> dict:
@@ -22,3 +24,34 @@ def filter_errors(pred_ground: np.ndarray, ref_ground: np.ndarray) -> dict:
     pe = ((a + b) * (a + c) + (c + d) * (b + d)) / n ** 2
     return {"type1": b / (a + b) if a + b else 0.0, "type2": c / (c + d) if c + d else 0.0,
             "total": (b + c) / n, "kappa": (po - pe) / (1 - pe) if pe < 1 else 1.0, "points": int(n)}
+
+
+def surface_ground_errors(xyz: np.ndarray, pred_ground: np.ndarray, surface_xyz: np.ndarray,
+                          surface_semantic: np.ndarray, max_distance_m: float = 0.5) -> dict:
+    """The ground filter of a cloud without classes, scored against a labelled truth surface: every point
+    takes the class of its nearest surface sample within ``max_distance_m`` (terrain: ground; roofs, walls,
+    trees, cars: objects); points farther from the surface (floaters, noise) are left out and counted.
+
+    ``surface_semantic``: the synthetic town's codes (:mod:`gsrecon.synth.scene`, ``gt/surface_all.ply``).
+    Returns :func:`filter_errors` on the labelled points, ``labelled`` (their share of the cloud) and
+    ``building_as_ground`` (the share of the points on roofs and walls that the filter took as ground)."""
+    from scipy.spatial import cKDTree
+
+    from gsrecon.synth.scene import ROOF, TERRAIN, WALL
+
+    xyz, pred = np.asarray(xyz, dtype=np.float64), np.asarray(pred_ground, dtype=bool)
+    if len(pred) != len(xyz):
+        raise InputDataError(f"{len(pred)} ground flags for {len(xyz)} points")
+    if len(surface_xyz) == 0 or len(surface_xyz) != len(surface_semantic):
+        raise InputDataError("the truth surface needs one semantic code per sample, and samples")
+    d, j = cKDTree(surface_xyz).query(xyz, distance_upper_bound=max_distance_m, workers=num_threads())
+    on = np.isfinite(d)
+    if not on.any():
+        raise InputDataError(f"no point lies within {max_distance_m} m of the truth surface (another frame?)")
+    sem = np.asarray(surface_semantic)[j[on]]
+    e = filter_errors(pred[on], sem == TERRAIN)
+    building = np.isin(sem, [ROOF, WALL])
+    e.update(labelled=float(on.mean()), max_distance_m=max_distance_m,
+             building_as_ground=float(pred[on][building].mean()) if building.any() else 0.0,
+             building_points=int(building.sum()))
+    return e

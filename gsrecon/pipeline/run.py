@@ -290,7 +290,7 @@ STEPS: list[Step] = [
          score=scores.score_buildings, config=_buildings_config, manifest_config=_buildings_config),
     Step("uav-ground", "ground", "ground filter of the images-only dense cloud", "ground", needs=("images",),
          inputs=lambda ctx: {"cloud": ctx.dir("export") / "dense.ply", "crs": ctx.cfg.input.crs},
-         hashed=lambda ctx: {"dense": ctx.dir("export") / "dense.ply"}),
+         hashed=lambda ctx: {"dense": ctx.dir("export") / "dense.ply"}, score=scores.score_uav_ground),
     Step("uav-buildings", "buildings", "building solids from the images-only dense cloud, its ground and the "
                                        "segmented tree mask", "buildings", needs=("images",),
          inputs=lambda ctx: {"cloud": ctx.dir("export") / "dense.ply", "ground": ctx.ground("uav-ground"),

@@ -13,7 +13,7 @@ from gsrecon.core.io.clouds import read_las, read_ply
 from gsrecon.core.io.rasters import read_geotiff, read_raster
 from gsrecon.eval.buildings import evaluate_buildings
 from gsrecon.eval.cloud import cloud_metrics
-from gsrecon.eval.ground import filter_errors
+from gsrecon.eval.ground import filter_errors, surface_ground_errors
 from gsrecon.eval.masks import mask_metrics_on_grid
 from gsrecon.geom.ground import GroundResult
 from gsrecon.pipeline.stage import StageReport
@@ -52,6 +52,18 @@ def score_ground(ctx, folder: pathlib.Path, report: StageReport) -> dict:
     return {"total_error": e["total"], "type1": e["type1"], "type2": e["type2"], "kappa": e["kappa"]}
 
 
+def score_uav_ground(ctx, folder: pathlib.Path, report: StageReport) -> dict:
+    """The images-only dense cloud's ground against the town's labelled surface (``gt/surface_all.ply``)."""
+    cloud = read_ply(ctx.dir("export") / "dense.ply")
+    res = report.result if isinstance(report.result, GroundResult) else None
+    ground = res.ground if res is not None else read_las(folder / "ground.las").fields["classification"] == 2
+    truth = read_ply(ctx.synth / "gt" / "surface_all.ply")
+    e = surface_ground_errors(cloud.xyz, ground, truth.xyz, truth.fields["semantic"])
+    write_json(folder / "metrics.json", {"reference": "synth/gt/surface_all.ply (nearest sample's class)", **e})
+    return {"total_error": e["total"], "type1": e["type1"], "type2": e["type2"], "kappa": e["kappa"],
+            "building_as_ground": e["building_as_ground"], "labelled": e["labelled"]}
+
+
 def score_buildings(ctx, folder: pathlib.Path, report: StageReport) -> dict:
     m = evaluate_buildings(folder, ctx.synth)
     write_json(folder / "metrics.json", m)
@@ -72,6 +84,11 @@ def score_text(s: dict) -> str:
     if "dice" in s:
         src = "rendered from the fitted scene" if s.get("rendered_ortho") else "true orthophoto"
         return f"({src}) Dice {s['dice']:.3f}, accuracy {s['accuracy']:.4f} against the true mask"
+    if "building_as_ground" in s:
+        return (f"kappa {s['kappa']:.3f}, total error {100 * s['total_error']:.2f} % (type I "
+                f"{100 * s['type1']:.2f} %, type II {100 * s['type2']:.2f} %), building points as ground "
+                f"{100 * s['building_as_ground']:.2f} % against the town's surfaces ({100 * s['labelled']:.0f} % "
+                f"of the points within 0.5 m of them)")
     if "total_error" in s:
         return (f"total error {100 * s['total_error']:.2f} % (type I {100 * s['type1']:.2f} %, type II "
                 f"{100 * s['type2']:.2f} %) against its classes")
