@@ -82,6 +82,7 @@ def test_a_cloud_without_classes_is_scored_by_the_nearest_truth_surface():
     wrong[hit] = True
     e = surface_ground_errors(xyz, wrong, surf, sem)
     assert e["building_as_ground"] == pytest.approx(len(hit) / len(roof))
+    assert e["roof_as_ground"] == len(hit) and e["wall_as_ground"] == 0
     assert e["type2"] == pytest.approx(len(hit) / (len(roof) + len(crown))) and e["kappa"] < 1
     with pytest.raises(InputDataError, match="ground flags"):
         surface_ground_errors(xyz, pred[:-1], surf, sem)

@@ -33,8 +33,9 @@ def surface_ground_errors(xyz: np.ndarray, pred_ground: np.ndarray, surface_xyz:
     trees, cars: objects); points farther from the surface (floaters, noise) are left out and counted.
 
     ``surface_semantic``: the synthetic town's codes (:mod:`gsrecon.synth.scene`, ``gt/surface_all.ply``).
-    Returns :func:`filter_errors` on the labelled points, ``labelled`` (their share of the cloud) and
-    ``building_as_ground`` (the share of the points on roofs and walls that the filter took as ground)."""
+    Returns :func:`filter_errors` on the labelled points, ``labelled`` (their share of the cloud),
+    ``building_as_ground`` (the share of the points on roofs and walls that the filter took as ground) and
+    those points' counts, ``roof_as_ground`` and ``wall_as_ground``."""
     from scipy.spatial import cKDTree
 
     from gsrecon.synth.scene import ROOF, TERRAIN, WALL
@@ -51,7 +52,9 @@ def surface_ground_errors(xyz: np.ndarray, pred_ground: np.ndarray, surface_xyz:
     sem = np.asarray(surface_semantic)[j[on]]
     e = filter_errors(pred[on], sem == TERRAIN)
     building = np.isin(sem, [ROOF, WALL])
+    p = pred[on]
     e.update(labelled=float(on.mean()), max_distance_m=max_distance_m,
-             building_as_ground=float(pred[on][building].mean()) if building.any() else 0.0,
-             building_points=int(building.sum()))
+             building_as_ground=float(p[building].mean()) if building.any() else 0.0,
+             building_points=int(building.sum()), roof_as_ground=int((p & (sem == ROOF)).sum()),
+             wall_as_ground=int((p & (sem == WALL)).sum()))
     return e
