@@ -49,10 +49,9 @@ def surface_ground_errors(xyz: np.ndarray, pred_ground: np.ndarray, surface_xyz:
     on = np.isfinite(d)
     if not on.any():
         raise InputDataError(f"no point lies within {max_distance_m} m of the truth surface (another frame?)")
-    sem = np.asarray(surface_semantic)[j[on]]
-    e = filter_errors(pred[on], sem == TERRAIN)
+    sem, p = np.asarray(surface_semantic)[j[on]], pred[on]
+    e = filter_errors(p, sem == TERRAIN)
     building = np.isin(sem, [ROOF, WALL])
-    p = pred[on]
     e.update(labelled=float(on.mean()), max_distance_m=max_distance_m,
              building_as_ground=float(p[building].mean()) if building.any() else 0.0,
              building_points=int(building.sum()), roof_as_ground=int((p & (sem == ROOF)).sum()),
