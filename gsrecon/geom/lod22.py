@@ -39,10 +39,10 @@ def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: Lod22Config =
     (``fit_m``) is kept, then its chimneys are added."""
     spacing = point_spacing(pts)
     found = grow_roof_planes(pts, plane_cfg, spacing_m=spacing)
-    best, notes = None, []
     tol = plane_cfg.distance_m
     wide = _drop_strips(found, pts, cfg.min_plane_width_m, tol)
     tried = set()
+    attempts = []
     for area, merge in [(a, True) for a in sorted({cfg.small_plane_area_m2, cfg.min_plane_area_m2})] + \
             [(cfg.small_plane_area_m2, False)]:
         planes = _merge_coplanar(wide, pts, spacing, area, cfg.coplanar_deg, tol, merge=merge)
@@ -50,18 +50,39 @@ def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: Lod22Config =
         if not planes or key in tried:          # the same planes as a variant already tried: the same model
             continue
         tried.add(key)
-        m = _partition_solid(bid, fp, z_base, pts, planes, cfg)
-        if m.solid is None:
-            notes.append(m.note)
-        elif best is None or _score(m, cfg) < _score(best, cfg):
-            best = m
-    if best is not None:
+        attempts.append(_partition_model(fp, pts, planes, cfg))
+    best = _closest_valid(bid, attempts, z_base, cfg)
+    if best.solid is not None:
         return add_chimneys(bid, best, pts, fp, cfg.chimneys) if cfg.chimneys.min_points else best
-    return RoofModel(None, notes[-1] if notes else "no roof plane found: LoD1.2 box")
+    return best
 
 
-def _partition_solid(bid: str, fp, z_base: float, pts: np.ndarray, planes: list, cfg: Lod22Config) -> RoofModel:
-    """LoD2.2 from the planes' partition of the footprint (``geom.roofs``)."""
+def _closest_valid(bid: str, attempts: list, z_base: float, cfg: Lod22Config) -> RoofModel:
+    """Of the variants' models (:func:`_partition_model`, solids not yet made), the valid one of the lowest
+    :func:`_score` (the earlier variant on a tie), its solid made and checked; solids are made in the order
+    of the score and only until one is valid (the check costs as much as the partition). Without a valid
+    one: the last variant's reason, as the first failing check of partition, solid, fit says it."""
+    why = [m.note if m.partition is None else None for m in attempts]
+    for i in sorted((i for i, m in enumerate(attempts) if m.fit_m is not None),
+                    key=lambda i: _score(attempts[i], cfg)):
+        m = attempts[i]
+        solid, mesh, fail = checked_solid(bid, m.partition, m.planes, z_base)
+        if solid is not None:
+            return dataclasses.replace(m, solid=solid, mesh=mesh)
+        why[i] = f"roof planes {fail}: LoD1.2 box"
+    if not attempts:
+        return RoofModel(None, "no roof plane found: LoD1.2 box")
+    m = attempts[-1]
+    if why[-1] is None:                 # a partition whose fit failed: a failing solid is said first
+        fail = checked_solid(bid, m.partition, m.planes, z_base)[2]
+        why[-1] = f"roof planes {fail}: LoD1.2 box" if fail else m.note
+    return RoofModel(None, why[-1])
+
+
+def _partition_model(fp, pts: np.ndarray, planes: list, cfg: Lod22Config) -> RoofModel:
+    """LoD2.2 from the planes' partition of the footprint (``geom.roofs``), short of its solid: the model
+    with its partition, residuals and fit (``fit_m``), or why not (``fit_m`` None; ``partition`` None when
+    the partition itself failed). :func:`_closest_valid` makes the solid."""
     labels = np.full(len(pts), -1, dtype=np.int64)
     for k, p in enumerate(planes):
         labels[p.index] = k
@@ -70,13 +91,10 @@ def _partition_solid(bid: str, fp, z_base: float, pts: np.ndarray, planes: list,
         part = partition_roof(fp, pl, pts, labels, cfg.partition)
     except (InputDataError, ValueError) as e:
         return RoofModel(None, f"roof planes did not make a solid ({e}): LoD1.2 box")
-    solid, mesh, why = checked_solid(bid, part, pl, z_base)
-    if solid is None:
-        return RoofModel(None, f"roof planes {why}: LoD1.2 box")
     k = part.plane_of(pts[:, :2])
     over = k >= 0
     if not (over & (labels >= 0)).any():
-        return RoofModel(None, "no roof point over the model: LoD1.2 box")
+        return RoofModel(None, "no roof point over the model: LoD1.2 box", partition=part, planes=pl)
     resid = np.full(len(pts), np.nan)
     for kk in np.unique(k[over]):
         sel = k == kk
@@ -90,12 +108,12 @@ def _partition_solid(bid: str, fp, z_base: float, pts: np.ndarray, planes: list,
     box = float(np.sqrt(np.mean(np.minimum(np.abs(pts[ok, 2] - z_box), RESIDUAL_CAP_M) ** 2)))
     if capped > cfg.max_roof_rmse_m and capped > 0.5 * box:
         return RoofModel(None, f"roof model {capped:.2f} m RMSE (residuals capped at 1 m) from its points, the "
-                               f"box {box:.2f} m: LoD1.2 box")
+                               f"box {box:.2f} m: LoD1.2 box", partition=part, planes=pl)
     # every point over the model, not only those of its own planes: a model that leaves a face out
     # must not look better for it
     n_steps = sum(e.kind == "step" for e in part.edges)
-    return RoofModel(solid, f"LoD2.2 from {len(part.regions)} of {len(planes)} roof planes ({part.n_cells} cells, "
-                            f"{n_steps} steps)", rmse(resid, ok), part, pl, capped_fit(resid, over), mesh, resid)
+    return RoofModel(None, f"LoD2.2 from {len(part.regions)} of {len(planes)} roof planes ({part.n_cells} cells, "
+                           f"{n_steps} steps)", rmse(resid, ok), part, pl, capped_fit(resid, over), None, resid)
 
 
 def _plane_width(xyz: np.ndarray, normal: np.ndarray) -> float:
