@@ -88,3 +88,32 @@ def test_convex_faces_fan_as_the_constrained_delaunay_reference_covers_them():
     ell = np.array([[0, 0, 0], [2, 0, 0], [2, 1, 0], [1, 1, 0], [1, 2, 0], [0, 2, 0]], float)
     assert not _strictly_convex(face_rings_2d(ell, [list(range(6))])[0])
     assert len(triangulate_face(ell, [list(range(6))])) == 4
+    # a star polygon turns left at every vertex, twice around: neither convex nor simple
+    t = np.arange(5) * 4 * np.pi / 5
+    star = np.column_stack([np.cos(t), np.sin(t), np.zeros(5)])
+    assert not _strictly_convex(face_rings_2d(star, [list(range(5))])[0])
+
+
+def test_the_convex_shortcut_of_the_simple_face_test_agrees_with_geos():
+    """``check_solid``'s face test skips GEOS for a single strictly convex ring: GEOS says valid for each of
+    them; a star polygon, a bow tie and a collinear ring are asked of GEOS (and the first two fail)."""
+    import shapely
+
+    from gsrecon.core.io.cityjson import _face_is_simple, _strictly_convex, face_rings_2d
+
+    rng = np.random.default_rng(8)
+    for _ in range(20):
+        k = int(rng.integers(3, 9))
+        t = np.sort(rng.uniform(0, 2 * np.pi, k))
+        v = np.column_stack([3 * np.cos(t), 2 * np.sin(t), rng.normal() * np.cos(t) + 4.0])
+        face = [list(range(k))]
+        rings = face_rings_2d(v, face)
+        if _strictly_convex(rings[0]):
+            assert _face_is_simple(face, rings) and shapely.Polygon(rings[0]).is_valid
+    t = np.arange(5) * 4 * np.pi / 5
+    star = np.column_stack([np.cos(t), np.sin(t), np.zeros(5)])
+    bowtie = np.array([[0, 0, 0], [3, 3, 0], [3, 0, 0], [0, 1, 0]], float)    # lobes of unequal area
+    for v, expect in [(star, False), (bowtie, False), (np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [2, 2, 0], [0, 2, 0]], float), True)]:
+        face = [list(range(len(v)))]
+        rings = face_rings_2d(v, face)
+        assert _face_is_simple(face, rings) is expect

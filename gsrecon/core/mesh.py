@@ -20,40 +20,47 @@ def planar_faces(verts: np.ndarray, tris: np.ndarray, angle_tol: float = 1e-4, d
     n = e / np.linalg.norm(e, axis=1, keepdims=True)
     d = -np.einsum("ij,ij->i", n, verts[tris[:, 0]])
     edge_owner: dict[tuple[int, int], int] = {}
-    for t, (a, b, c) in enumerate(tris):
-        for u, v in ((a, b), (b, c), (c, a)):
-            edge_owner[(int(u), int(v))] = t
-    tri_face = np.full(len(tris), -1, dtype=np.int64)
-    planes = []
-    for seed in range(len(tris)):
+    tl = tris.tolist()
+    for t, (a, b, c) in enumerate(tl):
+        edge_owner[(a, b)] = t
+        edge_owner[(b, c)] = t
+        edge_owner[(c, a)] = t
+    nl, dl = n.tolist(), d.tolist()           # Python floats: the flood fill tests one pair at a time
+    tri_face = [-1] * len(tl)
+    planes, groups = [], []
+    for seed in range(len(tl)):
         if tri_face[seed] >= 0:
             continue
         fid = len(planes)
         tri_face[seed] = fid
         stack = [seed]
         members = []
+        ns, ds = nl[seed], dl[seed]
         while stack:
             t = stack.pop()
             members.append(t)
-            a, b, c = tris[t]
+            a, b, c = tl[t]
             for u, v in ((a, b), (b, c), (c, a)):
-                o = edge_owner.get((int(v), int(u)))
-                if o is not None and tri_face[o] < 0 and np.dot(n[o], n[seed]) > 1 - angle_tol \
-                        and abs(d[o] - d[seed]) < dist_tol + 1e-4:
-                    tri_face[o] = fid
-                    stack.append(o)
+                o = edge_owner.get((v, u))
+                if o is not None and tri_face[o] < 0:
+                    no = nl[o]
+                    if no[0] * ns[0] + no[1] * ns[1] + no[2] * ns[2] > 1 - angle_tol \
+                            and abs(dl[o] - ds) < dist_tol + 1e-4:
+                        tri_face[o] = fid
+                        stack.append(o)
+        members.sort()
+        groups.append(members)
         w = np.linalg.norm(e[members], axis=1)
         nn = (n[members] * w[:, None]).sum(axis=0)
         nn /= np.linalg.norm(nn)
         pts = verts[tris[members].reshape(-1)]
         planes.append((nn, float(-np.mean(pts @ nn))))
     faces = []
-    for fid in range(len(planes)):
-        members = np.nonzero(tri_face == fid)[0]
+    for fid, members in enumerate(groups):
         directed = []
         for t in members:
-            a, b, c = tris[t]
-            directed += [(int(a), int(b)), (int(b), int(c)), (int(c), int(a))]
+            a, b, c = tl[t]
+            directed += [(a, b), (b, c), (c, a)]
         dset = set(directed)
         boundary = [(u, v) for (u, v) in directed if (v, u) not in dset]
         nxt: dict[int, list[int]] = {}
@@ -73,11 +80,11 @@ def planar_faces(verts: np.ndarray, tris: np.ndarray, angle_tol: float = 1e-4, d
                 ring.append(v)
                 cur = v
             rings.append(ring)
-        # outer ring first: the largest projected area
-        nn = planes[fid][0]
-        rings.sort(key=lambda r: -abs(ring_area(verts[r], nn)))
+        if len(rings) > 1:          # outer ring first: the largest projected area
+            nn = planes[fid][0]
+            rings.sort(key=lambda r: -abs(ring_area(verts[r], nn)))
         faces.append(rings)
-    return faces, tri_face, planes
+    return faces, np.asarray(tri_face, dtype=np.int64), planes
 
 
 def ring_area(pts: np.ndarray, n: np.ndarray) -> float:

@@ -238,11 +238,9 @@ def read_cityjson(path) -> list[BuildingSolid]:
 def face_normal(points: np.ndarray) -> np.ndarray:
     """Newell normal (unit) of a polygon ring [K, 3]; CCW seen from the side it points to."""
     p = np.asarray(points, dtype=np.float64)
-    q = np.roll(p, -1, axis=0)
-    n = np.array([np.sum((p[:, 1] - q[:, 1]) * (p[:, 2] + q[:, 2])),
-                  np.sum((p[:, 2] - q[:, 2]) * (p[:, 0] + q[:, 0])),
-                  np.sum((p[:, 0] - q[:, 0]) * (p[:, 1] + q[:, 1]))])
-    norm = np.linalg.norm(n)
+    q = np.concatenate([p[1:], p[:1]])
+    n = (((p[:, [1, 2, 0]] - q[:, [1, 2, 0]]) * (p[:, [2, 0, 1]] + q[:, [2, 0, 1]]))).sum(axis=0)
+    norm = math.sqrt(float(n @ n))
     return n / norm if norm > 0 else n
 
 
@@ -263,14 +261,17 @@ def face_rings_2d(vertices: np.ndarray, face: list[list[int]]) -> list[np.ndarra
     return [vertices[np.asarray(r)] @ uv for r in face]
 
 
-def triangulate_face(vertices: np.ndarray, face: list[list[int]]) -> list[tuple[int, int, int]]:
+def triangulate_face(vertices: np.ndarray, face: list[list[int]],
+                     rings2d: list[np.ndarray] | None = None) -> list[tuple[int, int, int]]:
     """Triangles (vertex indices, same orientation as the face) of a planar polygon with holes.
 
     A strictly convex face without holes (a wall, most roof faces) is a fan from its first vertex; any
     other uses a constrained Delaunay triangulation (shapely/GEOS) in the face's plane. No vertex is
-    added, so neighbouring faces stay conforming.
+    added, so neighbouring faces stay conforming. ``rings2d``: :func:`face_rings_2d` of the face, when the
+    caller has it.
     """
-    rings2d = face_rings_2d(vertices, face)
+    if rings2d is None:
+        rings2d = face_rings_2d(vertices, face)
     if rings2d is None:
         raise InputDataError("degenerate face (no area: all its vertices on one line)")
     if len(face[0]) == 3 and len(face) == 1:
@@ -282,11 +283,16 @@ def triangulate_face(vertices: np.ndarray, face: list[list[int]]) -> list[tuple[
 
 
 def _strictly_convex(xy: np.ndarray) -> bool:
-    """A ring turning left at every vertex by more than a sliver (CCW, no collinear vertex)."""
-    e = np.roll(xy, -1, axis=0) - xy
-    cross = e[:, 0] * np.roll(e[:, 1], -1) - e[:, 1] * np.roll(e[:, 0], -1)
+    """A ring turning left at every vertex by more than a sliver (CCW, no collinear vertex), once around:
+    a simple convex polygon (a star polygon also turns left everywhere, but twice around)."""
+    e = np.concatenate([xy[1:], xy[:1]]) - xy
+    e_next = np.concatenate([e[1:], e[:1]])
+    cross = e[:, 0] * e_next[:, 1] - e[:, 1] * e_next[:, 0]
     scale = float(np.max(np.abs(e))) ** 2
-    return bool(scale > 0 and (cross > 1e-9 * scale).all())
+    if not (scale > 0 and (cross > 1e-9 * scale).all()):
+        return False
+    turning = np.arctan2(cross, np.einsum("ij,ij->i", e, e_next)).sum()
+    return bool(turning < 3 * np.pi)
 
 
 def _cdt_triangles(face: list[list[int]], rings2d: list[np.ndarray]) -> list[tuple[int, int, int]]:
@@ -318,18 +324,21 @@ def _cdt_triangles(face: list[list[int]], rings2d: list[np.ndarray]) -> list[tup
     return out
 
 
-def solid_to_trimesh(b: BuildingSolid):
+def solid_to_trimesh(b: BuildingSolid, rings2d: list | None = None):
+    """The solid's triangle mesh (``rings2d``: every face's :func:`face_rings_2d`, when the caller has them)."""
     import trimesh
 
-    tris = [t for face in b.faces for t in triangulate_face(b.vertices, face)]
+    rings2d = [face_rings_2d(b.vertices, f) for f in b.faces] if rings2d is None else rings2d
+    tris = [t for face, r in zip(b.faces, rings2d) for t in triangulate_face(b.vertices, face, r)]
     return trimesh.Trimesh(vertices=b.vertices, faces=np.asarray(tris, dtype=np.int64), process=True)
 
 
 def check_solid(b: BuildingSolid) -> list[str]:
     """Problems that make ``b`` an invalid solid (empty list when valid)."""
     problems = []
+    rings2d = [face_rings_2d(b.vertices, f) if all(len(r) >= 3 for r in f) else None for f in b.faces]
     try:
-        mesh = solid_to_trimesh(b)
+        mesh = solid_to_trimesh(b, rings2d)
     except InputDataError as e:
         return [f"{b.id}: {e}"]
     if not mesh.is_watertight:
@@ -340,23 +349,23 @@ def check_solid(b: BuildingSolid) -> list[str]:
         problems.append(f"{b.id}: shell is oriented inwards (volume {mesh.volume:.3f} m^3)")
     if len(mesh.split(only_watertight=False)) != 1:
         problems.append(f"{b.id}: shell has several disconnected parts")
-    bad = [k for k, f in enumerate(b.faces) if not _face_is_simple(b.vertices, f)]
+    bad = [k for k, (f, r) in enumerate(zip(b.faces, rings2d)) if not _face_is_simple(f, r)]
     if bad:
         problems.append(f"{b.id}: face(s) {', '.join(map(str, bad[:5]))} self-intersect in their plane")
     return problems
 
 
-def _face_is_simple(vertices: np.ndarray, face: list[list[int]]) -> bool:
-    """The face's rings, in its own plane, make a valid polygon (no ring crossing or touching itself)."""
+def _face_is_simple(face: list[list[int]], rings2d: list[np.ndarray] | None) -> bool:
+    """The face's rings in its own plane (:func:`face_rings_2d`) make a valid polygon (no ring crossing or
+    touching itself); a single strictly convex ring is one without asking GEOS."""
     import shapely
 
-    if any(len(r) < 3 for r in face):
+    if rings2d is None or any(len(r) < 3 for r in face):
         return False
-    rings = face_rings_2d(vertices, face)
-    if rings is None:
-        return False
+    if len(face) == 1 and _strictly_convex(rings2d[0]):
+        return True
     try:
-        return bool(shapely.Polygon(rings[0], rings[1:]).is_valid)
+        return bool(shapely.Polygon(rings2d[0], rings2d[1:]).is_valid)
     except shapely.errors.GEOSException:       # a ring that cannot close (all its points on one spot)
         return False
 
