@@ -2,6 +2,11 @@
 synth:
   preset: demo
   seed: 0
+# RANSAC trials per image pair in the matches' verification: 2000 instead of COLMAP's 10 000; of the 2016
+# pairs of the 64 photographs, a third do not overlap and spend every trial (matching 49.7 -> 38.2 s, the
+# same 64 registered images and control-point fit; docs/benchmarks.md)
+sfm:
+  verify_max_trials: 2000
 # a draft fit sized for a 2-core laptop: images at 1/4, 600 iterations, at most 20 000 Gaussians per
 # block, two blocks at once (one thread each). For a real fit set `quality: default` and drop the
 # three budget overrides (docs/fit.md)

@@ -142,6 +142,32 @@ def test_bad_image_folders(tiny_town, tmp_path, caplog):
     assert not any((tmp_path / n).exists() for n in ("o1", "o2", "o3"))
 
 
+def test_verification_trials_reach_colmap_and_are_checked(tiny_town, tmp_path, monkeypatch):
+    """``sfm.verify_max_trials`` is the RANSAC trial cap of COLMAP's two-view verification (the demo lowers
+    it: pairs that do not overlap spend every trial); fewer than one is refused."""
+    import pycolmap
+
+    from gsrecon.core.errors import ConfigError
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def match(db, **kw):
+        seen.append(kw["verification_options"].ransac.max_num_trials)
+        raise Stop
+
+    monkeypatch.setattr(pycolmap, "match_exhaustive", match)
+    for trials in (10000, 1234):
+        with pytest.raises(Stop):
+            run_sfm(tiny_town / "images", tmp_path / f"t{trials}", SfmConfig(verify_max_trials=trials))
+    assert seen == [10000, 1234] and SfmConfig().verify_max_trials == 10000
+    assert not (tmp_path / "t1234").exists()
+    with pytest.raises(ConfigError, match="verify_max_trials"):
+        SfmConfig(verify_max_trials=0)
+
+
 def test_cli_sfm_partition_evaluate(tiny_town, sfm_dir, tmp_path, capsys):
     assert main(["partition", str(sfm_dir), "--out", str(tmp_path / "p"), "--set", "blocks_x=3", "-q"]) == 0
     assert "block_2_1" in capsys.readouterr().out

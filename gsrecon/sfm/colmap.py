@@ -26,7 +26,7 @@ from typing import Literal
 import numpy as np
 
 from gsrecon.core.crs import SFM_ARBITRARY, crs_label, crs_text, parse_crs, utm_crs
-from gsrecon.core.errors import GsreconError, InputDataError
+from gsrecon.core.errors import ConfigError, GsreconError, InputDataError
 from gsrecon.core.io.atomic import read_json, write_json
 from gsrecon.core.io.clouds import PointCloud, write_ply
 from gsrecon.core.io.gcps import GCP_FILE, gcp_crs, read_gcp_list
@@ -52,6 +52,8 @@ class SfmConfig:
     matcher: Literal["auto", "exhaustive", "sequential"] = "auto"
     exhaustive_max_images: int = 120       # auto: exhaustive up to this many images, sequential above
     sequential_overlap: int = 15
+    verify_max_trials: int = 10000         # RANSAC trials per image pair in the geometric verification
+                                           # (COLMAP's default); a pair that does not overlap runs them all
     min_registered_ratio: float = 0.5      # fewer registered images is an error
     georeference: bool = True              # use control points, else known camera centres (cameras.json, EXIF GPS)
     gps: bool = True                       # use the photos' EXIF/XMP GPS as camera centres (without cameras.json)
@@ -63,6 +65,10 @@ class SfmConfig:
     nadir_max_tilt_deg: float = 10.0       # auto: a block is nadir when every gimbal pitch is this close to -90
     known_poses: bool = False              # skip mapping: triangulate from the poses in cameras.json
     seed: int = 0
+
+    def __post_init__(self):
+        if self.verify_max_trials < 1:
+            raise ConfigError(f"sfm.verify_max_trials must be at least 1, got {self.verify_max_trials}")
 
 
 @dataclasses.dataclass
@@ -250,12 +256,14 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
         timings["features"] = round(time.perf_counter() - t, 2)
         t = time.perf_counter()
         exhaustive = cfg.matcher == "exhaustive" or (cfg.matcher == "auto" and len(paths) <= cfg.exhaustive_max_images)
+        verification = pycolmap.TwoViewGeometryOptions()
+        verification.ransac.max_num_trials = cfg.verify_max_trials
         if exhaustive:
-            pycolmap.match_exhaustive(db)
+            pycolmap.match_exhaustive(db, verification_options=verification)
         else:
             pairing = pycolmap.SequentialPairingOptions()
             pairing.overlap = cfg.sequential_overlap
-            pycolmap.match_sequential(db, pairing_options=pairing)
+            pycolmap.match_sequential(db, pairing_options=pairing, verification_options=verification)
         timings["matching"] = round(time.perf_counter() - t, 2)
         t = time.perf_counter()
         if cfg.known_poses:
