@@ -252,6 +252,55 @@ def test_segment_refuses_other_band_counts_and_writes_nothing(tmp_path, capsys):
     assert out.exists()
 
 
+def test_orthophotos_of_more_than_8_bits_are_read_by_their_own_levels(tmp_path, capsys):
+    """A 12-bit-in-uint16 and a float orthophoto (with NaN nodata) segment as the 8-bit image their own
+    0.5-99.5 % levels make, with a warning naming the levels; ``rescale: never`` refuses them, writing nothing."""
+    from gsrecon.cli import main
+    from gsrecon.core.io.rasters import read_geotiff
+    from gsrecon.seg.data import eight_bit_levels, to_eight_bit
+
+    torch.manual_seed(0)
+    net = UNet(UNetConfig(base_channels=8, depth=3)).eval()
+    torch.save({"config": {"base_channels": 8, "depth": 3}, "state_dict": net.state_dict()}, tmp_path / "m.pt")
+    rng = np.random.default_rng(3)
+    raw = rng.normal(1800, 500, (GRID.height, GRID.width, 3)).clip(0, 4095)
+    raw[:4, :4] = 4095                                     # saturated specks beyond the upper level
+    lv = eight_bit_levels(raw)
+    np.testing.assert_allclose(lv, np.percentile(raw.reshape(-1, 3), [0.5, 99.5], axis=0).T)
+    eight = to_eight_bit(raw, lv)
+    assert eight.dtype == np.uint8 and eight[:4, :4].min() == 255 and eight.min() == 0
+    flt = (raw / 4095).astype(np.float32)
+    flt[100:, :20] = np.nan                                 # nodata as NaN: outside the levels, invalid
+    files = {"u16.tif": raw.astype(np.uint16), "f32.tif": flt, "u8.tif": eight}
+    for name, a in files.items():
+        write_geotiff(tmp_path / name, a, GRID, crs=SWISS)
+    masks, err = {}, {}
+    for name in files:
+        out = tmp_path / f"mask_{name}"
+        assert main(["segment", str(tmp_path / name), "--model", str(tmp_path / "m.pt"), "--out", str(out),
+                     "--set", "tile_px=64", "--set", "output=probability", "-q"]) == 0
+        masks[name], err[name] = read_geotiff(out).array, capsys.readouterr().err
+    assert "u16.tif: a uint16 orthophoto, read as 8-bit RGB by its own levels" in err["u16.tif"]
+    assert "f32.tif: a float32 orthophoto" in err["f32.tif"] and "own levels" not in err["u8.tif"]
+    np.testing.assert_allclose(masks["u16.tif"], masks["u8.tif"], atol=0.02)   # uint16 rounding of the levels
+    ok = np.isfinite(masks["f32.tif"])
+    assert not ok[100:, :20].any() and ok[:100].all()
+    # the float file's levels come from its valid pixels only: the same image there
+    lv_f = eight_bit_levels(flt, np.isfinite(flt).all(axis=2))
+    want = to_eight_bit(flt, lv_f)
+    write_geotiff(tmp_path / "f_as_u8.tif", want, GRID, crs=SWISS)
+    assert main(["segment", str(tmp_path / "f_as_u8.tif"), "--model", str(tmp_path / "m.pt"), "--out",
+                 str(tmp_path / "mask_f_as_u8.tif"), "--set", "tile_px=64", "--set", "output=probability", "-q"]) == 0
+    np.testing.assert_allclose(masks["f32.tif"][:100, 20:], read_geotiff(tmp_path / "mask_f_as_u8.tif").array[:100, 20:],
+                               atol=1e-5)
+    out = tmp_path / "never.tif"
+    capsys.readouterr()
+    assert main(["segment", str(tmp_path / "u16.tif"), "--model", str(tmp_path / "m.pt"), "--out", str(out),
+                 "--set", "rescale=never", "-q"]) == 2
+    assert "u16.tif: the model reads 8-bit RGB, the orthophoto is uint16" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_runs_on_a_users_data_default_to_the_real_model(tmp_path):
     import pathlib
 

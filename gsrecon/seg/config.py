@@ -14,4 +14,12 @@ class SegmentConfig:
     threshold: float = 0.5
     output: Literal["mask", "probability"] = "mask"
     bands: tuple[int, ...] | None = None    # 1-based bands of the orthophoto to read as R, G, B
+    rescale: Literal["auto", "never"] = "auto"  # auto: an orthophoto of more than 8 bits (uint16, float) is read
+                                              # by its own levels (0.5-99.5 % per band); never: refused
 
+
+    def __post_init__(self):
+        from gsrecon.core.errors import ConfigError
+
+        if self.rescale not in ("auto", "never"):
+            raise ConfigError(f"segment.rescale {self.rescale!r}: choose auto or never")

@@ -25,6 +25,7 @@ training tile lies inside training area, a validation tile inside validation are
 from __future__ import annotations
 
 import dataclasses
+import logging
 import pathlib
 from typing import Callable, Literal
 
@@ -36,6 +37,8 @@ from gsrecon.core.errors import InputDataError
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.rasters import TIFF_SUFFIXES, GeoTiffReader, read_image
 from gsrecon.core.io.vectors import read_polygons
+
+log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".tif", ".tiff", ".png", ".jpg", ".jpeg")
 VECTOR_SUFFIXES = (".geojson", ".json", ".gpkg", ".shp", ".fgb")
@@ -63,9 +66,41 @@ class Ortho:
     crs: object
 
 
-def select_bands(array: np.ndarray, path, bands: tuple[int, ...] | None = None) -> np.ndarray:
-    """The model's three RGB bands of ``array`` ([H, W] or [H, W, C] uint8): ``bands`` (1-based) where given;
-    otherwise the image must have exactly three. Anything else is refused with what to do."""
+LEVELS_PERCENT = (0.5, 99.5)     # an orthophoto of more than 8 bits: its per-band levels, cut at these
+
+
+def eight_bit_levels(rgb: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """Per band, the values mapped to 0 and 255 when an orthophoto of another type than uint8 (16-bit,
+    float) is read as 8-bit RGB: the ``LEVELS_PERCENT`` percentiles of its valid pixels ([3, 2])."""
+    a = rgb.reshape(-1, rgb.shape[-1]).astype(np.float64)
+    if valid is not None:
+        a = a[valid.reshape(-1)]
+    a = a[np.isfinite(a).all(axis=1)]
+    if len(a) == 0:
+        raise InputDataError("no valid pixel to take the orthophoto's levels from")
+    lv = np.percentile(a, LEVELS_PERCENT, axis=0).T
+    lv[:, 1] = np.maximum(lv[:, 1], lv[:, 0] + 1e-9)      # a flat band: one level
+    return lv
+
+
+def to_eight_bit(rgb: np.ndarray, levels: np.ndarray) -> np.ndarray:
+    """``rgb`` [..., 3] mapped linearly by ``levels`` (:func:`eight_bit_levels`) to uint8, clipped."""
+    x = (rgb.astype(np.float32) - levels[:, 0].astype(np.float32)) * \
+        (255.0 / (levels[:, 1] - levels[:, 0])).astype(np.float32)
+    return np.clip(np.nan_to_num(x, nan=0.0) + 0.5, 0, 255).astype(np.uint8)
+
+
+def levels_note(path, dtype, levels: np.ndarray) -> str:
+    bands = ", ".join(f"{b} {lo:.6g}-{hi:.6g}" for b, (lo, hi) in zip("RGB", levels))
+    return (f"{path}: a {dtype} orthophoto, read as 8-bit RGB by its own levels (the {LEVELS_PERCENT[0]:g}-"
+            f"{LEVELS_PERCENT[1]:g} % percentiles of each band: {bands}); --set rescale=never refuses such a file")
+
+
+def select_bands(array: np.ndarray, path, bands: tuple[int, ...] | None = None,
+                 levels: np.ndarray | None = None) -> np.ndarray:
+    """The model's three RGB bands of ``array`` ([H, W] or [H, W, C]) as uint8: ``bands`` (1-based) where
+    given, otherwise the image must have exactly three; an image of another type than uint8 is mapped by
+    ``levels`` (:func:`eight_bit_levels`), and refused without them. Anything else is refused with what to do."""
     a = array[..., None] if array.ndim == 2 else array
     n = a.shape[2]
     if bands is not None:
@@ -77,8 +112,30 @@ def select_bands(array: np.ndarray, path, bands: tuple[int, ...] | None = None) 
         raise InputDataError(f"{path}: the orthophoto has {hint}; the model reads 3 (RGB): name them with "
                              f"--bands, e.g. --bands 1,2,3")
     if a.dtype != np.uint8:
-        raise InputDataError(f"{path}: the model reads 8-bit RGB, the orthophoto is {a.dtype}")
+        if levels is None:
+            raise InputDataError(f"{path}: the model reads 8-bit RGB, the orthophoto is {a.dtype} (with "
+                                 f"rescale: auto, the default, it is read by its own levels)")
+        return to_eight_bit(a, levels)
     return np.ascontiguousarray(a)
+
+
+def rgb_levels(array: np.ndarray, path, bands: tuple[int, ...] | None, valid: np.ndarray | None,
+               rescale: str) -> np.ndarray | None:
+    """The levels that read ``array`` (the orthophoto, or a decimated read of it) as 8-bit RGB: None for a
+    uint8 one or with ``rescale: never``; else :func:`eight_bit_levels` of its RGB bands, with a warning."""
+    if array.dtype == np.uint8 or rescale == "never":
+        return None
+    a = array[..., None] if array.ndim == 2 else array
+    if bands is not None and len(bands) == 3 and min(bands) >= 1 and max(bands) <= a.shape[2]:
+        a = a[..., [b - 1 for b in bands]]
+    if a.shape[-1] != 3:
+        return None                   # select_bands says what is wrong
+    try:
+        levels = eight_bit_levels(a, valid)
+    except InputDataError as e:
+        raise InputDataError(f"{path}: {e}") from None
+    log.warning(levels_note(path, array.dtype, levels))
+    return levels
 
 
 def _georeferenced(path) -> GeoTiffReader | None:
@@ -91,23 +148,24 @@ def _georeferenced(path) -> GeoTiffReader | None:
     return None
 
 
-def read_ortho(path, bands: tuple[int, ...] | None = None) -> Ortho:
+def read_ortho(path, bands: tuple[int, ...] | None = None, rescale: str = "auto") -> Ortho:
     """An orthophoto whole: a GeoTIFF with its grid, CRS and valid pixels; an image (or a TIFF without
-    georeferencing) with neither."""
+    georeferencing) with neither. One of more than 8 bits is read by its own levels (:func:`rgb_levels`)."""
     path = pathlib.Path(path)
     if path.suffix.lower() in TIFF_SUFFIXES:
         reader = _georeferenced(path)
         if reader is not None:
             with reader:
                 a, valid = reader.read()
-                return Ortho(select_bands(a, path, bands), None if valid.all() else valid, reader.info.grid,
-                             reader.info.crs)
+                return Ortho(select_bands(a, path, bands, rgb_levels(a, path, bands, valid, rescale)),
+                             None if valid.all() else valid, reader.info.grid, reader.info.crs)
         import rasterio
 
         with rasterio.open(str(path)) as ds:
             a = np.moveaxis(ds.read(), 0, -1)
-        return Ortho(select_bands(a, path, bands), None, None, None)
-    return Ortho(select_bands(read_image(path), path, bands), None, None, None)
+    else:
+        a = read_image(path)
+    return Ortho(select_bands(a, path, bands, rgb_levels(a, path, bands, None, rescale)), None, None, None)
 
 
 def _binary(m: np.ndarray, path) -> np.ndarray:

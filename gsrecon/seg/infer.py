@@ -30,7 +30,7 @@ from gsrecon.core.io.rasters import (TIFF_SUFFIXES, GeoTiffReader, read_image, r
                                      write_grid_sidecar, write_image)
 from gsrecon.core.runtime import num_threads
 from gsrecon.seg.config import SegmentConfig
-from gsrecon.seg.data import select_bands
+from gsrecon.seg.data import rgb_levels, select_bands
 from gsrecon.seg.export import ModelMeta, load_checkpoint
 
 log = logging.getLogger(__name__)
@@ -139,12 +139,16 @@ class GeoTiffSource:
     """Rows of a GeoTIFF read on demand (:class:`~gsrecon.core.io.rasters.GeoTiffReader`): the orthophoto is
     never held whole."""
 
-    def __init__(self, path, bands: tuple[int, ...] | None = None):
+    def __init__(self, path, bands: tuple[int, ...] | None = None, rescale: str = "auto"):
         self.reader = GeoTiffReader(path)
         self.shape = self.reader.shape
         self.info = self.reader.info
         self.bands = bands
+        self.levels = None
         try:
+            if self.info.dtype != "uint8" and rescale != "never":   # levels from the whole image, decimated
+                a, valid = self.reader.decimated()
+                self.levels = rgb_levels(a, self.reader.path, bands, valid, rescale)
             self.rows(0, 1)                     # the band count and type checked before any work
         except InputDataError:
             self.reader.close()
@@ -152,7 +156,7 @@ class GeoTiffSource:
 
     def rows(self, y0: int, y1: int) -> np.ndarray:
         a, _ = self.reader.read(y0, y1)
-        return select_bands(a, self.reader.path, self.bands)
+        return select_bands(a, self.reader.path, self.bands, self.levels)
 
     def valid(self, y0: int, y1: int) -> np.ndarray | None:
         return self.reader.valid(y0, y1)
@@ -266,7 +270,7 @@ def segment(ortho_path, model_path, out_path, cfg: SegmentConfig = SegmentConfig
     meta = runner.meta
     grid = given = None
     if ortho_path.suffix.lower() in TIFF_SUFFIXES:
-        source = GeoTiffSource(ortho_path, cfg.bands)
+        source = GeoTiffSource(ortho_path, cfg.bands, cfg.rescale)
         grid, given = source.info.grid, source.info.crs
     else:
         if ortho_path.with_suffix(".json").exists():
@@ -274,7 +278,8 @@ def segment(ortho_path, model_path, out_path, cfg: SegmentConfig = SegmentConfig
             image, grid, given = r.array, r.grid, r.crs
         else:
             image = read_image(ortho_path)
-        source = ArraySource(select_bands(image, ortho_path, cfg.bands))
+        levels = rgb_levels(image, ortho_path, cfg.bands, None, cfg.rescale)
+        source = ArraySource(select_bands(image, ortho_path, cfg.bands, levels))
     runner, cfg, scale = at_model_gsd(runner, cfg, grid.gsd_m if grid else None, str(ortho_path))
     if crs is not None and given is not None and not same_crs(crs, given):
         log.warning("%s is in %s, not %s (--crs): the mask keeps the orthophoto's grid and CRS", ortho_path,

@@ -140,6 +140,23 @@ class GeoTiffReader:
             valid &= np.isfinite(a).all(axis=0)
         return (a[0] if len(a) == 1 else np.moveaxis(a, 0, -1)), valid
 
+    def decimated(self, max_px: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+        """The whole raster read at most ``max_px`` pixels on its longer side (nearest pixels; GDAL takes
+        them from an overview where the file has one): (pixels [h, w] or [h, w, C], valid [h, w] bool)."""
+        from rasterio.enums import Resampling
+        from rasterio.errors import RasterioIOError
+
+        f = max(1, -(-max(self.ds.width, self.ds.height) // max_px))
+        shape = (max(1, self.ds.height // f), max(1, self.ds.width // f))
+        try:
+            a = self.ds.read(out_shape=(self.ds.count, *shape), resampling=Resampling.nearest)
+            valid = self.ds.dataset_mask(out_shape=shape, resampling=Resampling.nearest) > 0
+        except RasterioIOError as e:
+            raise InputDataError(f"{self.path}: pixels cannot be decoded ({e})") from None
+        if a.dtype.kind == "f":
+            valid &= np.isfinite(a).all(axis=0)
+        return (a[0] if len(a) == 1 else np.moveaxis(a, 0, -1)), valid
+
     def valid(self, row0: int = 0, row1: int | None = None) -> np.ndarray:
         """Which pixels of rows ``[row0, row1)`` hold data (nodata, masks, alpha and NaN aside)."""
         if self.ds.nodata is None and self.ds.dtypes[0][0] != "f" and not self._has_mask():
