@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from gsrecon.core.errors import ConfigError
+
 
 @dataclasses.dataclass(frozen=True)
 class SegmentConfig:
@@ -19,7 +21,5 @@ class SegmentConfig:
 
 
     def __post_init__(self):
-        from gsrecon.core.errors import ConfigError
-
         if self.rescale not in ("auto", "never"):
             raise ConfigError(f"segment.rescale {self.rescale!r}: choose auto or never")
