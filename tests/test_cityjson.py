@@ -1,6 +1,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from gsrecon.core.io.cityjson import BuildingSolid, read_cityjson, validate_cityjson, write_cityjson
 
@@ -117,3 +118,21 @@ def test_the_convex_shortcut_of_the_simple_face_test_agrees_with_geos():
         face = [list(range(len(v)))]
         rings = face_rings_2d(v, face)
         assert _face_is_simple(face, rings) is expect
+
+
+def test_a_vertex_splitting_a_shared_edge_leaves_the_shell_closed():
+    """A box whose top front edge carries a vertex 0.2 mm off the straight line, outward in both faces (as
+    1 mm quantisation leaves the vertices where a roof partition splits an eave): triangulated with the
+    vertex, each face would make a sliver and an edge across it — four triangles on one edge. The vertex
+    is put back by splitting the triangle on the edge instead: the shell is closed, its volume the box's."""
+    from gsrecon.core.io.cityjson import BuildingSolid, check_solid, solid_to_trimesh
+
+    v = np.array([[0, 0, 0], [10, 0, 0], [10, 5, 0], [0, 5, 0],              # 0-3 bottom
+                  [0, 0, 3], [10, 0, 3], [10, 5, 3], [0, 5, 3],              # 4-7 top
+                  [3, -0.0002, 3.0002]], float)                              # 8 on the front top edge
+    # both faces on the edge convex, each fanned from an end of the edge: each would make the sliver 4-8-5
+    faces = [[[0, 3, 2, 1]], [[4, 8, 5, 6, 7]], [[5, 8, 4, 0, 1]], [[1, 2, 6, 5]], [[2, 3, 7, 6]], [[3, 0, 4, 7]]]
+    solid = BuildingSolid("b", v, faces, ["GroundSurface", "RoofSurface"] + ["WallSurface"] * 4)
+    assert check_solid(solid) == []
+    mesh = solid_to_trimesh(solid)
+    assert mesh.is_watertight and mesh.volume == pytest.approx(150.0, rel=1e-4)

@@ -175,7 +175,11 @@ def _triangulate(xy: np.ndarray, rings: list[list[int]]) -> list[tuple[int, int,
     poly = shapely.Polygon(xy[rings[0]], [xy[r] for r in rings[1:]])
     lookup = {(float(xy[v, 0]), float(xy[v, 1])): v for r in rings for v in r}
     out = []
-    for t in shapely.get_parts(shapely.constrained_delaunay_triangles(poly)):
+    try:
+        tris = shapely.constrained_delaunay_triangles(poly)
+    except shapely.errors.GEOSException as e:
+        raise InputDataError(f"a roof cell cannot be triangulated ({e})") from None
+    for t in shapely.get_parts(tris):
         c = np.asarray(t.exterior.coords)[:3]
         ids = [lookup[(float(p[0]), float(p[1]))] for p in c]
         area2 = ((c[1, 0] - c[0, 0]) * (c[2, 1] - c[0, 1]) - (c[2, 0] - c[0, 0]) * (c[1, 1] - c[0, 1]))

@@ -276,7 +276,8 @@ def triangulate_face(vertices: np.ndarray, face: list[list[int]],
         raise InputDataError("degenerate face (no area: all its vertices on one line)")
     if len(face[0]) == 3 and len(face) == 1:
         return [tuple(face[0])]
-    if len(face) == 1 and _strictly_convex(rings2d[0]):     # walls, most roof faces: a fan, no GEOS
+    # walls, most roof faces: a fan, no GEOS (a vertex on a straight edge would make a sliver of the fan)
+    if len(face) == 1 and _strictly_convex(rings2d[0]) and not _straight(rings2d[0]).any():
         r = face[0]
         return [(r[0], r[i], r[i + 1]) for i in range(1, len(r) - 1)]
     return _cdt_triangles(face, rings2d)
@@ -295,16 +296,48 @@ def _strictly_convex(xy: np.ndarray) -> bool:
     return bool(turning < 3 * np.pi)
 
 
+STRAIGHT_M = 1e-3     # a ring vertex this close to the line through its neighbours is on a straight edge
+
+
+def _straight(xy: np.ndarray, tol_m: float = STRAIGHT_M) -> np.ndarray:
+    """Which vertices of a ring [K, 2] lie on the straight edge between their neighbours (within ``tol_m``
+    of the segment joining them, between them): vertices that split an edge the neighbouring face shares."""
+    prev, nxt = np.roll(xy, 1, axis=0), np.roll(xy, -1, axis=0)
+    e = nxt - prev
+    length = np.hypot(e[:, 0], e[:, 1])
+    w = xy - prev
+    off = np.abs(e[:, 0] * w[:, 1] - e[:, 1] * w[:, 0]) / np.maximum(length, 1e-300)
+    along = (e[:, 0] * w[:, 0] + e[:, 1] * w[:, 1]) / np.maximum(length ** 2, 1e-300)
+    return (length > 0) & (off <= tol_m) & (along > 0) & (along < 1)
+
+
 def _cdt_triangles(face: list[list[int]], rings2d: list[np.ndarray]) -> list[tuple[int, int, int]]:
     """Triangles of any planar polygon with holes: GEOS's constrained Delaunay triangulation in the face's
-    plane, mapped back to the face's vertices."""
+    plane, mapped back to the face's vertices.
+
+    A vertex on a straight edge (:func:`_straight`: where a neighbouring face splits the edge) is left out
+    of the triangulation and put back by splitting the triangle on that edge: triangulated with it, it
+    gives a sliver of no area and an edge across it that the neighbouring face may triangulate too — an
+    edge of four triangles, and a shell no check calls closed."""
     import shapely
 
-    lookup = {}
+    keep_rings, chains = [], {}          # chains[(u, v)]: the straight vertices between kept u and v
     for ring, xy in zip(face, rings2d):
-        for idx, (x, y) in zip(ring, xy):
-            lookup[(round(float(x), 7), round(float(y), 7))] = idx
-    poly = shapely.Polygon(rings2d[0], rings2d[1:])
+        keep = ~_straight(xy) if len(ring) > 3 else np.ones(len(ring), dtype=bool)
+        if keep.sum() < 3:
+            keep[:] = True
+        kept = [i for i in range(len(ring)) if keep[i]]
+        for a, b in zip(kept, kept[1:] + kept[:1]):
+            between = [ring[i % len(ring)] for i in range(a + 1, b if b > a else b + len(ring))]
+            if between:
+                chains[(ring[a], ring[b])] = between
+        keep_rings.append((ring, xy, keep))
+    lookup = {}
+    for ring, xy, keep in keep_rings:
+        for idx, (x, y), k in zip(ring, xy, keep):
+            if k:
+                lookup[(round(float(x), 7), round(float(y), 7))] = idx
+    poly = shapely.Polygon(keep_rings[0][1][keep_rings[0][2]], [xy[k] for _, xy, k in keep_rings[1:]])
     try:
         tris = shapely.constrained_delaunay_triangles(poly)
     except shapely.errors.GEOSException as e:
@@ -320,8 +353,22 @@ def _cdt_triangles(face: list[list[int]], rings2d: list[np.ndarray]) -> list[tup
         (x0, y0), (x1, y1), (x2, y2) = coords
         if (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0) < 0:
             idx = [idx[0], idx[2], idx[1]]
-        out.append(tuple(idx))
+        out.extend(_split_on_chains(tuple(idx), chains))
     return out
+
+
+def _split_on_chains(tri: tuple[int, int, int], chains: dict) -> list[tuple[int, int, int]]:
+    """``tri`` (CCW) fanned from its opposite vertex over the straight vertices of its boundary edges."""
+    for k in range(3):
+        u, v, w = tri[k], tri[(k + 1) % 3], tri[(k + 2) % 3]
+        chain = chains.get((u, v))
+        if chain:
+            pts = [u, *chain, v]
+            out = []
+            for a, b in zip(pts, pts[1:]):
+                out.extend(_split_on_chains((a, b, w), chains))
+            return out
+    return [tri]
 
 
 def solid_to_trimesh(b: BuildingSolid, rings2d: list | None = None):
