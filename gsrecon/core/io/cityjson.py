@@ -318,26 +318,32 @@ def _cdt_triangles(face: list[list[int]], rings2d: list[np.ndarray]) -> list[tup
     A vertex on a straight edge (:func:`_straight`: where a neighbouring face splits the edge) is left out
     of the triangulation and put back by splitting the triangle on that edge: triangulated with it, it
     gives a sliver of no area and an edge across it that the neighbouring face may triangulate too — an
-    edge of four triangles, and a shell no check calls closed."""
+    edge of four triangles, and a shell no check calls closed. Where the rings without those vertices are
+    no polygon GEOS triangulates, every vertex is triangulated."""
+    try:
+        keep = [~_straight(xy) if len(ring) > 3 else np.ones(len(ring), dtype=bool) for ring, xy in zip(face, rings2d)]
+        if all(k.sum() >= 3 for k in keep) and not all(k.all() for k in keep):
+            return _cdt_kept(face, rings2d, keep)
+    except InputDataError:
+        pass
+    return _cdt_kept(face, rings2d, [np.ones(len(r), dtype=bool) for r in face])
+
+
+def _cdt_kept(face: list[list[int]], rings2d: list[np.ndarray], keep: list[np.ndarray]) -> list[tuple[int, int, int]]:
+    """:func:`_cdt_triangles` of the ring vertices ``keep`` selects, the others put back on their edges."""
     import shapely
 
-    keep_rings, chains = [], {}          # chains[(u, v)]: the straight vertices between kept u and v
-    for ring, xy in zip(face, rings2d):
-        keep = ~_straight(xy) if len(ring) > 3 else np.ones(len(ring), dtype=bool)
-        if keep.sum() < 3:
-            keep[:] = True
-        kept = [i for i in range(len(ring)) if keep[i]]
+    chains = {}          # chains[(u, v)]: the left-out vertices between kept u and v, in ring order
+    lookup = {}
+    for ring, xy, k in zip(face, rings2d, keep):
+        kept = [i for i in range(len(ring)) if k[i]]
         for a, b in zip(kept, kept[1:] + kept[:1]):
             between = [ring[i % len(ring)] for i in range(a + 1, b if b > a else b + len(ring))]
             if between:
                 chains[(ring[a], ring[b])] = between
-        keep_rings.append((ring, xy, keep))
-    lookup = {}
-    for ring, xy, keep in keep_rings:
-        for idx, (x, y), k in zip(ring, xy, keep):
-            if k:
-                lookup[(round(float(x), 7), round(float(y), 7))] = idx
-    poly = shapely.Polygon(keep_rings[0][1][keep_rings[0][2]], [xy[k] for _, xy, k in keep_rings[1:]])
+        for i in kept:
+            lookup[(round(float(xy[i, 0]), 7), round(float(xy[i, 1]), 7))] = ring[i]
+    poly = shapely.Polygon(rings2d[0][keep[0]], [xy[k] for xy, k in zip(rings2d[1:], keep[1:])])
     try:
         tris = shapely.constrained_delaunay_triangles(poly)
     except shapely.errors.GEOSException as e:
