@@ -96,21 +96,27 @@ def levels_note(path, dtype, levels: np.ndarray) -> str:
             f"{LEVELS_PERCENT[1]:g} % percentiles of each band: {bands}); --set rescale=never refuses such a file")
 
 
-def select_bands(array: np.ndarray, path, bands: tuple[int, ...] | None = None,
-                 levels: np.ndarray | None = None) -> np.ndarray:
-    """The model's three RGB bands of ``array`` ([H, W] or [H, W, C]) as uint8: ``bands`` (1-based) where
-    given, otherwise the image must have exactly three; an image of another type than uint8 is mapped by
-    ``levels`` (:func:`eight_bit_levels`), and refused without them. Anything else is refused with what to do."""
+def _rgb_bands(array: np.ndarray, path, bands: tuple[int, ...] | None) -> np.ndarray:
+    """The three bands of ``array`` ([H, W] or [H, W, C]) the model reads as R, G, B: ``bands`` (1-based)
+    where given, otherwise the image must have exactly three. Anything else is refused with what to do."""
     a = array[..., None] if array.ndim == 2 else array
     n = a.shape[2]
     if bands is not None:
         if len(bands) != 3 or min(bands) < 1 or max(bands) > n:
             raise InputDataError(f"{path}: --bands {','.join(map(str, bands))} does not pick 3 of its {n} bands")
-        a = a[..., [b - 1 for b in bands]]
-    elif n != 3:
+        return a[..., [b - 1 for b in bands]]
+    if n != 3:
         hint = {1: "a single band (greyscale)", 4: "4 bands (RGBA or RGB + near-infrared)"}.get(n, f"{n} bands")
         raise InputDataError(f"{path}: the orthophoto has {hint}; the model reads 3 (RGB): name them with "
                              f"--bands, e.g. --bands 1,2,3")
+    return a
+
+
+def select_bands(array: np.ndarray, path, bands: tuple[int, ...] | None = None,
+                 levels: np.ndarray | None = None) -> np.ndarray:
+    """The model's RGB bands of ``array`` (:func:`_rgb_bands`) as uint8: an image of another type than uint8
+    is mapped by ``levels`` (:func:`eight_bit_levels`), and refused without them."""
+    a = _rgb_bands(array, path, bands)
     if a.dtype != np.uint8:
         if levels is None:
             raise InputDataError(f"{path}: the model reads 8-bit RGB, the orthophoto is {a.dtype} (with "
@@ -125,15 +131,11 @@ def rgb_levels(array: np.ndarray, path, bands: tuple[int, ...] | None, valid: np
     uint8 one or with ``rescale: never``; else :func:`eight_bit_levels` of its RGB bands, with a warning."""
     if array.dtype == np.uint8 or rescale == "never":
         return None
-    a = array[..., None] if array.ndim == 2 else array
-    if bands is not None and len(bands) == 3 and min(bands) >= 1 and max(bands) <= a.shape[2]:
-        a = a[..., [b - 1 for b in bands]]
-    if a.shape[-1] != 3:
-        return None                   # select_bands says what is wrong
     try:
-        levels = eight_bit_levels(a, valid)
+        levels = eight_bit_levels(_rgb_bands(array, path, bands), valid)
     except InputDataError as e:
-        raise InputDataError(f"{path}: {e}") from None
+        msg = str(e)
+        raise InputDataError(msg if msg.startswith(str(path)) else f"{path}: {msg}") from None
     log.warning(levels_note(path, array.dtype, levels))
     return levels
 

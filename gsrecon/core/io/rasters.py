@@ -86,6 +86,13 @@ def _open(path):
         raise InputDataError(f"{path}: not a readable raster ({e})") from None
 
 
+def _pixels_and_valid(a: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bands-first pixels as [h, w] or [h, w, C], and the mask with NaN pixels of a float raster invalid."""
+    if a.dtype.kind == "f":
+        valid &= np.isfinite(a).all(axis=0)
+    return (a[0] if len(a) == 1 else np.moveaxis(a, 0, -1)), valid
+
+
 class GeoTiffReader:
     """An open GeoTIFF: its :class:`RasterInfo`, and rows read on demand (``with GeoTiffReader(p) as r``)."""
 
@@ -135,10 +142,7 @@ class GeoTiffReader:
         """Rows ``[row0, row1)``: (pixels [h, W] or [h, W, C], valid [h, W] bool)."""
         win = self._window(row0, row1)
         a = self._decode("pixels", self.ds.read, win)
-        valid = self._decode("the mask", self.ds.dataset_mask, win) > 0
-        if a.dtype.kind == "f":
-            valid &= np.isfinite(a).all(axis=0)
-        return (a[0] if len(a) == 1 else np.moveaxis(a, 0, -1)), valid
+        return _pixels_and_valid(a, self._decode("the mask", self.ds.dataset_mask, win) > 0)
 
     def decimated(self, max_px: int = 1024) -> tuple[np.ndarray, np.ndarray]:
         """The whole raster read at most ``max_px`` pixels on its longer side (nearest pixels; GDAL takes
@@ -153,9 +157,7 @@ class GeoTiffReader:
             valid = self.ds.dataset_mask(out_shape=shape, resampling=Resampling.nearest) > 0
         except RasterioIOError as e:
             raise InputDataError(f"{self.path}: pixels cannot be decoded ({e})") from None
-        if a.dtype.kind == "f":
-            valid &= np.isfinite(a).all(axis=0)
-        return (a[0] if len(a) == 1 else np.moveaxis(a, 0, -1)), valid
+        return _pixels_and_valid(a, valid)
 
     def valid(self, row0: int = 0, row1: int | None = None) -> np.ndarray:
         """Which pixels of rows ``[row0, row1)`` hold data (nodata, masks, alpha and NaN aside)."""
