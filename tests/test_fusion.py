@@ -269,3 +269,29 @@ def test_icp_out_of_iterations_keeps_a_creep_and_refuses_a_drift(caplog):
     far = Similarity(1.0, np.eye(3), np.array([0.05, 0.0, 0.0]))
     with pytest.raises(RegistrationError, match=r"did not converge in 1 iterations at threshold 0.1 m \(the last step moved"):
         icp(source, target, far, dataclasses.replace(never, icp_max_iterations=1))
+
+
+def test_normals_on_demand_match_open3d_and_are_estimated_once(monkeypatch):
+    """ICP's target normals are estimated only at the points it pairs with (the PCA of the 30 nearest within
+    the radius, Open3D's hybrid search): the same lines as Open3D's normals of every point, each point's
+    estimated once however often it is asked for."""
+    import importlib
+
+    reg = importlib.import_module("gsrecon.fusion.register")   # the package's ``register`` is the function
+
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(0, 10, (6000, 2))
+    xyz = np.column_stack([xy, 0.4 * np.sin(xy[:, 0]) + rng.normal(0, 0.003, len(xy))])
+    xyz = np.vstack([xyz, [[50.0, 50.0, 50.0], [50.05, 50.0, 50.0]]])   # two points alone: too few neighbours
+    ref = reg.estimate_normals(xyz, 0.5)
+    lazy = reg.NormalsOnDemand(xyz, cKDTree(xyz), 0.5)
+    calls = []
+    real = reg.pca_normals
+    monkeypatch.setattr(reg, "pca_normals", lambda *a, **k: (calls.append(len(a[2])), real(*a, **k))[1])
+    j = rng.integers(0, 6000, 3000)
+    first = lazy[j]
+    again = lazy[np.concatenate([j[:100], j[:100]])]
+    assert calls == [len(np.unique(j))]                     # the second request found every normal known
+    np.testing.assert_array_equal(again[:100], first[:100])
+    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", first, ref[j])), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.abs(lazy[np.array([6000, 6001])]), [[0, 0, 1], [0, 0, 1]])

@@ -15,7 +15,7 @@ export and by its Gaussian-centre export (``source: centres``); ``--fit-seeds 0,
 once per seed (same town, same SfM); ``--export-ablation`` also exports the fit at its training
 resolution and with two agreeing views.
 
-    python tools/bench_fit.py --preset demo --blocks 2 --config configs/demo.yaml --work W --ablation \
+    python tools/bench_fit.py --preset demo --blocks 2 --config configs/demo.yaml --iterations 600 --work W --ablation \
         --fit-seeds 0,1 --json docs/bench/fit_demo_ablation.json
 """
 
@@ -121,6 +121,9 @@ def run(args) -> dict:
         base = dataclasses.replace(load_run_config(args.config).fit, log_images_every=0)
     if args.device:
         base = dataclasses.replace(base, device=args.device)
+    if args.iterations:
+        base = dataclasses.replace(base, iterations=args.iterations)
+    out["iterations"] = base.iterations
     out["device"] = str(resolve_device(base.device))
     export_cfg = ExportConfig(device=base.device)
 
@@ -184,6 +187,7 @@ def main(argv=None) -> int:
     p.add_argument("--export-ablation", action="store_true",
                    help="also export at the training resolution and with 2 agreeing views")
     p.add_argument("--config", help="take the fit settings from this run YAML's fit section (e.g. configs/demo.yaml)")
+    p.add_argument("--iterations", type=int, help="fit iterations (default: the config's or the quality's)")
     p.add_argument("--device", help="the fit's and the export's torch device (auto, cpu, cuda[:N]; default: the config's)")
     p.add_argument("--work", required=True)
     p.add_argument("--reuse", action="store_true", help="reuse the SfM, partition and finished fits in WORK")

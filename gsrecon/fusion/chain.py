@@ -12,6 +12,7 @@ import dataclasses
 from typing import Literal
 
 from gsrecon.core.crs import same_crs
+from gsrecon.core.errors import check_cloud
 from gsrecon.core.io.clouds import PointCloud
 from gsrecon.core.runtime import num_threads
 from gsrecon.core.similarity import Similarity
@@ -36,16 +37,18 @@ class FusionResult:
     mesh: MeshResult
 
 
-def spacing_aware(cfg: RegisterConfig, target_xyz, seed: int = 0) -> RegisterConfig:
+def spacing_aware(cfg: RegisterConfig, target_xyz, seed: int = 0, tree=None) -> RegisterConfig:
     """ICP correspondence distances no finer than twice the target's point spacing: a sparse airborne cloud
-    (0.5-1 m between points) has no partner within 0.1 m of a scan point even when the two are aligned."""
+    (0.5-1 m between points) has no partner within 0.1 m of a scan point even when the two are aligned.
+    ``tree``: a ``cKDTree`` of ``target_xyz`` the caller already has."""
     import numpy as np
     from scipy.spatial import cKDTree
 
     rng = np.random.default_rng(seed)
     xyz = np.asarray(target_xyz)
     sample = xyz if len(xyz) <= 20_000 else xyz[rng.choice(len(xyz), 20_000, replace=False)]
-    spacing = float(np.median(cKDTree(xyz).query(sample, k=2, workers=num_threads())[0][:, 1]))
+    tree = cKDTree(xyz) if tree is None else tree
+    spacing = float(np.median(tree.query(sample, k=2, workers=num_threads())[0][:, 1]))
     floor = 2.0 * spacing
     if floor <= cfg.icp_thresholds_m[-1]:
         return cfg
@@ -57,10 +60,14 @@ def fuse_scan(tls: PointCloud, uav: PointCloud, cfg: FusionConfig = FusionConfig
               seed: int = 0) -> FusionResult:
     """Register ``tls`` onto ``uav``, fuse them (the denser source wins per cell) and mesh the result; the
     outputs are in ``uav``'s CRS."""
+    from scipy.spatial import cKDTree
+
     one_crs = tls.crs is not None and same_crs(tls.crs, uav.crs)
-    reg_cfg = spacing_aware(cfg.register, uav.xyz, seed)
-    reg = register(tls.xyz, uav.xyz, reg_cfg, pairs=pairs,
-                   init=Similarity.identity() if one_crs and pairs is None else None, seed=seed)
+    target = check_cloud("target", uav.xyz, 10, "registration")
+    tree = cKDTree(target)
+    reg_cfg = spacing_aware(cfg.register, target, seed, tree)
+    reg = register(tls.xyz, target, reg_cfg, pairs=pairs,
+                   init=Similarity.identity() if one_crs and pairs is None else None, seed=seed, tree=tree)
     moved = dataclasses.replace(tls, xyz=reg.transform.apply(tls.xyz), crs=uav.crs)
     fused = fuse([moved, uav], cfg.fuse)
     fused.cloud.crs = uav.crs

@@ -86,11 +86,52 @@ def _check_cloud(name: str, xyz: np.ndarray) -> np.ndarray:
 
 
 def estimate_normals(xyz: np.ndarray, radius: float, max_nn: int = 30) -> np.ndarray:
+    """Open3D's normals of every point (its hybrid search: the ``max_nn`` nearest within ``radius``); the
+    reference of :class:`NormalsOnDemand`."""
     import open3d as o3d
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
     return np.asarray(pcd.normals)
+
+
+def pca_normals(xyz: np.ndarray, tree: cKDTree, idx: np.ndarray, radius: float, max_nn: int = 30,
+                chunk: int = 100_000) -> np.ndarray:
+    """Normals [len(idx), 3] of the points ``xyz[idx]``: the least eigenvector of the covariance of their
+    ``max_nn`` nearest neighbours within ``radius`` (the point itself included, as in Open3D); (0, 0, 1)
+    where fewer than three neighbours are found. The sign is arbitrary."""
+    out = np.empty((len(idx), 3))
+    for s in range(0, len(idx), chunk):
+        d, j = tree.query(xyz[idx[s:s + chunk]], k=max_nn, distance_upper_bound=radius, workers=num_threads())
+        ok = np.isfinite(d)
+        count = ok.sum(axis=1)
+        p = np.where(ok[..., None], xyz[np.minimum(j, len(xyz) - 1)], 0.0)
+        mean = p.sum(axis=1) / np.maximum(count, 1)[:, None]
+        q = np.where(ok[..., None], p - mean[:, None], 0.0)
+        _, vec = np.linalg.eigh(np.einsum("nki,nkj->nij", q, q))
+        nrm = vec[:, :, 0]
+        nrm[count < 3] = (0.0, 0.0, 1.0)
+        out[s:s + chunk] = nrm
+    return out
+
+
+class NormalsOnDemand:
+    """The normals of a target cloud's points, each estimated the first time it is indexed
+    (:func:`pca_normals`): point-to-plane ICP needs only its source sample's partners, about 45 000 of the
+    demo's 2.6 M dense points per iteration, not the normals of every point (:func:`estimate_normals`,
+    8.5 s there)."""
+
+    def __init__(self, xyz: np.ndarray, tree: cKDTree, radius: float, max_nn: int = 30):
+        self.xyz, self.tree, self.radius, self.max_nn = xyz, tree, radius, max_nn
+        self.normals = np.zeros((len(xyz), 3))
+        self.known = np.zeros(len(xyz), dtype=bool)
+
+    def __getitem__(self, j: np.ndarray) -> np.ndarray:
+        new = np.unique(j[~self.known[j]])
+        if len(new):
+            self.normals[new] = pca_normals(self.xyz, self.tree, new, self.radius, self.max_nn)
+            self.known[new] = True
+        return self.normals[j]
 
 
 def metrics(src: np.ndarray, tree: cKDTree, target: np.ndarray, threshold: float) -> StageMetrics:
@@ -118,7 +159,7 @@ def icp(source: np.ndarray, target: np.ndarray, init: Similarity, cfg: RegisterC
     src = source if len(source) <= cfg.icp_max_points else source[rng.choice(len(source), cfg.icp_max_points, False)]
     tree = cKDTree(target) if tree is None else tree
     if cfg.icp_method == "point_to_plane" and target_normals is None:
-        target_normals = estimate_normals(target, cfg.normal_radius_voxels * cfg.voxel_m)
+        target_normals = NormalsOnDemand(target, tree, cfg.normal_radius_voxels * cfg.voxel_m)
     T = init
     total_it = 0
     for thr in cfg.icp_thresholds_m:
@@ -279,16 +320,17 @@ def _coarse_features(source, target, cfg, seed):
 
 
 def register(source_xyz, target_xyz, cfg: RegisterConfig = RegisterConfig(), *, pairs=None, init=None,
-             target_normals=None, seed: int = 0) -> Registration:
+             target_normals=None, seed: int = 0, tree: cKDTree | None = None) -> Registration:
     """Register ``source_xyz`` onto ``target_xyz`` (both [N, 3], metres of the target frame).
 
     The coarse step: ``pairs`` (:class:`~gsrecon.fusion.pairs.PointPairs`), else ``init`` (a
     :class:`Similarity`, e.g. the identity for two clouds already in one CRS), else FPFH + RANSAC.
-    Raises InputDataError for unusable clouds and RegistrationError when alignment fails.
+    ``tree``: a ``cKDTree`` of ``target_xyz`` the caller already has. Raises InputDataError for unusable
+    clouds and RegistrationError when alignment fails.
     """
     src = _check_cloud("source", source_xyz)
     tgt = _check_cloud("target", target_xyz)
-    tree = cKDTree(tgt)
+    tree = cKDTree(tgt) if tree is None else tree
     residuals = None
     if pairs is not None:
         fit = solve_similarity(pairs.source, pairs.target, names=pairs.names)
