@@ -7,12 +7,12 @@ synth:
 # same 64 registered images and control-point fit; docs/benchmarks.md)
 sfm:
   verify_max_trials: 2000
-# a draft fit sized for a 2-core laptop: images at 1/4, 500 iterations, at most 20 000 Gaussians per
+# a draft fit sized for a 2-core laptop: images at 1/4, 600 iterations, at most 20 000 Gaussians per
 # block, two blocks at once (one thread each). For a real fit set `quality: default` and drop the
 # three budget overrides (docs/fit.md)
 fit:
   quality: draft
-  iterations: 500
+  iterations: 600
   downscale: 4
   densify: {max_gaussians: 20000}
   workers: 2
