@@ -145,6 +145,32 @@ def test_search_seen_skips_pixels_too_few_sources_see_and_matches_the_full_searc
         PropagationConfig(search="some")
 
 
+def test_neighbours_unchanged_since_tried_are_not_scored_again_and_the_planes_are_the_same(scene, monkeypatch):
+    """A pixel tries a neighbour's plane again only when it changed since the pixel last tried it; trying
+    every neighbour at every step (``_retry`` giving all pixels) is the reference: the same planes, costs
+    and depths, with fewer pixels scored."""
+    import gsrecon.splat.propagation as prop
+
+    ref, depth, sources = scene
+    z0, n0, alpha = noisy_start(depth)
+    scored = []
+    costs = _Scorer.costs
+    monkeypatch.setattr(_Scorer, "costs", lambda self, pix, *a: scored.append(len(pix)) or costs(self, pix, *a))
+    cfg = PropagationConfig(passes=3, search="seen")
+
+    def run():
+        scored.clear()
+        return propagate(ref, z0, n0, alpha, sources, cfg, torch.Generator().manual_seed(0)), sum(scored)
+
+    fast, n_fast = run()
+    monkeypatch.setattr(prop, "_retry", lambda changed_at, nb, last: torch.arange(len(nb)))
+    every, n_every = run()
+    for a, b in ((fast.depth, every.depth), (fast.normal, every.normal), (fast.cost, every.cost),
+                 (fast.valid, every.valid)):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, equal_nan=True)   # cost: NaN where a patch leaves the image
+    assert n_fast < 0.95 * n_every              # 0.92 here, where most planes still move in the third pass
+
+
 @pytest.mark.parametrize("search", ["all", "seen"])
 def test_region_searches_only_its_pixels_and_matches_the_search_over_every_pixel(scene, monkeypatch, search):
     """``region``: only its pixels are scored and can come back valid; an all-true region is the search

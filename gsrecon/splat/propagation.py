@@ -169,6 +169,13 @@ def _random_normal_perturbation(n: torch.Tensor, max_deg: float, gen: torch.Gene
     return F.normalize(n + r, dim=-1)
 
 
+def _retry(changed_at: torch.Tensor, nb: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+    """Which of a step's pixels try their neighbour ``nb``'s plane: those it changed at or after the step
+    at which they last tried it (``last``; -1: never). The others would score it as then, no lower than
+    their cost, which only falls."""
+    return torch.nonzero(changed_at[nb] >= last).squeeze(1)
+
+
 @torch.no_grad()
 def propagate(ref: View, depth: torch.Tensor, normal_world: torch.Tensor, alpha: torch.Tensor,
               sources: list[View], cfg: PropagationConfig, generator: torch.Generator,
@@ -231,34 +238,57 @@ def propagate(ref: View, depth: torch.Tensor, normal_world: torch.Tensor, alpha:
     n, d, rays_f = n.reshape(-1, 3), d.reshape(-1), rays.reshape(-1, 3)
     red = ((torch.arange(H, device=dev)[:, None] + torch.arange(W, device=dev)[None]) % 2 == 0).reshape(-1)
     offsets = [(0, 1), (0, -1), (1, 0), (-1, 0), (0, cfg.far_px), (0, -cfg.far_px), (cfg.far_px, 0), (-cfg.far_px, 0)]
+    # the step at which each pixel's plane last changed, and at which it last tried its neighbours' planes:
+    # a neighbour's plane that has not changed since is not tried again (:func:`_retry`), so the later
+    # passes score the neighbours' planes only around what moved
+    changed_at = torch.full((H * W,), -1, dtype=torch.long, device=dev)
+    tried_at = torch.full((H * W,), -1, dtype=torch.long, device=dev)
+    step = 0
     for _ in range(cfg.passes):
         for colour in (red, ~red):
-            searched = seen if cfg.search == "seen" else inside
+            searched = inside if cfg.search == "all" else seen
             sel = torch.nonzero(colour if searched is None else colour & searched).squeeze(1)
             # the candidates at this colour's pixels only: the neighbours' planes (edge-replicated), gathered
             # before any update of this step, and perturbations of the pixels' own (drawn at every pixel, so
             # that the random stream does not depend on which pixels are searched)
             sy, sx = sel // W, sel % W
+            last = tried_at[sel]
             cands = []
             for dy, dx in offsets:
                 nb = (sy + dy).clamp(0, H - 1) * W + (sx + dx).clamp(0, W - 1)
-                cands.append((n[nb], d[nb]))
+                cands.append((n[nb], d[nb], _retry(changed_at, nb, last)))
             for _k in range(cfg.n_random):
                 pn = _random_normal_perturbation(n, cfg.perturb_normal_deg, generator)
                 zz = plane_depth(n, d, rays_f)
                 u = torch.rand(zz.shape, generator=generator, device=generator.device).to(dev)
                 pz = zz * (1 + cfg.perturb_depth_ratio * (2 * u - 1))
-                cands.append((pn[sel], (-pz * (pn * rays_f).sum(-1))[sel]))
+                cands.append((pn[sel], (-pz * (pn * rays_f).sum(-1))[sel], None))
             pix_s, a_s, aa_s, rays_s = pix[sel], a[sel], aa[sel], rays_f[sel]
             n_s, d_s, cost_s = n[sel], d[sel], cost[sel]
-            for cn, cd in cands:
-                # a neighbour's plane (or a perturbation), evaluated at this colour's pixels
-                c_cost = 1 - scorer.costs(pix_s, cn, cd, a_s, aa_s).mean(0)
-                better = (c_cost < cost_s) & (plane_depth(cn, cd, rays_s) > 0)
-                n_s[better] = cn[better]
-                d_s[better] = cd[better]
-                cost_s[better] = c_cost[better]
+            moved = torch.zeros(len(sel), dtype=torch.bool, device=dev)
+            for cn, cd, at in cands:
+                # a neighbour's plane (or a perturbation), evaluated at this colour's pixels: at ``at`` (those
+                # whose neighbour changed since they last tried it) or, None, at all of them
+                if at is not None and len(at) == len(sel):
+                    at = None
+                if at is None:
+                    p_s, an_s, aan_s, r_s, c_s = pix_s, a_s, aa_s, rays_s, cost_s
+                elif len(at) == 0:
+                    continue
+                else:
+                    cn, cd = cn[at], cd[at]
+                    p_s, an_s, aan_s, r_s, c_s = pix_s[at], a_s[at], aa_s[at], rays_s[at], cost_s[at]
+                c_cost = 1 - scorer.costs(p_s, cn, cd, an_s, aan_s).mean(0)
+                better = (c_cost < c_s) & (plane_depth(cn, cd, r_s) > 0)
+                kb = torch.nonzero(better).squeeze(1) if at is None else at[better]
+                n_s[kb] = cn[better]
+                d_s[kb] = cd[better]
+                cost_s[kb] = c_cost[better]
+                moved[kb] = True
             n[sel], d[sel], cost[sel] = n_s, d_s, cost_s
+            changed_at[sel[moved]] = step
+            tried_at[sel] = step
+            step += 1
     n, d, cost = n.reshape(H, W, 3), d.reshape(H, W), cost.reshape(H, W)
     _, ncc = score_region(n, d)
     consistent = (ncc > cfg.ncc_min).sum(0).reshape(H, W) >= cfg.min_consistent
