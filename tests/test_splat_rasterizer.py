@@ -287,3 +287,64 @@ def test_the_thread_count_does_not_change_a_bit():
     for ts in (4, 8, 16):
         for a, b in zip(out[1, ts], out[2, ts]):
             assert torch.equal(a, b), ts
+
+
+def test_the_batch_size_does_not_change_a_bit():
+    """The default batch bound follows the thread count (:func:`batch_elems`), so one item per batch, the
+    one-thread default and the several-thread default must give the same image and gradients."""
+    from gsrecon.splat.rasterizer import MAX_BATCH_ELEMS, ONE_THREAD_BATCH_ELEMS, batch_elems
+
+    params, vm, K = random_scene(3000, 160, 120, 3, scale=(0.01, 0.08))
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        assert batch_elems(torch.device("cpu")) == ONE_THREAD_BATCH_ELEMS
+        torch.set_num_threads(2)
+        assert batch_elems(torch.device("cpu")) == MAX_BATCH_ELEMS
+    finally:
+        torch.set_num_threads(threads)
+    for ts in (4, 16):
+        out = {}
+        for elems in (1, ONE_THREAD_BATCH_ELEMS, MAX_BATCH_ELEMS):
+            p = [x.clone().requires_grad_(True) for x in params]
+            r = rasterize(*p, vm, K, 160, 120, tile_size=ts, max_batch_elems=elems)
+            (r.color.square().sum() + r.depth.sum() + r.alpha.sum() + r.normal.sum()).backward()
+            out[elems] = [r.color.detach(), r.depth.detach(), r.alpha.detach()] + [x.grad for x in p]
+        for elems in (ONE_THREAD_BATCH_ELEMS, MAX_BATCH_ELEMS):
+            for a, b in zip(out[1], out[elems]):
+                assert torch.equal(a, b), (ts, elems)
+
+
+def test_the_kept_alphas_give_the_gradients_of_recomputed_ones(monkeypatch):
+    """Up to KEEP_ALPHA_MAX_SLOTS the forward keeps every slot's alpha for the backward; the reference
+    recomputes them (a bound of 0): the same bits, and nothing kept when no gradient is wanted."""
+    from gsrecon.splat import rasterizer as R
+
+    params, vm, K = random_scene(2000, 96, 72, 5, scale=(0.01, 0.1))
+    bg = torch.tensor([0.2, 0.1, 0.4])
+    out = {}
+    for bound in (R.KEEP_ALPHA_MAX_SLOTS, 0):
+        monkeypatch.setattr(R, "KEEP_ALPHA_MAX_SLOTS", bound)
+        for ts in (4, 16):
+            p = [x.clone().requires_grad_(True) for x in params]
+            r = rasterize(*p, vm, K, 96, 72, tile_size=ts, background=bg)
+            (r.color.square().sum() + r.depth.sum() + r.alpha.sum() + r.normal.sum()).backward()
+            out[bound, ts] = [r.color.detach(), r.alpha.detach(), r.means2d.grad] + [x.grad for x in p]
+    for ts in (4, 16):
+        for a, b in zip(out[R.KEEP_ALPHA_MAX_SLOTS, ts], out[0, ts]):
+            assert torch.equal(a, b), ts
+    # with no gradient wanted the forward keeps nothing
+    seen = []
+    real = R._ItemEval.__init__
+
+    def spy(self, *a, alpha=None, **kw):
+        seen.append(alpha is not None)
+        real(self, *a, alpha=alpha, **kw)
+
+    monkeypatch.setattr(R, "KEEP_ALPHA_MAX_SLOTS", 1 << 24)
+    monkeypatch.setattr(R._ItemEval, "__init__", spy)
+    p = [x.clone().requires_grad_(True) for x in params]
+    r = rasterize(*p, vm, K, 96, 72, tile_size=4)
+    r.color.sum().backward()
+    n_fwd = seen.index(True)
+    assert n_fwd > 0 and all(seen[n_fwd:]) and not any(seen[:n_fwd])   # forward computes, backward reuses

@@ -13,6 +13,7 @@ camera, fewer rows) and scaled by rows: its cost is exactly linear in the pixel 
     python tools/bench_rasterizer.py --counts 100000 --sizes 256x256 --tile-sizes 16,8,4
     python tools/bench_rasterizer.py --garden ../shared/data/gsplat_garden/test_garden.npz
     python tools/bench_rasterizer.py --profile --counts 100000 --sizes 256x256 --tile-sizes auto
+    python tools/bench_rasterizer.py --threads 1 --tile-sizes auto --batch-elems 2^21,auto --no-dense
 """
 
 from __future__ import annotations
@@ -86,6 +87,15 @@ def tile_sizes(text: str) -> list:
     return [None if s.strip() == "auto" else int(s) for s in text.split(",")]
 
 
+def batch_elems(text: str) -> list:
+    """``--batch-elems``: integers (or powers as ``2^18``), or ``auto`` (the rasterizer's default)."""
+    out = []
+    for s in text.split(","):
+        s = s.strip()
+        out.append(None if s == "auto" else 2 ** int(s[2:]) if s.startswith("2^") else int(s))
+    return out
+
+
 def chosen_tile_size(params, vm, K, W, H) -> int:
     """The tile size ``rasterize(tile_size=None)`` picks for this scene."""
     from gsrecon.splat.projection import project_gaussians
@@ -114,7 +124,7 @@ def run_one(spec: dict) -> dict:
         K = K.clone()
         K[1, 2] -= (H - rows) / 2  # the middle strip of the image
     fn = rasterize if spec["impl"] == "fast" else rasterize_dense
-    kw = {"tile_size": spec["tile_size"]} if spec["impl"] == "fast" else {}
+    kw = {"tile_size": spec["tile_size"], "max_batch_elems": spec.get("batch_elems")} if spec["impl"] == "fast" else {}
     sync = torch.cuda.synchronize if dev == "cuda" else (lambda: None)
     if dev == "cuda":
         torch.cuda.reset_peak_memory_stats()
@@ -217,6 +227,8 @@ def main(argv=None) -> int:
     ap.add_argument("--counts", default="1000,10000,100000,500000")
     ap.add_argument("--sizes", default="128x128,256x256,512x512,1024x768")
     ap.add_argument("--tile-sizes", default="16")
+    ap.add_argument("--batch-elems", default="auto",
+                    help="comma-separated bounds on a batch's slots (max_batch_elems); auto = the default")
     ap.add_argument("--threads", type=int, default=int(os.environ.get("GSRECON_NUM_THREADS", "2")))
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--reps", type=int, default=3)
@@ -250,13 +262,13 @@ def main(argv=None) -> int:
         for size in args.sizes.split(","):
             W, H = map(int, size.split("x"))
             for n in map(int, args.counts.split(",")):
-                impls = [("fast", ts) for ts in tile_sizes(args.tile_sizes)]
+                impls = [("fast", ts, be) for ts in tile_sizes(args.tile_sizes) for be in batch_elems(args.batch_elems)]
                 if not args.no_dense:
-                    impls.append(("dense", 0))
-                for impl, ts in impls:
+                    impls.append(("dense", 0, None))
+                for impl, ts, be in impls:
                     spec = {"impl": impl, "tile_size": ts, "n": n, "width": W, "height": H, "threads": args.threads,
                             "device": args.device, "reps": args.reps if impl == "fast" else args.dense_reps,
-                            "dense_budget": args.dense_budget}
+                            "dense_budget": args.dense_budget, "batch_elems": be}
                     env = {**os.environ, "GSRECON_NUM_THREADS": str(args.threads),
                            "OMP_NUM_THREADS": str(args.threads)}
                     p = subprocess.run([sys.executable, __file__, "--one", json.dumps(spec)], capture_output=True,
@@ -270,6 +282,7 @@ def main(argv=None) -> int:
                         print(f"{impl:5s} N={n:7d} {size:9s} skipped: {r['skipped']}", flush=True)
                         continue
                     label = f"auto({r['chosen_tile_size']})" if ts is None and impl == "fast" else f"{ts:2d}"
+                    label += "" if be is None else f" batch 2^{be.bit_length() - 1}"
                     print(f"{impl:5s} ts={label} N={n:7d} {size:9s} fwd {r['fwd_s']:8.3f} s  fwd+bwd "
                           f"{r['fwd_bwd_s']:8.3f} s  peak {r['peak_mb']:7.0f} MB  "
                           f"{r['pairs'] / r['fwd_bwd_s'] / 1e6:7.1f} M pairs/s"

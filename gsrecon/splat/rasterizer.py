@@ -19,18 +19,21 @@ Pipeline:
    (:class:`_ItemEval`): the exponent is -(u^2 + v^2) with u, v affine in the pixel (the
    Cholesky factor of the conic), all u, v of a batch from one small matrix product, in
    coordinates centred on the tile.
-   The forward pass keeps only each item's starting transmittance [items, tile pixels]. The
-   backward pass walks the rounds in reverse, recomputes alpha per item, and carries
+   The forward pass keeps each item's starting transmittance [items, tile pixels] and, up to
+   ``KEEP_ALPHA_MAX_SLOTS`` slots (2^24, 64 MB), every slot's alpha. The backward pass walks the rounds
+   in reverse, takes the kept alphas or recomputes them per item, and carries
    g . S (the upstream gradient dotted with what lies behind: later contributions and the
-   background) per pixel, so nothing per (pixel, Gaussian) pair is stored. The gradients of the
-   means and conics come from six moments of d loss / d exponent over the tile's pixels (one
-   matrix product), and every item's gradients reach their Gaussians in one scatter.
+   background) per pixel, so above that bound nothing per (pixel, Gaussian) pair is stored. The
+   gradients of the means and conics come from six moments of d loss / d exponent over the tile's
+   pixels (one matrix product), and every item's gradients reach their Gaussians in one scatter.
    Results do not depend on the CPU thread count (:func:`_bmm`).
 
-Memory: besides the output, O(items x tile pixels) floats for the saved per-item state and, in
+Memory: besides the output, O(items x tile pixels) floats for the saved per-item state (and the
+kept alphas, at most 2^24 floats, when a gradient is wanted) and, in
 backward, O(items x K x (6 + features)) for the per-slot gradients, plus O(batch_items x tile
 pixels x K) floats of working memory, bounded by ``max_batch_elems`` (default 2^21 floats, ~8 MB
-per working buffer, about a dozen buffers reused from batch to batch).
+per working buffer, or 2^18 on one CPU thread: :func:`batch_elems`; about a dozen buffers reused from
+batch to batch).
 Peak memory therefore grows with (pixels + tile-Gaussian pairs), never pixels x Gaussians.
 """
 
@@ -47,6 +50,20 @@ from gsrecon.splat.result import RasterResult
 
 CHUNK_K = 32            # Gaussians per item
 MAX_BATCH_ELEMS = 1 << 21
+ONE_THREAD_BATCH_ELEMS = 1 << 18
+KEEP_ALPHA_MAX_SLOTS = 1 << 24   # the forward keeps every slot's alpha for the backward up to this many (64 MB)
+
+
+def batch_elems(device: torch.device) -> int:
+    """The default bound on a batch's (pixel, Gaussian) slots: 2^21 (~8 MB per working buffer), or 2^18
+    on one CPU thread. Each slot pass streams its buffers once; on one thread the dozen buffers of a
+    2^18-slot batch stay in the core's caches, and nothing splits the passes across threads, whose
+    start-up costs are why several threads want the larger batches. Measured with
+    ``tools/bench_rasterizer.py --batch-elems`` (docs/benchmarks.md). Batching never changes a bit of the
+    result (a round's items are independent)."""
+    if device.type == "cpu" and torch.get_num_threads() == 1:
+        return ONE_THREAD_BATCH_ELEMS
+    return MAX_BATCH_ELEMS
 
 
 @dataclasses.dataclass
@@ -234,7 +251,9 @@ class _ItemEval:
     hence alpha 0, hence weight 0: no mask is needed downstream.
     """
 
-    def __init__(self, plan, items, table, T_start, basis, work: _Work):
+    def __init__(self, plan, items, table, T_start, basis, work: _Work, alpha: torch.Tensor | None = None):
+        """``alpha``: the items' alphas [B, P, K] as an earlier evaluation of the same items computed them
+        (the forward's, kept for the backward); None computes them."""
         ts = plan.tile_size
         K = plan.item_gauss.shape[1]
         B, P = len(items), ts * ts
@@ -249,6 +268,19 @@ class _ItemEval:
         self.mx = row[..., 0] - centre[:, None, 0]      # [B, K] tile-centred means
         self.my = row[..., 1] - centre[:, None, 1]
         self.a, self.b, self.c = row[..., 2], row[..., 3], row[..., 4]
+        o = row[..., 5]
+        self.o = torch.where(present, o, torch.ones_like(o))
+        self.alpha = self._alpha(present, o, basis, work, B, P, K) if alpha is None else alpha
+        # [T_start, 1 - alpha_1, ...] and its running product: T before (excl) and after (incl) each slot
+        lead = work.get("one_minus", (B, P, K + 1))
+        lead[..., 0] = T_start
+        self.one_minus = torch.mul(self.alpha, -1.0, out=lead[..., 1:]).add_(1.0)
+        T = torch.cumprod(lead, dim=-1, out=work.get("T", (B, P, K + 1)))
+        self.T_excl, self.T_incl = T[..., :-1], T[..., 1:]
+        self.keep = torch.ge(self.T_incl, T_MIN, out=work.get("keep", (B, P, K)))
+        self.w = torch.mul(self.alpha, self.T_excl, out=work.get("w", (B, P, K))).mul_(self.keep)
+
+    def _alpha(self, present, o, basis, work: _Work, B: int, P: int, K: int) -> torch.Tensor:
         l11 = torch.sqrt(self.a.clamp_min(1e-30))
         l21 = self.b / l11
         l22 = torch.sqrt((self.c - l21 * l21).clamp_min(0.0))
@@ -264,8 +296,6 @@ class _ItemEval:
         u, v = uv[..., :K], uv[..., K:]
         q = torch.mul(u, u, out=work.get("alpha", (B, P, K)))
         q.addcmul_(v, v)
-        o = row[..., 5]
-        self.o = torch.where(present, o, torch.ones_like(o))
         log_o = torch.where(present, torch.log(o), torch.full_like(o, -math.inf))
         # exp of very negative numbers hits the slow denormal path (10x); such slots have
         # alpha << 1/255 and are skipped anyway, so clamping them changes nothing
@@ -273,15 +303,7 @@ class _ItemEval:
         # masks are float 0/1 tensors: comparisons into bool tensors, masked_fill_ and where run
         # 10-20x slower than a float multiply here
         use = torch.ge(raw, ALPHA_MIN, out=work.get("use", (B, P, K)))
-        self.alpha = raw.clamp_(max=ALPHA_MAX).mul_(use)
-        # [T_start, 1 - alpha_1, ...] and its running product: T before (excl) and after (incl) each slot
-        lead = work.get("one_minus", (B, P, K + 1))
-        lead[..., 0] = T_start
-        self.one_minus = torch.mul(self.alpha, -1.0, out=lead[..., 1:]).add_(1.0)
-        T = torch.cumprod(lead, dim=-1, out=work.get("T", (B, P, K + 1)))
-        self.T_excl, self.T_incl = T[..., :-1], T[..., 1:]
-        self.keep = torch.ge(self.T_incl, T_MIN, out=work.get("keep", (B, P, K)))
-        self.w = torch.mul(self.alpha, self.T_excl, out=work.get("w", (B, P, K))).mul_(self.keep)
+        return raw.clamp_(max=ALPHA_MAX).mul_(use)
 
 
 
@@ -330,6 +352,10 @@ class _Composite(torch.autograd.Function):
         A_carry = feats.new_zeros(plan.n_tiles, P)
         T_start = feats.new_empty(I, P)
         active = torch.zeros(I, dtype=torch.bool, device=feats.device)
+        K = plan.item_gauss.shape[1]
+        # the backward recomputes alpha from the Gaussians unless the forward keeps it (small renders)
+        kept_alpha = (feats.new_empty(I, P, K) if any(ctx.needs_input_grad[:4]) and I * P * K <= KEEP_ALPHA_MAX_SLOTS
+                      else None)
         rounds = _rounds(plan, max_elems)
         alive = torch.ones(plan.n_tiles, dtype=torch.bool, device=feats.device)
         basis = _Basis(plan.tile_size, feats.dtype, feats.device)
@@ -345,19 +371,21 @@ class _Composite(torch.autograd.Function):
                 T_start[items] = Ts
                 active[items] = True
                 ev = _ItemEval(plan, items, table, Ts, basis, work)
+                if kept_alpha is not None:
+                    kept_alpha.index_copy_(0, items, ev.alpha)
                 # matrix products are laid out with the pixels last: small outputs [B, P, F] are slow
                 F_carry[t] += _bmm(ev.feats.transpose(1, 2), ev.w.transpose(1, 2)).transpose(1, 2)
                 A_carry[t] += ev.w.sum(-1)
                 T_carry[t] = ev.T_incl[..., -1]
             alive = (T_carry >= T_MIN).any(dim=1)
         out_tiles = F_carry + (1.0 - A_carry)[..., None] * bg[None, None, :]
-        ctx.save_for_backward(means2d, conics, opacities, feats, bg, T_start, active, A_carry)
+        ctx.save_for_backward(means2d, conics, opacities, feats, bg, T_start, active, A_carry, kept_alpha)
         ctx.plan, ctx.rounds = plan, rounds
         return _to_image(out_tiles, plan, width, height), _to_image(A_carry[..., None], plan, width, height)
 
     @staticmethod
     def backward(ctx, g_out, g_acc):
-        means2d, conics, opacities, feats, bg, T_start, active, A_carry = ctx.saved_tensors
+        means2d, conics, opacities, feats, bg, T_start, active, A_carry, kept_alpha = ctx.saved_tensors
         plan = ctx.plan
         gO_t = _to_tiles(g_out.contiguous(), plan)                       # [T, P, F]
         gA_t = _to_tiles(g_acc.contiguous(), plan)[..., 0]               # [T, P]
@@ -377,7 +405,11 @@ class _Composite(torch.autograd.Function):
                 if len(items) == 0:
                     continue
                 t = plan.item_tile[items]
-                ev = _ItemEval(plan, items, table, T_start[items], basis, work)
+                alpha = None
+                if kept_alpha is not None:
+                    alpha = torch.index_select(kept_alpha, 0, items,
+                                               out=work.get("alpha", (len(items),) + kept_alpha.shape[1:]))
+                ev = _ItemEval(plan, items, table, T_start[items], basis, work, alpha=alpha)
                 B, P, K = ev.w.shape
                 f = ev.feats                                             # [B, K, F]
                 gO = gO_t[t]                                             # [B, P, F]
@@ -418,7 +450,7 @@ class _Composite(torch.autograd.Function):
 
 def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height, *,
               camera_model="pinhole", background=None, near=0.01, far=1e10, eps2d=0.3,
-              tile_size: int | None = None, max_batch_elems: int = MAX_BATCH_ELEMS) -> RasterResult:
+              tile_size: int | None = None, max_batch_elems: int | None = None) -> RasterResult:
     """Render N Gaussians to an image (differentiable in means, quats, scales, opacities, colors).
 
     Args:
@@ -431,6 +463,8 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height
         eps2d: added to the diagonal of every Sigma2D (EWA low-pass), in px^2.
         tile_size: tile edge in pixels; None (the default) chooses it from the projected Gaussians
             (:func:`choose_tile_size`, among 4, 8 and 16). The image does not depend on it beyond float rounding.
+        max_batch_elems: the most (pixel, Gaussian) slots composited at once; None (the default) takes
+            :func:`batch_elems` of the device and thread count. The result does not depend on it.
 
     Returns a :class:`RasterResult`; ``result.means2d.grad`` holds d loss / d means2d after backward.
 
@@ -457,6 +491,8 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height
     bg = torch.zeros(C + 4, dtype=feats.dtype, device=feats.device)
     if background is not None:
         bg = torch.cat([background.to(feats.dtype), bg[C:]])
+    if max_batch_elems is None:
+        max_batch_elems = batch_elems(feats.device)
     out, acc = _Composite.apply(means2d, proj.conics, opacities, feats, bg, plan, width, height, max_batch_elems)
     return RasterResult(color=out[..., :C], alpha=acc, depth=out[..., C:C + 1], normal=out[..., C + 1:],
                         radii=plan.radii, means2d=means2d, n_pairs=plan.n_pairs * tile_size * tile_size)
