@@ -337,9 +337,9 @@ def test_the_kept_alphas_give_the_gradients_of_recomputed_ones(monkeypatch):
     seen = []
     real = R._ItemEval.__init__
 
-    def spy(self, *a, alpha=None, **kw):
-        seen.append(alpha is not None)
-        real(self, *a, alpha=alpha, **kw)
+    def spy(self, *a, reuse=False, **kw):
+        seen.append(reuse)
+        real(self, *a, reuse=reuse, **kw)
 
     monkeypatch.setattr(R, "KEEP_ALPHA_MAX_SLOTS", 1 << 24)
     monkeypatch.setattr(R._ItemEval, "__init__", spy)

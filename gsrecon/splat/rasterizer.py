@@ -251,12 +251,15 @@ class _ItemEval:
     hence alpha 0, hence weight 0: no mask is needed downstream.
     """
 
-    def __init__(self, plan, items, table, T_start, basis, work: _Work, alpha: torch.Tensor | None = None):
-        """``alpha``: the items' alphas [B, P, K] as an earlier evaluation of the same items computed them
-        (the forward's, kept for the backward); None computes them."""
+    def __init__(self, plan, items, table, T_start, basis, work: _Work, alpha: torch.Tensor | None = None, *,
+                 reuse: bool = False):
+        """``alpha``: where the items' alphas [B, P, K] are computed (None: a working buffer); with ``reuse``
+        it already holds them, as an earlier evaluation of the same items computed them (the forward's,
+        kept for the backward)."""
         ts = plan.tile_size
         K = plan.item_gauss.shape[1]
         B, P = len(items), ts * ts
+        self._work = work
         g = plan.item_gauss.index_select(0, items)      # [B, K]
         present = g >= 0
         self.g = g.clamp_min(0)
@@ -270,7 +273,9 @@ class _ItemEval:
         self.a, self.b, self.c = row[..., 2], row[..., 3], row[..., 4]
         o = row[..., 5]
         self.o = torch.where(present, o, torch.ones_like(o))
-        self.alpha = self._alpha(present, o, basis, work, B, P, K) if alpha is None else alpha
+        if alpha is None:
+            alpha = work.get("alpha", (B, P, K))
+        self.alpha = alpha if reuse else self._alpha(present, o, basis, alpha, B, P, K)
         # [T_start, 1 - alpha_1, ...] and its running product: T before (excl) and after (incl) each slot
         lead = work.get("one_minus", (B, P, K + 1))
         lead[..., 0] = T_start
@@ -280,12 +285,12 @@ class _ItemEval:
         self.keep = torch.ge(self.T_incl, T_MIN, out=work.get("keep", (B, P, K)))
         self.w = torch.mul(self.alpha, self.T_excl, out=work.get("w", (B, P, K))).mul_(self.keep)
 
-    def _alpha(self, present, o, basis, work: _Work, B: int, P: int, K: int) -> torch.Tensor:
+    def _alpha(self, present, o, basis, out: torch.Tensor, B: int, P: int, K: int) -> torch.Tensor:
         l11 = torch.sqrt(self.a.clamp_min(1e-30))
         l21 = self.b / l11
         l22 = torch.sqrt((self.c - l21 * l21).clamp_min(0.0))
         h = math.sqrt(0.5)
-        coef = work.get("coef", (B, 3, 2 * K))            # u = coef[0] + coef[1] x + coef[2] y, v likewise
+        coef = self._work.get("coef", (B, 3, 2 * K))      # u = coef[0] + coef[1] x + coef[2] y, v likewise
         coef[:, 0, :K] = -h * (l11 * self.mx + l21 * self.my)
         coef[:, 1, :K] = h * l11
         coef[:, 2, :K] = h * l21
@@ -294,7 +299,7 @@ class _ItemEval:
         coef[:, 2, K:] = h * l22
         uv = _bmm(basis.affine.expand(B, P, 3), coef)
         u, v = uv[..., :K], uv[..., K:]
-        q = torch.mul(u, u, out=work.get("alpha", (B, P, K)))
+        q = torch.mul(u, u, out=out)
         q.addcmul_(v, v)
         log_o = torch.where(present, torch.log(o), torch.full_like(o, -math.inf))
         # exp of very negative numbers hits the slow denormal path (10x); such slots have
@@ -302,7 +307,7 @@ class _ItemEval:
         raw = torch.sub(log_o[:, None, :], q, out=q).clamp_(min=-25.0).exp_()
         # masks are float 0/1 tensors: comparisons into bool tensors, masked_fill_ and where run
         # 10-20x slower than a float multiply here
-        use = torch.ge(raw, ALPHA_MIN, out=work.get("use", (B, P, K)))
+        use = torch.ge(raw, ALPHA_MIN, out=self._work.get("use", (B, P, K)))
         return raw.clamp_(max=ALPHA_MAX).mul_(use)
 
 
@@ -353,26 +358,30 @@ class _Composite(torch.autograd.Function):
         T_start = feats.new_empty(I, P)
         active = torch.zeros(I, dtype=torch.bool, device=feats.device)
         K = plan.item_gauss.shape[1]
-        # the backward recomputes alpha from the Gaussians unless the forward keeps it (small renders)
+        # the backward recomputes alpha from the Gaussians unless the forward keeps it (small renders), in
+        # the order the forward composites the items: each batch's alphas are one contiguous slice
         kept_alpha = (feats.new_empty(I, P, K) if any(ctx.needs_input_grad[:4]) and I * P * K <= KEEP_ALPHA_MAX_SLOTS
                       else None)
+        starts, off = [], 0   # per round, per batch: where its alphas start in kept_alpha
         rounds = _rounds(plan, max_elems)
         alive = torch.ones(plan.n_tiles, dtype=torch.bool, device=feats.device)
         basis = _Basis(plan.tile_size, feats.dtype, feats.device)
         work = _Work(feats)
         table = torch.cat([means2d, conics, opacities[:, None], feats], 1)
         for batches in rounds:
+            starts.append([])
             for items in batches:
                 items = items[alive[plan.item_tile[items]]]   # tiles whose pixels are all done are skipped
+                starts[-1].append(off)
                 if len(items) == 0:
                     continue
                 t = plan.item_tile[items]
                 Ts = T_carry[t]
                 T_start[items] = Ts
                 active[items] = True
-                ev = _ItemEval(plan, items, table, Ts, basis, work)
-                if kept_alpha is not None:
-                    kept_alpha.index_copy_(0, items, ev.alpha)
+                ev = _ItemEval(plan, items, table, Ts, basis, work,
+                               None if kept_alpha is None else kept_alpha[off:off + len(items)])
+                off += len(items)
                 # matrix products are laid out with the pixels last: small outputs [B, P, F] are slow
                 F_carry[t] += _bmm(ev.feats.transpose(1, 2), ev.w.transpose(1, 2)).transpose(1, 2)
                 A_carry[t] += ev.w.sum(-1)
@@ -380,7 +389,7 @@ class _Composite(torch.autograd.Function):
             alive = (T_carry >= T_MIN).any(dim=1)
         out_tiles = F_carry + (1.0 - A_carry)[..., None] * bg[None, None, :]
         ctx.save_for_backward(means2d, conics, opacities, feats, bg, T_start, active, A_carry, kept_alpha)
-        ctx.plan, ctx.rounds = plan, rounds
+        ctx.plan, ctx.rounds, ctx.starts = plan, rounds, starts
         return _to_image(out_tiles, plan, width, height), _to_image(A_carry[..., None], plan, width, height)
 
     @staticmethod
@@ -399,17 +408,14 @@ class _Composite(torch.autograd.Function):
         basis = _Basis(plan.tile_size, feats.dtype, feats.device)
         work = _Work(feats)
         table = torch.cat([means2d, conics, opacities[:, None], feats], 1)
-        for batches in reversed(ctx.rounds):
-            for items in batches:
-                items = items[active[items]]
+        for batches, starts in zip(reversed(ctx.rounds), reversed(ctx.starts)):
+            for items, start in zip(batches, starts):
+                items = items[active[items]]       # the items the forward composited, in its order
                 if len(items) == 0:
                     continue
                 t = plan.item_tile[items]
-                alpha = None
-                if kept_alpha is not None:
-                    alpha = torch.index_select(kept_alpha, 0, items,
-                                               out=work.get("alpha", (len(items),) + kept_alpha.shape[1:]))
-                ev = _ItemEval(plan, items, table, T_start[items], basis, work, alpha=alpha)
+                alpha = None if kept_alpha is None else kept_alpha[start:start + len(items)]
+                ev = _ItemEval(plan, items, table, T_start[items], basis, work, alpha, reuse=alpha is not None)
                 B, P, K = ev.w.shape
                 f = ev.feats                                             # [B, K, F]
                 gO = gO_t[t]                                             # [B, P, F]
