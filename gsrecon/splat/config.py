@@ -143,6 +143,8 @@ class ExportConfig:
     downscale: int = 0                # depth maps from the images down-sampled so; 0 = auto: twice the
                                       # training resolution (half its down-sampling), at most full
     passes: int = 3                   # red-black propagation passes per depth map
+    n_sources: int = 3                # views each depth map's planes are scored against (propagation.n_sources;
+                                      # two of them must agree, propagation.min_consistent)
     search: str = "seen"              # propagation.search of the depth maps ("all": every pixel)
     crop: bool = True                 # keep each block's core box only
     crop_margin_m: float | None = 2.0  # crop: propagate only where the rendered surface lies within this of
@@ -164,6 +166,8 @@ class ExportConfig:
             raise ConfigError(f"export.crop_margin_m must be >= 0 or null, got {self.crop_margin_m}")
         if self.workers < 1:
             raise ConfigError(f"export.workers must be at least 1, got {self.workers}")
+        if self.n_sources < 2:
+            raise ConfigError(f"export.n_sources must be at least 2 (two views must agree), got {self.n_sources}")
         if self.downscale < 0 or self.passes < 1:
             raise ConfigError(f"export: downscale >= 0 (0 = auto) and passes >= 1 required, got "
                               f"{self.downscale}, {self.passes}")

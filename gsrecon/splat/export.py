@@ -127,7 +127,7 @@ def depth_points(g, views, cfg: ExportConfig, box=None) -> PointCloud:
     once in all, not once per block."""
     import torch
 
-    pc = PropagationConfig(passes=cfg.passes, search=cfg.search)
+    pc = PropagationConfig(passes=cfg.passes, search=cfg.search, n_sources=cfg.n_sources)
     gen = torch.Generator().manual_seed(cfg.seed)
     maps = []
     dev = resolve_device(cfg.device)
