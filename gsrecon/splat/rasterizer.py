@@ -29,11 +29,10 @@ Pipeline:
    Results do not depend on the CPU thread count (:func:`_bmm`).
 
 Memory: besides the output, O(items x tile pixels) floats for the saved per-item state (and the
-kept alphas, at most 2^24 floats, when a gradient is wanted) and, in
-backward, O(items x K x (6 + features)) for the per-slot gradients, plus O(batch_items x tile
-pixels x K) floats of working memory, bounded by ``max_batch_elems`` (default 2^21 floats, ~8 MB
-per working buffer, or 2^18 on one CPU thread: :func:`batch_elems`; about a dozen buffers reused from
-batch to batch).
+kept alphas, at most 2^24 floats, when a gradient is wanted) and, in backward, O(items x K x (6 +
+features)) for the per-slot gradients, plus O(batch_items x tile pixels x K) floats of working memory,
+bounded by ``max_batch_elems`` (default 2^21 floats, ~8 MB per working buffer, or 2^18 on one CPU
+thread: :func:`batch_elems`; about a dozen buffers reused from batch to batch).
 Peak memory therefore grows with (pixels + tile-Gaussian pairs), never pixels x Gaussians.
 """
 
@@ -55,12 +54,10 @@ KEEP_ALPHA_MAX_SLOTS = 1 << 24   # the forward keeps every slot's alpha for the 
 
 
 def batch_elems(device: torch.device) -> int:
-    """The default bound on a batch's (pixel, Gaussian) slots: 2^21 (~8 MB per working buffer), or 2^18
-    on one CPU thread. Each slot pass streams its buffers once; on one thread the dozen buffers of a
-    2^18-slot batch stay in the core's caches, and nothing splits the passes across threads, whose
-    start-up costs are why several threads want the larger batches. Measured with
-    ``tools/bench_rasterizer.py --batch-elems`` (docs/benchmarks.md). Batching never changes a bit of the
-    result (a round's items are independent)."""
+    """The default bound on a batch's (pixel, Gaussian) slots: 2^21 (~8 MB per working buffer), or 2^18 on
+    one CPU thread, where the dozen buffers of a batch then stay in the core's caches (several threads want
+    the larger batches: each pass pays their start-up). Measured with ``tools/bench_rasterizer.py
+    --batch-elems`` (docs/benchmarks.md). Batching never changes a bit of the result."""
     if device.type == "cpu" and torch.get_num_threads() == 1:
         return ONE_THREAD_BATCH_ELEMS
     return MAX_BATCH_ELEMS
@@ -259,7 +256,6 @@ class _ItemEval:
         ts = plan.tile_size
         K = plan.item_gauss.shape[1]
         B, P = len(items), ts * ts
-        self._work = work
         g = plan.item_gauss.index_select(0, items)      # [B, K]
         present = g >= 0
         self.g = g.clamp_min(0)
@@ -275,7 +271,7 @@ class _ItemEval:
         self.o = torch.where(present, o, torch.ones_like(o))
         if alpha is None:
             alpha = work.get("alpha", (B, P, K))
-        self.alpha = alpha if reuse else self._alpha(present, o, basis, alpha, B, P, K)
+        self.alpha = alpha if reuse else self._alpha(present, o, basis, work, alpha)
         # [T_start, 1 - alpha_1, ...] and its running product: T before (excl) and after (incl) each slot
         lead = work.get("one_minus", (B, P, K + 1))
         lead[..., 0] = T_start
@@ -285,12 +281,13 @@ class _ItemEval:
         self.keep = torch.ge(self.T_incl, T_MIN, out=work.get("keep", (B, P, K)))
         self.w = torch.mul(self.alpha, self.T_excl, out=work.get("w", (B, P, K))).mul_(self.keep)
 
-    def _alpha(self, present, o, basis, out: torch.Tensor, B: int, P: int, K: int) -> torch.Tensor:
+    def _alpha(self, present, o, basis, work: _Work, out: torch.Tensor) -> torch.Tensor:
+        B, P, K = out.shape
         l11 = torch.sqrt(self.a.clamp_min(1e-30))
         l21 = self.b / l11
         l22 = torch.sqrt((self.c - l21 * l21).clamp_min(0.0))
         h = math.sqrt(0.5)
-        coef = self._work.get("coef", (B, 3, 2 * K))      # u = coef[0] + coef[1] x + coef[2] y, v likewise
+        coef = work.get("coef", (B, 3, 2 * K))            # u = coef[0] + coef[1] x + coef[2] y, v likewise
         coef[:, 0, :K] = -h * (l11 * self.mx + l21 * self.my)
         coef[:, 1, :K] = h * l11
         coef[:, 2, :K] = h * l21
@@ -307,9 +304,8 @@ class _ItemEval:
         raw = torch.sub(log_o[:, None, :], q, out=q).clamp_(min=-25.0).exp_()
         # masks are float 0/1 tensors: comparisons into bool tensors, masked_fill_ and where run
         # 10-20x slower than a float multiply here
-        use = torch.ge(raw, ALPHA_MIN, out=self._work.get("use", (B, P, K)))
+        use = torch.ge(raw, ALPHA_MIN, out=work.get("use", (B, P, K)))
         return raw.clamp_(max=ALPHA_MAX).mul_(use)
-
 
 
 def _rounds(plan: TilePlan, max_elems: int):
