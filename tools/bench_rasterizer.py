@@ -14,6 +14,7 @@ camera, fewer rows) and scaled by rows: its cost is exactly linear in the pixel 
     python tools/bench_rasterizer.py --garden ../shared/data/gsplat_garden/test_garden.npz
     python tools/bench_rasterizer.py --profile --counts 100000 --sizes 256x256 --tile-sizes auto
     python tools/bench_rasterizer.py --threads 1 --tile-sizes auto --batch-elems 2^21,auto --no-dense
+    python tools/bench_rasterizer.py --threads 1 --fitted runs/demo:block_1_0 --batch-elems 2^21,2^19,2^18,2^17 --reps 5
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pathlib
 import platform
 import statistics
 import subprocess
@@ -182,6 +184,41 @@ def profile_one(n: int, W: int, H: int, tile_size, threads: int) -> dict:
     return shares
 
 
+def fitted_block(run: str, block: str, threads: int, batches: list, reps: int, n_views: int = 12) -> list[dict]:
+    """A run's fitted block (``RUN/fit/BLOCK/gaussians.ply``) rendered from its first ``n_views`` views as the
+    fit sees them (its down-sampling, SH degree 3), forward + backward per view at each batch bound, the
+    bounds alternated round by round so that the machine's drift falls on all; medians over the rounds."""
+    import numpy as np
+    import torch
+
+    from gsrecon.splat import rasterize
+    from gsrecon.splat.gaussians import Gaussians
+    from gsrecon.splat.views import load_views
+
+    torch.set_num_threads(threads)
+    fit = json.loads(pathlib.Path(run, "fit", "fit.json").read_text())
+    info = next(b for b in fit["blocks"] if b["block_id"] == block)
+    origin = np.asarray(info["origin"])
+    part = json.loads(pathlib.Path(run, "partition", "blocks.json").read_text())
+    names = sorted(next(b for b in part["blocks"] if b["id"] == block)["images"])[:n_views]
+    views = load_views(fit["sfm"], names, images_dir=pathlib.Path(run, "synth", "images"),
+                       downscale=fit["config"]["downscale"], origin=origin)
+    g = Gaussians.from_ply(pathlib.Path(run, "fit", block, "gaussians.ply"), origin=origin)
+    times = {be: [] for be in batches}
+    for rep in range(reps + 1):
+        for be in batches:
+            t0 = time.perf_counter()
+            for v in views:
+                p = [t.detach().clone().requires_grad_(True) for t in (g.means, g.quats, g.scales, g.opacities)]
+                r = rasterize(*p, g.colors(v, 3).detach(), v.viewmat, v.K, v.width, v.height, max_batch_elems=be)
+                (r.color.square().sum() + r.alpha.sum()).backward()
+            if rep:  # the first round warms up
+                times[be].append((time.perf_counter() - t0) / len(views))
+    return [{"run": run, "block": block, "views": len(views), "width": views[0].width, "height": views[0].height,
+             "n": len(g), "threads": threads, "batch_elems": be, "fwd_bwd_s": statistics.median(t)}
+            for be, t in times.items()]
+
+
 def garden(path: str, threads: int, device: str, tile_size: int, reps: int) -> list[dict]:
     """The real 138k-point garden SfM cloud (gsplat's test scene) with 3DGS-style initial scales."""
     import numpy as np
@@ -236,6 +273,7 @@ def main(argv=None) -> int:
     ap.add_argument("--dense-reps", type=int, default=1)
     ap.add_argument("--no-dense", action="store_true")
     ap.add_argument("--garden", help="path to gsplat's test_garden.npz")
+    ap.add_argument("--fitted", help="RUN:BLOCK, a run's fitted block rendered from its views (e.g. runs/demo:block_1_0)")
     ap.add_argument("--out", help="write the rows as JSON here")
     ap.add_argument("--profile", action="store_true",
                     help="where one forward + backward spends its time (the first count and size, the first tile size)")
@@ -251,7 +289,14 @@ def main(argv=None) -> int:
             print(f"{name:28s} {100 * share:5.1f} %")
         return 0
     rows = []
-    if args.garden:
+    if args.fitted:
+        run, block = args.fitted.rsplit(":", 1)
+        rows = fitted_block(run, block, args.threads, batch_elems(args.batch_elems), args.reps)
+        for r in rows:
+            be = "auto" if r["batch_elems"] is None else f"2^{r['batch_elems'].bit_length() - 1}"
+            print(f"{block} {r['views']} views {r['width']}x{r['height']} N={r['n']} batch {be}: "
+                  f"fwd+bwd {1000 * r['fwd_bwd_s']:.1f} ms per view")
+    elif args.garden:
         for ts in tile_sizes(args.tile_sizes):
             rows += garden(args.garden, args.threads, args.device, ts, args.reps)
         for r in rows:
