@@ -36,6 +36,27 @@ def test_layer_norm_normalises_channels_per_pixel():
     torch.testing.assert_close(y, ref, atol=1e-5, rtol=0)
 
 
+def test_merge_before_upsampling_equals_the_literal_concatenation():
+    from gsrecon.seg.model import up_and_reduce, up_and_reduce_reference
+
+    g = torch.Generator().manual_seed(0)
+    x, skip = torch.randn(2, 12, 5, 7, generator=g), torch.randn(2, 6, 10, 14, generator=g)
+    red = torch.nn.Conv2d(18, 6, 1, bias=False)
+    torch.testing.assert_close(up_and_reduce(x, skip, red), up_and_reduce_reference(x, skip, red),
+                               atol=tol("unet_merge"), rtol=0)
+    net = UNet(UNetConfig(base_channels=8, depth=3)).eval()
+    img = torch.rand(2, 3, 48, 64, generator=g)
+    with torch.no_grad():
+        fast, ref = net(img), net.forward_with(img, up_and_reduce_reference)
+    torch.testing.assert_close(fast, ref, atol=tol("unet_merge"), rtol=0)
+    # the gradients reach both halves of every reduction: the coarse input's and the skip's
+    net.train()
+    net(img).sum().backward()
+    for r in net.reduce:
+        n_skip = r.out_channels
+        assert r.weight.grad[:, :-n_skip].abs().sum() > 0 and r.weight.grad[:, -n_skip:].abs().sum() > 0
+
+
 def test_dice_loss_cases():
     t = torch.zeros(1, 1, 8, 8)
     t[..., :4] = 1

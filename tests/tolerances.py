@@ -18,6 +18,8 @@ TOLERANCES = {
     "propagation_ncc": (2e-4, "vectorised NCC against the per-patch-point reference: float32 sums", 2.2e-5),
     # tree segmentation
     "onnx_vs_torch": (1e-4, "ONNX Runtime's kernels against PyTorch eager, float32", 1.3e-6),
+    "unet_merge": (1e-5, "the 1x1 reduction before the bilinear upsampling against after it: float32 sums in "
+                         "another order", 2.0e-6),
     "tiled_vs_whole": (1e-5, "tile blending away from tile borders against one whole-image pass", 1.8e-7),
     "streamed_vs_memory": (1e-6, "the GeoTIFF streamed strip by strip against the image in memory", 0.0),
     # files
