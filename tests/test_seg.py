@@ -57,6 +57,37 @@ def test_merge_before_upsampling_equals_the_literal_concatenation():
         assert r.weight.grad[:, :-n_skip].abs().sum() > 0 and r.weight.grad[:, -n_skip:].abs().sum() > 0
 
 
+@pytest.mark.parametrize("separable", [True, False])
+def test_folded_centring_computes_the_same_function(separable):
+    from gsrecon.seg.model import CentredChannelLayerNorm, ChannelLayerNorm, fold_centring
+
+    torch.manual_seed(0)
+    net = UNet(UNetConfig(base_channels=8, depth=3, separable=separable)).eval()
+    for m in net.modules():        # trained-looking norms: not the identity initialisation
+        if isinstance(m, ChannelLayerNorm):
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.3, 0.3)
+    folded = fold_centring(net)
+    assert not any(isinstance(m, ChannelLayerNorm) for m in folded.modules())
+    assert sum(isinstance(m, CentredChannelLayerNorm) for m in folded.modules()) == 2 * (2 * 3 + 1)
+    x = torch.rand(2, 3, 32, 48)
+    with torch.no_grad():
+        torch.testing.assert_close(folded(x), net(x), atol=tol("centring_fold"), rtol=0)
+        ref = net(x)
+    assert any(isinstance(m, ChannelLayerNorm) for m in net.modules())      # the original is left as it was
+    with torch.no_grad():
+        torch.testing.assert_close(net(x), ref, atol=0, rtol=0)
+
+
+def test_centring_cannot_be_folded_into_a_convolution_with_a_bias():
+    from gsrecon.seg.model import fold_centring
+
+    net = UNet(UNetConfig(base_channels=8, depth=2))
+    net.down[0][0][1] = torch.nn.Conv2d(3, 8, 1, bias=True)
+    with pytest.raises(ValueError, match="bias-free"):
+        fold_centring(net)
+
+
 def test_dice_loss_cases():
     t = torch.zeros(1, 1, 8, 8)
     t[..., :4] = 1

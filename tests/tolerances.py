@@ -17,9 +17,12 @@ TOLERANCES = {
     "workers_vs_local": (1e-4, "the same fit_block in a worker process (1 thread) and in-process (2 threads)", 0.0),
     "propagation_ncc": (2e-4, "vectorised NCC against the per-patch-point reference: float32 sums", 2.2e-5),
     # tree segmentation
-    "onnx_vs_torch": (1e-4, "ONNX Runtime's kernels against PyTorch eager, float32", 1.3e-6),
+    "onnx_vs_torch": (1e-4, "ONNX Runtime's float32 kernels on the exported (centring-folded) model against "
+                             "PyTorch in float64 (the export check) or eager float32 (the predictions)", 3.6e-6),
     "unet_merge": (1e-5, "the 1x1 reduction before the bilinear upsampling against after it: float32 sums in "
                          "another order", 2.0e-6),
+    "centring_fold": (1e-5, "the LayerNorm centring folded into the convolution weights against subtracting the "
+                            "channel mean: float32 sums in another order", 2.4e-6),
     "tiled_vs_whole": (1e-5, "tile blending away from tile borders against one whole-image pass", 1.8e-7),
     "streamed_vs_memory": (1e-6, "the GeoTIFF streamed strip by strip against the image in memory", 0.0),
     # files

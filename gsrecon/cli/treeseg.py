@@ -18,7 +18,7 @@ def cmd_train_treeseg(args) -> int:
 
 def cmd_export_onnx(args) -> int:
     worst = export_onnx(load_checkpoint(args.checkpoint), args.out, opset=args.opset)
-    print(f"exported {args.checkpoint} -> {args.out} (ONNX Runtime vs PyTorch: max |diff| {worst:.2e})")
+    print(f"exported {args.checkpoint} -> {args.out} (ONNX Runtime vs PyTorch float64: max |diff| {worst:.2e})")
     return 0
 
 

@@ -7,6 +7,7 @@ ONNX file's metadata (``gsrecon.gsd_m``, ``gsrecon.bands``, ``gsrecon.normalisat
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import pathlib
@@ -16,7 +17,7 @@ import torch
 
 from gsrecon.core.errors import GsreconError, InputDataError
 from gsrecon.core.io.atomic import atomic_path
-from gsrecon.seg.model import UNet, UNetConfig
+from gsrecon.seg.model import UNet, UNetConfig, fold_centring
 
 PARITY_ATOL = 1e-4
 
@@ -85,9 +86,12 @@ def read_onnx_meta(path) -> ModelMeta:
 
 
 def export_onnx(model: UNet, out, *, opset: int = 17, check_size: int = 64, seed: int = 0) -> float:
-    """Export ``model`` to ``out``; returns the max |ONNX - PyTorch| on a random input.
+    """Export ``model`` to ``out``; returns the max |ONNX - PyTorch| on random inputs.
 
-    Raises ExportError (and writes nothing) when the difference exceeds 1e-4.
+    What is exported is the model with its LayerNorms' centring folded into the convolutions
+    (:func:`~gsrecon.seg.model.fold_centring`). The check compares ONNX Runtime's float32 output with
+    ``model`` itself run in float64, so the difference is the exported model's own rounding error.
+    Raises ExportError (and writes nothing) when it exceeds 1e-4.
     """
     import onnxruntime as ort
 
@@ -97,7 +101,8 @@ def export_onnx(model: UNet, out, *, opset: int = 17, check_size: int = 64, seed
     size = max(m, (check_size // m) * m)
     dummy = torch.rand(1, model.cfg.in_channels, size, size)
     with atomic_path(out) as tmp:
-        torch.onnx.export(model, (dummy,), str(tmp), dynamo=False, opset_version=opset, input_names=["image"],
+        graph = fold_centring(model) if model.cfg.layer_norm else model
+        torch.onnx.export(graph, (dummy,), str(tmp), dynamo=False, opset_version=opset, input_names=["image"],
                           output_names=["logits"],
                           dynamic_axes={"image": {0: "batch", 2: "height", 3: "width"},
                                         "logits": {0: "batch", 2: "height", 3: "width"}})
@@ -109,11 +114,12 @@ def export_onnx(model: UNet, out, *, opset: int = 17, check_size: int = 64, seed
         onnx.save(proto, str(tmp))
         sess = ort.InferenceSession(str(tmp), providers=["CPUExecutionProvider"])
         g = torch.Generator().manual_seed(seed)
+        exact = copy.deepcopy(model).double()
         worst = 0.0
         for shape in ((1, size, size), (2, size * 2, size)):  # the dynamic axes really are dynamic
             x = torch.rand(shape[0], model.cfg.in_channels, shape[1], shape[2], generator=g)
             with torch.no_grad():
-                ref = model(x).numpy()
+                ref = exact(x.double()).numpy()
             got = sess.run(None, {"image": x.numpy()})[0]
             worst = max(worst, float(np.abs(got - ref).max()))
         if worst > PARITY_ATOL:
