@@ -277,3 +277,47 @@ def test_mask_metrics_on_another_grid():
     assert m["scored_share"] == pytest.approx(0.6) and m["dice"] == 1.0
     with pytest.raises(InputDataError, match="overlap"):
         mask_metrics_on_grid(pred, RasterGrid(x0=100.0, y0=10.0, gsd_m=1.0, width=10, height=10), gt, gt_grid)
+
+
+def test_the_tiling_is_chosen_for_the_fewest_pixels_seen():
+    from gsrecon.seg.config import SegmentConfig
+    from gsrecon.seg.infer import TILE_RANGE_PX, choose_tiling, tiled_pixels
+
+    cfg = choose_tiling(SegmentConfig(), 4096, 4096, 16)
+    assert (cfg.tile_px, cfg.batch_size) == (448, 2)
+    assert tiled_pixels(4096, 4096, 448, 32) < tiled_pixels(4096, 4096, 256, 32) * 0.85
+    assert choose_tiling(SegmentConfig(), 120, 175, 16).tile_px == 256          # one tile: the smallest
+    assert choose_tiling(SegmentConfig(), 120, 175, 16).batch_size == 4
+    rng = np.random.default_rng(0)
+    for h, w in rng.integers(100, 6000, size=(50, 2)):
+        t = choose_tiling(SegmentConfig(), int(h), int(w), 16).tile_px
+        assert TILE_RANGE_PX[0] <= t <= TILE_RANGE_PX[1] and t % 32 == 0
+        assert tiled_pixels(h, w, t, 32) <= tiled_pixels(h, w, 256, 32)
+    fixed = choose_tiling(SegmentConfig(tile_px=96, batch_size=3), 4096, 4096, 16)
+    assert (fixed.tile_px, fixed.batch_size) == (96, 3)                            # given values are kept
+
+
+def test_tiled_pixels_counts_what_the_model_sees():
+    from gsrecon.seg.config import SegmentConfig
+    from gsrecon.seg.infer import ArraySource, choose_tiling, predict_rows, tiled_pixels
+
+    seen = []
+
+    class Counting:
+        multiple = 16
+        kind = "test"
+
+        def __call__(self, x):
+            seen.append(x.shape)
+            return np.zeros((x.shape[0], x.shape[2], x.shape[3]), dtype=np.float32)
+
+    img = np.zeros((300, 530, 3), dtype=np.uint8)
+    for cfg in (SegmentConfig(tile_px=96, overlap_px=32, batch_size=5), SegmentConfig(overlap_px=32)):
+        seen.clear()
+        rows = list(predict_rows(ArraySource(img), Counting(), cfg))
+        assert sum(len(b) for _, b in rows) == 300
+        chosen = choose_tiling(cfg, 300, 530, 16)
+        t = chosen.tile_px
+        assert {s[2:] for s in seen} == {(t, t)}
+        assert sum(s[0] for s in seen) * t * t == tiled_pixels(300, 530, t, 32)
+        assert max(s[0] for s in seen) == chosen.batch_size

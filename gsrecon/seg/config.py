@@ -10,9 +10,10 @@ from gsrecon.core.errors import ConfigError
 
 @dataclasses.dataclass(frozen=True)
 class SegmentConfig:
-    tile_px: int = 256      # model pixels; measured fastest on 2 CPU threads (cache); Dice unchanged vs 512
+    tile_px: int | None = None   # model pixels; None: per image, the size in 256-512 px that tiles it with the
+                                 # fewest pixels (gsrecon.seg.infer.choose_tiling)
     overlap_px: int = 32    # model pixels; 16 is 25 % faster, but Dice on the demo's rendered orthophoto drops 0.707 -> 0.648
-    batch_size: int = 8
+    batch_size: int | None = None   # tiles per ONNX Runtime call; None: about 2^18 pixels, at least 2
     threshold: float = 0.5
     output: Literal["mask", "probability"] = "mask"
     bands: tuple[int, ...] | None = None    # 1-based bands of the orthophoto to read as R, G, B
@@ -21,5 +22,9 @@ class SegmentConfig:
 
 
     def __post_init__(self):
+        if self.tile_px is not None and self.tile_px <= self.overlap_px:
+            raise ConfigError(f"segment.tile_px {self.tile_px} must exceed overlap_px {self.overlap_px}")
+        if self.batch_size is not None and self.batch_size < 1:
+            raise ConfigError(f"segment.batch_size must be >= 1, got {self.batch_size}")
         if self.rescale not in ("auto", "never"):
             raise ConfigError(f"segment.rescale {self.rescale!r}: choose auto or never")

@@ -1,6 +1,6 @@
 """``gsrecon segment``: sliding-window tree segmentation of an orthophoto of any size.
 
-Tiles of ``tile_px`` overlap by ``overlap_px``; each tile's probabilities are weighted by a
+Tiles of ``tile_px`` (by default chosen per image, :func:`choose_tiling`) overlap by ``overlap_px``; each tile's probabilities are weighted by a
 ramp that falls towards the tile edges (edges see less context) and blended. Work proceeds
 in strips of tile rows; a GeoTIFF (any GDAL reads: JPEG, LZW, Deflate... compressed, tiled or striped)
 is read strip by strip and the mask written tile by tile, so memory is bounded by tile size x image
@@ -92,12 +92,55 @@ class _Resampled:
         return np.stack([cv2.resize(q, (self.t_in, self.t_in), interpolation=cv2.INTER_LINEAR) for q in p])
 
 
-def at_model_gsd(runner: _Runner, cfg: SegmentConfig, gsd_m: float | None, source: str = "the orthophoto"):
-    """``(runner, cfg, scale)`` that segment an orthophoto of ``gsd_m`` at the model's GSD: tile and overlap
-    in orthophoto pixels, and the orthophoto-to-model pixel ratio (1.0: not resampled)."""
+TILE_RANGE_PX = (256, 512)   # the tile sizes choose_tiling picks from (model pixels)
+BATCH_PIXELS = 2 ** 18         # pixels per ONNX Runtime call when the batch is chosen
+
+
+def _tile_count(length: int, tile: int, step: int) -> int:
+    """Tiles of ``tile`` px every ``step`` px covering ``length`` px (as :func:`predict_rows` lays them)."""
+    return 1 if length <= tile else int(np.ceil((length - tile) / step)) + 1
+
+
+def tiled_pixels(height: int, width: int, tile: int, overlap: int) -> int:
+    """Pixels the model sees when an image of ``height`` x ``width`` is cut into tiles of ``tile`` px."""
+    step = tile - overlap
+    return _tile_count(height, tile, step) * _tile_count(width, tile, step) * tile * tile
+
+
+def choose_tiling(cfg: SegmentConfig, height: int, width: int, multiple: int) -> SegmentConfig:
+    """``cfg`` with its tile size and batch chosen where they are None, for an image of ``height`` x
+    ``width`` model pixels.
+
+    The time of a tiled prediction is that of the pixels the model sees (within ±5 % per pixel for tiles
+    of 256-512 px and batches of about 2^18 pixels on 2 CPU threads): the tile size is the one of
+    :data:`TILE_RANGE_PX` (multiples of 32 and of ``multiple``) whose tiles hold the fewest pixels, the
+    smallest on a tie. On a 4096² image: 448 px, 20.1 MPix seen, against 23.7 MPix with 256 px tiles.
+    The batch holds about :data:`BATCH_PIXELS`, and at least 2 tiles (one tile per call leaves one of the
+    two threads idle part of the time)."""
+    tile = cfg.tile_px
+    if tile is None:
+        unit = int(np.lcm(32, multiple))
+        sizes = [t for t in range(TILE_RANGE_PX[0], TILE_RANGE_PX[1] + 1) if t % unit == 0 and t > cfg.overlap_px]
+        tile = min(sizes, key=lambda t: (tiled_pixels(height, width, t, cfg.overlap_px), t))
+    batch = cfg.batch_size if cfg.batch_size is not None else max(2, BATCH_PIXELS // (tile * tile))
+    return dataclasses.replace(cfg, tile_px=tile, batch_size=batch)
+
+
+def at_model_gsd(runner: _Runner, cfg: SegmentConfig, gsd_m: float | None, source: str = "the orthophoto",
+                 shape: tuple[int, int] | None = None):
+    """``(runner, cfg, scale)`` that segment an orthophoto of ``gsd_m`` (and ``shape``, rows x columns) at
+    the model's GSD: tile and overlap in orthophoto pixels (a tile size or batch left to choose is chosen
+    for the image at the model's GSD, :func:`choose_tiling`), and the orthophoto-to-model pixel ratio (1.0:
+    not resampled)."""
+    model_gsd = runner.meta.gsd_m
+    to_model = gsd_m / model_gsd if model_gsd is not None and gsd_m is not None else 1.0
+    if cfg.tile_px is None or cfg.batch_size is None:
+        if shape is None:
+            raise ValueError("choosing the tiling needs the image's shape")
+        cfg = choose_tiling(cfg, max(1, round(shape[0] * to_model)), max(1, round(shape[1] * to_model)),
+                            runner.multiple)
     if cfg.tile_px % runner.multiple:
         raise InputDataError(f"tile_px must be a multiple of {runner.multiple}")
-    model_gsd = runner.meta.gsd_m
     if model_gsd is None or gsd_m is None:
         if model_gsd is not None:
             log.warning("%s has no ground sample distance: taken to be the model's, %g m", source, model_gsd)
@@ -172,6 +215,8 @@ def predict_rows(source, runner: _Runner, cfg: SegmentConfig):
     ``tile_px + step`` rows, whatever the image height. Borders are padded by reflection.
     """
     H, W = source.shape
+    if cfg.tile_px is None or cfg.batch_size is None:
+        cfg = choose_tiling(cfg, H, W, runner.multiple)
     t = cfg.tile_px
     if t % runner.multiple:
         raise InputDataError(f"tile_px must be a multiple of {runner.multiple}")
@@ -220,7 +265,8 @@ def predict_rows(source, runner: _Runner, cfg: SegmentConfig):
 def predict(image: np.ndarray, runner: _Runner, cfg: SegmentConfig, gsd_m: float | None = None) -> np.ndarray:
     """Tree probability [H, W] float32 for an RGB uint8 image [H, W, 3] held in memory, of ``gsd_m``
     (None: the model's)."""
-    runner, cfg, _ = at_model_gsd(runner, cfg, gsd_m) if gsd_m is not None else (runner, cfg, 1.0)
+    runner, cfg, _ = (at_model_gsd(runner, cfg, gsd_m, shape=image.shape[:2]) if gsd_m is not None
+                      else (runner, cfg, 1.0))
     out = np.empty(image.shape[:2], dtype=np.float32)
     for y, block in predict_rows(ArraySource(image), runner, cfg):
         out[y:y + len(block)] = block
@@ -280,7 +326,7 @@ def segment(ortho_path, model_path, out_path, cfg: SegmentConfig = SegmentConfig
             image = read_image(ortho_path)
         levels = rgb_levels(image, ortho_path, cfg.bands, None, cfg.rescale)
         source = ArraySource(select_bands(image, ortho_path, cfg.bands, levels))
-    runner, cfg, scale = at_model_gsd(runner, cfg, grid.gsd_m if grid else None, str(ortho_path))
+    runner, cfg, scale = at_model_gsd(runner, cfg, grid.gsd_m if grid else None, str(ortho_path), source.shape)
     if crs is not None and given is not None and not same_crs(crs, given):
         log.warning("%s is in %s, not %s (--crs): the mask keeps the orthophoto's grid and CRS", ortho_path,
                     crs_label(given), crs_label(crs))
@@ -324,5 +370,5 @@ def segment(ortho_path, model_path, out_path, cfg: SegmentConfig = SegmentConfig
             source.close()
     return {"width": W, "height": H, "tree_fraction": counts["trees"] / max(1, counts["valid"]),
             "valid_fraction": counts["valid"] / (H * W), "runtime": runner.kind, "crs": crs_text(crs),
-            "model_gsd_m": meta.gsd_m,
-            "resampled": scale != 1.0}
+            "model_gsd_m": meta.gsd_m, "resampled": scale != 1.0,
+            "tile_px": cfg.tile_px, "batch_size": cfg.batch_size}
