@@ -1,0 +1,86 @@
+#!/usr/bin/env python
+"""The tree U-Net's exported graph, model alone in ONNX Runtime: the literal up-sampling merge, the merge
+before the up-sampling (`up_and_reduce`), and that with the LayerNorm centring folded (`fold_centring`,
+what `export_onnx` writes), alternated.
+
+    python tools/bench_treeseg_graph.py --ckpt models/treeseg-synth.pt --batch 8 --tile 256 --reps 8 \
+        --json docs/bench/treeseg_graph.json
+
+Each variant of the same weights is exported (opset 17, as `export_onnx`) and run on the same random
+batch; MPix/s of tile pixels per run, their medians, and each variant's max |difference| from the
+first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+
+
+def main(argv=None) -> int:
+    import numpy as np
+    import onnxruntime as ort
+    import torch
+
+    from gsrecon.core.runtime import num_threads
+    from gsrecon.seg.export import load_checkpoint
+    from gsrecon.seg.model import fold_centring, up_and_reduce_reference
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ckpt", required=True)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--tile", type=int, default=256)
+    ap.add_argument("--reps", type=int, default=8)
+    ap.add_argument("--json")
+    args = ap.parse_args(argv)
+    net = load_checkpoint(args.ckpt)
+
+    class Literal(torch.nn.Module):
+        def __init__(self, unet):
+            super().__init__()
+            self.unet = unet
+
+        def forward(self, x):
+            return self.unet.forward_with(x, up_and_reduce_reference)
+
+    variants = {"literal merge": Literal(net), "merge": net, "merge + folded centring": fold_centring(net)}
+    tmp = tempfile.mkdtemp(prefix="bench_graph_")
+    x = np.random.default_rng(0).random((args.batch, 3, args.tile, args.tile), dtype=np.float32)
+    sessions, outputs = {}, {}
+    for name, model in variants.items():
+        path = os.path.join(tmp, f"{len(sessions)}.onnx")
+        torch.onnx.export(model.eval(), (torch.from_numpy(x[:1]),), path, dynamo=False, opset_version=17,
+                          input_names=["image"], output_names=["logits"],
+                          dynamic_axes={"image": {0: "batch", 2: "height", 3: "width"},
+                                        "logits": {0: "batch", 2: "height", 3: "width"}})
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = num_threads()
+        opts.inter_op_num_threads = 1
+        sessions[name] = ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
+        outputs[name] = sessions[name].run(None, {"image": x})[0]
+    first = next(iter(outputs.values()))
+    runs = {k: [] for k in sessions}
+    for _ in range(args.reps):
+        for name, sess in sessions.items():
+            t0 = time.perf_counter()
+            sess.run(None, {"image": x})
+            runs[name].append(x.shape[0] * args.tile ** 2 / (time.perf_counter() - t0) / 1e6)
+    rows = {k: {"mpix_per_s": v, "median": statistics.median(v),
+                "max_abs_diff_vs_first": float(np.abs(outputs[k] - first).max())} for k, v in runs.items()}
+    for k, r in rows.items():
+        print(f"{k:24s} {r['median']:.2f} MPix/s (runs {', '.join(f'{v:.2f}' for v in r['mpix_per_s'])}); "
+              f"max |diff| {r['max_abs_diff_vs_first']:.1e}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"threads": num_threads(), "ckpt": args.ckpt, "batch": args.batch, "tile": args.tile,
+                       "variants": rows}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
