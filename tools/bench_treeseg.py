@@ -57,12 +57,13 @@ def run_one(spec: dict) -> dict:
     times = []
     for r in range(spec["reps"] + 1):
         t0 = time.perf_counter()
-        segment(spec["ortho_big"], spec["model"], spec["ortho_big"] + f".{spec['kind']}.mask.tif", cfg)
+        info = segment(spec["ortho_big"], spec["model"], spec["ortho_big"] + f".{spec['kind']}.mask.tif", cfg)
         if r:
             times.append(time.perf_counter() - t0)
     t = statistics.median(times)
     n = spec["size"]
-    return {**spec, "seconds": t, "mpix_per_s": n * n / t / 1e6, "peak_mb": _vmhwm_mb(), "rss_before_mb": base}
+    return {**spec, "seconds": t, "mpix_per_s": n * n / t / 1e6, "peak_mb": _vmhwm_mb(), "rss_before_mb": base,
+            "tile_px": info["tile_px"], "batch_size": info["batch_size"]}
 
 
 def latency(spec: dict) -> dict:
@@ -94,7 +95,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ckpt")
     ap.add_argument("--ortho")
     ap.add_argument("--sizes", default="1024,2048,4096")
-    ap.add_argument("--tile", type=int, default=256)
+    ap.add_argument("--tile", type=int, default=None,
+                    help="tile size (model px); default: chosen per image, as gsrecon segment does")
     ap.add_argument("--overlap", type=int, default=32)
     ap.add_argument("--threads", type=int, default=int(os.environ.get("GSRECON_NUM_THREADS", "2")))
     ap.add_argument("--reps", type=int, default=2)
@@ -125,9 +127,10 @@ def main(argv=None) -> int:
                 return 1
             r = json.loads(p.stdout.strip().splitlines()[-1])
             rows.append(r)
-            print(f"{kind:5s} {size}x{size}: {r['seconds']:.2f} s, {r['mpix_per_s']:.2f} MPix/s, peak RSS rise "
+            print(f"{kind:5s} {size}x{size} (tiles {r['tile_px']} px x {r['batch_size']}): {r['seconds']:.2f} s, "
+                  f"{r['mpix_per_s']:.2f} MPix/s, peak RSS rise "
                   f"{r['peak_mb'] - r['rss_before_mb']:.0f} MB (the image is {r['image_mb']:.0f} MB)", flush=True)
-    p = subprocess.run([sys.executable, __file__, "--one", json.dumps({"latency": True, "tile": args.tile,
+    p = subprocess.run([sys.executable, __file__, "--one", json.dumps({"latency": True, "tile": args.tile or 256,
                                                                        "threads": args.threads})],
                        capture_output=True, text=True, env=env)
     lat = json.loads(p.stdout.strip().splitlines()[-1])["latency"]
