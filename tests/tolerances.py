@@ -19,7 +19,7 @@ TOLERANCES = {
     # tree segmentation
     "onnx_vs_torch": (1e-4, "ONNX Runtime's float32 kernels on the exported (centring-folded) model against "
                              "PyTorch in float64 (the export check) or eager float32 (the predictions)", 3.6e-6),
-    "unet_merge": (1e-5, "the 1x1 reduction before the bilinear upsampling against after it: float32 sums in "
+    "unet_merge": (1e-5, "the 1x1 reduction ahead of the bilinear upsampling against after it: float32 sums in "
                          "another order", 2.0e-6),
     "centring_fold": (1e-5, "the LayerNorm centring folded into the convolution weights against subtracting the "
                             "channel mean: float32 sums in another order", 2.4e-6),

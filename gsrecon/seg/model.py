@@ -8,15 +8,16 @@ Enhancements, each a flag so the plain U-Net is the same code with the flags off
 2. ``separable``: depthwise 3x3 + pointwise 1x1 convolutions instead of full 3x3 ones.
 3. Dice loss (see :mod:`gsrecon.seg.losses`).
 4. ``reduce_1x1``: in the up-sampling path a 1x1 convolution halves the concatenated channels
-   before the convolution block (the plain U-Net convolves the full concatenation). It is computed
+   ahead of the convolution block (the plain U-Net convolves the full concatenation). It is computed
    as the sum of the 1x1 convolution of the coarse input, upsampled, and that of the skip
    (:func:`up_and_reduce`): the convolution has no bias and bilinear upsampling is linear per
    channel, so the two commute. The upsampling then runs on half the channels and nothing is
-   concatenated, which makes ONNX Runtime 1.3x faster on CPU for the same result;
+   concatenated: ONNX Runtime runs the model 1.1-1.3x faster on CPU for the same result
+   (`tools/bench_treeseg_graph.py`);
    :func:`up_and_reduce_reference` is the literal form.
 
 For inference, :func:`fold_centring` folds each LayerNorm's channel centring into the convolution
-before it (the ONNX export does).
+that precedes it (the ONNX export does).
 
 Input height and width must be multiples of 2**depth (the tiled inference pads to that).
 """
@@ -78,10 +79,11 @@ class CentredChannelLayerNorm(nn.Module):
 
 def fold_centring(model: "UNet") -> "UNet":
     """A copy of ``model`` that computes the same function with each LayerNorm's channel centring folded
-    into the bias-free convolution before it: the channel mean of ``conv(x, W)`` is ``conv(x, mean_c W)``,
+    into the bias-free convolution that precedes it: the channel mean of ``conv(x, W)`` is ``conv(x, mean_c W)``,
     so ``conv(x, W - mean_c W)`` is already centred, and the LayerNorm only scales
     (:class:`CentredChannelLayerNorm`). Two element-wise passes and a reduction fewer per LayerNorm: ONNX
-    Runtime runs the exported model 1.15x faster on CPU. For inference (the ONNX export); train the original.
+    Runtime runs the exported model about 1.1x faster on CPU
+    (`tools/bench_treeseg_graph.py`). For inference (the ONNX export); train the original.
     """
     model = copy.deepcopy(model).eval()
     for seq in model.modules():
