@@ -12,7 +12,7 @@ Enhancements, each a flag so the plain U-Net is the same code with the flags off
    as the sum of the 1x1 convolution of the coarse input, upsampled, and that of the skip
    (:func:`up_and_reduce`): the convolution has no bias and bilinear upsampling is linear per
    channel, so the two commute. The upsampling then runs on half the channels and nothing is
-   concatenated: ONNX Runtime runs the model 1.1-1.3x faster on CPU for the same result
+   concatenated: ONNX Runtime runs the model about 1.1x faster on CPU for the same result
    (`tools/bench_treeseg_graph.py`);
    :func:`up_and_reduce_reference` is the literal form.
 
