@@ -1,8 +1,8 @@
 """``gsrecon segment``: sliding-window tree segmentation of an orthophoto of any size.
 
-Tiles of ``tile_px`` (by default chosen per image, :func:`choose_tiling`) overlap by ``overlap_px``; each tile's probabilities are weighted by a
-ramp that falls towards the tile edges (edges see less context) and blended. Work proceeds
-in strips of tile rows; a GeoTIFF (any GDAL reads: JPEG, LZW, Deflate... compressed, tiled or striped)
+Tiles of ``tile_px`` (by default chosen per image, :func:`choose_tiling`) overlap by ``overlap_px``; each
+tile's probabilities are weighted by a ramp that falls towards the tile edges (edges see less context)
+and blended. Work proceeds in strips of tile rows; a GeoTIFF (any GDAL reads: JPEG, LZW, Deflate... compressed, tiled or striped)
 is read strip by strip and the mask written tile by tile, so memory is bounded by tile size x image
 width, whatever the height. The mask carries the orthophoto's grid and CRS; pixels the orthophoto marks
 as nodata (or masked) are "no tree" in the mask and NaN in a probability map. Runs an ONNX model with
@@ -111,12 +111,12 @@ def choose_tiling(cfg: SegmentConfig, height: int, width: int, multiple: int) ->
     """``cfg`` with its tile size and batch chosen where they are None, for an image of ``height`` x
     ``width`` model pixels.
 
-    The time of a tiled prediction is that of the pixels the model sees (within ±5 % per pixel for tiles
-    of 256-512 px and batches of about 2^18 pixels on 2 CPU threads): the tile size is the one of
-    :data:`TILE_RANGE_PX` (multiples of 32 and of ``multiple``) whose tiles hold the fewest pixels, the
-    smallest on a tie. On a 4096² image: 448 px, 20.1 MPix seen, against 23.7 MPix with 256 px tiles.
-    The batch holds about :data:`BATCH_PIXELS`, and at least 2 tiles (one tile per call leaves one of the
-    two threads idle part of the time)."""
+    The time of a tiled prediction follows the pixels the model sees, at batches of about 2^18 pixels,
+    for tiles of 256-512 px: the tile size is the one of :data:`TILE_RANGE_PX` (multiples of 32 and of
+    ``multiple``) whose tiles hold the fewest pixels, the smallest on a tie. On a 4096² image: 448 px,
+    20.1 MPix seen, against 23.7 MPix with 256 px tiles. The batch holds about :data:`BATCH_PIXELS`,
+    and at least 2 tiles: calls of one tile were slower on 2 CPU threads
+    (``tools/bench_treeseg_tiling.py --fixed 448:1``)."""
     tile = cfg.tile_px
     if tile is None:
         unit = int(np.lcm(32, multiple))
