@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from gsrecon.core.errors import InputDataError
+from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.io.rasters import write_image
 from gsrecon.seg import UNet, UNetConfig, soft_dice_loss
 from gsrecon.seg.data import load_pair, split_tiles, discover
@@ -293,6 +293,10 @@ def test_the_tiling_is_chosen_for_the_fewest_pixels_seen():
         t = choose_tiling(SegmentConfig(), int(h), int(w), 16).tile_px
         assert TILE_RANGE_PX[0] <= t <= TILE_RANGE_PX[1] and t % 32 == 0
         assert tiled_pixels(h, w, t, 32) <= tiled_pixels(h, w, 256, 32)
+    with pytest.raises(ConfigError, match="no tile size to choose"):
+        SegmentConfig(overlap_px=600)
+    with pytest.raises(ConfigError, match="overlap_px must be >= 0"):
+        SegmentConfig(overlap_px=-1)
     fixed = choose_tiling(SegmentConfig(tile_px=96, batch_size=3), 4096, 4096, 16)
     assert (fixed.tile_px, fixed.batch_size) == (96, 3)                            # given values are kept
 

@@ -8,6 +8,9 @@ from typing import Literal
 from gsrecon.core.errors import ConfigError
 
 
+TILE_RANGE_PX = (256, 512)   # the tile sizes gsrecon.seg.infer.choose_tiling picks from (model pixels)
+
+
 @dataclasses.dataclass(frozen=True)
 class SegmentConfig:
     tile_px: int | None = None   # model pixels; None: per image, the size in 256-512 px that tiles it with the
@@ -22,8 +25,13 @@ class SegmentConfig:
 
 
     def __post_init__(self):
+        if self.overlap_px < 0:
+            raise ConfigError(f"segment.overlap_px must be >= 0, got {self.overlap_px}")
         if self.tile_px is not None and self.tile_px <= self.overlap_px:
             raise ConfigError(f"segment.tile_px {self.tile_px} must exceed overlap_px {self.overlap_px}")
+        if self.tile_px is None and self.overlap_px >= TILE_RANGE_PX[1]:
+            raise ConfigError(f"segment.overlap_px {self.overlap_px} leaves no tile size to choose (they go up to "
+                              f"{TILE_RANGE_PX[1]} px): lower it or set tile_px")
         if self.batch_size is not None and self.batch_size < 1:
             raise ConfigError(f"segment.batch_size must be >= 1, got {self.batch_size}")
         if self.rescale not in ("auto", "never"):

@@ -2,9 +2,9 @@
 
 Tiles of ``tile_px`` (by default chosen per image, :func:`choose_tiling`) overlap by ``overlap_px``; each
 tile's probabilities are weighted by a ramp that falls towards the tile edges (edges see less context)
-and blended. Work proceeds in strips of tile rows; a GeoTIFF (any GDAL reads: JPEG, LZW, Deflate... compressed, tiled or striped)
-is read strip by strip and the mask written tile by tile, so memory is bounded by tile size x image
-width, whatever the height. The mask carries the orthophoto's grid and CRS; pixels the orthophoto marks
+and blended. Work proceeds in strips of tile rows; a GeoTIFF (any GDAL reads: JPEG, LZW, Deflate...
+compressed, tiled or striped) is read strip by strip and the mask written tile by tile, so memory is
+bounded by tile size x image width, whatever the height. The mask carries the orthophoto's grid and CRS; pixels the orthophoto marks
 as nodata (or masked) are "no tree" in the mask and NaN in a probability map. Runs an ONNX model with
 ONNX Runtime (CPU by default) or a PyTorch checkpoint.
 
@@ -29,7 +29,7 @@ from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.rasters import (TIFF_SUFFIXES, GeoTiffReader, read_image, read_raster, write_geotiff,
                                      write_grid_sidecar, write_image)
 from gsrecon.core.runtime import num_threads
-from gsrecon.seg.config import SegmentConfig
+from gsrecon.seg.config import TILE_RANGE_PX, SegmentConfig
 from gsrecon.seg.data import rgb_levels, select_bands
 from gsrecon.seg.export import ModelMeta, load_checkpoint
 
@@ -92,7 +92,6 @@ class _Resampled:
         return np.stack([cv2.resize(q, (self.t_in, self.t_in), interpolation=cv2.INTER_LINEAR) for q in p])
 
 
-TILE_RANGE_PX = (256, 512)   # the tile sizes choose_tiling picks from (model pixels)
 BATCH_PIXELS = 2 ** 18         # pixels per ONNX Runtime call when the batch is chosen
 
 
