@@ -169,6 +169,31 @@ def test_onnx_export_parity(tmp_path):
     assert p_torch.shape == img.shape[:2]
 
 
+def test_onnx_runs_each_input_shape_in_a_session_of_its_own(tmp_path):
+    """A shape that comes PROMOTE_AFTER times gets an ONNX Runtime session with the model's free dimensions
+    fixed to it (faster: docs/benchmarks.md): the probabilities of the session with free dimensions, within
+    float32 rounding; at most MAX_SESSIONS such shapes kept, the least recently used dropped."""
+    from gsrecon.seg.export import export_onnx
+    from gsrecon.seg.infer import _Runner
+
+    torch.manual_seed(0)
+    export_onnx(UNet(UNetConfig(base_channels=8, depth=3)).eval(), tmp_path / "m.onnx")
+    runner = _Runner(tmp_path / "m.onnx")
+    rng = np.random.default_rng(0)
+    shapes = [(3, 3, 64, 64), (1, 3, 64, 64), (2, 3, 96, 64), (1, 3, 64, 64), (2, 3, 32, 48), (1, 3, 48, 32)]
+    for shape in shapes:
+        x = rng.random(shape, dtype=np.float32)
+        free = 1.0 / (1.0 + np.exp(-runner.sess.run(None, {"image": x})[0][:, 0]))
+        promoted = shape in runner.sessions          # the repeated shape, on its second turn
+        for call in range(1, runner.PROMOTE_AFTER + 1):
+            np.testing.assert_allclose(runner(x), free, atol=tol("onnx_fixed_shapes"), rtol=0)
+            assert (shape in runner.sessions) == (promoted or call >= runner.PROMOTE_AFTER)
+    assert list(runner.sessions) == [(2, 3, 96, 64), (1, 3, 64, 64), (2, 3, 32, 48), (1, 3, 48, 32)]
+    assert len(runner.sessions) == runner.MAX_SESSIONS
+    with pytest.raises(Exception, match="(?i)dimension|shape"):      # a fixed session refuses another shape
+        runner.sessions[(1, 3, 48, 32)].run(None, {"image": rng.random((1, 3, 64, 32), dtype=np.float32)})
+
+
 def test_tiled_prediction_equals_whole_image_away_from_borders(tmp_path):
     """With a network of small receptive field (depth 1: radius about 10 px), every pixel that lies
     at least ``margin`` px inside every tile covering it, and inside the image, gets exactly the value

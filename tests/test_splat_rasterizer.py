@@ -83,7 +83,7 @@ def test_tile_size_does_not_change_the_image(tile_size):
 
 
 def test_the_default_tile_size_follows_the_gaussians_size():
-    from gsrecon.splat.rasterizer import choose_tile_size
+    from gsrecon.splat.tiling import choose_tile_size
 
     def chosen(scale):
         (means, quats, scales, opac, _), vm, K = random_scene(3000, 256, 256, 3, scale=scale)
@@ -99,15 +99,15 @@ def test_the_default_tile_size_follows_the_gaussians_size():
 def test_overdraw_moves_the_choice_to_larger_tiles(monkeypatch):
     """Under heavy overdraw a tile stops after the front of its list, so most pairs are binned but never
     composited: the choice must weigh that (gsplat's garden scene, docs/benchmarks.md)."""
-    from gsrecon.splat import rasterizer
+    from gsrecon.splat import tiling
 
     (means, quats, scales, opac, _), vm, K = random_scene(20000, 128, 128, 3, scale=(0.15, 0.3))
     p = project_gaussians(means, quats / quats.norm(dim=-1, keepdim=True), scales, vm, K, "pinhole",
                           0.01, 1e10, 0.3)
     args = (p.means2d, p.cov2d, opac, p.valid, 128, 128)
-    assert rasterizer.choose_tile_size(*args) == 16
-    monkeypatch.setattr(rasterizer, "REACH", 1e9)    # as if every tile composited its whole list
-    assert rasterizer.choose_tile_size(*args) == 8
+    assert tiling.choose_tile_size(*args) == 16
+    monkeypatch.setattr(tiling, "REACH", 1e9)    # as if every tile composited its whole list
+    assert tiling.choose_tile_size(*args) == 8
 
 def test_opaque_scene_early_termination_matches():
     """Many opaque Gaussians: pixels reach T < 1e-4 and whole tiles stop early."""

@@ -19,6 +19,9 @@ TOLERANCES = {
     # tree segmentation
     "onnx_vs_torch": (1e-4, "ONNX Runtime's float32 kernels on the exported (centring-folded) model against "
                              "PyTorch in float64 (the export check) or eager float32 (the predictions)", 3.6e-6),
+    "onnx_fixed_shapes": (1e-5, "ONNX Runtime's session with the input shape fixed against its session with free "
+                                 "dimensions: other kernels' float32 sums (probabilities; both shipped models at "
+                                 "2 x 448²: 1.6e-6)", 2.4e-7),
     "unet_merge": (1e-5, "the 1x1 reduction ahead of the bilinear upsampling against after it: float32 sums in "
                          "another order", 2.0e-6),
     "centring_fold": (1e-5, "the LayerNorm centring folded into the convolution weights against subtracting the "

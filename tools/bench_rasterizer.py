@@ -101,7 +101,7 @@ def batch_elems(text: str) -> list:
 def chosen_tile_size(params, vm, K, W, H) -> int:
     """The tile size ``rasterize(tile_size=None)`` picks for this scene."""
     from gsrecon.splat.projection import project_gaussians
-    from gsrecon.splat.rasterizer import choose_tile_size
+    from gsrecon.splat.tiling import choose_tile_size
 
     means, quats, scales, opac, _ = params
     p = project_gaussians(means, quats / quats.norm(dim=-1, keepdim=True), scales, vm, K, "pinhole", 0.01, 1e10, 0.3)

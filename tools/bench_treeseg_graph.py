@@ -1,10 +1,13 @@
 #!/usr/bin/env python
 """The tree U-Net's exported graph, model alone in ONNX Runtime: the literal up-sampling merge, the merge
 before the up-sampling (`up_and_reduce`), and that with the LayerNorm centring folded (`fold_centring`,
-what `export_onnx` writes), alternated.
+what `export_onnx` writes), alternated. With ``--static``, the exported graph in a session for every
+shape against one whose free dimensions are fixed to the batch's shape (what `gsrecon segment` runs).
 
     python tools/bench_treeseg_graph.py --ckpt models/treeseg-synth.pt --batch 8 --tile 256 --reps 8 \
         --json docs/bench/treeseg_graph.json
+    python tools/bench_treeseg_graph.py --ckpt models/treeseg-synth.pt --batch 2 --tile 448 --reps 8 \
+        --static --json docs/bench/treeseg_static_shapes.json
 
 Each variant of the same weights is exported (opset 17, as `export_onnx`) and run on the same random
 batch; MPix/s of tile pixels per run, their medians, and each variant's max |difference| from the
@@ -36,6 +39,8 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--tile", type=int, default=256)
     ap.add_argument("--reps", type=int, default=8)
+    ap.add_argument("--static", action="store_true",
+                    help="the exported graph with free dimensions against fixed ones")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     net = load_checkpoint(args.ckpt)
@@ -49,6 +54,8 @@ def main(argv=None) -> int:
             return self.unet.forward_with(x, up_and_reduce_reference)
 
     variants = {"literal merge": Literal(net), "merge": net, "merge + folded centring": fold_centring(net)}
+    if args.static:
+        variants = {"free dimensions": fold_centring(net), "dimensions fixed": fold_centring(net)}
     tmp = tempfile.mkdtemp(prefix="bench_graph_")
     x = np.random.default_rng(0).random((args.batch, 3, args.tile, args.tile), dtype=np.float32)
     sessions, outputs = {}, {}
@@ -61,6 +68,9 @@ def main(argv=None) -> int:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = num_threads()
         opts.inter_op_num_threads = 1
+        if name == "dimensions fixed":
+            for dim, size in zip(("batch", "height", "width"), (args.batch, args.tile, args.tile)):
+                opts.add_free_dimension_override_by_name(dim, size)
         sessions[name] = ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
         outputs[name] = sessions[name].run(None, {"image": x})[0]
     first = next(iter(outputs.values()))
@@ -78,6 +88,7 @@ def main(argv=None) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"threads": num_threads(), "ckpt": args.ckpt, "batch": args.batch, "tile": args.tile,
+                       "onnxruntime": ort.__version__,
                        "variants": rows}, f, indent=1)
     return 0
 

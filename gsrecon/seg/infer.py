@@ -38,17 +38,28 @@ GSD_TOLERANCE = 0.05    # relative: closer than this to the model's GSD, the ort
 
 
 class _Runner:
+    """An ONNX model (ONNX Runtime, CPU) or a PyTorch checkpoint, called on batches of tiles.
+
+    ONNX Runtime runs a shape in a session of its own, with the model's free dimensions (batch, height,
+    width) fixed to it, once that shape has come ``PROMOTE_AFTER`` times; until then, in the session with
+    free dimensions. A fixed shape lets ONNX Runtime plan the graph and its memory for it: 2 x 448² tiles
+    ran 1.1-1.2x faster (``tools/bench_treeseg_graph.py --static``), but a session costs about 0.1 s to
+    create and run once, which a small image's few calls do not repay (``tools/bench_treeseg_tiling.py
+    --sessions``)."""
+
+    PROMOTE_AFTER = 8     # calls of one shape before it gets a session of its own
+    MAX_SESSIONS = 4      # such sessions kept at once (the least recently used dropped)
+
     def __init__(self, model_path):
         model_path = pathlib.Path(model_path)
         if not model_path.is_file():
             raise InputDataError(f"{model_path}: model not found")
         if model_path.suffix.lower() == ".onnx":
-            import onnxruntime as ort
-
-            opts = ort.SessionOptions()
-            opts.intra_op_num_threads = num_threads()
-            opts.inter_op_num_threads = 1
-            self.sess = ort.InferenceSession(str(model_path), opts, providers=["CPUExecutionProvider"])
+            self.path = model_path
+            self.sess = self._session(None)
+            self.input = self.sess.get_inputs()[0]
+            self.sessions: dict = {}
+            self.calls: dict = {}
             self.multiple = 16
             self.kind = "onnx"
             self.meta = ModelMeta.from_props(self.sess.get_modelmeta().custom_metadata_map)
@@ -61,10 +72,35 @@ class _Runner:
             self.kind = "torch"
             self.meta = self.model.meta
 
+    def _session(self, shape):
+        """An ONNX Runtime session; with ``shape``, the input's named free dimensions fixed to it."""
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = num_threads()
+        opts.inter_op_num_threads = 1
+        if shape is not None:
+            for dim, size in zip(self.input.shape, shape):
+                if isinstance(dim, str) and dim:
+                    opts.add_free_dimension_override_by_name(dim, int(size))
+        return ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
+
+    def _session_for(self, shape):
+        sess = self.sessions.pop(shape, None)
+        if sess is None:
+            self.calls[shape] = self.calls.get(shape, 0) + 1
+            if self.calls[shape] < self.PROMOTE_AFTER:
+                return self.sess
+            sess = self._session(shape)
+            if len(self.sessions) >= self.MAX_SESSIONS:
+                self.sessions.pop(next(iter(self.sessions)))
+        self.sessions[shape] = sess
+        return sess
+
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """[B, 3, H, W] float32 -> probabilities [B, H, W]."""
         if self.kind == "onnx":
-            logits = self.sess.run(None, {"image": x})[0]
+            logits = self._session_for(x.shape).run(None, {self.input.name: x})[0]
         else:
             import torch
 
@@ -207,6 +243,15 @@ class GeoTiffSource:
         self.reader.close()
 
 
+def _batch(tiles) -> np.ndarray:
+    """[B, 3, t, t] float32 in [0, 1] from tiles [t, t, 3] (uint8): one pass converts and transposes, one
+    scales in place."""
+    batch = np.empty((len(tiles), 3) + tiles[0].shape[:2], dtype=np.float32)
+    for out, tile in zip(batch, tiles):
+        out[...] = tile.transpose(2, 0, 1)
+    return np.divide(batch, 255.0, out=batch)
+
+
 def predict_rows(source, runner: _Runner, cfg: SegmentConfig):
     """Yield ``(y0, probabilities [rows, W] float32)`` blocks, top to bottom.
 
@@ -245,8 +290,7 @@ def predict_rows(source, runner: _Runner, cfg: SegmentConfig):
         tiles = [strip[:, x:x + t] for x in cols]
         probs = []
         for b in range(0, len(tiles), cfg.batch_size):
-            batch = np.stack(tiles[b:b + cfg.batch_size]).astype(np.float32).transpose(0, 3, 1, 2) / 255.0
-            probs.append(runner(np.ascontiguousarray(batch)))
+            probs.append(runner(_batch(tiles[b:b + cfg.batch_size])))
         probs = np.concatenate(probs)
         for p, x in zip(probs, cols):
             acc[:t, x:x + t] += p * weight

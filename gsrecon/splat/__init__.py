@@ -11,5 +11,5 @@ from gsrecon.core.lazy import package_face
 
 __all__ = ["RasterResult", "bin_tiles", "eval_sh", "num_sh_bases", "rasterize", "rasterize_dense"]
 __getattr__, __dir__ = package_face(__name__, {
-    "RasterResult": "result", "bin_tiles": "rasterizer", "eval_sh": "sh", "num_sh_bases": "sh",
+    "RasterResult": "result", "bin_tiles": "tiling", "eval_sh": "sh", "num_sh_bases": "sh",
     "rasterize": "rasterizer", "rasterize_dense": "reference"})
