@@ -1,5 +1,7 @@
 """Tree segmentation: model shapes, the loss, training steps, ONNX parity, tiling seams, bad data."""
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -86,6 +88,41 @@ def test_centring_cannot_be_folded_into_a_convolution_with_a_bias():
     net.down[0][0][1] = torch.nn.Conv2d(3, 8, 1, bias=True)
     with pytest.raises(ValueError, match="bias-free"):
         fold_centring(net)
+
+
+@pytest.mark.parametrize("separable", [True, False])
+def test_folded_scale_computes_the_same_function(separable):
+    """fold_scale moves each LayerNorm's scale (negative ones too) past its ReLU into the convolutions that
+    read it: the same function, in float64 to float64 rounding and in float32 within the fold's tolerance."""
+    from gsrecon.seg.model import ChannelLayerNorm, ShiftedChannelLayerNorm, fold_centring, fold_scale
+
+    torch.manual_seed(0)
+    net = UNet(UNetConfig(base_channels=8, depth=3, separable=separable)).eval()
+    for m in net.modules():
+        if isinstance(m, ChannelLayerNorm):
+            m.weight.data.uniform_(0.3, 2.0).mul_(torch.where(torch.rand_like(m.weight) < 0.3, -1.0, 1.0))
+            m.bias.data.uniform_(-0.5, 0.5)
+    x = torch.rand(2, 3, 32, 48)
+    centred = fold_centring(net)
+    folded = fold_scale(centred)
+    assert sum(isinstance(m, ShiftedChannelLayerNorm) for m in folded.modules()) == 2 * (2 * 3 + 1)
+    with torch.no_grad():
+        torch.testing.assert_close(folded(x), centred(x), atol=tol("scale_fold"), rtol=0)
+        exact = fold_scale(fold_centring(copy.deepcopy(net).double()))
+        torch.testing.assert_close(exact(x.double()), net.double()(x.double()), atol=tol("fold_float64"), rtol=0)
+
+
+def test_scale_fold_needs_the_centring_folded_and_no_zero_scale():
+    from gsrecon.seg.model import ChannelLayerNorm, fold_centring, fold_scale
+
+    net = UNet(UNetConfig(base_channels=8, depth=2)).eval()
+    with pytest.raises(ValueError, match="centring folded first"):
+        fold_scale(net)
+    next(m for m in net.modules() if isinstance(m, ChannelLayerNorm)).weight.data[3] = 0.0
+    with pytest.raises(ValueError, match="zero scale"):
+        fold_scale(fold_centring(net))
+    with pytest.raises(ValueError, match="reduce_1x1"):
+        fold_scale(UNet(UNetConfig(base_channels=8, depth=2, reduce_1x1=False)))
 
 
 def test_dice_loss_cases():

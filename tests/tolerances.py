@@ -26,6 +26,10 @@ TOLERANCES = {
                          "another order", 2.0e-6),
     "centring_fold": (1e-5, "the LayerNorm centring folded into the convolution weights against subtracting the "
                             "channel mean: float32 sums in another order", 2.4e-6),
+    "scale_fold": (1e-5, "the LayerNorm scales folded into the convolutions downstream against applied after the "
+                         "normalisation: float32 sums in another order", 2.4e-6),
+    "fold_float64": (1e-10, "both folds computed in float64 against the original model in float64: an identity "
+                            "up to float64 rounding", 5.6e-15),
     "tiled_vs_whole": (1e-5, "tile blending away from tile borders against one whole-image pass", 1.8e-7),
     "streamed_vs_memory": (1e-6, "the GeoTIFF streamed strip by strip against the image in memory", 0.0),
     # files

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """The tree U-Net's exported graph, model alone in ONNX Runtime: the literal up-sampling merge, the merge
-before the up-sampling (`up_and_reduce`), and that with the LayerNorm centring folded (`fold_centring`,
-what `export_onnx` writes), alternated. With ``--static``, the exported graph in a session for every
+before the up-sampling (`up_and_reduce`), that with the LayerNorm centring folded (`fold_centring`), and
+that with the LayerNorm scales folded too (`fold_scale`, what `export_onnx` writes), alternated. With ``--static``, the exported graph in a session for every
 shape against one whose free dimensions are fixed to the batch's shape (what `gsrecon segment` runs).
 
     python tools/bench_treeseg_graph.py --ckpt models/treeseg-synth.pt --batch 8 --tile 256 --reps 8 \
@@ -32,7 +32,7 @@ def main(argv=None) -> int:
 
     from gsrecon.core.runtime import num_threads
     from gsrecon.seg.export import load_checkpoint
-    from gsrecon.seg.model import fold_centring, up_and_reduce_reference
+    from gsrecon.seg.model import fold_centring, fold_scale, up_and_reduce_reference
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ckpt", required=True)
@@ -53,9 +53,10 @@ def main(argv=None) -> int:
         def forward(self, x):
             return self.unet.forward_with(x, up_and_reduce_reference)
 
-    variants = {"literal merge": Literal(net), "merge": net, "merge + folded centring": fold_centring(net)}
+    variants = {"literal merge": Literal(net), "merge": net, "merge + folded centring": fold_centring(net),
+                "merge + folded centring and scale": fold_scale(fold_centring(net))}
     if args.static:
-        variants = {"free dimensions": fold_centring(net), "dimensions fixed": fold_centring(net)}
+        variants = {"free dimensions": fold_scale(fold_centring(net)), "dimensions fixed": fold_scale(fold_centring(net))}
     tmp = tempfile.mkdtemp(prefix="bench_graph_")
     x = np.random.default_rng(0).random((args.batch, 3, args.tile, args.tile), dtype=np.float32)
     sessions, outputs = {}, {}

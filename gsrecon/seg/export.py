@@ -17,7 +17,7 @@ import torch
 
 from gsrecon.core.errors import GsreconError, InputDataError
 from gsrecon.core.io.atomic import atomic_path
-from gsrecon.seg.model import UNet, UNetConfig, fold_centring
+from gsrecon.seg.model import UNet, UNetConfig, fold_centring, fold_scale
 
 PARITY_ATOL = 1e-4
 
@@ -88,8 +88,9 @@ def read_onnx_meta(path) -> ModelMeta:
 def export_onnx(model: UNet, out, *, opset: int = 17, check_size: int = 64, seed: int = 0) -> float:
     """Export ``model`` to ``out``; returns the max |ONNX - PyTorch| on random inputs.
 
-    What is exported is the model with its LayerNorms' centring folded into the convolutions
-    (:func:`~gsrecon.seg.model.fold_centring`). The check compares ONNX Runtime's float32 output with
+    What is exported is the model with its LayerNorms' centring folded into the convolutions before them
+    (:func:`~gsrecon.seg.model.fold_centring`) and, with ``reduce_1x1``, their scales into the convolutions
+    after them (:func:`~gsrecon.seg.model.fold_scale`). The check compares ONNX Runtime's float32 output with
     ``model`` itself run in float64, so the difference is the exported model's own rounding error.
     Raises ExportError (and writes nothing) when it exceeds 1e-4.
     """
@@ -102,6 +103,8 @@ def export_onnx(model: UNet, out, *, opset: int = 17, check_size: int = 64, seed
     dummy = torch.rand(1, model.cfg.in_channels, size, size)
     with atomic_path(out) as tmp:
         graph = fold_centring(model) if model.cfg.layer_norm else model
+        if model.cfg.layer_norm and model.cfg.reduce_1x1:
+            graph = fold_scale(graph)
         torch.onnx.export(graph, (dummy,), str(tmp), dynamo=False, opset_version=opset, input_names=["image"],
                           output_names=["logits"],
                           dynamic_axes={"image": {0: "batch", 2: "height", 3: "width"},

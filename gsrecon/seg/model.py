@@ -17,7 +17,8 @@ Enhancements, each a flag so the plain U-Net is the same code with the flags off
    :func:`up_and_reduce_reference` is the literal form.
 
 For inference, :func:`fold_centring` folds each LayerNorm's channel centring into the convolution
-that precedes it (the ONNX export does).
+that precedes it, and :func:`fold_scale` moves its per-channel scale into the convolutions downstream
+(the ONNX export does both).
 
 Input height and width must be multiples of 2**depth (the tiled inference pads to that).
 """
@@ -100,6 +101,73 @@ def fold_centring(model: "UNet") -> "UNet":
             with torch.no_grad():
                 conv.weight -= conv.weight.mean(dim=0, keepdim=True)
             seq[i] = CentredChannelLayerNorm(norm)
+    return model
+
+
+class ShiftedChannelLayerNorm(nn.Module):
+    """:class:`CentredChannelLayerNorm` whose per-channel scale lives in the convolutions downstream (see
+    :func:`fold_scale`): ``x * rsqrt(mean_c(x^2) + eps) + shift``."""
+
+    def __init__(self, eps: float, shift: torch.Tensor):
+        super().__init__()
+        self.shift = nn.Parameter(shift.detach().clone())
+        self.eps = eps
+
+    def forward(self, x):
+        return x * torch.rsqrt(x.pow(2).mean(dim=1, keepdim=True) + self.eps) + self.shift[None, :, None, None]
+
+
+def fold_scale(model: "UNet") -> "UNet":
+    """A copy of a centring-folded ``model`` (:func:`fold_centring`) that computes the same function with
+    each LayerNorm's per-channel scale ``g`` moved past its ReLU into the convolutions that read it.
+
+    ``relu(g z + b) = |g| relu(sign(g) z + b / |g|)`` for ``g != 0``; ``sign(g)`` goes into the rows of the
+    convolution before the LayerNorm (the LayerNorm of a centred input only divides by the root mean
+    square, which a sign does not change), and ``|g|`` into the input channels of every convolution the
+    output reaches: through max pooling (which commutes with a positive scale), the skip and up-sampling
+    halves of the 1x1 reductions (:func:`up_and_reduce`) and the head. One element-wise pass fewer per
+    LayerNorm. Needs ``reduce_1x1`` (the consumers above) and no zero scale; for inference."""
+    if not model.cfg.layer_norm or not model.cfg.reduce_1x1:
+        raise ValueError("fold_scale needs a model with layer_norm and reduce_1x1")
+    model = copy.deepcopy(model).eval()
+    ch = [model.cfg.base_channels * 2**i for i in range(model.cfg.depth + 1)]
+    depth = model.cfg.depth
+
+    def scale_inputs(conv: nn.Conv2d, a: torch.Tensor, first: int = 0):
+        w = conv.weight
+        if conv.groups == conv.in_channels and conv.groups > 1:       # depthwise: one input channel per row
+            w.mul_(a[:, None, None, None])
+        else:
+            w[:, first:first + len(a)].mul_(a[None, :, None, None])
+
+    def take_scale(block: nn.Sequential, i: int) -> torch.Tensor:
+        norm = block[i]
+        if not isinstance(norm, CentredChannelLayerNorm):
+            raise ValueError("fold_scale needs the centring folded first (fold_centring)")
+        g = norm.weight.detach()
+        if bool((g.abs() <= 1e-6 * g.abs().max()).any()):
+            raise ValueError("a LayerNorm with a zero scale: its scale cannot be moved downstream")
+        conv = block[i - 1][-1] if isinstance(block[i - 1], nn.Sequential) else block[i - 1]
+        conv.weight.mul_(torch.sign(g)[:, None, None, None])
+        block[i] = ShiftedChannelLayerNorm(norm.eps, norm.bias.detach() / g.abs())
+        return g.abs()
+
+    def first_conv(conv: nn.Module) -> nn.Conv2d:
+        return conv[0] if isinstance(conv, nn.Sequential) else conv
+
+    with torch.no_grad():
+        outputs = []                                    # |g| of each block's last LayerNorm
+        for block in list(model.down) + list(model.dec):
+            scale_inputs(first_conv(block[3]), take_scale(block, 1))
+            outputs.append(take_scale(block, 4))
+        down, dec = outputs[:depth + 1], outputs[depth + 1:]
+        for i in range(depth):                          # down[i]: max-pooled into down[i + 1], and the skip
+            scale_inputs(first_conv(model.down[i + 1][0]), down[i])
+            scale_inputs(model.reduce[depth - 1 - i], down[i], first=ch[i + 1])
+        scale_inputs(model.reduce[0], down[depth])      # the bottleneck, up-sampled into the first level
+        for j in range(depth - 1):                      # dec[j], up-sampled into the next level
+            scale_inputs(model.reduce[j + 1], dec[j])
+        scale_inputs(model.head, dec[depth - 1])
     return model
 
 
