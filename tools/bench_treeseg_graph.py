@@ -8,6 +8,10 @@ shape against one whose free dimensions are fixed to the batch's shape (what `gs
         --json docs/bench/treeseg_graph.json
     python tools/bench_treeseg_graph.py --ckpt models/treeseg-synth.pt --batch 2 --tile 448 --reps 8 \
         --static --json docs/bench/treeseg_static_shapes.json
+    python tools/bench_treeseg_graph.py --ckpt models/treeseg-synth.pt --batch 2 --tile 448 --reps 6 --profile
+
+``--profile``: where ONNX Runtime spends the exported graph's time (its profiler, the dimensions fixed),
+per operator type.
 
 Each variant of the same weights is exported (opset 17, as `export_onnx`) and run on the same random
 batch; MPix/s of tile pixels per run, their medians, and each variant's max |difference| from the
@@ -41,6 +45,7 @@ def main(argv=None) -> int:
     ap.add_argument("--reps", type=int, default=8)
     ap.add_argument("--static", action="store_true",
                     help="the exported graph with free dimensions against fixed ones")
+    ap.add_argument("--profile", action="store_true", help="the exported graph's time per operator type")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     net = load_checkpoint(args.ckpt)
@@ -53,6 +58,8 @@ def main(argv=None) -> int:
         def forward(self, x):
             return self.unet.forward_with(x, up_and_reduce_reference)
 
+    if args.profile:
+        return profile(fold_scale(fold_centring(net)), args)
     variants = {"literal merge": Literal(net), "merge": net, "merge + folded centring": fold_centring(net),
                 "merge + folded centring and scale": fold_scale(fold_centring(net))}
     if args.static:
@@ -91,6 +98,49 @@ def main(argv=None) -> int:
             json.dump({"threads": num_threads(), "ckpt": args.ckpt, "batch": args.batch, "tile": args.tile,
                        "onnxruntime": ort.__version__,
                        "variants": rows}, f, indent=1)
+    return 0
+
+
+def profile(model, args) -> int:
+    """Print the share of each ONNX operator type (and the layout reorders ONNX Runtime inserts) in
+    ``args.reps`` runs of a batch, ONNX Runtime's profiler on, the dimensions fixed to the batch."""
+    import collections
+
+    import numpy as np
+    import onnxruntime as ort
+    import torch
+
+    from gsrecon.core.runtime import num_threads
+
+    tmp = tempfile.mkdtemp(prefix="bench_graph_")
+    path = os.path.join(tmp, "model.onnx")
+    x = np.random.default_rng(0).random((args.batch, 3, args.tile, args.tile), dtype=np.float32)
+    torch.onnx.export(model.eval(), (torch.from_numpy(x[:1]),), path, dynamo=False, opset_version=17,
+                      input_names=["image"], output_names=["logits"],
+                      dynamic_axes={"image": {0: "batch", 2: "height", 3: "width"},
+                                    "logits": {0: "batch", 2: "height", 3: "width"}})
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = num_threads()
+    opts.inter_op_num_threads = 1
+    for dim, size in zip(("batch", "height", "width"), (args.batch, args.tile, args.tile)):
+        opts.add_free_dimension_override_by_name(dim, size)
+    opts.enable_profiling = True
+    opts.profile_file_prefix = os.path.join(tmp, "profile")
+    sess = ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
+    for _ in range(args.reps + 1):
+        sess.run(None, {"image": x})
+    with open(sess.end_profiling()) as f:
+        events = json.load(f)
+    time_us, count = collections.Counter(), collections.Counter()
+    for e in events:
+        if e.get("cat") == "Node" and e["name"].endswith("_kernel_time"):
+            time_us[e["args"]["op_name"]] += e["dur"]
+            count[e["args"]["op_name"]] += 1
+    total = sum(time_us.values())
+    runs = args.reps + 1
+    print(f"{args.batch} x {args.tile}², {num_threads()} threads: {total / runs / 1000:.1f} ms of kernels per run")
+    for op, t in time_us.most_common():
+        print(f"  {op:16s} {100 * t / total:5.1f} %  ({count[op] // runs} per run)")
     return 0
 
 
