@@ -25,12 +25,12 @@ Pipeline:
    g . S (the upstream gradient dotted with what lies behind: later contributions and the
    background) per pixel, so above that bound nothing per (pixel, Gaussian) pair is stored. The
    gradients of the means and conics come from six moments of d loss / d exponent over the tile's
-   pixels (one matrix product), and every item's gradients reach their Gaussians in one scatter.
+   pixels (one matrix product), and each batch's gradients reach their Gaussians in one scatter.
    Results do not depend on the CPU thread count (:func:`_bmm`).
 
 Memory: besides the output, O(items x tile pixels) floats for the saved per-item state (and the
-kept alphas, at most 2^24 floats, when a gradient is wanted) and, in backward, O(items x K x (6 +
-features)) for the per-slot gradients, plus O(batch_items x tile pixels x K) floats of working memory,
+kept alphas, at most 2^24 floats, when a gradient is wanted) and, in backward, O(N x (6 + features)) for
+the Gaussians' gradients, plus O(batch_items x tile pixels x K) floats of working memory,
 bounded by ``max_batch_elems`` (default 2^21 floats, ~8 MB per working buffer, or 2^18 on one CPU
 thread: :func:`batch_elems`; about a dozen buffers reused from batch to batch).
 Peak memory therefore grows with (pixels + tile-Gaussian pairs), never pixels x Gaussians.
@@ -273,8 +273,8 @@ class _Composite(torch.autograd.Function):
         gS = (gO_t * bg).sum(-1) * TN_t
         coef_A = gA_t * TN_t              # the alpha output's share: d acc / d alpha_i = T_N / (1 - alpha_i)
         F = feats.shape[1]
-        # per (item, Gaussian slot): d/d means2d (2), conics (3), opacity (1) and the features (F)
-        per_slot = feats.new_zeros(plan.item_gauss.shape[0], plan.item_gauss.shape[1], 6 + F)
+        # per Gaussian: d/d means2d (2), conics (3), opacity (1) and the features (F)
+        g_all = feats.new_zeros(len(opacities), 6 + F)
         basis = _Basis(plan.tile_size, feats.dtype, feats.device)
         work = _Work(feats)
         table = torch.cat([means2d, conics, opacities[:, None], feats], 1)
@@ -315,11 +315,11 @@ class _Composite(torch.autograd.Function):
                 sxy = Gxy - mx * Gy - my * Gx + mx * my * G1
                 syy = Gyy - 2 * my * Gy + my * my * G1
                 sdx, sdy, sxx, sxy, syy, G1 = (v.to(g_pow.dtype) for v in (sdx, sdy, sxx, sxy, syy, G1))
-                per_slot[items] = torch.cat([torch.stack([ev.a * sdx + ev.b * sdy, ev.b * sdx + ev.c * sdy,
-                                                          -0.5 * sxx, -sxy, -0.5 * syy, G1 / ev.o], -1), g_f], -1)
-        # one scatter of every item's gradients onto its Gaussians (padding and skipped items hold zeros)
-        g_all = feats.new_zeros(len(opacities), 6 + F).index_add_(
-            0, plan.item_gauss.clamp_min(0).reshape(-1), per_slot.reshape(-1, 6 + F))
+                per_slot = torch.cat([torch.stack([ev.a * sdx + ev.b * sdy, ev.b * sdx + ev.c * sdy,
+                                                   -0.5 * sxx, -sxy, -0.5 * syy, G1 / ev.o], -1), g_f], -1)
+                # the batch's slots onto their Gaussians, in the walk's order whatever the batch size
+                # (padding slots hold zeros and go to Gaussian 0)
+                g_all.index_add_(0, ev.g.reshape(-1), per_slot.reshape(-1, 6 + F))
         g_bg = (gO_t * TN_t[..., None]).sum(dim=(0, 1))
         return g_all[:, 0:2], g_all[:, 2:5], g_all[:, 5], g_all[:, 6:], g_bg, None, None, None, None
 
