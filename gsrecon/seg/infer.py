@@ -100,8 +100,8 @@ class _Runner:
 
     def _release_free_arena(self):
         """Hand back the memory the session with free dimensions holds for its largest runs (a run of one
-        small tile, its arena shrunk at the end): at 4096² the peak RSS then rises 480-500 MB, against
-        650 MB with both sessions' arenas held."""
+        small tile, its arena shrunk at the end): at 4096² the peak RSS then rises 543 MB, against 714 MB
+        with both sessions' arenas held (``tools/bench_treeseg.py``, docs/benchmarks.md)."""
         import onnxruntime as ort
 
         opts = ort.RunOptions()
