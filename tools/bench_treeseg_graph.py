@@ -64,22 +64,10 @@ def main(argv=None) -> int:
                 "merge + folded centring and scale": fold_scale(fold_centring(net))}
     if args.static:
         variants = {"free dimensions": fold_scale(fold_centring(net)), "dimensions fixed": fold_scale(fold_centring(net))}
-    tmp = tempfile.mkdtemp(prefix="bench_graph_")
     x = np.random.default_rng(0).random((args.batch, 3, args.tile, args.tile), dtype=np.float32)
     sessions, outputs = {}, {}
     for name, model in variants.items():
-        path = os.path.join(tmp, f"{len(sessions)}.onnx")
-        torch.onnx.export(model.eval(), (torch.from_numpy(x[:1]),), path, dynamo=False, opset_version=17,
-                          input_names=["image"], output_names=["logits"],
-                          dynamic_axes={"image": {0: "batch", 2: "height", 3: "width"},
-                                        "logits": {0: "batch", 2: "height", 3: "width"}})
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = num_threads()
-        opts.inter_op_num_threads = 1
-        if name == "dimensions fixed":
-            for dim, size in zip(("batch", "height", "width"), (args.batch, args.tile, args.tile)):
-                opts.add_free_dimension_override_by_name(dim, size)
-        sessions[name] = ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
+        sessions[name] = session(model, x, fixed=name == "dimensions fixed")
         outputs[name] = sessions[name].run(None, {"image": x})[0]
     first = next(iter(outputs.values()))
     runs = {k: [] for k in sessions}
@@ -101,20 +89,15 @@ def main(argv=None) -> int:
     return 0
 
 
-def profile(model, args) -> int:
-    """Print the share of each ONNX operator type (and the layout reorders ONNX Runtime inserts) in
-    ``args.reps`` runs of a batch, ONNX Runtime's profiler on, the dimensions fixed to the batch."""
-    import collections
-
-    import numpy as np
+def session(model, x, *, fixed: bool, profile_prefix: str | None = None):
+    """``model`` exported as `export_onnx` does (opset 17, free batch, height and width) in an ONNX Runtime
+    session; ``fixed``: its free dimensions fixed to the shape of ``x``."""
     import onnxruntime as ort
     import torch
 
     from gsrecon.core.runtime import num_threads
 
-    tmp = tempfile.mkdtemp(prefix="bench_graph_")
-    path = os.path.join(tmp, "model.onnx")
-    x = np.random.default_rng(0).random((args.batch, 3, args.tile, args.tile), dtype=np.float32)
+    path = os.path.join(tempfile.mkdtemp(prefix="bench_graph_"), "model.onnx")
     torch.onnx.export(model.eval(), (torch.from_numpy(x[:1]),), path, dynamo=False, opset_version=17,
                       input_names=["image"], output_names=["logits"],
                       dynamic_axes={"image": {0: "batch", 2: "height", 3: "width"},
@@ -122,11 +105,26 @@ def profile(model, args) -> int:
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = num_threads()
     opts.inter_op_num_threads = 1
-    for dim, size in zip(("batch", "height", "width"), (args.batch, args.tile, args.tile)):
-        opts.add_free_dimension_override_by_name(dim, size)
-    opts.enable_profiling = True
-    opts.profile_file_prefix = os.path.join(tmp, "profile")
-    sess = ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
+    if fixed:
+        for dim, size in zip(("batch", "height", "width"), (x.shape[0], x.shape[2], x.shape[3])):
+            opts.add_free_dimension_override_by_name(dim, size)
+    if profile_prefix:
+        opts.enable_profiling = True
+        opts.profile_file_prefix = profile_prefix
+    return ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
+
+
+def profile(model, args) -> int:
+    """Print the share of each ONNX operator type (and the layout reorders ONNX Runtime inserts) in
+    ``args.reps`` runs of a batch, ONNX Runtime's profiler on, the dimensions fixed to the batch."""
+    import collections
+
+    import numpy as np
+
+    from gsrecon.core.runtime import num_threads
+
+    x = np.random.default_rng(0).random((args.batch, 3, args.tile, args.tile), dtype=np.float32)
+    sess = session(model, x, fixed=True, profile_prefix=os.path.join(tempfile.mkdtemp(prefix="bench_graph_"), "profile"))
     for _ in range(args.reps + 1):
         sess.run(None, {"image": x})
     with open(sess.end_profiling()) as f:
