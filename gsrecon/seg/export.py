@@ -88,9 +88,9 @@ def read_onnx_meta(path) -> ModelMeta:
 def export_onnx(model: UNet, out, *, opset: int = 17, check_size: int = 64, seed: int = 0) -> float:
     """Export ``model`` to ``out``; returns the max |ONNX - PyTorch| on random inputs.
 
-    What is exported is the model with its LayerNorms' centring folded into the convolutions before them
+    What is exported is the model with its LayerNorms' centring folded into the convolutions that feed them
     (:func:`~gsrecon.seg.model.fold_centring`) and, with ``reduce_1x1``, their scales into the convolutions
-    after them (:func:`~gsrecon.seg.model.fold_scale`). The check compares ONNX Runtime's float32 output with
+    they feed (:func:`~gsrecon.seg.model.fold_scale`). The check compares ONNX Runtime's float32 output with
     ``model`` itself run in float64, so the difference is the exported model's own rounding error.
     Raises ExportError (and writes nothing) when it exceeds 1e-4.
     """

@@ -47,7 +47,7 @@ class _Runner:
     create and run once, which a small image's few calls do not repay (``tools/bench_treeseg_tiling.py
     --sessions``)."""
 
-    PROMOTE_AFTER = 8     # calls of one shape before it gets a session of its own
+    PROMOTE_AFTER = 8     # calls of one shape that earn it a session of its own
     MAX_SESSIONS = 4      # such sessions kept at once (the least recently used dropped)
 
     def __init__(self, model_path):

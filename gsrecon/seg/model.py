@@ -122,7 +122,7 @@ def fold_scale(model: "UNet") -> "UNet":
     each LayerNorm's per-channel scale ``g`` moved past its ReLU into the convolutions that read it.
 
     ``relu(g z + b) = |g| relu(sign(g) z + b / |g|)`` for ``g != 0``; ``sign(g)`` goes into the rows of the
-    convolution before the LayerNorm (the LayerNorm of a centred input only divides by the root mean
+    convolution that feeds the LayerNorm (the LayerNorm of a centred input only divides by the root mean
     square, which a sign does not change), and ``|g|`` into the input channels of every convolution the
     output reaches: through max pooling (which commutes with a positive scale), the skip and up-sampling
     halves of the 1x1 reductions (:func:`up_and_reduce`) and the head. One element-wise pass fewer per
