@@ -45,7 +45,8 @@ class _Runner:
     free dimensions. A fixed shape lets ONNX Runtime plan the graph and its memory for it: 2 x 448² tiles
     ran 1.1-1.2x faster (``tools/bench_treeseg_graph.py --static``), but a session costs about 0.1 s to
     create and run once, which a small image's few calls do not repay (``tools/bench_treeseg_tiling.py
-    --sessions``)."""
+    --sessions``). The two kinds of session agree within float32 rounding (at most 1.6e-6 in probability on
+    the shipped models: ``tests/tolerances.py``, ``onnx_fixed_shapes``)."""
 
     PROMOTE_AFTER = 8     # calls of one shape that earn it a session of its own
     MAX_SESSIONS = 4      # such sessions kept at once (the least recently used dropped)
