@@ -92,14 +92,14 @@ class _Runner:
             self.calls[shape] = self.calls.get(shape, 0) + 1
             if self.calls[shape] < self.PROMOTE_AFTER:
                 return self.sess
-            self._release_free_arena()
+            self._release_free_arena(shape[1])
             sess = self._session(shape)
             if len(self.sessions) >= self.MAX_SESSIONS:
                 self.sessions.pop(next(iter(self.sessions)))
         self.sessions[shape] = sess
         return sess
 
-    def _release_free_arena(self):
+    def _release_free_arena(self, channels: int):
         """Hand back the memory the session with free dimensions holds for its largest runs (a run of one
         small tile, its arena shrunk at the end): at 4096² the peak RSS then rises 543 MB, against 714 MB
         with both sessions' arenas held (``tools/bench_treeseg.py``, docs/benchmarks.md)."""
@@ -108,7 +108,7 @@ class _Runner:
         opts = ort.RunOptions()
         opts.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
         m = self.multiple
-        self.sess.run(None, {self.input.name: np.zeros((1, self.input.shape[1], m, m), np.float32)}, opts)
+        self.sess.run(None, {self.input.name: np.zeros((1, channels, m, m), np.float32)}, opts)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """[B, 3, H, W] float32 -> probabilities [B, H, W]."""
