@@ -15,6 +15,7 @@ from gsrecon.geom.ground.cloth_pool import TiledCloth, cloth_tiles, csf_tiled
 from gsrecon.geom.ground.csf import csf_cloth, csf_ground, one_cloth_thread, openmp_runtimes
 from gsrecon.geom.ground.lownoise import low_outliers
 from gsrecon.geom.ground.retest import classify_points, retest, retest_bounds, retest_dtm, retest_round
+from gsrecon.geom.ground.walls import wall_feet, wall_feet_reference
 from gsrecon.synth import preset
 from gsrecon.synth.generate import synthesize_als
 from gsrecon.synth.sensors import GROUND as ASPRS_GROUND, LOW_NOISE
@@ -483,7 +484,77 @@ def test_bad_input(bad, msg):
         ground_filter(bad)
 
 
+def _dense_yard(seed: int = 0):
+    """An image-based cloud of a yard (0.07 m spacing, 5 cm noise): terrain, a 6 m house (roof and four
+    walls down to the terrain), a 1.5 m car (no terrain seen under it) and a crown 3-7 m up. Returns xyz
+    and each point's part."""
+    rng = np.random.default_rng(seed)
+
+    def plane(n, lo, hi):
+        return rng.uniform(lo, hi, size=(n, 3))
+
+    terrain = plane(int(40 * 40 / 0.07**2 / 4), (0, 0, 0), (40, 40, 0))
+    terrain = terrain[~((terrain[:, 0] > 10) & (terrain[:, 0] < 20) & (terrain[:, 1] > 10) & (terrain[:, 1] < 20))
+                      & ~((terrain[:, 0] > 28) & (terrain[:, 0] < 32) & (terrain[:, 1] > 5) & (terrain[:, 1] < 7))]
+    walls = []
+    for x0, y0, x1, y1 in ((10, 10, 20, 10), (20, 10, 20, 20), (20, 20, 10, 20), (10, 20, 10, 10)):
+        t, z = rng.uniform(0, 1, 4000), rng.uniform(0, 6, 4000)
+        walls.append(np.column_stack([x0 + t * (x1 - x0), y0 + t * (y1 - y0), z]))
+    walls = np.vstack(walls)
+    roof = plane(10 * 10 * 50, (10, 10, 6), (20, 20, 6))
+    car = np.vstack([plane(500, (28, 5, 0.3), (32, 5, 1.5)), plane(500, (28, 7, 0.3), (32, 7, 1.5)),
+                     plane(250, (28, 5, 0.3), (28, 7, 1.5)), plane(250, (32, 5, 0.3), (32, 7, 1.5)),
+                     plane(1600, (28, 5, 1.5), (32, 7, 1.5))])       # sides from its 0.3 m clearance, and top
+    crown = plane(3000, (30, 28, 3), (34, 32, 7))
+    parts = [terrain, walls, roof, car, crown]
+    xyz = np.vstack(parts) + rng.normal(0, 0.05, size=(sum(map(len, parts)), 3))
+    label = np.concatenate([np.full(len(p), k) for k, p in enumerate(parts)])
+    return xyz, label
+
+
+def test_wall_feet_leave_the_ground_and_the_terrain_stays():
+    """A dense cloud's wall bottoms lie within the re-test's tolerance: without the rule they are ground,
+    with it (points in most bands up to 2.5 m over them) they are not, while terrain beside a car and under
+    a crown stays ground."""
+    xyz, part = _dense_yard()
+    off = ground_filter(xyz, GroundConfig(wall_foot_height_m=0))
+    on = ground_filter(xyz, GroundConfig())
+    wall, terrain = part == 1, part == 0
+    assert (off.ground & wall).sum() > 200, "the scene must put wall bottoms in the ground without the rule"
+    assert off.wall_feet == 0 and on.wall_feet > 0
+    assert (on.ground & wall).sum() < 0.1 * (off.ground & wall).sum()
+    assert not (on.ground & ~off.ground).any()          # the rule only takes points out
+    beside_car = terrain & (np.abs(xyz[:, 0] - 30) < 2.5) & (np.abs(xyz[:, 1] - 6) < 1.5)
+    under_crown = terrain & (np.abs(xyz[:, 0] - 32) < 2) & (np.abs(xyz[:, 1] - 30) < 2)
+    assert on.ground[beside_car].mean() == off.ground[beside_car].mean()
+    assert on.ground[under_crown].mean() == off.ground[under_crown].mean()
+    near_wall = terrain & (np.abs(np.clip(xyz[:, 0], 10, 20) - xyz[:, 0]) + np.abs(np.clip(xyz[:, 1], 10, 20) - xyz[:, 1])
+                           > 0.8)
+    assert (on.ground[near_wall] == off.ground[near_wall]).all()   # terrain 0.8 m from the house keeps its class
+    assert on.summary()["wall_feet"] == on.wall_feet
+
+
+def test_wall_feet_fast_path_matches_its_reference():
+    xyz, _ = _dense_yard(1)
+    keep = np.random.default_rng(2).random(len(xyz)) < 0.15      # a thinner cloud: the reference is slow
+    xyz = xyz[keep]
+    h = xyz[:, 2] - 0.03
+    ground = h < 0.5
+    found = []
+    for kw in (dict(cell_m=0.2, height_m=2.5, fill=0.8), dict(cell_m=0.3, height_m=1.0, fill=0.5),
+               dict(cell_m=0.2, height_m=2.5, fill=1.0)):
+        fast = wall_feet(xyz, h, ground, **kw)
+        assert (fast == wall_feet_reference(xyz, h, ground, **kw)).all(), kw
+        assert not (fast & ~ground).any()
+        found.append(int(fast.sum()))
+    assert found[0] > 20 and found[1] > found[0] > found[2], found   # looser rules find more
+
+
 def test_bad_config():
+    with pytest.raises(InputDataError, match="wall_foot"):
+        GroundConfig(wall_foot_fill=0)
+    with pytest.raises(InputDataError, match="40 bands"):
+        GroundConfig(wall_foot_height_m=10, wall_foot_cell_m=0.2)
     with pytest.raises(InputDataError, match="rigidness"):
         GroundConfig(rigidness=4)
     with pytest.raises(InputDataError, match="cloth_resolution_m"):

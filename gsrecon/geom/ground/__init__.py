@@ -1,7 +1,8 @@
 """Ground / non-ground classification of airborne or UAV point clouds, and the DTM.
 
 The cloth itself is the maintained ``cloth-simulation-filter`` package (Zhang et al. 2016). Around it,
-three things of our own make it hold on real, steep terrain without per-site tuning:
+three things of our own make it hold on real, steep terrain without per-site tuning, and a fourth
+keeps the walls of dense image-based clouds out of the ground:
 
 1. **Low-noise removal** first: points lying below a vertical gap of ``outlier_gap_m`` at the bottom
    of their 3x3-cell neighbourhood (multipath and other below-ground returns). A single such
@@ -14,6 +15,8 @@ three things of our own make it hold on real, steep terrain without per-site tun
    The DTM used for this test fills gaps with the higher of a membrane interpolation and the nearest
    ground value, so both concave (valley bottoms) and convex (ridges, terrace edges) gaps end up
    *above* their missing ground points and are accepted from below, where objects never are.
+4. **Wall feet** taken back out: a ground point with points in most 0.2 m height bands up to 2.5 m over
+   its 3x3 cells (a wall standing on it) is not ground (:mod:`~gsrecon.geom.ground.walls`).
 
 The data-driven parameter rule (:func:`~gsrecon.geom.ground.rule.choose_parameters`) sets the cloth resolution from the
 point spacing, the rigidness from the terrain slope and the tolerances from the vertical noise;
@@ -25,7 +28,7 @@ spans more than one interval (then per tile, ``hisa_tile_m``).
 
 Modules: ``config`` (config, parameters, result), ``lownoise``, ``csf`` (the package on one cloud),
 ``cloth_pool`` (tiles in worker processes), ``rule`` (the parameter rule), ``retest`` (DTM and re-test),
-``hisa``, ``filter`` (:func:`ground_filter`; :func:`ground_from_classes` for a cloud whose provider
+``walls`` (wall feet), ``hisa``, ``filter`` (:func:`ground_filter`; :func:`ground_from_classes` for a cloud whose provider
 classified its ground), ``io`` (:func:`write_ground`, :func:`read_ground`).
 """
 

@@ -54,6 +54,11 @@ class GroundConfig:
     outlier_max_fraction: float = 0.1
     dtm_gsd_m: float = 1.0
     dtm_max_gap_m: float = 10.0             # DTM pixels farther than this from any point are nodata
+    wall_foot_height_m: float = 2.5         # ground points with a wall standing on them are not ground
+    wall_foot_cell_m: float = 0.2           # (geom.ground.walls): points in this share of the height bands of
+    wall_foot_fill: float = 0.8             # this size up to this height (the lowest building the buildings
+                                            # stage models, candidates.min_height_m) above them, within a cell
+                                            # around; height 0 disables it
 
     def __post_init__(self):
         check_mode(self.classes, "ground.classes")
@@ -77,6 +82,12 @@ class GroundConfig:
             raise InputDataError("ground.tile_m and ground.tile_margin_m must be positive")
         if not (self.dtm_gsd_m > 0 and self.level_cell_m > 0 and self.outlier_cell_m > 0):
             raise InputDataError("ground: cell sizes must be positive")
+        if not (self.wall_foot_height_m >= 0 and self.wall_foot_cell_m > 0 and 0 < self.wall_foot_fill <= 1):
+            raise InputDataError("ground: wall_foot_height_m >= 0, wall_foot_cell_m > 0 and 0 < wall_foot_fill <= 1 "
+                                 "needed")
+        if self.wall_foot_height_m > 40 * self.wall_foot_cell_m:
+            raise InputDataError(f"ground.wall_foot_height_m {self.wall_foot_height_m} spans more than 40 bands of "
+                                 f"wall_foot_cell_m {self.wall_foot_cell_m}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,6 +115,7 @@ class GroundResult:
                                 # for the cloth (the first one runs while this process sorts its grids)
     changed: list = dataclasses.field(default_factory=list)   # per step (re-tested cloth, each levelling
                                                                # pass): share of working points re-classified
+    wall_feet: int = 0          # points within the re-test's tolerance taken out as wall feet
 
     @property
     def classification(self) -> np.ndarray:
@@ -115,7 +127,7 @@ class GroundResult:
         return {"points": int(n), "ground": int(self.ground.sum()), "other": int(n - self.ground.sum()),
                 "low_noise": int(self.low_noise.sum()), "ground_share": float(self.ground.mean()) if n else 0.0,
                 "parameters": dataclasses.asdict(self.params), "seconds": self.seconds,
-                "changed_per_step": self.changed,
+                "changed_per_step": self.changed, "wall_feet": self.wall_feet,
                 "dtm": {**self.grid.to_json(), "valid_pixels": int(np.isfinite(self.dtm).sum()),
                         "z_min": float(np.nanmin(self.dtm)) if np.isfinite(self.dtm).any() else None,
                         "z_max": float(np.nanmax(self.dtm)) if np.isfinite(self.dtm).any() else None}}

@@ -28,6 +28,7 @@ from gsrecon.geom.ground.retest import (
     retest_dtm,
 )
 from gsrecon.geom.ground.rule import choose_parameters, ground_noise, noise_rule
+from gsrecon.geom.ground.walls import wall_feet
 from gsrecon.geom.raster import point_spacing
 
 
@@ -160,13 +161,21 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
     t = time.perf_counter()
     ground = np.zeros(len(xyz), dtype=bool)
     below = np.zeros(len(xyz), dtype=bool)
+    feet = 0
     if not cfg.retest:
         ground[w] = g
     elif g.any():
         dtm = last_dtm if last_dtm is not None else retest_dtm(rcells, g)
         ground, below = classify_points(xyz, retest_bounds(dtm, rgrid.gsd_m, t0=params.height_tolerance_m, **tol),
                                         rgrid, ~low)
-    secs["classify"] = time.perf_counter() - t
+        if cfg.wall_foot_height_m > 0:
+            with clock("wall_feet"):
+                foot = wall_feet(xyz[~low], xyz[~low, 2] - R.sample_bilinear(dtm, rgrid, xyz[~low, :2]),
+                                 ground[~low], cell_m=cfg.wall_foot_cell_m, height_m=cfg.wall_foot_height_m,
+                                 fill=cfg.wall_foot_fill)
+                ground[np.flatnonzero(~low)[foot]] = False
+                feet = int(foot.sum())
+    secs["classify"] = time.perf_counter() - t - secs.get("wall_feet", 0.0)
 
     with clock("dtm"):
         if ground.any():
@@ -176,7 +185,7 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
         else:
             dtm = np.full((grid.height, grid.width), np.nan)
     return GroundResult(ground=ground, low_noise=low | below, dtm=dtm, grid=grid, params=params, seconds=secs,
-                        changed=changed)
+                        changed=changed, wall_feet=feet)
 
 
 def ground_from_classes(xyz: np.ndarray, classes: np.ndarray, cfg: GroundConfig = GroundConfig()) -> GroundResult:
