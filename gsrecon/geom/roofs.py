@@ -315,12 +315,15 @@ def label_cells(cells: list, planes: list[tuple[np.ndarray, float]], xyz: np.nda
     count = np.bincount(owner, minlength=len(cells))
     tree = cKDTree(xyz[:, :2])
     k = min(cfg.nearest_points, len(xyz))
-    for ci, cell in enumerate(cells):
-        if count[ci] < cfg.min_cell_points:          # initial guess only: no data term to speak of
-            rp = cell.representative_point()
-            _, nn = tree.query([rp.x, rp.y], k=k)
-            q = xyz[np.atleast_1d(nn)]
-            data[ci] += 1e-6 * np.array([np.abs(q[:, 2] - plane_z(n, d, q[:, :2])).mean() for n, d in planes])
+    few = np.flatnonzero(count < cfg.min_cell_points)   # initial guess only: no data term to speak of
+    if len(few) and n_planes:
+        rp = shapely.get_coordinates(shapely.point_on_surface(np.asarray(cells, dtype=object)[few]))
+        nn = tree.query(rp, k=k)[1].reshape(len(few), -1)
+        q = xyz[nn.ravel()]                                                        # [C k, 3]
+        # per plane, the mean distance of each cell's k points (a [C, k] row each, as one cell's mean)
+        near = np.stack([np.abs(q[:, 2] - plane_z(n, d, q[:, :2])).reshape(nn.shape).mean(axis=1)
+                         for n, d in planes], axis=1)                             # [C, P]
+        data[few] += 1e-6 * near
     area = sum(c.area for c in cells)
     density = len(xyz) / max(area, 1e-9)
     jumps = _boundary_jumps(cells, planes, cfg.residual_cap_m)
