@@ -120,6 +120,23 @@ def test_the_convex_shortcut_of_the_simple_face_test_agrees_with_geos():
         assert _face_is_simple(face, rings) is expect
 
 
+def test_a_face_with_a_repeated_vertex_triangulates():
+    """A roof face whose ring repeats a vertex (an edge of no length, as a partition can leave it: a roof of
+    town 405's lidar, its ring in its plane as `face_rings_2d` gave it): the repeated vertex splits no edge,
+    and the face triangulates into its area. It had recursed until Python's limit."""
+    from gsrecon.core.io.cityjson import triangulate_face
+
+    ring = np.array([[10.581, 7.741168473965369], [10.099, 7.040967074366652], [10.099, 7.040967074366652],
+                     [11.581, 7.040967074366652], [11.581, 7.741168473965369]])
+    face = [[12, 10, 10, 11, 13]]
+    v = np.zeros((14, 3))
+    v[face[0], :2] = ring
+    tris = triangulate_face(v, face, [ring])
+    area = sum(0.5 * abs(np.cross(v[b, :2] - v[a, :2], v[c, :2] - v[a, :2])) for a, b, c in tris)
+    assert area == pytest.approx(0.5 * (1.482 + 1.0) * (7.741168473965369 - 7.040967074366652), rel=1e-9)
+    assert all(len(set(t)) == 3 for t in tris)
+
+
 def test_a_vertex_splitting_a_shared_edge_leaves_the_shell_closed():
     """A box whose top front edge carries a vertex 0.2 mm off the straight line, outward in both faces (as
     1 mm quantisation leaves the vertices where a roof partition splits an eave): triangulated with the

@@ -148,6 +148,48 @@ def test_buildings_on_a_classified_site_with_and_without_its_classes(tmp_path, m
     assert score["distance_median_m"] < 0.1
 
 
+def leafy_crown(rng, cx, cy, cz, r=3.5, density=12.0, depth=0.6):
+    """A crown the laser does not enter (leaf-on): single returns up to ``depth`` inside its upper shell,
+    rough (0.17 m RMS) but not rougher than twice the point rule's ``max_roughness_m``."""
+    n = int(2 * np.pi * r * r * density)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d[:, 2] = np.abs(d[:, 2])
+    return np.array([cx, cy, cz]) + d * (r - rng.uniform(0, depth, (n, 1)))
+
+
+def test_a_cluster_its_roof_planes_do_not_hold_is_vegetation():
+    """The point rule lets a leafy crown's single returns through (too smooth for vegetation one by one);
+    the cluster they make is no roof: its grown planes hold less than half of its points, and it gets no
+    model, saying why. The gable roofs beside it keep theirs; with the test off, the crown is a building."""
+    import dataclasses
+
+    from gsrecon.geom.buildings import BuildingsConfig, reconstruct
+    from gsrecon.geom.ground import ground_filter
+
+    rng = np.random.default_rng(5)
+    xyz, cls, nr = site(rng)
+    leafy = leafy_crown(rng, 52, 55, 6.0)
+    xyz = np.concatenate([xyz, leafy])
+    nr = np.concatenate([nr, np.ones(len(leafy), np.uint8)])
+    tall = xyz[:, 2] > 2.5
+    through = ~point_vegetation(xyz[tall], number_of_returns=nr[tall])[-len(leafy):]
+    assert through.mean() > 0.5, "the scene needs a crown the point rule keeps as roof"
+    g = ground_filter(xyz)
+    cfg = BuildingsConfig(classes="ignore")
+    res = reconstruct(xyz, g, cfg, number_of_returns=nr)
+    by_status = {r.id: r.status for r in res.records}
+    modelled = [r for r in res.records if r.solid is not None]
+    assert len(modelled) == 2, by_status
+    assert all(abs(r.footprint.centroid.y - 55) > 5 for r in modelled)
+    veg = [r for r in res.records if r.status.startswith("vegetation-like")]
+    assert len(veg) == 1 and abs(veg[0].footprint.centroid.y - 55) < 2, by_status
+    share = float(veg[0].status.split("hold ")[1].split("%")[0]) / 100
+    assert share < cfg.vegetation.min_plane_support
+    off = dataclasses.replace(cfg, vegetation=dataclasses.replace(cfg.vegetation, min_plane_support=0.0))
+    assert sum(r.solid is not None for r in reconstruct(xyz, g, off, number_of_returns=nr).records) == 3
+
+
 def test_classes_use_on_an_unclassified_cloud_is_a_clear_error(tmp_path, capsys):
     cloud = site_las(tmp_path / "plain.las", classes=False)
     rc = main(["buildings", str(cloud), "--out", str(tmp_path / "out"), "--classes", "use", "-q"])

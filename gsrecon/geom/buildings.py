@@ -32,30 +32,32 @@ from gsrecon.geom.footprint import prism, regularize
 from gsrecon.geom.ground import GroundResult
 from gsrecon.geom.lod22 import Lod22Config, lod22_solid
 from gsrecon.geom.model import RoofModel
-from gsrecon.geom.roofplanes import RoofPlaneConfig
+from gsrecon.geom.raster import point_spacing
+from gsrecon.geom.roofplanes import RoofPlaneConfig, grow_roof_planes
 from gsrecon.geom.stepped import StepConfig
 from gsrecon.geom.classes import BUILDING_CLASSES, VEGETATION_CLASSES, check_mode, class_use
-from gsrecon.geom.vegetation import VegetationConfig, point_vegetation, rule_applies
+from gsrecon.geom.vegetation import VegetationConfig, plane_support, point_vegetation, rule_applies
 
 
-def _boxes(bid, fp, z_base, pts, cfg, ortho, ortho_grid) -> RoofModel:
+def _boxes(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None) -> RoofModel:
     return RoofModel(None, "")
 
 
-def _lod22(bid, fp, z_base, pts, cfg, ortho, ortho_grid) -> RoofModel:
-    return lod22_solid(bid, fp, z_base, pts, cfg.lod22, cfg.roofplanes)
+def _lod22(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None) -> RoofModel:
+    return lod22_solid(bid, fp, z_base, pts, cfg.lod22, cfg.roofplanes, found=planes)
 
 
-def _planes(bid, fp, z_base, pts, cfg, ortho, ortho_grid) -> RoofModel:
+def _planes(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None) -> RoofModel:
     return stepped.planes_model(bid, fp, z_base, pts, cfg.stepped, cfg.roofplanes)
 
 
-def _lines(bid, fp, z_base, pts, cfg, ortho, ortho_grid) -> RoofModel:
+def _lines(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None) -> RoofModel:
     return rooflines.lines_model(bid, fp, z_base, pts, ortho, ortho_grid, cfg.stepped)
 
 
-# the methods: the model of one building from its footprint, base height and (thinned) points; a model
-# without a solid makes the caller build the LoD1.2 box, with the model's note saying why
+# the methods: the model of one building from its footprint, base height and (thinned) points, and the
+# planes grow_roof_planes gives those points where the caller has them; a model without a solid makes the
+# caller build the LoD1.2 box, with the model's note saying why
 METHODS: dict[str, Callable[..., RoofModel]] = {"boxes": _boxes, "lines": _lines, "planes": _planes,
                                                  "lod22": _lod22}
 LODS = {"1.2": "boxes", "1.3": "planes", "2.2": "lod22"}   # the default method of each --lod
@@ -193,6 +195,9 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
         tall = np.flatnonzero((h >= cfg.candidates.min_height_m) & ~(g.ground | noise | veg))
         returns = None if number_of_returns is None else np.asarray(number_of_returns)[tall]
         veg[tall[point_vegetation(xyz[tall], cfg.vegetation, number_of_returns=returns)]] = True
+    # the clusters' own test (where the point rule runs): roof planes must hold enough of their points
+    support_test = (not use.used and cfg.vegetation.min_plane_support > 0
+                    and rule_applies(cfg.vegetation, tree_mask is not None, number_of_returns is not None))
     h_masked = np.where(g.ground | noise | veg | not_building, -np.inf, h)
     cands = C.cluster_candidates(xyz, h_masked, cfg.candidates) if footprints is None else []
     secs["candidates"] = time.perf_counter() - t
@@ -209,7 +214,7 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
             except InputDataError as e:
                 records.append(_no_model(c.id, f"no footprint ({e})", len(c.index), c.footprint))
                 continue
-            records.append(_job(c.id, fp, c.index, xyz, dtm, g.grid, cfg, ortho, ortho_grid))
+            records.append(_job(c.id, fp, c.index, xyz, dtm, g.grid, cfg, ortho, ortho_grid, support_test))
     else:
         records = _footprint_jobs(footprints, xyz, h_masked, dtm, g.grid, cfg, ortho, ortho_grid)
     records = _run_jobs(records, cfg)
@@ -228,17 +233,19 @@ def _no_model(bid: str, status: str, n: int, footprint) -> BuildingRecord:
 
 @dataclasses.dataclass
 class _Job:
-    """One building to model, with all it needs: its points, base height and orthophoto crop."""
+    """One building to model, with all it needs: its points, base height and orthophoto crop, and whether
+    its roof planes must hold enough of its points (:func:`~gsrecon.geom.vegetation.plane_support`)."""
     id: str
     footprint: object
     pts: np.ndarray
     z_base: float
     ortho: np.ndarray | None
     ortho_grid: RasterGrid | None
+    support_test: bool = False
 
 
 def _job(bid: str, fp, index: np.ndarray, xyz: np.ndarray, dtm: np.ndarray, grid: RasterGrid, cfg: BuildingsConfig,
-         ortho, ortho_grid) -> _Job:
+         ortho, ortho_grid, support_test: bool = False) -> _Job:
     """The job of one building: its points ``xyz[index]`` over footprint ``fp``, its base (the lowest DTM
     height under the footprint's outline and points), and the orthophoto around it (the ``lines`` method's,
     with more margin than it crops itself, so that it sees the same pixels)."""
@@ -248,7 +255,7 @@ def _job(bid: str, fp, index: np.ndarray, xyz: np.ndarray, dtm: np.ndarray, grid
         cropped = C.ortho_crop(ortho, ortho_grid, fp, cfg.stepped.crop_margin_m + 2 * ortho_grid.gsd_m)
         if cropped is not None:
             ortho, ortho_grid = cropped
-    return _Job(bid, fp, xyz[index], z_base, ortho, ortho_grid)
+    return _Job(bid, fp, xyz[index], z_base, ortho, ortho_grid, support_test)
 
 
 def _run_jobs(items: list, cfg: BuildingsConfig) -> list[BuildingRecord]:
@@ -266,7 +273,15 @@ def _model(job: _Job, cfg: BuildingsConfig) -> BuildingRecord:
     n = len(pts)
     zr = pts[:, 2]
     z_roof = float(np.median(zr))
-    m = METHODS[cfg.method](bid, fp, z_base, thin_xy(pts, cfg.thin_cell_m), cfg, job.ortho, job.ortho_grid)
+    thinned = thin_xy(pts, cfg.thin_cell_m)
+    planes = None
+    if job.support_test:
+        planes = grow_roof_planes(thinned, cfg.roofplanes, spacing_m=point_spacing(thinned))
+        share = plane_support(len(thinned), planes)
+        if share < cfg.vegetation.min_plane_support:
+            return _no_model(bid, f"vegetation-like (its roof planes hold {share:.0%} of its points, less than "
+                                  f"{cfg.vegetation.min_plane_support:.0%})", n, fp)
+    m = METHODS[cfg.method](bid, fp, z_base, thinned, cfg, job.ortho, job.ortho_grid, planes=planes)
     solid, note, rmse = m.solid, m.note, m.rmse_m
     if solid is None:
         try:

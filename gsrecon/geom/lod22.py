@@ -31,14 +31,16 @@ class Lod22Config:
 
 
 def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: Lod22Config = Lod22Config(),
-                plane_cfg: RoofPlaneConfig = RoofPlaneConfig()) -> RoofModel:
+                plane_cfg: RoofPlaneConfig = RoofPlaneConfig(), found: list[RoofPlane] | None = None) -> RoofModel:
     """LoD2.2 of one building (its footprint ``fp``, base height and points): the roof planes' partition
     of the footprint (``geom.roofs``), tried with the coplanar-merged planes down to
     ``small_plane_area_m2``, with those of at least ``min_plane_area_m2``, and with the unmerged patches
     down to ``small_plane_area_m2``; the valid model closer to all the building's points over it
-    (``fit_m``) is kept, then its chimneys are added."""
+    (``fit_m``) is kept, then its chimneys are added. ``found``: the planes :func:`grow_roof_planes` gives
+    these points, where the caller has them."""
     spacing = point_spacing(pts)
-    found = grow_roof_planes(pts, plane_cfg, spacing_m=spacing)
+    if found is None:
+        found = grow_roof_planes(pts, plane_cfg, spacing_m=spacing)
     tol = plane_cfg.distance_m
     wide = _drop_strips(found, pts, cfg.min_plane_width_m, tol)
     tried = set()

@@ -21,6 +21,10 @@ laser pulse goes into it:
 - **roof readmission**: a vegetation point whose neighbourhood holds at least ``roof_share`` roof points,
   and which lies within ``max_roughness_m`` of their plane, is a roof point again: ridges and eaves, where
   a neighbourhood spans two faces or a face and a wall, stay with their roof.
+- **plane support**, per cluster (the buildings stage, after the clusters are made): a cluster whose roof
+  planes, grown from its points, hold less than ``min_plane_support`` of them is vegetation
+  (:func:`plane_support`): a crown the point rule let through, whose points pass one by one as roof but
+  make no roof together.
 
 :func:`class_masks` reads ASPRS classes (2 ground, 3–5 vegetation, 6 building) and says whether they are
 plausible: building points exist and stand above the ground.
@@ -44,6 +48,8 @@ class VegetationConfig:
     vote: float = 0.5
     roof_share: float = 0.5
     entered: float = 0.25             # share of multiple returns among the neighbours: the laser went in
+    min_plane_support: float = 0.5    # a cluster whose roof planes hold a smaller share of its points is
+                                      # vegetation, not a building (plane_support; 0: off)
 
     def __post_init__(self):
         if self.points not in ("auto", "always", "never"):
@@ -52,9 +58,17 @@ class VegetationConfig:
             raise ConfigError(f"vegetation.neighbors must be >= 4, got {self.neighbors}")
         if not self.max_roughness_m > 0:
             raise ConfigError(f"vegetation.max_roughness_m must be positive, got {self.max_roughness_m}")
-        for name in ("vote", "roof_share", "entered"):
+        for name in ("vote", "roof_share", "entered", "min_plane_support"):
             if not 0 <= getattr(self, name) < 1:
                 raise ConfigError(f"vegetation.{name} must be in [0, 1), got {getattr(self, name)}")
+
+
+def plane_support(n_points: int, planes: list) -> float:
+    """The share of a cluster's ``n_points`` that its roof planes (:func:`~gsrecon.geom.roofplanes.grow_roof_planes`,
+    each point on one plane at most) hold. A roof is made of planes and its points lie on them (the Swiss
+    lidar's buildings: 0.68-0.99); a crown's points scatter through a volume, and planes grown in it take a
+    few patches (0.20 and 0.38 for its two crowns that make clusters of building size)."""
+    return sum(len(p.index) for p in planes) / n_points if n_points else 0.0
 
 
 def rule_applies(cfg: VegetationConfig, has_tree_mask: bool, has_returns: bool) -> bool:

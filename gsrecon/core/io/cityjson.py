@@ -301,14 +301,16 @@ STRAIGHT_M = 1e-3     # a ring vertex this close to the line through its neighbo
 
 def _straight(xy: np.ndarray, tol_m: float = STRAIGHT_M) -> np.ndarray:
     """Which vertices of a ring [K, 2] lie on the straight edge between their neighbours (within ``tol_m``
-    of the segment joining them, between them): vertices that split an edge the neighbouring face shares."""
+    of the segment joining them, between them and on neither): vertices that split an edge the neighbouring
+    face shares. A vertex on a neighbour (a repeated vertex, an edge of no length) splits nothing."""
     prev, nxt = np.roll(xy, 1, axis=0), np.roll(xy, -1, axis=0)
     e = nxt - prev
     length = np.hypot(e[:, 0], e[:, 1])
     w = xy - prev
     off = np.abs(e[:, 0] * w[:, 1] - e[:, 1] * w[:, 0]) / np.maximum(length, 1e-300)
     along = (e[:, 0] * w[:, 0] + e[:, 1] * w[:, 1]) / np.maximum(length ** 2, 1e-300)
-    return (length > 0) & (off <= tol_m) & (along > 0) & (along < 1)
+    apart = (np.hypot(w[:, 0], w[:, 1]) > tol_m) & (np.hypot(*(nxt - xy).T) > tol_m)
+    return (length > 0) & (off <= tol_m) & (along > 0) & (along < 1) & apart
 
 
 def _cdt_triangles(face: list[list[int]], rings2d: list[np.ndarray]) -> list[tuple[int, int, int]]:
@@ -339,6 +341,7 @@ def _cdt_kept(face: list[list[int]], rings2d: list[np.ndarray], keep: list[np.nd
         kept = [i for i in range(len(ring)) if k[i]]
         for a, b in zip(kept, kept[1:] + kept[:1]):
             between = [ring[i % len(ring)] for i in range(a + 1, b if b > a else b + len(ring))]
+            between = [x for x in between if x not in (ring[a], ring[b])]     # a repeated end splits nothing
             if between:
                 chains[(ring[a], ring[b])] = between
         for i in kept:
