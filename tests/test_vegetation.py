@@ -160,8 +160,10 @@ def leafy_crown(rng, cx, cy, cz, r=3.5, density=12.0, depth=0.6):
 
 def test_a_cluster_its_roof_planes_do_not_hold_is_vegetation():
     """The point rule lets a leafy crown's single returns through (too smooth for vegetation one by one);
-    the cluster they make is no roof: its grown planes hold less than half of its points, and it gets no
-    model, saying why. The gable roofs beside it keep theirs; with the test off, the crown is a building."""
+    the cluster they make is no roof: its grown planes hold less than half of its points and none is a roof
+    face, and it gets no model, saying why. The gable roofs keep theirs, and so does a shed under a larger
+    leafy crown (its planes hold less than half of the cluster, but they are roof faces); with the test
+    off, the lone crown is a building too."""
     import dataclasses
 
     from gsrecon.geom.buildings import BuildingsConfig, reconstruct
@@ -169,25 +171,28 @@ def test_a_cluster_its_roof_planes_do_not_hold_is_vegetation():
 
     rng = np.random.default_rng(5)
     xyz, cls, nr = site(rng)
-    leafy = leafy_crown(rng, 52, 55, 6.0)
-    xyz = np.concatenate([xyz, leafy])
-    nr = np.concatenate([nr, np.ones(len(leafy), np.uint8)])
+    shed = gable(rng, 4, 44, length=6.0, width=5.0, eave=3.5, ridge=4.5)
+    leafy = [leafy_crown(rng, 52, 55, 6.0), leafy_crown(rng, 7, 54.5, 3.0, r=5.5)]    # alone; by the shed
+    xyz = np.concatenate([xyz, shed, *leafy])
+    nr = np.concatenate([nr, np.ones(len(shed) + sum(map(len, leafy)), np.uint8)])
     tall = xyz[:, 2] > 2.5
-    through = ~point_vegetation(xyz[tall], number_of_returns=nr[tall])[-len(leafy):]
-    assert through.mean() > 0.5, "the scene needs a crown the point rule keeps as roof"
+    through = ~point_vegetation(xyz[tall], number_of_returns=nr[tall])[-len(leafy[1]) - len(leafy[0]):]
+    assert through.mean() > 0.5, "the scene needs crowns the point rule keeps as roof"
     g = ground_filter(xyz)
     cfg = BuildingsConfig(classes="ignore")
     res = reconstruct(xyz, g, cfg, number_of_returns=nr)
     by_status = {r.id: r.status for r in res.records}
     modelled = [r for r in res.records if r.solid is not None]
-    assert len(modelled) == 2, by_status
-    assert all(abs(r.footprint.centroid.y - 55) > 5 for r in modelled)
+    assert len(modelled) == 3, by_status
+    assert all(abs(r.footprint.centroid.y - 55) > 5 or r.footprint.centroid.x < 20 for r in modelled)
     veg = [r for r in res.records if r.status.startswith("vegetation-like")]
     assert len(veg) == 1 and abs(veg[0].footprint.centroid.y - 55) < 2, by_status
     share = float(veg[0].status.split("hold ")[1].split("%")[0]) / 100
     assert share < cfg.vegetation.min_plane_support
+    shed_rec = [r for r in modelled if r.footprint.centroid.x < 15 and r.footprint.centroid.y > 40]
+    assert len(shed_rec) == 1 and shed_rec[0].n_points > 2 * len(shed)        # the crown is in its cluster
     off = dataclasses.replace(cfg, vegetation=dataclasses.replace(cfg.vegetation, min_plane_support=0.0))
-    assert sum(r.solid is not None for r in reconstruct(xyz, g, off, number_of_returns=nr).records) == 3
+    assert sum(r.solid is not None for r in reconstruct(xyz, g, off, number_of_returns=nr).records) == 4
 
 
 def test_classes_use_on_an_unclassified_cloud_is_a_clear_error(tmp_path, capsys):

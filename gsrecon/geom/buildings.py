@@ -30,7 +30,7 @@ from gsrecon.core.parallel import ParallelConfig, map_ordered
 from gsrecon.geom import candidates as C, raster as R, rooflines, stepped
 from gsrecon.geom.footprint import prism, regularize
 from gsrecon.geom.ground import GroundResult
-from gsrecon.geom.lod22 import Lod22Config, lod22_solid
+from gsrecon.geom.lod22 import Lod22Config, face_area, lod22_solid
 from gsrecon.geom.model import RoofModel
 from gsrecon.geom.raster import point_spacing
 from gsrecon.geom.roofplanes import RoofPlaneConfig, grow_roof_planes
@@ -276,11 +276,14 @@ def _model(job: _Job, cfg: BuildingsConfig) -> BuildingRecord:
     thinned = thin_xy(pts, cfg.thin_cell_m)
     planes = None
     if job.support_test:
-        planes = grow_roof_planes(thinned, cfg.roofplanes, spacing_m=point_spacing(thinned))
+        spacing = point_spacing(thinned)
+        planes = grow_roof_planes(thinned, cfg.roofplanes, spacing_m=spacing)
         share = plane_support(len(thinned), planes)
-        if share < cfg.vegetation.min_plane_support:
+        face = max((face_area(p.index, p.normal, spacing) for p in planes), default=0.0)
+        if share < cfg.vegetation.min_plane_support and face < cfg.lod22.min_plane_area_m2:
             return _no_model(bid, f"vegetation-like (its roof planes hold {share:.0%} of its points, less than "
-                                  f"{cfg.vegetation.min_plane_support:.0%})", n, fp)
+                                  f"{cfg.vegetation.min_plane_support:.0%}, and the largest is {face:.1f} m², no "
+                                  f"roof face of {cfg.lod22.min_plane_area_m2:g} m²)", n, fp)
     m = METHODS[cfg.method](bid, fp, z_base, thinned, cfg, job.ortho, job.ortho_grid, planes=planes)
     solid, note, rmse = m.solid, m.note, m.rmse_m
     if solid is None:

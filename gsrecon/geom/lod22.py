@@ -152,6 +152,12 @@ _COPLANAR_SHARE = 0.8
 _COPLANAR_SIGMAS = 2.5        # ... within this many times the patches' RMSE (at most the plane tolerance)
 
 
+def face_area(idx: np.ndarray, normal: np.ndarray, spacing: float) -> float:
+    """A roof plane's own area from its points ``idx``: their count x spacing² in plan, stretched by the
+    slope (at most 5x)."""
+    return len(idx) * spacing ** 2 / max(abs(float(normal[2])), 0.2)
+
+
 def _merge_coplanar(found: list, pts: np.ndarray, spacing: float, min_area: float, coplanar_deg: float,
                     tol_m: float, merge: bool = True) -> list:
     """One plane per roof plane: patches lying on a larger plane (normal within ``coplanar_deg``, median
@@ -159,8 +165,8 @@ def _merge_coplanar(found: list, pts: np.ndarray, spacing: float, min_area: floa
     (a wing's gable end crossing the main roof, a main roof split by a higher wing) is one plane, not
     several with steps between them. What remains under ``min_area`` (m² of roof face, from the point
     count and the slope) is dropped. Merged planes are refitted. ``merge=False``: only the area filter."""
-    def area(idx, normal):   # the face's own area: n x spacing² in plan, stretched by the slope
-        return len(idx) * spacing ** 2 / max(abs(float(normal[2])), 0.2)
+    def area(idx, normal):
+        return face_area(idx, normal, spacing)
 
     cos_lim = np.cos(np.radians(coplanar_deg))
 

@@ -22,9 +22,10 @@ laser pulse goes into it:
   and which lies within ``max_roughness_m`` of their plane, is a roof point again: ridges and eaves, where
   a neighbourhood spans two faces or a face and a wall, stay with their roof.
 - **plane support**, per cluster (the buildings stage, after the clusters are made): a cluster whose roof
-  planes, grown from its points, hold less than ``min_plane_support`` of them is vegetation
-  (:func:`plane_support`): a crown the point rule let through, whose points pass one by one as roof but
-  make no roof together.
+  planes, grown from its points, hold less than ``min_plane_support`` of them, none of the planes as large
+  as a roof face (``lod22.min_plane_area_m2``), is vegetation (:func:`plane_support`): a crown the point
+  rule let through, whose points pass one by one as roof but make no roof together. A building that a crown
+  touches keeps its roof faces, and its model.
 
 :func:`class_masks` reads ASPRS classes (2 ground, 3–5 vegetation, 6 building) and says whether they are
 plausible: building points exist and stand above the ground.
@@ -48,8 +49,9 @@ class VegetationConfig:
     vote: float = 0.5
     roof_share: float = 0.5
     entered: float = 0.25             # share of multiple returns among the neighbours: the laser went in
-    min_plane_support: float = 0.5    # a cluster whose roof planes hold a smaller share of its points is
-                                      # vegetation, not a building (plane_support; 0: off)
+    min_plane_support: float = 0.5    # a cluster whose roof planes hold a smaller share of its points, and
+                                      # none of them a roof face (lod22.min_plane_area_m2), is vegetation,
+                                      # not a building (plane_support; 0: off)
 
     def __post_init__(self):
         if self.points not in ("auto", "always", "never"):
