@@ -238,3 +238,33 @@ def test_boundary_jumps_are_the_pairwise_integrals():
     assert len(cells) == 4 and sorted(fast) == sorted(ref) and len(ref) >= 4
     for k in ref:
         np.testing.assert_allclose(fast[k], ref[k], rtol=1e-12, atol=1e-12)
+
+
+def test_a_plane_too_near_the_base_is_dropped_and_the_variant_tried_again(monkeypatch):
+    """When one plane of a variant comes within 0.5 m of the base over a cell, the solid fails on it alone:
+    the variant is tried again without that plane (at most MAX_LOW_PLANE_DROPS times), where the building
+    used to fall back to a box. The check is stubbed to refuse the partitions that hold the gable's south
+    face, as a plane extrapolated to the ground would."""
+    import gsrecon.geom.lod22 as L
+    from gsrecon.geom.model import Checked, checked_solid
+
+    spec, fp, z = _truth("gable", "rect", 7)
+    pts = thin_xy(_scan(fp, z, np.random.default_rng(7)), BuildingsConfig().thin_cell_m)
+    found = L.grow_roof_planes(pts, L.RoofPlaneConfig())
+    south = max(range(len(found)), key=lambda k: -found[k].normal[1])   # the face whose normal points south
+    refused = []
+
+    def stub(bid, part, planes, z_base, **kw):
+        for k, (n, _) in enumerate(planes):
+            if np.allclose(n, found[south].normal):
+                refused.append(k)
+                return Checked(None, None, f"did not make a solid (roof plane {k} comes within 0.5 m of the base)", k)
+        return checked_solid(bid, part, planes, z_base, **kw)
+
+    monkeypatch.setattr(L, "checked_solid", stub)
+    m = L.lod22_solid("b", fp, 0.0, pts, Lod22Config(), found=found)
+    assert refused and m.solid is not None and m.solid.lod == "2.2", m.note
+    assert not any(np.allclose(n, found[south].normal) for n, _ in m.planes)
+    monkeypatch.setattr(L, "MAX_LOW_PLANE_DROPS", 0)
+    m = L.lod22_solid("b", fp, 0.0, pts, Lod22Config(), found=found)
+    assert m.solid is None and "comes within 0.5 m of the base" in m.note

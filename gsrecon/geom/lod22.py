@@ -44,7 +44,7 @@ def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: Lod22Config =
     tol = plane_cfg.distance_m
     wide = _drop_strips(found, pts, cfg.min_plane_width_m, tol)
     tried = set()
-    attempts = []
+    attempts, plane_sets = [], []
     for area, merge in [(a, True) for a in sorted({cfg.small_plane_area_m2, cfg.min_plane_area_m2})] + \
             [(cfg.small_plane_area_m2, False)]:
         planes = _merge_coplanar(wide, pts, spacing, area, cfg.coplanar_deg, tol, merge=merge)
@@ -53,25 +53,52 @@ def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: Lod22Config =
             continue
         tried.add(key)
         attempts.append(_partition_model(fp, pts, planes, cfg))
-    best = _closest_valid(bid, attempts, z_base, cfg)
+        plane_sets.append(planes)
+
+    def without(i: int, k: int):        # variant i without its plane k: a new variant (None: nothing left)
+        rest = [p for j, p in enumerate(plane_sets[i]) if j != k]
+        if not rest:
+            return None
+        plane_sets.append(rest)
+        return _partition_model(fp, pts, rest, cfg)
+
+    best = _closest_valid(bid, attempts, z_base, cfg, without)
     if best.solid is not None:
         return add_chimneys(bid, best, pts, fp, cfg.chimneys) if cfg.chimneys.min_points else best
     return best
 
 
-def _closest_valid(bid: str, attempts: list, z_base: float, cfg: Lod22Config) -> RoofModel:
+MAX_LOW_PLANE_DROPS = 3   # variants made without a plane that came too near the base, per building
+
+
+def _closest_valid(bid: str, attempts: list, z_base: float, cfg: Lod22Config, without=None) -> RoofModel:
     """Of the variants' models (:func:`_partition_model`, solids not yet made), the valid one of the lowest
     :func:`_score` (the earlier variant on a tie), its solid made and checked; solids are made in the order
-    of the score and only until one is valid (the check costs as much as the partition). Without a valid
-    one: the last variant's reason, as the first failing check of partition, solid, fit says it."""
+    of the score and only until one is valid (the check costs as much as the partition). A variant whose
+    solid fails because one of its planes comes within 0.5 m of the base over a cell (a plane extrapolated
+    far from its points, or one on a low clutter patch: no roof) is tried again without that plane
+    (``without(i, k)``: the variant made anew), up to :data:`MAX_LOW_PLANE_DROPS` times per building.
+    Without a valid one: the last variant's reason, as the first failing check of partition, solid, fit
+    says it."""
     why = [m.note if m.partition is None else None for m in attempts]
-    for i in sorted((i for i, m in enumerate(attempts) if m.fit_m is not None),
-                    key=lambda i: _score(attempts[i], cfg)):
+    pending = sorted((i for i, m in enumerate(attempts) if m.fit_m is not None), key=lambda i: _score(attempts[i], cfg))
+    drops = 0
+    while pending:
+        i = pending.pop(0)
         m = attempts[i]
-        solid, mesh, fail = checked_solid(bid, m.partition, m.planes, z_base)
+        solid, mesh, fail, low = checked_solid(bid, m.partition, m.planes, z_base)
         if solid is not None:
             return dataclasses.replace(m, solid=solid, mesh=mesh)
         why[i] = f"roof planes {fail}: LoD1.2 box"
+        if low is not None and without is not None and drops < MAX_LOW_PLANE_DROPS:
+            drops += 1
+            again = without(i, low)
+            if again is not None:
+                attempts.append(again)
+                why.append(again.note if again.partition is None else None)
+                if again.fit_m is not None:
+                    pending.append(len(attempts) - 1)
+                    pending.sort(key=lambda j: _score(attempts[j], cfg))
     if not attempts:
         return RoofModel(None, "no roof plane found: LoD1.2 box")
     m = attempts[-1]

@@ -4,13 +4,14 @@ partition, and the residual measures the modellers and the model choice share.""
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import numpy as np
 
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.cityjson import BuildingSolid, check_solid
 from gsrecon.geom.footprint import solid_from_mesh
-from gsrecon.geom.roofmesh import partition_mesh
+from gsrecon.geom.roofmesh import LowRoofPlane, partition_mesh
 
 RESIDUAL_CAP_M = 1.0   # residuals are capped here when models are compared: a step put 0.1 m off leaves a
                        # sliver of points 3 m off, which would dominate although the model is right
@@ -40,14 +41,25 @@ class RoofModel:
     chimneys: int = 0
 
 
-def checked_solid(bid: str, part, planes: list, z_base: float, lod: str = "2.2", min_height_m: float = 0.5):
-    """The solid over a roof partition, checked: (solid, mesh, "") or (None, None, why not)."""
+class Checked(NamedTuple):
+    solid: BuildingSolid | None
+    mesh: tuple | None
+    why: str                    # "" when valid
+    low_plane: int | None       # the plane that came within min_height_m of the base, when that was why
+
+
+def checked_solid(bid: str, part, planes: list, z_base: float, lod: str = "2.2",
+                  min_height_m: float = 0.5) -> Checked:
+    """The solid over a roof partition, checked: (solid, mesh, "", None) or (None, None, why not, the plane
+    that came too near the base or None)."""
     try:
         mesh = partition_mesh(part, planes, z_base, min_height_m)
         solid = solid_from_mesh(bid, *mesh, lod=lod)
+    except LowRoofPlane as e:
+        return Checked(None, None, f"did not make a solid ({e})", e.plane)
     except (InputDataError, ValueError) as e:
-        return None, None, f"did not make a solid ({e})"
+        return Checked(None, None, f"did not make a solid ({e})", None)
     problems = check_solid(solid)
     if problems:
-        return None, None, f"did not make a valid solid ({'; '.join(problems)})"
-    return solid, mesh, ""
+        return Checked(None, None, f"did not make a valid solid ({'; '.join(problems)})", None)
+    return Checked(solid, mesh, "", None)

@@ -13,6 +13,15 @@ from gsrecon.geom.roofs import RoofPartition, plane_height
 _MERGE_M = 1e-3   # arrangement nodes closer than this are one mesh vertex
 
 
+class LowRoofPlane(InputDataError):
+    """A roof plane that comes within ``min_height_m`` of the base over one of its cells (``plane``: its
+    index in the planes the mesh was made of)."""
+
+    def __init__(self, plane: int, min_height_m: float):
+        self.plane = plane
+        super().__init__(f"roof plane {plane} comes within {min_height_m} m of the base")
+
+
 def partition_mesh(part: RoofPartition, planes: list[tuple[np.ndarray, float]], z_base: float,
                    min_height_m: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """The closed, outward-oriented triangle mesh (vertices [V, 3], triangles [T, 3]) of the solid whose
@@ -120,7 +129,7 @@ def partition_mesh(part: RoofPartition, planes: list[tuple[np.ndarray, float]], 
         ids = [v for r in rs for v in r]
         top = {v: h(c, v) for v in ids}
         if min(top.values()) < z_base + min_height_m:
-            raise InputDataError(f"roof plane {lab[c]} comes within {min_height_m} m of the base")
+            raise LowRoofPlane(int(lab[c]), min_height_m)
         for t in _triangulate(xy_arr, rs):
             a, b, cc = t
             tris.append((v3(a, top[a]), v3(b, top[b]), v3(cc, top[cc])))       # roof: CCW from above

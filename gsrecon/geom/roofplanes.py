@@ -22,7 +22,9 @@ from gsrecon.geom.raster import point_spacing
 class RoofPlaneConfig:
     distance_m: float = 0.15        # RANSAC inlier distance
     iterations: int = 500
-    min_points: int = 15            # a patch below this is not a plane (callers filter by area too)
+    min_points: int = 15            # a patch below this is not a plane (callers filter by area too) ...
+    min_plane_m2: float = 1.25      # ... in a sparser building, one holding the points of this much roof
+                                    # (plan, at its spacing) is, down to MIN_POINTS_FLOOR (0: min_points only)
     max_slope_deg: float = 78.0     # steeper planes are walls (mansard faces reach 70)
     eps_m: float | None = None      # DBSCAN radius splitting a plane's inliers; None = 2.5 x spacing
     normal_deg: float = 20.0        # inliers whose own (k-NN) normal differs more than this are not the plane's
@@ -34,6 +36,23 @@ class RoofPlaneConfig:
     def __post_init__(self):
         if not (self.distance_m > 0 and self.min_points >= 3 and 0 < self.max_slope_deg < 90):
             raise InputDataError("roofplanes: distance_m > 0, min_points >= 3 and 0 < max_slope_deg < 90 needed")
+        if self.min_plane_m2 < 0:
+            raise InputDataError(f"roofplanes.min_plane_m2 must be >= 0, got {self.min_plane_m2}")
+
+
+MIN_POINTS_FLOOR = 8     # a plane through 10 cm of noise needs some points, whatever the density
+
+
+def plane_min_points(cfg: RoofPlaneConfig, spacing_m: float) -> int:
+    """The fewest points that make a plane in a building of point spacing ``spacing_m``: those of
+    ``min_plane_m2`` of roof, at most ``min_points`` and at least :data:`MIN_POINTS_FLOOR` (or
+    ``min_points`` where that is lower). A count fixed for every cloud asks a sparse or thinned-out
+    building for more roof than a dense one: 15 points are 1.25 m² at a spacing of 0.29 m, 1.8 m² at 0.35 m
+    (the synthetic lidar with 30 % of its building points dropped), where 11 now do."""
+    if not cfg.min_plane_m2 or not spacing_m > 0:
+        return cfg.min_points
+    need = math.ceil(cfg.min_plane_m2 / spacing_m ** 2 - 1e-9)
+    return min(cfg.min_points, max(min(MIN_POINTS_FLOOR, cfg.min_points), need))
 
 
 @dataclasses.dataclass
@@ -100,6 +119,7 @@ def extract_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(
     if spacing_m is None:
         spacing_m = point_spacing(xyz)
     eps = cfg.eps_m or 2.5 * spacing_m
+    min_points = plane_min_points(cfg, spacing_m)
     rng = np.random.default_rng(cfg.seed)
     origin = xyz.mean(axis=0)
     local = xyz - origin
@@ -111,20 +131,20 @@ def extract_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(
     planes: list[RoofPlane] = []
     cos_max = math.cos(math.radians(cfg.max_slope_deg))
     misses = 0
-    while len(remaining) >= cfg.min_points and len(planes) < cfg.max_planes and misses < cfg.max_misses:
+    while len(remaining) >= min_points and len(planes) < cfg.max_planes and misses < cfg.max_misses:
         normal, _, inl = ransac_plane(local[remaining], cfg.distance_m, cfg.iterations, rng)
         inl = remaining[inl]
-        if len(inl) < cfg.min_points:
+        if len(inl) < min_points:
             break
         consumed = inl
         agree = np.abs(point_normals[inl] @ normal) >= cos_normal
         inl = inl[agree]
         took = False
-        labels = (dbscan(local[inl, :2], eps, 3) if len(inl) >= cfg.min_points
+        labels = (dbscan(local[inl, :2], eps, 3) if len(inl) >= min_points
                   else np.zeros(0, dtype=np.int64))
         for lab in np.unique(labels[labels >= 0]):
             idx = inl[labels == lab]
-            if len(idx) < cfg.min_points:
+            if len(idx) < min_points:
                 continue
             n, d, rmse = fit_plane(local[idx])
             if n[2] < cos_max:
@@ -149,6 +169,7 @@ def grow_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(),
     xyz = check_cloud("building", xyz, 3, "plane extraction")
     if spacing_m is None:
         spacing_m = point_spacing(xyz)
+    min_points = plane_min_points(cfg, spacing_m)
     origin = xyz.mean(axis=0)
     local = xyz - origin
     k = min(cfg.normal_neighbors, len(xyz))
@@ -189,7 +210,7 @@ def grow_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(),
                 c = local[region].mean(axis=0)
                 refit_at = 2 * len(region)
         idx = np.asarray(region, dtype=np.int64)
-        if len(idx) >= cfg.min_points:
+        if len(idx) >= min_points:
             n, d, rmse = fit_plane(local[idx])
             if n[2] >= cos_max:
                 label[idx] = len(planes)
@@ -200,7 +221,7 @@ def grow_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(),
     # what growing could not take (steep narrow faces whose k-NN normals mix with their neighbours'):
     # sequential RANSAC on the leftover points
     left = np.flatnonzero(label < 0)
-    if len(left) >= cfg.min_points:
+    if len(left) >= min_points:
         for p in extract_roof_planes(xyz[left], cfg, spacing_m=spacing_m):
             planes.append(RoofPlane(p.normal, p.d, left[p.index], p.rmse_m))
     planes.sort(key=lambda p: -len(p.index))

@@ -331,7 +331,7 @@ def stepped_solid(bid: str, fp, z_base: float, cells: list, labels: np.ndarray, 
     heights = [max(float(z), z_base + min_height_m) for z in heights]
     planes = [(UP, -z) for z in heights]
     part = RoofPartition(cells, np.asarray(labels), [])
-    solid, mesh, why = checked_solid(bid, part, planes, z_base, lod="1.3", min_height_m=min_height_m)
+    solid, mesh, why, _ = checked_solid(bid, part, planes, z_base, lod="1.3", min_height_m=min_height_m)
     if solid is None:
         return RoofModel(None, f"{method}: the blocks {why}: LoD1.2 box")
     k = part.plane_of(pts[:, :2])
