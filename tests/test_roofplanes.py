@@ -95,24 +95,25 @@ def test_ransac_plane_finds_the_plane_among_outliers_and_repeats_itself():
 def test_the_fewest_points_of_a_plane_follow_the_spacing():
     from gsrecon.geom.roofplanes import MIN_POINTS_FLOOR, plane_min_points
 
-    cfg = RoofPlaneConfig()
+    cfg = RoofPlaneConfig(min_plane_m2=1.25)
     assert plane_min_points(cfg, 0.2) == cfg.min_points                # dense: the cap
     assert plane_min_points(cfg, 0.35) == math.ceil(1.25 / 0.35 ** 2)  # 11: the points of 1.25 m²
     assert plane_min_points(cfg, 1.0) == MIN_POINTS_FLOOR              # sparse: the floor
-    assert plane_min_points(RoofPlaneConfig(min_plane_m2=0), 1.0) == cfg.min_points
-    assert plane_min_points(RoofPlaneConfig(min_points=5), 1.0) == 5   # a lower min_points is kept
+    assert plane_min_points(RoofPlaneConfig(), 1.0) == cfg.min_points  # off by default
+    assert plane_min_points(RoofPlaneConfig(min_points=5, min_plane_m2=1.25), 1.0) == 5   # a lower one kept
     with pytest.raises(InputDataError, match="min_plane_m2"):
         RoofPlaneConfig(min_plane_m2=-1)
 
 
 def test_a_small_face_of_a_sparse_roof_is_a_plane():
     """A 1.6 m x 1.2 m face (a dormer's) on a gable roof at 6 points/m²: 11-12 points, fewer than the 15
-    a dense roof needs, but those of more than 1.25 m² of roof at this spacing: it is a plane."""
+    a dense roof needs, but those of more than 1.25 m² of roof at this spacing: with ``min_plane_m2: 1.25``
+    it is a plane, with the default not."""
     rng = np.random.default_rng(4)
     pts = _roof("gable", rng, density=6.0)
     xy = rng.uniform([3.0, 1.0], [4.6, 2.2], (12, 2))
     face = np.column_stack([xy, 9.0 + 0.8 * (xy[:, 0] - 3.0) + rng.normal(0, 0.02, 12)])   # 39 deg, 2 m up
     pts = np.vstack([pts, face])
     on_face = lambda planes: [p for p in planes if (p.index >= len(pts) - 12).sum() >= 10]   # noqa: E731
-    assert len(on_face(grow_roof_planes(pts))) == 1
-    assert on_face(grow_roof_planes(pts, RoofPlaneConfig(min_plane_m2=0))) == []
+    assert len(on_face(grow_roof_planes(pts, RoofPlaneConfig(min_plane_m2=1.25)))) == 1
+    assert on_face(grow_roof_planes(pts)) == []

@@ -23,8 +23,9 @@ class RoofPlaneConfig:
     distance_m: float = 0.15        # RANSAC inlier distance
     iterations: int = 500
     min_points: int = 15            # a patch below this is not a plane (callers filter by area too) ...
-    min_plane_m2: float = 1.25      # ... in a sparser building, one holding the points of this much roof
-                                    # (plan, at its spacing) is, down to MIN_POINTS_FLOOR (0: min_points only)
+    min_plane_m2: float = 0.0       # ... > 0: in a sparser building, one holding the points of this much roof
+                                    # (plan, at its spacing) is, down to MIN_POINTS_FLOOR (plane_min_points;
+                                    # off by default: it lets unmasked crowns make planes)
     max_slope_deg: float = 78.0     # steeper planes are walls (mansard faces reach 70)
     eps_m: float | None = None      # DBSCAN radius splitting a plane's inliers; None = 2.5 x spacing
     normal_deg: float = 20.0        # inliers whose own (k-NN) normal differs more than this are not the plane's
@@ -46,9 +47,12 @@ MIN_POINTS_FLOOR = 8     # a plane through 10 cm of noise needs some points, wha
 def plane_min_points(cfg: RoofPlaneConfig, spacing_m: float) -> int:
     """The fewest points that make a plane in a building of point spacing ``spacing_m``: those of
     ``min_plane_m2`` of roof, at most ``min_points`` and at least :data:`MIN_POINTS_FLOOR` (or
-    ``min_points`` where that is lower). A count fixed for every cloud asks a sparse or thinned-out
-    building for more roof than a dense one: 15 points are 1.25 m² at a spacing of 0.29 m, 1.8 m² at 0.35 m
-    (the synthetic lidar with 30 % of its building points dropped), where 11 now do."""
+    ``min_points`` where that is lower); ``min_plane_m2`` 0 (the default): ``min_points``. A count fixed
+    for every cloud asks a sparse or thinned-out building for more roof than a dense one: 15 points are
+    1.25 m² at a spacing of 0.29 m, 1.8 m² at 0.35 m (the synthetic lidar with 30 % of its building points
+    dropped), where ``min_plane_m2: 1.25`` asks for 11. With a tree mask or the cloud's classes that
+    recovers small faces (fresh towns 501-520, degraded: pooled F1 0.828 -> 0.868); without either, the
+    crowns that pass the point rule make more planes too (0.625 -> 0.554), so it is off by default."""
     if not cfg.min_plane_m2 or not spacing_m > 0:
         return cfg.min_points
     need = math.ceil(cfg.min_plane_m2 / spacing_m ** 2 - 1e-9)
