@@ -69,7 +69,8 @@ def plane_support(n_points: int, planes: list) -> float:
     """The share of a cluster's ``n_points`` that its roof planes (:func:`~gsrecon.geom.roofplanes.grow_roof_planes`,
     each point on one plane at most) hold. A roof is made of planes and its points lie on them (the Swiss
     lidar's buildings: 0.68-0.99); a crown's points scatter through a volume, and planes grown in it take a
-    few patches (0.20 and 0.38 for its two crowns that make clusters of building size)."""
+    few patches (0.21 and 0.41 for its two crowns that make clusters of building size, none of them a roof
+    face: the buildings stage asks both, `gsrecon.geom.buildings`)."""
     return sum(len(p.index) for p in planes) / n_points if n_points else 0.0
 
 
