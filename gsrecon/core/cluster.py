@@ -35,12 +35,100 @@ def linked_components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def pieces_within(points: np.ndarray, eps: float) -> np.ndarray:
     """Labels of the connected pieces of ``points`` [N, D] linked within ``eps``: DBSCAN with one sample
-    per core, the same labels (numbered by their first point)."""
+    per core, the same labels (numbered by their first point). In the plane, over :data:`GRID_MIN_POINTS`
+    points, by :func:`_pieces_on_grid` (a building's boundary midpoints: thousands of points, each with
+    hundreds of others within ``eps``); else by every pair within ``eps`` (:func:`pieces_by_pairs`, the
+    reference)."""
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim == 2 and points.shape[1] == 2 and len(points) >= GRID_MIN_POINTS and eps > 0:
+        return _pieces_on_grid(points, float(eps))
+    return pieces_by_pairs(points, eps)
+
+
+GRID_MIN_POINTS = 200
+_BATCH = 1_000_000
+
+
+def pieces_by_pairs(points: np.ndarray, eps: float) -> np.ndarray:
+    """:func:`pieces_within` from every pair of points within ``eps`` (a k-d tree's pairs)."""
     n = len(points)
     if n == 0:
         return np.zeros(0, dtype=np.int64)
     pairs = cKDTree(points).query_pairs(eps, output_type="ndarray")
     return linked_components(n, pairs[:, 0], pairs[:, 1])
+
+
+def _cell_offsets(reach: int, test) -> np.ndarray:
+    """The cell offsets (dx, dy) of one half-plane (dx > 0, or dx == 0 and dy > 0) with ``test(|dx|, |dy|)``."""
+    r = np.arange(-reach, reach + 1)
+    dx, dy = (a.ravel() for a in np.meshgrid(r, r, indexing="ij"))
+    half = (dx > 0) | ((dx == 0) & (dy > 0))
+    keep = half & test(np.abs(dx), np.abs(dy))
+    return np.column_stack([dx[keep], dy[keep]])
+
+
+# cells of eps / 4: two cells whose boxes lie wholly within eps of each other (their far corners) are linked
+# whatever points they hold; two whose boxes come within eps (their near corners) may be
+_SURE = _cell_offsets(5, lambda ax, ay: (ax + 1) ** 2 + (ay + 1) ** 2 <= 13)
+_MAYBE = _cell_offsets(5, lambda ax, ay: ((np.maximum(ax - 1, 0) ** 2 + np.maximum(ay - 1, 0) ** 2 <= 16)
+                                          & ((ax + 1) ** 2 + (ay + 1) ** 2 > 13)))
+
+
+def _pieces_on_grid(xy: np.ndarray, eps: float) -> np.ndarray:
+    """:func:`pieces_within` in the plane, exactly, without every pair: the points binned in cells of
+    ``eps / 4``. Points of one cell are linked (its diagonal is 0.35 eps), and so are the points of two cells
+    whose boxes lie within 0.9 eps of each other; the components of these links are joined where two cells
+    of different components could hold points within ``eps`` and a point pair does."""
+    n = len(xy)
+    h = eps / 4
+    ij = np.floor((xy - xy.min(axis=0)) / h).astype(np.int64)
+    width = int(ij[:, 1].max()) + 16
+    key = (ij[:, 0] + 8) * width + ij[:, 1] + 8
+    order = np.argsort(key, kind="stable")
+    cells, start, count = np.unique(key[order], return_index=True, return_counts=True)
+    cell_of = np.empty(n, dtype=np.int64)
+    cell_of[order] = np.repeat(np.arange(len(cells)), count)
+
+    def cell_pairs(offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a_all, b_all = [], []
+        for dx, dy in offsets:
+            other = cells + dx * width + dy
+            at = np.minimum(np.searchsorted(cells, other), len(cells) - 1)
+            hit = cells[at] == other
+            a_all.append(np.flatnonzero(hit))
+            b_all.append(at[hit])
+        return np.concatenate(a_all), np.concatenate(b_all)
+
+    comp = linked_components(len(cells), *cell_pairs(_SURE))
+    a, b = cell_pairs(_MAYBE)
+    cross = comp[a] != comp[b]
+    a, b = a[cross], b[cross]
+    if len(a):
+        # every point pair of those cell pairs, in batches: is one within eps?
+        sizes = count[a] * count[b]
+        linked = np.zeros(len(a), dtype=bool)
+        sorted_xy = xy[order]
+        eps2 = eps * eps
+        csum = np.cumsum(sizes)
+        lo = 0
+        while lo < len(a):            # batches of about _BATCH point pairs
+            hi = max(lo + 1, int(np.searchsorted(csum, csum[lo] - sizes[lo] + _BATCH, side="right")))
+            sel = np.arange(lo, hi)
+            pair = np.repeat(sel, sizes[sel])
+            e = np.arange(len(pair)) - np.repeat(csum[sel] - sizes[sel] - (csum[lo] - sizes[lo]), sizes[sel])
+            i = start[a[pair]] + e // count[b[pair]]
+            j = start[b[pair]] + e % count[b[pair]]
+            d = sorted_xy[i] - sorted_xy[j]
+            linked[np.unique(pair[d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= eps2])] = True
+            lo = hi
+        comp = linked_components(int(comp.max()) + 1, comp[a[linked]], comp[b[linked]])[comp]
+    lab = comp[cell_of]
+    # numbered by each piece's first point
+    first = np.full(int(lab.max()) + 1, n, dtype=np.int64)
+    np.minimum.at(first, lab, np.arange(n))
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(len(first))
+    return rank[lab]
 
 
 def dbscan(points: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
