@@ -42,6 +42,28 @@ def test_planes_of_simple_roofs(kind, count, extract):
     assert (taken >= len(pts) - 80).sum() <= 4
 
 
+@pytest.mark.parametrize("ring_at_once", [1, 32, 10**9])
+def test_region_growth_fast_path_takes_the_reference_points_in_order(monkeypatch, ring_at_once):
+    """Ring by ring (Python floats, or arrays from ``ring_at_once`` points) against point by point in numpy:
+    the same planes from the same points in the same order, on noisy hip and gable roofs with a crown."""
+    from gsrecon.geom import roofplanes as RP
+
+    rng = np.random.default_rng(4)
+    crown = rng.normal([6, 4, 9], [1.5, 1.5, 1.0], (150, 3))
+    clouds = [_roof("hip", rng, noise=0.05, density=20.0), np.vstack([_roof("gable", rng, noise=0.08), crown])]
+    fast = RP._Growth.grow
+    for pts in clouds:
+        monkeypatch.setattr(RP._Growth, "grow", lambda self, seed, label: fast(self, seed, label, ring_at_once))
+        got = grow_roof_planes(pts)
+        monkeypatch.setattr(RP._Growth, "grow", RP._Growth.grow_reference)
+        ref = grow_roof_planes(pts)
+        assert len(got) == len(ref) >= 2
+        for a, b in zip(got, ref):
+            np.testing.assert_array_equal(a.index, b.index)
+            np.testing.assert_array_equal(a.normal, b.normal)
+            assert a.d == b.d
+
+
 def test_growing_and_ransac_agree_on_a_hip_roof():
     pts = _roof("hip", np.random.default_rng(5), noise=0.05)
     a = sorted(extract_roof_planes(pts), key=lambda p: tuple(np.round(p.normal, 1)))

@@ -9,6 +9,7 @@ keep real planes). The LoD2.2 solids are built over these planes' partition of t
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -186,34 +187,14 @@ def grow_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(),
     curvature = w[:, 0] / np.maximum(w.sum(axis=1), 1e-12)
     radius = 2.5 * spacing_m
     neigh = tree.query_ball_point(local, r=radius)
-    cos_n = math.cos(math.radians(cfg.normal_deg))
+    growth = _Growth(local, normals, neigh, math.cos(math.radians(cfg.normal_deg)), cfg.distance_m)
     cos_max = math.cos(math.radians(cfg.max_slope_deg))
     label = np.full(len(xyz), -1, dtype=np.int64)
     planes: list[RoofPlane] = []
     for seed in np.argsort(curvature, kind="stable"):
         if label[seed] >= 0 or abs(normals[seed, 2]) < cos_max:
             continue
-        region = [seed]
-        label[seed] = -2
-        n, c = normals[seed].copy(), local[seed].copy()
-        frontier = [seed]
-        refit_at = 10
-        while frontier:
-            nxt = []
-            for i in frontier:
-                for j in neigh[i]:
-                    if label[j] != -1:
-                        continue
-                    if abs(float(normals[j] @ n)) >= cos_n and abs(float((local[j] - c) @ n)) <= cfg.distance_m:
-                        label[j] = -2
-                        region.append(j)
-                        nxt.append(j)
-            frontier = nxt
-            if len(region) >= refit_at:
-                n, d, _ = fit_plane(local[region])
-                c = local[region].mean(axis=0)
-                refit_at = 2 * len(region)
-        idx = np.asarray(region, dtype=np.int64)
+        idx = growth.grow(int(seed), label)
         if len(idx) >= min_points:
             n, d, rmse = fit_plane(local[idx])
             if n[2] >= cos_max:
@@ -230,3 +211,105 @@ def grow_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(),
             planes.append(RoofPlane(p.normal, p.d, left[p.index], p.rmse_m))
     planes.sort(key=lambda p: -len(p.index))
     return planes
+
+
+
+class _Growth:
+    """Region growing over one building's points: their local coordinates and k-NN normals, each point's
+    neighbours (a k-d tree's ball query, one list per point) and the two thresholds of
+    :func:`grow_roof_planes`. :meth:`grow` is the fast path, :meth:`grow_reference` the point-by-point
+    reference it is tested against; both take a point when :meth:`agree` says so."""
+
+    def __init__(self, local: np.ndarray, normals: np.ndarray, neigh: list, cos_n: float, distance: float):
+        self.local, self.normals, self.neigh = local, normals, neigh
+        self.local_l, self.normals_l = local.tolist(), normals.tolist()
+        self.cos_n, self.distance = cos_n, distance
+        lengths = np.fromiter(map(len, neigh), dtype=np.int64, count=len(neigh))
+        self.start = np.concatenate([[0], np.cumsum(lengths)])
+        self.flat = np.fromiter(itertools.chain.from_iterable(neigh), dtype=np.int64, count=int(self.start[-1]))
+
+    def agree(self, j, n, c):
+        """Whether point(s) ``j`` join a region of plane normal ``n`` through ``c``: their own normal within
+        ``cos_n`` of it and their distance to it within ``distance``. The sums are written out, so a point
+        in Python floats and an array of points in numpy give the same bits."""
+        nm, lc = (self.normals_l[j], self.local_l[j]) if isinstance(j, int) else (self.normals[j].T, self.local[j].T)
+        dot = nm[0] * n[0] + nm[1] * n[1] + nm[2] * n[2]
+        off = (lc[0] - c[0]) * n[0] + (lc[1] - c[1]) * n[1] + (lc[2] - c[2]) * n[2]
+        return (abs(dot) >= self.cos_n) & (abs(off) <= self.distance)
+
+    def _ring(self, frontier: list, label: np.ndarray, n, c) -> list:
+        """The points joining from one ring, point by point (a small ring: Python beats numpy's call costs)."""
+        nxt = []
+        n0, n1, n2 = n
+        c0, c1, c2 = c
+        cos_n, distance, normals, local, neigh = self.cos_n, self.distance, self.normals_l, self.local_l, self.neigh
+        for i in frontier:
+            for j in neigh[i]:
+                if label[j] != -1:
+                    continue
+                a0, a1, a2 = normals[j]
+                if abs(a0 * n0 + a1 * n1 + a2 * n2) < cos_n:          # agree(j, n, c), written out
+                    continue
+                p0, p1, p2 = local[j]
+                if abs((p0 - c0) * n0 + (p1 - c1) * n1 + (p2 - c2) * n2) <= distance:
+                    label[j] = -2
+                    nxt.append(j)
+        return nxt
+
+    def _ring_at_once(self, frontier: list, label: np.ndarray, n, c) -> list:
+        """:meth:`_ring` for a large ring, as arrays: its points' neighbours list after list, the free ones
+        that agree, each at its first appearance."""
+        nodes = np.asarray(frontier, dtype=np.int64)
+        lo, hi = self.start[nodes], self.start[nodes + 1]
+        sizes = hi - lo
+        offset = np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+        cand = self.flat[np.repeat(lo, sizes) + offset]
+        cand = cand[label[cand] == -1]
+        cand = cand[self.agree(cand, n, c)]
+        _, first = np.unique(cand, return_index=True)
+        nxt = cand[np.sort(first)]
+        label[nxt] = -2
+        return nxt.tolist()
+
+    def grow(self, seed: int, label: np.ndarray, ring_at_once: int = 32) -> np.ndarray:
+        """One region grown from ``seed`` over the free points (``label`` -1, marked -2 as they join), ring by
+        ring: each ring's free neighbours that agree with the region's plane join in the order of their first
+        appearance (a ring of ``ring_at_once`` points or more as arrays), then the plane is refitted when the
+        region has doubled (from 10 points). The points of :meth:`grow_reference`, in its order."""
+        region = [seed]
+        label[seed] = -2
+        n, c = self.normals_l[seed], self.local_l[seed]
+        frontier = [seed]
+        refit_at = 10
+        while frontier:
+            ring = self._ring_at_once if len(frontier) >= ring_at_once else self._ring
+            frontier = ring(frontier, label, n, c)
+            region += frontier
+            if len(region) >= refit_at:
+                pts = self.local[region]
+                n = fit_plane(pts)[0].tolist()
+                c = pts.mean(axis=0).tolist()
+                refit_at = 2 * len(region)
+        return np.asarray(region, dtype=np.int64)
+
+    def grow_reference(self, seed: int, label: np.ndarray) -> np.ndarray:
+        """:meth:`grow` point by point, in numpy scalars: each neighbour of each frontier point in turn."""
+        region = [seed]
+        label[seed] = -2
+        n, c = self.normals[seed].copy(), self.local[seed].copy()
+        frontier = [seed]
+        refit_at = 10
+        while frontier:
+            nxt = []
+            for i in frontier:
+                for j in self.neigh[i]:
+                    if label[j] == -1 and self.agree(np.int64(j), n, c):
+                        label[j] = -2
+                        region.append(j)
+                        nxt.append(j)
+            frontier = nxt
+            if len(region) >= refit_at:
+                n, _, _ = fit_plane(self.local[region])
+                c = self.local[region].mean(axis=0)
+                refit_at = 2 * len(region)
+        return np.asarray(region, dtype=np.int64)
