@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gsrecon.core.errors import ConfigError
-from gsrecon.core.parallel import ParallelConfig, map_ordered
+from gsrecon.core.parallel import ParallelConfig, chunks_of, map_ordered
 
 
 def _square(x):
@@ -23,6 +23,17 @@ def test_map_ordered_keeps_the_order_and_checks_its_config():
         ParallelConfig(workers=0)
     with pytest.raises(ConfigError, match="choose processes or ray"):
         ParallelConfig(executor="threads")
+
+
+def test_the_costliest_items_go_first_in_small_chunks_and_come_back_in_order():
+    items = [3, 40, 1, 40, 7, 2, 9, 5, 6, 8]
+    order, chunks = chunks_of(items, ParallelConfig(workers=2, chunk=8), cost=lambda x: x)
+    assert [items[k] for k in order] == [40, 40, 9, 8, 7, 6, 5, 3, 2, 1] and order[:2] == [1, 3]   # ties in order
+    assert [len(c) for c in chunks] == [1] * 10          # 10 items, 2 workers: a quarter of a share is under 1
+    assert chunks_of(list(range(100)), ParallelConfig(workers=2, chunk=8), cost=lambda x: 1)[1][0] == list(range(8))
+    assert chunks_of(items, ParallelConfig(workers=2, chunk=3))[1][0] == [3, 40, 1]       # no cost: as given
+    want = [x * x for x in items]
+    assert map_ordered(_square, items, ParallelConfig(workers=2, chunk=8), cost=lambda x: x) == want
 
 
 def _worker_env(_):

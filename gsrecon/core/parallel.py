@@ -47,15 +47,17 @@ def _run_chunk(fn: Callable, chunk: list) -> list:
 
 
 def map_ordered(fn: Callable, items: list, cfg: ParallelConfig = ParallelConfig(), *, desc: str = "",
-                unit: str = "it") -> list:
+                unit: str = "it", cost: Callable | None = None) -> list:
     """``[fn(x) for x in items]``, run as ``cfg`` says (module docstring); with ``desc``, a progress bar
-    (per item in this process, per chunk in workers)."""
+    (per item in this process, per chunk in workers). ``cost`` (an item's expected cost, a number) makes
+    the workers take the costliest items first, in chunks small enough (:func:`chunks_of`) that one large
+    item does not leave a worker waiting on another; the results keep the order of ``items``."""
     items = list(items)
     if not items:
         return []
     if cfg.executor == "processes" and (cfg.workers == 1 or len(items) == 1):
         return [fn(x) for x in (progress(items, desc=desc, unit=unit) if desc else items)]
-    chunks = [items[i:i + cfg.chunk] for i in range(0, len(items), cfg.chunk)]
+    order, chunks = chunks_of(items, cfg, cost)
     if cfg.executor == "processes":
         import concurrent.futures
         import functools
@@ -69,7 +71,24 @@ def map_ordered(fn: Callable, items: list, cfg: ParallelConfig = ParallelConfig(
             parts = list(progress(done, desc=desc, total=len(chunks), unit=unit) if desc else done)
     else:
         parts = _ray_map(fn, chunks, cfg)
-    return [r for part in parts for r in part]
+    out = [None] * len(items)
+    for k, r in zip(order, (r for part in parts for r in part)):
+        out[k] = r
+    return out
+
+
+def chunks_of(items: list, cfg: ParallelConfig, cost: Callable | None = None) -> tuple[list[int], list[list]]:
+    """The chunks of ``items`` the workers take in turn, and the item index of each of their entries in
+    order: ``cfg.chunk`` items each, in order; with ``cost``, the costliest first (ties in order), and at
+    most a quarter of an even share per chunk, so that the last chunks are small."""
+    order = list(range(len(items)))
+    size = cfg.chunk
+    if cost is not None:
+        costs = [float(cost(x)) for x in items]
+        order.sort(key=lambda k: -costs[k])
+        size = max(1, min(cfg.chunk, len(items) // (4 * cfg.workers)))
+    ranked = [items[k] for k in order]
+    return order, [ranked[i:i + size] for i in range(0, len(ranked), size)]
 
 
 @contextlib.contextmanager

@@ -260,9 +260,10 @@ def _job(bid: str, fp, index: np.ndarray, xyz: np.ndarray, dtm: np.ndarray, grid
 
 def _run_jobs(items: list, cfg: BuildingsConfig) -> list[BuildingRecord]:
     """Records in the order of ``items``: jobs modelled (:func:`~gsrecon.core.parallel.map_ordered` with
-    ``cfg.parallel``), records passed through."""
+    ``cfg.parallel``, the buildings of most points first), records passed through."""
     jobs = [x for x in items if isinstance(x, _Job)]
-    done = iter(map_ordered(functools.partial(_model, cfg=cfg), jobs, cfg.parallel))
+    done = iter(map_ordered(functools.partial(_model, cfg=cfg), jobs, cfg.parallel,
+                            cost=lambda j: len(j.pts)))
     return [next(done) if isinstance(x, _Job) else x for x in items]
 
 
@@ -294,7 +295,7 @@ def _model(job: _Job, cfg: BuildingsConfig) -> BuildingRecord:
         rmse = float(np.sqrt(np.mean((zr - z_roof) ** 2)))
     else:
         z_roof = float(solid.vertices[:, 2].max())
-    problems = check_solid(solid)
+    problems = [] if m.checked and solid is m.solid else check_solid(solid)
     cov = _coverage(fp, pts[:, :2])
     n_roof = solid.semantics.count("RoofSurface")
     status = model_status(solid.lod, LOD_OF[cfg.method], rmse, cfg.max_rmse_m, problems, note)

@@ -63,7 +63,7 @@ def _ring_samples(poly, step: float = 0.25) -> np.ndarray:
 
 def add_chimneys(bid: str, model: RoofModel, pts: np.ndarray, fp, cfg: ChimneyConfig) -> RoofModel:
     """The model with its chimney boxes unioned in (manifold3d); a chimney that would break the solid is
-    left out."""
+    left out (each solid with a chimney passes :func:`check_solid`, as the model's own did)."""
     import shapely
 
     boxes = chimney_boxes(pts, model.residual, dominant_orientation(np.asarray(fp.exterior.coords)), cfg)

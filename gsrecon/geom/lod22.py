@@ -88,7 +88,7 @@ def _closest_valid(bid: str, attempts: list, z_base: float, cfg: Lod22Config, wi
         m = attempts[i]
         solid, mesh, fail, low = checked_solid(bid, m.partition, m.planes, z_base)
         if solid is not None:
-            return dataclasses.replace(m, solid=solid, mesh=mesh)
+            return dataclasses.replace(m, solid=solid, mesh=mesh, checked=True)
         why[i] = f"roof planes {fail}: LoD1.2 box"
         if low is not None and without is not None and drops < MAX_LOW_PLANE_DROPS:
             drops += 1

@@ -39,6 +39,7 @@ class RoofModel:
     mesh: tuple | None = None                    # (vertices, triangles) of the solid
     residual: np.ndarray | None = None           # z - model roof per point (NaN off the model)
     chimneys: int = 0
+    checked: bool = False                        # the solid passed check_solid (no need to ask again)
 
 
 class Checked(NamedTuple):
