@@ -268,3 +268,17 @@ def test_a_plane_too_near_the_base_is_dropped_and_the_variant_tried_again(monkey
     monkeypatch.setattr(L, "MAX_LOW_PLANE_DROPS", 0)
     m = L.lod22_solid("b", fp, 0.0, pts, Lod22Config(), found=found)
     assert m.solid is None and "comes within 0.5 m of the base" in m.note
+
+
+def test_a_building_in_a_national_grid_gets_the_faces_it_gets_at_the_origin():
+    """Coordinates of 10^6 m (LV95, RD, UTM northings): the mesh's coplanar triangles still make one face
+    each, as at the origin, not one face per triangle whose plane offset n.x differs in its last bits."""
+    spec, fp, z = _truth("hip", "U", 4)
+    pts = _scan(fp, z, np.random.default_rng(4))
+    shift = np.array([2_600_000.0, 1_200_000.0, 500.0])
+    _, _, here = _solid(fp, pts, spec.base_z)
+    _, _, there = _solid(shapely.affinity.translate(fp, *shift[:2]), pts + shift, spec.base_z + shift[2])
+    assert check_solid(there) == []
+    assert sorted(here.semantics) == sorted(there.semantics)
+    gt = roof_planes(types.SimpleNamespace(buildings=[union_solid(spec)]))
+    assert here.semantics.count("RoofSurface") == len(gt)

@@ -15,10 +15,16 @@ def merge_vertices(verts: np.ndarray, tris: np.ndarray, tol: float = 1e-7):
 
 
 def planar_faces(verts: np.ndarray, tris: np.ndarray, angle_tol: float = 1e-4, dist_tol: float = 1e-5):
-    """Group edge-connected coplanar triangles into faces; return rings, tri->face, face planes."""
-    e = np.cross(verts[tris[:, 1]] - verts[tris[:, 0]], verts[tris[:, 2]] - verts[tris[:, 0]])
+    """Group edge-connected coplanar triangles into faces; return rings, tri->face, face planes.
+
+    The planes' offsets are compared about the vertices' centre: in a national grid (coordinates of
+    10^6 m) an offset n.x differs by centimetres between two triangles of one plane whose normals differ
+    by 10^-8 in their last bits."""
+    origin = verts.mean(axis=0) if len(verts) else np.zeros(3)
+    verts_o = verts - origin
+    e = np.cross(verts_o[tris[:, 1]] - verts_o[tris[:, 0]], verts_o[tris[:, 2]] - verts_o[tris[:, 0]])
     n = e / np.linalg.norm(e, axis=1, keepdims=True)
-    d = -np.einsum("ij,ij->i", n, verts[tris[:, 0]])
+    d = -np.einsum("ij,ij->i", n, verts_o[tris[:, 0]])
     edge_owner: dict[tuple[int, int], int] = {}
     tl = tris.tolist()
     for t, (a, b, c) in enumerate(tl):
@@ -53,8 +59,8 @@ def planar_faces(verts: np.ndarray, tris: np.ndarray, angle_tol: float = 1e-4, d
         w = np.linalg.norm(e[members], axis=1)
         nn = (n[members] * w[:, None]).sum(axis=0)
         nn /= np.linalg.norm(nn)
-        pts = verts[tris[members].reshape(-1)]
-        planes.append((nn, float(-np.mean(pts @ nn))))
+        pts = verts_o[tris[members].reshape(-1)]
+        planes.append((nn, float(-np.mean(pts @ nn)) - float(nn @ origin)))
     faces = []
     for fid, members in enumerate(groups):
         directed = []
