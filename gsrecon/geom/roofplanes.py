@@ -1,5 +1,6 @@
-"""Roof planes of one building's points: sequential RANSAC (Open3D) with DBSCAN splitting of each
-plane's inliers into connected patches, least-squares refit, walls and small patches dropped.
+"""Roof planes of one building's points: region growing on k-NN normals (:func:`grow_roof_planes`), and
+sequential RANSAC (:func:`extract_roof_planes`, seeded) with the same normals' agreement and DBSCAN splitting
+of each plane's inliers into connected patches, least-squares refit, walls and small patches dropped.
 
 The plane extraction of gaussian-splatting-buildings-cfd §2.3 (RANSAC, then DBSCAN with point density to
 keep real planes). The LoD2.2 solids are built over these planes' partition of the footprint
@@ -11,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -72,6 +74,26 @@ class RoofPlane:
         return math.degrees(math.acos(min(1.0, abs(float(self.normal[2])))))
 
 
+class KnnNormals(NamedTuple):
+    normals: np.ndarray      # [N, 3] unit, z >= 0
+    curvature: np.ndarray    # [N] smallest eigenvalue over their sum (0: flat)
+    tree: object             # the points' cKDTree
+
+
+def knn_normals(xyz: np.ndarray, k: int) -> KnnNormals:
+    """Each point's normal and curvature from the covariance of its ``k`` nearest points (itself
+    included): the eigenvector of the smallest eigenvalue, turned up."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(xyz)
+    _, nn = tree.query(xyz, k=min(k, len(xyz)))
+    nn = nn.reshape(len(xyz), -1)
+    nb = xyz[nn] - xyz[nn].mean(axis=1, keepdims=True)
+    w, v = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
+    normals = v[:, :, 0] * np.sign(v[:, 2:3, 0] + 1e-12)
+    return KnnNormals(normals, w[:, 0] / np.maximum(w.sum(axis=1), 1e-12), tree)
+
+
 def fit_plane(xyz: np.ndarray) -> tuple[np.ndarray, float, float]:
     """Least-squares plane (normal up, d, RMSE) through ``xyz``."""
     c = xyz.mean(axis=0)
@@ -118,8 +140,6 @@ def ransac_plane(xyz: np.ndarray, distance: float, iterations: int, rng: np.rand
 def extract_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(),
                         spacing_m: float | None = None) -> list[RoofPlane]:
     """Planes of a building's points, largest first."""
-    import open3d as o3d
-
     xyz = check_cloud("building", xyz, 3, "plane extraction")
     if spacing_m is None:
         spacing_m = point_spacing(xyz)
@@ -128,9 +148,7 @@ def extract_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(
     rng = np.random.default_rng(cfg.seed)
     origin = xyz.mean(axis=0)
     local = xyz - origin
-    full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(local))
-    full.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(cfg.normal_neighbors))
-    point_normals = np.asarray(full.normals)
+    point_normals = knn_normals(local, cfg.normal_neighbors).normals
     cos_normal = math.cos(math.radians(cfg.normal_deg))
     remaining = np.arange(len(xyz))
     planes: list[RoofPlane] = []
@@ -169,24 +187,16 @@ def grow_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(),
     when its own normal is within ``normal_deg`` of the region's plane and it lies within
     ``distance_m`` of it; the plane is refitted as the region grows. Faces steeper than
     ``max_slope_deg`` and regions under ``min_points`` are dropped."""
-    from scipy.spatial import cKDTree
-
     xyz = check_cloud("building", xyz, 3, "plane extraction")
     if spacing_m is None:
         spacing_m = point_spacing(xyz)
     min_points = plane_min_points(cfg, spacing_m)
     origin = xyz.mean(axis=0)
     local = xyz - origin
-    k = min(cfg.normal_neighbors, len(xyz))
-    tree = cKDTree(local)
-    _, nn = tree.query(local, k=k)
-    nb = local[nn] - local[nn].mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", nb, nb)
-    w, v = np.linalg.eigh(cov)
-    normals = v[:, :, 0] * np.sign(v[:, 2:3, 0] + 1e-12)
-    curvature = w[:, 0] / np.maximum(w.sum(axis=1), 1e-12)
+    knn = knn_normals(local, cfg.normal_neighbors)
+    normals, curvature = knn.normals, knn.curvature
     radius = 2.5 * spacing_m
-    neigh = tree.query_ball_point(local, r=radius)
+    neigh = knn.tree.query_ball_point(local, r=radius)
     growth = _Growth(local, normals, neigh, math.cos(math.radians(cfg.normal_deg)), cfg.distance_m)
     cos_max = math.cos(math.radians(cfg.max_slope_deg))
     label = np.full(len(xyz), -1, dtype=np.int64)
