@@ -221,3 +221,63 @@ def test_ground_takes_the_providers_class_2_when_there_is_one(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc != 0 and "--classes use, but the cloud has 0 ground (class 2) points" in err
     assert ground_class_use(np.full(1000, 2), "auto").used and not ground_class_use(np.ones(1000), "auto").used
+
+
+def test_a_roof_plane_over_points_from_inside_a_crown_is_a_crowns_patch():
+    """Over a roof, the points lie on its plane (a chimney or a dormer stands above it); over a crown's
+    patch, most do not, and many came back from inside the crown, below it."""
+    from shapely import box
+
+    from gsrecon.geom.vegetation import crown_planes
+
+    rng = np.random.default_rng(2)
+    xy = rng.uniform(0, 10, (400, 2))
+    z = np.full(400, 10.0) + rng.normal(0, 0.03, 400)
+    roof = np.column_stack([xy, z])
+    dormer = roof.copy()
+    dormer[:160, 2] += 1.5                                                     # 40 % above: on a dormer
+    lower = roof.copy()
+    lower[:180, 2] -= 2.0                                                      # 45 % below: a lower roof's cells
+    patch = roof.copy()
+    patch[:140, 2] += rng.uniform(0.3, 0.8, 140)                               # 35 % above, 35 % below
+    patch[140:280, 2] -= rng.uniform(0.5, 2.5, 140)
+    flat = [(np.array([0.0, 0.0, 1.0]), -10.0)]
+    cfg = VegetationConfig()
+    for pts, want in [(roof, []), (dormer, []), (lower, []), (patch, [0])]:
+        assert crown_planes([(box(0, 0, 10, 10), 0)], flat, pts, 0.15, cfg) == want
+    assert crown_planes([(box(0, 0, 10, 10), 0)], flat, patch, 0.15, VegetationConfig(crown_on=0)) == []
+    assert crown_planes([(box(20, 20, 30, 30), 0)], flat, patch, 0.15, cfg) == []     # no point over it
+
+
+def flat_crown(rng, cx, cy, top, r=3.5, depth=1.2, density=12.0):
+    """Lidar on a broad crown: a rough, gently curved top and 40 % of the returns from inside it."""
+    n = int(np.pi * r * r * density)
+    a, q = rng.uniform(0, 2 * np.pi, n), np.sqrt(rng.uniform(0, 1, n)) * r
+    z = top - depth * (q / r) ** 2 - rng.uniform(0, 0.25, n)
+    inner = rng.random(n) < 0.4
+    z[inner] -= rng.uniform(0.5, 2.5, inner.sum())
+    return np.column_stack([cx + q * np.cos(a), cy + q * np.sin(a), z])
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_the_planes_of_a_crown_beside_a_roof_are_left_out_of_its_model(seed):
+    """A crown in the cluster of a gable roof makes planes of its own; where the point rule runs, the
+    model is made again without them: the gable's two faces, over the crown too. A cluster that is a crown
+    alone is vegetation-like."""
+    from shapely import Point, box
+
+    from gsrecon.geom.lod22 import lod22_solid
+
+    rng = np.random.default_rng(seed)
+    pts = np.vstack([gable(rng, 0, 0), flat_crown(rng, 17.0, 4.5, 9.5)])
+    fp = box(0, 0, 20.5, 9)
+    plain = lod22_solid("b", fp, 0.0, pts)
+    kept = lod22_solid("b", fp, 0.0, pts, crowns=VegetationConfig())
+    assert plain.solid is not None and len(plain.partition.regions) > 2
+    assert kept.solid is not None and len(kept.partition.regions) == 2 and "crown plane(s) left out" in kept.note
+    normals = sorted(round(float(kept.planes[k][0][1]), 1) for _, k in kept.partition.regions)
+    assert normals == [-0.5, 0.5]                                  # the gable's two faces (29 deg slopes)
+    assert any(p.contains(Point(17.0, 4.5)) for p, _ in kept.partition.regions)
+    alone = lod22_solid("t", Point(17.0, 4.5).buffer(3.5), 0.0, flat_crown(rng, 17.0, 4.5, 9.5),
+                        crowns=VegetationConfig())
+    assert alone.solid is None and alone.note.startswith("vegetation-like")

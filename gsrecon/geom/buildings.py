@@ -39,25 +39,27 @@ from gsrecon.geom.classes import BUILDING_CLASSES, VEGETATION_CLASSES, check_mod
 from gsrecon.geom.vegetation import VegetationConfig, plane_support, point_vegetation, rule_applies
 
 
-def _boxes(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None) -> RoofModel:
+def _boxes(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None, crowns=False) -> RoofModel:
     return RoofModel(None, "")
 
 
-def _lod22(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None) -> RoofModel:
-    return lod22_solid(bid, fp, z_base, pts, cfg.lod22, cfg.roofplanes, found=planes)
+def _lod22(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None, crowns=False) -> RoofModel:
+    return lod22_solid(bid, fp, z_base, pts, cfg.lod22, cfg.roofplanes, found=planes,
+                       crowns=cfg.vegetation if crowns else None)
 
 
-def _planes(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None) -> RoofModel:
+def _planes(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None, crowns=False) -> RoofModel:
     return stepped.planes_model(bid, fp, z_base, pts, cfg.stepped, cfg.roofplanes)
 
 
-def _lines(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None) -> RoofModel:
+def _lines(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None, crowns=False) -> RoofModel:
     return rooflines.lines_model(bid, fp, z_base, pts, ortho, ortho_grid, cfg.stepped)
 
 
-# the methods: the model of one building from its footprint, base height and (thinned) points, and the
-# planes grow_roof_planes gives those points where the caller has them; a model without a solid makes the
-# caller build the LoD1.2 box, with the model's note saying why
+# the methods: the model of one building from its footprint, base height and (thinned) points, the planes
+# grow_roof_planes gives those points where the caller has them, and whether crown planes are to be left
+# out (where the point rule runs); a model without a solid makes the caller build the LoD1.2 box, with the
+# model's note saying why, unless the note says the points are vegetation-like
 METHODS: dict[str, Callable[..., RoofModel]] = {"boxes": _boxes, "lines": _lines, "planes": _planes,
                                                  "lod22": _lod22}
 LODS = {"1.2": "boxes", "1.3": "planes", "2.2": "lod22"}   # the default method of each --lod
@@ -285,8 +287,11 @@ def _model(job: _Job, cfg: BuildingsConfig) -> BuildingRecord:
             return _no_model(bid, f"vegetation-like (its roof planes hold {share:.0%} of its points, less than "
                                   f"{cfg.vegetation.min_plane_support:.0%}, and the largest is {face:.1f} m², no "
                                   f"roof face of {cfg.lod22.min_plane_area_m2:g} m²)", n, fp)
-    m = METHODS[cfg.method](bid, fp, z_base, thinned, cfg, job.ortho, job.ortho_grid, planes=planes)
+    m = METHODS[cfg.method](bid, fp, z_base, thinned, cfg, job.ortho, job.ortho_grid, planes=planes,
+                            crowns=job.support_test)
     solid, note, rmse = m.solid, m.note, m.rmse_m
+    if solid is None and note.startswith("vegetation-like"):
+        return _no_model(bid, note, n, fp)
     if solid is None:
         try:
             solid = prism(bid, fp, z_base, z_roof)

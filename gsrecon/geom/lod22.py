@@ -15,6 +15,7 @@ from gsrecon.geom.raster import point_spacing
 from gsrecon.geom.roofplanes import RoofPlane, RoofPlaneConfig, fit_plane, grow_roof_planes
 from gsrecon.geom.roofpartition import partition_roof
 from gsrecon.geom.roofs import PartitionConfig, plane_z
+from gsrecon.geom.vegetation import VegetationConfig, crown_planes
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,13 +32,17 @@ class Lod22Config:
 
 
 def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: Lod22Config = Lod22Config(),
-                plane_cfg: RoofPlaneConfig = RoofPlaneConfig(), found: list[RoofPlane] | None = None) -> RoofModel:
+                plane_cfg: RoofPlaneConfig = RoofPlaneConfig(), found: list[RoofPlane] | None = None,
+                crowns: VegetationConfig | None = None) -> RoofModel:
     """LoD2.2 of one building (its footprint ``fp``, base height and points): the roof planes' partition
     of the footprint (``geom.roofs``), tried with the coplanar-merged planes down to
     ``small_plane_area_m2``, with those of at least ``min_plane_area_m2``, and with the unmerged patches
     down to ``small_plane_area_m2``; the valid model closer to all the building's points over it
     (``fit_m``) is kept, then its chimneys are added. ``found``: the planes :func:`grow_roof_planes` gives
-    these points, where the caller has them."""
+    these points, where the caller has them. ``crowns`` (where the point rule told vegetation from roofs):
+    the kept model's crown planes (:func:`~gsrecon.geom.vegetation.crown_planes`) are left out and the model
+    made again without them, if it is valid; a model of crown planes only is no building (its note starts
+    ``vegetation-like``)."""
     spacing = point_spacing(pts)
     if found is None:
         found = grow_roof_planes(pts, plane_cfg, spacing_m=spacing)
@@ -63,9 +68,30 @@ def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: Lod22Config =
         return _partition_model(fp, pts, rest, cfg)
 
     best = _closest_valid(bid, attempts, z_base, cfg, without)
+    if best.solid is not None and crowns is not None:
+        best = _without_crowns(bid, fp, z_base, pts, best, attempts, plane_sets, cfg, crowns, tol)
     if best.solid is not None:
         return add_chimneys(bid, best, pts, fp, cfg.chimneys) if cfg.chimneys.min_points else best
     return best
+
+
+def _without_crowns(bid, fp, z_base, pts, best: RoofModel, attempts: list, plane_sets: list, cfg: Lod22Config,
+                    crowns: VegetationConfig, tol: float) -> RoofModel:
+    """``best`` made again without its crown planes (:func:`~gsrecon.geom.vegetation.crown_planes`): the
+    valid model of the rest, or ``best`` where that is no valid solid; no model when every plane is one."""
+    drop = crown_planes(best.partition.regions, best.planes, pts, tol, crowns)
+    if not drop:
+        return best
+    i = next(k for k, m in enumerate(attempts) if m.partition is best.partition)
+    rest = [p for j, p in enumerate(plane_sets[i]) if j not in drop]
+    used = {k for _, k in best.partition.regions}
+    if not rest or used <= set(drop):
+        return RoofModel(None, f"vegetation-like (every roof plane of its model is a crown's patch: "
+                               f"{len(drop)} plane(s))")
+    again = _closest_valid(bid, [_partition_model(fp, pts, rest, cfg)], z_base, cfg)
+    if again.solid is None:
+        return best
+    return dataclasses.replace(again, note=again.note + f", {len(drop)} crown plane(s) left out")
 
 
 MAX_LOW_PLANE_DROPS = 3   # variants made without a plane that came too near the base, per building

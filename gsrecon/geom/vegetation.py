@@ -26,6 +26,12 @@ laser pulse goes into it:
   as a roof face (``lod22.min_plane_area_m2``), is vegetation (:func:`plane_support`): a crown the point
   rule let through, whose points pass one by one as roof but make no roof together. A building that a crown
   touches keeps its roof faces, and its model.
+- **crown planes**, per roof plane of a model (LoD2.2, where the plane-support test runs): a plane over
+  whose region of the roof partition fewer than ``crown_on`` of the points lie on it (within the plane
+  tolerance) and more than ``crown_below`` lie ``crown_depth_m`` or more below it is a patch of a crown
+  (:func:`crown_planes`): a pulse goes into a crown and returns from inside it, while a roof hides what is
+  under it. The model is made again without such planes; a model all of whose planes are crown planes is
+  vegetation.
 
 :func:`class_masks` reads ASPRS classes (2 ground, 3–5 vegetation, 6 building) and says whether they are
 plausible: building points exist and stand above the ground.
@@ -52,6 +58,9 @@ class VegetationConfig:
     min_plane_support: float = 0.5    # a cluster whose roof planes hold a smaller share of its points, and
                                       # none of them a roof face (lod22.min_plane_area_m2), is vegetation,
                                       # not a building (plane_support; 0: off)
+    crown_on: float = 0.5             # a roof plane holding a smaller share of the points over its region ...
+    crown_below: float = 0.25         # ... with a larger share crown_depth_m or more below it is a crown's
+    crown_depth_m: float = 0.3        # patch (crown_planes; crown_on 0: off)
 
     def __post_init__(self):
         if self.points not in ("auto", "always", "never"):
@@ -60,7 +69,7 @@ class VegetationConfig:
             raise ConfigError(f"vegetation.neighbors must be >= 4, got {self.neighbors}")
         if not self.max_roughness_m > 0:
             raise ConfigError(f"vegetation.max_roughness_m must be positive, got {self.max_roughness_m}")
-        for name in ("vote", "roof_share", "entered", "min_plane_support"):
+        for name in ("vote", "roof_share", "entered", "min_plane_support", "crown_on", "crown_below"):
             if not 0 <= getattr(self, name) < 1:
                 raise ConfigError(f"vegetation.{name} must be in [0, 1), got {getattr(self, name)}")
 
@@ -72,6 +81,30 @@ def plane_support(n_points: int, planes: list) -> float:
     few patches (0.21 and 0.41 for its two crowns that make clusters of building size, none of them a roof
     face: the buildings stage asks both, `gsrecon.geom.buildings`)."""
     return sum(len(p.index) for p in planes) / n_points if n_points else 0.0
+
+
+def crown_planes(regions: list, planes: list, pts: np.ndarray, distance_m: float, cfg: VegetationConfig) -> list[int]:
+    """The planes (indices into ``planes``, (normal, d) each) whose region of a roof partition (``regions``:
+    (polygon, plane index), :attr:`~gsrecon.geom.roofs.RoofPartition.regions`) looks like a crown's patch:
+    of the points ``pts`` over it, fewer than ``cfg.crown_on`` within ``distance_m`` of the plane and more
+    than ``cfg.crown_below`` ``cfg.crown_depth_m`` or more below it. A roof region holds points above its
+    plane (chimneys, dormers, a crown over it) and, where the partition errs, points of a lower roof; a
+    crown's patch holds returns from the crown's depth, below it (the figures: `docs/buildings.md`)."""
+    import shapely
+
+    from gsrecon.geom.roofs import plane_z
+
+    if not cfg.crown_on:
+        return []
+    out = []
+    for poly, k in regions:
+        inside = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
+        if inside.sum() < 3:
+            continue
+        r = pts[inside, 2] - plane_z(*planes[k], pts[inside, :2])
+        if np.mean(np.abs(r) <= distance_m) < cfg.crown_on and np.mean(r <= -cfg.crown_depth_m) > cfg.crown_below:
+            out.append(int(k))
+    return out
 
 
 def rule_applies(cfg: VegetationConfig, has_tree_mask: bool, has_returns: bool) -> bool:
