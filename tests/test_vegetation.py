@@ -280,4 +280,4 @@ def test_the_planes_of_a_crown_beside_a_roof_are_left_out_of_its_model(seed):
     assert any(p.contains(Point(17.0, 4.5)) for p, _ in kept.partition.regions)
     alone = lod22_solid("t", Point(17.0, 4.5).buffer(3.5), 0.0, flat_crown(rng, 17.0, 4.5, 9.5),
                         crowns=VegetationConfig())
-    assert alone.solid is None and alone.note.startswith("vegetation-like")
+    assert alone.solid is None and alone.vegetation and alone.note.startswith("vegetation-like")

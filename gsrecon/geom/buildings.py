@@ -59,7 +59,7 @@ def _lines(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None, crowns=Fal
 # the methods: the model of one building from its footprint, base height and (thinned) points, the planes
 # grow_roof_planes gives those points where the caller has them, and whether crown planes are to be left
 # out (where the point rule runs); a model without a solid makes the caller build the LoD1.2 box, with the
-# model's note saying why, unless the note says the points are vegetation-like
+# model's note saying why, unless the model says its points are vegetation (no model then)
 METHODS: dict[str, Callable[..., RoofModel]] = {"boxes": _boxes, "lines": _lines, "planes": _planes,
                                                  "lod22": _lod22}
 LODS = {"1.2": "boxes", "1.3": "planes", "2.2": "lod22"}   # the default method of each --lod
@@ -290,7 +290,7 @@ def _model(job: _Job, cfg: BuildingsConfig) -> BuildingRecord:
     m = METHODS[cfg.method](bid, fp, z_base, thinned, cfg, job.ortho, job.ortho_grid, planes=planes,
                             crowns=job.support_test)
     solid, note, rmse = m.solid, m.note, m.rmse_m
-    if solid is None and note.startswith("vegetation-like"):
+    if m.vegetation:
         return _no_model(bid, note, n, fp)
     if solid is None:
         try:

@@ -41,8 +41,8 @@ def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: Lod22Config =
     (``fit_m``) is kept, then its chimneys are added. ``found``: the planes :func:`grow_roof_planes` gives
     these points, where the caller has them. ``crowns`` (where the point rule told vegetation from roofs):
     the kept model's crown planes (:func:`~gsrecon.geom.vegetation.crown_planes`) are left out and the model
-    made again without them, if it is valid; a model of crown planes only is no building (its note starts
-    ``vegetation-like``)."""
+    made again without them, if it is valid; a model of crown planes only is no building (``vegetation``,
+    its note saying why)."""
     spacing = point_spacing(pts)
     if found is None:
         found = grow_roof_planes(pts, plane_cfg, spacing_m=spacing)
@@ -87,7 +87,7 @@ def _without_crowns(bid, fp, z_base, pts, best: RoofModel, attempts: list, plane
     used = {k for _, k in best.partition.regions}
     if not rest or used <= set(drop):
         return RoofModel(None, f"vegetation-like (every roof plane of its model is a crown's patch: "
-                               f"{len(drop)} plane(s))")
+                               f"{len(drop)} plane(s))", vegetation=True)
     again = _closest_valid(bid, [_partition_model(fp, pts, rest, cfg)], z_base, cfg)
     if again.solid is None:
         return best

@@ -40,6 +40,7 @@ class RoofModel:
     residual: np.ndarray | None = None           # z - model roof per point (NaN off the model)
     chimneys: int = 0
     checked: bool = False                        # the solid passed check_solid (no need to ask again)
+    vegetation: bool = False                     # no solid because the points are a crown's, not a roof's
 
 
 class Checked(NamedTuple):
