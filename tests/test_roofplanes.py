@@ -139,3 +139,18 @@ def test_a_small_face_of_a_sparse_roof_is_a_plane():
     on_face = lambda planes: [p for p in planes if (p.index >= len(pts) - 12).sum() >= 10]   # noqa: E731
     assert len(on_face(grow_roof_planes(pts, RoofPlaneConfig(min_plane_m2=1.25)))) == 1
     assert on_face(grow_roof_planes(pts)) == []
+
+
+def test_the_fewest_points_follow_the_spacing_only_where_the_crowns_are_out():
+    """roofplanes.min_plane_m2 auto (None): the points of 1.25 m² with a tree mask or the cloud's classes,
+    the fixed count without them (unmasked crowns would make small planes too); a number given is kept."""
+    from gsrecon.geom.buildings import BuildingsConfig, resolve_min_plane
+    from gsrecon.geom.roofplanes import MASKED_MIN_PLANE_M2, plane_min_points
+
+    auto = BuildingsConfig()
+    assert auto.roofplanes.min_plane_m2 is None and plane_min_points(auto.roofplanes, 0.35) == 15
+    assert resolve_min_plane(auto, crowns_out=True).roofplanes.min_plane_m2 == MASKED_MIN_PLANE_M2 == 1.25
+    assert plane_min_points(resolve_min_plane(auto, crowns_out=True).roofplanes, 0.35) == 11
+    assert resolve_min_plane(auto, crowns_out=False).roofplanes.min_plane_m2 == 0.0
+    given = BuildingsConfig(roofplanes=RoofPlaneConfig(min_plane_m2=2.0))
+    assert resolve_min_plane(given, crowns_out=False).roofplanes.min_plane_m2 == 2.0

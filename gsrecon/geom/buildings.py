@@ -33,7 +33,7 @@ from gsrecon.geom.ground import GroundResult
 from gsrecon.geom.lod22 import Lod22Config, face_area, lod22_solid
 from gsrecon.geom.model import RoofModel
 from gsrecon.geom.raster import point_spacing
-from gsrecon.geom.roofplanes import RoofPlaneConfig, grow_roof_planes
+from gsrecon.geom.roofplanes import MASKED_MIN_PLANE_M2, RoofPlaneConfig, grow_roof_planes
 from gsrecon.geom.stepped import StepConfig
 from gsrecon.geom.classes import BUILDING_CLASSES, VEGETATION_CLASSES, check_mode, class_use
 from gsrecon.geom.vegetation import VegetationConfig, plane_support, point_vegetation, rule_applies
@@ -125,6 +125,7 @@ class BuildingsResult:
     removed: dict
     seconds: dict
     classes: dict = dataclasses.field(default_factory=dict)   # ClassUse.to_json(): whether classes were used
+    min_plane_m2: float = 0.0         # roofplanes.min_plane_m2 as used (resolve_min_plane)
 
     @property
     def models(self) -> list[BuildingRecord]:
@@ -189,6 +190,7 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
     dtm = R.fill_smooth(g.dtm)
     h = C.height_above(xyz, dtm, g.grid)
     use = class_use(classes, h, cfg.classes, cfg.candidates.min_height_m)
+    cfg = resolve_min_plane(cfg, crowns_out=tree_mask is not None or use.used)
     not_building = np.zeros(len(xyz), dtype=bool)
     if use.used:
         veg |= np.isin(classes, VEGETATION_CLASSES)
@@ -226,7 +228,7 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
     return BuildingsResult(records, float(g.ground.mean()),
                            {"ground": int(g.ground.sum()), "noise": int(noise.sum()), "vegetation": int(veg.sum()),
                             "not_building_class": int((not_building & ~(g.ground | noise | veg)).sum())},
-                           secs, use.to_json())
+                           secs, use.to_json(), cfg.roofplanes.min_plane_m2)
 
 
 def _no_model(bid: str, status: str, n: int, footprint) -> BuildingRecord:
@@ -356,6 +358,16 @@ def model_status(lod: str, asked_lod: str, rmse: float, max_rmse: float, problem
     if rmse > max_rmse:
         return f"poor fit (roof RMSE {rmse:.2f} m > {max_rmse} m)"
     return "ok"
+
+
+def resolve_min_plane(cfg: BuildingsConfig, crowns_out: bool) -> BuildingsConfig:
+    """``cfg`` with ``roofplanes.min_plane_m2`` chosen where it is None (auto): :data:`MASKED_MIN_PLANE_M2`
+    when the crowns are out before the roof planes are grown (``crowns_out``: a tree mask or the cloud's
+    classes), else 0 (the fewest points of a plane fixed: unmasked crowns would make small planes too)."""
+    if cfg.roofplanes.min_plane_m2 is not None:
+        return cfg
+    area = MASKED_MIN_PLANE_M2 if crowns_out else 0.0
+    return dataclasses.replace(cfg, roofplanes=dataclasses.replace(cfg.roofplanes, min_plane_m2=area))
 
 
 def thin_xy(pts: np.ndarray, cell_m: float) -> np.ndarray:

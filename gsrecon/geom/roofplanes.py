@@ -26,9 +26,11 @@ class RoofPlaneConfig:
     distance_m: float = 0.15        # RANSAC inlier distance
     iterations: int = 500
     min_points: int = 15            # a patch below this is not a plane (callers filter by area too) ...
-    min_plane_m2: float = 0.0       # ... > 0: in a sparser building, one holding the points of this much roof
-                                    # (plan, at its spacing) is, down to MIN_POINTS_FLOOR (plane_min_points;
-                                    # off by default: it lets unmasked crowns make planes)
+    min_plane_m2: float | None = None   # ... > 0: in a sparser building, one holding the points of this much
+                                    # roof (plan, at its spacing) is, down to MIN_POINTS_FLOOR (plane_min_points);
+                                    # None (auto): MASKED_MIN_PLANE_M2 where the crowns are out before the planes
+                                    # (a tree mask or the cloud's classes), else 0, off (the buildings stage's
+                                    # choice: unmasked crowns would make planes too)
     max_slope_deg: float = 78.0     # steeper planes are walls (mansard faces reach 70)
     eps_m: float | None = None      # DBSCAN radius splitting a plane's inliers; None = 2.5 x spacing
     normal_deg: float = 20.0        # inliers whose own (k-NN) normal differs more than this are not the plane's
@@ -40,22 +42,24 @@ class RoofPlaneConfig:
     def __post_init__(self):
         if not (self.distance_m > 0 and self.min_points >= 3 and 0 < self.max_slope_deg < 90):
             raise InputDataError("roofplanes: distance_m > 0, min_points >= 3 and 0 < max_slope_deg < 90 needed")
-        if self.min_plane_m2 < 0:
+        if self.min_plane_m2 is not None and self.min_plane_m2 < 0:
             raise InputDataError(f"roofplanes.min_plane_m2 must be >= 0, got {self.min_plane_m2}")
 
 
 MIN_POINTS_FLOOR = 8     # a plane through 10 cm of noise needs some points, whatever the density
+MASKED_MIN_PLANE_M2 = 1.25   # min_plane_m2 (auto) where a tree mask or the cloud's classes took the crowns out
 
 
 def plane_min_points(cfg: RoofPlaneConfig, spacing_m: float) -> int:
     """The fewest points that make a plane in a building of point spacing ``spacing_m``: those of
     ``min_plane_m2`` of roof, at most ``min_points`` and at least :data:`MIN_POINTS_FLOOR` (or
-    ``min_points`` where that is lower); ``min_plane_m2`` 0 (the default): ``min_points``. A count fixed
+    ``min_points`` where that is lower); ``min_plane_m2`` 0 or None: ``min_points``. A count fixed
     for every cloud asks a sparse or thinned-out building for more roof than a dense one: 15 points are
     1.25 m² at a spacing of 0.29 m, 1.8 m² at 0.35 m (the synthetic lidar with 30 % of its building points
     dropped), where ``min_plane_m2: 1.25`` asks for 11. With a tree mask or the cloud's classes that
-    recovers small faces (fresh towns 501-520, degraded: pooled F1 0.828 -> 0.868); without either, the
-    crowns that pass the point rule make more planes too (0.625 -> 0.554), so it is off by default."""
+    recovers small faces; without either, the crowns that pass the point rule make more planes too, so the
+    buildings stage asks for it (:data:`MASKED_MIN_PLANE_M2`) only where the crowns are out first
+    (`docs/buildings.md`)."""
     if not cfg.min_plane_m2 or not spacing_m > 0:
         return cfg.min_points
     need = math.ceil(cfg.min_plane_m2 / spacing_m ** 2 - 1e-9)
