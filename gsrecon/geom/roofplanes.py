@@ -227,7 +227,6 @@ def grow_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(),
     return planes
 
 
-
 class _Growth:
     """Region growing over one building's points: their local coordinates and k-NN normals, each point's
     neighbours (a k-d tree's ball query, one list per point) and the two thresholds of
@@ -243,10 +242,10 @@ class _Growth:
         self.flat = np.fromiter(itertools.chain.from_iterable(neigh), dtype=np.int64, count=int(self.start[-1]))
 
     def agree(self, j, n, c):
-        """Whether point(s) ``j`` join a region of plane normal ``n`` through ``c``: their own normal within
-        ``cos_n`` of it and their distance to it within ``distance``. The sums are written out, so a point
-        in Python floats and an array of points in numpy give the same bits."""
-        nm, lc = (self.normals_l[j], self.local_l[j]) if isinstance(j, int) else (self.normals[j].T, self.local[j].T)
+        """Whether point(s) ``j`` (an index or an index array) join a region of plane normal ``n`` through
+        ``c``: their own normal within ``cos_n`` of it and their distance to it within ``distance``. The sums
+        are written out, as :meth:`_ring` writes them in Python floats: both give the same bits."""
+        nm, lc = self.normals[j].T, self.local[j].T
         dot = nm[0] * n[0] + nm[1] * n[1] + nm[2] * n[2]
         off = (lc[0] - c[0]) * n[0] + (lc[1] - c[1]) * n[1] + (lc[2] - c[2]) * n[2]
         return (abs(dot) >= self.cos_n) & (abs(off) <= self.distance)
