@@ -362,7 +362,7 @@ def model_status(lod: str, asked_lod: str, rmse: float, max_rmse: float, problem
 
 def resolve_min_plane(cfg: BuildingsConfig, crowns_out: bool) -> BuildingsConfig:
     """``cfg`` with ``roofplanes.min_plane_m2`` chosen where it is None (auto): :data:`MASKED_MIN_PLANE_M2`
-    when the crowns are out before the roof planes are grown (``crowns_out``: a tree mask or the cloud's
+    when the crowns are taken out ahead of the roof planes (``crowns_out``: a tree mask or the cloud's
     classes), else 0 (the fewest points of a plane fixed: unmasked crowns would make small planes too)."""
     if cfg.roofplanes.min_plane_m2 is not None:
         return cfg

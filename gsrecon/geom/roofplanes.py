@@ -28,7 +28,7 @@ class RoofPlaneConfig:
     min_points: int = 15            # a patch below this is not a plane (callers filter by area too) ...
     min_plane_m2: float | None = None   # ... > 0: in a sparser building, one holding the points of this much
                                     # roof (plan, at its spacing) is, down to MIN_POINTS_FLOOR (plane_min_points);
-                                    # None (auto): MASKED_MIN_PLANE_M2 where the crowns are out before the planes
+                                    # None (auto): MASKED_MIN_PLANE_M2 where the crowns are taken out first
                                     # (a tree mask or the cloud's classes), else 0, off (the buildings stage's
                                     # choice: unmasked crowns would make planes too)
     max_slope_deg: float = 78.0     # steeper planes are walls (mansard faces reach 70)
