@@ -247,6 +247,10 @@ def test_a_roof_plane_over_points_from_inside_a_crown_is_a_crowns_patch():
         assert crown_planes([(box(0, 0, 10, 10), 0)], flat, pts, 0.15, cfg) == want
     assert crown_planes([(box(0, 0, 10, 10), 0)], flat, patch, 0.15, VegetationConfig(crown_on=0)) == []
     assert crown_planes([(box(20, 20, 30, 30), 0)], flat, patch, 0.15, cfg) == []     # no point over it
+    with pytest.raises(ConfigError, match="crown_depth_m must be positive"):
+        VegetationConfig(crown_depth_m=0)
+    with pytest.raises(ConfigError, match="crown_below"):
+        VegetationConfig(crown_below=1.5)
 
 
 def flat_crown(rng, cx, cy, top, r=3.5, depth=1.2, density=12.0):

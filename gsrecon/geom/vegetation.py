@@ -69,6 +69,8 @@ class VegetationConfig:
             raise ConfigError(f"vegetation.neighbors must be >= 4, got {self.neighbors}")
         if not self.max_roughness_m > 0:
             raise ConfigError(f"vegetation.max_roughness_m must be positive, got {self.max_roughness_m}")
+        if not self.crown_depth_m > 0:
+            raise ConfigError(f"vegetation.crown_depth_m must be positive, got {self.crown_depth_m}")
         for name in ("vote", "roof_share", "entered", "min_plane_support", "crown_on", "crown_below"):
             if not 0 <= getattr(self, name) < 1:
                 raise ConfigError(f"vegetation.{name} must be in [0, 1), got {getattr(self, name)}")
