@@ -154,3 +154,36 @@ def test_the_fewest_points_follow_the_spacing_only_where_the_crowns_are_out():
     assert resolve_min_plane(auto, crowns_out=False).roofplanes.min_plane_m2 == 0.0
     given = BuildingsConfig(roofplanes=RoofPlaneConfig(min_plane_m2=2.0))
     assert resolve_min_plane(given, crowns_out=False).roofplanes.min_plane_m2 == 2.0
+
+
+@pytest.mark.parametrize("spacing, sigma", [(0.35, 0.03), (0.35, 0.10), (0.1, 0.02), (0.2, 0.1)])
+def test_range_noise_reads_the_noise_of_a_roof(spacing, sigma):
+    """The noise across the surface, one sigma, from the points alone, noise as large as the spacing
+    included: within 6 % on a flat roof; on a 30-degree gable with its walls, where neighbourhoods across
+    the ridge and the walls (a quarter of the points of this small roof at 0.35 m) lift the lower quantile,
+    from 5 % under to 20 % over, never the low side that would make the tolerance too tight."""
+    from gsrecon.geom.roofplanes import range_noise
+
+    rng = np.random.default_rng(3)
+    flat = _roof("flat", rng, noise=sigma, density=1 / spacing ** 2)[:-80]     # the walls left out
+    assert range_noise(flat) == pytest.approx(sigma, rel=0.06)
+    gable = _roof("gable", rng, noise=sigma, density=1 / spacing ** 2)
+    assert 0.95 < range_noise(gable) / (sigma * math.cos(math.radians(30))) < 1.20
+    assert range_noise(gable[:5]) == 0.0
+
+
+def test_the_plane_tolerance_follows_the_clouds_noise():
+    """roofplanes.distance_m is a floor: a cloud of 10 cm noise gets 2.5 sigma, one of 3 cm keeps the floor;
+    noise_factor 0 keeps distance_m whatever the noise; a negative factor is refused."""
+    from gsrecon.geom.buildings import BuildingsConfig, resolve_plane_distance
+
+    rng = np.random.default_rng(4)
+    quiet, noisy = _roof("gable", rng, noise=0.03), _roof("gable", rng, noise=0.10)
+    cfg, noise = resolve_plane_distance(BuildingsConfig(), quiet)
+    assert cfg.roofplanes.distance_m == 0.15 and noise < 0.05
+    cfg, noise = resolve_plane_distance(BuildingsConfig(), noisy)
+    assert cfg.roofplanes.distance_m == pytest.approx(2.5 * noise) and 0.2 < cfg.roofplanes.distance_m < 0.25
+    off = BuildingsConfig(roofplanes=RoofPlaneConfig(noise_factor=0))
+    assert resolve_plane_distance(off, noisy)[0].roofplanes.distance_m == 0.15
+    with pytest.raises(InputDataError):
+        RoofPlaneConfig(noise_factor=-1)

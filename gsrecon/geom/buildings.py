@@ -33,7 +33,8 @@ from gsrecon.geom.ground import GroundResult
 from gsrecon.geom.lod22 import Lod22Config, face_area, lod22_solid
 from gsrecon.geom.model import RoofModel
 from gsrecon.geom.raster import point_spacing
-from gsrecon.geom.roofplanes import MASKED_MIN_PLANE_M2, RoofPlaneConfig, grow_roof_planes
+from gsrecon.geom.roofplanes import (MASKED_MIN_PLANE_M2, RoofPlaneConfig, grow_roof_planes, plane_distance,
+                                    range_noise)
 from gsrecon.geom.stepped import StepConfig
 from gsrecon.geom.classes import BUILDING_CLASSES, VEGETATION_CLASSES, check_mode, class_use
 from gsrecon.geom.vegetation import VegetationConfig, plane_support, point_vegetation, rule_applies
@@ -126,6 +127,8 @@ class BuildingsResult:
     seconds: dict
     classes: dict = dataclasses.field(default_factory=dict)   # ClassUse.to_json(): whether classes were used
     min_plane_m2: float = 0.0         # roofplanes.min_plane_m2 as used (resolve_min_plane)
+    noise_m: float = 0.0              # the height noise measured on the points above the ground (range_noise)
+    plane_distance_m: float = 0.0     # roofplanes.distance_m as used (resolve_plane_distance)
 
     @property
     def models(self) -> list[BuildingRecord]:
@@ -203,6 +206,7 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
     support_test = (not use.used and cfg.vegetation.min_plane_support > 0
                     and rule_applies(cfg.vegetation, tree_mask is not None, number_of_returns is not None))
     h_masked = np.where(g.ground | noise | veg | not_building, -np.inf, h)
+    cfg, noise_m = resolve_plane_distance(cfg, xyz[h_masked >= cfg.candidates.min_height_m])
     cands = C.cluster_candidates(xyz, h_masked, cfg.candidates) if footprints is None else []
     secs["candidates"] = time.perf_counter() - t
 
@@ -228,7 +232,7 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
     return BuildingsResult(records, float(g.ground.mean()),
                            {"ground": int(g.ground.sum()), "noise": int(noise.sum()), "vegetation": int(veg.sum()),
                             "not_building_class": int((not_building & ~(g.ground | noise | veg)).sum())},
-                           secs, use.to_json(), cfg.roofplanes.min_plane_m2)
+                           secs, use.to_json(), cfg.roofplanes.min_plane_m2, noise_m, cfg.roofplanes.distance_m)
 
 
 def _no_model(bid: str, status: str, n: int, footprint) -> BuildingRecord:
@@ -368,6 +372,18 @@ def resolve_min_plane(cfg: BuildingsConfig, crowns_out: bool) -> BuildingsConfig
         return cfg
     area = MASKED_MIN_PLANE_M2 if crowns_out else 0.0
     return dataclasses.replace(cfg, roofplanes=dataclasses.replace(cfg.roofplanes, min_plane_m2=area))
+
+
+def resolve_plane_distance(cfg: BuildingsConfig, pts: np.ndarray) -> tuple[BuildingsConfig, float]:
+    """``cfg`` with ``roofplanes.distance_m`` the tolerance for the height noise of ``pts`` (the points the
+    buildings are made of, thinned as they are modelled; :func:`~gsrecon.geom.roofplanes.range_noise`,
+    :func:`~gsrecon.geom.roofplanes.plane_distance`), and that noise. One tolerance for the whole cloud: the
+    noise is the sensor's (or the matcher's), not a building's."""
+    if not cfg.roofplanes.noise_factor or not len(pts):
+        return cfg, 0.0
+    noise = range_noise(thin_xy(pts, cfg.thin_cell_m))
+    tol = plane_distance(cfg.roofplanes, noise)
+    return dataclasses.replace(cfg, roofplanes=dataclasses.replace(cfg.roofplanes, distance_m=tol)), noise
 
 
 def thin_xy(pts: np.ndarray, cell_m: float) -> np.ndarray:

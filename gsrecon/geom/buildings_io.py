@@ -125,7 +125,8 @@ def write_buildings(out_dir, result: BuildingsResult, *, source: str = "", confi
     report = {"source": source, "crops": crops, "buildings": len(result.records), "models": len(models),
               "valid": sum(1 for r in models if not r.problems), "ground_share": result.ground_share,
               "removed": result.removed, "classes": result.classes,
-              "min_plane_m2": result.min_plane_m2, "seconds": result.seconds,
+              "min_plane_m2": result.min_plane_m2, "noise_m": round(result.noise_m, 4),
+              "plane_distance_m": round(result.plane_distance_m, 4), "seconds": result.seconds,
               "records": [r.to_json() for r in result.records],
               "config": to_dict(config) if config else None}
     write_json(out / "report.json", report)

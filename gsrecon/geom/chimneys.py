@@ -25,9 +25,11 @@ class ChimneyConfig:
     max_side_m: float = 2.0
 
 
-def chimney_boxes(pts: np.ndarray, residual: np.ndarray, theta: float, cfg: ChimneyConfig) -> list[tuple]:
+def chimney_boxes(pts: np.ndarray, residual: np.ndarray, theta: float, cfg: ChimneyConfig,
+                  tol: float = 0.15) -> list[tuple]:
     """Chimneys as (footprint polygon, top z): compact clusters of points standing more than
-    ``min_height_m`` above the roof model, at one height. Each top is a square-ish box aligned with
+    ``min_height_m`` above the roof model, at one height (within ``tol``, the plane tolerance, of their
+    median). Each top is a square-ish box aligned with
     the building: per axis the mid-range of its points, the size their range x (n + 1) / (n - 1) (the
     unbiased bounds of n uniform samples), at least ``min_side_m``."""
 
@@ -41,7 +43,7 @@ def chimney_boxes(pts: np.ndarray, residual: np.ndarray, theta: float, cfg: Chim
     for k in np.unique(lab[lab >= 0]):
         p = pts[hi[lab == k]]
         top = float(np.median(p[:, 2]))
-        p = p[np.abs(p[:, 2] - top) <= 0.15]   # the top's points (those on its sides are not uniform)
+        p = p[np.abs(p[:, 2] - top) <= tol]    # the top's points (those on its sides are not uniform)
         n = len(p)
         if n < cfg.min_points:
             continue
@@ -61,12 +63,13 @@ def _ring_samples(poly, step: float = 0.25) -> np.ndarray:
     return np.array([ring.interpolate(d).coords[0] for d in np.arange(0.0, ring.length, step)])
 
 
-def add_chimneys(bid: str, model: RoofModel, pts: np.ndarray, fp, cfg: ChimneyConfig) -> RoofModel:
-    """The model with its chimney boxes unioned in (manifold3d); a chimney that would break the solid is
+def add_chimneys(bid: str, model: RoofModel, pts: np.ndarray, fp, cfg: ChimneyConfig,
+                 tol: float = 0.15) -> RoofModel:
+    """The model with its chimney boxes (``tol``: the plane tolerance) unioned in (manifold3d); a chimney that would break the solid is
     left out (each solid with a chimney passes :func:`check_solid`, as the model's own did)."""
     import shapely
 
-    boxes = chimney_boxes(pts, model.residual, dominant_orientation(np.asarray(fp.exterior.coords)), cfg)
+    boxes = chimney_boxes(pts, model.residual, dominant_orientation(np.asarray(fp.exterior.coords)), cfg, tol)
     if not boxes:
         return model
     v, t = model.mesh

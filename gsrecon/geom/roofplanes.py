@@ -23,7 +23,9 @@ from gsrecon.geom.raster import point_spacing
 
 @dataclasses.dataclass(frozen=True)
 class RoofPlaneConfig:
-    distance_m: float = 0.15        # RANSAC inlier distance
+    distance_m: float = 0.15        # plane tolerance (RANSAC inliers, region growth) ...
+    noise_factor: float = 2.5       # ... at least this many times the range noise measured on the buildings'
+                                    # points (the buildings stage, range_noise); 0: distance_m alone
     iterations: int = 500
     min_points: int = 15            # a patch below this is not a plane (callers filter by area too) ...
     min_plane_m2: float | None = None   # ... > 0: in a sparser building, one holding the points of this much
@@ -42,6 +44,8 @@ class RoofPlaneConfig:
     def __post_init__(self):
         if not (self.distance_m > 0 and self.min_points >= 3 and 0 < self.max_slope_deg < 90):
             raise InputDataError("roofplanes: distance_m > 0, min_points >= 3 and 0 < max_slope_deg < 90 needed")
+        if not self.noise_factor >= 0:
+            raise InputDataError(f"roofplanes.noise_factor must be >= 0, got {self.noise_factor}")
         if self.min_plane_m2 is not None and self.min_plane_m2 < 0:
             raise InputDataError(f"roofplanes.min_plane_m2 must be >= 0, got {self.min_plane_m2}")
 
@@ -64,6 +68,52 @@ def plane_min_points(cfg: RoofPlaneConfig, spacing_m: float) -> int:
         return cfg.min_points
     need = math.ceil(cfg.min_plane_m2 / spacing_m ** 2 - 1e-9)
     return min(cfg.min_points, max(min(MIN_POINTS_FLOOR, cfg.min_points), need))
+
+
+NOISE_NEIGHBORS = 12      # points in each neighbourhood of range_noise
+NOISE_QUANTILE = 0.25     # of their residuals: the lower part, on single faces (ridges and crowns sit higher)
+
+
+NOISE_QUERIES = 100_000   # neighbourhoods range_noise looks at, at most (evenly spread over the points)
+
+
+def range_noise(xyz: np.ndarray, k: int = NOISE_NEIGHBORS) -> float:
+    """The noise (m, one sigma, across the surface) of a cloud of roofs: each point's RMS distance to the
+    least-squares plane z = ax + by + c through its ``k`` nearest points in xy (itself included), taken at the
+    :data:`NOISE_QUANTILE` and divided by what that quantile is for Gaussian noise on a plane,
+    sqrt(chi2(q, k - 3) / k). A neighbourhood on one face sees the sensor's noise; one across a ridge, an
+    edge or a crown sees more, hence the lower quantile. The neighbours are taken in xy, not in 3D, so
+    that noise as large as the point spacing does not choose its own neighbours (3D neighbours, or the
+    smallest eigenvalue of their covariance, read 10 cm of noise at 10 cm spacing as 5 cm). 0.0 for fewer
+    than ``k`` points or neighbourhoods; at most :data:`NOISE_QUERIES` neighbourhoods, every point a
+    neighbour."""
+    from scipy.spatial import cKDTree
+    from scipy.stats import chi2
+
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if len(xyz) < k:
+        return 0.0
+    local = xyz - xyz.mean(axis=0)
+    query = local[:: max(1, math.ceil(len(local) / NOISE_QUERIES)), :2]
+    _, nn = cKDTree(local[:, :2]).query(query, k=k)
+    nb = local[nn] - local[nn].mean(axis=1, keepdims=True)          # [N, k, 3], centred
+    a = nb[:, :, :2]
+    ata = np.einsum("nki,nkj->nij", a, a)
+    atz = np.einsum("nki,nk->ni", a, nb[:, :, 2])
+    det = ata[:, 0, 0] * ata[:, 1, 1] - ata[:, 0, 1] ** 2
+    ok = det > 1e-12 * np.maximum(ata[:, 0, 0] + ata[:, 1, 1], 1e-12) ** 2    # not collinear in xy
+    if not ok.any():
+        return 0.0
+    slope = np.linalg.solve(ata[ok], atz[ok][:, :, None])[:, :, 0]
+    res = nb[ok, :, 2] - np.einsum("nki,ni->nk", a[ok], slope)
+    rms = np.sqrt(np.mean(res ** 2, axis=1) / (1.0 + np.sum(slope ** 2, axis=1)))    # across the plane
+    return float(np.quantile(rms, NOISE_QUANTILE) / math.sqrt(chi2.ppf(NOISE_QUANTILE, k - 3) / k))
+
+
+def plane_distance(cfg: RoofPlaneConfig, noise_m: float) -> float:
+    """The plane tolerance for a cloud of height noise ``noise_m``: ``distance_m``, or ``noise_factor``
+    times the noise where that is more (2.5 sigma holds 98.8 % of a plane's points)."""
+    return max(cfg.distance_m, cfg.noise_factor * noise_m)
 
 
 @dataclasses.dataclass
