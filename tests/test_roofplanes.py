@@ -173,17 +173,21 @@ def test_range_noise_reads_the_noise_of_a_roof(spacing, sigma):
 
 
 def test_the_plane_tolerance_follows_the_clouds_noise():
-    """roofplanes.distance_m is a floor: a cloud of 10 cm noise gets 2.5 sigma, one of 3 cm keeps the floor;
-    noise_factor 0 keeps distance_m whatever the noise; a negative factor is refused."""
+    """roofplanes.distance_m is a floor: where the crowns are out first (a tree mask, the cloud's classes),
+    a cloud of 10 cm noise gets 2.5 sigma and one of 3 cm keeps the floor; where the point rule tells the
+    crowns, the floor stays (the noise is still measured); noise_factor 0 keeps distance_m whatever the
+    noise; a negative factor is refused."""
     from gsrecon.geom.buildings import BuildingsConfig, resolve_plane_distance
 
     rng = np.random.default_rng(4)
     quiet, noisy = _roof("gable", rng, noise=0.03), _roof("gable", rng, noise=0.10)
-    cfg, noise = resolve_plane_distance(BuildingsConfig(), quiet)
+    cfg, noise = resolve_plane_distance(BuildingsConfig(), quiet, crowns_out=True)
     assert cfg.roofplanes.distance_m == 0.15 and noise < 0.05
-    cfg, noise = resolve_plane_distance(BuildingsConfig(), noisy)
+    cfg, noise = resolve_plane_distance(BuildingsConfig(), noisy, crowns_out=True)
     assert cfg.roofplanes.distance_m == pytest.approx(2.5 * noise) and 0.2 < cfg.roofplanes.distance_m < 0.25
+    cfg, same = resolve_plane_distance(BuildingsConfig(), noisy, crowns_out=False)
+    assert cfg.roofplanes.distance_m == 0.15 and same == noise
     off = BuildingsConfig(roofplanes=RoofPlaneConfig(noise_factor=0))
-    assert resolve_plane_distance(off, noisy)[0].roofplanes.distance_m == 0.15
+    assert resolve_plane_distance(off, noisy, crowns_out=True)[0].roofplanes.distance_m == 0.15
     with pytest.raises(InputDataError):
         RoofPlaneConfig(noise_factor=-1)

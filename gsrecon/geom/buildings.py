@@ -206,7 +206,8 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
     support_test = (not use.used and cfg.vegetation.min_plane_support > 0
                     and rule_applies(cfg.vegetation, tree_mask is not None, number_of_returns is not None))
     h_masked = np.where(g.ground | noise | veg | not_building, -np.inf, h)
-    cfg, noise_m = resolve_plane_distance(cfg, xyz[h_masked >= cfg.candidates.min_height_m])
+    cfg, noise_m = resolve_plane_distance(cfg, xyz[h_masked >= cfg.candidates.min_height_m],
+                                          crowns_out=tree_mask is not None or use.used)
     cands = C.cluster_candidates(xyz, h_masked, cfg.candidates) if footprints is None else []
     secs["candidates"] = time.perf_counter() - t
 
@@ -374,14 +375,19 @@ def resolve_min_plane(cfg: BuildingsConfig, crowns_out: bool) -> BuildingsConfig
     return dataclasses.replace(cfg, roofplanes=dataclasses.replace(cfg.roofplanes, min_plane_m2=area))
 
 
-def resolve_plane_distance(cfg: BuildingsConfig, pts: np.ndarray) -> tuple[BuildingsConfig, float]:
-    """``cfg`` with ``roofplanes.distance_m`` the tolerance for the height noise of ``pts`` (the points the
-    buildings are made of, thinned as they are modelled; :func:`~gsrecon.geom.roofplanes.range_noise`,
-    :func:`~gsrecon.geom.roofplanes.plane_distance`), and that noise. One tolerance for the whole cloud: the
-    noise is the sensor's (or the matcher's), not a building's."""
+def resolve_plane_distance(cfg: BuildingsConfig, pts: np.ndarray, crowns_out: bool) -> tuple[BuildingsConfig, float]:
+    """The height noise of ``pts`` (the points the buildings are made of, thinned as they are modelled;
+    :func:`~gsrecon.geom.roofplanes.range_noise`), and ``cfg`` with ``roofplanes.distance_m`` the tolerance
+    for it (:func:`~gsrecon.geom.roofplanes.plane_distance`) where the crowns are taken out ahead of the
+    roof planes (``crowns_out``: a tree mask or the cloud's classes). One tolerance for the whole cloud: the
+    noise is the sensor's (or the matcher's), not a building's. Where the point rule tells the crowns from
+    the roofs, ``distance_m`` stays: a wider tolerance lets a crown's points make planes that hold them,
+    and pass the plane-support and crown-plane tests (`docs/buildings.md`)."""
     if not cfg.roofplanes.noise_factor or not len(pts):
         return cfg, 0.0
     noise = range_noise(thin_xy(pts, cfg.thin_cell_m))
+    if not crowns_out:
+        return cfg, noise
     tol = plane_distance(cfg.roofplanes, noise)
     return dataclasses.replace(cfg, roofplanes=dataclasses.replace(cfg.roofplanes, distance_m=tol)), noise
 

@@ -25,7 +25,8 @@ from gsrecon.geom.raster import point_spacing
 class RoofPlaneConfig:
     distance_m: float = 0.15        # plane tolerance (RANSAC inliers, region growth) ...
     noise_factor: float = 2.5       # ... at least this many times the range noise measured on the buildings'
-                                    # points (the buildings stage, range_noise); 0: distance_m alone
+                                    # points, where the crowns are out first (the buildings stage,
+                                    # resolve_plane_distance); 0: distance_m alone
     iterations: int = 500
     min_points: int = 15            # a patch below this is not a plane (callers filter by area too) ...
     min_plane_m2: float | None = None   # ... > 0: in a sparser building, one holding the points of this much
