@@ -83,6 +83,8 @@ def test_buildings_cli_outputs(town_buildings):
     assert validate_cityjson(out / "buildings.city.json") == []
     rep = json.loads((out / "report.json").read_text())
     assert rep["models"] == rep["valid"] == 4
+    # the synthetic lidar's 3 cm of range noise, read from its points: the tolerance keeps its 0.15 m floor
+    assert 0.02 < rep["noise_m"] < 0.05 and rep["plane_distance_m"] == 0.15
     planes = json.loads((out / "planes.json").read_text())["planes"]
     assert all(p["normal"] == [0.0, 0.0, 1.0] and len(p["polygon"]) >= 4 for p in planes)
     import trimesh
