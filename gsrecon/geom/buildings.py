@@ -127,7 +127,7 @@ class BuildingsResult:
     seconds: dict
     classes: dict = dataclasses.field(default_factory=dict)   # ClassUse.to_json(): whether classes were used
     min_plane_m2: float = 0.0         # roofplanes.min_plane_m2 as used (resolve_min_plane)
-    noise_m: float = 0.0              # the height noise measured on the points above the ground (range_noise)
+    noise_m: float = 0.0              # the noise read on the points above the ground (range_noise)
     plane_distance_m: float = 0.0     # roofplanes.distance_m as used (resolve_plane_distance)
 
     @property
@@ -376,7 +376,7 @@ def resolve_min_plane(cfg: BuildingsConfig, crowns_out: bool) -> BuildingsConfig
 
 
 def resolve_plane_distance(cfg: BuildingsConfig, pts: np.ndarray, crowns_out: bool) -> tuple[BuildingsConfig, float]:
-    """The height noise of ``pts`` (the points the buildings are made of, thinned as they are modelled;
+    """The noise of ``pts`` (the points the buildings are made of, thinned as they are modelled;
     :func:`~gsrecon.geom.roofplanes.range_noise`), and ``cfg`` with ``roofplanes.distance_m`` the tolerance
     for it (:func:`~gsrecon.geom.roofplanes.plane_distance`) where the crowns are taken out ahead of the
     roof planes (``crowns_out``: a tree mask or the cloud's classes). One tolerance for the whole cloud: the

@@ -29,9 +29,9 @@ def chimney_boxes(pts: np.ndarray, residual: np.ndarray, theta: float, cfg: Chim
                   tol: float = 0.15) -> list[tuple]:
     """Chimneys as (footprint polygon, top z): compact clusters of points standing more than
     ``min_height_m`` above the roof model, at one height (within ``tol``, the plane tolerance, of their
-    median). Each top is a square-ish box aligned with
-    the building: per axis the mid-range of its points, the size their range x (n + 1) / (n - 1) (the
-    unbiased bounds of n uniform samples), at least ``min_side_m``."""
+    median). Each top is a square-ish box aligned with the building: per axis the mid-range of its points,
+    the size their range x (n + 1) / (n - 1) (the unbiased bounds of n uniform samples), at least
+    ``min_side_m``."""
 
     hi = np.flatnonzero(np.nan_to_num(residual, nan=-np.inf) > cfg.min_height_m)
     if len(hi) < cfg.min_points:
@@ -65,8 +65,9 @@ def _ring_samples(poly, step: float = 0.25) -> np.ndarray:
 
 def add_chimneys(bid: str, model: RoofModel, pts: np.ndarray, fp, cfg: ChimneyConfig,
                  tol: float = 0.15) -> RoofModel:
-    """The model with its chimney boxes (``tol``: the plane tolerance) unioned in (manifold3d); a chimney that would break the solid is
-    left out (each solid with a chimney passes :func:`check_solid`, as the model's own did)."""
+    """The model with its chimney boxes (:func:`chimney_boxes`, ``tol`` the plane tolerance) unioned in
+    (manifold3d); a chimney that would break the solid is left out (each solid with a chimney passes
+    :func:`check_solid`, as the model's own did)."""
     import shapely
 
     boxes = chimney_boxes(pts, model.residual, dominant_orientation(np.asarray(fp.exterior.coords)), cfg, tol)

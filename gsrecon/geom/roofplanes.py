@@ -73,8 +73,6 @@ def plane_min_points(cfg: RoofPlaneConfig, spacing_m: float) -> int:
 
 NOISE_NEIGHBORS = 12      # points in each neighbourhood of range_noise
 NOISE_QUANTILE = 0.25     # of their residuals: the lower part, on single faces (ridges and crowns sit higher)
-
-
 NOISE_QUERIES = 100_000   # neighbourhoods range_noise looks at, at most (evenly spread over the points)
 
 
@@ -85,7 +83,8 @@ def range_noise(xyz: np.ndarray, k: int = NOISE_NEIGHBORS) -> float:
     sqrt(chi2(q, k - 3) / k). A neighbourhood on one face sees the sensor's noise; one across a ridge, an
     edge or a crown sees more, hence the lower quantile. The neighbours are taken in xy, not in 3D, so
     that noise as large as the point spacing does not choose its own neighbours (3D neighbours, or the
-    smallest eigenvalue of their covariance, read 10 cm of noise at 10 cm spacing as 5 cm). 0.0 for fewer
+    smallest eigenvalue of their covariance, read 10 cm of noise at 10 cm spacing as about 7 cm; this way,
+    9 cm). 0.0 for fewer
     than ``k`` points or neighbourhoods; at most :data:`NOISE_QUERIES` neighbourhoods, every point a
     neighbour."""
     from scipy.spatial import cKDTree
