@@ -176,7 +176,7 @@ def test_the_plane_tolerance_follows_the_clouds_noise():
     """roofplanes.distance_m is a floor: where the crowns are out first (a tree mask, the cloud's classes),
     a cloud of 10 cm noise gets 2.5 sigma and one of 3 cm keeps the floor; where the point rule tells the
     crowns, the floor stays (the noise is still measured); noise_factor 0 keeps distance_m whatever the
-    noise; a negative factor is refused."""
+    noise; a noise given is taken as it is; a negative factor or noise is refused."""
     from gsrecon.geom.buildings import BuildingsConfig, resolve_plane_distance
 
     rng = np.random.default_rng(4)
@@ -189,5 +189,10 @@ def test_the_plane_tolerance_follows_the_clouds_noise():
     assert cfg.roofplanes.distance_m == 0.15 and same == noise
     off = BuildingsConfig(roofplanes=RoofPlaneConfig(noise_factor=0))
     assert resolve_plane_distance(off, noisy, crowns_out=True)[0].roofplanes.distance_m == 0.15
+    given = BuildingsConfig(roofplanes=RoofPlaneConfig(noise_m=0.1))          # a noise the user knows
+    cfg, noise = resolve_plane_distance(given, quiet, crowns_out=True)
+    assert noise == cfg.roofplanes.noise_m == 0.1 and cfg.roofplanes.distance_m == pytest.approx(0.25)
     with pytest.raises(InputDataError):
         RoofPlaneConfig(noise_factor=-1)
+    with pytest.raises(InputDataError):
+        RoofPlaneConfig(noise_m=-0.1)

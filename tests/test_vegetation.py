@@ -253,6 +253,37 @@ def test_a_roof_plane_over_points_from_inside_a_crown_is_a_crowns_patch():
         VegetationConfig(crown_below=1.5)
 
 
+def test_a_plane_whose_points_fill_its_band_is_a_crowns_patch():
+    """A plane through a crown's upper shell holds few of the points over it, and those it holds spread
+    over its tolerance band; a roof's lie on it as the building's main roof's do, under a crown too. Where
+    the main roof's points fill the band themselves (a noisy cloud, a rough real roof), the scatter says
+    nothing; nor with crown_scatter off."""
+    from shapely import box
+
+    from gsrecon.geom.vegetation import crown_planes
+
+    rng = np.random.default_rng(5)
+
+    def roof(x0, n, noise):
+        xy = rng.uniform([x0, 0], [x0 + 10, 10], (n, 2))
+        return np.column_stack([xy, 10.0 + rng.normal(0, noise, n)])
+
+    main, noisy = roof(0, 600, 0.03), roof(0, 600, 0.10)
+    shell = roof(10, 400, 0.0)
+    shell[:, 2] += rng.uniform(-0.15, 0.15, 400)                  # 35 % fill the 0.15 m band,
+    shell[140:340, 2] += rng.uniform(0.3, 1.0, 200)               # 50 % above it,
+    shell[340:, 2] -= rng.uniform(0.3, 1.0, 60)                   # 15 % below: not deep
+    under = roof(10, 400, 0.03)                                   # a roof, 55 % of it under a crown
+    under[180:, 2] += rng.uniform(0.5, 3.0, 220)
+    flat = [(np.array([0.0, 0.0, 1.0]), -10.0)] * 2
+    regions = [(box(0, 0, 10, 10), 0), (box(10, 0, 20, 10), 1)]
+    cfg = VegetationConfig()
+    for pts, want in [(np.vstack([main, under]), []), (np.vstack([main, shell]), [1]),
+                      (np.vstack([noisy, shell]), [])]:                  # the band RMS 0.087 < 1.5 x 0.074
+        assert crown_planes(regions, flat, pts, 0.15, cfg) == want
+    assert crown_planes(regions, flat, np.vstack([main, shell]), 0.15, VegetationConfig(crown_scatter=False)) == []
+
+
 def flat_crown(rng, cx, cy, top, r=3.5, depth=1.2, density=12.0):
     """Lidar on a broad crown: a rough, gently curved top and 40 % of the returns from inside it."""
     n = int(np.pi * r * r * density)

@@ -78,7 +78,9 @@ def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: Lod22Config =
 def _without_crowns(bid, fp, z_base, pts, best: RoofModel, attempts: list, plane_sets: list, cfg: Lod22Config,
                     crowns: VegetationConfig, tol: float) -> RoofModel:
     """``best`` made again without its crown planes (:func:`~gsrecon.geom.vegetation.crown_planes`): the
-    valid model of the rest, or ``best`` where that is no valid solid; no model when every plane is one."""
+    valid model of the rest, or ``best`` where that is no valid solid; no model when every plane is one.
+    Once: in the model made again, the roof planes beside a crown spread over it, and would be taken for
+    crowns' patches in turn."""
     drop = crown_planes(best.partition.regions, best.planes, pts, tol, crowns)
     if not drop:
         return best

@@ -27,6 +27,8 @@ class RoofPlaneConfig:
     noise_factor: float = 2.5       # ... at least this many times the range noise measured on the buildings'
                                     # points, where the crowns are out first (the buildings stage,
                                     # resolve_plane_distance); 0: distance_m alone
+    noise_m: float | None = None    # the cloud's noise (m, one sigma); None: read from its points by the
+                                    # buildings stage (range_noise)
     iterations: int = 500
     min_points: int = 15            # a patch below this is not a plane (callers filter by area too) ...
     min_plane_m2: float | None = None   # ... > 0: in a sparser building, one holding the points of this much
@@ -47,6 +49,8 @@ class RoofPlaneConfig:
             raise InputDataError("roofplanes: distance_m > 0, min_points >= 3 and 0 < max_slope_deg < 90 needed")
         if not self.noise_factor >= 0:
             raise InputDataError(f"roofplanes.noise_factor must be >= 0, got {self.noise_factor}")
+        if self.noise_m is not None and not self.noise_m >= 0:
+            raise InputDataError(f"roofplanes.noise_m must be >= 0, got {self.noise_m}")
         if self.min_plane_m2 is not None and self.min_plane_m2 < 0:
             raise InputDataError(f"roofplanes.min_plane_m2 must be >= 0, got {self.min_plane_m2}")
 

@@ -61,6 +61,8 @@ class VegetationConfig:
     crown_on: float = 0.5             # a roof plane holding a smaller share of the points over its region ...
     crown_below: float = 0.25         # ... with a larger share crown_depth_m or more below it is a crown's
     crown_depth_m: float = 0.3        # patch (crown_planes; crown_on 0: off)
+    crown_scatter: bool = True        # also a crown's patch: a plane whose points fill its tolerance band
+                                      # instead of scattering as the building's roof does (crown_planes)
 
     def __post_init__(self):
         if self.points not in ("auto", "always", "never"):
@@ -85,27 +87,52 @@ def plane_support(n_points: int, planes: list) -> float:
     return sum(len(p.index) for p in planes) / n_points if n_points else 0.0
 
 
+SCATTER_APART = 1.5   # the band's RMS (tolerance / sqrt 3) at least this many times the roof's: the scatter tells
+
+
 def crown_planes(regions: list, planes: list, pts: np.ndarray, distance_m: float, cfg: VegetationConfig) -> list[int]:
     """The planes (indices into ``planes``, (normal, d) each) whose region of a roof partition (``regions``:
-    (polygon, plane index), :attr:`~gsrecon.geom.roofs.RoofPartition.regions`) looks like a crown's patch:
-    of the points ``pts`` over it, fewer than ``cfg.crown_on`` within ``distance_m`` of the plane and more
-    than ``cfg.crown_below`` ``cfg.crown_depth_m`` or more below it. A roof region holds points above its
-    plane (chimneys, dormers, a crown over it) and, where the partition errs, points of a lower roof; a
-    crown's patch holds returns from the crown's depth, below it (the figures: `docs/buildings.md`)."""
+    (polygon, plane index), :attr:`~gsrecon.geom.roofs.RoofPartition.regions`) looks like a crown's patch.
+    Of the points ``pts`` over it, fewer than ``cfg.crown_on`` lie within ``distance_m`` of the plane (a
+    roof region holds points above its plane: chimneys, dormers, a crown over it; and, where the partition
+    errs, points of a lower roof), and
+
+    - **depth**: more than ``cfg.crown_below`` lie ``cfg.crown_depth_m`` or more below it: a crown's patch
+      holds returns from the crown's depth, a roof hides what is under it; or
+    - **scatter** (``cfg.crown_scatter``): those within ``distance_m`` of the plane spread over the band,
+      their RMS distance more than halfway from the building's roof to ``distance_m / sqrt 3`` (what points
+      filling the band evenly give): a plane through the upper shell of a crown takes what lies near it. The
+      building's roof is the region holding the most points on its plane, their RMS distance what a roof
+      of this cloud gives: the sensor's noise on a synthetic roof (0.03 m), more on a real one (tiles,
+      sag, the strips' offsets: 0.04-0.07 m on the Swiss lidar). It tells only where the band is
+      :data:`SCATTER_APART` times as wide as that or more: a cloud whose roofs fill the band leaves it to
+      the depth.
+
+    The figures: `docs/buildings.md`."""
     import shapely
 
     from gsrecon.geom.roofs import plane_z
 
     if not cfg.crown_on:
         return []
-    out = []
+    stats = []
     for poly, k in regions:
         inside = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
         if inside.sum() < 3:
             continue
         r = pts[inside, 2] - plane_z(*planes[k], pts[inside, :2])
-        if np.mean(np.abs(r) <= distance_m) < cfg.crown_on and np.mean(r <= -cfg.crown_depth_m) > cfg.crown_below:
-            out.append(int(k))
+        on = np.abs(r) <= distance_m
+        rms = float(np.sqrt(np.mean(r[on] ** 2))) if on.sum() >= 5 else None
+        stats.append((int(k), float(np.mean(on)), float(np.mean(r <= -cfg.crown_depth_m)), int(on.sum()), rms))
+    band = distance_m / np.sqrt(3.0)
+    roof = max(stats, key=lambda t: t[3], default=None)
+    scatter = cfg.crown_scatter and roof is not None and roof[4] is not None and band >= SCATTER_APART * roof[4]
+    out = []
+    for k, on_share, deep_share, _, rms in stats:
+        deep = deep_share > cfg.crown_below
+        spread = scatter and rms is not None and rms > (roof[4] + band) / 2
+        if on_share < cfg.crown_on and (deep or spread):
+            out.append(k)
     return out
 
 
