@@ -297,7 +297,8 @@ def flat_crown(rng, cx, cy, top, r=3.5, depth=1.2, density=12.0):
 @pytest.mark.parametrize("seed", [1, 2])
 def test_the_planes_of_a_crown_beside_a_roof_are_left_out_of_its_model(seed):
     """A crown in the cluster of a gable roof makes planes of its own; where the point rule runs, the
-    model is made again without them: the gable's two faces, over the crown too. A cluster that is a crown
+    model is made again without them: the gable's two faces, over the footprint without the crown's regions
+    on its outline (most of the crown: 20.5 m of footprint for a 14 m gable). A cluster that is a crown
     alone is vegetation-like."""
     from shapely import Point, box
 
@@ -312,7 +313,24 @@ def test_the_planes_of_a_crown_beside_a_roof_are_left_out_of_its_model(seed):
     assert kept.solid is not None and len(kept.partition.regions) == 2 and "crown plane(s) left out" in kept.note
     normals = sorted(round(float(kept.planes[k][0][1]), 1) for _, k in kept.partition.regions)
     assert normals == [-0.5, 0.5]                                  # the gable's two faces (29 deg slopes)
-    assert any(p.contains(Point(17.0, 4.5)) for p, _ in kept.partition.regions)
+    assert kept.footprint is not None and "their edge cut off" in kept.note
+    assert 0.95 * 14 * 9 < kept.footprint.area < 0.8 * fp.area and kept.footprint.contains(Point(13.0, 4.5))
+    assert all(kept.footprint.buffer(1e-6).contains(p) for p, _ in kept.partition.regions)
     alone = lod22_solid("t", Point(17.0, 4.5).buffer(3.5), 0.0, flat_crown(rng, 17.0, 4.5, 9.5),
                         crowns=VegetationConfig())
     assert alone.solid is None and alone.vegetation and alone.note.startswith("vegetation-like")
+
+
+def test_only_the_crown_regions_on_the_outline_leave_the_footprint():
+    """A crown's region reaching the footprint's outline is cut off (the largest piece left); one inside it
+    stays (the roof goes on under the crown); a cut that would leave less than half keeps the footprint."""
+    from shapely import box
+
+    from gsrecon.geom.lod22 import _without_crown_edges
+
+    fp = box(0, 0, 20, 10)
+    regions = [(box(0, 0, 14, 10), 0), (box(14, 0, 20, 10), 1), (box(5, 4, 7, 6), 2)]
+    cut = _without_crown_edges(fp, regions, {1, 2})
+    assert cut.area == pytest.approx(140.0) and cut.bounds == (0.0, 0.0, 14.0, 10.0)
+    assert _without_crown_edges(fp, regions, {2}) is None                # inside: stays
+    assert _without_crown_edges(fp, [(box(0, 0, 12, 10), 0)], {0}) is None   # 40 % left: stays whole

@@ -299,6 +299,8 @@ def _model(job: _Job, cfg: BuildingsConfig) -> BuildingRecord:
     solid, note, rmse = m.solid, m.note, m.rmse_m
     if m.vegetation:
         return _no_model(bid, note, n, fp)
+    if m.footprint is not None:          # the model stands on less than the cluster's outline
+        fp = m.footprint
     if solid is None:
         try:
             solid = prism(bid, fp, z_base, z_roof)

@@ -77,10 +77,11 @@ def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: Lod22Config =
 
 def _without_crowns(bid, fp, z_base, pts, best: RoofModel, attempts: list, plane_sets: list, cfg: Lod22Config,
                     crowns: VegetationConfig, tol: float) -> RoofModel:
-    """``best`` made again without its crown planes (:func:`~gsrecon.geom.vegetation.crown_planes`): the
-    valid model of the rest, or ``best`` where that is no valid solid; no model when every plane is one.
-    Once: in the model made again, the roof planes beside a crown spread over it, and would be taken for
-    crowns' patches in turn."""
+    """``best`` made again without its crown planes (:func:`~gsrecon.geom.vegetation.crown_planes`), over
+    the footprint without their regions that reach its outline (:func:`_without_crown_edges`: a crown the
+    cluster took in is no part of the building): the valid model of the rest, or ``best`` where that is no
+    valid solid; no model when every plane is one. Once: in the model made again, the roof planes beside
+    a crown spread over it, and would be taken for crowns' patches in turn."""
     drop = crown_planes(best.partition.regions, best.planes, pts, tol, crowns)
     if not drop:
         return best
@@ -90,10 +91,37 @@ def _without_crowns(bid, fp, z_base, pts, best: RoofModel, attempts: list, plane
     if not rest or used <= set(drop):
         return RoofModel(None, f"vegetation-like (every roof plane of its model is a crown's patch: "
                                f"{len(drop)} plane(s))", vegetation=True)
+    note = f", {len(drop)} crown plane(s) left out"
+    cut = _without_crown_edges(fp, best.partition.regions, set(drop))
+    if cut is not None:
+        again = _closest_valid(bid, [_partition_model(cut, pts, rest, cfg)], z_base, cfg)
+        if again.solid is not None:
+            return dataclasses.replace(again, footprint=cut, note=again.note + note + ", their edge cut off")
     again = _closest_valid(bid, [_partition_model(fp, pts, rest, cfg)], z_base, cfg)
     if again.solid is None:
         return best
-    return dataclasses.replace(again, note=again.note + f", {len(drop)} crown plane(s) left out")
+    return dataclasses.replace(again, note=again.note + note)
+
+
+MIN_CUT_KEPT = 0.5     # a footprint cut by its crowns keeps at least this share of its area, or stays whole
+
+
+def _without_crown_edges(fp, regions: list, drop: set):
+    """``fp`` without the regions of the planes ``drop`` that share a stretch of its outline (the largest
+    piece left), or None where none does, or where less than :data:`MIN_CUT_KEPT` of it would be left.
+    A crown's region inside the outline stays: the roof goes on under a crown over it."""
+    import shapely
+
+    outline = fp.exterior
+    edge = [poly for poly, k in regions if k in drop and poly.boundary.intersection(outline).length > 0.5]
+    if not edge:
+        return None
+    rest = shapely.make_valid(fp.difference(shapely.union_all(edge)))
+    pieces = [g for g in getattr(rest, "geoms", [rest]) if g.geom_type == "Polygon" and not g.is_empty]
+    if not pieces:
+        return None
+    kept = max(pieces, key=lambda g: g.area)
+    return kept if kept.area >= MIN_CUT_KEPT * fp.area else None
 
 
 MAX_LOW_PLANE_DROPS = 3   # variants made without a plane that came too near the base, per building

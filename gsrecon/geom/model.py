@@ -41,6 +41,7 @@ class RoofModel:
     chimneys: int = 0
     checked: bool = False                        # the solid passed check_solid (no need to ask again)
     vegetation: bool = False                     # no solid because the points are a crown's, not a roof's
+    footprint: object | None = None              # the outline it stands on where not the one given (crowns cut off)
 
 
 class Checked(NamedTuple):
