@@ -316,6 +316,8 @@ def test_the_planes_of_a_crown_beside_a_roof_are_left_out_of_its_model(seed):
     assert kept.footprint is not None and "their edge cut off" in kept.note
     assert 0.95 * 14 * 9 < kept.footprint.area < 0.8 * fp.area and kept.footprint.contains(Point(13.0, 4.5))
     assert all(kept.footprint.buffer(1e-6).contains(p) for p, _ in kept.partition.regions)
+    whole = lod22_solid("b", fp, 0.0, pts, crowns=VegetationConfig(crown_cut=False))
+    assert whole.footprint is None and "crown plane(s) left out" in whole.note
     alone = lod22_solid("t", Point(17.0, 4.5).buffer(3.5), 0.0, flat_crown(rng, 17.0, 4.5, 9.5),
                         crowns=VegetationConfig())
     assert alone.solid is None and alone.vegetation and alone.note.startswith("vegetation-like")

@@ -92,7 +92,7 @@ def _without_crowns(bid, fp, z_base, pts, best: RoofModel, attempts: list, plane
         return RoofModel(None, f"vegetation-like (every roof plane of its model is a crown's patch: "
                                f"{len(drop)} plane(s))", vegetation=True)
     note = f", {len(drop)} crown plane(s) left out"
-    cut = _without_crown_edges(fp, best.partition.regions, set(drop))
+    cut = _without_crown_edges(fp, best.partition.regions, set(drop)) if crowns.crown_cut else None
     if cut is not None:
         again = _closest_valid(bid, [_partition_model(cut, pts, rest, cfg)], z_base, cfg)
         if again.solid is not None:

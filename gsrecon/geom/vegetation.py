@@ -63,6 +63,7 @@ class VegetationConfig:
     crown_depth_m: float = 0.3        # patch (crown_planes; crown_on 0: off)
     crown_scatter: bool = True        # also a crown's patch: a plane whose points fill its tolerance band
                                       # instead of scattering as the building's roof does (crown_planes)
+    crown_cut: bool = True            # the crown planes' regions on the footprint's outline cut off with them
 
     def __post_init__(self):
         if self.points not in ("auto", "always", "never"):
