@@ -30,8 +30,10 @@ laser pulse goes into it:
   whose region of the roof partition fewer than ``crown_on`` of the points lie on it (within the plane
   tolerance) and more than ``crown_below`` lie ``crown_depth_m`` or more below it is a patch of a crown
   (:func:`crown_planes`): a pulse goes into a crown and returns from inside it, while a roof hides what is
-  under it. The model is made again without such planes; a model all of whose planes are crown planes is
-  vegetation.
+  under it; or, with as few points on it, whose on-plane points fill its tolerance band where the
+  building's main roof's do not (``crown_scatter``). The model is made again without such planes, over the
+  footprint without their regions on its outline (``crown_cut``); a model all of whose planes are crown
+  planes is vegetation.
 
 :func:`class_masks` reads ASPRS classes (2 ground, 3–5 vegetation, 6 building) and says whether they are
 plausible: building points exist and stand above the ground.
