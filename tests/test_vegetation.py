@@ -251,6 +251,8 @@ def test_a_roof_plane_over_points_from_inside_a_crown_is_a_crowns_patch():
         VegetationConfig(crown_depth_m=0)
     with pytest.raises(ConfigError, match="crown_below"):
         VegetationConfig(crown_below=1.5)
+    with pytest.raises(ConfigError, match="crown_rounds must be >= 1"):
+        VegetationConfig(crown_rounds=0)
 
 
 def test_a_plane_whose_points_fill_its_band_is_a_crowns_patch():

@@ -79,28 +79,40 @@ def _without_crowns(bid, fp, z_base, pts, best: RoofModel, attempts: list, plane
                     crowns: VegetationConfig, tol: float) -> RoofModel:
     """``best`` made again without its crown planes (:func:`~gsrecon.geom.vegetation.crown_planes`), over
     the footprint without their regions that reach its outline (:func:`_without_crown_edges`: a crown the
-    cluster took in is no part of the building): the valid model of the rest, or ``best`` where that is no
-    valid solid; no model when every plane is one. Once: in the model made again, the roof planes beside
-    a crown spread over it, and would be taken for crowns' patches in turn."""
-    drop = crown_planes(best.partition.regions, best.planes, pts, tol, crowns)
-    if not drop:
+    cluster took in is no part of the building), and that model again without its own, up to
+    ``crowns.crown_rounds`` times (a second round takes the crowns' patches that the first model's partition
+    had hidden in slivers): the last valid model, or ``best`` where the first is no valid solid; no model
+    when every plane of ``best`` is a crown's."""
+    model, fp_now, planes = best, fp, plane_sets[next(k for k, m in enumerate(attempts) if m.partition is best.partition)]
+    dropped, cut_any = 0, False
+    for _ in range(crowns.crown_rounds):
+        drop = crown_planes(model.partition.regions, model.planes, pts, tol, crowns)
+        if not drop:
+            break
+        rest = [p for j, p in enumerate(planes) if j not in drop]
+        used = {k for _, k in model.partition.regions}
+        if not rest or used <= set(drop):
+            if model is best:
+                return RoofModel(None, f"vegetation-like (every roof plane of its model is a crown's patch: "
+                                       f"{len(drop)} plane(s))", vegetation=True)
+            break
+        cut = _without_crown_edges(fp_now, model.partition.regions, set(drop)) if crowns.crown_cut else None
+        again = None
+        if cut is not None:
+            again = _closest_valid(bid, [_partition_model(cut, pts, rest, cfg)], z_base, cfg)
+            if again.solid is None:
+                again, cut = None, None
+        if again is None:
+            again = _closest_valid(bid, [_partition_model(fp_now, pts, rest, cfg)], z_base, cfg)
+        if again.solid is None:
+            break
+        model, planes, dropped = again, rest, dropped + len(drop)
+        if cut is not None:
+            fp_now, cut_any = cut, True
+    if model is best:
         return best
-    i = next(k for k, m in enumerate(attempts) if m.partition is best.partition)
-    rest = [p for j, p in enumerate(plane_sets[i]) if j not in drop]
-    used = {k for _, k in best.partition.regions}
-    if not rest or used <= set(drop):
-        return RoofModel(None, f"vegetation-like (every roof plane of its model is a crown's patch: "
-                               f"{len(drop)} plane(s))", vegetation=True)
-    note = f", {len(drop)} crown plane(s) left out"
-    cut = _without_crown_edges(fp, best.partition.regions, set(drop)) if crowns.crown_cut else None
-    if cut is not None:
-        again = _closest_valid(bid, [_partition_model(cut, pts, rest, cfg)], z_base, cfg)
-        if again.solid is not None:
-            return dataclasses.replace(again, footprint=cut, note=again.note + note + ", their edge cut off")
-    again = _closest_valid(bid, [_partition_model(fp, pts, rest, cfg)], z_base, cfg)
-    if again.solid is None:
-        return best
-    return dataclasses.replace(again, note=again.note + note)
+    note = f", {dropped} crown plane(s) left out" + (", their edge cut off" if cut_any else "")
+    return dataclasses.replace(model, footprint=fp_now if cut_any else None, note=model.note + note)
 
 
 MIN_CUT_KEPT = 0.5     # a footprint cut by its crowns keeps at least this share of its area, or stays whole

@@ -66,6 +66,7 @@ class VegetationConfig:
     crown_scatter: bool = True        # also a crown's patch: a plane whose points fill its tolerance band
                                       # instead of scattering as the building's roof does (crown_planes)
     crown_cut: bool = True            # the crown planes' regions on the footprint's outline cut off with them
+    crown_rounds: int = 2             # models made again without their crown planes, per building (>= 1)
 
     def __post_init__(self):
         if self.points not in ("auto", "always", "never"):
@@ -74,6 +75,8 @@ class VegetationConfig:
             raise ConfigError(f"vegetation.neighbors must be >= 4, got {self.neighbors}")
         if not self.max_roughness_m > 0:
             raise ConfigError(f"vegetation.max_roughness_m must be positive, got {self.max_roughness_m}")
+        if self.crown_rounds < 1:
+            raise ConfigError(f"vegetation.crown_rounds must be >= 1, got {self.crown_rounds}")
         if not self.crown_depth_m > 0:
             raise ConfigError(f"vegetation.crown_depth_m must be positive, got {self.crown_depth_m}")
         for name in ("vote", "roof_share", "entered", "min_plane_support", "crown_on", "crown_below"):
