@@ -380,17 +380,17 @@ def resolve_min_plane(cfg: BuildingsConfig, crowns_out: bool) -> BuildingsConfig
 def resolve_plane_distance(cfg: BuildingsConfig, pts: np.ndarray, crowns_out: bool) -> tuple[BuildingsConfig, float]:
     """The noise of ``pts`` (the points the buildings are made of, thinned as they are modelled;
     :func:`~gsrecon.geom.roofplanes.range_noise`), or ``roofplanes.noise_m`` where given, and ``cfg`` with
-    that noise in ``roofplanes.noise_m`` and ``roofplanes.distance_m`` the tolerance for it
-    (:func:`~gsrecon.geom.roofplanes.plane_distance`) where the crowns are taken out ahead of the roof
-    planes (``crowns_out``: a tree mask or the cloud's classes). One tolerance for the whole cloud: the
-    noise is the sensor's (or the matcher's), not a building's. Where the point rule tells the crowns from
-    the roofs, ``distance_m`` stays: a wider tolerance lets a crown's points make planes that hold them,
-    and pass the plane-support and crown-plane tests (`docs/buildings.md`); the noise is still what the
-    crown-plane test's scatter compares with."""
+    ``roofplanes.distance_m`` the tolerance for it (:func:`~gsrecon.geom.roofplanes.plane_distance`) where
+    the crowns are taken out ahead of the roof planes (``crowns_out``: a tree mask or the cloud's classes).
+    One tolerance for the whole cloud: the noise is the sensor's (or the matcher's), not a building's.
+    Where the point rule tells the crowns from the roofs, ``distance_m`` stays (the noise is still read, for
+    the report): a wider tolerance lets a crown's points make planes that hold them, and pass the
+    plane-support and crown-plane tests (`docs/buildings.md`)."""
     rp = cfg.roofplanes
     noise = rp.noise_m if rp.noise_m is not None else range_noise(thin_xy(pts, cfg.thin_cell_m)) if len(pts) else 0.0
-    tol = plane_distance(rp, noise) if crowns_out and rp.noise_factor else rp.distance_m
-    return dataclasses.replace(cfg, roofplanes=dataclasses.replace(rp, noise_m=noise, distance_m=tol)), noise
+    if not (crowns_out and rp.noise_factor):
+        return cfg, noise
+    return dataclasses.replace(cfg, roofplanes=dataclasses.replace(rp, distance_m=plane_distance(rp, noise))), noise
 
 
 def thin_xy(pts: np.ndarray, cell_m: float) -> np.ndarray:

@@ -116,16 +116,18 @@ def _without_crowns(bid, fp, z_base, pts, best: RoofModel, attempts: list, plane
 
 
 MIN_CUT_KEPT = 0.5     # a footprint cut by its crowns keeps at least this share of its area, or stays whole
+MIN_CUT_EDGE_M = 0.5   # a crown's region shares more than this length of the outline to be cut off
 
 
 def _without_crown_edges(fp, regions: list, drop: set):
-    """``fp`` without the regions of the planes ``drop`` that share a stretch of its outline (the largest
-    piece left), or None where none does, or where less than :data:`MIN_CUT_KEPT` of it would be left.
+    """``fp`` without the regions of the planes ``drop`` that share more than :data:`MIN_CUT_EDGE_M` of its
+    outline (the largest piece left), or None where none does, or where less than :data:`MIN_CUT_KEPT` of it
+    would be left.
     A crown's region inside the outline stays: the roof goes on under a crown over it."""
     import shapely
 
     outline = fp.exterior
-    edge = [poly for poly, k in regions if k in drop and poly.boundary.intersection(outline).length > 0.5]
+    edge = [poly for poly, k in regions if k in drop and poly.boundary.intersection(outline).length > MIN_CUT_EDGE_M]
     if not edge:
         return None
     rest = shapely.make_valid(fp.difference(shapely.union_all(edge)))
