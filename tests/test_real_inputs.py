@@ -329,27 +329,58 @@ def test_exif_gps_and_dji_xmp_are_read(tmp_path):
     assert utm_crs(-0.1, -33.0).to_epsg() == 32730 and utm_crs(179.9, 10).to_epsg() == 32660
 
 
+DRONE_OFFSET = np.array([465_000.0, 5_250_000.0, 400.0])     # the tiny town put near Zurich, in UTM 32N
+
+
+def lens_distorted(image: np.ndarray, K, k1: float) -> np.ndarray:
+    """``image`` (a pinhole camera ``K``) as a lens with radial distortion ``k1`` would have taken it: the
+    pixel at distorted normalised coordinates x_d shows the pinhole ray x_u with x_d = x_u (1 + k1 |x_u|^2)
+    (COLMAP's convention: pixel centres at +0.5)."""
+    import cv2
+
+    h, w = image.shape[:2]
+    f, cx, cy = K[0][0], K[0][2], K[1][2]
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64) + 0.5
+    xd, yd = (u - cx) / f, (v - cy) / f
+    xu, yu = xd.copy(), yd.copy()
+    for _ in range(20):                                   # invert the distortion by fixed-point iteration
+        s = 1 + k1 * (xu ** 2 + yu ** 2)
+        xu, yu = xd / s, yd / s
+    mx, my = (f * xu + cx - 0.5).astype(np.float32), (f * yu + cy - 0.5).astype(np.float32)
+    return cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def drone_photos(town, folder, k1: float = 0.0):
+    """The town's photos as a drone would leave them: no cameras.json, no control points, the GPS of each
+    camera centre in its EXIF (the town at ``DRONE_OFFSET``), optionally through a lens with distortion
+    ``k1``."""
+    from PIL import Image
+    from pyproj import Transformer
+
+    to_geo = Transformer.from_crs(utm_crs(8.5, 47.4), "EPSG:4326", always_xy=True)
+    cams = json.loads((town / "cameras.json").read_text())
+    folder.mkdir()
+    focal_35mm = cams["K"][0][0] / max(cams["width"], cams["height"]) * 36   # what EXIF would say
+    for im in cams["images"]:
+        x, y, z = np.asarray(im["gps"]) + DRONE_OFFSET
+        lon, lat = to_geo.transform(x, y)
+        pixels = np.asarray(Image.open(town / "images" / im["name"]))
+        if k1:
+            pixels = lens_distorted(pixels, cams["K"], k1)
+        photo_with_gps(folder / im["name"], lat, lon, z, image=Image.fromarray(pixels), focal_35mm=focal_35mm,
+                       pitch_deg=-90.0 if im["kind"] == "nadir" else -55.0)
+    return folder
+
+
 def test_sfm_of_photos_with_gps_is_placed_in_utm(tiny_town, tmp_path):
     """The tiny town's photos as a drone would leave them: no cameras.json, no control points, the GPS of
     each camera centre in its EXIF (the town put near Zurich)."""
-    from pyproj import Transformer
-
     from gsrecon.sfm import run_sfm
 
     utm = utm_crs(8.5, 47.4)
-    to_geo = Transformer.from_crs(utm, "EPSG:4326", always_xy=True)
     cams = json.loads((tiny_town / "cameras.json").read_text())
-    images = tmp_path / "photos"
-    images.mkdir()
-    from PIL import Image
-
-    offset = np.array([465_000.0, 5_250_000.0, 400.0])
-    focal_35mm = cams["K"][0][0] / max(cams["width"], cams["height"]) * 36   # what EXIF would say
-    for im in cams["images"]:
-        x, y, z = np.asarray(im["gps"]) + offset
-        lon, lat = to_geo.transform(x, y)
-        photo_with_gps(images / im["name"], lat, lon, z, image=Image.open(tiny_town / "images" / im["name"]),
-                       focal_35mm=focal_35mm, pitch_deg=-90.0 if im["kind"] == "nadir" else -55.0)
+    images = drone_photos(tiny_town, tmp_path / "photos")
+    offset = DRONE_OFFSET
     res = run_sfm(images, tmp_path / "sfm")
     info = json.loads((tmp_path / "sfm" / "sfm.json").read_text())
     geo = info["georeferencing"]
@@ -367,6 +398,61 @@ def test_sfm_of_photos_with_gps_is_placed_in_utm(tiny_town, tmp_path):
     rec, _ = load_model(tmp_path / "sfm")
     err = [np.linalg.norm(im.projection_center() - true[im.name]) for im in rec.images.values() if im.has_pose]
     assert np.median(err) < 1.0                       # the GPS noise (0.5 m) averages out
+
+
+def _surface_spread(sfm_dir, town) -> float:
+    """How far the sparse points of a georeferenced model scatter about the town's true surface: the median
+    absolute deviation of their height above the true DSM (a model placed a little high or low by the GPS
+    is not counted; one bent into a bowl or a dome is)."""
+    dsm = read_geotiff(town / "ortho" / "dsm.tif")
+    xyz = read_cloud(sfm_dir / "points.ply").xyz - DRONE_OFFSET
+    col, row, inside = dsm.grid.world_to_index(xyz[:, 0], xyz[:, 1])
+    dz = xyz[inside, 2] - dsm.array[row[inside], col[inside]]
+    dz = dz[np.isfinite(dz)]
+    return float(np.median(np.abs(dz - np.median(dz))))
+
+
+def test_photos_through_a_distorting_lens_are_calibrated_and_undistorted(tiny_town, tmp_path):
+    """A real lens distorts. The tiny town's photos through a lens with radial distortion k1 = 0.08 (10 px at
+    the corners): SfM calibrates the lens (``camera_model: auto`` is OPENCV for photos), every later stage
+    reads pinhole images undistorted from them, and the sparse points lie on the true surface. A pinhole
+    camera of the same photos bends the surface instead."""
+    from gsrecon.sfm import SfmConfig, run_sfm
+    from gsrecon.sfm.colmap import load_model
+    from gsrecon.splat.views import load_views
+
+    photos = drone_photos(tiny_town, tmp_path / "photos", k1=0.08)
+    res = run_sfm(photos, tmp_path / "auto")
+    run_sfm(photos, tmp_path / "pinhole", SfmConfig(camera_model="PINHOLE"))
+    info = json.loads((tmp_path / "auto" / "sfm.json").read_text())
+    lens = info["intrinsics"]
+    assert lens["model"] == "OPENCV" and lens["params"][4] == pytest.approx(0.08, abs=0.02)   # k1
+    und = lens["undistorted"]
+    assert und["model"] == "PINHOLE" and und["images_from"] == str(photos.resolve())
+    assert info["images_dir"] == str((tmp_path / "auto" / "images").resolve())
+    assert (tmp_path / "auto" / "sparse_distorted").is_dir() and res.timings_s["undistortion"] >= 0
+    rec, _ = load_model(tmp_path / "auto")
+    assert {c.model.name for c in rec.cameras.values()} == {"PINHOLE"}
+    name = sorted(im.name for im in rec.images.values() if im.has_pose)[0]
+    view = load_views(tmp_path / "auto", [name])[0]           # the undistorted image, at the pinhole's size
+    assert (view.width, view.height) == tuple(und["size"])
+    spread_auto = _surface_spread(tmp_path / "auto", tiny_town)
+    spread_pinhole = _surface_spread(tmp_path / "pinhole", tiny_town)
+    assert spread_auto < 0.6 * spread_pinhole, (spread_auto, spread_pinhole)
+
+
+def test_control_point_marks_in_distorted_photos_meet_their_pinhole_pixels():
+    import pycolmap
+
+    from gsrecon.sfm.gcp import pinhole_pixel
+
+    cam = pycolmap.Camera(model="OPENCV", width=4000, height=3000,
+                          params=[2300.0, 2300.0, 2000.0, 1500.0, 0.05, -0.01, 0.001, -0.002])
+    for x, y in ((0.8, 0.6), (-0.5, 0.1), (0.0, 0.0)):
+        u, v = np.asarray(cam.img_from_cam(np.array([[x, y, 1.0]])))[0][:2]     # where the lens puts that ray
+        assert pinhole_pixel(cam, u, v) == pytest.approx((2300 * x + 2000, 2300 * y + 1500), abs=1e-6)
+    pin = pycolmap.Camera(model="PINHOLE", width=400, height=300, params=[300.0, 300.0, 200.0, 150.0])
+    assert pinhole_pixel(pin, 12.5, 7.0) == (12.5, 7.0)
 
 
 def test_focal_length_is_kept_fixed_for_a_nadir_block_only():

@@ -2,6 +2,7 @@
 
     python tools/bench_real_data.py brighton [--data ../shared/data] [--run runs/brighton]
                                              [--json docs/bench/real_brighton.json]
+    python tools/bench_real_data.py lens     [--data ../shared/data] [--run runs/lens] [--json docs/bench/real_lens.json]
     python tools/bench_real_data.py swiss    [--data ../shared/data] [--run runs/swiss] [--json docs/bench/real_swiss.json]
 
 ``brighton``: ``gsrecon run --images brighton_uav/images --config configs/brighton.yaml`` (a draft fit on the
@@ -9,6 +10,10 @@ CPU), then our dense cloud against OpenDroneMap's ``model.laz`` of the same phot
 (median distance: placement), and after a similarity ICP of ours onto theirs (median distance, and the share
 of their points within 0.25 m of ours: shape and completeness). Also per step time, images registered, the
 georeferencing and the CRS of every output.
+
+``lens``: SfM of the Brighton photos with a pinhole, a one-term radial and the default (OPENCV) camera: the
+reprojection error of each, and its sparse points against OpenDroneMap's cloud after a rigid ICP (the height
+difference by distance from the site's centre: a lens left out of the model bends the surface).
 
 ``swiss``: every GeoTIFF under ``detectree_swiss/`` read; the orthophotos through ``gsrecon segment``
 unconverted, and the lidar through ``gsrecon ground``; the CRS of every output.
@@ -149,6 +154,51 @@ def brighton(data: pathlib.Path, run: pathlib.Path) -> dict:
     return res
 
 
+def sparse_against(sparse_xyz: np.ndarray, theirs_xyz: np.ndarray, bands=(0, 15, 30, 45, 80)) -> dict:
+    """Sparse points against a reference cloud: a rigid point-to-point ICP (from the median offset), then each
+    point's height above the median of the 8 nearest reference points in xy (within 0.3 m), as a whole and
+    by distance from the points' centre (``bands``, metres)."""
+    from scipy.spatial import cKDTree
+
+    from gsrecon.core.similarity import Similarity
+    from gsrecon.fusion.register import RegisterConfig, icp
+
+    _, j = cKDTree(theirs_xyz[::5]).query(sparse_xyz, workers=-1)
+    shift = np.median(theirs_xyz[::5][j] - sparse_xyz, axis=0)
+    cfg = RegisterConfig(voxel_m=0.25, icp_thresholds_m=(1.5, 0.5), icp_max_iterations=1000, expected_overlap=0.3,
+                         icp_with_scale=False, icp_method="point_to_point")
+    T, _, _ = icp(sparse_xyz, theirs_xyz, Similarity(1.0, np.eye(3), shift), cfg)
+    p = T.apply(sparse_xyz)
+    d, j = cKDTree(theirs_xyz[:, :2]).query(p[:, :2], k=8, distance_upper_bound=0.3, workers=-1)
+    ok = np.isfinite(d).all(axis=1)
+    dz = p[ok, 2] - np.median(theirs_xyz[j[ok], 2], axis=1)
+    r = np.linalg.norm(p[ok, :2] - p[ok, :2].mean(axis=0), axis=1)
+    return {"points_compared": int(ok.sum()), "abs_dz_median_m": float(np.median(np.abs(dz))),
+            "within_0.25_m": float((np.abs(dz) <= 0.25).mean()), "icp_angles_deg": list(T.angles_deg()),
+            "dz_median_by_radius_m": {f"{a}-{b}": float(np.median(dz[(r >= a) & (r < b)]))
+                                      for a, b in zip(bands, bands[1:]) if ((r >= a) & (r < b)).any()}}
+
+
+def lens(data: pathlib.Path, run: pathlib.Path) -> dict:
+    import pycolmap
+
+    from gsrecon.sfm import SfmConfig, run_sfm
+
+    theirs = read_cloud(data / "brighton_uav" / "model.laz").xyz
+    out = {}
+    for model in ("PINHOLE", "SIMPLE_RADIAL", "auto"):
+        folder = run / model.lower()
+        res = run_sfm(data / "brighton_uav" / "images", folder, SfmConfig(camera_model=model))
+        taken = folder / ("sparse_distorted" if (folder / "sparse_distorted").is_dir() else "sparse")
+        rec = pycolmap.Reconstruction(str(taken))
+        cam = next(iter(rec.cameras.values()))
+        out[model] = {"camera": cam.model.name, "params": [round(float(v), 6) for v in cam.params],
+                      "reprojection_px_mean": float(np.mean([p.error for p in rec.points3D.values()])),
+                      "registered": res.n_registered, "georef_rmse_m": res.georef_rmse_m,
+                      "vs_odm": sparse_against(read_cloud(folder / "points.ply").xyz, theirs)}
+    return out
+
+
 def swiss(data: pathlib.Path, out: pathlib.Path) -> dict:
     root = data / "detectree_swiss"
     tiffs = sorted(root.rglob("*.tif"))
@@ -188,7 +238,7 @@ def swiss(data: pathlib.Path, out: pathlib.Path) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=["brighton", "swiss"])
+    ap.add_argument("what", choices=["brighton", "lens", "swiss"])
     ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data"))
     ap.add_argument("--run", default=None, help="run folder (default runs/brighton or runs/swiss)")
     ap.add_argument("--json", default=None)
@@ -196,7 +246,7 @@ def main() -> None:
     data = pathlib.Path(args.data)
     run = pathlib.Path(args.run or ROOT / "runs" / args.what).resolve()
     t0 = time.perf_counter()
-    res = brighton(data, run) if args.what == "brighton" else swiss(data, run)
+    res = {"brighton": brighton, "lens": lens, "swiss": swiss}[args.what](data, run)
     res = {"what": args.what, **machine(), "wall_s": round(time.perf_counter() - t0, 1), **res}
     text = json.dumps(res, indent=1)
     print(text)

@@ -6,10 +6,19 @@ own EXIF/XMP GPS, projected to the UTM zone of the site (or ``crs``). ``sfm.json
 how the model was placed; a model nothing placed carries :data:`~gsrecon.core.crs.SFM_ARBITRARY`, which
 the metric stages refuse.
 
+The camera: photos are self-calibrated with COLMAP's ``OPENCV`` model (focal length, radial k1, k2 and
+tangential p1, p2; ``camera_model: auto``), as real lenses need. In a nadir block an unmodelled distortion
+does not show in the reprojection errors: bundle adjustment bends the surface instead (a bowl or a dome
+of decimetres to metres across the site). A camera with distortion is then undistorted
+(``pycolmap.undistort_images``): ``sparse/`` and ``images/`` become the pinhole model and images every
+later stage reads (the splatting is pinhole), and ``sparse_distorted/`` keeps the model of the photos as
+taken. With ``cameras.json`` (known intrinsics, the synthetic town) the camera is ``PINHOLE``.
+
 Outputs in ``out/``: ``sparse/`` (COLMAP binary model: cameras, images with their 2D keypoints
 and the 3D point each observes, points), ``points.ply`` (sparse points, colour, reprojection
-error, track length), ``sfm.json`` (summary, georeferencing residuals, other models). The folder
-is written to a temporary sibling and renamed at the end, so a failed run leaves nothing behind.
+error, track length), ``sfm.json`` (summary, georeferencing residuals, other models), and for a
+camera with distortion ``images/`` and ``sparse_distorted/``. The folder is written to a temporary
+sibling and renamed at the end, so a failed run leaves nothing behind.
 """
 
 from __future__ import annotations
@@ -46,7 +55,8 @@ class SfmError(GsreconError):
 
 @dataclasses.dataclass(frozen=True)
 class SfmConfig:
-    camera_model: Literal["PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "OPENCV"] = "PINHOLE"
+    # auto: OPENCV (self-calibrated distortion, then undistorted images) for photos, PINHOLE with cameras.json
+    camera_model: Literal["auto", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "OPENCV"] = "auto"
     max_image_size_px: int = 1600          # SIFT works on images down-sampled to this size
     max_features: int = 8192
     matcher: Literal["auto", "exhaustive", "sequential"] = "auto"
@@ -194,6 +204,37 @@ def _camera_params(model: str, f: float, width: int, height: int) -> tuple:
             "OPENCV": (f, f, cx, cy, 0.0, 0.0, 0.0, 0.0)}[model]
 
 
+PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
+
+
+def camera_model(cfg: SfmConfig, known: dict | None) -> str:
+    """The COLMAP camera model SfM uses: ``cfg.camera_model``, or for ``auto`` PINHOLE where ``cameras.json``
+    gives the intrinsics (and they are used), else OPENCV."""
+    if cfg.camera_model != "auto":
+        return cfg.camera_model
+    return "PINHOLE" if known is not None and cfg.use_known_intrinsics else "OPENCV"
+
+
+def _undistort(rec, images_dir: pathlib.Path, work: pathlib.Path):
+    """The pinhole model and images of ``rec`` (a camera with distortion): ``work/images`` and the model
+    returned (written by the caller to ``sparse/``), the model as taken in ``work/sparse_distorted``.
+    COLMAP's undistorter crops each image to the pixels every ray of the new camera sees (no blank border)."""
+    import pycolmap
+
+    rec.write(str(_mkdir(work / "sparse_distorted")))
+    tmp = work / "undistort"
+    pycolmap.undistort_images(str(tmp), str(work / "sparse_distorted"), str(images_dir), num_threads=num_threads())
+    (tmp / "images").rename(work / "images")
+    out = pycolmap.Reconstruction(str(tmp / "sparse"))
+    shutil.rmtree(tmp)
+    return out
+
+
+def _mkdir(path: pathlib.Path) -> pathlib.Path:
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
 def _focal_prior(photos: list[Photo], cfg: SfmConfig) -> tuple[float | None, bool, str | None]:
     """The focal length (pixels) the photos' EXIF gives, whether bundle adjustment keeps it fixed, and why.
 
@@ -232,6 +273,7 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
     if cfg.known_poses and known is None:
         raise InputDataError(f"--known-poses needs {images_dir.parent / 'cameras.json'} with poses")
     focal_prior, focal_fixed, focal_why = _focal_prior(photos, cfg) if known is None else (None, False, None)
+    model = camera_model(cfg, known)
     timings = {}
     out.parent.mkdir(parents=True, exist_ok=True)
     work = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
@@ -239,13 +281,12 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
         db = work / "database.db"
         t = time.perf_counter()
         reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = cfg.camera_model
-        if known is not None and cfg.use_known_intrinsics and cfg.camera_model == "PINHOLE":
+        reader.camera_model = model
+        if known is not None and cfg.use_known_intrinsics and model == "PINHOLE":
             K = np.asarray(known["K"])
             reader.camera_params = ",".join(str(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
         elif focal_prior is not None:
-            reader.camera_params = ",".join(str(v) for v in _camera_params(cfg.camera_model, focal_prior, width,
-                                                                         height))
+            reader.camera_params = ",".join(str(v) for v in _camera_params(model, focal_prior, width, height))
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.num_threads = num_threads()
         extraction.max_image_size = cfg.max_image_size_px
@@ -273,7 +314,7 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
             opts = pycolmap.IncrementalPipelineOptions()
             opts.num_threads = num_threads()
             opts.random_seed = cfg.seed
-            if known is not None and cfg.use_known_intrinsics and cfg.camera_model == "PINHOLE":
+            if known is not None and cfg.use_known_intrinsics and model == "PINHOLE":
                 opts.ba_refine_focal_length = False
                 opts.ba_refine_principal_point = False
             elif focal_fixed:
@@ -312,11 +353,20 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
             log.warning("the model is placed in the control points' or cameras' frame, but that frame names no "
                         "CRS: outputs will carry none")
         georef["crs"] = crs_label(crs)
-        sparse = work / "sparse"
-        sparse.mkdir()
-        rec.write(str(sparse))
+        images_used = images_dir.resolve()
+        if rec.cameras[next(iter(rec.cameras))].model.name not in PINHOLE_MODELS:
+            t = time.perf_counter()
+            rec = _undistort(rec, images_dir, work)
+            timings["undistortion"] = round(time.perf_counter() - t, 2)
+            images_used = out.resolve() / "images"
+            cam = next(iter(rec.cameras.values()))
+            intrinsics["undistorted"] = {"model": cam.model.name, "params": [round(float(v), 6) for v in cam.params],
+                                         "size": [cam.width, cam.height], "images_from": str(images_dir.resolve())}
+            log.info("undistorted the %d registered images to a %dx%d pinhole camera (%s)", n_reg, cam.width,
+                     cam.height, images_used)
+        rec.write(str(_mkdir(work / "sparse")))
         write_ply(work / "points.ply", dataclasses.replace(sparse_cloud(rec), crs=crs))
-        info = {"images_dir": str(images_dir.resolve()), "n_images": len(paths), "n_registered": n_reg, "n_points": rec.num_points3D(),
+        info = {"images_dir": str(images_used), "n_images": len(paths), "n_registered": n_reg, "n_points": rec.num_points3D(),
                 "image_size": [width, height], "georeferenced": georeferenced, "georef_rmse_m": georef_rmse,
                 "crs": crs_text(crs), "georeferencing": georef, "skipped_images": skipped,
                 "photos": {"with_gps": sum(ph.has_gps for ph in photos), "camera": photos[0].model,

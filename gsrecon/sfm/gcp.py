@@ -1,9 +1,10 @@
 """Ground control points for absolute orientation: :func:`triangulate_gcps` places each target of a
 ``gcp_list.txt`` (read by :mod:`gsrecon.core.io.gcps`) in the model frame from its observations in the
-registered images (linear triangulation, then observations more than ``max_error_px`` off are dropped and
-it is triangulated again); :func:`gcp_similarity` fits the 7-parameter similarity from model to survey with
-the one solver of :mod:`gsrecon.core.similarity`, and measures each target left out of the fit (the honest
-check of how well the model is placed: the fit's own residuals flatter it).
+registered images (a mark in a photo with lens distortion moved to its pinhole pixel; linear triangulation,
+then observations more than ``max_error_px`` off are dropped and it is triangulated again);
+:func:`gcp_similarity` fits the 7-parameter similarity from model to survey with the one solver of
+:mod:`gsrecon.core.similarity`, and measures each target left out of the fit (the honest check of how well
+the model is placed: the fit's own residuals flatter it).
 """
 
 from __future__ import annotations
@@ -17,14 +18,25 @@ from gsrecon.core.io.gcps import ControlPoint
 from gsrecon.core.similarity import solve_similarity
 
 
-def _projections(rec) -> dict[str, np.ndarray]:
-    """3x4 projection matrix (pixels, COLMAP's convention) of each registered image, by name."""
+def _projections(rec) -> dict[str, tuple[np.ndarray, object]]:
+    """The 3x4 pinhole projection matrix (pixels, COLMAP's convention) and the camera of each registered
+    image, by name."""
     out = {}
     for im in rec.images.values():
         if im.has_pose:
-            K = rec.cameras[im.camera_id].calibration_matrix()
-            out[im.name] = K @ im.cam_from_world().matrix()[:3, :4]
+            cam = rec.cameras[im.camera_id]
+            out[im.name] = (cam.calibration_matrix() @ im.cam_from_world().matrix()[:3, :4], cam)
     return out
+
+
+def pinhole_pixel(cam, u: float, v: float) -> tuple[float, float]:
+    """A pixel of a photo taken with ``cam`` where its pinhole camera (the same focal length and principal
+    point, no distortion) sees that ray; the pixel itself for a pinhole camera."""
+    if cam.model.name in ("PINHOLE", "SIMPLE_PINHOLE"):
+        return u, v
+    x, y = np.asarray(cam.cam_from_img(np.array([[u, v]], dtype=np.float64)))[0][:2]
+    K = cam.calibration_matrix()
+    return float(K[0, 0] * x + K[0, 1] * y + K[0, 2]), float(K[1, 1] * y + K[1, 2])
 
 
 def triangulate(P: list[np.ndarray], uv: np.ndarray) -> np.ndarray:
@@ -61,7 +73,7 @@ def triangulate_gcps(rec, points: dict[str, ControlPoint], *, max_error_px: floa
     proj = _projections(rec)
     placed, skipped = [], {}
     for cp in points.values():
-        obs = [(proj[name], (u, v)) for name, u, v in cp.observations if name in proj]
+        obs = [(proj[name][0], pinhole_pixel(proj[name][1], u, v)) for name, u, v in cp.observations if name in proj]
         if len(obs) < min_views:
             skipped[cp.name] = f"seen in {len(obs)} registered image(s), {min_views} needed"
             continue
