@@ -13,7 +13,7 @@ from gsrecon.core.frames import look_at, pixel_rays
 from gsrecon.core.errors import ConfigError
 from gsrecon.splat.config import PropagationConfig
 from gsrecon.splat.gaussians import View
-from gsrecon.splat.propagation import _Scorer, nearest_sources, new_gaussians, propagate
+from gsrecon.splat.propagation import _Scorer, aggregate_cost, covering_sources, nearest_sources, new_gaussians, propagate
 
 W, H, F = 64, 48, 80.0
 K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
@@ -117,6 +117,49 @@ def test_nearest_sources_by_camera_centre(scene):
     ref, _, sources = scene
     far = render((6.0, 0.0, 10.0))[0]
     assert [v.name for v in nearest_sources(ref, [far] + sources + [ref], 3)] == [v.name for v in sources]
+
+
+def test_covering_sources_are_the_views_that_see_the_surface_not_the_nearest_centres(scene):
+    """A camera beside the reference but turned away (an oblique of a mixed flight) is the nearest centre and sees
+    none of the reference's surface: the covering choice leaves it out for views that see the surface."""
+    ref, depth, sources = scene
+    vm = look_at((0.3, 0.0, 10.0), (40.0, 0.0, 0.0), up=(0.0, 0.0, 1.0))
+    turned = View("turned", sources[0].image, torch.tensor(vm, dtype=torch.float32), sources[0].K)
+    far = render((6.0, 0.0, 10.0))[0]
+    views = [ref, far, turned] + sources
+    alpha = torch.ones(H, W, 1)
+    assert "turned" in [v.name for v in nearest_sources(ref, views, 3)]
+    chosen = covering_sources(ref, views, 3, depth[..., None], alpha, times=2)
+    assert sorted(v.name for v in chosen) == sorted(v.name for v in sources)
+    # nothing rendered: the nearest centres
+    empty = covering_sources(ref, views, 3, depth[..., None], torch.zeros(H, W, 1))
+    assert [v.name for v in empty] == [v.name for v in nearest_sources(ref, views, 3)]
+
+
+def test_cost_of_the_best_sources_leaves_out_a_source_that_does_not_see_the_patch():
+    ncc = torch.tensor([[0.9, 0.2], [-1.0, 0.3], [0.8, 0.1]])
+    assert torch.allclose(aggregate_cost(ncc), 1 - ncc.mean(0))
+    assert torch.allclose(aggregate_cost(ncc, 3), 1 - ncc.mean(0))
+    assert torch.allclose(aggregate_cost(ncc, 2), torch.tensor([1 - 0.85, 1 - 0.25]))
+    with pytest.raises(ConfigError, match="cost_sources"):
+        PropagationConfig(n_sources=3, cost_sources=4)
+
+
+def test_best_sources_cost_recovers_the_plane_where_one_source_sees_another_surface(scene):
+    """A source that sees something else at a pixel (an occluder, a moving car) scores it by chance: averaged in,
+    it pulls the plane off; the best two of three leave it out."""
+    ref, depth, sources = scene
+    other = lambda x, y: 0.5 + 0.4 * np.sin(5.0 * x * y)
+    wrong = render((0.0, -1.5, 10.0), other)[0]
+    z0, n0, alpha = noisy_start(depth)
+    inner = torch.zeros(H, W, dtype=torch.bool)
+    inner[14:-14, 14:-14] = True
+    errs = {}
+    for best in (0, 2):
+        cfg = PropagationConfig(interval=1, passes=3, n_sources=3, min_consistent=2, cost_sources=best)
+        p = propagate(ref, z0, n0, alpha, sources[:2] + [wrong], cfg, torch.Generator().manual_seed(0))
+        errs[best] = float(((p.depth - depth).abs() / depth)[inner].median())
+    assert errs[2] < 0.004 and errs[2] < errs[0]
 
 
 def test_search_seen_skips_pixels_too_few_sources_see_and_matches_the_full_search(scene, monkeypatch):

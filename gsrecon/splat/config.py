@@ -54,6 +54,7 @@ class PropagationConfig:
     perturb_depth_ratio: float = 0.02
     ncc_min: float = 0.6
     min_consistent: int = 2
+    cost_sources: int = 0             # a plane's cost: 1 - mean NCC of its best this many sources (0: all)
     rel_depth_threshold: float = 0.02
     max_new: int = 4000               # new Gaussians per propagation
     new_opacity: float = 0.3
@@ -65,6 +66,9 @@ class PropagationConfig:
             raise ConfigError(f"propagation.search must be one of {', '.join(SEARCHES)}, got {self.search!r}")
         if self.min_consistent > self.n_sources:
             raise ConfigError("propagation.min_consistent cannot exceed n_sources")
+        if not 0 <= self.cost_sources <= self.n_sources:
+            raise ConfigError(f"propagation.cost_sources must be in 0..n_sources ({self.n_sources}), got "
+                              f"{self.cost_sources}")
 
 
 
@@ -146,6 +150,10 @@ class ExportConfig:
     n_sources: int = 3                # views each depth map's planes are scored against (propagation.n_sources;
                                       # two of them must agree, propagation.min_consistent)
     search: str = "seen"              # propagation.search of the depth maps ("all": every pixel)
+    sources: Literal["nearest", "covering"] = "nearest"  # the n_sources (and n_neighbours) views of each
+                                      # depth map: nearest camera centres, or covering its surface twice
+                                      # (gsrecon.splat.propagation.covering_sources)
+    cost_sources: int = 0             # propagation.cost_sources of the depth maps (0: the mean over all)
     crop: bool = True                 # keep each block's core box only
     crop_margin_m: float | None = 2.0  # crop: propagate only where the rendered surface lies within this of
                                       # the box, or nothing was rendered (None: everywhere)
@@ -166,6 +174,10 @@ class ExportConfig:
             raise ConfigError(f"export.crop_margin_m must be >= 0 or null, got {self.crop_margin_m}")
         if self.workers < 1:
             raise ConfigError(f"export.workers must be at least 1, got {self.workers}")
+        if self.sources not in ("nearest", "covering"):
+            raise ConfigError(f"export.sources must be nearest or covering, got {self.sources!r}")
+        if not 0 <= self.cost_sources <= self.n_sources:
+            raise ConfigError(f"export.cost_sources must be in 0..n_sources ({self.n_sources}), got {self.cost_sources}")
         if self.n_sources < 2:
             raise ConfigError(f"export.n_sources must be at least 2 (two views must agree), got {self.n_sources}")
         if self.downscale < 0 or self.passes < 1:

@@ -43,7 +43,7 @@ from gsrecon.splat.config import ExportConfig, OrthoConfig, PropagationConfig
 from gsrecon.splat.device import resolve_device
 from gsrecon.splat.losses import depth_to_points, expected_depth
 from gsrecon.splat.projection import quat_to_rotmat
-from gsrecon.splat.propagation import nearest_sources, propagate
+from gsrecon.splat.propagation import covering_sources, nearest_sources, propagate
 from gsrecon.splat.rasterizer import rasterize
 from gsrecon.splat.views import load_views
 
@@ -127,19 +127,28 @@ def depth_points(g, views, cfg: ExportConfig, box=None) -> PointCloud:
     once in all, not once per block."""
     import torch
 
-    pc = PropagationConfig(passes=cfg.passes, search=cfg.search, n_sources=cfg.n_sources)
+    pc = PropagationConfig(passes=cfg.passes, search=cfg.search, n_sources=cfg.n_sources,
+                           cost_sources=cfg.cost_sources)
     gen = torch.Generator().manual_seed(cfg.seed)
-    maps = []
+    maps, neighbours = [], []
     dev = resolve_device(cfg.device)
     g = g.to(dev)
     views = [v.to(dev) for v in views]
+
+    def sources(v, k, d, alpha, times):
+        if cfg.sources == "covering":
+            return covering_sources(v, views, k, d, alpha, times=times)
+        return nearest_sources(v, views, k)
+
     with torch.no_grad():
         for v in progress(views, desc="depth maps", unit="view"):
             r = g.render(v)
             d = expected_depth(r.depth, r.alpha)
             region = None if box is None else box_region(d, r.alpha, v, box, cfg.crop_margin_m)
-            p = propagate(v, d, r.normal, r.alpha, nearest_sources(v, views, pc.n_sources), pc, gen, region)
+            p = propagate(v, d, r.normal, r.alpha, sources(v, pc.n_sources, d, r.alpha, pc.min_consistent), pc,
+                          gen, region)
             maps.append((p.depth, p.normal @ v.viewmat[:3, :3], p.valid))
+            neighbours.append(sources(v, cfg.n_neighbours, d, r.alpha, cfg.min_views))
         index = {v.name: k for k, v in enumerate(views)}
         xyz, nrm, rgb = [], [], []
         for i, v in enumerate(views):
@@ -152,7 +161,7 @@ def depth_points(g, views, cfg: ExportConfig, box=None) -> PointCloud:
             P = depth_to_points(depth[..., None], v.K)[on]
             X = (P - v.viewmat[:3, 3]) @ v.viewmat[:3, :3]                  # camera -> world
             agree = torch.zeros(len(X), dtype=torch.int64, device=dev)
-            for s in nearest_sources(v, views, cfg.n_neighbours):
+            for s in neighbours[i]:
                 j = index[s.name]
                 c = X @ s.viewmat[:3, :3].T + s.viewmat[:3, 3]
                 z = c[:, 2]

@@ -9,7 +9,8 @@ into each source view by the plane homography
 
     H = K_s (R - t n^T / d) K_r^-1,   (R, t) = source-from-reference,
 
-cost = 1 - NCC averaged over the sources. Multi-view check: a propagated pixel is kept when at
+cost = 1 - NCC averaged over the sources (or over the best ``cost_sources`` of them,
+:func:`aggregate_cost`). Multi-view check: a propagated pixel is kept when at
 least ``min_consistent`` sources agree (NCC above ``ncc_min``). Pixels whose kept propagated
 depth differs from the rendered depth by more than ``rel_depth_threshold`` (or where nothing was
 rendered) are back-projected and become new Gaussians (:func:`new_gaussians`). The propagated
@@ -49,10 +50,44 @@ def pixel_grid(h: int, w: int, device=None) -> torch.Tensor:
 
 
 def nearest_sources(ref: View, views: list[View], k: int) -> list[View]:
+    """The ``k`` other views whose camera centres are nearest ``ref``'s."""
     c = ref.center
     others = [v for v in views if v.name != ref.name]
     others.sort(key=lambda v: float((v.center - c).norm()))
     return others[:k]
+
+
+def covering_sources(ref: View, views: list[View], k: int, depth: torch.Tensor, alpha: torch.Tensor, *,
+                     times: int = 2, stride: int = 8) -> list[View]:
+    """The ``k`` other views that see most of ``ref``'s rendered surface (``depth`` [H, W, 1], alpha-normalised;
+    ``alpha`` [H, W, 1]) ``times`` times over: chosen greedily, each adding the most surface points (every
+    ``stride``-th pixel) seen by fewer than ``times`` of those chosen before; ties, and a view with nothing
+    rendered, by camera-centre distance (:func:`nearest_sources`). Where a pixel is kept only when
+    ``times`` sources agree on it, the nearest centres alone often leave the image's borders seen by one:
+    in a flight block the nearest views lie along the strip, and the neighbouring strip's edge is left out."""
+    order = nearest_sources(ref, views, len(views))
+    on = (alpha[::stride, ::stride, 0] > 0.5) & (depth[::stride, ::stride, 0] > 0)
+    if not on.any() or len(order) <= k:
+        return order[:k]
+    H, W = ref.height, ref.width
+    rays = pixel_grid(H, W, depth.device)[::stride, ::stride][on] @ torch.linalg.inv(ref.K).T
+    R, t = ref.viewmat[:3, :3], ref.viewmat[:3, 3]
+    X = (rays * depth[::stride, ::stride][on] - t) @ R                      # camera -> world
+    seen = []
+    for s in order:
+        c = X @ s.viewmat[:3, :3].T + s.viewmat[:3, 3]
+        uv = c @ s.K.T
+        z = uv[:, 2].clamp_min(1e-6)
+        seen.append((c[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < s.width * z) & (uv[:, 1] >= 0)
+                    & (uv[:, 1] < s.height * z))
+    count = torch.zeros(len(X), dtype=torch.long, device=X.device)
+    chosen: list[int] = []
+    for _ in range(k):
+        gain = [-1 if i in chosen else int((seen[i] & (count < times)).sum()) for i in range(len(order))]
+        best = max(range(len(order)), key=lambda i: (gain[i], -i))           # the nearer view on a tie
+        chosen.append(best)
+        count += seen[best].long()
+    return [order[i] for i in chosen]
 
 
 def plane_depth(n: torch.Tensor, d: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
@@ -160,6 +195,15 @@ class _Scorer:
         return torch.stack(out)
 
 
+def aggregate_cost(ncc: torch.Tensor, best: int = 0) -> torch.Tensor:
+    """A plane's cost [M] from its per-source NCC [S, M]: 1 - the mean NCC of the ``best`` highest sources
+    (0 or >= S: of all of them). With ``best`` = the sources a pixel must agree with, a source that does not
+    see the patch (NCC -1) no longer pulls down a plane the others confirm."""
+    if 0 < best < ncc.shape[0]:
+        ncc = ncc.topk(best, dim=0).values
+    return 1 - ncc.mean(0)
+
+
 def _safe(d: torch.Tensor) -> torch.Tensor:
     return torch.where(d.abs() > 1e-6, d, torch.full_like(d, -1e-6))
 
@@ -213,7 +257,7 @@ def propagate(ref: View, depth: torch.Tensor, normal_world: torch.Tensor, alpha:
             ncc = scorer.costs(pix, nn, dd, a, aa)
         else:
             ncc = scorer.costs(pix[sel], nn[sel], dd[sel], a[sel], aa[sel])
-        return 1 - ncc.mean(0), ncc
+        return aggregate_cost(ncc, cfg.cost_sources), ncc
 
     inside = None if region is None else region.reshape(-1)
     act = None if region is None else torch.nonzero(inside).squeeze(1)
@@ -278,7 +322,7 @@ def propagate(ref: View, depth: torch.Tensor, normal_world: torch.Tensor, alpha:
                 else:
                     cn, cd = cn[at], cd[at]
                     p_s, an_s, aan_s, r_s, c_s = pix_s[at], a_s[at], aa_s[at], rays_s[at], cost_s[at]
-                c_cost = 1 - scorer.costs(p_s, cn, cd, an_s, aan_s).mean(0)
+                c_cost = aggregate_cost(scorer.costs(p_s, cn, cd, an_s, aan_s), cfg.cost_sources)
                 better = (c_cost < c_s) & (plane_depth(cn, cd, r_s) > 0)
                 kb = torch.nonzero(better).squeeze(1) if at is None else at[better]
                 n_s[kb] = cn[better]
