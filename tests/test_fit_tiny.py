@@ -204,7 +204,7 @@ def test_depth_export_is_multi_view_consistent_and_beats_the_centres(fitted, tin
     # scored against two source views instead of three, both must agree: fewer pixels propagate to valid depths
     two = export_dense(out, tmp_path / "two.ply", ExportConfig(source="depth", downscale=4, passes=1, n_sources=2))
     assert 0 < two.n_points < depth.n_points
-    with pytest.raises(ConfigError, match="export.n_sources"):
+    with pytest.raises(ConfigError, match="export.min_consistent"):
         ExportConfig(n_sources=1)
     assert centres.n_points > 0
     mc = cloud_metrics(read_ply(tmp_path / "c.ply").xyz, gt, (0.5,))
@@ -241,3 +241,20 @@ def test_depth_export_searches_each_block_near_its_box_and_keeps_its_points(fitt
     assert m_box.completeness_mean_m <= m_all.completeness_mean_m + 0.005
     with pytest.raises(ConfigError, match="crop_margin_m"):
         ExportConfig(crop_margin_m=-1.0)
+
+
+def test_sources_covering_the_view_with_the_best_two_keep_more_of_the_surface(fitted, tiny_town, tmp_path):
+    """The default sources (chosen by the surface they see twice, a plane scored by its best two of four) against
+    the nearest three camera centres with the mean over the three."""
+    from gsrecon.eval.cloud import cloud_metrics
+
+    out, _ = fitted
+    gt = read_ply(tiny_town / "gt/surface.ply").xyz
+    m = {}
+    for name, cfg in {"nearest": ExportConfig(downscale=4, passes=1, sources="nearest", n_sources=3, cost_sources=0),
+                      "covering": ExportConfig(downscale=4, passes=1, sources="covering", n_sources=4, cost_sources=2)}.items():
+        export_dense(out, tmp_path / f"{name}.ply", cfg)
+        m[name] = cloud_metrics(read_ply(tmp_path / f"{name}.ply").xyz, gt, (0.5,))
+    near, cover = m["nearest"], m["covering"]
+    print("recall", near.recall[0.5], cover.recall[0.5], "precision", near.precision[0.5], cover.precision[0.5])
+    assert cover.recall[0.5] > near.recall[0.5] and cover.fscore[0.5] > near.fscore[0.5]

@@ -147,13 +147,15 @@ class ExportConfig:
     downscale: int = 0                # depth maps from the images down-sampled so; 0 = auto: twice the
                                       # training resolution (half its down-sampling), at most full
     passes: int = 3                   # red-black propagation passes per depth map
-    n_sources: int = 3                # views each depth map's planes are scored against (propagation.n_sources;
-                                      # two of them must agree, propagation.min_consistent)
+    n_sources: int = 4                # views each depth map's planes are scored against (propagation.n_sources)
+    min_consistent: int = 2           # ... of which this many must confirm a pixel (propagation.min_consistent)
     search: str = "seen"              # propagation.search of the depth maps ("all": every pixel)
-    sources: Literal["nearest", "covering"] = "nearest"  # the n_sources (and n_neighbours) views of each
-                                      # depth map: nearest camera centres, or covering its surface twice
-                                      # (gsrecon.splat.propagation.covering_sources)
-    cost_sources: int = 0             # propagation.cost_sources of the depth maps (0: the mean over all)
+    sources: Literal["nearest", "covering"] = "covering"  # the n_sources (and n_neighbours) views of each
+                                      # depth map: those that see its rendered surface min_consistent (and
+                                      # min_views) times over (gsrecon.splat.propagation.covering_sources), or
+                                      # the nearest camera centres
+    cost_sources: int = 2             # a plane's cost from its best this many sources (propagation.cost_sources;
+                                      # 0: the mean over all)
     crop: bool = True                 # keep each block's core box only
     crop_margin_m: float | None = 2.0  # crop: propagate only where the rendered surface lies within this of
                                       # the box, or nothing was rendered (None: everywhere)
@@ -178,8 +180,9 @@ class ExportConfig:
             raise ConfigError(f"export.sources must be nearest or covering, got {self.sources!r}")
         if not 0 <= self.cost_sources <= self.n_sources:
             raise ConfigError(f"export.cost_sources must be in 0..n_sources ({self.n_sources}), got {self.cost_sources}")
-        if self.n_sources < 2:
-            raise ConfigError(f"export.n_sources must be at least 2 (two views must agree), got {self.n_sources}")
+        if not 1 <= self.min_consistent <= self.n_sources:
+            raise ConfigError(f"export.min_consistent must be in 1..n_sources ({self.n_sources}), got "
+                              f"{self.min_consistent}")
         if self.downscale < 0 or self.passes < 1:
             raise ConfigError(f"export: downscale >= 0 (0 = auto) and passes >= 1 required, got "
                               f"{self.downscale}, {self.passes}")

@@ -128,7 +128,7 @@ def depth_points(g, views, cfg: ExportConfig, box=None) -> PointCloud:
     import torch
 
     pc = PropagationConfig(passes=cfg.passes, search=cfg.search, n_sources=cfg.n_sources,
-                           cost_sources=cfg.cost_sources)
+                           min_consistent=cfg.min_consistent, cost_sources=cfg.cost_sources)
     gen = torch.Generator().manual_seed(cfg.seed)
     maps, neighbours = [], []
     dev = resolve_device(cfg.device)
