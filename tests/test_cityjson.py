@@ -153,3 +153,15 @@ def test_a_vertex_splitting_a_shared_edge_leaves_the_shell_closed():
     assert check_solid(solid) == []
     mesh = solid_to_trimesh(solid)
     assert mesh.is_watertight and mesh.volume == pytest.approx(150.0, rel=1e-4)
+
+
+def test_a_file_without_buildings_reads_as_none_and_the_wind_case_refuses_it(tmp_path):
+    """A site where the buildings stage found nothing (a beach) writes a CityJSON with no vertices."""
+    from gsrecon.cfd.geometry import load_geometry
+    from gsrecon.core.errors import InputDataError
+
+    path = tmp_path / "buildings.city.json"
+    write_cityjson(path, [])
+    assert read_cityjson(path) == []
+    with pytest.raises(InputDataError, match="no building"):
+        load_geometry(path)

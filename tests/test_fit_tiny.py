@@ -201,7 +201,7 @@ def test_depth_export_is_multi_view_consistent_and_beats_the_centres(fitted, tin
     loose = export_dense(out, tmp_path / "l.ply", ExportConfig(source="depth", downscale=4, passes=1,
                                                                consistency_rel=0.05))
     assert loose.n_points > depth.n_points > strict.n_points > 1000     # the consistency check removes points
-    # scored against two source views instead of three, both must agree: fewer pixels propagate to valid depths
+    # scored against two source views instead of four, both must agree: fewer pixels propagate to valid depths
     two = export_dense(out, tmp_path / "two.ply", ExportConfig(source="depth", downscale=4, passes=1, n_sources=2))
     assert 0 < two.n_points < depth.n_points
     with pytest.raises(ConfigError, match="export.min_consistent"):

@@ -571,3 +571,24 @@ def test_crs_flag_assigns_a_missing_crs_and_reprojects_a_different_one(tmp_path,
     (ux, uy, _), = transform_points([[cx, cy, 0.0]], parse_crs(LV95), parse_crs("EPSG:32632"))
     col, row, inside = w.grid.world_to_index(ux, uy)
     assert inside and np.abs(w.array[row, col].astype(int) - r.array[100, 150]).max() <= 25
+
+
+def test_the_wind_case_is_skipped_where_the_buildings_step_made_no_solid(tmp_path):
+    """A site without buildings (a beach): the buildings step writes an empty model, and the wind case, with
+    nothing to flow around, is skipped with the reason instead of failing."""
+    import dataclasses
+
+    from gsrecon.core.workspace import Workspace
+    from gsrecon.pipeline import RunConfig
+    from gsrecon.pipeline.run import RunContext, _cfd_skip
+
+    lidar = lidar_file(tmp_path / "survey.laz", n=100)
+    cfg = RunConfig()
+    cfg = dataclasses.replace(cfg, input=dataclasses.replace(cfg.input, lidar=str(lidar)))
+    ws = Workspace(tmp_path / "run")
+    ctx = RunContext(cfg, ws)
+    assert _cfd_skip(ctx) is None                                   # no buildings step run yet: it applies
+    for valid, reason in ((0, "the buildings step made no valid building solid (7 candidates)"), (3, None)):
+        with ws.stage("buildings", {"valid": valid}) as st:
+            st.summary.update({"models": valid, "valid": valid, "candidates": 7})
+        assert _cfd_skip(ctx) == reason

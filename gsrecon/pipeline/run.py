@@ -225,6 +225,18 @@ def _cfd_source(ctx: RunContext) -> tuple[str, str] | None:
     return None
 
 
+def _cfd_skip(ctx: RunContext) -> str | None:
+    """Why the wind case does not apply: no buildings step, or one that made no valid solid (a site without
+    buildings: there is nothing for the wind to flow around)."""
+    source = _cfd_source(ctx)
+    if source is None:
+        return "no buildings step in this run"
+    summary = (ctx.ws.manifest(source[0]) or {}).get("summary", {})
+    if summary.get("valid", summary.get("models")) == 0:
+        return f"the {source[0]} step made no valid building solid ({summary.get('candidates', 0)} candidates)"
+    return None
+
+
 def _cfd_files(ctx: RunContext) -> dict:
     """The buildings and their DTM; the tree crowns: the synthetic town's true ones (as the lidar's buildings
     take its true tree mask), else the segmented mask's with the ground step's DSM; the synthetic station year for the comfort at the points, and the orthophoto its
@@ -304,7 +316,7 @@ STEPS: list[Step] = [
          inputs=lambda ctx: {**_fusion_files(ctx), "crs": ctx.cfg.input.crs}, hashed=_fusion_files,
          score=scores.score_fusion),
     Step("cfd", "cfd", "urban wind around the buildings (an OpenFOAM case per wind direction, solved)", "cfd",
-         skip=lambda ctx: None if _cfd_source(ctx) else "no buildings step in this run",
+         skip=_cfd_skip,
          inputs=lambda ctx: _cfd_files(ctx), hashed=lambda ctx: _cfd_files(ctx)),
     # the run seen: made again whenever the run's table changed (every run; they take seconds)
     Step("viewer", "viewer", "web viewer of the run (CesiumJS, offline)", "viewer",

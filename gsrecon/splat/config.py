@@ -178,11 +178,11 @@ class ExportConfig:
             raise ConfigError(f"export.workers must be at least 1, got {self.workers}")
         if self.sources not in ("nearest", "covering"):
             raise ConfigError(f"export.sources must be nearest or covering, got {self.sources!r}")
-        if not 0 <= self.cost_sources <= self.n_sources:
-            raise ConfigError(f"export.cost_sources must be in 0..n_sources ({self.n_sources}), got {self.cost_sources}")
         if not 1 <= self.min_consistent <= self.n_sources:
             raise ConfigError(f"export.min_consistent must be in 1..n_sources ({self.n_sources}), got "
                               f"{self.min_consistent}")
+        if not 0 <= self.cost_sources <= self.n_sources:
+            raise ConfigError(f"export.cost_sources must be in 0..n_sources ({self.n_sources}), got {self.cost_sources}")
         if self.downscale < 0 or self.passes < 1:
             raise ConfigError(f"export: downscale >= 0 (0 = auto) and passes >= 1 required, got "
                               f"{self.downscale}, {self.passes}")

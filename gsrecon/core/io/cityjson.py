@@ -212,7 +212,8 @@ def read_cityjson(path) -> list[BuildingSolid]:
     if doc.get("type") != "CityJSON":
         raise InputDataError(f"{path}: not a CityJSON file (type is {doc.get('type')!r})")
     tr = doc.get("transform", {"scale": [1, 1, 1], "translate": [0, 0, 0]})
-    verts = np.asarray(doc["vertices"], dtype=np.float64) * np.asarray(tr["scale"]) + np.asarray(tr["translate"])
+    verts = (np.asarray(doc["vertices"], dtype=np.float64).reshape(-1, 3) * np.asarray(tr["scale"])
+             + np.asarray(tr["translate"]))
     out = []
     for oid, obj in doc["CityObjects"].items():
         if obj.get("type") != "Building":
