@@ -444,7 +444,7 @@ def test_photos_through_a_distorting_lens_are_calibrated_and_undistorted(tiny_to
 def test_control_point_marks_in_distorted_photos_meet_their_pinhole_pixels():
     import pycolmap
 
-    from gsrecon.sfm.gcp import pinhole_pixel
+    from gsrecon.sfm.camera import pinhole_pixel
 
     cam = pycolmap.Camera(model="OPENCV", width=4000, height=3000,
                           params=[2300.0, 2300.0, 2000.0, 1500.0, 0.05, -0.01, 0.001, -0.002])

@@ -42,6 +42,7 @@ from gsrecon.core.io.gcps import GCP_FILE, gcp_crs, read_gcp_list
 from gsrecon.core.io.photos import Photo, read_photo
 from gsrecon.core.runtime import num_threads
 from gsrecon.core.similarity import solve_similarity
+from gsrecon.sfm.camera import PINHOLE_MODELS, camera_model, camera_params, undistort
 from gsrecon.sfm.gcp import gcp_similarity, triangulate_gcps
 
 log = logging.getLogger(__name__)
@@ -196,40 +197,6 @@ def _known_centres(known: dict | None, photos: list[Photo], cfg: SfmConfig, gcp_
     return centres, crs, ("exif_gps" if centres else None)
 
 
-def _camera_params(model: str, f: float, width: int, height: int) -> tuple:
-    """COLMAP's parameter list of ``model`` with focal length ``f``, the principal point at the centre and
-    no distortion."""
-    cx, cy = width / 2, height / 2
-    return {"PINHOLE": (f, f, cx, cy), "SIMPLE_PINHOLE": (f, cx, cy), "SIMPLE_RADIAL": (f, cx, cy, 0.0),
-            "OPENCV": (f, f, cx, cy, 0.0, 0.0, 0.0, 0.0)}[model]
-
-
-PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
-
-
-def camera_model(cfg: SfmConfig, known: dict | None) -> str:
-    """The COLMAP camera model SfM uses: ``cfg.camera_model``, or for ``auto`` PINHOLE where ``cameras.json``
-    gives the intrinsics (and they are used), else OPENCV."""
-    if cfg.camera_model != "auto":
-        return cfg.camera_model
-    return "PINHOLE" if known is not None and cfg.use_known_intrinsics else "OPENCV"
-
-
-def _undistort(rec, images_dir: pathlib.Path, work: pathlib.Path):
-    """The pinhole model and images of ``rec`` (a camera with distortion): ``work/images`` and the model
-    returned (written by the caller to ``sparse/``), the model as taken in ``work/sparse_distorted``.
-    COLMAP's undistorter crops each image to the pixels every ray of the new camera sees (no blank border)."""
-    import pycolmap
-
-    rec.write(str(_mkdir(work / "sparse_distorted")))
-    tmp = work / "undistort"
-    pycolmap.undistort_images(str(tmp), str(work / "sparse_distorted"), str(images_dir), num_threads=num_threads())
-    (tmp / "images").rename(work / "images")
-    out = pycolmap.Reconstruction(str(tmp / "sparse"))
-    shutil.rmtree(tmp)
-    return out
-
-
 def _mkdir(path: pathlib.Path) -> pathlib.Path:
     path.mkdir(parents=True, exist_ok=True)
     return path
@@ -286,7 +253,7 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
             K = np.asarray(known["K"])
             reader.camera_params = ",".join(str(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
         elif focal_prior is not None:
-            reader.camera_params = ",".join(str(v) for v in _camera_params(model, focal_prior, width, height))
+            reader.camera_params = ",".join(str(v) for v in camera_params(model, focal_prior, width, height))
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.num_threads = num_threads()
         extraction.max_image_size = cfg.max_image_size_px
@@ -356,7 +323,7 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
         images_used = images_dir.resolve()
         if rec.cameras[next(iter(rec.cameras))].model.name not in PINHOLE_MODELS:
             t = time.perf_counter()
-            rec = _undistort(rec, images_dir, work)
+            rec = undistort(rec, images_dir, work)
             timings["undistortion"] = round(time.perf_counter() - t, 2)
             images_used = out.resolve() / "images"
             cam = next(iter(rec.cameras.values()))

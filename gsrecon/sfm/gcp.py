@@ -16,6 +16,7 @@ import numpy as np
 from gsrecon.core.errors import InputDataError
 from gsrecon.core.io.gcps import ControlPoint
 from gsrecon.core.similarity import solve_similarity
+from gsrecon.sfm.camera import pinhole_pixel
 
 
 def _projections(rec) -> dict[str, tuple[np.ndarray, object]]:
@@ -27,16 +28,6 @@ def _projections(rec) -> dict[str, tuple[np.ndarray, object]]:
             cam = rec.cameras[im.camera_id]
             out[im.name] = (cam.calibration_matrix() @ im.cam_from_world().matrix()[:3, :4], cam)
     return out
-
-
-def pinhole_pixel(cam, u: float, v: float) -> tuple[float, float]:
-    """A pixel of a photo taken with ``cam`` where its pinhole camera (the same focal length and principal
-    point, no distortion) sees that ray; the pixel itself for a pinhole camera."""
-    if cam.model.name in ("PINHOLE", "SIMPLE_PINHOLE"):
-        return u, v
-    x, y = np.asarray(cam.cam_from_img(np.array([[u, v]], dtype=np.float64)))[0][:2]
-    K = cam.calibration_matrix()
-    return float(K[0, 0] * x + K[0, 1] * y + K[0, 2]), float(K[1, 1] * y + K[1, 2])
 
 
 def triangulate(P: list[np.ndarray], uv: np.ndarray) -> np.ndarray:
