@@ -197,11 +197,6 @@ def _known_centres(known: dict | None, photos: list[Photo], cfg: SfmConfig, gcp_
     return centres, crs, ("exif_gps" if centres else None)
 
 
-def _mkdir(path: pathlib.Path) -> pathlib.Path:
-    path.mkdir(parents=True, exist_ok=True)
-    return path
-
-
 def _focal_prior(photos: list[Photo], cfg: SfmConfig) -> tuple[float | None, bool, str | None]:
     """The focal length (pixels) the photos' EXIF gives, whether bundle adjustment keeps it fixed, and why.
 
@@ -331,7 +326,8 @@ def run_sfm(images_dir, out, cfg: SfmConfig = SfmConfig(), *, cameras_json=None,
                                          "size": [cam.width, cam.height], "images_from": str(images_dir.resolve())}
             log.info("undistorted the %d registered images to a %dx%d pinhole camera (%s)", n_reg, cam.width,
                      cam.height, images_used)
-        rec.write(str(_mkdir(work / "sparse")))
+        (work / "sparse").mkdir()
+        rec.write(str(work / "sparse"))
         write_ply(work / "points.ply", dataclasses.replace(sparse_cloud(rec), crs=crs))
         info = {"images_dir": str(images_used), "n_images": len(paths), "n_registered": n_reg, "n_points": rec.num_points3D(),
                 "image_size": [width, height], "georeferenced": georeferenced, "georef_rmse_m": georef_rmse,
