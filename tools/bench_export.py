@@ -50,16 +50,16 @@ def main(argv=None) -> int:
                 if args.against:
                     from bench_real_data import compare_clouds
 
-                    icp = compare_clouds(out, pathlib.Path(args.against), with_scale=False)["icp"]
-                    row.update({"points": len(read_cloud(out)), "icp_median_m": round(icp["median_m"], 4),
+                    res = compare_clouds(out, pathlib.Path(args.against), with_scale=False)
+                    icp = res["icp"]
+                    row.update({"points": res["ours_points"], "icp_median_m": round(icp["median_m"], 4),
                                 **{k: round(icp[k], 4) for k in ("theirs_within_0.25_m", "ours_within_0.25_m")}})
-                    print(v, row, flush=True)
-                    continue
-                m = cloud_metrics(read_cloud(out).xyz, gt, (0.2, 0.5))
-                row.update({"points": m.n_pred, "accuracy_mean_m": round(m.accuracy_mean_m, 4),
-                            "completeness_mean_m": round(m.completeness_mean_m, 4),
-                            **{f"{k}_{t}": round(getattr(m, k)[t], 4) for k in ("precision", "recall", "fscore")
-                               for t in (0.2, 0.5)}})
+                else:
+                    m = cloud_metrics(read_cloud(out).xyz, gt, (0.2, 0.5))
+                    row.update({"points": m.n_pred, "accuracy_mean_m": round(m.accuracy_mean_m, 4),
+                                "completeness_mean_m": round(m.completeness_mean_m, 4),
+                                **{f"{k}_{t}": round(getattr(m, k)[t], 4)
+                                   for k in ("precision", "recall", "fscore") for t in (0.2, 0.5)}})
                 print(v, row, flush=True)
     finish(rows, args)
     return 0
