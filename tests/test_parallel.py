@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gsrecon.core.errors import ConfigError
-from gsrecon.core.parallel import ParallelConfig, chunks_of, map_ordered
+from gsrecon.core.parallel import ParallelConfig, chunks_of, map_ordered, worker_pool
 
 
 def _square(x):
@@ -19,8 +19,10 @@ def test_map_ordered_keeps_the_order_and_checks_its_config():
     assert map_ordered(_square, items) == want
     assert map_ordered(_square, items, ParallelConfig(workers=2, chunk=5)) == want
     assert map_ordered(_square, []) == []
-    with pytest.raises(ConfigError, match="workers must be at least 1"):
+    with pytest.raises(ConfigError, match="workers must be at least 1 or auto"):
         ParallelConfig(workers=0)
+    with pytest.raises(ConfigError, match="workers must be at least 1 or auto"):
+        ParallelConfig(workers="many")
     with pytest.raises(ConfigError, match="choose processes or ray"):
         ParallelConfig(executor="threads")
 
@@ -34,6 +36,42 @@ def test_the_costliest_items_go_first_in_small_chunks_and_come_back_in_order():
     assert chunks_of(items, ParallelConfig(workers=2, chunk=3))[1][0] == [3, 40, 1]       # no cost: as given
     want = [x * x for x in items]
     assert map_ordered(_square, items, ParallelConfig(workers=2, chunk=8), cost=lambda x: x) == want
+
+
+def _imported(name):
+    import sys
+
+    return name in sys.modules
+
+
+def test_a_pool_started_ahead_has_its_modules_imported_and_gives_the_same_results(monkeypatch):
+    monkeypatch.setenv("GSRECON_NUM_THREADS", "2")
+    cfg = ParallelConfig(workers="auto", chunk=1)
+    assert cfg.resolved().workers == 2 and ParallelConfig(workers=3).resolved().workers == 3
+    items = list(range(7))
+    with worker_pool(cfg, ("colorsys",)) as pool:
+        assert pool is not None
+        assert map_ordered(_square, items, cfg, pool=pool) == [x * x for x in items]
+        assert map_ordered(_imported, ["colorsys"] * 4, cfg, pool=pool) == [True] * 4   # imported as they started
+    with worker_pool(cfg) as pool:
+        assert map_ordered(_imported, ["colorsys"] * 4, cfg, pool=pool) == [False] * 4
+    with worker_pool(ParallelConfig(workers=1)) as pool:          # in this process: no pool
+        assert pool is None
+    with worker_pool(ParallelConfig(workers=2, executor="ray")) as pool:
+        assert pool is None
+    assert map_ordered(_square, [1, 2, 3], ParallelConfig(workers=2, chunk=8)) == [1, 4, 9]   # one chunk, here
+
+
+def test_auto_workers_follow_the_clouds_size(monkeypatch):
+    from gsrecon.geom.buildings import AUTO_POINTS_PER_WORKER, BuildingsConfig, modelling_workers
+
+    monkeypatch.setenv("GSRECON_NUM_THREADS", "4")
+    auto = BuildingsConfig().parallel
+    assert auto.workers == "auto"
+    assert modelling_workers(auto, 20_000).workers == 1            # a small cloud: modelled in this process
+    assert modelling_workers(auto, 2 * AUTO_POINTS_PER_WORKER).workers == 2
+    assert modelling_workers(auto, 10 ** 7).workers == 4           # at most one per thread
+    assert modelling_workers(ParallelConfig(workers=3), 10).workers == 3   # a count is kept
 
 
 def _worker_env(_):
@@ -73,3 +111,16 @@ def test_parallel_buildings_equal_the_sequential_run(town, executor):
     par_cfg = dataclasses.replace(cfg, parallel=ParallelConfig(workers=2, executor=executor, chunk=2))
     par = reconstruct(als.xyz, ground, par_cfg, number_of_returns=als.fields.get("number_of_returns"))
     assert _signature(par) == _signature(seq)
+
+
+def test_workers_started_from_an_unguarded_script_end_in_a_clear_error(tmp_path):
+    import subprocess
+    import sys
+
+    script = tmp_path / "unguarded.py"
+    script.write_text("import math\nfrom gsrecon.core.parallel import ParallelConfig, map_ordered\n"
+                      "print(map_ordered(math.sqrt, [1.0, 4.0, 9.0], ParallelConfig(workers=2, chunk=1)))\n")
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert run.returncode != 0
+    assert 'WorkerError: a worker process ended before its work was done' in run.stderr
+    assert 'if __name__ == "__main__":' in run.stderr and "parallel.workers=1" in run.stderr

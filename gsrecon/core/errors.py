@@ -21,6 +21,10 @@ class InputDataError(GsreconError, ValueError):
     """An input file or array is unusable; the message names the file and the problem."""
 
 
+class WorkerError(GsreconError, RuntimeError):
+    """Worker processes ended before their work was done (out of memory, or an unguarded script)."""
+
+
 def check_shape(name: str, array, expected: tuple) -> None:
     """Raise :class:`ShapeError` unless ``array.shape`` matches ``expected``.
 

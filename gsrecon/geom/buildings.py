@@ -13,6 +13,7 @@ attributes). The files are written by :mod:`gsrecon.geom.buildings_io`.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import time
@@ -26,7 +27,8 @@ from gsrecon.core.errors import ConfigError, InputDataError, check_cloud
 from gsrecon.core.frames import RasterGrid
 from gsrecon.core.io.cityjson import BuildingSolid, check_solid
 from gsrecon.core.io.vectors import Footprints
-from gsrecon.core.parallel import ParallelConfig, map_ordered
+from gsrecon.core.parallel import ParallelConfig, map_ordered, worker_pool
+from gsrecon.core.runtime import num_threads
 from gsrecon.geom import candidates as C, raster as R, rooflines, stepped
 from gsrecon.geom.footprint import prism, regularize
 from gsrecon.geom.ground import GroundResult
@@ -84,7 +86,8 @@ class BuildingsConfig:
     roofplanes: RoofPlaneConfig = dataclasses.field(default_factory=RoofPlaneConfig)   # lod22 and planes
     lod22: Lod22Config = dataclasses.field(default_factory=Lod22Config)
     stepped: StepConfig = dataclasses.field(default_factory=StepConfig)   # lines and planes (LoD1.3)
-    parallel: ParallelConfig = dataclasses.field(default_factory=ParallelConfig)   # buildings in workers / Ray
+    parallel: ParallelConfig = dataclasses.field(default_factory=lambda: ParallelConfig(workers="auto"))
+                                       # buildings in worker processes (auto: modelling_workers) or Ray tasks
 
     def __post_init__(self):
         check_mode(self.classes, "buildings.classes")
@@ -150,8 +153,8 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
                 rgb: np.ndarray | None = None, tree_mask: np.ndarray | None = None,
                 mask_grid: RasterGrid | None = None, ortho: np.ndarray | None = None,
                 ortho_grid: RasterGrid | None = None, classes: np.ndarray | None = None,
-                number_of_returns: np.ndarray | None = None, footprints: Footprints | None = None
-                ) -> BuildingsResult:
+                number_of_returns: np.ndarray | None = None, footprints: Footprints | None = None,
+                pool=None) -> BuildingsResult:
     """Building records from a metric cloud ``xyz`` ([N, 3], z up) and its ground result (the ground
     stage's, on the same points); ``ortho`` (an orthophoto in the same frame, with its grid) is what the
     ``lines`` method reads its roof lines from.
@@ -162,7 +165,20 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
 
     With ``footprints`` (the user's, in the cloud's frame) each footprint is a building: its points above
     the ground (vegetation removed) are modelled within it, as given, and a footprint without enough points
-    gets a record saying so; without them, buildings are DBSCAN clusters with regularised outlines."""
+    gets a record saying so; without them, buildings are DBSCAN clusters with regularised outlines.
+
+    The buildings are modelled as ``cfg.parallel`` says (its ``auto`` worker count: :func:`modelling_workers`),
+    in the worker processes ``pool`` (:func:`~gsrecon.core.parallel.worker_pool` of that config and
+    :data:`WORKER_MODULES`, started by the caller ahead of its own work) or in ones started here, before
+    the candidates are made."""
+    cfg = dataclasses.replace(cfg, parallel=modelling_workers(cfg.parallel, len(xyz)))
+    with contextlib.nullcontext(pool) if pool is not None else worker_pool(cfg.parallel, WORKER_MODULES) as pool:
+        return _reconstruct(xyz, ground, cfg, rgb, tree_mask, mask_grid, ortho, ortho_grid, classes,
+                            number_of_returns, footprints, pool)
+
+
+def _reconstruct(xyz, ground, cfg, rgb, tree_mask, mask_grid, ortho, ortho_grid, classes, number_of_returns,
+                 footprints, pool) -> BuildingsResult:
     xyz = check_cloud("input", xyz, 10, "building reconstruction")
     if len(ground.ground) != len(xyz):
         raise InputDataError(f"the ground result classifies {len(ground.ground)} points, the cloud has {len(xyz)}: "
@@ -226,7 +242,7 @@ def reconstruct(xyz: np.ndarray, ground: GroundResult, cfg: BuildingsConfig = Bu
             records.append(_job(c.id, fp, c.index, xyz, dtm, g.grid, cfg, ortho, ortho_grid, support_test))
     else:
         records = _footprint_jobs(footprints, xyz, h_masked, dtm, g.grid, cfg, ortho, ortho_grid)
-    records = _run_jobs(records, cfg)
+    records = _run_jobs(records, cfg, pool)
     if footprints is not None:
         _footprint_attributes(records, footprints)
     secs["models"] = time.perf_counter() - t
@@ -267,12 +283,31 @@ def _job(bid: str, fp, index: np.ndarray, xyz: np.ndarray, dtm: np.ndarray, grid
     return _Job(bid, fp, xyz[index], z_base, ortho, ortho_grid, support_test)
 
 
-def _run_jobs(items: list, cfg: BuildingsConfig) -> list[BuildingRecord]:
+AUTO_POINTS_PER_WORKER = 100_000   # parallel.workers auto: a worker process per this many points of the cloud
+
+
+def modelling_workers(parallel: ParallelConfig, n_points: int) -> ParallelConfig:
+    """``parallel`` with its worker count for a cloud of ``n_points``: ``auto`` is one worker per
+    :data:`AUTO_POINTS_PER_WORKER` points, at most one per thread (``GSRECON_NUM_THREADS``). A worker
+    costs about 1 s of start-up (spawn and imports, :func:`~gsrecon.core.parallel.worker_pool`), hidden
+    behind the ground filter and the candidates where the cloud is large enough for them to take that long,
+    and worth it only where there are buildings enough to share: a small cloud's buildings are modelled in
+    this process."""
+    if parallel.workers != "auto":
+        return parallel
+    return dataclasses.replace(parallel, workers=max(1, min(num_threads(), n_points // AUTO_POINTS_PER_WORKER)))
+
+
+WORKER_MODULES = ("gsrecon.geom.buildings", "trimesh", "manifold3d")   # what a worker modelling buildings
+# imports as it starts (the solid checks import trimesh, 0.2 s, on first use)
+
+
+def _run_jobs(items: list, cfg: BuildingsConfig, pool=None) -> list[BuildingRecord]:
     """Records in the order of ``items``: jobs modelled (:func:`~gsrecon.core.parallel.map_ordered` with
-    ``cfg.parallel``, the buildings of most points first), records passed through."""
+    ``cfg.parallel`` and ``pool``, the buildings of most points first), records passed through."""
     jobs = [x for x in items if isinstance(x, _Job)]
     done = iter(map_ordered(functools.partial(_model, cfg=cfg), jobs, cfg.parallel,
-                            cost=lambda j: len(j.pts)))
+                            cost=lambda j: len(j.pts), pool=pool))
     return [next(done) if isinstance(x, _Job) else x for x in items]
 
 

@@ -13,7 +13,8 @@ from gsrecon.core.errors import InputDataError
 from gsrecon.core.io import write_json
 from gsrecon.core.io.clouds import PointCloud
 from gsrecon.core.io.rasters import geotiff_info, write_geotiff
-from gsrecon.geom.buildings import BuildingsConfig, reconstruct
+from gsrecon.core.parallel import worker_pool
+from gsrecon.geom.buildings import WORKER_MODULES, BuildingsConfig, modelling_workers, reconstruct
 from gsrecon.geom.buildings_io import write_buildings
 from gsrecon.geom.canopy import CanopyConfig, canopy_labels
 from gsrecon.geom.classes import ground_class_use
@@ -74,30 +75,33 @@ def run_buildings(inputs: dict, out: pathlib.Path, cfg: BuildingsConfig, *, grou
     without one the ground stage runs first, with ``ground_cfg``), with the optional tree mask (``tree_mask``,
     ``tree_mask_grid`` for a PNG's JSON grid) and orthophoto (``ortho``, ``ortho_grid``)."""
     cloud, source = cloud_input(inputs, "building reconstruction")
-    mask = grid = ortho = ortho_grid = None
-    crss = {source: cloud.crs}
-    target = target_crs(inputs)
-    if inputs.get("tree_mask"):
-        mask_r = raster_input(inputs["tree_mask"], inputs.get("tree_mask_grid"), target)
-        mask, grid, crss[str(inputs["tree_mask"])] = mask_r.array, mask_r.grid, mask_r.crs
-    if inputs.get("ortho"):
-        ortho_r = raster_input(inputs["ortho"], inputs.get("ortho_grid"), target)
-        ortho, ortho_grid, crss[str(inputs["ortho"])] = ortho_r.array, ortho_r.grid, ortho_r.crs
-        if ortho.ndim not in (2, 3):
-            raise InputDataError(f"{inputs['ortho']}: an orthophoto must be a grey or colour image, "
-                                 f"got shape {ortho.shape}")
-    footprints = None
-    if inputs.get("footprints"):
-        footprints = footprints_input(inputs["footprints"], inputs.get("footprint_id") or "id", target)
-        crss[str(inputs["footprints"])] = footprints.crs
-    crs = common_crs(crss)
-    ground = ground_of(inputs.get("ground"), cloud, source, out, ground_cfg)
-    try:
-        res = reconstruct(cloud.xyz, ground, cfg, rgb=cloud.fields.get("rgb"), tree_mask=mask, mask_grid=grid,
-                          ortho=ortho, ortho_grid=ortho_grid, classes=cloud.fields.get("classification"),
-                          number_of_returns=cloud.fields.get("number_of_returns"), footprints=footprints)
-    except InputDataError as e:
-        raise InputDataError(f"{source}: {e}") from None
+    parallel = modelling_workers(cfg.parallel, len(cloud))
+    # the workers start first, beside the reading and the ground filter
+    with worker_pool(parallel, WORKER_MODULES) as pool:
+        mask = grid = ortho = ortho_grid = None
+        crss = {source: cloud.crs}
+        target = target_crs(inputs)
+        if inputs.get("tree_mask"):
+            mask_r = raster_input(inputs["tree_mask"], inputs.get("tree_mask_grid"), target)
+            mask, grid, crss[str(inputs["tree_mask"])] = mask_r.array, mask_r.grid, mask_r.crs
+        if inputs.get("ortho"):
+            ortho_r = raster_input(inputs["ortho"], inputs.get("ortho_grid"), target)
+            ortho, ortho_grid, crss[str(inputs["ortho"])] = ortho_r.array, ortho_r.grid, ortho_r.crs
+            if ortho.ndim not in (2, 3):
+                raise InputDataError(f"{inputs['ortho']}: an orthophoto must be a grey or colour image, "
+                                     f"got shape {ortho.shape}")
+        footprints = None
+        if inputs.get("footprints"):
+            footprints = footprints_input(inputs["footprints"], inputs.get("footprint_id") or "id", target)
+            crss[str(inputs["footprints"])] = footprints.crs
+        crs = common_crs(crss)
+        ground = ground_of(inputs.get("ground"), cloud, source, out, ground_cfg)
+        try:
+            res = reconstruct(cloud.xyz, ground, cfg, rgb=cloud.fields.get("rgb"), tree_mask=mask, mask_grid=grid,
+                              ortho=ortho, ortho_grid=ortho_grid, classes=cloud.fields.get("classification"),
+                              number_of_returns=cloud.fields.get("number_of_returns"), footprints=footprints, pool=pool)
+        except InputDataError as e:
+            raise InputDataError(f"{source}: {e}") from None
     rep = write_buildings(out, res, source=source, config=cfg, ortho=ortho, ortho_grid=ortho_grid, crs=crs)
     rows = [r.to_json() for r in res.records]
     summary = {"method": cfg.method, "models": rep["models"], "valid": rep["valid"], "candidates": rep["buildings"],
