@@ -1,12 +1,13 @@
 """Buildings modelled in worker processes and as Ray tasks give the records of the sequential run."""
 
 import dataclasses
+import os
 
 import numpy as np
 import pytest
 
 from gsrecon.core.errors import ConfigError
-from gsrecon.core.parallel import ParallelConfig, chunks_of, map_ordered, worker_pool
+from gsrecon.core.parallel import WORKER_NICE, ParallelConfig, chunks_of, map_ordered, worker_pool
 
 
 def _square(x):
@@ -38,6 +39,12 @@ def test_the_costliest_items_go_first_in_small_chunks_and_come_back_in_order():
     assert map_ordered(_square, items, ParallelConfig(workers=2, chunk=8), cost=lambda x: x) == want
 
 
+def _niceness(_):
+    import os
+
+    return os.nice(0)
+
+
 def _imported(name):
     import sys
 
@@ -55,6 +62,8 @@ def test_a_pool_started_ahead_has_its_modules_imported_and_gives_the_same_result
         assert map_ordered(_imported, ["colorsys"] * 4, cfg, pool=pool) == [True] * 4   # imported as they started
     with worker_pool(cfg) as pool:
         assert map_ordered(_imported, ["colorsys"] * 4, cfg, pool=pool) == [False] * 4
+        if hasattr(os, "nice"):        # below the parent: their start-up takes only what it leaves
+            assert map_ordered(_niceness, [0, 1], cfg, pool=pool) == [min(19, os.nice(0) + WORKER_NICE)] * 2
     with worker_pool(ParallelConfig(workers=1)) as pool:          # in this process: no pool
         assert pool is None
     with worker_pool(ParallelConfig(workers=2, executor="ray")) as pool:

@@ -4,8 +4,9 @@
 the outputs of the sequential one. ``fn`` must be a module-level function and the items picklable. Worker
 processes are spawned (never forked: a parent that loaded torch or OpenMP must not be copied) and each
 gets ``GSRECON_NUM_THREADS / workers`` threads and no progress bars of its own (``GSRECON_QUIET``: the
-parent's bar counts the chunks). :func:`worker_pool` starts the processes ahead of the work, so that their
-start-up (spawn, imports) overlaps with what the caller does meanwhile. Ray joins ``ray_address`` (a
+parent's bar counts the chunks), at a lower priority than the parent (:data:`WORKER_NICE`). :func:`worker_pool`
+starts the processes ahead of the work, so that their start-up (spawn, imports) overlaps with what the
+caller does meanwhile, on the CPU time it leaves. Ray joins ``ray_address`` (a
 cluster) or starts a local instance, which it shuts down afterwards.
 """
 
@@ -47,7 +48,12 @@ BROKEN_POOL = ("a worker process ended before its work was done: it ran out of m
                "processes import that script again); guard the script, or set parallel.workers=1")
 
 
+WORKER_NICE = 10     # a worker's priority below its parent's (Unix): its start-up takes only what the parent leaves
+
+
 def _init_worker(threads: int, modules: tuple[str, ...] = ()) -> None:
+    if hasattr(os, "nice"):
+        os.nice(WORKER_NICE)
     os.environ["GSRECON_NUM_THREADS"] = str(threads)
     os.environ["OMP_NUM_THREADS"] = str(threads)
     os.environ["GSRECON_QUIET"] = "1"
