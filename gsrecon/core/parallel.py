@@ -4,9 +4,9 @@
 the outputs of the sequential one. ``fn`` must be a module-level function and the items picklable. Worker
 processes are spawned (never forked: a parent that loaded torch or OpenMP must not be copied) and each
 gets ``GSRECON_NUM_THREADS / workers`` threads and no progress bars of its own (``GSRECON_QUIET``: the
-parent's bar counts the chunks), at a lower priority than the parent (:data:`WORKER_NICE`). :func:`worker_pool`
-starts the processes ahead of the work, so that their start-up (spawn, imports) overlaps with what the
-caller does meanwhile, on the CPU time it leaves. Ray joins ``ray_address`` (a
+parent's bar counts the chunks), at a lower priority than the parent (:data:`WORKER_NICE`).
+:func:`worker_pool` starts the processes ahead of the work, so that their start-up (spawn, imports)
+overlaps with what the caller does meanwhile, on the CPU time it leaves. Ray joins ``ray_address`` (a
 cluster) or starts a local instance, which it shuts down afterwards.
 """
 
@@ -19,7 +19,6 @@ from typing import Callable, Literal
 
 from gsrecon.core.errors import ConfigError, WorkerError
 from gsrecon.core.runtime import num_threads, progress
-
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,7 +35,6 @@ class ParallelConfig:
             raise ConfigError(f"parallel.executor {self.executor!r}: choose processes or ray")
         if self.chunk < 1:
             raise ConfigError(f"parallel.chunk must be at least 1, got {self.chunk}")
-
 
     def resolved(self) -> "ParallelConfig":
         """This config with ``workers`` a count: ``auto`` is the thread count (:func:`num_threads`)."""
