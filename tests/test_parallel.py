@@ -133,3 +133,34 @@ def test_workers_started_from_an_unguarded_script_end_in_a_clear_error(tmp_path)
     assert run.returncode != 0
     assert 'WorkerError: a worker process ended before its work was done' in run.stderr
     assert 'if __name__ == "__main__":' in run.stderr and "parallel.workers=1" in run.stderr
+
+
+def test_the_cli_starts_its_auto_workers_ahead_and_writes_what_one_process_writes(town, tmp_path, monkeypatch):
+    """``gsrecon buildings`` with the default ``parallel.workers: auto`` on a cloud big enough for two workers
+    (the bound lowered for the tiny town) starts them before the ground filter and writes the files of the
+    run in one process."""
+    import json
+
+    import gsrecon.core.parallel as par
+    import gsrecon.geom.buildings as gb
+    from gsrecon.cli import main
+
+    monkeypatch.setenv("GSRECON_NUM_THREADS", "2")
+    las = town(5, oblique_count=0, supersample=1, tls_angular_step_deg=3) / "lidar" / "als.las"
+    assert main(["buildings", str(las), "--out", str(tmp_path / "one"), "-q", "--set", "parallel.workers=1"]) == 0
+    started = []
+    real_pool = par.worker_pool
+
+    def watched(cfg, modules=()):
+        started.append(cfg.workers)
+        return real_pool(cfg, modules)
+
+    monkeypatch.setattr(gb, "AUTO_POINTS_PER_WORKER", 1000)
+    monkeypatch.setattr("gsrecon.pipeline.runs.clouds.worker_pool", watched)
+    monkeypatch.setattr(gb, "worker_pool", watched)
+    assert main(["buildings", str(las), "--out", str(tmp_path / "auto"), "-q"]) == 0
+    assert started == [2]                     # the CLI's pool, handed to reconstruct, which starts none
+    for name in ("buildings.city.json", "planes.json", "footprints.geojson"):
+        assert (tmp_path / "auto" / name).read_bytes() == (tmp_path / "one" / name).read_bytes(), name
+    one, auto = (json.loads((tmp_path / d / "report.json").read_text()) for d in ("one", "auto"))
+    assert auto["records"] == one["records"]
