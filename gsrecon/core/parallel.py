@@ -69,7 +69,7 @@ def _nothing() -> None:
 def worker_pool(cfg: ParallelConfig, modules: tuple[str, ...] = ()):
     """Worker processes started now, each importing ``modules``, for :func:`map_ordered` (``pool``) to use
     later: a pool of ``cfg.workers`` spawned processes, or None where ``cfg`` runs in this process or on Ray.
-    Their start-up costs about as much as the modules' imports (0.5-1 s each); started before the caller
+    Their start-up costs about as much as the modules' imports (0.5-1 s each); started while the caller
     prepares its items, it runs beside that work instead of after it. Shut down on leaving."""
     cfg = cfg.resolved()
     if cfg.executor != "processes" or cfg.workers == 1:
