@@ -3,14 +3,16 @@ model-to-truth surface distance (issue #5's measures), on the simulated airborne
 building points dropped).
 
     python tools/bench_buildings.py --seeds 71-76 --work /tmp/bench_buildings [--noise 0.10 --drop 0.3]
-        [--method lod22|planes|lines|boxes] [--no-mask] [--classes] [--json docs/bench/buildings_tiny.json]
+        [--method lod22|planes|lines|boxes] [--no-mask] [--classes] [--shift DX,DY] [--json docs/bench/buildings_tiny.json]
     python tools/bench_buildings.py --throughput 6,12 --method boxes,planes,lod22 [--json J]
 
 Towns are generated in WORK (``gsrecon synth --preset PRESET --seed S``; cached). The degraded lidar is
 simulated again with ``als_range_noise_m = NOISE`` (same town, same pulses) and then a random ``DROP``
 share of its building-class points removed. Every run uses the town's orthophoto (the ``lines`` method
 reads its roof lines from it), its true tree mask unless ``--no-mask``, the lidar's classes only with
-``--classes``, and the default ``BuildingsConfig`` (one rule for every town). Use seeds that were not used to develop the method.
+``--classes``, and the default ``BuildingsConfig`` (one rule for every town). With ``--shift`` the cloud and the
+rasters are moved by (DX, DY) before the ground filter and the models moved back before they are scored (a
+town in a national grid's coordinates). Use seeds that were not used to develop the method.
 """
 
 from __future__ import annotations
@@ -84,8 +86,23 @@ def by_kind(rows: list[dict], variant: str) -> dict:
     return {k: pooled_f1(v) for k, v in sorted(kinds.items())}
 
 
+def shifted(res, grid, dx: float, dy: float):
+    """``grid`` moved by (dx, dy); with ``res`` (a BuildingsResult), its records' solids and footprints moved by
+    (-dx, -dy) instead, in place."""
+    import shapely
+
+    if res is None:
+        return None if grid is None else dataclasses.replace(grid, x0=grid.x0 + dx, y0=grid.y0 + dy)
+    for r in res.records:
+        if r.solid is not None:
+            r.solid.vertices = r.solid.vertices - np.array([dx, dy, 0.0])
+        if r.footprint is not None:
+            r.footprint = shapely.affinity.translate(r.footprint, -dx, -dy)
+    return res
+
+
 def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path, cfg, *, mask: bool = True,
-            classes: bool = False) -> dict:
+            classes: bool = False, shift: tuple[float, float] = (0.0, 0.0)) -> dict:
     from gsrecon.core.io.clouds import read_cloud
     from gsrecon.core.io.rasters import read_raster
     from gsrecon.eval.buildings import evaluate_buildings
@@ -101,9 +118,12 @@ def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path,
     t = time.perf_counter()
     ortho_r = read_raster(town_dir / "ortho" / "ortho.tif")
     ortho, ortho_grid = ortho_r.array, ortho_r.grid
-    res = reconstruct(cloud.xyz, ground_filter(cloud.xyz), cfg, tree_mask=tree_mask, mask_grid=grid, ortho=ortho,
-                      ortho_grid=ortho_grid, number_of_returns=cloud.fields.get("number_of_returns"),
+    xyz = cloud.xyz + np.array([shift[0], shift[1], 0.0])       # --shift: the town in a national grid's range
+    res = reconstruct(xyz, ground_filter(xyz), cfg, tree_mask=tree_mask, mask_grid=shifted(None, grid, *shift),
+                      ortho=ortho, ortho_grid=shifted(None, ortho_grid, *shift),
+                      number_of_returns=cloud.fields.get("number_of_returns"),
                       classes=cloud.fields.get("classification") if classes else None)
+    res = shifted(res, None, *shift)            # back to the town's frame, where its truth is
     seconds = time.perf_counter() - t          # the ground filter included
     rep = write_buildings(out, res, source=str(cloud_path), config=cfg)
     m = evaluate_buildings(out, town_dir)
@@ -171,6 +191,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-mask", action="store_true", help="withhold the true tree mask (the point rule alone)")
     ap.add_argument("--classes", action="store_true", help="give the lidar's ASPRS classes (default: stripped)")
     ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="BuildingsConfig override (repeatable)")
+    ap.add_argument("--shift", default="0,0", metavar="DX,DY",
+                    help="model every town moved by this many metres (e.g. 2600000,1200000: LV95's range), scored "
+                         "moved back")
     ap.add_argument("--json", type=pathlib.Path)
     args = ap.parse_args(argv)
     if args.throughput:
@@ -192,7 +215,8 @@ def main(argv=None) -> int:
     rows = []
     for seed in args.seeds:
         td = town(args.preset, seed, args.work)
-        kw = {"mask": not args.no_mask, "classes": args.classes}
+        kw = {"mask": not args.no_mask, "classes": args.classes,
+              "shift": tuple(float(v) for v in args.shift.split(","))}
         tag = f"{args.method}{'_nomask' if args.no_mask else ''}{'_classes' if args.classes else ''}"
         clean = run_one(td / "lidar" / "als.las", td, args.work / f"out_s{seed}_{tag}_clean", cfg, **kw)
         deg_path = degraded_lidar(args.preset, seed, args.noise, args.drop,
