@@ -10,9 +10,9 @@ Towns are generated in WORK (``gsrecon synth --preset PRESET --seed S``; cached)
 simulated again with ``als_range_noise_m = NOISE`` (same town, same pulses) and then a random ``DROP``
 share of its building-class points removed. Every run uses the town's orthophoto (the ``lines`` method
 reads its roof lines from it), its true tree mask unless ``--no-mask``, the lidar's classes only with
-``--classes``, and the default ``BuildingsConfig`` (one rule for every town). With ``--shift`` the cloud and the
-rasters are moved by (DX, DY) before the ground filter and the models moved back before they are scored (a
-town in a national grid's coordinates). Use seeds that were not used to develop the method.
+``--classes``, and the default ``BuildingsConfig`` (one rule for every town). With ``--shift`` the ground filter
+and the models work on the cloud and rasters moved by (DX, DY), and the models are scored moved back (a town
+in a national grid's coordinates). Use seeds that were not used to develop the method.
 """
 
 from __future__ import annotations
@@ -86,19 +86,20 @@ def by_kind(rows: list[dict], variant: str) -> dict:
     return {k: pooled_f1(v) for k, v in sorted(kinds.items())}
 
 
-def shifted(res, grid, dx: float, dy: float):
-    """``grid`` moved by (dx, dy); with ``res`` (a BuildingsResult), its records' solids and footprints moved by
-    (-dx, -dy) instead, in place."""
+def moved_grid(grid, dx: float, dy: float):
+    """``grid`` (a RasterGrid or None) moved by (dx, dy)."""
+    return None if grid is None else dataclasses.replace(grid, x0=grid.x0 + dx, y0=grid.y0 + dy)
+
+
+def move_records(res, dx: float, dy: float) -> None:
+    """The solids and footprints of ``res`` (a BuildingsResult) moved by (dx, dy), in place."""
     import shapely
 
-    if res is None:
-        return None if grid is None else dataclasses.replace(grid, x0=grid.x0 + dx, y0=grid.y0 + dy)
     for r in res.records:
         if r.solid is not None:
-            r.solid.vertices = r.solid.vertices - np.array([dx, dy, 0.0])
+            r.solid.vertices = r.solid.vertices + np.array([dx, dy, 0.0])
         if r.footprint is not None:
-            r.footprint = shapely.affinity.translate(r.footprint, -dx, -dy)
-    return res
+            r.footprint = shapely.affinity.translate(r.footprint, dx, dy)
 
 
 def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path, cfg, *, mask: bool = True,
@@ -119,11 +120,11 @@ def run_one(cloud_path: pathlib.Path, town_dir: pathlib.Path, out: pathlib.Path,
     ortho_r = read_raster(town_dir / "ortho" / "ortho.tif")
     ortho, ortho_grid = ortho_r.array, ortho_r.grid
     xyz = cloud.xyz + np.array([shift[0], shift[1], 0.0])       # --shift: the town in a national grid's range
-    res = reconstruct(xyz, ground_filter(xyz), cfg, tree_mask=tree_mask, mask_grid=shifted(None, grid, *shift),
-                      ortho=ortho, ortho_grid=shifted(None, ortho_grid, *shift),
+    res = reconstruct(xyz, ground_filter(xyz), cfg, tree_mask=tree_mask, mask_grid=moved_grid(grid, *shift),
+                      ortho=ortho, ortho_grid=moved_grid(ortho_grid, *shift),
                       number_of_returns=cloud.fields.get("number_of_returns"),
                       classes=cloud.fields.get("classification") if classes else None)
-    res = shifted(res, None, *shift)            # back to the town's frame, where its truth is
+    move_records(res, -shift[0], -shift[1])     # back to the town's frame, where its truth is
     seconds = time.perf_counter() - t          # the ground filter included
     rep = write_buildings(out, res, source=str(cloud_path), config=cfg)
     m = evaluate_buildings(out, town_dir)
