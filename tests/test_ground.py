@@ -620,3 +620,54 @@ def test_ground_result_read_back_is_the_one_written(tmp_path, steep_als, steep_g
         read_ground(tmp_path, len(steep_als) + 1)
     with pytest.raises(InputDataError, match="not a ground result"):
         read_ground(tmp_path / "none")
+
+
+@pytest.fixture(scope="module")
+def bushy_als():
+    """The flat town with bushes and hedges on its lawns (the lidar's classes say which points are vegetation)."""
+    return synthesize_als(preset("tiny", seed=3, shrubs_per_lot=2.0, hedge_fraction=0.5))
+
+
+def test_green_bushes_and_hedges_leave_the_ground_and_the_lawn_stays(tmp_path, bushy_als):
+    """The cloth and its re-test take the tops of low bushes for ground; with the cloud's colours, the green
+    points standing above the bare ground are low vegetation (class 3), the lawn around them (green too)
+    stays ground, nothing is added to the ground, and the DTM under the bushes comes down to the terrain."""
+    from gsrecon.geom.ground import LOW_VEGETATION, read_ground, write_ground
+    from gsrecon.synth.scene import build_scene
+
+    xyz, cls = bushy_als.xyz, bushy_als.fields["classification"]
+    veg, terrain = np.isin(cls, [3, 4, 5]), cls == ASPRS_GROUND
+    grey = ground_filter(xyz)
+    green = ground_filter(xyz, rgb=bushy_als.fields["rgb"])
+    assert grey.ground[veg].mean() > 0.04, "the town must put bushes in the ground of the filter alone"
+    assert not grey.low_vegetation.any() and not grey.summary()["low_vegetation"]["ran"]
+    assert green.ground[veg].mean() < 0.25 * grey.ground[veg].mean()
+    assert (green.low_vegetation & terrain).sum() <= 1e-4 * terrain.sum()
+    assert np.array_equal(green.ground, grey.ground & ~green.low_vegetation)        # only ever taken out
+    assert (green.classification[green.low_vegetation] == LOW_VEGETATION).all()
+    assert filter_errors(green.ground, terrain)["kappa"] > filter_errors(grey.ground, terrain)["kappa"]
+    assert green.summary()["low_vegetation"]["points"] == int(green.low_vegetation.sum())
+    # the DTM without the bushes' points: closer to the terrain over the bushes
+    town = build_scene(preset("tiny", seed=3, shrubs_per_lot=2.0, hedge_fraction=0.5))
+    over = np.zeros(green.dtm.shape, dtype=bool)
+    col, row, ok = green.grid.world_to_index(xyz[green.low_vegetation, 0], xyz[green.low_vegetation, 1])
+    over[row[ok], col[ok]] = True
+    rr, cc = np.nonzero(over)
+    x, y = green.grid.pixel_to_world(cc, rr)
+    z = town.terrain.z(np.column_stack([x, y]))
+    assert np.abs(green.dtm[over] - z).mean() < 0.5 * np.abs(grey.dtm[over] - z).mean()
+    write_ground(tmp_path, bushy_als, green)
+    back = read_ground(tmp_path, len(bushy_als))
+    assert np.array_equal(back.low_vegetation, green.low_vegetation) and np.array_equal(back.ground, green.ground)
+    assert "low vegetation (green, above the bare ground" in (tmp_path / "report.md").read_text()
+
+
+def test_low_vegetation_bad_input():
+    from gsrecon.geom.ground.lowveg import low_vegetation
+
+    xyz = np.random.default_rng(0).uniform(0, 10, (100, 3))
+    with pytest.raises(InputDataError, match="99 colours for 100 points"):
+        low_vegetation(xyz, np.zeros((99, 3)), np.ones(100, bool), noise_m=0.05)
+    with pytest.raises(InputDataError, match="low_veg_window_m"):
+        GroundConfig(low_veg_window_m=0)
+    assert not low_vegetation(xyz, None, np.ones(100, bool), noise_m=0.05).mask.any()

@@ -231,6 +231,7 @@ def test_demo_preset_has_every_roof_type_and_footprint():
     assert any(b.spec.roof_material == "green" for b in s.buildings)
     assert any(t.overhangs for t in s.trees)
     assert any(k == "chimney" for b in s.buildings for k in (p.kind for p in b.spec.parts))
+    assert {sh.kind for sh in s.shrubs} == {"shrub", "hedge"}      # low vegetation for the ground stage
 
 
 @pytest.mark.parametrize("bad", [dict(ortho_gsd_m=0.0), dict(lots_x=0), dict(forward_overlap=1.2),
@@ -308,3 +309,41 @@ def test_photographs_rendered_in_workers_are_the_ones_rendered_here(tmp_path):
     ref[truth.visible_in(ro, po, no, sensors.flight_plan(so)[0], sensors.camera_matrix(so), other.image_width_px,
                          other.image_height_px)[0]] = True
     assert len(po) != len(pts) and np.array_equal(np.unpackbits(bits, count=len(po)).astype(bool), ref)
+
+
+def test_shrubs_and_hedges_stand_on_the_lawns_and_leave_the_rest_of_the_town_as_it_was():
+    """Low vegetation draws from streams of its own: with shrubs and hedges the town's buildings, trees
+    and cars are those of the same town without them. They stand on the terrain (their top the given
+    height above it), clear of the buildings, and the airborne lidar labels them vegetation."""
+    import shapely
+
+    from gsrecon.synth import render, sensors
+    from gsrecon.synth.scene import SHRUB
+
+    plain = build_scene(preset("tiny", seed=3))
+    town = build_scene(preset("tiny", seed=3, shrubs_per_lot=4.0, hedge_fraction=1.0))
+    assert not plain.shrubs and not (plain.tri_semantic == SHRUB).any()
+    kinds = [s.kind for s in town.shrubs]
+    assert kinds.count("hedge") >= 2 and kinds.count("shrub") >= 3, kinds
+    keep = town.tri_semantic != SHRUB
+    np.testing.assert_array_equal(town.tri_semantic[keep], plain.tri_semantic)
+    np.testing.assert_array_equal(town.vertices[: len(plain.vertices)], plain.vertices)
+    assert [t.crown_center.tolist() for t in town.trees] == [t.crown_center.tolist() for t in plain.trees]
+    fp = shapely.union_all([shapely.Polygon(b.vertices[b.faces[i][0], :2]) for b in town.buildings
+                            for i, s in enumerate(b.face_semantic) if s == "GroundSurface"])
+    for k, sh in enumerate(town.shrubs):
+        v = town.vertices[np.unique(town.triangles[(town.tri_semantic == SHRUB) & (town.tri_object == k)])]
+        top = v[:, 2].max() - town.terrain.z(sh.base[None, :2])[0]
+        assert top == pytest.approx(sh.size_m[2], abs=0.25 * sh.size_m[2]), sh.id
+        assert v[:, 2].min() < town.terrain.z(v[:, :2]).max(), f"{sh.id} floats"
+        assert fp.distance(shapely.MultiPoint(v[:, :2]).convex_hull) > 0.3, sh.id
+    als = sensors.simulate_als(town, render.Renderer(town), np.random.default_rng([3, 2]))
+    cls = als.fields["classification"]
+    inside = np.zeros(len(als.xyz), dtype=bool)           # returns within a bush's outline, above its foot
+    for sh in town.shrubs:
+        c, s = np.cos(sh.heading_rad), np.sin(sh.heading_rad)
+        d = als.xyz[:, :2] - sh.base[:2]
+        u, w = d @ [c, s], d @ [-s, c]
+        inside |= (u / (sh.size_m[0] / 2)) ** 2 + (w / (sh.size_m[1] / 2)) ** 2 < 0.6
+    low = inside & (als.xyz[:, 2] - town.terrain.z(als.xyz[:, :2]) > 0.3)
+    assert low.sum() > 100 and np.isin(cls[low], [3, 4, 5]).mean() > 0.95

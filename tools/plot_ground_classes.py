@@ -5,8 +5,8 @@
         [--section-m 2]
 
 ``GROUND_DIR``: the output of ``gsrecon ground CLOUD --out GROUND_DIR`` (its ``ground.las``). ``--cloud``: the
-input, for its colours (``ground.las`` keeps them when the input had them). Ground brown, low noise magenta,
-the rest grey; the section shows the points within ``--section-m`` of the cloud's middle row.
+input, for its colours (``ground.las`` keeps them when the input had them). Ground brown, low vegetation
+green, low noise magenta, the rest grey; the section shows the points within ``--section-m`` of the cloud's middle row.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     xyz = out.xyz - np.floor(out.xyz.min(axis=0))
     rng = np.random.default_rng(0)
     idx = np.sort(rng.choice(len(xyz), MAX_POINTS, replace=False)) if len(xyz) > MAX_POINTS else np.arange(len(xyz))
-    palette = {2: (0.63, 0.42, 0.22), 7: (0.9, 0.1, 0.9)}
+    palette = {2: (0.63, 0.42, 0.22), 3: (0.1, 0.75, 0.15), 7: (0.9, 0.1, 0.9)}
     colour = np.array([palette.get(int(c), (0.55, 0.6, 0.65)) for c in range(256)])[cls]
     panels = 3 if rgb is not None else 2
     fig = plt.figure(figsize=(6 * (panels - 1), 8.5), dpi=110)
@@ -57,7 +57,9 @@ def main(argv=None) -> int:
     ax.scatter(xyz[idx, 0], xyz[idx, 1], s=0.4, c=colour[idx], marker=".", linewidths=0, rasterized=True)
     ax.set_aspect("equal")
     share = float((cls == 2).mean())
-    ax.set_title(f"classes: ground (brown) {100 * share:.1f} %, other (grey)")
+    low_veg = float((cls == 3).mean())
+    ax.set_title(f"classes: ground (brown) {100 * share:.1f} %, low vegetation (green) {100 * low_veg:.1f} %, "
+                 f"other (grey)", fontsize=9)
     mid = np.median(xyz[:, 1])
     sec = np.flatnonzero(np.abs(xyz[:, 1] - mid) <= args.section_m / 2)
     ax.axhline(mid, color="k", lw=0.6)
@@ -70,7 +72,7 @@ def main(argv=None) -> int:
     fig.tight_layout()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out)
-    print(f"{args.out}: {len(out):,} points, {100 * share:.1f} % ground")
+    print(f"{args.out}: {len(out):,} points, {100 * share:.1f} % ground, {100 * low_veg:.1f} % low vegetation")
     return 0
 
 

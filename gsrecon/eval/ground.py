@@ -30,15 +30,17 @@ def surface_ground_errors(xyz: np.ndarray, pred_ground: np.ndarray, surface_xyz:
                           surface_semantic: np.ndarray, max_distance_m: float = 0.5) -> dict:
     """The ground filter of a cloud without classes, scored against a labelled truth surface: every point
     takes the class of its nearest surface sample within ``max_distance_m`` (terrain: ground; roofs, walls,
-    trees, cars: objects); points farther from the surface (floaters, noise) are left out and counted.
+    trees, shrubs and hedges, cars: objects); points farther from the surface (floaters, noise) are left out
+    and counted.
 
     ``surface_semantic``: the synthetic town's codes (:mod:`gsrecon.synth.scene`, ``gt/surface_all.ply``).
     Returns :func:`filter_errors` on the labelled points, ``labelled`` (their share of the cloud),
     ``building_as_ground`` (the share of the points on roofs and walls that the filter took as ground) and
-    those points' counts, ``roof_as_ground`` and ``wall_as_ground``."""
+    those points' counts, ``roof_as_ground`` and ``wall_as_ground``, and ``shrub_as_ground`` (the share of the
+    points on shrubs and hedges taken as ground) with ``shrub_points``."""
     from scipy.spatial import cKDTree
 
-    from gsrecon.synth.scene import ROOF, TERRAIN, WALL
+    from gsrecon.synth.scene import ROOF, SHRUB, TERRAIN, WALL
 
     xyz, pred = np.asarray(xyz, dtype=np.float64), np.asarray(pred_ground, dtype=bool)
     if len(pred) != len(xyz):
@@ -55,5 +57,7 @@ def surface_ground_errors(xyz: np.ndarray, pred_ground: np.ndarray, surface_xyz:
     e.update(labelled=float(on.mean()), max_distance_m=max_distance_m,
              building_as_ground=float(p[building].mean()) if building.any() else 0.0,
              building_points=int(building.sum()), roof_as_ground=int((p & (sem == ROOF)).sum()),
-             wall_as_ground=int((p & (sem == WALL)).sum()))
+             wall_as_ground=int((p & (sem == WALL)).sum()),
+             shrub_as_ground=float(p[sem == SHRUB].mean()) if (sem == SHRUB).any() else 0.0,
+             shrub_points=int((sem == SHRUB).sum()))
     return e

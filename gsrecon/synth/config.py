@@ -32,6 +32,8 @@ class SynthConfig:
     trees_per_lot: float = 1.5
     overhang_fraction: float = 0.5       # share of trees placed so that the crown overhangs a roof
     cars_per_road: float = 2.0
+    shrubs_per_lot: float = 0.0           # low vegetation on the lawns: bushes 0.3-1.5 m tall (Poisson mean)
+    hedge_fraction: float = 0.0           # share of the lots with a hedge (0.8-1.8 m) along one of their edges
     green_roof_fraction: float = 0.3     # of flat/shed/stepped roofs
     chimney_fraction: float = 0.5        # of sloped roofs
     dormer_fraction: float = 0.4         # of gable roofs
@@ -84,6 +86,8 @@ class SynthConfig:
                 raise ConfigError(f"synth.{name} must be > 0, got {getattr(self, name)}")
         if self.gcp_count < 0 or self.gcp_sigma_m < 0 or self.gcp_sigma_z_m < 0 or self.gcp_click_sigma_px < 0:
             raise ConfigError("synth.gcp_count and the gcp noise levels must be >= 0")
+        if self.shrubs_per_lot < 0 or not 0 <= self.hedge_fraction <= 1:
+            raise ConfigError("synth.shrubs_per_lot must be >= 0 and synth.hedge_fraction in [0, 1]")
         if self.terrain_terrace_m < 0:
             raise ConfigError(f"synth.terrain_terrace_m must be >= 0, got {self.terrain_terrace_m}")
         if self.als_crown_depth_m < 0 or not 0 <= self.als_penetration <= 1:
@@ -114,7 +118,8 @@ PRESETS: dict[str, dict] = {
                  als_density_per_m2=8.0, tls_angular_step_deg=1.2, surface_spacing_m=0.2,
                  terrain_spacing_m=2.0),
     # a few minutes of pipeline on 2 cores
-    "demo": dict(preset="demo", forward_overlap=0.75, tls_angular_step_deg=0.7),
+    "demo": dict(preset="demo", forward_overlap=0.75, tls_angular_step_deg=0.7, shrubs_per_lot=2.0,
+                 hedge_fraction=0.5),
     "large": dict(preset="large", lots_x=6, lots_y=6, park_lots=3, altitude_m=70.0, focal_px=600.0,
                   image_width_px=800, image_height_px=600, oblique_count=16, tls_angular_step_deg=0.6,
                   surface_spacing_m=0.15),

@@ -5,7 +5,7 @@ Layout (later stages rely on these names)::
     images/*.jpg  cameras.json  scene.json
     ortho/ortho.tif ortho/ortho.json ortho/trees.png ortho/dsm.tif
     lidar/als.las lidar/tls.ply
-    gt/buildings.city.json gt/planes.json gt/terrain.ply gt/trees.json
+    gt/buildings.city.json gt/planes.json gt/terrain.ply gt/trees.json gt/shrubs.json
     gt/surface.ply (seen by >= 2 cameras)  gt/surface_all.ply (every sample, with n_views)
 """
 
@@ -185,6 +185,7 @@ def synthesize(cfg: SynthConfig, out: str | pathlib.Path) -> SynthResult:
                              "pointOfContact": {"contactName": "gsrecon synth"}})
     write_json(gt / "planes.json", {"frame": LOCAL_FRAME, "planes": truth.roof_planes(sc)})
     write_json(gt / "trees.json", {"trees": truth.trees_json(sc)})
+    write_json(gt / "shrubs.json", {"shrubs": truth.shrubs_json(sc)})
     import trimesh
 
     with atomic_path(gt / "terrain.ply") as tmp:

@@ -16,7 +16,7 @@ import numpy as np
 
 from gsrecon.core.frames import pixel_rays
 from gsrecon.synth.noise import ValueNoise
-from gsrecon.synth.scene import BUILDING_GROUND, CAR, CROWN, ROOF, TERRAIN, TRUNK, WALL, Scene
+from gsrecon.synth.scene import BUILDING_GROUND, CAR, CROWN, ROOF, SHRUB, TERRAIN, TRUNK, WALL, Scene
 
 SKY = np.array([0.68, 0.78, 0.92])
 AMBIENT, DIFFUSE = 0.38, 0.72
@@ -67,6 +67,7 @@ class Renderer:
         self._base = np.array([m.spec.base_z for m in b])
         self._tree_rgb = np.array([t.rgb for t in scene.trees]).reshape(-1, 3)
         self._car_rgb = np.array([c.rgb for c in scene.cars]).reshape(-1, 3)
+        self._shrub_rgb = np.array([sh.rgb for sh in scene.shrubs]).reshape(-1, 3)
         self._car_z = np.array([c.center[2] for c in scene.cars])
 
     # ---- geometry -------------------------------------------------------------------
@@ -116,6 +117,8 @@ class Renderer:
                 v = fbm(p, 1.6, octaves=4)
                 leaf = 0.55 + 0.9 * v
                 out[m] = self._tree_rgb[o] * leaf[:, None]
+            elif code == SHRUB:
+                out[m] = self._shrub_rgb[o] * (0.55 + 0.9 * fbm(p, 2.5, octaves=4))[:, None]
             elif code == TRUNK:
                 out[m] = np.array([0.32, 0.22, 0.14]) * (0.8 + 0.4 * fbm(p, 3.0, 2))[:, None]
             elif code == CAR:

@@ -1,4 +1,4 @@
-"""Layout of the synthetic town: terrain, roads, buildings, trees and cars as one triangle soup
+"""Layout of the synthetic town: terrain, roads, buildings, trees, shrubs and hedges, and cars as one triangle soup
 with per-triangle semantics (what the renderer, the lidar simulators and the ground truth use)."""
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ from gsrecon.synth.noise import ValueNoise
 log = logging.getLogger(__name__)
 
 # per-triangle semantic codes
-TERRAIN, ROOF, WALL, BUILDING_GROUND, CROWN, TRUNK, CAR = 1, 2, 3, 4, 5, 6, 7
+TERRAIN, ROOF, WALL, BUILDING_GROUND, CROWN, TRUNK, CAR, SHRUB = 1, 2, 3, 4, 5, 6, 7, 8
 SEMANTIC_NAMES = {TERRAIN: "terrain", ROOF: "roof", WALL: "wall", BUILDING_GROUND: "building_ground",
-                  CROWN: "tree_crown", TRUNK: "tree_trunk", CAR: "car"}
+                  CROWN: "tree_crown", TRUNK: "tree_trunk", CAR: "car", SHRUB: "shrub"}   # shrubs and hedges
 _SURFACE_TO_SEM = {"RoofSurface": ROOF, "WallSurface": WALL, "GroundSurface": BUILDING_GROUND}
 
 
@@ -32,6 +32,17 @@ class Tree:
     crown_radii_m: np.ndarray  # (rx, ry, rz)
     rgb: tuple
     overhangs: list[str]       # building ids whose footprint the crown reaches over
+
+
+@dataclasses.dataclass
+class Shrub:
+    """Low vegetation on a lawn: a bush, or a hedge along a lot's edge (an elongated bush)."""
+    id: str
+    kind: str                  # "shrub" or "hedge"
+    base: np.ndarray           # the terrain under its centre (x, y, z)
+    size_m: tuple              # (length, width, height above the terrain)
+    heading_rad: float         # of the length, from +x
+    rgb: tuple
 
 
 @dataclasses.dataclass
@@ -74,10 +85,11 @@ class Scene:
     buildings: list[BuildingModel]
     trees: list[Tree]
     cars: list[Car]
+    shrubs: list[Shrub]
     vertices: np.ndarray       # [V, 3]
     triangles: np.ndarray      # [T, 3]
     tri_semantic: np.ndarray   # [T] uint8
-    tri_object: np.ndarray     # [T] int32: index into buildings / trees / cars by semantic, -1 terrain
+    tri_object: np.ndarray     # [T] int32: index into buildings / trees / cars / shrubs by semantic, -1 terrain
     terrain_vertices: np.ndarray
     terrain_triangles: np.ndarray
 
@@ -129,6 +141,68 @@ def _box(center, size, heading):
     c, s = math.cos(heading), math.sin(heading)
     R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
     return np.asarray(b.vertices) @ R.T + center, np.asarray(b.faces)
+
+
+def _shrubs(cfg: SynthConfig, lots: list, footprints, trees: list[Tree], terrain: Terrain) -> list[Shrub]:
+    """Bushes on the lawns (``shrubs_per_lot`` per lot, Poisson) and hedges along one edge of a share
+    ``hedge_fraction`` of the lots, clear of the buildings (0.5 m) and of the tree trunks (1 m). They
+    draw from a stream of their own: a town's buildings, trees and cars are those of the same town
+    without them."""
+    import shapely
+
+    rng = np.random.default_rng([cfg.seed, 43])
+    all_fp = shapely.union_all(footprints) if footprints else shapely.Polygon()
+    trunks = [shapely.Point(t.base[0], t.base[1]) for t in trees]
+    out: list[Shrub] = []
+
+    def free(shape) -> bool:
+        return (all_fp.is_empty or all_fp.distance(shape) >= 0.5) and all(shape.distance(p) >= 1.0 for p in trunks)
+
+    def green() -> tuple:
+        return (rng.uniform(0.1, 0.2), rng.uniform(0.26, 0.4), rng.uniform(0.06, 0.14))
+
+    half = cfg.lot_size_m / 2
+    for cx, cy in lots:
+        if rng.random() < cfg.hedge_fraction:
+            length = rng.uniform(0.6, 0.9) * cfg.lot_size_m
+            width, height = rng.uniform(0.8, 1.2), rng.uniform(0.8, 1.8)
+            inset = half - 0.3 - width / 2
+            along = rng.uniform(-1, 1) * (cfg.lot_size_m - length) / 2
+            for side in rng.permutation(4):               # the first of the lot's edges (W, E, S, N) it fits on
+                x, y = ((cx - inset, cy + along), (cx + inset, cy + along), (cx + along, cy - inset),
+                        (cx + along, cy + inset))[side]
+                dx, dy = (width / 2, length / 2) if side < 2 else (length / 2, width / 2)
+                if free(shapely.box(x - dx, y - dy, x + dx, y + dy)):
+                    out.append(Shrub(f"h{len(out) + 1:04d}", "hedge", _on_terrain(x, y, terrain),
+                                     (length, width, height), math.pi / 2 if side < 2 else 0.0, green()))
+                    break
+        for _ in range(int(rng.poisson(cfg.shrubs_per_lot))):
+            size = rng.uniform(1.0, 3.0)
+            height = rng.uniform(0.3, 1.5)
+            for _attempt in range(20):
+                x = rng.uniform(cx - half + 1.0, cx + half - 1.0)
+                y = rng.uniform(cy - half + 1.0, cy + half - 1.0)
+                if free(shapely.Point(x, y).buffer(size / 2)):
+                    out.append(Shrub(f"s{len(out) + 1:04d}", "shrub", _on_terrain(x, y, terrain),
+                                     (size, size * rng.uniform(0.7, 1.0), height), float(rng.uniform(0, math.pi)),
+                                     green()))
+                    break
+    return out
+
+
+def _on_terrain(x: float, y: float, terrain: Terrain) -> np.ndarray:
+    return np.array([x, y, float(terrain.z(np.array([[x, y]]))[0])])
+
+
+def _shrub_mesh(sh: Shrub, rng: np.random.Generator):
+    """A bush as a rough ellipsoid standing on the terrain, its lower part buried (it must meet the
+    terrain on a slope): the top ``height`` above the terrain under its centre."""
+    length, width, height = sh.size_m
+    rz = 0.75 * height
+    v, t = _ellipsoid(np.zeros(3), np.array([length / 2, width / 2, rz]), rng, roughness=0.2)
+    c, s = math.cos(sh.heading_rad), math.sin(sh.heading_rad)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    return v @ R.T + sh.base + [0.0, 0.0, height - rz], t
 
 
 def _assign_types(n: int, rng: np.random.Generator) -> list[tuple[str, str]]:
@@ -230,6 +304,8 @@ def build_scene(cfg: SynthConfig) -> Scene:
                 cars.append(Car(f"c{len(cars) + 1:04d}", np.array([xy[0], xy[1], z0 + 0.72]), heading,
                                 (4.3, 1.8, 1.45), palette[int(rng.integers(len(palette)))]))
 
+    shrubs = _shrubs(cfg, lots, footprints, trees, terrain)
+
     margin = 1.6 * cfg.altitude_m + 10.0
     tv, tt = _grid_mesh(xmin - margin, ymin - margin, xmax + margin, ymax + margin, cfg.terrain_spacing_m, terrain.z)
     parts_v, parts_t, parts_s, parts_o = [tv], [tt], [np.full(len(tt), TERRAIN)], [np.full(len(tt), -1)]
@@ -254,8 +330,12 @@ def build_scene(cfg: SynthConfig) -> Scene:
     for i, car in enumerate(cars):
         v, t = _box(car.center, car.size_m, car.heading_rad)
         add(v, t, CAR, i)
-    log.info("scene: %d buildings, %d trees, %d cars, %d triangles", len(buildings), len(trees), len(cars),
-             sum(len(t) for t in parts_t))
-    return Scene(cfg, terrain, (xmin, ymin, xmax, ymax), road_x, road_y, buildings, trees, cars,
+    shrub_rng = np.random.default_rng([cfg.seed, 44])     # their meshes' roughness: a stream of their own too
+    for i, sh in enumerate(shrubs):
+        v, t = _shrub_mesh(sh, shrub_rng)
+        add(v, t, SHRUB, i)
+    log.info("scene: %d buildings, %d trees, %d shrubs and hedges, %d cars, %d triangles", len(buildings), len(trees),
+             len(shrubs), len(cars), sum(len(t) for t in parts_t))
+    return Scene(cfg, terrain, (xmin, ymin, xmax, ymax), road_x, road_y, buildings, trees, cars, shrubs,
                  np.concatenate(parts_v), np.concatenate(parts_t).astype(np.int64),
                  np.concatenate(parts_s).astype(np.uint8), np.concatenate(parts_o).astype(np.int32), tv, tt)

@@ -11,7 +11,7 @@ from gsrecon.core.frames import intrinsics, look_at
 from gsrecon.core.io.clouds import PointCloud
 from gsrecon.core.runtime import progress
 from gsrecon.synth.render import Renderer
-from gsrecon.synth.scene import CAR, CROWN, ROOF, TERRAIN, TRUNK, WALL, Scene
+from gsrecon.synth.scene import CAR, CROWN, ROOF, SHRUB, TERRAIN, TRUNK, WALL, Scene
 
 # ASPRS LAS classes
 UNCLASSIFIED, GROUND, LOW_VEG, MED_VEG, HIGH_VEG, BUILDING, LOW_NOISE, HIGH_NOISE = 1, 2, 3, 4, 5, 6, 7, 18
@@ -70,7 +70,7 @@ def _classify(scene: Scene, tri: np.ndarray, points: np.ndarray) -> np.ndarray:
     cls = np.full(len(tri), UNCLASSIFIED, dtype=np.uint8)
     cls[sem == TERRAIN] = GROUND
     cls[np.isin(sem, [ROOF, WALL])] = BUILDING
-    veg = np.isin(sem, [CROWN, TRUNK])
+    veg = np.isin(sem, [CROWN, TRUNK, SHRUB])
     if veg.any():
         hag = points[veg, 2] - scene.terrain.z(points[veg, :2])
         cls[veg] = np.where(hag < 0.5, LOW_VEG, np.where(hag < 2.0, MED_VEG, HIGH_VEG))

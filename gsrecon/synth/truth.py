@@ -51,6 +51,11 @@ def trees_json(scene: Scene) -> list[dict]:
              "crown_radii_m": t.crown_radii_m.tolist(), "overhangs": t.overhangs} for t in scene.trees]
 
 
+def shrubs_json(scene: Scene) -> list[dict]:
+    return [{"id": sh.id, "kind": sh.kind, "base": sh.base.tolist(), "size_m": list(sh.size_m),
+             "heading_rad": sh.heading_rad} for sh in scene.shrubs]
+
+
 def sample_surfaces(scene: Scene, spacing_m: float, rng: np.random.Generator, margin_m: float = 2.0):
     """Area-uniform samples (about 1 per ``spacing_m``^2) on every visible-kind surface of the town
     (terrain within the town bounds + ``margin_m``; building bottoms excluded)."""

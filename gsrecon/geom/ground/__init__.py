@@ -1,8 +1,8 @@
 """Ground / non-ground classification of airborne or UAV point clouds, and the DTM.
 
 The cloth itself is the maintained ``cloth-simulation-filter`` package (Zhang et al. 2016). Around it,
-three things of our own make it hold on real, steep terrain without per-site tuning, and a fourth
-keeps the walls of dense image-based clouds out of the ground:
+three things of our own make it hold on real, steep terrain without per-site tuning, and two more
+keep the walls and the bushes of dense image-based clouds out of the ground:
 
 1. **Low-noise removal** first: points lying below a vertical gap of ``outlier_gap_m`` at the bottom
    of their 3x3-cell neighbourhood (multipath and other below-ground returns). A single such
@@ -17,6 +17,9 @@ keeps the walls of dense image-based clouds out of the ground:
    *above* their missing ground points and are accepted from below, where objects never are.
 4. **Wall feet** taken back out: a ground point with points in most 0.2 m height bands up to 2.5 m over
    its 3x3 cells (a wall standing on it) is not ground (:mod:`~gsrecon.geom.ground.walls`).
+5. **Low vegetation** taken out where the cloud has colours: a green ground point standing above the
+   bare ground (the opening of the lowest ground points with a 3 m window) by more than the noise allows
+   is class 3 (:mod:`~gsrecon.geom.ground.lowveg`).
 
 The data-driven parameter rule (:func:`~gsrecon.geom.ground.rule.choose_parameters`) sets the cloth resolution from the
 point spacing, the rigidness from the terrain slope and the tolerances from the vertical noise;
@@ -28,15 +31,16 @@ spans more than one interval (then per tile, ``hisa_tile_m``).
 
 Modules: ``config`` (config, parameters, result), ``lownoise``, ``csf`` (the package on one cloud),
 ``cloth_pool`` (tiles in worker processes), ``rule`` (the parameter rule), ``retest`` (DTM and re-test),
-``walls`` (wall feet), ``hisa``, ``filter`` (:func:`ground_filter`; :func:`ground_from_classes` for a cloud whose provider
+``walls`` (wall feet), ``lowveg`` (low vegetation), ``hisa``, ``filter`` (:func:`ground_filter`; :func:`ground_from_classes` for a cloud whose provider
 classified its ground), ``io`` (:func:`write_ground`, :func:`read_ground`).
 """
 
-from gsrecon.geom.ground.config import GROUND, LOW_NOISE, OTHER, GroundConfig, GroundParameters, GroundResult
+from gsrecon.geom.ground.config import (GROUND, LOW_NOISE, LOW_VEGETATION, OTHER, GroundConfig, GroundParameters,
+                                        GroundResult)
 from gsrecon.geom.ground.csf import csf_ground
 from gsrecon.geom.ground.filter import ground_filter, ground_from_classes
 from gsrecon.geom.ground.hisa import hisa_ground
 from gsrecon.geom.ground.io import read_ground, write_ground
 
-__all__ = ["GROUND", "LOW_NOISE", "OTHER", "GroundConfig", "GroundParameters", "GroundResult", "csf_ground",
+__all__ = ["GROUND", "LOW_NOISE", "LOW_VEGETATION", "OTHER", "GroundConfig", "GroundParameters", "GroundResult", "csf_ground",
            "ground_filter", "ground_from_classes", "hisa_ground", "read_ground", "write_ground"]

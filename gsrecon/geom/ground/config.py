@@ -19,6 +19,9 @@ OTHER = 1
 LOW_NOISE = 7
 
 
+LOW_VEGETATION = 3
+
+
 @dataclasses.dataclass(frozen=True)
 class GroundConfig:
     method: str = "csf"                     # csf (the cloth, levelled and re-tested) or hisa (lowest interval)
@@ -59,6 +62,11 @@ class GroundConfig:
     wall_foot_fill: float = 0.8             # this size up to this height (the lowest building the buildings
                                             # stage models, candidates.min_height_m) above them, within a cell
                                             # around; height 0 disables it
+    low_vegetation: bool = True             # coloured clouds: green ground points above the bare ground
+    low_veg_window_m: float = 3.0           # (geom.ground.lowveg: the opening of the lowest ground points
+    low_veg_min_height_m: float = 0.15      # with this window) by more than max(min height, noise factor x
+    low_veg_noise_factor: float = 5.0       # the ground's noise) are low vegetation, class 3
+    low_veg_vdvi: float = 0.05              # "green": VDVI above this
 
     def __post_init__(self):
         check_mode(self.classes, "ground.classes")
@@ -84,6 +92,9 @@ class GroundConfig:
             raise InputDataError("ground: cell sizes must be positive")
         if not (self.wall_foot_height_m >= 0 and self.wall_foot_cell_m > 0 and 0 < self.wall_foot_fill <= 1):
             raise InputDataError("ground: wall_foot_height_m >= 0, wall_foot_cell_m > 0 and 0 < wall_foot_fill <= 1 "
+                                 "needed")
+        if not (self.low_veg_window_m > 0 and self.low_veg_min_height_m > 0 and self.low_veg_noise_factor >= 0):
+            raise InputDataError("ground: low_veg_window_m > 0, low_veg_min_height_m > 0 and low_veg_noise_factor >= 0 "
                                  "needed")
         if self.wall_foot_height_m > 40 * self.wall_foot_cell_m:
             raise InputDataError(f"ground.wall_foot_height_m {self.wall_foot_height_m} spans more than 40 bands of "
@@ -116,11 +127,16 @@ class GroundResult:
     changed: list = dataclasses.field(default_factory=list)   # per step (re-tested cloth, each levelling
                                                                # pass): share of working points re-classified
     wall_feet: int = 0          # points within the re-test's tolerance taken out as wall feet
+    low_vegetation: np.ndarray | None = None   # bool per input point: green points taken out of the ground
+    low_vegetation_info: dict = dataclasses.field(default_factory=dict)   # (geom.ground.lowveg), for the report
 
     @property
     def classification(self) -> np.ndarray:
-        """ASPRS classes: 2 ground, 7 low noise, 1 other."""
-        return np.where(self.ground, GROUND, np.where(self.low_noise, LOW_NOISE, OTHER)).astype(np.uint8)
+        """ASPRS classes: 2 ground, 3 low vegetation, 7 low noise, 1 other."""
+        other = np.where(self.low_noise, LOW_NOISE, OTHER)
+        if self.low_vegetation is not None:
+            other = np.where(self.low_vegetation, LOW_VEGETATION, other)
+        return np.where(self.ground, GROUND, other).astype(np.uint8)
 
     def summary(self) -> dict:
         n = len(self.ground)
@@ -128,6 +144,8 @@ class GroundResult:
                 "low_noise": int(self.low_noise.sum()), "ground_share": float(self.ground.mean()) if n else 0.0,
                 "parameters": dataclasses.asdict(self.params), "seconds": self.seconds,
                 "changed_per_step": self.changed, "wall_feet": self.wall_feet,
+                "low_vegetation": {**self.low_vegetation_info,
+                                   "points": int(self.low_vegetation.sum()) if self.low_vegetation is not None else 0},
                 "dtm": {**self.grid.to_json(), "valid_pixels": int(np.isfinite(self.dtm).sum()),
                         "z_min": float(np.nanmin(self.dtm)) if np.isfinite(self.dtm).any() else None,
                         "z_max": float(np.nanmax(self.dtm)) if np.isfinite(self.dtm).any() else None}}

@@ -19,6 +19,7 @@ from gsrecon.geom.ground.cloth_pool import TiledCloth, cloth_tiles, fits_one_til
 from gsrecon.geom.ground.config import GroundConfig, GroundParameters, GroundResult
 from gsrecon.geom.ground.hisa import hisa_filter
 from gsrecon.geom.ground.lownoise import low_outliers
+from gsrecon.geom.ground.lowveg import LowVegetation, low_vegetation
 from gsrecon.geom.ground.retest import (
     classify_points,
     dtm_from_ground,
@@ -57,8 +58,10 @@ def working_subset(xyz: np.ndarray, cfg: GroundConfig) -> np.ndarray:
     return one_per_cell(R.cell_index(grid, xyz[:, :2]), np.random.default_rng(0), grid.height * grid.width)
 
 
-def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> GroundResult:
-    """Classify ``xyz`` ([N, 3] metres, z up) into ground / other and interpolate the DTM.
+def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig(), rgb: np.ndarray | None = None) -> GroundResult:
+    """Classify ``xyz`` ([N, 3] metres, z up) into ground / other and interpolate the DTM. With the cloud's
+    colours ``rgb`` the green ground points that stand above the bare ground are low vegetation
+    (:mod:`~gsrecon.geom.ground.lowveg`), and the DTM is made without them.
 
     Everything but the spacing and the last classification works on the working subset
     (:func:`working_subset`), so the cost per point of a dense cloud is a few array passes."""
@@ -177,6 +180,16 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
                 feet = int(foot.sum())
     secs["classify"] = time.perf_counter() - t - secs.get("wall_feet", 0.0)
 
+    lv = LowVegetation.none(len(xyz), "ground.low_vegetation is off")
+    if cfg.low_vegetation:
+        with clock("low_vegetation"):
+            lv = low_vegetation(xyz, rgb, ground, noise_m=params.noise_m, cell_m=max(WORK_CELL_M, 2 * spacing),
+                                window_m=cfg.low_veg_window_m, min_height_m=cfg.low_veg_min_height_m,
+                                noise_factor=cfg.low_veg_noise_factor, vdvi_min=cfg.low_veg_vdvi)
+        ground &= ~lv.mask
+        if cfg.retest:
+            g = g & ~lv.mask[w]
+
     with clock("dtm"):
         if ground.any():
             # from the working subset: one random point per half-cloth cell, as unbiased as all of them
@@ -185,7 +198,7 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig()) -> Ground
         else:
             dtm = np.full((grid.height, grid.width), np.nan)
     return GroundResult(ground=ground, low_noise=low | below, dtm=dtm, grid=grid, params=params, seconds=secs,
-                        changed=changed, wall_feet=feet)
+                        changed=changed, wall_feet=feet, low_vegetation=lv.mask, low_vegetation_info=lv.info)
 
 
 def ground_from_classes(xyz: np.ndarray, classes: np.ndarray, cfg: GroundConfig = GroundConfig()) -> GroundResult:

@@ -14,7 +14,7 @@ from gsrecon.core.io import write_json, write_text
 from gsrecon.core.io.atomic import read_json
 from gsrecon.core.io.clouds import read_las, write_las
 from gsrecon.core.io.rasters import read_geotiff, write_geotiff
-from gsrecon.geom.ground.config import GROUND, LOW_NOISE, GroundConfig, GroundParameters, GroundResult
+from gsrecon.geom.ground.config import GROUND, LOW_NOISE, LOW_VEGETATION, GroundConfig, GroundParameters, GroundResult
 
 GROUND_FILES = ("ground.las", "dtm.tif", "dsm.tif", "report.json", "report.md")
 
@@ -29,7 +29,7 @@ def surface_max(xyz: np.ndarray, grid) -> np.ndarray:
 
 def write_ground(out_dir, cloud, result: GroundResult, *, source: str = "", config: GroundConfig | None = None) -> dict:
     """``ground.las`` (every input point in input order: a LAS input's own records with only the class
-    changed, ASPRS 2 ground, 7 low noise, 1 other),
+    changed, ASPRS 2 ground, 3 low vegetation, 7 low noise, 1 other),
     ``dtm.tif`` (float64, NaN nodata: :func:`read_ground` gives back the very DTM), ``dsm.tif`` (the highest
     point that is not low noise per DTM cell, NaN where none), ``report.json``/``.md``."""
     out = pathlib.Path(out_dir)
@@ -58,6 +58,9 @@ def write_ground(out_dir, cloud, result: GroundResult, *, source: str = "", conf
                   f"| re-test cell / height tolerance | {p.retest_cell_m:.2f} m / {p.height_tolerance_m:.2f} m |",
                   f"| points re-classified per step (re-tested cloth, then each levelling pass) | "
                   f"{', '.join(f'{100 * c:.2f} %' for c in result.changed) or '-'} |"]
+        lv = report["low_vegetation"]
+        lines += [f"| low vegetation (green, above the bare ground by {lv['height_m']:.2f} m) | {lv['points']} |"
+                  if lv.get("ran") else f"| low vegetation | not looked for: {lv.get('reason', '-')} |"]
     lines += [f"| DTM | {result.grid.width} x {result.grid.height} px at {result.grid.gsd_m} m, "
               f"{report['dtm']['valid_pixels']} valid |", f"| time | {sum(result.seconds.values()):.1f} s |", ""]
     write_text(out / "report.md", "\n".join(lines))
@@ -86,4 +89,6 @@ def read_ground(folder, n_points: int | None = None) -> GroundResult:
         raise InputDataError(f"{folder / 'report.json'}: no ground parameters ({e})") from None
     return GroundResult(ground=cls == GROUND, low_noise=cls == LOW_NOISE, dtm=np.asarray(dtm, dtype=np.float64),
                         grid=grid, params=params, seconds=dict(report.get("seconds", {})),
-                        changed=list(report.get("changed_per_step", [])))
+                        changed=list(report.get("changed_per_step", [])), wall_feet=int(report.get("wall_feet", 0)),
+                        low_vegetation=cls == LOW_VEGETATION,
+                        low_vegetation_info=dict(report.get("low_vegetation", {})))
