@@ -33,6 +33,7 @@ def main(argv=None) -> int:
     import matplotlib.pyplot as plt
 
     from gsrecon.core.io.clouds import read_cloud
+    from gsrecon.report.maps import class_colours
 
     out = read_cloud(args.ground / "ground.las")
     cls = out.fields["classification"]
@@ -41,8 +42,7 @@ def main(argv=None) -> int:
     xyz = out.xyz - np.floor(out.xyz.min(axis=0))
     rng = np.random.default_rng(0)
     idx = np.sort(rng.choice(len(xyz), MAX_POINTS, replace=False)) if len(xyz) > MAX_POINTS else np.arange(len(xyz))
-    palette = {2: (0.63, 0.42, 0.22), 3: (0.1, 0.75, 0.15), 7: (0.9, 0.1, 0.9)}
-    colour = np.array([palette.get(int(c), (0.55, 0.6, 0.65)) for c in range(256)])[cls]
+    colour = class_colours(cls)
     panels = 3 if rgb is not None else 2
     fig = plt.figure(figsize=(6 * (panels - 1), 8.5), dpi=110)
     grid = fig.add_gridspec(2, panels - 1, height_ratios=[3, 1])

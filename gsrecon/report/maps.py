@@ -99,6 +99,18 @@ def _sample(n: int) -> np.ndarray:
     return np.random.default_rng(0).choice(n, MAX_POINTS, replace=False) if n > MAX_POINTS else np.arange(n)
 
 
+# the ground stage's classes in every picture of them: ground brown, low vegetation green, low noise magenta,
+# the rest grey
+CLASS_COLOURS = {2: (0.63, 0.42, 0.22), 3: (0.1, 0.75, 0.15), 7: (0.9, 0.1, 0.9)}
+OTHER_COLOUR = (0.55, 0.6, 0.65)
+
+
+def class_colours(cls: np.ndarray) -> np.ndarray:
+    """[N, 3] colours of ASPRS classes ``cls`` (:data:`CLASS_COLOURS`)."""
+    table = np.array([CLASS_COLOURS.get(c, OTHER_COLOUR) for c in range(256)])
+    return table[np.asarray(cls, dtype=np.uint8)]
+
+
 def ground_classes(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
     figs = []
     for step, path in rf.each("ground.las"):
@@ -108,16 +120,14 @@ def ground_classes(rf: RunFolder, out: pathlib.Path) -> list[Figure]:
             continue
         idx = _sample(len(cloud))
         xy, c = cloud.xyz[idx, :2], cls[idx]
-        colours = np.where((c == 2)[:, None], [[0.63, 0.42, 0.22]],
-                           np.where((c == 7)[:, None], [[0.9, 0.1, 0.9]], [[0.55, 0.6, 0.65]]))
         fig, ax = new_figure(9, 8)
-        ax.scatter(xy[:, 0], xy[:, 1], s=1.0, c=colours, marker=".", linewidths=0, rasterized=True)
+        ax.scatter(xy[:, 0], xy[:, 1], s=1.0, c=class_colours(c), marker=".", linewidths=0, rasterized=True)
         _finish(ax, f"ground classes ({step})")
         name = save(fig, out, f"ground_{step}")
         s = rf.summary(step)
         figs.append(Figure("Ground", name, f"Ground classes of the {step} step",
-                           f"Brown: ground ({s.get('ground')} of {s.get('points')} points), magenta: low noise, "
-                           f"grey: the rest; {len(idx)} points drawn."))
+                           f"Brown: ground ({s.get('ground')} of {s.get('points')} points), green: low vegetation "
+                           f"({int((cls == 3).sum())}), magenta: low noise, grey: the rest; {len(idx)} points drawn."))
         figs += _ground_errors(rf, step, cloud, out)
     return figs
 
