@@ -235,7 +235,8 @@ def test_demo_preset_has_every_roof_type_and_footprint():
 
 
 @pytest.mark.parametrize("bad", [dict(ortho_gsd_m=0.0), dict(lots_x=0), dict(forward_overlap=1.2),
-                                 dict(lot_size_m=8.0), dict(park_lots=4)])
+                                 dict(lot_size_m=8.0), dict(park_lots=4), dict(hedge_height_m=(2.0, 1.0)),
+                                 dict(shrubs_per_lot=-1.0)])
 def test_bad_config_is_a_clear_error(bad):
     with pytest.raises(ConfigError, match=next(iter(bad))):
         preset("tiny", **bad)

@@ -338,3 +338,31 @@ def test_only_the_crown_regions_on_the_outline_leave_the_footprint():
     assert cut.area == pytest.approx(140.0) and cut.bounds == (0.0, 0.0, 14.0, 10.0)
     assert _without_crown_edges(fp, regions, {2}) is None                # inside: stays
     assert _without_crown_edges(fp, [(box(0, 0, 12, 10), 0)], {0}) is None   # 40 % left: stays whole
+
+
+def test_tall_hedges_and_bushes_of_a_town_without_its_mask_or_classes_are_no_buildings():
+    """Hedges 2.6-3.5 m tall (above the candidates' 2.5 m) along every lot and bushes on the lawns of a town
+    run without its tree mask and without classes: each building has its model, none stands on a hedge."""
+    import shapely
+
+    from gsrecon.geom.buildings import BuildingsConfig, reconstruct
+    from gsrecon.geom.ground import ground_filter
+    from gsrecon.synth import preset, render, sensors
+    from gsrecon.synth.scene import build_scene
+
+    town = build_scene(preset("tiny", seed=4, shrubs_per_lot=2.0, hedge_fraction=1.0, hedge_height_m=(2.6, 3.5)))
+    hedges = [s for s in town.shrubs if s.kind == "hedge"]
+    assert len(hedges) >= 3
+    als = sensors.simulate_als(town, render.Renderer(town), np.random.default_rng([4, 2]))
+    over = (als.xyz[:, 2] - town.terrain.z(als.xyz[:, :2])) > 2.5
+    outline = shapely.union_all([shapely.Point(*s.base[:2]).buffer(1.0).union(shapely.LineString(
+        [s.base[:2] - 0.5 * s.size_m[0] * np.array([np.cos(s.heading_rad), np.sin(s.heading_rad)]),
+         s.base[:2] + 0.5 * s.size_m[0] * np.array([np.cos(s.heading_rad), np.sin(s.heading_rad)])]).buffer(
+        s.size_m[1] / 2)) for s in hedges])
+    assert shapely.contains_xy(outline, als.xyz[over, 0], als.xyz[over, 1]).sum() > 100, "the hedges must be tall"
+    res = reconstruct(als.xyz, ground_filter(als.xyz), BuildingsConfig(), classes=None,
+                      number_of_returns=als.fields["number_of_returns"])
+    models = [r for r in res.records if r.solid is not None]
+    assert len(models) == len(town.buildings)
+    for r in models:
+        assert r.footprint.intersection(outline).area < 0.1 * r.footprint.area, r.id

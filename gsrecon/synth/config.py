@@ -33,7 +33,8 @@ class SynthConfig:
     overhang_fraction: float = 0.5       # share of trees placed so that the crown overhangs a roof
     cars_per_road: float = 2.0
     shrubs_per_lot: float = 0.0           # low vegetation on the lawns: bushes 0.3-1.5 m tall (Poisson mean)
-    hedge_fraction: float = 0.0           # share of the lots with a hedge (0.8-1.8 m) along one of their edges
+    hedge_fraction: float = 0.0           # share of the lots with a hedge along one of their edges
+    hedge_height_m: tuple[float, float] = (0.8, 1.8)   # its height, drawn uniformly in this range
     green_roof_fraction: float = 0.3     # of flat/shed/stepped roofs
     chimney_fraction: float = 0.5        # of sloped roofs
     dormer_fraction: float = 0.4         # of gable roofs
@@ -88,6 +89,8 @@ class SynthConfig:
             raise ConfigError("synth.gcp_count and the gcp noise levels must be >= 0")
         if self.shrubs_per_lot < 0 or not 0 <= self.hedge_fraction <= 1:
             raise ConfigError("synth.shrubs_per_lot must be >= 0 and synth.hedge_fraction in [0, 1]")
+        if not 0 < self.hedge_height_m[0] <= self.hedge_height_m[1]:
+            raise ConfigError(f"synth.hedge_height_m must be (low, high) with 0 < low <= high, got {self.hedge_height_m}")
         if self.terrain_terrace_m < 0:
             raise ConfigError(f"synth.terrain_terrace_m must be >= 0, got {self.terrain_terrace_m}")
         if self.als_crown_depth_m < 0 or not 0 <= self.als_penetration <= 1:

@@ -165,7 +165,7 @@ def _shrubs(cfg: SynthConfig, lots: list, footprints, trees: list[Tree], terrain
     for cx, cy in lots:
         if rng.random() < cfg.hedge_fraction:
             length = rng.uniform(0.6, 0.9) * cfg.lot_size_m
-            width, height = rng.uniform(0.8, 1.2), rng.uniform(0.8, 1.8)
+            width, height = rng.uniform(0.8, 1.2), rng.uniform(*cfg.hedge_height_m)
             inset = half - 0.3 - width / 2
             along = rng.uniform(-1, 1) * (cfg.lot_size_m - length) / 2
             for side in rng.permutation(4):               # the first of the lot's edges (W, E, S, N) it fits on
