@@ -60,14 +60,16 @@ def test_flat_town_errors(flat_als, flat_ground):
 
 def test_a_cloud_without_classes_is_scored_by_the_nearest_truth_surface():
     """Each point takes its nearest truth sample's class within the distance; farther points are left out."""
-    from gsrecon.synth.scene import CROWN, ROOF, TERRAIN
+    from gsrecon.synth.scene import CROWN, ROOF, SHRUB, TERRAIN
 
     g = np.mgrid[0:20:0.25, 0:20:0.25].reshape(2, -1).T
     terrain = np.column_stack([g, np.zeros(len(g))])
     roof = np.column_stack([g[(g < 5).all(1)] + 8, np.full(int((g < 5).all(1).sum()), 6.0)])
     crown = np.column_stack([g[(g < 3).all(1)] + 1, np.full(int((g < 3).all(1).sum()), 4.0)])
-    surf = np.concatenate([terrain, roof, crown])
-    sem = np.concatenate([np.full(len(terrain), TERRAIN), np.full(len(roof), ROOF), np.full(len(crown), CROWN)])
+    bush = np.column_stack([g[(g < 1.5).all(1)] + [16, 2], np.full(int((g < 1.5).all(1).sum()), 1.0)])
+    surf = np.concatenate([terrain, roof, crown, bush])
+    sem = np.concatenate([np.full(len(terrain), TERRAIN), np.full(len(roof), ROOF), np.full(len(crown), CROWN),
+                          np.full(len(bush), SHRUB)])
     rng = np.random.default_rng(0)
     cloud = surf + rng.normal(0, 0.03, surf.shape)
     far = np.array([[5.0, 5.0, 2.5], [15.0, 15.0, 9.0]])                 # floaters: left out
@@ -76,15 +78,18 @@ def test_a_cloud_without_classes_is_scored_by_the_nearest_truth_surface():
     e = surface_ground_errors(xyz, pred, surf, sem)
     assert e["kappa"] == pytest.approx(1.0) and e["total"] == 0 and e["building_as_ground"] == 0
     assert e["points"] == len(cloud) and e["labelled"] == pytest.approx(len(cloud) / len(xyz))
-    assert e["building_points"] == len(roof)
-    # a tenth of the roof taken as ground: type II and the building share say so
+    assert e["building_points"] == len(roof) and e["shrub_points"] == len(bush) and e["shrub_as_ground"] == 0
+    # a tenth of the roof and half the bush taken as ground: type II and the two shares say so
     wrong = pred.copy()
     hit = np.flatnonzero(sem == ROOF)[::10]
     wrong[hit] = True
+    wrong[np.flatnonzero(sem == SHRUB)[::2]] = True
     e = surface_ground_errors(xyz, wrong, surf, sem)
     assert e["building_as_ground"] == pytest.approx(len(hit) / len(roof))
     assert e["roof_as_ground"] == len(hit) and e["wall_as_ground"] == 0
-    assert e["type2"] == pytest.approx(len(hit) / (len(roof) + len(crown))) and e["kappa"] < 1
+    assert e["shrub_as_ground"] == pytest.approx(np.ceil(len(bush) / 2) / len(bush))
+    assert e["type2"] == pytest.approx((len(hit) + np.ceil(len(bush) / 2)) / (len(roof) + len(crown) + len(bush)))
+    assert e["kappa"] < 1
     with pytest.raises(InputDataError, match="ground flags"):
         surface_ground_errors(xyz, pred[:-1], surf, sem)
     with pytest.raises(InputDataError, match="within 0.5 m"):

@@ -76,7 +76,7 @@ def cmd_evaluate_ground(args) -> int:
     e = surface_ground_errors(cloud.xyz, cloud.fields["classification"] == 2, ref.xyz, ref.fields["semantic"],
                               args.max_distance)
     print(table([e], ["kappa", "total", "type1", "type2", "building_as_ground", "roof_as_ground", "wall_as_ground",
-                      "labelled", "points"]))
+                      "shrub_as_ground", "labelled", "points"]))
     if args.out:
         write_json(args.out, {"pred": str(pred), "gt": str(gt), **e})
     return 0

@@ -61,7 +61,8 @@ def score_uav_ground(ctx, folder: pathlib.Path, report: StageReport) -> dict:
     e = surface_ground_errors(cloud.xyz, ground, truth.xyz, truth.fields["semantic"])
     write_json(folder / "metrics.json", {"reference": "synth/gt/surface_all.ply (nearest sample's class)", **e})
     return {"total_error": e["total"], "type1": e["type1"], "type2": e["type2"], "kappa": e["kappa"],
-            "building_as_ground": e["building_as_ground"], "labelled": e["labelled"]}
+            "building_as_ground": e["building_as_ground"], "labelled": e["labelled"],
+            "shrub_as_ground": e["shrub_as_ground"] if e["shrub_points"] else None}
 
 
 def score_buildings(ctx, folder: pathlib.Path, report: StageReport) -> dict:
@@ -87,8 +88,10 @@ def score_text(s: dict) -> str:
     if "building_as_ground" in s:
         return (f"kappa {s['kappa']:.3f}, total error {100 * s['total_error']:.2f} % (type I "
                 f"{100 * s['type1']:.2f} %, type II {100 * s['type2']:.2f} %), building points as ground "
-                f"{100 * s['building_as_ground']:.2f} % against the town's surfaces ({100 * s['labelled']:.0f} % "
-                f"of the points within 0.5 m of them)")
+                f"{100 * s['building_as_ground']:.2f} %"
+                + (f", shrub and hedge points {100 * s['shrub_as_ground']:.1f} %" if s.get("shrub_as_ground") is not None
+                   else "")
+                + f" against the town's surfaces ({100 * s['labelled']:.0f} % of the points within 0.5 m of them)")
     if "total_error" in s:
         return (f"total error {100 * s['total_error']:.2f} % (type I {100 * s['type1']:.2f} %, type II "
                 f"{100 * s['type2']:.2f} %) against its classes")
