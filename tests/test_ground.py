@@ -661,6 +661,12 @@ def test_green_bushes_and_hedges_leave_the_ground_and_the_lawn_stays(tmp_path, b
     x, y = green.grid.pixel_to_world(cc, rr)
     z = town.terrain.z(np.column_stack([x, y]))
     assert np.abs(green.dtm[over] - z).mean() < 0.5 * np.abs(grey.dtm[over] - z).mean()
+    # HISA's lowest interval holds the bushes too; the step takes them out of its ground the same way
+    hisa = ground_filter(xyz, GroundConfig(method="hisa"))
+    hisa_green = ground_filter(xyz, GroundConfig(method="hisa"), rgb=bushy_als.fields["rgb"])
+    assert hisa.ground[veg].mean() > 0.04
+    assert hisa_green.ground[veg].mean() < 0.25 * hisa.ground[veg].mean()
+    assert np.array_equal(hisa_green.ground, hisa.ground & ~hisa_green.low_vegetation)
     write_ground(tmp_path, bushy_als, green)
     back = read_ground(tmp_path, len(bushy_als))
     assert np.array_equal(back.low_vegetation, green.low_vegetation) and np.array_equal(back.ground, green.ground)

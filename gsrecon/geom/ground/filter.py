@@ -19,7 +19,7 @@ from gsrecon.geom.ground.cloth_pool import TiledCloth, cloth_tiles, fits_one_til
 from gsrecon.geom.ground.config import GroundConfig, GroundParameters, GroundResult
 from gsrecon.geom.ground.hisa import hisa_filter
 from gsrecon.geom.ground.lownoise import low_outliers
-from gsrecon.geom.ground.lowveg import LowVegetation, low_vegetation
+from gsrecon.geom.ground.lowveg import configured_low_vegetation
 from gsrecon.geom.ground.retest import (
     classify_points,
     dtm_from_ground,
@@ -86,7 +86,7 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig(), rgb: np.n
     w = w[~low_w]
     secs["low_noise"] = time.perf_counter() - t
     if cfg.method == "hisa":
-        return hisa_filter(xyz, cfg, ~low, low, secs, spacing)
+        return hisa_filter(xyz, cfg, ~low, low, secs, spacing, rgb)
 
     t = time.perf_counter()
     sub = xyz[w]
@@ -180,15 +180,9 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig(), rgb: np.n
                 feet = int(foot.sum())
     secs["classify"] = time.perf_counter() - t - secs.get("wall_feet", 0.0)
 
-    lv = LowVegetation.none(len(xyz), "ground.low_vegetation is off")
-    if cfg.low_vegetation:
-        with clock("low_vegetation"):
-            lv = low_vegetation(xyz, rgb, ground, noise_m=params.noise_m, cell_m=max(WORK_CELL_M, 2 * spacing),
-                                window_m=cfg.low_veg_window_m, min_height_m=cfg.low_veg_min_height_m,
-                                noise_factor=cfg.low_veg_noise_factor, vdvi_min=cfg.low_veg_vdvi)
-        ground &= ~lv.mask
-        if cfg.retest:
-            g = g & ~lv.mask[w]
+    lv = configured_low_vegetation(xyz, rgb, ground, cfg, params.noise_m, spacing, secs)
+    ground &= ~lv.mask
+    g = g & ~lv.mask[w]
 
     with clock("dtm"):
         if ground.any():

@@ -8,10 +8,11 @@ import numpy as np
 
 from gsrecon.geom import raster as R
 from gsrecon.geom.ground.config import GroundConfig, GroundResult
+from gsrecon.geom.ground.lowveg import configured_low_vegetation
 from gsrecon.geom.ground.retest import (
     dtm_from_ground,
 )
-from gsrecon.geom.ground.rule import choose_parameters
+from gsrecon.geom.ground.rule import choose_parameters, ground_noise
 
 
 def hisa_ground(xyz: np.ndarray, bin_m: float = 2.0, min_fraction: float = 0.01, tile_m: float = 0.0) -> np.ndarray:
@@ -34,7 +35,7 @@ def hisa_ground(xyz: np.ndarray, bin_m: float = 2.0, min_fraction: float = 0.01,
 
 
 def hisa_filter(xyz: np.ndarray, cfg: GroundConfig, keep: np.ndarray, low: np.ndarray, secs: dict,
-                 spacing_m: float) -> GroundResult:
+                 spacing_m: float, rgb: np.ndarray | None = None) -> GroundResult:
     t = time.perf_counter()
     params = choose_parameters(xyz[keep], cfg, spacing_m=spacing_m)
     secs["parameters"] = time.perf_counter() - t
@@ -42,8 +43,15 @@ def hisa_filter(xyz: np.ndarray, cfg: GroundConfig, keep: np.ndarray, low: np.nd
     ground = np.zeros(len(xyz), dtype=bool)
     ground[np.flatnonzero(keep)] = hisa_ground(xyz[keep], cfg.hisa_bin_m, cfg.hisa_min_fraction, cfg.hisa_tile_m)
     secs["hisa"] = time.perf_counter() - t
+    if rgb is not None and cfg.low_vegetation:         # the step's heights in sigmas of this ground's own noise
+        noise = ground_noise(xyz, ground, 2 * params.retest_cell_m)
+    else:
+        noise = params.noise_m
+    lv = configured_low_vegetation(xyz, rgb, ground, cfg, noise, spacing_m, secs)
+    ground &= ~lv.mask
     t = time.perf_counter()
     grid = R.grid_for(xyz, cfg.dtm_gsd_m, margin_cells=0)
     dtm = dtm_from_ground(xyz, ground, grid) if ground.any() else np.full((grid.height, grid.width), np.nan)
     secs["dtm"] = time.perf_counter() - t
-    return GroundResult(ground=ground, low_noise=low, dtm=dtm, grid=grid, params=params, seconds=secs)
+    return GroundResult(ground=ground, low_noise=low, dtm=dtm, grid=grid, params=params, seconds=secs,
+                        low_vegetation=lv.mask, low_vegetation_info=lv.info)

@@ -26,12 +26,16 @@ the window); grass is ground (it is the terrain's surface).
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 
 from gsrecon.core.errors import InputDataError
 from gsrecon.geom import raster as R
 from gsrecon.geom.candidates import vdvi
+
+
+CELL_M = 0.5     # the bare ground's cells, at least (twice the point spacing where that is more)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,3 +94,17 @@ def low_vegetation(xyz: np.ndarray, rgb: np.ndarray | None, ground: np.ndarray, 
         mask[cand[h > threshold]] = True             # NaN (no bare ground near): stays ground
     info["points"] = int(mask.sum())
     return LowVegetation(mask, threshold, int(green.sum()), info)
+
+
+def configured_low_vegetation(xyz: np.ndarray, rgb: np.ndarray | None, ground: np.ndarray, cfg, noise_m: float,
+                              spacing_m: float, secs: dict) -> LowVegetation:
+    """:func:`low_vegetation` as the ground stage's config ``cfg`` (a ``GroundConfig``) sets it: cells of
+    0.5 m or twice the point spacing, its window, heights and VDVI; the step's time added to ``secs``."""
+    if not cfg.low_vegetation:
+        return LowVegetation.none(len(xyz), "ground.low_vegetation is off")
+    t = time.perf_counter()
+    lv = low_vegetation(xyz, rgb, ground, noise_m=noise_m, cell_m=max(CELL_M, 2 * spacing_m),
+                        window_m=cfg.low_veg_window_m, min_height_m=cfg.low_veg_min_height_m,
+                        noise_factor=cfg.low_veg_noise_factor, vdvi_min=cfg.low_veg_vdvi)
+    secs["low_vegetation"] = secs.get("low_vegetation", 0.0) + time.perf_counter() - t
+    return lv
