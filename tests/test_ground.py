@@ -682,3 +682,26 @@ def test_low_vegetation_bad_input():
     with pytest.raises(InputDataError, match="low_veg_window_m"):
         GroundConfig(low_veg_window_m=0)
     assert not low_vegetation(xyz, None, np.ones(100, bool), noise_m=0.05).mask.any()
+
+
+def test_a_return_its_pulse_went_on_below_is_never_ground():
+    """A low bush layer 0.4 m over the terrain, each pulse returning from it and again from the ground: the
+    cloth and the re-test take the layer's first returns for ground, the return numbers say they are not."""
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(0, 40, (16_000, 2))
+    bush = (np.abs(xy[:, 0] - 20) < 5) & (np.abs(xy[:, 1] - 20) < 5)
+    ground_z = 0.02 * xy[:, 0] + rng.normal(0, 0.03, len(xy))
+    first = np.column_stack([xy[bush], ground_z[bush] + 0.4 + rng.normal(0, 0.05, bush.sum())])
+    xyz = np.vstack([np.column_stack([xy, ground_z]), first])
+    n = len(xy)
+    rn = np.concatenate([np.where(bush, 2, 1), np.ones(len(first))]).astype(np.uint8)
+    nr = np.concatenate([np.where(bush, 2, 1), np.full(len(first), 2)]).astype(np.uint8)
+    layer = np.arange(len(xyz)) >= n
+    plain = ground_filter(xyz)
+    told = ground_filter(xyz, returns=(rn, nr))
+    assert plain.ground[layer].mean() > 0.5, "the layer must pass the filter by height"
+    assert not told.ground[layer].any() and told.not_last == int(plain.ground[layer].sum())
+    assert np.array_equal(told.ground[~layer], plain.ground[~layer])
+    assert told.summary()["not_last_returns"] == told.not_last
+    assert np.array_equal(ground_filter(xyz, GroundConfig(last_returns=False), returns=(rn, nr)).ground, plain.ground)
+    assert np.array_equal(ground_filter(xyz, returns=(np.ones(len(xyz)), np.ones(len(xyz)))).ground, plain.ground)

@@ -2,7 +2,7 @@
 
 The cloth itself is the maintained ``cloth-simulation-filter`` package (Zhang et al. 2016). Around it,
 three things of our own make it hold on real, steep terrain without per-site tuning, and two more
-keep the walls and the bushes of dense image-based clouds out of the ground:
+keep the walls, the bushes and the returns under which a pulse went on out of the ground:
 
 1. **Low-noise removal** first: points lying below a vertical gap of ``outlier_gap_m`` at the bottom
    of their 3x3-cell neighbourhood (multipath and other below-ground returns). A single such
@@ -17,7 +17,9 @@ keep the walls and the bushes of dense image-based clouds out of the ground:
    *above* their missing ground points and are accepted from below, where objects never are.
 4. **Wall feet** taken back out: a ground point with points in most 0.2 m height bands up to 2.5 m over
    its 3x3 cells (a wall standing on it) is not ground (:mod:`~gsrecon.geom.ground.walls`).
-5. **Low vegetation** taken out where the cloud has colours: a green ground point standing above the
+5. **Last returns**: a lidar return its pulse went on below (return number < number of returns) is not
+   ground.
+6. **Low vegetation** taken out where the cloud has colours: a green ground point standing above the
    bare ground (the opening of the lowest ground points with a 3 m window) by more than the noise allows
    is class 3 (:mod:`~gsrecon.geom.ground.lowveg`).
 

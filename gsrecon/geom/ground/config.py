@@ -62,6 +62,7 @@ class GroundConfig:
     wall_foot_fill: float = 0.8             # this size up to this height (the lowest building the buildings
                                             # stage models, candidates.min_height_m) above them, within a cell
                                             # around; height 0 disables it
+    last_returns: bool = True               # lidar: a return its pulse has a later return after is not ground
     low_vegetation: bool = True             # coloured clouds: green ground points above the bare ground
     low_veg_window_m: float = 3.0           # (geom.ground.lowveg: the opening of the lowest ground points
     low_veg_min_height_m: float = 0.15      # with this window) by more than max(min height, noise factor x
@@ -127,6 +128,7 @@ class GroundResult:
     changed: list = dataclasses.field(default_factory=list)   # per step (re-tested cloth, each levelling
                                                                # pass): share of working points re-classified
     wall_feet: int = 0          # points within the re-test's tolerance taken out as wall feet
+    not_last: int = 0           # ... and as returns their pulse went on below (last_returns)
     low_vegetation: np.ndarray | None = None   # bool per input point: green points taken out of the ground
     low_vegetation_info: dict = dataclasses.field(default_factory=dict)   # (geom.ground.lowveg), for the report
 
@@ -143,7 +145,7 @@ class GroundResult:
         return {"points": int(n), "ground": int(self.ground.sum()), "other": int(n - self.ground.sum()),
                 "low_noise": int(self.low_noise.sum()), "ground_share": float(self.ground.mean()) if n else 0.0,
                 "parameters": dataclasses.asdict(self.params), "seconds": self.seconds,
-                "changed_per_step": self.changed, "wall_feet": self.wall_feet,
+                "changed_per_step": self.changed, "wall_feet": self.wall_feet, "not_last_returns": self.not_last,
                 "low_vegetation": {**self.low_vegetation_info,
                                    "points": int(self.low_vegetation.sum()) if self.low_vegetation is not None else 0},
                 "dtm": {**self.grid.to_json(), "valid_pixels": int(np.isfinite(self.dtm).sum()),

@@ -58,10 +58,24 @@ def working_subset(xyz: np.ndarray, cfg: GroundConfig) -> np.ndarray:
     return one_per_cell(R.cell_index(grid, xyz[:, :2]), np.random.default_rng(0), grid.height * grid.width)
 
 
-def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig(), rgb: np.ndarray | None = None) -> GroundResult:
+def not_last_returns(returns: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray | None:
+    """True for a lidar return after which its pulse returned again (``returns``: return number and number
+    of returns per point): something lay below it, so it is not the ground. None without return numbers, or
+    where they say nothing (no pulse with two returns)."""
+    if returns is None or returns[0] is None or returns[1] is None:
+        return None
+    rn, nr = (np.asarray(r) for r in returns)
+    if not (nr > 1).any():
+        return None
+    return (rn >= 1) & (rn < nr)
+
+
+def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig(), rgb: np.ndarray | None = None,
+                  returns: tuple[np.ndarray, np.ndarray] | None = None) -> GroundResult:
     """Classify ``xyz`` ([N, 3] metres, z up) into ground / other and interpolate the DTM. With the cloud's
-    colours ``rgb`` the green ground points that stand above the bare ground are low vegetation
-    (:mod:`~gsrecon.geom.ground.lowveg`), and the DTM is made without them.
+    return numbers ``returns`` (return number, number of returns), a return its pulse went on below is not
+    ground (``last_returns``); with its colours ``rgb`` the green ground points that stand above the bare
+    ground are low vegetation (:mod:`~gsrecon.geom.ground.lowveg`). The DTM is made without either.
 
     Everything but the spacing and the last classification works on the working subset
     (:func:`working_subset`), so the cost per point of a dense cloud is a few array passes."""
@@ -180,6 +194,12 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig(), rgb: np.n
                 feet = int(foot.sum())
     secs["classify"] = time.perf_counter() - t - secs.get("wall_feet", 0.0)
 
+    not_last = not_last_returns(returns) if cfg.last_returns else None
+    n_not_last = 0
+    if not_last is not None:
+        n_not_last = int((ground & not_last).sum())
+        ground &= ~not_last
+        g = g & ~not_last[w]
     lv = configured_low_vegetation(xyz, rgb, ground, cfg, params.noise_m, spacing, secs)
     ground &= ~lv.mask
     g = g & ~lv.mask[w]
@@ -192,7 +212,8 @@ def ground_filter(xyz: np.ndarray, cfg: GroundConfig = GroundConfig(), rgb: np.n
         else:
             dtm = np.full((grid.height, grid.width), np.nan)
     return GroundResult(ground=ground, low_noise=low | below, dtm=dtm, grid=grid, params=params, seconds=secs,
-                        changed=changed, wall_feet=feet, low_vegetation=lv.mask, low_vegetation_info=lv.info)
+                        changed=changed, wall_feet=feet, not_last=n_not_last, low_vegetation=lv.mask,
+                        low_vegetation_info=lv.info)
 
 
 def ground_from_classes(xyz: np.ndarray, classes: np.ndarray, cfg: GroundConfig = GroundConfig()) -> GroundResult:

@@ -90,5 +90,6 @@ def read_ground(folder, n_points: int | None = None) -> GroundResult:
     return GroundResult(ground=cls == GROUND, low_noise=cls == LOW_NOISE, dtm=np.asarray(dtm, dtype=np.float64),
                         grid=grid, params=params, seconds=dict(report.get("seconds", {})),
                         changed=list(report.get("changed_per_step", [])), wall_feet=int(report.get("wall_feet", 0)),
+                        not_last=int(report.get("not_last_returns", 0)),
                         low_vegetation=cls == LOW_VEGETATION,
                         low_vegetation_info=dict(report.get("low_vegetation", {})))

@@ -49,7 +49,8 @@ def run_ground(inputs: dict, out: pathlib.Path, cfg: GroundConfig) -> StageRepor
     try:
         use = ground_class_use(cloud.fields.get("classification"), cfg.classes)
         res = ground_from_classes(cloud.xyz, cloud.fields["classification"], cfg) if use.used else \
-            ground_filter(cloud.xyz, cfg, rgb=cloud.fields.get("rgb"))
+            ground_filter(cloud.xyz, cfg, rgb=cloud.fields.get("rgb"),
+                          returns=(cloud.fields.get("return_number"), cloud.fields.get("number_of_returns")))
     except InputDataError as e:
         raise InputDataError(f"{source}: {e}") from None
     rep = write_ground(out, cloud, res, source=source, config=cfg)
