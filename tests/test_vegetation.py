@@ -110,15 +110,11 @@ def test_class_use_modes():
         class_use(cls, h, "sometimes", 2.5)
     with pytest.raises(ConfigError):
         VegetationConfig(vote=1.5)
-    with pytest.raises(ConfigError, match="choose auto, always or never"):
-        VegetationConfig(points="yes")
+    with pytest.raises(ConfigError, match="choose auto .* or never"):
+        VegetationConfig(points="always")
     from gsrecon.geom.vegetation import rule_applies
 
-    auto = VegetationConfig()
-    assert rule_applies(auto, True, True) and rule_applies(auto, False, False)
-    assert not rule_applies(auto, True, False)              # a photogrammetric cloud with a tree mask
-    assert rule_applies(VegetationConfig(points="always"), True, False)
-    assert not rule_applies(VegetationConfig(points="never"), False, True)
+    assert rule_applies(VegetationConfig()) and not rule_applies(VegetationConfig(points="never"))
 
 
 def test_model_status_says_fallback_and_poor_fit():

@@ -214,13 +214,13 @@ def _reconstruct(xyz, ground, cfg, rgb, tree_mask, mask_grid, ortho, ortho_grid,
     if use.used:
         veg |= np.isin(classes, VEGETATION_CLASSES)
         not_building = ~np.isin(classes, BUILDING_CLASSES)
-    elif rule_applies(cfg.vegetation, tree_mask is not None, number_of_returns is not None):
+    elif rule_applies(cfg.vegetation):
         tall = np.flatnonzero((h >= cfg.candidates.min_height_m) & ~(g.ground | noise | veg))
         returns = None if number_of_returns is None else np.asarray(number_of_returns)[tall]
         veg[tall[point_vegetation(xyz[tall], cfg.vegetation, number_of_returns=returns)]] = True
     # the clusters' own test (where the point rule runs): roof planes must hold enough of their points
     support_test = (not use.used and cfg.vegetation.min_plane_support > 0
-                    and rule_applies(cfg.vegetation, tree_mask is not None, number_of_returns is not None))
+                    and rule_applies(cfg.vegetation))
     h_masked = np.where(g.ground | noise | veg | not_building, -np.inf, h)
     cfg, noise_m = resolve_plane_distance(cfg, xyz[h_masked >= cfg.candidates.min_height_m],
                                           crowns_out=tree_mask is not None or use.used)

@@ -1,9 +1,10 @@
 """Vegetation told from roofs by the points alone, and by the cloud's own classes where it has them.
 
-:func:`point_vegetation` is the one rule for a cloud whose classes are not used. It runs on lidar (a cloud
-with return numbers) and on any cloud without a tree mask (``points: auto``; ``always``/``never`` force it); a
-photogrammetric cloud with a tree mask keeps to the mask. A roof is made of planes; a crown is not, and a
-laser pulse goes into it:
+:func:`point_vegetation` is the one rule for a cloud whose classes are not used (``points: auto``;
+``never`` turns it off). It runs beside a tree mask too: a mask segmented from an orthophoto misses crowns
+(on the demo's images-only clouds the rule took 1–3 crown models of 11–12 out, roof-plane F1 +0.04 to +0.08
+over five runs, `docs/buildings.md`). A roof is made of planes; a crown is not, and a laser pulse goes into
+it:
 
 - **roughness**: the RMS distance of a point's ``neighbors`` nearest points to their best plane (the
   smallest eigenvalue of their covariance). On a roof face it is the sensor's noise (centimetres); in a
@@ -50,7 +51,7 @@ from gsrecon.core.errors import ConfigError
 
 @dataclasses.dataclass(frozen=True)
 class VegetationConfig:
-    points: Literal["auto", "always", "never"] = "auto"   # the point rule where no classes are used
+    points: Literal["auto", "never"] = "auto"   # the point rule, wherever the cloud's classes are not used
     neighbors: int = 16
     max_roughness_m: float = 0.10
     returns: bool = True              # multiple returns as evidence, where the cloud has return numbers
@@ -69,8 +70,9 @@ class VegetationConfig:
     crown_rounds: int = 2             # models made again without their crown planes, per building (>= 1)
 
     def __post_init__(self):
-        if self.points not in ("auto", "always", "never"):
-            raise ConfigError(f"vegetation.points {self.points!r}: choose auto, always or never")
+        if self.points not in ("auto", "never"):
+            raise ConfigError(f"vegetation.points {self.points!r}: choose auto (the rule wherever the cloud's "
+                              f"classes are not used) or never")
         if self.neighbors < 4:
             raise ConfigError(f"vegetation.neighbors must be >= 4, got {self.neighbors}")
         if not self.max_roughness_m > 0:
@@ -142,9 +144,10 @@ def crown_planes(regions: list, planes: list, pts: np.ndarray, distance_m: float
     return out
 
 
-def rule_applies(cfg: VegetationConfig, has_tree_mask: bool, has_returns: bool) -> bool:
-    """Whether :func:`point_vegetation` runs (``cfg.points``; ``auto``: on lidar, or without a tree mask)."""
-    return cfg.points == "always" or (cfg.points == "auto" and (has_returns or not has_tree_mask))
+def rule_applies(cfg: VegetationConfig) -> bool:
+    """Whether :func:`point_vegetation` and the clusters' plane-support test run where the classes are not
+    used (``cfg.points``: ``auto``, with or without a tree mask, on lidar and image-based clouds alike)."""
+    return cfg.points == "auto"
 
 
 def _neighbourhoods(xyz: np.ndarray, k: int) -> np.ndarray:
