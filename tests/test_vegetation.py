@@ -362,3 +362,32 @@ def test_tall_hedges_and_bushes_of_a_town_without_its_mask_or_classes_are_no_bui
     assert len(models) == len(town.buildings)
     for r in models:
         assert r.footprint.intersection(outline).area < 0.1 * r.footprint.area, r.id
+
+
+def test_crown_planes_that_would_take_most_of_a_roof_stay_where_nothing_lies_below_them(monkeypatch):
+    """On an image-based cloud (no return numbers) a rough roof's faces can pass the crown-plane test: a
+    model whose crown planes would take more than ``crown_max_share`` of its points keeps them, while a crown
+    beside a roof (a minority of its points) still comes out. On lidar the limit is off (auto: 1)."""
+    from shapely import box
+
+    import gsrecon.geom.lod22 as L
+    from gsrecon.geom.vegetation import IMAGE_CROWN_MAX_SHARE, crown_max_share_for
+
+    rng = np.random.default_rng(1)
+    pts = np.vstack([gable(rng, 0, 0), flat_crown(rng, 17.0, 4.5, 9.5)])
+    fp = box(0, 0, 20.5, 9)
+    capped = VegetationConfig(crown_max_share=IMAGE_CROWN_MAX_SHARE)
+    assert "crown plane(s) left out" in L.lod22_solid("b", fp, 0.0, pts, crowns=capped).note
+    plain = L.lod22_solid("b", fp, 0.0, pts)
+    # every plane but the first taken for a crown's: most of the roof
+    monkeypatch.setattr(L, "crown_planes", lambda regions, planes, *a, **k: list(range(1, len(planes))))
+    k = plain.partition.plane_of(pts[:, :2])
+    assert (k[k >= 0] != 0).mean() > IMAGE_CROWN_MAX_SHARE
+    kept = L.lod22_solid("b", fp, 0.0, pts, crowns=capped)
+    assert "left out" not in kept.note and len(kept.partition.regions) == len(plain.partition.regions)
+    assert "crown plane(s) left out" in L.lod22_solid("b", fp, 0.0, pts, crowns=VegetationConfig(crown_max_share=1.0)).note
+    assert crown_max_share_for(VegetationConfig(), has_returns=True).crown_max_share == 1.0
+    assert crown_max_share_for(VegetationConfig(), has_returns=False).crown_max_share == IMAGE_CROWN_MAX_SHARE
+    assert crown_max_share_for(VegetationConfig(crown_max_share=0.7), has_returns=False).crown_max_share == 0.7
+    with pytest.raises(ConfigError, match="crown_max_share"):
+        VegetationConfig(crown_max_share=0.0)

@@ -7,7 +7,7 @@ For each ``RUN`` (a ``gsrecon run`` folder of the synthetic town: ``export/dense
 ``segment/trees.tif``, ``synth/``) and each variant, ``gsrecon buildings`` on the dense cloud with the run's
 ground and segmented tree mask, then ``gsrecon evaluate buildings`` against the town: models, roof-plane F1,
 precision, recall, mean footprint IoU and roof height RMSE. Without ``--variant``: the default settings and
-``vegetation.points=never`` (the point rule off).
+``vegetation.points=never`` (the point rule off); ``--variant default=`` alone runs the defaults only.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=pathlib.Path, default=ROOT / "runs" / "bench_uav_buildings")
     ap.add_argument("--json", type=pathlib.Path)
     args = ap.parse_args(argv)
-    variants = {"default": []} if args.variant else {"point rule off": ["vegetation.points=never"], "default": []}
+    variants = {} if args.variant else {"point rule off": ["vegetation.points=never"], "default": []}
     for v in args.variant:
         name, _, sets = v.partition("=")
         variants[name] = [s for s in sets.split(",") if s]

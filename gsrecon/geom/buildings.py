@@ -39,7 +39,8 @@ from gsrecon.geom.roofplanes import (MASKED_MIN_PLANE_M2, RoofPlaneConfig, grow_
                                     range_noise)
 from gsrecon.geom.stepped import StepConfig
 from gsrecon.geom.classes import BUILDING_CLASSES, VEGETATION_CLASSES, check_mode, class_use
-from gsrecon.geom.vegetation import VegetationConfig, plane_support, point_vegetation, rule_applies
+from gsrecon.geom.vegetation import (VegetationConfig, crown_max_share_for, plane_support, point_vegetation,
+                                     rule_applies)
 
 
 def _boxes(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None, crowns=False) -> RoofModel:
@@ -210,6 +211,7 @@ def _reconstruct(xyz, ground, cfg, rgb, tree_mask, mask_grid, ortho, ortho_grid,
     h = C.height_above(xyz, dtm, g.grid)
     use = class_use(classes, h, cfg.classes, cfg.candidates.min_height_m)
     cfg = resolve_min_plane(cfg, crowns_out=tree_mask is not None or use.used)
+    cfg = dataclasses.replace(cfg, vegetation=crown_max_share_for(cfg.vegetation, number_of_returns is not None))
     not_building = np.zeros(len(xyz), dtype=bool)
     if use.used:
         veg |= np.isin(classes, VEGETATION_CLASSES)

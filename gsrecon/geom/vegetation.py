@@ -68,11 +68,17 @@ class VegetationConfig:
                                       # instead of scattering as the building's roof does (crown_planes)
     crown_cut: bool = True            # the crown planes' regions on the footprint's outline cut off with them
     crown_rounds: int = 2             # models made again without their crown planes, per building (>= 1)
+    crown_max_share: float | None = None   # a model keeps its planes when its crown planes would take more
+                                      # than this share of its points, unless every plane is a crown's; None
+                                      # (auto): IMAGE_CROWN_MAX_SHARE on a cloud without return numbers, 1 (off)
+                                      # on lidar (crown_max_share_for)
 
     def __post_init__(self):
         if self.points not in ("auto", "never"):
             raise ConfigError(f"vegetation.points {self.points!r}: choose auto (the rule wherever the cloud's "
                               f"classes are not used) or never")
+        if self.crown_max_share is not None and not 0 < self.crown_max_share <= 1:
+            raise ConfigError(f"vegetation.crown_max_share must be in (0, 1] or null (auto), got {self.crown_max_share}")
         if self.neighbors < 4:
             raise ConfigError(f"vegetation.neighbors must be >= 4, got {self.neighbors}")
         if not self.max_roughness_m > 0:
@@ -142,6 +148,20 @@ def crown_planes(regions: list, planes: list, pts: np.ndarray, distance_m: float
         if on_share < cfg.crown_on and (deep or spread):
             out.append(k)
     return out
+
+
+IMAGE_CROWN_MAX_SHARE = 0.5   # crown_max_share (auto) on an image-based cloud (no return numbers)
+
+
+def crown_max_share_for(cfg: VegetationConfig, has_returns: bool) -> VegetationConfig:
+    """``cfg`` with ``crown_max_share`` chosen where it is None (auto). On lidar, 1 (no limit): a pulse goes
+    into a crown and its patches are told by what lies below them. On an image-based cloud nothing lies below
+    a surface, and a rough roof's faces (splatted mansard faces) pass the crown-plane test too: there a model
+    whose crown planes would take more than half of its points keeps them (:data:`IMAGE_CROWN_MAX_SHARE`) —
+    a crown over a roof covers a part of it; a model of crown patches only is still vegetation."""
+    if cfg.crown_max_share is not None:
+        return cfg
+    return dataclasses.replace(cfg, crown_max_share=1.0 if has_returns else IMAGE_CROWN_MAX_SHARE)
 
 
 def rule_applies(cfg: VegetationConfig) -> bool:
