@@ -2,9 +2,8 @@
 
 :func:`point_vegetation` is the one rule for a cloud whose classes are not used (``points: auto``;
 ``never`` turns it off). It runs beside a tree mask too: a mask segmented from an orthophoto misses crowns
-(on the demo's images-only clouds the rule took 1–3 crown models of 11–12 out, roof-plane F1 +0.04 to +0.08
-over five runs, `docs/buildings.md`). A roof is made of planes; a crown is not, and a laser pulse goes into
-it:
+(on five demo runs' images-only clouds the rule took 1–3 crown models out of each, mean roof-plane F1 0.725 →
+0.769, `docs/buildings.md`). A roof is made of planes; a crown is not, and a laser pulse goes into it:
 
 - **roughness**: the RMS distance of a point's ``neighbors`` nearest points to their best plane (the
   smallest eigenvalue of their covariance). On a roof face it is the sensor's noise (centimetres); in a
