@@ -33,6 +33,7 @@ import numpy as np
 from gsrecon.core.errors import InputDataError
 from gsrecon.geom import raster as R
 from gsrecon.geom.candidates import vdvi
+from gsrecon.geom.ground.config import GroundConfig
 
 
 CELL_M = 0.5     # the bare ground's cells, at least (twice the point spacing where that is more)
@@ -96,9 +97,9 @@ def low_vegetation(xyz: np.ndarray, rgb: np.ndarray | None, ground: np.ndarray, 
     return LowVegetation(mask, threshold, int(green.sum()), info)
 
 
-def configured_low_vegetation(xyz: np.ndarray, rgb: np.ndarray | None, ground: np.ndarray, cfg, noise_m: float,
-                              spacing_m: float, secs: dict) -> LowVegetation:
-    """:func:`low_vegetation` as the ground stage's config ``cfg`` (a ``GroundConfig``) sets it: cells of
+def configured_low_vegetation(xyz: np.ndarray, rgb: np.ndarray | None, ground: np.ndarray, cfg: GroundConfig,
+                              noise_m: float, spacing_m: float, secs: dict) -> LowVegetation:
+    """:func:`low_vegetation` as the ground stage's config ``cfg`` sets it: cells of
     0.5 m or twice the point spacing, its window, heights and VDVI; the step's time added to ``secs``."""
     if not cfg.low_vegetation:
         return LowVegetation.none(len(xyz), "ground.low_vegetation is off")
