@@ -96,11 +96,11 @@ def _without_crowns(bid, fp, z_base, pts, best: RoofModel, attempts: list, plane
                 return RoofModel(None, f"vegetation-like (every roof plane of its model is a crown's patch: "
                                        f"{len(drop)} plane(s))", vegetation=True)
             break
-        k = model.partition.plane_of(pts[:, :2])
-        over = k >= 0
-        if crowns.crown_max_share is not None and over.any() and \
-                float(np.isin(k[over], sorted(drop)).mean()) > crowns.crown_max_share:
-            break                      # most of the roof: a rough roof, not a crown over it (crown_max_share)
+        if crowns.crown_max_share is not None and crowns.crown_max_share < 1:
+            k = model.partition.plane_of(pts[:, :2])
+            over = k >= 0
+            if over.any() and float(np.isin(k[over], sorted(drop)).mean()) > crowns.crown_max_share:
+                break                  # most of the roof: a rough roof, not a crown over it (crown_max_share)
         cut = _without_crown_edges(fp_now, model.partition.regions, set(drop)) if crowns.crown_cut else None
         again = None
         if cut is not None:

@@ -42,13 +42,11 @@ CELL_M = 0.5     # the bare ground's cells, at least (twice the point spacing wh
 @dataclasses.dataclass(frozen=True)
 class LowVegetation:
     mask: np.ndarray            # bool per input point: taken out of the ground as low vegetation
-    height_m: float             # the height above the bare ground that made a green point low vegetation
-    green_ground: int           # ground points that are green
-    info: dict                  # what the report shows
+    info: dict                  # what the report shows: the height threshold, the green ground points, ...
 
     @classmethod
     def none(cls, n: int, why: str) -> "LowVegetation":
-        return cls(np.zeros(n, dtype=bool), float("nan"), 0, {"points": 0, "ran": False, "reason": why})
+        return cls(np.zeros(n, dtype=bool), {"points": 0, "ran": False, "reason": why})
 
 
 def bare_ground(xyz: np.ndarray, ground: np.ndarray, cell_m: float, window_m: float):
@@ -94,7 +92,7 @@ def low_vegetation(xyz: np.ndarray, rgb: np.ndarray | None, ground: np.ndarray, 
         h = xyz[cand, 2] - R.sample_bilinear(bare, grid, xyz[cand, :2])
         mask[cand[h > threshold]] = True             # NaN (no bare ground near): stays ground
     info["points"] = int(mask.sum())
-    return LowVegetation(mask, threshold, int(green.sum()), info)
+    return LowVegetation(mask, info)
 
 
 def configured_low_vegetation(xyz: np.ndarray, rgb: np.ndarray | None, ground: np.ndarray, cfg: GroundConfig,
