@@ -177,6 +177,63 @@ def test_pinched_vertex_is_relabelled():
     assert check_solid(solid) == []
 
 
+def _many_lines():
+    """An L-shaped footprint with a hole, cut by 16 lines (two through its inner corner): its cells."""
+    from gsrecon.geom.roofs import arrangement
+
+    fp = shapely.Polygon([(0, 0), (20, 0), (20, 9), (11, 9), (11, 16), (0, 16)],
+                         [[(3, 3), (6, 3), (6, 6), (3, 6)]])
+    rng = np.random.default_rng(5)
+    lines = []
+    for _ in range(14):
+        a = rng.uniform(0, math.pi)
+        lines.append(Edge(0, 1, "meet", rng.uniform([0, 0], [20, 16]), np.array([math.cos(a), math.sin(a)]), 10))
+    lines += [Edge(0, 1, "step", np.array([11.0, 0.0]), np.array([0.0, 1.0]), 10),
+              Edge(0, 1, "step", np.array([0.0, 9.0]), np.array([1.0, 0.0]), 10)]
+    return fp, arrangement(fp, lines)
+
+
+def test_vertex_rings_order_the_cells_around_each_vertex_as_their_pieces_of_a_small_disk_do():
+    """The cells' angular order around every vertex, from the bisectors of their corners (the fast way),
+    against the centroids of their pieces of a 5 cm disk (the reference), on an L-shaped footprint with a
+    hole, cut by many lines: the same cycle wherever the disk's pieces are sectors (no cell edge at the
+    vertex shorter than the disk's radius, the outline on the vertex or farther than the radius)."""
+    from gsrecon.geom.roofpartition import GAP_RADIUS_M, vertex_rings, vertex_rings_by_disks
+
+    fp, cells = _many_lines()
+    fast, ref = vertex_rings(fp, cells), vertex_rings_by_disks(fp, cells)
+
+    def collapsed(order):                      # a cell listed twice in a row is one corner
+        return [c for i, c in enumerate(order) if c != order[i - 1]]
+
+    def sectors(v):
+        p = shapely.Point(v)
+        if GAP_RADIUS_M * 0.999 < fp.boundary.distance(p) < GAP_RADIUS_M * 1.001 or \
+                1e-6 < fp.boundary.distance(p) < GAP_RADIUS_M:
+            return False
+        for c in cells:
+            ring = np.asarray(c.exterior.coords)[:-1]
+            d = np.hypot(*(ring - v).T)
+            if (d < 1e-6).any():
+                k = int(np.argmin(d))
+                if min(np.hypot(*(ring[k - 1] - ring[k])), np.hypot(*(ring[(k + 1) % len(ring)] - ring[k]))) \
+                        < GAP_RADIUS_M:
+                    return False
+        return True
+
+    ref = {v: collapsed(o) for v, o in ref.items() if len(collapsed(o)) >= 4}
+    checked = 0
+    assert set(ref) <= set(fast)
+    for v, order in ref.items():
+        if not sectors(v):
+            continue
+        mine = collapsed(fast[v])
+        assert len(mine) == len(order) and any(order[i:] + order[:i] == mine for i in range(len(order))), v
+        checked += 1
+    assert len(cells) > 60 and checked > 40
+    assert any(-1 in fast[v] for v in fast)             # the outside takes part
+
+
 def test_chimney_becomes_a_box_on_the_roof():
     rng = np.random.default_rng(11)
     spec = make_building("b", (0.0, 0.0), 12.0, "gable", "rect", lambda xy: np.zeros(len(xy)), rng,
@@ -211,16 +268,25 @@ def test_chimney_becomes_a_box_on_the_roof():
 
 
 def test_boundary_jumps_are_the_pairwise_integrals():
-    """Every pair of touching cells at once, against one GEOS intersection and 5 samples per line part at a
-    time (the slow reference)."""
-    from gsrecon.geom.roofs import Edge, _boundary_jumps, arrangement, plane_z
+    """Every pair of neighbouring cells at once from the segments their rings share, against one GEOS
+    intersection of two cells' boundaries and 5 samples per line part at a time (the slow reference), on a
+    small arrangement and on one of many lines."""
+    from gsrecon.geom.roofs import arrangement
 
     fp = shapely.Polygon([(0, 0), (12, 0), (12, 8), (6, 8), (6, 12), (0, 12)])
     edges = [Edge(0, 1, "step", np.array([6.0, 0.0]), np.array([0.0, 1.0]), 10),
              Edge(0, 2, "meet", np.array([0.0, 4.0]), np.array([1.0, 0.0]), 10)]
-    cells = arrangement(fp, edges)
     planes = [(np.array([0.0, 0.0, 1.0]), -6.0), (np.array([0.0, -0.5, 1.0]) / np.sqrt(1.25), -7.0),
               (np.array([0.3, 0.0, 1.0]) / np.sqrt(1.09), -5.0)]
+    small = arrangement(fp, edges)
+    assert len(small) == 4
+    for cells in (small, _many_lines()[1]):
+        _check_jumps(cells, planes)
+
+
+def _check_jumps(cells, planes):
+    from gsrecon.geom.roofs import _boundary_jumps, plane_z
+
     fast = _boundary_jumps(cells, planes, 1.0)
     ref = {}
     for a, cell in enumerate(cells):
@@ -235,7 +301,7 @@ def test_boundary_jumps_are_the_pairwise_integrals():
                                  for g in shapely.get_parts(line) if g.length > 0])
             z = np.stack([plane_z(n, d, xy) for n, d in planes])
             ref[a, b] = np.minimum(np.abs(z[:, None] - z[None]), 1.0).mean(axis=2) * line.length
-    assert len(cells) == 4 and sorted(fast) == sorted(ref) and len(ref) >= 4
+    assert sorted(fast) == sorted(ref) and len(ref) >= 4
     for k in ref:
         np.testing.assert_allclose(fast[k], ref[k], rtol=1e-12, atol=1e-12)
 

@@ -309,7 +309,11 @@ def label_cells(cells: list, planes: list[tuple[np.ndarray, float]], xyz: np.nda
     # overlap; a point on a boundary is inside none)
     resid = np.minimum(np.abs(xyz[:, 2, None] - np.stack([plane_z(n, d, xyz[:, :2]) for n, d in planes], axis=1)),
                        cfg.residual_cap_m)                                          # [N, P]
-    pt, owner = shapely.STRtree(cells).query(shapely.points(xyz[:, :2]), predicate="within")
+    # (the points' tree queried by the cells, each cell prepared once, then in the order of the points)
+    owner, pt = shapely.STRtree(shapely.points(xyz[:, :2])).query(np.asarray(cells, dtype=object),
+                                                                  predicate="contains")
+    order = np.lexsort((owner, pt))
+    pt, owner = pt[order], owner[order]
     data = np.stack([np.bincount(owner, weights=resid[pt, j], minlength=len(cells)) for j in range(n_planes)],
                     axis=1) if n_planes else np.zeros((len(cells), 0))
     count = np.bincount(owner, minlength=len(cells))
@@ -333,12 +337,17 @@ def label_cells(cells: list, planes: list[tuple[np.ndarray, float]], xyz: np.nda
         neigh[b].append((a, J.T))
     w = cfg.smooth_weight * density
     lab = data.argmin(axis=1)
+    # each cell's neighbours and w x their jump matrices stacked: its cost for every plane is its data row
+    # plus each neighbour's column (in neighbour order)
+    nb = [np.array([b for b, _ in neigh[a]], dtype=np.int64) for a in range(len(cells))]
+    wj = [np.stack([w * J for _, J in neigh[a]]) if neigh[a] else np.zeros((0, n_planes, n_planes))
+          for a in range(len(cells))]
+    rows = [np.arange(len(neigh[a])) for a in range(len(cells))]
     for _ in range(20):
         changed = 0
         for a in range(len(cells)):
-            cost = data[a].copy()
-            for b, J in neigh[a]:
-                cost += w * J[:, lab[b]]
+            # (a running sum, row after row: the same additions in the same order as one by one)
+            cost = np.cumsum(np.vstack([data[a][None], wj[a][rows[a], :, lab[nb[a]]]]), axis=0)[-1]
             best = int(np.argmin(cost))
             if best != lab[a] and cost[best] < cost[lab[a]] - 1e-12:
                 lab[a] = best
@@ -371,35 +380,40 @@ def label_cells(cells: list, planes: list[tuple[np.ndarray, float]], xyz: np.nda
 
 def _boundary_jumps(cells: list, planes: list[tuple[np.ndarray, float]], cap: float) -> dict:
     """(a, b) with a < b for every two cells that share a boundary line -> [P, P]: the mean over 5 points
-    along each part of the line of min(|z_la - z_lb|, ``cap``), times the line's length. Every pair at
-    once: one GEOS call per step, the planes' heights at every sample in one pass."""
+    along the line of min(|z_la - z_lb|, ``cap``), times the line's length. The cells of an arrangement are
+    noded: two neighbours share a segment of their rings, end points equal, and it is the whole of their
+    common boundary. Every pair at once from the rings' segments, the planes' heights at every sample in
+    one pass (in pairs ordered by a, then b)."""
     import shapely
 
-    cells_arr = np.asarray(cells, dtype=object)
-    a, b = shapely.STRtree(cells_arr).query(cells_arr, predicate="touches")
-    keep = b > a
-    order = np.argsort(a[keep], kind="stable")             # by cell, each cell's neighbours in query order
-    a, b = a[keep][order], b[keep][order]
-    bnd = shapely.boundary(cells_arr)
-    lines = shapely.intersection(bnd[a], bnd[b])
-    length = shapely.length(lines)
-    on = length >= 1e-6
-    a, b, lines, length = a[on], b[on], lines[on], length[on]
+    rings = shapely.get_exterior_ring(np.asarray(cells, dtype=object))
+    xy, owner = shapely.get_coordinates(rings, return_index=True)
+    seg = np.flatnonzero(owner[1:] == owner[:-1])              # row i to i + 1: a segment of one ring
+    p, q, cell = xy[seg], xy[seg + 1], owner[seg]
+    flip = (p[:, 0] > q[:, 0]) | ((p[:, 0] == q[:, 0]) & (p[:, 1] > q[:, 1]))
+    lo, hi = np.where(flip[:, None], q, p), np.where(flip[:, None], p, q)
+    _, inv, count = np.unique(np.concatenate([lo, hi], axis=1), axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    two = count[inv] == 2
+    rows = np.flatnonzero(two)[np.argsort(inv[two], kind="stable")].reshape(-1, 2)   # the two sides of a segment
+    a, b = np.sort(cell[rows], axis=1).T
+    start, end = lo[rows[:, 0]], hi[rows[:, 0]]
+    length = np.hypot(*(end - start).T)
+    on = (length >= 1e-6) & (a != b)
+    order = np.lexsort((b[on], a[on]))
+    a, b, start, end, length = a[on][order], b[on][order], start[on][order], end[on][order], length[on][order]
     if not len(a):
         return {}
-    parts, owner = shapely.get_parts(lines, return_index=True)
-    real = shapely.length(parts) > 0
-    parts, owner = parts[real], owner[real]
     t = np.linspace(0, 1, 5)
-    xy = shapely.get_coordinates(shapely.line_interpolate_point(np.repeat(parts, len(t)), np.tile(t, len(parts)),
-                                                                normalized=True))
-    owner = np.repeat(owner, len(t))                           # the pair of each sample
+    xy = (start[:, None, :] + t[None, :, None] * (end - start)[:, None, :]).reshape(-1, 2)
     z = np.stack([plane_z(n, d, xy) for n, d in planes], axis=1)                       # [S, P]
     jump = np.minimum(np.abs(z[:, :, None] - z[:, None, :]), cap)                      # [S, P, P]
-    start = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
-    count = np.diff(np.r_[start, len(owner)])
-    mean = np.add.reduceat(jump, start, axis=0) / count[:, None, None]
-    return {(int(a[k]), int(b[k])): mean[i] * length[k] for i, k in enumerate(owner[start])}
+    # a pair may share more than one segment: the mean over all their samples, times their length
+    first = np.flatnonzero(np.r_[True, (a[1:] != a[:-1]) | (b[1:] != b[:-1])])
+    n_seg = np.diff(np.r_[first, len(a)])
+    mean = np.add.reduceat(jump, first * len(t), axis=0) / (n_seg * len(t))[:, None, None]
+    total = np.add.reduceat(length, first)
+    return {(int(a[k]), int(b[k])): mean[i] * total[i] for i, k in enumerate(first)}
 
 
 def _components(lab: np.ndarray, neigh: dict) -> list[np.ndarray]:
