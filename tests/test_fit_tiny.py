@@ -216,6 +216,38 @@ def test_depth_export_is_multi_view_consistent_and_beats_the_centres(fitted, tin
                                                                  atol=1e-3)
 
 
+def test_a_block_whose_depth_is_rough_is_warned_of_by_name(fitted, tmp_path, caplog):
+    """The export counts the rendered pixels its propagation confirms, per block. A copy of the fit whose
+    first block's Gaussians are shaken up and down (the colours still render, no one surface does) has few
+    of them confirmed, and that block, only that one, is named in a warning with what to do."""
+    import logging
+    import shutil
+
+    from gsrecon.splat.artifacts import read_fit
+    from gsrecon.splat.export import MIN_CONFIRMED
+
+    out, _ = fitted
+    cfg = ExportConfig(downscale=4, passes=1)
+    good = export_dense(out, tmp_path / "good.ply", cfg)
+    assert set(good.confirmed) == {"block_0_0", "block_1_0"}
+    assert min(good.confirmed.values()) >= MIN_CONFIRMED
+    rough = tmp_path / "rough"
+    shutil.copytree(out, rough)
+    b = read_fit(rough)["blocks"][0]
+    origin = np.asarray(b["origin"])
+    g = Gaussians.from_ply(rough / b["gaussians"], origin=origin)
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        g.means[:, 2] += 20.0 * torch.randn(len(g), generator=gen)
+    g.to_ply(rough / b["gaussians"], origin=origin)
+    with caplog.at_level(logging.WARNING, logger="gsrecon.splat.export"):
+        res = export_dense(rough, tmp_path / "rough.ply", cfg)
+    assert res.confirmed["block_0_0"] < MIN_CONFIRMED <= res.confirmed["block_1_0"]
+    assert res.per_block["block_0_0"] < 0.5 * good.per_block["block_0_0"]
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warned) == 1 and "block_0_0" in warned[0] and "--restart" in warned[0]
+
+
 def test_depth_export_searches_each_block_near_its_box_and_keeps_its_points(fitted, tiny_town, tmp_path,
                                                                               monkeypatch):
     """``crop_margin_m``: each block's depth maps are propagated only where the rendered surface lies near

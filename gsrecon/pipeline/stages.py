@@ -64,7 +64,10 @@ def _fit_line(r: StageReport) -> str:
 def _export_line(r: StageReport) -> str:
     s, parts = r.summary, []
     if "points" in s:
-        parts.append(f"dense cloud {s['points']} points ({', '.join(f'{k}: {v}' for k, v in s['per_block'].items())})")
+        conf = s.get("confirmed") or {}
+        blocks = [f"{k}: {v}" + (f", {conf[k]:.0%} confirmed" if conf.get(k) is not None else "")
+                  for k, v in s["per_block"].items()]
+        parts.append(f"dense cloud {s['points']} points ({'; '.join(blocks)})")
     if "ortho_grid" in s:
         g = s["ortho_grid"]
         parts.append(f"orthophoto + DSM {g['width']}x{g['height']} px at {g['gsd_m']} m, "

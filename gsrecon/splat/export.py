@@ -27,6 +27,7 @@ accumulated opacity is below ``min_alpha``.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import pathlib
 
 import numpy as np
@@ -46,6 +47,11 @@ from gsrecon.splat.projection import quat_to_rotmat
 from gsrecon.splat.propagation import covering_sources, nearest_sources, propagate
 from gsrecon.splat.rasterizer import rasterize
 from gsrecon.splat.views import load_views
+
+log = logging.getLogger(__name__)
+
+MIN_CONFIRMED = 0.5    # a block whose propagation confirms less than this share of its rendered pixels is warned of
+# (well-fitted blocks of the synthetic towns: 72-88 %; the demo's rough blocks of docs/benchmarks.md: 25 %)
 
 
 def gaussian_points(g, origin, cfg: ExportConfig) -> PointCloud:
@@ -125,6 +131,13 @@ def depth_points(g, views, cfg: ExportConfig, box=None) -> PointCloud:
     (the local frame's crop box), each depth map is propagated only where its rendered surface lies within
     ``cfg.crop_margin_m`` of the box (:func:`box_region`): a view of several blocks is then searched about
     once in all, not once per block."""
+    return counted_depth_points(g, views, cfg, box)[0]
+
+
+def counted_depth_points(g, views, cfg: ExportConfig, box=None) -> tuple[PointCloud, float | None]:
+    """:func:`depth_points`, and the share of the rendered pixels searched (alpha > 0.5, in the box's region)
+    that the propagation confirmed (None: none rendered). A fit whose depth is rough (Gaussians that render
+    the colours but no one surface) has its planes confirmed at few pixels, and its cloud is sparse."""
     import torch
 
     pc = PropagationConfig(passes=cfg.passes, search=cfg.search, n_sources=cfg.n_sources,
@@ -140,6 +153,7 @@ def depth_points(g, views, cfg: ExportConfig, box=None) -> PointCloud:
             return covering_sources(v, views, k, d, alpha, times=times)
         return nearest_sources(v, views, k)
 
+    rendered_px = confirmed_px = 0
     with torch.no_grad():
         for v in progress(views, desc="depth maps", unit="view"):
             r = g.render(v)
@@ -147,6 +161,11 @@ def depth_points(g, views, cfg: ExportConfig, box=None) -> PointCloud:
             region = None if box is None else box_region(d, r.alpha, v, box, cfg.crop_margin_m)
             p = propagate(v, d, r.normal, r.alpha, sources(v, pc.n_sources, d, r.alpha, pc.min_consistent), pc,
                           gen, region)
+            drawn = r.alpha[..., 0] > 0.5
+            if region is not None:
+                drawn &= region
+            rendered_px += int(drawn.sum())
+            confirmed_px += int((p.valid & drawn).sum())
             maps.append((p.depth, p.normal @ v.viewmat[:3, :3], p.valid))
             neighbours.append(sources(v, cfg.n_neighbours, d, r.alpha, cfg.min_views))
         index = {v.name: k for k, v in enumerate(views)}
@@ -177,10 +196,12 @@ def depth_points(g, views, cfg: ExportConfig, box=None) -> PointCloud:
             n = normal[on][keep]
             nrm.append(torch.where(n[:, 2:3] < 0, -n, n).cpu())
             rgb.append(v.image[on][keep].cpu())
+    share = confirmed_px / rendered_px if rendered_px else None
     if not xyz:
-        return PointCloud(np.zeros((0, 3)), {"rgb": np.zeros((0, 3), np.uint8), "normals": np.zeros((0, 3), np.float32)})
+        return PointCloud(np.zeros((0, 3)), {"rgb": np.zeros((0, 3), np.uint8),
+                                             "normals": np.zeros((0, 3), np.float32)}), share
     return PointCloud(torch.cat(xyz).numpy(), {"rgb": np.round(torch.cat(rgb).numpy() * 255).astype(np.uint8),
-                                               "normals": torch.cat(nrm).numpy().astype(np.float32)})
+                                               "normals": torch.cat(nrm).numpy().astype(np.float32)}), share
 
 
 def crop_to_box(cloud: PointCloud, box) -> PointCloud:
@@ -193,23 +214,39 @@ class ExportResult:
     n_points: int
     per_block: dict[str, int]
     path: pathlib.Path
+    confirmed: dict[str, float | None] = dataclasses.field(default_factory=dict)   # depth export: per block,
+    # the share of its rendered pixels the propagation confirmed (:func:`counted_depth_points`)
 
 
-def block_cloud(task: tuple) -> PointCloud:
-    """The georeferenced cloud of one fitted block ``(fit, block, cfg)`` (see :func:`export_dense`)."""
+def block_cloud(task: tuple) -> tuple[PointCloud, float | None]:
+    """The georeferenced cloud of one fitted block ``(fit, block, cfg)`` (see :func:`export_dense`), and the
+    share of its rendered pixels confirmed (None for the centres)."""
     fit, b, cfg = task
     configure_threads()
     if cfg.source == "centres":
         g, origin = load_block_gaussians(fit, b, crop=cfg.crop)
-        return gaussian_points(g, origin, cfg)
+        return gaussian_points(g, origin, cfg), None
     g, origin = load_block_gaussians(fit, b, crop=False)   # views see beyond the core box
     box = crop_box(b, fit["blocks"]) if cfg.crop else None
     local = None                                            # the box in the block's frame
     if box is not None and cfg.crop_margin_m is not None:
         local = [box[0] - origin[0], box[1] - origin[1], box[2] - origin[0], box[3] - origin[1]]
-    c = depth_points(g, block_views(fit, b, cfg.downscale), cfg, local)
+    c, share = counted_depth_points(g, block_views(fit, b, cfg.downscale), cfg, local)
     c = PointCloud(c.xyz + origin, c.fields)
-    return crop_to_box(c, box) if cfg.crop else c
+    return (crop_to_box(c, box) if cfg.crop else c), share
+
+
+def warn_unconfirmed(confirmed: dict[str, float | None], fit_dir) -> list[str]:
+    """A warning for each block whose propagation confirmed less than :data:`MIN_CONFIRMED` of its rendered
+    pixels (its cloud is sparse where the surface is), and the blocks warned of."""
+    low = [k for k, v in confirmed.items() if v is not None and v < MIN_CONFIRMED]
+    for k in low:
+        log.warning("%s: the export confirmed only %.0f %% of block %s's rendered pixels (a well-fitted block: 70 "
+                    "to 90 %%): the fit's depth there is rough, the Gaussians render the photos' colours but no one "
+                    "surface, and its dense cloud is sparse. Fit the block again (gsrecon fit --block %s "
+                    "--restart, with another seed: --set seed=1, or more iterations)", fit_dir, 100 * confirmed[k],
+                    k, k)
+    return low
 
 
 def export_dense(fit_dir, out, cfg: ExportConfig = ExportConfig()) -> ExportResult:
@@ -218,10 +255,13 @@ def export_dense(fit_dir, out, cfg: ExportConfig = ExportConfig()) -> ExportResu
     the same clouds in block order)."""
     fit = read_fit(fit_dir)
     workers = min(cfg.workers, len(fit["blocks"])) if cfg.source == "depth" else 1
-    clouds = map_ordered(block_cloud, [(fit, b, cfg) for b in fit["blocks"]],
-                         ParallelConfig(workers=workers, chunk=1), desc="exporting blocks" if workers > 1 else "",
-                         unit="block")
+    done = map_ordered(block_cloud, [(fit, b, cfg) for b in fit["blocks"]],
+                       ParallelConfig(workers=workers, chunk=1), desc="exporting blocks" if workers > 1 else "",
+                       unit="block")
+    clouds = [c for c, _ in done]
     per_block = {b["block_id"]: len(c) for b, c in zip(fit["blocks"], clouds)}
+    confirmed = {b["block_id"]: share for b, (_, share) in zip(fit["blocks"], done) if share is not None}
+    warn_unconfirmed(confirmed, fit_dir)
     xyz = np.concatenate([c.xyz for c in clouds])
     if len(xyz) == 0:
         raise InputDataError(f"{fit_dir}: no Gaussian passes the export filters (min_opacity "
@@ -229,7 +269,7 @@ def export_dense(fit_dir, out, cfg: ExportConfig = ExportConfig()) -> ExportResu
     cloud = PointCloud(xyz, {k: np.concatenate([c.fields[k] for c in clouds]) for k in ("rgb", "normals")},
                        crs=model_crs(fit))
     write_cloud(out, cloud)
-    return ExportResult(len(cloud), per_block, pathlib.Path(out))
+    return ExportResult(len(cloud), per_block, pathlib.Path(out), confirmed)
 
 
 def render_ortho(gaussians, origin, grid, cfg: OrthoConfig = OrthoConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -31,7 +31,7 @@ def run_export(inputs: dict, out: pathlib.Path, cfg: ExportConfig, *, dense: pat
     if "dense" in parts:
         path = dense or out / "dense.ply"
         res = export_dense(inputs["fit"], path, cfg)
-        summary.update(points=res.n_points, per_block=res.per_block, dense=str(path))
+        summary.update(points=res.n_points, per_block=res.per_block, confirmed=res.confirmed, dense=str(path))
     if "ortho" in parts:
         info = export_ortho(inputs["fit"], ortho_dir or out, OrthoConfig(gsd_m=gsd_m))
         summary.update(ortho_coverage=info["coverage"], ortho_grid=info["grid"], ortho=str(ortho_dir or out))
