@@ -214,7 +214,7 @@ class ExportResult:
     n_points: int
     per_block: dict[str, int]
     path: pathlib.Path
-    confirmed: dict[str, float | None] = dataclasses.field(default_factory=dict)   # depth export: per block,
+    confirmed: dict[str, float] = dataclasses.field(default_factory=dict)   # depth export: per block,
     # the share of its rendered pixels the propagation confirmed (:func:`counted_depth_points`)
 
 
@@ -236,17 +236,15 @@ def block_cloud(task: tuple) -> tuple[PointCloud, float | None]:
     return (crop_to_box(c, box) if cfg.crop else c), share
 
 
-def warn_unconfirmed(confirmed: dict[str, float | None], fit_dir) -> list[str]:
+def warn_unconfirmed(confirmed: dict[str, float], fit_dir) -> None:
     """A warning for each block whose propagation confirmed less than :data:`MIN_CONFIRMED` of its rendered
-    pixels (its cloud is sparse where the surface is), and the blocks warned of."""
-    low = [k for k, v in confirmed.items() if v is not None and v < MIN_CONFIRMED]
-    for k in low:
-        log.warning("%s: the export confirmed only %.0f %% of block %s's rendered pixels (a well-fitted block: 70 "
-                    "to 90 %%): the fit's depth there is rough, the Gaussians render the photos' colours but no one "
-                    "surface, and its dense cloud is sparse. Fit the block again (gsrecon fit --block %s "
-                    "--restart, with another seed: --set seed=1, or more iterations)", fit_dir, 100 * confirmed[k],
-                    k, k)
-    return low
+    pixels (its cloud is sparse where the surface is)."""
+    for k, share in confirmed.items():
+        if share < MIN_CONFIRMED:
+            log.warning("%s: the export confirmed only %.0f %% of block %s's rendered pixels (a well-fitted block: "
+                        "70 to 90 %%): the fit's depth there is rough, the Gaussians render the photos' colours but "
+                        "no one surface, and its dense cloud is sparse. Fit the block again (gsrecon fit --block %s "
+                        "--restart, with another seed: --set seed=1, or more iterations)", fit_dir, 100 * share, k, k)
 
 
 def export_dense(fit_dir, out, cfg: ExportConfig = ExportConfig()) -> ExportResult:
