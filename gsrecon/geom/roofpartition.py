@@ -28,6 +28,9 @@ def _pinched(order_heights: list[float], tol: float = 1e-6) -> bool:
     return False
 
 
+GAP_RADIUS_M = 0.05      # vertex_rings: the disk whose part outside the footprint gives the outside's direction
+
+
 def vertex_rings(footprint, cells: list) -> dict[tuple, list[int]]:
     """The cells around each vertex where four or more meet, in angular order: vertex (x, y rounded to
     1 µm) -> cell indices, the outside of the footprint (-1) among them. A vertex counts where it lies on
@@ -53,11 +56,11 @@ def vertex_rings(footprint, cells: list) -> dict[tuple, list[int]]:
     count = np.bincount(kid, minlength=len(verts_xy))        # corners at each vertex
     # a ring's corners that round to its previous corner's vertex are that corner (a piece of the same
     # cell there): each cell's corner once, its angle between the ring's neighbours of another vertex
-    first, size, base, pos = _ring_positions(owner)
+    size, base, pos = _ring_positions(owner)
     n = np.repeat(size, size)
     again = (kid == kid[base + (pos - 1) % n]) & (n > 1)
     xy, owner, kid = xy[~again], owner[~again], kid[~again]
-    first, size, base, pos = _ring_positions(owner)
+    size, base, pos = _ring_positions(owner)
     n = np.repeat(size, size)
     prev, nxt = xy[base + (pos - 1) % n], xy[base + (pos + 1) % n]
     to_prev = np.arctan2(prev[:, 1] - xy[:, 1], prev[:, 0] - xy[:, 0])
@@ -90,15 +93,12 @@ def vertex_rings(footprint, cells: list) -> dict[tuple, list[int]]:
 
 
 def _ring_positions(owner: np.ndarray) -> tuple:
-    """Of rows grouped by ring (``owner``): each ring's first row and size, and each row's ring start
-    and position in its ring."""
+    """Of rows grouped by ring (``owner``): each ring's size, and each row's ring start and position in its
+    ring."""
     first = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
     size = np.diff(np.r_[first, len(owner)])
     base = np.repeat(first, size)
-    return first, size, base, np.arange(len(owner)) - base
-
-
-GAP_RADIUS_M = 0.05      # vertex_rings: the disk whose part outside the footprint gives the outside's direction
+    return size, base, np.arange(len(owner)) - base
 
 
 def vertex_rings_by_disks(footprint, cells: list) -> dict[tuple, list[int]]:
