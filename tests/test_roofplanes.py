@@ -156,6 +156,60 @@ def test_the_fewest_points_follow_the_spacing_only_where_the_crowns_are_out():
     assert resolve_min_plane(given, crowns_out=False).roofplanes.min_plane_m2 == 2.0
 
 
+def test_normal_choices_are_checked():
+    with pytest.raises(InputDataError, match="normal_choices"):
+        RoofPlaneConfig(normal_choices=0)
+    with pytest.raises(InputDataError, match="choice_neighbors"):
+        RoofPlaneConfig(choice_neighbors=2)
+
+
+def _edge_roof(kind: str, rng, noise: float):
+    """Points (8 per m²) on a 12 x 8 m 'gable' (30 deg faces, ridge at y = 4) or 'step' (two flat parts
+    1.5 m apart at y = 4), each point's true normal and its distance to the edge."""
+    n = 12 * 8 * 8
+    xy = rng.uniform([0, 0], [12, 8], (n, 2))
+    y = xy[:, 1]
+    if kind == "gable":
+        s, c = math.sin(math.radians(30)), math.cos(math.radians(30))
+        z = math.tan(math.radians(30)) * (4 - np.abs(y - 4))
+        true = np.where((y < 4)[:, None], [0.0, -s, c], [0.0, s, c])
+    else:
+        z = np.where(y < 4, 0.0, 1.5)
+        true = np.tile([0.0, 0.0, 1.0], (n, 1))
+    return np.column_stack([xy, z + rng.normal(0, noise, n)]), true, np.abs(y - 4)
+
+
+@pytest.mark.parametrize("kind", ["gable", "step"])
+def test_chosen_normals_stay_on_their_face_beside_a_ridge_or_a_step(kind):
+    """Under 10 cm of noise (the degraded lidar's), a point within 1 m of a ridge or a step whose own 12
+    neighbours straddle both sides takes the flattest of its 12 nearest points' 20-point neighbourhoods: more than 90 % of them end within 10 deg of their face's normal (own normals: 61-71 %),
+    and the faces' normals scatter less (a median 3-4 deg against 6-7)."""
+    from gsrecon.geom.roofplanes import knn_normals
+
+    near_own, near_chosen, med_own, med_chosen = [], [], [], []
+    for seed in range(3):
+        pts, true, edge = _edge_roof(kind, np.random.default_rng(seed), 0.10)
+        for normals, near, med in [(knn_normals(pts, 12).normals, near_own, med_own),
+                                   (knn_normals(pts, 20, 12, 0.25).normals, near_chosen, med_chosen)]:
+            err = np.degrees(np.arccos(np.clip(np.abs(np.sum(normals * true, axis=1)), 0, 1)))
+            near.append(np.mean(err[edge < 1.0] < 10))
+            med.append(np.median(err))
+    assert np.mean(near_chosen) > 0.9 and np.mean(near_own) < 0.75
+    assert np.mean(med_chosen) < 4.5 and np.mean(med_own) > 5.5
+
+
+def test_chosen_normals_are_those_of_the_point_by_point_reference():
+    from gsrecon.geom.roofplanes import knn_normals, knn_normals_reference
+
+    rng = np.random.default_rng(3)
+    pts = np.vstack([_roof("hip", rng, noise=0.08), rng.normal([6, 4, 9], [1.5, 1.5, 1.0], (100, 3))])
+    for choices, distance in [(12, 0.25), (6, 0.05)]:
+        got, ref = knn_normals(pts, 20, choices, distance).normals, knn_normals_reference(pts, 20, choices, distance)
+        # the same neighbourhood's normal (up to the sign of a wall's, whose z is 0 to rounding)
+        np.testing.assert_allclose(np.abs(np.sum(got * ref, axis=1)), 1.0, atol=1e-12)
+    assert not np.allclose(knn_normals(pts, 20, 12, 0.25).normals, knn_normals(pts, 20).normals)
+
+
 @pytest.mark.parametrize("spacing, sigma", [(0.35, 0.03), (0.35, 0.10), (0.1, 0.02), (0.2, 0.1)])
 def test_range_noise_reads_the_noise_of_a_roof(spacing, sigma):
     """The noise across the surface, one sigma, from the points alone, noise as large as the spacing

@@ -306,6 +306,33 @@ def _check_jumps(cells, planes):
         np.testing.assert_allclose(fast[k], ref[k], rtol=1e-12, atol=1e-12)
 
 
+def test_icm_looks_again_only_at_cells_whose_neighbours_changed_and_ends_where_looking_at_all_does():
+    """The cell labels of iterated conditional modes, looking again only at the cells whose neighbours
+    changed, against looking at every cell every sweep: the same labels on random cell graphs whose
+    smoothness terms make many sweeps (and on the many-lines arrangement's graph)."""
+    from gsrecon.geom.roofs import icm
+
+    rng = np.random.default_rng(0)
+    swept = []
+    for trial in range(30):
+        n, p = int(rng.integers(20, 200)), int(rng.integers(2, 12))
+        pairs = {tuple(sorted(rng.choice(n, 2, replace=False))) for _ in range(3 * n)}
+        nb = [[] for _ in range(n)]
+        js = [[] for _ in range(n)]
+        for a, b in sorted(pairs):
+            j = rng.uniform(0, 1, (p, p)) * (1 - np.eye(p)) * rng.uniform(0.5, 3)
+            nb[a].append(b), js[a].append(j)
+            nb[b].append(a), js[b].append(j.T)
+        data = rng.uniform(0, 2, (n, p))
+        wj = [np.stack(j) if j else np.zeros((0, p, p)) for j in js]
+        nb = [np.array(b, dtype=np.int64) for b in nb]
+        start = data.argmin(axis=1)
+        fast, ref = icm(data, wj, nb, start.copy()), icm(data, wj, nb, start.copy(), every_cell=True)
+        np.testing.assert_array_equal(fast, ref)
+        swept.append(not np.array_equal(fast, start))
+    assert sum(swept) >= 20          # the labels moved: the sweeps did something to compare
+
+
 def test_a_plane_too_near_the_base_is_dropped_and_the_variant_tried_again(monkeypatch):
     """When one plane of a variant comes within 0.5 m of the base over a cell, the solid fails on it alone:
     the variant is tried again without that plane (at most MAX_LOW_PLANE_DROPS times), where the building

@@ -191,6 +191,42 @@ def test_a_cluster_its_roof_planes_do_not_hold_is_vegetation():
     assert sum(r.solid is not None for r in reconstruct(xyz, g, off, number_of_returns=nr).records) == 4
 
 
+def test_the_support_test_grows_its_planes_on_each_points_own_normal(monkeypatch):
+    """With ``roofplanes.normal_choices`` > 1 the plane-support test still grows a cluster's planes on each
+    point's own normal, and the model grows its own on the chosen normals (the flattest of the neighbours'
+    neighbourhoods, which make a crown look flat too): on a lone crown, planes grown on the chosen normals
+    hold more than twice as many of its points."""
+    import gsrecon.geom.buildings as B
+    import gsrecon.geom.lod22 as L
+    from gsrecon.geom.ground import ground_filter
+    from gsrecon.geom.roofplanes import RoofPlaneConfig, grow_roof_planes
+
+    rng = np.random.default_rng(5)
+    xyz, _, nr = site(rng)
+    crown = leafy_crown(rng, 52, 55, 6.0)
+    xyz = np.concatenate([xyz, crown])
+    nr = np.concatenate([nr, np.ones(len(crown), np.uint8)])
+    calls = {"support": [], "model": []}
+
+    def spy(key):
+        def grow(pts, rp, spacing_m=None):
+            calls[key].append(rp.normal_choices)
+            return grow_roof_planes(pts, rp, spacing_m=spacing_m)
+        return grow
+
+    monkeypatch.setattr(B, "grow_roof_planes", spy("support"))
+    monkeypatch.setattr(L, "grow_roof_planes", spy("model"))
+    cfg = B.BuildingsConfig(classes="ignore", roofplanes=RoofPlaneConfig(normal_choices=12),
+                            parallel=B.ParallelConfig(workers=1))
+    res = B.reconstruct(xyz, ground_filter(xyz), cfg, number_of_returns=nr)
+    assert any(r.solid is not None for r in res.records)
+    assert calls["support"] and set(calls["support"]) == {1}
+    assert calls["model"] and set(calls["model"]) == {12}
+    support = [sum(map(len, (p.index for p in grow_roof_planes(crown, RoofPlaneConfig(normal_choices=k)))))
+               for k in (1, 12)]
+    assert support[1] > 2 * support[0]
+
+
 def test_classes_use_on_an_unclassified_cloud_is_a_clear_error(tmp_path, capsys):
     cloud = site_las(tmp_path / "plain.las", classes=False)
     rc = main(["buildings", str(cloud), "--out", str(tmp_path / "out"), "--classes", "use", "-q"])

@@ -324,13 +324,19 @@ def _model(job: _Job, cfg: BuildingsConfig) -> BuildingRecord:
     planes = None
     if job.support_test:
         spacing = point_spacing(thinned)
-        planes = grow_roof_planes(thinned, cfg.roofplanes, spacing_m=spacing)
+        # the support is tested on each point's own normal: the flattest of its neighbours' neighbourhoods
+        # (roofplanes.normal_choices) makes a crown's points look flat too
+        own = cfg.roofplanes.normal_choices <= 1
+        planes = grow_roof_planes(thinned, cfg.roofplanes if own else
+                                  dataclasses.replace(cfg.roofplanes, normal_choices=1), spacing_m=spacing)
         share = plane_support(len(thinned), planes)
         face = max((face_area(p.index, p.normal, spacing) for p in planes), default=0.0)
         if share < cfg.vegetation.min_plane_support and face < cfg.lod22.min_plane_area_m2:
             return _no_model(bid, f"vegetation-like (its roof planes hold {share:.0%} of its points, less than "
                                   f"{cfg.vegetation.min_plane_support:.0%}, and the largest is {face:.1f} m², no "
                                   f"roof face of {cfg.lod22.min_plane_area_m2:g} m²)", n, fp)
+        if not own:
+            planes = None           # the model grows its planes on the chosen normals
     m = METHODS[cfg.method](bid, fp, z_base, thinned, cfg, job.ortho, job.ortho_grid, planes=planes,
                             crowns=job.support_test)
     solid, note, rmse = m.solid, m.note, m.rmse_m

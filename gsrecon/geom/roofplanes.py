@@ -39,7 +39,12 @@ class RoofPlaneConfig:
     max_slope_deg: float = 78.0     # steeper planes are walls (mansard faces reach 70)
     eps_m: float | None = None      # DBSCAN radius splitting a plane's inliers; None = 2.5 x spacing
     normal_deg: float = 20.0        # inliers whose own (k-NN) normal differs more than this are not the plane's
-    normal_neighbors: int = 12
+    normal_neighbors: int = 12      # points whose covariance gives a point's own normal (knn_normals)
+    normal_choices: int = 1         # 1: each point's own normal (normal_neighbors); > 1: the flattest of the
+                                    # neighbourhoods of choice_neighbors points around its this many nearest
+                                    # (itself included) that pass within distance_m of it (knn_normals): better
+                                    # roofs, slower on large ones (docs/buildings.md, "Chosen normals")
+    choice_neighbors: int = 20
     max_planes: int = 30
     max_misses: int = 10            # consecutive RANSAC planes yielding no roof patch before stopping
     seed: int = 0
@@ -53,6 +58,11 @@ class RoofPlaneConfig:
             raise InputDataError(f"roofplanes.noise_m must be >= 0, got {self.noise_m}")
         if self.min_plane_m2 is not None and self.min_plane_m2 < 0:
             raise InputDataError(f"roofplanes.min_plane_m2 must be >= 0, got {self.min_plane_m2}")
+        if self.normal_neighbors < 3 or self.choice_neighbors < 3:
+            raise InputDataError("roofplanes.normal_neighbors and choice_neighbors must be >= 3, got "
+                                 f"{self.normal_neighbors} and {self.choice_neighbors}")
+        if self.normal_choices < 1:
+            raise InputDataError(f"roofplanes.normal_choices must be >= 1, got {self.normal_choices}")
 
 
 MIN_POINTS_FLOOR = 8     # a plane through 10 cm of noise needs some points, whatever the density
@@ -138,18 +148,72 @@ class KnnNormals(NamedTuple):
     tree: object             # the points' cKDTree
 
 
-def knn_normals(xyz: np.ndarray, k: int) -> KnnNormals:
+def _covariance_fits(xyz: np.ndarray, nn: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normal (turned up), curvature (smallest eigenvalue over their sum, 0: flat) and centroid of each
+    neighbourhood ``nn`` [N, k] of ``xyz``."""
+    centroid = xyz[nn].mean(axis=1)
+    nb = xyz[nn] - centroid[:, None]
+    w, v = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
+    return v[:, :, 0] * np.sign(v[:, 2:3, 0] + 1e-12), w[:, 0] / np.maximum(w.sum(axis=1), 1e-12), centroid
+
+
+def knn_normals(xyz: np.ndarray, k: int, choices: int = 1, distance: float = 0.0) -> KnnNormals:
     """Each point's normal and curvature from the covariance of its ``k`` nearest points (itself
-    included): the eigenvector of the smallest eigenvalue, turned up."""
+    included): the eigenvector of the smallest eigenvalue, turned up.
+
+    With ``choices`` > 1, each point takes instead the normal of the flattest (least curvature) of the
+    neighbourhoods of its ``choices`` nearest points (itself first) whose plane, through their centroid,
+    passes within ``distance`` of it; its own always counts. A point beside a ridge or a step, whose own
+    neighbourhood straddles both sides, takes that of a point further into its face, so the neighbourhoods
+    can be larger (less noise in the normals) without blurring the edges. A face of fewer than ``k`` points
+    standing apart (a dormer's, 2 m above its roof) loses its normals: every neighbourhood reaches the roof
+    below. ``curvature`` stays each point's own (where the flattest points are, :func:`grow_roof_planes`
+    seeds)."""
     from scipy.spatial import cKDTree
 
     tree = cKDTree(xyz)
     _, nn = tree.query(xyz, k=min(k, len(xyz)))
     nn = nn.reshape(len(xyz), -1)
-    nb = xyz[nn] - xyz[nn].mean(axis=1, keepdims=True)
-    w, v = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
-    normals = v[:, :, 0] * np.sign(v[:, 2:3, 0] + 1e-12)
-    return KnnNormals(normals, w[:, 0] / np.maximum(w.sum(axis=1), 1e-12), tree)
+    normals, curvature, centroid = _covariance_fits(xyz, nn)
+    if choices <= 1:
+        return KnnNormals(normals, curvature, tree)
+    cand = nn[:, :choices]                                                       # [N, c], itself first
+    off = np.abs(np.einsum("nci,nci->nc", normals[cand], xyz[:, None, :] - centroid[cand]))
+    score = np.where(off <= distance, curvature[cand], np.inf)
+    score[:, 0] = curvature[cand[:, 0]]                         # its own (itself, the nearest) always counts
+    return KnnNormals(normals[cand[np.arange(len(xyz)), np.argmin(score, axis=1)]], curvature, tree)
+
+
+def knn_normals_reference(xyz: np.ndarray, k: int, choices: int, distance: float) -> np.ndarray:
+    """:func:`knn_normals`' chosen normals point by point (the reference it is tested against)."""
+    from scipy.spatial import cKDTree
+
+    _, nn = cKDTree(xyz).query(xyz, k=min(k, len(xyz)))
+    nn = nn.reshape(len(xyz), -1)
+    fits = []
+    for i in range(len(xyz)):
+        pts = xyz[nn[i]]
+        c = pts.mean(axis=0)
+        w, v = np.linalg.eigh((pts - c).T @ (pts - c))
+        fits.append((v[:, 0] * np.sign(v[2, 0] + 1e-12), c, w[0] / max(w.sum(), 1e-12)))
+    out = np.empty_like(xyz)
+    for i in range(len(xyz)):
+        best, _, best_c = fits[nn[i, 0]]
+        for j in nn[i, 1:choices]:
+            n, c, curv = fits[j]
+            if abs(float(n @ (xyz[i] - c))) <= distance and curv < best_c:
+                best, best_c = n, curv
+        out[i] = best
+    return out
+
+
+def roof_normals(xyz: np.ndarray, cfg: RoofPlaneConfig) -> KnnNormals:
+    """:func:`knn_normals` as ``cfg`` asks: each point's own of ``normal_neighbors`` points, or, with
+    ``normal_choices`` > 1, the flattest of the neighbourhoods of ``choice_neighbors`` points around its
+    ``normal_choices`` nearest that pass within ``distance_m`` of it."""
+    if cfg.normal_choices <= 1:
+        return knn_normals(xyz, cfg.normal_neighbors)
+    return knn_normals(xyz, cfg.choice_neighbors, cfg.normal_choices, cfg.distance_m)
 
 
 def fit_plane(xyz: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -206,7 +270,7 @@ def extract_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(
     rng = np.random.default_rng(cfg.seed)
     origin = xyz.mean(axis=0)
     local = xyz - origin
-    point_normals = knn_normals(local, cfg.normal_neighbors).normals
+    point_normals = roof_normals(local, cfg).normals
     cos_normal = math.cos(math.radians(cfg.normal_deg))
     remaining = np.arange(len(xyz))
     planes: list[RoofPlane] = []
@@ -251,7 +315,7 @@ def grow_roof_planes(xyz: np.ndarray, cfg: RoofPlaneConfig = RoofPlaneConfig(),
     min_points = plane_min_points(cfg, spacing_m)
     origin = xyz.mean(axis=0)
     local = xyz - origin
-    knn = knn_normals(local, cfg.normal_neighbors)
+    knn = roof_normals(local, cfg)
     normals, curvature = knn.normals, knn.curvature
     radius = 2.5 * spacing_m
     neigh = knn.tree.query_ball_point(local, r=radius)

@@ -342,18 +342,7 @@ def label_cells(cells: list, planes: list[tuple[np.ndarray, float]], xyz: np.nda
     nb = [np.array([b for b, _ in neigh[a]], dtype=np.int64) for a in range(len(cells))]
     wj = [np.stack([w * J for _, J in neigh[a]]) if neigh[a] else np.zeros((0, n_planes, n_planes))
           for a in range(len(cells))]
-    rows = [np.arange(len(neigh[a])) for a in range(len(cells))]
-    for _ in range(20):
-        changed = 0
-        for a in range(len(cells)):
-            # (a running sum, row after row: the same additions in the same order as one by one)
-            cost = np.cumsum(np.vstack([data[a][None], wj[a][rows[a], :, lab[nb[a]]]]), axis=0)[-1]
-            best = int(np.argmin(cost))
-            if best != lab[a] and cost[best] < cost[lab[a]] - 1e-12:
-                lab[a] = best
-                changed += 1
-        if not changed:
-            break
+    lab = icm(data, wj, nb, lab)
     # regions (connected cells of one plane) smaller than min_region_m2 take the neighbouring plane
     # that costs least: slivers and corner crumbs of a plane whose face lies elsewhere
     areas = np.array([c.area for c in cells])
@@ -373,6 +362,36 @@ def label_cells(cells: list, planes: list[tuple[np.ndarray, float]], xyz: np.nda
             best = min(sorted(cand), key=cost)
             lab[comp] = best
             changed = True
+        if not changed:
+            break
+    return lab
+
+
+def icm(data: np.ndarray, wj: list, nb: list, lab: np.ndarray, sweeps: int = 20,
+        every_cell: bool = False) -> np.ndarray:
+    """Iterated conditional modes over cells: cell by cell, in order, each takes the label of the least
+    cost, its ``data`` row plus, for each neighbour ``nb[a][i]``, the column ``wj[a][i][:, lab[nb[a][i]]]``
+    (summed in neighbour order), where that is lower than its own label's by more than 1e-12; up to
+    ``sweeps`` sweeps, until one changes nothing. ``lab`` is changed in place and returned.
+
+    A cell none of whose neighbours changed since it was last looked at would stay as it is, so only the
+    others are looked at again: the same sweeps and the same changes as looking at every cell every sweep
+    (``every_cell``, the reference it is tested against)."""
+    rows = [np.arange(len(b)) for b in nb]
+    stale = np.ones(len(data), dtype=bool)
+    for _ in range(sweeps):
+        changed = 0
+        for a in range(len(data)):
+            if not (stale[a] or every_cell):
+                continue
+            stale[a] = False
+            # (a running sum, row after row: the same additions in the same order as one by one)
+            cost = np.cumsum(np.vstack([data[a][None], wj[a][rows[a], :, lab[nb[a]]]]), axis=0)[-1]
+            best = int(np.argmin(cost))
+            if best != lab[a] and cost[best] < cost[lab[a]] - 1e-12:
+                lab[a] = best
+                stale[nb[a]] = True
+                changed += 1
         if not changed:
             break
     return lab
@@ -407,13 +426,27 @@ def _boundary_jumps(cells: list, planes: list[tuple[np.ndarray, float]], cap: fl
     t = np.linspace(0, 1, 5)
     xy = (start[:, None, :] + t[None, :, None] * (end - start)[:, None, :]).reshape(-1, 2)
     z = np.stack([plane_z(n, d, xy) for n, d in planes], axis=1)                       # [S, P]
-    jump = np.minimum(np.abs(z[:, :, None] - z[:, None, :]), cap)                      # [S, P, P]
     # a pair may share more than one segment: the mean over all their samples, times their length
     first = np.flatnonzero(np.r_[True, (a[1:] != a[:-1]) | (b[1:] != b[:-1])])
     n_seg = np.diff(np.r_[first, len(a)])
-    mean = np.add.reduceat(jump, first * len(t), axis=0) / (n_seg * len(t))[:, None, None]
     total = np.add.reduceat(length, first)
-    return {(int(a[k]), int(b[k])): mean[i] * total[i] for i, k in enumerate(first)}
+    out = {}
+    # the [S, P, P] jumps a few hundred pairs at a time (all at once they reach hundreds of MB at 30
+    # planes); each pair's samples are summed as one block, in their order, either way
+    for lo_pair in range(0, len(first), JUMP_PAIRS):
+        hi_pair = min(lo_pair + JUMP_PAIRS, len(first))
+        s0 = first[lo_pair] * len(t)
+        s1 = first[hi_pair] * len(t) if hi_pair < len(first) else len(z)
+        jump = z[s0:s1, :, None] - z[s0:s1, None, :]                                    # [S, P, P]
+        np.minimum(np.abs(jump, out=jump), cap, out=jump)
+        mean = np.add.reduceat(jump, first[lo_pair:hi_pair] * len(t) - s0, axis=0)
+        mean /= (n_seg[lo_pair:hi_pair] * len(t))[:, None, None]
+        for i in range(lo_pair, hi_pair):
+            out[int(a[first[i]]), int(b[first[i]])] = mean[i - lo_pair] * total[i]
+    return out
+
+
+JUMP_PAIRS = 256     # cell pairs per block of _boundary_jumps
 
 
 def _components(lab: np.ndarray, neigh: dict) -> list[np.ndarray]:
