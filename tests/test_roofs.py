@@ -267,11 +267,15 @@ def test_chimney_becomes_a_box_on_the_roof():
     assert m0.chimneys == 0 and m0.solid.semantics.count("RoofSurface") == 2
 
 
-def test_boundary_jumps_are_the_pairwise_integrals():
+@pytest.mark.parametrize("block", [256, 7, 1])
+def test_boundary_jumps_are_the_pairwise_integrals(monkeypatch, block):
     """Every pair of neighbouring cells at once from the segments their rings share, against one GEOS
     intersection of two cells' boundaries and 5 samples per line part at a time (the slow reference), on a
-    small arrangement and on one of many lines."""
+    small arrangement and on one of many lines; summed in blocks of ``block`` pairs."""
+    from gsrecon.geom import roofs
     from gsrecon.geom.roofs import arrangement
+
+    monkeypatch.setattr(roofs, "JUMP_PAIRS", block)
 
     fp = shapely.Polygon([(0, 0), (12, 0), (12, 8), (6, 8), (6, 12), (0, 12)])
     edges = [Edge(0, 1, "step", np.array([6.0, 0.0]), np.array([0.0, 1.0]), 10),

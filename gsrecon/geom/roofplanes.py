@@ -148,15 +148,6 @@ class KnnNormals(NamedTuple):
     tree: object             # the points' cKDTree
 
 
-def _covariance_fits(xyz: np.ndarray, nn: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Normal (turned up), curvature (smallest eigenvalue over their sum, 0: flat) and centroid of each
-    neighbourhood ``nn`` [N, k] of ``xyz``."""
-    centroid = xyz[nn].mean(axis=1)
-    nb = xyz[nn] - centroid[:, None]
-    w, v = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
-    return v[:, :, 0] * np.sign(v[:, 2:3, 0] + 1e-12), w[:, 0] / np.maximum(w.sum(axis=1), 1e-12), centroid
-
-
 def knn_normals(xyz: np.ndarray, k: int, choices: int = 1, distance: float = 0.0) -> KnnNormals:
     """Each point's normal and curvature from the covariance of its ``k`` nearest points (itself
     included): the eigenvector of the smallest eigenvalue, turned up.
@@ -174,7 +165,11 @@ def knn_normals(xyz: np.ndarray, k: int, choices: int = 1, distance: float = 0.0
     tree = cKDTree(xyz)
     _, nn = tree.query(xyz, k=min(k, len(xyz)))
     nn = nn.reshape(len(xyz), -1)
-    normals, curvature, centroid = _covariance_fits(xyz, nn)
+    centroid = xyz[nn].mean(axis=1)
+    nb = xyz[nn] - centroid[:, None]
+    w, v = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
+    normals = v[:, :, 0] * np.sign(v[:, 2:3, 0] + 1e-12)
+    curvature = w[:, 0] / np.maximum(w.sum(axis=1), 1e-12)
     if choices <= 1:
         return KnnNormals(normals, curvature, tree)
     cand = nn[:, :choices]                                                       # [N, c], itself first

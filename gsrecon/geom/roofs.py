@@ -397,6 +397,9 @@ def icm(data: np.ndarray, wj: list, nb: list, lab: np.ndarray, sweeps: int = 20,
     return lab
 
 
+JUMP_PAIRS = 256     # cell pairs per block of _boundary_jumps
+
+
 def _boundary_jumps(cells: list, planes: list[tuple[np.ndarray, float]], cap: float) -> dict:
     """(a, b) with a < b for every two cells that share a boundary line -> [P, P]: the mean over 5 points
     along the line of min(|z_la - z_lb|, ``cap``), times the line's length. The cells of an arrangement are
@@ -444,9 +447,6 @@ def _boundary_jumps(cells: list, planes: list[tuple[np.ndarray, float]], cap: fl
         for i in range(lo_pair, hi_pair):
             out[int(a[first[i]]), int(b[first[i]])] = mean[i - lo_pair] * total[i]
     return out
-
-
-JUMP_PAIRS = 256     # cell pairs per block of _boundary_jumps
 
 
 def _components(lab: np.ndarray, neigh: dict) -> list[np.ndarray]:
