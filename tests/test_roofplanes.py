@@ -182,8 +182,9 @@ def _edge_roof(kind: str, rng, noise: float):
 @pytest.mark.parametrize("kind", ["gable", "step"])
 def test_chosen_normals_stay_on_their_face_beside_a_ridge_or_a_step(kind):
     """Under 10 cm of noise (the degraded lidar's), a point within 1 m of a ridge or a step whose own 12
-    neighbours straddle both sides takes the flattest of its 12 nearest points' 20-point neighbourhoods: more than 90 % of them end within 10 deg of their face's normal (own normals: 61-71 %),
-    and the faces' normals scatter less (a median 3-4 deg against 6-7)."""
+    neighbours straddle both sides takes the flattest of its 12 nearest points' 20-point neighbourhoods:
+    more than 90 % of them end within 10 deg of their face's normal (own normals: under 75 %), and the
+    faces' normals scatter less (a median under 4.5 deg against over 5.5)."""
     from gsrecon.geom.roofplanes import knn_normals
 
     near_own, near_chosen, med_own, med_chosen = [], [], [], []

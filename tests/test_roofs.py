@@ -313,20 +313,21 @@ def _check_jumps(cells, planes):
 def test_icm_looks_again_only_at_cells_whose_neighbours_changed_and_ends_where_looking_at_all_does():
     """The cell labels of iterated conditional modes, looking again only at the cells whose neighbours
     changed, against looking at every cell every sweep: the same labels on random cell graphs whose
-    smoothness terms make many sweeps (and on the many-lines arrangement's graph)."""
+    smoothness terms make many sweeps."""
     from gsrecon.geom.roofs import icm
 
     rng = np.random.default_rng(0)
     swept = []
-    for trial in range(30):
+    for _ in range(30):
         n, p = int(rng.integers(20, 200)), int(rng.integers(2, 12))
         pairs = {tuple(sorted(rng.choice(n, 2, replace=False))) for _ in range(3 * n)}
         nb = [[] for _ in range(n)]
         js = [[] for _ in range(n)]
         for a, b in sorted(pairs):
             j = rng.uniform(0, 1, (p, p)) * (1 - np.eye(p)) * rng.uniform(0.5, 3)
-            nb[a].append(b), js[a].append(j)
-            nb[b].append(a), js[b].append(j.T)
+            for u, v, jj in ((a, b, j), (b, a, j.T)):
+                nb[u].append(v)
+                js[u].append(jj)
         data = rng.uniform(0, 2, (n, p))
         wj = [np.stack(j) if j else np.zeros((0, p, p)) for j in js]
         nb = [np.array(b, dtype=np.int64) for b in nb]
