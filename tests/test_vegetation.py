@@ -92,6 +92,24 @@ def test_point_rule_keeps_a_rough_roof_that_the_laser_does_not_enter():
     assert point_vegetation(xyz)[:len(roof)].mean() > 0.5          # roughness alone cannot tell
 
 
+def test_point_rule_takes_a_crown_that_only_some_pulses_enter():
+    """A leafy crown beside a roof: 40 % of its first returns are multiple returns (the synthetic town's
+    penetration), the rest single returns as rough as they are. The point rule takes the crown's single
+    returns too, where the laser entered nearby; the roof it touches, of single returns, stays a roof."""
+    rng = np.random.default_rng(11)
+    roof = gable(rng, 0, 0)
+    shell = leafy_crown(rng, 17.0, 4.5, 7.5)                  # touches the roof's east gable end
+    entered = rng.random(len(shell)) < 0.4
+    inner = shell[entered] - [0.0, 0.0, 1.5] + rng.normal(0, 0.3, (int(entered.sum()), 3))
+    xyz = np.concatenate([roof, shell, inner])
+    nr = np.r_[np.ones(len(roof)), np.where(entered, 2, 1), np.full(len(inner), 2)].astype(np.uint8)
+    veg = point_vegetation(xyz, number_of_returns=nr)
+    single = np.r_[np.zeros(len(roof), bool), ~entered, np.zeros(len(inner), bool)]
+    assert veg[len(roof):].mean() > 0.9, "crown points kept as roofs"
+    assert veg[single].mean() > 0.9, "the crown's single returns kept as roofs"
+    assert veg[:len(roof)].mean() < 0.03, "roof points taken for vegetation"
+
+
 def test_class_use_modes():
     h = np.r_[np.zeros(100), np.full(100, 6.0)]
     cls = np.r_[np.full(100, 2), np.full(100, 6)].astype(np.uint8)

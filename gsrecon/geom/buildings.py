@@ -40,7 +40,7 @@ from gsrecon.geom.roofplanes import (MASKED_MIN_PLANE_M2, RoofPlaneConfig, grow_
 from gsrecon.geom.stepped import StepConfig
 from gsrecon.geom.classes import BUILDING_CLASSES, VEGETATION_CLASSES, check_mode, class_use
 from gsrecon.geom.vegetation import (VegetationConfig, crown_max_share_for, plane_support, point_vegetation,
-                                     rule_applies)
+                                     rule_applies, uses_returns)
 
 
 def _boxes(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None, crowns=False) -> RoofModel:
@@ -210,9 +210,11 @@ def _reconstruct(xyz, ground, cfg, rgb, tree_mask, mask_grid, ortho, ortho_grid,
     dtm = R.fill_smooth(g.dtm)
     h = C.height_above(xyz, dtm, g.grid)
     use = class_use(classes, h, cfg.classes, cfg.candidates.min_height_m)
-    cfg = resolve_min_plane(cfg, crowns_out=tree_mask is not None or use.used)
     cfg = dataclasses.replace(cfg, vegetation=crown_max_share_for(cfg.vegetation, number_of_returns is not None))
     not_building = np.zeros(len(xyz), dtype=bool)
+    # the crowns are out ahead of the roof planes where a tree mask, the classes or the point rule on return
+    # numbers took them (resolve_min_plane, resolve_plane_distance)
+    crowns_out = tree_mask is not None or use.used
     if use.used:
         veg |= np.isin(classes, VEGETATION_CLASSES)
         not_building = ~np.isin(classes, BUILDING_CLASSES)
@@ -220,12 +222,13 @@ def _reconstruct(xyz, ground, cfg, rgb, tree_mask, mask_grid, ortho, ortho_grid,
         tall = np.flatnonzero((h >= cfg.candidates.min_height_m) & ~(g.ground | noise | veg))
         returns = None if number_of_returns is None else np.asarray(number_of_returns)[tall]
         veg[tall[point_vegetation(xyz[tall], cfg.vegetation, number_of_returns=returns)]] = True
+        crowns_out = crowns_out or uses_returns(cfg.vegetation, returns)
+    cfg = resolve_min_plane(cfg, crowns_out=crowns_out)
     # the clusters' own test (where the point rule runs): roof planes must hold enough of their points
     support_test = (not use.used and cfg.vegetation.min_plane_support > 0
                     and rule_applies(cfg.vegetation))
     h_masked = np.where(g.ground | noise | veg | not_building, -np.inf, h)
-    cfg, noise_m = resolve_plane_distance(cfg, xyz[h_masked >= cfg.candidates.min_height_m],
-                                          crowns_out=tree_mask is not None or use.used)
+    cfg, noise_m = resolve_plane_distance(cfg, xyz[h_masked >= cfg.candidates.min_height_m], crowns_out=crowns_out)
     cands = C.cluster_candidates(xyz, h_masked, cfg.candidates) if footprints is None else []
     secs["candidates"] = time.perf_counter() - t
 
@@ -412,8 +415,9 @@ def model_status(lod: str, asked_lod: str, rmse: float, max_rmse: float, problem
 
 def resolve_min_plane(cfg: BuildingsConfig, crowns_out: bool) -> BuildingsConfig:
     """``cfg`` with ``roofplanes.min_plane_m2`` chosen where it is None (auto): :data:`MASKED_MIN_PLANE_M2`
-    when the crowns are taken out ahead of the roof planes (``crowns_out``: a tree mask or the cloud's
-    classes), else 0 (the fewest points of a plane fixed: unmasked crowns would make small planes too)."""
+    when the crowns are taken out ahead of the roof planes (``crowns_out``: a tree mask, the cloud's classes,
+    or the point rule on lidar return numbers, :func:`~gsrecon.geom.vegetation.uses_returns`), else 0 (the
+    fewest points of a plane fixed: crowns left in would make small planes too)."""
     if cfg.roofplanes.min_plane_m2 is not None:
         return cfg
     area = MASKED_MIN_PLANE_M2 if crowns_out else 0.0
@@ -424,11 +428,12 @@ def resolve_plane_distance(cfg: BuildingsConfig, pts: np.ndarray, crowns_out: bo
     """The noise of ``pts`` (the points the buildings are made of, thinned as they are modelled;
     :func:`~gsrecon.geom.roofplanes.range_noise`), or ``roofplanes.noise_m`` where given, and ``cfg`` with
     ``roofplanes.distance_m`` the tolerance for it (:func:`~gsrecon.geom.roofplanes.plane_distance`) where
-    the crowns are taken out ahead of the roof planes (``crowns_out``: a tree mask or the cloud's classes).
-    One tolerance for the whole cloud: the noise is the sensor's (or the matcher's), not a building's.
-    Where the point rule tells the crowns from the roofs, ``distance_m`` stays (the noise is still read, for
-    the report): a wider tolerance lets a crown's points make planes that hold them, and pass the
-    plane-support and crown-plane tests (`docs/buildings.md`)."""
+    the crowns are taken out ahead of the roof planes (``crowns_out``: a tree mask, the cloud's classes, or
+    the point rule on lidar return numbers). One tolerance for the whole cloud: the noise is the sensor's
+    (or the matcher's), not a building's. Where the point rule has roughness alone to go by (an image-based
+    cloud without a mask), ``distance_m`` stays (the noise is still read, for the report): a wider tolerance
+    lets a crown's points make planes that hold them, and pass the plane-support and crown-plane tests
+    (`docs/buildings.md`)."""
     rp = cfg.roofplanes
     noise = rp.noise_m if rp.noise_m is not None else range_noise(thin_xy(pts, cfg.thin_cell_m)) if len(pts) else 0.0
     if not (crowns_out and rp.noise_factor):

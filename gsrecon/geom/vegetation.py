@@ -11,10 +11,12 @@
 - **returns**: a point of a pulse that returned more than once (``number_of_returns > 1``) is evidence of
   a penetrable surface. Where the cloud's return numbers say something (some pulses returned once, some
   more), a point is vegetation-like when it is a multiple return rougher than half ``max_roughness_m``, or
-  a point rougher than twice ``max_roughness_m`` where the laser entered nearby (at least ``entered`` of
-  its neighbours are multiple returns): a roof of old tiles, a steep face or a small structure can be
-  rough, but no pulse goes into it. Clouds without return numbers (photogrammetry) rely on roughness
-  alone: rougher than ``max_roughness_m``.
+  a point rougher than ``max_roughness_m`` where the laser entered nearby (at least ``entered`` of its
+  neighbours are multiple returns): a roof of old tiles, a steep face or a small structure can be rough,
+  but no pulse goes into it; a leafy crown gives multiple returns for only some of its pulses (the
+  synthetic town's 40 %, swissSURFACE3D's 97 %), and its single returns are as rough as the rest of it.
+  Clouds without return numbers (photogrammetry) rely on roughness alone: rougher than
+  ``max_roughness_m``.
 - **vote**: a point is vegetation when more than ``vote`` of its neighbours (itself included) are
   vegetation-like, which removes isolated rough points on roofs (chimneys, ridge points) and isolated
   smooth points in crowns.
@@ -169,6 +171,16 @@ def rule_applies(cfg: VegetationConfig) -> bool:
     return cfg.points == "auto"
 
 
+def uses_returns(cfg: VegetationConfig, number_of_returns: np.ndarray | None) -> bool:
+    """Whether :func:`point_vegetation` reads the return numbers ``number_of_returns`` of the points it is
+    given (``cfg.returns``): only where the field says something, some pulses returning once and some more
+    (a field of ones, or of one constant, is a writer's default)."""
+    if not cfg.returns or number_of_returns is None or not len(number_of_returns):
+        return False
+    multi = np.asarray(number_of_returns) > 1
+    return bool(multi.any() and not multi.all())
+
+
 def _neighbourhoods(xyz: np.ndarray, k: int) -> np.ndarray:
     from scipy.spatial import cKDTree
 
@@ -205,11 +217,10 @@ def point_vegetation(xyz: np.ndarray, cfg: VegetationConfig = VegetationConfig()
     _, _, rough = _plane_stats(xyz, idx)
     tau = cfg.max_roughness_m
     like = rough > tau
-    if cfg.returns and number_of_returns is not None:
+    if uses_returns(cfg, number_of_returns):
         multi = np.asarray(number_of_returns) > 1
-        if multi.any() and not multi.all():               # a field that says something
-            entered = multi[idx].mean(axis=1) >= cfg.entered
-            like = (multi & (rough > tau / 2)) | ((rough > 2 * tau) & entered)
+        entered = multi[idx].mean(axis=1) >= cfg.entered
+        like = (multi & (rough > tau / 2)) | ((rough > tau) & entered)
     veg = like[idx].mean(axis=1) > cfg.vote
     # ridges and eaves: a vegetation point on the plane of the roof points around it is a roof point
     roof = ~veg
