@@ -193,6 +193,32 @@ def _many_lines():
     return fp, arrangement(fp, lines)
 
 
+@pytest.mark.parametrize("sloped", [False, True])
+def test_the_mesh_over_merged_regions_is_the_mesh_over_the_cells(sloped):
+    """partition_mesh meshes each region (the cells of one plane merged) where the reference meshes every
+    cell: on a footprint with a hole cut into many cells by 16 lines, four planes over its quarters (level
+    at four heights, or sloped so that neighbours cross), the two solids are valid and enclose the same
+    volume with the same faces, from fewer triangles."""
+    fp, cells = _many_lines()
+    if sloped:
+        planes = [plane([0.1, 0.05, 1], [0, 0, 6]), plane([-0.1, 0.0, 1], [0, 0, 7]),
+                  plane([0.0, -0.12, 1], [0, 0, 8]), plane([0.05, 0.1, 1], [0, 0, 6.5])]
+    else:
+        planes = [plane([0, 0, 1], [0, 0, h]) for h in (5.0, 6.0, 7.0, 8.0)]
+    c = np.array([cell.representative_point().coords[0] for cell in cells])
+    quarter = (c[:, 0] > 10).astype(int) + 2 * (c[:, 1] > 8)
+    lab = np.array([0, 1, 3, 2])[quarter]                   # the heights go round the middle, no pinch
+    lab = fix_pinches(fp, cells, lab, planes)
+    part = RoofPartition(cells, lab, [])
+    assert len(cells) > 60 and len(part.regions) == 4
+    merged = solid_from_mesh("m", *partition_mesh(part, planes, 0.0))
+    by_cells = solid_from_mesh("c", *partition_mesh(part, planes, 0.0, by_cells=True))
+    assert check_solid(merged) == [] and check_solid(by_cells) == []
+    assert solid_to_trimesh(merged).volume == pytest.approx(solid_to_trimesh(by_cells).volume, rel=1e-6)
+    assert sorted(merged.semantics) == sorted(by_cells.semantics)
+    assert len(partition_mesh(part, planes, 0.0)[1]) < len(partition_mesh(part, planes, 0.0, by_cells=True)[1])
+
+
 def test_vertex_rings_order_the_cells_around_each_vertex_as_their_pieces_of_a_small_disk_do():
     """The cells' angular order around every vertex, from the bisectors of their corners (the fast way),
     against the centroids of their pieces of a 5 cm disk (the reference), on an L-shaped footprint with a

@@ -23,19 +23,27 @@ class LowRoofPlane(InputDataError):
 
 
 def partition_mesh(part: RoofPartition, planes: list[tuple[np.ndarray, float]], z_base: float,
-                   min_height_m: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+                   min_height_m: float = 0.5, by_cells: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """The closed, outward-oriented triangle mesh (vertices [V, 3], triangles [T, 3]) of the solid whose
     roof over each cell is the cell's plane, walls standing where neighbouring cells' roofs differ.
 
-    Built directly as a 2.5D mesh (no CSG): the cells tile the footprint with shared vertices, so each
+    Built directly as a 2.5D mesh (no CSG): the pieces tile the footprint with shared vertices, so each
     top face, each bottom face and each wall meet their neighbours exactly. Where two neighbouring roofs
-    cross along an edge, the crossing point is inserted into both cells first, so no wall has a vertex
-    its neighbouring faces lack."""
+    cross along an edge, the crossing point is inserted into both pieces first, so no wall has a vertex
+    its neighbouring faces lack. The pieces are the partition's regions (its cells of one plane merged,
+    each connected part on its own: no wall stands between cells of one plane, and a region's outline
+    keeps every node of the cells around it); ``by_cells``: the cells themselves, the reference (a
+    roof of 23 planes over 1,215 cells: 1,215 triangulations instead of a few dozen)."""
 
     tol = 1e-7
+    if by_cells:
+        cells, lab = list(part.cells), np.asarray(part.cell_plane)
+    else:
+        pieces = [(g, k) for poly, k in part.regions for g in shapely.get_parts(poly) if g.area > 0]
+        cells, lab = [g for g, _ in pieces], np.array([k for _, k in pieces], dtype=np.int64)
     # arrangement nodes closer than _MERGE_M are one vertex (lines crossing almost at one point, as at a
     # pyramid's apex, leave nodes a fraction of a millimetre apart, and an edge no mesh can close)
-    corners = np.unique(np.concatenate([np.asarray(r.coords)[:-1] for c in part.cells
+    corners = np.unique(np.concatenate([np.asarray(r.coords)[:-1] for c in cells
                                         for r in [c.exterior, *c.interiors]]), axis=0)
     parent = np.arange(len(corners))
 
@@ -61,7 +69,7 @@ def partition_mesh(part: RoofPartition, planes: list[tuple[np.ndarray, float]], 
         return key2[k]
 
     rings = []       # per cell: list of rings (vertex ids), exterior CCW, holes CW
-    for cell in part.cells:
+    for cell in cells:
         cell = shapely.orient_polygons(cell)
         rs = [[vid(p) for p in np.asarray(cell.exterior.coords)[:-1]]]
         rs += [[vid(p) for p in np.asarray(r.coords)[:-1]] for r in cell.interiors]
@@ -73,7 +81,6 @@ def partition_mesh(part: RoofPartition, planes: list[tuple[np.ndarray, float]], 
         for r in rs:
             for a, b in zip(r, r[1:] + r[:1]):
                 owner[(a, b)] = c
-    lab = part.cell_plane
 
     def h(c, v):
         n, d = planes[lab[c]]
