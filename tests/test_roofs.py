@@ -219,6 +219,32 @@ def test_the_mesh_over_merged_regions_is_the_mesh_over_the_cells(sloped):
     assert len(partition_mesh(part, planes, 0.0)[1]) < len(partition_mesh(part, planes, 0.0, by_cells=True)[1])
 
 
+def test_a_region_mesh_that_fails_its_check_is_made_again_over_the_cells(monkeypatch):
+    """checked_solid takes the cells' mesh where the regions' solid fails its check (a region's outline can
+    carry a slit the cells close), and says why where both fail."""
+    import gsrecon.geom.model as M
+
+    fp, cells = _many_lines()
+    planes = [plane([0, 0, 1], [0, 0, h]) for h in (5.0, 6.0, 7.0, 8.0)]
+    c = np.array([cell.representative_point().coords[0] for cell in cells])
+    lab = fix_pinches(fp, cells, np.array([0, 1, 3, 2])[(c[:, 0] > 10).astype(int) + 2 * (c[:, 1] > 8)], planes)
+    part = RoofPartition(cells, lab, [])
+    real = M.partition_mesh
+    asked = []
+
+    def torn(part, planes, z_base, min_height_m=0.5, by_cells=False):       # the regions' mesh, one triangle short
+        asked.append(by_cells)
+        v, t = real(part, planes, z_base, min_height_m, by_cells=by_cells)
+        return (v, t) if by_cells else (v, t[1:])
+
+    monkeypatch.setattr(M, "partition_mesh", torn)
+    got = M.checked_solid("b", part, planes, 0.0)
+    assert asked == [False, True] and got.solid is not None and check_solid(got.solid) == []
+    monkeypatch.setattr(M, "partition_mesh", lambda *a, **k: (lambda v, t: (v, t[1:]))(*real(*a, **k)))
+    bad = M.checked_solid("b", part, planes, 0.0)
+    assert bad.solid is None and "valid solid" in bad.why
+
+
 def test_vertex_rings_order_the_cells_around_each_vertex_as_their_pieces_of_a_small_disk_do():
     """The cells' angular order around every vertex, from the bisectors of their corners (the fast way),
     against the centroids of their pieces of a 5 cm disk (the reference), on an L-shaped footprint with a

@@ -54,9 +54,19 @@ class Checked(NamedTuple):
 def checked_solid(bid: str, part, planes: list, z_base: float, lod: str = "2.2",
                   min_height_m: float = 0.5) -> Checked:
     """The solid over a roof partition, checked: (solid, mesh, "", None) or (None, None, why not, the plane
-    that came too near the base or None)."""
+    that came too near the base or None). The mesh is made over the partition's regions, and where that
+    solid fails its check, over its cells (:func:`~gsrecon.geom.roofmesh.partition_mesh`, ``by_cells``):
+    a region's outline can carry a sliver the cells do not (a cell under 1e-6 m² left out of the
+    arrangement leaves a slit between two of them, which the cells' vertices, merged within 1 mm, close)."""
+    out = _checked(bid, part, planes, z_base, lod, min_height_m, by_cells=False)
+    if out.solid is None and out.low_plane is None:
+        return _checked(bid, part, planes, z_base, lod, min_height_m, by_cells=True)
+    return out
+
+
+def _checked(bid, part, planes, z_base, lod, min_height_m, by_cells: bool) -> Checked:
     try:
-        mesh = partition_mesh(part, planes, z_base, min_height_m)
+        mesh = partition_mesh(part, planes, z_base, min_height_m, by_cells=by_cells)
         solid = solid_from_mesh(bid, *mesh, lod=lod)
     except LowRoofPlane as e:
         return Checked(None, None, f"did not make a solid ({e})", e.plane)
