@@ -193,23 +193,30 @@ def _many_lines():
     return fp, arrangement(fp, lines)
 
 
+LEVELS = [plane([0, 0, 1], [0, 0, h]) for h in (5.0, 6.0, 7.0, 8.0)]    # four level roofs
+
+
+def _quartered(planes):
+    """The cells of :func:`_many_lines` and their partition into the footprint's quarters, one plane each
+    (the heights go round the middle, so no vertex pinches)."""
+    fp, cells = _many_lines()
+    c = np.array([cell.representative_point().coords[0] for cell in cells])
+    lab = np.array([0, 1, 3, 2])[(c[:, 0] > 10).astype(int) + 2 * (c[:, 1] > 8)]
+    return cells, RoofPartition(cells, fix_pinches(fp, cells, lab, planes), [])
+
+
 @pytest.mark.parametrize("sloped", [False, True])
 def test_the_mesh_over_merged_regions_is_the_mesh_over_the_cells(sloped):
     """partition_mesh meshes each region (the cells of one plane merged) where the reference meshes every
     cell: on a footprint with a hole cut into many cells by 16 lines, four planes over its quarters (level
     at four heights, or sloped so that neighbours cross), the two solids are valid and enclose the same
     volume with the same faces, from fewer triangles."""
-    fp, cells = _many_lines()
     if sloped:
         planes = [plane([0.1, 0.05, 1], [0, 0, 6]), plane([-0.1, 0.0, 1], [0, 0, 7]),
                   plane([0.0, -0.12, 1], [0, 0, 8]), plane([0.05, 0.1, 1], [0, 0, 6.5])]
     else:
-        planes = [plane([0, 0, 1], [0, 0, h]) for h in (5.0, 6.0, 7.0, 8.0)]
-    c = np.array([cell.representative_point().coords[0] for cell in cells])
-    quarter = (c[:, 0] > 10).astype(int) + 2 * (c[:, 1] > 8)
-    lab = np.array([0, 1, 3, 2])[quarter]                   # the heights go round the middle, no pinch
-    lab = fix_pinches(fp, cells, lab, planes)
-    part = RoofPartition(cells, lab, [])
+        planes = LEVELS
+    cells, part = _quartered(planes)
     assert len(cells) > 60 and len(part.regions) == 4
     merged = solid_from_mesh("m", *partition_mesh(part, planes, 0.0))
     by_cells = solid_from_mesh("c", *partition_mesh(part, planes, 0.0, by_cells=True))
@@ -224,11 +231,8 @@ def test_a_region_mesh_that_fails_its_check_is_made_again_over_the_cells(monkeyp
     carry a slit the cells close), and says why where both fail."""
     import gsrecon.geom.model as M
 
-    fp, cells = _many_lines()
-    planes = [plane([0, 0, 1], [0, 0, h]) for h in (5.0, 6.0, 7.0, 8.0)]
-    c = np.array([cell.representative_point().coords[0] for cell in cells])
-    lab = fix_pinches(fp, cells, np.array([0, 1, 3, 2])[(c[:, 0] > 10).astype(int) + 2 * (c[:, 1] > 8)], planes)
-    part = RoofPartition(cells, lab, [])
+    planes = LEVELS
+    _, part = _quartered(planes)
     real = M.partition_mesh
     asked = []
 
