@@ -96,6 +96,32 @@ def test_worker_processes_split_the_threads_and_draw_no_bars_of_their_own(monkey
     assert map_ordered(_worker_env, [0]) == [("4", None)]      # in this process: as it was
 
 
+def test_a_worker_s_blas_has_its_share_of_the_threads_from_its_start(tmp_path):
+    # OpenBLAS reads its thread count once, as numpy loads, and a spawned worker loads the parent's main
+    # module (here, as in ``python -m gsrecon``, one that imports numpy) before anything of ours runs in it:
+    # a worker given its share only then kept the parent's count, and two workers on two cores ran 30-40 %
+    # slower for it
+    import subprocess
+    import sys
+
+    script = tmp_path / "blas.py"
+    script.write_text(
+        "import os\nimport numpy\nfrom gsrecon.core.parallel import ParallelConfig, map_ordered, worker_pool\n"
+        "def blas(_):\n"
+        "    from threadpoolctl import threadpool_info\n"
+        "    return sorted({d['num_threads'] for d in threadpool_info() if d['user_api'] == 'blas'})\n"
+        "if __name__ == '__main__':\n"
+        "    cfg = ParallelConfig(workers=2, chunk=1)\n"
+        "    with worker_pool(cfg, ('scipy.linalg',)) as pool:\n"
+        "        print(map_ordered(blas, [0, 1], cfg, pool=pool), os.environ['OPENBLAS_NUM_THREADS'])\n")
+    env = {**os.environ, "GSRECON_NUM_THREADS": "2", "OMP_NUM_THREADS": "2", "OPENBLAS_NUM_THREADS": "2"}
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, env=env,
+                         cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    # each worker one thread (of the two), the parent's environment as it was
+    assert run.stdout.split() == ["[[1],", "[1]]", "2"]
+
+
 def _signature(res):
     out = []
     for r in res.records:

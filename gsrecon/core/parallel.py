@@ -18,7 +18,7 @@ import os
 from typing import Callable, Literal
 
 from gsrecon.core.errors import ConfigError, WorkerError
-from gsrecon.core.runtime import num_threads, progress
+from gsrecon.core.runtime import num_threads, progress, thread_env
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,16 +49,29 @@ BROKEN_POOL = ("a worker process ended before its work was done: it ran out of m
 WORKER_NICE = 10     # a worker's priority below its parent's (Unix): its start-up takes only what the parent leaves
 
 
-def _init_worker(threads: int, modules: tuple[str, ...] = ()) -> None:
+def _init_worker(modules: tuple[str, ...] = ()) -> None:
     if hasattr(os, "nice"):
         os.nice(WORKER_NICE)
-    os.environ["GSRECON_NUM_THREADS"] = str(threads)
-    os.environ["OMP_NUM_THREADS"] = str(threads)
     os.environ["GSRECON_QUIET"] = "1"
     import importlib
 
     for m in modules:            # imported while the parent still prepares the work
         importlib.import_module(m)
+
+
+@contextlib.contextmanager
+def _environment(values: dict[str, str]):
+    """``os.environ`` with ``values`` set while inside, as it was again on leaving."""
+    before = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _nothing() -> None:
@@ -81,10 +94,11 @@ def worker_pool(cfg: ParallelConfig, modules: tuple[str, ...] = ()):
     threads = max(1, num_threads() // cfg.workers)
     pool = concurrent.futures.ProcessPoolExecutor(max_workers=cfg.workers,
                                                   mp_context=multiprocessing.get_context("spawn"),
-                                                  initializer=_init_worker, initargs=(threads, tuple(modules)))
+                                                  initializer=_init_worker, initargs=(tuple(modules),))
     try:
-        for _ in range(cfg.workers):          # a pending task each: every worker is spawned now
-            pool.submit(_nothing)
+        with _environment(thread_env(threads)):   # a spawned child's environment is the parent's at spawn
+            for _ in range(cfg.workers):          # a pending task each: every worker is spawned now
+                pool.submit(_nothing)
         yield pool
     finally:
         pool.shutdown(wait=True, cancel_futures=True)

@@ -22,6 +22,18 @@ def num_threads(default: int | None = None) -> int:
     return default or (os.cpu_count() or 1)
 
 
+THREAD_VARIABLES = (THREADS_ENV, "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def thread_env(n: int) -> dict[str, str]:
+    """The environment variables that give a new process ``n`` threads: ours and those that OpenMP,
+    OpenBLAS and MKL read when they load. A child must have them as it starts: numpy's and scipy's OpenBLAS
+    take their thread count at import and keep it, so setting them inside the child once anything has
+    imported numpy changes nothing (two workers of two BLAS threads each on two cores wait on each
+    other)."""
+    return {k: str(n) for k in THREAD_VARIABLES}
+
+
 def configure_threads() -> int:
     """Apply :func:`num_threads` to OpenCV, OpenMP and, if it is loaded, torch.
 

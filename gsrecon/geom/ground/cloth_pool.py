@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 
+from gsrecon.core.runtime import thread_env
 from gsrecon.geom import raster as R
 from gsrecon.geom.ground.csf import csf_ground
 from gsrecon.geom.ground.lownoise import stable_argsort
@@ -167,7 +168,7 @@ class _ClothWorkers:
         import subprocess
 
         root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
-        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "GSRECON_NUM_THREADS": "1",
+        env = {**os.environ, **thread_env(1),
                "PYTHONPATH": os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])])}
         return subprocess.Popen([sys.executable, "-m", "gsrecon.geom.ground._worker"],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
