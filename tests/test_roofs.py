@@ -177,6 +177,21 @@ def test_pinched_vertex_is_relabelled():
     assert check_solid(solid) == []
 
 
+@pytest.mark.parametrize("apart_m, relabelled", [(8e-7, 0), (2e-3, 1)])
+def test_roofs_micrometres_apart_at_a_vertex_are_no_pinch(apart_m, relabelled):
+    """Four quadrant cells of two sloped planes, alternating, that meet at the centre ``apart_m`` apart: lines
+    crossing almost at one point leave the planes of the cells around the merged vertex micrometres apart
+    there (a tiny town's L-shaped gable lost a 20 m² face to this and fell back to a box). Such a vertex is no
+    pinch and its solid is valid as it is; two millimetres apart it is a pinch, and one cell is relabelled."""
+    fp = shapely.box(0, 0, 10, 10)
+    cells = [shapely.box(0, 0, 5, 5), shapely.box(5, 0, 10, 5), shapely.box(5, 5, 10, 10), shapely.box(0, 5, 5, 10)]
+    planes = [plane([-0.2, 0, 1], [5, 5, 7.0]), plane([0, 0.2, 1], [5, 5, 7.0 + apart_m])]
+    lab = np.array([0, 1, 0, 1])
+    fixed = fix_pinches(fp, cells, lab, planes)
+    assert (fixed != lab).sum() == relabelled
+    assert check_solid(solid_from_mesh("p", *partition_mesh(RoofPartition(cells, fixed, []), planes, 0.0))) == []
+
+
 def _many_lines():
     """An L-shaped footprint with a hole, cut by 16 lines (two through its inner corner): its cells."""
     from gsrecon.geom.roofs import arrangement

@@ -15,11 +15,21 @@ from gsrecon.geom.roofs import (PartitionConfig, RoofPartition, arrangement, edg
                                 label_cells, merge_close_edges, plane_height)
 
 
-def _pinched(order_heights: list[float], tol: float = 1e-6) -> bool:
+# roofs closer than this at a vertex are one height there: the solid over them is valid as it is (checked on
+# the file's 1 mm grid, four cells alternating two planes 0.5 mm apart at their corner make a closed shell;
+# 0.8 mm apart, they do not)
+PINCH_TOL_M = 1e-4
+
+
+def _pinched(order_heights: list[float], tol: float = PINCH_TOL_M) -> bool:
     """Whether, at some height, the cells standing above it around a vertex form two or more separate
-    arcs (the solid would touch itself along a vertical edge there: not a manifold)."""
-    hs = sorted(set(round(h, 6) for h in order_heights if np.isfinite(h)))
+    arcs (the solid would touch itself along a vertical edge there: not a manifold). Heights within ``tol``
+    of each other are one (:data:`PINCH_TOL_M`): where lines cross almost at one point, the planes of the
+    cells around the merged vertex differ there by micrometres, and no pinch is there to undo."""
+    hs = sorted(h for h in order_heights if np.isfinite(h))
     for lo, hi in zip(hs[:-1], hs[1:]):
+        if hi - lo <= tol:
+            continue
         z = (lo + hi) / 2
         above = [h > z for h in order_heights]
         arcs = sum(1 for k in range(len(above)) if above[k] and not above[k - 1])
