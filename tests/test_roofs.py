@@ -91,6 +91,37 @@ def test_non_convex_roof_faces_match_the_truth(roof, footprint, seed):
     assert m["recall"] >= 0.8 and m["precision"] >= 0.8, m
 
 
+@pytest.mark.parametrize("gap_m, sloped_apart_m, planes", [(0.0, 0.0, 1), (0.002, 0.0, 1), (0.002, 0.3, 2),
+                                                             (0.05, 0.0, 2)])
+def test_pieces_of_one_roof_plane_that_touch_are_one_plane(gap_m, sloped_apart_m, planes):
+    """Two triangles of a 29° plane either side of a wing, meeting at a point (``gap_m`` apart: where the
+    partition's lines cross almost at one point, the pieces of a plane meet at two nodes a millimetre or two
+    apart), their vertices on the file's 1 mm grid: one plane in ``planes.json``, as the ground truth has
+    them. A piece 0.3 m off the plane, or 5 cm away, stays a plane of its own."""
+    from gsrecon.core.io.cityjson import BuildingSolid
+
+    n = np.array([0.0, -math.sin(math.radians(29.0)), math.cos(math.radians(29.0))])
+
+    def z(x, y, off=0.0):
+        return (8.0 - n[1] * y) / n[2] + off
+
+    left = [(2.0, 0.0), (10.0, 9.3), (2.0, 9.3)]
+    right = [(10.0 + gap_m, 9.3), (18.0, 0.0), (18.0, 9.3)]
+    verts = [(x, y, z(x, y)) for x, y in left] + [(x, y, z(x, y, sloped_apart_m)) for x, y in right]
+    solid = BuildingSolid("b", np.round(np.asarray(verts), 3), [[[0, 1, 2]], [[3, 4, 5]]], ["RoofSurface"] * 2)
+    out = roof_planes_of(solid, "b", 100)
+    assert len(out) == planes
+    if planes == 1:
+        assert out[0]["area_m2"] == pytest.approx(2 * 0.5 * 8 * 9.3 / n[2], rel=1e-3)
+        assert _polygon_of(out[0]).area == pytest.approx(2 * 0.5 * 8 * 9.3, rel=1e-3)   # both pieces, in plan
+
+
+def _polygon_of(plane_row):
+    from gsrecon.eval.buildings import _polygon
+
+    return _polygon(plane_row["polygon"])
+
+
 @pytest.mark.parametrize("kind", ["gable", "hip"])
 def test_partition_equals_the_lower_envelope_on_a_convex_footprint(kind):
     """The reference: on one convex part the roof is the minimum of its planes (manifold3d cuts)."""

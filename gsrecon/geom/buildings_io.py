@@ -20,17 +20,25 @@ from gsrecon.geom import candidates as C
 from gsrecon.geom.buildings import BuildingsConfig, BuildingsResult
 
 
-def _join_rings(rings: list[list[int]]) -> list[int]:
-    """One ring through rings that share vertices, joined at a shared vertex each (a figure of eight where
-    two pieces of one plane touch at a point, as the ground truth's faces are)."""
+SAME_PLANE_M = 5e-3   # two roof faces are one plane where each one's vertices lie this close to the other's,
+TOUCH_M = 5e-3        # and touch where they share a vertex or two of their vertices lie this close: on the
+# file's 1 mm grid the faces of one plane tilt apart by a few hundredths of a degree, and where lines of the
+# partition cross almost at one point the pieces of a plane meet at two nodes a millimetre or two apart
+
+
+def _join_rings(rings: list[list[int]], V: np.ndarray, touch_m: float = TOUCH_M) -> list[int]:
+    """One ring through rings that touch (a shared vertex, or two within ``touch_m``), joined at a shared or
+    closest vertex pair each (a figure of eight where two pieces of one plane touch at a point, as the ground
+    truth's faces are)."""
     out, rest = list(rings[0]), [list(r) for r in rings[1:]]
     while rest:
         for k, r in enumerate(rest):
-            shared = set(out) & set(r)
-            if shared:
-                v = min(shared)
-                i, j = out.index(v), r.index(v)
-                out = out[i:] + out[:i] + r[j:] + r[:j]
+            pair = _touching(out, r, V, touch_m)
+            if pair is not None:
+                i, j = out.index(pair[0]), r.index(pair[1])
+                out = out[i:] + out[:i] + ([] if pair[0] == pair[1] else [pair[0]]) + r[j:] + r[:j]
+                if pair[0] != pair[1]:
+                    out.append(pair[1])
                 rest.pop(k)
                 break
         else:
@@ -38,10 +46,22 @@ def _join_rings(rings: list[list[int]]) -> list[int]:
     return out
 
 
+def _touching(a: list[int], b: list[int], V: np.ndarray, touch_m: float) -> tuple[int, int] | None:
+    """The vertex pair where rings ``a`` and ``b`` touch: their lowest shared vertex, else their closest two
+    vertices if within ``touch_m``; None where they do not touch."""
+    shared = set(a) & set(b)
+    if shared:
+        v = min(shared)
+        return v, v
+    d = np.linalg.norm(V[a][:, None, :] - V[b][None, :, :], axis=2)
+    i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+    return (a[i], b[j]) if d[i, j] <= touch_m else None
+
+
 def roof_planes_of(solid: BuildingSolid, building_id: str, n_points: int) -> list[dict]:
     """The roof planes of a solid in the ``planes.json`` format: its roof faces, where pieces of one plane
-    touch at a vertex (two halves of a main roof split by a wing's ridge end) joined into one plane, as
-    the ground truth has them."""
+    (:data:`SAME_PLANE_M`) touch at a vertex (two halves of a main roof split by a wing's ridge end; within
+    :data:`TOUCH_M`) joined into one plane, as the ground truth has them."""
     V = solid.vertices
     faces = []
     for f, sem in zip(solid.faces, solid.semantics):
@@ -57,15 +77,19 @@ def roof_planes_of(solid: BuildingSolid, building_id: str, n_points: int) -> lis
             i = parent[i]
         return i
 
+    def on(ra, nb, db):          # every vertex of ring ra within SAME_PLANE_M of the plane (nb, db)
+        return bool(np.all(np.abs(V[ra] @ nb + db) <= SAME_PLANE_M))
+
     for i in range(len(faces)):
         for j in range(i + 1, len(faces)):
             (ri, ni, di, _), (rj, nj, dj, _) = faces[i], faces[j]
-            if float(ni @ nj) > 1 - 1e-6 and abs(di - dj) < 1e-3 and set(ri) & set(rj):
+            if (float(ni @ nj) > 0.99 and on(ri, nj, dj) and on(rj, ni, di)
+                    and _touching(ri, rj, V, TOUCH_M) is not None):
                 parent[root(j)] = root(i)
     out = []
     for g in sorted({root(i) for i in range(len(faces))}):
         members = [faces[i] for i in range(len(faces)) if root(i) == g]
-        ring = _join_rings([m[0] for m in members])
+        ring = _join_rings([m[0] for m in members], V)
         n = members[0][1]
         out.append({"building_id": building_id, "normal": [float(x) for x in n], "d": members[0][2],
                     "polygon": [[float(x) for x in V[v]] for v in ring],
