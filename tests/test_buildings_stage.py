@@ -1,6 +1,7 @@
 """The buildings stage (LoD1.2 boxes and LoD2.2), its outputs, evaluation and bad input."""
 
 import json
+import pathlib
 
 import numpy as np
 import pytest
@@ -12,6 +13,8 @@ from gsrecon.core.io.cityjson import check_solid, validate_cityjson
 from gsrecon.geom.buildings import BuildingsConfig, reconstruct
 from gsrecon.geom.footprint import dominant_orientation, prism, regularize, roof_solid
 from helpers import no_ground, plane
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("shape, corners", [("rect", 4), ("L", 6), ("T", 8)])
@@ -102,6 +105,19 @@ def test_evaluate_buildings(town_buildings, tmp_path, capsys):
     # LoD1.2 boxes model every roof as one flat plane: the sloped roofs of this town are not matched
     assert m["planes"]["recall"] < 0.5
     assert m["planes"]["thresholds"] == {"angle_deg": 10.0, "offset_m": 0.5, "iou": 0.5}
+
+
+def test_the_roof_planes_picture_draws_the_worst_buildings(town_buildings, tmp_path):
+    import importlib.util
+
+    town, out, _ = town_buildings
+    spec = importlib.util.spec_from_file_location("plot_roof_planes", ROOT / "tools" / "plot_roof_planes.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    png = tmp_path / "planes.png"
+    assert tool.main([str(out), str(town), "--worst", "2", "--out", str(png)]) == 0
+    assert png.stat().st_size > 10_000
+    assert tool.main([str(out), str(town), "--building", "no-such-id", "--out", str(tmp_path / "x.png")]) == 1
 
 
 def test_lod22_method(town_buildings, tmp_path):
