@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import shapely
 
-from gsrecon.core.errors import InputDataError
+from gsrecon.core.errors import ConfigError, InputDataError
 from gsrecon.core.io.cityjson import check_solid, solid_to_trimesh
 from gsrecon.eval.buildings import plane_matches
 from gsrecon.geom.footprint import roof_solid, solid_from_mesh
@@ -18,7 +18,7 @@ from gsrecon.geom.chimneys import ChimneyConfig
 from gsrecon.geom.lod22 import Lod22Config, lod22_solid
 from gsrecon.geom.roofmesh import partition_mesh
 from gsrecon.geom.roofpartition import fix_pinches, partition_roof
-from gsrecon.geom.roofs import Edge, PartitionConfig, RoofPartition, merge_close_edges, plane_z
+from gsrecon.geom.roofs import Edge, PartitionConfig, RoofPartition, merge_close_edges, plane_z, shadow_pairs
 from gsrecon.synth.buildings import make_building, union_solid
 from gsrecon.synth.truth import roof_planes
 from helpers import plane, scan
@@ -159,6 +159,67 @@ def test_stepped_roof_gets_a_step_wall():
     vol = solid_to_trimesh(solid).volume
     assert vol == pytest.approx(7.0 * 8 * 6 + 9.0 * 8 * 9, rel=0.01)     # the step within ~0.1 m of x = 7
     assert solid.semantics.count("RoofSurface") == 2 and solid.semantics.count("WallSurface") == 5
+
+
+def _stepped_points(levels, rng, n=1500, shadow=None):
+    """Points over the 16 x 8 m box with the flat levels ``levels`` [(x from, height)], labelled by level;
+    ``shadow`` (x0, x1): no point there (the strip a wall hides from the scanner)."""
+    xy = rng.uniform((0, 0), (16, 8), (n, 2))
+    if shadow is not None:
+        xy = xy[(xy[:, 0] < shadow[0]) | (xy[:, 0] > shadow[1])]
+    labels = np.zeros(len(xy), dtype=int)
+    for k, (x0, _) in enumerate(levels):
+        labels[xy[:, 0] > x0] = k
+    z = np.array([h for _, h in levels])[labels]
+    return np.column_stack([xy, z + rng.normal(0, 0.02, len(xy))]), labels
+
+
+def test_a_step_whose_lower_roof_lies_in_the_wall_s_shadow_is_a_step():
+    """Beside a 3 m wall the scanner misses 1.2 m of the lower roof: the two levels' points are farther
+    apart than ``neighbour_m``, and are still neighbours across the shadow, the wall on the upper edge."""
+    fp = shapely.box(0, 0, 16, 8)
+    low, high = plane([0, 0, 1], [0, 0, 6]), plane([0, 0, 1], [0, 0, 9])
+    pts, labels = _stepped_points([(-1, 6.0), (7.0, 9.0)], np.random.default_rng(1), shadow=(5.8, 7.0))
+    part = partition_roof(fp, [low, high], pts, labels)
+    assert [(e.i, e.j, e.kind) for e in part.edges] == [(0, 1, "step")]
+    solid = solid_from_mesh("s", *partition_mesh(part, [low, high], 0.0))
+    assert check_solid(solid) == []
+    assert solid_to_trimesh(solid).volume == pytest.approx(7.0 * 8 * 6 + 9.0 * 8 * 9, rel=0.01)
+    with pytest.raises(ConfigError):
+        PartitionConfig(shadow_deg=90)
+    # with no shadow allowance the levels are no neighbours: one plane over the whole footprint
+    alone = partition_roof(fp, [low, high], pts, labels, PartitionConfig(shadow_deg=0))
+    assert alone.edges == [] and len(alone.regions) == 1
+
+
+def test_planes_with_a_roof_between_them_are_no_neighbours_across_it():
+    """Three levels, the middle one 1.5 m wide: the outer two are within a shadow's reach of each other,
+    but the middle roof's points lie between, so they border it and not each other."""
+    fp = shapely.box(0, 0, 16, 8)
+    levels = [(-1, 6.0), (6.0, 7.5), (7.5, 9.0)]
+    planes = [plane([0, 0, 1], [0, 0, h]) for _, h in levels]
+    pts, labels = _stepped_points(levels, np.random.default_rng(2), n=3000)
+    part = partition_roof(fp, planes, pts, labels)
+    assert sorted((e.i, e.j) for e in part.edges) == [(0, 1), (1, 2)]
+    assert all(e.kind == "step" for e in part.edges)
+
+
+def test_planes_of_other_slopes_are_no_neighbours_across_a_gap():
+    """Round a mansard's corner two steep faces come within a shadow's reach of each other, the height
+    between their planes growing away from where they meet: no wall stands there, and no pair is made."""
+    rng = np.random.default_rng(4)
+    a = rng.uniform((0, 0), (3, 8), (300, 2))                      # rises to the east, 60 degrees
+    b = rng.uniform((4.3, 0), (8, 8), (300, 2))                    # falls to the east, 60 degrees
+    t = math.tan(math.radians(60))
+    xyz = np.r_[np.column_stack([a, 6 + t * a[:, 0]]), np.column_stack([b, 6 + t * (8 - b[:, 0])])]
+    labels = np.r_[np.zeros(300, int), np.ones(300, int)]
+    planes = [plane([-t, 0, 1], [0, 0, 6]), plane([t, 0, 1], [8, 0, 6])]
+    tan30 = math.tan(math.radians(30))
+    assert shadow_pairs(xyz, labels, planes, 1.0, tan30, set(), math.tan(math.radians(3))) == {}
+    # the same two levels made parallel (a step 1.3 m across): neighbours
+    flat = [plane([0, 0, 1], [0, 0, 6]), plane([0, 0, 1], [0, 0, 9])]
+    xyz_flat = np.c_[xyz[:, :2], np.where(labels == 0, 6.0, 9.0)]
+    assert list(shadow_pairs(xyz_flat, labels, flat, 1.0, tan30, set(), math.tan(math.radians(3)))) == [(0, 1)]
 
 
 def test_partition_bad_input():

@@ -7,7 +7,11 @@ the footprint is partitioned instead:
 1. **Neighbouring planes.** Points the region growing left between planes (it stops short of folds)
    join the plane within ``expand_distance_m`` of them; two planes are neighbours where their points
    come within ``neighbour_m`` of each other in xy, the midpoints of those close pairs tracing the
-   boundary between them.
+   boundary between them. Beside a step the lower roof lies partly in the wall's shadow (a wall of
+   height h hides up to h tan θ of it from a scan θ off nadir), so planes that are not neighbours so
+   are neighbours too where their points come within ``neighbour_m`` + h tan ``shadow_deg`` of each
+   other (h: the height between the planes there), their slopes within ``parallel_deg`` and no point of
+   a third plane between (:func:`shadow_pairs`).
 2. **Edges.** For each pair of neighbours, the line where the two planes meet (projected to xy) is
    their common edge — ridge, hip, valley, break line — when the observed boundary lies within
    ``edge_offset_m`` of it. Otherwise (parallel planes, or planes that would meet far away) the boundary
@@ -45,6 +49,8 @@ from gsrecon.core.errors import ConfigError
 class PartitionConfig:
     neighbour_m: float = 1.0          # points of two planes closer than this (xy) make them neighbours
     min_boundary_pairs: int = 4       # fewer close pairs than this: not neighbours
+    shadow_deg: float = 30.0          # ... or closer than neighbour_m + step height x tan(this), nothing between
+                                      # (airborne scanners look up to 20-30 deg off nadir)
     edge_offset_m: float = 0.6        # median distance of the boundary to the planes' intersection line
     parallel_deg: float = 3.0         # planes whose slopes differ less than this meet in a step
     merge_deg: float = 3.0            # edge lines this parallel ...
@@ -60,6 +66,8 @@ class PartitionConfig:
     def __post_init__(self):
         if not (self.neighbour_m > 0 and self.edge_offset_m > 0 and self.residual_cap_m > 0):
             raise ConfigError("roof partition: neighbour_m, edge_offset_m and residual_cap_m must be > 0")
+        if not 0 <= self.shadow_deg < 90:
+            raise ConfigError(f"roof partition: shadow_deg must be in [0, 90), not {self.shadow_deg}")
 
 
 @dataclasses.dataclass
@@ -163,6 +171,68 @@ def boundary_pairs(xy: np.ndarray, labels: np.ndarray, radius: float) -> dict:
     return out
 
 
+def shadow_pairs(xyz: np.ndarray, labels: np.ndarray, planes: list[tuple[np.ndarray, float]], radius: float,
+                 shadow_tan: float, known: set, parallel_tan: float) -> dict:
+    """:func:`boundary_pairs` of the plane pairs not in ``known`` across a step's shadow, for planes whose
+    slopes differ by less than ``parallel_tan`` (a step's levels: where planes of other slopes are apart,
+    the height between them grows with the distance from where they would meet, and says nothing of a
+    wall; a mansard's steep faces come within a shadow's reach of each other round a corner): point pairs
+    (a, b) on planes i and j with
+
+        |xy_a - xy_b| <= radius + h shadow_tan,
+
+    h the height between the two planes over the pair's midpoint (the wall a step there would have: the
+    points' own height difference would also count a slope's rise, so that two patches of one steep face
+    with a gap between them would pass), each point paired with its nearest on the other plane (both
+    ways), and only where no point of a third plane lies within half their distance of their midpoint
+    (planes with a narrow roof between them are that roof's neighbours, not each other's)."""
+    from scipy.spatial import cKDTree
+
+    ks = [k for k in np.unique(labels) if k >= 0]
+    if len(ks) < 2 or shadow_tan <= 0:
+        return {}
+    own = {k: np.flatnonzero(labels == k) for k in ks}
+    trees = {k: cKDTree(xyz[own[k], :2]) for k in ks}
+    lo = {k: xyz[own[k]].min(axis=0) for k in ks}
+    hi = {k: xyz[own[k]].max(axis=0) for k in ks}
+    lab = np.flatnonzero(labels >= 0)
+    every = cKDTree(xyz[lab, :2])
+    out = {}
+    for i in ks:
+        for j in ks:
+            if j <= i or (int(i), int(j)) in known:
+                continue
+            gi, gj = _gradient(*planes[i]), _gradient(*planes[j])
+            if math.hypot(gi[0] - gj[0], gi[1] - gj[1]) > parallel_tan:
+                continue
+            corners = np.array([[x, y] for x in (min(lo[i][0], lo[j][0]), max(hi[i][0], hi[j][0]))
+                                for y in (min(lo[i][1], lo[j][1]), max(hi[i][1], hi[j][1]))])
+            # the planes' height apart is linear in xy: at most its largest over the pair's box's corners
+            reach = radius + float(np.abs(plane_z(*planes[i], corners) - plane_z(*planes[j], corners)).max()) * shadow_tan
+            if np.any(lo[i][:2] - reach > hi[j][:2]) or np.any(lo[j][:2] - reach > hi[i][:2]):
+                continue                   # farther apart than any shadow
+            found = []
+            for p, q in ((i, j), (j, i)):
+                d, nn = trees[q].query(xyz[own[p], :2], k=1, distance_upper_bound=reach)
+                hit = np.isfinite(d)
+                a, b = own[p][hit], own[q][nn[hit]]
+                mid = (xyz[a, :2] + xyz[b, :2]) / 2
+                wall = np.abs(plane_z(*planes[p], mid) - plane_z(*planes[q], mid))
+                ok = d[hit] <= radius + wall * shadow_tan
+                found.append((a[ok], b[ok]) if p == i else (b[ok], a[ok]))
+            a = np.concatenate([found[0][0], found[1][0]])
+            b = np.concatenate([found[0][1], found[1][1]])
+            if not len(a):
+                continue
+            mids = (xyz[a, :2] + xyz[b, :2]) / 2
+            half = np.linalg.norm(xyz[a, :2] - xyz[b, :2], axis=1) / 2
+            clear = np.array([all(labels[lab[t]] in (i, j) for t in ts)
+                              for ts in every.query_ball_point(mids, half * (1 - 1e-9))], dtype=bool)
+            if clear.any():
+                out[(int(i), int(j))] = (mids[clear], np.unique(a[clear]), np.unique(b[clear]))
+    return out
+
+
 def edges_between(planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, labels: np.ndarray,
                   theta: float, cfg: PartitionConfig, spacing_m: float) -> list[Edge]:
     """The common edges and steps of every pair of neighbouring planes. Two planes may border each
@@ -171,12 +241,22 @@ def edges_between(planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, label
     line it is a common edge, else a step. A step stands on the edge of the *upper* plane's points (a
     lidar or camera sees a wall's top edge, while the lower roof beside it lies partly in the wall's
     shadow), half a point spacing beyond them."""
+    from scipy.spatial import cKDTree
+
     xy = xyz[:, :2]
     edges = []
     tan_par = math.tan(math.radians(cfg.parallel_deg))
-    for (i, j), (mids, on_i, on_j) in sorted(boundary_pairs(xy, labels, cfg.neighbour_m).items()):
+    pairs = {k: v for k, v in boundary_pairs(xy, labels, cfg.neighbour_m).items()
+             if len(v[0]) >= cfg.min_boundary_pairs}
+    shadowed = shadow_pairs(xyz, labels, planes, cfg.neighbour_m, math.tan(math.radians(cfg.shadow_deg)), set(pairs),
+                            tan_par)
+    pairs.update(shadowed)
+    for (i, j), (mids, on_i, on_j) in sorted(pairs.items()):
         if len(mids) < cfg.min_boundary_pairs:
             continue
+        near_m = cfg.neighbour_m       # a piece's points: those this close to its midpoints
+        if (i, j) in shadowed:         # ... or as far as the farthest pair's across the shadow
+            near_m += float(max(cKDTree(xy[on]).query(mids, k=1)[0].max() for on in (on_i, on_j)))
         gi, gj = _gradient(*planes[i]), _gradient(*planes[j])
         g = np.array([gi[0] - gj[0], gi[1] - gj[1]])
         c = gi[2] - gj[2]
@@ -195,11 +275,11 @@ def edges_between(planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, label
                     edges.append(Edge(i, j, "meet", p0, direction, len(m)))
                     met = True
                 continue
-            edges.append(_step(i, j, m, xyz, on_i, on_j, theta, cfg, spacing_m))
+            edges.append(_step(i, j, m, xyz, on_i, on_j, theta, cfg, spacing_m, near_m))
     return edges
 
 
-def _step(i, j, mids, xyz, on_i, on_j, theta, cfg, spacing_m) -> Edge:
+def _step(i, j, mids, xyz, on_i, on_j, theta, cfg, spacing_m, near_m) -> Edge:
     """A step along one boundary piece: the line of its midpoints (snapped to the dominant orientation
     when close), moved onto the upper plane's edge."""
     xy = xyz[:, :2]
@@ -219,8 +299,8 @@ def _step(i, j, mids, xyz, on_i, on_j, theta, cfg, spacing_m) -> Edge:
     from scipy.spatial import cKDTree
 
     tree = cKDTree(mids)
-    near_i = on_i[np.isfinite(tree.query(xy[on_i], k=1, distance_upper_bound=cfg.neighbour_m)[0])]
-    near_j = on_j[np.isfinite(tree.query(xy[on_j], k=1, distance_upper_bound=cfg.neighbour_m)[0])]
+    near_i = on_i[np.isfinite(tree.query(xy[on_i], k=1, distance_upper_bound=near_m)[0])]
+    near_j = on_j[np.isfinite(tree.query(xy[on_j], k=1, distance_upper_bound=near_m)[0])]
     if not len(near_i) or not len(near_j):
         return Edge(i, j, "step", centre, direction, len(mids))
     upper, lower = (near_i, near_j) if np.median(xyz[near_i, 2]) > np.median(xyz[near_j, 2]) else (near_j, near_i)
