@@ -192,6 +192,23 @@ def test_a_step_whose_lower_roof_lies_in_the_wall_s_shadow_is_a_step():
     assert alone.edges == [] and len(alone.regions) == 1
 
 
+def test_a_step_seen_over_a_short_piece_runs_along_the_footprint():
+    """Most of the lower roof lies in the wall's shadow (gone 4 m out from it, farther than a shadow
+    reaches), but for a corner 0.6 m wide where the scanner saw up to the wall: the two levels' close
+    pairs there span about a metre each way, and say nothing of the wall's direction. The wall runs along
+    the footprint's side, across the way from the upper level's points to the lower's."""
+    fp = shapely.box(0, 0, 16, 8)
+    low, high = plane([0, 0, 1], [0, 0, 6]), plane([0, 0, 1], [0, 0, 9])
+    pts, labels = _stepped_points([(-1, 6.0), (7.0, 9.0)], np.random.default_rng(5), n=3000)
+    hidden = (labels == 0) & (pts[:, 0] > 3.0) & (pts[:, 1] > 0.6)
+    pts, labels = pts[~hidden], labels[~hidden]
+    part = partition_roof(fp, [low, high], pts, labels)
+    steps = [e for e in part.edges if e.kind == "step"]
+    assert len(steps) == 1
+    assert abs(float(steps[0].direction @ [0.0, 1.0])) > 0.999
+    assert steps[0].point[0] == pytest.approx(7.0, abs=0.3)
+
+
 def test_planes_with_a_roof_between_them_are_no_neighbours_across_it():
     """Three levels, the middle one 1.5 m wide: the outer two are within a shadow's reach of each other,
     but the middle roof's points lie between, so they border it and not each other."""

@@ -275,20 +275,30 @@ def edges_between(planes: list[tuple[np.ndarray, float]], xyz: np.ndarray, label
                     edges.append(Edge(i, j, "meet", p0, direction, len(m)))
                     met = True
                 continue
-            edges.append(_step(i, j, m, xyz, on_i, on_j, theta, cfg, spacing_m, near_m))
+            edges.append(_step(i, j, m, xyz, on_i, on_j, theta, cfg, spacing_m, near_m, level=gn <= tan_par))
     return edges
 
 
-def _step(i, j, mids, xyz, on_i, on_j, theta, cfg, spacing_m, near_m) -> Edge:
+def _step(i, j, mids, xyz, on_i, on_j, theta, cfg, spacing_m, near_m, level: bool = False) -> Edge:
     """A step along one boundary piece: the line of its midpoints (snapped to the dominant orientation
-    when close), moved onto the upper plane's edge."""
+    when close), moved onto the upper plane's edge. Between two planes of one slope (``level``), a piece
+    spanning less than twice ``neighbour_m`` (a few pairs where most of the lower roof lies in the wall's
+    shadow) has no direction of its own: its wall runs along the footprint's axis more nearly across the
+    way from the upper plane's points to the lower's. Other planes judged to step (a mansard's steep faces
+    under noise) keep their pieces' own direction."""
+    from scipy.spatial import cKDTree
+
     xy = xyz[:, :2]
     centre = mids.mean(axis=0)
+    axes = [np.array([math.cos(theta + k * math.pi / 2), math.sin(theta + k * math.pi / 2)]) for k in (0, 1)]
+    short = level
     if len(mids) >= 2:
-        _, _, vt = np.linalg.svd(mids - centre, full_matrices=False)
+        _, sv, vt = np.linalg.svd(mids - centre, full_matrices=False)
         direction = vt[0]
+        # the span of uniformly spread midpoints: sqrt(12) x their standard deviation along the line
+        short = level and math.sqrt(12.0) * float(sv[0]) / math.sqrt(len(mids)) < 2 * cfg.neighbour_m
     else:
-        direction = np.array([math.cos(theta), math.sin(theta)])
+        direction = axes[0]
     ang = math.atan2(direction[1], direction[0])
     k = round((ang - theta) / (math.pi / 2))
     if abs(ang - (theta + k * math.pi / 2)) < math.radians(cfg.snap_deg):
@@ -296,14 +306,15 @@ def _step(i, j, mids, xyz, on_i, on_j, theta, cfg, spacing_m, near_m) -> Edge:
         direction = np.array([math.cos(a), math.sin(a)])
     direction = direction / np.linalg.norm(direction)
     # this piece's points on either side
-    from scipy.spatial import cKDTree
-
     tree = cKDTree(mids)
     near_i = on_i[np.isfinite(tree.query(xy[on_i], k=1, distance_upper_bound=near_m)[0])]
     near_j = on_j[np.isfinite(tree.query(xy[on_j], k=1, distance_upper_bound=near_m)[0])]
     if not len(near_i) or not len(near_j):
         return Edge(i, j, "step", centre, direction, len(mids))
     upper, lower = (near_i, near_j) if np.median(xyz[near_i, 2]) > np.median(xyz[near_j, 2]) else (near_j, near_i)
+    if short:
+        across = xy[lower].mean(axis=0) - xy[upper].mean(axis=0)
+        direction = min(axes, key=lambda d: abs(float(d @ across)))
     nrm = np.array([-direction[1], direction[0]])
     if float((xy[lower].mean(axis=0) - xy[upper].mean(axis=0)) @ nrm) < 0:
         nrm = -nrm                                     # pointing from the upper plane to the lower
