@@ -18,7 +18,8 @@ from gsrecon.geom.chimneys import ChimneyConfig
 from gsrecon.geom.lod22 import Lod22Config, lod22_solid
 from gsrecon.geom.roofmesh import partition_mesh
 from gsrecon.geom.roofpartition import fix_pinches, partition_roof
-from gsrecon.geom.roofs import Edge, PartitionConfig, RoofPartition, merge_close_edges, plane_z, shadow_pairs
+from gsrecon.geom.roofedges import merge_close_edges, shadow_pairs
+from gsrecon.geom.roofs import Edge, PartitionConfig, RoofPartition, plane_z
 from gsrecon.synth.buildings import make_building, union_solid
 from gsrecon.synth.truth import roof_planes
 from helpers import plane, scan

@@ -11,8 +11,9 @@ import numpy as np
 from gsrecon.core.errors import InputDataError
 from gsrecon.geom.footprint import dominant_orientation
 from gsrecon.geom.raster import point_spacing
-from gsrecon.geom.roofs import (PartitionConfig, RoofPartition, arrangement, edges_between, expand_labels,
-                                label_cells, merge_close_edges, plane_height)
+from gsrecon.geom.roofedges import edges_between, merge_close_edges
+from gsrecon.geom.roofs import (PartitionConfig, RoofPartition, arrangement, expand_labels, label_cells,
+                                plane_height)
 
 
 # roofs closer than this at a vertex are one height there: the solid over them is valid as it is (checked on
