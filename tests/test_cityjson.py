@@ -165,3 +165,52 @@ def test_a_file_without_buildings_reads_as_none_and_the_wind_case_refuses_it(tmp
     assert read_cityjson(path) == []
     with pytest.raises(InputDataError, match="no building"):
         load_geometry(path)
+
+
+def _gable_solid():
+    """A 2 x 1 x 1 m box under a gable 1 m high, its ridge from A = (1, 0, 2) to B = (1, 1, 2) through a
+    third vertex C 1 mm from A (two roofs meeting along a run of collinear vertices)."""
+    V = np.array([(0, 0, 0), (2, 0, 0), (2, 1, 0), (0, 1, 0), (0, 0, 1), (2, 0, 1), (2, 1, 1), (0, 1, 1),
+                  (1, 0, 2), (1, 1, 2), (1, 0.001, 2)], dtype=float)
+    faces = [[[0, 3, 2, 1]], [[4, 8, 10, 9, 7]], [[5, 6, 9, 10, 8]],
+             [[0, 1, 5, 8, 4]], [[1, 2, 6, 5]], [[2, 3, 7, 9, 6]], [[3, 0, 4, 7]]]
+    return BuildingSolid(id="g", vertices=V, faces=faces, semantics=["GroundSurface", "RoofSurface", "RoofSurface"]
+                         + ["WallSurface"] * 4)
+
+
+def test_triangles_on_the_same_vertices_with_opposite_windings_cancel():
+    from gsrecon.core.io.cityjson import cancelling_triangles
+
+    tris = np.array([[0, 1, 2], [1, 0, 2], [3, 4, 5], [3, 4, 5], [2, 1, 0], [6, 7, 8]])
+    # (0 1 2) and (1 0 2) cancel; (2 1 0) winds as (1 0 2) and finds no partner left; the repeated (3 4 5)
+    # winds one way twice: kept, a real defect for the check to see
+    assert cancelling_triangles(tris).tolist() == [True, True, False, False, False, False]
+    assert cancelling_triangles(np.zeros((0, 3), dtype=np.int64)).tolist() == []
+
+
+def test_a_sliver_two_faces_both_cut_from_their_shared_edge_leaves_the_shell_closed(monkeypatch):
+    """Two roofs meeting along a run A-C-B of nearly collinear vertices (851's mansard T without the mask:
+    on the 1 mm grid, a 14 mm edge through a vertex 1 mm from its end) can both have the sliver (A, C, B) cut
+    from them by their triangulations, in opposite windings: a fin on the edge A-B, used by four triangles.
+    The check drops the pair (one piece of surface seen from both sides) and finds the shell closed."""
+    import gsrecon.core.io.cityjson as cj
+
+    solid = _gable_solid()
+    assert cj.check_solid(solid) == []
+    plain = cj.triangulate_face
+
+    def with_sliver(vertices, face, rings2d=None):
+        tris = list(plain(vertices, face, rings2d))
+        if face == solid.faces[1]:
+            tris.append((8, 10, 9))
+        if face == solid.faces[2]:
+            tris.append((9, 10, 8))
+        return tris
+
+    monkeypatch.setattr(cj, "triangulate_face", with_sliver)
+    assert cj.check_solid(solid) == []
+    assert cj.solid_to_trimesh(solid).volume == pytest.approx(3.0, abs=1e-3)
+    # the same sliver cut from one face only is no cancelling pair: the check still sees it
+    monkeypatch.setattr(cj, "triangulate_face", lambda v, f, r=None: list(plain(v, f, r)) + (
+        [(8, 10, 9)] if f == solid.faces[1] else []))
+    assert cj.check_solid(solid) != []

@@ -382,12 +382,40 @@ def _split_on_chains(tri: tuple[int, int, int], chains: dict) -> list[tuple[int,
 
 
 def solid_to_trimesh(b: BuildingSolid, rings2d: list | None = None):
-    """The solid's triangle mesh (``rings2d``: every face's :func:`face_rings_2d`, when the caller has them)."""
+    """The solid's triangle mesh (``rings2d``: every face's :func:`face_rings_2d`, when the caller has them),
+    without the pairs of triangles that cancel (:func:`cancelling_triangles`)."""
     import trimesh
 
     rings2d = [face_rings_2d(b.vertices, f) for f in b.faces] if rings2d is None else rings2d
-    tris = [t for face, r in zip(b.faces, rings2d) for t in triangulate_face(b.vertices, face, r)]
-    return trimesh.Trimesh(vertices=b.vertices, faces=np.asarray(tris, dtype=np.int64), process=True)
+    tris = np.asarray([t for face, r in zip(b.faces, rings2d) for t in triangulate_face(b.vertices, face, r)],
+                      dtype=np.int64).reshape(-1, 3)
+    return trimesh.Trimesh(vertices=b.vertices, faces=tris[~cancelling_triangles(tris)], process=True)
+
+
+def cancelling_triangles(tris: np.ndarray) -> np.ndarray:
+    """Which of the triangles ``tris`` [T, 3] (vertex indices) come in pairs on the same three vertices with
+    opposite windings: a sliver the triangulations of two faces sharing a run of nearly collinear boundary
+    vertices both cut from it (two roofs meeting along a 14 mm edge through a vertex 1 mm from one end, on
+    the file's 1 mm grid). Such a pair is one piece of surface seen from both sides, enclosing nothing; kept,
+    it hangs off the shell as a fin and puts a third and fourth triangle on an edge of the faces around it.
+    Each such pair is dropped whole; a triangle repeated with the same winding is kept (a real defect)."""
+    out = np.zeros(len(tris), dtype=bool)
+    if len(tris) < 2:
+        return out
+    key = np.sort(tris, axis=1)
+    # the winding: the rotation that puts the smallest index first, then whether the other two ascend
+    first = np.argmin(tris, axis=1)
+    rolled = np.stack([tris[np.arange(len(tris)), (first + k) % 3] for k in range(3)], axis=1)
+    ascending = rolled[:, 1] < rolled[:, 2]
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    for g in np.flatnonzero(np.bincount(inv) >= 2):
+        members = np.flatnonzero(inv == g)
+        up, down = members[ascending[members]], members[~ascending[members]]
+        n = min(len(up), len(down))
+        out[up[:n]] = True
+        out[down[:n]] = True
+    return out
 
 
 def check_solid(b: BuildingSolid) -> list[str]:
