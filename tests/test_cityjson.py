@@ -181,11 +181,15 @@ def _gable_solid():
 def test_triangles_on_the_same_vertices_with_opposite_windings_cancel():
     from gsrecon.core.io.cityjson import cancelling_triangles
 
-    tris = np.array([[0, 1, 2], [1, 0, 2], [3, 4, 5], [3, 4, 5], [2, 1, 0], [6, 7, 8]])
+    # slivers: 0-2 and 3-5 on a line (a vertex 0.4 mm off it), 6-8 a real triangle of 0.5 m²
+    v = np.array([(0, 0, 0), (0.001, 0, 0), (0.014, 0.0004, 0), (1, 0, 0), (1.001, 0, 0), (1.002, 0, 0),
+                  (0, 0, 1), (1, 0, 1), (0, 1, 1)], dtype=float)
+    tris = np.array([[0, 1, 2], [1, 0, 2], [3, 4, 5], [3, 4, 5], [2, 1, 0], [6, 7, 8], [7, 6, 8]])
     # (0 1 2) and (1 0 2) cancel; (2 1 0) winds as (1 0 2) and finds no partner left; the repeated (3 4 5)
-    # winds one way twice: kept, a real defect for the check to see
-    assert cancelling_triangles(tris).tolist() == [True, True, False, False, False, False]
-    assert cancelling_triangles(np.zeros((0, 3), dtype=np.int64)).tolist() == []
+    # winds one way twice: kept, a real defect for the check to see; (6 7 8) and (7 6 8) are two faces
+    # lying on each other, not a sliver: kept
+    assert cancelling_triangles(tris, v).tolist() == [True, True, False, False, False, False, False]
+    assert cancelling_triangles(np.zeros((0, 3), dtype=np.int64), v).tolist() == []
 
 
 def test_a_sliver_two_faces_both_cut_from_their_shared_edge_leaves_the_shell_closed(monkeypatch):

@@ -389,19 +389,25 @@ def solid_to_trimesh(b: BuildingSolid, rings2d: list | None = None):
     rings2d = [face_rings_2d(b.vertices, f) for f in b.faces] if rings2d is None else rings2d
     tris = np.asarray([t for face, r in zip(b.faces, rings2d) for t in triangulate_face(b.vertices, face, r)],
                       dtype=np.int64).reshape(-1, 3)
-    return trimesh.Trimesh(vertices=b.vertices, faces=tris[~cancelling_triangles(tris)], process=True)
+    return trimesh.Trimesh(vertices=b.vertices, faces=tris[~cancelling_triangles(tris, b.vertices)], process=True)
 
 
-def cancelling_triangles(tris: np.ndarray) -> np.ndarray:
-    """Which of the triangles ``tris`` [T, 3] (vertex indices) come in pairs on the same three vertices with
-    opposite windings: a sliver the triangulations of two faces sharing a run of nearly collinear boundary
-    vertices both cut from it (two roofs meeting along a 14 mm edge through a vertex 1 mm from one end, on
-    the file's 1 mm grid). Such a pair is one piece of surface seen from both sides, enclosing nothing; kept,
-    it hangs off the shell as a fin and puts a third and fourth triangle on an edge of the faces around it.
-    Each such pair is dropped whole; a triangle repeated with the same winding is kept (a real defect)."""
+def cancelling_triangles(tris: np.ndarray, vertices: np.ndarray, thin_m: float = CITYJSON_SCALE) -> np.ndarray:
+    """Which of the triangles ``tris`` [T, 3] (indices into ``vertices``) are slivers thinner than ``thin_m``
+    (the file's grid) that come in pairs on the same three vertices with opposite windings: what the
+    triangulations of two faces sharing a run of nearly collinear boundary vertices both cut from it (two
+    roofs meeting along a 14 mm edge through a vertex 1 mm from one end, on the 1 mm grid). Such a pair is
+    one piece of surface seen from both sides, enclosing nothing; kept, it hangs off the shell as a fin and
+    puts a third and fourth triangle on an edge of the faces around it. Each such pair is dropped whole. A
+    thicker pair (two faces lying on each other: a double wall) and a triangle repeated with the same
+    winding are kept: defects of the faces themselves, for the check to see."""
     out = np.zeros(len(tris), dtype=bool)
     if len(tris) < 2:
         return out
+    v = np.asarray(vertices, dtype=np.float64)[tris]                                # [T, 3, 3]
+    area2 = np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)   # twice the area
+    longest = np.max(np.linalg.norm(v - np.roll(v, 1, axis=1), axis=2), axis=1)
+    thin = area2 < thin_m * np.maximum(longest, 1e-12)                              # its least altitude < thin_m
     key = np.sort(tris, axis=1)
     # the winding: the rotation that puts the smallest index first, then whether the other two ascend
     first = np.argmin(tris, axis=1)
@@ -409,8 +415,8 @@ def cancelling_triangles(tris: np.ndarray) -> np.ndarray:
     ascending = rolled[:, 1] < rolled[:, 2]
     _, inv = np.unique(key, axis=0, return_inverse=True)
     inv = inv.ravel()
-    for g in np.flatnonzero(np.bincount(inv) >= 2):
-        members = np.flatnonzero(inv == g)
+    for g in np.flatnonzero(np.bincount(inv[thin], minlength=int(inv.max()) + 1) >= 2):
+        members = np.flatnonzero((inv == g) & thin)
         up, down = members[ascending[members]], members[~ascending[members]]
         n = min(len(up), len(down))
         out[up[:n]] = True
