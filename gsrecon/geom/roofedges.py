@@ -64,11 +64,16 @@ def shadow_pairs(xyz: np.ndarray, labels: np.ndarray, planes: list[tuple[np.ndar
     if len(ks) < 2 or shadow_tan <= 0:
         return {}
     own = {k: np.flatnonzero(labels == k) for k in ks}
-    trees = {k: cKDTree(xyz[own[k], :2]) for k in ks}
     lo = {k: xyz[own[k]].min(axis=0) for k in ks}
     hi = {k: xyz[own[k]].max(axis=0) for k in ks}
     lab = np.flatnonzero(labels >= 0)
-    every = cKDTree(xyz[lab, :2])
+    trees: dict = {}                  # built on first use: most buildings have no pair to look at
+
+    def tree(k):
+        if k not in trees:
+            trees[k] = cKDTree(xyz[own[k], :2] if k is not None else xyz[lab, :2])
+        return trees[k]
+
     out = {}
     for i in ks:
         for j in ks:
@@ -85,7 +90,7 @@ def shadow_pairs(xyz: np.ndarray, labels: np.ndarray, planes: list[tuple[np.ndar
                 continue                   # farther apart than any shadow
             found = []
             for p, q in ((i, j), (j, i)):
-                d, nn = trees[q].query(xyz[own[p], :2], k=1, distance_upper_bound=reach)
+                d, nn = tree(q).query(xyz[own[p], :2], k=1, distance_upper_bound=reach)
                 hit = np.isfinite(d)
                 a, b = own[p][hit], own[q][nn[hit]]
                 mid = (xyz[a, :2] + xyz[b, :2]) / 2
@@ -99,7 +104,7 @@ def shadow_pairs(xyz: np.ndarray, labels: np.ndarray, planes: list[tuple[np.ndar
             mids = (xyz[a, :2] + xyz[b, :2]) / 2
             half = np.linalg.norm(xyz[a, :2] - xyz[b, :2], axis=1) / 2
             clear = np.array([all(labels[lab[t]] in (i, j) for t in ts)
-                              for ts in every.query_ball_point(mids, half * (1 - 1e-9))], dtype=bool)
+                              for ts in tree(None).query_ball_point(mids, half * (1 - 1e-9))], dtype=bool)
             if clear.any():
                 out[(int(i), int(j))] = (mids[clear], np.unique(a[clear]), np.unique(b[clear]))
     return out
