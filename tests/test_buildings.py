@@ -108,3 +108,68 @@ def test_chimneys_take_a_mesh_with_a_vertex_under_two_indices(monkeypatch):
     monkeypatch.setattr(chimneys, "chimney_boxes", lambda *a, **k: [(shapely.box(5, 5, 5.2, 5.2), 2.0)])
     out = chimneys.add_chimneys("b", model, np.zeros((1, 3)), shapely.box(0, 0, 1, 1), chimneys.ChimneyConfig())
     assert out.solid is model.solid and out.chimneys == 0 and out.note == "LoD2.2"
+
+
+def _chimney_on_a_grid(offset, spacing=0.35, side=0.7, height=1.0, theta=0.3, jitter=0.0, rng=None):
+    """A flat roof sampled on a grid of ``spacing`` (rotated by ``theta``; each point moved up to ``jitter``
+    per axis), a chimney top of ``side`` at ``offset`` (building frame) standing ``height`` above it:
+    points, residuals, the true top polygon, the top's points."""
+    import shapely
+
+    u, v = np.meshgrid(np.arange(-3, 3, spacing), np.arange(-3, 3, spacing))
+    uv = np.c_[u.ravel(), v.ravel()]
+    if jitter:
+        uv = uv + rng.uniform(-jitter, jitter, uv.shape)
+    inside = np.all(np.abs(uv - offset) <= side / 2, axis=1)
+    c, s = math.cos(theta), math.sin(theta)
+    R = np.array([[c, -s], [s, c]])
+    xy = uv @ R.T
+    res = np.where(inside, height, 0.0)
+    pts = np.c_[xy, 5.0 + res]
+    o = np.asarray(offset)
+    truth = shapely.Polygon((np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * side / 2 + o) @ R.T)
+    return pts, res, truth, inside
+
+
+def test_a_chimney_box_lies_between_its_last_point_in_and_the_roof_s_first_point_out():
+    """Each side of a chimney's box lies half way between the outermost top point and the nearest roof
+    point beyond it, at most half a spacing out: over random phases of a jittered scan (2-3 points a side
+    on the top), every side lies between the two, and the box's plan IoU with the true top is higher than
+    that of the points' range stretched to the unbiased bounds of uniform samples (range x (n+1)/(n-1))."""
+    from gsrecon.geom.chimneys import ChimneyConfig, chimney_boxes
+
+    rng = np.random.default_rng(0)
+    R = np.array([[math.cos(0.3), -math.sin(0.3)], [math.sin(0.3), math.cos(0.3)]])
+    ious, range_ious = [], []
+    for du, dv in rng.uniform(0, 0.35, (40, 2)):
+        pts, res, truth, inside = _chimney_on_a_grid((1.0 + du, -0.5 + dv), jitter=0.1, rng=rng)
+        if inside.sum() < 3:
+            continue
+        (poly, top), = chimney_boxes(pts, res, 0.3, ChimneyConfig(), 0.15, spacing_m=0.35)
+        assert top == pytest.approx(6.0)
+        box_uv, top_uv, roof_uv = np.asarray(poly.exterior.coords) @ R, pts[inside, :2] @ R, pts[~inside, :2] @ R
+        for a in (0, 1):            # the points in, the box, the roof's points beyond (across the top's width)
+            b = 1 - a
+            row = roof_uv[(roof_uv[:, b] >= top_uv[:, b].min()) & (roof_uv[:, b] <= top_uv[:, b].max()), a]
+            lo, up = top_uv[:, a].min(), top_uv[:, a].max()
+            assert max(row[row < lo].max(initial=-np.inf), lo - 0.175) - 1e-9 <= box_uv[:, a].min() < lo
+            assert up < box_uv[:, a].max() <= min(row[row > up].min(initial=np.inf), up + 0.175) + 1e-9
+        ious.append(poly.intersection(truth).area / poly.union(truth).area)
+        n, lo, up = len(top_uv), top_uv.min(axis=0), top_uv.max(axis=0)
+        half = (up - lo) * (n + 1) / (n - 1) / 2
+        ref = __import__("shapely").Polygon([(lo + up) / 2 + half * c for c in ((-1, -1), (1, -1), (1, 1), (-1, 1))] @ R.T)
+        range_ious.append(ref.intersection(truth).area / ref.union(truth).area)
+    assert len(ious) > 30
+    assert np.mean(ious) > np.mean(range_ious) + 0.03 and np.mean(np.array(ious) >= 0.5) > 0.9
+
+
+def test_a_chimney_side_in_its_lidar_shadow_stays_half_a_spacing_beyond_its_last_point():
+    """Where the roof beside the chimney is unseen (its lidar shadow), the side lies half a point spacing
+    beyond the outermost top point, not half way to the far roof points."""
+    from gsrecon.geom.chimneys import ChimneyConfig, chimney_boxes
+
+    pts, res, truth, inside = _chimney_on_a_grid((1.0, -0.5), theta=0.0)
+    shadow = (pts[:, 0] > 1.35) & (pts[:, 0] < 2.6) & (np.abs(pts[:, 1] + 0.5) < 0.6) & ~inside
+    pts, res, inside = pts[~shadow], res[~shadow], inside[~shadow]
+    (poly, _), = chimney_boxes(pts, res, 0.0, ChimneyConfig(), 0.15, spacing_m=0.35)
+    assert poly.bounds[2] == pytest.approx(pts[inside, 0].max() + 0.175)

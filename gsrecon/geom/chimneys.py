@@ -26,19 +26,20 @@ class ChimneyConfig:
 
 
 def chimney_boxes(pts: np.ndarray, residual: np.ndarray, theta: float, cfg: ChimneyConfig,
-                  tol: float = 0.15) -> list[tuple]:
+                  tol: float = 0.15, spacing_m: float | None = None) -> list[tuple]:
     """Chimneys as (footprint polygon, top z): compact clusters of points standing more than
     ``min_height_m`` above the roof model, at one height (within ``tol``, the plane tolerance, of their
-    median). Each top is a square-ish box aligned with the building: per axis the mid-range of its points,
-    the size their range x (n + 1) / (n - 1) (the unbiased bounds of n uniform samples), at least
-    ``min_side_m``."""
+    median). Each top is a box aligned with the building (``theta``), at least ``min_side_m`` a side, its
+    sides placed by :func:`_box_sides`."""
 
     hi = np.flatnonzero(np.nan_to_num(residual, nan=-np.inf) > cfg.min_height_m)
     if len(hi) < cfg.min_points:
         return []
+    low = np.flatnonzero(np.nan_to_num(residual, nan=np.inf) <= cfg.min_height_m)   # the roof's own points
     lab = dbscan(pts[hi, :2], 1.0, cfg.min_points)
     c, s = np.cos(theta), np.sin(theta)
     R = np.array([[c, -s], [s, c]])
+    uv_low = pts[low, :2] @ R
     out = []
     for k in np.unique(lab[lab >= 0]):
         p = pts[hi[lab == k]]
@@ -51,11 +52,32 @@ def chimney_boxes(pts: np.ndarray, residual: np.ndarray, theta: float, cfg: Chim
         lo, up = uv.min(axis=0), uv.max(axis=0)
         if (up - lo).max() > cfg.max_side_m:
             continue
-        size = np.maximum((up - lo) * (n + 1) / (n - 1), cfg.min_side_m)
-        mid = (lo + up) / 2
-        corners = np.array([mid + np.array([a, b]) * size / 2 for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+        lo, up = _box_sides(uv, uv_low, spacing_m if spacing_m else (up - lo) / max(n - 1, 1))
+        grow = np.maximum(cfg.min_side_m - (up - lo), 0.0) / 2
+        lo, up = lo - grow, up + grow
+        corners = np.array([[lo[0], lo[1]], [up[0], lo[1]], [up[0], up[1]], [lo[0], up[1]]])
         out.append((shapely.Polygon(corners @ R.T), top))
     return out
+
+
+def _box_sides(uv: np.ndarray, uv_low: np.ndarray, spacing) -> tuple[np.ndarray, np.ndarray]:
+    """The low and high sides, per axis, of the box of a chimney top's points ``uv`` (building-aligned
+    coordinates) among the roof's own points ``uv_low``. Each side lies beyond the outermost top point, half
+    way to the nearest roof point beyond it across the top's width (the edge lies between the last point in
+    and the first point out), and at most half the point spacing beyond it: where no roof point is that
+    near (the chimney's lidar shadow), the edge is no farther from the last point in than a scan line is."""
+    lo, up = uv.min(axis=0), uv.max(axis=0)
+    half = np.broadcast_to(np.asarray(spacing, dtype=np.float64) / 2, (2,))
+    lo_out, up_out = lo - half, up + half
+    for a in (0, 1):
+        b = 1 - a
+        across = uv_low[(uv_low[:, b] >= lo[b]) & (uv_low[:, b] <= up[b]), a]
+        below, above = across[across < lo[a]], across[across > up[a]]
+        if len(below):
+            lo_out[a] = max(lo_out[a], (lo[a] + below.max()) / 2)
+        if len(above):
+            up_out[a] = min(up_out[a], (up[a] + above.min()) / 2)
+    return lo_out, up_out
 
 
 def _ring_samples(poly, step: float = 0.25) -> np.ndarray:
@@ -64,13 +86,14 @@ def _ring_samples(poly, step: float = 0.25) -> np.ndarray:
 
 
 def add_chimneys(bid: str, model: RoofModel, pts: np.ndarray, fp, cfg: ChimneyConfig,
-                 tol: float = 0.15) -> RoofModel:
+                 tol: float = 0.15, spacing_m: float | None = None) -> RoofModel:
     """The model with its chimney boxes (:func:`chimney_boxes`, ``tol`` the plane tolerance) unioned in
     (manifold3d); a chimney that would break the solid is left out (each solid with a chimney passes
     :func:`check_solid`, as the model's own did)."""
     import shapely
 
-    boxes = chimney_boxes(pts, model.residual, dominant_orientation(np.asarray(fp.exterior.coords)), cfg, tol)
+    boxes = chimney_boxes(pts, model.residual, dominant_orientation(np.asarray(fp.exterior.coords)), cfg, tol,
+                          spacing_m)
     if not boxes:
         return model
     v, t = model.mesh

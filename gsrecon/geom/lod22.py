@@ -71,7 +71,7 @@ def lod22_solid(bid: str, fp, z_base: float, pts: np.ndarray, cfg: Lod22Config =
     if best.solid is not None and crowns is not None:
         best = _without_crowns(bid, fp, z_base, pts, best, attempts, plane_sets, cfg, crowns, tol)
     if best.solid is not None:
-        return add_chimneys(bid, best, pts, fp, cfg.chimneys, tol) if cfg.chimneys.min_points else best
+        return add_chimneys(bid, best, pts, fp, cfg.chimneys, tol, spacing) if cfg.chimneys.min_points else best
     return best
 
 
