@@ -336,6 +336,35 @@ def test_a_plane_whose_points_fill_its_band_is_a_crowns_patch():
     assert crown_planes(regions, flat, np.vstack([main, shell]), 0.15, VegetationConfig(crown_scatter=False)) == []
 
 
+def test_points_below_a_plane_on_another_roof_plane_are_no_crowns_depth():
+    """A region of the partition that holds, below its plane, points of a neighbouring roof plane (the
+    partition put the line between two faces of a hip a little off: swissSURFACE3D's largest building, all
+    its points class 6 and single returns) is no crown's patch; the same points lying on no plane of the
+    model (returns from inside a crown) are its depth."""
+    from shapely import box
+
+    from gsrecon.geom.vegetation import crown_planes
+
+    rng = np.random.default_rng(3)
+    main_xy = rng.uniform([0, 0], [10, 10], (600, 2))
+    main = np.column_stack([main_xy, 10.0 + rng.normal(0, 0.03, 600)])
+    face = (np.array([-0.5, 0.0, 1.0]) / np.sqrt(1.25), None)
+    face = (face[0], float(-face[0] @ [10.0, 0.0, 10.5]))      # rises from 10.5 m at x = 10
+    xy = rng.uniform([10, 0], [12, 10], (200, 2))
+    z = 10.5 + 0.5 * (xy[:, 0] - 10)
+    on_face = np.column_stack([xy[:70], z[:70] + rng.normal(0, 0.03, 70)])
+    on_main = np.column_stack([xy[70:150], 10.0 + rng.normal(0, 0.03, 80)])        # 0.5-1.5 m below the face
+    rest = np.column_stack([xy[150:], z[150:] + rng.uniform(0.3, 0.6, 50)])
+    flat = (np.array([0.0, 0.0, 1.0]), -10.0)
+    regions = [(box(0, 0, 10, 10), 0), (box(10, 0, 12, 10), 1)]
+    cfg = VegetationConfig()
+    assert crown_planes(regions, [flat, face], np.vstack([main, on_face, on_main, rest]), 0.15, cfg) == []
+    inside = on_main.copy()
+    inside[:, 2] = z[70:150] - rng.uniform(0.4, 1.5, 80)                         # between the planes
+    inside[:, 2] = np.where(np.abs(inside[:, 2] - 10.0) <= 0.2, inside[:, 2] + 0.5, inside[:, 2])
+    assert crown_planes(regions, [flat, face], np.vstack([main, on_face, inside, rest]), 0.15, cfg) == [1]
+
+
 def flat_crown(rng, cx, cy, top, r=3.5, depth=1.2, density=12.0):
     """Lidar on a broad crown: a rough, gently curved top and 40 % of the returns from inside it."""
     n = int(np.pi * r * r * density)

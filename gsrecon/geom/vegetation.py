@@ -112,8 +112,10 @@ def crown_planes(regions: list, planes: list, pts: np.ndarray, distance_m: float
     roof region holds points above its plane: chimneys, dormers, a crown over it; and, where the partition
     errs, points of a lower roof), and
 
-    - **depth**: more than ``cfg.crown_below`` lie ``cfg.crown_depth_m`` or more below it: a crown's patch
-      holds returns from the crown's depth, a roof hides what is under it; or
+    - **depth**: more than ``cfg.crown_below`` lie ``cfg.crown_depth_m`` or more below it, and not within
+      ``distance_m`` of another plane of the partition: a crown's patch holds returns from the crown's depth,
+      a roof hides what is under it, and points of a neighbouring face below a region's plane are the
+      partition's error (a line between two faces put a little off); or
     - **scatter** (``cfg.crown_scatter``): those within ``distance_m`` of the plane spread over the band,
       their RMS distance more than halfway from the building's roof to ``distance_m / sqrt 3`` (what points
       filling the band evenly give): a plane through the upper shell of a crown takes what lies near it. The
@@ -131,6 +133,7 @@ def crown_planes(regions: list, planes: list, pts: np.ndarray, distance_m: float
     if not cfg.crown_on:
         return []
     stats = []
+    used = sorted({int(k) for _, k in regions})
     for poly, k in regions:
         inside = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
         if inside.sum() < 3:
@@ -138,7 +141,13 @@ def crown_planes(regions: list, planes: list, pts: np.ndarray, distance_m: float
         r = pts[inside, 2] - plane_z(*planes[k], pts[inside, :2])
         on = np.abs(r) <= distance_m
         rms = float(np.sqrt(np.mean(r[on] ** 2))) if on.sum() >= 5 else None
-        stats.append((int(k), float(np.mean(on)), float(np.mean(r <= -cfg.crown_depth_m)), int(on.sum()), rms))
+        deep = np.flatnonzero(r <= -cfg.crown_depth_m)
+        below = pts[inside][deep]
+        for j in used:      # on another roof plane of the model: the partition's error, no crown's depth
+            if j != k and len(deep):
+                keep = np.abs(below[:, 2] - plane_z(*planes[j], below[:, :2])) > distance_m
+                deep, below = deep[keep], below[keep]
+        stats.append((int(k), float(np.mean(on)), len(deep) / len(r), int(on.sum()), rms))
     band = distance_m / np.sqrt(3.0)
     roof = max(stats, key=lambda t: t[3], default=None)
     scatter = cfg.crown_scatter and roof is not None and roof[4] is not None and band >= SCATTER_APART * roof[4]
