@@ -336,7 +336,7 @@ def test_a_plane_whose_points_fill_its_band_is_a_crowns_patch():
     assert crown_planes(regions, flat, np.vstack([main, shell]), 0.15, VegetationConfig(crown_scatter=False)) == []
 
 
-def test_points_below_a_plane_on_another_roof_plane_are_no_crowns_depth():
+def test_points_below_a_plane_on_the_plane_of_a_region_beside_it_are_no_crowns_depth():
     """A region of the partition that holds, below its plane, points of a neighbouring roof plane (the
     partition put the line between two faces of a hip a little off: swissSURFACE3D's largest building, all
     its points class 6 and single returns) is no crown's patch; the same points lying on no plane of the
@@ -363,6 +363,15 @@ def test_points_below_a_plane_on_another_roof_plane_are_no_crowns_depth():
     inside[:, 2] = z[70:150] - rng.uniform(0.4, 1.5, 80)                         # between the planes
     inside[:, 2] = np.where(np.abs(inside[:, 2] - 10.0) <= 0.2, inside[:, 2] + 0.5, inside[:, 2])
     assert crown_planes(regions, [flat, face], np.vstack([main, on_face, inside, rest]), 0.15, cfg) == [1]
+    # only the planes of the regions beside it explain a region's points: a crown's depth lying on the
+    # plane of a roof elsewhere (a flat roof 0.8 m lower, 10 m away) is still its depth
+    layer = on_main.copy()
+    layer[:, 2] = 9.2
+    far = (np.array([0.0, 0.0, 1.0]), -9.2)
+    regions3 = regions + [(box(22, 0, 30, 10), 2)]
+    far_pts = np.column_stack([rng.uniform([22, 0], [30, 10], (300, 2)), np.full(300, 9.2)])
+    assert crown_planes(regions3, [flat, face, far], np.vstack([main, on_face, layer, rest, far_pts]), 0.15,
+                        cfg) == [1]
 
 
 def flat_crown(rng, cx, cy, top, r=3.5, depth=1.2, density=12.0):

@@ -105,6 +105,9 @@ def plane_support(n_points: int, planes: list) -> float:
 SCATTER_APART = 1.5   # the band's RMS (tolerance / sqrt 3) at least this many times the roof's: the scatter tells
 
 
+NEIGHBOUR_M = 1e-6   # crown_planes: regions this close (they share a boundary or a corner) are beside each other
+
+
 def crown_planes(regions: list, planes: list, pts: np.ndarray, distance_m: float, cfg: VegetationConfig) -> list[int]:
     """The planes (indices into ``planes``, (normal, d) each) whose region of a roof partition (``regions``:
     (polygon, plane index), :attr:`~gsrecon.geom.roofs.RoofPartition.regions`) looks like a crown's patch.
@@ -113,9 +116,9 @@ def crown_planes(regions: list, planes: list, pts: np.ndarray, distance_m: float
     errs, points of a lower roof), and
 
     - **depth**: more than ``cfg.crown_below`` lie ``cfg.crown_depth_m`` or more below it, and not within
-      ``distance_m`` of another plane of the partition: a crown's patch holds returns from the crown's depth,
-      a roof hides what is under it, and points of a neighbouring face below a region's plane are the
-      partition's error (a line between two faces put a little off); or
+      ``distance_m`` of the plane of a region beside it (within :data:`NEIGHBOUR_M`): a crown's patch holds
+      returns from the crown's depth, a roof hides what is under it, and points of the next face below a
+      region's plane are the partition's error (a line between two faces put a little off); or
     - **scatter** (``cfg.crown_scatter``): those within ``distance_m`` of the plane spread over the band,
       their RMS distance more than halfway from the building's roof to ``distance_m / sqrt 3`` (what points
       filling the band evenly give): a plane through the upper shell of a crown takes what lies near it. The
@@ -133,8 +136,8 @@ def crown_planes(regions: list, planes: list, pts: np.ndarray, distance_m: float
     if not cfg.crown_on:
         return []
     stats = []
-    used = sorted({int(k) for _, k in regions})
-    for poly, k in regions:
+    polys = np.asarray([poly for poly, _ in regions], dtype=object)
+    for i, (poly, k) in enumerate(regions):
         inside = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
         if inside.sum() < 3:
             continue
@@ -143,8 +146,10 @@ def crown_planes(regions: list, planes: list, pts: np.ndarray, distance_m: float
         rms = float(np.sqrt(np.mean(r[on] ** 2))) if on.sum() >= 5 else None
         deep = np.flatnonzero(r <= -cfg.crown_depth_m)
         below = pts[inside][deep]
-        for j in used:      # on another roof plane of the model: the partition's error, no crown's depth
-            if j != k and len(deep):
+        # on the plane of a region beside it: the partition's error, no crown's depth
+        beside = {int(regions[j][1]) for j in np.flatnonzero(shapely.distance(poly, polys) <= NEIGHBOUR_M)} - {int(k)}
+        for j in sorted(beside):
+            if len(deep):
                 keep = np.abs(below[:, 2] - plane_z(*planes[j], below[:, :2])) > distance_m
                 deep, below = deep[keep], below[keep]
         stats.append((int(k), float(np.mean(on)), len(deep) / len(r), int(on.sum()), rms))
