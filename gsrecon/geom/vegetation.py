@@ -137,22 +137,20 @@ def crown_planes(regions: list, planes: list, pts: np.ndarray, distance_m: float
         return []
     stats = []
     polys = np.asarray([poly for poly, _ in regions], dtype=object)
-    for i, (poly, k) in enumerate(regions):
+    for poly, k in regions:
         inside = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
         if inside.sum() < 3:
             continue
-        r = pts[inside, 2] - plane_z(*planes[k], pts[inside, :2])
+        over = pts[inside]
+        r = over[:, 2] - plane_z(*planes[k], over[:, :2])
         on = np.abs(r) <= distance_m
         rms = float(np.sqrt(np.mean(r[on] ** 2))) if on.sum() >= 5 else None
-        deep = np.flatnonzero(r <= -cfg.crown_depth_m)
-        below = pts[inside][deep]
-        # on the plane of a region beside it: the partition's error, no crown's depth
-        beside = {int(regions[j][1]) for j in np.flatnonzero(shapely.distance(poly, polys) <= NEIGHBOUR_M)} - {int(k)}
-        for j in sorted(beside):
-            if len(deep):
-                keep = np.abs(below[:, 2] - plane_z(*planes[j], below[:, :2])) > distance_m
-                deep, below = deep[keep], below[keep]
-        stats.append((int(k), float(np.mean(on)), len(deep) / len(r), int(on.sum()), rms))
+        below = over[r <= -cfg.crown_depth_m]
+        if len(below):      # on the plane of a region beside it: the partition's error, no crown's depth
+            beside = {int(regions[j][1]) for j in np.flatnonzero(shapely.distance(poly, polys) <= NEIGHBOUR_M)}
+            for j in sorted(beside - {int(k)}):
+                below = below[np.abs(below[:, 2] - plane_z(*planes[j], below[:, :2])) > distance_m]
+        stats.append((int(k), float(np.mean(on)), len(below) / len(r), int(on.sum()), rms))
     band = distance_m / np.sqrt(3.0)
     roof = max(stats, key=lambda t: t[3], default=None)
     scatter = cfg.crown_scatter and roof is not None and roof[4] is not None and band >= SCATTER_APART * roof[4]
