@@ -10,7 +10,7 @@ import pytest
 
 from gsrecon.cli import main
 from gsrecon.core.errors import ConfigError, InputDataError
-from gsrecon.geom.buildings import model_status
+from gsrecon.geom.buildings import model_status, reconstruct
 from gsrecon.geom.classes import class_use, ground_class_use
 from gsrecon.geom.vegetation import VegetationConfig, point_vegetation
 
@@ -90,6 +90,36 @@ def test_point_rule_keeps_a_rough_roof_that_the_laser_does_not_enter():
     with_returns = point_vegetation(xyz, number_of_returns=nr)
     assert with_returns[:len(roof)].mean() < 0.05 and with_returns[len(roof):].mean() > 0.9
     assert point_vegetation(xyz)[:len(roof)].mean() > 0.5          # roughness alone cannot tell
+
+
+def test_a_noisy_roof_of_a_cloud_that_records_returns_is_judged_by_them_without_a_multiple_return_of_its_own():
+    """A noisy lidar roof whose crowns are out (a tree mask took every multiple return above the ground):
+    the points left are single returns, and whether the file records returns is the whole cloud's to say.
+    Judged by roughness alone, its ridge (as rough as a crown at 10-12 cm of noise) would go."""
+    rng = np.random.default_rng(5)
+    roof = gable(rng, 0, 0, noise=0.12, density=8.0)
+    ones = np.ones(len(roof), np.uint8)
+    assert point_vegetation(roof, number_of_returns=ones, recorded=True).mean() < 0.01
+    assert point_vegetation(roof, number_of_returns=ones).mean() > 0.2      # the points alone say nothing
+
+
+def test_the_buildings_stage_reads_returns_from_the_whole_cloud_beside_a_tree_mask():
+    from gsrecon.core.frames import RasterGrid
+    from gsrecon.geom.ground import ground_filter
+
+    rng = np.random.default_rng(7)
+    g = rng.uniform(0, 40, (12_000, 2))
+    ground = np.column_stack([g, rng.normal(0, 0.03, len(g))])
+    roof = gable(rng, 6, 8, noise=0.12, density=8.0)
+    first, inner = crown(rng, 30, 30, 7.0)
+    xyz = np.concatenate([ground, roof, first, inner])
+    nr = np.r_[np.ones(len(ground) + len(roof)), np.full(len(first) + len(inner), 2)].astype(np.uint8)
+    grid = RasterGrid(x0=0.0, y0=40.0, gsd_m=0.5, width=80, height=80)
+    mask = np.zeros((80, 80), np.uint8)
+    mask[:(40 - 24) * 2, 24 * 2:] = 1                  # x >= 24, y >= 24: the crown
+    res = reconstruct(xyz, ground_filter(xyz), tree_mask=mask, mask_grid=grid, number_of_returns=nr)
+    (building,) = res.models
+    assert building.n_points >= 0.97 * len(roof), "the noisy ridge taken for vegetation"
 
 
 def test_point_rule_takes_a_crown_that_only_some_pulses_enter():

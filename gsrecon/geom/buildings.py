@@ -221,8 +221,11 @@ def _reconstruct(xyz, ground, cfg, rgb, tree_mask, mask_grid, ortho, ortho_grid,
     elif rule_applies(cfg.vegetation):
         tall = np.flatnonzero((h >= cfg.candidates.min_height_m) & ~(g.ground | noise | veg))
         returns = None if number_of_returns is None else np.asarray(number_of_returns)[tall]
-        veg[tall[point_vegetation(xyz[tall], cfg.vegetation, number_of_returns=returns)]] = True
-        crowns_out = crowns_out or uses_returns(cfg.vegetation, returns)
+        # whether the file records returns is the whole cloud's to say: a tree mask may have taken out
+        # every multiple return above the ground
+        recorded = uses_returns(cfg.vegetation, number_of_returns)
+        veg[tall[point_vegetation(xyz[tall], cfg.vegetation, number_of_returns=returns, recorded=recorded)]] = True
+        crowns_out = crowns_out or recorded
     cfg = resolve_min_plane(cfg, crowns_out=crowns_out)
     # the clusters' own test (where the point rule runs): roof planes must hold enough of their points
     support_test = (not use.used and cfg.vegetation.min_plane_support > 0

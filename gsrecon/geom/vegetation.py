@@ -184,9 +184,9 @@ def rule_applies(cfg: VegetationConfig) -> bool:
 
 
 def uses_returns(cfg: VegetationConfig, number_of_returns: np.ndarray | None) -> bool:
-    """Whether :func:`point_vegetation` reads the return numbers ``number_of_returns`` of the points it is
-    given (``cfg.returns``): only where the field says something, some pulses returning once and some more
-    (a field of ones, or of one constant, is a writer's default)."""
+    """Whether :func:`point_vegetation` reads the return numbers of a cloud, ``number_of_returns`` of all
+    its points (``cfg.returns``): only where the field says something, some pulses returning once and some
+    more (a field of ones, or of one constant, is a writer's default)."""
     if not cfg.returns or number_of_returns is None or not len(number_of_returns):
         return False
     multi = np.asarray(number_of_returns) > 1
@@ -219,9 +219,12 @@ def _plane_stats(xyz: np.ndarray, idx: np.ndarray, weights: np.ndarray | None = 
 
 
 def point_vegetation(xyz: np.ndarray, cfg: VegetationConfig = VegetationConfig(), *,
-                     number_of_returns: np.ndarray | None = None) -> np.ndarray:
+                     number_of_returns: np.ndarray | None = None, recorded: bool | None = None) -> np.ndarray:
     """True for the points of ``xyz`` (the points above the ground that could be roofs or crowns) that the
-    rule of this module calls vegetation."""
+    rule of this module calls vegetation. ``number_of_returns``: theirs; ``recorded``: whether the cloud
+    they come from records returns (:func:`uses_returns` on all its points; None: judged on these). A part
+    of a lidar cloud may hold single returns only, its crowns taken out by a tree mask: its roofs are still
+    to be judged as returns allow, not by roughness alone (a noisy hip is as rough as a crown)."""
     xyz = np.asarray(xyz, dtype=np.float64)
     if len(xyz) < cfg.neighbors:
         return np.zeros(len(xyz), dtype=bool)
@@ -229,7 +232,8 @@ def point_vegetation(xyz: np.ndarray, cfg: VegetationConfig = VegetationConfig()
     _, _, rough = _plane_stats(xyz, idx)
     tau = cfg.max_roughness_m
     like = rough > tau
-    if uses_returns(cfg, number_of_returns):
+    if number_of_returns is not None and len(number_of_returns) == len(xyz) and \
+            (uses_returns(cfg, number_of_returns) if recorded is None else recorded and cfg.returns):
         multi = np.asarray(number_of_returns) > 1
         entered = multi[idx].mean(axis=1) >= cfg.entered
         like = (multi & (rough > tau / 2)) | ((rough > tau) & entered)
