@@ -77,11 +77,44 @@ def test_cluster_candidates_boxes_and_status_records():
     assert [c.id for c in cands] == ["c0001", "c0002", "c0003"]
 
 
+def _step(rng, gap, *, alley=False, upper=9.0):
+    """A building of two levels, a roof at ``upper`` over x 5-15 and one at 6 m beyond it, ``gap`` metres
+    east: the lower roof's strip in the wall's shadow (no point), or with ``alley`` the ground between two
+    buildings (ground points there). Ground at 0 around them; 12 points/m²."""
+    g = rng.uniform(0, 40, (int(40 * 40 * 12), 2))
+    z = np.zeros(len(g))
+    up = (g[:, 0] > 5) & (g[:, 0] < 15) & (g[:, 1] > 10) & (g[:, 1] < 20)
+    low = (g[:, 0] > 15 + gap) & (g[:, 0] < 27) & (g[:, 1] > 10) & (g[:, 1] < 20)
+    hidden = (g[:, 0] >= 15) & (g[:, 0] <= 15 + gap) & (g[:, 1] > 10) & (g[:, 1] < 20)
+    z[up], z[low] = upper, 6.0
+    keep = ~hidden if not alley else np.ones(len(g), bool)
+    return np.column_stack([g, z])[keep]
+
+
+@pytest.mark.parametrize("gap, alley, upper, clusters", [
+    (1.1, False, 9.0, 1),      # the 3 m wall's shadow: one building
+    (1.1, True, 9.0, 2),       # the same gap holding ground points: an alley between two buildings
+    (3.0, False, 9.0, 2),      # wider than the radius + 3 m x tan 30°: two
+    (1.1, False, 6.0, 2),      # no wall: no shadow to explain the gap
+])
+def test_a_wall_s_shadow_joins_a_building_s_two_levels(gap, alley, upper, clusters):
+    xyz = _step(np.random.default_rng(4), gap, alley=alley, upper=upper)
+    cfg = CandidateConfig(eps_m=0.75)
+    ok = [c for c in cluster_candidates(xyz, xyz[:, 2], cfg) if c.ok]
+    assert len(ok) == clusters
+    if clusters == 1:
+        assert ok[0].footprint.intersection(shapely.box(5, 10, 27, 20)).area > 0.9 * 22 * 10
+    off = [c for c in cluster_candidates(xyz, xyz[:, 2], CandidateConfig(eps_m=0.75, shadow_deg=0)) if c.ok]
+    assert len(off) == 2                  # DBSCAN alone splits them every time
+
+
 def test_cluster_candidates_bad_input():
     with pytest.raises(InputDataError, match="heights"):
         cluster_candidates(np.zeros((10, 3)), np.zeros(9))
     with pytest.raises(InputDataError, match="eps_m"):
         CandidateConfig(eps_m=0)
+    with pytest.raises(InputDataError, match="shadow_deg"):
+        CandidateConfig(shadow_deg=90)
     with pytest.raises(InputDataError, match="bin_m"):
         NoiseConfig(bin_m=-1)
     assert cluster_candidates(np.zeros((10, 3)), np.zeros(10)) == []

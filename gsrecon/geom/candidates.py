@@ -9,6 +9,7 @@ gaussian-splatting-buildings-cfd §2.3 (HISA, the VDVI variants). Every cluster 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -111,6 +112,10 @@ class CandidateConfig:
     hull_ratio: float = 0.3          # shapely concave_hull ratio (1 = convex hull), when hull_edge_spacings is 0
     hull_edge_spacings: float = 4.0  # concave hull: no edge longer than this many point spacings (a courtyard
                                      # or the gap between two wings wider than that stays open)
+    shadow_deg: float = 30.0         # clusters joined across a gap no point of the cloud lies in, up to the
+                                     # radius + their height apart x tan(this) wide: the lower roof in a
+                                     # wall's shadow (_join_shadowed; 0: off)
+    shadow_min_pairs: int = 4        # ... where at least this many of one's border points face the other so
 
     def __post_init__(self):
         if self.eps_m is not None and not self.eps_m > 0:
@@ -119,6 +124,9 @@ class CandidateConfig:
             raise InputDataError(f"candidates.hull_ratio must be in (0, 1], got {self.hull_ratio}")
         if self.hull_edge_spacings < 0:
             raise InputDataError(f"candidates.hull_edge_spacings must be >= 0, got {self.hull_edge_spacings}")
+        if not 0 <= self.shadow_deg < 90 or self.shadow_min_pairs < 1:
+            raise InputDataError(f"candidates.shadow_deg must be in [0, 90) and shadow_min_pairs >= 1, got "
+                                 f"{self.shadow_deg} and {self.shadow_min_pairs}")
 
 
 @dataclasses.dataclass
@@ -148,6 +156,7 @@ def cluster_candidates(xyz: np.ndarray, height: np.ndarray, cfg: CandidateConfig
         spacing_m = spacing_m or point_spacing(xyz[tall])
     eps = cfg.eps_m or 2.5 * spacing_m
     labels = DBSCAN(eps=eps, min_samples=cfg.min_samples).fit_predict(xyz[tall, :2] - xyz[tall, :2].min(axis=0))
+    labels = _join_shadowed(xyz, tall, labels, eps, math.tan(math.radians(cfg.shadow_deg)), cfg.shadow_min_pairs)
     out = []
     order = np.argsort(labels, kind="stable")
     ls = labels[order]
@@ -173,6 +182,94 @@ def cluster_candidates(xyz: np.ndarray, height: np.ndarray, cfg: CandidateConfig
     out.sort(key=lambda c: tuple(np.round(xyz[c.index, :2].mean(axis=0), 1)[::-1]))
     for i, c in enumerate(out):
         c.id = f"c{i + 1:04d}"
+    return out
+
+
+SHADOW_MAX_M = 3.0   # _join_shadowed: a wall's shadow joins clusters at most this much farther apart than the
+                     # DBSCAN radius (a 5 m wall seen 30 deg off nadir)
+
+
+def _border(xy: np.ndarray, labels: np.ndarray, cell: float) -> np.ndarray:
+    """Whether each point (of a cluster, ``labels`` >= 0) lies in a ``cell``-sized square of the xy grid
+    beside which (one of its four neighbours) no point of its cluster lies: the clusters' edges."""
+    ij = np.floor((xy - xy.min(axis=0)) / cell).astype(np.int64) + 1
+    rows = int(ij[:, 1].max()) + 2
+    n_lab = int(labels.max()) + 1
+    code = (ij[:, 0] * rows + ij[:, 1]) * n_lab + labels
+    taken = np.unique(code)
+    edge = np.zeros(len(xy), dtype=bool)
+    for step in (rows, -rows, 1, -1):
+        edge |= ~np.isin(code + step * n_lab, taken)
+    return edge
+
+
+def _join_shadowed(xyz: np.ndarray, tall: np.ndarray, labels: np.ndarray, eps: float, shadow_tan: float,
+                   min_pairs: int) -> np.ndarray:
+    """``labels`` (DBSCAN's, of the points ``xyz[tall]``) with clusters joined across a wall's shadow: a wall of
+    height h hides up to h tan θ of the roof below it from a scan θ off nadir, and where that strip is wider
+    than the DBSCAN radius ``eps`` a building's two levels come out as two clusters. Two clusters are one where
+    at least ``min_pairs`` edge points of one (:func:`_border`, cells of eps / 2) have their nearest edge point
+    of the other within eps + |Δz| ``shadow_tan`` (at most :data:`SHADOW_MAX_M` more) and no point of the whole cloud (ground, vegetation,
+    anything the laser saw) lies within half their distance of their midpoint: an empty gap, not a street, a
+    yard or a crown between two buildings. The same rule as the roof planes' neighbours beside a step
+    (:func:`~gsrecon.geom.roofedges.shadow_pairs`)."""
+    from scipy.spatial import cKDTree
+
+    ks = np.unique(labels[labels >= 0])
+    if len(ks) < 2 or shadow_tan <= 0:
+        return labels
+    own = np.flatnonzero(labels >= 0)
+    pts = xyz[tall[own]]
+    lab = labels[own]
+    edge = _border(pts[:, :2], lab, eps / 2)
+    by = {k: np.flatnonzero(edge & (lab == k)) for k in ks}
+    lo = {k: pts[lab == k].min(axis=0) for k in ks}
+    hi = {k: pts[lab == k].max(axis=0) for k in ks}
+    trees, every = {}, []
+
+    def tree(k):
+        if k not in trees:
+            trees[k] = cKDTree(pts[by[k], :2])
+        return trees[k]
+
+    root = {int(k): int(k) for k in ks}
+
+    def find(k):
+        while root[k] != k:
+            root[k] = root[root[k]]
+            k = root[k]
+        return k
+
+    order = sorted(ks, key=lambda k: (lo[k][0], lo[k][1]))
+    west = np.array([lo[k][0] for k in order])
+    for n, i in enumerate(order):
+        # sorted by their west edges: those that start farther east than any shadow reaches are not looked at
+        last = int(np.searchsorted(west, hi[i][0] + eps + SHADOW_MAX_M, side="right"))
+        for j in order[n + 1:last]:
+            reach = eps + min((max(hi[i][2], hi[j][2]) - min(lo[i][2], lo[j][2])) * shadow_tan, SHADOW_MAX_M)
+            if lo[j][0] - reach > hi[i][0] or lo[j][1] - reach > hi[i][1] or lo[i][1] - reach > hi[j][1] \
+                    or find(int(i)) == find(int(j)):
+                continue
+            if not len(by[i]) or not len(by[j]):
+                continue
+            d, nn = tree(j).query(pts[by[i], :2], k=1, distance_upper_bound=reach)
+            hit = np.isfinite(d)
+            a, b = by[i][hit], by[j][nn[hit]]
+            ok = d[hit] <= eps + np.minimum(np.abs(pts[a, 2] - pts[b, 2]) * shadow_tan, SHADOW_MAX_M)
+            a, b = a[ok], b[ok]
+            if len(a) < min_pairs:
+                continue
+            if not every:
+                every.append(cKDTree(xyz[:, :2]))
+            mid = (pts[a, :2] + pts[b, :2]) / 2
+            half = np.linalg.norm(pts[a, :2] - pts[b, :2], axis=1) / 2
+            empty = every[0].query_ball_point(mid, half * (1 - 1e-9), return_length=True) == 0
+            if int(empty.sum()) >= min_pairs:
+                root[find(int(j))] = find(int(i))
+    joined = np.arange(int(ks.max()) + 1)
+    joined[ks] = [find(int(k)) for k in ks]
+    out = labels.copy()
+    out[own] = joined[lab]
     return out
 
 
