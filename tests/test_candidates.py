@@ -108,6 +108,17 @@ def test_a_wall_s_shadow_joins_a_building_s_two_levels(gap, alley, upper, cluste
     assert len(off) == 2                  # DBSCAN alone splits them every time
 
 
+def test_wall_points_beside_a_building_are_not_joined_to_it():
+    """A shadow lies between two roofs: a strip of 40 wall points 1.2 m out from the roof's edge (under the
+    eave, the ground at its foot hidden too) stays a cluster of its own, too small to be a building."""
+    rng = np.random.default_rng(5)
+    xyz = _step(rng, 40.0)                                           # the upper roof alone, ground around
+    xyz = xyz[~((xyz[:, 0] >= 15) & (xyz[:, 0] <= 16.4) & (xyz[:, 1] > 10) & (xyz[:, 1] < 20))]
+    wall = np.column_stack([rng.uniform(16.2, 16.3, 40), np.linspace(11, 19, 40), rng.uniform(3, 5.5, 40)])
+    cands = cluster_candidates(np.vstack([xyz, wall]), np.r_[xyz[:, 2], wall[:, 2]], CandidateConfig(eps_m=0.75))
+    assert sorted(len(c.index) for c in cands)[0] == 40 and len(cands) == 2
+
+
 def test_cluster_candidates_bad_input():
     with pytest.raises(InputDataError, match="heights"):
         cluster_candidates(np.zeros((10, 3)), np.zeros(9))

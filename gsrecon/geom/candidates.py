@@ -156,7 +156,8 @@ def cluster_candidates(xyz: np.ndarray, height: np.ndarray, cfg: CandidateConfig
         spacing_m = spacing_m or point_spacing(xyz[tall])
     eps = cfg.eps_m or 2.5 * spacing_m
     labels = DBSCAN(eps=eps, min_samples=cfg.min_samples).fit_predict(xyz[tall, :2] - xyz[tall, :2].min(axis=0))
-    labels = _join_shadowed(xyz, tall, labels, eps, math.tan(math.radians(cfg.shadow_deg)), cfg.shadow_min_pairs)
+    labels = _join_shadowed(xyz, tall, labels, eps, math.tan(math.radians(cfg.shadow_deg)), cfg.shadow_min_pairs,
+                            cfg.min_points, cfg.min_area_m2)
     out = []
     order = np.argsort(labels, kind="stable")
     ls = labels[order]
@@ -204,7 +205,7 @@ def _border(xy: np.ndarray, labels: np.ndarray, cell: float) -> np.ndarray:
 
 
 def _join_shadowed(xyz: np.ndarray, tall: np.ndarray, labels: np.ndarray, eps: float, shadow_tan: float,
-                   min_pairs: int) -> np.ndarray:
+                   min_pairs: int, min_points: int = 0, min_area_m2: float = 0.0) -> np.ndarray:
     """``labels`` (DBSCAN's, of the points ``xyz[tall]``) with clusters joined across a wall's shadow: a wall of
     height h hides up to h tan θ of the roof below it from a scan θ off nadir, and where that strip is wider
     than the DBSCAN radius ``eps`` a building's two levels come out as two clusters. Two clusters are one where
@@ -212,7 +213,9 @@ def _join_shadowed(xyz: np.ndarray, tall: np.ndarray, labels: np.ndarray, eps: f
     of the other within eps + |Δz| ``shadow_tan`` (at most :data:`SHADOW_MAX_M` more) and no point of the whole cloud (ground, vegetation,
     anything the laser saw) lies within half their distance of their midpoint: an empty gap, not a street, a
     yard or a crown between two buildings. The same rule as the roof planes' neighbours beside a step
-    (:func:`~gsrecon.geom.roofedges.shadow_pairs`)."""
+    (:func:`~gsrecon.geom.roofedges.shadow_pairs`). A shadow lies between two roofs: only clusters of
+    ``min_points`` or more whose box in plan covers ``min_area_m2`` take part (not a pole or a crown's tip
+    beside a wall)."""
     from scipy.spatial import cKDTree
 
     ks = np.unique(labels[labels >= 0])
@@ -221,10 +224,15 @@ def _join_shadowed(xyz: np.ndarray, tall: np.ndarray, labels: np.ndarray, eps: f
     own = np.flatnonzero(labels >= 0)
     pts = xyz[tall[own]]
     lab = labels[own]
-    edge = _border(pts[:, :2], lab, eps / 2)
-    by = {k: np.flatnonzero(edge & (lab == k)) for k in ks}
     lo = {k: pts[lab == k].min(axis=0) for k in ks}
     hi = {k: pts[lab == k].max(axis=0) for k in ks}
+    count = np.bincount(lab)
+    ks = np.array([k for k in ks if count[k] >= min_points and np.prod(hi[k][:2] - lo[k][:2]) >= min_area_m2],
+                  dtype=np.int64)
+    if len(ks) < 2:
+        return labels
+    edge = _border(pts[:, :2], lab, eps / 2)
+    by = {k: np.flatnonzero(edge & (lab == k)) for k in ks}
     trees, every = {}, []
 
     def tree(k):
@@ -266,7 +274,7 @@ def _join_shadowed(xyz: np.ndarray, tall: np.ndarray, labels: np.ndarray, eps: f
             empty = every[0].query_ball_point(mid, half * (1 - 1e-9), return_length=True) == 0
             if int(empty.sum()) >= min_pairs:
                 root[find(int(j))] = find(int(i))
-    joined = np.arange(int(ks.max()) + 1)
+    joined = np.arange(len(count))
     joined[ks] = [find(int(k)) for k in ks]
     out = labels.copy()
     out[own] = joined[lab]
