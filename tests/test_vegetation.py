@@ -122,6 +122,58 @@ def test_the_buildings_stage_reads_returns_from_the_whole_cloud_beside_a_tree_ma
     assert building.n_points >= 0.97 * len(roof), "the noisy ridge taken for vegetation"
 
 
+def test_the_roof_under_a_tree_mask_is_the_roof_s_and_the_crown_over_it_stays_vegetation():
+    """A crown overhangs a gable roof's east end; the tree mask (its outline in plan) covers 2.5 m of the
+    roof, whose points the laser still reached beside and through the crown. They are readmitted, from
+    the mask's edge inward, but for a band along the ridge (as rough as a crown across it); the crown's own
+    points are not."""
+    from gsrecon.geom.vegetation import roof_under_mask
+
+    rng = np.random.default_rng(9)
+    roof = gable(rng, 0, 0)                                    # x 0-14, y 0-9, eaves 6 m, ridge 8.5 m
+    first, inner = crown(rng, 15.0, 4.5, 9.0)
+    xyz = np.concatenate([roof, first, inner])
+    masked = np.hypot(xyz[:, 0] - 15.0, xyz[:, 1] - 4.5) <= 3.5
+    is_roof = np.arange(len(xyz)) < len(roof)
+    assert (masked & is_roof).sum() > 100
+    back = roof_under_mask(xyz, masked)
+    face = np.abs(xyz[:, 1] - 4.5) > 0.5              # off the ridge, where a neighbourhood spans both faces
+    assert back[masked & is_roof & face].mean() > 0.97, "the roof under the mask left out"
+    assert back[masked & is_roof].mean() > 0.8
+    assert back[~is_roof].mean() < 0.01, "crown points taken for roof"
+    assert not back[~masked].any()
+
+
+def test_a_building_under_an_overhanging_crown_keeps_its_outline_on_lidar():
+    """The buildings stage with a tree mask over a crown that overhangs a roof's east end: on lidar (the
+    file records returns) the roof's points under the mask are the roof's and the footprint is whole; on a
+    cloud without returns (photogrammetry, where nothing under a crown is seen) the mask keeps them out."""
+    import shapely
+
+    from gsrecon.core.frames import RasterGrid
+    from gsrecon.geom.ground import ground_filter
+
+    rng = np.random.default_rng(13)
+    g = rng.uniform(0, 40, (16_000, 2))
+    ground = np.column_stack([g, rng.normal(0, 0.03, len(g))])
+    roof = gable(rng, 6, 8)                                     # x 6-20, y 8-17
+    first, inner = crown(rng, 21.0, 12.5, 9.0)
+    xyz = np.concatenate([ground, roof, first, inner])
+    nr = np.r_[np.ones(len(ground) + len(roof)), np.full(len(first) + len(inner), 2)].astype(np.uint8)
+    grid = RasterGrid(x0=0.0, y0=40.0, gsd_m=0.25, width=160, height=160)
+    cx, cy = (np.arange(160) + 0.5) * 0.25, 40.0 - (np.arange(160) + 0.5) * 0.25
+    mask = (np.hypot(cx[None, :] - 21.0, cy[:, None] - 12.5) <= 3.5).astype(np.uint8)
+    truth = shapely.box(6, 8, 20, 17)
+
+    def iou(**kw):
+        res = reconstruct(xyz, ground_filter(xyz), tree_mask=mask, mask_grid=grid, **kw)
+        (b,) = res.models
+        return b.footprint.intersection(truth).area / b.footprint.union(truth).area
+
+    assert iou(number_of_returns=nr) > 0.95
+    assert iou() < 0.92
+
+
 def test_point_rule_takes_a_crown_that_only_some_pulses_enter():
     """A leafy crown beside a roof: 40 % of its first returns are multiple returns (the synthetic town's
     penetration), the rest single returns as rough as they are. The point rule takes the crown's single

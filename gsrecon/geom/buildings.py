@@ -40,7 +40,7 @@ from gsrecon.geom.roofplanes import (MASKED_MIN_PLANE_M2, RoofPlaneConfig, grow_
 from gsrecon.geom.stepped import StepConfig
 from gsrecon.geom.classes import BUILDING_CLASSES, VEGETATION_CLASSES, check_mode, class_use
 from gsrecon.geom.vegetation import (VegetationConfig, crown_max_share_for, plane_support, point_vegetation,
-                                     rule_applies, uses_returns)
+                                     roof_under_mask, rule_applies, uses_returns)
 
 
 def _boxes(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None, crowns=False) -> RoofModel:
@@ -219,11 +219,14 @@ def _reconstruct(xyz, ground, cfg, rgb, tree_mask, mask_grid, ortho, ortho_grid,
         veg |= np.isin(classes, VEGETATION_CLASSES)
         not_building = ~np.isin(classes, BUILDING_CLASSES)
     elif rule_applies(cfg.vegetation):
-        tall = np.flatnonzero((h >= cfg.candidates.min_height_m) & ~(g.ground | noise | veg))
-        returns = None if number_of_returns is None else np.asarray(number_of_returns)[tall]
         # whether the file records returns is the whole cloud's to say: a tree mask may have taken out
         # every multiple return above the ground
         recorded = uses_returns(cfg.vegetation, number_of_returns)
+        if recorded and veg.any():   # the mask's points on a roof: a laser reaches it beside and under a crown
+            above = np.flatnonzero((h >= cfg.candidates.min_height_m) & ~(g.ground | noise))
+            veg[above[roof_under_mask(xyz[above], veg[above], cfg.vegetation)]] = False
+        tall = np.flatnonzero((h >= cfg.candidates.min_height_m) & ~(g.ground | noise | veg))
+        returns = None if number_of_returns is None else np.asarray(number_of_returns)[tall]
         veg[tall[point_vegetation(xyz[tall], cfg.vegetation, number_of_returns=returns, recorded=recorded)]] = True
         crowns_out = crowns_out or recorded
     cfg = resolve_min_plane(cfg, crowns_out=crowns_out)

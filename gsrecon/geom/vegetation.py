@@ -44,6 +44,7 @@ plausible: building points exist and stand above the ground.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from typing import Literal
 
 import numpy as np
@@ -204,10 +205,11 @@ def _neighbourhoods(xyz: np.ndarray, k: int) -> np.ndarray:
 
 def _plane_stats(xyz: np.ndarray, idx: np.ndarray, weights: np.ndarray | None = None):
     """Per point: the (weighted) centroid, unit normal and RMS distance of its neighbours ``idx`` to their
-    plane. ``weights`` [N] selects which neighbours count (0/1); a neighbourhood with fewer than three has
-    roughness inf."""
+    plane. ``weights`` selects which neighbours count (0/1): [N], one per point, or one per entry of ``idx``;
+    a neighbourhood with fewer than three has roughness inf."""
     P = xyz[idx] - xyz[idx[:, :1]]                             # near each point: float64 stays exact
-    w = np.ones(idx.shape, dtype=np.float64) if weights is None else weights[idx].astype(np.float64)
+    w = (np.ones(idx.shape, dtype=np.float64) if weights is None else
+         np.asarray(weights, dtype=np.float64) if np.shape(weights) == idx.shape else weights[idx].astype(np.float64))
     n = w.sum(axis=1)
     safe = np.maximum(n, 1.0)
     centre = np.einsum("nk,nki->ni", w, P) / safe[:, None]
@@ -216,6 +218,58 @@ def _plane_stats(xyz: np.ndarray, idx: np.ndarray, weights: np.ndarray | None = 
     rough = np.sqrt(np.maximum(evals[:, 0], 0.0))
     rough[n < 3] = np.inf
     return centre, evecs[:, :, 0], rough
+
+
+MASK_ROUNDS = 8   # roof_under_mask: rounds of readmission, each reaching about a neighbourhood farther in
+
+
+def roof_under_mask(xyz: np.ndarray, masked: np.ndarray, cfg: VegetationConfig = VegetationConfig()) -> np.ndarray:
+    """Of the points ``xyz`` (those above the ground), the ones a tree mask took (``masked``) that lie on a
+    roof. A mask drawn on an orthophoto covers a crown's outline in plan, and where the crown overhangs a
+    roof the laser still reaches the roof beside and through it (second returns): those points are the
+    roof's, and without them the building's outline has a notch. A masked point is a roof point where at
+    least half of its ``neighbors`` nearest roof points lie within twice the roof points' own
+    neighbourhood radius (the median over them) and it lies within ``max_roughness_m`` of their plane,
+    itself no rougher than that (:func:`point_vegetation` readmits a ridge point so); in rounds (at most
+    :data:`MASK_ROUNDS`), the points readmitted counting as roof in the next, so that the roof is followed in
+    from the mask's edge. A crown's own points lie above the roof, or beside it off its plane: they stay."""
+    from scipy.spatial import cKDTree
+
+    xyz = np.asarray(xyz, dtype=np.float64)
+    masked = np.asarray(masked, dtype=bool)
+    out = np.zeros(len(xyz), dtype=bool)
+    k, tau = cfg.neighbors, cfg.max_roughness_m
+    if masked.sum() == 0 or (~masked).sum() < k:
+        return out
+    origin = xyz.min(axis=0)
+    local = xyz - origin
+    free = np.flatnonzero(~masked)
+    tree = cKDTree(local[free])
+    reach = 2.0 * float(np.median(tree.query(local[free[:: max(1, len(free) // 20_000)]], k=k)[0][:, -1]))
+    ask = np.flatnonzero(masked)
+    # the roof points that can take part: those within reach of a masked point
+    near = tree.query_ball_point(local[ask], reach)
+    roof = free[np.unique(np.fromiter(itertools.chain.from_iterable(near), dtype=np.int64))].tolist()
+    for _ in range(MASK_ROUNDS):
+        if len(roof) < k or not len(ask):
+            break
+        pts = np.asarray(roof)
+        d, nn = cKDTree(local[pts]).query(local[ask], k=k, distance_upper_bound=reach)
+        on = np.isfinite(d)
+        enough = on.sum(axis=1) >= k // 2
+        if not enough.any():
+            break
+        rows, on = ask[enough], on[enough]
+        # each asked point first (the frame _plane_stats centres on), then its roof neighbours, which alone count
+        idx = np.column_stack([rows, np.where(on, pts[np.minimum(nn[enough], len(pts) - 1)], rows[:, None])])
+        centre, normal, r = _plane_stats(xyz, idx, np.column_stack([np.zeros(len(rows)), on]))
+        back = rows[(r <= tau) & (np.abs(np.einsum("ni,ni->n", centre, normal)) <= tau)]
+        if not len(back):
+            break
+        out[back] = True
+        roof.extend(back.tolist())
+        ask = np.setdiff1d(ask, back, assume_unique=True)
+    return out
 
 
 def point_vegetation(xyz: np.ndarray, cfg: VegetationConfig = VegetationConfig(), *,
