@@ -116,7 +116,7 @@ def test_wall_points_beside_a_building_are_not_joined_to_it():
     xyz = xyz[~((xyz[:, 0] >= 15) & (xyz[:, 0] <= 16.4) & (xyz[:, 1] > 10) & (xyz[:, 1] < 20))]
     wall = np.column_stack([rng.uniform(16.2, 16.3, 40), np.linspace(11, 19, 40), rng.uniform(3, 5.5, 40)])
     cands = cluster_candidates(np.vstack([xyz, wall]), np.r_[xyz[:, 2], wall[:, 2]], CandidateConfig(eps_m=0.75))
-    assert sorted(len(c.index) for c in cands)[0] == 40 and len(cands) == 2
+    assert min(len(c.index) for c in cands) == 40 and len(cands) == 2
 
 
 def test_cluster_candidates_bad_input():
