@@ -168,10 +168,12 @@ def test_a_building_under_an_overhanging_crown_keeps_its_outline_on_lidar():
     def iou(**kw):
         res = reconstruct(xyz, ground_filter(xyz), tree_mask=mask, mask_grid=grid, **kw)
         (b,) = res.models
-        return b.footprint.intersection(truth).area / b.footprint.union(truth).area
+        return b.footprint.intersection(truth).area / b.footprint.union(truth).area, res.removed["roof_under_mask"]
 
-    assert iou(number_of_returns=nr) > 0.95
-    assert iou() < 0.92
+    lidar, back = iou(number_of_returns=nr)
+    assert lidar > 0.95 and back > 0.8 * (np.hypot(roof[:, 0] - 21.0, roof[:, 1] - 12.5) <= 3.5).sum()
+    images, none = iou()
+    assert images < 0.92 and none == 0
 
 
 def test_point_rule_takes_a_crown_that_only_some_pulses_enter():

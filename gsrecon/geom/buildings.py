@@ -212,6 +212,7 @@ def _reconstruct(xyz, ground, cfg, rgb, tree_mask, mask_grid, ortho, ortho_grid,
     use = class_use(classes, h, cfg.classes, cfg.candidates.min_height_m)
     cfg = dataclasses.replace(cfg, vegetation=crown_max_share_for(cfg.vegetation, number_of_returns is not None))
     not_building = np.zeros(len(xyz), dtype=bool)
+    readmitted = 0
     # the crowns are out ahead of the roof planes where a tree mask, the classes or the point rule on return
     # numbers took them (resolve_min_plane, resolve_plane_distance)
     crowns_out = tree_mask is not None or use.used
@@ -224,7 +225,9 @@ def _reconstruct(xyz, ground, cfg, rgb, tree_mask, mask_grid, ortho, ortho_grid,
         recorded = uses_returns(cfg.vegetation, number_of_returns)
         if recorded and veg.any():   # the mask's points on a roof: a laser reaches it beside and under a crown
             above = np.flatnonzero((h >= cfg.candidates.min_height_m) & ~(g.ground | noise))
-            veg[above[roof_under_mask(xyz[above], veg[above], cfg.vegetation)]] = False
+            back = above[roof_under_mask(xyz[above], veg[above], cfg.vegetation)]
+            veg[back] = False
+            readmitted = len(back)
         tall = np.flatnonzero((h >= cfg.candidates.min_height_m) & ~(g.ground | noise | veg))
         returns = None if number_of_returns is None else np.asarray(number_of_returns)[tall]
         veg[tall[point_vegetation(xyz[tall], cfg.vegetation, number_of_returns=returns, recorded=recorded)]] = True
@@ -259,7 +262,8 @@ def _reconstruct(xyz, ground, cfg, rgb, tree_mask, mask_grid, ortho, ortho_grid,
     secs["models"] = time.perf_counter() - t
     return BuildingsResult(records, float(g.ground.mean()),
                            {"ground": int(g.ground.sum()), "noise": int(noise.sum()), "vegetation": int(veg.sum()),
-                            "not_building_class": int((not_building & ~(g.ground | noise | veg)).sum())},
+                            "not_building_class": int((not_building & ~(g.ground | noise | veg)).sum()),
+                            "roof_under_mask": readmitted},
                            secs, use.to_json(), cfg.roofplanes.min_plane_m2, noise_m, cfg.roofplanes.distance_m)
 
 
