@@ -23,6 +23,7 @@ import json
 import os
 import pathlib
 import platform
+import sys
 import time
 
 import numpy as np
@@ -178,6 +179,20 @@ def throughput(lots: list[int], methods: list[str], seed: int = 201, workers: li
     return rows
 
 
+def pool_runs(paths: list[pathlib.Path]) -> int:
+    """Pooled roof-plane F1 of each condition over every building of earlier runs (their ``--json``)."""
+    rows = []
+    for p in paths:
+        if not p.is_file():
+            sys.exit(f"{p}: no such file")
+        rows += json.loads(p.read_text())["rows"]
+    for v in ("clean", "degraded"):
+        s = pooled_f1([b for r in rows for b in r[v]["buildings"]])
+        print(f"{v}: pooled F1 {s['f1']:.4f} (precision {s['precision']:.3f}, recall {s['recall']:.3f}) over "
+              f"{s['buildings']} buildings of {len(rows)} towns")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=seeds_arg, help="e.g. 71-76 or 71,73")
@@ -196,7 +211,11 @@ def main(argv=None) -> int:
                     help="model every town moved by this many metres (e.g. 2600000,1200000: LV95's range), scored "
                          "moved back")
     ap.add_argument("--json", type=pathlib.Path)
+    ap.add_argument("--pool", type=pathlib.Path, nargs="+", metavar="JSON",
+                    help="instead: pooled F1 over the towns of earlier runs' --json files (each condition)")
     args = ap.parse_args(argv)
+    if args.pool:
+        return pool_runs(args.pool)
     if args.throughput:
         rows = throughput([int(x) for x in args.throughput.split(",")], args.method.split(","),
                           workers=[int(x) for x in args.workers.split(",")])
