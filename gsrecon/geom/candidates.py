@@ -210,9 +210,9 @@ def _join_shadowed(xyz: np.ndarray, tall: np.ndarray, labels: np.ndarray, eps: f
     height h hides up to h tan θ of the roof below it from a scan θ off nadir, and where that strip is wider
     than the DBSCAN radius ``eps`` a building's two levels come out as two clusters. Two clusters are one where
     at least ``min_pairs`` edge points of one (:func:`_border`, cells of eps / 2) have their nearest edge point
-    of the other within eps + |Δz| ``shadow_tan`` (at most :data:`SHADOW_MAX_M` more) and no point of the whole cloud (ground, vegetation,
-    anything the laser saw) lies within half their distance of their midpoint: an empty gap, not a street, a
-    yard or a crown between two buildings. The same rule as the roof planes' neighbours beside a step
+    of the other within eps + |Δz| ``shadow_tan`` (at most :data:`SHADOW_MAX_M` more) and no point of the whole
+    cloud (ground, vegetation, anything the laser saw) lies within half their distance of their midpoint: an
+    empty gap, not a street, a yard or a crown between two buildings. The same rule as the roof planes' neighbours beside a step
     (:func:`~gsrecon.geom.roofedges.shadow_pairs`). A shadow lies between two roofs: only clusters of
     ``min_points`` or more whose box in plan covers ``min_area_m2`` take part (not a pole or a crown's tip
     beside a wall)."""
@@ -233,7 +233,7 @@ def _join_shadowed(xyz: np.ndarray, tall: np.ndarray, labels: np.ndarray, eps: f
         return labels
     edge = _border(pts[:, :2], lab, eps / 2)
     by = {k: np.flatnonzero(edge & (lab == k)) for k in ks}
-    trees, every = {}, []
+    trees, whole = {}, None
 
     def tree(k):
         if k not in trees:
@@ -267,11 +267,11 @@ def _join_shadowed(xyz: np.ndarray, tall: np.ndarray, labels: np.ndarray, eps: f
             a, b = a[ok], b[ok]
             if len(a) < min_pairs:
                 continue
-            if not every:
-                every.append(cKDTree(xyz[:, :2]))
+            if whole is None:                          # every point of the cloud, built on first use
+                whole = cKDTree(xyz[:, :2])
             mid = (pts[a, :2] + pts[b, :2]) / 2
             half = np.linalg.norm(pts[a, :2] - pts[b, :2], axis=1) / 2
-            empty = every[0].query_ball_point(mid, half * (1 - 1e-9), return_length=True) == 0
+            empty = whole.query_ball_point(mid, half * (1 - 1e-9), return_length=True) == 0
             if int(empty.sum()) >= min_pairs:
                 root[find(int(j))] = find(int(i))
     joined = np.arange(len(count))
