@@ -497,6 +497,28 @@ def test_the_planes_of_a_crown_beside_a_roof_are_left_out_of_its_model(seed):
     assert alone.solid is None and alone.vegetation and alone.note.startswith("vegetation-like")
 
 
+def test_a_field_of_ones_is_no_lidar(monkeypatch):
+    """A photogrammetric LAS may carry ``number_of_returns`` 1 for every point (OpenDroneMap's does): the
+    buildings stage treats it as the image-based cloud it is (the image cloud's crown-share limit, no
+    readmission under a mask), as it does a cloud without the field; a laser's field, with pulses of one
+    return and of more, is lidar."""
+    import gsrecon.geom.buildings as B
+    from gsrecon.geom.ground import ground_filter
+    from gsrecon.geom.vegetation import records_returns, uses_returns
+
+    mixed = np.r_[np.ones(50), np.full(10, 2)].astype(np.uint8)
+    assert records_returns(mixed) and not records_returns(np.ones(60, np.uint8))
+    assert not records_returns(np.full(60, 2, np.uint8)) and not records_returns(None)
+    assert uses_returns(VegetationConfig(), mixed) and not uses_returns(VegetationConfig(returns=False), mixed)
+    seen = []
+    real = B.crown_max_share_for
+    monkeypatch.setattr(B, "crown_max_share_for", lambda cfg, lidar: seen.append(lidar) or real(cfg, lidar))
+    xyz, _, nr = site()
+    for returns in (np.ones(len(xyz), np.uint8), None, nr):
+        reconstruct(xyz, ground_filter(xyz), number_of_returns=returns)
+    assert seen == [False, False, True]
+
+
 def test_only_the_crown_regions_on_the_outline_leave_the_footprint():
     """A crown's region reaching the footprint's outline is cut off (the largest piece left); one inside it
     stays (the roof goes on under the crown); a cut that would leave less than half keeps the footprint."""

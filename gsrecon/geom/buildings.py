@@ -40,7 +40,7 @@ from gsrecon.geom.roofplanes import (MASKED_MIN_PLANE_M2, RoofPlaneConfig, grow_
 from gsrecon.geom.stepped import StepConfig
 from gsrecon.geom.classes import BUILDING_CLASSES, VEGETATION_CLASSES, check_mode, class_use
 from gsrecon.geom.vegetation import (VegetationConfig, crown_max_share_for, plane_support, point_vegetation,
-                                     roof_under_mask, rule_applies, uses_returns)
+                                     records_returns, roof_under_mask, rule_applies, uses_returns)
 
 
 def _boxes(bid, fp, z_base, pts, cfg, ortho, ortho_grid, planes=None, crowns=False) -> RoofModel:
@@ -210,7 +210,10 @@ def _reconstruct(xyz, ground, cfg, rgb, tree_mask, mask_grid, ortho, ortho_grid,
     dtm = R.fill_smooth(g.dtm)
     h = C.height_above(xyz, dtm, g.grid)
     use = class_use(classes, h, cfg.classes, cfg.candidates.min_height_m)
-    cfg = dataclasses.replace(cfg, vegetation=crown_max_share_for(cfg.vegetation, number_of_returns is not None))
+    # lidar or photogrammetry: whether the file records returns is the whole cloud's to say (a tree mask may
+    # take every multiple return above the ground; a photogrammetric LAS may hold a field of ones)
+    lidar = records_returns(number_of_returns)
+    cfg = dataclasses.replace(cfg, vegetation=crown_max_share_for(cfg.vegetation, lidar))
     not_building = np.zeros(len(xyz), dtype=bool)
     readmitted = 0
     # the crowns are out ahead of the roof planes where a tree mask, the classes or the point rule on return
@@ -220,10 +223,8 @@ def _reconstruct(xyz, ground, cfg, rgb, tree_mask, mask_grid, ortho, ortho_grid,
         veg |= np.isin(classes, VEGETATION_CLASSES)
         not_building = ~np.isin(classes, BUILDING_CLASSES)
     elif rule_applies(cfg.vegetation):
-        # whether the file records returns is the whole cloud's to say: a tree mask may have taken out
-        # every multiple return above the ground
         recorded = uses_returns(cfg.vegetation, number_of_returns)
-        if recorded and veg.any():   # the mask's points on a roof: a laser reaches it beside and under a crown
+        if lidar and veg.any():   # the mask's points on a roof: a laser reaches it beside and under a crown
             above = np.flatnonzero((h >= cfg.candidates.min_height_m) & ~(g.ground | noise))
             back = above[roof_under_mask(xyz[above], veg[above], cfg.vegetation)]
             veg[back] = False

@@ -184,14 +184,20 @@ def rule_applies(cfg: VegetationConfig) -> bool:
     return cfg.points == "auto"
 
 
-def uses_returns(cfg: VegetationConfig, number_of_returns: np.ndarray | None) -> bool:
-    """Whether :func:`point_vegetation` reads the return numbers of a cloud, ``number_of_returns`` of all
-    its points (``cfg.returns``): only where the field says something, some pulses returning once and some
-    more (a field of ones, or of one constant, is a writer's default)."""
-    if not cfg.returns or number_of_returns is None or not len(number_of_returns):
+def records_returns(number_of_returns: np.ndarray | None) -> bool:
+    """Whether a cloud's ``number_of_returns`` (of all its points) says something: some pulses returned
+    once and some more, as a laser's do. A field of ones, or of one constant, is a writer's default
+    (OpenDroneMap writes ones for its photogrammetric clouds): an image-based cloud."""
+    if number_of_returns is None or not len(number_of_returns):
         return False
     multi = np.asarray(number_of_returns) > 1
     return bool(multi.any() and not multi.all())
+
+
+def uses_returns(cfg: VegetationConfig, number_of_returns: np.ndarray | None) -> bool:
+    """Whether :func:`point_vegetation` reads the return numbers of a cloud, ``number_of_returns`` of all
+    its points: ``cfg.returns``, where the cloud records them (:func:`records_returns`)."""
+    return cfg.returns and records_returns(number_of_returns)
 
 
 def _neighbourhoods(xyz: np.ndarray, k: int) -> np.ndarray:
