@@ -29,7 +29,7 @@ def score_cloud(path: pathlib.Path, cfg, min_height_m: float = 2.5) -> dict:
     from gsrecon.core.errors import InputDataError
     from gsrecon.core.io.clouds import read_cloud
     from gsrecon.eval.classified import BUILDING, VEGETATION, class_heights
-    from gsrecon.geom.vegetation import point_vegetation, uses_returns
+    from gsrecon.geom.vegetation import point_vegetation, records_returns
 
     cloud = read_cloud(path)
     cls = cloud.fields.get("classification")
@@ -41,7 +41,7 @@ def score_cloud(path: pathlib.Path, cfg, min_height_m: float = 2.5) -> dict:
     building, vegetation = np.isin(cls, BUILDING), np.isin(cls, VEGETATION)
     tall = np.flatnonzero((h >= min_height_m) & (building | vegetation))
     veg = point_vegetation(cloud.xyz[tall], cfg, number_of_returns=None if nr is None else np.asarray(nr)[tall],
-                           recorded=uses_returns(cfg, nr))
+                           recorded=records_returns(nr))
     b, v = building[tall], vegetation[tall]
     multi = None if nr is None else float((np.asarray(nr)[tall][v] > 1).mean()) if v.any() else None
     return {"cloud": str(path), "points": int(len(tall)), "building": int(b.sum()), "vegetation": int(v.sum()),

@@ -223,7 +223,6 @@ def _reconstruct(xyz, ground, cfg, rgb, tree_mask, mask_grid, ortho, ortho_grid,
         veg |= np.isin(classes, VEGETATION_CLASSES)
         not_building = ~np.isin(classes, BUILDING_CLASSES)
     elif rule_applies(cfg.vegetation):
-        recorded = uses_returns(cfg.vegetation, number_of_returns)
         if lidar and veg.any():   # the mask's points on a roof: a laser reaches it beside and under a crown
             above = np.flatnonzero((h >= cfg.candidates.min_height_m) & ~(g.ground | noise))
             back = above[roof_under_mask(xyz[above], veg[above], cfg.vegetation)]
@@ -231,8 +230,8 @@ def _reconstruct(xyz, ground, cfg, rgb, tree_mask, mask_grid, ortho, ortho_grid,
             readmitted = len(back)
         tall = np.flatnonzero((h >= cfg.candidates.min_height_m) & ~(g.ground | noise | veg))
         returns = None if number_of_returns is None else np.asarray(number_of_returns)[tall]
-        veg[tall[point_vegetation(xyz[tall], cfg.vegetation, number_of_returns=returns, recorded=recorded)]] = True
-        crowns_out = crowns_out or recorded
+        veg[tall[point_vegetation(xyz[tall], cfg.vegetation, number_of_returns=returns, recorded=lidar)]] = True
+        crowns_out = crowns_out or uses_returns(cfg.vegetation, number_of_returns)   # the rule read them
     cfg = resolve_min_plane(cfg, crowns_out=crowns_out)
     # the clusters' own test (where the point rule runs): roof planes must hold enough of their points
     support_test = (not use.used and cfg.vegetation.min_plane_support > 0

@@ -24,7 +24,7 @@ from gsrecon.core.io.clouds import PointCloud, read_cloud
 from gsrecon.geom import raster as R
 from gsrecon.geom.classes import VEGETATION_CLASSES, canopy_class_use, check_mode
 from gsrecon.geom.ground import GroundConfig, ground_filter, ground_from_classes
-from gsrecon.geom.vegetation import VegetationConfig, point_vegetation, uses_returns
+from gsrecon.geom.vegetation import VegetationConfig, point_vegetation, records_returns
 
 log = logging.getLogger(__name__)
 NOISE_CLASSES = (7, 18)
@@ -103,7 +103,7 @@ def canopy_mask(cloud: PointCloud, grid: RasterGrid, cfg: CanopyConfig = CanopyC
         returns = cloud.fields.get("number_of_returns")
         canopy[above] = point_vegetation(xyz[above], cfg.vegetation,
                                          number_of_returns=None if returns is None else returns[above],
-                                         recorded=uses_returns(cfg.vegetation, returns))
+                                         recorded=records_returns(returns))
     spacing = R.point_spacing(xyz[keep])
     fill_m = cfg.fill_m if cfg.fill_m is not None else 1.5 * spacing
     label = np.full(grid.height * grid.width, -1, dtype=np.int8)

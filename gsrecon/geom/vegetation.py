@@ -245,7 +245,7 @@ def roof_under_mask(xyz: np.ndarray, masked: np.ndarray, cfg: VegetationConfig =
     masked = np.asarray(masked, dtype=bool)
     out = np.zeros(len(xyz), dtype=bool)
     k, tau = cfg.neighbors, cfg.max_roughness_m
-    if masked.sum() == 0 or (~masked).sum() < k:
+    if not masked.any() or (~masked).sum() < k:
         return out
     origin = xyz.min(axis=0)
     local = xyz - origin
@@ -282,7 +282,7 @@ def point_vegetation(xyz: np.ndarray, cfg: VegetationConfig = VegetationConfig()
                      number_of_returns: np.ndarray | None = None, recorded: bool | None = None) -> np.ndarray:
     """True for the points of ``xyz`` (the points above the ground that could be roofs or crowns) that the
     rule of this module calls vegetation. ``number_of_returns``: theirs; ``recorded``: whether the cloud
-    they come from records returns (:func:`uses_returns` on all its points; None: judged on these). A part
+    they come from records returns (:func:`records_returns` on all its points; None: judged on these). A part
     of a lidar cloud may hold single returns only, its crowns taken out by a tree mask: its roofs are still
     to be judged as returns allow, not by roughness alone (a noisy hip is as rough as a crown)."""
     xyz = np.asarray(xyz, dtype=np.float64)
@@ -292,8 +292,8 @@ def point_vegetation(xyz: np.ndarray, cfg: VegetationConfig = VegetationConfig()
     _, _, rough = _plane_stats(xyz, idx)
     tau = cfg.max_roughness_m
     like = rough > tau
-    if number_of_returns is not None and len(number_of_returns) == len(xyz) and \
-            (uses_returns(cfg, number_of_returns) if recorded is None else recorded and cfg.returns):
+    if number_of_returns is not None and cfg.returns and \
+            (records_returns(number_of_returns) if recorded is None else recorded):
         multi = np.asarray(number_of_returns) > 1
         entered = multi[idx].mean(axis=1) >= cfg.entered
         like = (multi & (rough > tau / 2)) | ((rough > tau) & entered)
